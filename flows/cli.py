@@ -1,0 +1,48 @@
+"""The `edgerecon` command. Each job is a subcommand; each subcommand lives in the module of the
+room that owns it and registers itself here. Heavy imports stay inside the command bodies so that
+`edgerecon --help` is fast."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+
+import typer
+
+app = typer.Typer(
+    name="edgerecon",
+    help="Latency- and quality-aware multi-view 3D reconstruction on heterogeneous edge servers.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+# Modules that define `register(app)`. A module that is not there yet is skipped.
+COMMAND_MODULES = (
+    "edgerecon.flows.cmd_data",  # render, dd, inspect
+    "edgerecon.flows.cmd_recon",  # reconstruct, gold, trace, profile
+    "edgerecon.flows.cmd_control",  # replay
+    "edgerecon.flows.cmd_run",  # demo, run, serve, cluster
+)
+
+
+def _register_all() -> None:
+    for name in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        mod.register(app)
+
+
+@app.callback()
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at DEBUG level.")) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
+_register_all()
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,50 @@
+"""The project's own exceptions. Each carries the fields a user needs to find the problem."""
+
+from __future__ import annotations
+
+
+class EdgereconError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class SessionError(EdgereconError):
+    """A capture session cannot be read or is inconsistent.
+
+    The message names the file, camera and timestamp where they are known.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        file: object | None = None,
+        camera: str | None = None,
+        timestamp: int | None = None,
+    ) -> None:
+        self.file = None if file is None else str(file)
+        self.camera = camera
+        self.timestamp = timestamp
+        where = []
+        if self.file is not None:
+            where.append(f"file={self.file}")
+        if camera is not None:
+            where.append(f"camera={camera}")
+        if timestamp is not None:
+            where.append(f"timestamp={timestamp}")
+        self.reason = message
+        super().__init__(f"{message} [{', '.join(where)}]" if where else message)
+
+
+class CalibrationError(SessionError):
+    """A calibration is malformed, non-finite, not orthonormal or does not match the videos."""
+
+
+class ReconstructionFailed(EdgereconError):
+    """A task could not be reconstructed. Failure is data: callers record it and go on."""
+
+    def __init__(self, task_id: int, reason: str, **details: object) -> None:
+        self.task_id = task_id
+        self.reason = reason
+        self.details = details
+        extra = "".join(f", {k}={v}" for k, v in details.items())
+        super().__init__(f"task {task_id}: {reason}{extra}")

@@ -1,0 +1,173 @@
+"""Frame sources: one per camera, a video decoded with OpenCV or a folder of images, indexed by
+timestamp (0-based frame number)."""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from .errors import SessionError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+class FrameSource(Protocol):
+    path: Path
+    camera: str
+
+    def __len__(self) -> int: ...
+
+    def read(self, index: int) -> np.ndarray: ...
+
+    def size(self) -> tuple[int, int]: ...
+
+
+class ImageFolderSource:
+    """A folder of images; timestamp i is the i-th file in sorted order."""
+
+    def __init__(self, path: Path, camera: str) -> None:
+        self.path = Path(path)
+        self.camera = camera
+        if not self.path.is_dir():
+            raise SessionError("image folder does not exist", file=self.path, camera=camera)
+        self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def read(self, index: int) -> np.ndarray:
+        if not 0 <= index < len(self.files):
+            raise SessionError(
+                f"no frame {index}: the folder holds {len(self.files)} images",
+                file=self.path,
+                camera=self.camera,
+                timestamp=index,
+            )
+        img = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SessionError("image is unreadable", file=self.files[index], camera=self.camera, timestamp=index)
+        return img
+
+    def size(self) -> tuple[int, int]:
+        if not self.files:
+            raise SessionError("image folder is empty", file=self.path, camera=self.camera)
+        img = self.read(0)
+        return img.shape[1], img.shape[0]
+
+
+class VideoSource:
+    """A video file. Decoding is sequential with a small cache; a backwards jump seeks."""
+
+    def __init__(self, path: Path, camera: str, cache_frames: int = 4) -> None:
+        self.path = Path(path)
+        self.camera = camera
+        if not self.path.is_file():
+            raise SessionError("video file does not exist", file=self.path, camera=camera)
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise SessionError("video cannot be opened (corrupt or unsupported codec)", file=self.path, camera=camera)
+        self._declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self._width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        self._height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self.fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        cap.release()
+        if self._declared <= 0 or self._width <= 0:
+            raise SessionError("video holds no decodable frames", file=self.path, camera=camera)
+        self._cap: cv2.VideoCapture | None = None
+        self._next = 0
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._cache_frames = cache_frames
+        self._decodable: int | None = None
+
+    def __len__(self) -> int:
+        return self.decodable_frames()
+
+    @property
+    def declared_frames(self) -> int:
+        return self._declared
+
+    def decodable_frames(self) -> int:
+        """Frames that really decode (a truncated file declares more than it holds). Cached."""
+        if self._decodable is None:
+            cap = cv2.VideoCapture(str(self.path))
+            n = 0
+            while cap.grab():
+                n += 1
+            cap.release()
+            self._decodable = n
+        return self._decodable
+
+    def size(self) -> tuple[int, int]:
+        return self._width, self._height
+
+    def read(self, index: int) -> np.ndarray:
+        if index in self._cache:
+            return self._cache[index]
+        if index < 0:
+            raise SessionError(f"no frame {index}", file=self.path, camera=self.camera, timestamp=index)
+        if self._cap is None or index < self._next:
+            if self._cap is not None:
+                self._cap.release()
+            self._cap = cv2.VideoCapture(str(self.path))
+            self._next = 0
+            if index > 0:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+                self._next = int(self._cap.get(cv2.CAP_PROP_POS_FRAMES))
+        while self._next < index:
+            if not self._cap.grab():
+                break
+            self._next += 1
+        ok, frame = self._cap.read()
+        if not ok or frame is None:
+            raise SessionError(
+                f"frame {index} does not decode: the video is truncated or corrupt "
+                f"(it declares {self._declared} frames)",
+                file=self.path,
+                camera=self.camera,
+                timestamp=index,
+            )
+        self._next = index + 1
+        self._cache[index] = frame
+        while len(self._cache) > self._cache_frames:
+            self._cache.popitem(last=False)
+        return frame
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    def __getstate__(self) -> dict[str, object]:
+        # Sources travel to Dask workers: drop the open capture, reopen lazily there.
+        state = self.__dict__.copy()
+        state["_cap"] = None
+        state["_next"] = 0
+        state["_cache"] = OrderedDict()
+        return state
+
+
+def open_source(path: Path, camera: str) -> FrameSource:
+    """A video file or an image folder, by what the path is."""
+    path = Path(path)
+    if path.is_dir():
+        return ImageFolderSource(path, camera)
+    return VideoSource(path, camera)
+
+
+def resize(image: np.ndarray, r: float) -> np.ndarray:
+    """Resize by ratio r in (0, 1] to the size `camera.scaled_size` gives (INTER_AREA)."""
+    from .camera import scaled_size
+
+    if not (0.0 < r <= 1.0):
+        raise ValueError(f"resizing ratio must be in (0, 1], got {r=}")
+    if r == 1.0:
+        return image
+    h, w = image.shape[:2]
+    return cv2.resize(image, scaled_size(w, h, r), interpolation=cv2.INTER_AREA)

@@ -1,0 +1,197 @@
+"""A capture session: N calibrated cameras x T timestamps. The frames of one timestamp form a task.
+
+A session is described by a `session.toml` manifest (spec in docs/session-format.md); paths in it
+are relative to the manifest's folder and may not leave it. `CaptureSession.open` also accepts a
+folder without a manifest in one of the known layouts (see `tasks.calibration.detect_layout`).
+"""
+
+from __future__ import annotations
+
+import logging
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .camera import Camera
+from .errors import SessionError
+from .frames import FrameSource, open_source, resize
+
+logger = logging.getLogger(__name__)
+
+MANIFEST = "session.toml"
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """What is known of the scene's extent: helps stereo bound its disparities and scores pick tau."""
+
+    depth_range: tuple[float, float] | None = None  # metres along each camera's axis
+    bbox_min: tuple[float, float, float] | None = None
+    bbox_max: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    """Where the per-timestamp reference clouds are: `rendered` (exact geometry) or `golden`
+    (the r = 1 reconstruction)."""
+
+    kind: str
+    path: Path
+
+    def cloud(self, timestamp: int) -> Path:
+        return self.path / f"{timestamp:06d}.ply"
+
+
+@dataclass
+class Task:
+    """The frames of one timestamp, resized by r, with the cameras scaled to match."""
+
+    timestamp: int
+    r: float
+    images: dict[str, np.ndarray]
+    cameras: dict[str, Camera]
+
+
+@dataclass
+class CaptureSession:
+    name: str
+    root: Path
+    cameras: list[Camera]
+    sources: dict[str, FrameSource]
+    timestamps: list[int]
+    fps: float = 25.0
+    scene: SceneInfo = field(default_factory=SceneInfo)
+    reference: ReferenceSpec | None = None
+    manifest_path: Path | None = None
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def open(cls, path: str | Path) -> CaptureSession:
+        """Open a session from its `session.toml`, or from a folder holding one or a known layout."""
+        path = Path(path)
+        if path.is_dir():
+            manifest = path / MANIFEST
+            if manifest.is_file():
+                return cls.from_manifest(manifest)
+            from .calibration import detect_layout
+
+            return cls.from_dict(detect_layout(path), root=path, manifest_path=None)
+        if not path.exists():
+            raise SessionError("session path does not exist", file=path)
+        return cls.from_manifest(path)
+
+    @classmethod
+    def from_manifest(cls, manifest: Path) -> CaptureSession:
+        try:
+            data = tomllib.loads(Path(manifest).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise SessionError(f"manifest cannot be read: {exc}", file=manifest) from exc
+        return cls.from_dict(data, root=Path(manifest).parent, manifest_path=Path(manifest))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], root: Path, manifest_path: Path | None) -> CaptureSession:
+        from .calibration import cameras_from_manifest
+        from .validate import validate_session
+
+        root = Path(root).resolve()
+        mfile = manifest_path or root
+        cam_entries = data.get("cameras") or []
+        if not cam_entries:
+            raise SessionError("session names no cameras (empty session)", file=mfile)
+        cameras = cameras_from_manifest(data, root, mfile)
+        sources: dict[str, FrameSource] = {}
+        for entry, cam in zip(cam_entries, cameras, strict=True):
+            src = inside(root, entry.get("source"), mfile, camera=cam.id)
+            sources[cam.id] = open_source(src, cam.id)
+        scene_d = data.get("scene", {})
+        scene = SceneInfo(
+            depth_range=tuple(scene_d["depth_range"]) if "depth_range" in scene_d else None,
+            bbox_min=tuple(scene_d["bbox_min"]) if "bbox_min" in scene_d else None,
+            bbox_max=tuple(scene_d["bbox_max"]) if "bbox_max" in scene_d else None,
+        )
+        reference = None
+        if "reference" in data:
+            ref = data["reference"]
+            reference = ReferenceSpec(kind=str(ref["kind"]), path=inside(root, ref["path"], mfile, must_exist=False))
+        session = cls(
+            name=str(data.get("name", root.name)),
+            root=root,
+            cameras=cameras,
+            sources=sources,
+            timestamps=[],
+            fps=float(data.get("fps", 25.0)),
+            scene=scene,
+            reference=reference,
+            manifest_path=manifest_path,
+        )
+        session.timestamps = validate_session(session, data, mfile)
+        return session
+
+    # ---------------------------------------------------------------- access
+    @property
+    def camera_ids(self) -> list[str]:
+        return [c.id for c in self.cameras]
+
+    def camera(self, camera_id: str, r: float = 1.0) -> Camera:
+        for cam in self.cameras:
+            if cam.id == camera_id:
+                return cam if r == 1.0 else cam.scaled(r)
+        raise SessionError(f"no camera {camera_id!r}; the session has {self.camera_ids}", file=self.manifest_path)
+
+    def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
+        """The frame of one camera at one timestamp, resized by r (BGR uint8, or gray)."""
+        if timestamp not in self._ts_set:
+            raise SessionError(
+                f"timestamp {timestamp} is not in the session (0..{len(self.timestamps) - 1})",
+                file=self.manifest_path,
+                camera=camera_id,
+                timestamp=timestamp,
+            )
+        if camera_id not in self.sources:
+            raise SessionError(f"no camera {camera_id!r}", file=self.manifest_path, timestamp=timestamp)
+        img = self.sources[camera_id].read(timestamp)
+        cam = self.camera(camera_id)
+        if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+            raise SessionError(
+                f"frame is {img.shape[1]}x{img.shape[0]} but the calibration says {cam.width}x{cam.height}",
+                file=self.sources[camera_id].path,
+                camera=camera_id,
+                timestamp=timestamp,
+            )
+        img = resize(img, r)
+        if gray:
+            import cv2
+
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return img
+
+    def task(self, timestamp: int, r: float = 1.0) -> Task:
+        """All cameras' frames of one timestamp at ratio r, with matching scaled cameras."""
+        return Task(
+            timestamp=timestamp,
+            r=r,
+            images={c.id: self.frame(c.id, timestamp, r) for c in self.cameras},
+            cameras={c.id: (c if r == 1.0 else c.scaled(r)) for c in self.cameras},
+        )
+
+    @property
+    def _ts_set(self) -> set[int]:
+        return set(self.timestamps)
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+
+def inside(root: Path, rel: object, manifest: Path, *, camera: str | None = None, must_exist: bool = True) -> Path:
+    """Resolve a manifest path against the session folder; one that escapes it is an error."""
+    if rel is None or str(rel) == "":
+        raise SessionError("manifest entry has no path", file=manifest, camera=camera)
+    p = (root / str(rel)).resolve()
+    if not p.is_relative_to(root):
+        raise SessionError(f"path {rel!r} leaves the session folder {root}", file=manifest, camera=camera)
+    if must_exist and not p.exists():
+        raise SessionError(f"path {rel!r} does not exist", file=manifest, camera=camera)
+    return p
