@@ -18,7 +18,9 @@ app = typer.Typer(
 
 # Modules that define `register(app)`. A module that is not there yet is skipped.
 COMMAND_MODULES = (
-    "edgerecon.flows.cmd_data",  # render, dd, inspect
+    "edgerecon.flows.cmd_session",  # inspect
+    "edgerecon.flows.cmd_render",  # render
+    "edgerecon.flows.cmd_dd",  # dd
     "edgerecon.flows.cmd_recon",  # reconstruct, gold, trace, profile
     "edgerecon.flows.cmd_control",  # replay
     "edgerecon.flows.cmd_run",  # demo, run, serve, cluster

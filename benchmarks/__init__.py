@@ -1,0 +1,1 @@
+"""Benchmarks: each module writes benchmarks/results/<name>.json. Run `./run bench [NAME ...]`."""
