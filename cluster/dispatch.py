@@ -1,0 +1,166 @@
+"""Submitting pinned work to the cluster and waiting for it, never without a timeout.
+
+A task pinned to a resource that no live worker offers waits forever (dask/dask#9587), and the tasks of
+a worker that disappears stay in ``no-worker`` (dask/distributed#7346). ``run_placements`` therefore
+waits in short polls, checks which tags the live workers still offer, and hands orphaned tasks to a
+``replan`` callback (the flows call the controller's P4 over the live servers) instead of hanging.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from . import tags
+from .plan import Placement, live_servers, placements, unplaceable
+
+logger = logging.getLogger(__name__)
+
+
+def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
+    """Run ``fn(*args, **kwargs)`` on a worker; return its value with where and when it ran.
+
+    Returns ``{"value", "worker", "server", "host", "pid", "start", "end", "compute_s",
+    "emulated_delay_s"}`` (epoch seconds). A worker whose environment sets ``EDGERECON_SLOWDOWN`` = s > 1
+    (the embedded cluster's emulation of a slower server) sleeps (s - 1) x the compute time afterwards.
+    """
+    start = time.time()
+    value = fn(*args, **kwargs)
+    compute = time.time() - start
+    slowdown = float(os.environ.get("EDGERECON_SLOWDOWN", "1") or 1)
+    delay = max(0.0, (slowdown - 1.0) * compute)
+    if delay > 0:
+        time.sleep(delay)
+    try:
+        from distributed import get_worker
+
+        worker = str(get_worker().name)
+    except ValueError:  # not on a worker (direct call): say so rather than guess
+        worker = "local"
+    return {"value": value, "worker": worker, "server": os.environ.get("EDGERECON_SERVER", worker),
+            "host": socket.gethostname(), "pid": os.getpid(), "start": start, "end": time.time(),
+            "compute_s": compute, "emulated_delay_s": delay}
+
+
+def offered_resources(client: Any) -> dict[str, float]:
+    """Total quantity of each resource tag over the live workers (tag -> units)."""
+    out: dict[str, float] = {}
+    for w in client.scheduler_info(n_workers=-1)["workers"].values():
+        for tag, q in (w.get("resources") or {}).items():
+            out[tag] = out.get(tag, 0.0) + float(q)
+    return out
+
+
+def live_server_names(client: Any) -> list[str]:
+    """The reconstruction servers some live worker of ``client``'s cluster serves."""
+    return live_servers(offered_resources(client))
+
+
+def wait_for_workers(client: Any, names: Sequence[str], timeout_s: float = 60.0) -> None:
+    """Block until the servers ``names`` (``dd`` = the DD worker) are offered, else TimeoutError."""
+    deadline = time.monotonic() + timeout_s
+    want = {tags.DD_TAG if n == tags.DD_TAG else tags.server_tag(n) for n in names}
+    while True:
+        have = offered_resources(client)
+        missing = [t for t in want if have.get(t, 0) < 1]
+        if not missing:
+            return
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"after {timeout_s:.0f} s no live worker offers {missing} "
+                               f"(have {sorted(have)})")
+        time.sleep(0.2)
+
+
+@dataclass
+class DispatchResult:
+    """What ``run_placements`` did: results by timestamp, final placements and every re-plan."""
+
+    results: dict[int, dict[str, Any]] = field(default_factory=dict)
+    placements: list[Placement] = field(default_factory=list)
+    replans: list[dict[str, Any]] = field(default_factory=list)
+
+
+Replan = Callable[[list[str], list[int]], Mapping[str, int]]
+
+
+def run_placements(client: Any, call: Callable[[int], tuple[Callable[..., Any], tuple, dict]],
+                   pl: Sequence[Placement], replan: Replan, *, timeout_s: float = 3600.0,
+                   poll_s: float = 1.0, max_replans: int = 3) -> DispatchResult:
+    """Submit every placement with its restriction, wait for all, re-plan orphans over the live servers.
+
+    ``call(ts)`` gives ``(fn, args, kwargs)`` of task ``ts``; it runs through ``timed_call``.
+    ``replan(live_servers, timestamps)`` returns a new x (server -> count) for orphaned tasks. Raises
+    TimeoutError after ``timeout_s`` in total, RuntimeError when no server is left or re-plans run out.
+    """
+    from distributed import wait
+
+    out = DispatchResult()
+    deadline = time.monotonic() + timeout_s
+    pending = list(pl)
+    futures: dict[Any, Placement] = {}
+    while pending or futures:
+        if pending:
+            orphans = unplaceable(pending, offered_resources(client))
+            if orphans:
+                pending = [p for p in pending if p not in orphans]
+                pending += _replan(client, orphans, replan, out, max_replans)
+            for p in pending:
+                fn, args, kwargs = call(p.timestamp)
+                fut = client.submit(timed_call, fn, *args, resources=p.resources, pure=False,
+                                    key=f"recon-{p.timestamp}-{p.server}-{len(out.replans)}-{time.time_ns()}",
+                                    **kwargs)
+                futures[fut] = p
+                out.placements.append(p)
+            pending = []
+        left = deadline - time.monotonic()
+        if left <= 0:
+            names = sorted(p.timestamp for p in futures.values())
+            for f in futures:
+                f.cancel()
+            raise TimeoutError(f"tasks {names} not done after {timeout_s:.0f} s")
+        done, _ = wait(list(futures), timeout=min(poll_s, left), return_when="FIRST_COMPLETED")
+        for f in done:
+            p = futures.pop(f)
+            if f.status == "error":
+                exc = f.exception()
+                out.results[p.timestamp] = {"value": None, "error": f"{type(exc).__name__}: {exc}",
+                                            "server": p.server, "worker": None}
+            else:
+                out.results[p.timestamp] = f.result()
+        # Tasks whose server's tag vanished (worker lost) sit in no-worker forever: take them back.
+        offered = offered_resources(client)
+        lost = [(f, p) for f, p in futures.items() if offered.get(p.tag, 0) < tags.UNITS_PER_TASK]
+        for f, _p in lost:
+            f.cancel()
+            futures.pop(f)
+        if lost:
+            pending += _replan(client, [p for _, p in lost], replan, out, max_replans)
+    return out
+
+
+def _replan(client: Any, orphans: list[Placement], replan: Replan, out: DispatchResult,
+            max_replans: int) -> list[Placement]:
+    if len(out.replans) >= max_replans:
+        raise RuntimeError(f"tasks {[p.timestamp for p in orphans]} still have no server after "
+                           f"{max_replans} re-plans")
+    live = live_server_names(client)
+    if not live:
+        raise RuntimeError(f"no live reconstruction server for tasks {[p.timestamp for p in orphans]}")
+    ts = [p.timestamp for p in orphans]
+    x = {k: int(v) for k, v in replan(live, ts).items() if int(v) > 0}
+    new = placements(x, ts)
+    if unplaceable(new, offered_resources(client)):
+        raise RuntimeError(f"re-plan {x} for tasks {ts} still names a server no live worker offers ({live})")
+    logger.warning("re-planned tasks %s from %s to %s", ts, sorted({p.server for p in orphans}), x)
+    out.replans.append({"timestamps": ts, "from": sorted({p.server for p in orphans}), "x": x, "live": live})
+    return new
+
+
+def submit_dd(client: Any, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """Submit one difference-detector window to the DD worker; returns the future of ``timed_call``."""
+    return client.submit(timed_call, fn, *args, resources=tags.dd_restriction(), pure=False, **kwargs)

@@ -1,0 +1,72 @@
+"""The embedded heterogeneous cluster: one Dask worker process per inventory entry, on this box.
+
+Each server of the inventory becomes a ``Nanny`` (a separate worker process) named after the server, with
+its thread count, memory limit and resource tag (capacity x_max); the DD worker gets the DD tag. The
+environment of each worker process carries ``EDGERECON_SERVER`` and ``EDGERECON_SLOWDOWN`` (read by
+``dispatch.timed_call``), thread caps for the numeric libraries (``OMP_NUM_THREADS`` = the server's
+threads, so a 1-thread server really computes on one core) and ``PREFECT_API_URL`` when given, so no
+worker starts its own temporary Prefect server.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from .inventory import DDSpec, Inventory, ServerSpec
+
+logger = logging.getLogger(__name__)
+
+
+def worker_env(threads: int, server: str, slowdown: float = 1.0, prefect_api_url: str | None = None
+               ) -> dict[str, str]:
+    """Environment variables of one worker process (also used by `edgerecon cluster worker`)."""
+    env = {
+        "EDGERECON_SERVER": server,
+        "EDGERECON_SLOWDOWN": f"{slowdown:g}",
+        "OMP_NUM_THREADS": str(threads),
+        "OPENBLAS_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    }
+    if prefect_api_url:
+        env["PREFECT_API_URL"] = prefect_api_url
+    return env
+
+
+def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None) -> dict[str, Any]:
+    """The ``SpecCluster`` worker spec of one inventory entry (a Nanny process with its resources)."""
+    from distributed import Nanny
+
+    slowdown = entry.slowdown if isinstance(entry, ServerSpec) else 1.0
+    return {
+        "cls": Nanny,
+        "options": {
+            "name": entry.name,
+            "nthreads": entry.threads,
+            "memory_limit": entry.memory,
+            "resources": dict(entry.resources),
+            "env": worker_env(entry.threads, entry.name, slowdown, prefect_api_url),
+            "silence_logs": logging.WARNING,
+        },
+    }
+
+
+def local_cluster(inventory: Inventory, *, prefect_api_url: str | None = None, dashboard: bool = False,
+                  only: list[str] | None = None) -> Any:
+    """Start the embedded cluster of ``inventory`` (scheduler on loopback + one process per entry).
+
+    ``only`` restricts the workers to these names (tests start a cluster without some server). Returns
+    a started ``distributed.SpecCluster``; close it (or use it as a context manager) when done.
+    """
+    from distributed import Scheduler, SpecCluster
+
+    entries: list[ServerSpec | DDSpec] = [*inventory.servers, inventory.dd]
+    workers = {e.name: worker_spec(e, prefect_api_url) for e in entries if only is None or e.name in only}
+    scheduler = {"cls": Scheduler, "options": {
+        "host": "127.0.0.1", "port": 0, "dashboard": dashboard,
+        **({} if dashboard else {"dashboard_address": None}),
+    }}
+    logger.info("starting local cluster: %s",
+                ", ".join(f"{n} {w['options']['resources']}" for n, w in workers.items()))
+    return SpecCluster(workers=workers, scheduler=scheduler, silence_logs=logging.WARNING, name="edgerecon")
