@@ -17,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -96,14 +96,14 @@ def choose_x(xs: Sequence[int], totals: Sequence[float]) -> tuple[int, int]:
     return x_opt, max([*ok, x_opt])
 
 
-def _one_task(session_path: str, timestamp: int, r: float, out_dir: str) -> float:
+def _one_task(session_path: str, timestamp: int, r: float, out_dir: str, config: Any = None) -> float:
     """Reconstruct one task in a worker process; returns its wall time (s). Raises on failure."""
     from .reconstruct import reconstruct_task
     from .session import CaptureSession
 
     session = CaptureSession.open(session_path)
     t0 = time.perf_counter()
-    reconstruct_task(session, timestamp, r, Path(out_dir), overwrite=True)
+    reconstruct_task(session, timestamp, r, Path(out_dir), config=config, overwrite=True)
     return time.perf_counter() - t0
 
 
@@ -122,12 +122,14 @@ def profile_machine(
     ref_ratio: float | None = None,
     timestamp: int | None = None,
     name: str | None = None,
+    config: Any = None,
 ) -> MachineProfile:
     """Measure this machine on `session` and write the TOML profile to `out`; returns the profile.
 
     Times one task alone at each of `ratios` (>= 3 values) and x tasks at once for each x in `xs`
     (>= 3 values, a process pool of x workers) at `ref_ratio` (default the largest of `ratios`), then fits
-    O(r) and P(x). `name` is the server name in the profile (default the host name)."""
+    O(r) and P(x). `name` is the server name in the profile (default the host name); `config` a
+    `ReconConfig` for every run. A task that fails raises ReconstructionFailed: a profile needs real runs."""
     ratios = sorted(float(r) for r in ratios)
     xs = sorted(int(x) for x in xs)
     if len(ratios) < 3 or len(xs) < 3 or xs[0] < 1:
@@ -139,7 +141,7 @@ def profile_machine(
     totals: list[float] = []
     with tempfile.TemporaryDirectory(prefix="edgerecon-profile-") as tmp:
         for r in ratios:
-            t = _one_task(src, ts, r, f"{tmp}/single")
+            t = _one_task(src, ts, r, f"{tmp}/single", config)
             logger.info("profile: one task at r=%g took %.2f s", r, t)
             times.append(t)
         ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
@@ -148,7 +150,7 @@ def profile_machine(
                 for f in [pool.submit(_warm) for _ in range(x)]:
                     f.result()
                 t0 = time.perf_counter()
-                futs = [pool.submit(_one_task, src, ts, ref, f"{tmp}/x{x}-{i}") for i in range(x)]
+                futs = [pool.submit(_one_task, src, ts, ref, f"{tmp}/x{x}-{i}", config) for i in range(x)]
                 for f in futs:
                     f.result()
                 totals.append(time.perf_counter() - t0)

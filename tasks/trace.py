@@ -40,6 +40,7 @@ def record_trace(
     work_dir: str | Path | None = None,
     tau: float | None = None,
     backend: str = "auto",
+    config: Any = None,
     progress: Callable[[str], None] | None = None,
 ) -> Path:
     """Record the trace of `session` and write it to `out` (`.json` or `.json.gz`); returns `out`.
@@ -48,7 +49,8 @@ def record_trace(
     golden reference of a capture without exact geometry is the cloud at ratio 1 (r = scale) of the same
     timestamp. `reach`: how many following timestamps get DD scores and staleness scores. `timestamps`:
     a subset in order (default all). `work_dir`: where task outputs and partial entries live (default
-    beside `out`). `tau`: F-score threshold (default `default_tau(session)`)."""
+    beside `out`). `tau`: F-score threshold (default `default_tau(session)`). `backend`, `config`: passed
+    to `reconstruct_task` (config a `ReconConfig`, default its "default" preset)."""
     from .reconstruct import reconstruct_task_safe
 
     out = Path(out)
@@ -77,25 +79,35 @@ def record_trace(
                 path: Path | None = reference_cloud(session, ts)
             else:
                 if ts not in gold_cloud:
-                    rec = reconstruct_task_safe(session, ts, scale, work, backend=backend)
+                    rec = reconstruct_task_safe(session, ts, scale, work, backend=backend, config=config)
                     gold_cloud[ts] = Path(rec.cloud) if rec.status == "ok" else None
                 path = gold_cloud[ts]
             refs[ts] = None if path is None else prepare(path, tau)
         return refs[ts]
 
+    ckey = config.key() if config is not None else "default"
     entries: dict[int, dict[str, Any]] = {}
     for n, ts in enumerate(ts_list):
         cached = entries_dir / f"{ts:06d}.json"
         if cached.is_file():
             entry = json.loads(cached.read_text())
-            if entry.get("tau") == tau and set(entry["by_ratio"]) == {ratio_key(r) for r in ratios}:
+            same = entry.get("tau") == tau and entry.get("config") == ckey and entry.get("scale") == scale
+            if same and set(entry["by_ratio"]) == {ratio_key(r) for r in ratios}:
                 entries[ts] = entry
                 backends.update(entry.get("backends", []))
                 continue
-        entry = {"timestamp": ts, "tau": tau, "by_ratio": {}, "clouds": {}, "backends": []}
+        entry = {
+            "timestamp": ts,
+            "tau": tau,
+            "config": ckey,
+            "scale": scale,
+            "by_ratio": {},
+            "clouds": {},
+            "backends": [],
+        }
         ref = reference_of(ts)
         for r in ratios:
-            rec = reconstruct_task_safe(session, ts, r * scale, work, backend=backend)
+            rec = reconstruct_task_safe(session, ts, r * scale, work, backend=backend, config=config)
             if rec.backend:
                 backends.add(str(rec.backend))
             entry["by_ratio"][ratio_key(r)], cloud = _ratio_entry(rec, ref, tau)
@@ -135,9 +147,10 @@ def record_trace(
 def _ratio_entry(rec: Any, ref: Any, tau: float) -> tuple[dict[str, Any], str | None]:
     """One `by_ratio` entry of the spec from a TaskRecord, scored against a prepared reference."""
     stages = {str(k): float(v) for k, v in (rec.stages or {}).items()}
+    time_s = stages.get("total_s", sum(stages.values()))  # total_s, when recorded, spans every stage
     if rec.status != "ok":
         e = {
-            "time_s": sum(stages.values()),
+            "time_s": time_s,
             "stages": stages,
             "points": 0,
             "fscore": 0.0,
@@ -152,7 +165,7 @@ def _ratio_entry(rec: Any, ref: Any, tau: float) -> tuple[dict[str, Any], str | 
     else:
         fs = fscore_prepared(prepare(rec.cloud, tau), ref, tau).fscore
     e = {
-        "time_s": sum(stages.values()),
+        "time_s": time_s,
         "stages": stages,
         "points": int(rec.points),
         "fscore": fs,
