@@ -1,0 +1,52 @@
+"""Worker-side callables: thin, picklable wrappers over ``tasks/`` that Dask runs on the edge servers
+and on the DD worker. No Prefect here (it would import on every worker for nothing).
+
+Sessions and difference detectors are cached per worker process, so a DD worker keeps the frames of
+the last reconstructed task across windows instead of decoding them again.
+"""
+
+from __future__ import annotations
+
+import logging
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+
+@lru_cache(maxsize=8)
+def _session(path: str) -> Any:
+    from edgerecon.tasks.session import CaptureSession
+
+    return CaptureSession.open(path)
+
+
+@lru_cache(maxsize=4)
+def _detector(path: str) -> Any:
+    from edgerecon.tasks.difference import DifferenceDetector
+
+    return DifferenceDetector(_session(path), fast=True)
+
+
+def dd_window(session_path: str, timestamps: list[int], d: float, reference_ts: int | None,
+              max_selected: int | None) -> dict[str, Any]:
+    """Select the tasks of one window at threshold ``d`` (paper Sec. 4.1); returns ``Selection.to_dict()``."""
+    sel = _detector(session_path).select(timestamps, d, reference_ts=reference_ts, max_selected=max_selected)
+    return sel.to_dict()
+
+
+def reconstruct(session_path: str, timestamp: int, r: float, out_dir: str, backend: str = "auto",
+                preset: str | None = None) -> dict[str, Any]:
+    """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict."""
+    from edgerecon.tasks import reconstruct as rec
+
+    config = rec.RECON_PRESETS[preset] if preset else None
+    record = rec.reconstruct_task_safe(_session(session_path), int(timestamp), float(r), Path(out_dir),
+                                       backend=backend, config=config)
+    return record.to_dict()
+
+
+def noop(i: int = 0) -> int:
+    """The empty task of the overhead benchmark."""
+    return i
