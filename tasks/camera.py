@@ -35,14 +35,17 @@ class Camera:
         object.__setattr__(self, "dist", dist)
         where = {"file": self.source_file, "camera": self.id}
         if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
-            raise CalibrationError(f"bad shapes {K.shape=} {R.shape=} {t.shape=}, expected (3,3),(3,3),(3,)", **where)
+            raise CalibrationError(
+                f"bad shapes {K.shape=} {R.shape=} {t.shape=}, expected (3,3),(3,3),(3,)", **where
+            )
         for name, arr in (("K", K), ("R", R), ("t", t), ("dist", dist)):
             if not np.all(np.isfinite(arr)):
                 raise CalibrationError(f"{name} holds NaN or inf values: {arr.tolist()}", **where)
         err = float(np.abs(R @ R.T - np.eye(3)).max())
         if err > _ORTHO_TOL or np.linalg.det(R) < 0:
             raise CalibrationError(
-                f"rotation is not orthonormal with det +1 (max |R R^T - I| = {err:.2e}, det = {np.linalg.det(R):.4f})",
+                "rotation is not orthonormal with det +1 "
+                f"(max |R R^T - I| = {err:.2e}, det = {np.linalg.det(R):.4f})",
                 **where,
             )
         if K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -79,6 +82,58 @@ class Camera:
         K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         return Camera(self.id, K, self.dist, self.R, self.t, w, h, self.source_file)
+
+    def rotated(self, turns: int) -> Camera:
+        """The same camera for frames turned by `turns` quarter turns clockwise (1 = cv2.ROTATE_90_CLOCKWISE,
+        -1 = counter-clockwise, 2 = 180 degrees). Pixels map by an affine A (a quarter turn sends pixel
+        (u, v) to (H - 1 - v, u)) and the camera frame turns about its axis by Q, so K' = A K Q^T,
+        R' = Q R, t' = Q t; the tangential terms turn with the frame (p1, p2) -> (p2, -p1)."""
+        q = int(turns) % 4
+        cam: Camera = self
+        for _ in range(q):
+            cam = cam._quarter_turn_cw()
+        return cam
+
+    def _quarter_turn_cw(self) -> Camera:
+        if self.dist.size > 8 and np.any(self.dist[8:]):
+            raise CalibrationError(
+                f"cannot turn a camera with thin-prism/tilt distortion terms {self.dist[8:].tolist()}",
+                file=self.source_file,
+                camera=self.id,
+            )
+        Q = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        A = np.array([[0.0, -1.0, self.height - 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        K = A @ self.K @ Q.T
+        dist = self.dist.copy()
+        if dist.size >= 4:
+            dist[2], dist[3] = self.dist[3], -self.dist[2]
+        return Camera(self.id, K, dist, Q @ self.R, Q @ self.t, self.height, self.width, self.source_file)
+
+    def cropped(self, left: int, top: int, width: int, height: int) -> Camera:
+        """The same camera for the window [left, left + width) x [top, top + height) of its image: the
+        principal point moves by (left, top), the size becomes the window's."""
+        if (
+            left < 0
+            or top < 0
+            or left + width > self.width
+            or top + height > self.height
+            or width <= 0
+            or height <= 0
+        ):
+            raise CalibrationError(
+                f"crop window {left=} {top=} {width}x{height} does not fit "
+                f"the {self.width}x{self.height} image",
+                file=self.source_file,
+                camera=self.id,
+            )
+        K = self.K.copy()
+        K[0, 2] -= left
+        K[1, 2] -= top
+        return Camera(self.id, K, self.dist, self.R, self.t, width, height, self.source_file)
+
+    def renamed(self, new_id: str) -> Camera:
+        """The same camera under another id."""
+        return Camera(new_id, self.K, self.dist, self.R, self.t, self.width, self.height, self.source_file)
 
     def project(self, X: np.ndarray, *, distort: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Project world points (N, 3): returns pixel coordinates (N, 2) and depths (N,)."""
@@ -122,7 +177,9 @@ class Camera:
                 source_file=source_file,
             )
         except KeyError as exc:
-            raise CalibrationError(f"camera entry lacks key {exc}", file=source_file, camera=str(d.get("id"))) from exc
+            raise CalibrationError(
+                f"camera entry lacks key {exc}", file=source_file, camera=str(d.get("id"))
+            ) from exc
 
 
 def scaled_size(width: int, height: int, r: float) -> tuple[int, int]:

@@ -32,6 +32,8 @@ class FrameSource(Protocol):
 class ImageFolderSource:
     """A folder of images; timestamp i is the i-th file in sorted order."""
 
+    kind = "image folder"
+
     def __init__(self, path: Path, camera: str) -> None:
         self.path = Path(path)
         self.camera = camera
@@ -52,7 +54,9 @@ class ImageFolderSource:
             )
         img = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
         if img is None:
-            raise SessionError("image is unreadable", file=self.files[index], camera=self.camera, timestamp=index)
+            raise SessionError(
+                "image is unreadable", file=self.files[index], camera=self.camera, timestamp=index
+            )
         return img
 
     def size(self) -> tuple[int, int]:
@@ -65,6 +69,8 @@ class ImageFolderSource:
 class VideoSource:
     """A video file. Decoding is sequential with a small cache; a backwards jump seeks."""
 
+    kind = "video"
+
     def __init__(self, path: Path, camera: str, cache_frames: int = 4) -> None:
         self.path = Path(path)
         self.camera = camera
@@ -72,7 +78,12 @@ class VideoSource:
             raise SessionError("video file does not exist", file=self.path, camera=camera)
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
-            raise SessionError("video cannot be opened (corrupt or unsupported codec)", file=self.path, camera=camera)
+            raise SessionError(
+                "video cannot be opened: unreadable, an unsupported codec, or truncated so that its index "
+                "(an mp4's moov atom) is lost",
+                file=self.path,
+                camera=camera,
+            )
         self._declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self._width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         self._height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
@@ -153,12 +164,79 @@ class VideoSource:
         return state
 
 
-def open_source(path: Path, camera: str) -> FrameSource:
-    """A video file or an image folder, by what the path is."""
+class SingleImageSource:
+    """One image file: a camera with a single frame (timestamp 0), as in Middlebury's static views."""
+
+    kind = "image"
+
+    def __init__(self, path: Path, camera: str) -> None:
+        self.path = Path(path)
+        self.camera = camera
+        if not self.path.is_file():
+            raise SessionError("image file does not exist", file=self.path, camera=camera)
+        self._size: tuple[int, int] | None = None
+
+    def __len__(self) -> int:
+        return 1
+
+    def read(self, index: int) -> np.ndarray:
+        if index != 0:
+            raise SessionError(
+                f"no frame {index}: a single image holds only frame 0",
+                file=self.path,
+                camera=self.camera,
+                timestamp=index,
+            )
+        img = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SessionError("image is unreadable", file=self.path, camera=self.camera, timestamp=index)
+        return img
+
+    def size(self) -> tuple[int, int]:
+        if self._size is None:
+            img = self.read(0)
+            self._size = (img.shape[1], img.shape[0])
+        return self._size
+
+
+_ROTATE = {1: cv2.ROTATE_90_CLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_COUNTERCLOCKWISE}
+
+
+class RotatedSource:
+    """Another source's frames turned by `turns` quarter turns clockwise (-1 = counter-clockwise), as
+    caliscope's `rotation_count` asks; pair it with `Camera.rotated(turns)`."""
+
+    def __init__(self, inner: FrameSource, turns: int) -> None:
+        self.inner = inner
+        self.turns = int(turns) % 4
+        self.path = inner.path
+        self.camera = inner.camera
+        self.kind = f"{getattr(inner, 'kind', type(inner).__name__)}, turned {self.turns * 90} deg clockwise"
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def read(self, index: int) -> np.ndarray:
+        img = self.inner.read(index)
+        return img if self.turns == 0 else cv2.rotate(img, _ROTATE[self.turns])
+
+    def size(self) -> tuple[int, int]:
+        w, h = self.inner.size()
+        return (h, w) if self.turns % 2 else (w, h)
+
+
+def open_source(path: Path, camera: str, turns: int = 0) -> FrameSource:
+    """A video file, an image folder or a single image file, by what the path is; frames turned by
+    `turns` quarter turns clockwise when non-zero."""
     path = Path(path)
+    src: FrameSource
     if path.is_dir():
-        return ImageFolderSource(path, camera)
-    return VideoSource(path, camera)
+        src = ImageFolderSource(path, camera)
+    elif path.suffix.lower() in IMAGE_SUFFIXES:
+        src = SingleImageSource(path, camera)
+    else:
+        src = VideoSource(path, camera)
+    return RotatedSource(src, turns) if int(turns) % 4 else src
 
 
 def resize(image: np.ndarray, r: float) -> np.ndarray:

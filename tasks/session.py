@@ -93,19 +93,23 @@ class CaptureSession:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], root: Path, manifest_path: Path | None) -> CaptureSession:
-        from .calibration import cameras_from_manifest
-        from .validate import validate_session
+        """A session from a manifest already parsed (`data`), paths relative to `root`."""
+        from .calibration import cameras_and_turns
+        from .validate import fit_sizes, validate_session
 
         root = Path(root).resolve()
         mfile = manifest_path or root
         cam_entries = data.get("cameras") or []
         if not cam_entries:
             raise SessionError("session names no cameras (empty session)", file=mfile)
-        cameras = cameras_from_manifest(data, root, mfile)
+        ids = [str(e.get("id")) for e in cam_entries]
+        if len(set(ids)) != len(ids):
+            raise SessionError(f"camera ids are not unique: {ids}", file=mfile)
+        cameras, turns = cameras_and_turns(data, root, mfile)
         sources: dict[str, FrameSource] = {}
         for entry, cam in zip(cam_entries, cameras, strict=True):
             src = inside(root, entry.get("source"), mfile, camera=cam.id)
-            sources[cam.id] = open_source(src, cam.id)
+            sources[cam.id] = open_source(src, cam.id, turns.get(cam.id, 0))
         scene_d = data.get("scene", {})
         scene = SceneInfo(
             depth_range=tuple(scene_d["depth_range"]) if "depth_range" in scene_d else None,
@@ -115,7 +119,9 @@ class CaptureSession:
         reference = None
         if "reference" in data:
             ref = data["reference"]
-            reference = ReferenceSpec(kind=str(ref["kind"]), path=inside(root, ref["path"], mfile, must_exist=False))
+            reference = ReferenceSpec(
+                kind=str(ref.get("kind", "")), path=inside(root, ref.get("path"), mfile, must_exist=False)
+            )
         session = cls(
             name=str(data.get("name", root.name)),
             root=root,
@@ -128,6 +134,7 @@ class CaptureSession:
             manifest_path=manifest_path,
         )
         session.timestamps = validate_session(session, data, mfile)
+        session.cameras = fit_sizes(cameras, sources, data, mfile)
         return session
 
     # ---------------------------------------------------------------- access
@@ -139,7 +146,9 @@ class CaptureSession:
         for cam in self.cameras:
             if cam.id == camera_id:
                 return cam if r == 1.0 else cam.scaled(r)
-        raise SessionError(f"no camera {camera_id!r}; the session has {self.camera_ids}", file=self.manifest_path)
+        raise SessionError(
+            f"no camera {camera_id!r}; the session has {self.camera_ids}", file=self.manifest_path
+        )
 
     def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
         """The frame of one camera at one timestamp, resized by r (BGR uint8, or gray)."""
@@ -185,7 +194,9 @@ class CaptureSession:
         return len(self.timestamps)
 
 
-def inside(root: Path, rel: object, manifest: Path, *, camera: str | None = None, must_exist: bool = True) -> Path:
+def inside(
+    root: Path, rel: object, manifest: Path, *, camera: str | None = None, must_exist: bool = True
+) -> Path:
     """Resolve a manifest path against the session folder; one that escapes it is an error."""
     if rel is None or str(rel) == "":
         raise SessionError("manifest entry has no path", file=manifest, camera=camera)

@@ -1,4 +1,13 @@
-"""Whole-session checks run when a session opens. Each failure names file, camera and timestamp."""
+"""Whole-session checks run when a session opens. Each failure names file, camera and timestamp.
+
+Policies (manifest keys, docs/session-format.md):
+- `frame_count_policy`: "error" (default) or "trim": cameras with unequal frame counts, or a video that
+  declares more frames than it decodes (truncated), are cut to the frames all cameras hold (logged).
+- `size_policy`: "strict" (default) or "crop": a frame up to `max_crop_px` (default 16) narrower/shorter
+  than its calibration is taken as a window of the calibrated image; `crop_anchor` "start" (default: the
+  window starts at the calibrated image's top-left, so cx, cy stay) or "center" (cx, cy move by half the
+  difference). Logged.
+"""
 
 from __future__ import annotations
 
@@ -6,37 +15,128 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .errors import SessionError
+from .camera import Camera
+from .errors import CalibrationError, SessionError
 
 if TYPE_CHECKING:
+    from .frames import FrameSource
     from .session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
+FRAME_COUNT_POLICIES = ("error", "trim")
+SIZE_POLICIES = ("strict", "crop")
+CROP_ANCHORS = ("start", "center")
+
 
 def validate_session(session: CaptureSession, data: dict[str, Any], manifest: Path) -> list[int]:
-    """Check the session and return its timestamps."""
-    counts = {cid: len(src) for cid, src in session.sources.items()}
-    if not counts or min(counts.values()) == 0:
-        raise SessionError(f"session holds no frames ({counts})", file=manifest)
+    """Check the session's frame counts and return its timestamps."""
+    policy = _choice(data, "frame_count_policy", FRAME_COUNT_POLICIES, manifest)
+    counts = {cid: frame_count(src, policy) for cid, src in session.sources.items()}
+    if not counts:
+        raise SessionError("session names no cameras (empty session)", file=manifest)
+    empty = [cid for cid, n in counts.items() if n == 0]
+    if empty:
+        raise SessionError(
+            f"session holds no frames (empty session): frame counts {counts}", file=manifest, camera=empty[0]
+        )
     n = min(counts.values())
     if len(set(counts.values())) > 1:
-        if data.get("frame_count_policy", "error") != "trim":
+        short = min(counts, key=lambda c: counts[c])
+        if policy != "trim":
             raise SessionError(
-                f"cameras have unequal frame counts {counts}; set frame_count_policy = 'trim' to use the "
-                f"first {n}",
-                file=manifest,
+                f"cameras have unequal frame counts {counts}; timestamp {n} is missing from camera {short}. "
+                f"Set frame_count_policy = 'trim' to use the first {n}",
+                file=session.sources[short].path,
+                camera=short,
+                timestamp=n,
             )
-        logger.warning("cameras have unequal frame counts %s; trimming to %d (frame_count_policy=trim)", counts, n)
-    ts = data.get("timestamps")
+        logger.warning(
+            "cameras have unequal frame counts %s; trimming to %d (frame_count_policy=trim)", counts, n
+        )
+    return _timestamps(data.get("timestamps"), n, manifest)
+
+
+def frame_count(src: FrameSource, policy: str) -> int:
+    """Frames a source really holds. A video that declares more than it decodes is truncated: an
+    error naming the first frame that does not decode, or (policy "trim") its decodable count, logged."""
+    inner = getattr(src, "inner", src)
+    n = len(src)
+    declared = getattr(inner, "declared_frames", n)
+    if n < declared:
+        msg = f"video declares {declared} frames but only {n} decode: truncated or corrupt from frame {n} on"
+        if policy != "trim":
+            raise SessionError(
+                msg + "; frame_count_policy = 'trim' uses the frames that decode",
+                file=src.path,
+                camera=src.camera,
+                timestamp=n,
+            )
+        logger.warning(
+            "%s [file=%s, camera=%s]; trimmed (frame_count_policy=trim)", msg, src.path, src.camera
+        )
+    return n
+
+
+def _timestamps(ts: object, n: int, manifest: Path) -> list[int]:
     if ts is None:
         return list(range(n))
     if isinstance(ts, int):
-        if ts > n:
-            raise SessionError(f"manifest asks for {ts} timestamps but the sources hold {n}", file=manifest)
+        if not 0 < ts <= n:
+            raise SessionError(
+                f"manifest asks for {ts} timestamps but the sources hold {n}", file=manifest, timestamp=ts
+            )
         return list(range(ts))
+    if not isinstance(ts, list) or not ts:
+        raise SessionError(
+            f"timestamps must be a positive count or a non-empty list, got {ts!r}", file=manifest
+        )
     out = [int(t) for t in ts]
     bad = [t for t in out if not 0 <= t < n]
     if bad:
-        raise SessionError(f"timestamps {bad} are outside the sources' 0..{n - 1}", file=manifest)
+        raise SessionError(
+            f"timestamps {bad} are outside the sources' 0..{n - 1}", file=manifest, timestamp=bad[0]
+        )
     return out
+
+
+def fit_sizes(
+    cameras: list[Camera], sources: dict[str, FrameSource], data: dict[str, Any], manifest: Path
+) -> list[Camera]:
+    """The cameras, each checked against the size of its source's frames (after any turns); under
+    `size_policy = "crop"` a slightly smaller frame is taken as a window of the calibrated image."""
+    policy = _choice(data, "size_policy", SIZE_POLICIES, manifest)
+    anchor = _choice(data, "crop_anchor", CROP_ANCHORS, manifest)
+    max_crop = int(data.get("max_crop_px", 16))
+    out = []
+    for cam in cameras:
+        src = sources[cam.id]
+        w, h = src.size()
+        if (w, h) == (cam.width, cam.height):
+            out.append(cam)
+            continue
+        dw, dh = cam.width - w, cam.height - h
+        fits = 0 <= dw <= max_crop and 0 <= dh <= max_crop
+        if policy != "crop" or not fits:
+            hint = " (size_policy = 'crop' would accept it)" if fits else ""
+            raise CalibrationError(
+                f"frames are {w}x{h} but the calibration says {cam.width}x{cam.height}{hint}",
+                file=src.path,
+                camera=cam.id,
+                timestamp=0,
+            )
+        left, top = (dw // 2, dh // 2) if anchor == "center" else (0, 0)
+        logger.warning(
+            "camera %s: frames %dx%d inside the calibrated %dx%d, window at (%d, %d) "
+            "(size_policy=crop, crop_anchor=%s)",
+            *(cam.id, w, h, cam.width, cam.height, left, top, anchor),
+        )
+        out.append(cam.cropped(left, top, w, h))
+    return out
+
+
+def _choice(data: dict[str, Any], key: str, allowed: tuple[str, ...], manifest: Path) -> str:
+    value = str(data.get(key, allowed[0]))
+    if value not in allowed:
+        raise SessionError(f"{key} = {value!r} is not one of {list(allowed)}", file=manifest)
+    return value
