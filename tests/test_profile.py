@@ -1,0 +1,55 @@
+"""Machine profiles: the O(r) and P(x) fits, and a tiny real profiling run read back as TOML."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from edgerecon.tasks.profile import choose_x, fit_quadratic
+from numpy.testing import assert_allclose
+
+
+def test_fit_quadratic_recovers_the_paper_server_curve():
+    h = (6.186904829165969, 4.124880732440143, 0.1140477326972007)  # paper server-1 O(r)
+    r = np.linspace(0.2, 1.0, 6)
+    assert_allclose(fit_quadratic(r, h[0] * r**2 + h[1] * r + h[2]), h, rtol=1e-6)
+
+
+def test_fit_quadratic_needs_three_points():
+    with pytest.raises(ValueError, match="at least 3"):
+        fit_quadratic([0.2, 0.4], [1.0, 2.0])
+
+
+def test_choose_x_picks_best_throughput_and_largest_useful_count():
+    xs = [1, 2, 3, 4]
+    totals = [10.0, 12.0, 20.0, 44.0]  # per task: 10, 6, 6.7, 11
+    assert choose_x(xs, totals) == (2, 3)
+
+
+def test_tiny_profile_run_writes_a_profile_the_inventory_reads(tmp_path: Path, pose2sim: Path):
+    from edgerecon.tasks.profile import profile_machine
+    from edgerecon.tasks.reconstruct import RECON_PRESETS
+    from edgerecon.tasks.session import CaptureSession
+
+    session = CaptureSession.open(pose2sim)
+    out = tmp_path / "profile.toml"
+    prof = profile_machine(
+        session,
+        out,
+        ratios=(0.1, 0.15, 0.2),
+        xs=(1, 2, 3),
+        ref_ratio=0.1,
+        name="here",
+        config=RECON_PRESETS["fast"],
+    )
+    data = tomllib.loads(out.read_text())
+    (server,) = data["servers"]
+    assert server["name"] == "here" and len(server["h"]) == 3 and len(server["g"]) == 3
+    assert 1 <= server["x_opt"] <= server["x_max"] <= 3
+    # The fits pass through what was measured (3 points, 3 parameters: exact).
+    r = np.array(prof.ratios)
+    assert_allclose(np.polyval(prof.h, r), prof.times_s, rtol=1e-4)
+    assert_allclose(server["o_norm"], sum(server["h"]))
+    assert all(t > 0 for t in prof.totals_s)
