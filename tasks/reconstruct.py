@@ -1,0 +1,382 @@
+"""Known-pose reconstruction of one task (the frames of one timestamp) at resizing ratio r.
+
+Stages (paper Section 5.1, openMVG `ComputeStructureFromKnownPoses` + openMVS `DensifyPointCloud`):
+read + validate -> sparse (pycolmap SIFT, matching, triangulation with fixed poses) -> dense (CPU: rectified
+SGBM pairs with multi-view checks, `tasks.stereo`; CUDA: pycolmap patch match, `tasks.cuda_mvs`) -> fuse.
+
+Output, idempotent, under `out_dir/tasks/<timestamp:06d>/r<r:.2f>/`: `cloud.ply` (world frame), `sparse/`
+(COLMAP binary model), `record.json` (`TaskRecord.to_dict()`). A directory is built beside its final name and
+renamed into place, so an interrupted task never leaves a half-written record.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import EdgereconError, ReconstructionFailed, SessionError
+from .session import CaptureSession, Task
+from .stereo import StereoOptions
+
+logger = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "cpu", "cuda")
+FOREGROUND_MODES = ("full", "split")
+RECORD = "record.json"
+
+
+@dataclass(frozen=True)
+class ReconConfig:
+    """How a task is reconstructed. Frozen and picklable (it travels to Dask workers)."""
+
+    sparse: bool = True  # run the known-pose sparse stage (gives the depth range when the scene has none)
+    sift_max_features: int = 4096
+    min_tri_angle: float = 1.5
+    stereo: StereoOptions = field(default_factory=StereoOptions)
+    depth_range: tuple[float, float] | None = None  # overrides the session's scene.depth_range
+    default_depth_range: tuple[float, float] = (0.5, 12.0)  # metres, when neither scene nor sparse says
+    voxel: float | None = None  # fusion voxel in metres; None: `voxel_pixels` pixels at the mean depth
+    voxel_pixels: float = 1.5
+    outlier_std: float | None = 2.0
+    min_points: int = 200  # fewer fused points than this: the task failed
+    min_sparse_points: int = 0  # fewer triangulated points than this: the task failed (0: never)
+    black_level: float = 8.0  # a frame whose mean and std are both below this is black
+    min_image_std: float = 3.0  # a frame whose grey-level std is below this is textureless
+    foreground: str = "full"  # "full": every task from scratch; "split": static background once + foreground
+    background_timestamps: int = 9  # frames whose per-pixel median is the background (split mode)
+    foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
+    foreground_dilate: int = 15  # pixels at r = 1, scaled by r
+    keep_workspace: bool = False  # keep the images and COLMAP database next to the model
+    num_threads: int = -1
+
+    def __post_init__(self) -> None:
+        if self.foreground not in FOREGROUND_MODES:
+            raise ValueError(f"{self.foreground=} but expected one of {FOREGROUND_MODES}")
+        if self.depth_range is not None and not (0 < self.depth_range[0] < self.depth_range[1]):
+            raise ValueError(f"{self.depth_range=} must satisfy 0 < near < far")
+
+    def key(self) -> str:
+        """A short hash of every setting: a recorded result is reused only for the same configuration."""
+        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+RECON_PRESETS: dict[str, ReconConfig] = {
+    "fast": ReconConfig(sparse=False, stereo=StereoOptions(block_size=7, stride=2), voxel_pixels=3.0),
+    "default": ReconConfig(),
+    "quality": ReconConfig(
+        sift_max_features=8192, stereo=StereoOptions(neighbours=2, min_views=2), voxel_pixels=1.0
+    ),
+    "split": ReconConfig(foreground="split"),
+}
+
+
+@dataclass
+class TaskRecord:
+    """What one reconstruction attempt produced. `stages` holds seconds per stage (`read_s`, `sparse_s`,
+    `dense_s`, `fuse_s`, `write_s`, `total_s`, ...); `details` holds the depth range, pairs and the like."""
+
+    timestamp: int
+    r: float
+    status: str  # "ok" | "failed"
+    reason: str | None
+    backend: str
+    stages: dict[str, float]
+    points: int
+    sparse_points: int
+    cloud: str | None
+    reused: bool
+    worker: str | None = None
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TaskRecord:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def task_dir(out_dir: Path, timestamp: int, r: float) -> Path:
+    """Where the outputs of (timestamp, r) live."""
+    return Path(out_dir) / "tasks" / f"{int(timestamp):06d}" / f"r{float(r):.2f}"
+
+
+def resolve_backend(backend: str) -> str:
+    """"auto" -> "cuda" when pycolmap has CUDA, else "cpu". Forcing "cuda" without CUDA is an error."""
+    if backend not in BACKENDS:
+        raise ValueError(f"{backend=} but expected one of {BACKENDS}")
+    import pycolmap
+
+    if backend == "auto":
+        return "cuda" if pycolmap.has_cuda else "cpu"
+    if backend == "cuda" and not pycolmap.has_cuda:
+        raise EdgereconError(
+            "backend 'cuda' was forced but this pycolmap has no CUDA (pycolmap.has_cuda is False); "
+            "install a CUDA build of pycolmap or use backend='cpu'"
+        )
+    return backend
+
+
+# ------------------------------------------------------------------------------------------- validation
+def load_task(session: CaptureSession, timestamp: int, r: float, config: ReconConfig) -> Task:
+    """Read and check every frame of the task before anything reaches pycolmap. Raises ReconstructionFailed
+    for a frame that cannot be read, a frame whose size does not match its camera, black or textureless
+    frames, and fewer than two cameras."""
+    import cv2
+
+    if not (0.0 < r <= 1.0):
+        raise ValueError(f"resizing ratio must be in (0, 1], got {r=}")
+    if len(session.cameras) < 2:
+        raise ReconstructionFailed(timestamp, "fewer than two cameras", cameras=session.camera_ids)
+    try:
+        task = session.task(timestamp, r)
+    except SessionError as exc:
+        raise ReconstructionFailed(
+            timestamp, "camera frame missing", camera=exc.camera, error=exc.reason
+        ) from exc
+    for cid, img in task.images.items():
+        cam = task.cameras[cid]
+        if img is None or img.ndim not in (2, 3) or (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+            shape = None if img is None else img.shape
+            raise ReconstructionFailed(timestamp, "frame size mismatch", camera=cid, shape=shape,
+                                       expected=(cam.height, cam.width))
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+        mean, std = float(gray.mean()), float(gray.std())
+        if mean < config.black_level and std < config.black_level:
+            raise ReconstructionFailed(timestamp, "black frame", camera=cid, mean=round(mean, 2))
+        if std < config.min_image_std:
+            raise ReconstructionFailed(timestamp, "textureless frame", camera=cid, std=round(std, 2))
+    return task
+
+
+# ------------------------------------------------------------------------------------------- records
+def read_record(directory: Path) -> TaskRecord | None:
+    """The record in a task directory, or None when there is none yet (a lookup, not a failure)."""
+    p = Path(directory) / RECORD
+    if not p.is_file():
+        return None
+    try:
+        return TaskRecord.from_dict(json.loads(p.read_text()))
+    except (OSError, ValueError, TypeError) as exc:
+        logger.warning("unreadable record %s (%s): recomputing", p, exc)
+        return None
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Move a finished temporary directory into place (replacing an older result)."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}-{time.monotonic_ns()}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+# ------------------------------------------------------------------------------------------- main entry
+def reconstruct_task(
+    session: CaptureSession,
+    timestamp: int,
+    r: float,
+    out_dir: Path,
+    *,
+    backend: str = "auto",
+    config: ReconConfig | None = None,
+    overwrite: bool = False,
+) -> TaskRecord:
+    """Reconstruct the task at `timestamp` with images resized by `r` and known poses; write its cloud,
+    sparse model and record under `task_dir(out_dir, timestamp, r)`. A result recorded earlier with the same
+    configuration and backend is returned with `reused=True` (a recorded failure is raised again) unless
+    `overwrite`. Raises ReconstructionFailed (after recording it) when the task cannot be reconstructed."""
+    config = config or RECON_PRESETS["default"]
+    resolved = resolve_backend(backend)
+    final = task_dir(out_dir, timestamp, r)
+    if not overwrite:
+        prev = read_record(final)
+        if prev is not None and prev.details.get("config_key") == config.key() and prev.backend == resolved:
+            prev.reused = True
+            if prev.status != "ok":
+                raise ReconstructionFailed(timestamp, prev.reason or "failed", recorded=str(final / RECORD))
+            return prev
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    try:
+        record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir))
+    except ReconstructionFailed as exc:
+        record = TaskRecord(timestamp, float(r), "failed", exc.reason, resolved, {}, 0, 0, None, False,
+                            details={"config_key": config.key(), **{k: _json_default(v) if isinstance(
+                                v, np.ndarray | np.generic) else v for k, v in exc.details.items()}})
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        _write_json(tmp / RECORD, record.to_dict())
+        _publish(tmp, final)
+        raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _publish(tmp, final)
+    return record
+
+
+def reconstruct_task_safe(
+    session: CaptureSession,
+    timestamp: int,
+    r: float,
+    out_dir: Path,
+    *,
+    backend: str = "auto",
+    config: ReconConfig | None = None,
+    overwrite: bool = False,
+) -> TaskRecord:
+    """`reconstruct_task` that never raises for a data problem: a task that cannot be reconstructed comes
+    back as a record with status "failed" and the reason (so a Dask worker never dies of one)."""
+    try:
+        return reconstruct_task(session, timestamp, r, out_dir, backend=backend, config=config,
+                                overwrite=overwrite)
+    except ReconstructionFailed as exc:
+        rec = read_record(task_dir(out_dir, timestamp, r))
+        if rec is not None and rec.status == "failed":
+            rec.reused = "recorded" in exc.details
+            return rec
+        return TaskRecord(timestamp, float(r), "failed", exc.reason, backend, {}, 0, 0, None, False,
+                          details={k: str(v) for k, v in exc.details.items()})
+
+
+def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config: ReconConfig, tmp: Path,
+         final: Path, out_dir: Path) -> TaskRecord:
+    from . import sparse as sparse_mod
+
+    stages: dict[str, float] = {}
+    details: dict[str, Any] = {"config_key": config.key(), "foreground": config.foreground}
+    t_start = time.perf_counter()
+    task = load_task(session, timestamp, r, config)
+    stages["read_s"] = time.perf_counter() - t_start
+    details["image_size"] = [int(next(iter(task.cameras.values())).width),
+                             int(next(iter(task.cameras.values())).height)]
+
+    xyz_sparse = np.zeros((0, 3))
+    if config.sparse or backend == "cuda":
+        t = time.perf_counter()
+        sp = sparse_mod.triangulate_known_poses(
+            task.images, task.cameras, tmp / "work", max_features=config.sift_max_features,
+            min_tri_angle=config.min_tri_angle, num_threads=config.num_threads,
+        )
+        stages["sparse_s"] = time.perf_counter() - t
+        xyz_sparse = sp.xyz
+        shutil.move(str(sp.model_dir), str(tmp / "sparse"))
+        details.update(verified_pairs=sp.verified_pairs, inlier_matches=sp.inlier_matches,
+                       sparse_reproj_error=sp.reproj_error)
+    if len(xyz_sparse) < config.min_sparse_points:
+        raise ReconstructionFailed(timestamp, "too few sparse points", sparse_points=len(xyz_sparse),
+                                   needed=config.min_sparse_points)
+    depth_range, source = _depth_range(session, task, xyz_sparse, config)
+    details.update(depth_range=list(depth_range), depth_range_source=source)
+
+    if backend == "cuda":
+        from .cuda_mvs import dense_cuda
+
+        t = time.perf_counter()
+        xyz, bgr, cuda_stages = dense_cuda(tmp / "work", tmp / "sparse", depth_range, config)
+        stages.update(cuda_stages)
+        stages["dense_s"] = time.perf_counter() - t
+    else:
+        xyz, bgr = _dense_cpu_stage(session, task, depth_range, config, out_dir, stages, details)
+    t = time.perf_counter()
+    from .stereo import auto_voxel, fuse
+
+    voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
+    pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
+    stages["fuse_s"] = time.perf_counter() - t
+    details["voxel"] = voxel
+    n = len(pcd.points)
+    if n < config.min_points:
+        raise ReconstructionFailed(timestamp, "too few dense points", points=n, needed=config.min_points,
+                                   raw_points=details.get("raw_points", 0))
+    t = time.perf_counter()
+    import open3d as o3d
+
+    if not o3d.io.write_point_cloud(str(tmp / "cloud.ply"), pcd, write_ascii=False):
+        raise OSError(f"open3d could not write {tmp / 'cloud.ply'}")
+    if not config.keep_workspace:
+        shutil.rmtree(tmp / "work", ignore_errors=True)
+    stages["write_s"] = time.perf_counter() - t
+    stages["total_s"] = time.perf_counter() - t_start
+    record = TaskRecord(timestamp, float(r), "ok", None, backend, stages, n, len(xyz_sparse),
+                        str(final / "cloud.ply"), False, details=details)
+    _write_json(tmp / RECORD, record.to_dict())
+    return record
+
+
+def _depth_range(session: CaptureSession, task: Task, xyz_sparse: np.ndarray,
+                 config: ReconConfig) -> tuple[tuple[float, float], str]:
+    """The depth range that bounds disparities: the config's, the scene's, the sparse points', a default."""
+    from .sparse import depth_range_from_points
+
+    if config.depth_range is not None:
+        return (float(config.depth_range[0]), float(config.depth_range[1])), "config"
+    if session.scene.depth_range is not None:
+        lo, hi = session.scene.depth_range
+        return (float(lo), float(hi)), "scene"
+    if len(xyz_sparse):
+        try:
+            return depth_range_from_points(xyz_sparse, list(task.cameras.values())), "sparse"
+        except ValueError as exc:
+            logger.info("task %d: %s; using the default depth range", task.timestamp, exc)
+    return (float(config.default_depth_range[0]), float(config.default_depth_range[1])), "default"
+
+
+def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[float, float],
+                     config: ReconConfig, out_dir: Path, stages: dict[str, float], details: dict[str, Any]):
+    from .stereo import dense_cpu
+
+    t = time.perf_counter()
+    masks = None
+    bg_xyz = bg_bgr = None
+    if config.foreground == "split":
+        from .static_background import background_cloud, foreground_masks
+
+        bg_xyz, bg_bgr, bg_info = background_cloud(session, task.r, depth_range, config, out_dir)
+        masks = foreground_masks(session, task, config, out_dir)
+        details["background"] = bg_info
+        details["foreground_share"] = float(np.mean([m.mean() for m in masks.values()]))
+        stages["background_s"] = time.perf_counter() - t
+    try:
+        dense = dense_cpu(task.images, task.cameras, depth_range, config.stereo, masks)
+    except ValueError as exc:
+        raise ReconstructionFailed(task.timestamp, "no usable camera pair", error=str(exc)) from exc
+    stages.update(dense.stages)
+    stages["dense_s"] = time.perf_counter() - t
+    details.update(pairs=[list(p) for p in dense.pairs], raw_points=dense.raw_points,
+                   disparity_ranges={k: list(v) for k, v in dense.disparity_ranges.items()})
+    xyz, bgr = dense.xyz, dense.bgr
+    if bg_xyz is not None:
+        xyz, bgr = np.concatenate([bg_xyz, xyz]), np.concatenate([bg_bgr, bgr])
+    return xyz, bgr

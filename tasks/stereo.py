@@ -1,0 +1,341 @@
+"""CPU multi-view stereo from well-kept parts: neighbouring camera pairs are rectified with OpenCV, matched
+with StereoSGBM over a disparity range bounded by the scene's depth range, checked left-right and across
+views, reprojected to the world frame and fused into one cloud.
+
+pycolmap's `patch_match_stereo` needs CUDA; this is the path every CPU machine takes. It plays the role of
+openMVS `DensifyPointCloud` in the paper (Section 5.1).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StereoOptions:
+    """Pair selection, SGBM and consistency filtering. Angles in degrees, tolerances relative to depth."""
+
+    neighbours: int = 1  # each camera is paired with its nearest this-many cameras (by centre distance)
+    max_pair_angle: float = 70.0  # optical axes further apart than this are not paired
+    block_size: int = 5
+    uniqueness: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    max_disparities: int = 384  # cap on numDisparities (a multiple of 16) whatever the depth range says
+    lr_tolerance: float = 1.0  # pixels: left-right disparity agreement
+    depth_tolerance: float = 0.01  # |z - z_other| / z for a second view to support a point
+    min_views: int = 2  # views in which a point is consistent, its own included (the LR check gives 2)
+    stride: int = 1  # keep every stride-th pixel of each disparity map (1 = all)
+
+
+@dataclass
+class DepthView:
+    """One rectified view's depth map: world -> rectified camera (R, t), intrinsics K, depth Z (NaN: none)."""
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    Z: np.ndarray
+
+
+@dataclass
+class PairCloud:
+    """Points reconstructed from one rectified pair, world frame, with BGR colours and per-point support."""
+
+    pair: tuple[str, str]
+    xyz: np.ndarray
+    bgr: np.ndarray
+    views: list[DepthView] = field(default_factory=list)
+    disparity_range: tuple[int, int] = (0, 0)
+
+
+def select_pairs(cameras: dict[str, Camera], opts: StereoOptions) -> list[tuple[str, str]]:
+    """Unique neighbour pairs: each camera with its `opts.neighbours` nearest cameras whose optical axes are
+    within `opts.max_pair_angle`. Pairs that rectify vertically are kept (the matcher transposes them)."""
+    ids = list(cameras)
+    pairs: set[tuple[str, str]] = set()
+    for a in ids:
+        ca = cameras[a]
+        cands = []
+        for b in ids:
+            if b == a:
+                continue
+            cb = cameras[b]
+            cosang = float(np.clip(ca.optical_axis @ cb.optical_axis, -1.0, 1.0))
+            if np.degrees(np.arccos(cosang)) > opts.max_pair_angle:
+                continue
+            cands.append((float(np.linalg.norm(ca.center - cb.center)), b))
+        for _, b in sorted(cands)[: opts.neighbours]:
+            pairs.add((a, b) if ids.index(a) < ids.index(b) else (b, a))
+    return sorted(pairs, key=lambda p: (ids.index(p[0]), ids.index(p[1])))
+
+
+@dataclass
+class Rectified:
+    """A rectified pair: baseline along +x of a shared rotation, `left` is the first camera, principal points
+    chosen so the scene centre lands mid-image in both views (disparity there is 0)."""
+
+    left: np.ndarray
+    right: np.ndarray
+    valid_left: np.ndarray
+    valid_right: np.ndarray
+    f: float
+    cx_left: float
+    cx_right: float
+    cy: float
+    baseline: float
+    R: np.ndarray  # world -> rectified frame (shared by both views)
+    t_left: np.ndarray
+    t_right: np.ndarray
+    names: tuple[str, str]
+
+    @property
+    def offset(self) -> float:
+        """Disparity of a point at infinity: d = f B / Z + offset."""
+        return self.cx_left - self.cx_right
+
+
+def scene_centre(ca: Camera, cb: Camera, depth_range: tuple[float, float]) -> np.ndarray:
+    """Where the two optical axes pass closest, if that lies inside the depth range in front of both
+    cameras; else the point at the range's geometric-mean depth along the mean axis."""
+    da, db = ca.optical_axis, cb.optical_axis
+    w0 = ca.center - cb.center
+    b = float(da @ db)
+    denom = 1.0 - b * b
+    zmid = float(np.sqrt(depth_range[0] * depth_range[1]))
+    if denom > 1e-6:
+        sa = (b * float(db @ w0) - float(da @ w0)) / denom
+        sb = (float(db @ w0) - b * float(da @ w0)) / denom
+        if depth_range[0] <= sa <= depth_range[1] and depth_range[0] <= sb <= depth_range[1]:
+            return 0.5 * (ca.center + sa * da + cb.center + sb * db)
+    axis = (da + db) / max(np.linalg.norm(da + db), 1e-12)
+    return 0.5 * (ca.center + cb.center) + zmid * axis
+
+
+def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.ndarray],
+                 depth_range: tuple[float, float]) -> Rectified:
+    """Rectify cameras a and b (Fusiello-style: x along the baseline a -> b, z the mean optical axis), so
+    that a is the left view whatever the rig's layout; a pair stacked vertically comes out turned 90 degrees
+    (the canvas is turned with it). Undistortion and rectification in one OpenCV remap."""
+    ca, cb = cams[a], cams[b]
+    base = cb.center - ca.center
+    B = float(np.linalg.norm(base))
+    if B <= 0:
+        raise ValueError(f"cameras {a} and {b} share a centre: no baseline")
+    e1 = base / B
+    zm = ca.optical_axis + cb.optical_axis
+    e2 = np.cross(zm, e1)
+    if np.linalg.norm(e2) < 1e-9:
+        raise ValueError(f"cameras {a} and {b} look along their baseline: cannot rectify")
+    e2 /= np.linalg.norm(e2)
+    e3 = np.cross(e1, e2)
+    Rr = np.stack([e1, e2, e3])
+    # Baseline mostly along the camera's rows: keep the canvas; along its columns: turn it.
+    along_y = abs(float(ca.R[1] @ e1)) > abs(float(ca.R[0] @ e1))
+    W, H = (int(ca.height), int(ca.width)) if along_y else (int(ca.width), int(ca.height))
+    f = 0.5 * (ca.K[0, 0] + cb.K[0, 0])
+    X0 = scene_centre(ca, cb, depth_range)
+    xa, xb = Rr @ (X0 - ca.center), Rr @ (X0 - cb.center)
+    cxa = W / 2 - f * xa[0] / xa[2]
+    cxb = W / 2 - f * xb[0] / xb[2]
+    cy = H / 2 - f * xa[1] / xa[2]
+    rect, valid = [], []
+    for cam, cx in ((ca, cxa), (cb, cxb)):
+        Knew = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        mx, my = cv2.initUndistortRectifyMap(cam.K, cam.dist.reshape(1, -1), Rr @ cam.R.T, Knew, (W, H),
+                                             cv2.CV_32FC1)
+        img = imgs[cam.id]
+        rect.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+        ones = np.full(img.shape[:2], 255, np.uint8)
+        valid.append(cv2.remap(ones, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0)
+    return Rectified(rect[0], rect[1], valid[0], valid[1], float(f), float(cxa), float(cxb), float(cy), B, Rr,
+                     -Rr @ ca.center, -Rr @ cb.center, (a, b))
+
+
+def disparity_bounds(f: float, baseline: float, depth_range: tuple[float, float], cap: int,
+                     offset: float = 0.0) -> tuple[int, int]:
+    """(minDisparity, numDisparities) covering depths in `depth_range`: d = f B / Z + offset. numDisparities
+    is a multiple of 16 and at most `cap`; when capped, the nearest depths are given up."""
+    zmin, zmax = depth_range
+    if not (0 < zmin < zmax):
+        raise ValueError(f"{depth_range=} must satisfy 0 < near < far")
+    dmin = int(np.floor(f * baseline / zmax + offset))
+    dmax = int(np.ceil(f * baseline / zmin + offset))
+    num = int(np.ceil(max(dmax - dmin, 16) / 16.0) * 16)
+    if num > cap:
+        logger.info("disparity range %d..%d capped to %d values", dmin, dmax, cap)
+        num = int(cap // 16 * 16)
+    return dmin, num
+
+
+def _sgbm(min_disp: int, num_disp: int, opts: StereoOptions, channels: int) -> cv2.StereoSGBM:
+    bs = opts.block_size
+    return cv2.StereoSGBM.create(
+        minDisparity=min_disp,
+        numDisparities=num_disp,
+        blockSize=bs,
+        P1=8 * channels * bs * bs,
+        P2=32 * channels * bs * bs,
+        disp12MaxDiff=-1,
+        uniquenessRatio=opts.uniqueness,
+        speckleWindowSize=opts.speckle_window,
+        speckleRange=opts.speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+
+
+def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOptions) -> PairCloud:
+    """SGBM both ways on a rectified pair, left-right check, reprojection of the surviving left pixels to the
+    world frame (Z = f B / (d - offset)). Returns the pair's points and its two depth maps."""
+    off = rect.offset
+    dmin, num = disparity_bounds(rect.f, rect.baseline, depth_range, opts.max_disparities, off)
+    gl = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY) if rect.left.ndim == 3 else rect.left
+    gr = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY) if rect.right.ndim == 3 else rect.right
+    sgbm = _sgbm(dmin, num, opts, 1)
+    dl = sgbm.compute(gl, gr).astype(np.float32) / 16.0
+    # The right view's disparities: match the mirrored pair (mirrored right image as the left one).
+    dr = np.fliplr(sgbm.compute(np.fliplr(gr).copy(), np.fliplr(gl).copy()).astype(np.float32) / 16.0)
+    lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
+    w = dl.shape[1]
+    ok_l = (dl > lowest) & rect.valid_left
+    ok_r = (dr > lowest) & rect.valid_right
+    # Left-right check: the right view's depth map supports the left pixel.
+    vv, uu = np.nonzero(ok_l)
+    ur = np.rint(uu - dl[vv, uu]).astype(np.int64)
+    inside = (ur >= 0) & (ur < w)
+    agree = np.zeros_like(inside)
+    vi, ui, uri = vv[inside], uu[inside], ur[inside]
+    agree[inside] = ok_r[vi, uri] & (np.abs(dr[vi, uri] - dl[vi, ui]) <= opts.lr_tolerance)
+    vv, uu = vv[agree], uu[agree]
+    if opts.stride > 1:
+        keep = (vv % opts.stride == 0) & (uu % opts.stride == 0)
+        vv, uu = vv[keep], uu[keep]
+    fB = rect.f * rect.baseline
+    Z = fB / (dl[vv, uu] - off)
+    Xr = np.stack([(uu - rect.cx_left) * Z / rect.f, (vv - rect.cy) * Z / rect.f, Z], axis=1)
+    xyz = (Xr - rect.t_left) @ rect.R  # R^T (x - t)
+    bgr = rect.left[vv, uu] if rect.left.ndim == 3 else np.repeat(rect.left[vv, uu][:, None], 3, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Zl = np.where(ok_l, fB / (dl - off), np.nan).astype(np.float32)
+        Zr = np.where(ok_r, fB / (dr - off), np.nan).astype(np.float32)
+    views = [
+        DepthView(_K(rect.f, rect.cx_left, rect.cy), rect.R, rect.t_left, Zl),
+        DepthView(_K(rect.f, rect.cx_right, rect.cy), rect.R, rect.t_right, Zr),
+    ]
+    return PairCloud(rect.names, xyz, bgr.astype(np.uint8), views, (dmin, dmin + num))
+
+
+def _K(f: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+def support_count(xyz: np.ndarray, views: list[DepthView], tol: float) -> np.ndarray:
+    """For each world point, in how many of `views` it projects inside with a depth within tol * z of the
+    view's depth map."""
+    count = np.zeros(len(xyz), dtype=np.int32)
+    for v in views:
+        h, w = v.Z.shape
+        Xc = xyz @ v.R.T + v.t
+        z = Xc[:, 2]
+        front = z > 1e-9
+        u = np.full(len(xyz), -1, np.int64)
+        q = np.full(len(xyz), -1, np.int64)
+        u[front] = np.rint(v.K[0, 0] * Xc[front, 0] / z[front] + v.K[0, 2]).astype(np.int64)
+        q[front] = np.rint(v.K[1, 1] * Xc[front, 1] / z[front] + v.K[1, 2]).astype(np.int64)
+        inside = front & (u >= 0) & (u < w) & (q >= 0) & (q < h)
+        zi = v.Z[q[inside], u[inside]]
+        good = np.abs(zi - z[inside]) <= tol * z[inside]  # NaN compares False
+        count[np.flatnonzero(inside)[good]] += 1
+    return count
+
+
+@dataclass
+class DenseResult:
+    xyz: np.ndarray
+    bgr: np.ndarray
+    pairs: list[tuple[str, str]]
+    raw_points: int
+    stages: dict[str, float]
+    disparity_ranges: dict[str, tuple[int, int]]
+
+
+def dense_cpu(
+    images: dict[str, np.ndarray],
+    cameras: dict[str, Camera],
+    depth_range: tuple[float, float],
+    opts: StereoOptions,
+    masks: dict[str, np.ndarray] | None = None,
+) -> DenseResult:
+    """Rectify and match every neighbour pair, then keep the points consistent in >= `opts.min_views` views
+    (their own pair's two depth maps count; other pairs' depth maps add support). `masks` (optional, per
+    camera, bool, image-sized) restricts the output to points whose pixel lies in the mask of the camera
+    that produced them (foreground-only reconstruction). Returns unfused world points and stage times."""
+    pairs = select_pairs(cameras, opts)
+    if not pairs:
+        raise ValueError(f"no camera pair within {opts.max_pair_angle} degrees among {list(cameras)}")
+    t0 = time.perf_counter()
+    clouds: list[PairCloud] = []
+    t_rect = 0.0
+    for a, b in pairs:
+        ts = time.perf_counter()
+        rect = rectify_pair(a, b, cameras, images, depth_range)
+        t_rect += time.perf_counter() - ts
+        clouds.append(match_pair(rect, depth_range, opts))
+    t1 = time.perf_counter()
+    xyz_all, bgr_all = [], []
+    raw = 0
+    for k, pc in enumerate(clouds):
+        raw += len(pc.xyz)
+        keep = np.ones(len(pc.xyz), bool)
+        if masks is not None and len(pc.xyz):
+            cam = cameras[pc.pair[0]]
+            uv, _ = cam.project(pc.xyz)
+            ui = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, cam.width - 1)
+            vi = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, cam.height - 1)
+            keep &= masks[pc.pair[0]][vi, ui]
+        if opts.min_views > 2 and len(pc.xyz):
+            others = [v for j, c in enumerate(clouds) if j != k for v in c.views]
+            keep &= 2 + support_count(pc.xyz, others, opts.depth_tolerance) >= opts.min_views
+        xyz_all.append(pc.xyz[keep])
+        bgr_all.append(pc.bgr[keep])
+    t2 = time.perf_counter()
+    xyz = np.concatenate(xyz_all) if xyz_all else np.zeros((0, 3))
+    bgr = np.concatenate(bgr_all) if bgr_all else np.zeros((0, 3), np.uint8)
+    stages = {"rectify_s": t_rect, "stereo_s": t1 - t0 - t_rect, "filter_s": t2 - t1}
+    ranges = {f"{c.pair[0]}-{c.pair[1]}": c.disparity_range for c in clouds}
+    return DenseResult(xyz, bgr, pairs, raw, stages, ranges)
+
+
+def fuse(xyz: np.ndarray, bgr: np.ndarray, voxel: float, *, outlier_std: float | None = 2.0):
+    """One open3d cloud: voxel downsample (voxel in metres), then optional statistical outlier removal.
+    Returns an `open3d.geometry.PointCloud` (possibly empty)."""
+    import open3d as o3d
+
+    if voxel <= 0:
+        raise ValueError(f"{voxel=} must be positive")
+    pcd = o3d.geometry.PointCloud()
+    if len(xyz) == 0:
+        return pcd
+    pcd.points = o3d.utility.Vector3dVector(np.asarray(xyz, np.float64))
+    pcd.colors = o3d.utility.Vector3dVector(np.asarray(bgr[:, ::-1], np.float64) / 255.0)
+    pcd = pcd.voxel_down_sample(voxel)
+    if outlier_std is not None and len(pcd.points) > 50:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=16, std_ratio=float(outlier_std))
+    return pcd
+
+
+def auto_voxel(cameras: dict[str, Camera], depth_range: tuple[float, float], pixels: float = 1.5) -> float:
+    """A voxel the size of `pixels` pixels at the geometric mean of the depth range, for the mean focal
+    length of the (scaled) cameras: coarser at small r, as the images are."""
+    f = float(np.mean([c.K[0, 0] for c in cameras.values()]))
+    z = float(np.sqrt(depth_range[0] * depth_range[1]))
+    return pixels * z / f
