@@ -228,23 +228,11 @@ def read_colmap_text(folder: str | Path) -> list[Camera]:
     cam_file, img_file = folder / "cameras.txt", folder / "images.txt"
     intr: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = {}
     for ln in _colmap_lines(cam_file, keep_blank=False):
-        f = ln.split()
-        cid = int(f[0])
-        model, w, h, params = f[1], int(f[2]), int(f[3]), [float(v) for v in f[4:]]
-        if model not in _COLMAP_MODELS:
-            raise CalibrationError(
-                f"camera model {model} is not supported ({sorted(_COLMAP_MODELS)})",
-                file=cam_file,
-                camera=str(cid),
-            )
-        n, conv = _COLMAP_MODELS[model]
-        if len(params) != n:
-            raise CalibrationError(
-                f"{model} takes {n} parameters, got {len(params)}", file=cam_file, camera=str(cid)
-            )
-        fx, fy, cx, cy, dist = conv(params)
-        K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
-        intr[cid] = (K, np.asarray([*dist, *[0.0] * (5 - len(dist))], dtype=np.float64), w, h)
+        try:
+            cid, entry = _colmap_camera(ln.split(), cam_file)
+        except (ValueError, IndexError) as exc:
+            raise CalibrationError(f"camera line {ln!r} is malformed: {exc}", file=cam_file) from exc
+        intr[cid] = entry
     lines = _colmap_lines(img_file, keep_blank=True)
     cams: list[tuple[int, Camera]] = []
     i = 0
@@ -253,13 +241,11 @@ def read_colmap_text(folder: str | Path) -> list[Camera]:
         if len(f) < 10:
             i += 1
             continue
-        image_id, q, t, cid, name = (
-            int(f[0]),
-            [float(v) for v in f[1:5]],
-            [float(v) for v in f[5:8]],
-            int(f[8]),
-            " ".join(f[9:]),
-        )
+        try:
+            image_id, cid, name = int(f[0]), int(f[8]), " ".join(f[9:])
+            q, t = [float(v) for v in f[1:5]], [float(v) for v in f[5:8]]
+        except ValueError as exc:
+            raise CalibrationError(f"image line {lines[i]!r} is malformed: {exc}", file=img_file) from exc
         i += 2  # the next line lists the image's 2D points (possibly empty)
         if cid not in intr:
             raise CalibrationError(
@@ -282,6 +268,25 @@ def read_colmap_text(folder: str | Path) -> list[Camera]:
     return [c for _, c in sorted(cams, key=lambda ic: ic[0])]
 
 
+def _colmap_camera(f: list[str], cam_file: Path) -> tuple[int, tuple[np.ndarray, np.ndarray, int, int]]:
+    cid = int(f[0])
+    model, w, h, params = f[1], int(f[2]), int(f[3]), [float(v) for v in f[4:]]
+    if model not in _COLMAP_MODELS:
+        raise CalibrationError(
+            f"camera model {model} is not supported ({sorted(_COLMAP_MODELS)})",
+            file=cam_file,
+            camera=str(cid),
+        )
+    n, conv = _COLMAP_MODELS[model]
+    if len(params) != n:
+        raise CalibrationError(
+            f"{model} takes {n} parameters, got {len(params)}", file=cam_file, camera=str(cid)
+        )
+    fx, fy, cx, cy, dist = conv(params)
+    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
+    return cid, (K, np.asarray([*dist, *[0.0] * (5 - len(dist))], dtype=np.float64), w, h)
+
+
 def write_colmap_text(cameras: list[Camera], folder: str | Path, image_suffix: str = ".png") -> Path:
     """Write cameras as a COLMAP text model (one PINHOLE or OPENCV camera and one image each, no points).
     Returns the folder. Distortion beyond OpenCV's first four terms is not representable: an error."""
@@ -289,7 +294,7 @@ def write_colmap_text(cameras: list[Camera], folder: str | Path, image_suffix: s
     folder.mkdir(parents=True, exist_ok=True)
     cam_lines, img_lines = [], []
     for i, c in enumerate(cameras, start=1):
-        fx, fy, cx, cy = c.K[0, 0], c.K[1, 1], c.K[0, 2] + 0.5, c.K[1, 2] + 0.5
+        fx, fy, cx, cy = (float(v) for v in (c.K[0, 0], c.K[1, 1], c.K[0, 2] + 0.5, c.K[1, 2] + 0.5))
         if abs(c.K[0, 1]) > 1e-12:
             raise CalibrationError("COLMAP models have no skew", camera=c.id, file=c.source_file)
         if c.dist.size > 4 and np.any(c.dist[4:]):
