@@ -1,0 +1,396 @@
+"""The difference detector (DD) of paper Sections 4.1-4.2: which tasks of a window are worth reconstructing.
+
+The metric, as the paper's authors compute it: each grayscale frame is min-max normalised to [0.1, 1]
+as float32; a pixel has changed where ((b - a) / (b + a))^2 > 0.0075; a camera's score is the fraction
+of changed pixels and a task's score the mean over its cameras. A task is always compared with the
+frames of the last *reconstructed* (selected) task, never with the previous frame, so slow motion
+accumulates until it crosses the threshold d.
+
+Two implementations:
+- the plain full-resolution reference (`normalise`, `changed_fraction_reference`), float32 as the
+  authors wrote it, kept for the tests and the benchmark;
+- the fast one (`prepare`, `changed_fraction`). For two 8-bit frames the test above depends only on
+  the pair of grey levels, so it is evaluated once per grey level of the reference frame (a 256-entry
+  table of the unchanged interval of the other frame's levels) and applied with `cv2.LUT`/`compare`:
+  bit-identical to the reference at full resolution. At `scale` < 1 the same test runs on a strided
+  sample of the pixels (every 1/scale-th row and column, min/max from the full frame), an unbiased
+  estimate of the changed fraction (area averaging would smooth noise away and bias it low). In
+  `select`, a sampled score within `refine` (relative) of d is recomputed exactly, so the decisions
+  are the reference's.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from itertools import pairwise
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+NORM_LOW = 0.1  # normalised range [NORM_LOW, 1]: b + a >= 0.2, so the ratio below is always defined
+CHANGE_THRESHOLD = 0.0075  # a pixel changed where ((b - a) / (b + a))^2 exceeds this
+DEFAULT_SCALE = 0.25
+DEFAULT_REFINE = 0.1
+
+
+class GrayFrames(Protocol):
+    """What the detector needs of a session: `CaptureSession` is one."""
+
+    @property
+    def camera_ids(self) -> list[str]: ...
+
+    def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray: ...
+
+
+def _check_gray(gray: np.ndarray) -> None:
+    if not isinstance(gray, np.ndarray) or gray.ndim != 2 or gray.size == 0:
+        shape = getattr(gray, "shape", None)
+        raise ValueError(f"{shape=} but expected a non-empty 2-D grayscale image (H, W)")
+
+
+# ------------------------------------------------------------------------------ reference metric
+def normalise(gray: np.ndarray) -> np.ndarray:
+    """Reference normalisation (paper Sec. 4.2): per image (g - min) / (max - min) * 0.9 + 0.1, float32.
+
+    Takes a 2-D grayscale image of any numeric dtype; returns float32 of the same shape in [0.1, 1].
+    A flat image maps to 0.1 everywhere (its normalisation is otherwise 0 / 0).
+    """
+    _check_gray(gray)
+    g = gray.astype(np.float32)
+    lo, hi = float(g.min()), float(g.max())
+    if hi <= lo:
+        return np.full(g.shape, NORM_LOW, dtype=np.float32)
+    return ((g - lo) / (hi - lo) * np.float32(1.0 - NORM_LOW) + np.float32(NORM_LOW)).astype(np.float32)
+
+
+def changed_fraction_reference(a: np.ndarray, b: np.ndarray) -> float:
+    """Reference metric: the fraction of pixels where ((b - a) / (b + a))^2 > 0.0075.
+
+    Takes two normalised images (`normalise`) of one shape; returns a float in [0, 1].
+    """
+    if a.shape != b.shape or a.ndim != 2:
+        raise ValueError(f"{a.shape=} and {b.shape=} but expected two 2-D images of one shape")
+    ratio = (b - a) / (b + a)
+    return float(np.mean(ratio * ratio > CHANGE_THRESHOLD))
+
+
+# ------------------------------------------------------------------------------ fast metric
+@dataclass(frozen=True)
+class Prepared:
+    """An 8-bit frame ready for `changed_fraction`: its (possibly strided) pixels and the min and max
+    grey level of the full-resolution frame, which fix its normalisation."""
+
+    pixels: np.ndarray
+    lo: int
+    hi: int
+    step: int = 1
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.pixels.nbytes)
+
+
+def prepare(gray: np.ndarray, scale: float = DEFAULT_SCALE) -> Prepared:
+    """Prepare an 8-bit grayscale frame: min/max of the full frame, pixels sampled every round(1/scale).
+
+    Takes a 2-D uint8 image and a scale in (0, 1] (1 keeps every pixel, without a copy); returns a
+    `Prepared`.
+    """
+    _check_gray(gray)
+    if gray.dtype != np.uint8:
+        raise ValueError(
+            f"{gray.dtype=} but the fast metric expects 8-bit grayscale (use normalise for others)"
+        )
+    if not (0.0 < scale <= 1.0):
+        raise ValueError(f"{scale=} but expected a scale in (0, 1]")
+    lo, hi, _, _ = cv2.minMaxLoc(gray)
+    step = max(1, round(1.0 / scale))
+    # Start inside each step x step block rather than on its corner: the sample then covers the frame evenly.
+    pixels = gray if step == 1 else np.ascontiguousarray(gray[step // 2 :: step, step // 2 :: step])
+    return Prepared(pixels=pixels, lo=int(lo), hi=int(hi), step=step)
+
+
+@lru_cache(maxsize=4096)
+def _unchanged_interval(lo_a: int, hi_a: int, lo_b: int, hi_b: int) -> tuple[np.ndarray, np.ndarray]:
+    """For every grey level of frame a, the first and last grey level of frame b that do NOT count as
+    changed, evaluated with the reference's own float32 arithmetic (so the decision is bit-identical).
+    The ratio (b - a) / (b + a) grows with b, so the unchanged levels form one interval."""
+    levels = np.arange(256, dtype=np.uint8)
+    a = normalise_levels(levels, lo_a, hi_a)[:, None]
+    b = normalise_levels(levels, lo_b, hi_b)[None, :]
+    ratio = (b - a) / (b + a)
+    unchanged = ~(ratio * ratio > CHANGE_THRESHOLD)
+    some = unchanged.any(axis=1)
+    first = np.where(some, unchanged.argmax(axis=1), 255)
+    last = np.where(some, 255 - unchanged[:, ::-1].argmax(axis=1), 254)  # first 255, last 254: all changed
+    return first.astype(np.uint8), last.astype(np.uint8)
+
+
+def normalise_levels(levels: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """`normalise` applied to grey levels with a frame's min and max: the same float32 operations."""
+    g = levels.astype(np.float32)
+    if hi <= lo:
+        return np.full(g.shape, NORM_LOW, dtype=np.float32)
+    return ((g - float(lo)) / float(hi - lo) * np.float32(1.0 - NORM_LOW) + np.float32(NORM_LOW)).astype(
+        np.float32
+    )
+
+
+def changed_fraction(a: Prepared, b: Prepared) -> float:
+    """Fast metric: the fraction of (sampled) pixels where ((b - a) / (b + a))^2 > 0.0075 after each
+    frame's min-max normalisation. Takes two `Prepared` of one shape and step; returns a float in [0, 1]."""
+    if a.pixels.shape != b.pixels.shape or a.step != b.step:
+        raise ValueError(
+            f"{a.pixels.shape=} (step {a.step}) and {b.pixels.shape=} (step {b.step}) "
+            "but expected one shape and step"
+        )
+    first, last = _unchanged_interval(a.lo, a.hi, b.lo, b.hi)
+    below = cv2.compare(b.pixels, cv2.LUT(a.pixels, first), cv2.CMP_LT)
+    above = cv2.compare(b.pixels, cv2.LUT(a.pixels, last), cv2.CMP_GT)
+    return (cv2.countNonZero(below) + cv2.countNonZero(above)) / b.pixels.size
+
+
+# ------------------------------------------------------------------------------ selection
+@dataclass(frozen=True)
+class Selection:
+    """What the DD decided over one window.
+
+    `selected`: the tasks to reconstruct, in order. `scores`: every consumed task's score against
+    the reference it was compared with (the first task of a session, selected without a reference,
+    has none). `consumed`: the timestamps the window used up (all of them unless `max_selected`
+    ended it early); the next window starts after the last. `reference_ts`: the last selected task,
+    the reference for the next window. `decode_s` / `diff_s`: seconds spent decoding frames and
+    differencing them. `refined`: sampled scores recomputed at full resolution near d.
+    """
+
+    selected: list[int]
+    scores: dict[int, float]
+    consumed: list[int]
+    reference_ts: int
+    threshold: float
+    decode_s: float = 0.0
+    diff_s: float = 0.0
+    refined: int = 0
+
+    @property
+    def ratio(self) -> float:
+        """The paper's s^t = |I_DD| / |I| over the consumed tasks (0 for an empty window)."""
+        return len(self.selected) / len(self.consumed) if self.consumed else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["scores"] = {str(k): v for k, v in self.scores.items()}
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Selection:
+        return cls(
+            selected=[int(x) for x in d["selected"]],
+            scores={int(k): float(v) for k, v in d["scores"].items()},
+            consumed=[int(x) for x in d["consumed"]],
+            reference_ts=int(d["reference_ts"]),
+            threshold=float(d["threshold"]),
+            decode_s=float(d.get("decode_s", 0.0)),
+            diff_s=float(d.get("diff_s", 0.0)),
+            refined=int(d.get("refined", 0)),
+        )
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+class DifferenceDetector:
+    """Scores and selects the tasks of a session (anything with `camera_ids` and `frame(..., gray=True)`).
+
+    `fast=True` (default): the table-driven metric on a sample of `scale` of the linear resolution,
+    with scores within `refine` * d of d recomputed at full resolution in `select`; `fast=False`: the
+    plain full-resolution reference. Prepared frames of the last `cache_tasks` tasks are kept, so
+    scoring pairs (i, i+1..i+50) decodes each task once; full-resolution frames are kept for a few
+    recent tasks and the current reference. `decode_s` and `diff_s` accumulate the time spent.
+    """
+
+    def __init__(
+        self,
+        session: GrayFrames,
+        *,
+        fast: bool = True,
+        scale: float = DEFAULT_SCALE,
+        refine: float = DEFAULT_REFINE,
+        cache_tasks: int = 64,
+    ) -> None:
+        if not (0.0 < scale <= 1.0):
+            raise ValueError(f"{scale=} but expected a scale in (0, 1]")
+        if not (math.isfinite(refine) and refine >= 0.0):
+            raise ValueError(f"{refine=} but expected a relative band >= 0")
+        if cache_tasks < 2:
+            raise ValueError(f"{cache_tasks=} but expected at least 2 (a reference and a current task)")
+        if not session.camera_ids:
+            raise ValueError("the session has no cameras to difference")
+        self.session = session
+        self.fast = fast
+        self.scale = scale if fast else 1.0
+        self.refine = refine
+        self.decode_s = 0.0
+        self.diff_s = 0.0
+        self.refined = 0
+        self._sampled: _Lru = _Lru(cache_tasks)
+        self._full: _Lru = _Lru(cache_tasks if not fast else 3)
+        self._pinned: tuple[int, list[Prepared]] | None = None
+
+    # ------------------------------------------------------------------ frames
+    def full(self, ts: int) -> list[Prepared]:
+        """The task's full-resolution 8-bit gray frames, one per camera (decoded once, cached)."""
+        if self._pinned is not None and self._pinned[0] == ts:
+            return self._pinned[1]
+        hit = self._full.get(ts)
+        if hit is not None:
+            return hit
+        t0 = time.perf_counter()
+        gray = [self.session.frame(cam, ts, gray=True) for cam in self.session.camera_ids]
+        t1 = time.perf_counter()
+        self.decode_s += t1 - t0
+        frames = [prepare(g, 1.0) for g in gray]
+        self.diff_s += time.perf_counter() - t1
+        self._full.put(ts, frames)
+        return frames
+
+    def sampled(self, ts: int) -> list[Prepared]:
+        """The task's frames sampled at `scale` (the full frames when scale is 1), cached."""
+        if self.scale == 1.0:
+            return self.full(ts)
+        hit = self._sampled.get(ts)
+        if hit is not None:
+            return hit
+        full = self.full(ts)
+        t0 = time.perf_counter()
+        frames = [prepare(f.pixels, self.scale) for f in full]
+        self.diff_s += time.perf_counter() - t0
+        self._sampled.put(ts, frames)
+        return frames
+
+    def pin(self, ts: int) -> None:
+        """Keep the full frames of `ts` (the current reference) out of the LRU's reach."""
+        self._pinned = (ts, self.full(ts))
+
+    # ------------------------------------------------------------------ scores
+    def score(self, reference_ts: int, ts: int, *, exact: bool = False) -> float:
+        """The score of task `ts` against task `reference_ts`: the mean over cameras of the changed
+        pixel fraction (paper Sec. 4.2), in [0, 1]. Sampled at `scale` unless `exact` or not fast."""
+        if not self.fast:
+            ref, cur = self.full(reference_ts), self.full(ts)
+            t0 = time.perf_counter()
+            # The plain reference normalises both frames for every pair, as the authors' code does.
+            fr = [
+                changed_fraction_reference(normalise(a.pixels), normalise(b.pixels))
+                for a, b in zip(ref, cur, strict=True)
+            ]
+        else:
+            ref, cur = (
+                (self.full(reference_ts), self.full(ts))
+                if exact
+                else (self.sampled(reference_ts), self.sampled(ts))
+            )
+            t0 = time.perf_counter()
+            fr = [changed_fraction(a, b) for a, b in zip(ref, cur, strict=True)]
+        self.diff_s += time.perf_counter() - t0
+        return float(np.mean(fr))
+
+    def exceeds(self, reference_ts: int, ts: int, d: float) -> tuple[bool, float]:
+        """The DD decision for one pair: (score > d, score). A sampled score within `refine` * d of d
+        is recomputed at full resolution, so the decision is the reference implementation's."""
+        s = self.score(reference_ts, ts)
+        if self.fast and self.scale < 1.0 and abs(s - d) <= self.refine * d:
+            s = self.score(reference_ts, ts, exact=True)
+            self.refined += 1
+        return s > d, s
+
+    def select(
+        self,
+        timestamps: Sequence[int],
+        d: float,
+        reference_ts: int | None = None,
+        max_selected: int | None = None,
+    ) -> Selection:
+        """Select the tasks of one window at threshold d (paper Sec. 4.1, DD: I^t -> I^t_DD).
+
+        Takes strictly increasing `timestamps` after `reference_ts`; with `reference_ts` None the
+        window opens the session and its first task is always selected. A task is selected when its
+        score against the current reference exceeds d, and then becomes the reference. With
+        `max_selected` (the cap |I_DD| <= sum_k x_k^MAX of Sec. 5.3) the window ends at the task that
+        fills the cap. Returns a `Selection`.
+        """
+        if not (math.isfinite(d) and 0.0 <= d <= 1.0):
+            raise ValueError(f"{d=} but expected a difference threshold in [0, 1]")
+        if max_selected is not None and max_selected < 1:
+            raise ValueError(f"{max_selected=} but expected at least 1 (or None for no cap)")
+        ts_list = [int(t) for t in timestamps]
+        if any(b <= a for a, b in pairwise(ts_list)):
+            raise ValueError(f"timestamps={ts_list[:8]}... but expected them strictly increasing")
+        if reference_ts is not None and ts_list and ts_list[0] <= reference_ts:
+            raise ValueError(f"{reference_ts=} but the window starts at {ts_list[0]}: it must come after")
+        if reference_ts is None and not ts_list:
+            raise ValueError("an empty window cannot open a session (no task to select first)")
+        decode0, diff0, refined0 = self.decode_s, self.diff_s, self.refined
+        selected: list[int] = []
+        scores: dict[int, float] = {}
+        consumed: list[int] = []
+        if reference_ts is None:
+            # The session's first task is always selected (Sec. 4.1: 1 <= |I_DD|).
+            ref = ts_list.pop(0)
+            selected.append(ref)
+            consumed.append(ref)
+            if max_selected == 1:
+                ts_list = []
+        else:
+            ref = int(reference_ts)
+        self.pin(ref)
+        for ts in ts_list:
+            consumed.append(ts)
+            take, scores[ts] = self.exceeds(ref, ts, d)
+            if take:
+                selected.append(ts)
+                ref = ts
+                self.pin(ref)
+                if max_selected is not None and len(selected) >= max_selected:
+                    break
+        logger.debug("DD d=%.4f: %d of %d tasks selected", d, len(selected), len(consumed))
+        return Selection(
+            selected=selected,
+            scores=scores,
+            consumed=consumed,
+            reference_ts=ref,
+            threshold=float(d),
+            decode_s=self.decode_s - decode0,
+            diff_s=self.diff_s - diff0,
+            refined=self.refined - refined0,
+        )
+
+
+class _Lru:
+    """A small LRU of per-task frame lists, bounded by a task count."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._d: OrderedDict[int, list[Prepared]] = OrderedDict()
+
+    def get(self, ts: int) -> list[Prepared] | None:
+        if ts in self._d:
+            self._d.move_to_end(ts)
+            return self._d[ts]
+        return None
+
+    def put(self, ts: int, frames: list[Prepared]) -> None:
+        self._d[ts] = frames
+        self._d.move_to_end(ts)
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
