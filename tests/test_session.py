@@ -1,0 +1,115 @@
+"""Capture sessions: the known layouts open as they are, frames come resized with matching cameras,
+and manifest cameras find their calibration."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from edgerecon.tasks.calibration import write_colmap_text
+from edgerecon.tasks.camera import Camera
+from edgerecon.tasks.errors import CalibrationError, SessionError
+from edgerecon.tasks.layouts import detect_layout
+from edgerecon.tasks.session import CaptureSession
+from sessionkit import camera, write_pngs, write_session
+
+
+@pytest.mark.shared_data
+def test_pose2sim_folder_opens_without_a_manifest(pose2sim):
+    s = CaptureSession.open(pose2sim)
+    assert s.camera_ids == ["cam01", "cam02", "cam03", "cam04"] and len(s) == 100 and s.fps == 60.0
+    # cam01/cam02 are 1080 wide against a 1088 calibration: taken as the left 1080 columns (logged).
+    assert [(c.width, c.height) for c in s.cameras] == [
+        (1080, 1920),
+        (1080, 1920),
+        (1088, 1920),
+        (1088, 1920),
+    ]
+    task = s.task(50, 0.25)
+    for cid, img in task.images.items():
+        assert img.shape[:2] == (task.cameras[cid].height, task.cameras[cid].width)
+    near, far = s.scene.depth_range
+    assert 1.0 < near < 2.0 and 4.5 < far < 6.5
+    assert s.scene.bbox_min[2] == 0.0 and s.scene.bbox_max[2] == 2.0
+
+
+@pytest.mark.shared_data
+def test_pose2sim_with_the_strict_size_policy_names_the_narrow_camera(pose2sim):
+    data = detect_layout(pose2sim)
+    del data["size_policy"]
+    with pytest.raises(CalibrationError, match="size_policy = 'crop' would accept it") as err:
+        CaptureSession.from_dict(data, root=pose2sim, manifest_path=None)
+    assert err.value.camera == "cam01" and err.value.file.endswith("cam01.mp4")
+
+
+@pytest.mark.shared_data
+def test_caliscope_frames_come_upright_with_turned_cameras(caliscope):
+    s = CaptureSession.open(caliscope)
+    assert s.camera_ids == ["cam_0", "cam_1", "cam_2", "cam_3"] and len(s) == 48
+    assert s.frame("cam_1", 0).shape == (1280, 720, 3) and s.frame("cam_0", 0).shape == (720, 1280, 3)
+    raw = cv2.VideoCapture(str(caliscope / "videos" / "cam_2.mp4")).read()[1]
+    np.testing.assert_array_equal(s.frame("cam_2", 0), cv2.rotate(raw, cv2.ROTATE_90_CLOCKWISE))
+    assert s.frame("cam_1", 0, r=0.5).shape == (640, 360, 3) and s.camera("cam_1", 0.5).width == 360
+
+
+@pytest.mark.shared_data
+def test_middlebury_folder_is_sixteen_single_frame_cameras(middlebury):
+    s = CaptureSession.open(middlebury)
+    assert len(s.cameras) == 16 and s.timestamps == [0]
+    task = s.task(0, 0.5)
+    assert {img.shape for img in task.images.values()} == {(240, 320, 3)}
+    assert s.scene.bbox_max == pytest.approx((0.028855, 0.181892, 0.062736))
+    with pytest.raises(SessionError, match="timestamp 1 is not in the session"):
+        s.frame("templeSR0001", 1)
+
+
+def test_point_lands_at_the_same_relative_position_at_r_half(tmp_path):
+    """A blob drawn where a 3D point projects at r = 1 is found, after resizing to r = 0.5, where the
+    scaled camera projects the point (pixel centres map to pixel centres)."""
+    size = (320, 240)
+    cam = Camera.from_dict(camera("a", "frames/a", size=size))
+    X = np.array([[0.37, -0.21, 1.3]])
+    u, v = cam.project(X)[0][0]
+    yy, xx = np.mgrid[0 : size[1], 0 : size[0]]
+    blob = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 3.0**2))
+    (tmp_path / "frames" / "a").mkdir(parents=True)
+    cv2.imwrite(
+        str(tmp_path / "frames" / "a" / "0000.png"), np.repeat((blob * 255).astype(np.uint8)[..., None], 3, 2)
+    )
+    s = CaptureSession.open(write_session(tmp_path, {"cameras": [camera("a", "frames/a", size=size)]}))
+    for r in (1.0, 0.5):
+        img = s.frame("a", 0, r, gray=True).astype(np.float64)
+        ys, xs = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+        found = np.array([(xs * img).sum(), (ys * img).sum()]) / img.sum()
+        expected = s.camera("a", r).project(X)[0][0]
+        assert np.abs(found - expected).max() < 0.1, (r, found, expected)  # naive cx * r is 0.25 px off
+
+
+def test_manifest_cameras_find_their_calibration_by_id_or_file_order(tmp_path):
+    left = Camera.from_dict(camera("left", "", x=-0.5))
+    right = Camera.from_dict(camera("right", "", x=0.5))
+    write_colmap_text([left, right], tmp_path / "model")
+    write_pngs(tmp_path / "frames" / "a", 2)
+    write_pngs(tmp_path / "frames" / "b", 2)
+    entries = [{"id": "a", "source": "frames/a"}, {"id": "b", "source": "frames/b"}]
+    cal = {"format": "colmap", "path": "model"}
+
+    by_order = CaptureSession.open(write_session(tmp_path, {"calibration": cal, "cameras": entries}))
+    assert by_order.camera("a").center == pytest.approx(left.center)
+
+    entries[0]["calibration_id"], entries[1]["calibration_id"] = "right", "left"
+    by_id = CaptureSession.open(write_session(tmp_path, {"calibration": cal, "cameras": entries}))
+    assert by_id.camera("a").center == pytest.approx(right.center)
+    assert by_id.camera("b").center == pytest.approx(left.center)
+
+    entries[1]["calibration_id"] = "middle"
+    with pytest.raises(CalibrationError, match=r"no cameras \['middle'\]"):
+        CaptureSession.open(write_session(tmp_path, {"calibration": cal, "cameras": entries}))
+
+
+def test_folder_in_no_known_layout_is_an_error(tmp_path):
+    write_pngs(tmp_path / "somewhere", 2)
+    with pytest.raises(SessionError, match="no known layout"):
+        CaptureSession.open(tmp_path)
+    with pytest.raises(SessionError, match="does not exist"):
+        CaptureSession.open(tmp_path / "nothing.toml")
