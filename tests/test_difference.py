@@ -9,8 +9,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from edgerecon.tasks.difference import (
     DifferenceDetector,
     Selection,
@@ -20,6 +18,7 @@ from edgerecon.tasks.difference import (
     prepare,
 )
 from edgerecon.tasks.session import CaptureSession
+from typer.testing import CliRunner
 
 POSE2SIM_TASKS = 41  # the first 41 timestamps are enough for the real-video checks
 
