@@ -176,7 +176,7 @@ def _time_table(servers: tuple[ServerModel, ...], r: np.ndarray) -> np.ndarray:
 
 
 def minmax_z(servers: tuple[ServerModel, ...], r: np.ndarray, n_max: int) -> np.ndarray:
-    """Z*[n, i]: the least max_k C_k(x_k, r_i) over integer assignments of n = 0..n_max tasks (inf if none)."""
+    """Z*[n, i]: least max_k C_k(x_k, r_i) over integer assignments of n = 0..n_max tasks (inf: none)."""
     C = _time_table(servers, r)  # (K, xm, R)
     K, xm, R = C.shape
     cand = np.sort(C.reshape(K * xm, R).T, axis=1)  # (R, M) breakpoints

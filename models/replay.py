@@ -1,0 +1,260 @@
+"""Replay a strategy over a workload in simulated time (Fig. 6); pure (workloads are plain data).
+
+Strategies (`STRATEGIES`):
+- "arbitrary" / "fixed" (Arb.V / Fixed.V): the Controller, pipelined. The DD of window t+1 runs while the
+  servers execute epoch t; a step lasts max(alpha^t, beta^{t+1}) and the faster side idles. Arbitrary's DD
+  scans until the servers finish (beta^{t+1} = max(alpha^t, beta^MIN)), fixed's scans |I|^m tasks.
+  Both close a window once sum_k x_k^MAX tasks are selected. One initial profiling costs delta.
+- "sequential" (Seq.V): no pipelining; every epoch profiles S and A on its window (cost delta), then DD,
+  then execution: a step lasts delta + beta + alpha.
+- "baseline" (Section 6.6): every task at the smallest r with F(r) >= A, no DD, batches of sum x^MAX.
+- "traditional": every task at r = 1, no DD, batches of sum x^MAX.
+- "oracle": hindsight lower bound (oracle.py).
+total_time_s excludes profiling (Table 3 lists it as "+ n x delta"); profiling_s has it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from .controller import Controller, ControllerConfig, Observation
+from .curves import ServerModel, smallest_ratio_for_quality
+from .learning import profiling_plan
+from .optimizer import P4Problem, solve
+from .workloads import DDState
+
+STRATEGIES = ("arbitrary", "fixed", "sequential", "baseline", "traditional", "oracle")
+
+
+class Workload(Protocol):
+    n_tasks: int
+    b: float
+    servers: tuple[ServerModel, ...]
+
+    @property
+    def f1(self) -> float: ...
+    def select(
+        self, start: int, X: int, d: float, cap: int | None, state: DDState
+    ) -> tuple[int, list[int], DDState]: ...
+    def quality(
+        self, start: int, covered: int, selected: list[int], d: float, r: float, state: DDState
+    ) -> float: ...
+    def time_factor(self, selected: list[int], r: float) -> float: ...
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    strategy: str
+    A: float
+    V: float
+    n_tasks: int
+    total_time_s: float
+    profiling_s: float
+    executed_tasks: int
+    mean_r: float
+    long_term_quality: float
+    abs_quality_gap: float
+    idle_server_s: float
+    idle_dd_s: float
+    epochs: int
+    convergence: list[tuple[float, float]] = field(default_factory=list)  # (sim time, A-hat so far)
+    prediction_error: list[float] = field(default_factory=list)  # |a_expected - a_observed| per epoch
+    records: list[dict[str, Any]] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)  # P3 solve times
+
+
+@dataclass
+class _Tally:
+    clock: float = 0.0
+    idle_srv: float = 0.0
+    idle_dd: float = 0.0
+    q_sum: float = 0.0
+    covered: int = 0
+    executed: int = 0
+    r_sum: float = 0.0
+    conv: list[tuple[float, float]] = field(default_factory=list)
+
+    def window(self, covered: int, quality: float, n: int, r: float) -> None:
+        self.q_sum += quality * covered
+        self.covered += covered
+        self.executed += n
+        self.r_sum += r * n
+
+    @property
+    def quality(self) -> float:
+        return self.q_sum / self.covered if self.covered else float("nan")
+
+
+def _true_times(wl: Workload, x: dict[str, int], selected: list[int], r: float) -> dict[str, float]:
+    fac = wl.time_factor(selected, r)
+    by = {s.name: s for s in wl.servers}
+    return {k: float(by[k].batch_time(v, r)) * fac for k, v in x.items()}
+
+
+def _result(
+    strategy: str,
+    cfg: ControllerConfig,
+    wl: Workload,
+    t: _Tally,
+    prof: float,
+    epochs: int,
+    ctrl: Controller | None = None,
+) -> ReplayResult:
+    q = t.quality
+    recs = ctrl.to_dicts() if ctrl else []
+    errs = [r["prediction_error"] for r in recs if r["prediction_error"] is not None]
+    solves = [r["plan_solve"]["solve_ms"] for r in recs]
+    return ReplayResult(
+        strategy,
+        cfg.A,
+        cfg.V,
+        wl.n_tasks,
+        t.clock,
+        prof,
+        t.executed,
+        t.r_sum / t.executed if t.executed else float("nan"),
+        q,
+        abs(q - cfg.A),
+        t.idle_srv,
+        t.idle_dd,
+        epochs,
+        t.conv,
+        errs,
+        recs,
+        solves,
+    )
+
+
+def replay(
+    wl: Workload,
+    strategy: str,
+    config: ControllerConfig | None = None,
+    delta_s: float = 10.0,
+    profile_per_server: int = 3,
+) -> ReplayResult:
+    """Run `strategy` over workload `wl`; `config` gives A, V, method, bounds (strategy is overridden)."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"{strategy=} but expected one of {STRATEGIES}")
+    cfg = config or ControllerConfig()
+    if strategy in ("arbitrary", "fixed", "sequential"):
+        cfg = dataclasses.replace(cfg, strategy=strategy, dd_tasks_per_s=wl.b)
+        return _controlled(wl, cfg, delta_s, profile_per_server)
+    if strategy == "oracle":
+        from .oracle import oracle
+
+        return oracle(wl, cfg)
+    r = 1.0 if strategy == "traditional" else smallest_ratio_for_quality(cfg.A, cfg.f, cfg.r_bounds)
+    return _every_task(wl, cfg, strategy, r)
+
+
+def _profile(wl: Workload, cfg: ControllerConfig, start: int, X: int, per_server: int):
+    plan = profiling_plan(cfg.d_bounds, [s.name for s in wl.servers], per_server)
+    ds = sorted(d for v in plan.values() for d in v)
+    share, qf = [], []
+    for d in ds:
+        cov, sel, _ = wl.select(start, X, d, None, DDState())
+        share.append(len(sel) / max(cov, 1))
+        qf.append(wl.quality(start, cov, sel, d, 1.0, DDState()) / wl.f1)
+    return ds, share, qf
+
+
+@dataclass(frozen=True)
+class _Window:
+    epoch: int
+    d: float
+    r: float
+    start: int
+    covered: int
+    selected: list[int]
+    before: DDState  # DD state before the window (the trace's staleness needs it)
+    beta: float  # DD time of the window
+
+
+def _dd(wl: Workload, ctrl: Controller, t: int, pos: int, X: int | None, state: DDState, cap: int):
+    """Plan epoch t (P3), run the DD over the window: (_Window, DD state after)."""
+    plan = ctrl.plan(t)
+    cov, sel, after = wl.select(pos, plan.window_size if X is None else X, plan.d, cap, state)
+    if sel:
+        after = dataclasses.replace(after, last_r=plan.r)
+    return _Window(t, plan.d, plan.r, pos, cov, sel, state, cov / wl.b), after
+
+
+def _execute(wl: Workload, ctrl: Controller, w: _Window) -> dict[str, float]:
+    """P4 for the window's selected tasks; returns the true server times."""
+    asg = ctrl.assign(w.epoch, len(w.selected), window_size=w.covered)
+    return _true_times(wl, asg.x, w.selected, w.r)
+
+
+def _controlled(wl: Workload, cfg: ControllerConfig, delta_s: float, per_server: int) -> ReplayResult:
+    ctrl = Controller(cfg, wl.servers, total_tasks=wl.n_tasks)
+    cap = sum(s.x_max for s in wl.servers)
+    tally, prof, state = _Tally(), 0.0, DDState()
+    if not cfg.pipelined:
+        t = 1
+        while not ctrl.finished:
+            ctrl.profile(t, *_profile(wl, cfg, tally.covered, cfg.seq_window, per_server))
+            prof += delta_s
+            w, state = _dd(wl, ctrl, t, tally.covered, None, state, cap)
+            times = _execute(wl, ctrl, w)
+            tally.clock += w.beta + max(times.values(), default=0.0)
+            _observe(ctrl, wl, tally, w, times)
+            t += 1
+        return _result(cfg.strategy, cfg, wl, tally, prof, len(ctrl.records), ctrl)
+    ctrl.profile(0, *_profile(wl, cfg, 0, cfg.window_max, per_server))
+    prof += delta_s
+    cur, state = _dd(wl, ctrl, 1, 0, None, state, cap)
+    pos = cur.covered
+    tally.clock += cur.beta  # the first window: servers wait for the DD
+    tally.idle_srv += cur.beta
+    times = _execute(wl, ctrl, cur)
+    while True:
+        alpha = max(times.values(), default=0.0)
+        nxt = None
+        if not ctrl.finished:  # plan t+1 before observing t (Section 5.1)
+            X = None
+            if cfg.strategy == "arbitrary":  # the DD scans until the servers finish: beta = alpha
+                X = max(1, math.floor(max(alpha, cfg.beta_min_s) * wl.b + 1e-9))
+            nxt, state = _dd(wl, ctrl, cur.epoch + 1, pos, X, state, cap)
+            pos += nxt.covered
+        beta = nxt.beta if nxt else 0.0
+        step = max(alpha, beta)
+        tally.clock += step
+        tally.idle_srv += step - alpha if nxt else 0.0
+        tally.idle_dd += step - beta if nxt else 0.0
+        _observe(ctrl, wl, tally, cur, times)
+        if nxt is None:
+            break
+        cur, times = nxt, _execute(wl, ctrl, nxt)
+    return _result(cfg.strategy, cfg, wl, tally, prof, len(ctrl.records), ctrl)
+
+
+def _observe(ctrl: Controller, wl: Workload, tally: _Tally, w: _Window, times: dict[str, float]) -> None:
+    q = wl.quality(w.start, w.covered, w.selected, w.d, w.r, w.before)
+    ctrl.observe(w.epoch, Observation(w.covered, len(w.selected), q, times, w.beta))
+    tally.window(w.covered, q, len(w.selected), w.r)
+    tally.conv.append((tally.clock, tally.quality))
+
+
+def _every_task(wl: Workload, cfg: ControllerConfig, strategy: str, r: float) -> ReplayResult:
+    """Every task at ratio r in batches of sum x^MAX (min-max assignment), no DD."""
+    servers = wl.servers
+    cap = sum(s.x_max for s in servers)
+    tally = _Tally()
+    x = solve(P4Problem(servers, cap, r), "exact").decision.x  # type: ignore[union-attr]
+    pos, epochs = 0, 0
+    while pos < wl.n_tasks:
+        n = min(cap, wl.n_tasks - pos)
+        if n != cap:
+            x = solve(P4Problem(servers, n, r), "exact").decision.x  # type: ignore[union-attr]
+        sel = list(range(pos, pos + n))
+        times = _true_times(wl, x, sel, r)
+        tally.clock += max(times.values())
+        q = wl.quality(pos, n, sel, 0.0, r, DDState(pos - 1 if pos else None, r))
+        tally.window(n, q, n, r)
+        tally.conv.append((tally.clock, tally.quality))
+        pos += n
+        epochs += 1
+    return _result(strategy, cfg, wl, tally, 0.0, epochs)
