@@ -211,7 +211,8 @@ class RotatedSource:
         self.turns = int(turns) % 4
         self.path = inner.path
         self.camera = inner.camera
-        self.kind = f"{getattr(inner, 'kind', type(inner).__name__)}, turned {self.turns * 90} deg clockwise"
+        turn = {1: "90 deg clockwise", 2: "180 deg", 3: "90 deg counter-clockwise"}.get(self.turns, "not")
+        self.kind = f"{getattr(inner, 'kind', type(inner).__name__)}, turned {turn}"
 
     def __len__(self) -> int:
         return len(self.inner)

@@ -113,3 +113,23 @@ def test_folder_in_no_known_layout_is_an_error(tmp_path):
         CaptureSession.open(tmp_path)
     with pytest.raises(SessionError, match="does not exist"):
         CaptureSession.open(tmp_path / "nothing.toml")
+
+
+def test_inspect_prints_the_session_or_exits_2_with_the_message(tmp_path):
+    from edgerecon.flows.cli import app
+    from typer.testing import CliRunner
+
+    write_pngs(tmp_path / "frames" / "a", 3)
+    write_pngs(tmp_path / "frames" / "b", 3)
+    manifest = write_session(
+        tmp_path, {"name": "tiny", "cameras": [camera("a", "frames/a"), camera("b", "frames/b", x=0.5)]}
+    )
+    res = CliRunner().invoke(app, ["inspect", str(manifest)])
+    assert res.exit_code == 0, res.output
+    assert "session tiny: 2 cameras x 3 timestamps (0..2)" in res.output
+    assert "centre (+0.500, +0.000, -2.000) m" in res.output and "image folder: frames/b" in res.output
+
+    (tmp_path / "frames" / "b" / "0002.png").unlink()
+    res = CliRunner().invoke(app, ["inspect", str(manifest)])
+    assert res.exit_code == 2
+    assert "unequal frame counts" in res.output and "Traceback" not in res.output

@@ -1,0 +1,73 @@
+"""CLI: `edgerecon inspect SESSION`: open a capture session (a session.toml or a folder in a known
+layout), validate it and print its cameras, timestamps, frame sources, reference and scene. A bad
+session prints the error's message and exits with status 2 (no traceback)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def inspect(
+        session: Annotated[
+            Path, typer.Argument(help="A session.toml, or a folder holding one or a known layout.")
+        ],
+    ) -> None:
+        """Validate SESSION; print cameras (id, size, centre), timestamps, sources, reference, scene."""
+        from edgerecon.tasks.errors import EdgereconError
+        from edgerecon.tasks.session import CaptureSession
+
+        try:
+            s = CaptureSession.open(session)
+        except EdgereconError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        for line in describe(s):
+            typer.echo(line)
+
+
+def describe(s: object) -> list[str]:
+    """The lines `inspect` prints for an open `CaptureSession`."""
+    from edgerecon.tasks.session import CaptureSession
+
+    if not isinstance(s, CaptureSession):
+        raise TypeError(f"{type(s)=} but expected CaptureSession")
+    ts = s.timestamps
+    span = f"{ts[0]}..{ts[-1]}" if ts == list(range(ts[0], ts[-1] + 1)) else ", ".join(map(str, ts[:8]))
+    lines = [
+        f"session {s.name}: {len(s.cameras)} cameras x {len(ts)} timestamps ({span}) at {s.fps:g} fps",
+        f"  from {s.manifest_path or s.root}"
+        + ("" if s.manifest_path else " (known layout, no session.toml)"),
+        "cameras:",
+    ]
+    for c in s.cameras:
+        src = s.sources[c.id]
+        kind = getattr(src, "kind", type(src).__name__)
+        x, y, z = c.center
+        lines.append(
+            f"  {c.id:<14} {c.width}x{c.height}  centre ({x:+.3f}, {y:+.3f}, {z:+.3f}) m  "
+            f"f={c.K[0, 0]:.1f}px  {kind}: {_rel(src.path, s.root)}"
+        )
+    if s.reference is None:
+        lines.append("reference: none")
+    else:
+        lines.append(f"reference: {s.reference.kind} clouds in {_rel(s.reference.path, s.root)}")
+    sc = s.scene
+    if sc.depth_range is None and sc.bbox_min is None:
+        lines.append("scene: no extent known")
+    else:
+        depth = "?" if sc.depth_range is None else f"{sc.depth_range[0]:g}-{sc.depth_range[1]:g} m"
+        box = "?" if sc.bbox_min is None else f"{list(sc.bbox_min)} .. {list(sc.bbox_max or [])}"
+        lines.append(f"scene: depth {depth}, bbox {box}")
+    return lines
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(root))
+    except ValueError:
+        return str(path)
