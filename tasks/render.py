@@ -1,0 +1,384 @@
+"""Deterministic renderer of demo capture sessions (issue 2 §3).
+
+`render_session(scenario, out_dir)` writes a complete session folder that `CaptureSession.open`
+reads: `session.toml` (cameras inline), `frames/<cam>/<ts:06d>.png` and `gt/<ts:06d>.ply`, the exact
+visible geometry of each timestamp (the union of every camera's ray hits, with colour and normals),
+plus `render.json` recording the parameters so a second call with the same ones does nothing.
+
+Every pixel is a ray cast through its centre with open3d's `RaycastingScene` (CPU) against real
+triangle meshes (tasks/render_scene.py), coloured by procedural, view-independent texture and
+Lambertian shading (tasks/render_texture.py). The static room is cast once per camera; each
+timestamp only re-casts the pixels inside the actors' projected bounding box.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera
+from .render_gt import StaticGroundTruth, voxel_first, write_ply
+from .render_scene import ACTION_CENTRE, ROOM_MAX, ROOM_MIN, SCENARIOS, MeshSet, actors_mesh, check_scenario
+from .render_scene import static_mesh as _static_mesh
+from .render_texture import Texture, shade, to_bgr8
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["SCENARIOS", "Hits", "RenderParams", "cast", "render_session", "rig_cameras", "scene_at"]
+
+RENDERER_VERSION = 1
+HFOV_DEG = 60.0
+RIG_RADIUS = 3.6  # metres from the action centre, horizontally
+RIG_HEIGHT = 1.7  # camera centres above the floor
+DEFAULT_GT_VOXEL = 0.01  # metres; see RenderParams.gt_voxel
+
+
+@dataclass(frozen=True)
+class RenderParams:
+    """Everything a render depends on; recorded in render.json.
+
+    gt_voxel: the ground-truth cloud keeps one exact hit point per cube of this side (metres), the
+    first in camera/pixel order; 0 keeps every hit of every camera (the rendered resolution exactly).
+    """
+
+    scenario: str
+    cameras: int = 5
+    timestamps: int = 40
+    width: int = 640
+    height: int = 360
+    fps: float = 25.0
+    seed: int = 0
+    spacing_deg: float = 20.0
+    gt_voxel: float = DEFAULT_GT_VOXEL
+    version: int = RENDERER_VERSION
+
+    def check(self) -> None:
+        check_scenario(self.scenario)
+        if self.cameras < 1:
+            raise ValueError(f"{self.cameras=} but expected at least 1 camera")
+        if self.timestamps < 1:
+            raise ValueError(f"{self.timestamps=} but expected at least 1 timestamp")
+        if self.width < 8 or self.height < 8:
+            raise ValueError(f"{self.width=}x{self.height=} but expected at least 8x8 pixels")
+        if not self.fps > 0:
+            raise ValueError(f"{self.fps=} but expected a positive frame rate")
+        if not 0 < self.spacing_deg * max(self.cameras - 1, 0) < 300 and self.cameras > 1:
+            raise ValueError(
+                f"{self.spacing_deg=} with {self.cameras} cameras does not fit an arc under 300 degrees"
+            )
+        if self.gt_voxel < 0:
+            raise ValueError(f"{self.gt_voxel=} but expected >= 0 metres")
+
+
+# ---------------------------------------------------------------- the rig
+def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """World-to-camera rotation (rows x, y, z of the OpenCV camera frame) looking from centre at target."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    y = np.array([0.0, -1.0, 0.0])  # image down is world down
+    y = y - z * (y @ z)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    return np.stack([x, y, z])
+
+
+def rig_cameras(n: int, width: int, height: int, spacing_deg: float) -> list[Camera]:
+    """n cameras on an arc in front of the scene, all looking at the action centre, neighbouring
+    optical axes exactly spacing_deg apart (3D angle), 60 degree horizontal field of view."""
+    elev = np.arctan2(RIG_HEIGHT - ACTION_CENTRE[1], RIG_RADIUS)
+    s = np.radians(spacing_deg)
+    # Azimuth step that makes the 3D angle between neighbouring axes equal s (they share elevation).
+    cos_az = (np.cos(s) - np.sin(elev) ** 2) / np.cos(elev) ** 2
+    step = float(np.arccos(np.clip(cos_az, -1.0, 1.0)))
+    fx = (width / 2.0) / np.tan(np.radians(HFOV_DEG) / 2.0)
+    K = np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    cams = []
+    for k in range(n):
+        az = (k - (n - 1) / 2.0) * step
+        centre = ACTION_CENTRE + np.array(
+            [RIG_RADIUS * np.sin(az), RIG_HEIGHT - ACTION_CENTRE[1], RIG_RADIUS * np.cos(az)]
+        )
+        R = _look_at(centre, ACTION_CENTRE.astype(np.float64))
+        cams.append(Camera(f"cam{k}", K.copy(), np.zeros(5), R, -R @ centre, width, height))
+    return cams
+
+
+# ---------------------------------------------------------------- ray casting
+@dataclass
+class Hits:
+    """First hits of a block of rays: depth along the camera axis (inf on a miss), world points,
+    normals, rest points and material ids (rows where `hit`)."""
+
+    depth: np.ndarray
+    hit: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    rest: np.ndarray
+    material: np.ndarray
+
+
+def _rays(cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rays (N, 6) through pixel coordinates (u, v), directions scaled so t_hit is camera depth."""
+    d_cam = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float64)
+    d_cam = d_cam @ np.linalg.inv(cam.K).T
+    d_world = d_cam @ cam.R  # R^T d for each row
+    origin = np.broadcast_to(cam.center, d_world.shape)
+    return np.concatenate([origin, d_world], axis=1).astype(np.float32)
+
+
+def _scene(mesh: MeshSet):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+    )
+    return scene
+
+
+def cast(mesh: MeshSet, cam: Camera, u: np.ndarray, v: np.ndarray, scene=None) -> Hits:
+    """Cast rays of `cam` through pixel coordinates u, v (same shape) against `mesh`."""
+    import open3d as o3d
+
+    scene = scene if scene is not None else _scene(mesh)
+    rays = _rays(cam, np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    t_hit = ans["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t_hit)
+    prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
+    uv = ans["primitive_uvs"].numpy()[hit].astype(np.float64)
+    tri = mesh.triangles[prim]
+    # Embree's barycentrics: p = (1 - u - v) v0 + u v1 + v v2.
+    w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+    rest = np.einsum("nk,nkd->nd", w, mesh.rest[tri])
+    points = np.einsum("nk,nkd->nd", w, mesh.vertices[tri])
+    normals = ans["primitive_normals"].numpy()[hit].astype(np.float64)
+    # Face the normals towards the camera that saw them (mesh winding is arbitrary).
+    flip = np.einsum("nd,nd->n", normals, cam.center - points) < 0
+    normals[flip] *= -1.0
+    return Hits(
+        depth=np.where(hit, t_hit, np.inf).reshape(np.shape(u)),
+        hit=hit.reshape(np.shape(u)),
+        points=points,
+        normals=normals,
+        rest=rest,
+        material=mesh.material[prim],
+    )
+
+
+def scene_at(scenario: str, t: float, seed: int = 0) -> MeshSet:
+    """The whole scene (room, furniture and actors) posed at time t seconds, as one mesh."""
+    return MeshSet.merge([_static_mesh(scenario), actors_mesh(scenario, t, seed)])
+
+
+def _actor_box(mesh: MeshSet, cam: Camera) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle (u0, v0, u1, v1), end-exclusive, that holds the mesh's projection; None if
+    it is off-image. The whole image when a vertex is behind the camera."""
+    uv, z = cam.project(mesh.vertices)
+    if np.any(z <= 1e-3):
+        return 0, 0, cam.width, cam.height
+    u0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
+    v0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
+    u1 = min(int(np.ceil(uv[:, 0].max())) + 2, cam.width)
+    v1 = min(int(np.ceil(uv[:, 1].max())) + 2, cam.height)
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return u0, v0, u1, v1
+
+
+# ---------------------------------------------------------------- the session
+def _same_render(out_dir: Path, params: RenderParams) -> bool:
+    meta = out_dir / "render.json"
+    if not meta.is_file():
+        return False
+    try:
+        recorded = json.loads(meta.read_text()).get("params")
+    except (OSError, json.JSONDecodeError):
+        return False
+    if recorded != asdict(params):
+        return False
+    frames_ok = all(
+        len(list((out_dir / "frames" / f"cam{k}").glob("*.png"))) == params.timestamps
+        for k in range(params.cameras)
+    )
+    return (
+        frames_ok
+        and (out_dir / "session.toml").is_file()
+        and len(list((out_dir / "gt").glob("*.ply"))) == params.timestamps
+    )
+
+
+def _prepare(out_dir: Path, overwrite: bool) -> None:
+    """Clear what an earlier render wrote; refuse to clobber a folder that is not a render."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir} exists and is not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ours = {"frames", "gt", "session.toml", "render.json"}
+    others = sorted(p.name for p in out_dir.iterdir() if p.name not in ours)
+    is_render = (out_dir / "render.json").is_file()
+    if any((out_dir / n).exists() for n in ours) and not (is_render or overwrite):
+        raise FileExistsError(
+            f"{out_dir} holds files that no render wrote; pass overwrite=True to replace them"
+        )
+    if others:
+        logger.info("leaving unrelated files in %s alone: %s", out_dir, others)
+    (out_dir / "render.json").unlink(missing_ok=True)  # written last: marks a complete render
+    for name in ("frames", "gt"):
+        if (out_dir / name).exists():
+            shutil.rmtree(out_dir / name)
+    (out_dir / "session.toml").unlink(missing_ok=True)
+
+
+def render_session(
+    scenario: str,
+    out_dir: Path,
+    *,
+    cameras: int = 5,
+    timestamps: int = 40,
+    width: int = 640,
+    height: int = 360,
+    fps: float = 25.0,
+    seed: int = 0,
+    spacing_deg: float = 20.0,
+    overwrite: bool = False,
+    gt_voxel: float = DEFAULT_GT_VOXEL,
+) -> Path:
+    """Render `scenario` (one of SCENARIOS) into out_dir and return the path of its session.toml.
+
+    Motion is a function of t = ts / fps seconds. If out_dir already holds a complete render with the
+    same parameters it is returned untouched unless overwrite. Raises ValueError for an unknown
+    scenario or a bad parameter, FileExistsError if out_dir holds session files no render wrote.
+    """
+    params = RenderParams(
+        scenario, cameras, timestamps, width, height, float(fps), seed, float(spacing_deg), float(gt_voxel)
+    )
+    params.check()
+    out_dir = Path(out_dir)
+    if not overwrite and _same_render(out_dir, params):
+        logger.info("%s already holds this render; not re-rendering", out_dir)
+        return out_dir / "session.toml"
+    _prepare(out_dir, overwrite)
+    cams = rig_cameras(cameras, width, height, spacing_deg)
+    footprint = RIG_RADIUS / cams[0].K[0, 0]
+    texture = Texture.from_seed(seed, footprint)
+    static = _static_mesh(scenario)
+    static_scene = _scene(static)
+    gt = StaticGroundTruth(gt_voxel)
+    base_images, base_depth = [], []
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+    for cam in cams:
+        hits = cast(static, cam, uu, vv, static_scene)
+        if not hits.hit.all():
+            raise RuntimeError(f"{cam.id}: {int((~hits.hit).sum())} rays leave the closed room")
+        rgb = shade(texture.colour(hits.rest, hits.material), hits.normals)
+        base_images.append(to_bgr8(rgb).reshape(height, width, 3))
+        base_depth.append(hits.depth)
+        gt.add_camera(hits.points, hits.normals, rgb)
+    gt.finish()
+    for cam in cams:
+        (out_dir / "frames" / cam.id).mkdir(parents=True, exist_ok=True)
+    (out_dir / "gt").mkdir(exist_ok=True)
+    for ts in range(timestamps):
+        _render_timestamp(out_dir, params, ts, cams, texture, gt, base_images, base_depth)
+    manifest = out_dir / "session.toml"
+    all_depths = np.concatenate([d.ravel() for d in base_depth])
+    manifest.write_text(_manifest_text(params, cams, (float(all_depths.min()), float(all_depths.max()))))
+    (out_dir / "render.json").write_text(
+        json.dumps({"params": asdict(params), "footprint_m": footprint}, indent=2)
+    )
+    logger.info(
+        "rendered %s: %d cameras x %d timestamps at %dx%d into %s",
+        scenario,
+        cameras,
+        timestamps,
+        width,
+        height,
+        out_dir,
+    )
+    return manifest
+
+
+def _render_timestamp(
+    out_dir: Path,
+    params: RenderParams,
+    ts: int,
+    cams: list[Camera],
+    texture: Texture,
+    gt: StaticGroundTruth,
+    base_images: list[np.ndarray],
+    base_depth: list[np.ndarray],
+) -> None:
+    import cv2
+
+    actors = actors_mesh(params.scenario, ts / params.fps, params.seed)
+    scene = _scene(actors)
+    occluded: list[np.ndarray] = []
+    pts, nrm, col = [], [], []
+    for k, cam in enumerate(cams):
+        img = base_images[k].copy()
+        box = _actor_box(actors, cam)
+        if box is not None:
+            u0, v0, u1, v1 = box
+            vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float64)
+            hits = cast(actors, cam, uu, vv, scene)
+            front = hits.hit & (hits.depth < base_depth[k][v0:v1, u0:u1])
+            sel = front[hits.hit]  # which of the hit rows are in front of the room
+            rgb = shade(texture.colour(hits.rest[sel], hits.material[sel]), hits.normals[sel])
+            sub = img[v0:v1, u0:u1]
+            sub[front] = to_bgr8(rgb)
+            rows, cols = np.nonzero(front)
+            occluded.append(k * params.width * params.height + (rows + v0) * params.width + (cols + u0))
+            pts.append(hits.points[sel])
+            nrm.append(hits.normals[sel])
+            col.append(rgb)
+        cv2.imwrite(str(out_dir / "frames" / cam.id / f"{ts:06d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    s_pts, s_nrm, s_col = gt.visible(np.concatenate(occluded) if occluded else np.zeros(0, np.int64))
+    if pts:
+        a_pts, a_nrm, a_col = voxel_first(
+            np.concatenate(pts), np.concatenate(nrm), np.concatenate(col), params.gt_voxel
+        )
+        s_pts, s_nrm, s_col = (
+            np.concatenate([a, b]) for a, b in ((s_pts, a_pts), (s_nrm, a_nrm), (s_col, a_col))
+        )
+    write_ply(out_dir / "gt" / f"{ts:06d}.ply", s_pts, s_nrm, s_col)
+
+
+def _fmt(x: object) -> str:
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_fmt(v) for v in x) + "]"
+    if isinstance(x, (float, np.floating)):
+        return repr(float(x))
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    return json.dumps(str(x))
+
+
+def _manifest_text(params: RenderParams, cams: list[Camera], depth: tuple[float, float]) -> str:
+    """session.toml per docs/session-format.md, cameras inline."""
+    lines = [
+        f"# Rendered by edgerecon.tasks.render ({params.scenario}, seed {params.seed}); see render.json",
+        f"name = {_fmt(params.scenario)}",
+        f"fps = {_fmt(params.fps)}",
+        f"timestamps = {params.timestamps}",
+        "",
+    ]
+    for cam in cams:
+        d = cam.to_dict()
+        lines += ["[[cameras]]", f"id = {_fmt(cam.id)}", f"source = {_fmt('frames/' + cam.id)}"]
+        lines += [f"{key} = {_fmt(d[key])}" for key in ("K", "dist", "R", "t", "width", "height")]
+        lines.append("")
+    lines += ["[reference]", 'kind = "rendered"', 'path = "gt"', ""]
+    lo, hi = max(0.05, 0.9 * depth[0]), 1.1 * depth[1]
+    lines += [
+        "[scene]",
+        f"depth_range = {_fmt([lo, hi])}",
+        f"bbox_min = {_fmt(ROOM_MIN)}",
+        f"bbox_max = {_fmt(ROOM_MAX)}",
+        "",
+    ]
+    return "\n".join(lines)
