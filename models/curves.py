@@ -172,13 +172,21 @@ def fit_exp_decay(
                 f"{wt.shape=} with min {wt.min() if wt.size else None} but need positive, {d_arr.shape}"
             )
         sigma = 1.0 / np.sqrt(wt)
-    p0 = _start(d_arr, y_arr, last)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", OptimizeWarning)
-            p, pcov = curve_fit(exp_decay, d_arr, y_arr, p0=p0, sigma=sigma, bounds=_BOUNDS, maxfev=20000)
-    except (RuntimeError, ValueError, OptimizeWarning) as exc:
-        return FitResult(fallback, False, f"fit failed: {exc}", n)
+    # Start from the data's own span first (fast and robust); then from the last weights.
+    starts = [_start(d_arr, y_arr, None)] + ([_start(d_arr, y_arr, last)] if last is not None else [])
+    errors = []
+    for p0 in starts:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", OptimizeWarning)
+                p, pcov = curve_fit(
+                    exp_decay, d_arr, y_arr, p0=p0, sigma=sigma, bounds=_BOUNDS, maxfev=20000, x_scale="jac"
+                )
+            break
+        except (RuntimeError, ValueError, OptimizeWarning) as exc:
+            errors.append(str(exc))
+    else:
+        return FitResult(fallback, False, f"fit failed: {'; '.join(errors)}", n)
     if not np.all(np.isfinite(p)) or not np.all(np.isfinite(pcov)):
         return FitResult(fallback, False, "ill-conditioned: non-finite covariance", n)
     cond = float(np.linalg.cond(pcov)) if np.any(pcov) else math.inf

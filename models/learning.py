@@ -20,11 +20,15 @@ from .curves import FitResult, Weights, exp_decay, fit_exp_decay
 def profiling_plan(
     d_bounds: tuple[float, float], servers: Sequence[str], per_server: int = 2
 ) -> dict[str, list[float]]:
-    """Split [d_min, d_max] into K * per_server thresholds and deal them out to the servers in turn."""
+    """Split [d_min, d_max] into K * per_server thresholds and deal them out to the servers in turn.
+
+    The partition is geometric: S(d) falls from 1 to its floor at small d (testbed: by d ~ 0.03), so a
+    linear split would put most profiling runs on the flat tail.
+    """
     if not servers or per_server < 1:
         raise ValueError(f"{servers=}, {per_server=} but need at least one server and one threshold each")
     n = max(3, len(servers) * per_server)
-    ds = np.linspace(d_bounds[0], d_bounds[1], n)
+    ds = np.geomspace(max(d_bounds[0], 1e-4), d_bounds[1], n)
     plan: dict[str, list[float]] = {s: [] for s in servers}
     for i, d in enumerate(ds):
         plan[servers[i % len(servers)]].append(float(d))
