@@ -46,9 +46,10 @@ class ReconConfig:
     stereo: StereoOptions = field(default_factory=StereoOptions)
     depth_range: tuple[float, float] | None = None  # overrides the session's scene.depth_range
     default_depth_range: tuple[float, float] = (0.5, 12.0)  # metres, when neither scene nor sparse says
+    use_bbox: bool = True  # narrow each pair's disparities to the scene's bounding box when it has one
     voxel: float | None = None  # fusion voxel in metres; None: `voxel_pixels` pixels at the mean depth
     voxel_pixels: float = 1.5
-    outlier_std: float | None = 2.0
+    outlier_std: float | None = None  # statistical outlier removal (costs recall and time here)
     min_points: int = 200  # fewer fused points than this: the task failed
     min_sparse_points: int = 0  # fewer triangulated points than this: the task failed (0: never)
     black_level: float = 8.0  # a frame whose mean and std are both below this is black
@@ -353,6 +354,13 @@ def _depth_range(session: CaptureSession, task: Task, xyz_sparse: np.ndarray,
     return (float(config.default_depth_range[0]), float(config.default_depth_range[1])), "default"
 
 
+def _bbox(session: CaptureSession, config: ReconConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    sc = session.scene
+    if not config.use_bbox or sc.bbox_min is None or sc.bbox_max is None:
+        return None
+    return np.asarray(sc.bbox_min, np.float64), np.asarray(sc.bbox_max, np.float64)
+
+
 def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[float, float],
                      config: ReconConfig, out_dir: Path, stages: dict[str, float], details: dict[str, Any]):
     from .stereo import dense_cpu
@@ -369,7 +377,8 @@ def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[flo
         details["foreground_share"] = float(np.mean([m.mean() for m in masks.values()]))
         stages["background_s"] = time.perf_counter() - t
     try:
-        dense = dense_cpu(task.images, task.cameras, depth_range, config.stereo, masks)
+        bbox = _bbox(session, config)
+        dense = dense_cpu(task.images, task.cameras, depth_range, config.stereo, masks, bbox)
     except ValueError as exc:
         raise ReconstructionFailed(task.timestamp, "no usable camera pair", error=str(exc)) from exc
     stages.update(dense.stages)

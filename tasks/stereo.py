@@ -30,11 +30,12 @@ class StereoOptions:
     uniqueness: int = 10
     speckle_window: int = 100
     speckle_range: int = 2
-    max_disparities: int = 384  # cap on numDisparities (a multiple of 16) whatever the depth range says
+    max_disparities: int = 1024  # cap on numDisparities (a multiple of 16) whatever the depth range says
     lr_tolerance: float = 1.0  # pixels: left-right disparity agreement
     depth_tolerance: float = 0.01  # |z - z_other| / z for a second view to support a point
     min_views: int = 2  # views in which a point is consistent, its own included (the LR check gives 2)
     stride: int = 1  # keep every stride-th pixel of each disparity map (1 = all)
+    canvas: float = 1.3  # rectified image size relative to the input (rectification turns the views)
 
 
 @dataclass
@@ -122,7 +123,7 @@ def scene_centre(ca: Camera, cb: Camera, depth_range: tuple[float, float]) -> np
 
 
 def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.ndarray],
-                 depth_range: tuple[float, float]) -> Rectified:
+                 depth_range: tuple[float, float], canvas: float = 1.0) -> Rectified:
     """Rectify cameras a and b (Fusiello-style: x along the baseline a -> b, z the mean optical axis), so
     that a is the left view whatever the rig's layout; a pair stacked vertically comes out turned 90 degrees
     (the canvas is turned with it). Undistortion and rectification in one OpenCV remap."""
@@ -142,6 +143,7 @@ def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.nda
     # Baseline mostly along the camera's rows: keep the canvas; along its columns: turn it.
     along_y = abs(float(ca.R[1] @ e1)) > abs(float(ca.R[0] @ e1))
     W, H = (int(ca.height), int(ca.width)) if along_y else (int(ca.width), int(ca.height))
+    W, H = round(W * canvas), round(H * canvas)
     f = 0.5 * (ca.K[0, 0] + cb.K[0, 0])
     X0 = scene_centre(ca, cb, depth_range)
     xa, xb = Rr @ (X0 - ca.center), Rr @ (X0 - cb.center)
@@ -172,8 +174,11 @@ def disparity_bounds(f: float, baseline: float, depth_range: tuple[float, float]
     dmax = int(np.ceil(f * baseline / zmin + offset))
     num = int(np.ceil(max(dmax - dmin, 16) / 16.0) * 16)
     if num > cap:
-        logger.info("disparity range %d..%d capped to %d values", dmin, dmax, cap)
+        # Keep the values nearest the scene centre (disparity 0 by construction of the rectification).
         num = int(cap // 16 * 16)
+        lo = int(np.clip(-num // 2, dmin, dmax - num))
+        logger.info("disparity range %d..%d capped to %d..%d", dmin, dmax, lo, lo + num)
+        dmin = lo
     return dmin, num
 
 
@@ -193,17 +198,45 @@ def _sgbm(min_disp: int, num_disp: int, opts: StereoOptions, channels: int) -> c
     )
 
 
+def _disparity(sgbm: cv2.StereoSGBM, left: np.ndarray, right: np.ndarray, dmin: int, num: int) -> np.ndarray:
+    """SGBM disparities (float, pixels) of every left pixel. OpenCV leaves the columns u < maxD and
+    u >= width + minD unmatched, so both images are padded by the disparity range and the result cropped."""
+    pad_l, pad_r = max(dmin + num, 0), max(-dmin, 0)
+    w = left.shape[1]
+    big_l = cv2.copyMakeBorder(np.ascontiguousarray(left), 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
+    big_r = cv2.copyMakeBorder(np.ascontiguousarray(right), 0, 0, pad_l, pad_r, cv2.BORDER_CONSTANT, value=0)
+    d = sgbm.compute(big_l, big_r)[:, pad_l : pad_l + w]
+    return d.astype(np.float32) / 16.0
+
+
+def pair_depth_range(rect: Rectified, depth_range: tuple[float, float],
+                     bbox: tuple[np.ndarray, np.ndarray] | None) -> tuple[float, float]:
+    """The depth range in the pair's rectified frame: the scene's, narrowed to the depths of the scene's
+    bounding box corners when one is known (a box around the action bounds disparities far tighter)."""
+    lo, hi = depth_range
+    if bbox is not None:
+        corners = np.array([[x, y, z] for x in (bbox[0][0], bbox[1][0]) for y in (bbox[0][1], bbox[1][1])
+                            for z in (bbox[0][2], bbox[1][2])], dtype=np.float64)
+        z = np.concatenate([(corners @ rect.R.T + t)[:, 2] for t in (rect.t_left, rect.t_right)])
+        lo, hi = max(lo, float(z.min())), min(hi, float(z.max()))
+        if not lo < hi:  # the box lies outside the depth range: trust the range
+            lo, hi = depth_range
+    return float(lo), float(hi)
+
+
 def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOptions) -> PairCloud:
     """SGBM both ways on a rectified pair, left-right check, reprojection of the surviving left pixels to the
-    world frame (Z = f B / (d - offset)). Returns the pair's points and its two depth maps."""
+    world frame (Z = f B / (d - offset)). `depth_range` is in the rectified frame (`pair_depth_range`).
+    Returns the pair's points and its two depth maps."""
     off = rect.offset
     dmin, num = disparity_bounds(rect.f, rect.baseline, depth_range, opts.max_disparities, off)
     gl = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY) if rect.left.ndim == 3 else rect.left
     gr = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY) if rect.right.ndim == 3 else rect.right
+    logger.debug("pair %s: disparities %d..%d on %s", rect.names, dmin, dmin + num, rect.left.shape)
     sgbm = _sgbm(dmin, num, opts, 1)
-    dl = sgbm.compute(gl, gr).astype(np.float32) / 16.0
+    dl = _disparity(sgbm, gl, gr, dmin, num)
     # The right view's disparities: match the mirrored pair (mirrored right image as the left one).
-    dr = np.fliplr(sgbm.compute(np.fliplr(gr).copy(), np.fliplr(gl).copy()).astype(np.float32) / 16.0)
+    dr = np.fliplr(_disparity(sgbm, np.fliplr(gr), np.fliplr(gl), dmin, num))
     lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
     w = dl.shape[1]
     ok_l = (dl > lowest) & rect.valid_left
@@ -274,11 +307,13 @@ def dense_cpu(
     depth_range: tuple[float, float],
     opts: StereoOptions,
     masks: dict[str, np.ndarray] | None = None,
+    bbox: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> DenseResult:
     """Rectify and match every neighbour pair, then keep the points consistent in >= `opts.min_views` views
     (their own pair's two depth maps count; other pairs' depth maps add support). `masks` (optional, per
     camera, bool, image-sized) restricts the output to points whose pixel lies in the mask of the camera
-    that produced them (foreground-only reconstruction). Returns unfused world points and stage times."""
+    that produced them (foreground-only reconstruction). `bbox` (world min and max corners, optional) narrows
+each pair's disparity range. Returns unfused world points and stage times."""
     pairs = select_pairs(cameras, opts)
     if not pairs:
         raise ValueError(f"no camera pair within {opts.max_pair_angle} degrees among {list(cameras)}")
@@ -287,9 +322,9 @@ def dense_cpu(
     t_rect = 0.0
     for a, b in pairs:
         ts = time.perf_counter()
-        rect = rectify_pair(a, b, cameras, images, depth_range)
+        rect = rectify_pair(a, b, cameras, images, depth_range, opts.canvas)
         t_rect += time.perf_counter() - ts
-        clouds.append(match_pair(rect, depth_range, opts))
+        clouds.append(match_pair(rect, pair_depth_range(rect, depth_range, bbox), opts))
     t1 = time.perf_counter()
     xyz_all, bgr_all = [], []
     raw = 0
