@@ -1,0 +1,112 @@
+"""A wheel built from the repository installs into a clean virtual environment and imports from there,
+under the one `edgerecon.*` namespace (nothing generic like `tasks` at the top of site-packages)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+ROOMS = ("flows", "tasks", "cluster", "models")
+DEBIAN_WHEEL = Path("/usr/lib/python3/dist-packages")
+
+
+def _wheel_backend(tmp: Path) -> dict[str, str]:
+    """Environment additions that let `pip wheel --no-build-isolation` run with this venv's setuptools.
+
+    setuptools >= 70.1 builds wheels itself; older ones need the `wheel` package. The project venv
+    (setuptools 65.5, no `wheel`) has neither, so fall back to Debian's python3-wheel (pure Python),
+    exposed alone on PYTHONPATH; without it the test skips and says what to install."""
+    import setuptools
+
+    major, minor = (int(x) for x in setuptools.__version__.split(".")[:2])
+    if importlib.util.find_spec("wheel") is not None or (major, minor) >= (70, 1):
+        return {}
+    eggs = sorted(DEBIAN_WHEEL.glob("wheel-*.egg-info")) + sorted(DEBIAN_WHEEL.glob("wheel-*.dist-info"))
+    if not (DEBIAN_WHEEL / "wheel").is_dir() or not eggs:
+        pytest.skip(
+            f"setuptools {setuptools.__version__} cannot build wheels without the `wheel` package, which "
+            "this venv lacks (add `wheel` to the dev extras, or apt-get install python3-wheel)"
+        )
+    site = tmp / "wheel-backend"
+    site.mkdir()
+    (site / "wheel").symlink_to(DEBIAN_WHEEL / "wheel")
+    (site / eggs[-1].name).symlink_to(eggs[-1])
+    return {"PYTHONPATH": str(site)}
+
+
+def _run(
+    cmd: list[str], cwd: Path, extra_env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+    env.update(extra_env or {})
+    res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    if res.returncode != 0:
+        raise AssertionError(f"{cmd} failed ({res.returncode}):\n{res.stdout}\n{res.stderr}")
+    return res
+
+
+@pytest.mark.slow
+def test_wheel_installs_and_imports_in_a_clean_venv(tmp_path):
+    # Build from a copy of the repository's build inputs, so the build leaves no build/ or
+    # egg-info behind in the shared working tree.
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        if (REPO / name).is_file():
+            shutil.copy2(REPO / name, src / name)
+    for room in ROOMS:
+        shutil.copytree(REPO / room, src / room, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    dist = tmp_path / "dist"
+    backend = _wheel_backend(tmp_path)
+    pip_wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q"]
+    _run([*pip_wheel, "-w", str(dist), str(src)], tmp_path, backend)
+    (wheel,) = dist.glob("edgerecon-*.whl")
+
+    names = zipfile.ZipFile(wheel).namelist()
+    top = {n.split("/", 1)[0] for n in names}
+    dist_info = {t for t in top if t.endswith(".dist-info")}
+    assert top - dist_info == {"edgerecon"}, sorted(top)
+    assert len(dist_info) == 1
+    for room in ROOMS:
+        assert f"edgerecon/{room}/__init__.py" in names
+    assert "edgerecon/tasks/calibration.py" in names
+    entry_points = zipfile.ZipFile(wheel).read(f"{dist_info.pop()}/entry_points.txt").decode()
+    assert "edgerecon = edgerecon.flows.cli:main" in entry_points
+
+    venv = tmp_path / "venv"
+    _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], tmp_path)
+    py = venv / "bin" / "python"
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(py),
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-index",
+            str(wheel),
+        ],
+        tmp_path,
+    )
+    code = (
+        "import edgerecon.tasks, edgerecon.models, edgerecon.flows, edgerecon.cluster, importlib.util\n"
+        "for m in (edgerecon.tasks, edgerecon.models, edgerecon.flows, edgerecon.cluster):\n"
+        "    print(m.__file__)\n"
+        "print(importlib.util.find_spec('tasks'), importlib.util.find_spec('models'))\n"
+    )
+    out = _run([str(py), "-c", code], tmp_path).stdout.split("\n")
+    site = (venv / "lib").resolve()
+    for line in out[:4]:
+        assert Path(line).resolve().is_relative_to(site), (line, site)  # from the wheel, not the repo
+    assert out[4] == "None None"  # no generic top-level packages
