@@ -111,7 +111,7 @@ def read_caliscope(path: str | Path, *, turned: bool = True) -> list[Camera]:
             if rot.shape == (3,):  # older caliscope files store a Rodrigues vector
                 import cv2
 
-                rot = cv2.Rodrigues(rot)[0]
+                rot = np.asarray(cv2.Rodrigues(rot)[0], dtype=np.float64)
             cam = Camera(
                 cam_id,
                 np.asarray(entry["matrix"], dtype=np.float64),

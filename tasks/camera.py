@@ -33,7 +33,7 @@ class Camera:
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "dist", dist)
-        where = {"file": self.source_file, "camera": self.id}
+        where: dict[str, Any] = {"file": self.source_file, "camera": self.id}
         if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
             raise CalibrationError(
                 f"bad shapes {K.shape=} {R.shape=} {t.shape=}, expected (3,3),(3,3),(3,)", **where
