@@ -94,3 +94,46 @@ def test_window_quality_uses_previous_window_cloud_or_scores_zero():
     assert window_quality([10, 11], {}, refs, TAU).mean == 0.0
     wq = window_quality([10, 11], {}, refs, TAU, previous=(9, plane()))
     assert wq.scores == {10: 1.0, 11: 1.0} and wq.source == {10: 9, 11: 9}
+
+
+# ---------------------------------------------------------------------------------------------- real capture
+# pose2sim_single, 4 real cameras: golden = the cloud at GOLD_R (a small scale keeps the tests cheap),
+# scored at the scene's default tau (1 % of its bounding-box diagonal).
+GOLD_R = 0.3
+LOW_RATIOS = (0.2, 0.1)
+
+
+@pytest.fixture(scope="module")
+def pose2sim_work(tmp_path_factory: pytest.TempPathFactory):
+    from conftest import shared_data
+    from edgerecon.tasks.session import CaptureSession
+
+    session = CaptureSession.open(shared_data("pose2sim_single"))
+    return session, tmp_path_factory.mktemp("pose2sim")
+
+
+def _cloud(session, ts: int, r: float, out: Path) -> Path:
+    from edgerecon.tasks.reconstruct import reconstruct_task
+
+    rec = reconstruct_task(session, ts, r, out)
+    assert rec.status == "ok", rec.reason
+    return Path(rec.cloud)
+
+
+def test_quality_falls_as_ratio_falls_on_pose2sim(pose2sim_work):
+    session, out = pose2sim_work
+    tau = default_tau(session)
+    gold = _cloud(session, 0, GOLD_R, out)
+    scores = [fscore(_cloud(session, 0, r, out), gold, tau).fscore for r in (GOLD_R, *LOW_RATIOS)]
+    assert_allclose(scores[0], 1.0)
+    assert scores[0] > scores[1] > scores[2], scores
+
+
+def test_staleness_falls_with_distance_from_last_reconstruction_on_pose2sim(pose2sim_work):
+    session, out = pose2sim_work
+    tau = default_tau(session)
+    clouds = {ts: _cloud(session, ts, GOLD_R, out) for ts in (0, 2, 60)}
+    wq = window_quality([0, 2, 60], {0: clouds[0]}, clouds, tau)  # 2 and 60 skipped: scored with 0's cloud
+    assert wq.source == {0: 0, 2: 0, 60: 0}
+    assert wq.scores[0] == 1.0
+    assert wq.scores[0] > wq.scores[2] > wq.scores[60], wq.scores
