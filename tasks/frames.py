@@ -17,6 +17,9 @@ logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
+# (resolved path, size, mtime_ns) -> frames that decode; a rewritten file gets a new key.
+_DECODABLE: dict[tuple[str, int, int], int] = {}
+
 
 class FrameSource(Protocol):
     path: Path
@@ -105,14 +108,20 @@ class VideoSource:
         return self._declared
 
     def decodable_frames(self) -> int:
-        """Frames that really decode (a truncated file declares more than it holds). Cached."""
+        """Frames that really decode (a truncated file declares more than it holds), by a grab loop
+        (about 0.2 s per 100 frames of 1080p on a free core). Cached per process by path, size and
+        mtime, so opening the same session again costs nothing."""
         if self._decodable is None:
-            cap = cv2.VideoCapture(str(self.path))
-            n = 0
-            while cap.grab():
-                n += 1
-            cap.release()
-            self._decodable = n
+            st = self.path.stat()
+            key = (str(self.path.resolve()), st.st_size, st.st_mtime_ns)
+            if key not in _DECODABLE:
+                cap = cv2.VideoCapture(str(self.path))
+                n = 0
+                while cap.grab():
+                    n += 1
+                cap.release()
+                _DECODABLE[key] = n
+            self._decodable = _DECODABLE[key]
         return self._decodable
 
     def size(self) -> tuple[int, int]:
