@@ -1,0 +1,127 @@
+"""The Controller contract (plan/assign/observe, Fig. 6) and its convergence on the testbed profile."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+from edgerecon.flows.cmd_control import load_profile
+from edgerecon.models.controller import Controller, ControllerConfig, ControllerOrderError, Observation
+from edgerecon.models.replay import replay
+from edgerecon.models.workloads import TestbedWorkload, profile_from
+
+PF = profile_from(load_profile())
+SERVERS = list(PF["servers"])
+
+
+def ctrl(**kw) -> Controller:
+    total = kw.pop("total_tasks", 1000)
+    return Controller(ControllerConfig(method=kw.pop("method", "exact"), **kw), SERVERS, total_tasks=total)
+
+
+def obs(plan, quality=0.85, n=None):
+    return Observation(
+        plan.window_size,
+        plan.expected_selected if n is None else n,
+        quality,
+        {"server-1": 10.0, "server-2": 9.0},
+        plan.window_size / 5.0,
+    )
+
+
+def test_pipelined_order_plan_next_before_observe():
+    c = ctrl()
+    p1 = c.plan(1)
+    c.assign(1, p1.expected_selected)
+    p2 = c.plan(2)  # before observe(1): Q uses epoch 1's expected quality
+    assert pytest.approx(max(0.0, (0.85 - p1.expected_quality) * p1.window_size)) == p2.Q
+    rec = c.observe(1, obs(p1, quality=0.30))
+    assert rec.Q_after > p2.Q  # the observed quality is worse than expected: Q grows
+    c.assign(2, p2.expected_selected)
+    p3 = c.plan(3)
+    assert pytest.approx(c.queue.value(before=3)) == p3.Q
+    assert json.loads(json.dumps(dataclasses.asdict(rec)))["epoch"] == 1
+
+
+def test_out_of_order_calls_raise_clear_errors():
+    c = ctrl()
+    with pytest.raises(ControllerOrderError, match="plan\\(2\\)"):
+        c.plan(2)
+    p1 = c.plan(1)
+    with pytest.raises(ControllerOrderError, match="before assign"):
+        c.observe(1, obs(p1))
+    with pytest.raises(ControllerOrderError, match="before assign\\(1\\)"):
+        c.plan(2)
+    c.assign(1, p1.expected_selected)
+    p2 = c.plan(2)
+    c.assign(2, p2.expected_selected)
+    with pytest.raises(ControllerOrderError, match="observe\\(1\\)"):
+        c.plan(3)  # at most one epoch may be outstanding
+    with pytest.raises(ControllerOrderError, match="next epoch to observe is 1"):
+        c.observe(2, obs(p2))
+    c.observe(1, obs(p1))
+    with pytest.raises(ControllerOrderError, match="after observe"):
+        c.assign(1, 3)
+
+
+def test_sequential_needs_a_profile_and_the_previous_observation():
+    c = ctrl(strategy="sequential")
+    with pytest.raises(ControllerOrderError, match="profile"):
+        c.plan(1)
+    d = [0.005, 0.01, 0.02, 0.04, 0.08]
+    c.profile(1, d, [1.0, 0.6, 0.2, 0.08, 0.06], [1.0, 0.97, 0.95, 0.9, 0.85])
+    p1 = c.plan(1)
+    c.assign(1, p1.expected_selected)
+    c.profile(2, d, [1.0, 0.6, 0.2, 0.08, 0.06], [1.0, 0.97, 0.95, 0.9, 0.85])
+    with pytest.raises(ControllerOrderError, match="observe\\(1\\)"):
+        c.plan(2)
+
+
+def test_assign_over_fewer_live_servers_and_overflow():
+    c = ctrl()
+    p1 = c.plan(1)
+    a = c.assign(1, 6)
+    assert sum(a.x.values()) == 6
+    a = c.assign(1, 6, servers=["server-2"])  # server-1 was lost
+    assert a.x == {"server-1": 0, "server-2": 6} and not a.overflow
+    a = c.assign(1, 12, servers=["server-2"], window_size=p1.window_size)
+    assert a.overflow and a.x["server-2"] == 12
+    with pytest.raises(ValueError, match="subset"):
+        c.assign(1, 3, servers=["server-9"])
+
+
+def test_gekko_failure_falls_back_to_exact_and_records_why():
+    # S(d_min) X < 1: C1 as an equality has no solution for GEKKO; exact selects one task (S >= 1/X).
+    c = ctrl(method="gekko", strategy="fixed", window_max=1, w0=(0.5, 50.0, 0.05))
+    p = c.plan(1)
+    assert p.solve.method == "exact" and p.solve.fallback and "gekko" in p.solve.fallback
+    assert p.expected_selected == 1
+
+
+def test_missing_quality_uses_expected_and_keeps_fit_status():
+    c = ctrl()
+    p1 = c.plan(1)
+    c.assign(1, p1.expected_selected)
+    rec = c.observe(1, obs(p1, quality=None))
+    assert rec.observed_quality is None and rec.prediction_error is None
+    assert rec.Q_after == pytest.approx(max(0.0, (0.85 - p1.expected_quality) * p1.window_size))
+    assert rec.fit_S and rec.fit_A
+
+
+def test_controller_converges_on_the_testbed_profile():
+    """Done-when of issue 4: |A-hat - A| <= 0.01 at A = 0.85, V = 3 on the testbed profile (2000 tasks)."""
+    wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], PF["servers"], b=PF["b"], n_tasks=2000, seed=0)
+    res = replay(wl, "arbitrary", ControllerConfig(A=0.85, V=3.0, method="exact"))
+    assert res.abs_quality_gap <= 0.01, res.long_term_quality
+    assert sum(r["window_size"] for r in res.records) == 2000
+    # after the first fifth of the session, A-hat stays near A (Fig. 16)
+    tail = [q for t, q in res.convergence if t > 0.2 * res.total_time_s]
+    assert max(abs(q - 0.85) for q in tail) < 0.03
+
+
+def test_controller_with_gekko_drives_a_short_replay():
+    wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], PF["servers"], b=PF["b"], n_tasks=200, seed=2)
+    res = replay(wl, "fixed", ControllerConfig(A=0.85, V=3.0, method="gekko"))
+    assert res.epochs == 4 and sum(r["window_size"] for r in res.records) == 200
+    assert all(r["plan_solve"]["method"] in ("gekko", "exact") for r in res.records)

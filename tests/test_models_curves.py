@@ -1,0 +1,86 @@
+"""Fitted models of Sections 4.2-4.3: fits recover known curves, failures keep the last weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from edgerecon.models.curves import (
+    ServerModel,
+    exp_decay,
+    expected_quality,
+    fit_exp_decay,
+    fit_quadratic,
+    fit_quality_vs_ratio,
+    quality_vs_ratio,
+    selected_share,
+    smallest_ratio_for_quality,
+    threshold_for_share,
+)
+from numpy.testing import assert_allclose
+
+J = (0.27063058434591275, 11.464543751691759, 0.7587960488106064)
+F = (1.3690845352745729, 4.812264580079275, 0.956047986254025)
+S1 = ServerModel(
+    "server-1",
+    (6.186904829165969, 4.124880732440143, 0.1140477326972007),
+    (0.1016771987765127, 2.609735151185393, 7.36594987756804),
+    4,
+    10,
+    o_norm=10.324,
+)
+
+
+def test_fit_recovers_a_and_s_curves_with_noise():
+    rng = np.random.default_rng(1)
+    d = np.linspace(0.005, 0.08, 25)
+    y = exp_decay(d, *J) + rng.normal(0, 1e-3, d.size)
+    res = fit_exp_decay(d, y)
+    assert res.ok, res.message
+    assert_allclose(exp_decay(d, *res.weights), exp_decay(d, *J), atol=3e-3)
+    s_true = (2.0, 60.0, 0.1)
+    res = fit_exp_decay(d, exp_decay(d, *s_true))
+    assert_allclose(res.weights, s_true, rtol=1e-4)
+
+
+def test_fit_of_f_and_quadratics_recovers_coefficients():
+    r = np.linspace(0.2, 1.0, 12)
+    assert_allclose(fit_quality_vs_ratio(r, quality_vs_ratio(r, F)), F, rtol=1e-5)
+    x = np.arange(1, 11)
+    assert_allclose(fit_quadratic(x, S1.batch_time_full(x)), S1.g, rtol=1e-9)
+    assert_allclose(fit_quadratic(r, S1.single_time(r)), S1.h, rtol=1e-9)
+
+
+def test_ill_conditioned_fit_keeps_last_weights_and_says_so():
+    last = (0.3, 10.0, 0.7)
+    res = fit_exp_decay([0.02, 0.02, 0.02, 0.03], [0.9, 0.91, 0.9, 0.88], last=last)
+    assert not res.ok and res.weights == last and "ill-conditioned" in res.message
+    res = fit_exp_decay([0.01, 0.02, 0.03, 0.04], [np.nan, 0.9, 0.8, 0.7], last=last)
+    assert not res.ok and res.weights == last
+
+
+def test_s_is_clipped_and_inverse_matches():
+    w = (433.2065980970387, 408.7275458459142, 0.05795142659749864)
+    assert selected_share(0.005, w) == 1.0
+    assert selected_share(0.08, w, window=2) == 0.5  # clipped at 1/X
+    d = threshold_for_share(0.2, w)
+    assert_allclose(selected_share(d, w), 0.2)
+
+
+def test_eq2_batch_time_uses_o_norm_and_idle_server_takes_no_time():
+    assert float(S1.batch_time(0, 0.5)) == 0.0
+    expect = S1.single_time(0.6) / 10.324 * S1.batch_time_full(5)
+    assert_allclose(S1.batch_time(5, 0.6), expect)
+    no_norm = ServerModel("s", S1.h, S1.g, 4, 10)
+    assert_allclose(no_norm.batch_time(5, 1.0), S1.batch_time_full(5))  # O(r)/O(1) = 1 at r = 1
+
+
+def test_expected_quality_is_eq1_and_baseline_ratio_meets_a():
+    assert_allclose(expected_quality(0.03, 0.7, J, F), exp_decay(0.03, *J) * quality_vs_ratio(0.7, F))
+    r = smallest_ratio_for_quality(0.85, F, (0.2, 0.95))
+    assert_allclose(quality_vs_ratio(r, F), 0.85, atol=1e-9)
+    assert smallest_ratio_for_quality(0.99, F, (0.2, 0.95)) == 0.95
+
+
+def test_server_model_rejects_bad_limits():
+    with pytest.raises(ValueError, match="x_max"):
+        ServerModel("bad", S1.h, S1.g, 12, 10)
