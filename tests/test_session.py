@@ -69,20 +69,41 @@ def test_point_lands_at_the_same_relative_position_at_r_half(tmp_path):
     size = (320, 240)
     cam = Camera.from_dict(camera("a", "frames/a", size=size))
     X = np.array([[0.37, -0.21, 1.3]])
-    u, v = cam.project(X)[0][0]
-    yy, xx = np.mgrid[0 : size[1], 0 : size[0]]
-    blob = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 3.0**2))
     (tmp_path / "frames" / "a").mkdir(parents=True)
-    cv2.imwrite(
-        str(tmp_path / "frames" / "a" / "0000.png"), np.repeat((blob * 255).astype(np.uint8)[..., None], 3, 2)
-    )
+    cv2.imwrite(str(tmp_path / "frames" / "a" / "0000.png"), _blob_image(cam, X))
     s = CaptureSession.open(write_session(tmp_path, {"cameras": [camera("a", "frames/a", size=size)]}))
     for r in (1.0, 0.5):
-        img = s.frame("a", 0, r, gray=True).astype(np.float64)
-        ys, xs = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
-        found = np.array([(xs * img).sum(), (ys * img).sum()]) / img.sum()
+        found = _centroid(s.frame("a", 0, r, gray=True))
         expected = s.camera("a", r).project(X)[0][0]
         assert np.abs(found - expected).max() < 0.1, (r, found, expected)  # naive cx * r is 0.25 px off
+
+
+def _blob_image(cam, X, sigma=3.0):
+    u, v = cam.project(X)[0][0]
+    yy, xx = np.mgrid[0 : cam.height, 0 : cam.width]
+    blob = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * sigma**2))
+    return np.repeat((blob * 255).astype(np.uint8)[..., None], 3, 2)
+
+
+def _centroid(gray):
+    img = gray.astype(np.float64)
+    ys, xs = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    return np.array([(xs * img).sum(), (ys * img).sum()]) / img.sum()
+
+
+@pytest.mark.parametrize("turns", [1, -1, 2])
+def test_rotation_count_turns_frames_and_camera_together(tmp_path, turns):
+    size = (96, 64)
+    entry = camera("a", "frames/a", size=size, rotation_count=turns)
+    X = np.array([[0.6, -0.3, 1.5]])
+    raw = Camera.from_dict(camera("a", "frames/a", size=size))
+    (tmp_path / "frames" / "a").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "frames" / "a" / "0000.png"), _blob_image(raw, X))
+    s = CaptureSession.open(write_session(tmp_path, {"cameras": [entry]}))
+    cam = s.camera("a")
+    img = s.frame("a", 0, gray=True)
+    assert img.shape == (cam.height, cam.width) == ((96, 64) if turns % 2 else (64, 96))
+    assert np.abs(_centroid(img) - cam.project(X)[0][0]).max() < 0.1
 
 
 def test_manifest_cameras_find_their_calibration_by_id_or_file_order(tmp_path):
