@@ -71,3 +71,47 @@ def test_reader_rejects_a_trace_with_missing_ratio(tmp_path: Path):
 
 def test_ratio_key_matches_spec():
     assert [ratio_key(r) for r in (1.0, 0.5, 0.25)] == ["1", "0.5", "0.25"]
+
+
+def test_trace_of_a_rendered_session_scores_against_exact_geometry_and_resumes(tmp_path: Path):
+    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.trace import record_trace
+
+    session = CaptureSession.open(
+        render_session("walk", tmp_path / "walk", cameras=5, timestamps=3, width=320, height=180)
+    )
+    out = tmp_path / "walk.json.gz"
+    record_trace(session, out, [1.0, 0.5], reach=2, work_dir=tmp_path / "work")
+    trace = read_trace(out)
+    assert trace["reference"] == "rendered" and trace["timestamps"] == [0, 1, 2]
+    assert [len(row) for row in trace["dd"]["scores"]] == [2, 1, 0]
+    assert [len(t["staleness"]["1"]) for t in trace["tasks"]] == [2, 1, 0]
+    for t in trace["tasks"]:
+        full, half = t["by_ratio"]["1"], t["by_ratio"]["0.5"]
+        assert full["status"] == "ok" and full["points"] > half["points"] > 0
+        assert full["fscore"] > half["fscore"] > 0  # against the renderer's geometry, not itself
+        assert full["time_s"] > 0 and "total_s" in full["stages"]
+    # Resuming reuses every task output and partial entry: same figures, no new reconstruction.
+    mtime = out.stat().st_mtime_ns
+    record_trace(session, out, [1.0, 0.5], reach=2, work_dir=tmp_path / "work")
+    again = read_trace(out)
+    assert out.stat().st_mtime_ns != mtime
+    assert [t["by_ratio"] for t in again["tasks"]] == [t["by_ratio"] for t in trace["tasks"]]
+
+
+def test_trace_of_a_real_capture_uses_golden_clouds(tmp_path: Path, pose2sim: Path):
+    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.trace import record_trace
+
+    session = CaptureSession.open(pose2sim)
+    out = tmp_path / "p2s.json"
+    record_trace(session, out, [1.0, 0.5], scale=0.2, reach=3, timestamps=[0, 1], work_dir=tmp_path / "work")
+    trace = read_trace(out)
+    assert trace["reference"] == "golden" and trace["scale"] == 0.2
+    first = trace["tasks"][0]
+    assert first["by_ratio"]["1"]["fscore"] == 1.0  # its own reference
+    assert 0 < first["by_ratio"]["0.5"]["fscore"] < 1.0
+    (stale,) = first["staleness"]["1"]  # reach 3, but only timestamp 1 follows
+    assert 0 < stale < 1.0
+    assert len(trace["dd"]["scores"][0]) == 1 and trace["dd"]["scores"][0][0] >= 0
