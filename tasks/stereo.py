@@ -35,6 +35,7 @@ class StereoOptions:
     depth_tolerance: float = 0.01  # |z - z_other| / z for a second view to support a point
     min_views: int = 2  # views in which a point is consistent, its own included (the LR check gives 2)
     stride: int = 1  # keep every stride-th pixel of each disparity map (1 = all)
+    min_texture: float = 1.5  # grey-level std over the matching window below which a pixel is not trusted
     canvas: float = 1.3  # rectified image size relative to the input (rectification turns the views)
 
 
@@ -209,6 +210,15 @@ def _disparity(sgbm: cv2.StereoSGBM, left: np.ndarray, right: np.ndarray, dmin: 
     return d.astype(np.float32) / 16.0
 
 
+def _texture(gray: np.ndarray, size: int) -> np.ndarray:
+    """Local grey-level standard deviation over a size x size window: flat (textureless, black) regions
+    match anything, so their disparities are not trusted."""
+    g = gray.astype(np.float32)
+    m = cv2.boxFilter(g, -1, (size, size))
+    m2 = cv2.boxFilter(g * g, -1, (size, size))
+    return np.sqrt(np.maximum(m2 - m * m, 0.0))
+
+
 def pair_depth_range(rect: Rectified, depth_range: tuple[float, float],
                      bbox: tuple[np.ndarray, np.ndarray] | None) -> tuple[float, float]:
     """The depth range in the pair's rectified frame: the scene's, narrowed to the depths of the scene's
@@ -239,8 +249,8 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     dr = np.fliplr(_disparity(sgbm, np.fliplr(gr), np.fliplr(gl), dmin, num))
     lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
     w = dl.shape[1]
-    ok_l = (dl > lowest) & rect.valid_left
-    ok_r = (dr > lowest) & rect.valid_right
+    ok_l = (dl > lowest) & rect.valid_left & (_texture(gl, opts.block_size) >= opts.min_texture)
+    ok_r = (dr > lowest) & rect.valid_right & (_texture(gr, opts.block_size) >= opts.min_texture)
     # Left-right check: the right view's depth map supports the left pixel.
     vv, uu = np.nonzero(ok_l)
     ur = np.rint(uu - dl[vv, uu]).astype(np.int64)
