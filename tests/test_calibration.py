@@ -133,6 +133,7 @@ def test_colmap_round_trip_of_middlebury_cameras(middlebury, tmp_path):
         ("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.05]),
         ("RADIAL", [500.0, 320.0, 240.0, 0.05, -0.02]),
         ("OPENCV", [500.0, 510.0, 320.0, 240.0, 0.1, -0.05, 0.002, -0.001]),
+        ("FULL_OPENCV", [500.0, 510.0, 320.0, 240.0, 0.1, -0.05, 0.002, -0.001, 0.01, 0.02, -0.01, 0.005]),
     ],
 )
 def test_colmap_model_written_by_pycolmap_projects_like_pycolmap(tmp_path, model, params):
