@@ -3,7 +3,6 @@ under the one `edgerecon.*` namespace (nothing generic like `tasks` at the top o
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import shutil
 import subprocess
@@ -15,31 +14,6 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 ROOMS = ("flows", "tasks", "cluster", "models")
-DEBIAN_WHEEL = Path("/usr/lib/python3/dist-packages")
-
-
-def _wheel_backend(tmp: Path) -> dict[str, str]:
-    """Environment additions that let `pip wheel --no-build-isolation` run with this venv's setuptools.
-
-    setuptools >= 70.1 builds wheels itself; older ones need the `wheel` package. The project venv
-    (setuptools 65.5, no `wheel`) has neither, so fall back to Debian's python3-wheel (pure Python),
-    exposed alone on PYTHONPATH; without it the test skips and says what to install."""
-    import setuptools
-
-    major, minor = (int(x) for x in setuptools.__version__.split(".")[:2])
-    if importlib.util.find_spec("wheel") is not None or (major, minor) >= (70, 1):
-        return {}
-    eggs = sorted(DEBIAN_WHEEL.glob("wheel-*.egg-info")) + sorted(DEBIAN_WHEEL.glob("wheel-*.dist-info"))
-    if not (DEBIAN_WHEEL / "wheel").is_dir() or not eggs:
-        pytest.skip(
-            f"setuptools {setuptools.__version__} cannot build wheels without the `wheel` package, which "
-            "this venv lacks (add `wheel` to the dev extras, or apt-get install python3-wheel)"
-        )
-    site = tmp / "wheel-backend"
-    site.mkdir()
-    (site / "wheel").symlink_to(DEBIAN_WHEEL / "wheel")
-    (site / eggs[-1].name).symlink_to(eggs[-1])
-    return {"PYTHONPATH": str(site)}
 
 
 def _run(
@@ -65,9 +39,8 @@ def test_wheel_installs_and_imports_in_a_clean_venv(tmp_path):
     for room in ROOMS:
         shutil.copytree(REPO / room, src / room, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     dist = tmp_path / "dist"
-    backend = _wheel_backend(tmp_path)
     pip_wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q"]
-    _run([*pip_wheel, "-w", str(dist), str(src)], tmp_path, backend)
+    _run([*pip_wheel, "-w", str(dist), str(src)], tmp_path)
     (wheel,) = dist.glob("edgerecon-*.whl")
 
     names = zipfile.ZipFile(wheel).namelist()
