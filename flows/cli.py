@@ -40,11 +40,21 @@ def _register_all() -> None:
 
 @app.callback()
 def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at DEBUG level.")) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
 
 
 _register_all()
 
 
 def main() -> None:
-    app()
+    """Console entry point: a project error (bad session, failed reconstruction, bad trace) prints its
+    message and exits 2 instead of a traceback."""
+    from edgerecon.tasks.errors import EdgereconError
+
+    try:
+        app()
+    except EdgereconError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise SystemExit(2) from None
