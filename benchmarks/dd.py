@@ -1,0 +1,227 @@
+"""Benchmark of the difference detector: the plain full-resolution reference against the fast
+implementation, in one run on the same decoded frames, on (a) a rendered 5-camera 1920x1080 `walk`
+session and (b) the real 4-camera `pose2sim_single`.
+
+Decoding is timed apart: every frame is decoded once into memory first (`decode_tasks_per_s`), then
+each implementation differences the same in-memory frames (`*_tasks_per_s` count differencing only).
+Decisions are compared three ways for each d: free-running sequential selections over the whole
+sequence (position by position: one flip moves every later reference, so this is the strictest),
+the fast decision at every step of the reference's own selection path, and per pair (i, j).
+
+`python -m benchmarks dd` writes benchmarks/results/dd.json.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import SHARED_DATA, write_report
+
+THRESHOLDS = (0.01, 0.02, 0.04, 0.06)
+RENDER = {"scenario": "walk", "cameras": 5, "timestamps": 30, "width": 1920, "height": 1080}
+PAIR_STRIDE = 3  # pairs (i, j): i every PAIR_STRIDE tasks, j in i+1..i+PAIR_REACH
+PAIR_REACH = 15
+
+logger = logging.getLogger(__name__)
+
+
+class MemoryFrames:
+    """Every gray frame of a session decoded once: both implementations difference the same arrays."""
+
+    def __init__(self, session: Any) -> None:
+        self.camera_ids = list(session.camera_ids)
+        self.timestamps = list(session.timestamps)
+        t0 = time.perf_counter()
+        self.frames = {
+            c: {t: session.frame(c, t, gray=True) for t in self.timestamps} for c in self.camera_ids
+        }
+        self.decode_s = time.perf_counter() - t0
+
+    def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
+        return self.frames[camera_id][timestamp]
+
+
+def _decisions(selected: list[int], timestamps: list[int]) -> np.ndarray:
+    chosen = set(selected)
+    return np.array([t in chosen for t in timestamps])
+
+
+def measure(name: str, session: Any) -> dict[str, Any]:
+    """All figures of one dataset."""
+    from edgerecon.tasks.difference import DifferenceDetector
+
+    mem = MemoryFrames(session)
+    ts = mem.timestamps
+    h, w = next(iter(mem.frames.values()))[ts[0]].shape
+    out: dict[str, Any] = {
+        "cameras": len(mem.camera_ids),
+        "tasks": len(ts),
+        "frames": len(ts) * len(mem.camera_ids),
+        "resolution": f"{w}x{h}",
+        "decode_s": mem.decode_s,
+        "decode_tasks_per_s": len(ts) / mem.decode_s,
+        "per_threshold": {},
+    }
+    ref_time = fast_time = exact_time = 0.0
+    ref_tasks = fast_tasks = exact_tasks = 0
+    worst_free = worst_forced = 1.0
+    for d in THRESHOLDS:
+        # Fresh detectors per d: each prepares every task once, as a real window would.
+        ref_dd = DifferenceDetector(mem, fast=False)
+        fast_dd = DifferenceDetector(mem)
+        exact_dd = DifferenceDetector(mem, scale=1.0)
+        ref_sel = ref_dd.select(ts, d)
+        fast_sel = fast_dd.select(ts, d)
+        exact_sel = exact_dd.select(ts, d)
+        ref_time += ref_sel.diff_s
+        fast_time += fast_sel.diff_s
+        exact_time += exact_sel.diff_s
+        ref_tasks += len(ref_sel.consumed) - 1  # the first task is selected without differencing
+        fast_tasks += len(fast_sel.consumed) - 1
+        exact_tasks += len(exact_sel.consumed) - 1
+        free = float(np.mean(_decisions(ref_sel.selected, ts) == _decisions(fast_sel.selected, ts)))
+        # The fast decision at each step of the reference's path (same reference frames as the reference).
+        forced, reference = [], ts[0]
+        for t in ts[1:]:
+            ref_take = ref_sel.scores[t] > d
+            forced.append(fast_dd.exceeds(reference, t, d)[0] == ref_take)
+            if ref_take:
+                reference = t
+        worst_free = min(worst_free, free)
+        worst_forced = min(worst_forced, float(np.mean(forced)))
+        out["per_threshold"][str(d)] = {
+            "reference_selected": len(ref_sel.selected),
+            "fast_selected": len(fast_sel.selected),
+            "sequential_agreement": free,
+            "stepwise_agreement": float(np.mean(forced)),
+            "identical_selection": fast_sel.selected == ref_sel.selected,
+            "exact_identical_selection": exact_sel.selected == ref_sel.selected,
+            "fast_refined_share": fast_sel.refined / max(1, len(fast_sel.consumed) - 1),
+        }
+        logger.info(
+            "%s d=%s: reference %d selected, fast %d", name, d, len(ref_sel.selected), len(fast_sel.selected)
+        )
+    out.update(pair_agreement(mem))
+    out["reference_tasks_per_s"] = ref_tasks / ref_time
+    out["fast_tasks_per_s"] = fast_tasks / fast_time
+    out["exact_fast_tasks_per_s"] = exact_tasks / exact_time
+    out["speedup"] = out["fast_tasks_per_s"] / out["reference_tasks_per_s"]
+    out["exact_speedup"] = out["exact_fast_tasks_per_s"] / out["reference_tasks_per_s"]
+    out["fast_tasks_per_s_with_decoding"] = 1.0 / (
+        1.0 / out["fast_tasks_per_s"] + 1.0 / out["decode_tasks_per_s"]
+    )
+    out["sequential_agreement"] = worst_free
+    out["stepwise_agreement"] = worst_forced
+    out["decision_agreement"] = min(worst_free, worst_forced, out["pair_agreement"])
+    return out
+
+
+def pair_agreement(mem: MemoryFrames) -> dict[str, Any]:
+    """Per-pair decisions (score(i, j) > d) of the fast implementation against the reference, with and
+    without the near-threshold refinement, and the sampled score's relative error."""
+    from edgerecon.tasks.difference import DifferenceDetector
+
+    ts = mem.timestamps
+    pairs = [
+        (ts[i], ts[j])
+        for i in range(0, len(ts), PAIR_STRIDE)
+        for j in range(i + 1, min(len(ts), i + 1 + PAIR_REACH))
+    ]
+    ref_dd, fast_dd = DifferenceDetector(mem, fast=False), DifferenceDetector(mem)
+    ref = np.array([ref_dd.score(i, j) for i, j in pairs])
+    sampled = np.array([fast_dd.score(i, j) for i, j in pairs])
+    refined = {d: np.array([fast_dd.exceeds(i, j, d)[0] for i, j in pairs]) for d in THRESHOLDS}
+    by_d = {
+        str(d): {
+            "pair_agreement": float(np.mean(refined[d] == (ref > d))),
+            "pair_agreement_unrefined": float(np.mean((sampled > d) == (ref > d))),
+        }
+        for d in THRESHOLDS
+    }
+    rel = np.abs(sampled - ref) / np.maximum(ref, 1e-9)
+    return {
+        "pairs": len(pairs),
+        "pair_agreement": min(v["pair_agreement"] for v in by_d.values()),
+        "pair_agreement_unrefined": min(v["pair_agreement_unrefined"] for v in by_d.values()),
+        "pair_by_threshold": by_d,
+        "sampled_score_rel_error": {"median": float(np.median(rel)), "max": float(np.max(rel))},
+        "pair_score_range": [float(ref.min()), float(ref.max())],
+    }
+
+
+def datasets() -> dict[str, Any]:
+    """The sessions to measure, by name; a dataset that cannot be had is recorded with the reason."""
+    from edgerecon.tasks.session import CaptureSession
+
+    found: dict[str, Any] = {}
+    try:
+        from edgerecon.tasks.render import render_session
+
+        folder = Path(tempfile.gettempdir()) / "edgerecon-dd-bench" / "walk-5x30-1920x1080"
+        r = RENDER
+        manifest = render_session(
+            r["scenario"],
+            folder,
+            cameras=r["cameras"],
+            timestamps=r["timestamps"],
+            width=r["width"],
+            height=r["height"],
+        )
+        found["rendered_walk_1080p"] = CaptureSession.open(manifest)
+    except Exception as exc:  # the renderer is another room's; record why it is missing
+        logger.warning("rendered walk session unavailable: %s", exc)
+        found["rendered_walk_1080p"] = f"unavailable: {exc!r}"
+    pose2sim = SHARED_DATA / "pose2sim_single"
+    found["pose2sim_single"] = CaptureSession.open(pose2sim) if pose2sim.is_dir() else f"absent: {pose2sim}"
+    return found
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    per: dict[str, Any] = {}
+    for name, session in datasets().items():
+        if isinstance(session, str):
+            per[name] = {"skipped": session}
+            continue
+        print(f"dd benchmark: {name}", flush=True)
+        per[name] = measure(name, session)
+    measured = {k: v for k, v in per.items() if "skipped" not in v}
+    if not measured:
+        raise SystemExit("no dataset could be measured")
+    primary = measured.get("rendered_walk_1080p") or next(iter(measured.values()))
+    report = {
+        "reference_tasks_per_s": primary["reference_tasks_per_s"],
+        "fast_tasks_per_s": primary["fast_tasks_per_s"],
+        "speedup": min(v["speedup"] for v in measured.values()),
+        "decision_agreement": min(v["decision_agreement"] for v in measured.values()),
+        "decode_tasks_per_s": primary["decode_tasks_per_s"],
+        "frames": sum(v["frames"] for v in measured.values()),
+        "thresholds": list(THRESHOLDS),
+        "summary_rule": (
+            "tasks_per_s and decode_tasks_per_s: the rendered 5-camera 1920x1080 session (pose2sim when it "
+            "is missing); speedup and decision_agreement: the worst over datasets (and thresholds, and the "
+            "sequential, stepwise and per-pair comparisons); differencing only, decoding timed apart"
+        ),
+        "fast_method": "8-bit table-driven metric on every 4th row and column, scores within 10% of d "
+        "recomputed at full resolution; exact_* = the same metric on every pixel",
+        "datasets": per,
+    }
+    write_report("dd", report)
+    for k in (
+        "reference_tasks_per_s",
+        "fast_tasks_per_s",
+        "speedup",
+        "decision_agreement",
+        "decode_tasks_per_s",
+    ):
+        print(f"{k}: {report[k]:.4g}")
+
+
+if __name__ == "__main__":
+    main()
