@@ -12,6 +12,7 @@ import platform
 import socket
 import tempfile
 import time
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -76,13 +77,15 @@ class MachineProfile:
 
 def fit_quadratic(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
     """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit."""
-    from scipy.optimize import curve_fit
+    from scipy.optimize import OptimizeWarning, curve_fit
 
     x_arr, y_arr = np.asarray(x, float), np.asarray(y, float)
     if x_arr.shape != y_arr.shape or x_arr.size < 3:
         raise ValueError(f"{x_arr.shape=} {y_arr.shape=}: need the same shape and at least 3 points")
     p0 = (0.0, float(y_arr.mean()), 0.0)
-    popt, _ = curve_fit(lambda v, a, b, c: a * v**2 + b * v + c, x_arr, y_arr, p0=p0)
+    with warnings.catch_warnings():  # three points fit exactly: no covariance, which is fine here
+        warnings.simplefilter("ignore", OptimizeWarning)
+        popt, _ = curve_fit(lambda v, a, b, c: a * v**2 + b * v + c, x_arr, y_arr, p0=p0)
     return float(popt[0]), float(popt[1]), float(popt[2])
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -28,28 +27,30 @@ def test_choose_x_picks_best_throughput_and_largest_useful_count():
     assert choose_x(xs, totals) == (2, 3)
 
 
-def test_tiny_profile_run_writes_a_profile_the_inventory_reads(tmp_path: Path, pose2sim: Path):
+def test_tiny_profile_run_writes_a_profile_the_inventory_reads(tmp_path: Path):
+    from edgerecon.cluster.inventory import load_profile
     from edgerecon.tasks.profile import profile_machine
     from edgerecon.tasks.reconstruct import RECON_PRESETS
+    from edgerecon.tasks.render import render_session
     from edgerecon.tasks.session import CaptureSession
 
-    session = CaptureSession.open(pose2sim)
+    session = CaptureSession.open(
+        render_session("walk", tmp_path / "walk", cameras=5, timestamps=1, width=320, height=180)
+    )
     out = tmp_path / "profile.toml"
     prof = profile_machine(
         session,
         out,
-        ratios=(0.1, 0.15, 0.2),
+        ratios=(0.5, 0.75, 1.0),
         xs=(1, 2, 3),
-        ref_ratio=0.1,
+        ref_ratio=0.5,
         name="here",
         config=RECON_PRESETS["fast"],
     )
-    data = tomllib.loads(out.read_text())
-    (server,) = data["servers"]
-    assert server["name"] == "here" and len(server["h"]) == 3 and len(server["g"]) == 3
-    assert 1 <= server["x_opt"] <= server["x_max"] <= 3
-    # The fits pass through what was measured (3 points, 3 parameters: exact).
-    r = np.array(prof.ratios)
-    assert_allclose(np.polyval(prof.h, r), prof.times_s, rtol=1e-4)
-    assert_allclose(server["o_norm"], sum(server["h"]))
-    assert all(t > 0 for t in prof.totals_s)
+    server = load_profile(out, "here")  # what the cluster inventory reads
+    assert server.h == prof.h and server.g == prof.g and server.o_norm == prof.o_norm
+    assert 1 <= server.x_opt <= server.x_max <= 3
+    # Three points, three parameters: the fit passes through what was measured.
+    assert_allclose(np.polyval(prof.h, np.array(prof.ratios)), prof.times_s, rtol=1e-4)
+    assert_allclose(prof.o_norm, sum(prof.h))
+    assert prof.times_s[-1] > prof.times_s[0] and all(t > 0 for t in prof.totals_s)
