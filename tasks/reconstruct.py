@@ -308,13 +308,20 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         xyz, bgr, cuda_stages = dense_cuda(tmp / "work", tmp / "sparse", depth_range, config)
         stages.update(cuda_stages)
         stages["dense_s"] = time.perf_counter() - t
-    else:
-        xyz, bgr = _dense_cpu_stage(session, task, depth_range, config, out_dir, stages, details)
+    prefused = None
+    if backend != "cuda":
+        xyz, bgr, prefused = _dense_cpu_stage(session, task, depth_range, config, out_dir, stages, details)
     t = time.perf_counter()
+    import open3d as o3d
+
     from .stereo import auto_voxel, fuse
 
     voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
     pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
+    if prefused is not None and len(prefused[0]):  # the cached static background, fused already
+        bg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(prefused[0]))
+        bg.colors = o3d.utility.Vector3dVector(prefused[1][:, ::-1].astype(np.float64) / 255.0)
+        pcd += bg
     stages["fuse_s"] = time.perf_counter() - t
     details["voxel"] = voxel
     n = len(pcd.points)
@@ -322,8 +329,6 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         raise ReconstructionFailed(timestamp, "too few dense points", points=n, needed=config.min_points,
                                    raw_points=details.get("raw_points", 0))
     t = time.perf_counter()
-    import open3d as o3d
-
     if not o3d.io.write_point_cloud(str(tmp / "cloud.ply"), pcd, write_ascii=False):
         raise OSError(f"open3d could not write {tmp / 'cloud.ply'}")
     if not config.keep_workspace:
@@ -385,7 +390,5 @@ def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[flo
     stages["dense_s"] = time.perf_counter() - t
     details.update(pairs=[list(p) for p in dense.pairs], raw_points=dense.raw_points,
                    disparity_ranges={k: list(v) for k, v in dense.disparity_ranges.items()})
-    xyz, bgr = dense.xyz, dense.bgr
-    if bg_xyz is not None:
-        xyz, bgr = np.concatenate([bg_xyz, xyz]), np.concatenate([bg_bgr, bgr])
-    return xyz, bgr
+    prefused = None if bg_xyz is None else (bg_xyz, bg_bgr)
+    return dense.xyz, dense.bgr, prefused

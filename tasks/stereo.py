@@ -99,6 +99,8 @@ class Rectified:
     t_left: np.ndarray
     t_right: np.ndarray
     names: tuple[str, str]
+    mask_left: np.ndarray | None = None  # foreground masks in the rectified views (None: everything)
+    mask_right: np.ndarray | None = None
 
     @property
     def offset(self) -> float:
@@ -124,7 +126,8 @@ def scene_centre(ca: Camera, cb: Camera, depth_range: tuple[float, float]) -> np
 
 
 def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.ndarray],
-                 depth_range: tuple[float, float], canvas: float = 1.0) -> Rectified:
+                 depth_range: tuple[float, float], canvas: float = 1.0,
+                 masks: dict[str, np.ndarray] | None = None) -> Rectified:
     """Rectify cameras a and b (Fusiello-style: x along the baseline a -> b, z the mean optical axis), so
     that a is the left view whatever the rig's layout; a pair stacked vertically comes out turned 90 degrees
     (the canvas is turned with it). Undistortion and rectification in one OpenCV remap."""
@@ -151,7 +154,7 @@ def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.nda
     cxa = W / 2 - f * xa[0] / xa[2]
     cxb = W / 2 - f * xb[0] / xb[2]
     cy = H / 2 - f * xa[1] / xa[2]
-    rect, valid = [], []
+    rect, valid, rmasks = [], [], []
     for cam, cx in ((ca, cxa), (cb, cxb)):
         Knew = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
         mx, my = cv2.initUndistortRectifyMap(cam.K, cam.dist.reshape(1, -1), Rr @ cam.R.T, Knew, (W, H),
@@ -160,8 +163,12 @@ def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.nda
         rect.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
         ones = np.full(img.shape[:2], 255, np.uint8)
         valid.append(cv2.remap(ones, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0)
+        if masks is not None:
+            m = masks[cam.id].astype(np.uint8) * 255
+            rmasks.append(cv2.remap(m, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0)
+    ml, mr = (rmasks[0], rmasks[1]) if masks is not None else (None, None)
     return Rectified(rect[0], rect[1], valid[0], valid[1], float(f), float(cxa), float(cxb), float(cy), B, Rr,
-                     -Rr @ ca.center, -Rr @ cb.center, (a, b))
+                     -Rr @ ca.center, -Rr @ cb.center, (a, b), ml, mr)
 
 
 def disparity_bounds(f: float, baseline: float, depth_range: tuple[float, float], cap: int,
@@ -210,6 +217,22 @@ def _disparity(sgbm: cv2.StereoSGBM, left: np.ndarray, right: np.ndarray, dmin: 
     return d.astype(np.float32) / 16.0
 
 
+def _mask_window(rect: Rectified, margin: int) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """Rows and columns (half-open) of the rectified images that SGBM has to look at: everything without
+    masks, else the box around both views' foreground (rows are shared by a rectified pair, and the
+    columns of both views together hold every match). None when there is no foreground at all."""
+    h, w = rect.left.shape[:2]
+    if rect.mask_left is None or rect.mask_right is None:
+        return (0, h), (0, w)
+    both = rect.mask_left | rect.mask_right
+    rows = np.flatnonzero(both.any(axis=1))
+    cols = np.flatnonzero(both.any(axis=0))
+    if rows.size == 0:
+        return None
+    m = margin + 2
+    return (max(rows[0] - m, 0), min(rows[-1] + 1 + m, h)), (max(cols[0] - m, 0), min(cols[-1] + 1 + m, w))
+
+
 def _texture(gray: np.ndarray, size: int) -> np.ndarray:
     """Local grey-level standard deviation over a size x size window: flat (textureless, black) regions
     match anything, so their disparities are not trusted."""
@@ -244,13 +267,22 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     gr = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY) if rect.right.ndim == 3 else rect.right
     logger.debug("pair %s: disparities %d..%d on %s", rect.names, dmin, dmin + num, rect.left.shape)
     sgbm = _sgbm(dmin, num, opts, 1)
-    dl = _disparity(sgbm, gl, gr, dmin, num)
-    # The right view's disparities: match the mirrored pair (mirrored right image as the left one).
-    dr = np.fliplr(_disparity(sgbm, np.fliplr(gr), np.fliplr(gl), dmin, num))
+    dl = np.full(gl.shape, dmin - 1.0, np.float32)
+    dr = np.full(gr.shape, dmin - 1.0, np.float32)
+    roi = _mask_window(rect, opts.block_size)
+    if roi is not None:
+        (r0, r1), (c0, c1) = roi
+        wl, wr = gl[r0:r1, c0:c1], gr[r0:r1, c0:c1]
+        dl[r0:r1, c0:c1] = _disparity(sgbm, wl, wr, dmin, num)
+        # The right view's disparities: match the mirrored pair (mirrored right image as the left one).
+        dr[r0:r1, c0:c1] = np.fliplr(_disparity(sgbm, np.fliplr(wr), np.fliplr(wl), dmin, num))
     lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
     w = dl.shape[1]
     ok_l = (dl > lowest) & rect.valid_left & (_texture(gl, opts.block_size) >= opts.min_texture)
     ok_r = (dr > lowest) & rect.valid_right & (_texture(gr, opts.block_size) >= opts.min_texture)
+    if rect.mask_left is not None and rect.mask_right is not None:
+        ok_l &= rect.mask_left
+        ok_r &= rect.mask_right
     # Left-right check: the right view's depth map supports the left pixel.
     vv, uu = np.nonzero(ok_l)
     ur = np.rint(uu - dl[vv, uu]).astype(np.int64)
@@ -321,9 +353,9 @@ def dense_cpu(
 ) -> DenseResult:
     """Rectify and match every neighbour pair, then keep the points consistent in >= `opts.min_views` views
     (their own pair's two depth maps count; other pairs' depth maps add support). `masks` (optional, per
-    camera, bool, image-sized) restricts the output to points whose pixel lies in the mask of the camera
-    that produced them (foreground-only reconstruction). `bbox` (world min and max corners, optional) narrows
-each pair's disparity range. Returns unfused world points and stage times."""
+    camera, bool, image-sized) restricts matching to the masked pixels and the box around them
+    (foreground-only reconstruction: SGBM then costs only that box). `bbox` (world min and max corners,
+    optional) narrows each pair's disparity range. Returns unfused world points and stage times."""
     pairs = select_pairs(cameras, opts)
     if not pairs:
         raise ValueError(f"no camera pair within {opts.max_pair_angle} degrees among {list(cameras)}")
@@ -332,7 +364,7 @@ each pair's disparity range. Returns unfused world points and stage times."""
     t_rect = 0.0
     for a, b in pairs:
         ts = time.perf_counter()
-        rect = rectify_pair(a, b, cameras, images, depth_range, opts.canvas)
+        rect = rectify_pair(a, b, cameras, images, depth_range, opts.canvas, masks)
         t_rect += time.perf_counter() - ts
         clouds.append(match_pair(rect, pair_depth_range(rect, depth_range, bbox), opts))
     t1 = time.perf_counter()
@@ -341,12 +373,6 @@ each pair's disparity range. Returns unfused world points and stage times."""
     for k, pc in enumerate(clouds):
         raw += len(pc.xyz)
         keep = np.ones(len(pc.xyz), bool)
-        if masks is not None and len(pc.xyz):
-            cam = cameras[pc.pair[0]]
-            uv, _ = cam.project(pc.xyz)
-            ui = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, cam.width - 1)
-            vi = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, cam.height - 1)
-            keep &= masks[pc.pair[0]][vi, ui]
         if opts.min_views > 2 and len(pc.xyz):
             others = [v for j, c in enumerate(clouds) if j != k for v in c.views]
             keep &= 2 + support_count(pc.xyz, others, opts.depth_tolerance) >= opts.min_views
