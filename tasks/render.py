@@ -2,7 +2,7 @@
 
 `render_session(scenario, out_dir)` writes a complete session folder that `CaptureSession.open`
 reads: `session.toml` (cameras inline), `frames/<cam>/<ts:06d>.png` and `gt/<ts:06d>.ply`, the exact
-visible geometry of each timestamp (the union of every camera's ray hits, with colour and normals),
+visible geometry of each timestamp (the union of every camera's ray hits, with colour),
 plus `render.json` recording the parameters so a second call with the same ones does nothing.
 
 Every pixel is a ray cast through its centre with open3d's `RaycastingScene` (CPU) against real
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .render_gt import StaticGroundTruth, voxel_first, write_ply
+from .render_gt import StaticGroundTruth, thin, write_ply
 from .render_scene import ACTION_CENTRE, ROOM_MAX, ROOM_MIN, SCENARIOS, MeshSet, actors_mesh, check_scenario
 from .render_scene import static_mesh as _static_mesh
 from .render_texture import Texture, shade, to_bgr8
@@ -31,7 +31,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["SCENARIOS", "Hits", "RenderParams", "cast", "render_session", "rig_cameras", "scene_at"]
 
-RENDERER_VERSION = 1
+RENDERER_VERSION = 2
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
@@ -112,7 +112,7 @@ def rig_cameras(n: int, width: int, height: int, spacing_deg: float) -> list[Cam
 @dataclass
 class Hits:
     """First hits of a block of rays: depth along the camera axis (inf on a miss), world points,
-    normals, rest points and material ids (rows where `hit`)."""
+    unoriented normals, rest points and material ids (rows where `hit`)."""
 
     depth: np.ndarray
     hit: np.ndarray
@@ -124,11 +124,13 @@ class Hits:
 
 def _rays(cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rays (N, 6) through pixel coordinates (u, v), directions scaled so t_hit is camera depth."""
-    d_cam = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float64)
-    d_cam = d_cam @ np.linalg.inv(cam.K).T
-    d_world = d_cam @ cam.R  # R^T d for each row
-    origin = np.broadcast_to(cam.center, d_world.shape)
-    return np.concatenate([origin, d_world], axis=1).astype(np.float32)
+    M = cam.R.T @ np.linalg.inv(cam.K)  # pixel (u, v, 1) -> world direction with camera z = 1
+    u = np.asarray(u, dtype=np.float64).reshape(-1, 1)
+    v = np.asarray(v, dtype=np.float64).reshape(-1, 1)
+    rays = np.empty((u.shape[0], 6), dtype=np.float32)
+    rays[:, :3] = cam.center
+    rays[:, 3:] = u * M[:, 0] + v * M[:, 1] + M[:, 2]
+    return rays
 
 
 def _scene(mesh: MeshSet):
@@ -156,11 +158,8 @@ def cast(mesh: MeshSet, cam: Camera, u: np.ndarray, v: np.ndarray, scene=None) -
     # Embree's barycentrics: p = (1 - u - v) v0 + u v1 + v v2.
     w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
     rest = np.einsum("nk,nkd->nd", w, mesh.rest[tri])
-    points = np.einsum("nk,nkd->nd", w, mesh.vertices[tri])
-    normals = ans["primitive_normals"].numpy()[hit].astype(np.float64)
-    # Face the normals towards the camera that saw them (mesh winding is arbitrary).
-    flip = np.einsum("nd,nd->n", normals, cam.center - points) < 0
-    normals[flip] *= -1.0
+    points = cam.center + t_hit[hit, None] * rays[hit, 3:].astype(np.float64)
+    normals = ans["primitive_normals"].numpy()[hit]  # either orientation: shading is two-sided
     return Hits(
         depth=np.where(hit, t_hit, np.inf).reshape(np.shape(u)),
         hit=hit.reshape(np.shape(u)),
@@ -169,6 +168,20 @@ def cast(mesh: MeshSet, cam: Camera, u: np.ndarray, v: np.ndarray, scene=None) -
         rest=rest,
         material=mesh.material[prim],
     )
+
+
+def colour_hits(
+    texture: Texture, hits: Hits, select: np.ndarray | None = None, chunk: int = 1 << 19
+) -> np.ndarray:
+    """Shaded RGB (N, 3) in [0, 1] of the hit rows (optionally a boolean subset), in chunks."""
+    rest, material, normals = hits.rest, hits.material, hits.normals
+    if select is not None:
+        rest, material, normals = rest[select], material[select], normals[select]
+    out = np.empty((rest.shape[0], 3), dtype=np.float32)
+    for i in range(0, rest.shape[0], chunk):
+        sl = slice(i, i + chunk)
+        out[sl] = shade(texture.colour(rest[sl], material[sl]), normals[sl])
+    return out
 
 
 def scene_at(scenario: str, t: float, seed: int = 0) -> MeshSet:
@@ -275,10 +288,10 @@ def render_session(
         hits = cast(static, cam, uu, vv, static_scene)
         if not hits.hit.all():
             raise RuntimeError(f"{cam.id}: {int((~hits.hit).sum())} rays leave the closed room")
-        rgb = shade(texture.colour(hits.rest, hits.material), hits.normals)
+        rgb = colour_hits(texture, hits)
         base_images.append(to_bgr8(rgb).reshape(height, width, 3))
         base_depth.append(hits.depth)
-        gt.add_camera(hits.points, hits.normals, rgb)
+        gt.add_camera(hits.points, rgb)
     gt.finish()
     for cam in cams:
         (out_dir / "frames" / cam.id).mkdir(parents=True, exist_ok=True)
@@ -318,7 +331,7 @@ def _render_timestamp(
     actors = actors_mesh(params.scenario, ts / params.fps, params.seed)
     scene = _scene(actors)
     occluded: list[np.ndarray] = []
-    pts, nrm, col = [], [], []
+    pts, col = [], []
     for k, cam in enumerate(cams):
         img = base_images[k].copy()
         box = _actor_box(actors, cam)
@@ -328,24 +341,19 @@ def _render_timestamp(
             hits = cast(actors, cam, uu, vv, scene)
             front = hits.hit & (hits.depth < base_depth[k][v0:v1, u0:u1])
             sel = front[hits.hit]  # which of the hit rows are in front of the room
-            rgb = shade(texture.colour(hits.rest[sel], hits.material[sel]), hits.normals[sel])
+            rgb = colour_hits(texture, hits, sel)
             sub = img[v0:v1, u0:u1]
             sub[front] = to_bgr8(rgb)
             rows, cols = np.nonzero(front)
             occluded.append(k * params.width * params.height + (rows + v0) * params.width + (cols + u0))
             pts.append(hits.points[sel])
-            nrm.append(hits.normals[sel])
             col.append(rgb)
         cv2.imwrite(str(out_dir / "frames" / cam.id / f"{ts:06d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    s_pts, s_nrm, s_col = gt.visible(np.concatenate(occluded) if occluded else np.zeros(0, np.int64))
+    s_pts, s_col = gt.visible(np.concatenate(occluded) if occluded else np.zeros(0, np.int64))
     if pts:
-        a_pts, a_nrm, a_col = voxel_first(
-            np.concatenate(pts), np.concatenate(nrm), np.concatenate(col), params.gt_voxel
-        )
-        s_pts, s_nrm, s_col = (
-            np.concatenate([a, b]) for a, b in ((s_pts, a_pts), (s_nrm, a_nrm), (s_col, a_col))
-        )
-    write_ply(out_dir / "gt" / f"{ts:06d}.ply", s_pts, s_nrm, s_col)
+        a_pts, a_col = thin(np.concatenate(pts), np.concatenate(col), params.gt_voxel)
+        s_pts, s_col = np.concatenate([s_pts, a_pts]), np.concatenate([s_col, a_col])
+    write_ply(out_dir / "gt" / f"{ts:06d}.ply", s_pts, s_col)
 
 
 def _fmt(x: object) -> str:

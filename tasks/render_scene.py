@@ -270,32 +270,46 @@ def _walk_poses(t: float, m: Motion) -> list[tuple[Pose, str, str]]:
     return [(Pose(x=x, z=0.2 + m.lateral, heading=heading, **g), "shirt", "trousers")]
 
 
-def _pickup_poses(t: float, m: Motion) -> list[tuple[Pose, str, str]]:
-    """Seated on the stool, the person bends forward to pick an object off the floor (4 s cycle),
-    straightens up holding it, puts it back on the next cycle: little motion."""
-    cycle = 4.0 / m.speed
-    ph = 0.5 * (1.0 - np.cos(2.0 * np.pi * t / cycle))  # 0 upright .. 1 fully bent
-    pose = Pose(
+def _pickup_pose(ph: float, t: float, m: Motion) -> Pose:
+    """Seated pose bent forward by ph in [0, 1]; at ph = 1 the right hand hangs just above the floor."""
+    lean = np.radians(60.0) * ph
+    return Pose(
         x=-0.12,
         z=0.0,
         heading=0.0,
         pelvis=0.47,
-        lean=float(np.radians(55.0) * ph),
+        lean=float(lean),
         hip=(np.radians(88.0), np.radians(88.0)),
         knee=(np.radians(88.0), np.radians(88.0)),
-        shoulder=(np.radians(10.0 + 15.0 * ph), np.radians(5.0 + 25.0 * ph)),
-        elbow=(np.radians(40.0 * (1 - ph)), np.radians(15.0 * (1 - ph))),
-        nod=float(np.radians(15.0) * np.sin(2.0 * np.pi * t / cycle + m.phase)),
+        # The arms keep their world direction while the torso leans: shoulder angle follows the lean.
+        shoulder=(
+            float(np.radians(15.0) + 0.8 * lean),
+            float(np.radians(15.0) * (1 - ph) + (lean + np.radians(5.0)) * ph),
+        ),
+        elbow=(float(np.radians(55.0) * (1 - 0.5 * ph)), float(np.radians(55.0) * (1 - ph))),
+        nod=float(np.radians(12.0) * np.sin(2.0 * np.pi * t / (4.0 / m.speed) + m.phase)),
     )
-    return [(pose, "shirt", "trousers")]
+
+
+def _pickup_poses(t: float, m: Motion) -> list[tuple[Pose, str, str]]:
+    """Seated on the stool, the person bends forward to pick an object off the floor (4 s cycle),
+    straightens up holding it, puts it back on the next bend: little motion."""
+    cycle = 4.0 / m.speed
+    ph = 0.5 * (1.0 - np.cos(2.0 * np.pi * t / cycle))  # 0 upright .. 1 fully bent
+    return [(_pickup_pose(float(ph), t, m), "shirt", "trousers")]
 
 
 def _pickup_object(t: float, m: Motion, pose: Pose) -> MeshSet:
-    """The object lies on the floor until the first bend, then rides in the right hand."""
+    """The object lies on the floor where the right hand reaches at full bend; it rides in the hand
+    from one full bend to the next."""
     cycle = 4.0 / m.speed
-    held = (t % (2 * cycle)) > 0.5 * cycle and (t % (2 * cycle)) < 1.5 * cycle
-    floor_pos = np.array([0.75, 0.06, 0.2])
-    centre = hand_position(pose, 1) + np.array([0.0, -0.05, 0.0]) if held else floor_pos
+    phase = t % (2 * cycle)
+    held = 0.5 * cycle <= phase < 1.5 * cycle
+    grip = np.array([0.0, -0.09, 0.0])
+    if held:
+        centre = hand_position(pose, 1) + grip
+    else:
+        centre = hand_position(_pickup_pose(1.0, 0.5 * cycle, m), 1) + grip
     v, tris = _shape("box", (0.16, 0.12, 0.12), (0.0, 0.0, 0.0))
     return MeshSet(
         v + centre, v.copy() + 40.0, tris, np.full(tris.shape[0], MATERIAL_INDEX["object"], np.int32)

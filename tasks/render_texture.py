@@ -40,6 +40,7 @@ AMBIENT = 0.40
 _OCTAVES = 5
 _LACUNARITY = 2.13
 _GAIN = 0.55
+_LATTICE = 64  # noise lattice period per axis (octaves use non-integer scales: no visible repeat)
 _MIN_PERIOD_PX = 3.0  # octaves whose period is shorter than this many pixels are faded out
 
 
@@ -47,8 +48,7 @@ _MIN_PERIOD_PX = 3.0  # octaves whose period is shorter than this many pixels ar
 class Texture:
     """Seeded noise tables; `colour` maps rest points and materials to linear RGB in [0, 1]."""
 
-    perm: np.ndarray  # (512,) int32: a permutation of 0..255, twice
-    values: np.ndarray  # (256, 3) float32 lattice values
+    values: np.ndarray  # (_LATTICE**3, 3) float32: random values at the integer lattice, 3 channels
     offsets: np.ndarray  # (n_materials, 3) float32: decorrelates materials
     blob_colours: np.ndarray  # (n_materials, 2, 3) float32: two spot colours per material
     footprint: float  # metres per pixel at the rig's distance: sets the finest octave
@@ -58,10 +58,8 @@ class Texture:
         if not footprint > 0:
             raise ValueError(f"{footprint=} but expected a positive pixel footprint in metres")
         rng = np.random.default_rng([seed, 0x7E17])
-        perm = rng.permutation(256).astype(np.int32)
         return cls(
-            perm=np.concatenate([perm, perm]),
-            values=rng.random((256, 3), dtype=np.float32),
+            values=rng.random((_LATTICE**3, 3), dtype=np.float32),
             offsets=rng.uniform(-50.0, 50.0, (len(MATERIALS), 3)).astype(np.float32),
             blob_colours=rng.random((len(MATERIALS), 2, 3), dtype=np.float32),
             footprint=float(footprint),
@@ -72,22 +70,23 @@ class Texture:
         fl = np.floor(p)
         f = (p - fl).astype(np.float32)
         w = f * f * (3.0 - 2.0 * f)
-        i = fl.astype(np.int32) & 255
-        perm, vals = self.perm, self.values
-        corner = {}
-        for dx in (0, 1):
-            hx = perm[i[:, 0] + dx]
-            for dy in (0, 1):
-                hxy = perm[hx + i[:, 1] + dy]
-                for dz in (0, 1):
-                    corner[dx, dy, dz] = vals[perm[hxy + i[:, 2] + dz]]
+        i = fl.astype(np.int32)
+        n = _LATTICE
+        # Flat indices of the two lattice planes along each axis (wrapping at the period).
+        ax = ((i[:, 0] & (n - 1)) * n * n, ((i[:, 0] + 1) & (n - 1)) * n * n)
+        ay = ((i[:, 1] & (n - 1)) * n, ((i[:, 1] + 1) & (n - 1)) * n)
+        az = (i[:, 2] & (n - 1), (i[:, 2] + 1) & (n - 1))
+        table = self.values
         wx, wy, wz = w[:, 0:1], w[:, 1:2], w[:, 2:3]
-
-        def lerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
-            return a + t * (b - a)
-
-        x = {(dy, dz): lerp(corner[0, dy, dz], corner[1, dy, dz], wx) for dy in (0, 1) for dz in (0, 1)}
-        return lerp(lerp(x[0, 0], x[1, 0], wy), lerp(x[0, 1], x[1, 1], wy), wz)
+        planes = []
+        for dz in (0, 1):
+            rows = []
+            for dy in (0, 1):
+                a = np.take(table, ax[0] + ay[dy] + az[dz], axis=0)
+                b = np.take(table, ax[1] + ay[dy] + az[dz], axis=0)
+                rows.append(a + wx * (b - a))
+            planes.append(rows[0] + wy * (rows[1] - rows[0]))
+        return planes[0] + wz * (planes[1] - planes[0])
 
     def fbm(self, p: np.ndarray, base_freq: np.ndarray) -> np.ndarray:
         """Fractal sum of octaves at per-point base frequencies (N,): (N, 3) roughly in [0, 1]."""
