@@ -22,7 +22,7 @@ _APOPT = [
     "minlp_gap_tol 1.0e-5",
     "minlp_integer_tol 1.0e-4",
     "nlp_maximum_iterations 300",
-    "minlp_branch_method 1",
+    "minlp_branch_method 3",
 ]
 
 
@@ -44,7 +44,9 @@ def _server_terms(m: GEKKO, p: P3Problem | P4Problem, r, x0: dict[str, int] | No
         g1, g2, g3 = s.g
         m.Equation(x <= s.x_max * y)
         m.Equation(x >= y)
-        m.Equation(y * (h1 * r**2 + h2 * r + h3) / s.norm * (g1 * x**2 + g2 * x + g3) <= Z)
+        # P_k with its constant g3 switched by y: C_k(0, r) = 0 for an idle server, and y enters
+        # linearly (a tighter relaxation for APOPT's branch and bound than y * C_k).
+        m.Equation((h1 * r**2 + h2 * r + h3) / s.norm * (g1 * x**2 + g2 * x + g3 * y) <= Z)
         xs.append(x)
     return xs, Z
 

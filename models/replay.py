@@ -24,6 +24,7 @@ from .controller import Controller, ControllerConfig, Observation
 from .curves import ServerModel, smallest_ratio_for_quality
 from .learning import profiling_plan
 from .optimizer import P4Problem, solve
+from .windows import pipeline_step
 from .workloads import DDState
 
 STRATEGIES = ("arbitrary", "fixed", "sequential", "baseline", "traditional", "oracle")
@@ -219,11 +220,10 @@ def _controlled(wl: Workload, cfg: ControllerConfig, delta_s: float, per_server:
                 X = max(1, math.floor(max(alpha, cfg.beta_min_s) * wl.b + 1e-9))
             nxt, state = _dd(wl, ctrl, cur.epoch + 1, pos, X, state, cap)
             pos += nxt.covered
-        beta = nxt.beta if nxt else 0.0
-        step = max(alpha, beta)
+        step, idle_srv, idle_dd = pipeline_step(alpha, nxt.beta) if nxt else (alpha, 0.0, 0.0)
         tally.clock += step
-        tally.idle_srv += step - alpha if nxt else 0.0
-        tally.idle_dd += step - beta if nxt else 0.0
+        tally.idle_srv += idle_srv
+        tally.idle_dd += idle_dd
         _observe(ctrl, wl, tally, cur, times)
         if nxt is None:
             break
