@@ -204,3 +204,24 @@ def test_rig_calibration_recovers_the_temple_ring(middlebury, tmp_path):
         angle = np.degrees(np.arccos(np.clip((np.trace(got.R @ want.R.T) - 1) / 2, -1, 1)))
         assert angle < 1.5, got.id
     assert (tmp_path / "out" / "rig_calibration" / "cameras.json").is_file()
+
+
+def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
+    from edgerecon.tasks.quality import default_tau, fscore
+    from edgerecon.tasks.render import render_session
+
+    manifest = render_session("walk", tmp_path / "s", cameras=5, timestamps=6, width=480, height=270)
+    session = CaptureSession.open(manifest)
+    tau = default_tau(session.scene)
+    full_cfg = ReconConfig(sparse=False)
+    full = reconstruct_task(session, 4, 1.0, tmp_path / "full", backend="cpu", config=full_cfg)
+    split_cfg = ReconConfig(sparse=False, foreground="split")
+    first = reconstruct_task(session, 3, 1.0, tmp_path / "split", backend="cpu", config=split_cfg)
+    second = reconstruct_task(session, 4, 1.0, tmp_path / "split", backend="cpu", config=split_cfg)
+    assert first.details["background"]["cached"] is False
+    assert second.details["background"]["cached"] is True  # the static background is built once per r
+    assert 0.0 < second.details["foreground_share"] < 0.5  # only the moving actor is matched again
+    f_full = fscore(full.cloud, session.reference.cloud(4), tau).fscore
+    f_split = fscore(second.cloud, session.reference.cloud(4), tau).fscore
+    assert f_split >= f_full - 0.03, (f_split, f_full)
+    assert f_split >= 0.8
