@@ -59,7 +59,7 @@ class ControllerConfig:
     j0: Weights = TESTBED_J
     f: Weights = TESTBED_F
     forgetting: float = 0.85  # observation weight per epoch of age (learning.py)
-    anchor_weight: float = 0.25  # weight of each profiling sample in every refit
+    anchor_weight: float = 1.0  # weight of each profiling sample in every refit
 
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -172,7 +172,7 @@ class Controller:
         self.total_tasks = total_tasks
         self.policy = policy_for(config.strategy, config.window_max, config.beta_min_s, config.seq_window)
         self.queue = VirtualQueue(config.A)
-        self.S = CurveLearner(config.w0, config.forgetting, config.anchor_weight)
+        self.S = CurveLearner(config.w0, config.forgetting, config.anchor_weight, clip_one=True)
         self.Aq = CurveLearner(config.j0, config.forgetting, config.anchor_weight)
         self.S.anchor_prior(config.d_bounds)
         self.Aq.anchor_prior(config.d_bounds)

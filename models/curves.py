@@ -140,8 +140,14 @@ class FitResult:
     n_points: int
 
 
-# Bounds and starting points: both S and A decay in d, so p1 >= 0, p2 >= 0.
-_BOUNDS = ((0.0, 0.0, -1.0), (1e4, 2e3, 2.0))
+# Bounds: both S and A decay in d (p1, p2 >= 0) towards a floor p3 that is a share or a quality
+# factor (0 <= p3 <= 1.5); without the floor's bound clustered samples drift into degenerate fits.
+_BOUNDS = ((0.0, 0.0, 0.0), (1e4, 2e3, 1.5))
+
+
+def exp_decay_clipped(d: np.ndarray | float, p1: float, p2: float, p3: float) -> np.ndarray:
+    """min(p1 exp(-p2 d) + p3, 1): S's shape where it saturates at 1 (every task selected)."""
+    return np.minimum(exp_decay(d, p1, p2, p3), 1.0)
 
 
 def fit_exp_decay(
@@ -150,11 +156,13 @@ def fit_exp_decay(
     weights: Sequence[float] | None = None,
     last: Weights | None = None,
     max_cond: float = 1e14,
+    clip_one: bool = False,
 ) -> FitResult:
     """Fit p1 exp(-p2 d) + p3 to (d, y) with curve_fit (bounded, weighted by `weights`).
 
     Returns the new weights with ok=True, or `last` with ok=False and the reason when the fit fails,
     is ill-conditioned (too few distinct d, singular or non-finite covariance) or has no `last` to keep.
+    clip_one fits min(., 1) (for S, whose samples saturate at 1 for small d).
     """
     d_arr = np.asarray(d, dtype=float)
     y_arr = np.asarray(y, dtype=float)
@@ -180,7 +188,14 @@ def fit_exp_decay(
             with warnings.catch_warnings():
                 warnings.simplefilter("error", OptimizeWarning)
                 p, pcov = curve_fit(
-                    exp_decay, d_arr, y_arr, p0=p0, sigma=sigma, bounds=_BOUNDS, maxfev=20000, x_scale="jac"
+                    exp_decay_clipped if clip_one else exp_decay,
+                    d_arr,
+                    y_arr,
+                    p0=p0,
+                    sigma=sigma,
+                    bounds=_BOUNDS,
+                    maxfev=20000,
+                    x_scale="jac",
                 )
             break
         except (RuntimeError, ValueError, OptimizeWarning) as exc:

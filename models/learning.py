@@ -3,8 +3,9 @@
 Initial profiling splits [d_min, d_max] into partitions shared among the K servers (`profiling_plan`);
 its samples become *anchors*. Every observed epoch adds one sample (d^t, s^t) for S and (d^t, a^t / F(r^t))
 for A (Eq. 1 read backwards). Refits weigh an observation `age` epochs old by `forgetting ** age`
-(exponential forgetting: content drifts, Fig. 7) and each anchor by a constant `anchor_weight`, so the
-curve keeps its shape over the whole d range even when recent epochs cluster around one d.
+(exponential forgetting: content drifts, Fig. 7) and each profiling anchor by a constant `anchor_weight`,
+so the curve keeps its shape over the whole d range even when recent epochs cluster around one d. Without
+profiling, the prior weights enter as epoch-0 samples and fade like any other observation.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ class CurveLearner:
 
     weights: Weights
     forgetting: float = 0.85
-    anchor_weight: float = 0.25
+    anchor_weight: float = 1.0
+    clip_one: bool = False  # S saturates at 1: fit min(., 1)
     anchors: list[tuple[float, float]] = field(default_factory=list)
     observations: list[tuple[int, float, float]] = field(default_factory=list)
     last_fit: FitResult | None = None
@@ -53,9 +55,12 @@ class CurveLearner:
             )
 
     def anchor_prior(self, d_bounds: tuple[float, float], n: int = 8) -> None:
-        """Anchor on the current weights at n thresholds (used when no profiling was run)."""
+        """Seed with the current weights at n thresholds, as observations of epoch 0: without profiling
+        the prior shapes the first fits and then fades with the forgetting factor like any old sample."""
         ds = np.linspace(d_bounds[0], d_bounds[1], n)
-        self.anchors = [(float(d), float(exp_decay(d, *self.weights))) for d in ds]
+        self.observations = [(0, float(d), float(exp_decay(d, *self.weights))) for d in ds] + [
+            o for o in self.observations if o[0] != 0
+        ]
 
     def profile(self, d: Sequence[float], y: Sequence[float], replace: bool = False) -> FitResult:
         """Fit on profiling samples; they become the anchors. `replace` also drops all observations."""
@@ -63,7 +68,7 @@ class CurveLearner:
             raise ValueError(f"{len(d)=} but {len(y)=}")
         if replace:
             self.observations.clear()
-        res = fit_exp_decay(d, y, last=self.weights)
+        res = fit_exp_decay(d, y, last=self.weights, clip_one=self.clip_one)
         self.last_fit = res
         if res.ok:
             self.weights = res.weights
@@ -82,7 +87,7 @@ class CurveLearner:
             res = FitResult(self.weights, False, "no samples", 0)
         else:
             d, y, wt = zip(*pts, strict=True)
-            res = fit_exp_decay(d, y, weights=wt, last=self.weights)
+            res = fit_exp_decay(d, y, weights=wt, last=self.weights, clip_one=self.clip_one)
         self.last_fit = res
         if res.ok:
             self.weights = res.weights

@@ -135,14 +135,18 @@ def replay(
     config: ControllerConfig | None = None,
     delta_s: float = 10.0,
     profile_per_server: int = 3,
+    initial_profile: bool = True,
 ) -> ReplayResult:
-    """Run `strategy` over workload `wl`; `config` gives A, V, method, bounds (strategy is overridden)."""
+    """Run `strategy` over workload `wl`; `config` gives A, V, method, bounds (strategy is overridden).
+
+    initial_profile=False starts the pipelined strategies from config's w0/j0 without profiling (cold start).
+    """
     if strategy not in STRATEGIES:
         raise ValueError(f"{strategy=} but expected one of {STRATEGIES}")
     cfg = config or ControllerConfig()
     if strategy in ("arbitrary", "fixed", "sequential"):
         cfg = dataclasses.replace(cfg, strategy=strategy, dd_tasks_per_s=wl.b)
-        return _controlled(wl, cfg, delta_s, profile_per_server)
+        return _controlled(wl, cfg, delta_s, profile_per_server, initial_profile)
     if strategy == "oracle":
         from .oracle import oracle
 
@@ -189,7 +193,9 @@ def _execute(wl: Workload, ctrl: Controller, w: _Window) -> dict[str, float]:
     return _true_times(wl, asg.x, w.selected, w.r)
 
 
-def _controlled(wl: Workload, cfg: ControllerConfig, delta_s: float, per_server: int) -> ReplayResult:
+def _controlled(
+    wl: Workload, cfg: ControllerConfig, delta_s: float, per_server: int, initial_profile: bool = True
+) -> ReplayResult:
     ctrl = Controller(cfg, wl.servers, total_tasks=wl.n_tasks)
     cap = sum(s.x_max for s in wl.servers)
     tally, prof, state = _Tally(), 0.0, DDState()
@@ -204,8 +210,9 @@ def _controlled(wl: Workload, cfg: ControllerConfig, delta_s: float, per_server:
             _observe(ctrl, wl, tally, w, times)
             t += 1
         return _result(cfg.strategy, cfg, wl, tally, prof, len(ctrl.records), ctrl)
-    ctrl.profile(0, *_profile(wl, cfg, 0, cfg.window_max, per_server))
-    prof += delta_s
+    if initial_profile:
+        ctrl.profile(0, *_profile(wl, cfg, 0, cfg.window_max, per_server))
+        prof += delta_s
     cur, state = _dd(wl, ctrl, 1, 0, None, state, cap)
     pos = cur.covered
     tally.clock += cur.beta  # the first window: servers wait for the DD
