@@ -233,7 +233,7 @@ def _exact_p3(p: P3Problem) -> dict:
     d = np.array([threshold_for_count(p, int(n)) for n in ns])
     a = quality_factor(d, p.j)[:, None] * quality_vs_ratio(r, p.f)[None, :]
     obj = p.V * Zt[n_lo : n_hi + 1] - p.Q * (a - p.A) * p.window
-    i_n, i_r = np.unravel_index(int(np.argmin(obj)), obj.shape)
+    i_n, i_r = (int(v) for v in np.unravel_index(int(np.argmin(obj)), obj.shape))
     n, dn = int(ns[i_n]), float(d[i_n])
     best_r, best = float(r[i_r]), float(obj[i_n, i_r])
 

@@ -1,0 +1,288 @@
+"""Controller benchmark: the rows of the paper's Table 3, baseline and oracle, convergence (Figs. 14, 16),
+prediction error (Fig. 20), P3 solve times and the GEKKO-versus-exact agreement.
+
+Runs on the testbed profile (the embedded copy of testbed_profile.toml), 2000 tasks, seeds SEEDS, with the
+exact solver for the bulk (GEKKO is timed on one full replay and on random instances).
+Writes benchmarks/results/controller.json and controller_convergence.png, controller_prediction_error.png.
+`python -m benchmarks controller`; `QUICK=1` runs one seed and fewer instances.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from dataclasses import replace
+from typing import Any
+
+from benchmarks.common import RESULTS, write_report
+
+SEEDS = (0, 1, 2)
+AS = (0.8, 0.85, 0.9)
+VS = (1.0, 3.0, 10.0)
+CONTROLLED = ("fixed", "arbitrary", "sequential")
+TASKS = 2000
+# A deliberately wrong prior (another scene) for the cold-start run: shows the weight updates learning.
+COLD_W = (50.0, 150.0, 0.1)
+COLD_J = (0.4, 20.0, 0.6)
+
+# Table 3 of the paper (total reconstruction time s, executed tasks, mean r, |A-hat - A|); Arb.V=10 at
+# A = 0.85 has no time in the paper. Only these (A, V) pairs were published.
+PAPER_TABLE3 = {
+    ("0.8", 3, "fixed"): (442, 188, 0.63, 0.0),
+    ("0.8", 3, "arbitrary"): (345, 131, 0.69, 0.0018),
+    ("0.8", 3, "sequential"): (305, 150, 0.66, 0.0),
+    ("0.8", 10, "fixed"): (401, 135, 0.66, 0.0),
+    ("0.8", 10, "arbitrary"): (337, 177, 0.59, 0.0046),
+    ("0.8", 10, "sequential"): (266, 134, 0.65, 0.0029),
+    ("0.85", 3, "fixed"): (597, 257, 0.80, 0.0052),
+    ("0.85", 3, "arbitrary"): (514, 255, 0.81, 0.0063),
+    ("0.85", 3, "sequential"): (553, 272, 0.78, 0.0024),
+    ("0.85", 10, "fixed"): (495, 209, 0.78, 0.0148),
+    ("0.85", 10, "arbitrary"): (None, 148, 0.78, 0.0176),
+    ("0.85", 10, "sequential"): (441, 207, 0.76, 0.0135),
+    ("0.9", 1, "fixed"): (1805, 958, 0.82, 0.0050),
+    ("0.9", 1, "arbitrary"): (1481, 650, 0.92, 0.0091),
+    ("0.9", 1, "sequential"): (1677, 849, 0.84, 0.0080),
+    ("0.9", 3, "fixed"): (1192, 559, 0.86, 0.0161),
+    ("0.9", 3, "arbitrary"): (718, 321, 0.89, 0.0375),
+    ("0.9", 3, "sequential"): (1188, 606, 0.84, 0.0143),
+    ("0.9", 10, "fixed"): (702, 306, 0.85, 0.0432),
+    ("0.9", 10, "arbitrary"): (562, 252, 0.85, 0.0511),
+    ("0.9", 10, "sequential"): (707, 346, 0.81, 0.0379),
+}
+
+
+def _workload(pf: dict, seed: int, b: float | None = None):
+    from edgerecon.models.workloads import TestbedWorkload
+
+    return TestbedWorkload(
+        pf["w"], pf["j"], pf["f"], pf["servers"], b=pf["b"] if b is None else b, n_tasks=TASKS, seed=seed
+    )
+
+
+def _mean(rs: list, key: str) -> float:
+    return float(statistics.fmean(getattr(r, key) for r in rs))
+
+
+def _row(strategy: str, A: float, V: float, rs: list) -> dict[str, Any]:
+    paper = PAPER_TABLE3.get((f"{A:g}", int(V), strategy))
+    return {
+        "strategy": strategy,
+        "A": A,
+        "V": V,
+        "total_time_s": _mean(rs, "total_time_s"),
+        "profiling_s": _mean(rs, "profiling_s"),
+        "executed_tasks": _mean(rs, "executed_tasks"),
+        "mean_r": _mean(rs, "mean_r"),
+        "long_term_quality": _mean(rs, "long_term_quality"),
+        "abs_quality_gap": _mean(rs, "abs_quality_gap"),
+        "max_abs_quality_gap": max(r.abs_quality_gap for r in rs),
+        "idle_server_s": _mean(rs, "idle_server_s"),
+        "idle_dd_s": _mean(rs, "idle_dd_s"),
+        "epochs": _mean(rs, "epochs"),
+        "seeds": len(rs),
+        "per_seed_time_s": [r.total_time_s for r in rs],
+        "paper": None
+        if paper is None
+        else dict(zip(("total_time_s", "executed_tasks", "mean_r", "abs_quality_gap"), paper, strict=True)),
+    }
+
+
+def _table(pf: dict, seeds: tuple[int, ...], b: float | None, combos) -> tuple[list, dict, dict, dict, dict]:
+    from edgerecon.flows.cmd_control import config_for
+    from edgerecon.models.replay import replay
+
+    rows, base, orac, trad = [], {}, {}, {}
+    keep: dict[tuple, Any] = {}
+    for A in AS:
+        for V in VS:
+            if (A, V) not in combos:
+                continue
+            for s in CONTROLLED:
+                rs = [replay(_workload(pf, sd, b), s, config_for(pf, A, V, "exact", 50)) for sd in seeds]
+                rows.append(_row(s, A, V, rs))
+                keep[(s, A, V)] = rs[0]
+                print(
+                    f"  {s:10s} A={A:<4} V={V:<4} {rows[-1]['total_time_s']:7.1f} s  "
+                    f"gap {rows[-1]['abs_quality_gap']:.4f}",
+                    flush=True,
+                )
+        cfg = config_for(pf, A, 3.0, "exact", 50)
+        for name, out in (("baseline", base), ("oracle", orac), ("traditional", trad)):
+            rs = [replay(_workload(pf, sd, b), name, cfg) for sd in seeds]
+            out[f"{A:g}"] = _mean(rs, "total_time_s")
+            out[f"{A:g}_detail"] = _row(name, A, 3.0, rs)
+    return rows, base, orac, trad, keep
+
+
+def _plots(keep: dict, extra: dict) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for s in ("fixed", "arbitrary"):
+        r = keep[(s, 0.85, 3.0)]
+        axes[0].plot(*zip(*r.convergence, strict=True), label=f"{s}.V=3")
+    for V in VS:
+        r = keep[("arbitrary", 0.85, V)]
+        axes[1].plot(*zip(*r.convergence, strict=True), label=f"Arb.V={V:g}")
+    for ax, title in zip(axes, ("window strategies (Fig. 14)", "balance factor V (Fig. 16)"), strict=True):
+        ax.axhline(0.85, color="k", lw=0.8, ls="--")
+        ax.axhspan(0.84, 0.86, color="0.9")
+        ax.set_ylim(0.6, 1.0)
+        ax.set_xlabel("simulated time (s)")
+        ax.set_ylabel("long-term quality A-hat")
+        ax.set_title(title)
+        ax.legend()
+    fig.tight_layout()
+    p1 = RESULTS / "controller_convergence.png"
+    fig.savefig(p1, dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for s in CONTROLLED:
+        r = keep[(s, 0.85, 3.0)]
+        ax.plot(range(1, len(r.prediction_error) + 1), r.prediction_error, label=f"{s}.V=3", lw=1)
+    for s, r in extra.items():
+        ax.plot(
+            range(1, len(r.prediction_error) + 1),
+            r.prediction_error,
+            ls=":",
+            lw=1.2,
+            label=f"{s}.V=3, cold start",
+        )
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("|a_expected - a_observed|")
+    ax.set_title("quality prediction error (Fig. 20), A=0.85")
+    ax.legend()
+    fig.tight_layout()
+    p2 = RESULTS / "controller_prediction_error.png"
+    fig.savefig(p2, dpi=110)
+    plt.close(fig)
+    return [p1.name, p2.name]
+
+
+def _quarters(errs: list[float]) -> list[float]:
+    """Mean prediction error over each quarter of the epochs."""
+    k = max(1, len(errs) // 4)
+    return [float(statistics.fmean(errs[i * k : (i + 1) * k] or errs[-k:])) for i in range(4)]
+
+
+def _plain(d: dict) -> dict:
+    return {k: v for k, v in d.items() if not k.endswith("_detail")}
+
+
+def main() -> None:
+    from edgerecon.flows.cmd_control import config_for, load_profile
+    from edgerecon.models.instances import agreement
+    from edgerecon.models.replay import replay
+    from edgerecon.models.workloads import profile_from
+
+    quick = bool(os.environ.get("QUICK"))
+    seeds = SEEDS[:1] if quick else SEEDS
+    pf = profile_from(load_profile())
+    t0 = time.perf_counter()
+    all_pairs = {(A, V) for A in AS for V in VS}
+    print("Table 3 rows, b = 5 tasks/s (profile)", flush=True)
+    rows, base, orac, trad, keep = _table(pf, seeds, None, all_pairs)
+    sens = {}
+    for b in (10.0, 25.0):
+        print(f"sensitivity: DD at b = {b:g} tasks/s", flush=True)
+        rb, bb, ob, _, _ = _table(pf, seeds, b, {(A, 3.0) for A in AS})
+        sens[f"{b:g}"] = {"rows": rb, "baseline_time_s": _plain(bb), "oracle_time_s": _plain(ob)}
+    print("cold start: wrong prior weights, no initial profiling (Fig. 20)", flush=True)
+    cold_cfg = replace(config_for(pf, 0.85, 3.0, "exact", 50), w0=COLD_W, j0=COLD_J)
+    cold = {s: replay(_workload(pf, 0), s, cold_cfg, initial_profile=False) for s in ("fixed", "arbitrary")}
+    print("GEKKO-driven replay (A=0.85, V=3, arbitrary, seed 0)", flush=True)
+    g = replay(_workload(pf, 0), "arbitrary", config_for(pf, 0.85, 3.0, "gekko", 50))
+    fallbacks = sum(1 for r in g.records if r["plan_solve"]["fallback"])
+    e = keep[("arbitrary", 0.85, 3.0)]
+    exact_ms = [ms for r in keep.values() for ms in r.solve_ms]
+    n_inst = 60 if quick else 300
+    print(f"GEKKO vs exact on {n_inst} random instances", flush=True)
+    ag = agreement(n_inst, seed=7)
+
+    def ratio(a: float, b: float) -> float:
+        return 1.0 - a / b
+
+    by = {(r["strategy"], r["A"], r["V"]): r for r in rows}
+    summary = {
+        f"{A:g}": {
+            "arbitrary_vs_fixed_time_reduction_V3": ratio(
+                by[("arbitrary", A, 3.0)]["total_time_s"], by[("fixed", A, 3.0)]["total_time_s"]
+            ),
+            "arbitrary_vs_baseline_time_reduction_V3": ratio(
+                by[("arbitrary", A, 3.0)]["total_time_s"], base[f"{A:g}"]
+            ),
+            "arbitrary_vs_sequential_time_reduction_V3": ratio(
+                by[("arbitrary", A, 3.0)]["total_time_s"],
+                by[("sequential", A, 3.0)]["total_time_s"] + by[("sequential", A, 3.0)]["profiling_s"],
+            ),
+            "arbitrary_over_oracle_V3": by[("arbitrary", A, 3.0)]["total_time_s"] / orac[f"{A:g}"],
+        }
+        for A in AS
+    }
+    report = {
+        "workload": {
+            "kind": "testbed profile + Walk-like drift (models/workloads.py)",
+            "tasks": TASKS,
+            "seeds": list(seeds),
+            "dd_tasks_per_s": pf["b"],
+            "delta_s": 10.0,
+            "method": "exact",
+        },
+        "rows": rows,
+        "baseline_time_s": _plain(base),
+        "oracle_time_s": _plain(orac),
+        "traditional_time_s": _plain(trad),
+        "reference_rows": [v for d in (base, orac, trad) for k, v in d.items() if k.endswith("_detail")],
+        "summary": summary,
+        "dd_speed_sensitivity_V3": sens,
+        "cold_start_A085_V3": {
+            "prior": {"w0": COLD_W, "j0": COLD_J},
+            **{
+                s: {
+                    "total_time_s": r.total_time_s,
+                    "abs_quality_gap": r.abs_quality_gap,
+                    "prediction_error_quarters": _quarters(r.prediction_error),
+                }
+                for s, r in cold.items()
+            },
+        },
+        "solve_ms": {
+            "exact": float(statistics.median(exact_ms)),
+            "gekko": float(statistics.median(g.solve_ms)),
+            "exact_random_instances": float(statistics.median(ag.exact_ms)),
+            "gekko_random_instances": float(statistics.median(ag.gekko_ms)),
+        },
+        "gekko_replay": {
+            "total_time_s": g.total_time_s,
+            "abs_quality_gap": g.abs_quality_gap,
+            "executed_tasks": g.executed_tasks,
+            "epochs": g.epochs,
+            "fallbacks_to_exact": fallbacks,
+            "exact_total_time_s": e.total_time_s,
+            "exact_abs_quality_gap": e.abs_quality_gap,
+        },
+        "gekko_vs_exact": {
+            "instances": ag.instances,
+            "within_0.1pct": ag.within,
+            "worse": ag.worse,
+            "better": ag.better,
+            "failed": ag.failed,
+            "max_rel_gap": ag.max_gap,
+            "k_range": [1, 5],
+        },
+        "prediction_error_quarters_A085_V3": {
+            s: _quarters(keep[(s, 0.85, 3.0)].prediction_error) for s in CONTROLLED
+        },
+        "plots": _plots(keep, cold),
+        "wall_s": time.perf_counter() - t0,
+    }
+    write_report("controller", report)
+
+
+if __name__ == "__main__":
+    main()
