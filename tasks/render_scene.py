@@ -246,6 +246,9 @@ class Motion:
         )
 
 
+_SLOW_X = -0.6  # where the walker slows down: about 1 s in, so the default 1.6 s clip holds both paces
+
+
 def _walk_state(t: float, m: Motion) -> tuple[float, float, float, float]:
     """Walk: crosses the room along x, slowing to a quarter of its speed near the centre (paper's
     Walk, where the person slows down), bouncing back at the walls. Integrates dx/dt = v(x) with a
@@ -254,7 +257,7 @@ def _walk_state(t: float, m: Motion) -> tuple[float, float, float, float]:
     x, direction, dt, elapsed, dist, frac = -2.3 + m.start, 1.0, 0.002, 0.0, 0.0, 1.0
     while elapsed < t:
         step = min(dt, t - elapsed)
-        frac = 1.0 - 0.75 * float(np.exp(-(((x - 0.2) / 0.45) ** 2)))
+        frac = 1.0 - 0.75 * float(np.exp(-(((x - _SLOW_X) / 0.45) ** 2)))
         x += direction * v0 * frac * step
         dist += v0 * frac * step
         if x > hi or x < lo:

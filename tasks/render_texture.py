@@ -15,25 +15,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Materials: index -> (name, base RGB in [0, 1], base frequency in cycles per metre).
-MATERIALS: tuple[tuple[str, tuple[float, float, float], float], ...] = (
-    ("floor", (0.62, 0.52, 0.40), 5.0),
-    ("back_wall", (0.55, 0.62, 0.70), 4.0),
-    ("left_wall", (0.70, 0.60, 0.55), 4.0),
-    ("right_wall", (0.55, 0.68, 0.55), 4.0),
-    ("ceiling", (0.75, 0.75, 0.72), 3.0),
-    ("front_wall", (0.60, 0.58, 0.66), 3.0),
-    ("furniture_a", (0.65, 0.45, 0.30), 6.0),
-    ("furniture_b", (0.35, 0.45, 0.60), 6.0),
-    ("furniture_c", (0.60, 0.60, 0.35), 6.0),
-    ("skin", (0.85, 0.65, 0.52), 10.0),
-    ("shirt", (0.70, 0.25, 0.25), 8.0),
-    ("trousers", (0.25, 0.30, 0.50), 8.0),
-    ("shirt_b", (0.25, 0.60, 0.35), 8.0),
-    ("trousers_b", (0.40, 0.35, 0.30), 8.0),
-    ("object", (0.85, 0.75, 0.20), 12.0),
+# Materials: index -> (name, base RGB in [0, 1], base frequency in cycles per metre, contrast in [0, 1]).
+# Clothes and skin are calmer than the room (real clothing is mostly smooth): a slow actor then changes
+# few pixels between frames, as in the paper's videos, while the room stays rich for matching.
+MATERIALS: tuple[tuple[str, tuple[float, float, float], float, float], ...] = (
+    ("floor", (0.62, 0.52, 0.40), 5.0, 1.0),
+    ("back_wall", (0.55, 0.62, 0.70), 4.0, 1.0),
+    ("left_wall", (0.70, 0.60, 0.55), 4.0, 1.0),
+    ("right_wall", (0.55, 0.68, 0.55), 4.0, 1.0),
+    ("ceiling", (0.75, 0.75, 0.72), 3.0, 1.0),
+    ("front_wall", (0.60, 0.58, 0.66), 3.0, 1.0),
+    ("furniture_a", (0.65, 0.45, 0.30), 6.0, 1.0),
+    ("furniture_b", (0.35, 0.45, 0.60), 6.0, 1.0),
+    ("furniture_c", (0.60, 0.60, 0.35), 6.0, 1.0),
+    ("skin", (0.85, 0.65, 0.52), 4.0, 0.25),
+    ("shirt", (0.70, 0.25, 0.25), 3.0, 0.45),
+    ("trousers", (0.25, 0.30, 0.50), 3.0, 0.4),
+    ("shirt_b", (0.25, 0.60, 0.35), 3.0, 0.45),
+    ("trousers_b", (0.40, 0.35, 0.30), 3.0, 0.4),
+    ("object", (0.85, 0.75, 0.20), 8.0, 0.6),
 )
-MATERIAL_INDEX = {name: i for i, (name, _, _) in enumerate(MATERIALS)}
+MATERIAL_INDEX = {m[0]: i for i, m in enumerate(MATERIALS)}
 
 LIGHT_DIR = np.array([0.35, 0.85, 0.40]) / np.linalg.norm([0.35, 0.85, 0.40])
 AMBIENT = 0.40
@@ -118,13 +120,16 @@ class Texture:
         detail = self.fbm(p, freq)  # colourful multi-scale variation
         lum = detail.mean(axis=1, keepdims=True)
         lum = 0.5 + 2.0 * (lum - 0.5)  # the channel mean has half a channel's spread: restore it
-        albedo = base * (0.2 + 1.6 * lum) + 0.6 * (detail - detail.mean(axis=1, keepdims=True))
+        contrast = np.array([m[3] for m in MATERIALS], dtype=np.float32)[material][:, None]
+        chroma = detail - detail.mean(axis=1, keepdims=True)
+        albedo = base * (1.0 + contrast * (1.6 * lum - 0.8)) + 0.6 * contrast * chroma
         # Sharp-edged spots at two scales, textured inside: corners and edges that SIFT locks onto.
         for k, (scale, level) in enumerate(((0.9, 0.64), (2.7, 0.67))):
             n = self.noise(p * (scale * freq[:, None]) + 101.0 + 37.0 * k)[:, k]
             edge = 1.5 * self.footprint * scale * freq  # about a pixel wide, in noise-value units
             spot = np.clip((n - level) / np.maximum(edge, 1e-3) + 0.5, 0.0, 1.0)[:, None]
             ink = (0.1 + 0.8 * self.blob_colours[material, k]) * (0.3 + 1.4 * lum)
+            spot = spot * contrast
             albedo = (1.0 - spot) * albedo + spot * ink
         return np.clip(albedo, 0.0, 1.0)
 
