@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,13 +27,9 @@ from typing import Any
 
 import numpy as np
 
-try:
-    from benchmarks.common import SHARED_DATA, write_report
-except ModuleNotFoundError:  # run as a script
-    import sys
-
+if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from benchmarks.common import SHARED_DATA, write_report
+from benchmarks.common import SHARED_DATA, write_report
 
 logger = logging.getLogger(__name__)
 
@@ -198,12 +196,15 @@ def main(argv: list[str] | None = None) -> None:
     if args.fresh and work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {"work": str(work)}
+    # The machine is shared: the load average says how much other work ran beside each part.
+    report: dict[str, Any] = {"work": str(work), "load_avg_1min": {"start": os.getloadavg()[0]}}
     t0 = time.perf_counter()
     if "rendered" not in skip:
         report["rendered"] = bench_rendered(work, args.scenario, 1280, 720, RATIOS_RENDERED)
+        report["load_avg_1min"]["after_rendered"] = os.getloadavg()[0]
     if "rendered_1080p" not in skip:
         big = bench_rendered(work, args.scenario, 1920, 1080, (1.0,))
+        report["load_avg_1min"]["after_rendered_1080p"] = os.getloadavg()[0]
         e = big["per_ratio"][0]
         report["rendered_1080p"] = {
             "cameras": 5,
@@ -223,6 +224,7 @@ def main(argv: list[str] | None = None) -> None:
         if (SHARED_DATA / "pose2sim_single").is_dir():
             at = tuple(int(v) for v in args.staleness_at.split(",") if v)
             report["real"] = bench_real(work, RATIOS_REAL, at, 0)
+            report["load_avg_1min"]["after_real"] = os.getloadavg()[0]
         else:
             report["real"] = {"status": "skipped", "reason": f"{SHARED_DATA / 'pose2sim_single'} is absent"}
     report["wall_s"] = round(time.perf_counter() - t0, 1)
