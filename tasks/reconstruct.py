@@ -229,10 +229,11 @@ def reconstruct_task(
             return prev
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    stages: dict[str, float] = {}  # filled as stages finish: a failure records how far it got
     try:
-        record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir))
+        record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir), stages)
     except ReconstructionFailed as exc:
-        record = TaskRecord(timestamp, float(r), "failed", exc.reason, resolved, {}, 0, 0, None, False,
+        record = TaskRecord(timestamp, float(r), "failed", exc.reason, resolved, stages, 0, 0, None, False,
                             details={"config_key": config.key(), **{k: _json_default(v) if isinstance(
                                 v, np.ndarray | np.generic) else v for k, v in exc.details.items()}})
         shutil.rmtree(tmp, ignore_errors=True)
@@ -272,10 +273,9 @@ def reconstruct_task_safe(
 
 
 def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config: ReconConfig, tmp: Path,
-         final: Path, out_dir: Path) -> TaskRecord:
+         final: Path, out_dir: Path, stages: dict[str, float]) -> TaskRecord:
     from . import sparse as sparse_mod
 
-    stages: dict[str, float] = {}
     details: dict[str, Any] = {"config_key": config.key(), "foreground": config.foreground}
     t_start = time.perf_counter()
     task = load_task(session, timestamp, r, config)
@@ -284,12 +284,16 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
                              int(next(iter(task.cameras.values())).height)]
 
     xyz_sparse = np.zeros((0, 3))
+    stages["sparse_s"] = 0.0  # stays 0 when the sparse stage is off
     if config.sparse or backend == "cuda":
         t = time.perf_counter()
-        sp = sparse_mod.triangulate_known_poses(
-            task.images, task.cameras, tmp / "work", max_features=config.sift_max_features,
-            min_tri_angle=config.min_tri_angle, num_threads=config.num_threads,
-        )
+        try:
+            sp = sparse_mod.triangulate_known_poses(
+                task.images, task.cameras, tmp / "work", max_features=config.sift_max_features,
+                min_tri_angle=config.min_tri_angle, num_threads=config.num_threads,
+            )
+        except (RuntimeError, ValueError) as exc:  # pycolmap reports its own failures as exceptions
+            raise ReconstructionFailed(timestamp, "sparse stage failed", error=str(exc)) from exc
         stages["sparse_s"] = time.perf_counter() - t
         xyz_sparse = sp.xyz
         shutil.move(str(sp.model_dir), str(tmp / "sparse"))
@@ -368,6 +372,8 @@ def _bbox(session: CaptureSession, config: ReconConfig) -> tuple[np.ndarray, np.
 
 def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[float, float],
                      config: ReconConfig, out_dir: Path, stages: dict[str, float], details: dict[str, Any]):
+    import cv2
+
     from .stereo import dense_cpu
 
     t = time.perf_counter()
@@ -386,6 +392,8 @@ def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[flo
         dense = dense_cpu(task.images, task.cameras, depth_range, config.stereo, masks, bbox)
     except ValueError as exc:
         raise ReconstructionFailed(task.timestamp, "no usable camera pair", error=str(exc)) from exc
+    except cv2.error as exc:
+        raise ReconstructionFailed(task.timestamp, "dense stage failed", error=str(exc)) from exc
     stages.update(dense.stages)
     stages["dense_s"] = time.perf_counter() - t
     details.update(pairs=[list(p) for p in dense.pairs], raw_points=dense.raw_points,
