@@ -123,7 +123,10 @@ def run_placements(client: Any, call: Callable[[int], tuple[Callable[..., Any], 
             for f in futures:
                 f.cancel()
             raise TimeoutError(f"tasks {names} not done after {timeout_s:.0f} s")
-        done, _ = wait(list(futures), timeout=min(poll_s, left), return_when="FIRST_COMPLETED")
+        try:
+            done, _ = wait(list(futures), timeout=min(poll_s, left), return_when="FIRST_COMPLETED")
+        except TimeoutError:  # distributed raises instead of returning the partial split
+            done = {f for f in futures if f.done()}
         for f in done:
             p = futures.pop(f)
             if f.status == "error":

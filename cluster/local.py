@@ -64,8 +64,7 @@ def local_cluster(inventory: Inventory, *, prefect_api_url: str | None = None, d
     entries: list[ServerSpec | DDSpec] = [*inventory.servers, inventory.dd]
     workers = {e.name: worker_spec(e, prefect_api_url) for e in entries if only is None or e.name in only}
     scheduler = {"cls": Scheduler, "options": {
-        "host": "127.0.0.1", "port": 0, "dashboard": dashboard,
-        **({} if dashboard else {"dashboard_address": None}),
+        "host": "127.0.0.1", "port": 0, "dashboard": dashboard, "dashboard_address": "127.0.0.1:0",
     }}
     logger.info("starting local cluster: %s",
                 ", ".join(f"{n} {w['options']['resources']}" for n, w in workers.items()))

@@ -67,6 +67,7 @@ class PrefectServer:
         """Stop the server if this process started it (the runs stay in ``home``'s database)."""
         if self.process is None or self.process.poll() is not None:
             return
+        flush_logs()
         self.process.terminate()
         try:
             self.process.wait(timeout=20)
@@ -74,6 +75,14 @@ class PrefectServer:
             self.process.kill()
             self.process.wait(timeout=10)
         (self.home / STATE_FILE).unlink(missing_ok=True)
+
+
+def flush_logs() -> None:
+    """Send the run logs Prefect still buffers, before the server they go to stops."""
+    with contextlib.suppress(Exception):
+        from prefect.logging.handlers import APILogHandler
+
+        APILogHandler.flush()
 
 
 def _prefect_exe() -> str:

@@ -50,3 +50,12 @@ def reconstruct(session_path: str, timestamp: int, r: float, out_dir: str, backe
 def noop(i: int = 0) -> int:
     """The empty task of the overhead benchmark."""
     return i
+
+
+def warm() -> str:
+    """Import the heavy libraries once per worker process, so the first task's time is its own."""
+    import open3d  # noqa: F401
+    import pycolmap  # noqa: F401
+    from edgerecon.tasks import difference, quality, reconstruct  # noqa: F401
+
+    return "warm"

@@ -1,0 +1,230 @@
+"""One optimisation epoch as its own Prefect flow run (``walk/epoch-7``), paper Fig. 6 and Sec. 5.4.
+
+In epoch t the flow: assigns the selected tasks of window t (P4, ``controller.assign``) and pins them to
+the servers as Dask resource restrictions; WHILE they reconstruct, plans d and r of epoch t+1 in advance
+(P3, ``controller.plan``) and runs the DD of window t+1 on the DD worker; then scores window t against the
+references and lets the controller observe it. Each stage is one Prefect task (run in the flow's process);
+the reconstructions fan out as plain Dask tasks (``cluster.dispatch``), because a Prefect task run per
+reconstruction would cost ~130 ms of orchestration each on these machines.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, is_dataclass
+from typing import Any
+
+from edgerecon.cluster import dispatch
+from edgerecon.cluster import plan as cplan
+from prefect import flow, get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+
+from . import work
+from .artifacts import epoch_artifacts
+from .control import NO_DD, NOT_PIPELINED
+from .state import RUNS, RunState, progress
+
+
+def _plain(obj: Any) -> dict[str, Any]:
+    return asdict(obj) if is_dataclass(obj) and not isinstance(obj, type) else dict(obj)
+
+
+def _stage(**kw: Any) -> Any:
+    return task(cache_policy=NO_CACHE, persist_result=False, **kw)
+
+
+@_stage(name="plan")
+def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
+    """P3 in advance for ``epoch`` (d, r, window size, expected quality, x, Z, Q)."""
+    st = RUNS[run_key]
+    t0 = time.perf_counter()
+    with st.lock:
+        p = st.controller.plan(epoch)
+    st.plans[epoch] = p
+    return {**_plain(p), "stage_s": time.perf_counter() - t0}
+
+
+@_stage(name="assign")
+def assign_stage(run_key: str, epoch: int, n_selected: int, window_size: int) -> dict[str, Any]:
+    """P4 over the live servers for the ``n_selected`` tasks the DD actually selected."""
+    st = RUNS[run_key]
+    t0 = time.perf_counter()
+    live = dispatch.live_server_names(st.client)
+    with st.lock:
+        a = st.controller.assign(epoch, n_selected, servers=live, window_size=window_size)
+    return {**_plain(a), "live": live, "stage_s": time.perf_counter() - t0}
+
+
+def _dd(st: RunState, timestamps: list[int], d: float, reference_ts: int | None) -> dict[str, Any]:
+    cap = sum(s.x_max for s in st.inventory.servers if s.name in dispatch.live_server_names(st.client))
+    if st.strategy in NO_DD:  # no difference detector: every task of the window runs
+        now = time.time()
+        sel = {"selected": list(timestamps), "scores": {}, "consumed": list(timestamps),
+               "reference_ts": timestamps[-1], "threshold": 0.0, "decode_s": 0.0, "diff_s": 0.0}
+        return {**sel, "dd": {"worker": None, "start": now, "end": now, "compute_s": 0.0}}
+    fut = dispatch.submit_dd(st.client, work.dd_window, st.session_path, timestamps, float(d), reference_ts,
+                             max(1, cap))
+    out = fut.result(timeout=st.task_timeout_s)
+    sel = out.pop("value")
+    return {**sel, "dd": out}
+
+
+@_stage(name="difference-detector")
+def detect_stage(run_key: str, epoch: int, timestamps: list[int], d: float,
+                 reference_ts: int | None) -> dict[str, Any]:
+    """The DD of window ``epoch`` on the DD worker: which of ``timestamps`` differ by more than d."""
+    st = RUNS[run_key]
+    t0 = time.perf_counter()
+    sel = _dd(st, timestamps, d, reference_ts)
+    get_run_logger().info("DD window %d at d=%.4f: %d of %d tasks selected", epoch, d, len(sel["selected"]),
+                          len(sel["consumed"]))
+    progress("dd", epoch=epoch, selected=len(sel["selected"]), consumed=len(sel["consumed"]))
+    return {**sel, "stage_s": time.perf_counter() - t0}
+
+
+@_stage(name="reconstruct")
+def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
+                      x: dict[str, int]) -> dict[str, Any]:
+    """Reconstruct ``timestamps`` at ratio r on the servers x names (one resource unit per task).
+
+    Orphans of a lost server are re-planned over the live ones (P4 again). Returns per-task records
+    (worker, start, end, status, cloud, reused) and the re-plans.
+    """
+    st = RUNS[run_key]
+    log = get_run_logger()
+    t0 = time.perf_counter()
+
+    def call(ts: int) -> tuple[Any, tuple, dict]:
+        return work.reconstruct, (st.session_path, ts, r, st.out_dir, st.backend, st.preset), {}
+
+    def replan(live: list[str], orphans: list[int]) -> dict[str, int]:
+        with st.lock:
+            a = _plain(st.controller.assign(epoch, len(orphans), servers=live, window_size=len(timestamps)))
+        log.warning("re-planned %d tasks over %s: x=%s", len(orphans), live, a["x"])
+        return dict(a["x"])
+
+    pl = cplan.placements(x, timestamps)
+    res = dispatch.run_placements(st.client, call, pl, replan, timeout_s=st.task_timeout_s * max(1, len(pl)))
+    records = []
+    for ts in sorted(res.results):
+        out = res.results[ts]
+        rec = dict(out.get("value") or {"timestamp": ts, "r": r, "status": "failed",
+                                         "reason": out.get("error"), "cloud": None, "reused": False})
+        rec.update(epoch=epoch, server=out.get("server"), worker=out.get("worker"), start=out.get("start"),
+                   end=out.get("end"), compute_s=out.get("compute_s"),
+                   emulated_delay_s=out.get("emulated_delay_s"))
+        records.append(rec)
+        progress("task", epoch=epoch, timestamp=ts, status=rec["status"])
+    failed = [r_["timestamp"] for r_ in records if r_["status"] != "ok"]
+    if failed:
+        log.warning("epoch %d: tasks %s failed: %s", epoch, failed,
+                    {r_["timestamp"]: r_.get("reason") for r_ in records if r_["status"] != "ok"})
+    return {"records": sorted(records, key=lambda q: q["timestamp"]), "replans": res.replans,
+            "stage_s": time.perf_counter() - t0}
+
+
+@_stage(name="score")
+def score_stage(run_key: str, epoch: int, window: list[int], clouds: dict[int, str | None]) -> dict[str, Any]:
+    """Observed quality of window ``epoch`` (mean F-score, skipped tasks scored with the last cloud)."""
+    from edgerecon.tasks.errors import SessionError
+    from edgerecon.tasks.quality import reference_cloud, window_quality
+
+    st = RUNS[run_key]
+    t0 = time.perf_counter()
+    if st.tau is None:
+        return {"quality": None, "scores": {}, "reason": "no references", "stage_s": time.perf_counter() - t0}
+    try:
+        wq = window_quality(window, clouds, lambda ts: reference_cloud(st.session, ts), st.tau,
+                            previous=st.previous_cloud)
+    except SessionError as exc:
+        return {"quality": None, "scores": {}, "reason": str(exc), "stage_s": time.perf_counter() - t0}
+    return {"quality": wq.mean, "scores": {int(k): v for k, v in wq.scores.items()},
+            "stage_s": time.perf_counter() - t0}
+
+
+@_stage(name="observe")
+def observe_stage(run_key: str, epoch: int, obs: dict[str, Any]) -> dict[str, Any]:
+    """The controller observes epoch ``epoch`` (corrects Q with the observed quality, refits S and A)."""
+    from edgerecon.models.controller import Observation
+
+    st = RUNS[run_key]
+    t0 = time.perf_counter()
+    with st.lock:
+        rec = st.controller.observe(epoch, Observation(**obs))
+    return {**_plain(rec), "stage_s": time.perf_counter() - t0}
+
+
+def _span(records: list[dict[str, Any]]) -> dict[str, float]:
+    """Seconds each server spent on its batch (first start to last end), paper's C_k."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        if r.get("start") is not None:
+            by.setdefault(str(r["server"]), []).append(r)
+    return {k: max(q["end"] for q in v) - min(q["start"] for q in v) for k, v in by.items()}
+
+
+@flow(name="epoch", flow_run_name="{session_name}/epoch-{epoch}", validate_parameters=False,
+      persist_result=False)
+def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
+    """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
+    st = RUNS[run_key]
+    log = get_run_logger()
+    t_start = time.time()
+    plan = _plain(st.plans[epoch])
+    boot_s = 0.0
+    if st.selection is None:  # the first window: no earlier epoch ran its DD in advance
+        window = st.timestamps[st.next_index: st.next_index + max(1, int(plan["window_size"]))]
+        st.selection = detect_stage(run_key, epoch, window, float(plan["d"]), None)
+        boot_s = st.selection["stage_s"]
+    sel = st.selection
+    st.next_index = st.timestamps.index(sel["consumed"][-1]) + 1
+    selected, window = list(sel["selected"]), list(sel["consumed"])
+    progress("epoch", epoch=epoch, selected=len(selected), window=len(window))
+    assign = assign_stage(run_key, epoch, len(selected), len(window))
+    rec_f = reconstruct_stage.submit(run_key, epoch, selected, float(plan["r"]), dict(assign["x"]))
+    next_plan, dd_next = None, None
+    if st.remaining > 0:
+        next_plan = plan_stage(run_key, epoch + 1)  # in advance: before epoch t is observed (Sec. 5.1)
+        nxt = st.timestamps[st.next_index: st.next_index + max(1, int(next_plan["window_size"]))]
+        if st.strategy in NOT_PIPELINED:
+            rec_f.wait()
+        ref = int(sel["reference_ts"])
+        dd_next = detect_stage.submit(run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+    recon = rec_f.result()
+    st.selection = dd_next.result() if dd_next is not None else None
+    records = recon["records"]
+    clouds = {int(q["timestamp"]): (q["cloud"] if q["status"] == "ok" else None) for q in records}
+    score = score_stage(run_key, epoch, window, clouds)
+    oks = [q for q in records if q["status"] == "ok"]
+    if oks:
+        last = max(oks, key=lambda q: q["timestamp"])
+        st.previous_cloud = (int(last["timestamp"]), str(last["cloud"]))
+    server_times = _span(records)
+    alpha = max(server_times.values(), default=0.0)
+    beta = (st.selection["dd"]["end"] - st.selection["dd"]["start"]) if st.selection else 0.0
+    obs = {"window_size": len(window), "n_selected": len(selected), "quality": score["quality"],
+           "server_times": server_times, "dd_time_s": float(sel["dd"].get("compute_s") or 0.0)}
+    observed = observe_stage(run_key, epoch, obs)
+    critical = (boot_s + assign["stage_s"] + score["stage_s"] + observed["stage_s"]
+                + max(recon["stage_s"], (next_plan or {}).get("stage_s", 0.0)
+                      + (st.selection or {}).get("stage_s", 0.0)))
+    row = {
+        "epoch": epoch, "d": plan["d"], "r": plan["r"], "x": dict(assign["x"]), "planned_x": plan.get("x"),
+        "window": len(window), "selected": len(selected), "skipped": len(window) - len(selected),
+        "window_first": window[0], "window_last": window[-1],
+        "predicted_quality": plan.get("expected_quality"), "observed_quality": score["quality"],
+        "Q": plan.get("Q"), "Q_after": observed.get("Q_after"), "Z": assign.get("Z"),
+        "long_term_quality": observed.get("long_term_quality"), "server_times_s": server_times,
+        "alpha_s": alpha,
+        "dd_next_s": beta, "idle_s": abs(alpha - beta) if st.selection else 0.0,
+        "reused": sum(1 for q in records if q.get("reused")), "failed": sum(1 for q in records
+                                                                               if q["status"] != "ok"),
+        "replans": recon["replans"], "critical_path_s": critical,
+        "start": t_start, "end": time.time(),
+    }
+    st.epochs.append(row)
+    st.tasks.extend(records)
+    epoch_artifacts(st.name, row, records)
+    log.info("epoch %d: d=%.4f r=%.2f x=%s selected %d/%d quality %s (predicted %s)", epoch, plan["d"],
+             plan["r"], row["x"], len(selected), len(window), score["quality"], plan.get("expected_quality"))
+    return row

@@ -1,0 +1,121 @@
+"""Running a session from the terminal: directly in this process or through a served deployment, with a
+rich progress bar, and the summary printed at the end. Used by `edgerecon demo` and `edgerecon run`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from .prefect_server import PrefectServer
+from .state import PROGRESS_HOOKS
+
+DEPLOYMENT = "edgerecon"  # `edgerecon serve` serves the session flow under this name
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+
+
+def run_direct(params: dict[str, Any], console: Console) -> tuple[str, dict[str, Any] | None]:
+    """Run the session flow in this process with progress bars; returns (flow run id, totals)."""
+    from .session_flow import session_flow
+
+    bars = _progress()
+    ids: dict[str, Any] = {}
+
+    def hook(event: str, info: dict[str, Any]) -> None:
+        if event == "session":
+            ids["tasks"] = bars.add_task(f"{info['name']}: tasks covered", total=info["tasks"])
+        elif event == "epoch":
+            if "recon" in ids:
+                bars.remove_task(ids["recon"])
+            ids["recon"] = bars.add_task(f"epoch {info['epoch']}: reconstructions", total=info["selected"])
+            bars.advance(ids["tasks"], info["window"])
+        elif event == "task" and "recon" in ids:
+            bars.advance(ids["recon"])
+
+    PROGRESS_HOOKS.append(hook)
+    try:
+        with bars:
+            state = session_flow(**params, return_state=True)
+    finally:
+        PROGRESS_HOOKS.remove(hook)
+    run_id = str(state.state_details.flow_run_id)
+    totals = state.result(raise_on_failure=False) if state.is_completed() else None
+    if not state.is_completed():
+        console.print(f"[red]session flow run ended {state.type.value}: {state.message}[/red]")
+    return run_id, totals if isinstance(totals, dict) else None
+
+
+async def _deployment_ready(name: str) -> Any:
+    from prefect.client.orchestration import get_client
+    from prefect.exceptions import ObjectNotFound
+
+    async with get_client() as client:
+        try:
+            dep = await client.read_deployment_by_name(f"session/{name}")
+        except ObjectNotFound:
+            return None
+        status = getattr(dep, "status", None)
+        return dep if status is None or str(getattr(status, "value", status)).upper() == "READY" else None
+
+
+def served_deployment(name: str = DEPLOYMENT) -> Any:
+    """The served ``session/<name>`` deployment if one is ready (a `serve` process polls it), else None."""
+    import asyncio
+
+    return asyncio.run(_deployment_ready(name))
+
+
+def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: float = 1.0
+                 ) -> tuple[str, dict[str, Any] | None]:
+    """Trigger one run of the served deployment and follow it until it ends; returns (id, totals)."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterName
+    from prefect.deployments import run_deployment
+
+    fr = run_deployment(f"session/{name}", parameters=params, timeout=0)
+    console.print(f"triggered flow run {fr.name} of deployment session/{name}")
+    with _progress() as bars, get_client(sync_client=True) as client:
+        bar = bars.add_task("epochs finished", total=None)
+        while True:
+            run = client.read_flow_run(fr.id)
+            prefix = f"{run.name.split('/')[0]}/epoch-"
+            flt = FlowRunFilter(name=FlowRunFilterName(like_=prefix))
+            epochs = client.read_flow_runs(flow_run_filter=flt)
+            done = [e for e in epochs if e.start_time and run.start_time and e.start_time >= run.start_time
+                    and e.state and e.state.is_final()]
+            bars.update(bar, completed=len(done))
+            if run.state and run.state.is_final():
+                break
+            time.sleep(poll_s)
+    report = Path(params["out"]) / "report.json"
+    ok = run.state.is_completed() and report.exists()
+    totals = json.loads(report.read_text())["totals"] if ok else None
+    if not run.state.is_completed():
+        console.print(f"[red]flow run {run.name} ended {run.state.type.value}: {run.state.message}[/red]")
+    return str(fr.id), totals
+
+
+def print_summary(console: Console, server: PrefectServer, run_id: str, out: Path,
+                  totals: dict[str, Any] | None) -> None:
+    """The report's summary and where the runs are in the UI."""
+    if totals:
+        q, gap = totals.get("long_term_quality"), totals.get("abs_quality_gap")
+        console.print(
+            f"[bold]report[/bold] {out / 'report.json'}: {totals['epochs']} epochs, {totals['tasks']} tasks, "
+            f"{totals['selected']} selected, {totals['reconstructed']} reconstructed "
+            f"({totals['reused']} reused, {totals['failed']} failed) in {totals['total_time_s']:.1f} s; "
+            f"long-term quality {('n/a' if q is None else f'{q:.3f}')}, |Â - A| "
+            f"{('n/a' if gap is None else f'{gap:.3f}')}, "
+            f"orchestration {totals['orchestration_share']:.1%} of the session's time")
+    console.print(f"clouds: {out / 'tasks'}/<timestamp>/r<r>/cloud.ply   plot: {out / 'convergence.png'}")
+    console.print(f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
+                  f"artifacts under {server.ui_url}/artifacts)")
+    console.print(f"runs are stored in PREFECT_HOME={server.home}; to browse them later: "
+                  f"PREFECT_HOME={server.home} prefect server start")

@@ -1,0 +1,163 @@
+"""The ``session`` flow: one capture session, epoch after epoch, each epoch its own flow run.
+
+Parameters are validated by Prefect (pydantic) from the signature. Outputs go to ``out``: one PLY per
+reconstructed task (``tasks/<ts>/r<r>/cloud.ply``), ``report.json`` and ``convergence.png``. Running
+again with the same ``out`` resumes: finished reconstructions are reused, and the report counts them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+import tomllib
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from edgerecon.cluster import dispatch
+from edgerecon.cluster.inventory import Inventory, load_inventory
+from prefect import flow, get_run_logger
+from prefect.runtime import flow_run
+from pydantic import Field
+
+from . import work
+from .artifacts import convergence_plot, session_summary
+from .control import make_controller
+from .epoch import epoch_flow, plan_stage
+from .state import RUNS, RunState, progress
+
+Strategy = Literal["arbitrary", "fixed", "baseline", "traditional"]
+FLOW_NAME = "session"
+
+
+def session_name(manifest: str | Path) -> str:
+    """The ``name`` of a session manifest (or folder) without opening its frames."""
+    p = Path(manifest)
+    p = p / "session.toml" if p.is_dir() else p
+    try:
+        return str(tomllib.loads(p.read_text()).get("name") or p.parent.name)
+    except (OSError, tomllib.TOMLDecodeError):
+        return p.parent.name or "session"
+
+
+def _run_name() -> str:
+    params = flow_run.parameters
+    return f"{session_name(params['session'])}/{params.get('strategy', 'arbitrary')}"
+
+
+@contextlib.contextmanager
+def cluster_client(inv: Inventory, scheduler: str | None, prefect_api_url: str | None) -> Iterator[Any]:
+    """A distributed ``Client``: to ``scheduler`` if given, to the inventory's scheduler if it names one,
+    else to an embedded local cluster started from the inventory (closed afterwards)."""
+    from distributed import Client
+    from edgerecon.cluster.local import local_cluster
+
+    address = scheduler or (None if inv.is_local else inv.scheduler_address)
+    if address:
+        with Client(address, security=inv.security(), timeout="30s") as client:
+            yield client
+        return
+    with local_cluster(inv, prefect_api_url=prefect_api_url) as cluster, Client(cluster) as client:
+        yield client
+
+
+def _api_url() -> str | None:
+    from prefect.settings import PREFECT_API_URL
+
+    return PREFECT_API_URL.value() or None
+
+
+@flow(name=FLOW_NAME, flow_run_name=_run_name, persist_result=False)
+def session_flow(
+    session: str,
+    out: str,
+    A: Annotated[float, Field(gt=0, le=1)] = 0.85,
+    V: Annotated[float, Field(ge=0)] = 3.0,
+    strategy: Strategy = "arbitrary",
+    window_max: Annotated[int, Field(ge=1)] = 50,
+    inventory: str | None = None,
+    scheduler: str | None = None,
+    preset: str | None = "fast",
+    backend: str = "auto",
+    task_timeout_s: Annotated[float, Field(gt=0)] = 600.0,
+    max_epochs: Annotated[int | None, Field(ge=1)] = None,
+) -> dict[str, Any]:
+    """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
+    at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
+    report's totals."""
+    from edgerecon.tasks.quality import default_tau
+    from edgerecon.tasks.session import CaptureSession
+
+    log = get_run_logger()
+    sess = CaptureSession.open(session)
+    inv = load_inventory(inventory)
+    out_dir = Path(out).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tau = default_tau(sess) if sess.reference is not None else None
+    timestamps = list(sess.timestamps)
+    t_cluster = time.perf_counter()
+    with cluster_client(inv, scheduler, _api_url()) as client:
+        dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+        client.run(work.warm)  # imports on every worker now, not inside the first task's time
+        cluster_s = time.perf_counter() - t_cluster
+        ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
+                              total_tasks=len(timestamps))
+        key = str(flow_run.id or uuid.uuid4())
+        st = RunState(key=key, name=sess.name, session_path=str(sess.manifest_path or session),
+                      out_dir=str(out_dir), strategy=strategy, client=client, controller=ctl, inventory=inv,
+                      session=sess, timestamps=timestamps, tau=tau, preset=preset, backend=backend,
+                      task_timeout_s=task_timeout_s)
+        RUNS[key] = st
+        try:
+            log.info("session %s: %d tasks, strategy %s, A=%s V=%s, servers %s, output %s", sess.name,
+                     len(timestamps), strategy, A, V, inv.server_names, out_dir)
+            progress("session", name=sess.name, tasks=len(timestamps))
+            t0 = time.perf_counter()
+            epoch = 1
+            plan_stage(key, epoch)
+            while True:
+                t_e = time.perf_counter()
+                row = epoch_flow(sess.name, epoch, key)
+                row["epoch_wall_s"] = time.perf_counter() - t_e
+                row["orchestration_s"] = max(0.0, row["epoch_wall_s"] - row["critical_path_s"])
+                if st.selection is None or (max_epochs is not None and epoch >= max_epochs):
+                    break
+                epoch += 1
+            total = time.perf_counter() - t0
+        finally:
+            RUNS.pop(key, None)
+    report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    plot = convergence_plot(report, out_dir / "convergence.png")
+    session_summary(report, plot)
+    t = report["totals"]
+    log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
+             sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
+             t["long_term_quality"], A)
+    return t
+
+
+def build_report(st: RunState, *, A: float, V: float, total_time_s: float, cluster_start_s: float
+                 ) -> dict[str, Any]:
+    """``report.json``: parameters, per-epoch rows, per-task records and the totals."""
+    ep = st.epochs
+    obs = [(e["observed_quality"], e["window"]) for e in ep if e["observed_quality"] is not None]
+    ltq = sum(q * n for q, n in obs) / sum(n for _, n in obs) if obs else None
+    ok = [t for t in st.tasks if t["status"] == "ok"]
+    orch = sum(e.get("orchestration_s", 0.0) for e in ep)
+    totals = {
+        "total_time_s": total_time_s, "cluster_start_s": cluster_start_s, "epochs": len(ep),
+        "tasks": sum(e["window"] for e in ep), "selected": sum(e["selected"] for e in ep),
+        "reconstructed": len(ok), "reused": sum(1 for t in st.tasks if t.get("reused")),
+        "failed": len(st.tasks) - len(ok), "long_term_quality": ltq,
+        "abs_quality_gap": None if ltq is None else abs(ltq - A),
+        "mean_r": sum(t["r"] for t in ok) / len(ok) if ok else None,
+        "orchestration_s": orch, "orchestration_share": orch / total_time_s if total_time_s > 0 else 0.0,
+        "idle_s": sum(e.get("idle_s", 0.0) for e in ep),
+    }
+    return {"session": st.name, "session_path": st.session_path, "out": st.out_dir, "strategy": st.strategy,
+            "A": A, "V": V, "servers": [s.name for s in st.inventory.servers], "tau": st.tau,
+            "flow_run_id": str(flow_run.id) if flow_run.id else None, "totals": totals, "epochs": ep,
+            "tasks": st.tasks}

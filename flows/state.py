@@ -1,0 +1,50 @@
+"""What one running session keeps between its epoch flow runs (in the flow's process, never on workers).
+
+Prefect tasks and subflows receive only the run's key (a string) and plain values: Prefect walks task
+parameters (dataclasses included) to resolve futures, and a Dask client or a controller is no parameter.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+RUNS: dict[str, RunState] = {}
+# Callbacks (event, info) the CLI registers to draw progress bars; called from the flow's threads.
+PROGRESS_HOOKS: list[Callable[[str, dict[str, Any]], None]] = []
+
+
+@dataclass
+class RunState:
+    key: str
+    name: str
+    session_path: str
+    out_dir: str
+    strategy: str
+    client: Any
+    controller: Any
+    inventory: Any
+    session: Any
+    timestamps: list[int]
+    tau: float | None
+    preset: str | None
+    backend: str
+    task_timeout_s: float
+    next_index: int = 0
+    selection: dict[str, Any] | None = None
+    plans: dict[int, Any] = field(default_factory=dict)
+    previous_cloud: tuple[int, str] | None = None
+    epochs: list[dict[str, Any]] = field(default_factory=list)
+    tasks: list[dict[str, Any]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def remaining(self) -> int:
+        return len(self.timestamps) - self.next_index
+
+
+def progress(event: str, **info: Any) -> None:
+    for hook in list(PROGRESS_HOOKS):
+        hook(event, info)
