@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
+import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -138,7 +140,8 @@ def _scene(mesh: MeshSet):
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
-        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
     )
     return scene
 
@@ -149,7 +152,7 @@ def cast(mesh: MeshSet, cam: Camera, u: np.ndarray, v: np.ndarray, scene=None) -
 
     scene = scene if scene is not None else _scene(mesh)
     rays = _rays(cam, np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    ans = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
     t_hit = ans["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t_hit)
     prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
@@ -226,25 +229,42 @@ def _same_render(out_dir: Path, params: RenderParams) -> bool:
     )
 
 
-def _prepare(out_dir: Path, overwrite: bool) -> None:
-    """Clear what an earlier render wrote; refuse to clobber a folder that is not a render."""
+_OURS = ("frames", "gt", "session.toml", "render.json")
+
+
+def _check_target(out_dir: Path, overwrite: bool) -> None:
+    """Refuse a target that is a file, or a folder holding session files that no render wrote."""
     if out_dir.exists() and not out_dir.is_dir():
         raise FileExistsError(f"{out_dir} exists and is not a folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ours = {"frames", "gt", "session.toml", "render.json"}
-    others = sorted(p.name for p in out_dir.iterdir() if p.name not in ours)
-    is_render = (out_dir / "render.json").is_file()
-    if any((out_dir / n).exists() for n in ours) and not (is_render or overwrite):
-        raise FileExistsError(
-            f"{out_dir} holds files that no render wrote; pass overwrite=True to replace them"
-        )
-    if others:
-        logger.info("leaving unrelated files in %s alone: %s", out_dir, others)
-    (out_dir / "render.json").unlink(missing_ok=True)  # written last: marks a complete render
-    for name in ("frames", "gt"):
-        if (out_dir / name).exists():
-            shutil.rmtree(out_dir / name)
-    (out_dir / "session.toml").unlink(missing_ok=True)
+    if out_dir.is_dir() and not overwrite and not (out_dir / "render.json").is_file():
+        foreign = [n for n in _OURS if (out_dir / n).exists()]
+        if foreign:
+            raise FileExistsError(
+                f"{out_dir} holds {foreign} that no render wrote; pass overwrite=True to replace them"
+            )
+
+
+def _publish(tmp: Path, out_dir: Path, params: RenderParams) -> None:
+    """Move a finished render from tmp into out_dir. A rename is atomic when out_dir is absent or
+    empty, so two processes rendering the same session at once both end with a complete one."""
+    try:
+        os.rename(tmp, out_dir)
+        return
+    except OSError:
+        pass
+    if _same_render(out_dir, params):  # someone else just published the same render
+        shutil.rmtree(tmp)
+        return
+    (out_dir / "render.json").unlink(missing_ok=True)  # moved last: marks a complete render
+    for name in _OURS:
+        old = out_dir / name
+        if old.is_dir():
+            shutil.rmtree(old)
+        elif old.exists():
+            old.unlink()
+    for name in _OURS:
+        os.replace(tmp / name, out_dir / name)
+    tmp.rmdir()
 
 
 def render_session(
@@ -264,8 +284,9 @@ def render_session(
     """Render `scenario` (one of SCENARIOS) into out_dir and return the path of its session.toml.
 
     Motion is a function of t = ts / fps seconds. If out_dir already holds a complete render with the
-    same parameters it is returned untouched unless overwrite. Raises ValueError for an unknown
-    scenario or a bad parameter, FileExistsError if out_dir holds session files no render wrote.
+    same parameters it is returned untouched unless overwrite. The render is written to a temporary
+    sibling folder and moved in when complete. Raises ValueError for an unknown scenario or a bad
+    parameter, FileExistsError if out_dir holds session files that no render wrote (unless overwrite).
     """
     params = RenderParams(
         scenario, cameras, timestamps, width, height, float(fps), seed, float(spacing_deg), float(gt_voxel)
@@ -275,35 +296,15 @@ def render_session(
     if not overwrite and _same_render(out_dir, params):
         logger.info("%s already holds this render; not re-rendering", out_dir)
         return out_dir / "session.toml"
-    _prepare(out_dir, overwrite)
-    cams = rig_cameras(cameras, width, height, spacing_deg)
-    footprint = RIG_RADIUS / cams[0].K[0, 0]
-    texture = Texture.from_seed(seed, footprint)
-    static = _static_mesh(scenario)
-    static_scene = _scene(static)
-    gt = StaticGroundTruth(gt_voxel)
-    base_images, base_depth = [], []
-    vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
-    for cam in cams:
-        hits = cast(static, cam, uu, vv, static_scene)
-        if not hits.hit.all():
-            raise RuntimeError(f"{cam.id}: {int((~hits.hit).sum())} rays leave the closed room")
-        rgb = colour_hits(texture, hits)
-        base_images.append(to_bgr8(rgb).reshape(height, width, 3))
-        base_depth.append(hits.depth)
-        gt.add_camera(hits.points, rgb)
-    gt.finish()
-    for cam in cams:
-        (out_dir / "frames" / cam.id).mkdir(parents=True, exist_ok=True)
-    (out_dir / "gt").mkdir(exist_ok=True)
-    for ts in range(timestamps):
-        _render_timestamp(out_dir, params, ts, cams, texture, gt, base_images, base_depth)
-    manifest = out_dir / "session.toml"
-    all_depths = np.concatenate([d.ravel() for d in base_depth])
-    manifest.write_text(_manifest_text(params, cams, (float(all_depths.min()), float(all_depths.max()))))
-    (out_dir / "render.json").write_text(
-        json.dumps({"params": asdict(params), "footprint_m": footprint}, indent=2)
-    )
+    _check_target(out_dir, overwrite)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.rendering-", dir=out_dir.parent))
+    try:
+        _render_into(tmp, params)
+        _publish(tmp, out_dir, params)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
     logger.info(
         "rendered %s: %d cameras x %d timestamps at %dx%d into %s",
         scenario,
@@ -313,7 +314,41 @@ def render_session(
         height,
         out_dir,
     )
-    return manifest
+    return out_dir / "session.toml"
+
+
+def _render_into(out_dir: Path, params: RenderParams) -> None:
+    """Write the whole session (frames, gt, session.toml, render.json last) into an empty folder."""
+    p = params
+    cams = rig_cameras(p.cameras, p.width, p.height, p.spacing_deg)
+    footprint = RIG_RADIUS / cams[0].K[0, 0]
+    texture = Texture.from_seed(p.seed, footprint)
+    static = _static_mesh(p.scenario)
+    static_scene = _scene(static)
+    gt = StaticGroundTruth(p.gt_voxel)
+    base_images, base_depth = [], []
+    vv, uu = np.mgrid[0 : p.height, 0 : p.width].astype(np.float64)
+    for cam in cams:
+        hits = cast(static, cam, uu, vv, static_scene)
+        if not hits.hit.all():
+            raise RuntimeError(f"{cam.id}: {int((~hits.hit).sum())} rays leave the closed room")
+        rgb = colour_hits(texture, hits)
+        base_images.append(to_bgr8(rgb).reshape(p.height, p.width, 3))
+        base_depth.append(hits.depth)
+        gt.add_camera(hits.points, rgb)
+    gt.finish()
+    for cam in cams:
+        (out_dir / "frames" / cam.id).mkdir(parents=True, exist_ok=True)
+    (out_dir / "gt").mkdir(exist_ok=True)
+    for ts in range(p.timestamps):
+        _render_timestamp(out_dir, p, ts, cams, texture, gt, base_images, base_depth)
+    all_depths = np.concatenate([d.ravel() for d in base_depth])
+    (out_dir / "session.toml").write_text(
+        _manifest_text(p, cams, (float(all_depths.min()), float(all_depths.max())))
+    )
+    (out_dir / "render.json").write_text(
+        json.dumps({"params": asdict(p), "footprint_m": footprint}, indent=2)
+    )
 
 
 def _render_timestamp(

@@ -59,7 +59,10 @@ class StaticGroundTruth:
         self._pts: list[np.ndarray] = []
         self._col: list[np.ndarray] = []
         self._local: list[np.ndarray] = []  # per camera: pixel -> index into that camera's voxels
-        self.points = self.colours = self.pixel_voxel = self.counts = np.zeros(0)
+        self.points: np.ndarray = np.zeros((0, 3))
+        self.colours: np.ndarray = np.zeros((0, 3), dtype=np.float32)
+        self.pixel_voxel: np.ndarray = np.zeros(0, dtype=np.int64)
+        self.counts: np.ndarray = np.zeros(0, dtype=np.int64)
 
     def add_camera(self, points: np.ndarray, colours: np.ndarray) -> None:
         """All pixels' hit points (H*W, 3) of one camera, row-major, with RGB in [0, 1]."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import numpy as np
 
@@ -77,7 +78,9 @@ def _unit_cylinder() -> tuple[np.ndarray, np.ndarray]:
     return np.stack([v[:, 0], -(v[:, 2] + 0.5), v[:, 1]], axis=1), np.asarray(m.triangles)
 
 
-def _shape(kind: str, size: tuple[float, float, float], centre: tuple[float, float, float]) -> tuple:
+def _shape(
+    kind: str, size: tuple[float, float, float], centre: tuple[float, float, float]
+) -> tuple[np.ndarray, np.ndarray]:
     verts, tris = {"box": _unit_box, "sphere": _unit_sphere, "cylinder": _unit_cylinder}[kind]()
     return verts * np.asarray(size) + np.asarray(centre), tris
 
@@ -209,7 +212,7 @@ def hand_position(pose: Pose, side: int) -> np.ndarray:
     return (m @ np.array([0.0, -0.3, 0.0, 1.0]))[:3]
 
 
-def _gait(distance: float, speed_frac: float, phase0: float) -> dict[str, tuple[float, float]]:
+def _gait(distance: float, speed_frac: float, phase0: float) -> dict[str, Any]:
     """Leg and arm swing for a walker who has covered `distance` metres (stride 1.3 m)."""
     ph = 2.0 * np.pi * distance / 1.3 + phase0
     amp = np.radians(28.0) * np.clip(speed_frac, 0.15, 1.0)

@@ -231,3 +231,17 @@ def test_cli_renders_and_reports(tmp_path):
     assert len(CaptureSession.open(tmp_path).cameras) == 2
     bad = runner.invoke(app, ["render", "dance", str(tmp_path / "x")])
     assert bad.exit_code != 0 and "handshake" in bad.output
+
+
+def test_two_renders_of_the_same_session_at_once_leave_one_complete_session(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    out = tmp_path / "shared"
+    with ThreadPoolExecutor(2) as pool:
+        futures = [
+            pool.submit(render_session, "walk", out, timestamps=2, cameras=2, **TINY) for _ in range(2)
+        ]
+        manifests = [f.result() for f in futures]
+    assert manifests[0] == manifests[1] == out / "session.toml"
+    assert CaptureSession.open(out).timestamps == [0, 1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shared"]  # no temporary folder left behind
