@@ -41,7 +41,7 @@ LIGHT_DIR = np.array([0.35, 0.85, 0.40]) / np.linalg.norm([0.35, 0.85, 0.40])
 AMBIENT = 0.40
 _OCTAVES = 5
 _LACUNARITY = 2.13
-_GAIN = 0.55
+_GAIN = 0.65
 _LATTICE = 64  # noise lattice period per axis (octaves use non-integer scales: no visible repeat)
 _MIN_PERIOD_PX = 3.0  # octaves whose period is shorter than this many pixels are faded out
 
