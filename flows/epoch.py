@@ -217,6 +217,8 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
         "long_term_quality": observed.get("long_term_quality"), "server_times_s": server_times,
         "alpha_s": alpha,
         "dd_next_s": beta, "idle_s": abs(alpha - beta) if st.selection else 0.0,
+        "dd_next": dict(st.selection["dd"]) if st.selection else None,
+        "dd_next_window": list(st.selection["consumed"]) if st.selection else [],
         "reused": sum(1 for q in records if q.get("reused")), "failed": sum(1 for q in records
                                                                                if q["status"] != "ok"),
         "replans": recon["replans"], "critical_path_s": critical,

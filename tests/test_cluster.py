@@ -1,0 +1,171 @@
+"""The cluster as data: inventory, resource tags, x -> Dask restrictions (pure), and a real embedded
+cluster of separate worker processes on loopback: tasks land where x says, orphans are re-planned."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from edgerecon.cluster import tags
+from edgerecon.cluster.inventory import load_inventory
+from edgerecon.cluster.plan import assignment_of, live_servers, placements, unplaceable
+
+# ------------------------------------------------------------------------------------------ pure parts
+
+
+def test_placements_pin_each_task_to_the_server_x_names():
+    pl = placements({"server-1": 2, "server-2": 1}, [10, 11, 12], capacity={"server-1": 4, "server-2": 3})
+    assert [(p.timestamp, p.server) for p in pl] == [(10, "server-1"), (11, "server-1"), (12, "server-2")]
+    assert pl[2].resources == {"recon-server-2": 1.0}
+    assert assignment_of(pl) == {"server-1": 2, "server-2": 1}
+
+
+@pytest.mark.parametrize(("x", "ts", "cap", "msg"), [
+    ({"server-1": 2}, [1, 2, 3], None, "sum"),
+    ({"server-1": 5}, [1, 2, 3, 4, 5], {"server-1": 4}, "capacity"),
+    ({"server-9": 1}, [1], {"server-1": 4}, "not in the cluster"),
+    ({"server-1": -1, "server-2": 2}, [1], None, "non-negative"),
+    ({"server-1": 2}, [1, 1], None, "repeat"),
+])
+def test_placements_reject_a_plan_that_does_not_fit(x, ts, cap, msg):
+    with pytest.raises(ValueError, match=msg):
+        placements(x, ts, capacity=cap)
+
+
+def test_unplaceable_finds_tasks_no_live_worker_can_run():
+    pl = placements({"server-1": 1, "server-2": 2}, [1, 2, 3])
+    offered = {"recon-server-1": 4.0, "dd": 1.0}
+    assert [p.timestamp for p in unplaceable(pl, offered)] == [2, 3]
+    assert live_servers(offered) == ["server-1"]
+
+
+def test_default_inventory_is_two_heterogeneous_servers_and_a_dd_worker():
+    inv = load_inventory()
+    assert inv.is_local and inv.server_names == ["server-1", "server-2"]
+    s1, s2 = inv.servers
+    assert (s1.threads, s2.threads) != (s2.threads, s1.threads) or s1.slowdown != s2.slowdown
+    assert s1.resources == {tags.server_tag("server-1"): float(s1.x_max)}
+    assert inv.dd.resources == {tags.DD_TAG: 1.0}
+    assert s1.profile.h and s1.profile.o_norm and s2.profile.g
+
+
+def test_inventory_errors_name_the_bad_value(tmp_path: Path):
+    prof = tmp_path / "p.toml"
+    prof.write_text('[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\n'
+                    'x_opt = 1\nx_max = 2\n')
+    bad = tmp_path / "inv.toml"
+    entry = f'[[servers]]\nname = "a"\nprofile = "{prof}"\n'
+    bad.write_text(entry + entry)
+    with pytest.raises(ValueError, match="repeat"):
+        load_inventory(bad)
+    bad.write_text('[[servers]]\nname = "a"\nprofile = "missing.toml"\n')
+    with pytest.raises(ValueError, match=r"missing\.toml"):
+        load_inventory(bad)
+    bad.write_text(f'[scheduler]\naddress = "tcp://h:8786"\n[tls]\nca_file = "c"\ncert = "c"\nkey = "k"\n'
+                   f'[[servers]]\nname = "a"\nprofile = "{prof}"\n')
+    with pytest.raises(ValueError, match="tls://"):
+        load_inventory(bad)
+    bad.write_text(f'[[servers]]\nname = "bad name"\nprofile = "{prof}"\n')
+    with pytest.raises(ValueError, match="bad name"):
+        load_inventory(bad)
+
+
+# ------------------------------------------------------------------------------------------ real cluster
+
+
+def where_am_i(ts: int, sleep_s: float = 0.0) -> dict:
+    """A task that reports the worker it ran on (defined here: the test module imports on workers)."""
+    time.sleep(sleep_s)
+    from distributed import get_worker
+
+    return {"ts": ts, "worker": get_worker().name}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import Client
+    from edgerecon.cluster.dispatch import wait_for_workers
+    from edgerecon.cluster.local import local_cluster
+
+    inv = load_inventory()
+    with local_cluster(inv) as c, Client(c) as client:
+        wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+        yield c, client
+
+
+def test_workers_are_separate_processes_with_the_inventory_resources(cluster):
+    _, client = cluster
+    info = client.scheduler_info(n_workers=-1)["workers"].values()
+    by = {w["name"]: w for w in info}
+    assert set(by) == {"server-1", "server-2", "dd"}
+    assert by["server-1"]["resources"] == {"recon-server-1": 4.0}
+    assert by["server-1"]["nthreads"] == 2 and by["server-2"]["nthreads"] == 1
+    pids = client.run(os.getpid)
+    assert len(set(pids.values())) == 3 and os.getpid() not in pids.values()
+
+
+def test_tasks_land_on_the_workers_x_names(cluster):
+    from edgerecon.cluster.dispatch import run_placements
+
+    _, client = cluster
+    x = {"server-1": 3, "server-2": 2}
+    pl = placements(x, [0, 1, 2, 3, 4])
+
+    def never(live, ts):
+        raise AssertionError(f"no re-plan expected, got {live} {ts}")
+
+    res = run_placements(client, lambda ts: (where_am_i, (ts,), {}), pl, never, timeout_s=60)
+    got = {ts: r["value"]["worker"] for ts, r in res.results.items()}
+    assert got == {0: "server-1", 1: "server-1", 2: "server-1", 3: "server-2", 4: "server-2"}
+    assert all(r["server"] == r["worker"] for r in res.results.values())
+    assert res.replans == []
+
+
+def test_task_pinned_to_a_missing_resource_is_replanned_not_hung(cluster):
+    from edgerecon.cluster.dispatch import run_placements
+
+    _, client = cluster
+    pl = placements({"server-1": 1, "server-3": 2}, [0, 1, 2])  # no worker offers recon-server-3
+    calls = []
+
+    def replan(live, ts):
+        calls.append((live, ts))
+        return {"server-2": len(ts)}
+
+    t0 = time.monotonic()
+    res = run_placements(client, lambda ts: (where_am_i, (ts,), {}), pl, replan, timeout_s=60)
+    assert time.monotonic() - t0 < 60
+    assert calls == [(["server-1", "server-2"], [1, 2])]
+    assert {ts: r["value"]["worker"] for ts, r in res.results.items()} == {0: "server-1", 1: "server-2",
+                                                                            2: "server-2"}
+
+
+def test_tasks_of_a_lost_worker_are_replanned_over_the_live_ones():
+    from distributed import Client
+    from edgerecon.cluster.dispatch import run_placements, wait_for_workers
+    from edgerecon.cluster.local import local_cluster
+
+    inv = load_inventory()
+    with local_cluster(inv, only=["server-1", "server-2"]) as c, Client(c) as client:
+        wait_for_workers(client, ["server-1", "server-2"], timeout_s=120)
+        pl = placements({"server-1": 1, "server-2": 2}, [0, 1, 2])
+        calls = []
+
+        def replan(live, ts):
+            calls.append((live, sorted(ts)))
+            return {"server-1": len(ts)}
+
+        def lose():  # server-2 goes away while its tasks run: its tag vanishes from the cluster
+            time.sleep(1.0)
+            del c.worker_spec["server-2"]
+            c.sync(c._correct_state)
+
+        threading.Thread(target=lose, daemon=True).start()
+        res = run_placements(client, lambda ts: (where_am_i, (ts, 4.0), {}), pl, replan, timeout_s=90,
+                             poll_s=0.5)
+    assert calls and calls[0][0] == ["server-1"] and set(calls[0][1]) <= {1, 2}
+    assert {r["value"]["worker"] for ts, r in res.results.items() if ts in calls[0][1]} == {"server-1"}
+    assert sorted(res.results) == [0, 1, 2]

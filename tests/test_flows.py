@@ -1,0 +1,119 @@
+"""The session flow on a real Prefect server and a real embedded cluster (separate worker processes):
+epochs are flow runs, tasks land where x says, the DD of window t+1 overlaps the reconstructions of
+window t, a rendered session ends with its report and clouds, and a second run reuses finished tasks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from test_flows_helpers import cluster_address, prefect_server, render_walk
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def env(request, tmp_path_factory):
+    from edgerecon.flows.prefect_server import use_server
+
+    server = prefect_server(request.config, tmp_path_factory)
+    with use_server(server):
+        address = cluster_address(request.config, server.api_url)
+        yield server, address, tmp_path_factory.mktemp("flows")
+
+
+def _run(env, out: Path, **kw):
+    from edgerecon.flows.session_flow import session_flow
+
+    _, address, root = env
+    manifest = render_walk(root)
+    state = session_flow(session=str(manifest), out=str(out), scheduler=address, window_max=4,
+                         return_state=True, **kw)
+    assert state.is_completed(), state.message
+    return state, json.loads((out / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def first(env):
+    out = env[2] / "out"
+    return _run(env, out)
+
+
+def test_rendered_session_completes_with_report_and_clouds(first):
+    _, report = first
+    t = report["totals"]
+    assert t["tasks"] == 12 and t["epochs"] >= 2
+    assert t["reconstructed"] == t["selected"] > 0 and t["failed"] == 0
+    for task in report["tasks"]:
+        assert Path(task["cloud"]).is_file() and Path(task["cloud"]).suffix == ".ply"
+    assert t["long_term_quality"] is not None and 0 < t["long_term_quality"] <= 1
+    assert (Path(report["out"]) / "convergence.png").stat().st_size > 1000
+    covered = [ts for e in report["epochs"] for ts in range(e["window_first"], e["window_last"] + 1)]
+    assert covered == list(range(12))  # the windows tile the session
+
+
+def test_tasks_land_on_the_workers_x_names(first):
+    _, report = first
+    for e in report["epochs"]:
+        mine = [t for t in report["tasks"] if t["epoch"] == e["epoch"]]
+        by_worker: dict[str, int] = {}
+        for t in mine:
+            by_worker[t["worker"]] = by_worker.get(t["worker"], 0) + 1
+        assert by_worker == {k: v for k, v in e["x"].items() if v > 0}, e["epoch"]
+        assert all(t["worker"] == t["server"] for t in mine)
+
+
+def test_dd_of_next_window_overlaps_reconstruction(first):
+    _, report = first
+    overlapped = 0
+    for e in report["epochs"][:-1]:
+        dd = e["dd_next"]
+        mine = [t for t in report["tasks"] if t["epoch"] == e["epoch"]]
+        assert dd["worker"] == "dd"
+        r0, r1 = min(t["start"] for t in mine), max(t["end"] for t in mine)
+        assert dd["start"] < r1 and dd["end"] > r0, (e["epoch"], dd, r0, r1)
+        overlapped += 1
+    assert overlapped >= 1
+
+
+def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        ArtifactFilter,
+        ArtifactFilterFlowRunId,
+        FlowRunFilter,
+        FlowRunFilterParentFlowRunId,
+    )
+
+    state, report = first
+    session_id = state.state_details.flow_run_id
+    with get_client(sync_client=True) as client:
+        runs = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[session_id])))
+        assert sorted(r.name for r in runs) == sorted(f"walk/epoch-{e['epoch']}" for e in report["epochs"])
+        assert all(r.state.is_completed() for r in runs)
+        epoch1 = next(r for r in runs if r.name == "walk/epoch-1")
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(
+            flow_run_id=ArtifactFilterFlowRunId(any_=[epoch1.id])))
+        summary = client.read_artifacts(artifact_filter=ArtifactFilter(
+            flow_run_id=ArtifactFilterFlowRunId(any_=[session_id])))
+    assert {a.key for a in arts} == {"walk-epoch-1", "walk-epoch-1-tasks"}
+    table = next(a for a in arts if a.key == "walk-epoch-1")
+    assert "observed_quality" in str(table.data) and "server_times_s" in str(table.data)
+    assert [a.key for a in summary] == ["walk-summary"] and "data:image/png;base64" in str(summary[0].data)
+
+
+def test_second_run_reuses_finished_tasks(env, first):
+    _, report1 = first
+    out = Path(report1["out"])
+    _, report2 = _run(env, out)
+    t1, t2 = report1["totals"], report2["totals"]
+    assert t2["reused"] == t2["reconstructed"] == t1["reconstructed"]
+    assert all(t["reused"] for t in report2["tasks"])
+
+
+def test_strategy_traditional_reconstructs_every_task_at_full_ratio(env):
+    _, report = _run(env, env[2] / "trad", strategy="traditional", max_epochs=1)
+    assert all(e["selected"] == e["window"] for e in report["epochs"])
+    assert {t["r"] for t in report["tasks"]} == {1.0}
