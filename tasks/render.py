@@ -18,6 +18,7 @@ import logging
 import os
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -174,16 +175,26 @@ def cast(mesh: MeshSet, cam: Camera, u: np.ndarray, v: np.ndarray, scene=None) -
 
 
 def colour_hits(
-    texture: Texture, hits: Hits, select: np.ndarray | None = None, chunk: int = 1 << 19
+    texture: Texture, hits: Hits, select: np.ndarray | None = None, chunk: int = 1 << 18
 ) -> np.ndarray:
-    """Shaded RGB (N, 3) in [0, 1] of the hit rows (optionally a boolean subset), in chunks."""
+    """Shaded RGB (N, 3) in [0, 1] of the hit rows (optionally a boolean subset). Chunks run on a
+    thread pool (numpy releases the GIL); each chunk is independent, so the result is deterministic."""
     rest, material, normals = hits.rest, hits.material, hits.normals
     if select is not None:
         rest, material, normals = rest[select], material[select], normals[select]
     out = np.empty((rest.shape[0], 3), dtype=np.float32)
-    for i in range(0, rest.shape[0], chunk):
+
+    def run(i: int) -> None:
         sl = slice(i, i + chunk)
         out[sl] = shade(texture.colour(rest[sl], material[sl]), normals[sl])
+
+    starts = range(0, rest.shape[0], chunk)
+    if len(starts) <= 1:
+        for i in starts:
+            run(i)
+    else:
+        with ThreadPoolExecutor(max_workers=min(len(starts), os.cpu_count() or 1)) as pool:
+            list(pool.map(run, starts))
     return out
 
 
