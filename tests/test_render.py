@@ -245,3 +245,17 @@ def test_two_renders_of_the_same_session_at_once_leave_one_complete_session(tmp_
     assert manifests[0] == manifests[1] == out / "session.toml"
     assert CaptureSession.open(out).timestamps == [0, 1]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shared"]  # no temporary folder left behind
+
+
+def test_threaded_colouring_gives_the_same_pixels_as_one_chunk():
+    from edgerecon.tasks.render import cast, colour_hits, rig_cameras
+    from edgerecon.tasks.render_texture import Texture
+
+    cam = rig_cameras(1, 160, 90, 20.0)[0]
+    vv, uu = np.mgrid[0:90, 0:160].astype(np.float64)
+    hits = cast(scene_at("pickup", 0.5), cam, uu, vv)
+    texture = Texture.from_seed(3, footprint=0.02)
+    one = colour_hits(texture, hits)
+    many = colour_hits(texture, hits, chunk=1000)
+    np.testing.assert_array_equal(one, many)
+    assert one.std(axis=0).min() > 0.05  # textured, not flat
