@@ -21,8 +21,11 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option(help="Seed of the texture and of the motion's variations.")] = 0,
         spacing: Annotated[float, typer.Option(help="Degrees between neighbouring axes.")] = 20.0,
         gt_voxel: Annotated[
-            float, typer.Option(help="GT keeps one exact hit per voxel of this side (m); 0: all.")
-        ] = 0.01,
+            float | None,
+            typer.Option(
+                help="GT keeps one exact hit per voxel of this side (m); 0: all; default: one pixel's size."
+            ),
+        ] = None,
         overwrite: Annotated[bool, typer.Option(help="Render even if OUT_DIR holds this render.")] = False,
     ) -> None:
         """Render a deterministic demo capture session (ray-cast room and moving actors) with its

@@ -32,13 +32,25 @@ from .render_texture import Texture, shade, to_bgr8
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SCENARIOS", "Hits", "RenderParams", "cast", "render_session", "rig_cameras", "scene_at"]
+__all__ = [
+    "SCENARIOS",
+    "Hits",
+    "RenderParams",
+    "auto_gt_voxel",
+    "cast",
+    "colour_hits",
+    "render_session",
+    "rig_cameras",
+    "scene_at",
+]
 
-RENDERER_VERSION = 2
+RENDERER_VERSION = 3
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
-DEFAULT_GT_VOXEL = 0.01  # metres; see RenderParams.gt_voxel
+MIN_AUTO_GT_VOXEL = (
+    0.005  # metres: the automatic ground-truth spacing never goes finer (1080p stays ~30 MB/ts)
+)
 
 
 @dataclass(frozen=True)
@@ -46,7 +58,8 @@ class RenderParams:
     """Everything a render depends on; recorded in render.json.
 
     gt_voxel: the ground-truth cloud keeps one exact hit point per cube of this side (metres), the
-    first in camera/pixel order; 0 keeps every hit of every camera (the rendered resolution exactly).
+    one nearest the cube's centre; 0 keeps every hit of every camera. render_session's default is
+    auto_gt_voxel(width).
     """
 
     scenario: str
@@ -57,7 +70,7 @@ class RenderParams:
     fps: float = 25.0
     seed: int = 0
     spacing_deg: float = 20.0
-    gt_voxel: float = DEFAULT_GT_VOXEL
+    gt_voxel: float = MIN_AUTO_GT_VOXEL
     version: int = RENDERER_VERSION
 
     def check(self) -> None:
@@ -123,6 +136,13 @@ class Hits:
     normals: np.ndarray
     rest: np.ndarray
     material: np.ndarray
+
+
+def auto_gt_voxel(width: int) -> float:
+    """The default ground-truth spacing: one pixel's footprint at the rig's distance (the rendered
+    resolution: 6.5 mm at 640 px wide), but not finer than MIN_AUTO_GT_VOXEL."""
+    fx = (width / 2.0) / np.tan(np.radians(HFOV_DEG) / 2.0)
+    return float(round(max(RIG_RADIUS / fx, MIN_AUTO_GT_VOXEL), 6))
 
 
 def _rays(cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -290,15 +310,19 @@ def render_session(
     seed: int = 0,
     spacing_deg: float = 20.0,
     overwrite: bool = False,
-    gt_voxel: float = DEFAULT_GT_VOXEL,
+    gt_voxel: float | None = None,
 ) -> Path:
     """Render `scenario` (one of SCENARIOS) into out_dir and return the path of its session.toml.
 
     Motion is a function of t = ts / fps seconds. If out_dir already holds a complete render with the
-    same parameters it is returned untouched unless overwrite. The render is written to a temporary
-    sibling folder and moved in when complete. Raises ValueError for an unknown scenario or a bad
-    parameter, FileExistsError if out_dir holds session files that no render wrote (unless overwrite).
+    same parameters it is returned untouched unless overwrite. gt_voxel (metres) thins the ground
+    truth to one exact hit per voxel; None picks auto_gt_voxel(width), 0 keeps every hit. The
+    render is written to a temporary sibling folder and moved in when complete. Raises ValueError
+    for an unknown scenario or a bad parameter, FileExistsError if out_dir holds session files
+    that no render wrote (unless overwrite).
     """
+    if gt_voxel is None:
+        gt_voxel = auto_gt_voxel(width)
     params = RenderParams(
         scenario, cameras, timestamps, width, height, float(fps), seed, float(spacing_deg), float(gt_voxel)
     )
