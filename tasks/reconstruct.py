@@ -54,7 +54,10 @@ class ReconConfig:
     min_sparse_points: int = 0  # fewer triangulated points than this: the task failed (0: never)
     black_level: float = 8.0  # a frame whose mean and std are both below this is black
     min_image_std: float = 3.0  # a frame whose grey-level std is below this is textureless
-    foreground: str = "full"  # "full": every task from scratch; "split": static background once + foreground
+    # "split": the static background once per r (cached under out_dir/background), then only the pixels
+    # that changed; "full": every task from scratch. Split was chosen as the default on measurement: on the
+    # rendered walk scene it scored the same F (0.90 at r = 1) in a tenth of the per-task time at 1080p.
+    foreground: str = "split"
     background_timestamps: int = 9  # frames whose per-pixel median is the background (split mode)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r
@@ -74,12 +77,13 @@ class ReconConfig:
 
 
 RECON_PRESETS: dict[str, ReconConfig] = {
-    "fast": ReconConfig(sparse=False, stereo=StereoOptions(block_size=7, stride=2), voxel_pixels=3.0),
+    "fast": ReconConfig(sparse=False, stereo=StereoOptions(block_size=7, stride=2, two_way=False),
+                        voxel_pixels=3.0),
     "default": ReconConfig(),
     "quality": ReconConfig(
         sift_max_features=8192, stereo=StereoOptions(neighbours=2, min_views=2), voxel_pixels=1.0
     ),
-    "split": ReconConfig(foreground="split"),
+    "full": ReconConfig(foreground="full"),
 }
 
 
@@ -229,6 +233,7 @@ def reconstruct_task(
             return prev
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private; the published result is not
     stages: dict[str, float] = {}  # filled as stages finish: a failure records how far it got
     try:
         record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir), stages)

@@ -53,12 +53,15 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
     stamps = background_timestamps(session, config.background_timestamps)
     out = {}
     for cid in session.camera_ids:
-        try:
-            stack = np.stack([session.frame(cid, ts, r) for ts in stamps])
-        except SessionError as exc:
-            raise ReconstructionFailed(stamps[0], "background frames unreadable", camera=cid,
-                                       error=exc.reason) from exc
-        img = np.median(stack, axis=0).astype(np.uint8)
+        frames, errors = [], []
+        for ts in stamps:  # one unreadable frame must not spoil the background of every task
+            try:
+                frames.append(session.frame(cid, ts, r))
+            except SessionError as exc:
+                errors.append(exc.reason)
+        if not frames:
+            raise ReconstructionFailed(stamps[0], "background frames unreadable", camera=cid, error=errors[0])
+        img = np.median(np.stack(frames), axis=0).astype(np.uint8)
         tmp = folder / f".{cid}.{os.getpid()}.png"
         cv2.imwrite(str(tmp), img)
         os.replace(tmp, files[cid])
@@ -93,8 +96,8 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     pcd = fuse(dense.xyz, dense.bgr, voxel, outlier_std=config.outlier_std)
     xyz = np.asarray(pcd.points, np.float64)
     bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    info = {"config_key": key, "version": CACHE_VERSION, "build_s": time.perf_counter() - t, "points": len(xyz),
-            "timestamps": background_timestamps(session, config.background_timestamps)}
+    info = {"config_key": key, "version": CACHE_VERSION, "build_s": time.perf_counter() - t,
+            "points": len(xyz), "timestamps": background_timestamps(session, config.background_timestamps)}
     tmp = folder / f".cloud.{os.getpid()}.npz"
     np.savez(tmp, xyz=xyz, bgr=bgr)
     os.replace(tmp, npz)

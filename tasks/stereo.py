@@ -34,6 +34,10 @@ class StereoOptions:
     lr_tolerance: float = 1.0  # pixels: left-right disparity agreement
     depth_tolerance: float = 0.01  # |z - z_other| / z for a second view to support a point
     min_views: int = 2  # views in which a point is consistent, its own included (the LR check gives 2)
+    # A second SGBM on the mirrored pair gives the right view its own depth map for the left-right check.
+    # False: SGBM's internal check (disp12MaxDiff) instead, at half the cost; on the rendered walk scene it
+    # kept precision 0.93 instead of 0.99 (F 0.87 vs 0.90 at r = 1). min_views > 2 forces it on.
+    two_way: bool = True
     stride: int = 1  # keep every stride-th pixel of each disparity map (1 = all)
     min_texture: float = 1.5  # grey-level std over the matching window below which a pixel is not trusted
     canvas: float = 1.3  # rectified image size relative to the input (rectification turns the views)
@@ -190,7 +194,7 @@ def disparity_bounds(f: float, baseline: float, depth_range: tuple[float, float]
     return dmin, num
 
 
-def _sgbm(min_disp: int, num_disp: int, opts: StereoOptions, channels: int) -> cv2.StereoSGBM:
+def _sgbm(min_disp: int, num_disp: int, opts: StereoOptions, channels: int, lr_check: int) -> cv2.StereoSGBM:
     bs = opts.block_size
     return cv2.StereoSGBM.create(
         minDisparity=min_disp,
@@ -198,7 +202,7 @@ def _sgbm(min_disp: int, num_disp: int, opts: StereoOptions, channels: int) -> c
         blockSize=bs,
         P1=8 * channels * bs * bs,
         P2=32 * channels * bs * bs,
-        disp12MaxDiff=-1,
+        disp12MaxDiff=lr_check,
         uniquenessRatio=opts.uniqueness,
         speckleWindowSize=opts.speckle_window,
         speckleRange=opts.speckle_range,
@@ -266,7 +270,8 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     gl = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY) if rect.left.ndim == 3 else rect.left
     gr = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY) if rect.right.ndim == 3 else rect.right
     logger.debug("pair %s: disparities %d..%d on %s", rect.names, dmin, dmin + num, rect.left.shape)
-    sgbm = _sgbm(dmin, num, opts, 1)
+    two_way = opts.two_way or opts.min_views > 2
+    sgbm = _sgbm(dmin, num, opts, 1, -1 if two_way else max(1, round(opts.lr_tolerance)))
     dl = np.full(gl.shape, dmin - 1.0, np.float32)
     dr = np.full(gr.shape, dmin - 1.0, np.float32)
     roi = _mask_window(rect, opts.block_size)
@@ -274,23 +279,24 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
         (r0, r1), (c0, c1) = roi
         wl, wr = gl[r0:r1, c0:c1], gr[r0:r1, c0:c1]
         dl[r0:r1, c0:c1] = _disparity(sgbm, wl, wr, dmin, num)
-        # The right view's disparities: match the mirrored pair (mirrored right image as the left one).
-        dr[r0:r1, c0:c1] = np.fliplr(_disparity(sgbm, np.fliplr(wr), np.fliplr(wl), dmin, num))
+        if two_way:  # the right view's disparities: the mirrored pair, mirrored right image as the left
+            dr[r0:r1, c0:c1] = np.fliplr(_disparity(sgbm, np.fliplr(wr), np.fliplr(wl), dmin, num))
     lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
     w = dl.shape[1]
     ok_l = (dl > lowest) & rect.valid_left & (_texture(gl, opts.block_size) >= opts.min_texture)
-    ok_r = (dr > lowest) & rect.valid_right & (_texture(gr, opts.block_size) >= opts.min_texture)
+    ok_r = (dr > lowest) & rect.valid_right & (_texture(gr, opts.block_size) >= opts.min_texture) if two_way \
+        else np.zeros(dr.shape, bool)
     if rect.mask_left is not None and rect.mask_right is not None:
         ok_l &= rect.mask_left
         ok_r &= rect.mask_right
-    # Left-right check: the right view's depth map supports the left pixel.
     vv, uu = np.nonzero(ok_l)
-    ur = np.rint(uu - dl[vv, uu]).astype(np.int64)
-    inside = (ur >= 0) & (ur < w)
-    agree = np.zeros_like(inside)
-    vi, ui, uri = vv[inside], uu[inside], ur[inside]
-    agree[inside] = ok_r[vi, uri] & (np.abs(dr[vi, uri] - dl[vi, ui]) <= opts.lr_tolerance)
-    vv, uu = vv[agree], uu[agree]
+    if two_way:  # left-right check: the right view's depth map supports the left pixel
+        ur = np.rint(uu - dl[vv, uu]).astype(np.int64)
+        inside = (ur >= 0) & (ur < w)
+        agree = np.zeros_like(inside)
+        vi, ui, uri = vv[inside], uu[inside], ur[inside]
+        agree[inside] = ok_r[vi, uri] & (np.abs(dr[vi, uri] - dl[vi, ui]) <= opts.lr_tolerance)
+        vv, uu = vv[agree], uu[agree]
     if opts.stride > 1:
         keep = (vv % opts.stride == 0) & (uu % opts.stride == 0)
         vv, uu = vv[keep], uu[keep]
@@ -302,10 +308,9 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     with np.errstate(divide="ignore", invalid="ignore"):
         Zl = np.where(ok_l, fB / (dl - off), np.nan).astype(np.float32)
         Zr = np.where(ok_r, fB / (dr - off), np.nan).astype(np.float32)
-    views = [
-        DepthView(_K(rect.f, rect.cx_left, rect.cy), rect.R, rect.t_left, Zl),
-        DepthView(_K(rect.f, rect.cx_right, rect.cy), rect.R, rect.t_right, Zr),
-    ]
+    views = [DepthView(_K(rect.f, rect.cx_left, rect.cy), rect.R, rect.t_left, Zl)]
+    if two_way:
+        views.append(DepthView(_K(rect.f, rect.cx_right, rect.cy), rect.R, rect.t_right, Zr))
     return PairCloud(rect.names, xyz, bgr.astype(np.uint8), views, (dmin, dmin + num))
 
 

@@ -60,11 +60,12 @@ def temple_session(src: Path, dst: Path, views: list[int]) -> CaptureSession:
     return CaptureSession.open(dst)
 
 
-def test_rendered_scene_reaches_fscore_08_at_r1(walk, tmp_path):
+@pytest.mark.parametrize("preset", ["default", "full"])  # static background + foreground, and per-task full
+def test_rendered_scene_reaches_fscore_08_at_r1(walk, tmp_path, preset):
     from edgerecon.tasks.quality import default_tau, fscore
 
     session = CaptureSession.open(walk)
-    rec = reconstruct_task(session, 0, 1.0, tmp_path, backend="cpu")
+    rec = reconstruct_task(session, 0, 1.0, tmp_path, backend="cpu", config=RECON_PRESETS[preset])
     assert rec.status == "ok" and rec.backend == "cpu" and not rec.reused
     assert Path(rec.cloud).is_file() and Path(rec.cloud).parent == task_dir(tmp_path, 0, 1.0)
     assert (task_dir(tmp_path, 0, 1.0) / "sparse").is_dir()
@@ -213,7 +214,7 @@ def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
     manifest = render_session("walk", tmp_path / "s", cameras=5, timestamps=6, width=480, height=270)
     session = CaptureSession.open(manifest)
     tau = default_tau(session.scene)
-    full_cfg = ReconConfig(sparse=False)
+    full_cfg = ReconConfig(sparse=False, foreground="full")
     full = reconstruct_task(session, 4, 1.0, tmp_path / "full", backend="cpu", config=full_cfg)
     split_cfg = ReconConfig(sparse=False, foreground="split")
     first = reconstruct_task(session, 3, 1.0, tmp_path / "split", backend="cpu", config=split_cfg)
