@@ -101,7 +101,8 @@ def start_server(home: Path, *, port: int | None = None, timeout_s: float = 120.
     log = home / "edgerecon-server.log"
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false",
-               PREFECT_SERVER_API_HOST="127.0.0.1", PREFECT_SERVER_API_PORT=str(port))
+               PREFECT_SERVER_API_HOST="127.0.0.1", PREFECT_SERVER_API_PORT=str(port),
+               PREFECT_UI_API_URL=api_url)
     with open(log, "ab") as fh:
         cmd = [_prefect_exe(), "server", "start", "--host", "127.0.0.1", "--port", str(port)]
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True)
