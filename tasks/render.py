@@ -48,9 +48,8 @@ RENDERER_VERSION = 3
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
-MIN_AUTO_GT_VOXEL = (
-    0.005  # metres: the automatic ground-truth spacing never goes finer (1080p stays ~30 MB/ts)
-)
+MIN_AUTO_GT_VOXEL = 0.005  # metres: the automatic ground-truth spacing is never finer
+_WALL_MARGIN = 0.25  # metres a camera keeps from the room's walls
 
 
 @dataclass(frozen=True)
@@ -83,12 +82,11 @@ class RenderParams:
             raise ValueError(f"{self.width=}x{self.height=} but expected at least 8x8 pixels")
         if not self.fps > 0:
             raise ValueError(f"{self.fps=} but expected a positive frame rate")
-        if not 0 < self.spacing_deg * max(self.cameras - 1, 0) < 300 and self.cameras > 1:
-            raise ValueError(
-                f"{self.spacing_deg=} with {self.cameras} cameras does not fit an arc under 300 degrees"
-            )
+        if self.cameras > 1 and not 0 < self.spacing_deg < 180:
+            raise ValueError(f"{self.spacing_deg=} but expected an angle in (0, 180) degrees")
         if self.gt_voxel < 0:
             raise ValueError(f"{self.gt_voxel=} but expected >= 0 metres")
+        rig_cameras(self.cameras, self.width, self.height, self.spacing_deg)  # every camera fits the room
 
 
 # ---------------------------------------------------------------- the rig
@@ -119,6 +117,11 @@ def rig_cameras(n: int, width: int, height: int, spacing_deg: float) -> list[Cam
         centre = ACTION_CENTRE + np.array(
             [RIG_RADIUS * np.sin(az), RIG_HEIGHT - ACTION_CENTRE[1], RIG_RADIUS * np.cos(az)]
         )
+        if np.any(centre < ROOM_MIN + _WALL_MARGIN) or np.any(centre > ROOM_MAX - _WALL_MARGIN):
+            raise ValueError(
+                f"{n} cameras {spacing_deg} degrees apart put cam{k} at {np.round(centre, 2).tolist()}, "
+                f"outside the room {ROOM_MIN.tolist()}..{ROOM_MAX.tolist()}: fewer cameras or less spacing"
+            )
         R = _look_at(centre, ACTION_CENTRE.astype(np.float64))
         cams.append(Camera(f"cam{k}", K.copy(), np.zeros(5), R, -R @ centre, width, height))
     return cams

@@ -52,6 +52,16 @@ def test_unknown_scenario_names_the_valid_ones(tmp_path):
     assert SCENARIOS == ("pickup", "walk", "handshake")
 
 
+@pytest.mark.parametrize(
+    ("option", "match"),
+    [({"spacing_deg": 40.0}, "outside the room"), ({"timestamps": 0}, "timestamps"), ({"fps": 0.0}, "fps")],
+)
+def test_bad_options_are_named(tmp_path, option, match):
+    with pytest.raises(ValueError, match=match):
+        render_session("walk", tmp_path / "x", **{**TINY, **option})
+    assert not (tmp_path / "x").exists()
+
+
 def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     a = render_session("pickup", tmp_path / "a", timestamps=2, cameras=3, **TINY).parent
     b = render_session("pickup", tmp_path / "b", timestamps=2, cameras=3, **TINY).parent
