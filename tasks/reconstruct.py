@@ -48,7 +48,7 @@ class ReconConfig:
     default_depth_range: tuple[float, float] = (0.5, 12.0)  # metres, when neither scene nor sparse says
     use_bbox: bool = True  # narrow each pair's disparities to the scene's bounding box when it has one
     voxel: float | None = None  # fusion voxel in metres; None: `voxel_pixels` pixels at the mean depth
-    voxel_pixels: float = 1.5
+    voxel_pixels: float = 2.0  # fusion voxel in pixels at the mean depth (1080p clouds stay ~1M points)
     outlier_std: float | None = None  # statistical outlier removal (costs recall and time here)
     min_points: int = 200  # fewer fused points than this: the task failed
     min_sparse_points: int = 0  # fewer triangulated points than this: the task failed (0: never)
@@ -186,8 +186,18 @@ def _publish(tmp: Path, final: Path) -> None:
     old = None
     if final.exists():
         old = final.with_name(f".{final.name}.old-{os.getpid()}-{time.monotonic_ns()}")
-        os.replace(final, old)
-    os.replace(tmp, final)
+        try:
+            os.replace(final, old)
+        except FileNotFoundError:  # another worker moved it first
+            old = None
+    try:
+        os.replace(tmp, final)
+    except OSError:
+        # Another worker published the same task between our two renames: keep theirs, drop ours.
+        if not (final / RECORD).is_file():
+            raise
+        logger.info("%s was published concurrently; keeping the other result", final)
+        shutil.rmtree(tmp, ignore_errors=True)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
