@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def demo(
         out: Annotated[Path, typer.Option("--out", help="Output folder (session, clouds, report).")] = Path(
-            "edgerecon-demo"),
+            "demo-out"),
         scenario: Annotated[str, typer.Option(help="Demo scenario: walk, pickup, handshake.")] = "walk",
         cameras: Annotated[int, typer.Option(help="Cameras of the rendered demo scene.")] = 3,
         timestamps: Annotated[int, typer.Option(help="Timestamps (tasks) of the rendered scene.")] = 24,

@@ -5,7 +5,6 @@ reconstructed task (``tasks/<ts>/r<r>/cloud.ply``), ``report.json`` and ``conver
 again with the same ``out`` resumes: finished reconstructions are reused, and the report counts them.
 """
 
-from __future__ import annotations
 
 import contextlib
 import json
