@@ -91,8 +91,14 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
         f"Output folder: `{report['out']}` (report.json, one PLY per reconstructed task).",
     ]
     oracle = report.get("oracle")
-    lines += ["", f"Hindsight oracle: {oracle}" if oracle else
-              "Hindsight oracle: not computed (it needs every task's time and quality at every r)."]
+    if oracle:
+        lines += ["", f"Hindsight oracle on `{oracle['trace']}` (simulated on the same server models): "
+                  f"{oracle['total_time_s']:.1f} s, {oracle['executed_tasks']} tasks, mean r "
+                  f"{oracle['mean_r']:.2f}, Â {oracle['long_term_quality']:.3f}, "
+                  f"abs(Â - A) {oracle['abs_quality_gap']:.3f}"]
+    else:
+        lines += ["", "Hindsight oracle: not computed (it needs a trace of every task's time and quality "
+                  "at every r: pass `oracle_trace`, recorded by `edgerecon trace`)."]
     if plot is not None and plot.exists():
         b64 = base64.b64encode(plot.read_bytes()).decode()
         lines += ["", f"Convergence plot (`{plot}`):", "", f"![convergence](data:image/png;base64,{b64})"]

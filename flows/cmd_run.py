@@ -106,6 +106,8 @@ def register(app: typer.Typer) -> None:
         scheduler: SchedulerOpt = None,
         direct: Annotated[bool, typer.Option(help="Run here even if a deployment is served.")] = False,
         deployment: Annotated[str, typer.Option(help="Name of the served deployment.")] = "edgerecon",
+        oracle_trace: Annotated[Path | None, typer.Option(help="Trace of this session (`edgerecon trace`) "
+                                                           "for the hindsight-oracle comparison.")] = None,
     ) -> None:
         """Run the session flow for one capture session: through the served deployment when one is
         ready (`edgerecon serve`), directly otherwise; prints where to look in the UI."""
@@ -121,6 +123,8 @@ def register(app: typer.Typer) -> None:
         server = find_or_start()
         console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
         params = _params(session, out, strategy, A, V, window_max, inventory, scheduler)
+        if oracle_trace:
+            params["oracle_trace"] = str(oracle_trace.resolve())
         with use_server(server):
             dep = None if direct else served_deployment(deployment)
             if dep is not None:

@@ -82,6 +82,7 @@ def session_flow(
     backend: str = "auto",
     task_timeout_s: Annotated[float, Field(gt=0)] = 600.0,
     max_epochs: Annotated[int | None, Field(ge=1)] = None,
+    oracle_trace: str | None = None,
 ) -> dict[str, Any]:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
@@ -128,6 +129,8 @@ def session_flow(
         finally:
             RUNS.pop(key, None)
     report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s)
+    if oracle_trace:
+        report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
     plot = convergence_plot(report, out_dir / "convergence.png")
     session_summary(report, plot)
@@ -136,6 +139,22 @@ def session_flow(
              sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
              t["long_term_quality"], A)
     return t
+
+
+def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[str, Any]:
+    """The hindsight oracle (``models.oracle``) on a recorded trace of this session (every task's time
+    and F-score at every r, `edgerecon trace`), simulated on the inventory's server models."""
+    from edgerecon.models.controller import ControllerConfig
+    from edgerecon.models.oracle import oracle
+    from edgerecon.models.workloads import TraceWorkload
+    from edgerecon.tasks.trace_format import read_trace
+
+    from .control import server_models
+
+    res = oracle(TraceWorkload(read_trace(trace), tuple(server_models(inv))), ControllerConfig(A=A, V=V))
+    return {"trace": trace, "simulated": True, "total_time_s": float(res.total_time_s),
+            "long_term_quality": float(res.long_term_quality), "abs_quality_gap": float(res.abs_quality_gap),
+            "executed_tasks": int(res.executed_tasks), "mean_r": float(res.mean_r)}
 
 
 def build_report(st: RunState, *, A: float, V: float, total_time_s: float, cluster_start_s: float

@@ -1,0 +1,194 @@
+"""Orchestration benchmark (issue 5): what Prefect + Dask cost on the embedded cluster, and the rendered
+`walk` session end to end with `arbitrary` (V = 3, A = 0.85) against `traditional` and `baseline`, all in
+ONE run on the same cluster and the same Prefect server (ratios are what to compare across machines).
+
+    python -m benchmarks orchestration        -> benchmarks/results/orchestration.json
+
+Figures:
+- per_task_overhead_ms: per-task wall of N empty tasks dispatched the way the epoch flow does it (one
+  Prefect stage task fanning out plain Dask tasks pinned by resource tag, ``cluster.dispatch``) minus a
+  direct in-process call of the same function. Also recorded: a bare ``Client.submit`` round trip with
+  the restriction, and a Prefect task run per task through ``DaskTaskRunner`` (the design it avoids).
+- per_epoch_overhead_s: an empty epoch-shaped subflow run (named ``bench/epoch-i``) inside a parent
+  flow; and the measured orchestration per epoch of the real sessions.
+- orchestration_share: time the session flow spent outside stage bodies (Prefect subflow/task runs,
+  artifacts, logs: epoch wall minus its critical path of stage bodies), over the session's total time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import write_report
+
+N_TASKS = 60
+N_RUNNER_TASKS = 8
+N_EPOCHS = 5
+SCENE = {"cameras": 3, "timestamps": 40, "width": 320, "height": 180}
+STRATEGIES = ("arbitrary", "traditional", "baseline")
+
+
+def noop(i: int = 0) -> int:
+    return i
+
+
+def _per_task(client: Any) -> dict[str, float]:
+    from edgerecon.cluster import dispatch, plan
+    from prefect import flow, task
+    from prefect.cache_policies import NO_CACHE
+
+    t0 = time.perf_counter()
+    for i in range(N_TASKS):
+        dispatch.timed_call(noop, i)
+    direct_ms = (time.perf_counter() - t0) / N_TASKS * 1e3
+
+    t0 = time.perf_counter()
+    for i in range(N_TASKS):
+        client.submit(dispatch.timed_call, noop, i, resources={"recon-server-1": 1}, pure=False).result()
+    submit_ms = (time.perf_counter() - t0) / N_TASKS * 1e3
+
+    @task(cache_policy=NO_CACHE, persist_result=False)
+    def fan_out(n: int) -> float:
+        pl = plan.placements({"server-1": n}, list(range(n)))
+        t = time.perf_counter()
+        dispatch.run_placements(client, lambda ts: (noop, (ts,), {}), pl, lambda *_: {}, timeout_s=120)
+        return time.perf_counter() - t
+
+    @flow(name="bench-fan-out", persist_result=False)
+    def fan_flow(n: int) -> float:
+        return fan_out(n)
+
+    fan_flow(4)  # warm the flow/task definitions and the workers
+    t0 = time.perf_counter()
+    fan_flow(N_TASKS)
+    design_ms = (time.perf_counter() - t0) / N_TASKS * 1e3
+    return {"direct_call_ms": direct_ms, "client_submit_ms": submit_ms, "stage_fan_out_ms": design_ms,
+            "per_task_overhead_ms": design_ms - direct_ms}
+
+
+def _prefect_task_per_task(address: str) -> float:
+    """ms per Prefect task run submitted through DaskTaskRunner with the same resource restriction."""
+    import dask
+    from prefect import flow, task
+    from prefect.cache_policies import NO_CACHE
+    from prefect_dask import DaskTaskRunner
+
+    @task(cache_policy=NO_CACHE, persist_result=False)
+    def noop_task(i: int) -> int:
+        return i
+
+    @flow(name="bench-dask-task-runner", task_runner=DaskTaskRunner(address=address), persist_result=False)
+    def runner_flow(n: int) -> float:
+        with dask.annotate(resources={"recon-server-1": 1}):
+            noop_task.submit(0).result()  # warm-up
+            t = time.perf_counter()
+            futs = [noop_task.submit(i) for i in range(n)]
+            [f.result() for f in futs]
+        return time.perf_counter() - t
+
+    return runner_flow(N_RUNNER_TASKS) / N_RUNNER_TASKS * 1e3
+
+
+def _empty_epochs() -> dict[str, float]:
+    from prefect import flow
+
+    @flow(name="bench-epoch", flow_run_name="bench/epoch-{i}", persist_result=False)
+    def empty_epoch(i: int) -> int:
+        return i
+
+    walls: list[float] = []
+
+    @flow(name="bench-session", persist_result=False)
+    def parent() -> None:
+        for i in range(N_EPOCHS + 1):
+            t = time.perf_counter()
+            empty_epoch(i)
+            walls.append(time.perf_counter() - t)
+
+    parent()
+    w = walls[1:]  # the first registers the flow
+    return {"mean_s": statistics.mean(w), "median_s": statistics.median(w)}
+
+
+def _session(manifest: Path, out: Path, strategy: str, address: str) -> dict[str, Any]:
+    from edgerecon.flows.session_flow import session_flow
+
+    t0 = time.perf_counter()
+    state = session_flow(session=str(manifest), out=str(out), strategy=strategy, A=0.85, V=3.0,
+                         scheduler=address, window_max=8, return_state=True)
+    wall = time.perf_counter() - t0
+    if not state.is_completed():
+        raise RuntimeError(f"{strategy} session failed: {state.message}")
+    rep = json.loads((out / "report.json").read_text())
+    t = rep["totals"]
+    ep = rep["epochs"]
+    return {"strategy": strategy, "total_time_s": t["total_time_s"], "flow_wall_s": wall,
+            "abs_quality_gap": t["abs_quality_gap"], "long_term_quality": t["long_term_quality"],
+            "epochs": t["epochs"], "tasks": t["tasks"], "reconstructed": t["reconstructed"],
+            "reused": t["reused"], "mean_r": t["mean_r"], "idle_s": t["idle_s"],
+            "orchestration_s": t["orchestration_s"], "orchestration_share": t["orchestration_share"],
+            "orchestration_per_epoch_s": t["orchestration_s"] / max(1, len(ep))}
+
+
+def main() -> None:
+    from distributed import Client
+    from edgerecon.cluster.dispatch import wait_for_workers
+    from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.cluster.local import local_cluster
+    from edgerecon.flows import work
+    from edgerecon.flows.prefect_server import find_or_start, use_server
+    from edgerecon.tasks.render import render_session
+
+    root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-orch-"))
+    server = find_or_start(Path(os.environ.get("PREFECT_HOME") or root / "prefect"))
+    inv = load_inventory()
+    try:
+        with use_server(server), local_cluster(inv, prefect_api_url=server.api_url) as cluster, \
+                Client(cluster) as client:
+            wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+            client.run(work.warm)
+            per_task = _per_task(client)
+            runner_ms = _prefect_task_per_task(cluster.scheduler_address)
+            epochs = _empty_epochs()
+            manifest = render_session("walk", root / "walk", **SCENE)
+            runs = [_session(manifest, root / f"out-{s}", s, cluster.scheduler_address) for s in STRATEGIES]
+    finally:
+        server.stop()
+    by = {r["strategy"]: r for r in runs}
+    arb = by["arbitrary"]
+    report = {
+        "what": "Prefect + Dask orchestration on the embedded heterogeneous cluster (2 servers + DD)",
+        "scene": {"scenario": "walk", **SCENE},
+        "per_task_overhead_ms": per_task["per_task_overhead_ms"],
+        "per_task": {**per_task, "dask_task_runner_prefect_task_ms": runner_ms, "n_tasks": N_TASKS},
+        "per_epoch_overhead_s": epochs["median_s"],
+        "per_epoch": {"empty_epoch_flow_run": epochs, "session_orchestration_per_epoch_s":
+                      {r["strategy"]: r["orchestration_per_epoch_s"] for r in runs}},
+        "orchestration_share": arb["orchestration_share"],
+        "strategies": runs,
+        "ratios": {
+            "arbitrary_over_traditional": arb["total_time_s"] / by["traditional"]["total_time_s"],
+            "arbitrary_over_baseline": arb["total_time_s"] / by["baseline"]["total_time_s"],
+        },
+        "targets": {"per_task_overhead_ms": 20.0, "orchestration_share": 0.02},
+        "definitions": {
+            "total_time_s": "session flow from the first epoch's start to the last epoch's end (cluster "
+                            "start-up excluded; all strategies on the same warm cluster)",
+            "orchestration_share": "sum over epochs of (epoch flow wall - its critical path of stage "
+                                   "bodies) / total_time_s, for `arbitrary`",
+            "abs_quality_gap": "|Â - A|, Â the window-weighted mean of the observed F-scores",
+        },
+    }
+    write_report("orchestration", report)
+    print(json.dumps({k: report[k] for k in ("per_task_overhead_ms", "per_epoch_overhead_s",
+                                             "orchestration_share", "ratios")}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
