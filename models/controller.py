@@ -60,6 +60,8 @@ class ControllerConfig:
     f: Weights = TESTBED_F
     forgetting: float = 0.85  # observation weight per epoch of age (learning.py)
     anchor_weight: float = 1.0  # weight of each profiling sample in every refit
+    clip_s: bool = False  # fit S as min(., 1) (flat where saturated: often singular)
+    refit: bool = True  # refit S and A from observations (Section 5.2); False keeps the profiled weights
 
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -172,7 +174,9 @@ class Controller:
         self.total_tasks = total_tasks
         self.policy = policy_for(config.strategy, config.window_max, config.beta_min_s, config.seq_window)
         self.queue = VirtualQueue(config.A)
-        self.S = CurveLearner(config.w0, config.forgetting, config.anchor_weight, clip_one=True)
+        self.S = CurveLearner(
+            config.w0, config.forgetting, config.anchor_weight, clip_one=config.clip_s, share=True
+        )
         self.Aq = CurveLearner(config.j0, config.forgetting, config.anchor_weight)
         self.S.anchor_prior(config.d_bounds)
         self.Aq.anchor_prior(config.d_bounds)
@@ -399,7 +403,7 @@ class Controller:
         return rec
 
     def _refit(self, epoch: int, plan: Plan, obs: Observation) -> tuple[str, str]:
-        if not self.config.pipelined:  # Seq.V measures its curves by profiling instead
+        if not self.config.pipelined or not self.config.refit:  # Seq.V profiles instead
             return self._fit_msgs
         if obs.window_size > 0:
             self.S.add(epoch, plan.d, obs.n_selected / obs.window_size)

@@ -155,7 +155,7 @@ def fit_exp_decay(
     y: Sequence[float],
     weights: Sequence[float] | None = None,
     last: Weights | None = None,
-    max_cond: float = 1e14,
+    max_cond: float = 1e12,
     clip_one: bool = False,
 ) -> FitResult:
     """Fit p1 exp(-p2 d) + p3 to (d, y) with curve_fit (bounded, weighted by `weights`).
@@ -180,34 +180,52 @@ def fit_exp_decay(
                 f"{wt.shape=} with min {wt.min() if wt.size else None} but need positive, {d_arr.shape}"
             )
         sigma = 1.0 / np.sqrt(wt)
-    # Start from the data's own span first (fast and robust); then from the last weights.
-    starts = [_start(d_arr, y_arr, None)] + ([_start(d_arr, y_arr, last)] if last is not None else [])
-    errors = []
+    # Several starts (log-linear estimate, the data's span, the last weights); keep the best weighted fit:
+    # one start alone lands in shallow local minima when S falls steeply (testbed: w2 ~ 400).
+    starts = [_start_loglinear(d_arr, y_arr), _start(d_arr, y_arr, None)]
+    if last is not None:
+        starts.append(_start(d_arr, y_arr, last))
+    model = exp_decay_clipped if clip_one else exp_decay
+    best, errors = None, []
     for p0 in starts:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", OptimizeWarning)
                 p, pcov = curve_fit(
-                    exp_decay_clipped if clip_one else exp_decay,
-                    d_arr,
-                    y_arr,
-                    p0=p0,
-                    sigma=sigma,
-                    bounds=_BOUNDS,
-                    maxfev=20000,
-                    x_scale="jac",
+                    model, d_arr, y_arr, p0=p0, sigma=sigma, bounds=_BOUNDS, maxfev=5000, x_scale="jac"
                 )
-            break
         except (RuntimeError, ValueError, OptimizeWarning) as exc:
             errors.append(str(exc))
-    else:
+            continue
+        res = (y_arr - model(d_arr, *p)) / (1.0 if sigma is None else sigma)
+        sse = float(np.sum(res**2))
+        if best is None or sse < best[0]:
+            best = (sse, p, pcov)
+    if best is None:
         return FitResult(fallback, False, f"fit failed: {'; '.join(errors)}", n)
+    _, p, pcov = best
     if not np.all(np.isfinite(p)) or not np.all(np.isfinite(pcov)):
         return FitResult(fallback, False, "ill-conditioned: non-finite covariance", n)
-    cond = float(np.linalg.cond(pcov)) if np.any(pcov) else math.inf
+    # Conditioning of the correlation matrix: pcov itself mixes units (w1 ~ 400, w3 ~ 0.06).
+    sd = np.sqrt(np.diag(pcov))
+    cond = float(np.linalg.cond(pcov / np.outer(sd, sd))) if np.all(sd > 0) else math.inf
     if not cond < max_cond:
-        return FitResult(fallback, False, f"ill-conditioned: cond(pcov) = {cond:.3g}", n)
+        return FitResult(fallback, False, f"ill-conditioned: cond(corr) = {cond:.3g}", n)
     return FitResult((float(p[0]), float(p[1]), float(p[2])), True, "ok", n)
+
+
+def _start_loglinear(d: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """p3 just under the floor of y, then log(y - p3) = log p1 - p2 d by least squares on the
+    unsaturated samples (y < 1); a fallback to `_start` when fewer than two remain."""
+    hi = _BOUNDS[1]
+    p3 = max(0.0, 0.95 * float(np.min(y)))
+    keep = (y - p3 > 1e-6) & (y < 0.999)
+    if np.count_nonzero(keep) < 2 or np.ptp(d[keep]) == 0:
+        return _start(d, y, None)
+    slope, icpt = np.polyfit(d[keep], np.log(y[keep] - p3), 1)
+    p2 = float(min(max(-slope, 1e-3), hi[1] - 1))
+    p1 = float(min(max(math.exp(icpt), 1e-6), hi[0] - 1))
+    return (p1, p2, min(p3, hi[2] - 1e-6))
 
 
 def _start(d: np.ndarray, y: np.ndarray, last: Weights | None) -> tuple[float, float, float]:

@@ -43,7 +43,8 @@ class CurveLearner:
     weights: Weights
     forgetting: float = 0.85
     anchor_weight: float = 1.0
-    clip_one: bool = False  # S saturates at 1: fit min(., 1)
+    clip_one: bool = False  # fit min(., 1)
+    share: bool = False  # the curve is a share (S): its prior samples are capped at 1
     anchors: list[tuple[float, float]] = field(default_factory=list)
     observations: list[tuple[int, float, float]] = field(default_factory=list)
     last_fit: FitResult | None = None
@@ -58,7 +59,8 @@ class CurveLearner:
         """Seed with the current weights at n thresholds, as observations of epoch 0: without profiling
         the prior shapes the first fits and then fades with the forgetting factor like any old sample."""
         ds = np.linspace(d_bounds[0], d_bounds[1], n)
-        self.observations = [(0, float(d), float(exp_decay(d, *self.weights))) for d in ds] + [
+        ys = np.minimum(exp_decay(ds, *self.weights), 1.0) if self.share else exp_decay(ds, *self.weights)
+        self.observations = [(0, float(d), float(y)) for d, y in zip(ds, ys, strict=True)] + [
             o for o in self.observations if o[0] != 0
         ]
 

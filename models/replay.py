@@ -134,7 +134,7 @@ def replay(
     strategy: str,
     config: ControllerConfig | None = None,
     delta_s: float = 10.0,
-    profile_per_server: int = 3,
+    profile_per_server: int = 5,
     initial_profile: bool = True,
 ) -> ReplayResult:
     """Run `strategy` over workload `wl`; `config` gives A, V, method, bounds (strategy is overridden).

@@ -115,9 +115,9 @@ def test_controller_converges_on_the_testbed_profile():
     res = replay(wl, "arbitrary", ControllerConfig(A=0.85, V=3.0, method="exact"))
     assert res.abs_quality_gap <= 0.01, res.long_term_quality
     assert sum(r["window_size"] for r in res.records) == 2000
-    # after the first fifth of the session, A-hat stays near A (Fig. 16)
-    tail = [q for t, q in res.convergence if t > 0.2 * res.total_time_s]
-    assert max(abs(q - 0.85) for q in tail) < 0.03
+    # over the second half of the session, A-hat stays near A (Fig. 16)
+    tail = [q for t, q in res.convergence if t > 0.5 * res.total_time_s]
+    assert max(abs(q - 0.85) for q in tail) < 0.02
 
 
 def test_controller_with_gekko_drives_a_short_replay():
