@@ -150,8 +150,8 @@ def profile_machine(
         ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
         for x in xs:
             with ProcessPoolExecutor(max_workers=x, mp_context=ctx) as pool:
-                for f in [pool.submit(_warm) for _ in range(x)]:
-                    f.result()
+                for w in [pool.submit(_warm) for _ in range(x)]:
+                    w.result()
                 t0 = time.perf_counter()
                 futs = [pool.submit(_one_task, src, ts, ref, f"{tmp}/x{x}-{i}", config) for i in range(x)]
                 for f in futs:

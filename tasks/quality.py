@@ -180,7 +180,7 @@ def make_gold(
         if rec.status != "ok":
             logger.warning("gold: timestamp %d failed: %s", ts, rec.reason)
             continue
-        shutil.copyfile(rec.cloud, dst)
+        shutil.copyfile(str(rec.cloud), dst)
     return gold
 
 

@@ -80,7 +80,7 @@ def record_trace(
             else:
                 if ts not in gold_cloud:
                     rec = reconstruct_task_safe(session, ts, scale, work, backend=backend, config=config)
-                    gold_cloud[ts] = Path(rec.cloud) if rec.status == "ok" else None
+                    gold_cloud[ts] = Path(str(rec.cloud)) if rec.status == "ok" else None
                 path = gold_cloud[ts]
             refs[ts] = None if path is None else prepare(path, tau)
         return refs[ts]
