@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 # Materials: index -> (name, base RGB in [0, 1], base frequency in cycles per metre, contrast in [0, 1]).
-# Clothes and skin are calmer than the room (real clothing is mostly smooth): a slow actor then changes
-# few pixels between frames, as in the paper's videos, while the room stays rich for matching.
+# Actors are as textured as the room (a flat-coloured actor cannot be reconstructed); calmer clothing
+# was tried and barely lowered the difference scores, which the silhouettes' motion dominates.
 MATERIALS: tuple[tuple[str, tuple[float, float, float], float, float], ...] = (
     ("floor", (0.62, 0.52, 0.40), 5.0, 1.0),
     ("back_wall", (0.55, 0.62, 0.70), 4.0, 1.0),
@@ -28,12 +28,12 @@ MATERIALS: tuple[tuple[str, tuple[float, float, float], float, float], ...] = (
     ("furniture_a", (0.65, 0.45, 0.30), 6.0, 1.0),
     ("furniture_b", (0.35, 0.45, 0.60), 6.0, 1.0),
     ("furniture_c", (0.60, 0.60, 0.35), 6.0, 1.0),
-    ("skin", (0.85, 0.65, 0.52), 4.0, 0.25),
-    ("shirt", (0.70, 0.25, 0.25), 3.0, 0.45),
-    ("trousers", (0.25, 0.30, 0.50), 3.0, 0.4),
-    ("shirt_b", (0.25, 0.60, 0.35), 3.0, 0.45),
-    ("trousers_b", (0.40, 0.35, 0.30), 3.0, 0.4),
-    ("object", (0.85, 0.75, 0.20), 8.0, 0.6),
+    ("skin", (0.85, 0.65, 0.52), 8.0, 0.7),
+    ("shirt", (0.70, 0.25, 0.25), 8.0, 1.0),
+    ("trousers", (0.25, 0.30, 0.50), 8.0, 1.0),
+    ("shirt_b", (0.25, 0.60, 0.35), 8.0, 1.0),
+    ("trousers_b", (0.40, 0.35, 0.30), 8.0, 1.0),
+    ("object", (0.85, 0.75, 0.20), 10.0, 1.0),
 )
 MATERIAL_INDEX = {m[0]: i for i, m in enumerate(MATERIALS)}
 
