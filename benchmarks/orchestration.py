@@ -30,7 +30,7 @@ from benchmarks.common import write_report
 N_TASKS = 60
 N_RUNNER_TASKS = 8
 N_EPOCHS = 5
-SCENE = {"cameras": 3, "timestamps": 40, "width": 320, "height": 180}
+SCENE = {"cameras": 5, "timestamps": 40, "width": 640, "height": 360}  # the renderer's default scene
 STRATEGIES = ("arbitrary", "traditional", "baseline")
 
 

@@ -123,19 +123,23 @@ def run_placements(client: Any, call: Callable[[int], tuple[Callable[..., Any], 
             for f in futures:
                 f.cancel()
             raise TimeoutError(f"tasks {names} not done after {timeout_s:.0f} s")
-        try:
-            done, _ = wait(list(futures), timeout=min(poll_s, left), return_when="FIRST_COMPLETED")
+        try:  # all done within the poll: one wait, no resource check (the common case)
+            wait(list(futures), timeout=min(poll_s, left), return_when="ALL_COMPLETED")
+            polled_out = False
         except TimeoutError:  # distributed raises instead of returning the partial split
-            done = {f for f in futures if f.done()}
-        for f in done:
-            p = futures.pop(f)
-            if f.status == "error":
-                exc = f.exception()
-                out.results[p.timestamp] = {"value": None, "error": f"{type(exc).__name__}: {exc}",
-                                            "server": p.server, "worker": None}
-            else:
-                out.results[p.timestamp] = f.result()
-        # Tasks whose server's tag vanished (worker lost) sit in no-worker forever: take them back.
+            polled_out = True
+        done = [f for f in futures if f.done()]
+        ok = [f for f in done if f.status == "finished"]
+        for f, value in zip(ok, client.gather(ok) if ok else [], strict=True):
+            out.results[futures.pop(f).timestamp] = value
+        for f in [f for f in done if f in futures]:
+            p, exc = futures.pop(f), f.exception()
+            out.results[p.timestamp] = {"value": None, "error": f"{type(exc).__name__}: {exc}",
+                                        "server": p.server, "worker": None}
+        if not (polled_out and futures):
+            continue
+        # Still waiting after a poll: tasks whose server's tag vanished (worker lost) sit in no-worker
+        # forever, so take them back and re-plan them.
         offered = offered_resources(client)
         lost = [(f, p) for f, p in futures.items() if offered.get(p.tag, 0) < tags.UNITS_PER_TASK]
         for f, _p in lost:

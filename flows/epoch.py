@@ -3,9 +3,11 @@
 In epoch t the flow: assigns the selected tasks of window t (P4, ``controller.assign``) and pins them to
 the servers as Dask resource restrictions; WHILE they reconstruct, plans d and r of epoch t+1 in advance
 (P3, ``controller.plan``) and runs the DD of window t+1 on the DD worker; then scores window t against the
-references and lets the controller observe it. Each stage is one Prefect task (run in the flow's process);
-the reconstructions fan out as plain Dask tasks (``cluster.dispatch``), because a Prefect task run per
-reconstruction would cost ~130 ms of orchestration each on these machines.
+references and lets the controller observe it. Each stage of work (DD, reconstruction, scoring) is one
+Prefect task run in the flow's process; the reconstructions fan out as plain Dask tasks
+(``cluster.dispatch``), because a Prefect task run per reconstruction costs ~130-300 ms of orchestration
+on these machines. The controller's decisions (plan, assign, observe: milliseconds of arithmetic) are
+plain calls, logged and tabulated in the epoch's artifact rather than paid for as task runs.
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ def _stage(**kw: Any) -> Any:
     return task(cache_policy=NO_CACHE, persist_result=False, **kw)
 
 
-@_stage(name="plan")
 def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
     """P3 in advance for ``epoch`` (d, r, window size, expected quality, x, Z, Q)."""
     st = RUNS[run_key]
@@ -44,7 +45,6 @@ def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
     return {**_plain(p), "stage_s": time.perf_counter() - t0}
 
 
-@_stage(name="assign")
 def assign_stage(run_key: str, epoch: int, n_selected: int, window_size: int) -> dict[str, Any]:
     """P4 over the live servers for the ``n_selected`` tasks the DD actually selected."""
     st = RUNS[run_key]
@@ -142,7 +142,6 @@ def score_stage(run_key: str, epoch: int, window: list[int], clouds: dict[int, s
             "stage_s": time.perf_counter() - t0}
 
 
-@_stage(name="observe")
 def observe_stage(run_key: str, epoch: int, obs: dict[str, Any]) -> dict[str, Any]:
     """The controller observes epoch ``epoch`` (corrects Q with the observed quality, refits S and A)."""
     from edgerecon.models.controller import Observation
