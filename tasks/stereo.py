@@ -221,20 +221,39 @@ def _disparity(sgbm: cv2.StereoSGBM, left: np.ndarray, right: np.ndarray, dmin: 
     return d.astype(np.float32) / 16.0
 
 
-def _mask_window(rect: Rectified, margin: int) -> tuple[tuple[int, int], tuple[int, int]] | None:
-    """Rows and columns (half-open) of the rectified images that SGBM has to look at: everything without
-    masks, else the box around both views' foreground (rows are shared by a rectified pair, and the
-    columns of both views together hold every match). None when there is no foreground at all."""
+Window = tuple[tuple[int, int], tuple[int, int], tuple[int, int], tuple[int, int]]
+
+
+def _match_windows(rect: Rectified, dmin: int, num: int, opts: StereoOptions) -> list[Window]:
+    """What SGBM has to match: (rows, context rows, columns, (minDisparity, numDisparities)) per window.
+    Without masks, the whole pair at the full range. With foreground masks, bands of rows, each with the
+    columns that hold both views' foreground and the disparities those columns allow: a match pairs a
+    foreground pixel of the left band (columns a_l..b_l) with one of the right band (a_r..b_r), so
+    d = u_l - u_r lies in [a_l - b_r, b_l - a_r] (the silhouettes' epipolar visual hull, per band)."""
     h, w = rect.left.shape[:2]
     if rect.mask_left is None or rect.mask_right is None:
-        return (0, h), (0, w)
-    both = rect.mask_left | rect.mask_right
-    rows = np.flatnonzero(both.any(axis=1))
-    cols = np.flatnonzero(both.any(axis=0))
+        return [((0, h), (0, h), (0, w), (dmin, num))]
+    m = opts.block_size + 2
+    rows = np.flatnonzero((rect.mask_left | rect.mask_right).any(axis=1))
     if rows.size == 0:
-        return None
-    m = margin + 2
-    return (max(rows[0] - m, 0), min(rows[-1] + 1 + m, h)), (max(cols[0] - m, 0), min(cols[-1] + 1 + m, w))
+        return []
+    band = max(32, (rows[-1] + 1 - rows[0]) // 12)
+    out: list[Window] = []
+    for b0 in range(int(rows[0]), int(rows[-1]) + 1, band):
+        b1 = min(b0 + band, h)
+        cl = np.flatnonzero(rect.mask_left[b0:b1].any(axis=0))
+        cr = np.flatnonzero(rect.mask_right[b0:b1].any(axis=0))
+        if cl.size == 0 or cr.size == 0:
+            continue  # foreground in one view only: nothing to match in this band
+        lo = max(dmin, int(cl[0] - cr[-1]) - 2)
+        hi = min(dmin + num, int(cl[-1] - cr[0]) + 3)
+        if hi <= lo:
+            continue
+        n = int(np.ceil((hi - lo) / 16.0) * 16)
+        cols = (max(int(min(cl[0], cr[0])) - m, 0), min(int(max(cl[-1], cr[-1])) + 1 + m, w))
+        ctx = (max(b0 - 2 * m, 0), min(b1 + 2 * m, h))
+        out.append(((b0, b1), ctx, cols, (lo, n)))
+    return out
 
 
 def _texture(gray: np.ndarray, size: int) -> np.ndarray:
@@ -271,16 +290,17 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     gr = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY) if rect.right.ndim == 3 else rect.right
     logger.debug("pair %s: disparities %d..%d on %s", rect.names, dmin, dmin + num, rect.left.shape)
     two_way = opts.two_way or opts.min_views > 2
-    sgbm = _sgbm(dmin, num, opts, 1, -1 if two_way else max(1, round(opts.lr_tolerance)))
     dl = np.full(gl.shape, dmin - 1.0, np.float32)
     dr = np.full(gr.shape, dmin - 1.0, np.float32)
-    roi = _mask_window(rect, opts.block_size)
-    if roi is not None:
-        (r0, r1), (c0, c1) = roi
-        wl, wr = gl[r0:r1, c0:c1], gr[r0:r1, c0:c1]
-        dl[r0:r1, c0:c1] = _disparity(sgbm, wl, wr, dmin, num)
+    for (r0, r1), (k0, k1), (c0, c1), (lo, n) in _match_windows(rect, dmin, num, opts):
+        # Rows r0:r1 are matched with context rows k0:k1; columns c0:c1 hold every match of those rows.
+        sgbm = _sgbm(lo, n, opts, 1, -1 if two_way else max(1, round(opts.lr_tolerance)))
+        wl, wr = gl[k0:k1, c0:c1], gr[k0:k1, c0:c1]
+        band_l = _disparity(sgbm, wl, wr, lo, n)[r0 - k0 : r1 - k0]
+        dl[r0:r1, c0:c1] = np.where(band_l > lo - 0.5, band_l, dmin - 1.0)
         if two_way:  # the right view's disparities: the mirrored pair, mirrored right image as the left
-            dr[r0:r1, c0:c1] = np.fliplr(_disparity(sgbm, np.fliplr(wr), np.fliplr(wl), dmin, num))
+            band_r = np.fliplr(_disparity(sgbm, np.fliplr(wr), np.fliplr(wl), lo, n))[r0 - k0 : r1 - k0]
+            dr[r0:r1, c0:c1] = np.where(band_r > lo - 0.5, band_r, dmin - 1.0)
     lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
     w = dl.shape[1]
     ok_l = (dl > lowest) & rect.valid_left & (_texture(gl, opts.block_size) >= opts.min_texture)
