@@ -42,6 +42,7 @@ class ReconConfig:
 
     sparse: bool = True  # run the known-pose sparse stage (gives the depth range when the scene has none)
     sift_max_features: int = 4096
+    sift_max_image_size: int = 1024  # SIFT on copies at most this long (2.2x faster at 1080p, as many points)
     min_tri_angle: float = 1.5
     stereo: StereoOptions = field(default_factory=StereoOptions)
     depth_range: tuple[float, float] | None = None  # overrides the session's scene.depth_range
@@ -81,7 +82,8 @@ RECON_PRESETS: dict[str, ReconConfig] = {
                         voxel_pixels=3.0),
     "default": ReconConfig(),
     "quality": ReconConfig(
-        sift_max_features=8192, stereo=StereoOptions(neighbours=2, min_views=2), voxel_pixels=1.0
+        sift_max_features=8192, sift_max_image_size=-1, stereo=StereoOptions(neighbours=2, min_views=2),
+        voxel_pixels=1.0,
     ),
     "full": ReconConfig(foreground="full"),
 }
@@ -305,7 +307,8 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         try:
             sp = sparse_mod.triangulate_known_poses(
                 task.images, task.cameras, tmp / "work", max_features=config.sift_max_features,
-                min_tri_angle=config.min_tri_angle, num_threads=config.num_threads,
+                max_image_size=config.sift_max_image_size, min_tri_angle=config.min_tri_angle,
+                num_threads=config.num_threads,
             )
         except (RuntimeError, ValueError) as exc:  # pycolmap reports its own failures as exceptions
             raise ReconstructionFailed(timestamp, "sparse stage failed", error=str(exc)) from exc

@@ -88,11 +88,13 @@ def triangulate_known_poses(
     workdir: Path,
     *,
     max_features: int = 4096,
+    max_image_size: int = -1,
     min_tri_angle: float = 1.5,
     num_threads: int = -1,
 ) -> SparseResult:
     """Extract SIFT, match exhaustively, triangulate with fixed poses. `images` and `cameras` are keyed by
-    camera id (same keys, sizes already matching). Writes the images, `database.db` and the binary model
+    camera id (same keys, sizes already matching); `max_image_size` > 0 runs SIFT on images downscaled to
+    that longest side (-1: full size). Writes the images, `database.db` and the binary model
     `sparse/` under `workdir`. Returns the points in the world frame (possibly none)."""
     import pycolmap
 
@@ -101,7 +103,7 @@ def triangulate_known_poses(
     img_dir = workdir / "images"
     img_dir.mkdir(parents=True, exist_ok=True)
     for cid, name in zip(ids, names, strict=True):
-        cv2.imwrite(str(img_dir / name), images[cid])
+        cv2.imwrite(str(img_dir / name), images[cid], [cv2.IMWRITE_PNG_COMPRESSION, 1])
     rec = known_pose_model([cameras[c] for c in ids], names)
     database = workdir / "database.db"
     database.unlink(missing_ok=True)
@@ -110,6 +112,7 @@ def triangulate_known_poses(
     device = pycolmap.Device.cpu
     ext = pycolmap.FeatureExtractionOptions()
     ext.sift.max_num_features = int(max_features)
+    ext.max_image_size = int(max_image_size)  # SIFT on a downscaled copy; keypoints come back full-size
     ext.num_threads = num_threads
     pycolmap.extract_features(database, img_dir, image_names=names, extraction_options=ext, device=device)
     match = pycolmap.FeatureMatchingOptions()
