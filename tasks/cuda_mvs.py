@@ -33,6 +33,19 @@ def write_patch_match_config(mvs_dir: Path, image_names: list[str]) -> Path:
     return cfg
 
 
+def prepare_workspace(workdir: Path, sparse_dir: Path) -> Path:
+    """Undistort the task's images (`workdir/images`) with the known-pose model in `sparse_dir` into a COLMAP
+    dense workspace `workdir/mvs` and write its patch-match configuration. Runs on CPU; returns the
+    workspace folder."""
+    import pycolmap
+
+    mvs = workdir / "mvs"
+    pycolmap.undistort_images(mvs, sparse_dir, workdir / "images", output_type="COLMAP")
+    model = pycolmap.Reconstruction(mvs / "sparse")
+    write_patch_match_config(mvs, sorted(im.name for im in model.images.values()))
+    return mvs
+
+
 def dense_cuda(
     workdir: Path, sparse_dir: Path, depth_range: tuple[float, float], config: ReconConfig
 ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
@@ -44,11 +57,8 @@ def dense_cuda(
     if not pycolmap.has_cuda:
         raise EdgereconError("dense_cuda needs a CUDA build of pycolmap (pycolmap.has_cuda is False)")
     stages: dict[str, float] = {}
-    mvs = workdir / "mvs"
     t = time.perf_counter()
-    pycolmap.undistort_images(mvs, sparse_dir, workdir / "images", output_type="COLMAP")
-    model = pycolmap.Reconstruction(mvs / "sparse")
-    write_patch_match_config(mvs, sorted(im.name for im in model.images.values()))
+    mvs = prepare_workspace(workdir, sparse_dir)
     stages["undistort_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -226,3 +226,19 @@ def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
     f_split = fscore(second.cloud, session.reference.cloud(4), tau).fscore
     assert f_split >= f_full - 0.03, (f_split, f_full)
     assert f_split >= 0.8
+
+
+def test_cuda_workspace_is_prepared_on_cpu(middlebury, tmp_path):
+    """The CUDA path's CPU half: the known-pose model undistorts into a COLMAP dense workspace with a
+    patch-match configuration naming every other view as a source (patch match itself needs a GPU)."""
+    from edgerecon.tasks.cuda_mvs import prepare_workspace
+    from edgerecon.tasks.reconstruct import load_task
+    from edgerecon.tasks.sparse import triangulate_known_poses
+
+    session = temple_session(middlebury, tmp_path / "temple", TEMPLE_VIEWS[:3])
+    task = load_task(session, 0, 0.5, ReconConfig())
+    sp = triangulate_known_poses(task.images, task.cameras, tmp_path / "work")
+    mvs = prepare_workspace(tmp_path / "work", sp.model_dir)
+    assert sorted(p.name for p in (mvs / "images").iterdir()) == [f"cam{i:02d}.png" for i in TEMPLE_VIEWS[:3]]
+    cfg = (mvs / "stereo" / "patch-match.cfg").read_text().splitlines()
+    assert cfg[0] == "cam05.png" and cfg[1] == "cam06.png, cam07.png"
