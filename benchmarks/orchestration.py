@@ -5,9 +5,11 @@ ONE run on the same cluster and the same Prefect server (ratios are what to comp
     python -m benchmarks orchestration        -> benchmarks/results/orchestration.json
 
 Figures:
-- per_task_overhead_ms: per-task wall of N empty tasks dispatched the way the epoch flow does it (one
-  Prefect stage task fanning out plain Dask tasks pinned by resource tag, ``cluster.dispatch``) minus a
-  direct in-process call of the same function. Also recorded: a bare ``Client.submit`` round trip with
+- per_task_overhead_ms: the marginal wall per empty task dispatched the way the epoch flow does it (a
+  Prefect stage task fanning out plain Dask tasks pinned by resource tag, ``cluster.dispatch``; slope
+  between N/2 and N tasks) minus a direct in-process call of the same function. ``stage_amortised_ms``
+  adds the flow and stage task runs spread over the tasks. Also recorded: a bare ``Client.submit`` round
+  trip with
   the restriction, and a Prefect task run per task through ``DaskTaskRunner`` (the design it avoids).
 - per_epoch_overhead_s: an empty epoch-shaped subflow run (named ``bench/epoch-i``) inside a parent
   flow; and the measured orchestration per epoch of the real sessions.
@@ -61,15 +63,19 @@ def _per_task(client: Any) -> dict[str, float]:
         return time.perf_counter() - t
 
     @flow(name="bench-fan-out", persist_result=False)
-    def fan_flow(n: int) -> float:
-        return fan_out(n)
+    def fan_flow(sizes: list[int]) -> list[float]:
+        return [fan_out(n) for n in sizes]
 
-    fan_flow(4)  # warm the flow/task definitions and the workers
+    fan_flow([4])  # warm the flow/task definitions and the workers
     t0 = time.perf_counter()
-    fan_flow(N_TASKS)
-    design_ms = (time.perf_counter() - t0) / N_TASKS * 1e3
-    return {"direct_call_ms": direct_ms, "client_submit_ms": submit_ms, "stage_fan_out_ms": design_ms,
-            "per_task_overhead_ms": design_ms - direct_ms}
+    small, large = fan_flow([N_TASKS // 2, N_TASKS])
+    flow_wall = time.perf_counter() - t0
+    # Marginal cost of one more task through a stage (slope between two batch sizes): what the flow pays
+    # per reconstruction; and the whole flow + stage run amortised over the N tasks, for comparison.
+    marginal_ms = (large - small) / (N_TASKS - N_TASKS // 2) * 1e3
+    amortised_ms = flow_wall / (N_TASKS + N_TASKS // 2) * 1e3
+    return {"direct_call_ms": direct_ms, "client_submit_ms": submit_ms, "stage_marginal_ms": marginal_ms,
+            "stage_amortised_ms": amortised_ms, "per_task_overhead_ms": marginal_ms - direct_ms}
 
 
 def _prefect_task_per_task(address: str) -> float:

@@ -85,7 +85,7 @@ def _f() -> Any:
 
 
 def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window_max: int,
-                    total_tasks: int, method: str | None = None) -> Any:
+                    total_tasks: int, method: str | None = None, dd_tasks_per_s: float | None = None) -> Any:
     """A controller for one session over the inventory's servers: the Lyapunov ``Controller`` for
     arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional."""
     from edgerecon.models import controller as ctl
@@ -104,6 +104,8 @@ def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window
     wanted: dict[str, Any] = {"A": A, "V": V, "strategy": strategy, "window_max": window_max}
     if method:
         wanted["method"] = method
+    if dd_tasks_per_s:
+        wanted["dd_tasks_per_s"] = float(dd_tasks_per_s)
     names = {f.name for f in dataclasses.fields(ctl.ControllerConfig)}
     config = ctl.ControllerConfig(**{k: v for k, v in wanted.items() if k in names})
     return ctl.Controller(config, server_models(inv), total_tasks=total_tasks)

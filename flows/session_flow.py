@@ -83,6 +83,7 @@ def session_flow(
     task_timeout_s: Annotated[float, Field(gt=0)] = 600.0,
     max_epochs: Annotated[int | None, Field(ge=1)] = None,
     oracle_trace: str | None = None,
+    dd_tasks_per_s: Annotated[float | None, Field(gt=0)] = None,
 ) -> dict[str, Any]:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
@@ -102,8 +103,9 @@ def session_flow(
         dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
         client.run(work.warm)  # imports on every worker now, not inside the first task's time
         cluster_s = time.perf_counter() - t_cluster
+        b = dd_tasks_per_s or measure_dd_speed(client, str(sess.manifest_path or session), timestamps)
         ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
-                              total_tasks=len(timestamps))
+                              total_tasks=len(timestamps), dd_tasks_per_s=b)
         key = str(flow_run.id or uuid.uuid4())
         st = RunState(key=key, name=sess.name, session_path=str(sess.manifest_path or session),
                       out_dir=str(out_dir), strategy=strategy, client=client, controller=ctl, inventory=inv,
@@ -129,6 +131,7 @@ def session_flow(
         finally:
             RUNS.pop(key, None)
     report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s)
+    report["dd_tasks_per_s"] = b
     if oracle_trace:
         report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
@@ -139,6 +142,15 @@ def session_flow(
              sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
              t["long_term_quality"], A)
     return t
+
+
+def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: int = 4) -> float:
+    """The DD worker's speed b in tasks per second (paper Sec. 4.1: X^{t+1} = alpha^t b), measured on the
+    session's last ``n`` tasks so that the arbitrary window policy sizes windows for this DD."""
+    window = timestamps[-n:]
+    fut = dispatch.submit_dd(client, work.dd_window, session_path, window, 1.0, None, None)
+    out = fut.result(timeout=300)
+    return max(1e-3, len(window) / max(out["compute_s"], 1e-6))
 
 
 def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[str, Any]:

@@ -117,3 +117,49 @@ def test_strategy_traditional_reconstructs_every_task_at_full_ratio(env):
     _, report = _run(env, env[2] / "trad", strategy="traditional", max_epochs=1)
     assert all(e["selected"] == e["window"] for e in report["epochs"])
     assert {t["r"] for t in report["tasks"]} == {1.0}
+
+
+def test_run_command_prints_the_summary_and_where_to_look_in_the_ui(env):
+    from edgerecon.flows.cli import app
+    from typer.testing import CliRunner
+
+    server, address, root = env
+    manifest = render_walk(root)
+    out = root / "cli-run"
+    res = CliRunner().invoke(app, ["run", str(manifest), "--out", str(out), "--scheduler", address,
+                                   "--window-max", "4", "--direct"])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert "report" in text and "reconstructed" in text and f"{server.ui_url}/runs/flow-run/" in text
+    assert (out / "report.json").is_file()
+
+
+def test_served_deployment_runs_a_session_triggered_by_run(env):
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from edgerecon.flows.runner import served_deployment
+
+    server, address, root = env
+    manifest = render_walk(root)
+    exe = Path(sys.executable).with_name("edgerecon")
+    envv = {**os.environ, "PREFECT_API_URL": server.api_url}
+    serve = subprocess.Popen([str(exe), "serve", "--name", "test-serve", "--scheduler", address], env=envv,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while served_deployment("test-serve") is None:
+            assert serve.poll() is None and time.monotonic() < deadline, "serve did not come up"
+            time.sleep(1)
+        out = root / "deployed"
+        res = subprocess.run([str(exe), "run", str(manifest), "--out", str(out), "--deployment", "test-serve",
+                              "--window-max", "4"], env=envv, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+        assert "deployment session/test-serve" in res.stdout
+        report = json.loads((out / "report.json").read_text())
+        assert report["totals"]["tasks"] == 12
+    finally:
+        serve.terminate()
+        serve.wait(timeout=30)
