@@ -158,7 +158,9 @@ def register(app: typer.Typer) -> None:
             if session is None:
                 from edgerecon.tasks.render import render_session
 
-                session = render_session("walk", Path(tmp), cameras=5, timestamps=1, width=640, height=360)
+                session = render_session(
+                    "walk", Path(tmp), cameras=5, timestamps=max(xs_list), width=640, height=360
+                )
             s = CaptureSession.open(session)
             prof = profile_machine(s, out, _ratios(ratios), xs_list, ref_ratio=ref_ratio, name=name)
         typer.echo(

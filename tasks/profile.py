@@ -131,8 +131,10 @@ def profile_machine(
 
     Times one task alone at each of `ratios` (>= 3 values) and x tasks at once for each x in `xs`
     (>= 3 values, a process pool of x workers) at `ref_ratio` (default the largest of `ratios`), then fits
-    O(r) and P(x). `name` is the server name in the profile (default the host name); `config` a
-    `ReconConfig` for every run. A task that fails raises ReconstructionFailed: a profile needs real runs."""
+    O(r) and P(x). The x concurrent tasks are x distinct timestamps from `timestamp` (default the
+    first), so the session needs max(xs) of them. `name` is the server name in the profile (default the
+    host name); `config` a `ReconConfig` for every run. A task that fails raises ReconstructionFailed:
+    a profile needs real runs."""
     ratios = sorted(float(r) for r in ratios)
     xs = sorted(int(x) for x in xs)
     if len(ratios) < 3 or len(xs) < 3 or xs[0] < 1:
@@ -142,18 +144,28 @@ def profile_machine(
     src = str(session.manifest_path or session.root)
     times: list[float] = []
     totals: list[float] = []
+    # Concurrent tasks take distinct timestamps (one work folder) when the session has enough; every
+    # (timestamp, r) is run once untimed first, so that what a reconstruction caches per session and r
+    # (the static background in "split" mode, imports) is not counted as a task's time.
+    pool_ts = [t for t in session.timestamps if t >= ts][: max(xs)]
+    if len(pool_ts) < max(xs):
+        raise ValueError(f"{xs=} needs {max(xs)} timestamps from {ts}; the session has {len(pool_ts)}")
     with tempfile.TemporaryDirectory(prefix="edgerecon-profile-") as tmp:
+        work = f"{tmp}/work"
         for r in ratios:
-            t = _one_task(src, ts, r, f"{tmp}/single", config)
+            _one_task(src, ts, r, work, config)  # warm-up, untimed
+            t = _one_task(src, ts, r, work, config)
             logger.info("profile: one task at r=%g took %.2f s", r, t)
             times.append(t)
+        for t_i in pool_ts:
+            _one_task(src, t_i, ref, work, config)  # warm-up, untimed
         ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
         for x in xs:
             with ProcessPoolExecutor(max_workers=x, mp_context=ctx) as pool:
                 for w in [pool.submit(_warm) for _ in range(x)]:
                     w.result()
                 t0 = time.perf_counter()
-                futs = [pool.submit(_one_task, src, ts, ref, f"{tmp}/x{x}-{i}", config) for i in range(x)]
+                futs = [pool.submit(_one_task, src, pool_ts[i], ref, work, config) for i in range(x)]
                 for f in futs:
                     f.result()
                 totals.append(time.perf_counter() - t0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ def test_tiny_profile_run_writes_a_profile_the_inventory_reads(tmp_path: Path):
     from edgerecon.tasks.session import CaptureSession
 
     session = CaptureSession.open(
-        render_session("walk", tmp_path / "walk", cameras=5, timestamps=1, width=320, height=180)
+        render_session("walk", tmp_path / "walk", cameras=5, timestamps=3, width=320, height=180)
     )
     out = tmp_path / "profile.toml"
     prof = profile_machine(
@@ -45,7 +46,7 @@ def test_tiny_profile_run_writes_a_profile_the_inventory_reads(tmp_path: Path):
         xs=(1, 2, 3),
         ref_ratio=0.5,
         name="here",
-        config=RECON_PRESETS["fast"],
+        config=replace(RECON_PRESETS["fast"], foreground="full"),
     )
     server = load_profile(out, "here")  # what the cluster inventory reads
     assert server.h == prof.h and server.g == prof.g and server.o_norm == prof.o_norm
