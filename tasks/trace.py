@@ -77,6 +77,9 @@ def record_trace(
         if ts not in refs:
             if rendered:
                 path: Path | None = reference_cloud(session, ts)
+            elif ts in entries and "1" in entries[ts]["clouds"]:  # a recorded entry: its own ratio-1 cloud
+                cloud = entries[ts]["clouds"]["1"]
+                path = None if cloud is None else Path(cloud)
             else:
                 if ts not in gold_cloud:
                     rec = reconstruct_task_safe(session, ts, scale, work, backend=backend, config=config)
