@@ -126,7 +126,7 @@ def test_gekko_agrees_with_exact_on_random_instances():
     a = agreement(200, seed=11)
     assert a.better == 0, f"GEKKO beat exact on {a.better} instances: exact is not exact"
     assert a.within + a.worse + a.failed == a.instances
-    assert a.within / a.instances >= 0.6, a
+    assert a.within / a.instances >= 0.8, a  # measured: 274 of 300 in the benchmark
 
 
 def test_random_instances_are_valid_p3():
