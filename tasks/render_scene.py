@@ -324,9 +324,9 @@ def _pickup_object(t: float, m: Motion, pose: Pose) -> MeshSet:
 
 def _handshake_poses(t: float, m: Motion) -> list[tuple[Pose, str, str]]:
     """Two people walk in from both sides, decelerate, meet near the centre and shake right hands."""
-    arrive = 2.0 / m.speed
+    arrive = 1.3 / m.speed  # they meet within the default 1.6 s clip (40 frames at 25 fps)
     out = []
-    for k, (x0, x_end, heading, z) in enumerate(((-1.9, -0.5, 0.0, -0.24), (1.9, 0.5, np.pi, 0.24))):
+    for k, (x0, x_end, heading, z) in enumerate(((-1.65, -0.5, 0.0, -0.24), (1.65, 0.5, np.pi, 0.24))):
         u = min(t / arrive, 1.0)
         x = x_end + (x0 - x_end) * (1.0 - u) ** 2  # speed falls linearly to zero on arrival
         dist = abs(x - x0)
