@@ -281,9 +281,9 @@ def pair_depth_range(rect: Rectified, depth_range: tuple[float, float],
 
 
 def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOptions) -> PairCloud:
-    """SGBM both ways on a rectified pair, left-right check, reprojection of the surviving left pixels to the
-    world frame (Z = f B / (d - offset)). `depth_range` is in the rectified frame (`pair_depth_range`).
-    Returns the pair's points and its two depth maps."""
+    """SGBM on a rectified pair (both ways when `opts.two_way`), left-right check, reprojection of the
+    surviving left pixels to the world frame (Z = f B / (d - offset)). `depth_range` is in the rectified
+    frame (`pair_depth_range`). Returns the pair's points and its depth maps (left, and right if two-way)."""
     off = rect.offset
     dmin, num = disparity_bounds(rect.f, rect.baseline, depth_range, opts.max_disparities, off)
     gl = cv2.cvtColor(rect.left, cv2.COLOR_BGR2GRAY) if rect.left.ndim == 3 else rect.left
