@@ -44,11 +44,14 @@ __all__ = [
     "scene_at",
 ]
 
-RENDERER_VERSION = 5
+RENDERER_VERSION = 6
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
-MIN_AUTO_GT_VOXEL = 0.005  # metres: the automatic ground-truth spacing is never finer
+# metres: the automatic ground-truth spacing is never finer. 12.5 mm is under a quarter of the default
+# F-score tau of these rooms (1 % of the ~5.5 m diagonal, and `fscore` thins both clouds to tau / 2), yet
+# keeps the default demo's ground truth near 100 MB instead of ~480 MB at the pixel footprint.
+MIN_AUTO_GT_VOXEL = 0.0125
 _WALL_MARGIN = 0.25  # metres a camera keeps from the room's walls
 
 
