@@ -9,8 +9,8 @@ Figures:
   Prefect stage task fanning out plain Dask tasks pinned by resource tag, ``cluster.dispatch``; slope
   between N/2 and N tasks) minus a direct in-process call of the same function. ``stage_amortised_ms``
   adds the flow and stage task runs spread over the tasks. Also recorded: a bare ``Client.submit`` round
-  trip with
-  the restriction, and a Prefect task run per task through ``DaskTaskRunner`` (the design it avoids).
+  trip with the restriction, and a Prefect task run per task through ``DaskTaskRunner`` (the design it
+  avoids).
 - per_epoch_overhead_s: an empty epoch-shaped subflow run (named ``bench/epoch-i``) inside a parent
   flow; and the measured orchestration per epoch of the real sessions.
 - orchestration_share: time the session flow spent outside stage bodies (Prefect subflow/task runs,

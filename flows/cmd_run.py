@@ -66,11 +66,10 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Render the demo scene, start the local Prefect server and the embedded heterogeneous cluster,
         run the whole session flow, and print the report's summary and where the runs are in the UI."""
+        from edgerecon.flows.prefect_server import find_or_start, use_server
+        from edgerecon.flows.runner import print_summary, run_direct
         from edgerecon.tasks.render import render_session
         from rich.console import Console
-
-        from .prefect_server import find_or_start, use_server
-        from .runner import print_summary, run_direct
 
         _quiet()
         console = Console()
@@ -111,10 +110,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run the session flow for one capture session: through the served deployment when one is
         ready (`edgerecon serve`), directly otherwise; prints where to look in the UI."""
+        from edgerecon.flows.prefect_server import find_or_start, use_server
+        from edgerecon.flows.runner import print_summary, run_deployed, run_direct, served_deployment
         from rich.console import Console
-
-        from .prefect_server import find_or_start, use_server
-        from .runner import print_summary, run_deployed, run_direct, served_deployment
 
         _quiet()
         console = Console()
@@ -148,15 +146,19 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Serve the session flow as a Prefect deployment on this box (blocks); `edgerecon run` and the
         UI trigger runs of it."""
-        from .prefect_server import find_or_start, use_server
-        from .session_flow import session_flow
+        from edgerecon.flows.prefect_server import find_or_start, use_server
+        from edgerecon.flows.session_flow import session_flow
+        from prefect.deployments.runner import EntrypointType
 
         server = find_or_start()
         typer.echo(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
         defaults = {"inventory": str(inventory.resolve()) if inventory else None, "scheduler": scheduler}
         try:
             with use_server(server):
+                # By module path: a file path would load `flows/...` as a second copy of the package
+                # when served from the checkout, apart from the installed `edgerecon.flows`.
                 session_flow.serve(name=name, parameters=defaults, limit=limit,
+                                   entrypoint_type=EntrypointType.MODULE_PATH,
                                    description="One capture session, epoch after epoch (edgerecon).")
         finally:
             server.stop()

@@ -18,13 +18,12 @@ from typing import Any
 
 from edgerecon.cluster import dispatch
 from edgerecon.cluster import plan as cplan
+from edgerecon.flows import work
+from edgerecon.flows.artifacts import epoch_artifacts
+from edgerecon.flows.control import NO_DD, NOT_PIPELINED
+from edgerecon.flows.state import RunState, get_run, progress
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
-
-from . import work
-from .artifacts import epoch_artifacts
-from .control import NO_DD, NOT_PIPELINED
-from .state import RUNS, RunState, progress
 
 
 def _plain(obj: Any) -> dict[str, Any]:
@@ -37,7 +36,7 @@ def _stage(**kw: Any) -> Any:
 
 def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
     """P3 in advance for ``epoch`` (d, r, window size, expected quality, x, Z, Q)."""
-    st = RUNS[run_key]
+    st = get_run(run_key)
     t0 = time.perf_counter()
     with st.lock:
         p = st.controller.plan(epoch)
@@ -47,7 +46,7 @@ def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
 
 def assign_stage(run_key: str, epoch: int, n_selected: int, window_size: int) -> dict[str, Any]:
     """P4 over the live servers for the ``n_selected`` tasks the DD actually selected."""
-    st = RUNS[run_key]
+    st = get_run(run_key)
     t0 = time.perf_counter()
     live = dispatch.live_server_names(st.client)
     with st.lock:
@@ -73,7 +72,7 @@ def _dd(st: RunState, timestamps: list[int], d: float, reference_ts: int | None)
 def detect_stage(run_key: str, epoch: int, timestamps: list[int], d: float,
                  reference_ts: int | None) -> dict[str, Any]:
     """The DD of window ``epoch`` on the DD worker: which of ``timestamps`` differ by more than d."""
-    st = RUNS[run_key]
+    st = get_run(run_key)
     t0 = time.perf_counter()
     sel = _dd(st, timestamps, d, reference_ts)
     get_run_logger().info("DD window %d at d=%.4f: %d of %d tasks selected", epoch, d, len(sel["selected"]),
@@ -90,7 +89,7 @@ def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
     Orphans of a lost server are re-planned over the live ones (P4 again). Returns per-task records
     (worker, start, end, status, cloud, reused) and the re-plans.
     """
-    st = RUNS[run_key]
+    st = get_run(run_key)
     log = get_run_logger()
     t0 = time.perf_counter()
 
@@ -129,7 +128,7 @@ def score_stage(run_key: str, epoch: int, window: list[int], clouds: dict[int, s
     from edgerecon.tasks.errors import SessionError
     from edgerecon.tasks.quality import reference_cloud, window_quality
 
-    st = RUNS[run_key]
+    st = get_run(run_key)
     t0 = time.perf_counter()
     if st.tau is None:
         return {"quality": None, "scores": {}, "reason": "no references", "stage_s": time.perf_counter() - t0}
@@ -146,7 +145,7 @@ def observe_stage(run_key: str, epoch: int, obs: dict[str, Any]) -> dict[str, An
     """The controller observes epoch ``epoch`` (corrects Q with the observed quality, refits S and A)."""
     from edgerecon.models.controller import Observation
 
-    st = RUNS[run_key]
+    st = get_run(run_key)
     t0 = time.perf_counter()
     with st.lock:
         rec = st.controller.observe(epoch, Observation(**obs))
@@ -166,7 +165,7 @@ def _span(records: list[dict[str, Any]]) -> dict[str, float]:
       persist_result=False)
 def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
-    st = RUNS[run_key]
+    st = get_run(run_key)
     log = get_run_logger()
     t_start = time.time()
     plan = _plain(st.plans[epoch])

@@ -8,11 +8,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from edgerecon.flows.prefect_server import PrefectServer
+from edgerecon.flows.state import PROGRESS_HOOKS
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-from .prefect_server import PrefectServer
-from .state import PROGRESS_HOOKS
 
 DEPLOYMENT = "edgerecon"  # `edgerecon serve` serves the session flow under this name
 
@@ -23,7 +22,7 @@ def _progress() -> Progress:
 
 def run_direct(params: dict[str, Any], console: Console) -> tuple[str, dict[str, Any] | None]:
     """Run the session flow in this process with progress bars; returns (flow run id, totals)."""
-    from .session_flow import session_flow
+    from edgerecon.flows.session_flow import session_flow
 
     bars = _progress()
     ids: dict[str, Any] = {}

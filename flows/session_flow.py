@@ -17,15 +17,15 @@ from typing import Annotated, Any, Literal
 
 from edgerecon.cluster import dispatch
 from edgerecon.cluster.inventory import Inventory, load_inventory
+from edgerecon.flows import state as run_state
+from edgerecon.flows import work
+from edgerecon.flows.artifacts import convergence_plot, session_summary
+from edgerecon.flows.control import make_controller
+from edgerecon.flows.epoch import epoch_flow, plan_stage
+from edgerecon.flows.state import RunState, progress
 from prefect import flow, get_run_logger
 from prefect.runtime import flow_run
 from pydantic import Field
-
-from . import work
-from .artifacts import convergence_plot, session_summary
-from .control import make_controller
-from .epoch import epoch_flow, plan_stage
-from .state import RUNS, RunState, progress
 
 Strategy = Literal["arbitrary", "fixed", "baseline", "traditional"]
 FLOW_NAME = "session"
@@ -111,7 +111,9 @@ def session_flow(
                       out_dir=str(out_dir), strategy=strategy, client=client, controller=ctl, inventory=inv,
                       session=sess, timestamps=timestamps, tau=tau, preset=preset, backend=backend,
                       task_timeout_s=task_timeout_s)
-        RUNS[key] = st
+        # Through the module: a served run may rebuild this function by value, globals included.
+        run_state.RUNS[key] = st
+        log.debug("registered %s in %s %#x", key, run_state.__name__, id(run_state.RUNS))
         try:
             log.info("session %s: %d tasks, strategy %s, A=%s V=%s, servers %s, output %s", sess.name,
                      len(timestamps), strategy, A, V, inv.server_names, out_dir)
@@ -129,7 +131,7 @@ def session_flow(
                 epoch += 1
             total = time.perf_counter() - t0
         finally:
-            RUNS.pop(key, None)
+            run_state.RUNS.pop(key, None)
     report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s)
     report["dd_tasks_per_s"] = b
     if oracle_trace:
@@ -156,12 +158,11 @@ def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: i
 def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[str, Any]:
     """The hindsight oracle (``models.oracle``) on a recorded trace of this session (every task's time
     and F-score at every r, `edgerecon trace`), simulated on the inventory's server models."""
+    from edgerecon.flows.control import server_models
     from edgerecon.models.controller import ControllerConfig
     from edgerecon.models.oracle import oracle
     from edgerecon.models.workloads import TraceWorkload
     from edgerecon.tasks.trace_format import read_trace
-
-    from .control import server_models
 
     res = oracle(TraceWorkload(read_trace(trace), tuple(server_models(inv))), ControllerConfig(A=A, V=V))
     return {"trace": trace, "simulated": True, "total_time_s": float(res.total_time_s),

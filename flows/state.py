@@ -6,6 +6,7 @@ parameters (dataclasses included) to resolve futures, and a Dask client or a con
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -48,3 +49,12 @@ class RunState:
 def progress(event: str, **info: Any) -> None:
     for hook in list(PROGRESS_HOOKS):
         hook(event, info)
+
+
+def get_run(key: str) -> RunState:
+    """The running session registered under ``key``; KeyError naming the registered keys otherwise."""
+    try:
+        return RUNS[key]
+    except KeyError:
+        raise KeyError(f"no running session {key!r} in {__name__} (pid {os.getpid()}, registry "
+                       f"{id(RUNS):#x} holds {sorted(RUNS)})") from None
