@@ -78,13 +78,18 @@ def fit_quality_vs_ratio(r: list[float], f: list[float]) -> dict[str, float]:
 
     popt, _ = curve_fit(model, r_arr, f_arr, p0=(1.4, 4.8, 0.96), maxfev=20000)
     rmse = float(np.sqrt(np.mean((model(r_arr, *popt) - f_arr) ** 2)))
-    return {
+    lin = np.polyfit(r_arr, f_arr, 1)
+    out = {
         "a": float(popt[0]),
         "b": float(popt[1]),
         "c": float(popt[2]),
         "rmse": rmse,
         "paper_rmse": PAPER_FIT_RMSE,
+        "linear_rmse": float(np.sqrt(np.mean((np.polyval(lin, r_arr) - f_arr) ** 2))),
     }
+    if popt[1] < 0.1:  # b -> 0 with a, c -> inf: the exponential has degenerated into a straight line
+        out["note"] = "degenerate fit: F(r) is close to linear in r on this data (no saturation near r = 1)"
+    return out
 
 
 def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: tuple[float, ...]) -> dict:
