@@ -59,7 +59,8 @@ def convergence_plot(report: dict[str, Any], path: Path) -> Path:
     ep = report["epochs"]
     xs = [e["epoch"] for e in ep]
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
-    a1.plot(xs, [e.get("long_term_quality") for e in ep], "o-", label="long-term quality Â")
+    a1.plot(xs, [e.get("observed_long_term_quality") for e in ep], "o-", label="long-term Â (observed)")
+    a1.plot(xs, [e.get("long_term_quality") for e in ep], "x:", alpha=0.6, label="controller's estimate")
     a1.plot(xs, [e.get("observed_quality") for e in ep], "s--", alpha=0.6, label="epoch quality â")
     a1.plot(xs, [e.get("predicted_quality") for e in ep], "^:", alpha=0.6, label="predicted a")
     a1.axhline(report["A"], color="k", lw=0.8, label="A")

@@ -77,12 +77,17 @@ class PrefectServer:
         (self.home / STATE_FILE).unlink(missing_ok=True)
 
 
-def flush_logs() -> None:
-    """Send the run logs Prefect still buffers, before the server they go to stops."""
+def flush_logs(timeout_s: float = 10.0) -> None:
+    """Send the run logs and events Prefect still buffers, before the server they go to stops (else
+    their workers retry against a closed port at exit)."""
     with contextlib.suppress(Exception):
-        from prefect.logging.handlers import APILogHandler
+        from prefect.logging.handlers import APILogWorker
 
-        APILogHandler.flush()
+        APILogWorker.drain_all(timeout=timeout_s)
+    with contextlib.suppress(Exception):
+        from prefect.events.worker import EventsWorker
+
+        EventsWorker.drain_all(timeout=timeout_s)
 
 
 def _prefect_exe() -> str:

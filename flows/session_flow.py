@@ -174,6 +174,11 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
                  ) -> dict[str, Any]:
     """``report.json``: parameters, per-epoch rows, per-task records and the totals."""
     ep = st.epochs
+    num = den = 0.0
+    for e in ep:  # the observed long-term quality after each epoch (C4 of P1, window-weighted)
+        if e["observed_quality"] is not None:
+            num, den = num + e["observed_quality"] * e["window"], den + e["window"]
+        e["observed_long_term_quality"] = num / den if den else None
     obs = [(e["observed_quality"], e["window"]) for e in ep if e["observed_quality"] is not None]
     ltq = sum(q * n for q, n in obs) / sum(n for _, n in obs) if obs else None
     ok = [t for t in st.tasks if t["status"] == "ok"]
