@@ -16,6 +16,7 @@ Every figure is measured in the run; task outputs are kept in a work folder so a
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import shutil
@@ -29,7 +30,7 @@ import numpy as np
 
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks.common import SHARED_DATA, write_report
+from benchmarks.common import RESULTS, SHARED_DATA, write_report
 
 logger = logging.getLogger(__name__)
 
@@ -187,12 +188,55 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
     }
 
 
+def bench_1080p(work: Path, scenario: str) -> dict:
+    """5 cameras at 1920x1080, r = 1, two timestamps: the default pipeline's first task (which builds the
+    static background once per r in "split" mode), its second task (background reused: the steady state),
+    and the second task again with the "full" preset (every task from scratch, as the paper's pipeline)."""
+    from dataclasses import replace
+
+    from edgerecon.tasks.quality import default_tau, fscore, reference_cloud
+    from edgerecon.tasks.reconstruct import RECON_PRESETS, reconstruct_task_safe
+    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.session import CaptureSession
+
+    folder = work / f"rendered-{scenario}-1920x1080-2ts"
+    session = CaptureSession.open(
+        render_session(scenario, folder, cameras=5, timestamps=2, width=1920, height=1080)
+    )
+    tau = default_tau(session)
+    runs = {}
+    full = replace(RECON_PRESETS["default"], foreground="full")
+    for label, ts, config, out in (
+        ("first_task", 0, None, "out"),
+        ("steady_task", 1, None, "out"),
+        ("full_mode_task", 1, full, "out-full"),
+    ):
+        rec = reconstruct_task_safe(session, ts, 1.0, folder / out, config=config)
+        score = fscore(rec.cloud, reference_cloud(session, ts), tau).fscore if rec.status == "ok" else 0.0
+        runs[label] = {**_entry(rec, score), "timestamp": ts, "mode": rec.details.get("foreground")}
+        logger.info("1080p %s: %s", label, runs[label])
+    steady = runs["steady_task"]["stages"].get("total_s", float("inf"))
+    return {
+        "cameras": 5,
+        "image_size": [1920, 1080],
+        "r": 1.0,
+        "tau": tau,
+        "time_per_task_s": steady,
+        "time_per_task_full_mode_s": runs["full_mode_task"]["stages"].get("total_s"),
+        "paper_s": PAPER_SECONDS_R1,
+        "paper_setup": "openMVG/openMVS, GPU edge box (paper Table 1, Pickup, scale 1)",
+        "beats_paper": steady < PAPER_SECONDS_R1,
+        "runs": runs,
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, default=None, help="folder for task outputs (default: a temp folder)")
     p.add_argument("--fresh", action="store_true", help="delete the work folder first")
     p.add_argument("--scenario", default="walk")
     p.add_argument("--skip", default="", help="comma-separated parts to skip: rendered,rendered_1080p,real")
+    p.add_argument("--merge", action="store_true", help="keep the parts of the existing report not rerun")
     p.add_argument("--staleness-at", default=",".join(map(str, STALENESS_AT)))
     args, _ = p.parse_known_args(argv)  # `python -m benchmarks reconstruction` passes its own name
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -208,23 +252,8 @@ def main(argv: list[str] | None = None) -> None:
         report["rendered"] = bench_rendered(work, args.scenario, 1280, 720, RATIOS_RENDERED)
         report["load_avg_1min"]["after_rendered"] = os.getloadavg()[0]
     if "rendered_1080p" not in skip:
-        big = bench_rendered(work, args.scenario, 1920, 1080, (1.0,))
+        report["rendered_1080p"] = bench_1080p(work, args.scenario)
         report["load_avg_1min"]["after_rendered_1080p"] = os.getloadavg()[0]
-        e = big["per_ratio"][0]
-        report["rendered_1080p"] = {
-            "cameras": 5,
-            "image_size": [1920, 1080],
-            "r": 1.0,
-            "status": e["status"],
-            "time_per_task_s": e["stages"].get("total_s"),
-            "stages": e["stages"],
-            "points": e["points"],
-            "fscore_vs_gt": e["fscore"],
-            "tau": big["tau"],
-            "paper_s": PAPER_SECONDS_R1,
-            "paper_setup": "openMVG/openMVS, GPU edge box (paper Table 1, Pickup, scale 1)",
-            "beats_paper": e["stages"].get("total_s", float("inf")) < PAPER_SECONDS_R1,
-        }
     if "real" not in skip:
         if (SHARED_DATA / "pose2sim_single").is_dir():
             at = tuple(int(v) for v in args.staleness_at.split(",") if v)
@@ -233,6 +262,10 @@ def main(argv: list[str] | None = None) -> None:
         else:
             report["real"] = {"status": "skipped", "reason": f"{SHARED_DATA / 'pose2sim_single'} is absent"}
     report["wall_s"] = round(time.perf_counter() - t0, 1)
+    old = RESULTS / "reconstruction.json"
+    if args.merge and old.is_file():
+        kept = {k: v for k, v in json.loads(old.read_text()).items() if k not in report and k != "machine"}
+        report = {**kept, **report, "load_avg_1min": report["load_avg_1min"], "merged": sorted(kept)}
     write_report("reconstruction", report)
 
 
