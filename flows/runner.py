@@ -78,7 +78,7 @@ def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: fl
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterName
     from prefect.deployments import run_deployment
 
-    fr = run_deployment(f"session/{name}", parameters=params, timeout=0)
+    fr: Any = run_deployment(f"session/{name}", parameters=params, timeout=0)  # sync here: a FlowRun
     console.print(f"triggered flow run {fr.name} of deployment session/{name}")
     with _progress() as bars, get_client(sync_client=True) as client:
         bar = bars.add_task("epochs finished", total=None)
