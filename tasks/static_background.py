@@ -12,7 +12,9 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
+import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +28,11 @@ if TYPE_CHECKING:
     from .reconstruct import ReconConfig
 
 logger = logging.getLogger(__name__)
+
+
+def _unique() -> str:
+    """A temporary-file tag unique across processes AND threads (a worker runs several tasks at once)."""
+    return f"{os.getpid()}.{threading.get_ident()}.{uuid.uuid4().hex[:8]}"
 
 CACHE_VERSION = 2  # bump when what the cache holds changes
 
@@ -62,7 +69,7 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
         if not frames:
             raise ReconstructionFailed(stamps[0], "background frames unreadable", camera=cid, error=errors[0])
         img = np.median(np.stack(frames), axis=0).astype(np.uint8)
-        tmp = folder / f".{cid}.{os.getpid()}.png"
+        tmp = folder / f".{cid}.{_unique()}.png"
         cv2.imwrite(str(tmp), img)
         os.replace(tmp, files[cid])
         out[cid] = img
@@ -98,10 +105,10 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
     info = {"config_key": key, "version": CACHE_VERSION, "build_s": time.perf_counter() - t,
             "points": len(xyz), "timestamps": background_timestamps(session, config.background_timestamps)}
-    tmp = folder / f".cloud.{os.getpid()}.npz"
+    tmp = folder / f".cloud.{_unique()}.npz"
     np.savez(tmp, xyz=xyz, bgr=bgr)
     os.replace(tmp, npz)
-    tmp_info = folder / f".info.{os.getpid()}.json"
+    tmp_info = folder / f".info.{_unique()}.json"
     tmp_info.write_text(json.dumps(info))
     os.replace(tmp_info, info_file)
     logger.info("background at r=%.2f: %d points in %.2f s", r, info["points"], info["build_s"])
