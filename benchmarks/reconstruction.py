@@ -153,6 +153,11 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
     for r, rec in recs.items():
         score = fscore(rec.cloud, gold.cloud, tau).fscore if rec.status == "ok" else 0.0
         per_ratio.append(_entry(rec, score))
+        # The next timestamp at the same r: what a task costs once per-r caches (the static background of
+        # "split" mode) exist, i.e. every task of a session but its first.
+        nxt = reconstruct_task_safe(session, timestamp + 1, r, out)
+        per_ratio[-1]["steady_total_s"] = nxt.stages.get("total_s") if nxt.status == "ok" else None
+        per_ratio[-1]["steady_stages"] = {k: round(float(v), 4) for k, v in nxt.stages.items()}
         logger.info("pose2sim r=%g: %s", r, per_ratio[-1])
     fit = fit_quality_vs_ratio([e["r"] for e in per_ratio], [e["fscore"] for e in per_ratio])
     mine = prepare(gold.cloud, tau)
