@@ -43,6 +43,10 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at DE
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
+    if not verbose:
+        # distributed narrates every worker start and stop at INFO; the user wants the run's own story.
+        for name in ("distributed", "tornado", "httpx", "asyncio"):
+            logging.getLogger(name).setLevel(logging.WARNING)
 
 
 _register_all()
