@@ -270,7 +270,8 @@ def main(argv: list[str] | None = None) -> None:
     old = RESULTS / "reconstruction.json"
     if args.merge and old.is_file():
         kept = {k: v for k, v in json.loads(old.read_text()).items() if k not in report and k != "machine"}
-        report = {**kept, **report, "load_avg_1min": report["load_avg_1min"], "merged": sorted(kept)}
+        loads = {**json.loads(old.read_text()).get("load_avg_1min", {}), **report["load_avg_1min"]}
+        report = {**kept, **report, "load_avg_1min": loads, "merged": sorted(kept)}
     write_report("reconstruction", report)
 
 
