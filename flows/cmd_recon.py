@@ -138,10 +138,12 @@ def register(app: typer.Typer) -> None:
             Path | None, typer.Argument(help="Session to time (default: a small rendered one).")
         ] = None,
         out: Annotated[Path, typer.Option("--out", help="Profile TOML to write.")] = PROFILE_OUT,
-        ratios: Annotated[str, typer.Option(help="Ratios timed one task alone (>= 3).")] = "0.2,0.3,0.4",
+        ratios: Annotated[
+            str, typer.Option(help="Ratios timed one task alone (>= 3, up to 1).")
+        ] = "0.25,0.5,0.75,1",
         xs: Annotated[str, typer.Option(help="Counts of concurrent tasks timed (>= 3).")] = "1,2,3",
         ref_ratio: Annotated[
-            float | None, typer.Option(help="Ratio of the concurrent runs (default largest).")
+            float | None, typer.Option(help="Ratio of the concurrent runs (default the largest).")
         ] = None,
         name: Annotated[
             str | None, typer.Option(help="Server name in the profile (default the host name).")

@@ -99,27 +99,38 @@ def choose_x(xs: Sequence[int], totals: Sequence[float]) -> tuple[int, int]:
     return x_opt, max([*ok, x_opt])
 
 
+_SESSIONS: dict[str, Any] = {}  # per process: a worker opens its session once, outside the timing
+
+
+def _session(session_path: str) -> Any:
+    from .session import CaptureSession
+
+    if session_path not in _SESSIONS:
+        _SESSIONS[session_path] = CaptureSession.open(session_path)
+    return _SESSIONS[session_path]
+
+
 def _one_task(session_path: str, timestamp: int, r: float, out_dir: str, config: Any = None) -> float:
     """Reconstruct one task in a worker process; returns its wall time (s). Raises on failure."""
     from .reconstruct import reconstruct_task
-    from .session import CaptureSession
 
-    session = CaptureSession.open(session_path)
+    session = _session(session_path)
     t0 = time.perf_counter()
     reconstruct_task(session, timestamp, r, Path(out_dir), config=config, overwrite=True)
     return time.perf_counter() - t0
 
 
-def _warm() -> None:
+def _warm(session_path: str) -> None:
     import edgerecon.tasks.reconstruct  # noqa: F401  (imports pycolmap, open3d, cv2 once per worker)
 
-    time.sleep(0.3)
+    _session(session_path)
+    time.sleep(0.3)  # keep this worker busy so that each of the x workers gets one warm-up
 
 
 def profile_machine(
     session: CaptureSession,
     out: str | Path,
-    ratios: Sequence[float] = (0.2, 0.3, 0.4),
+    ratios: Sequence[float] = (0.25, 0.5, 0.75, 1.0),
     xs: Sequence[int] = (1, 2, 3),
     *,
     ref_ratio: float | None = None,
@@ -162,7 +173,7 @@ def profile_machine(
         ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
         for x in xs:
             with ProcessPoolExecutor(max_workers=x, mp_context=ctx) as pool:
-                for w in [pool.submit(_warm) for _ in range(x)]:
+                for w in [pool.submit(_warm, src) for _ in range(x)]:
                     w.result()
                 t0 = time.perf_counter()
                 futs = [pool.submit(_one_task, src, pool_ts[i], ref, work, config) for i in range(x)]
@@ -175,7 +186,8 @@ def profile_machine(
     o_ref = h[0] * ref**2 + h[1] * ref + h[2]
     if o_norm <= 0 or o_ref <= 0:
         raise EdgereconError(
-            f"fitted O(r) is not positive: O(1) = {o_norm:.3g}, O({ref:g}) = {o_ref:.3g}, {h=}"
+            f"fitted O(r) is not positive: O(1) = {o_norm:.3g}, O({ref:g}) = {o_ref:.3g}, {h=}; "
+            f"time ratios {ratios} reaching up to 1 so that O(1) is measured, not extrapolated"
         )
     scaled = [t * o_norm / o_ref for t in totals]
     g = fit_quadratic(xs, scaled)
