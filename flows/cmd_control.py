@@ -97,6 +97,23 @@ def config_for(pf: dict[str, Any], A: float, V: float, method: str, window: int)
     )
 
 
+def _with_trace_quality_curve(cfg: Any, wl: Any) -> Any:
+    """F(r) fitted once on the trace's own per-ratio F-scores (as the paper fits it once per scene, Fig. 8);
+    the testbed's curve describes openMVS on the authors' Walk, not this capture or our pipeline."""
+    import dataclasses
+
+    from edgerecon.models.curves import fit_quality_vs_ratio
+
+    ratios, scores = wl.quality_curve()
+    try:
+        f = fit_quality_vs_ratio(ratios, scores)
+    except RuntimeError as exc:
+        typer.echo(f"F(r) could not be fitted on the trace ({exc}); keeping the testbed's F(r)", err=True)
+        return cfg
+    typer.echo(f"F(r) = {f[2]:.3f} - {f[0]:.3f} exp(-{f[1]:.3f} r), fitted on the trace's per-ratio F-scores")
+    return dataclasses.replace(cfg, f=f)
+
+
 def register(app: typer.Typer) -> None:
     @app.command()
     def replay(
@@ -138,6 +155,8 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"strategies {bad} unknown; choose from {list(STRATEGIES)} or 'all'")
         wl, pf = build_workload(load_profile(profile), trace, tasks, seed, dd_speed)
         cfg = config_for(pf, A, V, method, window)
+        if trace is not None:
+            cfg = _with_trace_quality_curve(cfg, wl)
         results = [run_replay(wl, s, cfg, delta_s=delta) for s in names]
         src = f"trace {trace}" if trace else f"testbed profile, {wl.n_tasks} tasks, seed {seed}"
         table = Table(title=f"replay: {src}, A={A}, V={V}, b={wl.b:g} tasks/s, {method}")

@@ -166,6 +166,11 @@ class TraceWorkload:
     def f1(self) -> float:
         return float(self._fs[:, -1].mean())
 
+    def quality_curve(self) -> tuple[list[float], list[float]]:
+        """Mean F-score per recorded ratio over all tasks (failed ones count 0): the data of the paper's
+        Fig. 8, to which F(r) is fitted once per scene."""
+        return list(self.ratios), [float(v) for v in self._fs.mean(axis=0)]
+
     def snap(self, r: float) -> float:
         return min(self.ratios, key=lambda q: abs(q - r))
 
