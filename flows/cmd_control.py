@@ -7,6 +7,7 @@ without ../shared still runs; `--profile FILE` reads another one.
 from __future__ import annotations
 
 import json
+import sys
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any
@@ -186,7 +187,8 @@ def register(app: typer.Typer) -> None:
                 f"{r.idle_dd_s:.1f}",
                 str(r.epochs),
             )
-        Console().print(table)
+        # Piped or in CI there is no terminal width: keep every column readable.
+        Console(width=None if sys.stdout.isatty() else 140).print(table)
         if json_out is not None:
             json_out.write_text(json.dumps([asdict(r) for r in results], default=float) + "\n")
             typer.echo(f"wrote {json_out}")
