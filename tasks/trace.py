@@ -13,11 +13,11 @@ import datetime as _dt
 import json
 import logging
 import os
-import platform
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .machine import cpu_model
 from .quality import default_tau, fscore_prepared, prepare, reference_cloud, tau_rule
 from .trace_format import ratio_key, write_trace
 
@@ -237,14 +237,7 @@ def _dd_scores(
 
 
 def _machine(backends: list[str]) -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     backend = backends[0] if len(backends) == 1 else ",".join(backends) or None
     gpu = None if backend in (None, "cpu") else backend
     return {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpu, "backend": backend}
