@@ -33,9 +33,11 @@ def server_models(inv: Inventory) -> list[Any]:
 
 
 def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window_max: int,
-                    total_tasks: int, method: str | None = None, dd_tasks_per_s: float | None = None) -> Any:
+                    total_tasks: int, method: str | None = None, dd_tasks_per_s: float | None = None,
+                    f: tuple[float, float, float] | None = None) -> Any:
     """A controller for one session over the inventory's servers: the Lyapunov ``Controller`` for
-    arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional."""
+    arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional. ``f``: the scene's fitted
+    F(r) weights (a, b, c), else the controller's prior."""
     from edgerecon.models import controller as ctl
 
     if strategy not in STRATEGIES:
@@ -43,7 +45,7 @@ def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window
     if strategy in NO_DD:
         from edgerecon.models.curves import smallest_ratio_for_quality
 
-        cfg = ctl.ControllerConfig()
+        cfg = ctl.ControllerConfig() if f is None else ctl.ControllerConfig(f=f)
         r = 1.0 if strategy == "traditional" else smallest_ratio_for_quality(A, cfg.f, cfg.r_bounds)
         from edgerecon.models.fixed_schedule import FixedSchedule
 
@@ -56,6 +58,8 @@ def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window
         wanted["method"] = method
     if dd_tasks_per_s:
         wanted["dd_tasks_per_s"] = float(dd_tasks_per_s)
+    if f is not None:
+        wanted["f"] = tuple(f)
     names = {f.name for f in dataclasses.fields(ctl.ControllerConfig)}
     config = ctl.ControllerConfig(**{k: v for k, v in wanted.items() if k in names})
     return ctl.Controller(config, server_models(inv), total_tasks=total_tasks)

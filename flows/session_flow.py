@@ -84,6 +84,7 @@ def session_flow(
     max_epochs: Annotated[int | None, Field(ge=1)] = None,
     oracle_trace: str | None = None,
     dd_tasks_per_s: Annotated[float | None, Field(gt=0)] = None,
+    profile_quality: bool = True,
 ) -> dict[str, Any]:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
@@ -104,8 +105,14 @@ def session_flow(
         client.run(work.warm)  # imports on every worker now, not inside the first task's time
         cluster_s = time.perf_counter() - t_cluster
         b = dd_tasks_per_s or measure_dd_speed(client, str(sess.manifest_path or session), timestamps)
+        f, quality_profile = None, None
+        if profile_quality and tau is not None and strategy != "traditional":
+            f, quality_profile = profile_quality_curve(
+                client, inv, str(sess.manifest_path or session), sess, out_dir, tau,
+                preset=preset, backend=backend, timeout_s=task_timeout_s)
+            log.info("F(r) profile on task %s: %s", quality_profile["timestamp"], quality_profile)
         ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
-                              total_tasks=len(timestamps), dd_tasks_per_s=b)
+                              total_tasks=len(timestamps), dd_tasks_per_s=b, f=f)
         key = str(flow_run.id or uuid.uuid4())
         st = RunState(key=key, name=sess.name, session_path=str(sess.manifest_path or session),
                       out_dir=str(out_dir), strategy=strategy, client=client, controller=ctl, inventory=inv,
@@ -134,6 +141,7 @@ def session_flow(
             run_state.RUNS.pop(key, None)
     report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s)
     report["dd_tasks_per_s"] = b
+    report["quality_profile"] = quality_profile
     if oracle_trace:
         report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
@@ -144,6 +152,50 @@ def session_flow(
              sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
              t["long_term_quality"], A)
     return t
+
+
+QUALITY_PROFILE_RATIOS = (1.0, 0.7, 0.5, 0.35, 0.2)
+
+
+def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: Any, out_dir: Path,
+                          tau: float, *, preset: str | None, backend: str, timeout_s: float
+                          ) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
+    """F(r) of this scene and this pipeline, fitted once before the first epoch as the paper fits it on
+    one task (Sec. 4.2, Fig. 8): the session's first task reconstructed at a few ratios on the servers
+    (round robin, pinned by their resource tags) and scored against its reference. The controller's prior
+    F(r) describes openMVS on the authors' Walk, not this scene. Returns (the weights (a, b, c), or None
+    when too few ratios reconstructed or the fit failed, and a record for the report)."""
+    from distributed import wait
+    from edgerecon.cluster.tags import server_tag
+    from edgerecon.models.curves import fit_quality_vs_ratio
+    from edgerecon.tasks.quality import fscore
+
+    ts = sess.timestamps[0]
+    names = inv.server_names
+    t0 = time.perf_counter()
+    futs = [client.submit(work.reconstruct, session_path, ts, r, str(out_dir), backend, preset,
+                          resources={server_tag(names[i % len(names)]): 1}, pure=False)
+            for i, r in enumerate(QUALITY_PROFILE_RATIOS)]
+    done, _ = wait(futs, timeout=timeout_s)
+    ratios, scores = [], []
+    for r, fut in zip(QUALITY_PROFILE_RATIOS, futs, strict=True):
+        if fut in done and fut.status == "finished" and (rec := fut.result())["status"] == "ok":
+            ratios.append(r)
+            scores.append(float(fscore(rec["cloud"], sess.reference.cloud(ts), tau).fscore))
+        else:
+            fut.cancel()
+    record: dict[str, Any] = {"timestamp": ts, "ratios": ratios, "fscores": scores, "f": None,
+                              "profiling_s": time.perf_counter() - t0}
+    if len(ratios) < 3:
+        record["note"] = f"only {len(ratios)} ratios reconstructed: the prior F(r) is kept"
+        return None, record
+    try:
+        f = fit_quality_vs_ratio(ratios, scores)
+    except RuntimeError as exc:
+        record["note"] = f"F(r) fit failed ({exc}): the prior F(r) is kept"
+        return None, record
+    record["f"] = f
+    return f, record
 
 
 def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: int = 4) -> float:
