@@ -116,9 +116,21 @@ class TaskRecord:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
+RATIO_STEP = 0.01  # ratios are reconstructed on this grid: the on-disk identity of a task is r<r:.2f>
+
+
+def quantise_ratio(r: float) -> float:
+    """The ratio actually reconstructed for a requested r: rounded to RATIO_STEP (at least one step).
+    Without it, r = 0.3529 would reuse the outputs (and the cached background) of r = 0.35 although its
+    images are a pixel larger."""
+    if not (0.0 < r <= 1.0):
+        raise ValueError(f"resizing ratio must be in (0, 1], got {r=}")
+    return max(RATIO_STEP, round(round(float(r) / RATIO_STEP) * RATIO_STEP, 10))
+
+
 def task_dir(out_dir: Path, timestamp: int, r: float) -> Path:
     """Where the outputs of (timestamp, r) live."""
-    return Path(out_dir) / "tasks" / f"{int(timestamp):06d}" / f"r{float(r):.2f}"
+    return Path(out_dir) / "tasks" / f"{int(timestamp):06d}" / f"r{quantise_ratio(r):.2f}"
 
 
 def resolve_backend(backend: str) -> str:
@@ -232,9 +244,11 @@ def reconstruct_task(
     """Reconstruct the task at `timestamp` with images resized by `r` and known poses; write its cloud,
     sparse model and record under `task_dir(out_dir, timestamp, r)`. A result recorded earlier with the same
     configuration and backend is returned with `reused=True` (a recorded failure is raised again) unless
-    `overwrite`. Raises ReconstructionFailed (after recording it) when the task cannot be reconstructed."""
+    `overwrite`. `r` is quantised to RATIO_STEP (the record says which ratio ran). Raises
+    ReconstructionFailed (after recording it) when the task cannot be reconstructed."""
     config = config or RECON_PRESETS["default"]
     resolved = resolve_backend(backend)
+    r = quantise_ratio(r)
     final = task_dir(out_dir, timestamp, r)
     if not overwrite:
         prev = read_record(final)

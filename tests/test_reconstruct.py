@@ -170,6 +170,18 @@ def test_second_call_reuses_the_record(walk, tmp_path):
     assert leftovers == []  # no temporary directories are left behind
 
 
+def test_ratios_off_the_grid_run_on_it_in_split_mode(walk, tmp_path):
+    """The controller asks for any r (0.3529...). A ratio that shares its folder with a neighbour (r0.35)
+    must reconstruct at that folder's ratio: its own images would be a pixel larger than the cached
+    background and the record it reuses (a real failure seen in the flow: OpenCV's broadcast assertion)."""
+    session = CaptureSession.open(walk)
+    first = reconstruct_task(session, 0, 0.35, tmp_path, backend="cpu")
+    assert first.status == "ok" and first.r == 0.35
+    second = reconstruct_task(session, 1, 0.3529, tmp_path, backend="cpu")  # reuses r0.35's background
+    assert second.status == "ok" and second.r == 0.35 and not second.reused
+    assert task_dir(tmp_path, 1, 0.3529) == task_dir(tmp_path, 1, 0.35)
+
+
 def test_forcing_cuda_without_cuda_is_a_clear_error():
     import pycolmap
 
