@@ -67,7 +67,8 @@ def validate_trace(trace: dict[str, Any], path: Path) -> None:
     for t in tasks:
         if set(t["by_ratio"]) != keys:
             raise TraceError(
-                f"trace {path}: timestamp {t['timestamp']} has ratios {sorted(t['by_ratio'])}, expected {sorted(keys)}"
+                f"trace {path}: timestamp {t['timestamp']} has ratios {sorted(t['by_ratio'])}, "
+                f"expected {sorted(keys)}"
             )
     scores = trace["dd"]["scores"]
     if len(scores) != len(ts):
