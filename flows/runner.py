@@ -4,6 +4,7 @@ rich progress bar, and the summary printed at the end. Used by `edgerecon demo` 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -117,4 +118,4 @@ def print_summary(console: Console, server: PrefectServer, run_id: str, out: Pat
     console.print(f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
                   f"artifacts under {server.ui_url}/artifacts)")
     console.print(f"runs are stored in PREFECT_HOME={server.home}; to browse them later: "
-                  f"PREFECT_HOME={server.home} prefect server start")
+                  f"PREFECT_HOME={server.home} {Path(sys.executable).parent / 'prefect'} server start")
