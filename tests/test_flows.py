@@ -28,6 +28,9 @@ def _run(env, out: Path, **kw):
 
     _, address, root = env
     manifest = render_walk(root)
+    # The mechanics tests run without the F(r) profile: on these tiny scenes its reconstructions of task 0
+    # would be reused by epoch 1 in a millisecond, too short for timing checks. It has its own test.
+    kw.setdefault("profile_quality", False)
     state = session_flow(session=str(manifest), out=str(out), scheduler=address, window_max=4,
                          return_state=True, **kw)
     assert state.is_completed(), state.message
@@ -117,6 +120,23 @@ def test_strategy_traditional_reconstructs_every_task_at_full_ratio(env):
     _, report = _run(env, env[2] / "trad", strategy="traditional", max_epochs=1)
     assert all(e["selected"] == e["window"] for e in report["epochs"])
     assert {t["r"] for t in report["tasks"]} == {1.0}
+
+
+def test_quality_curve_is_profiled_on_the_scene_before_the_first_epoch(env):
+    """F(r) is fitted once per scene (paper Fig. 8) from the first task at several ratios, and the
+    controller plans epoch 1 with it: its predicted quality is A(d) F(r) of the fitted curve."""
+    import numpy as np
+    from edgerecon.models.curves import quality_vs_ratio
+
+    _, report = _run(env, env[2] / "profiled", profile_quality=True, max_epochs=2)
+    prof = report["quality_profile"]
+    assert prof["timestamp"] == 0 and len(prof["ratios"]) >= 3 and prof["f"] is not None
+    fitted = np.asarray(quality_vs_ratio(np.asarray(prof["ratios"]), tuple(prof["f"])))
+    np.testing.assert_allclose(fitted, prof["fscores"], atol=0.06)  # the fit follows the measurements
+    assert prof["fscores"][0] > prof["fscores"][-1]  # r = 1 scores above r = 0.2 on this scene
+    e1 = report["epochs"][0]
+    # A(d) is at most ~1.03 under the prior weights, so a prediction made with the fitted F stays below this
+    assert e1["predicted_quality"] <= 1.05 * float(quality_vs_ratio(e1["r"], tuple(prof["f"])))
 
 
 def test_run_command_prints_the_summary_and_where_to_look_in_the_ui(env):
