@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .errors import EdgereconError
+from .machine import cpu_model
 
 if TYPE_CHECKING:
     from .session import CaptureSession
@@ -52,7 +53,7 @@ class MachineProfile:
 
         return "\n".join(
             [
-                f"# Machine profile measured by `edgerecon profile` on {platform.node()} ({_cpu()}, "
+                f"# Machine profile measured by `edgerecon profile` on {platform.node()} ({cpu_model()}, "
                 f"{os.cpu_count()} cores), session {session_name!r}.",
                 "# O(r) = h1 r^2 + h2 r + h3 (s, one task alone); P(x) = g1 x^2 + g2 x + g3 (s, x concurrent",
                 f"# tasks at r = {self.ref_ratio:g}, scaled to r = 1 by O(1) / O(r)); o_norm = O(1).",
@@ -210,12 +211,3 @@ def profile_machine(
     out.write_text(prof.to_toml(session.name))
     return prof
 
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
