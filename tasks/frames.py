@@ -4,6 +4,7 @@ timestamp (0-based frame number)."""
 from __future__ import annotations
 
 import logging
+import threading
 from collections import OrderedDict
 from pathlib import Path
 from typing import Protocol
@@ -94,11 +95,18 @@ class VideoSource:
         cap.release()
         if self._declared <= 0 or self._width <= 0:
             raise SessionError("video holds no decodable frames", file=self.path, camera=camera)
-        self._cap: cv2.VideoCapture | None = None
-        self._next = 0
-        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._cache_frames = cache_frames
         self._decodable: int | None = None
+        self._reset_readers()
+
+    def _reset_readers(self) -> None:
+        # One cv2.VideoCapture per thread: FFmpeg's frame-threaded decoder aborts the process
+        # (`fctx->async_lock` assertion, SIGABRT) when two threads share one capture, as two Dask
+        # threads of one worker do with a cached session. The decoded-frame cache is shared, under a lock.
+        self._local = threading.local()
+        self._captures: list[cv2.VideoCapture] = []
+        self._lock = threading.Lock()
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def __len__(self) -> int:
         return self.decodable_frames()
@@ -128,23 +136,29 @@ class VideoSource:
         return self._width, self._height
 
     def read(self, index: int) -> np.ndarray:
-        if index in self._cache:
-            return self._cache[index]
+        with self._lock:
+            hit = self._cache.get(index)
+        if hit is not None:
+            return hit
         if index < 0:
             raise SessionError(f"no frame {index}", file=self.path, camera=self.camera, timestamp=index)
-        if self._cap is None or index < self._next:
-            if self._cap is not None:
-                self._cap.release()
-            self._cap = cv2.VideoCapture(str(self.path))
-            self._next = 0
+        local = self._local
+        cap: cv2.VideoCapture | None = getattr(local, "cap", None)
+        if cap is None or index < local.next:
+            if cap is not None:
+                cap.release()
+            cap = cv2.VideoCapture(str(self.path))
+            local.cap, local.next = cap, 0
+            with self._lock:
+                self._captures.append(cap)
             if index > 0:
-                self._cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-                self._next = int(self._cap.get(cv2.CAP_PROP_POS_FRAMES))
-        while self._next < index:
-            if not self._cap.grab():
+                cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+                local.next = int(cap.get(cv2.CAP_PROP_POS_FRAMES))
+        while local.next < index:
+            if not cap.grab():
                 break
-            self._next += 1
-        ok, frame = self._cap.read()
+            local.next += 1
+        ok, frame = cap.read()
         if not ok or frame is None:
             raise SessionError(
                 f"frame {index} does not decode: the video is truncated or corrupt "
@@ -153,24 +167,31 @@ class VideoSource:
                 camera=self.camera,
                 timestamp=index,
             )
-        self._next = index + 1
-        self._cache[index] = frame
-        while len(self._cache) > self._cache_frames:
-            self._cache.popitem(last=False)
+        local.next = index + 1
+        with self._lock:
+            self._cache[index] = frame
+            while len(self._cache) > self._cache_frames:
+                self._cache.popitem(last=False)
         return frame
 
     def close(self) -> None:
-        if self._cap is not None:
-            self._cap.release()
-            self._cap = None
+        """Release every thread's capture."""
+        with self._lock:
+            caps, self._captures = self._captures, []
+            self._local = threading.local()
+        for cap in caps:
+            cap.release()
 
     def __getstate__(self) -> dict[str, object]:
-        # Sources travel to Dask workers: drop the open capture, reopen lazily there.
+        # Sources travel to Dask workers: drop the open captures and the lock, reopen lazily there.
         state = self.__dict__.copy()
-        state["_cap"] = None
-        state["_next"] = 0
-        state["_cache"] = OrderedDict()
+        for k in ("_local", "_captures", "_lock", "_cache"):
+            state.pop(k, None)
         return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._reset_readers()
 
 
 class SingleImageSource:
