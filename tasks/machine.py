@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import platform
+import socket
 from pathlib import Path
 
 
@@ -15,3 +17,18 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def cpu_count() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one, else os.cpu_count())."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def machine_info() -> dict[str, object]:
+    """Host name, CPU model and CPU counts of the machine (and process) this runs on: what a measured
+    time depends on besides the work itself."""
+    return {"hostname": socket.gethostname(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count() or 1,
+            "usable_cpus": cpu_count(), "platform": platform.platform(terse=True)}

@@ -45,16 +45,18 @@ class MachineProfile:
     totals_s: tuple[float, ...]
     ref_ratio: float
 
-    def to_toml(self, session_name: str = "") -> str:
-        """The `[[servers]]` table plus a `[measurements]` table of what was timed."""
+    def to_toml(self, session_name: str = "", machine: str | None = None,
+                by: str = "`edgerecon profile`") -> str:
+        """The `[[servers]]` table plus a `[measurements]` table of what was timed. `machine` describes
+        where it was timed (default this one), `by` what timed it."""
+        where = machine or f"{platform.node()} ({cpu_model()}, {os.cpu_count()} cores)"
 
         def arr(v: Sequence[float]) -> str:
             return "[" + ", ".join(repr(float(x)) for x in v) + "]"
 
         return "\n".join(
             [
-                f"# Machine profile measured by `edgerecon profile` on {platform.node()} ({cpu_model()}, "
-                f"{os.cpu_count()} cores), session {session_name!r}.",
+                f"# Machine profile measured by {by} on {where}, session {session_name!r}.",
                 "# O(r) = h1 r^2 + h2 r + h3 (s, one task alone); P(x) = g1 x^2 + g2 x + g3 (s, x concurrent",
                 f"# tasks at r = {self.ref_ratio:g}, scaled to r = 1 by O(1) / O(r)); o_norm = O(1).",
                 "[[servers]]",
@@ -76,17 +78,21 @@ class MachineProfile:
         )
 
 
-def fit_quadratic(x: Sequence[float], y: Sequence[float]) -> tuple[float, float, float]:
-    """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit."""
+def fit_quadratic(x: Sequence[float], y: Sequence[float], *, monotone: bool = False
+                  ) -> tuple[float, float, float]:
+    """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit. `monotone` bounds a, b >= 0,
+    so that the curve never decreases for x >= 0 (more pixels or more tasks never take less time); noise
+    in a few timed points cannot then bend it down."""
     from scipy.optimize import OptimizeWarning, curve_fit
 
     x_arr, y_arr = np.asarray(x, float), np.asarray(y, float)
     if x_arr.shape != y_arr.shape or x_arr.size < 3:
         raise ValueError(f"{x_arr.shape=} {y_arr.shape=}: need the same shape and at least 3 points")
-    p0 = (0.0, float(y_arr.mean()), 0.0)
+    p0 = (0.0, abs(float(y_arr.mean())), 0.0)
+    bounds = ([0.0, 0.0, -np.inf], [np.inf, np.inf, np.inf]) if monotone else (-np.inf, np.inf)
     with warnings.catch_warnings():  # three points fit exactly: no covariance, which is fine here
         warnings.simplefilter("ignore", OptimizeWarning)
-        popt, _ = curve_fit(lambda v, a, b, c: a * v**2 + b * v + c, x_arr, y_arr, p0=p0)
+        popt, _ = curve_fit(lambda v, a, b, c: a * v**2 + b * v + c, x_arr, y_arr, p0=p0, bounds=bounds)
     return float(popt[0]), float(popt[1]), float(popt[2])
 
 
@@ -98,6 +104,30 @@ def choose_x(xs: Sequence[int], totals: Sequence[float]) -> tuple[int, int]:
     base = per[list(xs).index(1)] if 1 in xs else per[0] * xs[0]
     ok = [int(x) for x, p in zip(xs, per, strict=True) if p <= base * 1.0001]
     return x_opt, max([*ok, x_opt])
+
+
+Triple = tuple[float, float, float]
+
+
+def fit_profile(ratios: Sequence[float], times_s: Sequence[float], xs: Sequence[int],
+                totals_s: Sequence[float], ref_ratio: float, *, monotone: bool = False
+                ) -> tuple[Triple, float, Triple, tuple[int, int]]:
+    """(h, o_norm, g, (x_opt, x_max)) from what was timed: `times_s[i]` one task alone at `ratios[i]`,
+    `totals_s[j]` the wall time of `xs[j]` tasks at once at `ref_ratio`. O(r) is fitted to the first;
+    P(x), defined at r = 1, to the totals scaled by O(1) / O(ref_ratio) of the fitted O; o_norm = O(1);
+    (x_opt, x_max) by `choose_x`. Raises EdgereconError when the fitted O is not positive at 1 or at
+    ref_ratio (times too noisy, or ratios that do not reach 1). `monotone`: see `fit_quadratic`."""
+    h = fit_quadratic(ratios, times_s, monotone=monotone)
+    o_norm = h[0] + h[1] + h[2]
+    ref = float(ref_ratio)
+    o_ref = h[0] * ref**2 + h[1] * ref + h[2]
+    if o_norm <= 0 or o_ref <= 0:
+        raise EdgereconError(
+            f"fitted O(r) is not positive: O(1) = {o_norm:.3g}, O({ref:g}) = {o_ref:.3g}, {h=}; "
+            f"time ratios {list(ratios)} reaching up to 1 so that O(1) is measured, not extrapolated"
+        )
+    g = fit_quadratic(xs, [t * o_norm / o_ref for t in totals_s], monotone=monotone)
+    return h, o_norm, g, choose_x(xs, totals_s)
 
 
 _SESSIONS: dict[str, Any] = {}  # per process: a worker opens its session once, outside the timing
@@ -182,17 +212,7 @@ def profile_machine(
                     f.result()
                 totals.append(time.perf_counter() - t0)
             logger.info("profile: %d concurrent tasks at r=%g took %.2f s", x, ref, totals[-1])
-    h = fit_quadratic(ratios, times)
-    o_norm = h[0] + h[1] + h[2]
-    o_ref = h[0] * ref**2 + h[1] * ref + h[2]
-    if o_norm <= 0 or o_ref <= 0:
-        raise EdgereconError(
-            f"fitted O(r) is not positive: O(1) = {o_norm:.3g}, O({ref:g}) = {o_ref:.3g}, {h=}; "
-            f"time ratios {ratios} reaching up to 1 so that O(1) is measured, not extrapolated"
-        )
-    scaled = [t * o_norm / o_ref for t in totals]
-    g = fit_quadratic(xs, scaled)
-    x_opt, x_max = choose_x(xs, totals)
+    h, o_norm, g, (x_opt, x_max) = fit_profile(ratios, times, xs, totals, ref)
     prof = MachineProfile(
         name=name or socket.gethostname(),
         h=h,

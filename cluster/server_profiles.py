@@ -1,0 +1,507 @@
+"""Measured server profiles: O_k(r) and P_k(x) of every inventory server (paper Sec. 4.3, Eq. 2), timed on
+its live Dask worker before a session's first epoch, and cached per machine.
+
+The profiles the inventory names (``default_profiles.toml``) are guesses; the controller plans with
+C_k(x, r) = O_k(r) / O_k(1) * P_k(x), so its predicted epoch times are only as good as these curves.
+``ensure_server_profiles`` times, on each server's own worker (tasks pinned by its resource tag, one unit
+each, so that x tasks run as the flow would run them there):
+
+- O(r): one task alone at each ratio of ``ratios`` (r = 1 included, so O(1) is measured);
+- P(x): x tasks submitted at once at ``ref_ratio`` (default the middle ratio) for x in {1, x_opt, x_max}
+  (filled up to three distinct counts), the wall time from the first start to the last end. P(x) is defined
+  at r = 1: the totals are scaled by O(1) / O(ref_ratio) of the fitted O (``tasks.profile.fit_profile``).
+  Timing at a middle ratio keeps profiling cheap, and the controller runs mostly below r = 1.
+
+Both fits are least squares with the r^2, r (x^2, x) coefficients bounded at >= 0 (``fit_quadratic(...,
+monotone=True)``): a few noisy points (tasks of tens of milliseconds on a shared box) would otherwise bend
+O(r) down between the timed ratios, and the controller would see a larger r as cheaper. Where the medians
+already rise, the fit passes through them.
+
+Each time is the worker's own start-to-end of ``dispatch.timed_call`` around ``flows.work.reconstruct`` (the
+call the flow makes), so it includes the emulated slowdown of a slow server (``emulated_delay_s``), which is
+that server's speed, and excludes scheduling. Note that a worker runs at most its thread count of tasks at a
+time whatever its resources say, and P(x) measures exactly that. Each sample is the median of ``repeats``
+runs (a shared box is noisy); every run first removes its task folder, so none is a reuse.
+
+Warm-up: every (server, ratio) runs one untimed task first. It imports the libraries in that worker and, in
+split mode, builds the static background of (session, r) once in the scratch folder; the timed runs are the
+steady state of a session, where the background is built once per r and then read by every task.
+
+Scratch outputs go to ``out_dir/.profile-scratch/<unique>/`` and are removed afterwards.
+
+Cache: one TOML per server under ``cache_dir`` (default ``$EDGERECON_CACHE_DIR/profiles``, else
+``$XDG_CACHE_HOME/edgerecon/profiles``, else ``~/.cache/edgerecon/profiles``), named
+``<server>-<key>.toml`` where key hashes what the times depend on (``cache_key_fields``): the server's
+spec (name, threads, memory, slowdown, x_opt, x_max, gpu), its worker's machine (host name, CPU model, CPU
+counts), the reconstruction configuration (preset and ``ReconConfig.key()``), the backend (asked and
+resolved on the worker), the scene's task size (cameras and frame sizes at r = 1) and the profiling plan.
+Each file is also a valid profile for the inventory (``[[servers]]``, as ``edgerecon profile`` writes).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import statistics
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from . import tags
+from .dispatch import timed_call
+from .inventory import Inventory, ServerProfile, ServerSpec
+
+logger = logging.getLogger(__name__)
+
+PROFILE_VERSION = 1  # bump when what is measured or how changes: every cached profile is re-measured
+DEFAULT_RATIOS = (0.35, 0.6, 1.0)
+DEFAULT_REPEATS = 3
+ENV_CACHE_DIR = "EDGERECON_CACHE_DIR"
+SCRATCH = ".profile-scratch"
+MACHINE_KEYS = ("hostname", "cpu_model", "cpu_count", "usable_cpus")
+
+Progress = Callable[[str], None]
+
+_RUNS = 0  # reconstructions this worker process ran for profiling (tests read it with client.run)
+
+
+# --------------------------------------------------------------------------- worker side
+def _fresh_timed(session_path: str, timestamp: int, r: float, out_dir: str, backend: str,
+                 preset: str | None) -> dict[str, Any]:
+    """On a worker: remove the outputs of (timestamp, r) under out_dir, then ``timed_call`` the flow's
+    ``work.reconstruct`` on it (so it really runs, and the emulated slowdown is slept as in the flow)."""
+    global _RUNS
+    from edgerecon.flows import work
+    from edgerecon.tasks.reconstruct import task_dir
+
+    shutil.rmtree(task_dir(Path(out_dir), timestamp, r), ignore_errors=True)
+    _RUNS += 1
+    return timed_call(work.reconstruct, session_path, timestamp, r, out_dir, backend, preset)
+
+
+def runs_here() -> int:
+    """How many profiling reconstructions this process ran (``client.run(runs_here)`` per worker)."""
+    return _RUNS
+
+
+def _worker_facts(backend: str) -> dict[str, Any]:
+    """On a worker: its machine and the backend "auto" resolves to there."""
+    from edgerecon.tasks.machine import machine_info
+    from edgerecon.tasks.reconstruct import resolve_backend
+
+    facts: dict[str, Any] = dict(machine_info())
+    try:
+        facts["backend"] = resolve_backend(backend)
+    except Exception as exc:  # recorded: a forced cuda without CUDA fails every task anyway
+        facts["backend"] = f"unresolved: {exc}"
+    facts["slowdown_env"] = os.environ.get("EDGERECON_SLOWDOWN")
+    return facts
+
+
+# --------------------------------------------------------------------------- cache
+def default_cache_dir() -> Path:
+    """``$EDGERECON_CACHE_DIR/profiles``, else ``$XDG_CACHE_HOME/edgerecon/profiles``, else
+    ``~/.cache/edgerecon/profiles``."""
+    if os.environ.get(ENV_CACHE_DIR):
+        return Path(os.environ[ENV_CACHE_DIR]).expanduser() / "profiles"
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "edgerecon" / "profiles"
+
+
+def plan_xs(x_opt: int, x_max: int) -> list[int]:
+    """The counts x timed for P(x): {1, x_opt, x_max}, filled with the smallest other counts (above
+    x_max if need be: those tasks queue on the worker, as the flow's would) up to three, to fit g."""
+    xs = {1, int(x_opt), int(x_max)}
+    c = 2
+    while len(xs) < 3:
+        xs.add(c)
+        c += 1
+    return sorted(xs)
+
+
+def scene_size(session: Any) -> dict[str, Any]:
+    """The task size of a session at r = 1: camera count and each camera's frame size."""
+    return {"cameras": len(session.cameras),
+            "frame_sizes": sorted([int(c.width), int(c.height)] for c in session.cameras)}
+
+
+def cache_key_fields(spec: ServerSpec, machine: dict[str, Any], *, preset: str | None, backend: str,
+                     resolved_backend: str, scene: dict[str, Any], ratios: Sequence[float], ref_ratio: float,
+                     xs: Sequence[int], repeats: int) -> dict[str, Any]:
+    """Everything a server's measured times depend on, as plain data (its hash is the cache key)."""
+    from edgerecon.tasks.reconstruct import RECON_PRESETS
+
+    config = RECON_PRESETS[preset or "default"]
+    return {
+        "version": PROFILE_VERSION,
+        "server": {"name": spec.name, "threads": spec.threads, "memory": spec.memory,
+                   "slowdown": spec.slowdown, "x_opt": spec.x_opt, "x_max": spec.x_max, "gpu": spec.gpu},
+        "machine": {k: machine.get(k) for k in MACHINE_KEYS},
+        "recon": {"preset": preset or "default", "config_key": config.key()},
+        "backend": {"asked": backend, "resolved": resolved_backend},
+        "scene": scene,
+        "plan": {"ratios": [float(r) for r in ratios], "ref_ratio": float(ref_ratio),
+                 "xs": [int(x) for x in xs], "repeats": int(repeats)},
+    }
+
+
+def cache_key(fields: dict[str, Any]) -> str:
+    return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _machine_profile(entry: dict[str, Any]) -> Any:
+    from edgerecon.tasks.profile import MachineProfile
+
+    s = entry["samples"]
+    return MachineProfile(
+        name=entry["server"], h=tuple(entry["h"]), o_norm=float(entry["o_norm"]), g=tuple(entry["g"]),
+        x_opt=int(entry["x_opt"]), x_max=int(entry["x_max"]), ratios=tuple(entry["ratios"]),
+        times_s=tuple(s["one_task_s"][_k(r)] for r in entry["ratios"]), xs=tuple(entry["xs"]),
+        totals_s=tuple(s["concurrent_s"][str(x)] for x in entry["xs"]), ref_ratio=float(entry["ref_ratio"]),
+    )
+
+
+def _machine_text(m: dict[str, Any]) -> str:
+    return f"{m.get('hostname')} ({m.get('cpu_model')}, {m.get('usable_cpus')}/{m.get('cpu_count')} cpus)"
+
+
+# Fields of a server's record stored in its cache file (the rest say where this call got it).
+_STORED = ("server", "key", "measured_at", "measured_by_session", "measured_session_path", "measured_in_s",
+           "ratios", "ref_ratio", "xs", "repeats", "samples", "runs", "h", "g", "o_norm", "x_opt", "x_max",
+           "suggested_x_opt", "suggested_x_max", "machine", "key_fields")
+
+
+def _cache_text(entry: dict[str, Any]) -> str:
+    prof = _machine_profile(entry)
+    head = prof.to_toml(entry["measured_by_session"], machine=_machine_text(entry["machine"]),
+                        by="edgerecon.cluster.server_profiles (cached)")
+    stored = {k: entry[k] for k in _STORED}
+    return head + "\n[cache]\n" + f"key = {json.dumps(entry['key'])}\n" + \
+        f"version = {PROFILE_VERSION}\n" + f"entry_json = {json.dumps(json.dumps(stored, sort_keys=True))}\n"
+
+
+def _read_cache(path: Path, name: str, key: str) -> dict[str, Any] | None:
+    """The stored record of ``name`` in ``path`` when it holds ``key``; None when absent; a corrupt or
+    foreign file is ignored with a warning (and then measured again and overwritten)."""
+    import tomllib
+
+    from .inventory import load_profile
+
+    if not path.is_file():
+        return None
+    try:
+        data = tomllib.loads(path.read_text())
+        c = data["cache"]
+        if c.get("key") != key or c.get("version") != PROFILE_VERSION:
+            raise ValueError(f"key {c.get('key')!r} version {c.get('version')!r}, expected {key!r}")
+        entry = json.loads(c["entry_json"])
+        prof = load_profile(path, name)  # what the inventory would read must agree with the record
+        if entry.get("server") != name or [list(prof.h), list(prof.g)] != [entry["h"], entry["g"]]:
+            raise ValueError("its [[servers]] entry and its record disagree")
+        missing = [k for k in _STORED if k not in entry]
+        if missing:
+            raise ValueError(f"its record lacks {missing}")
+        if not all(map(_finite, [*entry["h"], *entry["g"], entry["o_norm"]])):
+            raise ValueError("non-finite fit")
+        return entry
+    except Exception as exc:  # any unreadable cache is re-measured, never fatal
+        logger.warning("ignoring the corrupt profile cache %s of %s (%s: %s); measuring again", path, name,
+                       type(exc).__name__, exc)
+        return None
+
+
+def _finite(v: Any) -> bool:
+    import math
+
+    return isinstance(v, int | float) and math.isfinite(v)
+
+
+# --------------------------------------------------------------------------- measuring
+def _k(r: float) -> str:
+    return f"{float(r):g}"
+
+
+def _overlap(runs: list[dict[str, Any]]) -> int:
+    """The most of these runs that were executing at one moment (from their start/end)."""
+    return max(sum(1 for o in runs if o["start"] <= s["start"] < o["end"]) for s in runs)
+
+
+def _servers_workers(client: Any, inv: Inventory) -> dict[str, list[str]]:
+    """Server name -> addresses of the live workers that offer its tag."""
+    out: dict[str, list[str]] = {}
+    workers = client.scheduler_info(n_workers=-1)["workers"]
+    for spec in inv.servers:
+        out[spec.name] = [a for a, w in workers.items() if (w.get("resources") or {}).get(spec.tag, 0) >= 1]
+    return out
+
+
+class _Failed(Exception):
+    pass
+
+
+def _gather(client: Any, futs: list[Any], timeout_s: float, what: str) -> list[dict[str, Any]]:
+    """Wait for ``futs`` (at most ``timeout_s``); their timed_call outputs, each an ok reconstruction."""
+    from distributed import wait
+
+    try:
+        wait(futs, timeout=timeout_s)
+    except TimeoutError:
+        for f in futs:
+            f.cancel()
+        raise _Failed(f"{what}: not done after {timeout_s:.0f} s") from None
+    outs = []
+    for f in futs:
+        if f.status != "finished":
+            raise _Failed(f"{what}: {type(f.exception()).__name__}: {f.exception()}")
+        out = f.result()
+        rec = out["value"]
+        if rec.get("status") != "ok":
+            raise _Failed(f"{what}: task {rec.get('timestamp')} at r={rec.get('r')} failed: "
+                          f"{rec.get('reason')}")
+        if rec.get("reused"):
+            raise _Failed(f"{what}: task {rec.get('timestamp')} at r={rec.get('r')} was reused, not run")
+        outs.append(out)
+    return outs
+
+
+def _submit(client: Any, name: str, args: tuple, n: int = 0) -> Any:
+    return client.submit(_fresh_timed, *args, resources={tags.server_tag(name): tags.UNITS_PER_TASK},
+                         pure=False, key=f"profile-{name}-{n}-{uuid.uuid4().hex}")
+
+
+def _measure(client: Any, spec: ServerSpec, args: Callable[[int, float], tuple], ratios: list[float],
+             ref: float, xs: list[int], timestamps: list[int], repeats: int, timeout_s: float,
+             say: Progress) -> dict[str, Any]:
+    """Time O(r) and P(x) on ``spec``'s worker (warmed already); the samples and raw runs."""
+    one: dict[str, list[float]] = {_k(r): [] for r in ratios}
+    delay: dict[str, list[float]] = {_k(r): [] for r in ratios}
+    conc: dict[str, list[float]] = {str(x): [] for x in xs}
+    overlap: dict[str, list[int]] = {str(x): [] for x in xs}
+    for _ in range(repeats):  # repeats interleaved over ratios and counts: drift hits all alike
+        for r in ratios:
+            (out,) = _gather(client, [_submit(client, spec.name, args(timestamps[0], r))], timeout_s,
+                             f"{spec.name} one task at r={r:g}")
+            one[_k(r)].append(out["end"] - out["start"])
+            delay[_k(r)].append(out["emulated_delay_s"])
+        for x in xs:
+            futs = [_submit(client, spec.name, args(timestamps[i % len(timestamps)], ref), i)
+                    for i in range(x)]
+            outs = _gather(client, futs, timeout_s, f"{spec.name} {x} tasks at r={ref:g}")
+            conc[str(x)].append(max(o["end"] for o in outs) - min(o["start"] for o in outs))
+            overlap[str(x)].append(_overlap(outs))
+    samples = {"one_task_s": {k: statistics.median(v) for k, v in one.items()},
+               "concurrent_s": {k: statistics.median(v) for k, v in conc.items()}}
+    say(f"profile {spec.name}: one task "
+        + ", ".join(f"r={k} {v:.3f} s" for k, v in samples["one_task_s"].items())
+        + f"; at r={ref:g} " + ", ".join(f"x={k} {v:.3f} s" for k, v in samples["concurrent_s"].items()))
+    return {"samples": samples, "runs": {"one_task_s": one, "emulated_delay_s": delay, "concurrent_s": conc,
+                                         "concurrency": overlap}}
+
+
+def ensure_server_profiles(
+    client: Any,
+    inv: Inventory,
+    session_path: str,
+    out_dir: str,
+    *,
+    preset: str | None,
+    backend: str,
+    cache_dir: Path | None = None,
+    ratios: Sequence[float] = DEFAULT_RATIOS,
+    ref_ratio: float | None = None,
+    repeats: int = DEFAULT_REPEATS,
+    timeout_s: float = 300.0,
+    progress: Progress | None = None,
+) -> tuple[Inventory, dict[str, Any]]:
+    """The inventory with every server's ``profile`` measured on its live worker (or read from the cache),
+    and a JSON-able record of it for the report.
+
+    ``ratios`` (>= 3 distinct, the largest 1) are the ratios of O(r); P(x) is timed at ``ref_ratio``
+    (default the middle of ``ratios``); each sample is the median of ``repeats`` runs; ``timeout_s`` bounds
+    each wait. The server's x_opt and x_max stay the inventory's (x_max is its worker's capacity); the
+    record gives the measured choice as ``suggested_x_opt``/``suggested_x_max``. A server that cannot be
+    profiled (no live worker, a failed or timed-out task, a fit that is not positive) keeps its inventory
+    profile, with the reason in its record's ``error``. Record fields: see the module docstring and
+    ``profiling_s`` (wall seconds this call measured for; 0.0 when every profile came from the cache)."""
+    from edgerecon.tasks.errors import EdgereconError
+    from edgerecon.tasks.profile import fit_profile
+    from edgerecon.tasks.reconstruct import RECON_PRESETS, quantise_ratio
+    from edgerecon.tasks.session import CaptureSession
+
+    say = progress or (lambda msg: logger.info("%s", msg))
+    if preset is not None and preset not in RECON_PRESETS:
+        raise ValueError(f"{preset=} but expected one of {sorted(RECON_PRESETS)}")
+    rs = sorted({quantise_ratio(r) for r in ratios})
+    if len(rs) < 3 or rs[-1] != 1.0:
+        raise ValueError(f"{ratios=}: need at least 3 distinct ratios, the largest 1 (O(1) is measured)")
+    ref = quantise_ratio(ref_ratio) if ref_ratio is not None else rs[len(rs) // 2]
+    if repeats < 1:
+        raise ValueError(f"{repeats=} but expected >= 1")
+    t0 = time.perf_counter()
+    sess = CaptureSession.open(session_path)
+    scene = scene_size(sess)
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    workers = _servers_workers(client, inv)
+    addrs = sorted({a for v in workers.values() for a in v})
+    facts = client.run(_worker_facts, backend, workers=addrs) if addrs else {}
+
+    entries: dict[str, dict[str, Any]] = {}
+    todo: list[tuple[ServerSpec, dict[str, Any]]] = []
+    for spec in inv.servers:
+        xs = plan_xs(spec.x_opt, spec.x_max)
+        base: dict[str, Any] = {"server": spec.name, "cached": False, "error": None,
+                                "replaced": {"h": list(spec.profile.h), "g": list(spec.profile.g),
+                                             "o_norm": spec.profile.o_norm, "source": spec.profile.source}}
+        if not workers[spec.name]:
+            entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
+            continue
+        machine = facts[workers[spec.name][0]]
+        fields = cache_key_fields(spec, machine, preset=preset, backend=backend,
+                                  resolved_backend=str(machine["backend"]), scene=scene, ratios=rs,
+                                  ref_ratio=ref, xs=xs, repeats=repeats)
+        key = cache_key(fields)
+        path = cache / f"{spec.name}-{key}.toml"
+        hit = _read_cache(path, spec.name, key)
+        if hit is not None:
+            entries[spec.name] = {**base, **hit, "cached": True, "cache_file": str(path),
+                                  "x_opt": spec.x_opt, "x_max": spec.x_max}
+            say(f"profile {spec.name}: cached {path} (measured {hit['measured_at']} by session "
+                f"{hit['measured_by_session']!r})")
+            continue
+        entries[spec.name] = {**base, "key": key, "key_fields": fields, "machine": machine,
+                              "cache_file": str(path), "ratios": rs, "ref_ratio": ref, "xs": xs,
+                              "repeats": repeats}
+        todo.append((spec, entries[spec.name]))
+
+    measured_any = bool(todo)
+    if todo:
+        scratch = Path(out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        scratch.mkdir(parents=True, exist_ok=True)
+
+        def args(ts: int, r: float) -> tuple:
+            return (session_path, int(ts), float(r), str(scratch), backend, preset)
+
+        stamps = list(sess.timestamps)
+        pool = stamps[1:] or stamps  # the timed runs; stamps[0] warms
+        warm_rs = sorted({*rs, ref})
+        try:
+            # Warm-up, untimed: the first server builds each ratio's background, then the others read it.
+            live = list(todo)
+            for group in (live[:1], live[1:]):
+                futs = {spec.name: [_submit(client, spec.name, args(stamps[0], r)) for r in warm_rs]
+                        for spec, _ in group}
+                for spec, entry in group:
+                    try:
+                        _gather(client, futs[spec.name], timeout_s, f"{spec.name} warm-up")
+                    except _Failed as exc:
+                        entry["error"] = str(exc)
+            for spec, entry in todo:
+                if entry["error"]:
+                    continue
+                t_s = time.perf_counter()
+                try:
+                    got = _measure(client, spec, args, rs, ref, entry["xs"], pool, repeats, timeout_s, say)
+                    s = got["samples"]
+                    h, o_norm, g, (sx_opt, sx_max) = fit_profile(
+                        rs, [s["one_task_s"][_k(r)] for r in rs], entry["xs"],
+                        [s["concurrent_s"][str(x)] for x in entry["xs"]], ref, monotone=True)
+                except (_Failed, EdgereconError, ValueError, RuntimeError) as exc:
+                    entry["error"] = f"{type(exc).__name__}: {exc}"
+                    continue
+                entry.update(got, h=list(h), g=list(g), o_norm=o_norm, x_opt=spec.x_opt, x_max=spec.x_max,
+                             suggested_x_opt=sx_opt, suggested_x_max=sx_max,
+                             measured_at=datetime.now(UTC).isoformat(timespec="seconds"),
+                             measured_by_session=sess.name, measured_session_path=str(session_path),
+                             measured_in_s=time.perf_counter() - t_s)
+                try:
+                    _atomic_write(Path(entry["cache_file"]), _cache_text(entry))
+                except OSError as exc:
+                    logger.warning("profile cache %s not written: %s", entry["cache_file"], exc)
+                    entry["cache_error"] = str(exc)
+                say(f"profile {spec.name}: h = {[round(v, 4) for v in h]}, o_norm = {o_norm:.3f} s, "
+                    f"g = {[round(v, 4) for v in g]}")
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+            with contextlib.suppress(OSError):  # only when empty: another profiling may be using it
+                scratch.parent.rmdir()
+
+    servers = []
+    for spec in inv.servers:
+        e = entries[spec.name]
+        if e["error"]:
+            logger.warning("server %s not profiled (%s): keeping %s", spec.name, e["error"],
+                           spec.profile.source)
+            e["cached"] = False
+            servers.append(spec)
+            continue
+        prof = ServerProfile(h=tuple(e["h"]), g=tuple(e["g"]), o_norm=float(e["o_norm"]), x_opt=spec.x_opt,
+                             x_max=spec.x_max, source=str(e["cache_file"]))
+        servers.append(dataclasses.replace(spec, profile=prof))
+    record = {
+        "profiling_s": time.perf_counter() - t0 if measured_any else 0.0,
+        "cache_dir": str(cache),
+        "measured": [s.name for s, e in todo if not e["error"]],
+        "cached": [n for n, e in entries.items() if e["cached"]],
+        "failed": [n for n, e in entries.items() if e["error"]],
+        "servers": entries,
+    }
+    return dataclasses.replace(inv, servers=tuple(servers)), record
+
+
+def profiles_toml(record: dict[str, Any], session_name: str = "") -> str:
+    """The measured servers of a ``ensure_server_profiles`` record as one profile TOML (``[[servers]]``
+    per server, the format the inventory's ``profile =`` reads)."""
+    parts = []
+    for e in record["servers"].values():
+        if not e.get("error"):
+            parts.append(_machine_profile(e).to_toml(session_name or e["measured_by_session"],
+                                                     machine=_machine_text(e["machine"]),
+                                                     by="edgerecon.cluster.server_profiles"))
+    return "\n".join(parts)
+
+
+def profile_cluster(inv: Inventory, session_path: str, out: Path, *, preset: str | None = "fast",
+                    backend: str = "auto", scheduler: str | None = None, cache_dir: Path | None = None,
+                    ratios: Sequence[float] = DEFAULT_RATIOS, repeats: int = DEFAULT_REPEATS,
+                    progress: Progress | None = None) -> dict[str, Any]:
+    """``ensure_server_profiles`` on the inventory's cluster (``scheduler``, the inventory's scheduler, or
+    an embedded local one), writing the profiles to ``out`` (for ``edgerecon profile``); returns the
+    record."""
+    from distributed import Client
+
+    from .dispatch import wait_for_workers
+    from .local import local_cluster
+
+    address = scheduler or (None if inv.is_local else inv.scheduler_address)
+    out_dir = Path(out).resolve().parent
+    if address:
+        with Client(address, security=inv.security(), timeout="30s") as client:
+            wait_for_workers(client, inv.server_names, timeout_s=120)
+            _, record = ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset,
+                                               backend=backend, cache_dir=cache_dir, ratios=ratios,
+                                               repeats=repeats, progress=progress)
+    else:
+        with local_cluster(inv, only=inv.server_names) as cluster, Client(cluster) as client:
+            wait_for_workers(client, inv.server_names, timeout_s=120)
+            _, record = ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset,
+                                               backend=backend, cache_dir=cache_dir, ratios=ratios,
+                                               repeats=repeats, progress=progress)
+    text = profiles_toml(record)
+    if text:
+        _atomic_write(Path(out), text)
+    return record
