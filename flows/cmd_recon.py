@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 RATIOS = "1,0.8,0.6,0.5,0.4,0.3,0.2"
+DEFAULT_PRESET = "fast"  # = tasks.reconstruct.DEFAULT_PRESET (not imported: this module stays light)
 PROFILE_OUT = Path("profile.toml")
 
 
@@ -21,6 +22,19 @@ def _ratios(text: str) -> list[float]:
     if not values or any(not 0 < v <= 1 for v in values):
         raise typer.BadParameter(f"{text!r}: ratios must lie in (0, 1]")
     return values
+
+
+def _timestamps(text: str | None, session_ts: list[int]) -> list[int] | None:
+    """`--timestamps`: None (all), "a:b" (those of the session in [a, b)) or a comma-separated list."""
+    if not text:
+        return None
+    try:
+        if ":" in text:
+            a, b = text.split(":")
+            return [t for t in session_ts if int(a) <= t < int(b)]
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as exc:
+        raise typer.BadParameter(f"{text!r} is not a list of timestamps or a range a:b") from exc
 
 
 def _default_out(session_path: Path) -> Path:
@@ -39,15 +53,23 @@ def register(app: typer.Typer) -> None:
             Path | None, typer.Option("--out", help="Output folder (default out/<session>).")
         ] = None,
         backend: Annotated[str, typer.Option(help="Reconstruction backend: auto, cpu or cuda.")] = "auto",
+        preset: Annotated[
+            str, typer.Option(help="Reconstruction preset (the session flow's by default).")
+        ] = DEFAULT_PRESET,
         overwrite: Annotated[bool, typer.Option(help="Reconstruct again even if the output exists.")] = False,
     ) -> None:
         """Reconstruct one task at ratio r; prints its record (time per stage, points, cloud path)."""
-        from edgerecon.tasks.reconstruct import reconstruct_task_safe
+        from edgerecon.tasks.reconstruct import preset_config, reconstruct_task_safe
         from edgerecon.tasks.session import CaptureSession
 
         s = CaptureSession.open(session)
+        try:
+            config = preset_config(preset)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--preset") from exc
         rec = reconstruct_task_safe(
-            s, timestamp, ratio, out or _default_out(session), backend=backend, overwrite=overwrite
+            s, timestamp, ratio, out or _default_out(session), backend=backend, config=config,
+            overwrite=overwrite,
         )
         fields = (
             "timestamp",
@@ -68,22 +90,60 @@ def register(app: typer.Typer) -> None:
     def gold(
         session: Annotated[Path, typer.Argument(help="A session.toml or a session folder.")],
         out: Annotated[
-            Path | None, typer.Option("--out", help="Output folder (default out/<session>).")
+            Path | None,
+            typer.Option("--out", help="Gold folder (default edgerecon-out/<session name>/gold here)."),
         ] = None,
-        scale: Annotated[float, typer.Option(help="Ratio of the golden clouds (1 = full resolution).")] = 1.0,
+        preset: Annotated[
+            str, typer.Option(help="Reconstruction preset; use the one the session flow runs.")
+        ] = DEFAULT_PRESET,
+        ratio: Annotated[
+            float, typer.Option("--ratio", "--scale", help="Ratio of the clouds (1 = full resolution).")
+        ] = 1.0,
+        backend: Annotated[str, typer.Option(help="Reconstruction backend: auto, cpu or cuda.")] = "auto",
         timestamps: Annotated[
-            str | None, typer.Option(help="Comma-separated timestamps (default all).")
+            str | None, typer.Option(help="Comma-separated timestamps or a range a:b (default all).")
         ] = None,
+        overwrite: Annotated[
+            bool, typer.Option(help="Rebuild every cloud, replacing a reference of another configuration.")
+        ] = False,
     ) -> None:
-        """Reconstruct every timestamp at r = 1: the golden reference clouds of a real capture (OUT/gold/)."""
-        from edgerecon.tasks.quality import make_gold
+        """The golden reference clouds of a real capture: every timestamp reconstructed at r = 1 with one
+        configuration (default: the session flow's preset), recorded in OUT/reference.json."""
+        from edgerecon.tasks.errors import SessionError
+        from edgerecon.tasks.quality import default_gold_dir, make_gold
         from edgerecon.tasks.session import CaptureSession
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         s = CaptureSession.open(session)
-        ts = [int(v) for v in timestamps.split(",")] if timestamps else None
-        folder = make_gold(s, out or _default_out(session), ts, scale=scale)
-        n = len(list(folder.glob("*.ply")))
-        typer.echo(f"{n} golden clouds in {folder}")
+        if out is None:
+            out = default_gold_dir(s)
+            if out.resolve().is_relative_to(s.root.resolve()):
+                raise typer.BadParameter(
+                    f"the default {out} lies inside the capture folder {s.root} (which may be read-only): "
+                    "run from another folder or pass --out", param_hint="--out")
+        ts = _timestamps(timestamps, s.timestamps)
+        total = len(s.timestamps if ts is None else ts)
+        failed: list[int] = []
+        with Progress(TextColumn("gold {task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TextColumn("{task.fields[last]}"), TimeRemainingColumn()) as bar:
+            job = bar.add_task(s.name, total=total, last="")
+
+            def step(p) -> None:
+                if p.status == "failed":
+                    failed.append(p.timestamp)
+                bar.update(job, completed=p.done, last=f"t={p.timestamp} {p.status} {p.seconds:.1f}s")
+
+            try:
+                folder = make_gold(s, out, ts, preset=preset, backend=backend, ratio=ratio,
+                                   overwrite=overwrite, progress=step)
+            except (SessionError, ValueError) as exc:
+                bar.stop()
+                typer.echo(f"error: {exc}", err=True)
+                raise typer.Exit(1) from exc
+        n = len(list(folder.glob("[0-9]*.ply")))
+        typer.echo(f"{n} golden clouds ({preset}, r = {ratio:g}) in {folder}")
+        if failed:
+            typer.echo(f"{len(failed)} timestamps failed: {failed} (see {folder}/reference.json)", err=True)
 
     @app.command()
     def trace(

@@ -8,10 +8,16 @@ points within tau of the reconstruction, F = 2PR / (P + R), and F = 0 when P = R
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
+import os
 import shutil
+import time
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
@@ -22,6 +28,7 @@ from .errors import ReconstructionFailed, SessionError
 if TYPE_CHECKING:
     import open3d as o3d
 
+    from .reconstruct import ReconConfig
     from .session import CaptureSession
 
 logger = logging.getLogger(__name__)
@@ -150,38 +157,367 @@ def tau_rule(scene: Any) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- references
+REFERENCE_JSON = "reference.json"  # beside the golden clouds: how they were made (ReferenceInfo)
+REFERENCE_FORMAT = 1
+OUT_ROOT = Path("edgerecon-out")  # default outputs: OUT_ROOT/<session name>/{gold,run}, in the working dir
+GOLD_WORK = "work"  # the gold's own task outputs and background cache: <gold dir>/work
+
+
+class ReferenceMismatch(SessionError):
+    """A reference cannot score this run: it was made with another configuration, for another session,
+    lacks its record (`reference.json`), or lacks timestamps the run needs. The message names both sides
+    and the command that rebuilds the reference (`rebuild`)."""
+
+    def __init__(self, message: str, *, file: object | None = None, rebuild: str | None = None) -> None:
+        self.rebuild = rebuild
+        super().__init__(f"{message}; rebuild it with `{rebuild}`" if rebuild else message, file=file)
+
+
+@dataclass(frozen=True)
+class ReferenceInfo:
+    """What `reference.json` records of a folder of reference clouds (`kind` "golden"), or a session's
+    rendered exact geometry (`kind` "rendered": no configuration, it scores any reconstruction).
+
+    `config_key` is `ReconConfig.key()` of the configuration every cloud was reconstructed with, `preset`
+    its preset name (None: custom), `config` all its settings; `backend` the resolved backend ("cpu" or
+    "cuda"); `ratio` the ratio of the clouds (1.0); `session` the session's name and `session_digest`
+    `reconstruct.session_fingerprint(session)["digest"]` (its frames' sources with sizes, calibration and
+    timestamps); `timestamps` those that have a cloud, `failed` timestamp -> reason for those that did
+    not reconstruct; `version` the edgerecon version and `created` the UTC time (ISO 8601)."""
+
+    path: Path
+    kind: str = "golden"
+    config_key: str | None = None
+    preset: str | None = None
+    backend: str | None = None
+    ratio: float = 1.0
+    session: str | None = None
+    session_digest: str | None = None
+    timestamps: tuple[int, ...] = ()
+    failed: dict[int, str] = field(default_factory=dict)
+    version: str | None = None
+    created: str | None = None
+    config: dict[str, Any] | None = None
+    fingerprint: dict[str, Any] | None = None
+
+    def cloud(self, timestamp: int) -> Path:
+        return gold_path(self.path, timestamp)
+
+    def describe(self) -> str:
+        """The configuration in words: `preset 'fast' (config 1a2b3c4d5e6f, backend cpu, r = 1)`."""
+        if self.kind == "rendered":
+            return "the rendered exact geometry"
+        name = f"preset {self.preset!r}" if self.preset else "a custom configuration"
+        return f"{name} (config {self.config_key}, backend {self.backend}, r = {self.ratio:g})"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": REFERENCE_FORMAT, "kind": self.kind, "config_key": self.config_key,
+                "preset": self.preset, "backend": self.backend, "ratio": self.ratio,
+                "session": {"name": self.session, "digest": self.session_digest,
+                            **({} if self.fingerprint is None else
+                               {k: v for k, v in self.fingerprint.items() if k not in ("name", "digest")})},
+                "timestamps": list(self.timestamps), "failed": {str(k): v for k, v in self.failed.items()},
+                "edgerecon_version": self.version, "created": self.created, "config": self.config}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], path: Path) -> ReferenceInfo:
+        sess = data.get("session") or {}
+        fp = {k: v for k, v in sess.items() if k not in ("name", "digest")} or None
+        return cls(path=Path(path), kind=str(data.get("kind", "golden")), config_key=data.get("config_key"),
+                   preset=data.get("preset"), backend=data.get("backend"),
+                   ratio=float(data.get("ratio", 1.0)),
+                   session=sess.get("name"), session_digest=sess.get("digest"),
+                   timestamps=tuple(int(t) for t in data.get("timestamps", ())),
+                   failed={int(k): str(v) for k, v in (data.get("failed") or {}).items()},
+                   version=data.get("edgerecon_version"), created=data.get("created"),
+                   config=data.get("config"), fingerprint=fp)
+
+
+@dataclass(frozen=True)
+class GoldProgress:
+    """One step of `make_gold`, passed to its `progress` callback after each timestamp: `done` of `total`
+    finished, `status` "ok", "kept" (a cloud of the same configuration was there) or "failed"."""
+
+    done: int
+    total: int
+    timestamp: int
+    status: str
+    seconds: float
+    reason: str | None = None
+
+
 def gold_path(gold_dir: str | Path, timestamp: int) -> Path:
     return Path(gold_dir) / f"{timestamp:06d}.ply"
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("edgerecon")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _session_arg(session: CaptureSession) -> str:
+    return str(session.manifest_path or session.root)
+
+
+def rebuild_command(session: CaptureSession | str, preset: str | None, gold_dir: str | Path) -> str:
+    """The command line that (re)builds a reference of `preset` for `session` into `gold_dir`."""
+    arg = session if isinstance(session, str) else _session_arg(session)
+    p = f" --preset {preset}" if preset else " --preset <name of a preset; this configuration is custom>"
+    return f"edgerecon gold {arg}{p} --out {gold_dir}"
+
+
+def default_gold_dir(session: CaptureSession | str, cwd: str | Path | None = None) -> Path:
+    """Where `edgerecon gold SESSION` writes by default: `edgerecon-out/<session name>/gold` under the
+    working directory (`cwd`), never inside the capture folder (which may be read-only)."""
+    name = session if isinstance(session, str) else session.name
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(name)) or "session"
+    return Path.cwd() / OUT_ROOT / safe / "gold" if cwd is None else Path(cwd) / OUT_ROOT / safe / "gold"
+
+
+def read_reference_info(gold_dir: str | Path) -> ReferenceInfo | None:
+    """The `reference.json` of a folder of reference clouds, or None when it has none (an old or
+    hand-made reference). An unreadable file is an error (SessionError)."""
+    p = Path(gold_dir) / REFERENCE_JSON
+    if not p.is_file():
+        return None
+    try:
+        return ReferenceInfo.from_dict(json.loads(p.read_text()), Path(gold_dir))
+    except (OSError, ValueError, TypeError, AttributeError) as exc:
+        raise SessionError(f"reference record cannot be read: {exc}", file=p) from exc
+
+
+def _write_reference_info(info: ReferenceInfo) -> None:
+    """Write `reference.json` atomically (a temporary file renamed over the old one)."""
+    dst = info.path / REFERENCE_JSON
+    tmp = info.path / f".{REFERENCE_JSON}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+    tmp.write_text(json.dumps(info.to_dict(), indent=1, default=str) + "\n")
+    os.replace(tmp, dst)
+
+
 def make_gold(
     session: CaptureSession,
-    out_dir: str | Path,
+    gold_dir: str | Path,
     timestamps: Sequence[int] | None = None,
     *,
-    scale: float = 1.0,
+    preset: str | None = None,
+    config: ReconConfig | None = None,
+    backend: str = "auto",
+    ratio: float = 1.0,
+    work_dir: str | Path | None = None,
     overwrite: bool = False,
+    progress: Callable[[GoldProgress], None] | None = None,
 ) -> Path:
-    """Reconstruct each timestamp at r = `scale` (1 = full resolution, as the paper's golden clouds) and
-    copy its cloud to `out_dir/gold/<ts:06d>.ply`. Existing gold clouds are kept unless `overwrite`.
+    """Reconstruct each timestamp at r = `ratio` (1 = full resolution, as the paper's golden clouds) with
+    ONE configuration and write its cloud to `gold_dir/<ts:06d>.ply`, with `gold_dir/reference.json`
+    (`ReferenceInfo`: configuration key and settings, preset, backend, ratio, the session's name and
+    fingerprint, timestamps, edgerecon version, time), rewritten atomically after every timestamp.
 
-    A timestamp that fails is logged and left without a gold cloud (`reference_cloud` then raises).
-    Returns the gold folder."""
-    from .reconstruct import reconstruct_task_safe
+    The configuration is `config`, else the preset `preset`, else `reconstruct.DEFAULT_PRESET` (the
+    session flow's own default, so that its reconstructions at r = 1 score F = 1 against these clouds).
+    The reconstructions run under `work_dir` (default `gold_dir/work`; its background cache is reused by a
+    later call). A cloud already there from the same configuration and session is kept unless `overwrite`;
+    a folder holding clouds of another configuration or session, or clouds without a `reference.json`,
+    is refused (ReferenceMismatch) unless `overwrite`, which replaces them.
 
-    out_dir = Path(out_dir)
-    gold = out_dir / "gold"
+    `progress` is called after each timestamp with a `GoldProgress`. A timestamp that fails is logged,
+    recorded in `failed` and left without a cloud (`reference_cloud` then raises). Returns `gold_dir`."""
+    from .reconstruct import (
+        DEFAULT_PRESET,
+        preset_config,
+        preset_name,
+        quantise_ratio,
+        reconstruct_task_safe,
+        resolve_backend,
+        session_fingerprint,
+    )
+
+    if config is None:
+        config = preset_config(preset or DEFAULT_PRESET)
+    name = preset_name(config)
+    resolved = resolve_backend(backend)
+    ratio = quantise_ratio(ratio)
+    gold = Path(gold_dir)
+    work = Path(work_dir) if work_dir is not None else gold / GOLD_WORK
     gold.mkdir(parents=True, exist_ok=True)
-    for ts in session.timestamps if timestamps is None else timestamps:
+    fp = session_fingerprint(session)
+    info = ReferenceInfo(path=gold, config_key=config.key(), preset=name, backend=resolved, ratio=ratio,
+                         session=session.name, session_digest=fp["digest"], version=_version(),
+                         created=datetime.now(UTC).isoformat(timespec="seconds"),
+                         config=dataclasses.asdict(config), fingerprint=fp)
+    old = read_reference_info(gold)
+    clouds = sorted(gold.glob("[0-9]*.ply"))
+    same = old is not None and (old.config_key, old.backend, old.ratio, old.session_digest) == (
+        info.config_key, info.backend, info.ratio, info.session_digest)
+    if (clouds or old is not None) and not same:
+        if not overwrite:
+            had = "clouds without a reference.json" if old is None else old.describe()
+            raise ReferenceMismatch(
+                f"gold folder {gold} holds {had} for session {old.session if old else '?'}, not "
+                f"{info.describe()} for session {session.name!r}; pass overwrite=True (--overwrite) to "
+                "replace them, or another folder", file=gold, rebuild=rebuild_command(session, name, gold)
+                + " --overwrite")
+        for c in clouds:
+            c.unlink()
+        (gold / REFERENCE_JSON).unlink(missing_ok=True)
+        old = None
+    done: set[int] = set(old.timestamps) if old is not None else set()
+    failed: dict[int, str] = dict(old.failed) if old is not None else {}
+    todo = list(session.timestamps if timestamps is None else timestamps)
+    for i, ts in enumerate(todo):
+        t0 = time.perf_counter()
         dst = gold_path(gold, ts)
-        if dst.is_file() and not overwrite:
-            continue
-        rec = reconstruct_task_safe(session, ts, scale, out_dir, overwrite=overwrite)
-        if rec.status != "ok":
-            logger.warning("gold: timestamp %d failed: %s", ts, rec.reason)
-            continue
-        shutil.copyfile(str(rec.cloud), dst)
+        if dst.is_file() and ts in done and not overwrite:
+            status, reason = "kept", None
+        else:
+            rec = reconstruct_task_safe(session, ts, ratio, work, backend=resolved, config=config,
+                                        overwrite=overwrite)
+            if rec.status == "ok":
+                tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+                shutil.copyfile(str(rec.cloud), tmp)
+                os.replace(tmp, dst)
+                done.add(ts)
+                failed.pop(ts, None)
+                status, reason = "ok", None
+            else:
+                logger.warning("gold: timestamp %d failed: %s", ts, rec.reason)
+                dst.unlink(missing_ok=True)
+                done.discard(ts)
+                failed[ts] = str(rec.reason)
+                status, reason = "failed", str(rec.reason)
+        info = dataclasses.replace(info, timestamps=tuple(sorted(done)), failed=dict(sorted(failed.items())))
+        _write_reference_info(info)
+        if progress is not None:
+            progress(GoldProgress(i + 1, len(todo), int(ts), status, time.perf_counter() - t0, reason))
+    if not todo:
+        _write_reference_info(dataclasses.replace(info, timestamps=tuple(sorted(done))))
     return gold
+
+
+def check_reference(
+    gold_dir: str | Path,
+    config_key: str,
+    session: CaptureSession,
+    *,
+    backend: str | None = None,
+    timestamps: Sequence[int] | None = None,
+    ratio: float = 1.0,
+) -> ReferenceInfo:
+    """Check, before the first epoch, that the references in `gold_dir` can score this run: returns their
+    `ReferenceInfo` or raises.
+
+    `config_key` is `ReconConfig.key()` of the configuration the run reconstructs with (for a preset name,
+    `reconstruct.preset_config(preset).key()`), `session` the run's session. The session's own rendered
+    exact geometry (`session.reference.kind == "rendered"` at `gold_dir`) scores any configuration: its
+    ReferenceInfo has kind "rendered". A golden folder must hold `reference.json` (written by `make_gold`)
+    recording the same configuration key, the same session (name and fingerprint) and `ratio`; with
+    `backend` ("cpu"/"cuda", not "auto") the same backend; with `timestamps` a cloud for each.
+
+    Raises SessionError when `gold_dir` does not exist, ReferenceMismatch (a SessionError) when the
+    reference has no `reference.json` (old or hand-made), was made with another configuration or for
+    another session, or lacks timestamps; its message names both configurations and the command that
+    rebuilds the reference (`edgerecon gold SESSION --preset P --out DIR`)."""
+    from .reconstruct import preset_name, session_fingerprint
+
+    gold = Path(gold_dir)
+    want = preset_name(config_key)
+    want_words = (f"preset {want!r}" if want else "a custom configuration") + f" (config {config_key})"
+    rebuild = rebuild_command(session, want, gold)
+    ref = session.reference
+    if ref is not None and ref.kind == "rendered" and _same_dir(ref.path, gold):
+        if not gold.is_dir():
+            raise SessionError(f"rendered reference folder {gold} does not exist", file=session.manifest_path)
+        return ReferenceInfo(path=gold, kind="rendered", session=session.name,
+                             timestamps=tuple(t for t in session.timestamps if gold_path(gold, t).is_file()))
+    if not gold.is_dir():
+        raise SessionError(f"reference folder {gold} does not exist: build it with `{rebuild}`", file=gold)
+    info = read_reference_info(gold)
+    if info is None:
+        raise ReferenceMismatch(
+            f"reference {gold} has no {REFERENCE_JSON}: it was made by an older edgerecon or by hand, so the "
+            f"configuration of its clouds is unknown and they may not match this run's {want_words}",
+            file=gold, rebuild=rebuild)
+    if info.kind == "rendered":
+        return info
+    if info.config_key != config_key:
+        raise ReferenceMismatch(
+            f"reference {gold} was reconstructed with {info.describe()} but this run reconstructs with "
+            f"{want_words}: a task would not score F = 1 against its own reference at r = 1",
+            file=gold, rebuild=rebuild)
+    if backend not in (None, "auto") and info.backend not in (None, backend):
+        raise ReferenceMismatch(
+            f"reference {gold} was reconstructed on backend {info.backend} but this run uses {backend}",
+            file=gold, rebuild=rebuild.replace(" --out", f" --backend {backend} --out"))
+    if abs(info.ratio - float(ratio)) > 1e-9:
+        raise ReferenceMismatch(f"reference {gold} holds clouds at r = {info.ratio:g}, not r = {ratio:g}",
+                                file=gold, rebuild=rebuild)
+    digest = session_fingerprint(session)["digest"]
+    if info.session != session.name or info.session_digest != digest:
+        raise ReferenceMismatch(
+            f"reference {gold} was made for session {info.session!r} (fingerprint {info.session_digest}) but "
+            f"this run reconstructs session {session.name!r} (fingerprint {digest}: other frames, sizes, "
+            "calibration or timestamps)", file=gold, rebuild=rebuild)
+    if timestamps is not None:
+        have = set(info.timestamps)
+        missing = [int(t) for t in timestamps if int(t) not in have or not gold_path(gold, t).is_file()]
+        if missing:
+            shown = ",".join(map(str, missing[:20])) + (",..." if len(missing) > 20 else "")
+            raise ReferenceMismatch(
+                f"reference {gold} has no cloud for {len(missing)} of the run's timestamps ({shown})",
+                file=gold, rebuild=f"{rebuild} --timestamps {','.join(map(str, missing))}")
+    return info
+
+
+def _same_dir(a: str | Path, b: str | Path) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except OSError:
+        return False
+
+
+def _has_clouds(folder: Path) -> bool:
+    return folder.is_dir() and ((folder / REFERENCE_JSON).is_file() or any(folder.glob("[0-9]*.ply")))
+
+
+def find_reference(
+    session: CaptureSession,
+    out_dir: str | Path | None = None,
+    *,
+    explicit: str | Path | None = None,
+    cwd: str | Path | None = None,
+) -> Path | None:
+    """The folder of this session's reference clouds, found without a hand-written manifest entry.
+
+    Looked for in this order; the first that applies wins:
+
+    1. `explicit` (a path the user gave): returned as it is, even when missing (`check_reference` then
+       says so) -- a reference the user named is never silently replaced by another;
+    2. the session's own `reference` (its manifest's `[reference]`: rendered exact geometry or golden
+       clouds), when that folder exists;
+    3. `<out_dir>/../gold`: the sibling of the run's output folder (`edgerecon run` writes to
+       `edgerecon-out/<session name>/run`, `edgerecon gold` to `edgerecon-out/<session name>/gold`);
+    4. `edgerecon-out/<session name>/gold` under `cwd` (default: the working directory),
+       `default_gold_dir(session)`: where `edgerecon gold SESSION` writes without `--out`.
+
+    Candidates 2-4 count when the folder holds a `reference.json` or at least one `<ts:06d>.ply`.
+    Returns None when none is found (the run then has no quality to observe). Finding is not checking:
+    pass the result to `check_reference` before trusting it."""
+    if explicit is not None:
+        return Path(explicit)
+    ref = session.reference
+    if ref is not None:
+        if _has_clouds(Path(ref.path)):
+            return Path(ref.path)
+        logger.warning("session %s names reference %s, which holds no clouds; looking elsewhere",
+                       session.name, ref.path)
+    candidates = []
+    if out_dir is not None:
+        candidates.append(Path(out_dir).resolve().parent / "gold")
+    candidates.append(default_gold_dir(session, cwd))
+    return next((c for c in candidates if _has_clouds(c)), None)
 
 
 def reference_cloud(session: CaptureSession, timestamp: int, gold_dir: str | Path | None = None) -> Path:

@@ -87,6 +87,57 @@ RECON_PRESETS: dict[str, ReconConfig] = {
     ),
     "full": ReconConfig(foreground="full"),
 }
+# The preset the session flow reconstructs with by default, and so the one `edgerecon gold` builds its
+# references with: a reference is only comparable with reconstructions of its own configuration.
+DEFAULT_PRESET = "fast"
+
+
+def preset_config(preset: str | None) -> ReconConfig:
+    """The configuration of a preset name; None means the library default (`RECON_PRESETS["default"]`),
+    as `flows.work.reconstruct(preset=None)` and `reconstruct_task(config=None)` use it."""
+    if preset is None:
+        return RECON_PRESETS["default"]
+    if preset not in RECON_PRESETS:
+        raise ValueError(f"{preset=} but expected one of {sorted(RECON_PRESETS)}")
+    return RECON_PRESETS[preset]
+
+
+def preset_name(config_or_key: ReconConfig | str) -> str | None:
+    """The name of the preset whose configuration (or `key()`) this is; None for a custom one."""
+    key = config_or_key if isinstance(config_or_key, str) else config_or_key.key()
+    return next((name for name, cfg in RECON_PRESETS.items() if cfg.key() == key), None)
+
+
+def session_fingerprint(session: CaptureSession) -> dict[str, Any]:
+    """What identifies a session's content without reading its frames: per camera its frame source
+    (path relative to the session folder when inside it, and its size in bytes: the file's, or the sum of
+    a folder's image files), a hash of the calibration, and the session's timestamps. `digest` is a short
+    hash of all of it: two sessions with the same digest reconstruct to the same clouds."""
+    root = Path(session.root)
+    sources = []
+    for cam in session.cameras:
+        src = session.sources.get(cam.id)
+        path = Path(getattr(src, "path", "")) if src is not None else Path()
+        files = list(getattr(src, "files", None) or ([path] if path.is_file() else []))
+        try:
+            size = int(sum(Path(f).stat().st_size for f in files))
+        except OSError:
+            size = -1
+        try:
+            rel = str(path.resolve().relative_to(root))
+        except ValueError:
+            rel = str(path)
+        sources.append({"camera": cam.id, "path": rel, "bytes": size, "frames": len(files)
+                        if getattr(src, "files", None) else None})
+    calib = hashlib.sha1()
+    for cam in session.cameras:
+        for arr in (cam.K, cam.dist, cam.R, cam.t):
+            calib.update(np.round(np.asarray(arr, np.float64), 9).tobytes())
+        calib.update(f"{cam.id}:{cam.width}x{cam.height}".encode())
+    ts = [int(t) for t in session.timestamps]
+    body = {"sources": sources, "calibration": calib.hexdigest()[:12], "timestamps": ts}
+    digest = hashlib.sha1(json.dumps(body, sort_keys=True).encode()).hexdigest()[:12]
+    return {"name": session.name, "digest": digest, **body}
 
 
 @dataclass
@@ -412,9 +463,12 @@ def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[flo
     masks = None
     bg_xyz = bg_bgr = None
     if config.foreground == "split":
-        from .static_background import background_cloud, foreground_masks
+        from .static_background import background_cloud, background_depth_range, foreground_masks
 
-        bg_xyz, bg_bgr, bg_info = background_cloud(session, task.r, depth_range, config, out_dir)
+        # The background's depth range comes from the session and the config only (never from this task's
+        # sparse points): the cached background must not depend on which task happened to build it.
+        bg_range = background_depth_range(session, config)
+        bg_xyz, bg_bgr, bg_info = background_cloud(session, task.r, bg_range, config, out_dir)
         masks = foreground_masks(session, task, config, out_dir)
         details["background"] = bg_info
         details["foreground_share"] = float(np.mean([m.mean() for m in masks.values()]))

@@ -1,10 +1,14 @@
 """Static background once, changing foreground per task (ReconConfig(foreground="split")).
 
 The rig and the room do not move: the per-pixel median of a few timestamps is each camera's background
-frame (a moving person leaves it); its cloud is reconstructed once per ratio r and cached under
-`out_dir/background/r<r:.2f>/`. Each task then matches only the pixels that differ from the background
-(dilated), and its cloud is the cached background plus that foreground. The authors' earlier work split
-scenes the same way; `benchmarks/` compares it with per-task full reconstruction.
+frame (a moving person leaves it); its cloud is reconstructed once per ratio r and configuration and cached
+under `out_dir/background/<config key>/r<r:.2f>/`. What is cached depends only on the session (its frames'
+sources, calibration and timestamps: `reconstruct.session_fingerprint`) and the configuration, never on
+which task built it first: the frames are `background_timestamps` of the whole session, the depth range is
+`background_depth_range` (config, scene, default; not a task's sparse points), and a cache written for
+another session, configuration or depth range is rebuilt. Each task then matches only the pixels that
+differ from the background (dilated), and its cloud is the cached background plus that foreground. The
+authors' earlier work split scenes the same way; `benchmarks/` compares it with per-task full reconstruction.
 """
 
 from __future__ import annotations
@@ -34,11 +38,29 @@ def _unique() -> str:
     """A temporary-file tag unique across processes AND threads (a worker runs several tasks at once)."""
     return f"{os.getpid()}.{threading.get_ident()}.{uuid.uuid4().hex[:8]}"
 
-CACHE_VERSION = 2  # bump when what the cache holds changes
+CACHE_VERSION = 3  # bump when what the cache holds changes
+FRAMES_INFO = "frames.json"
 
 
-def background_dir(out_dir: Path, r: float) -> Path:
-    return Path(out_dir) / "background" / f"r{float(r):.2f}"
+def background_dir(out_dir: Path, r: float, config_key: str | None = None) -> Path:
+    """The cache folder of the background at ratio r for one configuration (`ReconConfig.key()`)."""
+    base = Path(out_dir) / "background"
+    return (base if config_key is None else base / config_key) / f"r{float(r):.2f}"
+
+
+def background_depth_range(session: CaptureSession, config: ReconConfig) -> tuple[float, float]:
+    """The depth range the background is matched over: the config's, else the scene's, else the config's
+    default. Never a task's sparse range, so the cached background is the same whichever task builds it."""
+    rng = config.depth_range or session.scene.depth_range or config.default_depth_range
+    return float(rng[0]), float(rng[1])
+
+
+def _frames_stamp(session: CaptureSession, config: ReconConfig) -> dict[str, Any]:
+    """What the cached background frames were made from (compared before they are reused)."""
+    from .reconstruct import session_fingerprint
+
+    return {"version": CACHE_VERSION, "session": session_fingerprint(session)["digest"],
+            "timestamps": background_timestamps(session, config.background_timestamps)}
 
 
 def background_timestamps(session: CaptureSession, n: int) -> list[int]:
@@ -52,12 +74,14 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
                       out_dir: Path) -> dict[str, np.ndarray]:
     """Each camera's background at ratio r: the per-pixel median of its frames at
     `background_timestamps`. Cached as PNGs; returns BGR uint8 images keyed by camera id."""
-    folder = background_dir(out_dir, r)
+    folder = background_dir(out_dir, r, config.key())
     files = {c: folder / f"{c}.png" for c in session.camera_ids}
-    if all(p.is_file() for p in files.values()):
+    stamp = _frames_stamp(session, config)
+    info_file = folder / FRAMES_INFO
+    if all(p.is_file() for p in files.values()) and _read_json(info_file) == stamp:
         return {c: cv2.imread(str(p), cv2.IMREAD_COLOR) for c, p in files.items()}
     folder.mkdir(parents=True, exist_ok=True)
-    stamps = background_timestamps(session, config.background_timestamps)
+    stamps = stamp["timestamps"]
     out = {}
     for cid in session.camera_ids:
         frames, errors = [], []
@@ -73,7 +97,21 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
         cv2.imwrite(str(tmp), img)
         os.replace(tmp, files[cid])
         out[cid] = img
+    _write_json(info_file, stamp)
     return out
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.stem}.{_unique()}.json")
+    tmp.write_text(json.dumps(data))
+    os.replace(tmp, path)
 
 
 def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float, float], config: ReconConfig,
@@ -84,12 +122,15 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     from .reconstruct import _bbox
     from .stereo import auto_voxel, dense_cpu, fuse
 
-    folder = background_dir(out_dir, r)
-    npz, info_file = folder / "cloud.npz", folder / "info.json"
     key = config.key()
+    folder = background_dir(out_dir, r, key)
+    npz, info_file = folder / "cloud.npz", folder / "info.json"
+    stamp = _frames_stamp(session, config)
+    depth = [float(depth_range[0]), float(depth_range[1])]
     if npz.is_file() and info_file.is_file():
-        info = json.loads(info_file.read_text())
-        if info.get("config_key") == key and info.get("version") == CACHE_VERSION:
+        info = _read_json(info_file) or {}
+        if (info.get("config_key") == key and info.get("version") == CACHE_VERSION
+                and info.get("session") == stamp["session"] and info.get("depth_range") == depth):
             data = np.load(npz)
             return data["xyz"], data["bgr"], {**info, "cached": True}
     t = time.perf_counter()
@@ -104,13 +145,12 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     xyz = np.asarray(pcd.points, np.float64)
     bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
     info = {"config_key": key, "version": CACHE_VERSION, "build_s": time.perf_counter() - t,
-            "points": len(xyz), "timestamps": background_timestamps(session, config.background_timestamps)}
+            "points": len(xyz), "timestamps": stamp["timestamps"], "session": stamp["session"],
+            "depth_range": depth}
     tmp = folder / f".cloud.{_unique()}.npz"
     np.savez(tmp, xyz=xyz, bgr=bgr)
     os.replace(tmp, npz)
-    tmp_info = folder / f".info.{_unique()}.json"
-    tmp_info.write_text(json.dumps(info))
-    os.replace(tmp_info, info_file)
+    _write_json(info_file, info)
     logger.info("background at r=%.2f: %d points in %.2f s", r, info["points"], info["build_s"])
     return xyz, bgr, {**info, "cached": False}
 
