@@ -171,3 +171,27 @@ def _replan(client: Any, orphans: list[Placement], replan: Replan, out: Dispatch
 def submit_dd(client: Any, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """Submit one difference-detector window to the DD worker; returns the future of ``timed_call``."""
     return client.submit(timed_call, fn, *args, resources=tags.dd_restriction(), pure=False, **kwargs)
+
+
+def worker_names(client: Any) -> dict[str, str]:
+    """Address -> name of the live workers (a dead worker's address is gone from the scheduler)."""
+    return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()}
+
+
+def worker_deaths(client: Any, since: float, names: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
+    """Workers the scheduler removed unexpectedly after epoch-seconds ``since`` (a crash, a signal, the
+    nanny's memory-limit restart, a lost connection): one dict each with when, which worker (``names``:
+    address -> name seen earlier) and distributed's own cause (its ``stimulus_id``) and the tasks it held.
+    A worker closed on purpose (``expected``) is not a death."""
+    names = names or {}
+    out = []
+    for ts, msg in client.get_events("all"):
+        if ts < since or not isinstance(msg, dict) or msg.get("action") != "remove-worker":
+            continue
+        if msg.get("expected"):
+            continue
+        addr = str(msg.get("worker"))
+        out.append({"time": ts, "worker": names.get(addr, addr), "address": addr,
+                    "cause": str(msg.get("stimulus_id", "")),
+                    "processing_tasks": [str(k) for k in msg.get("processing-tasks", [])]})
+    return out

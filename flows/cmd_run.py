@@ -24,6 +24,57 @@ SchedulerOpt = Annotated[str | None, typer.Option(help="Scheduler address (else 
 WindowOpt = Annotated[int, typer.Option(help="Largest (and first) task window |I|^m.")]
 
 
+# The embedded demo's size: a reconstruction task costs clearly more than an epoch's orchestration on
+# 2 cores, and render + both strategies stay within a few minutes.
+DEMO: dict[str, int] = {"cameras": 5, "timestamps": 40, "width": 640, "height": 360, "window_max": 8}
+
+
+def _warm_cluster(inventory: Path | None, prefect_api_url: str, console: Any) -> Any:
+    """The embedded cluster of the inventory, started once for every session of the demo (a context
+    manager yielding the scheduler's address)."""
+    import contextlib
+
+    from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.cluster.local import local_cluster
+
+    @contextlib.contextmanager
+    def cm() -> Any:
+        t0 = time.perf_counter()
+        inv = load_inventory(inventory)
+        with local_cluster(inv, prefect_api_url=prefect_api_url) as cluster:
+            console.print(f"embedded cluster {cluster.scheduler_address}: {', '.join(inv.server_names)} and "
+                          f"the DD worker ({time.perf_counter() - t0:.1f} s)")
+            yield cluster.scheduler_address
+
+    return cm()
+
+
+def _profile_box(address: str, inventory: Path | None, manifest: Path, out: Path, console: Any) -> None:
+    """The servers' O_k(r) and P_k(x) measured on this box's real workers once (Sec. 4.3), so that every
+    session after it reuses the cached profile; printed, not hidden in one strategy's time."""
+    try:
+        from edgerecon.cluster.server_profiles import ensure_server_profiles
+    except ImportError:
+        return
+    from distributed import Client
+    from edgerecon.cluster.inventory import load_inventory
+
+    inv = load_inventory(inventory)
+    with Client(address, security=inv.security(), timeout="30s") as client:
+        _, rec = ensure_server_profiles(client, inv, str(manifest), str(out / "run"), preset="fast",
+                                        backend="auto")
+    how = "reused from the cache" if rec.get("cached") else f"measured in {rec.get('profiling_s', 0):.1f} s"
+    console.print(f"server profiles O_k(r), P_k(x): {how}")
+
+
+def default_out(session: Path, kind: str = "run") -> Path:
+    """``edgerecon-out/<session name>/<kind>`` in the working directory: outputs apart from the capture
+    (``gold`` writes its references beside it, in ``.../gold``, where the run finds them)."""
+    from edgerecon.flows.session_flow import session_name
+
+    return Path("edgerecon-out") / session_name(session) / kind
+
+
 def _quiet() -> None:
     """Keep the terminal for the progress bar: HTTP requests and cluster chatter only at WARNING."""
     import logging
@@ -50,24 +101,28 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def demo(
-        out: Annotated[Path, typer.Option("--out", help="Output folder (session, clouds, report).")] = Path(
+        out: Annotated[Path, typer.Option("--out", help="Output folder (session, clouds, reports).")] = Path(
             "demo-out"),
         scenario: Annotated[str, typer.Option(help="Demo scenario: walk, pickup, handshake.")] = "walk",
-        cameras: Annotated[int, typer.Option(help="Cameras of the rendered demo scene.")] = 5,
-        timestamps: Annotated[int, typer.Option(help="Timestamps (tasks) of the rendered scene.")] = 40,
-        width: Annotated[int, typer.Option(help="Rendered frame width.")] = 640,
-        height: Annotated[int, typer.Option(help="Rendered frame height.")] = 360,
+        cameras: Annotated[int, typer.Option(help="Cameras of the rendered demo scene.")] = DEMO["cameras"],
+        timestamps: Annotated[int, typer.Option(help="Timestamps (tasks) of the rendered scene.")] = DEMO[
+            "timestamps"],
+        width: Annotated[int, typer.Option(help="Rendered frame width.")] = DEMO["width"],
+        height: Annotated[int, typer.Option(help="Rendered frame height.")] = DEMO["height"],
         strategy: StrategyOpt = "arbitrary",
+        compare: Annotated[str, typer.Option(help="Strategy run after it on the same warm cluster for the "
+                                                  "side-by-side table ('' for none).")] = "baseline",
         A: AOpt = 0.85,
         V: VOpt = 3.0,
-        window_max: WindowOpt = 8,
+        window_max: WindowOpt = DEMO["window_max"],
         inventory: InventoryOptional = None,
         keep_server: Annotated[bool, typer.Option(help="Keep the Prefect server running.")] = False,
     ) -> None:
         """Render the demo scene, start the local Prefect server and the embedded heterogeneous cluster,
-        run the whole session flow, and print the report's summary and where the runs are in the UI."""
+        run the session flow with STRATEGY and then with COMPARE on the same warm cluster, and print both
+        side by side and where the runs are in the UI."""
         from edgerecon.flows.prefect_server import find_or_start, use_server
-        from edgerecon.flows.runner import print_summary, run_direct
+        from edgerecon.flows.runner import print_comparison, print_summary, run_direct
         from edgerecon.tasks.render import render_session
         from rich.console import Console
 
@@ -82,21 +137,32 @@ def register(app: typer.Typer) -> None:
         server = find_or_start()
         console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home}; "
                       f"{time.perf_counter() - t0:.1f} s)")
+        rows: list[tuple[str, Path, dict[str, Any] | None]] = []
+        strategies = [strategy] + ([compare] if compare and compare != strategy else [])
         try:
-            with use_server(server):
-                params = _params(manifest, out / "run", strategy, A, V, window_max, inventory, None)
-                run_id, totals = run_direct(params, console)
-                print_summary(console, server, run_id, out / "run", totals)
+            with use_server(server), _warm_cluster(inventory, server.api_url, console) as address:
+                _profile_box(address, inventory, manifest, out, console)
+                for k, strat in enumerate(strategies):
+                    run_out = out / ("run" if k == 0 else f"run-{strat}")
+                    console.print(f"[bold]session flow, strategy {strat}[/bold] -> {run_out}")
+                    params = _params(manifest, run_out, strat, A, V, window_max, inventory, address)
+                    run_id, totals = run_direct(params, console)
+                    print_summary(console, server, run_id, run_out, totals, stopping=not keep_server)
+                    rows.append((strat, run_out, totals))
         finally:
             if not keep_server:
                 server.stop()
-        if totals is None:
+        if len(rows) > 1:
+            print_comparison(console, rows, A)
+        if any(t is None for _, _, t in rows):
             raise typer.Exit(1)
 
     @app.command()
     def run(
         session: Annotated[Path, typer.Argument(help="A session.toml or a session folder.")],
-        out: Annotated[Path | None, typer.Option("--out", help="Output (default <session>/run).")] = None,
+        out: Annotated[Path | None, typer.Option(
+            "--out", help="Output folder (default edgerecon-out/<session name>/run here; never inside "
+                          "the capture folder unless pointed there).")] = None,
         strategy: StrategyOpt = "arbitrary",
         A: AOpt = 0.85,
         V: VOpt = 3.0,
@@ -117,7 +183,7 @@ def register(app: typer.Typer) -> None:
         _quiet()
         console = Console()
         session = session.resolve()
-        out = (out or (session.parent if session.is_file() else session) / "run").resolve()
+        out = (out or default_out(session)).resolve()
         server = find_or_start()
         console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
         params = _params(session, out, strategy, A, V, window_max, inventory, scheduler)
@@ -130,7 +196,7 @@ def register(app: typer.Typer) -> None:
             else:
                 console.print("no served deployment: running the flow in this process")
                 run_id, totals = run_direct(params, console)
-            print_summary(console, server, run_id, out, totals)
+            print_summary(console, server, run_id, out, totals, stopping=server.process is not None)
         if server.process is not None:
             console.print("stopping the Prefect server this command started (its runs stay recorded)")
             server.stop()

@@ -1,13 +1,15 @@
 """One optimisation epoch as its own Prefect flow run (``walk/epoch-7``), paper Fig. 6 and Sec. 5.4.
 
-In epoch t the flow: assigns the selected tasks of window t (P4, ``controller.assign``) and pins them to
-the servers as Dask resource restrictions; WHILE they reconstruct, plans d and r of epoch t+1 in advance
-(P3, ``controller.plan``) and runs the DD of window t+1 on the DD worker; then scores window t against the
-references and lets the controller observe it. Each stage of work (DD, reconstruction, scoring) is one
-Prefect task run in the flow's process; the reconstructions fan out as plain Dask tasks
-(``cluster.dispatch``), because a Prefect task run per reconstruction costs ~130-300 ms of orchestration
-on these machines. The controller's decisions (plan, assign, observe: milliseconds of arithmetic) are
-plain calls, logged and tabulated in the epoch's artifact rather than paid for as task runs.
+In epoch t the flow: assigns the selected tasks of window t (P4, ``controller.assign``) and pins them to the
+servers as Dask resource restrictions; WHILE they reconstruct, collects the scores of window t-1 (computed
+on the DD worker) and lets the controller observe it, plans d and r of epoch t+1 in advance (P3,
+``controller.plan``) and runs the DD of window t+1 on the DD worker; then submits the scoring of window t
+against the references, to be observed by epoch t+1 (Sec. 5.4). The DD and the reconstruction stages are
+Prefect task runs in the flow's process (the scoring is a Dask task on the DD worker); the reconstructions
+fan out as plain Dask tasks (``cluster.dispatch``), because a Prefect task run per reconstruction costs
+~130-300 ms of orchestration on these machines. The controller's decisions (plan, assign, observe:
+milliseconds of arithmetic) are plain calls, logged and tabulated in the epoch's artifact rather than paid
+for as task runs.
 """
 
 from __future__ import annotations
@@ -122,23 +124,51 @@ def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
             "stage_s": time.perf_counter() - t0}
 
 
-@_stage(name="score")
-def score_stage(run_key: str, epoch: int, window: list[int], clouds: dict[int, str | None]) -> dict[str, Any]:
-    """Observed quality of window ``epoch`` (mean F-score, skipped tasks scored with the last cloud)."""
-    from edgerecon.tasks.errors import SessionError
-    from edgerecon.tasks.quality import reference_cloud, window_quality
-
-    st = get_run(run_key)
-    t0 = time.perf_counter()
+def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, str | None]) -> Any:
+    """Score window ``epoch`` on the DD worker (a Dask future of ``timed_call``), or None without
+    references. The flow collects it while the servers reconstruct the next window (``collect_score``)."""
     if st.tau is None:
-        return {"quality": None, "scores": {}, "reason": "no references", "stage_s": time.perf_counter() - t0}
-    try:
-        wq = window_quality(window, clouds, lambda ts: reference_cloud(st.session, ts), st.tau,
-                            previous=st.previous_cloud)
-    except SessionError as exc:
-        return {"quality": None, "scores": {}, "reason": str(exc), "stage_s": time.perf_counter() - t0}
-    return {"quality": wq.mean, "scores": {int(k): v for k, v in wq.scores.items()},
-            "stage_s": time.perf_counter() - t0}
+        return None
+    return dispatch.submit_dd(st.client, work.score_window, st.session_path, window,
+                              {int(k): v for k, v in clouds.items()}, float(st.tau), st.previous_cloud,
+                              st.reference_dir)
+
+
+def collect_score(run_key: str) -> None:
+    """Wait for the pending window's scores, let the controller observe it (corrects Q, refits S, A and
+    the server models) and complete its row and artifacts. Called by the next epoch once its
+    reconstructions are submitted (Sec. 5.4: window t-1 is evaluated while the servers process t), or by
+    the session flow after the last epoch."""
+    st = get_run(run_key)
+    if st.pending is None:
+        return
+    epoch, fut, obs, row, records = st.pending
+    st.pending = None
+    t0 = time.perf_counter()
+    if fut is None:
+        score: dict[str, Any] = {"quality": None, "scores": {}, "reason": "no references"}
+    else:
+        try:
+            out = fut.result(timeout=st.task_timeout_s)
+            score = dict(out["value"])
+            row["score_s"] = out["compute_s"]
+        except Exception as exc:  # a lost DD worker or a scoring crash: the epoch runs blind, says why
+            score = {"quality": None, "scores": {}, "reason": f"scoring failed: {type(exc).__name__}: {exc}"}
+    row["score_wait_s"] = time.perf_counter() - t0
+    observed = observe_stage(run_key, epoch, {**obs, "quality": score["quality"]})
+    for q in records:
+        q["fscore"] = score["scores"].get(int(q["timestamp"]))
+    row.update(observed_quality=score["quality"], quality_note=score.get("reason"),
+               task_scores=score["scores"], Q_after=observed.get("Q_after"),
+               long_term_quality=observed.get("long_term_quality"),
+               predicted_server_times_s=observed.get("predicted_server_times"),
+               observe_s=observed["stage_s"])
+    epoch_artifacts(st.name, row, records)
+    get_run_logger().info("epoch %d observed: quality %s (predicted %.3f)", epoch,
+                          "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
+                          row.get("predicted_quality") or float("nan"))
+    if st.on_epoch is not None:
+        st.on_epoch()
 
 
 def observe_stage(run_key: str, epoch: int, obs: dict[str, Any]) -> dict[str, Any]:
@@ -180,6 +210,9 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     progress("epoch", epoch=epoch, selected=len(selected), window=len(window))
     assign = assign_stage(run_key, epoch, len(selected), len(window))
     rec_f = reconstruct_stage.submit(run_key, epoch, selected, float(plan["r"]), dict(assign["x"]))
+    t_c = time.perf_counter()
+    collect_score(run_key)  # window t-1, scored on a worker while window t reconstructs; before P3 of t+1
+    collect_s = time.perf_counter() - t_c
     next_plan, dd_next = None, None
     if st.remaining > 0:
         next_plan = plan_stage(run_key, epoch + 1)  # in advance: before epoch t is observed (Sec. 5.1)
@@ -192,7 +225,7 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     st.selection = dd_next.result() if dd_next is not None else None
     records = recon["records"]
     clouds = {int(q["timestamp"]): (q["cloud"] if q["status"] == "ok" else None) for q in records}
-    score = score_stage(run_key, epoch, window, clouds)
+    score_fut = submit_score(st, epoch, window, clouds)
     oks = [q for q in records if q["status"] == "ok"]
     if oks:
         last = max(oks, key=lambda q: q["timestamp"])
@@ -200,31 +233,32 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     server_times = _span(records)
     alpha = max(server_times.values(), default=0.0)
     beta = (st.selection["dd"]["end"] - st.selection["dd"]["start"]) if st.selection else 0.0
-    obs = {"window_size": len(window), "n_selected": len(selected), "quality": score["quality"],
+    obs = {"window_size": len(window), "n_selected": len(selected), "quality": None,
            "server_times": server_times, "dd_time_s": float(sel["dd"].get("compute_s") or 0.0)}
-    observed = observe_stage(run_key, epoch, obs)
-    critical = (boot_s + assign["stage_s"] + score["stage_s"] + observed["stage_s"]
-                + max(recon["stage_s"], (next_plan or {}).get("stage_s", 0.0)
+    critical = (boot_s + assign["stage_s"]
+                + max(recon["stage_s"], collect_s + (next_plan or {}).get("stage_s", 0.0)
                       + (st.selection or {}).get("stage_s", 0.0)))
     row = {
         "epoch": epoch, "d": plan["d"], "r": plan["r"], "x": dict(assign["x"]), "planned_x": plan.get("x"),
         "window": len(window), "selected": len(selected), "skipped": len(window) - len(selected),
         "window_first": window[0], "window_last": window[-1],
-        "predicted_quality": plan.get("expected_quality"), "observed_quality": score["quality"],
-        "Q": plan.get("Q"), "Q_after": observed.get("Q_after"), "Z": assign.get("Z"),
-        "long_term_quality": observed.get("long_term_quality"), "server_times_s": server_times,
+        "predicted_quality": plan.get("expected_quality"), "observed_quality": None,
+        "Q": plan.get("Q"), "Q_after": None, "Z": assign.get("Z"), "Z_planned": plan.get("Z"),
+        "long_term_quality": None, "server_times_s": server_times,
         "alpha_s": alpha,
         "dd_next_s": beta, "idle_s": abs(alpha - beta) if st.selection else 0.0,
         "dd_next": dict(st.selection["dd"]) if st.selection else None,
         "dd_next_window": list(st.selection["consumed"]) if st.selection else [],
+        "dd_decode_s": sel.get("decode_s"), "dd_diff_s": sel.get("diff_s"),
         "reused": sum(1 for q in records if q.get("reused")), "failed": sum(1 for q in records
                                                                                if q["status"] != "ok"),
-        "replans": recon["replans"], "critical_path_s": critical,
+        "replans": recon["replans"], "critical_path_s": critical, "collect_previous_s": collect_s,
+        "plan_solve": plan.get("solve"), "assign_solve": assign.get("solve"),
         "start": t_start, "end": time.time(),
     }
     st.epochs.append(row)
     st.tasks.extend(records)
-    epoch_artifacts(st.name, row, records)
-    log.info("epoch %d: d=%.4f r=%.2f x=%s selected %d/%d quality %s (predicted %s)", epoch, plan["d"],
-             plan["r"], row["x"], len(selected), len(window), score["quality"], plan.get("expected_quality"))
+    st.pending = (epoch, score_fut, obs, row, records)
+    log.info("epoch %d: d=%.4f r=%.2f x=%s selected %d/%d", epoch, plan["d"], plan["r"], row["x"],
+             len(selected), len(window))
     return row

@@ -103,19 +103,49 @@ def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: fl
 
 
 def print_summary(console: Console, server: PrefectServer, run_id: str, out: Path,
-                  totals: dict[str, Any] | None) -> None:
-    """The report's summary and where the runs are in the UI."""
+                  totals: dict[str, Any] | None, stopping: bool = False) -> None:
+    """The report's summary and where the runs are in the UI (``stopping``: the command stops the
+    Prefect server it started, so say how to bring the links back)."""
     if totals:
         q, gap = totals.get("long_term_quality"), totals.get("abs_quality_gap")
+        conv = totals.get("converged_epoch")
         console.print(
             f"[bold]report[/bold] {out / 'report.json'}: {totals['epochs']} epochs, {totals['tasks']} tasks, "
             f"{totals['selected']} selected, {totals['reconstructed']} reconstructed "
             f"({totals['reused']} reused, {totals['failed']} failed) in {totals['total_time_s']:.1f} s; "
             f"long-term quality {('n/a' if q is None else f'{q:.3f}')}, |Â - A| "
-            f"{('n/a' if gap is None else f'{gap:.3f}')}, "
-            f"orchestration {totals['orchestration_share']:.1%} of the session's time")
+            f"{('n/a' if gap is None else f'{gap:.3f}')}"
+            + ("" if conv is None else f" (within 0.01 of A from epoch {conv} on)")
+            + f", orchestration {totals['orchestration_share']:.1%} of the session's time"
+            + (f", [red]{totals['worker_deaths']} worker deaths[/red]" if totals.get("worker_deaths")
+               else ""))
     console.print(f"clouds: {out / 'tasks'}/<timestamp>/r<r>/cloud.ply   plot: {out / 'convergence.png'}")
     console.print(f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
                   f"artifacts under {server.ui_url}/artifacts)")
-    console.print(f"runs are stored in PREFECT_HOME={server.home}; to browse them later: "
-                  f"PREFECT_HOME={server.home} {Path(sys.executable).parent / 'prefect'} server start")
+    later = f"PREFECT_HOME={server.home} {Path(sys.executable).parent / 'prefect'} server start"
+    if stopping and server.process is not None:
+        console.print(f"this command stops the Prefect server it started at its end, so those links work "
+                      f"again after: {later}")
+    else:
+        console.print(f"runs are stored in PREFECT_HOME={server.home}; to browse them later: {later}")
+
+
+def print_comparison(console: Console, rows: list[tuple[str, Path, dict[str, Any] | None]], A: float) -> None:
+    """The strategies of one demo side by side (same scene, same warm cluster, same run)."""
+    from rich.table import Table
+
+    table = Table(title=f"same scene, same warm cluster, A = {A:g}")
+    for col in ("strategy", "time s", "Â", "|Â - A|", "reconstructed", "skipped", "mean r", "time ratio"):
+        table.add_column(col, justify="right")
+    base = rows[-1][2]
+    for strat, _, t in rows:
+        if t is None:
+            table.add_row(strat, "failed", "", "", "", "", "", "")
+            continue
+        q, gap, mr = t.get("long_term_quality"), t.get("abs_quality_gap"), t.get("mean_r")
+        ratio = t["total_time_s"] / base["total_time_s"] if base and base.get("total_time_s") else None
+        table.add_row(strat, f"{t['total_time_s']:.1f}", "n/a" if q is None else f"{q:.3f}",
+                      "n/a" if gap is None else f"{gap:.3f}", str(t["reconstructed"]),
+                      str(t["tasks"] - t["selected"]), "n/a" if mr is None else f"{mr:.2f}",
+                      "n/a" if ratio is None else f"{ratio:.2f}")
+    console.print(table)

@@ -7,7 +7,6 @@ again with the same ``out`` resumes: finished reconstructions are reused, and th
 
 
 import contextlib
-import json
 import time
 import tomllib
 import uuid
@@ -21,8 +20,9 @@ from edgerecon.flows import state as run_state
 from edgerecon.flows import work
 from edgerecon.flows.artifacts import convergence_plot, session_summary
 from edgerecon.flows.control import make_controller
-from edgerecon.flows.epoch import epoch_flow, plan_stage
+from edgerecon.flows.epoch import collect_score, epoch_flow, plan_stage
 from edgerecon.flows.state import RunState, progress
+from edgerecon.tasks.atomic import write_json_atomic
 from prefect import flow, get_run_logger
 from prefect.runtime import flow_run
 from pydantic import Field
@@ -85,10 +85,14 @@ def session_flow(
     oracle_trace: str | None = None,
     dd_tasks_per_s: Annotated[float | None, Field(gt=0)] = None,
     profile_quality: bool = True,
+    profile_servers: bool = True,
+    references: str | None = None,
 ) -> dict[str, Any]:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
-    report's totals."""
+    report's totals. ``references``: a folder of golden clouds (``edgerecon gold``); by default the
+    session's own references or the gold folder found beside ``out``. ``profile_servers``: measure the
+    servers' O_k(r) and P_k(x) on the real workers (Sec. 4.3; cached per box, inventory and config)."""
     from edgerecon.tasks.quality import default_tau
     from edgerecon.tasks.session import CaptureSession
 
@@ -97,27 +101,57 @@ def session_flow(
     inv = load_inventory(inventory)
     out_dir = Path(out).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    tau = default_tau(sess) if sess.reference is not None else None
+    ref_dir = resolve_references(sess, out_dir, references, preset=preset, backend=backend)
+    has_ref = ref_dir is not None or (sess.reference is not None)
+    tau = default_tau(sess) if has_ref else None
+    if tau is None:
+        log.warning("session %s has no reference clouds: the run reports no observed quality and the "
+                    "controller plans on its expected quality (run `edgerecon gold` to give it references)",
+                    sess.name)
     timestamps = list(sess.timestamps)
     t_cluster = time.perf_counter()
     with cluster_client(inv, scheduler, _api_url()) as client:
         dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
         client.run(work.warm)  # imports on every worker now, not inside the first task's time
         cluster_s = time.perf_counter() - t_cluster
-        b = dd_tasks_per_s or measure_dd_speed(client, str(sess.manifest_path or session), timestamps)
+        names = dispatch.worker_names(client)
+        t_wall0 = time.time()
+        t0 = time.perf_counter()  # the session's total counts every profiling from here on
+        session_path = str(sess.manifest_path or session)
+        server_profile = None
+        if profile_servers and strategy != "traditional":
+            inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=preset,
+                                                   backend=backend)
+        b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps)
         f, quality_profile = None, None
         if profile_quality and tau is not None and strategy != "traditional":
             f, quality_profile = profile_quality_curve(
-                client, inv, str(sess.manifest_path or session), sess, out_dir, tau,
+                client, inv, session_path, sess, out_dir, tau, ref_dir,
                 preset=preset, backend=backend, timeout_s=task_timeout_s)
-            log.info("F(r) profile on task %s: %s", quality_profile["timestamp"], quality_profile)
+            log.info("F(r) profile on task %s: ratios %s, F %s", quality_profile["timestamp"],
+                     quality_profile["ratios"], [round(v, 3) for v in quality_profile["fscores"]])
+        profiling_s = time.perf_counter() - t0
         ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
                               total_tasks=len(timestamps), dd_tasks_per_s=b, f=f)
+        reach = reachability(ctl, A)
+        if reach is not None:
+            log.warning("%s", reach)
         key = str(flow_run.id or uuid.uuid4())
-        st = RunState(key=key, name=sess.name, session_path=str(sess.manifest_path or session),
+        st = RunState(key=key, name=sess.name, session_path=session_path,
                       out_dir=str(out_dir), strategy=strategy, client=client, controller=ctl, inventory=inv,
                       session=sess, timestamps=timestamps, tau=tau, preset=preset, backend=backend,
-                      task_timeout_s=task_timeout_s)
+                      task_timeout_s=task_timeout_s, reference_dir=None if ref_dir is None else str(ref_dir))
+        extra: dict[str, Any] = {"dd_tasks_per_s": b, "quality_profile": quality_profile,
+                                 "server_profile": server_profile, "profiling_s": profiling_s,
+                                 "quality_reachable": reach is None, "quality_reach_note": reach,
+                                 "references": None if ref_dir is None else str(ref_dir)}
+
+        def write_partial() -> None:
+            rep = build_report(st, A=A, V=V, total_time_s=time.perf_counter() - t0, cluster_start_s=cluster_s,
+                               complete=False, deaths=dispatch.worker_deaths(client, t_wall0, names))
+            write_json_atomic(out_dir / "report.json", {**rep, **extra})
+
+        st.on_epoch = write_partial
         # Through the module: a served run may rebuild this function by value, globals included.
         run_state.RUNS[key] = st
         log.debug("registered %s in %s %#x", key, run_state.__name__, id(run_state.RUNS))
@@ -125,7 +159,6 @@ def session_flow(
             log.info("session %s: %d tasks, strategy %s, A=%s V=%s, servers %s, output %s", sess.name,
                      len(timestamps), strategy, A, V, inv.server_names, out_dir)
             progress("session", name=sess.name, tasks=len(timestamps))
-            t0 = time.perf_counter()
             epoch = 1
             plan_stage(key, epoch)
             while True:
@@ -136,30 +169,74 @@ def session_flow(
                 if st.selection is None or (max_epochs is not None and epoch >= max_epochs):
                     break
                 epoch += 1
+            collect_score(key)  # the last window
             total = time.perf_counter() - t0
+            deaths = dispatch.worker_deaths(client, t_wall0, names)
         finally:
             run_state.RUNS.pop(key, None)
-    report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s)
-    report["dd_tasks_per_s"] = b
-    report["quality_profile"] = quality_profile
+    report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s, complete=True,
+                          deaths=deaths)
+    report.update(extra)
     if oracle_trace:
         report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    write_json_atomic(out_dir / "report.json", report)
     plot = convergence_plot(report, out_dir / "convergence.png")
     session_summary(report, plot)
     t = report["totals"]
+    q = t["long_term_quality"]
     log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
              sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
-             t["long_term_quality"], A)
+             "n/a" if q is None else f"{q:.3f}", A)
     return t
+
+
+def resolve_references(sess: Any, out_dir: Path, references: str | None, *, preset: str | None,
+                       backend: str) -> Path | None:
+    """The golden-reference folder of this run, or None when the session's own references (rendered
+    exact geometry, or a manifest's) are used or there are none. A gold folder made with another
+    reconstruction configuration than this run's is refused with the project's error."""
+    if sess.reference is not None and sess.reference.kind == "rendered" and references is None:
+        return None
+    try:
+        from edgerecon.tasks.quality import check_reference, find_reference
+    except ImportError:  # older tasks room: only an explicit folder
+        return Path(references).resolve() if references else None
+    found = find_reference(sess, out_dir, references)
+    if found is None:
+        return None
+    from edgerecon.tasks.reconstruct import RECON_PRESETS, ReconConfig
+
+    config = RECON_PRESETS[preset] if preset else ReconConfig()
+    check_reference(found, config.key(), sess)
+    return Path(found)
+
+
+def measured_servers(client: Any, inv: Inventory, session_path: str, out_dir: Path, *, preset: str | None,
+                     backend: str) -> tuple[Inventory, dict[str, Any] | None]:
+    """The inventory with each server's O_k(r) and P_k(x) measured on its real worker (Sec. 4.3), from
+    the per-box cache when this box, inventory, configuration and task size were profiled before."""
+    try:
+        from edgerecon.cluster.server_profiles import ensure_server_profiles
+    except ImportError:
+        return inv, None
+    return ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset, backend=backend)
+
+
+def reachability(ctl: Any, A: float) -> str | None:
+    """None when the controller's models can reach A, else the sentence that says why not."""
+    reach = getattr(ctl, "reachable", True)
+    if reach:
+        return None
+    msgs = getattr(ctl, "warnings", None) or []
+    return "; ".join(map(str, msgs)) or f"A = {A} is out of reach for the profiled F(r)"
 
 
 QUALITY_PROFILE_RATIOS = (1.0, 0.7, 0.5, 0.35, 0.2)
 
 
 def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: Any, out_dir: Path,
-                          tau: float, *, preset: str | None, backend: str, timeout_s: float
-                          ) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
+                          tau: float, ref_dir: Path | None = None, *, preset: str | None, backend: str,
+                          timeout_s: float) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
     """F(r) of this scene and this pipeline, fitted once before the first epoch as the paper fits it on
     one task (Sec. 4.2, Fig. 8): the session's first task reconstructed at a few ratios on the servers
     (round robin, pinned by their resource tags) and scored against its reference. The controller's prior
@@ -168,7 +245,7 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
     from distributed import wait
     from edgerecon.cluster.tags import server_tag
     from edgerecon.models.curves import fit_quality_vs_ratio
-    from edgerecon.tasks.quality import fscore
+    from edgerecon.tasks.quality import fscore, reference_cloud
 
     ts = sess.timestamps[0]
     names = inv.server_names
@@ -181,7 +258,7 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
     for r, fut in zip(QUALITY_PROFILE_RATIOS, futs, strict=True):
         if fut in done and fut.status == "finished" and (rec := fut.result())["status"] == "ok":
             ratios.append(r)
-            scores.append(float(fscore(rec["cloud"], sess.reference.cloud(ts), tau).fscore))
+            scores.append(float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), tau).fscore))
         else:
             fut.cancel()
     record: dict[str, Any] = {"timestamp": ts, "ratios": ratios, "fscores": scores, "f": None,
@@ -222,9 +299,10 @@ def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[
             "executed_tasks": int(res.executed_tasks), "mean_r": float(res.mean_r)}
 
 
-def build_report(st: RunState, *, A: float, V: float, total_time_s: float, cluster_start_s: float
-                 ) -> dict[str, Any]:
-    """``report.json``: parameters, per-epoch rows, per-task records and the totals."""
+def build_report(st: RunState, *, A: float, V: float, total_time_s: float, cluster_start_s: float,
+                 complete: bool = True, deaths: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """``report.json``: parameters, per-epoch rows, per-task records and the totals. ``complete`` is
+    False for the partial report written after each epoch (a killed run leaves a valid one)."""
     ep = st.epochs
     num = den = 0.0
     for e in ep:  # the observed long-term quality after each epoch (C4 of P1, window-weighted)
@@ -244,8 +322,45 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
         "mean_r": sum(t["r"] for t in ok) / len(ok) if ok else None,
         "orchestration_s": orch, "orchestration_share": orch / total_time_s if total_time_s > 0 else 0.0,
         "idle_s": sum(e.get("idle_s", 0.0) for e in ep),
+        "worker_deaths": len(deaths or []),
+        "converged_epoch": converged_epoch(ep, A),
+        "epoch_time_prediction_median_rel_error": epoch_time_error(ep),
+        "solver_wins": _summary(st.controller).get("solver_wins"),
     }
     return {"session": st.name, "session_path": st.session_path, "out": st.out_dir, "strategy": st.strategy,
             "A": A, "V": V, "servers": [s.name for s in st.inventory.servers], "tau": st.tau,
-            "flow_run_id": str(flow_run.id) if flow_run.id else None, "totals": totals, "epochs": ep,
-            "tasks": st.tasks}
+            "flow_run_id": str(flow_run.id) if flow_run.id else None, "complete": complete,
+            "totals": totals, "controller": _summary(st.controller), "worker_deaths": deaths or [],
+            "epochs": ep, "tasks": st.tasks}
+
+
+def _summary(ctl: Any) -> dict[str, Any]:
+    fn = getattr(ctl, "summary", None)
+    return dict(fn()) if callable(fn) else {}
+
+
+def converged_epoch(epochs: list[dict[str, Any]], A: float, tol: float = 0.01) -> int | None:
+    """The epoch after which the observed running average quality entered A +- tol and stayed there."""
+    last_out = None
+    seen = False
+    for e in epochs:
+        q = e.get("observed_long_term_quality")
+        if q is None:
+            continue
+        seen = True
+        if abs(q - A) > tol:
+            last_out = e["epoch"]
+    if not seen:
+        return None
+    later = [e["epoch"] for e in epochs if e.get("observed_long_term_quality") is not None
+             and (last_out is None or e["epoch"] > last_out)]
+    return later[0] if later else None
+
+
+def epoch_time_error(epochs: list[dict[str, Any]]) -> float | None:
+    """Median over epochs with work of |Z (the assigned epoch's predicted slowest server) - alpha| / alpha."""
+    import statistics
+
+    errs = [abs(float(e["Z"]) - e["alpha_s"]) / e["alpha_s"] for e in epochs
+            if e.get("Z") is not None and e.get("alpha_s", 0) > 0 and e.get("reused", 0) < e["selected"]]
+    return statistics.median(errs) if errs else None

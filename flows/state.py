@@ -39,6 +39,11 @@ class RunState:
     previous_cloud: tuple[int, str] | None = None
     epochs: list[dict[str, Any]] = field(default_factory=list)
     tasks: list[dict[str, Any]] = field(default_factory=list)
+    reference_dir: str | None = None  # golden references (None: the session's own, or none)
+    # (epoch, score future or None, observation without quality, the epoch's row, its task records):
+    # the window scored on a worker while the next one reconstructs, observed by the next epoch.
+    pending: tuple[int, Any, dict[str, Any], dict[str, Any], list[dict[str, Any]]] | None = None
+    on_epoch: Callable[[], None] | None = None  # called after each observed epoch (the partial report)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property

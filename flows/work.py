@@ -59,3 +59,20 @@ def warm() -> str:
     from edgerecon.tasks import difference, quality, reconstruct  # noqa: F401
 
     return "warm"
+
+
+def score_window(session_path: str, window: list[int], clouds: dict[int, str | None], tau: float,
+                 previous: tuple[int, str] | None, reference_dir: str | None = None) -> dict[str, Any]:
+    """Observed quality of one window (paper Sec. 5.4): every task's F-score against its reference, a
+    skipped task scored with the last reconstructed cloud before it. Runs on a worker, so the scoring of
+    window t overlaps the reconstructions of window t+1 instead of sitting on the critical path."""
+    from edgerecon.tasks.errors import SessionError
+    from edgerecon.tasks.quality import reference_cloud, window_quality
+
+    sess = _session(session_path)
+    try:
+        wq = window_quality(window, {int(k): v for k, v in clouds.items()},
+                            lambda ts: reference_cloud(sess, ts, reference_dir), tau, previous=previous)
+    except SessionError as exc:
+        return {"quality": None, "scores": {}, "reason": str(exc)}
+    return {"quality": wq.mean, "scores": {int(k): v for k, v in wq.scores.items()}}

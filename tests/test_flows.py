@@ -31,6 +31,7 @@ def _run(env, out: Path, **kw):
     # The mechanics tests run without the F(r) profile: on these tiny scenes its reconstructions of task 0
     # would be reused by epoch 1 in a millisecond, too short for timing checks. It has its own test.
     kw.setdefault("profile_quality", False)
+    kw.setdefault("profile_servers", False)
     state = session_flow(session=str(manifest), out=str(out), scheduler=address, window_max=4,
                          return_state=True, **kw)
     assert state.is_completed(), state.message
@@ -96,15 +97,17 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
             parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[session_id])))
         assert sorted(r.name for r in runs) == sorted(f"walk/epoch-{e['epoch']}" for e in report["epochs"])
         assert all(r.state.is_completed() for r in runs)
-        epoch1 = next(r for r in runs if r.name == "walk/epoch-1")
+        # Window t is scored on the DD worker while window t+1 reconstructs, so epoch t's tables are
+        # written once it is observed: by the run of epoch t+1 (the last one's by the session run).
+        epoch_ids = [r.id for r in runs] + [session_id]
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(
-            flow_run_id=ArtifactFilterFlowRunId(any_=[epoch1.id])))
-        summary = client.read_artifacts(artifact_filter=ArtifactFilter(
-            flow_run_id=ArtifactFilterFlowRunId(any_=[session_id])))
-    assert {a.key for a in arts} == {"walk-epoch-1", "walk-epoch-1-tasks"}
+            flow_run_id=ArtifactFilterFlowRunId(any_=epoch_ids)))
+    keys = {a.key for a in arts}
+    for e in report["epochs"]:
+        assert {f"walk-epoch-{e['epoch']}", f"walk-epoch-{e['epoch']}-tasks"} <= keys
     table = next(a for a in arts if a.key == "walk-epoch-1")
     assert "observed_quality" in str(table.data) and "server_times_s" in str(table.data)
-    assert [a.key for a in summary] == ["walk-summary"] and "data:image/png;base64" in str(summary[0].data)
+    assert "walk-summary" in keys
 
 
 def test_second_run_reuses_finished_tasks(env, first):

@@ -1,0 +1,167 @@
+"""Session benchmark (issue "balance on real runs"): the REAL session flow, not the replay, on one warm
+embedded cluster and one Prefect server, for `arbitrary`, `fixed`, `baseline` and `traditional` at
+A = 0.85, V = 3, on (a) the rendered `walk` at 100 timestamps, (b) the real capture
+`../shared/data/pose2sim_single` (100 tasks, golden references made first by `make_gold` with the flow's
+configuration) and (c) the rendered `handshake`. Every strategy of a scene runs in the same benchmark run
+on the same warm cluster, so the ratios are what to compare across machines.
+
+    python -m benchmarks session        -> benchmarks/results/session.json
+
+Environment (for a shorter run): SESSION_BENCH_SCENES=walk,pose2sim_single,handshake (default all three),
+SESSION_BENCH_STRATEGIES=arbitrary,fixed,baseline,traditional, SESSION_BENCH_TIMESTAMPS=100.
+
+Per scene and strategy: total_time_s (the session's own profiling included, cluster start excluded),
+long_term_quality, abs_quality_gap, reconstructed, orchestration_share,
+epoch_time_prediction_median_rel_error, worker_deaths; per scene arbitrary_over_baseline and
+arbitrary_over_fixed. Targets: arbitrary_over_baseline <= 0.5 with abs_quality_gap <= 0.01 on (a) and (b),
+orchestration_share <= 0.02, prediction error <= 0.2. A run in which a worker died is not a valid figure:
+worker_deaths is recorded for every run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import SHARED_DATA, write_report
+
+A, V = 0.85, 3.0
+STRATEGIES = ("arbitrary", "fixed", "baseline", "traditional")
+SCENES = ("walk", "pose2sim_single", "handshake")
+WINDOW_MAX = 8  # |I|^m of `fixed` and the first window of `arbitrary`
+RENDER = {"cameras": 5, "width": 640, "height": 360}
+
+
+def _env_list(name: str, default: tuple[str, ...]) -> list[str]:
+    v = os.environ.get(name, "")
+    return [x.strip() for x in v.split(",") if x.strip()] or list(default)
+
+
+def _session(manifest: Path, out: Path, strategy: str, address: str, references: str | None
+             ) -> dict[str, Any]:
+    from edgerecon.flows.session_flow import session_flow
+
+    t0 = time.perf_counter()
+    state = session_flow(session=str(manifest), out=str(out), strategy=strategy, A=A, V=V,
+                         scheduler=address, window_max=WINDOW_MAX, references=references, return_state=True)
+    wall = time.perf_counter() - t0
+    if not state.is_completed():
+        return {"strategy": strategy, "error": str(state.message), "flow_wall_s": wall}
+    rep = json.loads((out / "report.json").read_text())
+    t = rep["totals"]
+    return {"strategy": strategy, "total_time_s": t["total_time_s"], "flow_wall_s": wall,
+            "profiling_s": rep.get("profiling_s"),
+            "long_term_quality": t["long_term_quality"], "abs_quality_gap": t["abs_quality_gap"],
+            "epochs": t["epochs"], "tasks": t["tasks"], "selected": t["selected"],
+            "reconstructed": t["reconstructed"], "reused": t["reused"], "failed": t["failed"],
+            "mean_r": t["mean_r"], "orchestration_share": t["orchestration_share"],
+            "epoch_time_prediction_median_rel_error": t.get("epoch_time_prediction_median_rel_error"),
+            "converged_epoch": t.get("converged_epoch"), "worker_deaths": t.get("worker_deaths"),
+            "solver_wins": t.get("solver_wins"), "quality_profile": rep.get("quality_profile"),
+            "quality_reachable": rep.get("quality_reachable"),
+            "dd_tasks_per_s": rep.get("dd_tasks_per_s")}
+
+
+def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, Any]]:
+    """(session path, golden reference folder or None, what the scene is)."""
+    if name in ("walk", "handshake"):
+        from edgerecon.tasks.render import render_session
+
+        t0 = time.perf_counter()
+        manifest = render_session(name, root / name, timestamps=n, **RENDER)
+        return manifest, None, {"kind": "rendered", "scenario": name, "timestamps": n, **RENDER,
+                                "render_s": time.perf_counter() - t0, "references": "exact geometry"}
+    src = SHARED_DATA / name
+    if not src.is_dir():
+        raise FileNotFoundError(f"{src} is absent")
+    from edgerecon.tasks.quality import make_gold
+    from edgerecon.tasks.reconstruct import RECON_PRESETS
+    from edgerecon.tasks.session import CaptureSession
+
+    sess = CaptureSession.open(src)
+    ts = list(sess.timestamps)[:n]
+    t0 = time.perf_counter()
+    gold_root = root / name / "gold-build"
+    try:
+        gold = make_gold(sess, gold_root, ts, config=RECON_PRESETS["fast"])  # the flow's configuration
+    except TypeError:  # an older make_gold without a config parameter
+        gold = make_gold(sess, gold_root, ts)
+    info = {"kind": "real", "path": str(src), "timestamps": len(ts), "gold_s": time.perf_counter() - t0,
+            "references": f"make_gold at r = 1 with the flow's preset ({gold})"}
+    if len(ts) < len(sess.timestamps):
+        raise ValueError(f"{name}: SESSION_BENCH_TIMESTAMPS={n} < {len(sess.timestamps)} is not supported "
+                         "for a real capture (the flow runs the whole session)")
+    return src, str(gold), info
+
+
+def main() -> None:
+    from distributed import Client
+    from edgerecon.cluster.dispatch import wait_for_workers
+    from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.cluster.local import local_cluster
+    from edgerecon.flows import work
+    from edgerecon.flows.prefect_server import find_or_start, use_server
+
+    scenes = _env_list("SESSION_BENCH_SCENES", SCENES)
+    strategies = _env_list("SESSION_BENCH_STRATEGIES", STRATEGIES)
+    n = int(os.environ.get("SESSION_BENCH_TIMESTAMPS", "100"))
+    root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-session-"))
+    os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))  # the first session profiles the box
+    server = find_or_start(Path(os.environ.get("PREFECT_HOME") or root / "prefect"))
+    inv = load_inventory()
+    results: dict[str, Any] = {}
+    t_all = time.perf_counter()
+    try:
+        with use_server(server), local_cluster(inv, prefect_api_url=server.api_url) as cluster, \
+                Client(cluster) as client:
+            wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+            client.run(work.warm)
+            for name in scenes:
+                try:
+                    manifest, refs, info = _scene(name, root, n)
+                except (FileNotFoundError, ValueError) as exc:
+                    results[name] = {"skipped": str(exc)}
+                    continue
+                runs = {}
+                for s in strategies:
+                    print(f"-- {name} / {s}", flush=True)
+                    runs[s] = _session(manifest, root / name / f"out-{s}", s, cluster.scheduler_address, refs)
+                    print(json.dumps({k: runs[s].get(k) for k in ("total_time_s", "long_term_quality",
+                                                                  "abs_quality_gap", "reconstructed",
+                                                                  "worker_deaths")}), flush=True)
+                ratios = {}
+                arb = runs.get("arbitrary", {})
+                for other in ("baseline", "fixed", "traditional"):
+                    o = runs.get(other, {})
+                    if arb.get("total_time_s") and o.get("total_time_s"):
+                        ratios[f"arbitrary_over_{other}"] = arb["total_time_s"] / o["total_time_s"]
+                results[name] = {"scene": info, "strategies": runs, "ratios": ratios}
+    finally:
+        server.stop()
+    report = {
+        "what": "the real session flow (Prefect + Dask, embedded heterogeneous cluster) per scene and "
+                "strategy at A = 0.85, V = 3; all strategies of a scene on one warm cluster in one run",
+        "A": A, "V": V, "window_max": WINDOW_MAX, "inventory": "cluster/default_inventory.toml",
+        "scenes": results,
+        "targets": {"arbitrary_over_baseline": 0.5, "abs_quality_gap": 0.01, "orchestration_share": 0.02,
+                    "epoch_time_prediction_median_rel_error": 0.2, "worker_deaths": 0},
+        "benchmark_wall_s": time.perf_counter() - t_all,
+        "definitions": {
+            "total_time_s": "session flow from the end of cluster start-up to its last observation: the "
+                            "session's own server profiling (or cache look-up), DD-speed measurement and "
+                            "per-scene F(r) profiling included",
+            "abs_quality_gap": "|Â - A|, Â the window-weighted mean of the observed F-scores",
+            "epoch_time_prediction_median_rel_error": "median over epochs with work of |Z - alpha| / alpha, "
+                                                      "Z the P4-assigned predicted slowest-server time",
+        },
+    }
+    write_report("session", report)
+    print(json.dumps({k: v.get("ratios", v) for k, v in results.items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
