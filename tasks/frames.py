@@ -49,6 +49,13 @@ class ImageFolderSource:
         return len(self.files)
 
     def read(self, index: int) -> np.ndarray:
+        return self._imread(index, cv2.IMREAD_COLOR)
+
+    def read_gray(self, index: int) -> np.ndarray:
+        """The frame's luma only, decoded straight to 8-bit gray (what the DD reads)."""
+        return self._imread(index, cv2.IMREAD_GRAYSCALE)
+
+    def _imread(self, index: int, flag: int) -> np.ndarray:
         if not 0 <= index < len(self.files):
             raise SessionError(
                 f"no frame {index}: the folder holds {len(self.files)} images",
@@ -56,7 +63,7 @@ class ImageFolderSource:
                 camera=self.camera,
                 timestamp=index,
             )
-        img = cv2.imread(str(self.files[index]), cv2.IMREAD_COLOR)
+        img = cv2.imread(str(self.files[index]), flag)
         if img is None:
             raise SessionError(
                 "image is unreadable", file=self.files[index], camera=self.camera, timestamp=index
@@ -251,9 +258,23 @@ class RotatedSource:
         img = self.inner.read(index)
         return img if self.turns == 0 else cv2.rotate(img, _ROTATE[self.turns])
 
+    def read_gray(self, index: int) -> np.ndarray:
+        img = read_gray(self.inner, index)
+        return img if self.turns == 0 else cv2.rotate(img, _ROTATE[self.turns])
+
     def size(self) -> tuple[int, int]:
         w, h = self.inner.size()
         return (h, w) if self.turns % 2 else (w, h)
+
+
+def read_gray(source: FrameSource, index: int) -> np.ndarray:
+    """Frame `index` of `source` as 8-bit gray, in the cheapest form the source allows: image files decode
+    straight to luma; a video's frame is decoded once in colour (shared with the reconstruction through
+    the source's cache) and converted."""
+    fn = getattr(source, "read_gray", None)
+    if fn is not None:
+        return fn(index)
+    return cv2.cvtColor(source.read(index), cv2.COLOR_BGR2GRAY)
 
 
 def open_source(path: Path, camera: str, turns: int = 0) -> FrameSource:

@@ -17,7 +17,7 @@ import numpy as np
 
 from .camera import Camera
 from .errors import SessionError
-from .frames import FrameSource, open_source, resize
+from .frames import FrameSource, open_source, read_gray, resize
 
 logger = logging.getLogger(__name__)
 
@@ -161,7 +161,8 @@ class CaptureSession:
             )
         if camera_id not in self.sources:
             raise SessionError(f"no camera {camera_id!r}", file=self.manifest_path, timestamp=timestamp)
-        img = self.sources[camera_id].read(timestamp)
+        src = self.sources[camera_id]
+        img = read_gray(src, timestamp) if gray else src.read(timestamp)
         cam = self.camera(camera_id)
         if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
             raise SessionError(
@@ -170,12 +171,7 @@ class CaptureSession:
                 camera=camera_id,
                 timestamp=timestamp,
             )
-        img = resize(img, r)
-        if gray:
-            import cv2
-
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        return img
+        return resize(img, r)
 
     def task(self, timestamp: int, r: float = 1.0) -> Task:
         """All cameras' frames of one timestamp at ratio r, with matching scaled cameras."""
