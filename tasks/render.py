@@ -44,7 +44,7 @@ __all__ = [
     "scene_at",
 ]
 
-RENDERER_VERSION = 6
+RENDERER_VERSION = 7
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor

@@ -11,7 +11,7 @@ the actor.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 from typing import Any
 
@@ -125,7 +125,7 @@ def _room() -> list[MeshSet]:
 
 
 def _furniture(scenario: str) -> list[MeshSet]:
-    """Boxes along the walls (out of the actors' way); a stool for the seated person in `pickup`."""
+    """Boxes along the walls (out of the actors' way); a stool for the seated person in `pickup` and `walk`."""
     items = [
         ("box", (0.9, 0.8, 0.7), (-2.6, 0.4, -1.9), 0.0, "furniture_a"),
         ("box", (0.5, 0.4, 0.5), (-2.5, 1.0, -1.9), 0.35, "furniture_c"),
@@ -137,6 +137,8 @@ def _furniture(scenario: str) -> list[MeshSet]:
     ]
     if scenario == "pickup":
         items.append(("box", (0.42, 0.45, 0.42), (-0.12, 0.225, 0.0), 0.0, "furniture_c"))
+    if scenario == "walk":  # the stool the walker sits down on
+        items.append(("box", (0.42, 0.45, 0.42), (WALK_STOOL[0], 0.225, WALK_STOOL[1]), 0.0, "furniture_c"))
     out = []
     for kind, size, centre, yaw, mat in items:
         v, t = _shape(kind, size, (0.0, 0.0, 0.0))
@@ -213,9 +215,11 @@ def hand_position(pose: Pose, side: int) -> np.ndarray:
 
 
 def _gait(distance: float, speed_frac: float, phase0: float) -> dict[str, Any]:
-    """Leg and arm swing for a walker who has covered `distance` metres (stride 1.3 m)."""
-    ph = 2.0 * np.pi * distance / 1.3 + phase0
-    amp = np.radians(28.0) * np.clip(speed_frac, 0.15, 1.0)
+    """Leg and arm swing for a walker who has covered `distance` metres (stride 1.1 m), its amplitude
+    proportional to the speed (speed_frac = speed / 0.9 m/s, capped at 1): a walker who stops stands
+    on straight legs."""
+    ph = 2.0 * np.pi * distance / 1.1 + phase0
+    amp = np.radians(26.0) * float(np.clip(speed_frac, 0.0, 1.0))
     s = float(np.sin(ph))
     knee = (
         amp * max(0.0, float(np.sin(ph + 1.2))) * 1.4,
@@ -249,31 +253,169 @@ class Motion:
         )
 
 
-_SLOW_X = -0.6  # where the walker slows down: about 1 s in, so the default 1.6 s clip holds both paces
+# ---------------------------------------------------------------- scripted courses (walk, handshake)
+# A course is a cycle of timed steps (stand, walk to a point, turn, sit down, rise, ...) from which
+# the state of a person at any time t is computed in closed form, so the motion is a function of t
+# only and any frame rate samples the same motion. Speeds follow a smooth trapezoid (sin^2 ramps):
+# a person starts and stops without jerks. Seen from the rig (~3.5-4.5 m at 25 fps) a textured
+# person walking across the view at 0.5 m/s already changes ~0.02 of the pixels frame to frame, so
+# the courses walk mostly in depth (diagonally) at 0.5-0.75 m/s, with pauses: the difference scores
+# stay mostly under ~0.012 against the previous frame, like the paper's captures, with faster and
+# slower phases.
+_STEP_SPEED = 0.9  # m/s at which the gait reaches its full amplitude
+_SIT_HIP = np.radians(88.0)  # hip and knee angle seated
+_THIGH, _SHIN, _FOOT = 0.45, 0.43, 0.04  # leg segment lengths and the sole's height (actor_mesh)
 
 
-def _walk_state(t: float, m: Motion) -> tuple[float, float, float, float]:
-    """Walk: crosses the room along x, slowing to a quarter of its speed near the centre (paper's
-    Walk, where the person slows down), bouncing back at the walls. Integrates dx/dt = v(x) with a
-    fixed 2 ms step so the state depends on t only. Returns (x, heading, speed fraction, distance)."""
-    v0, lo, hi = 1.6 * m.speed, -2.5, 2.5
-    x, direction, dt, elapsed, dist, frac = -2.3 + m.start, 1.0, 0.002, 0.0, 0.0, 1.0
-    while elapsed < t:
-        step = min(dt, t - elapsed)
-        frac = 1.0 - 0.75 * float(np.exp(-(((x - _SLOW_X) / 0.45) ** 2)))
-        x += direction * v0 * frac * step
-        dist += v0 * frac * step
-        if x > hi or x < lo:
-            direction = -direction
-            x = float(np.clip(x, lo, hi))
-        elapsed += step
-    return x, (0.0 if direction > 0 else float(np.pi)), frac, dist
+@dataclass(frozen=True)
+class _State:
+    """A person's course state: root on the floor at (x, z), heading, walked distance (drives the
+    gait), current speed (m/s), sitting phase (0 standing .. 1 seated) and reach of the right arm."""
+
+    x: float
+    z: float
+    heading: float
+    dist: float = 0.0
+    speed: float = 0.0
+    sit: float = 0.0
+    reach: float = 0.0
+
+
+def _smoothstep(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _trapezoid(tau: float, duration: float, length: float, ramp: float) -> tuple[float, float]:
+    """Distance covered and speed at tau of a move of `length` over `duration`, accelerating and
+    decelerating over `ramp` seconds each with a sin^2 speed profile."""
+    ramp = min(ramp, duration / 2.0)
+    vmax = length / (duration - ramp)
+    tau = min(max(tau, 0.0), duration)
+    w = np.pi / (2.0 * ramp)
+
+    def ramp_dist(x: float) -> float:  # integral of vmax sin^2(w x) from 0 to x
+        return vmax * (x / 2.0 - np.sin(2.0 * w * x) / (4.0 * w))
+
+    if tau < ramp:
+        return float(ramp_dist(tau)), float(vmax * np.sin(w * tau) ** 2)
+    if tau <= duration - ramp:
+        return float(vmax * ramp / 2.0 + vmax * (tau - ramp)), float(vmax)
+    rest = duration - tau
+    return float(length - ramp_dist(rest)), float(vmax * np.sin(w * rest) ** 2)
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _step(state: _State, kind: str, tau: float, duration: float, arg: Any) -> _State:
+    """The state `tau` seconds into a step that starts in `state` (tau in [0, duration])."""
+    u = tau / duration
+    if kind == "stand":
+        return replace(state, speed=0.0)
+    if kind == "walk":  # arg: (x, z) to walk to in a straight line, facing it
+        dx, dz = arg[0] - state.x, arg[1] - state.z
+        length = float(np.hypot(dx, dz))
+        covered, speed = _trapezoid(tau, duration, length, min(0.6, duration / 2.0))
+        f = covered / length if length > 0 else 0.0
+        return replace(
+            state, x=state.x + f * dx, z=state.z + f * dz, dist=state.dist + covered, speed=speed
+        )
+    if kind == "turn":  # arg: heading to turn to (the short way round), small steps while turning
+        delta = _wrap(arg - state.heading)
+        k = _smoothstep(u)
+        return replace(state, heading=state.heading + k * delta, dist=state.dist + 0.25 * abs(delta) * k)
+    if kind == "sit":  # arg: +1 sits down, -1 rises
+        k = _smoothstep(u)
+        return replace(state, sit=k if arg > 0 else 1.0 - k)
+    if kind == "reach":  # arg: +1 raises the right hand, -1 lowers it
+        k = _smoothstep(u)
+        return replace(state, reach=k if arg > 0 else 1.0 - k)
+    raise ValueError(f"unknown course step {kind!r}")
+
+
+def _course_state(t: float, start: _State, steps: list[tuple[str, float, Any]]) -> tuple[_State, str, float]:
+    """The state at time t of a cycle of steps (kind, seconds, argument) from `start`; the cycle repeats
+    (it must end where it starts). Also returns the current step's kind and the time into it."""
+    total = sum(d for _, d, _ in steps)
+    t = float(t) % total
+    state = start
+    for kind, duration, arg in steps:
+        if duration <= 0.0:
+            continue
+        if t < duration:
+            return _step(state, kind, t, duration, arg), kind, t
+        state = replace(_step(state, kind, duration, duration, arg), speed=0.0)
+        t -= duration
+    return state, steps[-1][0], steps[-1][1]
+
+
+def _course_pose(state: _State, t: float, m: Motion, phase0: float) -> Pose:
+    """The body pose of a course state: gait from the walked distance and speed; sitting bends hips and
+    knees together (the shins stay vertical, the feet planted) while the pelvis moves back over the
+    seat; a slow nod and an arm at rest keep a still person from being perfectly static."""
+    g = _gait(state.dist, state.speed / _STEP_SPEED, phase0)
+    hip = _SIT_HIP * state.sit
+    back = _THIGH * float(np.sin(hip))  # the pelvis moves this far back as the thighs rise
+    fx, fz = float(np.cos(state.heading)), -float(np.sin(state.heading))  # facing direction
+    pelvis = _THIGH * float(np.cos(hip)) + _SHIN + _FOOT
+    lean = np.radians(32.0) * float(np.sin(np.pi * state.sit)) + np.radians(6.0) * state.sit
+    breathe = np.radians(1.5) * float(np.sin(2.0 * np.pi * t / 3.7 + phase0))
+    sh = [g["shoulder"][0] + state.sit * np.radians(25.0), g["shoulder"][1] + state.sit * np.radians(25.0)]
+    el = [g["elbow"][0] + state.sit * 0.6, g["elbow"][1] + state.sit * 0.6]
+    if state.reach > 0.0:
+        shake = np.radians(7.0) * float(np.sin(2.0 * np.pi * 2.0 * t)) * _smoothstep(2.0 * state.reach - 1.0)
+        sh[1] = (1.0 - state.reach) * sh[1] + state.reach * (np.radians(50.0) + shake)
+        el[1] = (1.0 - state.reach) * el[1] + state.reach * np.radians(35.0)
+    return Pose(
+        x=state.x - back * fx,
+        z=state.z - back * fz,
+        heading=state.heading,
+        pelvis=pelvis,
+        lean=float(lean + breathe * (1.0 - state.sit) * 0.5),
+        hip=(g["hip"][0] + hip, g["hip"][1] + hip),
+        knee=(g["knee"][0] + hip, g["knee"][1] + hip),
+        shoulder=(float(sh[0]), float(sh[1])),
+        elbow=(float(el[0]), float(el[1])),
+        nod=float(np.radians(5.0) * np.sin(2.0 * np.pi * t / 5.3 + phase0) + breathe),
+    )
+
+
+# Walk (paper: a person walks across the room, slowly, then sits down on a chair): from the front left
+# the person walks diagonally to the back of the room (~0.95 m at up to ~0.65 m/s), turns to the
+# cameras, sits down on the stool, stays seated, rises, walks back and turns round; a ~12 s cycle.
+WALK_STOOL = (0.15, -1.0)  # (x, z) of the stool's centre (static furniture of `walk`)
+_WALK_HEADING = np.radians(62.0)  # walking away from the cameras, to the right
+
+
+def _walk_course(m: Motion) -> tuple[_State, list[tuple[str, float, Any]]]:
+    seat_x, seat_z = WALK_STOOL
+    # Standing in front of the stool facing the cameras (+z, heading -90 deg), the feet are a thigh
+    # length ahead of the seated pelvis.
+    bx, bz = seat_x, seat_z + _THIGH
+    length = 0.8 + m.start
+    ax, az = bx - length * np.cos(_WALK_HEADING), bz + length * np.sin(_WALK_HEADING)
+    sp = m.speed
+    steps: list[tuple[str, float, Any]] = [
+        ("stand", 0.2 / sp, None),
+        ("walk", 2.2 / sp, (bx, bz)),
+        ("turn", 1.2 / sp, -np.pi / 2.0),
+        ("sit", 1.2 / sp, +1),
+        ("stand", 2.4 / sp, None),  # seated: only a nod and breathing
+        ("sit", 1.2 / sp, -1),
+        ("turn", 1.2 / sp, np.pi - _WALK_HEADING),
+        ("walk", 2.2 / sp, (ax, az)),
+        ("turn", 1.2 / sp, _WALK_HEADING),
+        ("stand", 0.7 / sp, None),
+    ]
+    return _State(ax, az, float(_WALK_HEADING)), steps
 
 
 def _walk_poses(t: float, m: Motion) -> list[tuple[Pose, str, str]]:
-    x, heading, frac, dist = _walk_state(t, m)
-    g = _gait(dist, frac, m.phase)
-    return [(Pose(x=x, z=0.2 + m.lateral, heading=heading, **g), "shirt", "trousers")]
+    start, steps = _walk_course(m)
+    state, _, _ = _course_state(t, start, steps)
+    return [(_course_pose(state, t, m, m.phase), "shirt", "trousers")]
 
 
 def _pickup_pose(ph: float, t: float, m: Motion) -> Pose:
@@ -322,23 +464,46 @@ def _pickup_object(t: float, m: Motion, pose: Pose) -> MeshSet:
     )
 
 
+# Handshake: two people stand at the back left and back right, approach the middle diagonally (one
+# slightly after the other, ~0.7 m at up to ~0.6 m/s), turn to each other, shake right hands, let go,
+# turn round, walk back (part) and turn to face each other again; a ~10 s cycle.
+_MEET_Z = -0.35  # depth of the meeting point
+_APPROACH = np.radians(65.0)  # approach direction from the x axis, towards the cameras
+
+
+def _handshake_course(k: int, m: Motion) -> tuple[_State, list[tuple[str, float, Any]]]:
+    side = (-1.0, 1.0)[k]  # the left person (k = 0) faces +x at the end, the right one -x
+    ex, ez = 0.5 * side, _MEET_Z + 0.24 * side + 0.3 * m.lateral  # right hands meet at x = 0
+    length = 0.55 + 0.4 * m.start
+    dx, dz = -side * np.cos(_APPROACH), np.sin(_APPROACH)  # walking direction of the approach
+    sx, sz = ex - length * dx, ez - length * dz
+    walk_h = float(np.arctan2(-dz, dx))
+    face = 0.0 if k == 0 else np.pi
+    sp = m.speed
+    delay = 0.35 * k / sp  # the right person sets off a little later ...
+    steps: list[tuple[str, float, Any]] = [
+        ("stand", 0.2 / sp + delay, None),
+        ("walk", 1.8 / sp, (ex, ez)),
+        ("turn", 0.5 / sp, face),
+        ("stand", 0.35 / sp - delay, None),  # ... and both are in place together
+        ("reach", 0.5 / sp, +1),
+        ("stand", 1.4 / sp, None),  # shaking
+        ("reach", 0.5 / sp, -1),
+        ("turn", 0.8 / sp, walk_h + np.pi),
+        ("walk", 1.8 / sp, (sx, sz)),
+        ("turn", 0.8 / sp, walk_h),
+        ("stand", 1.0 / sp, None),
+    ]
+    return _State(float(sx), float(sz), walk_h), steps
+
+
 def _handshake_poses(t: float, m: Motion) -> list[tuple[Pose, str, str]]:
-    """Two people walk in from both sides, decelerate, meet near the centre and shake right hands."""
-    arrive = 1.3 / m.speed  # they meet within the default 1.6 s clip (40 frames at 25 fps)
+    """Two people approach from both sides, meet near the centre, shake right hands and part."""
     out = []
-    for k, (x0, x_end, heading, z) in enumerate(((-1.65, -0.5, 0.0, -0.24), (1.65, 0.5, np.pi, 0.24))):
-        u = min(t / arrive, 1.0)
-        x = x_end + (x0 - x_end) * (1.0 - u) ** 2  # speed falls linearly to zero on arrival
-        dist = abs(x - x0)
-        g = _gait(dist, 1.0 - u, m.phase + k * 1.7)
-        reach = float(np.clip((t - 0.6 * arrive) / (0.4 * arrive), 0.0, 1.0))
-        shake = np.radians(8.0) * np.sin(2 * np.pi * 2.5 * (t - arrive)) if t > arrive else 0.0
-        sh = list(g["shoulder"])
-        el = list(g["elbow"])
-        sh[1] = (1 - reach) * sh[1] + reach * (np.radians(50.0) + shake)
-        el[1] = (1 - reach) * el[1] + reach * np.radians(35.0)
-        g = {**g, "shoulder": (sh[0], sh[1]), "elbow": (el[0], el[1])}
-        pose = Pose(x=x, z=z + 0.3 * m.lateral, heading=heading, **g)
+    for k in range(2):
+        start, steps = _handshake_course(k, m)
+        state, _, _ = _course_state(t, start, steps)
+        pose = _course_pose(state, t, m, m.phase + k * 1.7)
         out.append((pose, ("shirt", "shirt_b")[k], ("trousers", "trousers_b")[k]))
     return out
 
