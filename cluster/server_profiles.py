@@ -64,6 +64,7 @@ logger = logging.getLogger(__name__)
 PROFILE_VERSION = 1  # bump when what is measured or how changes: every cached profile is re-measured
 DEFAULT_RATIOS = (0.35, 0.6, 1.0)
 DEFAULT_REPEATS = 3
+DEFAULT_BUDGET_S = 12.0  # per server, warm-up not counted: a 640x360 five-camera scene gets 1-2 rounds
 ENV_CACHE_DIR = "EDGERECON_CACHE_DIR"
 SCRATCH = ".profile-scratch"
 MACHINE_KEYS = ("hostname", "cpu_model", "cpu_count", "usable_cpus")
@@ -182,8 +183,8 @@ def _machine_text(m: dict[str, Any]) -> str:
 
 # Fields of a server's record stored in its cache file (the rest say where this call got it).
 _STORED = ("server", "key", "measured_at", "measured_by_session", "measured_session_path", "measured_in_s",
-           "ratios", "ref_ratio", "xs", "repeats", "samples", "runs", "h", "g", "o_norm", "x_opt", "x_max",
-           "suggested_x_opt", "suggested_x_max", "machine", "key_fields")
+           "ratios", "ref_ratio", "xs", "repeats", "rounds", "samples", "runs", "h", "g", "o_norm", "x_opt",
+           "x_max", "suggested_x_opt", "suggested_x_max", "machine", "key_fields")
 
 
 def _cache_text(entry: dict[str, Any]) -> str:
@@ -285,14 +286,20 @@ def _submit(client: Any, name: str, args: tuple, n: int = 0) -> Any:
 
 
 def _measure(client: Any, spec: ServerSpec, args: Callable[[int, float], tuple], ratios: list[float],
-             ref: float, xs: list[int], timestamps: list[int], repeats: int, timeout_s: float,
-             say: Progress) -> dict[str, Any]:
-    """Time O(r) and P(x) on ``spec``'s worker (warmed already); the samples and raw runs."""
+             ref: float, xs: list[int], timestamps: list[int], repeats: int, budget_s: float | None,
+             timeout_s: float, say: Progress) -> dict[str, Any]:
+    """Time O(r) and P(x) on ``spec``'s worker (warmed already); the samples and raw runs. Up to
+    ``repeats`` rounds, but no further round once one more would end past ``budget_s``."""
     one: dict[str, list[float]] = {_k(r): [] for r in ratios}
     delay: dict[str, list[float]] = {_k(r): [] for r in ratios}
     conc: dict[str, list[float]] = {str(x): [] for x in xs}
     overlap: dict[str, list[int]] = {str(x): [] for x in xs}
-    for _ in range(repeats):  # repeats interleaved over ratios and counts: drift hits all alike
+    t0 = time.perf_counter()
+    for i in range(repeats):  # repeats interleaved over ratios and counts: drift hits all alike
+        spent = time.perf_counter() - t0
+        if i and budget_s is not None and spent * (i + 1) / i > budget_s:
+            say(f"profile {spec.name}: {i} of {repeats} rounds ({spent:.1f} s; budget {budget_s:g} s)")
+            break
         for r in ratios:
             (out,) = _gather(client, [_submit(client, spec.name, args(timestamps[0], r))], timeout_s,
                              f"{spec.name} one task at r={r:g}")
@@ -309,8 +316,9 @@ def _measure(client: Any, spec: ServerSpec, args: Callable[[int, float], tuple],
     say(f"profile {spec.name}: one task "
         + ", ".join(f"r={k} {v:.3f} s" for k, v in samples["one_task_s"].items())
         + f"; at r={ref:g} " + ", ".join(f"x={k} {v:.3f} s" for k, v in samples["concurrent_s"].items()))
-    return {"samples": samples, "runs": {"one_task_s": one, "emulated_delay_s": delay, "concurrent_s": conc,
-                                         "concurrency": overlap}}
+    return {"samples": samples, "rounds": len(one[_k(ratios[0])]),
+            "runs": {"one_task_s": one, "emulated_delay_s": delay, "concurrent_s": conc,
+                     "concurrency": overlap}}
 
 
 def ensure_server_profiles(
@@ -325,6 +333,7 @@ def ensure_server_profiles(
     ratios: Sequence[float] = DEFAULT_RATIOS,
     ref_ratio: float | None = None,
     repeats: int = DEFAULT_REPEATS,
+    budget_s: float | None = DEFAULT_BUDGET_S,
     timeout_s: float = 300.0,
     progress: Progress | None = None,
 ) -> tuple[Inventory, dict[str, Any]]:
@@ -332,12 +341,21 @@ def ensure_server_profiles(
     and a JSON-able record of it for the report.
 
     ``ratios`` (>= 3 distinct, the largest 1) are the ratios of O(r); P(x) is timed at ``ref_ratio``
-    (default the middle of ``ratios``); each sample is the median of ``repeats`` runs; ``timeout_s`` bounds
-    each wait. The server's x_opt and x_max stay the inventory's (x_max is its worker's capacity); the
-    record gives the measured choice as ``suggested_x_opt``/``suggested_x_max``. A server that cannot be
-    profiled (no live worker, a failed or timed-out task, a fit that is not positive) keeps its inventory
-    profile, with the reason in its record's ``error``. Record fields: see the module docstring and
-    ``profiling_s`` (wall seconds this call measured for; 0.0 when every profile came from the cache)."""
+    (default the middle of ``ratios``). Each sample is the median of ``repeats`` rounds, fewer (at least
+    one) where one more would take a server's timing past ``budget_s`` seconds (None: no limit).
+    ``timeout_s`` bounds each wait. x_opt and x_max stay the inventory's (x_max is the worker's capacity);
+    the measured choice is in the record. A server that cannot be profiled (no live worker, a failed or
+    timed-out task, a fit that is not positive) keeps its inventory profile, with the reason in ``error``.
+
+    The record: ``profiling_s`` (wall seconds this call spent measuring; 0.0 when every profile came from
+    the cache), ``cache_dir``, ``measured``/``cached``/``failed`` (server names), and ``servers``: per name
+    ``cached``, ``cache_file``, ``key``, ``key_fields``, ``error``, ``measured_at`` (UTC ISO),
+    ``measured_by_session`` (name), ``measured_session_path``, ``measured_in_s``, ``machine`` (the
+    worker's), ``ratios``, ``ref_ratio``, ``xs``, ``repeats``, ``rounds``, ``samples`` (``one_task_s``:
+    r -> s of one task; ``concurrent_s``: x -> s of x tasks at ref_ratio, unscaled), ``runs`` (every
+    round, with ``emulated_delay_s`` and the observed ``concurrency``), ``h``, ``g``, ``o_norm``,
+    ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.profile.choose_x``) and
+    ``replaced`` (the inventory's profile that this one replaces)."""
     from edgerecon.tasks.errors import EdgereconError
     from edgerecon.tasks.profile import fit_profile
     from edgerecon.tasks.reconstruct import RECON_PRESETS, quantise_ratio
@@ -415,7 +433,8 @@ def ensure_server_profiles(
                     continue
                 t_s = time.perf_counter()
                 try:
-                    got = _measure(client, spec, args, rs, ref, entry["xs"], pool, repeats, timeout_s, say)
+                    got = _measure(client, spec, args, rs, ref, entry["xs"], pool, repeats, budget_s,
+                                   timeout_s, say)
                     s = got["samples"]
                     h, o_norm, g, (sx_opt, sx_max) = fit_profile(
                         rs, [s["one_task_s"][_k(r)] for r in rs], entry["xs"],
