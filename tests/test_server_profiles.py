@@ -123,6 +123,9 @@ def test_profiles_are_measured_on_the_workers_then_reused_from_the_cache(live):
         assert spec.profile.source == e["cache_file"] and Path(e["cache_file"]).parent == root / "cache"
         assert load_profile(Path(e["cache_file"]), spec.name).h == spec.profile.h  # a valid profile file
         assert e["measured_by_session"] == "walk" and e["machine"]["cpu_count"] >= 1
+    both = root / "profiles.toml"  # what `edgerecon profile` would write: one file the inventory reads
+    both.write_text(sp.profiles_toml(rec))
+    assert [load_profile(both, n).h for n in inv.server_names] == [s.profile.h for s in inv2.servers]
     # server-2 (slowdown 1.6) sleeps after each task: its times include that.
     assert all(d > 0 for d in rec["servers"]["server-2"]["runs"]["emulated_delay_s"]["1"])
     assert all(d == 0 for d in rec["servers"]["server-1"]["runs"]["emulated_delay_s"]["1"])
