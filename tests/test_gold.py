@@ -50,7 +50,8 @@ def walk(tmp_path_factory) -> CaptureSession:
 def gold(walk, tmp_path_factory) -> tuple[Path, list]:
     """The gold of TS with the flow's default preset, and the progress steps make_gold reported."""
     steps: list = []
-    folder = make_gold(walk, tmp_path_factory.mktemp("g") / "gold", [TS], backend="cpu", progress=steps.append)
+    out = tmp_path_factory.mktemp("g") / "gold"
+    folder = make_gold(walk, out, [TS], backend="cpu", progress=steps.append)
     return folder, steps
 
 
@@ -87,14 +88,17 @@ def test_a_task_reconstructed_twice_scores_its_gold(walk, gold, tmp_path):
     cfg = RECON_PRESETS[DEFAULT_PRESET]
     tau = default_tau(walk)
     ref = gold_path(folder, TS)
-    clouds = {}
-    clouds["fresh"] = reconstruct_task(walk, TS, 1.0, tmp_path / "a", backend="cpu", config=cfg).cloud
-    reconstruct_task(walk, 4, 1.0, tmp_path / "b", backend="cpu", config=cfg)  # builds b's background
-    clouds["other task first"] = reconstruct_task(walk, TS, 1.0, tmp_path / "b", backend="cpu", config=cfg).cloud
+
+    def cloud(ts: int, out: str, **kw) -> str:
+        return reconstruct_task(walk, ts, 1.0, tmp_path / out, backend="cpu", config=cfg, **kw).cloud
+
+    clouds = {"fresh": cloud(TS, "a")}
+    cloud(4, "b")  # another task builds b's background first
+    clouds["other task first"] = cloud(TS, "b")
     n = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        clouds["one thread"] = reconstruct_task(walk, TS, 1.0, tmp_path / "c", backend="cpu", config=cfg).cloud
+        clouds["one thread"] = cloud(TS, "c")
     finally:
         cv2.setNumThreads(n)
     again = reconstruct_task(walk, TS, 1.0, tmp_path / "a", backend="cpu", config=cfg, overwrite=True)
