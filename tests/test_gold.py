@@ -38,12 +38,13 @@ TS = 2  # the task scored; the gold is built from it alone (a fresh background, 
 
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory) -> CaptureSession:
-    """A small rendered session: 3 cameras, 6 timestamps, 320x180 (its exact geometry is not used here)."""
+    """A small rendered session: 3 cameras, 6 timestamps at 5 fps (the walker moves out of the median
+    background, so split mode has a foreground to match), 320x180. Its exact geometry is not used here."""
     from edgerecon.tasks.render import render_session
 
     out = tmp_path_factory.mktemp("walk")
     return CaptureSession.open(render_session("walk", out / "s", cameras=3, timestamps=6, width=320,
-                                              height=180))
+                                              height=180, fps=5.0))
 
 
 @pytest.fixture(scope="module")
@@ -103,6 +104,7 @@ def test_a_task_reconstructed_twice_scores_its_gold(walk, gold, tmp_path):
         cv2.setNumThreads(n)
     again = reconstruct_task(walk, TS, 1.0, tmp_path / "a", backend="cpu", config=cfg, overwrite=True)
     assert again.details["background"]["cached"] is True
+    assert again.details["foreground_share"] > 0.02  # a real foreground, not the background alone
     clouds["same folder again"] = again.cloud
     scores = {k: fscore(c, ref, tau).fscore for k, c in clouds.items()}
     assert min(scores.values()) >= 0.98, scores
@@ -181,3 +183,18 @@ def test_gold_command_writes_the_default_folder_with_progress(walk, gold, tmp_pa
     res = CliRunner().invoke(app, ["gold", str(walk.manifest_path), "--timestamps", str(TS),
                                    "--backend", "cpu", "--preset", "default"])
     assert res.exit_code == 1 and "--overwrite" in res.output
+
+
+def test_pose2sim_task_reconstructed_again_scores_its_gold(pose2sim, tmp_path):
+    """The real capture of the issue (F = 0.53 at r = 1 when the gold ran the `default` preset and the flow
+    `fast`): with one configuration a fresh reconstruction is its gold's twin. At r = 0.25 to stay cheap;
+    at r = 1 the same holds (measured F = 1.0, fresh folder, one thread and the same folder again)."""
+    session = CaptureSession.open(pose2sim)
+    r = 0.25
+    folder = make_gold(session, tmp_path / "gold", [0], backend="cpu", ratio=r)
+    info = check_reference(folder, preset_config(DEFAULT_PRESET).key(), session, ratio=r)
+    assert info.session == "pose2sim_single" and info.ratio == r
+    cfg = RECON_PRESETS[DEFAULT_PRESET]
+    rec = reconstruct_task(session, 0, r, tmp_path / "run", backend="cpu", config=cfg)
+    assert fscore(rec.cloud, gold_path(folder, 0), default_tau(session)).fscore >= 0.98
+    assert find_reference(_no_reference(session), tmp_path / "run") == folder  # the run's sibling gold

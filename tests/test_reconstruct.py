@@ -223,7 +223,10 @@ def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
     from edgerecon.tasks.quality import default_tau, fscore
     from edgerecon.tasks.render import render_session
 
-    manifest = render_session("walk", tmp_path / "s", cameras=5, timestamps=6, width=480, height=270)
+    # 12 frames at 5 fps (2.4 s): the walker, slow and pausing, leaves the median background (6 frames at
+    # 25 fps hold it in place, so the background would contain it and nothing would be foreground).
+    manifest = render_session("walk", tmp_path / "s", cameras=5, timestamps=12, width=480, height=270,
+                              fps=5.0)
     session = CaptureSession.open(manifest)
     tau = default_tau(session.scene)
     full_cfg = ReconConfig(sparse=False, foreground="full")
