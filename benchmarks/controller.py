@@ -2,7 +2,9 @@
 prediction error (Fig. 20), P3 solve times and the GEKKO-versus-exact agreement.
 
 Runs on the testbed profile (the embedded copy of testbed_profile.toml), 2000 tasks, seeds SEEDS, with the
-exact solver for the bulk (GEKKO is timed on one full replay and on random instances).
+exact solver for the bulk (GEKKO, arbitrated against exact every epoch, drives one full replay and is timed on
+random instances); rows at DD speeds b = 10 and 20 tasks/s, where the DD is no longer the bound; Arb.V=3 on
+short sessions (40 and 100 tasks) for the horizon-aware floor.
 Writes benchmarks/results/controller.json and controller_convergence.png, controller_prediction_error.png.
 `python -m benchmarks controller`; `QUICK=1` runs one seed and fewer instances.
 """
@@ -66,6 +68,8 @@ def _mean(rs: list, key: str) -> float:
 
 
 def _row(strategy: str, A: float, V: float, rs: list) -> dict[str, Any]:
+    from edgerecon.models.controller import converged_epoch
+
     paper = PAPER_TABLE3.get((f"{A:g}", int(V), strategy))
     return {
         "strategy": strategy,
@@ -83,6 +87,7 @@ def _row(strategy: str, A: float, V: float, rs: list) -> dict[str, Any]:
         "epochs": _mean(rs, "epochs"),
         "seeds": len(rs),
         "per_seed_time_s": [r.total_time_s for r in rs],
+        "converged_epoch_per_seed": [converged_epoch(r.records, A) if r.records else None for r in rs],
         "paper": None
         if paper is None
         else dict(zip(("total_time_s", "executed_tasks", "mean_r", "abs_quality_gap"), paper, strict=True)),
@@ -164,6 +169,33 @@ def _plots(keep: dict, extra: dict) -> list[str]:
     return [p1.name, p2.name]
 
 
+def _short_sessions(pf: dict) -> dict:
+    """|A-hat - A| of Arb.V=3 on 40- and 100-task sessions (seeds 0-3) and the epoch it converged."""
+    from edgerecon.flows.cmd_control import config_for
+    from edgerecon.models.controller import converged_epoch
+    from edgerecon.models.replay import replay
+    from edgerecon.models.workloads import TestbedWorkload
+
+    out: dict[str, Any] = {}
+    for A in AS:
+        for n in (40, 100):
+            rs = []
+            for sd in range(4):
+                wl = TestbedWorkload(pf["w"], pf["j"], pf["f"], pf["servers"], b=pf["b"], n_tasks=n, seed=sd)
+                r = replay(wl, "arbitrary", config_for(pf, A, 3.0, "exact", 50))
+                rs.append(
+                    {
+                        "seed": sd,
+                        "abs_quality_gap": r.abs_quality_gap,
+                        "epochs": r.epochs,
+                        "converged_epoch": converged_epoch(r.records, A),
+                        "total_time_s": r.total_time_s,
+                    }
+                )
+            out[f"A{A:g}_N{n}"] = {"max_abs_quality_gap": max(x["abs_quality_gap"] for x in rs), "runs": rs}
+    return out
+
+
 def _quarters(errs: list[float]) -> list[float]:
     """Mean prediction error over each quarter of the epochs."""
     k = max(1, len(errs) // 4)
@@ -188,21 +220,31 @@ def main() -> None:
     print("Table 3 rows, b = 5 tasks/s (profile)", flush=True)
     rows, base, orac, trad, keep = _table(pf, seeds, None, all_pairs)
     sens = {}
-    for b in (10.0, 25.0):
+    for b in (10.0, 20.0):
         print(f"sensitivity: DD at b = {b:g} tasks/s", flush=True)
         rb, bb, ob, _, _ = _table(pf, seeds, b, {(A, 3.0) for A in AS})
         sens[f"{b:g}"] = {"rows": rb, "baseline_time_s": _plain(bb), "oracle_time_s": _plain(ob)}
     print("cold start: wrong prior weights, no initial profiling (Fig. 20)", flush=True)
     cold_cfg = replace(config_for(pf, 0.85, 3.0, "exact", 50), w0=COLD_W, j0=COLD_J)
     cold = {s: replay(_workload(pf, 0), s, cold_cfg, initial_profile=False) for s in ("fixed", "arbitrary")}
-    print("GEKKO-driven replay (A=0.85, V=3, arbitrary, seed 0)", flush=True)
+    print("short sessions: Arb.V=3, 40 and 100 tasks, seeds 0-3 (horizon-aware floor)", flush=True)
+    short = _short_sessions(pf)
+    print("GEKKO-driven replay (A=0.85, V=3, arbitrary, seed 0; GEKKO and exact every epoch)", flush=True)
     g = replay(_workload(pf, 0), "arbitrary", config_for(pf, 0.85, 3.0, "gekko", 50))
     fallbacks = sum(1 for r in g.records if r["plan_solve"]["fallback"])
+    wins = {"gekko": 0, "exact": 0, "tie": 0}
+    for r in g.records:
+        for k in ("plan_solve", "assign_solve"):
+            if r[k]["winner"]:
+                wins[r[k]["winner"]] += 1
+    time_err = [abs(r["Z_assigned"] - r["alpha_s"]) / r["alpha_s"] for r in g.records if r["alpha_s"] > 0]
     e = keep[("arbitrary", 0.85, 3.0)]
     exact_ms = [ms for r in keep.values() for ms in r.solve_ms]
-    n_inst = 60 if quick else 300
+    # P3 without the server cap gives APOPT integer ranges 0..X: GEKKO is much slower (seconds on K >= 4),
+    # so fewer and smaller instances than before the change (300 at K = 1..5)
+    n_inst = 20 if quick else 60
     print(f"GEKKO vs exact on {n_inst} random instances", flush=True)
-    ag = agreement(n_inst, seed=7)
+    ag = agreement(n_inst, seed=7, k_range=(1, 3))
 
     def ratio(a: float, b: float) -> float:
         return 1.0 - a / b
@@ -263,6 +305,15 @@ def main() -> None:
             "executed_tasks": g.executed_tasks,
             "epochs": g.epochs,
             "fallbacks_to_exact": fallbacks,
+            "solver_wins": wins,
+            "gekko_solve_ms_median": float(
+                statistics.median(
+                    r["plan_solve"]["solve_ms_gekko"] for r in g.records if r["plan_solve"]["solve_ms_gekko"]
+                )
+            ),
+            "epoch_time_prediction_median_rel_error": float(statistics.median(time_err))
+            if time_err
+            else None,
             "exact_total_time_s": e.total_time_s,
             "exact_abs_quality_gap": e.abs_quality_gap,
         },
@@ -273,8 +324,9 @@ def main() -> None:
             "better": ag.better,
             "failed": ag.failed,
             "max_rel_gap": ag.max_gap,
-            "k_range": [1, 5],
+            "k_range": [1, 3],
         },
+        "short_sessions_arbitrary_V3": short,
         "prediction_error_quarters_A085_V3": {
             s: _quarters(keep[(s, 0.85, 3.0)].prediction_error) for s in CONTROLLED
         },

@@ -18,14 +18,17 @@ from __future__ import annotations
 
 import logging
 import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
+import numpy as np
 from edgerecon.tasks.errors import EdgereconError
 
-from .curves import ServerModel, Weights, quality_vs_ratio, selected_share
+from .curves import ServerModel, Weights, quality_factor, quality_vs_ratio
 from .learning import CurveLearner
-from .optimizer import METHODS, P3Problem, P4Problem, SolveResult, solve
+from .optimizer import METHODS, Decision, P3Problem, P4Problem, SolveResult, batch_times, p3_objective, solve
 from .queue import VirtualQueue
 from .windows import policy_for
 
@@ -62,8 +65,27 @@ class ControllerConfig:
     anchor_weight: float = 1.0  # weight of each profiling sample in every refit
     clip_s: bool = False  # fit S as min(., 1) (flat where saturated: often singular)
     refit: bool = True  # refit S and A from observations (Section 5.2); False keeps the profiled weights
+    # Horizon-aware quality floor (models/README.md): with total_tasks known, P3 also requires
+    # A(d) F(r) >= the quality the remaining tasks still owe. False: the paper's P3 alone.
+    horizon: bool = True
+    # ... and the windows cover at most ceil(N / horizon_epochs) tasks, so a short session has epochs
+    # whose observations still reach later plans (with pipelining, plan t+2 sees observe t)
+    horizon_epochs: int = 8
+    # Online bias correction of the quality model: A(d) times the median observed / predicted quality
+    # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
+    quality_correction: bool = False
+    quality_bounds: tuple[float, float] = (0.8, 1.25)
+    # Online correction of the server models: C_k times the median observed/predicted ratio of the last
+    # `time_window` epochs that gave server k work, bounded to `time_bounds` (models/README.md).
+    time_correction: bool = True
+    time_window: int = 8
+    time_bounds: tuple[float, float] = (0.5, 2.0)
 
     def __post_init__(self) -> None:
+        if self.horizon_epochs < 1:
+            raise ValueError(f"{self.horizon_epochs=} but expected >= 1")
+        if self.time_window < 1 or not 0 < self.time_bounds[0] <= 1 <= self.time_bounds[1]:
+            raise ValueError(f"{self.time_window=}, {self.time_bounds=} but need >= 1 and lo <= 1 <= hi")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"{self.strategy=} but expected one of {STRATEGIES}")
         if self.method not in METHODS:
@@ -84,6 +106,13 @@ class SolveInfo:
     message: str
     solve_ms: float
     fallback: str | None = None  # why "exact" replaced the configured method
+    warm_start: bool = False  # GEKKO started from the previous epoch's decision
+    # method "gekko": both solvers ran; the better objective won ("tie" within 1e-6: gekko's is used)
+    winner: str | None = None
+    objective_gekko: float | None = None  # None: GEKKO failed (or did not run)
+    objective_exact: float | None = None
+    solve_ms_gekko: float | None = None
+    solve_ms_exact: float | None = None
 
 
 @dataclass(frozen=True)
@@ -100,6 +129,9 @@ class Plan:
     objective: float
     solve: SolveInfo
     note: str = ""
+    owed_quality: float | None = None  # horizon: mean quality the remaining tasks owe (None: off)
+    quality_floor: float | None = None  # the floor P3 was given (owed, clamped to what is reachable)
+    time_correction: dict[str, float] = field(default_factory=dict)  # C_k factors in force
 
 
 @dataclass(frozen=True)
@@ -112,6 +144,8 @@ class Assignment:
     Z: float
     solve: SolveInfo
     overflow: bool = False  # more tasks than the live servers' x_max: limits lifted, times extrapolated
+    predicted_times: dict[str, float] = field(default_factory=dict)  # corrected C_k(x_k, r) per server
+    time_correction: dict[str, float] = field(default_factory=dict)  # C_k factors in force
 
 
 @dataclass(frozen=True)
@@ -154,6 +188,44 @@ class EpochRecord:
     plan_solve: SolveInfo
     assign_solve: SolveInfo
     overflow: bool
+    predicted_times: dict[str, float] = field(default_factory=dict)  # C_k(x_k, r) when assigned
+    time_correction: dict[str, float] = field(default_factory=dict)  # factors in force when assigned
+    owed_quality: float | None = None
+    quality_floor: float | None = None
+
+
+def max_expected_quality(config: ControllerConfig, j: Weights | None = None) -> float:
+    """The best expected quality the models allow: max_d A(d; j) x max_r F(r) over the bounds (Eq. 1);
+    j defaults to the config's prior j0. A above this is unreachable."""
+    d = np.linspace(config.d_bounds[0], config.d_bounds[1], 151)
+    r = np.linspace(config.r_bounds[0], config.r_bounds[1], 151)
+    return float(
+        np.max(quality_factor(d, config.j0 if j is None else j)) * np.max(quality_vs_ratio(r, config.f))
+    )
+
+
+def _get(rec: Any, key: str) -> Any:
+    return rec[key] if isinstance(rec, dict) else getattr(rec, key)
+
+
+def converged_epoch(records: Sequence[Any], A: float, tol: float = 0.01) -> int | None:
+    """The epoch from which the running window-weighted mean quality (observed, else predicted) stays
+    within A +- tol to the end; None when the last one is outside. Records: EpochRecords or their dicts."""
+    tot = qsum = 0.0
+    inside: list[tuple[int, bool]] = []
+    for rec in records:
+        q = _get(rec, "observed_quality")
+        q = _get(rec, "predicted_quality") if q is None else q
+        w = _get(rec, "window_size")
+        tot += w
+        qsum += q * w
+        inside.append((int(_get(rec, "epoch")), tot > 0 and abs(qsum / tot - A) <= tol))
+    first = None
+    for ep, ok in reversed(inside):
+        if not ok:
+            break
+        first = ep
+    return first
 
 
 class Controller:
@@ -185,6 +257,80 @@ class Controller:
         self.records: list[EpochRecord] = []
         self._profiled: set[int] = set()
         self._fit_msgs: tuple[str, str] = ("prior", "prior")
+        self.solver_wins: dict[str, int] = {"gekko": 0, "exact": 0, "tie": 0}  # over all P3/P4 solves
+        self._time_ratios: dict[str, list[float]] = {n: [] for n in self.servers}  # observed / C_k
+        self._quality_ratios: list[float] = []  # observed / model-predicted window quality
+        self._raw_quality: dict[int, float] = {}  # per planned epoch, A(d) F(r) without the correction
+        self.warnings: list[str] = []
+        if not self.reachable:
+            self._warn(self._unreachable_message())
+
+    # ------------------------------------------------------------ reachability, server corrections
+
+    def max_expected_quality(self) -> float:
+        """max A(d) F(r) with the current (corrected) A(d) weights (the prior before any profiling)."""
+        return max_expected_quality(self.config, self.quality_weights())
+
+    @property
+    def quality_correction(self) -> float:
+        """The factor on A(d) in force: median observed / predicted window quality over the last
+        time_window observed epochs, bounded to quality_bounds; 1 before any observation or when off."""
+        c = self.config
+        rs = self._quality_ratios[-c.time_window :]
+        v = statistics.median(rs) if (rs and c.quality_correction) else 1.0
+        return float(min(max(v, c.quality_bounds[0]), c.quality_bounds[1]))
+
+    def quality_weights(self) -> Weights:
+        """A(d)'s weights with the quality correction: k A(d) = (k j1) exp(-j2 d) + k j3."""
+        k = self.quality_correction
+        j1, j2, j3 = self.Aq.weights
+        return (k * j1, j2, k * j3)
+
+    @property
+    def window_cap(self) -> int | None:
+        """Horizon: the most tasks one window covers, ceil(N / horizon_epochs); None when off."""
+        c = self.config
+        if not c.horizon or self.total_tasks is None:
+            return None
+        return max(1, math.ceil(self.total_tasks / c.horizon_epochs))
+
+    @property
+    def reachable(self) -> bool:
+        """Whether A is reachable at all with the current A(d) and F(r): F(r_max) A(d_min) >= A."""
+        return self.max_expected_quality() >= self.config.A
+
+    def _unreachable_message(self) -> str:
+        c = self.config
+        return (
+            f"A = {c.A:g} is unreachable: the best expected quality is A(d_min) F(r_max) = "
+            f"{self.max_expected_quality():.4f} (d_min = {c.d_bounds[0]:g}, r_max = {c.r_bounds[1]:g}); "
+            "every epoch will plan at that best quality and still fall short"
+        )
+
+    def _warn(self, msg: str) -> None:
+        if msg not in self.warnings:
+            self.warnings.append(msg)
+            logger.warning(msg)
+
+    @property
+    def time_correction(self) -> dict[str, float]:
+        """Per server, the factor on C_k in force: median observed/predicted over the last time_window
+        epochs with work there, bounded to time_bounds; 1 before any observation or when switched off."""
+        c = self.config
+        out = {}
+        for n, rs in self._time_ratios.items():
+            v = statistics.median(rs[-c.time_window :]) if (rs and c.time_correction) else 1.0
+            out[n] = float(min(max(v, c.time_bounds[0]), c.time_bounds[1]))
+        return out
+
+    def models(self, names: Sequence[str] | None = None) -> tuple[ServerModel, ...]:
+        """The server models with the time correction applied: C_k' = c_k C_k (o_norm' = O_k(1) / c_k)."""
+        cor = self.time_correction
+        return tuple(
+            ServerModel(s.name, s.h, s.g, s.x_opt, s.x_max, s.norm / cor[s.name])
+            for n, s in self.servers.items()
+            if names is None or n in names
+        )
 
     # ------------------------------------------------------------ state
 
@@ -232,20 +378,14 @@ class Controller:
         remaining = self.remaining if self.remaining is not None else 10**9
         alpha = prev.Z if prev is not None else None
         X = self.policy.next_window(alpha, self.config.dd_tasks_per_s, remaining)
+        if self.window_cap is not None:
+            X = min(X, self.window_cap)
         if X < 1:
             raise ControllerOrderError(f"plan({epoch}): no tasks remain of {self.total_tasks}")
         Q = self.queue.value(before=epoch)
-        note = ""
-        res = self._solve_p3(X, Q, start=self.plans.get(epoch - 1))
-        if res[0].status == "infeasible":
-            # S(d_max) X exceeds what the servers take in one batch: shrink the window until C1 fits.
-            cap = sum(s.x_max for s in self.servers.values())
-            s_lo = float(selected_share(self.config.d_bounds[1], self.S.weights))
-            X2 = max(1, min(X, math.floor(cap / max(s_lo, 1e-9))))
-            note = f"window {X} -> {X2}: S(d_max) X exceeded sum x_max = {cap}"
-            X = X2
-            res = self._solve_p3(X, Q, start=None)
-        sr, info = res
+        owed, floor, note = self._owed(epoch)
+        cor = self.time_correction
+        sr, info = self._solve_p3(X, Q, start=self.plans.get(epoch - 1), floor=floor)
         dec = sr.decision
         if dec is None or dec.d is None or dec.expected_quality is None:
             raise EdgereconError(f"plan({epoch}): P3 unsolved for window {X}: {sr.message}")
@@ -262,36 +402,115 @@ class Controller:
             sr.objective,
             info,
             note,
+            owed,
+            floor,
+            cor,
         )
         self.plans[epoch] = plan
+        k = self.quality_correction
+        self._raw_quality[epoch] = dec.expected_quality / k if k > 0 else dec.expected_quality
         self.queue.push(epoch, X, dec.expected_quality)
         return plan
 
-    def _solve_p3(self, X: int, Q: float, start: Plan | None) -> tuple[SolveResult, SolveInfo]:
+    def _owed(self, epoch: int) -> tuple[float | None, float | None, str]:
+        """Horizon-aware floor (ours, models/README.md): the mean quality the remaining tasks owe,
+        A_owed = (A N - sum_{t' < t} a^{t'} |I^{t'}|) / (N - sum_{t' < t} |I^{t'}|), a^{t'} observed where
+        known and expected (Eq. 1) otherwise; the floor is A_owed clamped to max A(d) F(r)."""
+        c, N = self.config, self.total_tasks
+        if not c.horizon or N is None:
+            return None, None, ""
+        past = [e for t, e in self.queue.entries.items() if t < epoch]
+        rem = N - sum(e.window for e in past)
+        if rem <= 0:
+            return None, None, ""
+        owed = (c.A * N - sum(e.quality * e.window for e in past)) / rem
+        best = self.max_expected_quality()
+        if best < c.A:
+            self._warn(self._unreachable_message())
+        note = ""
+        if owed > best:
+            note = f"owed quality {owed:.4f} exceeds the best expected {best:.4f}: planning at the best"
+        floor = min(owed, best)
+        return float(owed), (float(floor) if floor > 0 else None), note
+
+    def _solve_p3(
+        self, X: int, Q: float, start: Plan | None, floor: float | None = None
+    ) -> tuple[SolveResult, SolveInfo]:
         c = self.config
         p = P3Problem(
-            tuple(self.servers.values()),
+            self.models(),
             X,
             Q,
             c.V,
             c.A,
             self.S.weights,
-            self.Aq.weights,
+            self.quality_weights(),
             c.f,
             c.d_bounds,
             c.r_bounds,
+            quality_floor=floor,
         )
-        return self._solve(p, None)
+        warm = None
+        if start is not None:  # the previous epoch's decision seeds GEKKO
+            warm = Decision(
+                start.r, dict(start.x), start.Z, start.expected_selected, start.d, start.expected_quality
+            )
+        return self._solve(p, warm)
 
-    def _solve(self, p: P3Problem | P4Problem, start) -> tuple[SolveResult, SolveInfo]:
-        """Solve with the configured method; on GEKKO failure fall back to exact and say why."""
-        res = solve(p, self.config.method, start)
-        fallback = None
-        if not res.success and self.config.method != "exact":
-            fallback = f"{res.method} {res.status}: {res.message}"
-            logger.info("falling back to exact: %s", fallback)
+    @staticmethod
+    def _objective(p: P3Problem | P4Problem, dec: Decision) -> float:
+        """The objective both solvers are judged on: P3's V Z - Q (A(d) F(r) - A) X, P4's V Z, with Z
+        recomputed from the decision's x."""
+        z = max(batch_times(p.servers, dec.x, dec.r).values(), default=0.0)
+        if isinstance(p, P3Problem):
+            assert dec.d is not None
+            return p3_objective(p, dec.d, dec.r, z)
+        return p.V * z
+
+    def _solve(self, p: P3Problem | P4Problem, start: Decision | None) -> tuple[SolveResult, SolveInfo]:
+        """Solve with the configured method. "gekko": GEKKO (warm-started) AND exact, the better objective
+        wins (ties: GEKKO, the paper's solver); GEKKO failing leaves exact, and says why."""
+        if self.config.method == "exact":
             res = solve(p, "exact")
-        return res, SolveInfo(res.method, res.success, res.status, res.message, res.solve_ms, fallback)
+            return res, SolveInfo(res.method, res.success, res.status, res.message, res.solve_ms)
+        g = solve(p, "gekko", start)
+        e = solve(p, "exact")
+        og = self._objective(p, g.decision) if g.success and g.decision is not None else None
+        if og is not None and isinstance(p, P3Problem) and p.quality_floor is not None:
+            from .optimizer import effective_floor
+
+            fl = effective_floor(p)
+            assert g.decision is not None and g.decision.expected_quality is not None
+            if fl is not None and g.decision.expected_quality < fl - 1e-6:
+                og = None  # GEKKO's point misses the floor: not a feasible P3 point
+        oe = self._objective(p, e.decision) if e.success and e.decision is not None else None
+        fallback = None
+        if og is None:
+            fallback = f"gekko {g.status}: {g.message}" if not g.success else "gekko: quality floor missed"
+            logger.info("using exact: %s", fallback)
+            res, winner = e, "exact"
+        elif oe is None:
+            res, winner = g, "gekko"
+        else:
+            tol = 1e-6 * max(1.0, abs(oe))
+            winner = "gekko" if og < oe - tol else ("tie" if og <= oe + tol else "exact")
+            res = e if winner == "exact" else g
+        self.solver_wins[winner] += 1
+        info = SolveInfo(
+            res.method,
+            res.success,
+            res.status,
+            res.message,
+            res.solve_ms,
+            fallback,
+            warm_start=start is not None,
+            winner=winner,
+            objective_gekko=og,
+            objective_exact=oe,
+            solve_ms_gekko=g.solve_ms,
+            solve_ms_exact=e.solve_ms,
+        )
+        return res, info
 
     def _check_plan(self, epoch: int) -> None:
         expected = len(self.plans) + 1
@@ -331,17 +550,20 @@ class Controller:
         X = plan.window_size if window_size is None else int(window_size)
         if not 0 <= n_selected <= max(X, 1) or X < 0:
             raise ValueError(f"{n_selected=} with {window_size=} but expected 0 <= n_selected <= window")
-        live = tuple(self.servers[n] for n in names)
+        live = self.models(names)
+        cor = self.time_correction
         overflow = n_selected > sum(s.x_max for s in live)
         if overflow:  # lift x_max so the batch still runs; C_k is extrapolated beyond x_max
             live = tuple(
                 ServerModel(s.name, s.h, s.g, s.x_opt, max(s.x_max, n_selected), s.o_norm) for s in live
             )
-        res, info = self._solve(P4Problem(live, n_selected, plan.r, self.config.V), None)
+        warm = Decision(plan.r, {n: plan.x.get(n, 0) for n in names}, plan.Z, plan.expected_selected)
+        res, info = self._solve(P4Problem(live, n_selected, plan.r, self.config.V), warm)
         if res.decision is None:
             raise EdgereconError(f"assign({epoch}): P4 unsolved: {res.message}")
         x = {n: res.decision.x.get(n, 0) for n in self.servers}
-        a = Assignment(epoch, n_selected, X, names, x, res.decision.Z, info, overflow)
+        pred = {n: float(t) for n, t in batch_times(live, x, plan.r).items()}
+        a = Assignment(epoch, n_selected, X, names, x, res.decision.Z, info, overflow, pred, cor)
         self.assignments[epoch] = a
         self.queue.push(epoch, X, plan.expected_quality)
         return a
@@ -364,6 +586,10 @@ class Controller:
         q_used = plan.expected_quality if obs.quality is None else float(obs.quality)
         self.queue.correct(epoch, q_used, window=obs.window_size)
         fit_s, fit_a = self._refit(epoch, plan, obs)
+        self._observe_times(plan, asg, obs)
+        raw = self._raw_quality.get(epoch, 0.0)
+        if obs.quality is not None and raw > 0:
+            self._quality_ratios.append(float(obs.quality) / raw)
         alpha = max(obs.server_times.values(), default=0.0)
         prev = self.records[-1] if self.records else None
         idle = abs(obs.dd_time_s - prev.alpha_s) if (prev is not None and self.config.pipelined) else 0.0
@@ -398,9 +624,24 @@ class Controller:
             plan_solve=plan.solve,
             assign_solve=asg.solve,
             overflow=asg.overflow,
+            predicted_times=dict(asg.predicted_times),
+            time_correction=dict(asg.time_correction),
+            owed_quality=plan.owed_quality,
+            quality_floor=plan.quality_floor,
         )
         self.records.append(rec)
         return rec
+
+    def _observe_times(self, plan: Plan, asg: Assignment, obs: Observation) -> None:
+        """One observed/predicted ratio per server that had work, against the *uncorrected* C_k (Eq. 2),
+        so the correction estimates the model's bias and does not compound."""
+        for n, t in obs.server_times.items():
+            xk = asg.x.get(n, 0)
+            if n not in self.servers or xk <= 0 or not (t > 0 and math.isfinite(t)):
+                continue
+            base = float(self.servers[n].batch_time(xk, plan.r))
+            if base > 0:
+                self._time_ratios[n].append(t / base)
 
     def _refit(self, epoch: int, plan: Plan, obs: Observation) -> tuple[str, str]:
         if not self.config.pipelined or not self.config.refit:  # Seq.V profiles instead
@@ -425,3 +666,38 @@ class Controller:
     def to_dicts(self) -> list[dict]:
         """The records as plain dicts (JSON-able)."""
         return [asdict(r) for r in self.records]
+
+    def epoch_time_errors(self) -> list[float]:
+        """|predicted max_k C_k - observed alpha| / observed alpha per observed epoch with work."""
+        return [
+            abs(r.Z_assigned - r.alpha_s) / r.alpha_s
+            for r in self.records
+            if r.n_selected > 0 and r.alpha_s > 0
+        ]
+
+    def summary(self) -> dict[str, Any]:
+        """The session in one JSON-able dict (the flow copies it into its report)."""
+        c = self.config
+        errs = self.epoch_time_errors()
+        q = self.long_term_quality() if self.records else None
+        return {
+            "strategy": c.strategy,
+            "method": c.method,
+            "A": c.A,
+            "V": c.V,
+            "horizon": bool(c.horizon and self.total_tasks is not None),
+            "total_tasks": self.total_tasks,
+            "epochs": len(self.records),
+            "tasks_covered": sum(r.window_size for r in self.records),
+            "tasks_executed": sum(r.n_selected for r in self.records),
+            "long_term_quality": q,
+            "abs_quality_gap": None if q is None else abs(q - c.A),
+            "converged_epoch": converged_epoch(self.records, c.A),
+            "reachable": self.reachable,
+            "max_expected_quality": self.max_expected_quality(),
+            "warnings": list(self.warnings),
+            "solver_wins": dict(self.solver_wins),
+            "epoch_time_prediction_median_rel_error": float(statistics.median(errs)) if errs else None,
+            "time_correction": self.time_correction,
+            "quality_correction": self.quality_correction,
+        }

@@ -12,7 +12,15 @@ import math
 from gekko import GEKKO
 
 from .curves import quality_factor, quality_vs_ratio
-from .optimizer import Decision, P3Problem, P4Problem, batch_times, p3_objective, selected_range
+from .optimizer import (
+    Decision,
+    P3Problem,
+    P4Problem,
+    batch_times,
+    effective_floor,
+    p3_objective,
+    selected_range,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -37,12 +45,16 @@ def _model() -> GEKKO:
 def _server_terms(m: GEKKO, p: P3Problem | P4Problem, r, x0: dict[str, int] | None):
     xs, Z = [], m.Var(value=1.0, lb=0.0)
     for s in p.servers:
+        # P3: x_k over 0..X with Eq. 2 extrapolated beyond x_max (no server cap, see optimizer.py);
+        # P4: x_k <= x_max
+        ub = max(p.max_selected, 1) if isinstance(p, P3Problem) else s.x_max
         v0 = s.x_opt if x0 is None else x0.get(s.name, s.x_opt)
-        x = m.Var(value=v0, lb=0, ub=s.x_max, integer=True)
+        v0 = min(max(int(v0), 0), ub)
+        x = m.Var(value=v0, lb=0, ub=ub, integer=True)
         y = m.Var(value=1 if v0 > 0 else 0, lb=0, ub=1, integer=True)  # server in use
         h1, h2, h3 = s.h
         g1, g2, g3 = s.g
-        m.Equation(x <= s.x_max * y)
+        m.Equation(x <= ub * y)
         m.Equation(x >= y)
         # P_k with its constant g3 switched by y: C_k(0, r) = 0 for an idle server, and y enters
         # linearly (a tighter relaxation for APOPT's branch and bound than y * C_k).
@@ -85,6 +97,9 @@ def solve_p3(p: P3Problem, start: Decision | None = None) -> dict:
         m.Equation(total >= 1)
         m.Equation(total <= p.max_selected)
         a = (j1 * m.exp(-j2 * d) + j3) * (fc - fa * m.exp(-fb * r))
+        floor = effective_floor(p)
+        if floor is not None:
+            m.Equation(a >= floor)  # the controller's horizon-aware floor (models/README.md)
         m.Minimize(p.V * Z - p.Q * (a - p.A) * p.window)
         ok, msg = _run(m)
         if not ok:

@@ -2,17 +2,23 @@
 
 P3:  min_{d, r, x, Z}  V Z - Q (A(d) F(r) - A) X          (P2's objective; P3 drops the constant Q A X)
      s.t. sum_k x_k = S(d) X  (C1),  r_min <= r <= r_max (C2),  d_min <= d <= d_max (C3),
-          Z >= C_k(x_k, r),  0 <= x_k <= x_k^MAX integer,  1 <= sum_k x_k <= min(X, cap)
+          Z >= C_k(x_k, r),  0 <= x_k <= X integer,  1 <= sum_k x_k <= X (or `cap`)
+          [A(d) F(r) >= quality_floor]   (ours, optional: the controller's horizon-aware floor)
 P4:  min_{x, Z}  V Z   s.t. sum_k x_k = |I_DD|,  Z >= C_k(x_k, r),  0 <= x_k <= x_k^MAX integer
 
+P3 has no server cap, as in the paper: |I_DD| <= sum_k x_k^MAX is the DD's stop rule (Sections 4.1, 5.3),
+applied when the DD runs, and P4 assigns what it selected within x_k^MAX. So in P3 x_k ranges over 0..X
+and C_k(x, r) is the fitted quadratic of Eq. 2 extrapolated beyond x_k^MAX (an expected count only).
 An idle server (x_k = 0) takes no time: C_k(0, r) = 0 (P_k(0) = g3 would charge a setup time for no work).
 
 Methods (`METHODS`):
 - "gekko": GEKKO(remote=False) with APOPT and integer x, as the paper; a binary per server marks use.
 - "exact": exact in d and x and to ~1e-6 in r. For a selected count n the constraint C1 fixes d = S^-1(n/X)
   (S strictly decreasing), so P3 is enumerated over n; the min-max assignment of n tasks at ratio r is exact:
-  the optimal Z is the smallest breakpoint C_k(x, r) at which the servers' largest feasible x_k cover n
-  (exact for C_k increasing in x). r is searched on a 0.001 grid and refined by a bounded scalar search.
+  with every C_k non-decreasing in x, the optimal Z for n tasks is the n-th smallest value of the union
+  {C_k(x, r): k, x >= 1} (an assignment is a prefix per server; the n smallest values form one), so one
+  sort per ratio gives Z*(n, r) for every n. r is searched on a 0.001 grid (plus, with a quality floor,
+  the floor's exact boundary ratio per n) and refined by a bounded scalar search.
 """
 
 from __future__ import annotations
@@ -53,7 +59,8 @@ class P3Problem:
     f: Weights
     d_bounds: tuple[float, float]
     r_bounds: tuple[float, float]
-    cap: int | None = None  # extra limit on sum x (e.g. the DD's |I_DD| <= sum x_max)
+    cap: int | None = None  # optional extra limit on sum x (the controller passes none: see the docstring)
+    quality_floor: float | None = None  # A(d) F(r) >= floor; clamped to what the problem can reach
 
     def __post_init__(self) -> None:
         if not self.servers:
@@ -67,8 +74,8 @@ class P3Problem:
 
     @property
     def max_selected(self) -> int:
-        m = min(self.window, sum(s.x_max for s in self.servers))
-        return m if self.cap is None else min(m, self.cap)
+        """Largest sum x: the window (C1 with S <= 1), or `cap` when given. No server cap (paper's P3)."""
+        return self.window if self.cap is None else min(self.window, self.cap)
 
 
 @dataclass(frozen=True)
@@ -154,9 +161,12 @@ def selected_range(p: P3Problem) -> tuple[int, int]:
 
 
 def threshold_for_count(p: P3Problem, n: int) -> float:
-    """The d with S(d) X = n (C1), within d_bounds; d_min when S does not depend on d."""
+    """The smallest d with S(d) X = n (C1), within d_bounds; d_min when S does not depend on d.
+
+    n = X: S is clipped at 1, so every d up to S^-1(1) selects the whole window; the smallest (d_min) has
+    the best A(d) at the same cost."""
     w1, w2, _ = p.w
-    if w1 <= 0 or w2 <= 0:
+    if w1 <= 0 or w2 <= 0 or n >= p.window:
         return p.d_bounds[0]
     d = threshold_for_share(n / p.window, p.w)
     return float(min(max(d, p.d_bounds[0]), p.d_bounds[1]))
@@ -165,43 +175,56 @@ def threshold_for_count(p: P3Problem, n: int) -> float:
 # ---------------------------------------------------------------- exact
 
 
-def _time_table(servers: tuple[ServerModel, ...], r: np.ndarray) -> np.ndarray:
-    """C[k, x-1, i] = C_k(x, r_i) for x = 1..max x_max, inf beyond x_k^MAX, made non-decreasing in x."""
-    xm = max(s.x_max for s in servers)
-    C = np.full((len(servers), xm, len(r)), np.inf)
+def _time_table(servers: tuple[ServerModel, ...], r: np.ndarray, n_max: int, extrapolate: bool) -> np.ndarray:
+    """C[k, x-1, i] = C_k(x, r_i) for x = 1..n_max; inf beyond x_k^MAX unless `extrapolate` (P3: the
+    fitted Eq. 2 beyond x_max); made non-decreasing in x.
+
+    Eq. 2 is separable, C_k(x, r) = O_k(r) / O_k(1) * P_k(x): the table is an outer product."""
+    m_all = max(n_max, 1)
+    C = np.full((len(servers), m_all, len(r)), np.inf)
     for k, s in enumerate(servers):
-        xs = np.arange(1, s.x_max + 1, dtype=float)[:, None]
-        C[k, : s.x_max] = s.batch_time(xs, r[None, :])
-    return np.maximum.accumulate(C, axis=1)
+        m = m_all if extrapolate else min(s.x_max, m_all)
+        o = s.single_time(r) / s.norm
+        P = s.batch_time_full(np.arange(1, m + 1, dtype=float))
+        if np.all(o > 0):
+            C[k, :m] = np.maximum.accumulate(P)[:, None] * o[None, :]
+        else:  # O_k(r) <= 0 somewhere (a bad fit): no separable shortcut
+            C[k, :m] = np.maximum.accumulate(P[:, None] * o[None, :], axis=0)
+    return C
 
 
-def minmax_z(servers: tuple[ServerModel, ...], r: np.ndarray, n_max: int) -> np.ndarray:
-    """Z*[n, i]: least max_k C_k(x_k, r_i) over integer assignments of n = 0..n_max tasks (inf: none)."""
-    C = _time_table(servers, r)  # (K, xm, R)
+def minmax_z(
+    servers: tuple[ServerModel, ...], r: np.ndarray, n_max: int, extrapolate: bool = False
+) -> np.ndarray:
+    """Z*[n, i]: least max_k C_k(x_k, r_i) over integer assignments of n = 0..n_max tasks (inf: none).
+
+    Z*(n) is the n-th smallest of all C_k(x, r), x >= 1 (see the module docstring): one sort per ratio.
+    x_k <= x_k^MAX unless `extrapolate`."""
+    r = np.asarray(r, dtype=float)
+    C = _time_table(servers, r, n_max, extrapolate)  # (K, n_max, R)
     K, xm, R = C.shape
-    cand = np.sort(C.reshape(K * xm, R).T, axis=1)  # (R, M) breakpoints
-    # coverage[i, m] = sum_k #{x: C[k, x, i] <= cand[i, m]} = servers' largest feasible x_k summed
-    cover = (C.transpose(2, 0, 1)[:, None, :, :] <= cand[:, :, None, None]).sum(axis=(2, 3))
+    # rows contiguous; each row is K sorted runs, which the stable (merge) sort merges in O(n log K)
+    srt = np.sort(C.transpose(2, 0, 1).reshape(R, K * xm), axis=1, kind="stable")
     Z = np.full((n_max + 1, R), np.inf)
     Z[0] = 0.0
-    for n in range(1, n_max + 1):
-        ok = cover >= n
-        has = ok.any(axis=1)
-        idx = np.argmax(ok, axis=1)
-        Z[n, has] = cand[np.arange(R), idx][has]
+    m = min(n_max, K * xm)
+    Z[1 : m + 1] = srt[:, :m].T
     return Z
 
 
-def assign_at(servers: tuple[ServerModel, ...], n: int, r: float) -> tuple[dict[str, int], float]:
-    """The exact min-max assignment of n tasks at ratio r: (x per server, Z)."""
+def assign_at(
+    servers: tuple[ServerModel, ...], n: int, r: float, extrapolate: bool = False
+) -> tuple[dict[str, int], float]:
+    """The exact min-max assignment of n tasks at ratio r: (x per server, Z); x_k <= x_k^MAX unless
+    `extrapolate` (P3's expected assignment)."""
     if n == 0:
         return {s.name: 0 for s in servers}, 0.0
-    Z = float(minmax_z(servers, np.array([r]), n)[n, 0])
+    Z = float(minmax_z(servers, np.array([r]), n, extrapolate)[n, 0])
     if not math.isfinite(Z):
         raise ValueError(f"{n=} tasks do not fit servers with x_max {[s.x_max for s in servers]}")
     x = {}
     for s in servers:
-        times = s.batch_time(np.arange(1, s.x_max + 1), r)
+        times = s.batch_time(np.arange(1, (n if extrapolate else min(n, s.x_max)) + 1), r)
         ok = np.nonzero(np.maximum.accumulate(times) <= Z * (1 + 1e-12))[0]
         x[s.name] = int(ok[-1] + 1) if ok.size else 0
     # Remove the surplus from the server that finishes last: Z never grows.
@@ -222,33 +245,119 @@ def _infeasible(msg: str) -> dict:
     return dict(decision=None, objective=math.inf, success=False, status="infeasible", message=msg)
 
 
-def _exact_p3(p: P3Problem) -> dict:
+def reachable_quality(p: P3Problem) -> float:
+    """The best expected quality A(d(n)) F(r) P3 can plan for window X (n over the feasible counts)."""
     n_lo, n_hi = selected_range(p)
     if n_lo > n_hi:
-        return _infeasible(f"C1 needs {n_lo}..{n_hi} selected tasks for window {p.window}: none fits")
+        return -math.inf
+    d = np.array([threshold_for_count(p, n) for n in range(n_lo, n_hi + 1)])
+    fr = quality_vs_ratio(np.linspace(p.r_bounds[0], p.r_bounds[1], 76), p.f)
+    return float(np.max(quality_factor(d, p.j)) * np.max(fr))
+
+
+def effective_floor(p: P3Problem) -> float | None:
+    """The quality floor in force: p.quality_floor clamped to reachable_quality(p) (never infeasible)."""
+    if p.quality_floor is None:
+        return None
+    return float(min(p.quality_floor, reachable_quality(p) - 1e-9))
+
+
+def _ratio_for_quality(p: P3Problem, target: np.ndarray) -> np.ndarray:
+    """Smallest r with F(r) >= target (F increasing: a, b > 0); r_min when F(r_min) >= target, nan when
+    F(r_max) < target."""
+    fa, fb, fc = p.f
+    lo, hi = p.r_bounds
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = -np.log((fc - target) / fa) / fb
+    r = np.maximum(np.where(fc - target <= 0, np.inf, r), lo)  # inf: F never reaches the target
+    return np.where(r <= hi * (1 + 1e-12), np.minimum(r, hi), np.nan)
+
+
+def _exact_p3(p: P3Problem) -> dict:
+    n_lo, n_hi = selected_range(p)
+    relaxed = ""
+    if n_lo > n_hi:
+        if p.cap is not None and n_lo > p.cap:
+            return _infeasible(f"C1 needs {n_lo}..{n_hi} selected tasks for window {p.window}: none fits")
+        # S flat in d: no integer n lies in [S(d_max) X, S(d_min) X]; take the nearest integer
+        n_lo = n_hi = max(1, min(p.max_selected, round(float(selected_share(p.d_bounds[0], p.w)) * p.window)))
+        relaxed = ", C1 relaxed to the nearest integer"
     lo, hi = p.r_bounds
     r = np.linspace(lo, hi, max(2, math.ceil((hi - lo) / 1e-3) + 1))
-    Zt = minmax_z(p.servers, r, n_hi)
     ns = np.arange(n_lo, n_hi + 1)
     d = np.array([threshold_for_count(p, int(n)) for n in ns])
-    a = quality_factor(d, p.j)[:, None] * quality_vs_ratio(r, p.f)[None, :]
-    obj = p.V * Zt[n_lo : n_hi + 1] - p.Q * (a - p.A) * p.window
+    qa = quality_factor(d, p.j)
+    floor = effective_floor(p)
+
+    def grid(rr: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """P3's objective on ns[rows] x rr (inf where the floor is not met)."""
+        top = int(ns[rows].max())
+        Zt = minmax_z(p.servers, rr, top, extrapolate=True)[ns[rows]]
+        a = qa[rows, None] * quality_vs_ratio(rr, p.f)[None, :]
+        o = p.V * Zt - p.Q * (a - p.A) * p.window
+        return o if floor is None else np.where(a >= floor, o, np.inf)
+
+    # Branch and bound over (n, ratio cell) on a coarse sub-grid rc = r[::10] (exact: bounds, no
+    # heuristic). With every O_k increasing in r, Z*(n, r) is non-decreasing in r, so on a cell
+    # [rc_i, rc_i+1]: objective >= V Z*(n, rc_i) - Q (A(d) F(rc_i+1) - A) X. The incumbent is the best
+    # objective on the coarse points; only (n, cell) pairs whose bound beats it are evaluated finely.
+    step = 10
+    rc = r[::step]
+    obj = np.full((len(ns), len(r)), np.inf)
+    every = np.arange(len(ns))
+    mono = all(np.all(np.diff(s.single_time(r)) > 0) and float(s.single_time(lo)) > 0 for s in p.servers)
+    oc = grid(rc, every)
+    inc = float(np.min(oc))
+    if mono and math.isfinite(inc) and len(rc) >= 2:
+        Zc = minmax_z(p.servers, rc, n_hi, extrapolate=True)[ns]
+        lb = p.V * Zc[:, :-1] - p.Q * (qa[:, None] * quality_vs_ratio(rc[1:], p.f)[None, :] - p.A) * p.window
+        live = lb <= inc + 1e-9 * max(1.0, abs(inc))  # (n, cell)
+        keep = every[live.any(axis=1)]
+        cells = np.nonzero(live[keep].any(axis=0))[0]
+        cols = np.unique(
+            np.concatenate([np.arange(i * step, min((i + 1) * step, len(r) - 1) + 1) for i in cells])
+        )
+        sub = grid(r[cols], keep)
+        cell_of = np.minimum(cols // step, len(rc) - 2)
+        sub = np.where(live[keep][:, cell_of], sub, np.inf)
+        obj[np.ix_(keep, cols)] = sub
+        obj[:, ::step] = np.minimum(obj[:, ::step], oc)
+    else:
+        keep = every
+        obj = grid(r, every)
+    r_floor = None
+    if floor is not None:
+        # the floor's boundary ratio per n (A(d) F(r) = floor) lies between grid points: evaluate it too
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r_floor = _ratio_for_quality(p, floor / np.maximum(qa, 1e-12))
     i_n, i_r = (int(v) for v in np.unravel_index(int(np.argmin(obj)), obj.shape))
-    n, dn = int(ns[i_n]), float(d[i_n])
-    best_r, best = float(r[i_r]), float(obj[i_n, i_r])
+    best_n, best_r, best = int(ns[i_n]), float(r[i_r]), float(obj[i_n, i_r])
+    if r_floor is not None:
+        kb = keep[np.isfinite(r_floor[keep])]
+        if kb.size:
+            rb = r_floor[kb]
+            Zb = minmax_z(p.servers, rb, int(ns[kb].max()), extrapolate=True)[ns[kb], np.arange(kb.size)]
+            ob = p.V * Zb - p.Q * (qa[kb] * quality_vs_ratio(rb, p.f) - p.A) * p.window
+            k = int(np.argmin(ob))
+            if ob[k] < best:
+                i_n = int(kb[k])
+                best_n, best_r, best = int(ns[i_n]), float(rb[k]), float(ob[k])
+                i_r = int(np.searchsorted(r, best_r))
+    n, dn = best_n, float(d[i_n])
+    r_lo = lo if r_floor is None or not np.isfinite(r_floor[i_n]) else float(r_floor[i_n])
 
     def f(rr: float) -> float:
-        return p3_objective(p, dn, rr, float(minmax_z(p.servers, np.array([rr]), n)[n, 0]))
+        if floor is not None and float(quality_factor(dn, p.j) * quality_vs_ratio(rr, p.f)) < floor:
+            return math.inf
+        return p3_objective(p, dn, rr, float(minmax_z(p.servers, np.array([rr]), n, True)[n, 0]))
 
-    res = minimize_scalar(
-        f,
-        bounds=(float(r[max(i_r - 1, 0)]), float(r[min(i_r + 1, len(r) - 1)])),
-        method="bounded",
-        options={"xatol": 1e-7},
-    )
-    if res.success and res.fun < best:
-        best_r, best = float(res.x), float(res.fun)
-    x, Z = assign_at(p.servers, n, best_r)
+    a_lo = max(float(r[max(i_r - 1, 0)]), r_lo)
+    a_hi = float(r[min(i_r + 1, len(r) - 1)])
+    if a_hi > a_lo:
+        res = minimize_scalar(f, bounds=(a_lo, a_hi), method="bounded", options={"xatol": 1e-7})
+        if res.success and res.fun < best:
+            best_r, best = float(res.x), float(res.fun)
+    x, Z = assign_at(p.servers, n, best_r, extrapolate=True)
     aq = float(quality_factor(dn, p.j) * quality_vs_ratio(best_r, p.f))
     dec = Decision(r=best_r, x=x, Z=Z, n_selected=n, d=dn, expected_quality=aq)
     return dict(
@@ -256,5 +365,7 @@ def _exact_p3(p: P3Problem) -> dict:
         objective=p3_objective(p, dn, best_r, Z),
         success=True,
         status="optimal",
-        message=f"exact over n={n_lo}..{n_hi}, {len(r)} ratios",
+        message=f"exact over n={n_lo}..{n_hi} ({len(keep)} not pruned), {len(r)} ratios"
+        + relaxed
+        + ("" if floor is None else f", quality floor {floor:.4f}"),
     )

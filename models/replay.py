@@ -225,6 +225,8 @@ def _controlled(
             X = None
             if cfg.strategy == "arbitrary":  # the DD scans until the servers finish: beta = alpha
                 X = max(1, math.floor(max(alpha, cfg.beta_min_s) * wl.b + 1e-9))
+                if ctrl.window_cap is not None:  # the controller's horizon cap (short sessions)
+                    X = min(X, ctrl.window_cap)
             nxt, state = _dd(wl, ctrl, cur.epoch + 1, pos, X, state, cap)
             pos += nxt.covered
         step, idle_srv, idle_dd = pipeline_step(alpha, nxt.beta) if nxt else (alpha, 0.0, 0.0)

@@ -123,5 +123,10 @@ def test_controller_converges_on_the_testbed_profile():
 def test_controller_with_gekko_drives_a_short_replay():
     wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], PF["servers"], b=PF["b"], n_tasks=200, seed=2)
     res = replay(wl, "fixed", ControllerConfig(A=0.85, V=3.0, method="gekko"))
-    assert res.epochs == 4 and sum(r["window_size"] for r in res.records) == 200
+    # the horizon caps windows at ceil(200 / horizon_epochs = 8) = 25 tasks: 8 windows, not 4 of 50
+    assert res.epochs == 8 and sum(r["window_size"] for r in res.records) == 200
     assert all(r["plan_solve"]["method"] in ("gekko", "exact") for r in res.records)
+    for r in res.records:  # both solvers ran; the used one is the winner's
+        ps = r["plan_solve"]
+        assert ps["winner"] in ("gekko", "exact", "tie") and ps["objective_exact"] is not None
+        assert ps["method"] == ("exact" if ps["winner"] == "exact" else "gekko")

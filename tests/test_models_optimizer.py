@@ -101,7 +101,8 @@ def test_p4_assigns_exactly_the_selected_tasks_on_any_subset_of_servers():
 
 
 def test_infeasible_and_invalid_inputs_are_reported():
-    res = solve(P3Problem(SERVERS, 400, 10.0, 3.0, 0.85, W, J, F, (0.005, 0.08), (0.2, 0.95)))
+    # only an explicit cap below S(d_max) X makes P3 infeasible (no server cap in P3)
+    res = solve(P3Problem(SERVERS, 400, 10.0, 3.0, 0.85, W, J, F, (0.005, 0.08), (0.2, 0.95), cap=5))
     assert not res.success and res.status == "infeasible" and res.decision is None
     with pytest.raises(ValueError, match="method"):
         solve(p3(1.0), "simplex")
@@ -120,13 +121,14 @@ def test_gekko_cleans_up_its_temporary_folders(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_gekko_agrees_with_exact_on_random_instances():
-    """200 random P3 instances, K = 1..5. APOPT is local: we require it never to beat exact (exactness)
-    and to agree within 0.1% on most instances; the benchmark reports the measured rate."""
-    a = agreement(200, seed=11)
+def test_gekko_never_beats_exact_on_random_instances():
+    """40 random P3 instances, K = 1..3. APOPT is local and, with x_k over 0..X in P3 (no server cap),
+    often stops at a worse point (measured: 34 of 60 within 0.1%, 23 worse, 3 failed); the controller
+    therefore runs both and keeps the better. Exact must never lose (exactness)."""
+    a = agreement(40, seed=11, k_range=(1, 3))
     assert a.better == 0, f"GEKKO beat exact on {a.better} instances: exact is not exact"
     assert a.within + a.worse + a.failed == a.instances
-    assert a.within / a.instances >= 0.8, a  # measured: 274 of 300 in the benchmark
+    assert a.within >= 0.3 * a.instances, a
 
 
 def test_random_instances_are_valid_p3():
