@@ -52,19 +52,22 @@ def _warm_cluster(inventory: Path | None, prefect_api_url: str, console: Any) ->
 def _profile_box(address: str, inventory: Path | None, manifest: Path, out: Path, console: Any) -> None:
     """The servers' O_k(r) and P_k(x) measured on this box's real workers once (Sec. 4.3), so that every
     session after it reuses the cached profile; printed, not hidden in one strategy's time."""
-    try:
-        from edgerecon.cluster.server_profiles import ensure_server_profiles
-    except ImportError:
-        return
     from distributed import Client
     from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.cluster.server_profiles import ensure_server_profiles
 
     inv = load_inventory(inventory)
     with Client(address, security=inv.security(), timeout="30s") as client:
         _, rec = ensure_server_profiles(client, inv, str(manifest), str(out / "run"), preset="fast",
                                         backend="auto")
-    how = "reused from the cache" if rec.get("cached") else f"measured in {rec.get('profiling_s', 0):.1f} s"
-    console.print(f"server profiles O_k(r), P_k(x): {how}")
+    parts = []
+    if rec.get("measured"):
+        parts.append(f"measured {', '.join(rec['measured'])} on their workers in {rec['profiling_s']:.1f} s")
+    if rec.get("cached"):
+        parts.append(f"reused {', '.join(rec['cached'])} from {rec.get('cache_dir')}")
+    if rec.get("failed"):
+        parts.append(f"[red]kept the inventory's profile of {', '.join(rec['failed'])}[/red]")
+    console.print(f"server profiles O_k(r), P_k(x) (Sec. 4.3): {'; '.join(parts)}")
 
 
 def default_out(session: Path, kind: str = "run") -> Path:

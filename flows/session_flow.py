@@ -192,33 +192,29 @@ def session_flow(
 
 def resolve_references(sess: Any, out_dir: Path, references: str | None, *, preset: str | None,
                        backend: str) -> Path | None:
-    """The golden-reference folder of this run, or None when the session's own references (rendered
-    exact geometry, or a manifest's) are used or there are none. A gold folder made with another
-    reconstruction configuration than this run's is refused with the project's error."""
+    """The golden-reference folder of this run (``references``, else the session's own, else the gold
+    folder `edgerecon gold` wrote beside ``out``: ``tasks.quality.find_reference``), or None when the
+    session's rendered exact geometry is the reference or there is none. A gold folder made with another
+    reconstruction configuration or for another session is refused (``ReferenceMismatch``, naming both
+    configurations and the command that rebuilds it)."""
+    from edgerecon.tasks.quality import check_reference, find_reference
+    from edgerecon.tasks.reconstruct import preset_config
+
     if sess.reference is not None and sess.reference.kind == "rendered" and references is None:
         return None
-    try:
-        from edgerecon.tasks.quality import check_reference, find_reference
-    except ImportError:  # older tasks room: only an explicit folder
-        return Path(references).resolve() if references else None
-    found = find_reference(sess, out_dir, references)
+    found = find_reference(sess, out_dir, explicit=references)
     if found is None:
         return None
-    from edgerecon.tasks.reconstruct import RECON_PRESETS, ReconConfig
-
-    config = RECON_PRESETS[preset] if preset else ReconConfig()
-    check_reference(found, config.key(), sess)
-    return Path(found)
+    info = check_reference(found, preset_config(preset).key(), sess)
+    return None if info.kind == "rendered" else Path(found)
 
 
 def measured_servers(client: Any, inv: Inventory, session_path: str, out_dir: Path, *, preset: str | None,
                      backend: str) -> tuple[Inventory, dict[str, Any] | None]:
     """The inventory with each server's O_k(r) and P_k(x) measured on its real worker (Sec. 4.3), from
     the per-box cache when this box, inventory, configuration and task size were profiled before."""
-    try:
-        from edgerecon.cluster.server_profiles import ensure_server_profiles
-    except ImportError:
-        return inv, None
+    from edgerecon.cluster.server_profiles import ensure_server_profiles
+
     return ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset, backend=backend)
 
 

@@ -463,12 +463,18 @@ def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[flo
     masks = None
     bg_xyz = bg_bgr = None
     if config.foreground == "split":
-        from .static_background import background_cloud, background_depth_range, foreground_masks
+        from .static_background import (
+            background_cloud,
+            background_depth_range,
+            background_ratio,
+            foreground_masks,
+        )
 
         # The background's depth range comes from the session and the config only (never from this task's
         # sparse points): the cached background must not depend on which task happened to build it.
         bg_range = background_depth_range(session, config)
-        bg_xyz, bg_bgr, bg_info = background_cloud(session, task.r, bg_range, config, out_dir)
+        bg_xyz, bg_bgr, bg_info = background_cloud(session, background_ratio(task.r), bg_range, config,
+                                                   out_dir)
         masks = foreground_masks(session, task, config, out_dir)
         details["background"] = bg_info
         details["foreground_share"] = float(np.mean([m.mean() for m in masks.values()]))

@@ -39,6 +39,16 @@ def _unique() -> str:
     return f"{os.getpid()}.{threading.get_ident()}.{uuid.uuid4().hex[:8]}"
 
 CACHE_VERSION = 3  # bump when what the cache holds changes
+# The static background is built at the smallest of these ratios at or above a task's r and serves every
+# task up to it: the controller picks r per epoch from a continuum, and one background build per distinct
+# r (each a full stereo pass over the room) would cost the adaptive strategies far more than a fixed r.
+# The background is static, so a finer one is only better; the task's own pixels stay at its r.
+BACKGROUND_LADDER = (0.25, 0.5, 0.75, 1.0)
+
+
+def background_ratio(r: float) -> float:
+    """The ladder ratio whose background serves a task at ratio r (BACKGROUND_LADDER)."""
+    return next((x for x in BACKGROUND_LADDER if x >= float(r) - 1e-9), 1.0)
 FRAMES_INFO = "frames.json"
 
 
@@ -160,13 +170,16 @@ def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
     """Per camera, the pixels whose colour differs from the background by more than
     `config.foreground_threshold` grey levels (in any channel), opened to drop noise and dilated by
     `config.foreground_dilate * r` pixels. Returns bool masks keyed by camera id."""
-    bg = background_frames(session, task.r, config, out_dir)
+    bg = background_frames(session, background_ratio(task.r), config, out_dir)
     k = max(1, round(config.foreground_dilate * task.r))
     dilate = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
     opener = np.ones((3, 3), np.uint8)
     masks = {}
     for cid, img in task.images.items():
-        diff = cv2.absdiff(img, bg[cid])
+        ref = bg[cid]
+        if ref.shape[:2] != img.shape[:2]:  # the ladder's background, brought to this task's size
+            ref = cv2.resize(ref, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_AREA)
+        diff = cv2.absdiff(img, ref)
         diff = diff.max(axis=2) if diff.ndim == 3 else diff
         m = (diff > config.foreground_threshold).astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener)

@@ -257,3 +257,24 @@ def test_cuda_workspace_is_prepared_on_cpu(middlebury, tmp_path):
     assert sorted(p.name for p in (mvs / "images").iterdir()) == [f"cam{i:02d}.png" for i in TEMPLE_VIEWS[:3]]
     cfg = (mvs / "stereo" / "patch-match.cfg").read_text().splitlines()
     assert cfg[0] == "cam05.png" and cfg[1] == "cam06.png, cam07.png"
+
+
+def test_tasks_at_ratios_of_one_ladder_step_share_one_background(tmp_path):
+    """The controller moves r every epoch; the static background is built once per ladder step (the
+    smallest ladder ratio at or above r) instead of once per distinct r."""
+    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.static_background import BACKGROUND_LADDER, background_ratio
+
+    assert [background_ratio(r) for r in (0.2, 0.25, 0.3, 0.5, 0.51, 0.99, 1.0)] == \
+        [0.25, 0.25, 0.5, 0.5, 0.75, 1.0, 1.0]
+    assert list(BACKGROUND_LADDER) == sorted(BACKGROUND_LADDER) and BACKGROUND_LADDER[-1] == 1.0
+    manifest = render_session("walk", tmp_path / "s", cameras=3, timestamps=12, width=320, height=180,
+                              fps=5.0)
+    session = CaptureSession.open(manifest)
+    cfg = ReconConfig(sparse=False, foreground="split")
+    a = reconstruct_task(session, 3, 0.3, tmp_path / "out", backend="cpu", config=cfg)
+    b = reconstruct_task(session, 4, 0.45, tmp_path / "out", backend="cpu", config=cfg)
+    assert a.status == b.status == "ok", (a.reason, b.reason)
+    assert a.details["background"]["cached"] is False
+    assert b.details["background"]["cached"] is True  # r = 0.45 reuses r = 0.3's (both on step 0.5)
+    assert 0.0 < b.details["foreground_share"] < 0.5
