@@ -87,7 +87,9 @@ def _row(strategy: str, A: float, V: float, rs: list) -> dict[str, Any]:
         "epochs": _mean(rs, "epochs"),
         "seeds": len(rs),
         "per_seed_time_s": [r.total_time_s for r in rs],
-        "converged_epoch_per_seed": [converged_epoch(r.records, A) if r.records else None for r in rs],
+        "converged_epoch_per_seed": [
+            converged_epoch(r.records, A) if strategy in CONTROLLED else None for r in rs
+        ],
         "paper": None
         if paper is None
         else dict(zip(("total_time_s", "executed_tasks", "mean_r", "abs_quality_gap"), paper, strict=True)),

@@ -71,6 +71,7 @@ class ControllerConfig:
     # ... and the windows cover at most ceil(N / horizon_epochs) tasks, so a short session has epochs
     # whose observations still reach later plans (with pipelining, plan t+2 sees observe t)
     horizon_epochs: int = 8
+    horizon_min_window: int = 5  # ... but never below this many tasks (tiny sessions stay few epochs)
     # Online bias correction of the quality model: A(d) times the median observed / predicted quality
     # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
     quality_correction: bool = False
@@ -288,11 +289,12 @@ class Controller:
 
     @property
     def window_cap(self) -> int | None:
-        """Horizon: the most tasks one window covers, ceil(N / horizon_epochs); None when off."""
+        """Horizon: the most tasks one window covers, max(horizon_min_window, ceil(N / horizon_epochs));
+        None when off."""
         c = self.config
         if not c.horizon or self.total_tasks is None:
             return None
-        return max(1, math.ceil(self.total_tasks / c.horizon_epochs))
+        return max(1, c.horizon_min_window, math.ceil(self.total_tasks / c.horizon_epochs))
 
     @property
     def reachable(self) -> bool:
