@@ -1,7 +1,7 @@
 """Deterministic renderer of demo capture sessions (issue 2 §3).
 
 `render_session(scenario, out_dir)` writes a complete session folder that `CaptureSession.open`
-reads: `session.toml` (cameras inline), `frames/<cam>/<ts:06d>.png` and `gt/<ts:06d>.ply`, the exact
+reads: `session.toml` (cameras inline), `frames/<cam>/<ts:06d>.bmp` and `gt/<ts:06d>.ply`, the exact
 visible geometry of each timestamp (the union of every camera's ray hits, with colour),
 plus `render.json` recording the parameters so a second call with the same ones does nothing.
 
@@ -9,6 +9,12 @@ Every pixel is a ray cast through its centre with open3d's `RaycastingScene` (CP
 triangle meshes (tasks/render_scene.py), coloured by procedural, view-independent texture and
 Lambertian shading (tasks/render_texture.py). The static room is cast once per camera; each
 timestamp only re-casts the pixels inside the actors' projected bounding box.
+
+Frames are written as uncompressed BMP by default: lossless, and at 640x360 it decodes in ~1 ms where
+PNG takes 12-30 ms (OpenCV's decoder), which the DD (5 gray frames per task) and every reconstruction
+pay on each read. It is 0.69 MB a frame at 640x360 (PNG: 0.42 MB); `frame_format="png"` writes PNG.
+Sessions rendered as PNG by older versions still read: the manifest names the frame folders and
+`ImageFolderSource` reads any image suffix.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from .render_texture import Texture, shade, to_bgr8
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "FRAME_FORMATS",
     "SCENARIOS",
     "Hits",
     "RenderParams",
@@ -45,6 +52,8 @@ __all__ = [
 ]
 
 RENDERER_VERSION = 7
+FRAME_FORMATS = {"bmp": ".bmp", "png": ".png"}  # frame_format -> file suffix; both lossless
+DEFAULT_FRAME_FORMAT = "bmp"
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
@@ -73,6 +82,7 @@ class RenderParams:
     seed: int = 0
     spacing_deg: float = 20.0
     gt_voxel: float = MIN_AUTO_GT_VOXEL
+    frame_format: str = DEFAULT_FRAME_FORMAT
     version: int = RENDERER_VERSION
 
     def check(self) -> None:
@@ -89,6 +99,8 @@ class RenderParams:
             raise ValueError(f"{self.spacing_deg=} but expected an angle in (0, 180) degrees")
         if self.gt_voxel < 0:
             raise ValueError(f"{self.gt_voxel=} but expected >= 0 metres")
+        if self.frame_format not in FRAME_FORMATS:
+            raise ValueError(f"{self.frame_format=} but expected one of {', '.join(FRAME_FORMATS)}")
         rig_cameras(self.cameras, self.width, self.height, self.spacing_deg)  # every camera fits the room
 
 
@@ -256,7 +268,8 @@ def _same_render(out_dir: Path, params: RenderParams) -> bool:
     if recorded != asdict(params):
         return False
     frames_ok = all(
-        len(list((out_dir / "frames" / f"cam{k}").glob("*.png"))) == params.timestamps
+        len(list((out_dir / "frames" / f"cam{k}").glob("*" + FRAME_FORMATS[params.frame_format])))
+        == params.timestamps
         for k in range(params.cameras)
     )
     return (
@@ -317,12 +330,14 @@ def render_session(
     spacing_deg: float = 20.0,
     overwrite: bool = False,
     gt_voxel: float | None = None,
+    frame_format: str = DEFAULT_FRAME_FORMAT,
 ) -> Path:
     """Render `scenario` (one of SCENARIOS) into out_dir and return the path of its session.toml.
 
     Motion is a function of t = ts / fps seconds. If out_dir already holds a complete render with the
     same parameters it is returned untouched unless overwrite. gt_voxel (metres) thins the ground
-    truth to one exact hit per voxel; None picks auto_gt_voxel(width), 0 keeps every hit. The
+    truth to one exact hit per voxel; None picks auto_gt_voxel(width), 0 keeps every hit.
+    frame_format: "bmp" (default, fastest to decode) or "png" (smaller), both lossless. The
     render is written to a temporary sibling folder and moved in when complete. Raises ValueError
     for an unknown scenario or a bad parameter, FileExistsError if out_dir holds session files
     that no render wrote (unless overwrite).
@@ -330,7 +345,16 @@ def render_session(
     if gt_voxel is None:
         gt_voxel = auto_gt_voxel(width)
     params = RenderParams(
-        scenario, cameras, timestamps, width, height, float(fps), seed, float(spacing_deg), float(gt_voxel)
+        scenario,
+        cameras,
+        timestamps,
+        width,
+        height,
+        float(fps),
+        seed,
+        float(spacing_deg),
+        float(gt_voxel),
+        frame_format,
     )
     params.check()
     out_dir = Path(out_dir)
@@ -424,7 +448,10 @@ def _render_timestamp(
             occluded.append(k * params.width * params.height + (rows + v0) * params.width + (cols + u0))
             pts.append(hits.points[sel])
             col.append(rgb)
-        cv2.imwrite(str(out_dir / "frames" / cam.id / f"{ts:06d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        suffix = FRAME_FORMATS[params.frame_format]
+        options = [cv2.IMWRITE_PNG_COMPRESSION, 1] if suffix == ".png" else []
+        if not cv2.imwrite(str(out_dir / "frames" / cam.id / f"{ts:06d}{suffix}"), img, options):
+            raise OSError(f"could not write frame {ts} of {cam.id} into {out_dir}")
     s_pts, s_col = gt.visible(np.concatenate(occluded) if occluded else np.zeros(0, np.int64))
     if pts:
         a_pts, a_col = thin(np.concatenate(pts), np.concatenate(col), params.gt_voxel)

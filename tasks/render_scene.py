@@ -125,7 +125,7 @@ def _room() -> list[MeshSet]:
 
 
 def _furniture(scenario: str) -> list[MeshSet]:
-    """Boxes along the walls (out of the actors' way); a stool for the seated person in `pickup` and `walk`."""
+    """Boxes along the walls (out of the actors' way); stools to sit on in `pickup` and `walk`."""
     items = [
         ("box", (0.9, 0.8, 0.7), (-2.6, 0.4, -1.9), 0.0, "furniture_a"),
         ("box", (0.5, 0.4, 0.5), (-2.5, 1.0, -1.9), 0.35, "furniture_c"),
@@ -265,6 +265,7 @@ class Motion:
 _STEP_SPEED = 0.9  # m/s at which the gait reaches its full amplitude
 _SIT_HIP = np.radians(88.0)  # hip and knee angle seated
 _THIGH, _SHIN, _FOOT = 0.45, 0.43, 0.04  # leg segment lengths and the sole's height (actor_mesh)
+_REACH_SHOULDER, _REACH_ELBOW = np.radians(50.0), np.radians(35.0)  # the right arm held out to shake
 
 
 @dataclass(frozen=True)
@@ -322,6 +323,25 @@ def _step(state: _State, kind: str, tau: float, duration: float, arg: Any) -> _S
         return replace(
             state, x=state.x + f * dx, z=state.z + f * dz, dist=state.dist + covered, speed=speed
         )
+    if kind == "curve":  # arg: (control point, end point) of a quadratic Bezier, facing along it
+        p0 = np.array([state.x, state.z])
+        c, p1 = np.asarray(arg[0], dtype=float), np.asarray(arg[1], dtype=float)
+        grid = np.linspace(0.0, 1.0, 129)[:, None]
+        pts = (1 - grid) ** 2 * p0 + 2 * grid * (1 - grid) * c + grid**2 * p1
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        covered, speed = _trapezoid(tau, duration, float(arc[-1]), min(0.6, duration / 2.0))
+        g = float(np.interp(covered, arc, grid[:, 0]))
+        pos = (1 - g) ** 2 * p0 + 2 * g * (1 - g) * c + g**2 * p1
+        tangent = 2 * (1 - g) * (c - p0) + 2 * g * (p1 - c)
+        heading = float(np.arctan2(-tangent[1], tangent[0]))
+        return replace(
+            state,
+            x=float(pos[0]),
+            z=float(pos[1]),
+            heading=state.heading + _wrap(heading - state.heading),
+            dist=state.dist + covered,
+            speed=speed,
+        )
     if kind == "turn":  # arg: heading to turn to (the short way round), small steps while turning
         delta = _wrap(arg - state.heading)
         k = _smoothstep(u)
@@ -366,8 +386,8 @@ def _course_pose(state: _State, t: float, m: Motion, phase0: float) -> Pose:
     el = [g["elbow"][0] + state.sit * 0.6, g["elbow"][1] + state.sit * 0.6]
     if state.reach > 0.0:
         shake = np.radians(7.0) * float(np.sin(2.0 * np.pi * 2.0 * t)) * _smoothstep(2.0 * state.reach - 1.0)
-        sh[1] = (1.0 - state.reach) * sh[1] + state.reach * (np.radians(50.0) + shake)
-        el[1] = (1.0 - state.reach) * el[1] + state.reach * np.radians(35.0)
+        sh[1] = (1.0 - state.reach) * sh[1] + state.reach * (_REACH_SHOULDER + shake)
+        el[1] = (1.0 - state.reach) * el[1] + state.reach * _REACH_ELBOW
     return Pose(
         x=state.x - back * fx,
         z=state.z - back * fz,
@@ -382,31 +402,31 @@ def _course_pose(state: _State, t: float, m: Motion, phase0: float) -> Pose:
     )
 
 
-# Walk (paper: a person walks across the room, slowly, then sits down on a chair): from the front left
-# the person walks diagonally to the back of the room (~0.95 m at up to ~0.65 m/s), turns to the
-# cameras, sits down on the stool, stays seated, rises, walks back and turns round; a ~12 s cycle.
-WALK_STOOL = (0.15, -1.0)  # (x, z) of the stool's centre (static furniture of `walk`)
-_WALK_HEADING = np.radians(62.0)  # walking away from the cameras, to the right
+# Walk (paper: a person walks across the room, slowly, then sits down on a chair): from the middle the
+# person walks diagonally to the back of the room (~0.75 m at up to ~0.5 m/s), turns towards the
+# cameras, sits down on the stool, stays seated, rises, walks back and turns round; a ~14 s cycle.
+WALK_STOOL = (-0.4, -1.1)  # (x, z) of the stool's centre (static furniture of `walk`)
+_SIT_HEADING = np.radians(-45.0)  # seated facing the cameras' left half (a 113 degree turn to sit)
+_WALK_HEADING = np.radians(68.0)  # walking away from the cameras, to the right
 
 
 def _walk_course(m: Motion) -> tuple[_State, list[tuple[str, float, Any]]]:
     seat_x, seat_z = WALK_STOOL
-    # Standing in front of the stool facing the cameras (+z, heading -90 deg), the feet are a thigh
-    # length ahead of the seated pelvis.
-    bx, bz = seat_x, seat_z + _THIGH
-    length = 0.8 + m.start
+    # Standing in front of the stool, the feet are a thigh length ahead of the seated pelvis.
+    bx, bz = seat_x + _THIGH * np.cos(_SIT_HEADING), seat_z - _THIGH * np.sin(_SIT_HEADING)
+    length = 0.75 + m.start
     ax, az = bx - length * np.cos(_WALK_HEADING), bz + length * np.sin(_WALK_HEADING)
     sp = m.speed
     steps: list[tuple[str, float, Any]] = [
         ("stand", 0.2 / sp, None),
         ("walk", 2.2 / sp, (bx, bz)),
-        ("turn", 1.2 / sp, -np.pi / 2.0),
+        ("turn", 1.4 / sp, _SIT_HEADING),
         ("sit", 1.2 / sp, +1),
         ("stand", 2.4 / sp, None),  # seated: only a nod and breathing
         ("sit", 1.2 / sp, -1),
-        ("turn", 1.2 / sp, np.pi - _WALK_HEADING),
+        ("turn", 1.5 / sp, np.pi - _WALK_HEADING),
         ("walk", 2.2 / sp, (ax, az)),
-        ("turn", 1.2 / sp, _WALK_HEADING),
+        ("turn", 1.5 / sp, _WALK_HEADING),
         ("stand", 0.7 / sp, None),
     ]
     return _State(ax, az, float(_WALK_HEADING)), steps
@@ -464,34 +484,39 @@ def _pickup_object(t: float, m: Motion, pose: Pose) -> MeshSet:
     )
 
 
-# Handshake: two people stand at the back left and back right, approach the middle diagonally (one
-# slightly after the other, ~0.7 m at up to ~0.6 m/s), turn to each other, shake right hands, let go,
-# turn round, walk back (part) and turn to face each other again; a ~10 s cycle.
-_MEET_Z = -0.35  # depth of the meeting point
+# Handshake: two people stand at the back left and back right, walk forward to the middle one after
+# the other (~0.5 m at up to ~0.45 m/s), turn a little to each other (they meet at an angle, half
+# facing the cameras: a small turn, little pixel change), shake right hands, let go, turn round, walk
+# back (part) and turn to face forward again; a ~12 s cycle.
+_MEET_Z = -0.1  # depth of the point where the right hands meet
 _APPROACH = np.radians(65.0)  # approach direction from the x axis, towards the cameras
+_FACE = np.radians(40.0)  # at the handshake each faces this far from +-x towards the cameras
 
 
 def _handshake_course(k: int, m: Motion) -> tuple[_State, list[tuple[str, float, Any]]]:
-    side = (-1.0, 1.0)[k]  # the left person (k = 0) faces +x at the end, the right one -x
-    ex, ez = 0.5 * side, _MEET_Z + 0.24 * side + 0.3 * m.lateral  # right hands meet at x = 0
-    length = 0.55 + 0.4 * m.start
+    side = (-1.0, 1.0)[k]  # the left person (k = 0), the right one (k = 1)
+    face = -_FACE if k == 0 else -np.pi + _FACE
+    # Stand where the right hand, reaching out, is at the meeting point.
+    reach = Pose(x=0.0, z=0.0, heading=face, shoulder=(0.0, _REACH_SHOULDER), elbow=(0.25, _REACH_ELBOW))
+    hand = hand_position(reach, 1)
+    ex, ez = -hand[0], _MEET_Z + 0.3 * m.lateral - hand[2]
+    length = 0.5 + 0.4 * m.start
     dx, dz = -side * np.cos(_APPROACH), np.sin(_APPROACH)  # walking direction of the approach
     sx, sz = ex - length * dx, ez - length * dz
     walk_h = float(np.arctan2(-dz, dx))
-    face = 0.0 if k == 0 else np.pi
     sp = m.speed
-    delay = 0.35 * k / sp  # the right person sets off a little later ...
+    delay = 0.8 * k / sp  # the right person sets off when the left one is halfway ...
     steps: list[tuple[str, float, Any]] = [
         ("stand", 0.2 / sp + delay, None),
-        ("walk", 1.8 / sp, (ex, ez)),
-        ("turn", 0.5 / sp, face),
-        ("stand", 0.35 / sp - delay, None),  # ... and both are in place together
+        ("walk", 1.9 / sp, (ex, ez)),
+        ("turn", 0.7 / sp, face),
+        ("stand", 0.9 / sp - delay, None),  # ... and both are in place together
         ("reach", 0.5 / sp, +1),
         ("stand", 1.4 / sp, None),  # shaking
         ("reach", 0.5 / sp, -1),
-        ("turn", 0.8 / sp, walk_h + np.pi),
-        ("walk", 1.8 / sp, (sx, sz)),
-        ("turn", 0.8 / sp, walk_h),
+        ("turn", 1.3 / sp, walk_h + np.pi),
+        ("walk", 1.9 / sp, (sx, sz)),
+        ("turn", 1.3 / sp, walk_h),
         ("stand", 1.0 / sp, None),
     ]
     return _State(float(sx), float(sz), walk_h), steps

@@ -66,7 +66,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     a = render_session("pickup", tmp_path / "a", timestamps=2, cameras=3, **TINY).parent
     b = render_session("pickup", tmp_path / "b", timestamps=2, cameras=3, **TINY).parent
     c = render_session("pickup", tmp_path / "c", timestamps=2, cameras=3, seed=1, **TINY).parent
-    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.suffix in (".png", ".ply"))
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.suffix in (".bmp", ".ply"))
     assert len(files) == 3 * 2 + 2
     for rel in files:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
@@ -76,15 +76,15 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
 
 def test_second_call_reuses_the_render_until_a_parameter_changes(tmp_path):
     manifest = render_session("walk", tmp_path, timestamps=2, cameras=2, **TINY)
-    png = tmp_path / "frames" / "cam0" / "000001.png"
-    stamp = png.stat().st_mtime_ns
+    frame = tmp_path / "frames" / "cam0" / "000001.bmp"
+    stamp = frame.stat().st_mtime_ns
     assert render_session("walk", tmp_path, timestamps=2, cameras=2, **TINY) == manifest
-    assert png.stat().st_mtime_ns == stamp
+    assert frame.stat().st_mtime_ns == stamp
     render_session("walk", tmp_path, timestamps=3, cameras=2, **TINY)
     assert len(CaptureSession.open(tmp_path).timestamps) == 3
     assert json.loads((tmp_path / "render.json").read_text())["params"]["timestamps"] == 3
     render_session("walk", tmp_path, timestamps=3, cameras=2, overwrite=True, **TINY)
-    assert (tmp_path / "frames" / "cam0" / "000001.png").stat().st_mtime_ns != stamp
+    assert (tmp_path / "frames" / "cam0" / "000001.bmp").stat().st_mtime_ns != stamp
 
 
 def test_refuses_to_clobber_a_session_it_did_not_render(tmp_path):
@@ -186,11 +186,11 @@ def test_motion_depends_on_time_not_on_frame_rate(tmp_path):
     a = render_session("walk", tmp_path / "a", timestamps=6, fps=25.0, cameras=2, **TINY).parent
     b = render_session("walk", tmp_path / "b", timestamps=11, fps=50.0, cameras=2, **TINY).parent
     for cam in ("cam0", "cam1"):
-        assert (a / "frames" / cam / "000005.png").read_bytes() == (
-            b / "frames" / cam / "000010.png"
+        assert (a / "frames" / cam / "000005.bmp").read_bytes() == (
+            b / "frames" / cam / "000010.bmp"
         ).read_bytes()
-    assert (a / "frames" / "cam0" / "000005.png").read_bytes() != (
-        b / "frames" / "cam0" / "000005.png"
+    assert (a / "frames" / "cam0" / "000005.bmp").read_bytes() != (
+        b / "frames" / "cam0" / "000005.bmp"
     ).read_bytes()
 
 
@@ -210,7 +210,7 @@ def test_rig_is_an_arc_of_cameras_spacing_apart_looking_at_the_action(tmp_path, 
         assert 3.0 < along < 4.0
         assert np.linalg.norm(meet - c - along * a) < 0.05
     # Image size matches the calibration (CaptureSession.frame checks it on every read).
-    assert cv2.imread(str(tmp_path / "frames" / "cam0" / "000000.png")).shape == (90, 160, 3)
+    assert cv2.imread(str(tmp_path / "frames" / "cam0" / "000000.bmp")).shape == (90, 160, 3)
 
 
 def test_cli_renders_and_reports(tmp_path):
@@ -269,3 +269,21 @@ def test_threaded_colouring_gives_the_same_pixels_as_one_chunk():
     many = colour_hits(texture, hits, chunk=1000)
     np.testing.assert_array_equal(one, many)
     assert one.std(axis=0).min() > 0.05  # textured, not flat
+
+
+def test_png_frames_hold_the_same_pixels_and_still_read(tmp_path):
+    """BMP (the default, fastest to decode) and PNG are both lossless; a PNG render (as older renderers
+    wrote) reads through the manifest like any other."""
+    a = render_session("handshake", tmp_path / "bmp", timestamps=2, cameras=2, **TINY)
+    b = render_session("handshake", tmp_path / "png", timestamps=2, cameras=2, frame_format="png", **TINY)
+    assert sorted(p.name for p in (b.parent / "frames" / "cam1").iterdir()) == ["000000.png", "000001.png"]
+    assert sorted(p.name for p in (a.parent / "frames" / "cam1").iterdir()) == ["000000.bmp", "000001.bmp"]
+    sa, sb = CaptureSession.open(a), CaptureSession.open(b)
+    for cam in sa.camera_ids:
+        for ts in sa.timestamps:
+            np.testing.assert_array_equal(sa.frame(cam, ts), sb.frame(cam, ts))
+    # The same render again is recognised whatever its format; another format renders anew.
+    again = render_session("handshake", tmp_path / "png", timestamps=2, cameras=2, frame_format="png", **TINY)
+    assert again == b
+    with pytest.raises(ValueError, match="frame_format"):
+        render_session("walk", tmp_path / "x", timestamps=1, frame_format="jpg", **TINY)
