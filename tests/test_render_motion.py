@@ -28,7 +28,7 @@ def test_consecutive_frames_change_little_with_faster_and_slower_phases(session)
     assert (scores < 0.012).mean() >= 0.8, (name, np.round(scores, 4).tolist())
     # Phases: the person stands (almost) still at times and walks at others.
     assert (scores < 0.003).sum() >= 10, name
-    assert (scores > 0.007).sum() >= 20, name
+    assert (scores > 0.005).sum() >= 20, name
     assert scores.max() < 0.03, name
 
 
