@@ -304,7 +304,8 @@ class Controller:
     def _unreachable_message(self) -> str:
         c = self.config
         return (
-            f"A = {c.A:g} is unreachable: the best expected quality is A(d_min) F(r_max) = "
+            f"A = {c.A:g} is unreachable with the current A(d) weights: the best expected quality is "
+            f"A(d_min) F(r_max) = "
             f"{self.max_expected_quality():.4f} (d_min = {c.d_bounds[0]:g}, r_max = {c.r_bounds[1]:g}); "
             "every epoch will plan at that best quality and still fall short"
         )
@@ -417,7 +418,8 @@ class Controller:
     def _owed(self, epoch: int) -> tuple[float | None, float | None, str]:
         """Horizon-aware floor (ours, models/README.md): the mean quality the remaining tasks owe,
         A_owed = (A N - sum_{t' < t} a^{t'} |I^{t'}|) / (N - sum_{t' < t} |I^{t'}|), a^{t'} observed where
-        known and expected (Eq. 1) otherwise; the floor is A_owed clamped to max A(d) F(r)."""
+        known and expected (Eq. 1) otherwise; the floor is A_owed clamped to max A(d) F(r). It is C4 of (P1),
+        sum_t a^t X^t >= A sum_t X^t, restated for the tasks still to come."""
         c, N = self.config, self.total_tasks
         if not c.horizon or N is None:
             return None, None, ""
