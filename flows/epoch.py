@@ -221,7 +221,9 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
             rec_f.wait()
         ref = int(sel["reference_ts"])
         dd_next = detect_stage.submit(run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+    dd_submitted = time.time()
     recon = rec_f.result()
+    recon_collected = time.time()
     st.selection = dd_next.result() if dd_next is not None else None
     records = recon["records"]
     clouds = {int(q["timestamp"]): (q["cloud"] if q["status"] == "ok" else None) for q in records}
@@ -253,6 +255,8 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
         "reused": sum(1 for q in records if q.get("reused")), "failed": sum(1 for q in records
                                                                                if q["status"] != "ok"),
         "replans": recon["replans"], "critical_path_s": critical, "collect_previous_s": collect_s,
+        "dd_next_submitted": dd_submitted if dd_next is not None else None,
+        "recon_collected": recon_collected,
         "plan_solve": plan.get("solve"), "assign_solve": assign.get("solve"),
         "start": t_start, "end": time.time(),
     }

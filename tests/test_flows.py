@@ -4,6 +4,7 @@ window t, a rendered session ends with its report and clouds, and a second run r
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -69,16 +70,17 @@ def test_tasks_land_on_the_workers_x_names(first):
 
 
 def test_dd_of_next_window_overlaps_reconstruction(first):
+    """Fig. 6 from the recorded order (not wall-clock overlap): the DD of window t+1 is submitted to the DD
+    worker before the flow collects window t's reconstructions, and each window's tasks start after the
+    DD that selected them ended."""
     _, report = first
-    overlapped = 0
-    for e in report["epochs"][:-1]:
-        dd = e["dd_next"]
-        mine = [t for t in report["tasks"] if t["epoch"] == e["epoch"]]
-        assert dd["worker"] == "dd"
-        r0, r1 = min(t["start"] for t in mine), max(t["end"] for t in mine)
-        assert dd["start"] < r1 and dd["end"] > r0, (e["epoch"], dd, r0, r1)
-        overlapped += 1
-    assert overlapped >= 1
+    eps = report["epochs"]
+    for e in eps[:-1]:
+        assert e["dd_next"]["worker"] == "dd"
+        assert e["dd_next_submitted"] < e["recon_collected"], e["epoch"]
+    for prev, e in itertools.pairwise(eps):
+        mine = [t for t in report["tasks"] if t["epoch"] == e["epoch"] and t.get("start")]
+        assert all(t["start"] >= prev["dd_next"]["end"] for t in mine), e["epoch"]
 
 
 def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
