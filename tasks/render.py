@@ -57,10 +57,11 @@ DEFAULT_FRAME_FORMAT = "bmp"
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
-# metres: the automatic ground-truth spacing is never finer. 12.5 mm is under a quarter of the default
-# F-score tau of these rooms (1 % of the ~5.5 m diagonal, and `fscore` thins both clouds to tau / 2), yet
-# keeps the default demo's ground truth near 100 MB instead of ~480 MB at the pixel footprint.
-MIN_AUTO_GT_VOXEL = 0.0125
+# metres: the automatic ground-truth spacing is never finer. 25 mm is under a quarter of the default
+# F-score tau of these rooms (1 % of the room's ~11 m diagonal, 0.11 m), and `fscore` thins both clouds to
+# tau / 2 before comparing, so a finer ground truth costs load time on the critical path of every scored
+# window (0.15 s a task at 12.5 mm, 467k points at 640x360) and disk, never accuracy.
+MIN_AUTO_GT_VOXEL = 0.025
 _WALL_MARGIN = 0.25  # metres a camera keeps from the room's walls
 
 
