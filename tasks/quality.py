@@ -8,7 +8,9 @@ points within tau of the reconstruction, F = 2PR / (P + R), and F = 0 when P = R
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import logging
 import os
@@ -23,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Union
 
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .errors import ReconstructionFailed, SessionError
 
 if TYPE_CHECKING:
@@ -93,6 +96,57 @@ def prepare(cloud: CloudLike, tau: float, voxel: bool = True) -> o3d.geometry.Po
 
     Preparing a cloud once and passing the result to `fscore` many times (staleness curves) saves work."""
     return to_o3d(load_points(cloud), tau / 2 if voxel else None)
+
+
+PREPARED_DIR = ".prepared"  # beside reference clouds: each one thinned at tau / 2, as `prepare` leaves it
+
+
+def prepared_path(reference: str | Path, tau: float) -> Path:
+    """Where the scoring form of one reference cloud at `tau` is kept (`prepare_reference`)."""
+    ref = Path(reference)
+    return ref.parent / PREPARED_DIR / f"{ref.stem}.tau{float(tau):.6f}.npy"
+
+
+def prepare_reference(reference: CloudLike, tau: float) -> o3d.geometry.PointCloud:
+    """`prepare(reference, tau)`, kept on disk beside a reference file the first time (a reference is
+    scored by every run of its session: the rendered exact geometry or a gold cloud, thinned to tau / 2,
+    loads in a millisecond instead of ~50 ms of reading and voxel thinning per scored task). The cache is
+    the same points `prepare` returns; it is used only while newer than its reference, and a folder that
+    cannot be written to just goes without it. `warm_references` fills it when a session is made."""
+    if not isinstance(reference, (str, Path)):
+        return prepare(reference, tau)
+    ref = Path(reference)
+    cache = prepared_path(ref, tau)
+    try:
+        if cache.stat().st_mtime_ns >= ref.stat().st_mtime_ns:
+            return to_o3d(np.load(cache))
+    except (OSError, ValueError):
+        pass
+    pc = prepare(ref, tau)
+    try:
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(pc.points, dtype=np.float64))
+        write_bytes_atomic(cache, buf.getvalue())
+    except OSError as exc:  # a read-only reference folder: score without the cache
+        logger.debug("no prepared-reference cache for %s: %s", ref, exc)
+    return pc
+
+
+def _warm_gold(path: Path, session: CaptureSession) -> None:
+    # no scale known for a default tau: the run's own tau prepares it on first use
+    with contextlib.suppress(ValueError):
+        warm_references([path], default_tau(session))
+
+
+def warm_references(paths: Sequence[str | Path], tau: float) -> int:
+    """Prepare (and cache) every reference of a session once, where it is made (render, gold), so no run
+    pays it on its scoring path. Returns how many were prepared."""
+    n = 0
+    for p in paths:
+        if Path(p).is_file():
+            prepare_reference(p, tau)
+            n += 1
+    return n
 
 
 # ---------------------------------------------------------------------------------------------- F-score
@@ -379,6 +433,7 @@ def make_gold(
                 tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
                 shutil.copyfile(str(rec.cloud), tmp)
                 os.replace(tmp, dst)
+                _warm_gold(dst, session)
                 done.add(ts)
                 failed.pop(ts, None)
                 status, reason = "ok", None
@@ -598,7 +653,7 @@ def window_quality(
             scores[ts], source[ts], details[ts] = 0.0, None, None
             continue
         src, cloud = last
-        ref = prepare(ref_of(ts), tau, voxel)
+        ref = prepare_reference(ref_of(ts), tau) if voxel else prepare(ref_of(ts), tau, voxel)
         fs = fscore_prepared(prep(src, cloud), ref, tau)
         scores[ts], source[ts], details[ts] = fs.fscore, src, fs
     mean = float(np.mean(list(scores.values()))) if scores else 0.0

@@ -283,6 +283,17 @@ def _same_render(out_dir: Path, params: RenderParams) -> bool:
 _OURS = ("frames", "gt", "session.toml", "render.json")
 
 
+def _warm_references(folder: Path) -> None:
+    """The ground truth in the form every scored task compares (thinned at the session's default tau / 2,
+    `quality.prepare_reference`), made once with the session rather than by every run that scores it."""
+    from .quality import default_tau, warm_references
+    from .session import CaptureSession
+
+    sess = CaptureSession.open(folder / "session.toml")
+    if sess.reference is not None:
+        warm_references([sess.reference.cloud(ts) for ts in sess.timestamps], default_tau(sess))
+
+
 def _check_target(out_dir: Path, overwrite: bool) -> None:
     """Refuse a target that is a file, or a folder holding session files that no render wrote."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -367,6 +378,7 @@ def render_session(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.rendering-", dir=out_dir.parent))
     try:
         _render_into(tmp, params)
+        _warm_references(tmp)
         _publish(tmp, out_dir, params)
     finally:
         if tmp.exists():

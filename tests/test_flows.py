@@ -188,3 +188,28 @@ def test_served_deployment_runs_a_session_triggered_by_run(env):
     finally:
         serve.terminate()
         serve.wait(timeout=30)
+
+
+def test_short_session_meets_A_on_a_rendered_scene(env):
+    """A 40-task session (the paper's promise on short sessions): the real flow, with the per-scene F(r)
+    profile and the controller's horizon-aware floor, ends within 0.01 of A, and the report says from
+    which epoch on the running average stayed there."""
+    from edgerecon.tasks.render import render_session
+
+    _, address, root = env
+    from edgerecon.flows.session_flow import session_flow
+
+    manifest = render_session("walk", root / "walk40", cameras=3, timestamps=40, width=320, height=180)
+    out = root / "short"
+    state = session_flow(session=str(manifest), out=str(out), scheduler=address, A=0.8, V=3.0,
+                         window_max=8, profile_servers=False, return_state=True)
+    assert state.is_completed(), state.message
+    report = json.loads((out / "report.json").read_text())
+    t = report["totals"]
+    assert report["complete"] is True and report["quality_reachable"] is True
+    assert t["tasks"] == 40 and t["failed"] == 0 and t["worker_deaths"] == 0
+    assert t["selected"] < 40  # the DD skipped tasks of this slow scene
+    assert t["abs_quality_gap"] <= 0.01, (t["long_term_quality"], [e["observed_quality"] for e in
+                                                                    report["epochs"]])
+    assert t["converged_epoch"] is not None and t["converged_epoch"] <= t["epochs"]
+    assert report["epochs"][-1]["observed_long_term_quality"] == pytest.approx(t["long_term_quality"])

@@ -137,3 +137,34 @@ def test_staleness_falls_with_distance_from_last_reconstruction_on_pose2sim(pose
     assert wq.source == {0: 0, 2: 0, 60: 0}
     assert wq.scores[0] == 1.0
     assert wq.scores[0] > wq.scores[2] > wq.scores[60], wq.scores
+
+
+def test_prepared_references_are_made_with_the_session_and_score_the_same(tmp_path):
+    """A rendered session carries its ground truth thinned at the default tau / 2, made once when it is
+    rendered; scoring through it gives exactly the F-score of preparing the reference afresh."""
+    import os
+
+    from edgerecon.tasks.quality import (
+        default_tau,
+        fscore,
+        fscore_prepared,
+        prepare,
+        prepare_reference,
+        prepared_path,
+    )
+    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.session import CaptureSession
+
+    manifest = render_session("walk", tmp_path / "s", cameras=2, timestamps=3, width=160, height=90)
+    sess = CaptureSession.open(manifest)
+    tau = default_tau(sess)
+    ref = sess.reference.cloud(1)
+    cache = prepared_path(ref, tau)
+    assert cache.is_file()  # made by the renderer
+    other = sess.reference.cloud(0)
+    cached = fscore_prepared(prepare(other, tau), prepare_reference(ref, tau), tau)
+    assert cached == fscore(other, ref, tau)
+    os.utime(ref)  # a reference rewritten after its cache: the cache is not used, and is made again
+    before = cache.stat().st_mtime_ns
+    prepare_reference(ref, tau)
+    assert cache.stat().st_mtime_ns > before
