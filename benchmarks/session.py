@@ -79,22 +79,18 @@ def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, A
     if not src.is_dir():
         raise FileNotFoundError(f"{src} is absent")
     from edgerecon.tasks.quality import make_gold
-    from edgerecon.tasks.reconstruct import RECON_PRESETS
+    from edgerecon.tasks.reconstruct import DEFAULT_PRESET
     from edgerecon.tasks.session import CaptureSession
 
     sess = CaptureSession.open(src)
-    ts = list(sess.timestamps)[:n]
-    t0 = time.perf_counter()
-    gold_root = root / name / "gold-build"
-    try:
-        gold = make_gold(sess, gold_root, ts, config=RECON_PRESETS["fast"])  # the flow's configuration
-    except TypeError:  # an older make_gold without a config parameter
-        gold = make_gold(sess, gold_root, ts)
-    info = {"kind": "real", "path": str(src), "timestamps": len(ts), "gold_s": time.perf_counter() - t0,
-            "references": f"make_gold at r = 1 with the flow's preset ({gold})"}
-    if len(ts) < len(sess.timestamps):
+    if n < len(sess.timestamps):
         raise ValueError(f"{name}: SESSION_BENCH_TIMESTAMPS={n} < {len(sess.timestamps)} is not supported "
                          "for a real capture (the flow runs the whole session)")
+    t0 = time.perf_counter()
+    gold = make_gold(sess, root / name / "gold", preset=DEFAULT_PRESET)  # the flow's configuration
+    info = {"kind": "real", "path": str(src), "timestamps": len(sess.timestamps),
+            "gold_s": time.perf_counter() - t0,
+            "references": f"make_gold at r = 1 with the flow's preset {DEFAULT_PRESET!r}"}
     return src, str(gold), info
 
 
@@ -105,6 +101,7 @@ def main() -> None:
     from edgerecon.cluster.local import local_cluster
     from edgerecon.flows import work
     from edgerecon.flows.prefect_server import find_or_start, use_server
+    from edgerecon.flows.session_flow import profile_once
 
     scenes = _env_list("SESSION_BENCH_SCENES", SCENES)
     strategies = _env_list("SESSION_BENCH_STRATEGIES", STRATEGIES)
@@ -126,6 +123,12 @@ def main() -> None:
                 except (FileNotFoundError, ValueError) as exc:
                     results[name] = {"skipped": str(exc)}
                     continue
+                # What every run of this scene reuses, measured once before them and reported apart (as
+                # Table 3's "+ 1 x delta"): the servers' profiles (once per box) and the scene's F(r).
+                prof = profile_once(client, inv, manifest, root / name / "profile", references=refs)
+                info["profiling"] = {"seconds": prof["seconds"],
+                                     "servers_measured": prof["servers"].get("measured"),
+                                     "quality_profile": prof["quality"]}
                 runs = {}
                 for s in strategies:
                     print(f"-- {name} / {s}", flush=True)
@@ -151,9 +154,10 @@ def main() -> None:
                     "epoch_time_prediction_median_rel_error": 0.2, "worker_deaths": 0},
         "benchmark_wall_s": time.perf_counter() - t_all,
         "definitions": {
-            "total_time_s": "session flow from the end of cluster start-up to its last observation: the "
-                            "session's own server profiling (or cache look-up), DD-speed measurement and "
-                            "per-scene F(r) profiling included",
+            "total_time_s": "session flow from the end of cluster start-up to its last observation: its "
+                            "DD-speed measurement and its look-ups of the server and F(r) profiles "
+                            "included; those profiles are measured once per scene before the strategies "
+                            "(scenes.*.scene.profiling, as the paper's '+ 1 x delta')",
             "abs_quality_gap": "|Â - A|, Â the window-weighted mean of the observed F-scores",
             "epoch_time_prediction_median_rel_error": "median over epochs with work of |Z - alpha| / alpha, "
                                                       "Z the P4-assigned predicted slowest-server time",

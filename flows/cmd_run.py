@@ -50,16 +50,18 @@ def _warm_cluster(inventory: Path | None, prefect_api_url: str, console: Any) ->
 
 
 def _profile_box(address: str, inventory: Path | None, manifest: Path, out: Path, console: Any) -> None:
-    """The servers' O_k(r) and P_k(x) measured on this box's real workers once (Sec. 4.3), so that every
-    session after it reuses the cached profile; printed, not hidden in one strategy's time."""
+    """What every session after it reuses, measured once and printed rather than hidden in one strategy's
+    time (the paper reports it apart, Table 3's "+ 1 x delta"): the servers' O_k(r) and P_k(x) on this
+    box's real workers (Sec. 4.3, cached per box, inventory and configuration) and the scene's F(r)
+    (Sec. 4.2, Fig. 8, cached per scene and configuration)."""
     from distributed import Client
     from edgerecon.cluster.inventory import load_inventory
-    from edgerecon.cluster.server_profiles import ensure_server_profiles
+    from edgerecon.flows.session_flow import profile_once
 
     inv = load_inventory(inventory)
     with Client(address, security=inv.security(), timeout="30s") as client:
-        _, rec = ensure_server_profiles(client, inv, str(manifest), str(out / "run"), preset="fast",
-                                        backend="auto")
+        prof = profile_once(client, inv, manifest, out / "profile")
+    rec, q = prof["servers"], prof["quality"]
     parts = []
     if rec.get("measured"):
         parts.append(f"measured {', '.join(rec['measured'])} on their workers in {rec['profiling_s']:.1f} s")
@@ -68,6 +70,11 @@ def _profile_box(address: str, inventory: Path | None, manifest: Path, out: Path
     if rec.get("failed"):
         parts.append(f"[red]kept the inventory's profile of {', '.join(rec['failed'])}[/red]")
     console.print(f"server profiles O_k(r), P_k(x) (Sec. 4.3): {'; '.join(parts)}")
+    if q:
+        how = "reused" if q.get("cached") else f"measured in {q['profiling_s']:.1f} s"
+        pts = ", ".join(f"F({r:.2f}) = {v:.3f}" for r, v in zip(q["ratios"], q["fscores"], strict=True))
+        console.print(f"scene F(r) profile (Sec. 4.2) {how}: {pts}"
+                      + ("" if q.get("f") else " [red](no fit: the prior is used)[/red]"))
 
 
 def default_out(session: Path, kind: str = "run") -> Path:

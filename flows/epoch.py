@@ -161,7 +161,7 @@ def collect_score(run_key: str) -> None:
     row.update(observed_quality=score["quality"], quality_note=score.get("reason"),
                task_scores=score["scores"], Q_after=observed.get("Q_after"),
                long_term_quality=observed.get("long_term_quality"),
-               predicted_server_times_s=observed.get("predicted_server_times"),
+               predicted_server_times_s=observed.get("predicted_times"),
                observe_s=observed["stage_s"])
     epoch_artifacts(st.name, row, records)
     get_run_logger().info("epoch %d observed: quality %s (predicted %.3f)", epoch,

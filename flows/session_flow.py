@@ -230,19 +230,83 @@ def reachability(ctl: Any, A: float) -> str | None:
 QUALITY_PROFILE_RATIOS = (1.0, 0.7, 0.5, 0.35, 0.2)
 
 
+def profile_once(client: Any, inv: Inventory, session: str | Path, out: Path, *,
+                 references: str | None = None, preset: str | None = None, backend: str = "auto"
+                 ) -> dict[str, Any]:
+    """What every session on this box and scene reuses, measured once before them (the paper reports it
+    apart from the runs, Table 3's "+ 1 x delta"): the servers' O_k(r), P_k(x) on their real workers
+    (Sec. 4.3) and the scene's F(r) (Sec. 4.2), both cached. Outputs go to ``out`` (not a run's folder,
+    so no run reuses its reconstructions). Returns {"servers": record, "quality": record, "seconds"}."""
+    from edgerecon.cluster.server_profiles import ensure_server_profiles
+    from edgerecon.tasks.quality import default_tau
+    from edgerecon.tasks.reconstruct import DEFAULT_PRESET
+    from edgerecon.tasks.session import CaptureSession
+
+    t0 = time.perf_counter()
+    preset = preset or DEFAULT_PRESET
+    sess = CaptureSession.open(session)
+    path = str(sess.manifest_path or session)
+    inv, servers = ensure_server_profiles(client, inv, path, str(out), preset=preset, backend=backend)
+    ref_dir = resolve_references(sess, out, references, preset=preset, backend=backend)
+    quality = None
+    if ref_dir is not None or sess.reference is not None:
+        _, quality = profile_quality_curve(client, inv, path, sess, out, default_tau(sess), ref_dir,
+                                           preset=preset, backend=backend, timeout_s=600.0)
+    return {"servers": servers, "quality": quality, "seconds": time.perf_counter() - t0}
+
+
+def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float, ref_dir: Path | None,
+                        ratios: tuple[float, ...] = QUALITY_PROFILE_RATIOS) -> tuple[str, dict[str, Any]]:
+    """What an F(r) profile depends on (the scene's content, the reconstruction configuration, the
+    references and tau, the ratios): its cache key and the fields it hashes."""
+    import hashlib
+    import json
+
+    from edgerecon.tasks.reconstruct import preset_config, session_fingerprint
+
+    fields = {"version": 1, "session": session_fingerprint(sess)["digest"],
+              "config": preset_config(preset).key(), "backend": backend, "tau": round(float(tau), 9),
+              "references": "session" if ref_dir is None else str(Path(ref_dir).resolve()),
+              "ratios": [float(r) for r in ratios], "timestamp": int(sess.timestamps[0])}
+    return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16], fields
+
+
+def quality_cache_dir() -> Path:
+    """``$EDGERECON_CACHE_DIR/quality``, else ``$XDG_CACHE_HOME/edgerecon/quality`` or
+    ``~/.cache/edgerecon/quality``: the per-scene F(r) profiles."""
+    from edgerecon.cluster.server_profiles import default_cache_dir
+
+    return default_cache_dir().parent / "quality"
+
+
 def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: Any, out_dir: Path,
                           tau: float, ref_dir: Path | None = None, *, preset: str | None, backend: str,
-                          timeout_s: float) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
-    """F(r) of this scene and this pipeline, fitted once before the first epoch as the paper fits it on
-    one task (Sec. 4.2, Fig. 8): the session's first task reconstructed at a few ratios on the servers
-    (round robin, pinned by their resource tags) and scored against its reference. The controller's prior
-    F(r) describes openMVS on the authors' Walk, not this scene. Returns (the weights (a, b, c), or None
-    when too few ratios reconstructed or the fit failed, and a record for the report)."""
+                          timeout_s: float, cache_dir: Path | None = None
+                          ) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
+    """F(r) of this scene and this pipeline, fitted once per scene as the paper fits it on one task
+    (Sec. 4.2, Fig. 8; Remark 1: shaped once per use case): the session's first task reconstructed at a
+    few ratios on the servers (round robin, pinned by their resource tags) and scored against its
+    reference. The controller's prior F(r) describes openMVS on the authors' Walk, not this scene. The
+    result is cached per scene, configuration, references and tau (``quality_profile_key``), so later
+    sessions on the same capture reuse it (``cached: true``, ``profiling_s`` 0). Returns (the weights
+    (a, b, c), or None when too few ratios reconstructed or the fit failed, and a record for the report)."""
+    import json
+
     from distributed import wait
     from edgerecon.cluster.tags import server_tag
     from edgerecon.models.curves import fit_quality_vs_ratio
     from edgerecon.tasks.quality import fscore, reference_cloud
 
+    key, fields = quality_profile_key(sess, preset, backend, tau, ref_dir)
+    cache = (cache_dir or quality_cache_dir()) / f"{key}.json"
+    try:
+        hit = json.loads(cache.read_text())
+        if hit.get("key_fields") == fields:
+            f = None if hit.get("f") is None else tuple(hit["f"])
+            return f, {**hit, "cached": True, "cache_file": str(cache), "profiling_s": 0.0,
+                       "measured_in_s": hit.get("profiling_s")}
+    except (OSError, ValueError):
+        pass
     ts = sess.timestamps[0]
     names = inv.server_names
     t0 = time.perf_counter()
@@ -258,7 +322,9 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
         else:
             fut.cancel()
     record: dict[str, Any] = {"timestamp": ts, "ratios": ratios, "fscores": scores, "f": None,
-                              "profiling_s": time.perf_counter() - t0}
+                              "profiling_s": time.perf_counter() - t0, "cached": False, "key_fields": fields,
+                              "measured_by": sess.name, "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                                                     time.gmtime())}
     if len(ratios) < 3:
         record["note"] = f"only {len(ratios)} ratios reconstructed: the prior F(r) is kept"
         return None, record
@@ -268,6 +334,11 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
         record["note"] = f"F(r) fit failed ({exc}): the prior F(r) is kept"
         return None, record
     record["f"] = f
+    try:
+        write_json_atomic(cache, record)
+        record["cache_file"] = str(cache)
+    except OSError as exc:
+        record["note"] = f"not cached: {exc}"
     return f, record
 
 

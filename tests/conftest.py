@@ -29,3 +29,17 @@ def caliscope() -> Path:
 @pytest.fixture
 def middlebury() -> Path:
     return shared_data("middlebury_temple")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache(tmp_path_factory):
+    """Measured server and F(r) profiles go to a cache of the test run, never the user's."""
+    import os
+
+    old = os.environ.get("EDGERECON_CACHE_DIR")
+    os.environ["EDGERECON_CACHE_DIR"] = str(tmp_path_factory.mktemp("edgerecon-cache"))
+    yield
+    if old is None:
+        os.environ.pop("EDGERECON_CACHE_DIR", None)
+    else:
+        os.environ["EDGERECON_CACHE_DIR"] = old
