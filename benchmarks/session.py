@@ -108,6 +108,8 @@ def main() -> None:
     n = int(os.environ.get("SESSION_BENCH_TIMESTAMPS", "100"))
     root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-session-"))
     os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))  # the first session profiles the box
+    # one static background per scene and ladder step for all its runs (the workers inherit this)
+    os.environ.setdefault("EDGERECON_BACKGROUND_DIR", str(root / "backgrounds"))
     server = find_or_start(Path(os.environ.get("PREFECT_HOME") or root / "prefect"))
     inv = load_inventory()
     results: dict[str, Any] = {}

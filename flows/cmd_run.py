@@ -5,6 +5,7 @@ Heavy imports (prefect, dask, open3d) stay inside the command bodies so `edgerec
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -26,7 +27,7 @@ WindowOpt = Annotated[int, typer.Option(help="Largest (and first) task window |I
 
 # The embedded demo's size: a reconstruction task costs clearly more than an epoch's orchestration on
 # 2 cores, and render + both strategies stay within a few minutes.
-DEMO: dict[str, int] = {"cameras": 5, "timestamps": 40, "width": 640, "height": 360, "window_max": 8}
+DEMO: dict[str, int] = {"cameras": 5, "timestamps": 100, "width": 960, "height": 540, "window_max": 8}
 
 
 def _warm_cluster(inventory: Path | None, prefect_api_url: str, console: Any) -> Any:
@@ -147,6 +148,9 @@ def register(app: typer.Typer) -> None:
         server = find_or_start()
         console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home}; "
                       f"{time.perf_counter() - t0:.1f} s)")
+        # One static background per ladder step for every run of the demo's session (its workers inherit
+        # this): built by the scene profile below, as a rig's background is built once, not per run.
+        os.environ.setdefault("EDGERECON_BACKGROUND_DIR", str((out / "background").resolve()))
         rows: list[tuple[str, Path, dict[str, Any] | None]] = []
         strategies = [strategy] + ([compare] if compare and compare != strategy else [])
         try:

@@ -155,18 +155,32 @@ def collect_score(run_key: str) -> None:
         except Exception as exc:  # a lost DD worker or a scoring crash: the epoch runs blind, says why
             score = {"quality": None, "scores": {}, "reason": f"scoring failed: {type(exc).__name__}: {exc}"}
     row["score_wait_s"] = time.perf_counter() - t0
-    observed = observe_stage(run_key, epoch, {**obs, "quality": score["quality"]})
+    scores = {int(k): float(v) for k, v in score["scores"].items()}
+    recon = [scores[int(q["timestamp"])] for q in records if int(q["timestamp"]) in scores]
+    factor = None
+    if score["quality"] is not None and recon and sum(recon) > 0:
+        factor = float(score["quality"]) / (sum(recon) / len(recon))
+    observed = observe_stage(run_key, epoch, {**obs, "quality": score["quality"], "quality_factor": factor})
     for q in records:
-        q["fscore"] = score["scores"].get(int(q["timestamp"]))
+        q["fscore"] = scores.get(int(q["timestamp"]))
     row.update(observed_quality=score["quality"], quality_note=score.get("reason"),
-               task_scores=score["scores"], Q_after=observed.get("Q_after"),
+               task_scores=scores, observed_quality_factor=factor, Q_after=observed.get("Q_after"),
                long_term_quality=observed.get("long_term_quality"),
                predicted_server_times_s=observed.get("predicted_times"),
                observe_s=observed["stage_s"])
-    epoch_artifacts(st.name, row, records)
+    st.unpublished.append((row, records))
     get_run_logger().info("epoch %d observed: quality %s (predicted %.3f)", epoch,
                           "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
                           row.get("predicted_quality") or float("nan"))
+
+
+def publish_observed(run_key: str) -> None:
+    """The tables of the epochs observed since the last call, and the partial report: written while the
+    servers reconstruct (after the next DD is submitted), off the path from observation to P3 and DD."""
+    st = get_run(run_key)
+    while st.unpublished:
+        row, records = st.unpublished.pop(0)
+        epoch_artifacts(st.name, row, records)
     if st.on_epoch is not None:
         st.on_epoch()
 
@@ -222,6 +236,7 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
         ref = int(sel["reference_ts"])
         dd_next = detect_stage.submit(run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
     dd_submitted = time.time()
+    publish_observed(run_key)
     recon = rec_f.result()
     recon_collected = time.time()
     st.selection = dd_next.result() if dd_next is not None else None

@@ -20,7 +20,7 @@ from edgerecon.flows import state as run_state
 from edgerecon.flows import work
 from edgerecon.flows.artifacts import convergence_plot, session_summary
 from edgerecon.flows.control import make_controller
-from edgerecon.flows.epoch import collect_score, epoch_flow, plan_stage
+from edgerecon.flows.epoch import collect_score, epoch_flow, plan_stage, publish_observed
 from edgerecon.flows.state import RunState, progress
 from edgerecon.tasks.atomic import write_json_atomic
 from prefect import flow, get_run_logger
@@ -133,6 +133,11 @@ def session_flow(
         profiling_s = time.perf_counter() - t0
         ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
                               total_tasks=len(timestamps), dd_tasks_per_s=b, f=f)
+        sp = (quality_profile or {}).get("selection_profile") or {}
+        if sp.get("d") and strategy in ("arbitrary", "fixed"):
+            fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
+            log.info("initial S(d), A(d) from the scene's first %d tasks: %s",
+                     sp["window"][1] - sp["window"][0] + 1, fit)
         reach = reachability(ctl, A)
         if reach is not None:
             log.warning("%s", reach)
@@ -170,6 +175,7 @@ def session_flow(
                     break
                 epoch += 1
             collect_score(key)  # the last window
+            publish_observed(key)
             total = time.perf_counter() - t0
             deaths = dispatch.worker_deaths(client, t_wall0, names)
         finally:
@@ -252,7 +258,32 @@ def profile_once(client: Any, inv: Inventory, session: str | Path, out: Path, *,
     if ref_dir is not None or sess.reference is not None:
         _, quality = profile_quality_curve(client, inv, path, sess, out, default_tau(sess), ref_dir,
                                            preset=preset, backend=backend, timeout_s=600.0)
-    return {"servers": servers, "quality": quality, "seconds": time.perf_counter() - t0}
+    backgrounds = warm_backgrounds(client, inv, path, sess, out, preset=preset, backend=backend)
+    return {"servers": servers, "quality": quality, "backgrounds": backgrounds,
+            "seconds": time.perf_counter() - t0}
+
+
+def warm_backgrounds(client: Any, inv: Inventory, session_path: str, sess: Any, out: Path, *,
+                     preset: str | None, backend: str) -> list[float]:
+    """With one background folder shared by the runs ($EDGERECON_BACKGROUND_DIR), build the static
+    background of every ladder step once now (the first task reconstructed at each step, on the servers
+    in turn), so that no run pays it inside its time. Returns the steps built (none when not shared)."""
+    import os
+
+    from distributed import wait
+    from edgerecon.cluster.tags import server_tag
+    from edgerecon.tasks.reconstruct import preset_config
+    from edgerecon.tasks.static_background import BACKGROUND_LADDER, ENV_BACKGROUND_DIR
+
+    if not os.environ.get(ENV_BACKGROUND_DIR) or preset_config(preset).foreground != "split":
+        return []
+    names = inv.server_names
+    ts = sess.timestamps[0]
+    futs = [client.submit(work.reconstruct, session_path, ts, r, str(out), backend, preset,
+                          resources={server_tag(names[i % len(names)]): 1}, pure=False)
+            for i, r in enumerate(BACKGROUND_LADDER)]
+    wait(futs, timeout=1800)
+    return [r for r, f in zip(BACKGROUND_LADDER, futs, strict=True) if f.status == "finished"]
 
 
 def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float, ref_dir: Path | None,
@@ -264,7 +295,7 @@ def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float,
 
     from edgerecon.tasks.reconstruct import preset_config, session_fingerprint
 
-    fields = {"version": 1, "session": session_fingerprint(sess)["digest"],
+    fields = {"version": 2, "session": session_fingerprint(sess)["digest"],
               "config": preset_config(preset).key(), "backend": backend, "tau": round(float(tau), 9),
               "references": "session" if ref_dir is None else str(Path(ref_dir).resolve()),
               "ratios": [float(r) for r in ratios], "timestamp": int(sess.timestamps[0])}
@@ -334,12 +365,60 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
         record["note"] = f"F(r) fit failed ({exc}): the prior F(r) is kept"
         return None, record
     record["f"] = f
+    cloud1 = next((futs[i].result()["cloud"] for i, r in enumerate(QUALITY_PROFILE_RATIOS)
+                   if r == max(ratios) and futs[i] in done), None)
+    if cloud1 is not None:
+        try:
+            record["selection_profile"] = profile_selection(client, session_path, sess, cloud1, tau,
+                                                            ref_dir)
+        except Exception as exc:  # the initial S/A profile is an aid: the priors remain without it
+            record["selection_profile"] = {"note": f"failed: {type(exc).__name__}: {exc}"}
     try:
         write_json_atomic(cache, record)
         record["cache_file"] = str(cache)
     except OSError as exc:
         record["note"] = f"not cached: {exc}"
     return f, record
+
+
+SELECTION_PROFILE_THRESHOLDS = 8
+
+
+def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau: float,
+                      ref_dir: Path | None, d_bounds: tuple[float, float] = (0.005, 0.08)) -> dict[str, Any]:
+    """The initial profiling of S(d) and A(d) (Sec. 5.2: [d_min, d_max] split into partitions before the
+    first epoch), from the scene's first tasks: the DD worker selects the profiling window at each
+    threshold (S = selected share); A(d) is the mean quality the window keeps when its skipped tasks are
+    represented by the last selected one, relative to reconstructing every task. The staleness of a
+    cloud `age` tasks old is measured once, as the first task's cloud (at the profile's largest r) scored
+    against the references of the tasks after it; a skipped task of that age is assumed to keep it (the
+    refits of Sec. 5.2 then correct S and A online)."""
+    import numpy as np
+    from edgerecon.models.learning import profiling_plan
+    from edgerecon.tasks.quality import fscore_prepared, prepare, prepare_reference, reference_cloud
+
+    ts = list(sess.timestamps)
+    n = max(2, min(len(ts), max(10, len(ts) // 4), 50))
+    window = ts[:n]
+    ds = sorted(d for v in profiling_plan(d_bounds, ["dd"], SELECTION_PROFILE_THRESHOLDS).values() for d in v)
+    src = prepare(cloud, tau)
+    stale = [fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), tau), tau).fscore
+             for t in window]
+    base = stale[0] if stale[0] > 0 else 1.0
+    futs = [dispatch.submit_dd(client, work.dd_window, session_path, window, float(d), None, None)
+            for d in ds]
+    shares, factors = [], []
+    for fut in futs:
+        sel = set(fut.result(timeout=300)["value"]["selected"])
+        last, qs = 0, []
+        for i, t in enumerate(window):
+            if t in sel:
+                last = i
+            qs.append(stale[i - last])
+        shares.append(len(sel) / len(window))
+        factors.append(float(np.mean(qs)) / base)
+    return {"window": [window[0], window[-1]], "d": ds, "share": shares, "quality_factor": factors,
+            "staleness": stale}
 
 
 def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: int = 4) -> float:

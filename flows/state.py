@@ -44,6 +44,7 @@ class RunState:
     # the window scored on a worker while the next one reconstructs, observed by the next epoch.
     pending: tuple[int, Any, dict[str, Any], dict[str, Any], list[dict[str, Any]]] | None = None
     on_epoch: Callable[[], None] | None = None  # called after each observed epoch (the partial report)
+    unpublished: list[tuple[dict[str, Any], list[dict[str, Any]]]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property

@@ -72,6 +72,9 @@ class ControllerConfig:
     # whose observations still reach later plans (with pipelining, plan t+2 sees observe t)
     horizon_epochs: int = 8
     horizon_min_window: int = 5  # ... but never below this many tasks (tiny sessions stay few epochs)
+    # ... and the floor never asks a window for more than A + horizon_slack: a deficit that only a few
+    # last tasks could repay (at r near 1) is left within the tolerance |A-hat - A| <= 0.01 of Fig. 17.
+    horizon_slack: float = 0.01
     # Online bias correction of the quality model: A(d) times the median observed / predicted quality
     # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
     quality_correction: bool = False
@@ -156,6 +159,10 @@ class Observation:
     quality: float | None  # observed mean quality of the window; None: no reference, expected is used
     server_times: dict[str, float] = field(default_factory=dict)
     dd_time_s: float = 0.0
+    # The window's mean quality over the mean quality of its reconstructed tasks, when the per-task scores
+    # are known: A(d) observed directly (Eq. 1 splits a into A(d) for skipping and F(r) for the ratio), so
+    # an error of the F(r) model is not learned as a cost of skipping. None: A is refitted from a / F(r).
+    quality_factor: float | None = None
 
 
 @dataclass(frozen=True)
@@ -434,7 +441,7 @@ class Controller:
         note = ""
         if owed > best:
             note = f"owed quality {owed:.4f} exceeds the best expected {best:.4f}: planning at the best"
-        floor = min(owed, best)
+        floor = min(owed, best, c.A + c.horizon_slack)
         return float(owed), (float(floor) if floor > 0 else None), note
 
     def _solve_p3(
@@ -652,7 +659,9 @@ class Controller:
             return self._fit_msgs
         if obs.window_size > 0:
             self.S.add(epoch, plan.d, obs.n_selected / obs.window_size)
-        if obs.quality is not None:
+        if obs.quality_factor is not None and math.isfinite(obs.quality_factor):
+            self.Aq.add(epoch, plan.d, float(obs.quality_factor))
+        elif obs.quality is not None:
             fr = float(quality_vs_ratio(plan.r, self.config.f))
             if fr > 0:
                 self.Aq.add(epoch, plan.d, obs.quality / fr)  # Eq. 1: A(d) = a / F(r)

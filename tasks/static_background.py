@@ -52,9 +52,24 @@ def background_ratio(r: float) -> float:
 FRAMES_INFO = "frames.json"
 
 
-def background_dir(out_dir: Path, r: float, config_key: str | None = None) -> Path:
-    """The cache folder of the background at ratio r for one configuration (`ReconConfig.key()`)."""
-    base = Path(out_dir) / "background"
+# Where backgrounds are kept when set (the environment of the worker processes): one folder shared by
+# every run of the same session, as the demo and the session benchmark do for the runs they compare (a
+# rig's static background is built once; each cache entry is checked against its session, configuration
+# and depth range, so a folder can hold several). Unset: `<out_dir>/background`, one per output folder.
+ENV_BACKGROUND_DIR = "EDGERECON_BACKGROUND_DIR"
+
+
+def background_dir(out_dir: Path, r: float, config_key: str | None = None,
+                   session: CaptureSession | None = None) -> Path:
+    """The cache folder of the background at ratio r for one configuration (`ReconConfig.key()`): under
+    `out_dir/background`, or under $EDGERECON_BACKGROUND_DIR/<session digest> when that is set."""
+    shared = os.environ.get(ENV_BACKGROUND_DIR)
+    if shared and session is not None:
+        from .reconstruct import session_fingerprint
+
+        base = Path(shared) / session_fingerprint(session)["digest"]
+    else:
+        base = Path(out_dir) / "background"
     return (base if config_key is None else base / config_key) / f"r{float(r):.2f}"
 
 
@@ -84,7 +99,7 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
                       out_dir: Path) -> dict[str, np.ndarray]:
     """Each camera's background at ratio r: the per-pixel median of its frames at
     `background_timestamps`. Cached as PNGs; returns BGR uint8 images keyed by camera id."""
-    folder = background_dir(out_dir, r, config.key())
+    folder = background_dir(out_dir, r, config.key(), session)
     files = {c: folder / f"{c}.png" for c in session.camera_ids}
     stamp = _frames_stamp(session, config)
     info_file = folder / FRAMES_INFO
@@ -133,7 +148,7 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     from .stereo import auto_voxel, dense_cpu, fuse
 
     key = config.key()
-    folder = background_dir(out_dir, r, key)
+    folder = background_dir(out_dir, r, key, session)
     npz, info_file = folder / "cloud.npz", folder / "info.json"
     stamp = _frames_stamp(session, config)
     depth = [float(depth_range[0]), float(depth_range[1])]
