@@ -130,3 +130,31 @@ def test_controller_with_gekko_drives_a_short_replay():
         ps = r["plan_solve"]
         assert ps["winner"] in ("gekko", "exact", "tie") and ps["objective_exact"] is not None
         assert ps["method"] == ("exact" if ps["winner"] == "exact" else "gekko")
+
+
+def test_observed_quality_factor_is_learned_as_A_not_a_over_F():
+    """With per-task scores the flow observes A(d) directly (window quality over the quality of its
+    reconstructed tasks): an error of the F(r) model is then not learned as a cost of skipping."""
+    c = ctrl()
+    p1 = c.plan(1)
+    c.assign(1, p1.expected_selected)
+    c.observe(1, dataclasses.replace(obs(p1, quality=0.5), quality_factor=0.99))
+    assert c.Aq.observations[-1][1:] == (pytest.approx(p1.d), pytest.approx(0.99))
+    c2 = ctrl()
+    q1 = c2.plan(1)
+    c2.assign(1, q1.expected_selected)
+    c2.observe(1, obs(q1, quality=0.5))  # no factor: a / F(r), as before
+    assert c2.Aq.observations[-1][2] < 0.99
+
+
+def test_horizon_floor_never_asks_more_than_A_plus_slack():
+    """A deficit that only the last few tasks could repay is left within the tolerance (Fig. 17)."""
+    c = ctrl(total_tasks=60, A=0.85, horizon_slack=0.01)
+    p1 = c.plan(1)
+    c.assign(1, p1.expected_selected)
+    c.observe(1, obs(p1, quality=0.70))  # far below A: the remaining tasks owe much more than A
+    p2 = c.plan(2)
+    c.assign(2, p2.expected_selected)
+    p3 = c.plan(3)
+    assert p3.owed_quality > 0.86
+    assert p3.quality_floor <= 0.85 + 0.01 + 1e-9
