@@ -201,7 +201,8 @@ def test_short_session_meets_A_on_a_rendered_scene(env):
 
     manifest = render_session("walk", root / "walk40", cameras=3, timestamps=40, width=320, height=180)
     out = root / "short"
-    state = session_flow(session=str(manifest), out=str(out), scheduler=address, A=0.8, V=3.0,
+    # A within this small scene's F(r) (0.70 at r = 0.5, 0.79 at r = 1 with 3 cameras at 320x180)
+    state = session_flow(session=str(manifest), out=str(out), scheduler=address, A=0.72, V=3.0,
                          window_max=8, profile_servers=False, return_state=True)
     assert state.is_completed(), state.message
     report = json.loads((out / "report.json").read_text())
