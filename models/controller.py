@@ -73,8 +73,8 @@ class ControllerConfig:
     horizon_epochs: int = 8
     horizon_min_window: int = 5  # ... but never below this many tasks (tiny sessions stay few epochs)
     # ... and the floor never asks a window for more than A + horizon_slack: a deficit that only a few
-    # last tasks could repay (at r near 1) is left within the tolerance |A-hat - A| <= 0.01 of Fig. 17.
-    horizon_slack: float = 0.01
+    # last tasks could repay (at r near 1) is not forced onto them (models/README.md, item 13).
+    horizon_slack: float = 0.05
     # Online bias correction of the quality model: A(d) times the median observed / predicted quality
     # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
     quality_correction: bool = False
