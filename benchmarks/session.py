@@ -33,7 +33,7 @@ A, V = 0.85, 3.0
 STRATEGIES = ("arbitrary", "fixed", "baseline", "traditional")
 SCENES = ("walk", "pose2sim_single", "handshake")
 WINDOW_MAX = 8  # |I|^m of `fixed` and the first window of `arbitrary`
-RENDER = {"cameras": 5, "width": 640, "height": 360}
+RENDER = {"cameras": 5, "width": 960, "height": 540}  # the demo's default scene
 
 
 def _env_list(name: str, default: tuple[str, ...]) -> list[str]:
@@ -145,8 +145,14 @@ def main() -> None:
                     if arb.get("total_time_s") and o.get("total_time_s"):
                         ratios[f"arbitrary_over_{other}"] = arb["total_time_s"] / o["total_time_s"]
                 results[name] = {"scene": info, "strategies": runs, "ratios": ratios}
+                _write(results, strategies, time.perf_counter() - t_all, complete=False)
     finally:
         server.stop()
+    _write(results, strategies, time.perf_counter() - t_all, complete=True)
+    print(json.dumps({k: v.get("ratios", v) for k, v in results.items()}, indent=1))
+
+
+def _write(results: dict[str, Any], strategies: list[str], wall_s: float, complete: bool) -> None:
     report = {
         "what": "the real session flow (Prefect + Dask, embedded heterogeneous cluster) per scene and "
                 "strategy at A = 0.85, V = 3; all strategies of a scene on one warm cluster in one run",
@@ -154,7 +160,7 @@ def main() -> None:
         "scenes": results,
         "targets": {"arbitrary_over_baseline": 0.5, "abs_quality_gap": 0.01, "orchestration_share": 0.02,
                     "epoch_time_prediction_median_rel_error": 0.2, "worker_deaths": 0},
-        "benchmark_wall_s": time.perf_counter() - t_all,
+        "strategies": strategies, "complete": complete, "benchmark_wall_s": wall_s,
         "definitions": {
             "total_time_s": "session flow from the end of cluster start-up to its last observation: its "
                             "DD-speed measurement and its look-ups of the server and F(r) profiles "
@@ -166,7 +172,6 @@ def main() -> None:
         },
     }
     write_report("session", report)
-    print(json.dumps({k: v.get("ratios", v) for k, v in results.items()}, indent=1))
 
 
 if __name__ == "__main__":

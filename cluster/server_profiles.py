@@ -61,7 +61,7 @@ from .inventory import Inventory, ServerProfile, ServerSpec
 
 logger = logging.getLogger(__name__)
 
-PROFILE_VERSION = 1  # bump when what is measured or how changes: every cached profile is re-measured
+PROFILE_VERSION = 2  # bump when what is measured or how changes: every cached profile is re-measured
 DEFAULT_RATIOS = (0.35, 0.6, 1.0)
 DEFAULT_REPEATS = 3
 DEFAULT_BUDGET_S = 12.0  # per server, warm-up not counted: a 640x360 five-camera scene gets 1-2 rounds

@@ -80,16 +80,18 @@ class MachineProfile:
 
 def fit_quadratic(x: Sequence[float], y: Sequence[float], *, monotone: bool = False
                   ) -> tuple[float, float, float]:
-    """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit. `monotone` bounds a, b >= 0,
-    so that the curve never decreases for x >= 0 (more pixels or more tasks never take less time); noise
-    in a few timed points cannot then bend it down."""
+    """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit. `monotone` bounds a, b, c >= 0,
+    so that the curve never decreases for x >= 0 (more pixels or more tasks never take less time) and never
+    goes below zero: noise in a few timed points can then neither bend it down nor extrapolate a task below
+    the timed ratios to no time at all (a fitted c < 0 made O(0.2) ~ 0 and P3 indifferent to how many tasks
+    it selects)."""
     from scipy.optimize import OptimizeWarning, curve_fit
 
     x_arr, y_arr = np.asarray(x, float), np.asarray(y, float)
     if x_arr.shape != y_arr.shape or x_arr.size < 3:
         raise ValueError(f"{x_arr.shape=} {y_arr.shape=}: need the same shape and at least 3 points")
     p0 = (0.0, abs(float(y_arr.mean())), 0.0)
-    bounds = ([0.0, 0.0, -np.inf], [np.inf, np.inf, np.inf]) if monotone else (-np.inf, np.inf)
+    bounds = ([0.0, 0.0, 0.0], [np.inf, np.inf, np.inf]) if monotone else (-np.inf, np.inf)
     with warnings.catch_warnings():  # three points fit exactly: no covariance, which is fine here
         warnings.simplefilter("ignore", OptimizeWarning)
         popt, _ = curve_fit(lambda v, a, b, c: a * v**2 + b * v + c, x_arr, y_arr, p0=p0, bounds=bounds)
