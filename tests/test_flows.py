@@ -113,12 +113,17 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
 
 
 def test_second_run_reuses_finished_tasks(env, first):
+    """A rerun on the same output reuses every task it asks for that the first run finished. Its
+    controller may decide differently from epoch 2 on: arbitrary windows follow the measured server times
+    (alpha b), and reused tasks take no time."""
     _, report1 = first
     out = Path(report1["out"])
     _, report2 = _run(env, out)
-    t1, t2 = report1["totals"], report2["totals"]
-    assert t2["reused"] == t2["reconstructed"] == t1["reconstructed"]
-    assert all(t["reused"] for t in report2["tasks"])
+    done1 = {(t["timestamp"], t["r"]) for t in report1["tasks"] if t["status"] == "ok"}
+    again = [t for t in report2["tasks"] if (t["timestamp"], t["r"]) in done1]
+    assert again and all(t["reused"] for t in again)
+    assert report2["totals"]["reused"] == len(again)
+    assert report2["epochs"][0]["r"] == report1["epochs"][0]["r"]  # epoch 1 is planned identically
 
 
 def test_strategy_traditional_reconstructs_every_task_at_full_ratio(env):
