@@ -55,6 +55,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from edgerecon.tasks.atomic import write_text_atomic
+
 from . import tags
 from .dispatch import timed_call
 from .inventory import Inventory, ServerProfile, ServerSpec
@@ -156,13 +158,6 @@ def cache_key_fields(spec: ServerSpec, machine: dict[str, Any], *, preset: str |
 
 def cache_key(fields: dict[str, Any]) -> str:
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _machine_profile(entry: dict[str, Any]) -> Any:
@@ -448,7 +443,7 @@ def ensure_server_profiles(
                              measured_by_session=sess.name, measured_session_path=str(session_path),
                              measured_in_s=time.perf_counter() - t_s)
                 try:
-                    _atomic_write(Path(entry["cache_file"]), _cache_text(entry))
+                    write_text_atomic(Path(entry["cache_file"]), _cache_text(entry))
                 except OSError as exc:
                     logger.warning("profile cache %s not written: %s", entry["cache_file"], exc)
                     entry["cache_error"] = str(exc)
@@ -522,5 +517,5 @@ def profile_cluster(inv: Inventory, session_path: str, out: Path, *, preset: str
                                                repeats=repeats, progress=progress)
     text = profiles_toml(record)
     if text:
-        _atomic_write(Path(out), text)
+        write_text_atomic(Path(out), text)
     return record

@@ -486,21 +486,14 @@ def _summary(ctl: Any) -> dict[str, Any]:
 
 
 def converged_epoch(epochs: list[dict[str, Any]], A: float, tol: float = 0.01) -> int | None:
-    """The epoch after which the observed running average quality entered A +- tol and stayed there."""
-    last_out = None
-    seen = False
-    for e in epochs:
-        q = e.get("observed_long_term_quality")
-        if q is None:
-            continue
-        seen = True
-        if abs(q - A) > tol:
-            last_out = e["epoch"]
-    if not seen:
-        return None
-    later = [e["epoch"] for e in epochs if e.get("observed_long_term_quality") is not None
-             and (last_out is None or e["epoch"] > last_out)]
-    return later[0] if later else None
+    """The epoch after which the observed running average quality entered A +- tol and stayed there
+    (``models.controller.converged_epoch`` over the epochs with an observed quality; None without any)."""
+    from edgerecon.models.controller import converged_epoch as settled
+
+    seen = [{"epoch": e["epoch"], "window_size": e["window"], "observed_quality": e["observed_quality"],
+             "predicted_quality": e["observed_quality"]}
+            for e in epochs if e.get("observed_quality") is not None]
+    return settled(seen, A, tol) if seen else None
 
 
 def epoch_time_error(epochs: list[dict[str, Any]]) -> float | None:

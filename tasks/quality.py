@@ -16,7 +16,6 @@ import logging
 import os
 import shutil
 import time
-import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -25,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Union
 
 import numpy as np
 
-from .atomic import write_bytes_atomic
+from .atomic import write_bytes_atomic, write_text_atomic
 from .errors import ReconstructionFailed, SessionError
 
 if TYPE_CHECKING:
@@ -346,10 +345,7 @@ def read_reference_info(gold_dir: str | Path) -> ReferenceInfo | None:
 
 def _write_reference_info(info: ReferenceInfo) -> None:
     """Write `reference.json` atomically (a temporary file renamed over the old one)."""
-    dst = info.path / REFERENCE_JSON
-    tmp = info.path / f".{REFERENCE_JSON}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    tmp.write_text(json.dumps(info.to_dict(), indent=1, default=str) + "\n")
-    os.replace(tmp, dst)
+    write_text_atomic(info.path / REFERENCE_JSON, json.dumps(info.to_dict(), indent=1, default=str) + "\n")
 
 
 def make_gold(
