@@ -181,13 +181,14 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
 
 
 def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
-                     out_dir: Path) -> dict[str, np.ndarray]:
+                     out_dir: Path, *, dilate: bool = True) -> dict[str, np.ndarray]:
     """Per camera, the pixels whose colour differs from the background by more than
-    `config.foreground_threshold` grey levels (in any channel), opened to drop noise and dilated by
-    `config.foreground_dilate * r` pixels. Returns bool masks keyed by camera id."""
+    `config.foreground_threshold` grey levels (in any channel), opened to drop noise and (when `dilate`)
+    dilated by `config.foreground_dilate * r` pixels: stereo wants the margin, silhouettes (visual hull,
+    held-out-view scores) want the undilated mask. Returns bool masks keyed by camera id."""
     bg = background_frames(session, background_ratio(task.r), config, out_dir)
     k = max(1, round(config.foreground_dilate * task.r))
-    dilate = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
     opener = np.ones((3, 3), np.uint8)
     masks = {}
     for cid, img in task.images.items():
@@ -198,5 +199,5 @@ def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
         diff = diff.max(axis=2) if diff.ndim == 3 else diff
         m = (diff > config.foreground_threshold).astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener)
-        masks[cid] = cv2.dilate(m, dilate) > 0
+        masks[cid] = (cv2.dilate(m, grow) if dilate else m) > 0
     return masks
