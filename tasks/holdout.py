@@ -1,0 +1,342 @@
+"""A quality measure that needs no reference: leave one camera out (issue 9).
+
+A task is reconstructed from N - 1 cameras; its (foreground) cloud is splatted into the camera left out and
+compared with that camera's own frame: the intersection over union of the rendered silhouette with the
+camera's foreground mask, and the photometric error of the rendered colours inside the mask. The camera
+left out rotates over the rig with the timestamp (`holdout_camera`), so over a session every camera judges.
+
+Proxy rule: `proxy = iou * (1 - photometric)`, in [0, 1]. The IoU carries the geometry (a cloud in the
+wrong place, too large or too small, misses the silhouette); the photometric factor catches what the
+silhouette cannot (points at the wrong depth inside the silhouette land on the wrong pixels of the
+held-out view and bring the wrong colours; a cloud coloured wrongly). Multiplying keeps 0 for a cloud that
+misses entirely and 1 only for a perfect view, with no weight to tune.
+
+The pipeline writes the held-out cloud of a task as `holdout.npz` beside its `record.json`
+(`write_holdout`: xyz float32, bgr uint8, camera id, voxel) and its score into the record's
+`details["holdout"]` (`ViewScore.to_dict()`); `window_proxy` scores a window of tasks from them the way
+`tasks.quality.window_quality` scores it against references.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from .atomic import write_bytes_atomic
+from .camera import Camera
+from .session import CaptureSession, Task
+
+if TYPE_CHECKING:
+    from .reconstruct import ReconConfig
+
+logger = logging.getLogger(__name__)
+
+# Held-out views are scored at this ratio of the native frame whatever the task's r, so that scores at
+# different r compare (a coarse cloud is judged on the same pixels as a fine one). 0.5: 960x540 at 1080p is
+# a quarter of the pixels to splat and compare, a pixel there is still ~4 mm at 2 m for a 1080p 60-degree
+# camera, and 0.5 is a step of the static-background ladder, so its background frames (for the masks) are
+# the ones tasks at r <= 0.5 use already.
+EVAL_RATIO = 0.5
+HOLDOUT_NPZ = "holdout.npz"  # beside a task's record.json: the cloud made without the held-out camera
+# A splat covers a disc of radius SPLAT_SCALE * voxel * f / z pixels: discs of radius v / sqrt(2) around
+# the points of a square grid of spacing v cover its plane without holes, so a fused cloud (one point per
+# voxel) renders as a closed surface and its silhouette grows by at most a third of a voxel.
+SPLAT_SCALE = 1.0 / np.sqrt(2.0)
+MIN_SPLAT_PX = 1.0  # radius: a disc of 5 pixels at least, so that rounding leaves no holes between points
+MAX_SPLAT_PX = 16  # a point very close to the camera would otherwise paint a large part of the frame
+CHUNK_PAIRS = 4_000_000  # (point, pixel) pairs scattered at once: bounds memory for clouds of ~1M points
+NEAR = 1e-3  # metres: points closer to (or behind) the camera centre are not drawn
+
+
+@dataclass(frozen=True)
+class ViewScore:
+    """The score of a cloud in one held-out view.
+
+    `iou`: |rendered & mask| / |rendered | mask|; `precision`: share of rendered pixels inside the mask;
+    `recall` (coverage): share of mask pixels rendered; `photometric`: mean over the pixels both rendered
+    and in the mask of mean_channel |rendered colour - image| / 255 (1.0 when there is no such pixel: no
+    colour could be checked); `proxy` = iou * (1 - photometric). `rendered_px`/`mask_px` count pixels at
+    the evaluation size."""
+
+    camera: str
+    iou: float
+    photometric: float
+    proxy: float
+    precision: float = 0.0
+    recall: float = 0.0
+    rendered_px: int = 0
+    mask_px: int = 0
+    points: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ViewScore:
+        names = cls.__dataclass_fields__
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass(frozen=True)
+class HoldoutCloud:
+    """What `holdout.npz` holds: the cloud reconstructed without `camera`, and the voxel it was fused at."""
+
+    xyz: np.ndarray  # (N, 3) float32, world frame
+    bgr: np.ndarray  # (N, 3) uint8
+    camera: str
+    voxel: float
+
+
+# ---------------------------------------------------------------------------------------------- rotation
+def holdout_camera(timestamp: int, camera_ids: Sequence[str]) -> str:
+    """The camera left out at `timestamp`: the sorted ids, taken in turn (timestamp mod N)."""
+    ids = sorted(str(c) for c in camera_ids)
+    if not ids:
+        raise ValueError(f"{camera_ids=}: no camera to leave out")
+    return ids[int(timestamp) % len(ids)]
+
+
+# ---------------------------------------------------------------------------------------------- files
+def write_holdout(path: str | Path, xyz: np.ndarray, bgr: np.ndarray, camera: str, voxel: float) -> Path:
+    """Write a held-out cloud (`HOLDOUT_NPZ` in a task folder) atomically; returns the path."""
+    xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
+    bgr = np.asarray(bgr, np.uint8).reshape(-1, 3)
+    if len(xyz) != len(bgr):
+        raise ValueError(f"{xyz.shape=} but {bgr.shape=}: one colour per point expected")
+    buf = io.BytesIO()
+    np.savez(buf, xyz=xyz, bgr=bgr, camera=np.asarray(str(camera)), voxel=np.asarray(float(voxel)))
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+def read_holdout(path: str | Path) -> HoldoutCloud:
+    """The held-out cloud in `path` (a `holdout.npz`, or the task folder holding one)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / HOLDOUT_NPZ
+    if not p.is_file():
+        raise FileNotFoundError(f"no held-out cloud {p} (reconstruct with ReconConfig.holdout on)")
+    with np.load(p, allow_pickle=False) as data:
+        key = "camera" if "camera" in data.files else "camera_id"
+        missing = {"xyz", "bgr", "voxel", key} - set(data.files)
+        if missing:
+            raise ValueError(f"{p} lacks {sorted(missing)}; it holds {sorted(data.files)}")
+        return HoldoutCloud(np.asarray(data["xyz"], np.float32).reshape(-1, 3),
+                            np.asarray(data["bgr"], np.uint8).reshape(-1, 3),
+                            str(data[key]), float(data["voxel"]))
+
+
+# ---------------------------------------------------------------------------------------------- the view
+def eval_view(session: CaptureSession, timestamp: int, camera_id: str, config: ReconConfig,
+              out_dir: str | Path) -> tuple[Camera, np.ndarray, np.ndarray]:
+    """One camera's view at EVAL_RATIO: the scaled camera, its BGR frame at `timestamp` and its undilated
+    foreground mask (bool, against the session's static background cached under `out_dir`)."""
+    from .static_background import foreground_masks
+
+    cam = session.camera(camera_id, EVAL_RATIO)
+    image = session.frame(camera_id, timestamp, EVAL_RATIO)
+    task = Task(timestamp=int(timestamp), r=EVAL_RATIO, images={camera_id: image}, cameras={camera_id: cam})
+    mask = foreground_masks(session, task, config, Path(out_dir), dilate=False)[camera_id]
+    return cam, image, mask
+
+
+def _project(xyz: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (M, 2) and depths (M,) of the points in front of the camera, and which those are
+    (a bool mask over xyz) -- returned as (uv, z, keep)."""
+    xc = xyz @ camera.R.T + camera.t
+    z = xc[:, 2]
+    keep = z > NEAR
+    xn = xc[keep, :2] / z[keep, None]
+    # Outside a generous field of view a lens polynomial folds points back into the frame: drop them first.
+    w, h = camera.width, camera.height
+    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    lim_x = 1.5 * max(cx, w - cx) / fx
+    lim_y = 1.5 * max(cy, h - cy) / fy
+    inside = (np.abs(xn[:, 0]) < lim_x) & (np.abs(xn[:, 1]) < lim_y)
+    idx = np.flatnonzero(keep)[inside]
+    keep = np.zeros(len(xyz), bool)
+    keep[idx] = True
+    xn = xn[inside]
+    if np.any(camera.dist):
+        pts = np.concatenate([xn, np.ones((len(xn), 1))], axis=1).reshape(-1, 1, 3)
+        uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), camera.K, camera.dist)
+        uv = uv.reshape(-1, 2)
+    else:
+        uv = xn @ camera.K[:2, :2].T + camera.K[:2, 2]
+    return uv, z[keep], keep
+
+
+def splat(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, *,
+          voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Z-buffered splat of coloured points into `camera`: each point a disc of radius
+    max(MIN_SPLAT_PX, SPLAT_SCALE * voxel * f / z) pixels (at most MAX_SPLAT_PX), the nearest point
+    winning each pixel. Returns the rendered silhouette (H, W) bool and the colour image (H, W, 3) uint8
+    (0 where nothing was rendered)."""
+    w, h = int(camera.width), int(camera.height)
+    sil = np.zeros(h * w, bool)
+    colour = np.zeros((h * w, 3), np.uint8)
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    bgr = np.asarray(bgr, np.uint8).reshape(-1, 3)
+    if len(xyz) != len(bgr):
+        raise ValueError(f"{xyz.shape=} but {bgr.shape=}: one colour per point expected")
+    finite = np.all(np.isfinite(xyz), axis=1)
+    xyz, bgr = xyz[finite], bgr[finite]
+    if len(xyz) == 0:
+        return sil.reshape(h, w), colour.reshape(h, w, 3)
+    uv, z, keep = _project(xyz, camera)
+    bgr = bgr[keep]
+    f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    rad = np.clip(SPLAT_SCALE * float(voxel) * f / z, MIN_SPLAT_PX, MAX_SPLAT_PX)
+    rad_px = np.floor(rad + 1e-9).astype(np.int64)  # a disc keeps the offsets with dx^2 + dy^2 <= rad^2
+    pu, pv = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    near = (pu >= -rad_px) & (pu < w + rad_px) & (pv >= -rad_px) & (pv < h + rad_px)
+    zbuf = np.full(h * w, np.inf)
+    owner = np.full(h * w, -1, np.int64)
+    for k in np.unique(rad_px[near]):
+        sel = np.flatnonzero(near & (rad_px == k))
+        dy, dx = np.mgrid[-k:k + 1, -k:k + 1]
+        disc = dx * dx + dy * dy <= k * k
+        dx, dy = dx[disc], dy[disc]
+        step = max(1, CHUNK_PAIRS // len(dx))
+        for s in range(0, len(sel), step):
+            i = sel[s:s + step]
+            x = pu[i, None] + dx[None, :]
+            y = pv[i, None] + dy[None, :]
+            ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+            lin = (y * w + x)[ok]
+            pid = np.broadcast_to(i[:, None], x.shape)[ok]
+            d = z[pid]
+            np.minimum.at(zbuf, lin, d)
+            win = d <= zbuf[lin]  # this chunk's nearest point of each pixel (ties: any of them)
+            owner[lin[win]] = pid[win]
+    sil = owner >= 0
+    colour[sil] = bgr[owner[sil]]
+    return sil.reshape(h, w), colour.reshape(h, w, 3)
+
+
+def score_view(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, image: np.ndarray, mask: np.ndarray, *,
+               voxel: float) -> ViewScore:
+    """Score a coloured cloud (world frame) in one held-out view: splat it into `camera` (`splat`) and
+    compare with the view's BGR `image` and bool foreground `mask` (both at the camera's size). An empty
+    cloud, or one that renders nowhere, scores iou = proxy = 0 (never an exception)."""
+    h, w = int(camera.height), int(camera.width)
+    mask = np.asarray(mask, bool)
+    if mask.shape != (h, w) or image.shape[:2] != (h, w):
+        raise ValueError(f"{mask.shape=} and {image.shape=} but the camera is {w}x{h}")
+    if not np.isfinite(voxel) or voxel <= 0:
+        raise ValueError(f"{voxel=} but expected a positive splat size in metres")
+    sil, colour = splat(xyz, bgr, camera, voxel=voxel)
+    n_mask, n_ren = int(mask.sum()), int(sil.sum())
+    both = sil & mask
+    inter = int(both.sum())
+    union = n_mask + n_ren - inter
+    iou = inter / union if union else 0.0
+    if inter:
+        img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        diff = np.abs(colour[both].astype(np.int16) - img[both].astype(np.int16))
+        photometric = float(diff.mean()) / 255.0
+    else:
+        photometric = 1.0
+    return ViewScore(camera=camera.id, iou=float(iou), photometric=photometric,
+                     proxy=float(iou * (1.0 - photometric)),
+                     precision=inter / n_ren if n_ren else 0.0, recall=inter / n_mask if n_mask else 0.0,
+                     rendered_px=n_ren, mask_px=n_mask, points=len(np.asarray(xyz).reshape(-1, 3)))
+
+
+def score_holdout(session: CaptureSession, timestamp: int, cloud: HoldoutCloud, config: ReconConfig,
+                  out_dir: str | Path) -> ViewScore:
+    """A held-out cloud scored against its camera's view at `timestamp` (its own task's, or a later
+    task's for a skipped task standing on it)."""
+    cam, image, mask = eval_view(session, timestamp, cloud.camera, config, out_dir)
+    return score_view(cloud.xyz, cloud.bgr, cam, image, mask, voxel=cloud.voxel)
+
+
+# ---------------------------------------------------------------------------------------------- windows
+@dataclass
+class WindowProxy:
+    """Per-task proxy scores of one window and their mean, shaped as `quality.WindowQuality`."""
+
+    scores: dict[int, float]
+    source: dict[int, int | None]  # timestamp whose cloud scored each task (None: no cloud, score 0)
+    mean: float
+    details: dict[int, ViewScore | None] = field(default_factory=dict)
+    recorded: dict[int, bool] = field(default_factory=dict)  # the score came from the task's record
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"scores": self.scores, "source": self.source, "mean": self.mean,
+                "details": {k: None if v is None else v.to_dict() for k, v in self.details.items()},
+                "recorded": self.recorded}
+
+
+def _recorded_score(folder: Path) -> ViewScore | None:
+    from .reconstruct import read_record
+
+    rec = read_record(folder)
+    hold = None if rec is None else rec.details.get("holdout")
+    if not isinstance(hold, Mapping) or "proxy" not in hold:
+        return None
+    try:
+        return ViewScore.from_dict({"camera": "", "iou": 0.0, "photometric": 0.0, **hold})
+    except TypeError:
+        return None
+
+
+def window_proxy(
+    session: CaptureSession,
+    window: Sequence[int],
+    clouds: Mapping[int, str | Path | None],
+    previous: tuple[int, str | Path] | None,
+    config: ReconConfig,
+    out_dir: str | Path,
+) -> WindowProxy:
+    """The held-out-view quality of a window of tasks, with the rules of `quality.window_quality`.
+
+    `clouds`: timestamp -> the cloud path of each reconstructed task (its folder holds `record.json` and
+    `holdout.npz`), None for a failed one; a task absent was skipped. `previous`: (timestamp, cloud path)
+    of the last task reconstructed before the window. A reconstructed task scores its record's
+    `details["holdout"]["proxy"]` (recomputed from its `holdout.npz` when the record lacks it); a skipped
+    task s standing on task t scores t's held-out cloud in t's held-out camera against s's frame and mask,
+    so a stale cloud scores lower as the scene moves on; a failed task, or a skipped one with no earlier
+    cloud, scores 0. `config`/`out_dir`: the run's (the masks use its cached static background).
+    Raises FileNotFoundError when a cloud that must be scored has neither a recorded score nor a
+    `holdout.npz`."""
+    held: dict[int, HoldoutCloud] = {}
+
+    def cloud_of(ts: int, path: str | Path) -> HoldoutCloud:
+        if ts not in held:
+            held[ts] = read_holdout(Path(path).parent)
+        return held[ts]
+
+    last = previous
+    scores: dict[int, float] = {}
+    source: dict[int, int | None] = {}
+    details: dict[int, ViewScore | None] = {}
+    recorded: dict[int, bool] = {}
+    for ts in window:
+        ts = int(ts)
+        if ts in clouds:
+            path = clouds[ts]
+            if path is None:  # failed reconstruction: scores 0, the last good cloud stays the stand-in
+                scores[ts], source[ts], details[ts], recorded[ts] = 0.0, None, None, False
+                continue
+            last = (ts, path)
+            vs = _recorded_score(Path(path).parent)
+            recorded[ts] = vs is not None
+            if vs is None:
+                vs = score_holdout(session, ts, cloud_of(ts, path), config, out_dir)
+            scores[ts], source[ts], details[ts] = float(vs.proxy), ts, vs
+            continue
+        if last is None:
+            scores[ts], source[ts], details[ts], recorded[ts] = 0.0, None, None, False
+            continue
+        src, path = int(last[0]), last[1]
+        vs = score_holdout(session, ts, cloud_of(src, path), config, out_dir)
+        scores[ts], source[ts], details[ts], recorded[ts] = float(vs.proxy), src, vs, False
+    mean = float(np.mean(list(scores.values()))) if scores else 0.0
+    return WindowProxy(scores=scores, source=source, mean=mean, details=details, recorded=recorded)
