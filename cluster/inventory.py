@@ -2,32 +2,54 @@
 
 Format (see ``default_inventory.toml``, the embedded default)::
 
-    [scheduler]  address = "local" | "tcp://host:8786" | "tls://host:8786";  port = 8786
+    [scheduler]  address = "local" | "tcp://host:8786" | "tls://host:8786";  port = 8786;
+                 allow_insecure = false   (true: accept plain tcp:// on a network address)
     [tls]        ca_file, cert, key            (optional; PEM files, distributed's Security)
     [dd]         name, address, threads, memory
     [[servers]]  name, address, threads, memory, gpu, x_opt, x_max, profile, slowdown
 
 ``profile`` names a TOML in the format of ``[[servers]]`` of the paper's testbed profile (h, o_norm, g,
 x_opt, x_max), as ``edgerecon profile`` writes it; a relative path is relative to the inventory file.
+
+Closed by default (``cluster/security.py``): a plain ``tcp://`` scheduler on a network address is refused
+unless ``allow_insecure = true``; ``tls://`` needs ``[tls]`` and ``[tls]`` needs ``tls://``. Every problem
+is an ``InventoryError`` naming the file and the field (exit code 2 from the CLI).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from dask.utils import parse_bytes
+from edgerecon.tasks.errors import EdgereconError
 
-from . import tags
+from . import security, tags
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_INVENTORY = "default_inventory.toml"
 LOCAL = "local"
+
+
+class InventoryError(EdgereconError, ValueError):
+    """An inventory (or a profile it names) that cannot be used; names the file and the field.
+
+    A ``ValueError`` too, so callers that caught the loader's earlier ``ValueError`` still do.
+    """
+
+    def __init__(self, message: str, *, file: str | Path | None, field: str | None = None) -> None:
+        self.file = None if file is None else str(file)
+        self.field = field
+        self.reason = message
+        where = ", ".join(x for x in (f"file={self.file}" if self.file else "",
+                                      f"field={field}" if field else "") if x)
+        super().__init__(f"{message} [{where}]" if where else message)
 
 
 @dataclass(frozen=True)
@@ -96,6 +118,7 @@ class Inventory:
     scheduler_port: int = 8786
     tls: TLSSpec | None = None
     path: str | None = None
+    allow_insecure: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -130,113 +153,187 @@ class Inventory:
         )
 
 
-def _int(d: dict[str, Any], key: str, where: str, default: int | None = None) -> int:
-    if key not in d:
-        if default is None:
-            raise ValueError(f"{where}: missing {key!r}")
-        return default
-    v = d[key]
-    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-        raise ValueError(f"{where}: {key}={v!r} but expected a non-negative integer")
-    return v
+class _Fields:
+    """Typed reads of one TOML table; every failure is an ``InventoryError`` naming file and field."""
+
+    def __init__(self, table: Any, file: str | Path | None, where: str) -> None:
+        self.file, self.where = file, where
+        if not isinstance(table, dict):
+            self.fail(f"is {type(table).__name__} {table!r:.60} but expected a table", None)
+        self.d: dict[str, Any] = table
+
+    def fail(self, message: str, key: str | None) -> NoReturn:
+        field = f"{self.where}.{key}" if key else self.where
+        raise InventoryError(f"inventory {field} {message}", file=self.file, field=field)
+
+    def integer(self, key: str, default: int, lo: int = 0, hi: int | None = None) -> int:
+        v = self.d.get(key, default)
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
+            span = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
+            self.fail(f"= {v!r} but expected an integer {span}", key)
+        return v
+
+    def number(self, key: str, default: float, lo: float) -> float:
+        v = self.d.get(key, default)
+        if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v < lo:
+            self.fail(f"= {v!r} but expected a finite number >= {lo}", key)
+        return float(v)
+
+    def text(self, key: str, default: str) -> str:
+        v = self.d.get(key, default)
+        if not isinstance(v, str):
+            self.fail(f"= {v!r} but expected a string", key)
+        return v
+
+    def flag(self, key: str, default: bool) -> bool:
+        v = self.d.get(key, default)
+        if not isinstance(v, bool):
+            self.fail(f"= {v!r} but expected true or false", key)
+        return v
+
+    def name(self, key: str, default: str) -> str:
+        v = self.d.get(key, default)
+        try:
+            return tags.check_name(v)
+        except ValueError as exc:
+            self.fail(f"= {v!r}: {exc}", key)
+
+    def memory(self, key: str = "memory", default: str = "2GiB") -> int:
+        v = self.d.get(key, default)
+        try:
+            n = int(parse_bytes(v)) if isinstance(v, str) else v
+        except (ValueError, TypeError, OverflowError):
+            n = None
+        if not isinstance(n, int) or isinstance(n, bool) or n <= 0:
+            self.fail(f"= {v!r} but expected a positive size like '2GiB' (or bytes)", key)
+        return n
+
+    def triple(self, key: str) -> tuple[float, float, float]:
+        v = self.d.get(key)
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                           for x in v)):
+            self.fail(f"= {v!r} but expected three finite numbers", key)
+        return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def _memory(d: dict[str, Any], where: str) -> int:
-    v = d.get("memory", "2GiB")
+def _read_toml(path: Path, what: str, field: str | None = None) -> dict[str, Any]:
     try:
-        return int(parse_bytes(v)) if isinstance(v, str) else int(v)
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"{where}: memory={v!r} is not a size like '2GiB'") from exc
-
-
-def _triple(v: Any, key: str, where: str) -> tuple[float, float, float]:
-    if not isinstance(v, list | tuple) or len(v) != 3:
-        raise ValueError(f"{where}: {key}={v!r} but expected three numbers")
-    return (float(v[0]), float(v[1]), float(v[2]))
+        return tomllib.loads(path.read_text())
+    except (OSError, ValueError) as exc:  # ValueError: TOMLDecodeError, UnicodeDecodeError, a NUL in the path
+        raise InventoryError(f"{what} {path} cannot be read as TOML: {exc}", file=path, field=field) from exc
 
 
 def load_profile(path: Path, server: str) -> ServerProfile:
     """The ``[[servers]]`` entry named ``server`` of the profile TOML at ``path`` (or its only entry)."""
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ValueError(f"profile {path} of server {server!r} cannot be read: {exc}") from exc
+    data = _read_toml(Path(path), f"profile of server {server!r}")
     entries = data.get("servers", [])
-    if not entries:
-        raise ValueError(f"profile {path} has no [[servers]] entry (expected h, o_norm, g, x_opt, x_max)")
-    named = [e for e in entries if e.get("name") == server]
+    if not isinstance(entries, list) or not entries:
+        raise InventoryError(f"profile {path} has no [[servers]] entry (expected h, o_norm, g, x_opt, x_max)",
+                             file=path, field="servers")
+    named = [e for e in entries if isinstance(e, dict) and e.get("name") == server]
     if not named and len(entries) > 1:
-        have = [e.get("name") for e in entries]
-        raise ValueError(f"profile {path} has no entry named {server!r} (has {have})")
-    e = named[0] if named else entries[0]
-    where = f"profile {path} [{server}]"
-    return ServerProfile(
-        h=_triple(e.get("h"), "h", where),
-        g=_triple(e.get("g"), "g", where),
-        o_norm=float(e["o_norm"]) if "o_norm" in e else None,
-        x_opt=_int(e, "x_opt", where, 1),
-        x_max=_int(e, "x_max", where, 1),
-        source=str(path),
+        have = [e.get("name") if isinstance(e, dict) else e for e in entries]
+        raise InventoryError(f"profile {path} has no entry named {server!r} (has {have})", file=path,
+                             field="servers.name")
+    f = _Fields(named[0] if named else entries[0], path, f"servers[{server}]")
+    o_norm = f.d.get("o_norm")
+    if o_norm is not None:
+        o_norm = f.number("o_norm", 0.0, -math.inf)
+    return ServerProfile(h=f.triple("h"), g=f.triple("g"), o_norm=o_norm, x_opt=f.integer("x_opt", 1, 1),
+                         x_max=f.integer("x_max", 1, 1), source=str(path))
+
+
+def _server(s: Any, i: int, base: Path, file: str | None) -> ServerSpec:
+    f = _Fields(s, file, f"servers[{i}]")
+    name = f.name("name", "")
+    prof_path = f.text("profile", "")
+    if not prof_path:
+        f.fail(f"({name}) lacks 'profile' (the O_k/P_k file of `edgerecon profile`)", "profile")
+    prof = load_profile(base / prof_path, name)  # an absolute prof_path wins over base
+    x_max = f.integer("x_max", prof.x_max, 1)
+    x_opt = f.integer("x_opt", prof.x_opt, 1)
+    if x_opt > x_max:
+        f.fail(f"({name}): {x_opt=} {x_max=} but expected 1 <= x_opt <= x_max", "x_opt")
+    return ServerSpec(
+        name=name, address=f.text("address", LOCAL), threads=max(1, f.integer("threads", 1)),
+        memory=f.memory(), gpu=f.text("gpu", ""), x_opt=x_opt, x_max=x_max, profile=prof,
+        slowdown=f.number("slowdown", 1.0, 1.0),  # >= 1: it emulates a slower server
     )
 
 
-def parse_inventory(data: dict[str, Any], base: Path, path: str | None = None) -> Inventory:
-    """Build an ``Inventory`` from the TOML dict ``data``; relative profile/TLS paths start at ``base``."""
-    servers = []
-    for i, s in enumerate(data.get("servers", [])):
-        where = f"inventory [[servers]] #{i}"
-        name = tags.check_name(s.get("name", ""))
-        prof_path = s.get("profile")
-        if not prof_path:
-            raise ValueError(f"{where} ({name}): missing 'profile' (the O_k/P_k file of `edgerecon profile`)")
-        prof = load_profile(base / prof_path, name)  # an absolute prof_path wins over base
-        x_max = _int(s, "x_max", where, prof.x_max)
-        x_opt = _int(s, "x_opt", where, prof.x_opt)
-        if not 1 <= x_opt <= x_max:
-            raise ValueError(f"{where} ({name}): {x_opt=} {x_max=} but expected 1 <= x_opt <= x_max")
-        slowdown = float(s.get("slowdown", 1.0))
-        if slowdown < 1.0:
-            raise ValueError(f"{where} ({name}): {slowdown=} but expected >= 1 (it emulates a slower server)")
-        servers.append(ServerSpec(
-            name=name, address=str(s.get("address", LOCAL)), threads=max(1, _int(s, "threads", where, 1)),
-            memory=_memory(s, where), gpu=str(s.get("gpu", "")), x_opt=x_opt, x_max=x_max, profile=prof,
-            slowdown=slowdown,
-        ))
+def _tls(t: Any, base: Path, file: str | None) -> TLSSpec:
+    f = _Fields(t, file, "tls")
+    paths = []
+    for key in ("ca_file", "cert", "key"):
+        if key not in f.d:
+            f.fail("lacks it (needs ca_file, cert, key: PEM files)", key)
+        p = f.text(key, "")
+        paths.append(p if Path(p).is_absolute() else str(base / p))
+    return TLSSpec(*paths)
+
+
+def _scheduler(sched: _Fields, tls: TLSSpec | None, allow_insecure: bool) -> str:
+    address = sched.text("address", LOCAL)
+    if address == LOCAL:
+        return address
+    try:
+        scheme, _, _ = security.split_address(address, "scheduler address")
+    except security.InsecureAddressError as exc:
+        sched.fail(f"= {address!r}: {exc}", "address")
+    if tls is not None and scheme != "tls":
+        sched.fail(f"= {address!r} is {scheme}:// but the inventory names TLS certificates (use tls://)",
+                   "address")
+    if tls is None and scheme == "tls":
+        sched.fail(f"= {address!r} is tls:// but the inventory has no [tls] table (ca_file, cert, key)",
+                   "address")
+    try:
+        return security.check_address(address, allow_insecure=allow_insecure, what="scheduler address")
+    except security.InsecureAddressError as exc:
+        sched.fail(f"= {address!r} refused: {exc.args[0]}", "address")
+
+
+def parse_inventory(data: dict[str, Any], base: Path, path: str | None = None, *,
+                    allow_insecure: bool = False) -> Inventory:
+    """Build an ``Inventory`` from the TOML dict ``data``; relative profile/TLS paths start at ``base``.
+
+    ``allow_insecure`` (or ``[scheduler] allow_insecure = true``) accepts a plain tcp:// scheduler on a
+    network address. Raises ``InventoryError`` naming ``path`` and the field.
+    """
+    top = _Fields(data, path, "(top level)")
+    raw_servers = top.d.get("servers", [])
+    if not isinstance(raw_servers, list):
+        top.fail(f"servers is {type(raw_servers).__name__} but expected [[servers]] tables", None)
+    servers = [_server(s, i, base, path) for i, s in enumerate(raw_servers)]
     if not servers:
-        raise ValueError("inventory has no [[servers]]: at least one reconstruction server is needed")
+        raise InventoryError("inventory has no [[servers]]: at least one reconstruction server is needed",
+                             file=path, field="servers")
     names = [s.name for s in servers]
     if len(set(names)) != len(names):
-        raise ValueError(f"inventory server names repeat: {names}")
-    d = data.get("dd", {})
-    dd = DDSpec(name=tags.check_name(d.get("name", "dd")), address=str(d.get("address", LOCAL)),
-                threads=max(1, _int(d, "threads", "inventory [dd]", 1)), memory=_memory(d, "inventory [dd]"))
+        raise InventoryError(f"inventory server names repeat: {names}", file=path, field="servers.name")
+    d = _Fields(top.d.get("dd", {}), path, "dd")
+    dd = DDSpec(name=d.name("name", "dd"), address=d.text("address", LOCAL),
+                threads=max(1, d.integer("threads", 1)), memory=d.memory())
     if dd.name in names:
-        raise ValueError(f"inventory [dd] name {dd.name!r} is also a server name")
-    sched = data.get("scheduler", {})
-    tls = None
-    if "tls" in data:
-        t = data["tls"]
-        try:
-            tls = TLSSpec(*(str(base / t[k]) if not Path(t[k]).is_absolute() else t[k]
-                            for k in ("ca_file", "cert", "key")))
-        except KeyError as exc:
-            raise ValueError(f"inventory [tls] lacks {exc.args[0]!r} (needs ca_file, cert, key)") from exc
-    address = str(sched.get("address", LOCAL))
-    if tls is not None and address.startswith("tcp://"):
-        raise ValueError(f"inventory names TLS certificates but scheduler {address=} is tcp:// (use tls://)")
+        d.fail(f"name {dd.name!r} is also a server name", "name")
+    tls = _tls(top.d["tls"], base, path) if "tls" in top.d else None
+    sched = _Fields(top.d.get("scheduler", {}), path, "scheduler")
+    allow = sched.flag("allow_insecure", False)
+    address = _scheduler(sched, tls, allow or allow_insecure)
     return Inventory(servers=tuple(servers), dd=dd, scheduler_address=address,
-                     scheduler_port=_int(sched, "port", "inventory [scheduler]", 8786), tls=tls, path=path)
+                     scheduler_port=sched.integer("port", 8786, 0, 65535), tls=tls, path=path,
+                     allow_insecure=allow or allow_insecure)
 
 
-def load_inventory(path: str | Path | None = None) -> Inventory:
-    """Read the inventory TOML at ``path``; None gives the embedded default (two servers + DD, local)."""
+def load_inventory(path: str | Path | None = None, *, allow_insecure: bool = False) -> Inventory:
+    """Read the inventory TOML at ``path``; None gives the embedded default (two servers + DD, local).
+
+    Raises ``InventoryError`` (the file and field named) for a file that cannot be read or used.
+    """
     if path is None:
         res = resources.files("edgerecon.cluster") / DEFAULT_INVENTORY
         with resources.as_file(res) as p:
-            return parse_inventory(tomllib.loads(Path(p).read_text()), Path(p).parent, str(p))
+            return parse_inventory(_read_toml(Path(p), "inventory"), Path(p).parent, str(p))
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ValueError(f"inventory {p} cannot be read: {exc}") from exc
-    return parse_inventory(data, p.resolve().parent, str(p))
+    data = _read_toml(p, "inventory")
+    return parse_inventory(data, p.resolve().parent, str(p), allow_insecure=allow_insecure)

@@ -6,6 +6,11 @@ environment of each worker process carries ``EDGERECON_SERVER`` and ``EDGERECON_
 ``dispatch.timed_call``), thread caps for the numeric libraries (``OMP_NUM_THREADS`` = the server's
 threads, so a 1-thread server really computes on one core) and ``PREFECT_API_URL`` when given, so no
 worker starts its own temporary Prefect server.
+
+Closed: the scheduler, its HTTP server (dashboard), every Nanny and every worker (comm and HTTP server)
+listen on loopback, so nothing of the embedded cluster is reachable through the box's network address.
+(Without an explicit host a distributed worker listens on all interfaces.) ``host`` opens it, with a
+warning in the log; a plain tcp:// cluster on a network interface also needs ``allow_insecure``.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from . import security
 from .inventory import DDSpec, Inventory, ServerSpec
 
 logger = logging.getLogger(__name__)
@@ -34,7 +40,8 @@ def worker_env(threads: int, server: str, slowdown: float = 1.0, prefect_api_url
     return env
 
 
-def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None) -> dict[str, Any]:
+def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None,
+                host: str = security.LOOPBACK) -> dict[str, Any]:
     """The ``SpecCluster`` worker spec of one inventory entry (a Nanny process with its resources)."""
     from distributed import Nanny
 
@@ -48,23 +55,28 @@ def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None) 
             "resources": dict(entry.resources),
             "env": worker_env(entry.threads, entry.name, slowdown, prefect_api_url),
             "silence_logs": logging.WARNING,
+            "host": host,  # the Nanny's and its worker's listen (and contact) address
         },
     }
 
 
 def local_cluster(inventory: Inventory, *, prefect_api_url: str | None = None, dashboard: bool = False,
-                  only: list[str] | None = None) -> Any:
-    """Start the embedded cluster of ``inventory`` (scheduler on loopback + one process per entry).
+                  only: list[str] | None = None, host: str = security.LOOPBACK) -> Any:
+    """Start the embedded cluster of ``inventory`` (scheduler + one process per entry, all on ``host``,
+    loopback by default; the dashboard, when asked for, on loopback always).
 
     ``only`` restricts the workers to these names (tests start a cluster without some server). Returns
     a started ``distributed.SpecCluster``; close it (or use it as a context manager) when done.
     """
     from distributed import Scheduler, SpecCluster
 
+    security.check_listen_host(host, tls=False, allow_insecure=inventory.allow_insecure,
+                               what="embedded cluster")
     entries: list[ServerSpec | DDSpec] = [*inventory.servers, inventory.dd]
-    workers = {e.name: worker_spec(e, prefect_api_url) for e in entries if only is None or e.name in only}
+    workers = {e.name: worker_spec(e, prefect_api_url, host) for e in entries
+               if only is None or e.name in only}
     scheduler = {"cls": Scheduler, "options": {
-        "host": "127.0.0.1", "port": 0, "dashboard": dashboard, "dashboard_address": "127.0.0.1:0",
+        "host": host, "port": 0, "dashboard": dashboard, "dashboard_address": f"{security.LOOPBACK}:0",
     }}
     logger.info("starting local cluster: %s",
                 ", ".join(f"{n} {w['options']['resources']}" for n, w in workers.items()))

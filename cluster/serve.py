@@ -3,6 +3,14 @@
 ``edgerecon cluster scheduler`` and ``edgerecon cluster worker --server NAME`` call these; systemd units
 in ``infra/`` call those commands. TLS (``tls://`` addresses) comes from the inventory's ``[tls]`` files
 through distributed's ``Security``.
+
+Closed by default (``security.py``): the scheduler listens on the host of the inventory's ``[scheduler]
+address`` (loopback when it is ``local``), never on every interface unless ``--host 0.0.0.0`` says so; a
+worker listens on loopback when its scheduler is on loopback, else on the one interface that routes to
+the scheduler. A plain tcp:// listener or scheduler address on a network interface is refused unless
+allowed (``--allow-insecure`` / ``[scheduler] allow_insecure``). The HTTP servers (scheduler dashboard and
+routes, worker metrics) stay on loopback unless a dashboard address is given. Every non-loopback listener
+is logged.
 """
 
 from __future__ import annotations
@@ -12,8 +20,8 @@ import logging
 import os
 from typing import Any
 
-from . import tags
-from .inventory import LOCAL, Inventory
+from . import security, tags
+from .inventory import LOCAL, Inventory, InventoryError
 from .local import worker_env
 
 logger = logging.getLogger(__name__)
@@ -24,30 +32,53 @@ def _protocol(inv: Inventory) -> str:
 
 
 def scheduler_address(inv: Inventory, override: str | None = None) -> str:
-    """The address workers and clients connect to: ``override``, the inventory's, or an error."""
+    """The address workers and clients connect to: ``override``, the inventory's, or an error.
+
+    A plain tcp:// address on a network host is refused unless the inventory allows it."""
     addr = override or inv.scheduler_address
     if addr == LOCAL:
-        raise ValueError("inventory [scheduler] address is 'local' (the embedded cluster); give "
-                         "--scheduler tcp://HOST:PORT or set [scheduler] address for a real box")
-    return addr
+        raise InventoryError("inventory [scheduler] address is 'local' (the embedded cluster); give "
+                             "--scheduler tls://HOST:PORT or set [scheduler] address for a real box",
+                             file=inv.path, field="scheduler.address")
+    return security.check_address(addr, allow_insecure=inv.allow_insecure)
 
 
-async def _run_scheduler(inv: Inventory, host: str, port: int, dashboard: bool) -> None:
+def listen_host(inv: Inventory, host: str | None = None) -> str:
+    """The scheduler's listen interface: ``host``, else the inventory address's host, else loopback;
+    refused when it is a network interface without TLS or ``allow_insecure``."""
+    if host is None:
+        addr = inv.scheduler_address
+        host = security.LOOPBACK if addr == LOCAL else security.split_address(addr)[1]
+    return security.check_listen_host(host, tls=inv.tls is not None, allow_insecure=inv.allow_insecure)
+
+
+def scheduler_kwargs(inv: Inventory, host: str | None = None, port: int | None = None,
+                     dashboard: bool = False, dashboard_address: str | None = None) -> dict[str, Any]:
+    """``Scheduler`` keyword arguments: the listen host (see ``listen_host``) and port, TLS from the
+    inventory, and the HTTP server (dashboard and routes) on loopback unless ``dashboard_address``."""
+    h = listen_host(inv, host)
+    if dashboard_address is None:
+        dashboard_address = f"{security.LOOPBACK}:{8787 if dashboard else 0}"
+    else:
+        security.check_listen_host(dashboard_address.rpartition(":")[0] or "0.0.0.0", tls=False,
+                                   allow_insecure=True, what="dashboard (plain HTTP)")
+    return {"host": h, "port": port if port is not None else inv.scheduler_port, "dashboard": dashboard,
+            "dashboard_address": dashboard_address, "security": inv.security(), "protocol": _protocol(inv)}
+
+
+async def _run_scheduler(kw: dict[str, Any]) -> None:
     from distributed import Scheduler
 
-    kw: dict[str, Any] = {"security": inv.security(), "protocol": _protocol(inv)}
-    if not dashboard:
-        kw["dashboard_address"] = None
-    async with Scheduler(host=host, port=port, dashboard=dashboard, **kw) as s:
+    async with Scheduler(**kw) as s:
         logger.info("scheduler listening at %s", s.address)
         print(f"scheduler at {s.address}", flush=True)
         await s.finished()
 
 
-def run_scheduler(inv: Inventory, *, host: str = "0.0.0.0", port: int | None = None,
-                  dashboard: bool = False) -> None:
-    """Run distributed's scheduler for ``inv`` until stopped (blocking)."""
-    asyncio.run(_run_scheduler(inv, host, port if port is not None else inv.scheduler_port, dashboard))
+def run_scheduler(inv: Inventory, *, host: str | None = None, port: int | None = None,
+                  dashboard: bool = False, dashboard_address: str | None = None) -> None:
+    """Run distributed's scheduler for ``inv`` until stopped (blocking); see ``scheduler_kwargs``."""
+    asyncio.run(_run_scheduler(scheduler_kwargs(inv, host, port, dashboard, dashboard_address)))
 
 
 def worker_options(inv: Inventory, name: str, prefect_api_url: str | None = None) -> dict[str, Any]:
@@ -59,7 +90,22 @@ def worker_options(inv: Inventory, name: str, prefect_api_url: str | None = None
         entry = inv.server(name)
         resources, slowdown = entry.resources, entry.slowdown
     return {"name": name, "nthreads": entry.threads, "memory_limit": entry.memory, "resources": resources,
-            "env": worker_env(entry.threads, name, slowdown, prefect_api_url), "security": inv.security()}
+            "env": worker_env(entry.threads, name, slowdown, prefect_api_url), "security": inv.security(),
+            # The worker's HTTP server (metrics, health) stays on loopback whatever its listen host.
+            "dashboard_address": f"{security.LOOPBACK}:0"}
+
+
+def worker_host(inv: Inventory, address: str, host: str | None = None) -> str:
+    """A worker's listen interface: ``host``, else loopback for a loopback scheduler, else the local
+    address that routes to the scheduler (one interface, never all); checked like the scheduler's."""
+    if host is None:
+        from distributed.utils import get_ip
+
+        sched_host = security.split_address(address)[1]
+        # get_ip opens a UDP socket towards the host to read the route: it sends no packet.
+        host = security.LOOPBACK if security.is_loopback(sched_host) else get_ip(sched_host)
+    return security.check_listen_host(host, tls=inv.tls is not None, allow_insecure=inv.allow_insecure,
+                                      what="worker")
 
 
 async def _run_worker(address: str, opts: dict[str, Any], host: str | None) -> None:
@@ -73,4 +119,5 @@ async def _run_worker(address: str, opts: dict[str, Any], host: str | None) -> N
 def run_worker(inv: Inventory, name: str, *, scheduler: str | None = None, host: str | None = None) -> None:
     """Run the worker of inventory entry ``name`` against the scheduler until stopped (blocking)."""
     opts = worker_options(inv, name, os.environ.get("PREFECT_API_URL"))
-    asyncio.run(_run_worker(scheduler_address(inv, scheduler), opts, host))
+    address = scheduler_address(inv, scheduler)
+    asyncio.run(_run_worker(address, opts, worker_host(inv, address, host)))
