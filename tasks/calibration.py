@@ -51,9 +51,9 @@ def read_qualisys(path: str | Path) -> list[Camera]:
             continue
         try:
             cams.append(_qualisys_camera(node, serial, path))
-        except (TypeError, ValueError, AttributeError, KeyError) as exc:
+        except (TypeError, ValueError, AttributeError, KeyError, OverflowError) as exc:
             raise CalibrationError(
-                f"Qualisys camera entry is malformed: {exc!r}", file=path, camera=serial
+                f"Qualisys camera entry is malformed: {exc}", file=path, camera=serial
             ) from exc
     if not cams:
         raise CalibrationError("Qualisys calibration holds no active cameras", file=path)
@@ -93,7 +93,15 @@ def _attrs(node: ET.Element, tag: str) -> dict[str, float]:
     child = node.find(tag)
     if child is None:
         raise KeyError(f"<{tag}> is missing")
-    return {k: float(v) for k, v in child.attrib.items()}
+    out = {}
+    for k, v in child.attrib.items():
+        try:
+            out[k] = float(v)
+        except ValueError:
+            raise ValueError(f"<{tag} {k}={v[:40]!r}> is not a number") from None
+        if not np.isfinite(out[k]):
+            raise ValueError(f"<{tag} {k}={v[:40]!r}> is not finite")
+    return out
 
 
 # ----------------------------------------------------------------------------------------------- caliscope
@@ -107,45 +115,73 @@ def read_caliscope(path: str | Path, *, turned: bool = True) -> list[Camera]:
     for cam_id, entry in _caliscope_entries(path):
         try:
             size = entry["size"]
-            rot = np.asarray(entry["rotation"], dtype=np.float64)
+            if not isinstance(size, list) or len(size) != 2:
+                raise ValueError(f"size = {size!r:.60} but expected [width, height]")
+            rot = _floats(entry["rotation"], "rotation")
             if rot.shape == (3,):  # older caliscope files store a Rodrigues vector
                 import cv2
 
                 rot = np.asarray(cv2.Rodrigues(rot)[0], dtype=np.float64)
             cam = Camera(
                 cam_id,
-                np.asarray(entry["matrix"], dtype=np.float64),
-                np.asarray(entry.get("distortions", [0.0] * 5), dtype=np.float64),
+                _floats(entry["matrix"], "matrix"),
+                _floats(entry.get("distortions", [0.0] * 5), "distortions"),
                 rot,
-                np.asarray(entry["translation"], dtype=np.float64),
-                int(size[0]),
-                int(size[1]),
+                _floats(entry["translation"], "translation"),
+                _whole(size[0], "size[0]"),
+                _whole(size[1], "size[1]"),
                 source_file=str(path),
             )
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
+        except (KeyError, TypeError, ValueError, IndexError, OverflowError) as exc:
             raise CalibrationError(
                 f"caliscope camera entry is malformed: {exc!r}", file=path, camera=cam_id
             ) from exc
-        out.append(cam.rotated(int(entry.get("rotation_count", 0))) if turned else cam)
+        out.append(cam.rotated(_turns(entry, path, cam_id)) if turned else cam)
     if not out:
         raise CalibrationError("caliscope camera array holds no cameras", file=path)
     return out
+
+
+def _floats(value: object, key: str) -> np.ndarray:
+    if isinstance(value, str | bytes | dict | bool):
+        raise TypeError(f"{key} = {value!r:.60} but expected numbers")
+    return np.asarray(value, dtype=np.float64)
+
+
+def _whole(value: object, key: str) -> int:
+    if isinstance(value, bool) or not (
+        isinstance(value, int) or (isinstance(value, float) and np.isfinite(value) and value.is_integer())
+    ):
+        raise ValueError(f"{key} = {value!r:.60} but expected a whole number")
+    return int(value)
+
+
+def _turns(entry: dict[str, Any], path: Path, cam_id: str) -> int:
+    from .validate import integer
+
+    return integer(entry, "rotation_count", 0, path, camera=cam_id, error=CalibrationError)
 
 
 def caliscope_turns(path: str | Path) -> dict[str, int]:
     """Each camera's `rotation_count`: quarter turns clockwise the recorded frames need (-1 = one
     counter-clockwise turn). Checked on caliscope_4cam: after the turns every camera's image "up"
     points along the same world direction."""
-    return {cam_id: int(e.get("rotation_count", 0)) for cam_id, e in _caliscope_entries(Path(path))}
+    path = Path(path)
+    return {cam_id: _turns(e, path, cam_id) for cam_id, e in _caliscope_entries(path)}
 
 
 def _caliscope_entries(path: Path) -> list[tuple[str, dict[str, Any]]]:
     try:
         data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise CalibrationError(f"caliscope camera array cannot be read: {exc}", file=path) from exc
+    cameras = data.get("cameras") or {}
+    if not isinstance(cameras, dict):
+        raise CalibrationError(f"[cameras] = {cameras!r:.60} but expected a table of cameras", file=path)
     entries = []
-    for key, entry in (data.get("cameras") or {}).items():
+    for key, entry in cameras.items():
+        if not isinstance(entry, dict):
+            raise CalibrationError(f"[cameras.{key}] = {entry!r:.60} but expected a table", file=path)
         cam_id = f"cam_{entry.get('cam_id', key)}"
         if entry.get("ignore", False):
             logger.info("caliscope camera %s is marked ignore in %s: skipped", cam_id, path)
@@ -161,7 +197,7 @@ def read_middlebury(path: str | Path, image_size: tuple[int, int] | None = None)
     path = Path(path)
     try:
         lines = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"Middlebury parameter file cannot be read: {exc}", file=path) from exc
     if not lines:
         raise CalibrationError("Middlebury parameter file is empty", file=path)
@@ -195,13 +231,18 @@ def read_middlebury(path: str | Path, image_size: tuple[int, int] | None = None)
 
 
 def _image_size(image: Path, calib: Path, cam_id: str) -> tuple[int, int]:
-    import cv2
+    from .frames import imread
 
-    img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    if not image.resolve().is_relative_to(calib.parent.resolve()):
+        raise CalibrationError(f"image {image} named by the calibration lies outside its folder",
+                               file=calib, camera=cam_id)
+    try:
+        img = imread(image, camera=cam_id)
+    except SessionError as exc:
         raise CalibrationError(
-            f"image {image.name} named by the calibration is missing or unreadable", file=calib, camera=cam_id
-        )
+            f"image {image.name} named by the calibration is missing or unreadable: {exc.reason}",
+            file=calib, camera=cam_id,
+        ) from exc
     return img.shape[1], img.shape[0]
 
 
@@ -324,7 +365,7 @@ def write_colmap_text(cameras: list[Camera], folder: str | Path, image_suffix: s
 def _colmap_lines(path: Path, *, keep_blank: bool) -> list[str]:
     try:
         text = path.read_text()
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"COLMAP model file cannot be read: {exc}", file=path) from exc
     return [ln for ln in text.splitlines() if not ln.startswith("#") and (keep_blank or ln.strip())]
 
@@ -370,22 +411,20 @@ def cameras_and_turns(
 ) -> tuple[list[Camera], dict[str, int]]:
     """The session's cameras in manifest order, describing the frames as the sources deliver them, and
     per camera the quarter turns clockwise its frames get. Cameras come inline (`edgerecon`: K, R, t, ...
-    in each [[cameras]] entry) or from the `[calibration]` file, matched by `calibration_id` (default:
-    the camera's own id; when no id matches, file order). A calibration for another number of cameras
-    than the session has is an error."""
-    from .session import inside
+    in each [[cameras]] entry) or from the `[calibration]` file, matched by name: `calibration_id`
+    (default: the camera's own id). Never by file order: a name that does not match, or a calibration
+    for another number of cameras than the session has, is an error listing both sides."""
+    from .session import camera_entries, inside
+    from .validate import integer, show, table
 
-    entries = data.get("cameras") or []
-    for e in entries:
-        if "id" not in e:
-            raise SessionError(f"a [[cameras]] entry has no id: {e}", file=manifest)
-    cal = data.get("calibration")
-    fmt = "edgerecon" if cal is None else str(cal.get("format", ""))
+    entries = camera_entries(data, manifest)
+    cal = table(data, "calibration", manifest)
+    fmt = "edgerecon" if cal is None else cal.get("format", "")
     if fmt not in FORMATS:
         raise CalibrationError(
-            f"calibration format {fmt!r} is unknown; known: {list(FORMATS)}", file=manifest
+            f"calibration format {show(fmt)} is unknown; known: {list(FORMATS)}", file=manifest
         )
-    turns = {str(e["id"]): int(e.get("rotation_count", 0)) for e in entries}
+    turns = {str(e["id"]): integer(e, "rotation_count", 0, manifest, camera=str(e["id"])) for e in entries}
     if cal is None or fmt == "edgerecon":
         cams = [Camera.from_dict(e, source_file=str(manifest)) for e in entries]
         return [c.rotated(turns[c.id]) for c in cams], turns
@@ -393,7 +432,12 @@ def cameras_and_turns(
     raw = read_caliscope(path, turned=False) if fmt == "caliscope" else IMPORTERS[fmt](path)
     if fmt == "caliscope":
         file_turns = caliscope_turns(path)
-        turns = {str(e["id"]): int(e.get("rotation_count", file_turns.get(_key(e), 0))) for e in entries}
+        turns = {
+            str(e["id"]): integer(
+                e, "rotation_count", file_turns.get(_key(e), 0), manifest, camera=str(e["id"])
+            )
+            for e in entries
+        }
     matched = match_cameras(entries, raw, path)
     return [c.rotated(turns[c.id]) for c in matched], turns
 
@@ -403,23 +447,35 @@ def _key(entry: dict[str, Any]) -> str:
 
 
 def match_cameras(entries: list[dict[str, Any]], file_cams: list[Camera], calib: Path) -> list[Camera]:
-    """The calibration file's cameras for the manifest's entries, renamed to the entries' ids."""
+    """The calibration file's cameras for the manifest's entries, renamed to the entries' ids. Matched
+    by name only (`calibration_id`, else `id`): pairing by file order would swap the poses of cameras
+    whose names did match, silently, whenever one name differs."""
     ids = [str(e["id"]) for e in entries]
+    keys = [_key(e) for e in entries]
+    names = [c.id for c in file_cams]
+    both = f"the session's cameras {ids} (calibration names {keys}) vs the calibration's {names}"
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise CalibrationError(f"calibration names cameras {repeated} more than once: {both}", file=calib)
     if len(file_cams) != len(entries):
         raise CalibrationError(
-            f"calibration holds {len(file_cams)} cameras {[c.id for c in file_cams]} but the session has "
-            f"{len(entries)} videos {ids}",
+            f"calibration holds {len(file_cams)} cameras {names} but the session has "
+            f"{len(entries)} videos {ids}: {both}",
             file=calib,
         )
     by_id = {c.id: c for c in file_cams}
-    keys = [_key(e) for e in entries]
-    if all(k in by_id for k in keys):
-        return [by_id[k].renamed(i) for k, i in zip(keys, ids, strict=True)]
-    if any("calibration_id" in e for e in entries):
-        missing = [k for k in keys if k not in by_id]
-        raise CalibrationError(f"calibration has no cameras {missing}; it holds {list(by_id)}", file=calib)
-    logger.info("calibration ids %s do not match the session's %s: matched in file order", list(by_id), ids)
-    return [c.renamed(i) for c, i in zip(file_cams, ids, strict=True)]
+    missing = [k for k in keys if k not in by_id]
+    if missing:
+        unused = [n for n in names if n not in keys]
+        raise CalibrationError(
+            f"calibration has no cameras {missing} (unmatched in the file: {unused}); {both}. Cameras are "
+            "matched by name, never by order: set calibration_id in each [[cameras]] entry",
+            file=calib,
+            camera=ids[keys.index(missing[0])],
+        )
+    if len(set(keys)) != len(keys):
+        raise CalibrationError(f"two session cameras name one calibration camera: {both}", file=calib)
+    return [by_id[k].renamed(i) for k, i in zip(keys, ids, strict=True)]
 
 
 def detect_layout(folder: Path) -> dict[str, Any]:

@@ -11,6 +11,7 @@ import numpy as np
 from .errors import CalibrationError
 
 _ORTHO_TOL = 1e-4
+_DIST_SIZES = (0, 4, 5, 8, 12, 14)  # what cv2.projectPoints / undistortPoints accept
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,6 +42,11 @@ class Camera:
         for name, arr in (("K", K), ("R", R), ("t", t), ("dist", dist)):
             if not np.all(np.isfinite(arr)):
                 raise CalibrationError(f"{name} holds NaN or inf values: {arr.tolist()}", **where)
+        if dist.size not in _DIST_SIZES:
+            raise CalibrationError(
+                f"dist has {dist.size} terms {dist.tolist()}, expected one of {_DIST_SIZES} (OpenCV's)",
+                **where,
+            )
         err = float(np.abs(R @ R.T - np.eye(3)).max())
         if err > _ORTHO_TOL or np.linalg.det(R) < 0:
             raise CalibrationError(
@@ -165,21 +171,40 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source_file: str | None = None) -> Camera:
-        try:
-            return cls(
-                id=str(d["id"]),
-                K=np.asarray(d["K"], dtype=np.float64),
-                dist=np.asarray(d.get("dist", [0.0] * 5), dtype=np.float64),
-                R=np.asarray(d["R"], dtype=np.float64),
-                t=np.asarray(d["t"], dtype=np.float64),
-                width=int(d["width"]),
-                height=int(d["height"]),
-                source_file=source_file,
-            )
-        except KeyError as exc:
-            raise CalibrationError(
-                f"camera entry lacks key {exc}", file=source_file, camera=str(d.get("id"))
-            ) from exc
+        """A camera from its `to_dict` form (a [[cameras]] entry): a missing key or a value of the wrong
+        type (a string K, a ragged list, a non-integer width) is a CalibrationError naming the key."""
+        cid = str(d.get("id"))
+        where: dict[str, Any] = {"file": source_file, "camera": cid}
+        if "id" not in d:
+            raise CalibrationError("camera entry lacks key 'id'", **where)
+        arrays = {}
+        for key, default in (("K", None), ("dist", [0.0] * 5), ("R", None), ("t", None)):
+            if key not in d and default is None:
+                raise CalibrationError(f"camera entry lacks key {key!r}", **where)
+            value = d.get(key, default)
+            try:
+                if isinstance(value, str | bytes | dict):
+                    raise TypeError(f"a {type(value).__name__}")
+                arrays[key] = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise CalibrationError(
+                    f"{key} = {_show(value)} but expected numbers ({exc})", **where
+                ) from exc
+        size = []
+        for key in ("width", "height"):
+            if key not in d:
+                raise CalibrationError(f"camera entry lacks key {key!r}", **where)
+            v = d[key]
+            integral = isinstance(v, int) or (isinstance(v, float) and np.isfinite(v) and v.is_integer())
+            if isinstance(v, bool) or not integral:
+                raise CalibrationError(f"{key} = {_show(v)} but expected a whole number of pixels", **where)
+            size.append(int(v))
+        return cls(cid, arrays["K"], arrays["dist"], arrays["R"], arrays["t"], size[0], size[1], source_file)
+
+
+def _show(value: object, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def scaled_size(width: int, height: int, r: float) -> tuple[int, int]:

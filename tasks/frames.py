@@ -4,6 +4,7 @@ timestamp (0-based frame number)."""
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -17,6 +18,10 @@ from .errors import SessionError
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+# The most pixels a frame may have (16384 x 16384): a header that claims more is refused before decoding
+# (OpenCV would try to allocate it, or abort with its own assertion at 2**30).
+MAX_FRAME_PIXELS = 2**28
 
 # (resolved path, size, mtime_ns) -> frames that decode; a rewritten file gets a new key.
 _DECODABLE: dict[tuple[str, int, int], int] = {}
@@ -63,12 +68,7 @@ class ImageFolderSource:
                 camera=self.camera,
                 timestamp=index,
             )
-        img = cv2.imread(str(self.files[index]), flag)
-        if img is None:
-            raise SessionError(
-                "image is unreadable", file=self.files[index], camera=self.camera, timestamp=index
-            )
-        return img
+        return imread(self.files[index], flag, camera=self.camera, timestamp=index)
 
     def size(self) -> tuple[int, int]:
         if not self.files:
@@ -224,10 +224,7 @@ class SingleImageSource:
                 camera=self.camera,
                 timestamp=index,
             )
-        img = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise SessionError("image is unreadable", file=self.path, camera=self.camera, timestamp=index)
-        return img
+        return imread(self.path, cv2.IMREAD_COLOR, camera=self.camera, timestamp=index)
 
     def size(self) -> tuple[int, int]:
         if self._size is None:
@@ -265,6 +262,64 @@ class RotatedSource:
     def size(self) -> tuple[int, int]:
         w, h = self.inner.size()
         return (h, w) if self.turns % 2 else (w, h)
+
+
+def imread(
+    path: Path, flag: int = cv2.IMREAD_COLOR, *, camera: str | None = None, timestamp: int | None = None
+) -> np.ndarray:
+    """Decode one image file. Its header's size is checked first (PNG, JPEG, BMP): a file whose header
+    claims more than MAX_FRAME_PIXELS, or that does not decode, is a SessionError naming the file,
+    camera and timestamp, never an OpenCV error."""
+    where = {"file": path, "camera": camera, "timestamp": timestamp}
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise SessionError(f"image cannot be read: {exc.strerror or exc}", **where) from exc
+    size = header_size(data[:1 << 16].tobytes())
+    if size is not None and size[0] * size[1] > MAX_FRAME_PIXELS:
+        raise SessionError(
+            f"image header claims {size[0]}x{size[1]} pixels; a frame may hold at most {MAX_FRAME_PIXELS} "
+            "(a corrupt or hostile file): not decoded",
+            **where,
+        )
+    try:
+        img = cv2.imdecode(data, flag) if data.size else None
+    except cv2.error as exc:
+        raise SessionError(f"image does not decode: {str(exc).strip().splitlines()[-1]}", **where) from exc
+    if img is None:
+        raise SessionError("image is unreadable (empty, truncated or not an image)", **where)
+    return img
+
+
+def header_size(head: bytes) -> tuple[int, int] | None:
+    """(width, height) from the first bytes of a PNG, JPEG or BMP file; None for other formats or a
+    header too short to tell (the decoder then decides)."""
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return int(w), int(h)
+    if head[:2] == b"BM" and len(head) >= 26:
+        w, h = struct.unpack("<ii", head[18:26])
+        return int(w), abs(int(h))  # a negative height is a top-down bitmap
+    if head[:2] == b"\xff\xd8":
+        return _jpeg_size(head)
+    return None
+
+
+def _jpeg_size(head: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 9 <= len(head):
+        if head[i] != 0xFF:
+            return None
+        marker = head[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        (length,) = struct.unpack(">H", head[i + 2 : i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start-of-frame segment
+            h, w = struct.unpack(">HH", head[i + 5 : i + 9])
+            return int(w), int(h)
+        i += 2 + length
+    return None
 
 
 def read_gray(source: FrameSource, index: int) -> np.ndarray:

@@ -87,38 +87,37 @@ class CaptureSession:
     def from_manifest(cls, manifest: Path) -> CaptureSession:
         try:
             data = tomllib.loads(Path(manifest).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise SessionError(f"manifest cannot be read: {exc}", file=manifest) from exc
         return cls.from_dict(data, root=Path(manifest).parent, manifest_path=Path(manifest))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], root: Path, manifest_path: Path | None) -> CaptureSession:
-        """A session from a manifest already parsed (`data`), paths relative to `root`."""
+        """A session from a manifest already parsed (`data`), paths relative to `root`. Any value of the
+        wrong type or out of range is a `SessionError` naming the manifest (and the camera)."""
         from .calibration import cameras_and_turns
-        from .validate import fit_sizes, validate_session
+        from .validate import check_files_inside, fit_sizes, number, table, validate_session, vector
 
         root = Path(root).resolve()
         mfile = manifest_path or root
-        cam_entries = data.get("cameras") or []
-        if not cam_entries:
-            raise SessionError("session names no cameras (empty session)", file=mfile)
-        ids = [str(e.get("id")) for e in cam_entries]
-        if len(set(ids)) != len(ids):
-            raise SessionError(f"camera ids are not unique: {ids}", file=mfile)
+        if not isinstance(data, dict):
+            raise SessionError(f"manifest is {type(data).__name__}, expected a table", file=mfile)
+        cam_entries = camera_entries(data, mfile)
         cameras, turns = cameras_and_turns(data, root, mfile)
         sources: dict[str, FrameSource] = {}
         for entry, cam in zip(cam_entries, cameras, strict=True):
             src = inside(root, entry.get("source"), mfile, camera=cam.id)
             sources[cam.id] = open_source(src, cam.id, turns.get(cam.id, 0))
-        scene_d = data.get("scene", {})
+            check_files_inside(sources[cam.id], root, mfile)
+        scene_d = table(data, "scene", mfile) or {}
         scene = SceneInfo(
-            depth_range=tuple(scene_d["depth_range"]) if "depth_range" in scene_d else None,
-            bbox_min=tuple(scene_d["bbox_min"]) if "bbox_min" in scene_d else None,
-            bbox_max=tuple(scene_d["bbox_max"]) if "bbox_max" in scene_d else None,
+            depth_range=vector(scene_d, "depth_range", 2, mfile),  # type: ignore[arg-type]
+            bbox_min=vector(scene_d, "bbox_min", 3, mfile),  # type: ignore[arg-type]
+            bbox_max=vector(scene_d, "bbox_max", 3, mfile),  # type: ignore[arg-type]
         )
         reference = None
-        if "reference" in data:
-            ref = data["reference"]
+        ref = table(data, "reference", mfile)
+        if ref is not None:
             reference = ReferenceSpec(
                 kind=str(ref.get("kind", "")), path=inside(root, ref.get("path"), mfile, must_exist=False)
             )
@@ -128,7 +127,7 @@ class CaptureSession:
             cameras=cameras,
             sources=sources,
             timestamps=[],
-            fps=float(data.get("fps", 25.0)),
+            fps=number(data, "fps", 25.0, mfile, positive=True),
             scene=scene,
             reference=reference,
             manifest_path=manifest_path,
@@ -190,12 +189,39 @@ class CaptureSession:
         return len(self.timestamps)
 
 
+def camera_entries(data: dict[str, Any], manifest: Path) -> list[dict[str, Any]]:
+    """The manifest's [[cameras]] tables, each with a string id (unique) and checked for type."""
+    from .validate import show
+
+    entries = data.get("cameras")
+    if entries is None or entries == []:
+        raise SessionError("session names no cameras (empty session)", file=manifest)
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise SessionError(
+            f"cameras = {show(entries)} but expected a list of [[cameras]] tables (id, source, ...)",
+            file=manifest,
+        )
+    for e in entries:
+        if "id" not in e:
+            raise SessionError(f"a [[cameras]] entry has no id: {show(e)}", file=manifest)
+        if not isinstance(e["id"], str | int) or isinstance(e["id"], bool) or str(e["id"]) == "":
+            raise SessionError(f"camera id = {show(e['id'])} but expected a non-empty string", file=manifest)
+    ids = [str(e["id"]) for e in entries]
+    if len(set(ids)) != len(ids):
+        raise SessionError(f"camera ids are not unique: {ids}", file=manifest)
+    return entries
+
+
 def inside(
     root: Path, rel: object, manifest: Path, *, camera: str | None = None, must_exist: bool = True
 ) -> Path:
     """Resolve a manifest path against the session folder; one that escapes it is an error."""
-    if rel is None or str(rel) == "":
+    if rel is None or rel == "":
         raise SessionError("manifest entry has no path", file=manifest, camera=camera)
+    if not isinstance(rel, str):
+        raise SessionError(f"path = {rel!r:.80} but expected a string", file=manifest, camera=camera)
+    if "\x00" in rel:
+        raise SessionError(f"path {rel!r:.80} holds a NUL character", file=manifest, camera=camera)
     p = (root / str(rel)).resolve()
     if not p.is_relative_to(root):
         raise SessionError(f"path {rel!r} leaves the session folder {root}", file=manifest, camera=camera)

@@ -12,6 +12,8 @@ Policies (manifest keys, docs/session-format.md):
 from __future__ import annotations
 
 import logging
+import math
+from itertools import pairwise
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -81,15 +83,24 @@ def frame_count(src: FrameSource, policy: str) -> int:
 def _timestamps(ts: object, n: int, manifest: Path) -> list[int]:
     if ts is None:
         return list(range(n))
-    if isinstance(ts, int):
-        if not 0 < ts <= n:
+    if _is_int(ts):
+        count = int(ts)  # type: ignore[call-overload]
+        if not 0 < count <= n:
             raise SessionError(
-                f"manifest asks for {ts} timestamps but the sources hold {n}", file=manifest, timestamp=ts
+                f"manifest asks for {count} timestamps but the sources hold {n}",
+                file=manifest,
+                timestamp=count,
             )
-        return list(range(ts))
+        return list(range(count))
     if not isinstance(ts, list) or not ts:
         raise SessionError(
-            f"timestamps must be a positive count or a non-empty list, got {ts!r}", file=manifest
+            f"timestamps must be a positive count or a non-empty list of frame indices, got {show(ts)}",
+            file=manifest,
+        )
+    not_int = [t for t in ts if not _is_int(t)]
+    if not_int:
+        raise SessionError(
+            f"timestamps must be integer frame indices, got {show(not_int[0])} in {show(ts)}", file=manifest
         )
     out = [int(t) for t in ts]
     bad = [t for t in out if not 0 <= t < n]
@@ -97,7 +108,106 @@ def _timestamps(ts: object, n: int, manifest: Path) -> list[int]:
         raise SessionError(
             f"timestamps {bad} are outside the sources' 0..{n - 1}", file=manifest, timestamp=bad[0]
         )
+    # The DD compares each task with the last selected one and every record is keyed by timestamp:
+    # a repeated or backwards timestamp has no meaning there.
+    for a, b in pairwise(out):
+        if b <= a:
+            what = "repeated" if a == b else f"out of order (after {a})"
+            raise SessionError(
+                f"timestamp {b} is {what}: timestamps must be strictly increasing", file=manifest, timestamp=b
+            )
     return out
+
+
+# ----------------------------------------------------------------------------------------- typed values
+def show(value: object, limit: int = 80) -> str:
+    """`repr(value)`, cut to `limit` characters (a fuzzed or mistaken value may be huge)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def number(
+    data: dict[str, Any],
+    key: str,
+    default: float,
+    manifest: object,
+    *,
+    positive: bool = False,
+    camera: str | None = None,
+) -> float:
+    """`data[key]` as a finite float (`default` when absent); a string, a bool, NaN or inf is an error."""
+    value = data.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise SessionError(f"{key} = {show(value)} but expected a finite number", file=manifest,
+                           camera=camera)
+    if positive and value <= 0:
+        raise SessionError(f"{key} = {show(value)} but expected a number > 0", file=manifest, camera=camera)
+    return float(value)
+
+
+def integer(
+    data: dict[str, Any],
+    key: str,
+    default: int,
+    manifest: object,
+    *,
+    minimum: int | None = None,
+    camera: str | None = None,
+    error: type[SessionError] = SessionError,
+) -> int:
+    """`data[key]` as an int (`default` when absent); an integral float is accepted, anything else
+    (a string, a bool, 1.5, inf) is an error of type `error`."""
+    value = data.get(key, default)
+    ok = _is_int(value) or (isinstance(value, float) and math.isfinite(value) and value.is_integer())
+    if not ok:
+        raise error(f"{key} = {show(value)} but expected an integer", file=manifest, camera=camera)
+    if minimum is not None and int(value) < minimum:
+        raise error(f"{key} = {show(value)} but expected an integer >= {minimum}", file=manifest,
+                    camera=camera)
+    return int(value)
+
+
+def table(data: dict[str, Any], key: str, manifest: object) -> dict[str, Any] | None:
+    """`data[key]` when it is a TOML table, None when absent; anything else is an error."""
+    value = data.get(key)
+    if value is not None and not isinstance(value, dict):
+        raise SessionError(f"[{key}] = {show(value)} but expected a table", file=manifest)
+    return value
+
+
+def vector(
+    data: dict[str, Any], key: str, size: int, manifest: object
+) -> tuple[float, ...] | None:
+    """`data[key]` as `size` finite numbers, None when absent."""
+    if key not in data:
+        return None
+    value = data[key]
+    if (
+        not isinstance(value, list)
+        or len(value) != size
+        or any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) for v in value)
+    ):
+        raise SessionError(f"{key} = {show(value)} but expected {size} finite numbers", file=manifest)
+    return tuple(float(v) for v in value)
+
+
+def check_files_inside(src: FrameSource, root: Path, manifest: Path) -> None:
+    """Every frame file of `src` (an image folder's files may be symlinks) resolves inside the session
+    folder `root`: one that leads out of it is an error, as a manifest path that leaves it is."""
+    inner = getattr(src, "inner", src)
+    for ts, f in enumerate(getattr(inner, "files", ())):
+        target = Path(f).resolve()
+        if not target.is_relative_to(root):
+            raise SessionError(
+                f"frame file is a link to {target}, outside the session folder {root}",
+                file=f,
+                camera=src.camera,
+                timestamp=ts,
+            )
 
 
 def fit_sizes(
@@ -107,7 +217,7 @@ def fit_sizes(
     `size_policy = "crop"` a slightly smaller frame is taken as a window of the calibrated image."""
     policy = _choice(data, "size_policy", SIZE_POLICIES, manifest)
     anchor = _choice(data, "crop_anchor", CROP_ANCHORS, manifest)
-    max_crop = int(data.get("max_crop_px", 16))
+    max_crop = integer(data, "max_crop_px", 16, manifest, minimum=0)
     out = []
     for cam in cameras:
         src = sources[cam.id]
@@ -136,7 +246,7 @@ def fit_sizes(
 
 
 def _choice(data: dict[str, Any], key: str, allowed: tuple[str, ...], manifest: Path) -> str:
-    value = str(data.get(key, allowed[0]))
+    value = data.get(key, allowed[0])
     if value not in allowed:
-        raise SessionError(f"{key} = {value!r} is not one of {list(allowed)}", file=manifest)
-    return value
+        raise SessionError(f"{key} = {show(value)} is not one of {list(allowed)}", file=manifest)
+    return str(value)

@@ -106,7 +106,7 @@ def test_rotation_count_turns_frames_and_camera_together(tmp_path, turns):
     assert np.abs(_centroid(img) - cam.project(X)[0][0]).max() < 0.1
 
 
-def test_manifest_cameras_find_their_calibration_by_id_or_file_order(tmp_path):
+def test_manifest_cameras_find_their_calibration_by_name_never_by_file_order(tmp_path):
     left = Camera.from_dict(camera("left", "", x=-0.5))
     right = Camera.from_dict(camera("right", "", x=0.5))
     write_colmap_text([left, right], tmp_path / "model")
@@ -115,8 +115,9 @@ def test_manifest_cameras_find_their_calibration_by_id_or_file_order(tmp_path):
     entries = [{"id": "a", "source": "frames/a"}, {"id": "b", "source": "frames/b"}]
     cal = {"format": "colmap", "path": "model"}
 
-    by_order = CaptureSession.open(write_session(tmp_path, {"calibration": cal, "cameras": entries}))
-    assert by_order.camera("a").center == pytest.approx(left.center)
+    # Names that match nothing in the file were once paired in file order; now an error listing both sides.
+    with pytest.raises(CalibrationError, match=r"\['a', 'b'\].*vs the calibration's \['left', 'right'\]"):
+        CaptureSession.open(write_session(tmp_path, {"calibration": cal, "cameras": entries}))
 
     entries[0]["calibration_id"], entries[1]["calibration_id"] = "right", "left"
     by_id = CaptureSession.open(write_session(tmp_path, {"calibration": cal, "cameras": entries}))
