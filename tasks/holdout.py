@@ -146,9 +146,9 @@ def eval_view(session: CaptureSession, timestamp: int, camera_id: str, config: R
     return cam, image, mask
 
 
-def _project(xyz: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (M, 2) and depths (M,) of the points in front of the camera, and which those are
-    (a bool mask over xyz) -- returned as (uv, z, keep)."""
+def _project(xyz: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates (M, 2) and depths (M,) of the points in front of the camera (lens distortion
+    applied: the frames are the raw ones), and which points those are (a bool mask over xyz)."""
     xc = xyz @ camera.R.T + camera.t
     z = xc[:, 2]
     keep = z > NEAR
@@ -166,7 +166,7 @@ def _project(xyz: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     if np.any(camera.dist):
         pts = np.concatenate([xn, np.ones((len(xn), 1))], axis=1).reshape(-1, 1, 3)
         uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), camera.K, camera.dist)
-        uv = uv.reshape(-1, 2)
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
     else:
         uv = xn @ camera.K[:2, :2].T + camera.K[:2, 2]
     return uv, z[keep], keep
