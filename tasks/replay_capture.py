@@ -1,0 +1,239 @@
+"""Replay a recorded session into a folder as a camera gateway would write it while filming (issue 12).
+
+`replay_capture(session, out_dir, fps=F)` writes the folder contract of docs/live.md: `session.toml`
+first (the same calibration, cameras inline, pointing at `frames/<cam>`, with a [live] table), then for
+the i-th timestamp ts, at t0 + i / F, each camera's frame `frames/<cam>/<ts:06d>.<ext>` (atomically: a
+temporary name, then os.replace), and last the `END` marker with the reason. A camera can stop at a timestamp
+(`stop_camera`, `stop_at`), the marker can be left out (a gateway that died), and the replay can be
+stopped from another thread (`stop`). The frames are the session's as `CaptureSession.frame` gives them
+(turned and cropped to match the calibration written), so the replayed folder reconstructs like the
+original.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+
+from .atomic import write_bytes_atomic, write_text_atomic
+from .errors import SessionError
+from .live import END_MARKER, LiveConfig
+from .session import MANIFEST, CaptureSession
+
+logger = logging.getLogger(__name__)
+
+FRAME_FORMATS = ("png", "jpg")
+JPEG_QUALITY = 95
+
+
+class Clock(Protocol):
+    """What the replay needs of a clock: the `time` module, or a fake one in tests."""
+
+    def time(self) -> float: ...
+
+    def sleep(self, seconds: float) -> None: ...
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a replay wrote. `stopped`: per stopped camera, its first timestamp not written; `max_lag_s`:
+    the most a timestamp's frames came after their schedule (decoding and encoding slower than `fps`
+    shows here); `end_reason`: the reason in the END marker, or None without one."""
+
+    out_dir: Path
+    manifest: Path
+    cameras: tuple[str, ...]
+    timestamps: tuple[int, ...]
+    frames_written: int
+    started_s: float
+    finished_s: float
+    max_lag_s: float
+    stopped: dict[str, int] = field(default_factory=dict)
+    end_reason: str | None = None
+    end_marker: Path | None = None
+
+
+def replay_capture(
+    session: CaptureSession | str | Path,
+    out_dir: str | Path,
+    *,
+    fps: float,
+    stop_camera: str | None = None,
+    stop_at: int | None = None,
+    start_delay_s: float = 0.0,
+    clock: Clock = time,
+    end_marker: bool = True,
+    frame_format: str = "png",
+    timestamps: int | None = None,
+    live: LiveConfig | None = None,
+    copy_reference: bool = False,
+    stop: threading.Event | None = None,
+) -> ReplayResult:
+    """Write `session` (a CaptureSession or its path) into `out_dir` at `fps` timestamps per second.
+
+    `stop_camera` writes no frame from timestamp `stop_at` on (both or neither); `start_delay_s` waits
+    between the manifest and the first frame; `timestamps` replays only the first that many; `live` is
+    the [live] table written (default: expected_timestamps = the count replayed, a camera timeout of
+    5 frame periods, at least 0.5 s, an idle timeout of 10 s or more); `copy_reference` copies the
+    session's reference clouds to `<out_dir>/reference` (for tests and benchmarks: a gateway has none);
+    `stop` (set by another thread) ends the replay early, writing the marker with reason "stopped".
+    `out_dir` must not hold a session already. Errors: ValueError for a bad argument, SessionError for
+    a session that cannot be read."""
+    src = session if isinstance(session, CaptureSession) else CaptureSession.open(session)
+    _check_args(src, fps, stop_camera, stop_at, frame_format, timestamps)
+    out = Path(out_dir)
+    if (out / MANIFEST).exists() or (out / END_MARKER).exists():
+        raise FileExistsError(f"{out} holds a session already; replay into an empty folder")
+    ts_list = list(src.timestamps[: timestamps or len(src.timestamps)])
+    contiguous = ts_list == list(range(len(ts_list)))
+    cfg = live or default_live_config(fps, len(ts_list) if contiguous else None)
+    reference = _copy_reference(src, out) if copy_reference else None
+    manifest = write_text_atomic(out / MANIFEST, manifest_text(src, cfg, reference))
+    for cam in src.camera_ids:
+        (out / "frames" / cam).mkdir(parents=True, exist_ok=True)
+    clock.sleep(start_delay_s)
+    t0 = clock.time()
+    written, max_lag, reason = 0, 0.0, "complete"
+    done: list[int] = []
+    for i, ts in enumerate(ts_list):
+        if stop is not None and stop.is_set():
+            reason = "stopped"
+            break
+        due = t0 + i / fps
+        wait = due - clock.time()
+        if wait > 0:
+            clock.sleep(wait)
+        for cam in src.camera_ids:
+            if cam == stop_camera and stop_at is not None and ts >= stop_at:
+                continue
+            write_frame(out / "frames" / cam / f"{ts:06d}.{frame_format}", src.frame(cam, ts), frame_format)
+            written += 1
+        max_lag = max(max_lag, clock.time() - due)
+        done.append(ts)
+    marker = None
+    if end_marker:
+        info: dict[str, Any] = {"reason": reason, "timestamps": len(done), "frames": written}
+        if stop_camera is not None and stop_at is not None:
+            info["stopped"] = {stop_camera: stop_at}
+        marker = write_text_atomic(out / END_MARKER, json.dumps(info) + "\n")
+    stopped = {stop_camera: stop_at} if stop_camera is not None and stop_at is not None else {}
+    result = ReplayResult(
+        out_dir=out,
+        manifest=manifest,
+        cameras=tuple(src.camera_ids),
+        timestamps=tuple(done),
+        frames_written=written,
+        started_s=t0,
+        finished_s=clock.time(),
+        max_lag_s=max_lag,
+        stopped=stopped,
+        end_reason=reason if end_marker else None,
+        end_marker=marker,
+    )
+    logger.info(
+        "replayed %s: %d timestamps, %d frames at %g fps into %s (max lag %.3f s, end: %s)",
+        *(src.name, len(done), written, fps, out, max_lag, result.end_reason or "no marker"),
+    )
+    return result
+
+
+def default_live_config(fps: float, timestamps: int | None) -> LiveConfig:
+    """The [live] table a replay writes unless told: a camera is late after 5 frame periods (>= 0.5 s),
+    the session idle after 10 s or 20 frame periods; `expected_timestamps` when they are 0..n-1."""
+    period = 1.0 / fps
+    return LiveConfig(
+        camera_timeout_s=max(0.5, 5 * period),
+        idle_timeout_s=max(10.0, 20 * period),
+        expected_timestamps=timestamps,
+    )
+
+
+def write_frame(path: Path, image: Any, frame_format: str) -> Path:
+    """One frame, encoded and renamed into place: a reader never sees half a file."""
+    params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if frame_format == "jpg" else []
+    ok, buf = cv2.imencode(f".{frame_format}", image, params)
+    if not ok:
+        raise SessionError(f"frame of shape {image.shape} cannot be encoded as {frame_format}", file=path)
+    return write_bytes_atomic(path, buf.tobytes())
+
+
+def manifest_text(session: CaptureSession, live: LiveConfig, reference: str | None = None) -> str:
+    """session.toml of the replayed folder: cameras inline (as the session sees its frames), scene,
+    fps, the [live] table; `reference` a folder of reference clouds inside it, if copied."""
+    lines = [
+        f"# Live replay of {session.name} (edgerecon replay-capture); frames arrive in frames/<camera>/",
+        f"name = {_toml(session.name)}",
+        f"fps = {_toml(float(session.fps))}",
+        "",
+        "[live]",
+        *(f"{k} = {_toml(v)}" for k, v in live.to_table().items()),
+        "",
+    ]
+    for cam in session.cameras:
+        d = cam.to_dict()
+        lines += ["[[cameras]]", f"id = {_toml(cam.id)}", f"source = {_toml('frames/' + cam.id)}"]
+        lines += [f"{key} = {_toml(d[key])}" for key in ("K", "dist", "R", "t", "width", "height")]
+        lines.append("")
+    sc = session.scene
+    scene = {"depth_range": sc.depth_range, "bbox_min": sc.bbox_min, "bbox_max": sc.bbox_max}
+    if any(v is not None for v in scene.values()):
+        lines += ["[scene]", *(f"{k} = {_toml(list(v))}" for k, v in scene.items() if v is not None), ""]
+    if reference is not None and session.reference is not None:
+        lines += ["[reference]", f"kind = {_toml(session.reference.kind)}", f"path = {_toml(reference)}", ""]
+    return "\n".join(lines)
+
+
+def _copy_reference(session: CaptureSession, out: Path) -> str | None:
+    ref = session.reference
+    if ref is None or not ref.path.is_dir():
+        logger.warning("session %s has no reference folder to copy", session.name)
+        return None
+    shutil.copytree(ref.path, out / "reference", dirs_exist_ok=True)
+    return "reference"
+
+
+def _check_args(
+    session: CaptureSession,
+    fps: float,
+    stop_camera: str | None,
+    stop_at: int | None,
+    frame_format: str,
+    timestamps: int | None,
+) -> None:
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"{fps=} but expected a positive frame rate")
+    if (stop_camera is None) != (stop_at is None):
+        raise ValueError(f"{stop_camera=}, {stop_at=}: give both or neither")
+    if stop_camera is not None and stop_camera not in session.camera_ids:
+        raise ValueError(f"{stop_camera=} is not one of {session.camera_ids}")
+    if stop_at is not None and stop_at < 0:
+        raise ValueError(f"{stop_at=} but expected >= 0")
+    if frame_format not in FRAME_FORMATS:
+        raise ValueError(f"{frame_format=} is not one of {FRAME_FORMATS}")
+    if timestamps is not None and not 0 < timestamps <= len(session.timestamps):
+        raise ValueError(f"{timestamps=} but the session has {len(session.timestamps)}")
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot write {v!r} into session.toml")
+        return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
