@@ -8,9 +8,26 @@ import importlib
 import logging
 
 import typer
+from edgerecon.tasks.errors import EdgereconError
+from typer.core import TyperGroup
+
+
+class _Commands(TyperGroup):
+    """The command group: a project error raised anywhere below a command (bad session, bad value,
+    failed reconstruction) prints `error: <message>` and exits 2, never a traceback. Here rather than
+    in `main` so that every way of invoking the app (the console script, typer's CliRunner) agrees."""
+
+    def invoke(self, ctx):  # type: ignore[no-untyped-def]
+        try:
+            return super().invoke(ctx)
+        except EdgereconError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
 
 app = typer.Typer(
     name="edgerecon",
+    cls=_Commands,
     help="Latency- and quality-aware multi-view 3D reconstruction on heterogeneous edge servers.",
     no_args_is_help=True,
     add_completion=False,
@@ -55,9 +72,8 @@ _register_all()
 
 def main() -> None:
     """Console entry point: a project error (bad session, failed reconstruction, bad trace) prints its
-    message and exits 2 instead of a traceback."""
-    from edgerecon.tasks.errors import EdgereconError
-
+    message and exits 2 instead of a traceback (`_Commands`; this catch covers errors raised while the
+    commands are built)."""
     try:
         app()
     except EdgereconError as exc:

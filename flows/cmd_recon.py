@@ -24,17 +24,47 @@ def _ratios(text: str) -> list[float]:
     return values
 
 
-def _timestamps(text: str | None, session_ts: list[int]) -> list[int] | None:
-    """`--timestamps`: None (all), "a:b" (those of the session in [a, b)) or a comma-separated list."""
+def _ratio(value: float) -> float:
+    """`--ratio`: a resizing ratio in (0, 1] (a callback, so `-r 0` is a usage error, exit 2)."""
+    if not (0.0 < value <= 1.0):  # NaN fails this too
+        raise typer.BadParameter(f"r = {value!r} but a resizing ratio lies in (0, 1]")
+    return value
+
+
+def _timestamps(text: str | None, session_ts: list[int], session: object = None) -> list[int] | None:
+    """`--timestamps`: None (all), "a:b" (those of the session in [a, b)) or a comma-separated list.
+    A timestamp the session does not hold is an error (before anything is written)."""
     if not text:
         return None
     try:
         if ":" in text:
             a, b = text.split(":")
-            return [t for t in session_ts if int(a) <= t < int(b)]
-        return [int(v) for v in text.split(",") if v.strip()]
+            out = [t for t in session_ts if int(a) <= t < int(b)]
+            if not out:
+                raise typer.BadParameter(f"the range {text!r} holds none of the session's timestamps "
+                                         f"{_span(session_ts)}")
+            return out
+        out = [int(v) for v in text.split(",") if v.strip()]
     except ValueError as exc:
         raise typer.BadParameter(f"{text!r} is not a list of timestamps or a range a:b") from exc
+    for t in out:
+        _check_timestamp(t, session_ts, session)
+    return out
+
+
+def _span(ts: list[int]) -> str:
+    return f"{ts[0]}..{ts[-1]}" if ts == list(range(ts[0], ts[-1] + 1)) else str(ts[:8])
+
+
+def _check_timestamp(t: int, session_ts: list[int], session: object) -> None:
+    from edgerecon.tasks.errors import SessionError
+
+    if t not in session_ts:
+        raise SessionError(
+            f"timestamp {t} is not in the session (it holds {len(session_ts)}: {_span(session_ts)})",
+            file=getattr(session, "manifest_path", None) or getattr(session, "root", None),
+            timestamp=t,
+        )
 
 
 def _default_out(session_path: Path) -> Path:
@@ -47,7 +77,7 @@ def register(app: typer.Typer) -> None:
         session: Annotated[Path, typer.Argument(help="A session.toml or a session folder.")],
         timestamp: Annotated[int, typer.Option("--timestamp", "-t", help="Timestamp (task) to reconstruct.")],
         ratio: Annotated[
-            float, typer.Option("--ratio", "-r", help="Image resizing ratio r in (0, 1].")
+            float, typer.Option("--ratio", "-r", help="Image resizing ratio r in (0, 1].", callback=_ratio)
         ] = 1.0,
         out: Annotated[
             Path | None, typer.Option("--out", help="Output folder (default out/<session>).")
@@ -63,6 +93,7 @@ def register(app: typer.Typer) -> None:
         from edgerecon.tasks.session import CaptureSession
 
         s = CaptureSession.open(session)
+        _check_timestamp(timestamp, s.timestamps, s)
         try:
             config = preset_config(preset)
         except ValueError as exc:
@@ -97,7 +128,10 @@ def register(app: typer.Typer) -> None:
             str, typer.Option(help="Reconstruction preset; use the one the session flow runs.")
         ] = DEFAULT_PRESET,
         ratio: Annotated[
-            float, typer.Option("--ratio", "--scale", help="Ratio of the clouds (1 = full resolution).")
+            float,
+            typer.Option(
+                "--ratio", "--scale", help="Ratio of the clouds (1 = full resolution).", callback=_ratio
+            ),
         ] = 1.0,
         backend: Annotated[str, typer.Option(help="Reconstruction backend: auto, cpu or cuda.")] = "auto",
         timestamps: Annotated[
@@ -121,7 +155,7 @@ def register(app: typer.Typer) -> None:
                 raise typer.BadParameter(
                     f"the default {out} lies inside the capture folder {s.root} (which may be read-only): "
                     "run from another folder or pass --out", param_hint="--out")
-        ts = _timestamps(timestamps, s.timestamps)
+        ts = _timestamps(timestamps, s.timestamps, s)
         total = len(s.timestamps if ts is None else ts)
         failed: list[int] = []
         with Progress(TextColumn("gold {task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -172,12 +206,7 @@ def register(app: typer.Typer) -> None:
         from edgerecon.tasks.trace import record_trace
 
         s = CaptureSession.open(session)
-        ts: list[int] | None = None
-        if timestamps and ":" in timestamps:
-            a, b = timestamps.split(":")
-            ts = [t for t in s.timestamps if int(a) <= t < int(b)]
-        elif timestamps:
-            ts = [int(v) for v in timestamps.split(",")]
+        ts = _timestamps(timestamps, s.timestamps, s)
         path = record_trace(
             s,
             out,

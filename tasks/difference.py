@@ -27,13 +27,15 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from itertools import pairwise
 from typing import Any, Protocol
 
 import cv2
 import numpy as np
+
+from .errors import SessionError
 
 logger = logging.getLogger(__name__)
 
@@ -171,6 +173,8 @@ class Selection:
     ended it early); the next window starts after the last. `reference_ts`: the last selected task,
     the reference for the next window. `decode_s` / `diff_s`: seconds spent decoding frames and
     differencing them. `refined`: sampled scores recomputed at full resolution near d.
+    `unreadable`: consumed tasks with a frame that did not read, each with the `camera`, `file` and
+    `reason`: that task's failure (never selected, never a reference), not the session's.
     """
 
     selected: list[int]
@@ -181,6 +185,7 @@ class Selection:
     decode_s: float = 0.0
     diff_s: float = 0.0
     refined: int = 0
+    unreadable: dict[int, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def ratio(self) -> float:
@@ -190,6 +195,7 @@ class Selection:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["scores"] = {str(k): v for k, v in self.scores.items()}
+        d["unreadable"] = {str(k): v for k, v in self.unreadable.items()}
         return d
 
     @classmethod
@@ -203,6 +209,7 @@ class Selection:
             decode_s=float(d.get("decode_s", 0.0)),
             diff_s=float(d.get("diff_s", 0.0)),
             refined=int(d.get("refined", 0)),
+            unreadable={int(k): dict(v) for k, v in d.get("unreadable", {}).items()},
         )
 
     def to_json(self) -> str:
@@ -344,19 +351,42 @@ class DifferenceDetector:
         selected: list[int] = []
         scores: dict[int, float] = {}
         consumed: list[int] = []
+        unreadable: dict[int, dict[str, Any]] = {}
         if reference_ts is None:
-            # The session's first task is always selected (Sec. 4.1: 1 <= |I_DD|).
-            ref = ts_list.pop(0)
-            selected.append(ref)
-            consumed.append(ref)
+            # The session's first readable task is always selected (Sec. 4.1: 1 <= |I_DD|).
+            while ts_list:
+                first = ts_list.pop(0)
+                consumed.append(first)
+                try:
+                    self.pin(first)
+                except SessionError as exc:
+                    unreadable[first] = _unreadable(exc, first)
+                    continue
+                selected.append(first)
+                break
+            if not selected:
+                raise SessionError(
+                    f"no task of the session's first window {consumed[0]}..{consumed[-1]} has readable "
+                    f"frames: {unreadable[consumed[0]]['reason']}",
+                    file=unreadable[consumed[0]]["file"],
+                    camera=unreadable[consumed[0]]["camera"],
+                    timestamp=consumed[0],
+                )
+            ref = selected[0]
             if max_selected == 1:
                 ts_list = []
         else:
             ref = int(reference_ts)
-        self.pin(ref)
+            self.pin(ref)
         for ts in ts_list:
             consumed.append(ts)
-            take, scores[ts] = self.exceeds(ref, ts, d)
+            try:
+                take, scores[ts] = self.exceeds(ref, ts, d)
+            except SessionError as exc:
+                # One unreadable frame is that task's failure: record it and go on with the window.
+                unreadable[ts] = _unreadable(exc, ts)
+                logger.warning("DD: task %d skipped, a frame does not read: %s", ts, exc)
+                continue
             if take:
                 selected.append(ts)
                 ref = ts
@@ -373,7 +403,12 @@ class DifferenceDetector:
             decode_s=self.decode_s - decode0,
             diff_s=self.diff_s - diff0,
             refined=self.refined - refined0,
+            unreadable=unreadable,
         )
+
+
+def _unreadable(exc: SessionError, ts: int) -> dict[str, Any]:
+    return {"camera": exc.camera, "file": exc.file, "timestamp": ts, "reason": exc.reason}
 
 
 class _Lru:

@@ -195,6 +195,43 @@ def vector(
     return tuple(float(v) for v in value)
 
 
+def check_frames(session: CaptureSession, limit: int | None = None) -> list[SessionError]:
+    """Decode every image frame of the session (gray, as the DD reads it) and check its size against
+    the calibration: the problems found, each a SessionError naming file, camera and timestamp (at
+    most `limit`). Video frames are not decoded again: opening the session already ran a grab loop
+    over them. Costs one decode per image; `edgerecon inspect` runs it, opening a session does not."""
+    from .frames import read_gray
+
+    problems: list[SessionError] = []
+    for cid, src in session.sources.items():
+        if getattr(getattr(src, "inner", src), "kind", "") == "video":
+            continue
+        cam = session.camera(cid)
+        for ts in session.timestamps:
+            try:
+                img = read_gray(src, ts)
+            except SessionError as exc:
+                problems.append(exc)
+            else:
+                if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+                    problems.append(SessionError(
+                        f"frame is {img.shape[1]}x{img.shape[0]} but the calibration says "
+                        f"{cam.width}x{cam.height}",
+                        file=frame_file(src, ts),
+                        camera=cid,
+                        timestamp=ts,
+                    ))
+            if limit is not None and len(problems) >= limit:
+                return problems
+    return problems
+
+
+def frame_file(src: FrameSource, ts: int) -> Path:
+    """The file that holds frame `ts` of `src`: an image folder's image, else the source's path."""
+    files = getattr(getattr(src, "inner", src), "files", None)
+    return Path(files[ts]) if files is not None and 0 <= ts < len(files) else Path(src.path)
+
+
 def check_files_inside(src: FrameSource, root: Path, manifest: Path) -> None:
     """Every frame file of `src` (an image folder's files may be symlinks) resolves inside the session
     folder `root`: one that leads out of it is an error, as a manifest path that leaves it is."""
