@@ -67,9 +67,10 @@ def model_age(pairs: Sequence[tuple[float, float]], start_s: float, end_s: float
     if not events:
         raise ValueError("no published task: the age of the latest model is undefined")
     first_pub = events[0][0]
-    if not start_s <= first_pub <= end_s or events[-1][0] > end_s:
+    last_pub = max(pub for _, pub in pairs)
+    if not start_s <= first_pub <= last_pub <= end_s:
         raise ValueError(
-            f"{start_s=}, {end_s=} but publications span {first_pub}..{events[-1][0]}: "
+            f"{start_s=}, {end_s=} but publications span {first_pub}..{last_pub}: "
             "expected start_s <= every published_s <= end_s"
         )
     area, peak = 0.0, 0.0

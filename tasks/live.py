@@ -107,18 +107,22 @@ def ready_tasks(
     arrival time of each camera's frame that came. A timestamp is ready when every camera not in `absent`
     has delivered ("complete", or "cameras-absent" if absent ones are missing), when `camera_timeout_s`
     has passed since its first frame ("camera-timeout"), or at the session's end (`final`:
-    "session-end"). Release stops at the first timestamp not ready, so tasks come out in order."""
-    absent_set = set(absent)
-    wanted = [c for c in cameras if c not in absent_set]
+    "session-end"). A camera missing from a task handed out is absent for the later ones unless it has
+    a frame in one of them. Release stops at the first timestamp not ready, so tasks come out in order."""
+    order = sorted(ts for ts, got in pending.items() if got)
+    later: dict[int, set[str]] = {}  # cameras with a frame in a pending timestamp after ts
+    seen: set[str] = set()
+    for ts in reversed(order):
+        later[ts] = set(seen)
+        seen |= set(pending[ts])
+    gone = set(absent)
     out = []
-    for ts in sorted(pending):
+    for ts in order:
         got = pending[ts]
-        if not got:
-            continue
         first, last = min(got.values()), max(got.values())
         present = tuple(c for c in cameras if c in got)
         missing = tuple(c for c in cameras if c not in got)
-        if all(c in got for c in wanted):
+        if all(c in got for c in cameras if c not in gone):
             why = "cameras-absent" if missing else "complete"
         elif now - first >= config.camera_timeout_s:
             why = "camera-timeout"
@@ -127,6 +131,7 @@ def ready_tasks(
         else:
             break
         out.append(ReadyTask(ts, present, missing, first, last, now, why))
+        gone = (gone | set(missing)) - later[ts]  # a camera that missed this task is not waited for again
     return out
 
 
@@ -165,9 +170,9 @@ class Readiness:
         for task in tasks:
             del self.pending[task.timestamp]
             self.released_up_to = task.timestamp
-            if task.missing:
-                self.absent.update(task.missing)
-        # Frames below the watermark that sat in pending behind a gap cannot exist: pending is above it.
+            self.absent.update(task.missing)
+        # As in ready_tasks: a camera with a frame still pending has delivered since.
+        self.absent -= {c for got in self.pending.values() for c in got}
         return tasks
 
 

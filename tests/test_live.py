@@ -1,0 +1,348 @@
+"""Live capture (issue 12): the replayer writes a gateway's folder, `LiveSession` polls it into ready
+tasks; the readiness rule and the latency figures as pure functions. No assertion reads the wall clock:
+timing goes through injected clocks, and the threads are waited on through observable conditions."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from edgerecon.models.latency import age_at, end_to_end_latency, model_age
+from edgerecon.tasks.errors import SessionError
+from edgerecon.tasks.live import (
+    END_MARKER,
+    LiveConfig,
+    LiveSession,
+    Readiness,
+    frame_timestamp,
+    ready_tasks,
+    session_subset,
+)
+from edgerecon.tasks.replay_capture import replay_capture
+from edgerecon.tasks.session import CaptureSession
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sessionkit import camera, write_session, write_video
+
+CAMS = ("cam0", "cam1", "cam2")
+T = 8
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """A tiny rendered walk: 3 cameras x 8 timestamps at 160x90."""
+    from edgerecon.tasks.render import render_session
+
+    root = tmp_path_factory.mktemp("live-src")
+    manifest = render_session("walk", root / "walk", cameras=3, timestamps=T, width=160, height=90)
+    return CaptureSession.open(manifest)
+
+
+class InstantClock:
+    """A clock whose sleep only moves its time: a replay with it writes everything at once."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def time(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += max(0.0, seconds)
+
+
+class SteppedClock:
+    """A clock the test moves: `sleep` blocks the replaying thread until `advance_to` passes its end.
+    `sleeps` counts the blocking sleeps begun, so the test can wait until the replayer has written a
+    timestamp and waits for the next."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.sleeps = 0
+        self.cv = threading.Condition()
+
+    def time(self) -> float:
+        with self.cv:
+            return self.t
+
+    def sleep(self, seconds: float) -> None:
+        with self.cv:
+            end = self.t + seconds
+            if end <= self.t:
+                return
+            self.sleeps += 1
+            self.cv.notify_all()
+            if not self.cv.wait_for(lambda: self.t >= end, timeout=30):
+                raise TimeoutError(f"test clock never reached {end}")
+
+    def wake(self) -> None:
+        with self.cv:
+            self.cv.notify_all()
+
+    def advance_to(self, t: float) -> None:
+        with self.cv:
+            self.t = t
+            self.cv.notify_all()
+
+    def wait_for_sleep(self, count: int, thread: threading.Thread) -> None:
+        with self.cv:
+            ok = self.cv.wait_for(lambda: self.sleeps >= count or not thread.is_alive(), timeout=30)
+        if not ok:
+            raise TimeoutError(f"replayer never began sleep {count}")
+
+
+def _thread(target, on_exit=None, **kw) -> tuple[threading.Thread, dict]:
+    box: dict = {}
+
+    def run():
+        try:
+            box["result"] = target(**kw)
+        except BaseException as exc:  # the test re-raises it
+            box["error"] = exc
+        finally:
+            if on_exit is not None:
+                on_exit()
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th, box
+
+
+def _wait_until(cond, what: str, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"never happened: {what}")
+        time.sleep(0.005)
+
+
+# ------------------------------------------------------------------ the replayer and the poller together
+
+
+@pytest.mark.timeout(60)
+def test_replayed_timestamps_become_ready_once_in_order_with_all_cameras(rendered, tmp_path):
+    out = tmp_path / "live"
+    cfg = LiveConfig(camera_timeout_s=30.0, idle_timeout_s=60.0, poll_interval_s=0.005)
+    th, box = _thread(replay_capture, session=rendered, out_dir=out, fps=100.0, live=cfg)
+    _wait_until(lambda: (out / "session.toml").exists() or not th.is_alive(), "session.toml written")
+    live = LiveSession.open(out)
+    tasks = []
+    for task in live.follow(sleep=lambda s: time.sleep(s)):
+        tasks.append(task)
+    th.join(30)
+    if "error" in box:
+        raise box["error"]
+    assert [t.timestamp for t in tasks] == list(range(T))
+    assert all(t.cameras_present == CAMS and t.missing == () and t.why == "complete" for t in tasks)
+    assert all(t.first_arrival_s <= t.last_arrival_s <= t.ready_s for t in tasks)
+    assert live.end_reason == "end-marker" and live.end_marker["reason"] == "complete"
+    assert live.ready() == [] and live.late_frames == []
+    # the finished folder is an ordinary session holding the same pixels (png is lossless)
+    offline = CaptureSession.open(out)
+    assert offline.timestamps == rendered.timestamps and offline.camera_ids == list(CAMS)
+    view = live.task_session(tasks[3])
+    for cam in CAMS:
+        np.testing.assert_array_equal(view.frame(cam, 3), rendered.frame(cam, 3))
+        np.testing.assert_array_equal(offline.frame(cam, 7), rendered.frame(cam, 7))
+    assert [c.to_dict() for c in offline.cameras] == [c.to_dict() for c in rendered.cameras]
+
+
+@pytest.mark.timeout(60)
+def test_stopped_camera_is_named_missing_after_the_timeout_and_the_session_ends(rendered, tmp_path):
+    out, fps, stop_at = tmp_path / "live", 10.0, 4
+    clock = SteppedClock()
+    cfg = LiveConfig(camera_timeout_s=0.15, idle_timeout_s=60.0)  # 1.5 frame periods
+    th, box = _thread(
+        replay_capture, session=rendered, out_dir=out, fps=fps, stop_camera="cam1", stop_at=stop_at,
+        clock=clock, live=cfg, on_exit=clock.wake,
+    )
+    _wait_until(lambda: (out / "session.toml").exists() or not th.is_alive(), "session.toml written")
+    live = LiveSession.open(out, clock=clock.time)
+    ready_at: dict[int, float] = {}
+    for i in range(T):
+        assert not live.finished
+        clock.advance_to(i / fps)
+        clock.wait_for_sleep(i + 1, th)  # frames of timestamp i written, the replayer waits for i + 1
+        for task in live.ready():
+            ready_at[task.timestamp] = clock.time()
+            assert task.ready_s == clock.time()
+    th.join(30)
+    if "error" in box:
+        raise box["error"]
+    assert live.end_reason == "end-marker"  # seen at the last poll: the replayer ended after frame 7
+    tasks = {t.timestamp: t for t in live.tasks}
+    assert [t.timestamp for t in live.tasks] == list(range(T))
+    for ts in range(stop_at):
+        assert tasks[ts].missing == () and ready_at[ts] == pytest.approx(ts / fps)
+    late = tasks[stop_at]
+    assert late.missing == ("cam1",) and late.cameras_present == ("cam0", "cam2")
+    assert late.why == "camera-timeout" and ready_at[stop_at] == pytest.approx((stop_at + 2) / fps)
+    for ts in range(stop_at + 1, T):  # cam1 is known absent now: no second wait
+        assert tasks[ts].missing == ("cam1",) and tasks[ts].why == "cameras-absent"
+        assert ready_at[ts] == pytest.approx(max(ts, stop_at + 2) / fps)
+    assert json.loads((out / END_MARKER).read_text())["stopped"] == {"cam1": stop_at}
+    view = live.task_session(late)
+    assert view.camera_ids == ["cam0", "cam2"] and view.timestamps == [stop_at]
+    with pytest.raises(SessionError, match="no frame 6") as err:
+        live.session(["cam1"], [6]).frame("cam1", 6)
+    assert err.value.camera == "cam1" and err.value.timestamp == 6
+
+
+def test_idle_timeout_ends_a_session_without_marker_and_releases_what_waits(rendered, tmp_path):
+    out = tmp_path / "live"
+    cfg = LiveConfig(camera_timeout_s=100.0, idle_timeout_s=5.0)
+    result = replay_capture(
+        rendered, out, fps=25.0, stop_camera="cam2", stop_at=6, end_marker=False, clock=InstantClock(),
+        live=cfg,
+    )
+    assert result.end_marker is None and not (out / END_MARKER).exists() and result.frames_written == 22
+    t0 = 1000.0
+    live = LiveSession.open(out, clock=lambda: t0)
+    first = live.ready(t0)
+    assert [t.timestamp for t in first] == list(range(6))
+    assert live.ready(t0 + 4.9) == [] and not live.finished
+    rest = live.ready(t0 + 5.0)
+    assert live.end_reason == "idle-timeout" and live.end_marker is None
+    assert [(t.timestamp, t.missing, t.why) for t in rest] == [(6, ("cam2",), "session-end"),  # then absent
+                                                                (7, ("cam2",), "cameras-absent")]
+
+
+def test_expected_timestamps_end_the_session_when_all_are_handed_out(rendered, tmp_path):
+    out = tmp_path / "live"
+    replay_capture(rendered, out, fps=25.0, end_marker=False, clock=InstantClock(), timestamps=4)
+    live = LiveSession.open(out, clock=lambda: 0.0)
+    assert live.config.expected_timestamps == 4
+    assert [t.timestamp for t in live.ready(0.0)] == [0, 1, 2, 3]
+    assert live.end_reason == "all-expected"
+
+
+def test_replay_refuses_bad_arguments_and_an_occupied_folder(rendered, tmp_path):
+    with pytest.raises(ValueError, match="stop_camera='cam9'"):
+        replay_capture(rendered, tmp_path / "a", fps=5.0, stop_camera="cam9", stop_at=2)
+    with pytest.raises(ValueError, match="give both"):
+        replay_capture(rendered, tmp_path / "a", fps=5.0, stop_camera="cam1")
+    with pytest.raises(ValueError, match="fps=0"):
+        replay_capture(rendered, tmp_path / "a", fps=0.0)
+    replay_capture(rendered, tmp_path / "b", fps=1000.0, clock=InstantClock(), timestamps=1)
+    with pytest.raises(FileExistsError):
+        replay_capture(rendered, tmp_path / "b", fps=1000.0, clock=InstantClock())
+
+
+def test_live_session_refuses_a_missing_manifest_bad_live_table_and_a_video_source(tmp_path):
+    with pytest.raises(SessionError, match="no manifest"):
+        LiveSession.open(tmp_path / "nothing")
+    write_session(tmp_path / "bad", {"live": {"camera_timeout": 2.0}, "cameras": [camera("c0", "frames/c0")]})
+    with pytest.raises(SessionError, match="unknown keys"):
+        LiveSession.open(tmp_path / "bad")
+    write_video(tmp_path / "vid" / "c0.mp4", 3)
+    write_session(tmp_path / "vid", {"cameras": [camera("c0", "c0.mp4")]})
+    with pytest.raises(SessionError, match="image folders") as err:
+        LiveSession.open(tmp_path / "vid")
+    assert err.value.camera == "c0"
+
+
+def test_session_subset_keeps_frames_and_calibration_of_the_cameras_kept(rendered):
+    sub = session_subset(rendered, ["cam2", "cam0"])
+    assert sub.camera_ids == ["cam0", "cam2"] and sub.timestamps == rendered.timestamps
+    np.testing.assert_array_equal(sub.frame("cam2", 4), rendered.frame("cam2", 4))
+    assert sub.camera("cam0") == rendered.camera("cam0") and len(rendered.cameras) == 3
+    with pytest.raises(SessionError, match="cam7"):
+        session_subset(rendered, ["cam0", "cam7"])
+
+
+# ------------------------------------------------------------------ the readiness rule, pure
+
+
+def test_frame_names_give_timestamps_and_temporary_files_are_not_frames():
+    assert frame_timestamp("000012.jpg") == 12 and frame_timestamp("7.PNG") == 7
+    assert frame_timestamp(".000012.jpg.x1y2.tmp") is None and frame_timestamp("000012.jpg.tmp") is None
+    assert frame_timestamp("cam0.png") is None and frame_timestamp("END") is None
+
+
+def test_ready_rule_complete_timeout_order_absent_and_final():
+    cfg = LiveConfig(camera_timeout_s=1.0, idle_timeout_s=10.0)
+    pending = {0: {"a": 0.0, "b": 0.2}, 1: {"a": 0.5}, 2: {"a": 0.6, "b": 0.6}}
+    got = ready_tasks(pending, ("a", "b"), 0.9, cfg)
+    assert [(t.timestamp, t.why, t.last_arrival_s) for t in got] == [(0, "complete", 0.2)]  # 1 blocks 2
+    got = ready_tasks(pending, ("a", "b"), 1.5, cfg)
+    assert [(t.timestamp, t.missing, t.why) for t in got] == [
+        (0, (), "complete"), (1, ("b",), "camera-timeout"), (2, (), "complete")
+    ]
+    assert [t.why for t in ready_tasks({1: {"a": 0.5}}, ("a", "b"), 0.6, cfg, absent={"b"})] == [
+        "cameras-absent"
+    ]
+    assert ready_tasks({1: {"a": 0.5}}, ("a", "b"), 0.6, cfg) == []
+    assert [t.why for t in ready_tasks({1: {"a": 0.5}}, ("a", "b"), 0.6, cfg, final=True)] == ["session-end"]
+
+
+def test_readiness_late_frames_and_a_camera_that_comes_back():
+    r = Readiness(("a", "b"), LiveConfig(camera_timeout_s=1.0))
+    r.observe([(0, "a")], 0.0)
+    assert [t.missing for t in r.release(1.0)] == [("b",)] and r.absent == {"b"}
+    r.observe([(0, "b"), (1, "a")], 1.1)  # b's frame 0 comes after its task: late, never a second task
+    assert r.late == [(0, "b")]
+    assert [(t.timestamp, t.why) for t in r.release(1.1)] == [(1, "cameras-absent")]
+    r.observe([(2, "b")], 1.2)  # b is back: timestamp 2 waits for a again
+    assert r.absent == set() and r.release(1.3) == []
+    r.observe([(2, "a")], 1.4)
+    assert [(t.timestamp, t.why) for t in r.release(1.4)] == [(2, "complete")]
+
+
+arrival_plans = st.dictionaries(
+    st.integers(0, 12),
+    st.dictionaries(st.sampled_from(CAMS), st.floats(0.0, 5.0, allow_nan=False), min_size=1),
+    min_size=1,
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(plan=arrival_plans, polls=st.lists(st.floats(0.0, 6.0, allow_nan=False), max_size=8))
+def test_every_frame_ends_in_exactly_one_task_or_as_late(plan, polls):
+    """Whatever the arrival order and poll times: tasks come out in increasing timestamp order, once
+    each; every frame is in the task of its timestamp or recorded late; none is lost."""
+    cfg = LiveConfig(camera_timeout_s=0.7, idle_timeout_s=10.0)
+    r = Readiness(CAMS, cfg)
+    frames = sorted((t, ts, cam) for ts, cams in plan.items() for cam, t in cams.items())
+    tasks, i = [], 0
+    for now in [*sorted(polls), 6.0]:
+        new = []
+        while i < len(frames) and frames[i][0] <= now:
+            new.append(frames[i][1:])
+            i += 1
+        r.observe(new, now)
+        tasks += r.release(now, final=now == 6.0)
+    order = [t.timestamp for t in tasks]
+    assert order == sorted(set(order))
+    delivered = {(t.timestamp, c) for t in tasks for c in t.cameras_present}
+    assert delivered.isdisjoint(r.late)
+    assert delivered | set(r.late) == {(ts, cam) for _, ts, cam in frames}
+    assert all(set(t.cameras_present) | set(t.missing) == set(CAMS) for t in tasks)
+
+
+# ------------------------------------------------------------------ latency figures
+
+
+def test_end_to_end_latency_percentiles_and_errors():
+    pairs = [(0.0, 1.0), (1.0, 3.0), (2.0, 5.0), (3.0, 7.0), (4.0, 9.0)]  # latencies 1..5
+    s = end_to_end_latency(pairs)
+    assert (s.tasks, s.p50_s, s.max_s, s.mean_s) == (5, 3.0, 5.0, 3.0)
+    assert s.p95_s == pytest.approx(4.8)
+    with pytest.raises(ValueError, match="before its last frame"):
+        end_to_end_latency([(2.0, 1.0)])
+    with pytest.raises(ValueError, match="no published task"):
+        end_to_end_latency([])
+
+
+def test_model_age_is_time_weighted_and_ignores_older_content_published_late():
+    # published at 2 (content of 1), at 4 (content of 3), at 5 an older task (content of 2): no change
+    pairs = [(1.0, 2.0), (3.0, 4.0), (2.0, 5.0)]
+    age = model_age(pairs, start_s=0.0, end_s=6.0)
+    # age: 1 -> 3 over [2, 4], 1 -> 3 over [4, 6]: mean 2, max 3, final 3
+    assert (age.first_model_s, age.mean_s, age.max_s, age.final_s) == (2.0, 2.0, 3.0, 3.0)
+    assert age_at(pairs, [1.0, 2.0, 3.5, 5.5])[1:] == [1.0, 2.5, 2.5]
+    assert np.isnan(age_at(pairs, [1.0])[0])
+    with pytest.raises(ValueError, match="end_s"):
+        model_age(pairs, start_s=0.0, end_s=4.5)
