@@ -76,3 +76,23 @@ def score_window(session_path: str, window: list[int], clouds: dict[int, str | N
     except SessionError as exc:
         return {"quality": None, "scores": {}, "reason": str(exc)}
     return {"quality": wq.mean, "scores": {int(k): v for k, v in wq.scores.items()}}
+
+
+def score_window_proxy(session_path: str, window: list[int], clouds: dict[int, str | None],
+                       previous: tuple[int, str] | None, out_dir: str,
+                       preset: str | None = None) -> dict[str, Any]:
+    """Observed quality of one window without references (issue 9): every task's held-out-view score
+    (``tasks.holdout.window_proxy``: a reconstructed task's leave-one-camera-out score, a skipped task
+    scored with the last reconstructed task's held-out cloud against its own frame). The same shape as
+    ``score_window``'s result, so the controller observes it the same way (Sec. 5.4)."""
+    from edgerecon.tasks.errors import EdgereconError
+    from edgerecon.tasks.holdout import window_proxy
+    from edgerecon.tasks.reconstruct import preset_config
+
+    sess = _session(session_path)
+    try:
+        wp = window_proxy(sess, window, {int(k): v for k, v in clouds.items()}, previous,
+                          preset_config(preset), out_dir)
+    except (EdgereconError, OSError, ValueError) as exc:
+        return {"quality": None, "scores": {}, "reason": f"held-out-view score failed: {exc}"}
+    return {"quality": wp.mean, "scores": {int(k): v for k, v in wp.scores.items()}, "signal": "proxy"}

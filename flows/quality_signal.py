@@ -1,0 +1,70 @@
+"""Which quality the controller observes: F-scores against references, or the held-out-view proxy.
+
+The paper's controller (Sec. 4.2, 5.4) observes the F-score of every task against a reference cloud. In the
+field there is none: with ``quality_signal="proxy"`` (the default, ``"auto"``, when a session has no
+references) the controller observes the leave-one-camera-out score of ``tasks.holdout`` instead, and its
+F(r) profile and initial S(d)/A(d) (Sec. 5.2) are measured with the same score, so that A is read on the
+scale of the signal the run observes. ``"none"`` runs blind (the controller plans on its expected quality).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+QualitySignal = Literal["auto", "reference", "proxy", "none"]
+QUALITY_SIGNALS: tuple[str, ...] = ("auto", "reference", "proxy", "none")
+
+
+def resolve_signal(requested: str, has_reference: bool) -> str:
+    """The signal a run observes: ``requested``, with "auto" -> "reference" when the session has
+    references, else "proxy". Asking for references that do not exist is an error."""
+    if requested not in QUALITY_SIGNALS:
+        raise ValueError(f"quality_signal={requested!r} but expected one of {QUALITY_SIGNALS}")
+    if requested == "auto":
+        return "reference" if has_reference else "proxy"
+    if requested == "reference" and not has_reference:
+        raise ValueError("quality_signal='reference' but the session has no reference clouds: run "
+                         "`edgerecon gold` first, or use quality_signal='proxy' (held-out views)")
+    return requested
+
+
+def record_proxy(record: dict[str, Any]) -> float | None:
+    """A task record's held-out-view score (``details["holdout"]["proxy"]``), None when it has none."""
+    hold = (record.get("details") or {}).get("holdout")
+    if isinstance(hold, dict) and isinstance(hold.get("proxy"), int | float):
+        return float(hold["proxy"])
+    return None
+
+
+def task_scorer(signal: str, sess: Any, tau: float | None, ref_dir: Path | None
+                ) -> Callable[[int, dict[str, Any]], float | None]:
+    """score(timestamp, record) of one reconstructed task under ``signal``: its F-score against its
+    reference, or its recorded held-out-view score (None when the record has none)."""
+    if signal == "proxy":
+        return lambda _ts, rec: record_proxy(rec)
+    from edgerecon.tasks.quality import fscore, reference_cloud
+
+    if tau is None:
+        raise ValueError("an F-score needs tau; the session has no references")
+    return lambda ts, rec: float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), tau).fscore)
+
+
+def staleness(signal: str, sess: Any, cloud: str, window: Sequence[int], *, tau: float | None,
+              ref_dir: Path | None, preset: str | None, out_dir: Path) -> list[float]:
+    """The first task's cloud scored against every task of ``window`` (how quality decays with the age of
+    the cloud that stands for skipped tasks, Sec. 5.2's A(d) profile): F-scores against each task's
+    reference, or the first task's held-out cloud against each task's held-out view."""
+    if signal == "proxy":
+        from edgerecon.tasks.holdout import read_holdout, score_holdout
+        from edgerecon.tasks.reconstruct import preset_config
+
+        held = read_holdout(Path(cloud).parent)
+        config = preset_config(preset)
+        return [float(score_holdout(sess, int(t), held, config, out_dir).proxy) for t in window]
+    from edgerecon.tasks.quality import fscore_prepared, prepare, prepare_reference, reference_cloud
+
+    src = prepare(cloud, tau)
+    return [fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), tau), tau).fscore
+            for t in window]
