@@ -178,12 +178,21 @@ def worker_names(client: Any) -> dict[str, str]:
     return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()}
 
 
+MEMORY_EVENT = "worker-restart-memory"  # the nanny's event when it terminates a worker over its memory limit
+
+
 def worker_deaths(client: Any, since: float, names: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
     """Workers the scheduler removed unexpectedly after epoch-seconds ``since`` (a crash, a signal, the
     nanny's memory-limit restart, a lost connection): one dict each with when, which worker (``names``:
-    address -> name seen earlier) and distributed's own cause (its ``stimulus_id``) and the tasks it held.
-    A worker closed on purpose (``expected``) is not a death."""
+    address -> name seen earlier), distributed's own cause (its ``stimulus_id``), the tasks it held and,
+    where the nanny terminated it over its memory limit (its ``worker-restart-memory`` event), ``memory``
+    with the process's RSS, the limit and what to change. A worker closed on purpose (``expected``) is
+    not a death."""
     names = names or {}
+    live = client.scheduler_info(n_workers=-1)["workers"]
+    # By name: a restarted worker has a new address and the same name and limit.
+    limits = {str(w.get("name", a)): w.get("memory_limit") for a, w in live.items()}
+    memory = [(ts, m) for ts, m in client.get_events(MEMORY_EVENT) if ts >= since and isinstance(m, dict)]
     out = []
     for ts, msg in client.get_events("all"):
         if ts < since or not isinstance(msg, dict) or msg.get("action") != "remove-worker":
@@ -191,7 +200,88 @@ def worker_deaths(client: Any, since: float, names: Mapping[str, str] | None = N
         if msg.get("expected"):
             continue
         addr = str(msg.get("worker"))
-        out.append({"time": ts, "worker": names.get(addr, addr), "address": addr,
-                    "cause": str(msg.get("stimulus_id", "")),
-                    "processing_tasks": [str(k) for k in msg.get("processing-tasks", [])]})
+        name = names.get(addr, addr)
+        death: dict[str, Any] = {"time": ts, "worker": name, "address": addr,
+                                 "cause": str(msg.get("stimulus_id", "")),
+                                 "processing_tasks": [str(k) for k in msg.get("processing-tasks", [])]}
+        mem = [m for t, m in memory if str(m.get("worker")) == addr and t <= ts + 1.0]
+        if mem:
+            rss = float(mem[-1].get("rss") or 0)
+            limit = limits.get(name)
+            death["cause"] = "memory"
+            death["memory"] = {"rss_bytes": rss, "limit_bytes": limit,
+                               "advice": memory_advice(name, rss, limit)}
+        out.append(death)
     return out
+
+
+def memory_advice(worker: str, rss: float, limit: float | None) -> str:
+    """The sentence that says a worker ran out of its memory limit and how to size it."""
+    gib = 1024 ** 3
+    have = "its limit" if not limit else f"its limit of {limit / gib:.2f} GiB"
+    need = max(rss, limit or 0) * 1.5 / gib
+    return (f"worker {worker} exceeded {have} (RSS {rss / gib:.2f} GiB) and was restarted by its nanny: "
+            f"raise `memory` of [[servers]] or [dd] entry {worker!r} in the inventory (e.g. memory = "
+            f"\"{max(1, round(need + 0.49))}GiB\"), or give the task a smaller ratio r")
+
+
+def memory_cause(deaths: Sequence[Mapping[str, Any]], key_prefix: str) -> str | None:
+    """The memory advice of a death whose worker held a task whose key starts with ``key_prefix``, or None."""
+    for d in deaths:
+        mem = d.get("memory")
+        if mem and any(str(k).startswith(key_prefix) for k in d.get("processing_tasks", [])):
+            return str(mem["advice"])
+    return None
+
+
+class DDWorkerLost(RuntimeError):
+    """No live worker has offered the DD tag for longer than the flow waits for a replacement."""
+
+    def __init__(self, workers: Sequence[str], waited_s: float) -> None:
+        self.workers, self.waited_s = list(workers), waited_s
+        super().__init__(f"the DD worker {', '.join(self.workers) or '(unknown)'} was lost and no worker "
+                         f"offering the {tags.DD_TAG!r} resource joined within {waited_s:.0f} s: start one "
+                         f"(`edgerecon cluster worker --server <dd name>`), raise the wait "
+                         f"(dd_replacement_wait_s), or allow the DD in the flow process (dd_local_fallback)")
+
+
+def dd_workers(client: Any) -> dict[str, str]:
+    """Address -> name of the live workers offering the DD tag."""
+    return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()
+            if float((w.get("resources") or {}).get(tags.DD_TAG, 0)) >= 1}
+
+
+def dd_result(client: Any, fut: Any, *, timeout_s: float, replacement_wait_s: float, poll_s: float = 0.5,
+              log: Any = None, known: Sequence[str] = ()) -> Any:
+    """The result of a DD-worker future, waiting at most ``timeout_s``. When no live worker offers the DD
+    tag, say so at once (a warning naming the lost worker) and wait at most ``replacement_wait_s`` for
+    one to join (a nanny's restart or a new worker: the scheduler then runs the task there); raise
+    ``DDWorkerLost`` after that, TimeoutError after ``timeout_s``. The task's own error is raised as is.
+    ``known``: the DD worker names to quote when it was gone before this call (the inventory's)."""
+    log = log or logger
+    deadline = time.monotonic() + timeout_s
+    seen = dd_workers(client) or {n: n for n in known}
+    lost_since: float | None = None
+    while True:
+        try:
+            return fut.result(timeout=poll_s)
+        except TimeoutError:
+            pass
+        now = time.monotonic()
+        live = dd_workers(client)
+        if live:
+            if lost_since is not None:
+                log.warning("DD worker %s joined after %.1f s: the DD goes on there",
+                            ", ".join(live.values()), now - lost_since)
+            seen, lost_since = live, None
+        elif lost_since is None:
+            lost_since = now
+            log.warning("DD worker %s lost (no live worker offers the %r resource): waiting up to %.0f s "
+                        "for a replacement", ", ".join(sorted(set(seen.values()))) or "(unknown)",
+                        tags.DD_TAG, replacement_wait_s)
+        elif now - lost_since > replacement_wait_s:
+            fut.cancel()
+            raise DDWorkerLost(sorted(set(seen.values())), now - lost_since)
+        if now > deadline:
+            fut.cancel()
+            raise TimeoutError(f"DD task {fut.key} not done after {timeout_s:.0f} s")

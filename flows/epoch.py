@@ -14,6 +14,9 @@ for as task runs.
 
 from __future__ import annotations
 
+import contextvars
+import logging
+import threading
 import time
 from dataclasses import asdict, is_dataclass
 from typing import Any
@@ -34,6 +37,77 @@ def _plain(obj: Any) -> dict[str, Any]:
 
 def _stage(**kw: Any) -> Any:
     return task(cache_policy=NO_CACHE, persist_result=False, **kw)
+
+
+def _log() -> Any:
+    """The run's Prefect logger, or this module's logger outside a run (an epoch run without the API)."""
+    from prefect.exceptions import MissingContextError
+
+    try:
+        return get_run_logger()
+    except MissingContextError:
+        return logging.getLogger(__name__)
+
+
+class _Background:
+    """A stage run in a thread of this process when the Prefect API is gone (``RunState.offline``): the
+    ``result``/``wait`` of a PrefectFuture, no task run recorded."""
+
+    def __init__(self, fn: Any, *args: Any) -> None:
+        self._value: Any = None
+        self._error: BaseException | None = None
+        ctx = contextvars.copy_context()
+        self._thread = threading.Thread(target=ctx.run, args=(self._run, fn, *args), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Any, *args: Any) -> None:
+        try:
+            self._value = fn(*args)
+        except BaseException as exc:  # handed to the caller of result()
+            self._error = exc
+
+    def wait(self) -> None:
+        self._thread.join()
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+def _call(st: RunState, stage: Any, *args: Any) -> Any:
+    """``stage(*args)`` as a Prefect task run, or its plain function once the API is gone."""
+    return stage.fn(*args) if st.offline else stage(*args)
+
+
+def _submit(st: RunState, stage: Any, *args: Any) -> Any:
+    """``stage.submit(*args)``, or the plain function in a thread once the API is gone."""
+    return _Background(stage.fn, *args) if st.offline else stage.submit(*args)
+
+
+def api_reachable(st: RunState) -> bool:
+    """Whether the Prefect API still answers (always True for the temporary in-process server). Once
+    it does not, the session goes on without Prefect tracking (``st.offline``) and says so once."""
+    if st.offline or not st.api_url:
+        return not st.offline
+    from edgerecon.flows.prefect_server import healthy
+
+    if healthy(st.api_url, timeout_s=3.0):
+        return True
+    st.offline = True
+    _log().warning("the Prefect API at %s does not answer: the session goes on without Prefect tracking "
+                   "(epochs and tasks are not recorded in the UI from here on; report.json is still "
+                   "written after each epoch)", st.api_url)
+    return False
+
+
+def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
+    """Epoch ``epoch`` as its own flow run, or as a plain call once the Prefect API is gone."""
+    st = get_run(run_key)
+    if api_reachable(st):
+        return epoch_flow(session_name, epoch, run_key)
+    return epoch_flow.fn(session_name, epoch, run_key)
 
 
 def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
@@ -63,11 +137,26 @@ def _dd(st: RunState, timestamps: list[int], d: float, reference_ts: int | None)
         sel = {"selected": list(timestamps), "scores": {}, "consumed": list(timestamps),
                "reference_ts": timestamps[-1], "threshold": 0.0, "decode_s": 0.0, "diff_s": 0.0}
         return {**sel, "dd": {"worker": None, "start": now, "end": now, "compute_s": 0.0}}
-    fut = dispatch.submit_dd(st.client, work.dd_window, st.session_path, timestamps, float(d), reference_ts,
-                             max(1, cap))
-    out = fut.result(timeout=st.task_timeout_s)
+    args = (st.session_path, timestamps, float(d), reference_ts, max(1, cap))
+    out = dd_call(st, work.dd_window, *args)
     sel = out.pop("value")
     return {**sel, "dd": out}
+
+
+def dd_call(st: RunState, fn: Any, *args: Any) -> dict[str, Any]:
+    """``fn(*args)`` on the DD worker (``timed_call``'s dict), waiting a bounded time for a replacement
+    when the DD worker is lost (``dispatch.dd_result``); in the flow process instead when it stays lost and
+    the operator allowed it (``st.dd_local_fallback``)."""
+    fut = dispatch.submit_dd(st.client, fn, *args)
+    try:
+        return dict(dispatch.dd_result(st.client, fut, timeout_s=st.task_timeout_s,
+                                       replacement_wait_s=st.dd_replacement_wait_s, log=_log(),
+                                       known=[st.inventory.dd.name]))
+    except dispatch.DDWorkerLost as exc:
+        if not st.dd_local_fallback:
+            raise
+        _log().warning("%s; running it in the flow process (dd_local_fallback)", exc)
+        return dispatch.timed_call(fn, *args)
 
 
 @_stage(name="difference-detector")
@@ -77,23 +166,41 @@ def detect_stage(run_key: str, epoch: int, timestamps: list[int], d: float,
     st = get_run(run_key)
     t0 = time.perf_counter()
     sel = _dd(st, timestamps, d, reference_ts)
-    get_run_logger().info("DD window %d at d=%.4f: %d of %d tasks selected", epoch, d, len(sel["selected"]),
+    _log().info("DD window %d at d=%.4f: %d of %d tasks selected", epoch, d, len(sel["selected"]),
                           len(sel["consumed"]))
     progress("dd", epoch=epoch, selected=len(sel["selected"]), consumed=len(sel["consumed"]))
     return {**sel, "stage_s": time.perf_counter() - t0}
 
 
+def reused_record(st: RunState, epoch: int, ts: int) -> dict[str, Any]:
+    """The record of task ``ts`` that an earlier run finished (``st.finished``), as this epoch's: its own
+    r, cloud and recorded stage times, no worker and no start/end (so ``_span`` leaves it out of the
+    server times the controller fits: a reused task costs nothing now, and its recorded time was paid at
+    another r, possibly on another server)."""
+    rec = dict(st.finished[ts])
+    rec.update(epoch=epoch, reused=True, resumed=True, server=None, worker=None, start=None, end=None,
+               compute_s=0.0, emulated_delay_s=0.0)
+    return rec
+
+
 @_stage(name="reconstruct")
 def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
-                      x: dict[str, int]) -> dict[str, Any]:
-    """Reconstruct ``timestamps`` at ratio r on the servers x names (one resource unit per task).
+                      x: dict[str, int], reused: list[int] | None = None) -> dict[str, Any]:
+    """Reconstruct ``timestamps`` at ratio r on the servers x names (one resource unit per task); the
+    tasks ``reused`` were finished by an earlier run (``st.finished``, at whatever r) and are taken as
+    they are.
 
     Orphans of a lost server are re-planned over the live ones (P4 again). Returns per-task records
     (worker, start, end, status, cloud, reused) and the re-plans.
     """
     st = get_run(run_key)
-    log = get_run_logger()
+    log = _log()
     t0 = time.perf_counter()
+    t_wall = time.time()
+    reused_recs = [reused_record(st, epoch, ts) for ts in (reused or [])]
+    if not timestamps:
+        return {"records": sorted(reused_recs, key=lambda q: q["timestamp"]), "replans": [],
+                "stage_s": time.perf_counter() - t0}
 
     def call(ts: int) -> tuple[Any, tuple, dict]:
         return work.reconstruct, (st.session_path, ts, r, st.out_dir, st.backend, st.preset), {}
@@ -106,11 +213,18 @@ def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
 
     pl = cplan.placements(x, timestamps)
     res = dispatch.run_placements(st.client, call, pl, replan, timeout_s=st.task_timeout_s * max(1, len(pl)))
-    records = []
+    records = list(reused_recs)
+    deaths = None
     for ts in sorted(res.results):
         out = res.results[ts]
+        reason = out.get("error")
+        if out.get("value") is None and reason and "KilledWorker" in reason:
+            if deaths is None:  # distributed knows why its workers died: name memory where it was that
+                deaths = dispatch.worker_deaths(st.client, t_wall)
+            cause = dispatch.memory_cause(deaths, f"recon-{ts}-")
+            reason = f"{cause} ({reason})" if cause else reason
         rec = dict(out.get("value") or {"timestamp": ts, "r": r, "status": "failed",
-                                         "reason": out.get("error"), "cloud": None, "reused": False})
+                                         "reason": reason, "cloud": None, "reused": False})
         rec.update(epoch=epoch, server=out.get("server"), worker=out.get("worker"), start=out.get("start"),
                    end=out.get("end"), compute_s=out.get("compute_s"),
                    emulated_delay_s=out.get("emulated_delay_s"))
@@ -129,9 +243,9 @@ def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, 
     references. The flow collects it while the servers reconstruct the next window (``collect_score``)."""
     if st.tau is None:
         return None
-    return dispatch.submit_dd(st.client, work.score_window, st.session_path, window,
-                              {int(k): v for k, v in clouds.items()}, float(st.tau), st.previous_cloud,
-                              st.reference_dir)
+    args = (st.session_path, window, {int(k): v for k, v in clouds.items()}, float(st.tau),
+            st.previous_cloud, st.reference_dir)
+    return dispatch.submit_dd(st.client, work.score_window, *args), args
 
 
 def collect_score(run_key: str) -> None:
@@ -149,7 +263,7 @@ def collect_score(run_key: str) -> None:
         score: dict[str, Any] = {"quality": None, "scores": {}, "reason": "no references"}
     else:
         try:
-            out = fut.result(timeout=st.task_timeout_s)
+            out = _score_result(st, *fut)
             score = dict(out["value"])
             row["score_s"] = out["compute_s"]
         except Exception as exc:  # a lost DD worker or a scoring crash: the epoch runs blind, says why
@@ -169,9 +283,21 @@ def collect_score(run_key: str) -> None:
                predicted_server_times_s=observed.get("predicted_times"),
                observe_s=observed["stage_s"])
     st.unpublished.append((row, records))
-    get_run_logger().info("epoch %d observed: quality %s (predicted %.3f)", epoch,
+    _log().info("epoch %d observed: quality %s (predicted %.3f)", epoch,
                           "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
                           row.get("predicted_quality") or float("nan"))
+
+
+def _score_result(st: RunState, fut: Any, args: tuple) -> dict[str, Any]:
+    try:
+        return dict(dispatch.dd_result(st.client, fut, timeout_s=st.task_timeout_s,
+                                       replacement_wait_s=st.dd_replacement_wait_s, log=_log(),
+                                       known=[st.inventory.dd.name]))
+    except dispatch.DDWorkerLost as exc:
+        if not st.dd_local_fallback:
+            raise
+        _log().warning("%s; scoring in the flow process (dd_local_fallback)", exc)
+        return dispatch.timed_call(work.score_window, *args)
 
 
 def publish_observed(run_key: str) -> None:
@@ -180,7 +306,13 @@ def publish_observed(run_key: str) -> None:
     st = get_run(run_key)
     while st.unpublished:
         row, records = st.unpublished.pop(0)
-        epoch_artifacts(st.name, row, records)
+        if st.offline:
+            continue  # no API to publish to; the report holds the same rows
+        try:  # the UI's tables are a view of the report: losing one must not lose the session
+            epoch_artifacts(st.name, row, records)
+        except Exception as exc:
+            _log().warning("epoch %d: its tables were not published to Prefect (%s: %s); report.json has "
+                           "them", row.get("epoch"), type(exc).__name__, exc)
     if st.on_epoch is not None:
         st.on_epoch()
 
@@ -210,20 +342,23 @@ def _span(records: list[dict[str, Any]]) -> dict[str, float]:
 def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
     st = get_run(run_key)
-    log = get_run_logger()
+    log = _log()
     t_start = time.time()
     plan = _plain(st.plans[epoch])
     boot_s = 0.0
     if st.selection is None:  # the first window: no earlier epoch ran its DD in advance
         window = st.timestamps[st.next_index: st.next_index + max(1, int(plan["window_size"]))]
-        st.selection = detect_stage(run_key, epoch, window, float(plan["d"]), None)
+        st.selection = _call(st, detect_stage, run_key, epoch, window, float(plan["d"]), None)
         boot_s = st.selection["stage_s"]
     sel = st.selection
     st.next_index = st.timestamps.index(sel["consumed"][-1]) + 1
     selected, window = list(sel["selected"]), list(sel["consumed"])
     progress("epoch", epoch=epoch, selected=len(selected), window=len(window))
-    assign = assign_stage(run_key, epoch, len(selected), len(window))
-    rec_f = reconstruct_stage.submit(run_key, epoch, selected, float(plan["r"]), dict(assign["x"]))
+    # A task an earlier run finished is the truth, at whatever r it ran: P4 places only the others.
+    reused = [ts for ts in selected if ts in st.finished]
+    todo = [ts for ts in selected if ts not in st.finished]
+    assign = assign_stage(run_key, epoch, len(todo), len(window))
+    rec_f = _submit(st, reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
     t_c = time.perf_counter()
     collect_score(run_key)  # window t-1, scored on a worker while window t reconstructs; before P3 of t+1
     collect_s = time.perf_counter() - t_c
@@ -234,7 +369,7 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
         if st.strategy in NOT_PIPELINED:
             rec_f.wait()
         ref = int(sel["reference_ts"])
-        dd_next = detect_stage.submit(run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+        dd_next = _submit(st, detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
     dd_submitted = time.time()
     publish_observed(run_key)
     recon = rec_f.result()

@@ -4,10 +4,11 @@ rich progress bar, and the summary printed at the end. Used by `edgerecon demo` 
 from __future__ import annotations
 
 import json
+import logging
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from edgerecon.flows.prefect_server import PrefectServer
 from edgerecon.flows.state import PROGRESS_HOOKS
@@ -15,14 +16,55 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 DEPLOYMENT = "edgerecon"  # `edgerecon serve` serves the session flow under this name
+logger = logging.getLogger(__name__)
+
+# Exit codes of `run` and `demo` (README, "Exit codes").
+EXIT_OK = 0  # the session completed and no task failed
+EXIT_FAILED = 1  # the session did not complete (the flow run failed or crashed)
+EXIT_BAD_INPUT = 2  # the project's own error: a bad session, calibration, inventory or parameter
+EXIT_TASKS_FAILED = 3  # the session completed, but some tasks failed (report.json names them)
+EXIT_LOCKED = 4  # another live run holds the output folder
+
+
+class Outcome(NamedTuple):
+    """How one session run ended: its flow run id, the report's totals (None: it did not complete) and
+    the error that stopped it, if one did."""
+
+    run_id: str
+    totals: dict[str, Any] | None
+    error: BaseException | None = None
+
+
+def exit_code(outcome: Outcome) -> int:
+    """The command's exit code for ``outcome`` (``EXIT_*``)."""
+    from edgerecon.flows.lock import OutputLocked
+    from edgerecon.tasks.errors import EdgereconError
+
+    if isinstance(outcome.error, OutputLocked):
+        return EXIT_LOCKED
+    if outcome.totals is None:
+        return EXIT_BAD_INPUT if isinstance(outcome.error, EdgereconError) else EXIT_FAILED
+    return EXIT_TASKS_FAILED if int(outcome.totals.get("failed") or 0) > 0 else EXIT_OK
+
+
+def _finished_report(out: Path, since: float) -> dict[str, Any] | None:
+    """The totals of ``out/report.json`` when it is complete and was written after ``since``."""
+    try:
+        p = Path(out) / "report.json"
+        rep = json.loads(p.read_text())
+        return rep["totals"] if rep.get("complete") and p.stat().st_mtime >= since else None
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _progress() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
 
 
-def run_direct(params: dict[str, Any], console: Console) -> tuple[str, dict[str, Any] | None]:
-    """Run the session flow in this process with progress bars; returns (flow run id, totals)."""
+def run_direct(params: dict[str, Any], console: Console) -> Outcome:
+    """Run the session flow in this process with progress bars; returns its ``Outcome``. A flow whose
+    session completed (its report written) but whose end Prefect could not record (the API was lost)
+    counts as completed, with a warning."""
     from edgerecon.flows.session_flow import session_flow
 
     bars = _progress()
@@ -40,16 +82,30 @@ def run_direct(params: dict[str, Any], console: Console) -> tuple[str, dict[str,
             bars.advance(ids["recon"])
 
     PROGRESS_HOOKS.append(hook)
+    t0 = time.time()
     try:
         with bars:
             state = session_flow(**params, return_state=True)
+    except Exception as exc:  # the engine could not record the run's end (e.g. the Prefect API is gone)
+        totals = _finished_report(Path(params["out"]), t0)
+        if totals is None:
+            console.print(f"[red]session flow run raised {type(exc).__name__}: {exc}[/red]")
+            return Outcome("unknown", None, exc)
+        console.print(f"[yellow]the session completed and wrote its report, but Prefect could not record "
+                      f"the run's end ({type(exc).__name__}: {exc})[/yellow]")
+        return Outcome("unknown", totals, None)
     finally:
         PROGRESS_HOOKS.remove(hook)
     run_id = str(state.state_details.flow_run_id)
-    totals = state.result(raise_on_failure=False) if state.is_completed() else None
-    if not state.is_completed():
-        console.print(f"[red]session flow run ended {state.type.value}: {state.message}[/red]")
-    return run_id, totals if isinstance(totals, dict) else None
+    if state.is_completed():
+        totals = state.result(raise_on_failure=False)
+        return Outcome(run_id, totals if isinstance(totals, dict) else None)
+    console.print(f"[red]session flow run ended {state.type.value}: {state.message}[/red]")
+    try:
+        err = state.result(raise_on_failure=False)
+    except Exception as exc:  # the failed state's data is not in memory
+        err = exc
+    return Outcome(run_id, None, err if isinstance(err, BaseException) else None)
 
 
 async def _deployment_ready(name: str) -> Any:
@@ -72,9 +128,8 @@ def served_deployment(name: str = DEPLOYMENT) -> Any:
     return asyncio.run(_deployment_ready(name))
 
 
-def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: float = 1.0
-                 ) -> tuple[str, dict[str, Any] | None]:
-    """Trigger one run of the served deployment and follow it until it ends; returns (id, totals)."""
+def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: float = 1.0) -> Outcome:
+    """Trigger one run of the served deployment and follow it until it ends; returns its ``Outcome``."""
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterName
     from prefect.deployments import run_deployment
@@ -99,7 +154,7 @@ def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: fl
     totals = json.loads(report.read_text())["totals"] if ok else None
     if not run.state.is_completed():
         console.print(f"[red]flow run {run.name} ended {run.state.type.value}: {run.state.message}[/red]")
-    return str(fr.id), totals
+    return Outcome(str(fr.id), totals)
 
 
 def print_summary(console: Console, server: PrefectServer, run_id: str, out: Path,

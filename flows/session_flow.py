@@ -16,11 +16,12 @@ from typing import Annotated, Any, Literal
 
 from edgerecon.cluster import dispatch
 from edgerecon.cluster.inventory import Inventory, load_inventory
+from edgerecon.flows import lock as output_lock
 from edgerecon.flows import state as run_state
 from edgerecon.flows import work
 from edgerecon.flows.artifacts import convergence_plot, session_summary
 from edgerecon.flows.control import make_controller
-from edgerecon.flows.epoch import collect_score, epoch_flow, plan_stage, publish_observed
+from edgerecon.flows.epoch import collect_score, plan_stage, publish_observed, run_epoch
 from edgerecon.flows.state import RunState, progress
 from edgerecon.tasks.atomic import write_json_atomic
 from prefect import flow, get_run_logger
@@ -87,12 +88,20 @@ def session_flow(
     profile_quality: bool = True,
     profile_servers: bool = True,
     references: str | None = None,
+    dd_replacement_wait_s: Annotated[float, Field(ge=0)] = 120.0,
+    dd_local_fallback: bool = False,
 ) -> dict[str, Any]:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
     report's totals. ``references``: a folder of golden clouds (``edgerecon gold``); by default the
     session's own references or the gold folder found beside ``out``. ``profile_servers``: measure the
-    servers' O_k(r) and P_k(x) on the real workers (Sec. 4.3; cached per box, inventory and config)."""
+    servers' O_k(r) and P_k(x) on the real workers (Sec. 4.3; cached per box, inventory and config).
+    ``dd_replacement_wait_s``: how long the run waits for a replacement when the DD worker is lost, before
+    it fails (``dispatch.DDWorkerLost``) or, with ``dd_local_fallback``, runs the DD in this process.
+
+    One run at a time per ``out`` (``flows.lock``: a second is refused naming the holder); a dead
+    holder's run is marked CRASHED in Prefect and its half-built task folders removed. Every task an
+    earlier run finished there is reused at its own r (``tasks.resume.finished_tasks``)."""
     from edgerecon.tasks.quality import default_tau
     from edgerecon.tasks.session import CaptureSession
 
@@ -101,99 +110,125 @@ def session_flow(
     inv = load_inventory(inventory)
     out_dir = Path(out).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    ref_dir = resolve_references(sess, out_dir, references, preset=preset, backend=backend)
-    has_ref = ref_dir is not None or (sess.reference is not None)
-    tau = default_tau(sess) if has_ref else None
-    if tau is None:
-        log.warning("session %s has no reference clouds: the run reports no observed quality and the "
-                    "controller plans on its expected quality (run `edgerecon gold` to give it references)",
-                    sess.name)
-    timestamps = list(sess.timestamps)
-    t_cluster = time.perf_counter()
-    with cluster_client(inv, scheduler, _api_url()) as client:
-        dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
-        client.run(work.warm)  # imports on every worker now, not inside the first task's time
-        cluster_s = time.perf_counter() - t_cluster
-        names = dispatch.worker_names(client)
-        t_wall0 = time.time()
-        t0 = time.perf_counter()  # the session's total counts every profiling from here on
-        session_path = str(sess.manifest_path or session)
-        server_profile = None
-        if profile_servers and strategy != "traditional":
-            inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=preset,
-                                                   backend=backend)
-        b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps)
-        f, quality_profile = None, None
-        if profile_quality and tau is not None and strategy != "traditional":
-            f, quality_profile = profile_quality_curve(
-                client, inv, session_path, sess, out_dir, tau, ref_dir,
-                preset=preset, backend=backend, timeout_s=task_timeout_s)
-            log.info("F(r) profile on task %s: ratios %s, F %s", quality_profile["timestamp"],
-                     quality_profile["ratios"], [round(v, 3) for v in quality_profile["fscores"]])
-        profiling_s = time.perf_counter() - t0
-        ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
-                              total_tasks=len(timestamps), dd_tasks_per_s=b, f=f)
-        sp = (quality_profile or {}).get("selection_profile") or {}
-        if sp.get("d") and strategy in ("arbitrary", "fixed"):
-            fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
-            log.info("initial S(d), A(d) from the scene's first %d tasks: %s",
-                     sp["window"][1] - sp["window"][0] + 1, fit)
-        reach = reachability(ctl, A)
-        if reach is not None:
-            log.warning("%s", reach)
-        key = str(flow_run.id or uuid.uuid4())
-        st = RunState(key=key, name=sess.name, session_path=session_path,
-                      out_dir=str(out_dir), strategy=strategy, client=client, controller=ctl, inventory=inv,
-                      session=sess, timestamps=timestamps, tau=tau, preset=preset, backend=backend,
-                      task_timeout_s=task_timeout_s, reference_dir=None if ref_dir is None else str(ref_dir))
-        extra: dict[str, Any] = {"dd_tasks_per_s": b, "quality_profile": quality_profile,
-                                 "server_profile": server_profile, "profiling_s": profiling_s,
-                                 "quality_reachable": reach is None, "quality_reach_note": reach,
-                                 "references": None if ref_dir is None else str(ref_dir)}
+    with output_lock.open_output(out_dir, sess.name, log) as out_lock:
+        finished = resume_lookup(out_dir, preset, backend)
+        if finished:
+            log.info("resuming in %s: %d tasks finished by earlier runs are reused at their own r",
+                     out_dir, len(finished))
+        ref_dir = resolve_references(sess, out_dir, references, preset=preset, backend=backend)
+        has_ref = ref_dir is not None or (sess.reference is not None)
+        tau = default_tau(sess) if has_ref else None
+        if tau is None:
+            log.warning("session %s has no reference clouds: the run reports no observed quality and the "
+                        "controller plans on its expected quality (run `edgerecon gold` to give it "
+                        "references)", sess.name)
+        timestamps = list(sess.timestamps)
+        t_cluster = time.perf_counter()
+        with cluster_client(inv, scheduler, _api_url()) as client:
+            dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+            client.run(work.warm)  # imports on every worker now, not inside the first task's time
+            cluster_s = time.perf_counter() - t_cluster
+            names = dispatch.worker_names(client)
+            t_wall0 = time.time()
+            t0 = time.perf_counter()  # the session's total counts every profiling from here on
+            session_path = str(sess.manifest_path or session)
+            server_profile = None
+            if profile_servers and strategy != "traditional":
+                inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=preset,
+                                                       backend=backend)
+            b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps)
+            f, quality_profile = None, None
+            if profile_quality and tau is not None and strategy != "traditional":
+                f, quality_profile = profile_quality_curve(
+                    client, inv, session_path, sess, out_dir, tau, ref_dir,
+                    preset=preset, backend=backend, timeout_s=task_timeout_s)
+                log.info("F(r) profile on task %s: ratios %s, F %s", quality_profile["timestamp"],
+                         quality_profile["ratios"], [round(v, 3) for v in quality_profile["fscores"]])
+            profiling_s = time.perf_counter() - t0
+            ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
+                                  total_tasks=len(timestamps), dd_tasks_per_s=b, f=f)
+            sp = (quality_profile or {}).get("selection_profile") or {}
+            if sp.get("d") and strategy in ("arbitrary", "fixed"):
+                fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
+                log.info("initial S(d), A(d) from the scene's first %d tasks: %s",
+                         sp["window"][1] - sp["window"][0] + 1, fit)
+            reach = reachability(ctl, A)
+            if reach is not None:
+                log.warning("%s", reach)
+            key = str(flow_run.id or uuid.uuid4())
+            st = RunState(key=key, name=sess.name, session_path=session_path, out_dir=str(out_dir),
+                          strategy=strategy, client=client, controller=ctl, inventory=inv,
+                          session=sess, timestamps=timestamps, tau=tau, preset=preset, backend=backend,
+                          task_timeout_s=task_timeout_s,
+                          reference_dir=None if ref_dir is None else str(ref_dir),
+                          finished=finished, dd_replacement_wait_s=dd_replacement_wait_s,
+                          dd_local_fallback=dd_local_fallback, api_url=_api_url())
+            extra: dict[str, Any] = {"dd_tasks_per_s": b, "quality_profile": quality_profile,
+                                     "server_profile": server_profile, "profiling_s": profiling_s,
+                                     "quality_reachable": reach is None, "quality_reach_note": reach,
+                                     "references": None if ref_dir is None else str(ref_dir),
+                                 "resumed_from": {"finished_tasks": len(finished),
+                                                  "lock_taken_over": out_lock.stale,
+                                                  "crashed_runs_marked": out_lock.extra.get("marked"),
+                                                  "stale_temp_removed": out_lock.extra.get("removed", 0)}}
 
-        def write_partial() -> None:
-            rep = build_report(st, A=A, V=V, total_time_s=time.perf_counter() - t0, cluster_start_s=cluster_s,
-                               complete=False, deaths=dispatch.worker_deaths(client, t_wall0, names))
-            write_json_atomic(out_dir / "report.json", {**rep, **extra})
+            def write_partial() -> None:
+                rep = build_report(st, A=A, V=V, total_time_s=time.perf_counter() - t0,
+                                   cluster_start_s=cluster_s, complete=False,
+                                   deaths=dispatch.worker_deaths(client, t_wall0, names))
+                write_json_atomic(out_dir / "report.json", {**rep, **extra})
 
-        st.on_epoch = write_partial
-        # Through the module: a served run may rebuild this function by value, globals included.
-        run_state.RUNS[key] = st
-        log.debug("registered %s in %s %#x", key, run_state.__name__, id(run_state.RUNS))
-        try:
-            log.info("session %s: %d tasks, strategy %s, A=%s V=%s, servers %s, output %s", sess.name,
-                     len(timestamps), strategy, A, V, inv.server_names, out_dir)
-            progress("session", name=sess.name, tasks=len(timestamps))
-            epoch = 1
-            plan_stage(key, epoch)
-            while True:
-                t_e = time.perf_counter()
-                row = epoch_flow(sess.name, epoch, key)
-                row["epoch_wall_s"] = time.perf_counter() - t_e
-                row["orchestration_s"] = max(0.0, row["epoch_wall_s"] - row["critical_path_s"])
-                if st.selection is None or (max_epochs is not None and epoch >= max_epochs):
-                    break
-                epoch += 1
-            collect_score(key)  # the last window
-            publish_observed(key)
-            total = time.perf_counter() - t0
-            deaths = dispatch.worker_deaths(client, t_wall0, names)
-        finally:
-            run_state.RUNS.pop(key, None)
-    report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s, complete=True,
-                          deaths=deaths)
-    report.update(extra)
-    if oracle_trace:
-        report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
-    write_json_atomic(out_dir / "report.json", report)
-    plot = convergence_plot(report, out_dir / "convergence.png")
-    session_summary(report, plot)
-    t = report["totals"]
-    q = t["long_term_quality"]
-    log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
-             sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
-             "n/a" if q is None else f"{q:.3f}", A)
-    return t
+            st.on_epoch = write_partial
+            # Through the module: a served run may rebuild this function by value, globals included.
+            run_state.RUNS[key] = st
+            log.debug("registered %s in %s %#x", key, run_state.__name__, id(run_state.RUNS))
+            try:
+                log.info("session %s: %d tasks, strategy %s, A=%s V=%s, servers %s, output %s", sess.name,
+                         len(timestamps), strategy, A, V, inv.server_names, out_dir)
+                progress("session", name=sess.name, tasks=len(timestamps))
+                epoch = 1
+                plan_stage(key, epoch)
+                while True:
+                    t_e = time.perf_counter()
+                    row = run_epoch(sess.name, epoch, key)
+                    row["epoch_wall_s"] = time.perf_counter() - t_e
+                    row["orchestration_s"] = max(0.0, row["epoch_wall_s"] - row["critical_path_s"])
+                    if st.selection is None or (max_epochs is not None and epoch >= max_epochs):
+                        break
+                    epoch += 1
+                collect_score(key)  # the last window
+                publish_observed(key)
+                total = time.perf_counter() - t0
+                deaths = dispatch.worker_deaths(client, t_wall0, names)
+            finally:
+                run_state.RUNS.pop(key, None)
+        report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s, complete=True,
+                              deaths=deaths)
+        report.update(extra)
+        if oracle_trace:
+            report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
+        write_json_atomic(out_dir / "report.json", report)
+        plot = convergence_plot(report, out_dir / "convergence.png")
+        if not st.offline:
+            try:  # the summary artifact is a view of report.json: losing it must not lose the session
+                session_summary(report, plot)
+            except Exception as exc:
+                log.warning("the session summary was not published to Prefect (%s: %s); report.json has it",
+                            type(exc).__name__, exc)
+        t = report["totals"]
+        q = t["long_term_quality"]
+        log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
+                 sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
+                 "n/a" if q is None else f"{q:.3f}", A)
+        return t
+
+
+def resume_lookup(out_dir: Path, preset: str | None, backend: str) -> dict[int, dict[str, Any]]:
+    """The tasks earlier runs finished in ``out_dir`` with this run's configuration and backend."""
+    from edgerecon.tasks.reconstruct import preset_config
+    from edgerecon.tasks.resume import finished_tasks
+
+    return finished_tasks(out_dir, preset_config(preset).key(), backend)
 
 
 def resolve_references(sess: Any, out_dir: Path, references: str | None, *, preset: str | None,

@@ -46,6 +46,13 @@ class RunState:
     on_epoch: Callable[[], None] | None = None  # called after each observed epoch (the partial report)
     unpublished: list[tuple[dict[str, Any], list[dict[str, Any]]]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # Timestamp -> record of the tasks an earlier run on this output finished (``tasks.resume``): reused
+    # as they are, whatever r this run's controller picks for their window.
+    finished: dict[int, dict[str, Any]] = field(default_factory=dict)
+    dd_replacement_wait_s: float = 120.0  # how long a lost DD worker may stay lost before the run fails
+    dd_local_fallback: bool = False  # run the DD in the flow process when the DD worker stays lost
+    api_url: str | None = None  # the Prefect API checked before each epoch
+    offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
 
     @property
     def remaining(self) -> int:

@@ -1,0 +1,247 @@
+"""Nothing lost, nothing recomputed, faults survived: the session flow on a real Prefect server and a real
+embedded cluster. A rerun reuses every finished task whatever r its controller picks; one run per output
+folder (a second is refused, a dead holder's lock is taken over, its flow run marked CRASHED and its
+half-built folders removed); a session with a failed task exits 3; a lost DD worker is named at once and
+fails the run after the bounded wait; a worker killed over its memory limit is reported as such."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from test_flows_helpers import cluster_address, prefect_server, render_walk
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def env(request, tmp_path_factory):
+    from edgerecon.flows.prefect_server import use_server
+
+    server = prefect_server(request.config, tmp_path_factory)
+    with use_server(server):
+        address = cluster_address(request.config, server.api_url)
+        yield server, address, tmp_path_factory.mktemp("reliability")
+
+
+def _params(env, out: Path, manifest: Path | None = None, **kw):
+    _, address, root = env
+    kw.setdefault("profile_quality", False)
+    kw.setdefault("profile_servers", False)
+    return {"session": str(manifest or render_walk(root)), "out": str(out), "scheduler": address,
+            "window_max": 4, **kw}
+
+
+def _run(env, out: Path, manifest: Path | None = None, **kw):
+    from edgerecon.flows.session_flow import session_flow
+
+    state = session_flow(**_params(env, out, manifest, **kw), return_state=True)
+    assert state.is_completed(), state.message
+    return state, json.loads((out / "report.json").read_text())
+
+
+def test_rerun_recomputes_no_finished_task_whatever_r_the_controller_picks(env):
+    """The first run reconstructs at the controller's r < 1; the rerun forces r = 1 on every task
+    (traditional): each task the first run finished comes back reused at its own r, none is recomputed,
+    and the servers' times the controller fits leave the reused tasks out."""
+    out = env[2] / "resume"
+    _, first = _run(env, out)
+    done = {t["timestamp"]: t["r"] for t in first["tasks"] if t["status"] == "ok"}
+    assert done and min(done.values()) < 1.0
+    _, again = _run(env, out, strategy="traditional")
+    assert {t["r"] for t in again["tasks"] if not t["reused"]} <= {1.0}  # what it computed, at its r
+    recomputed = [t["timestamp"] for t in again["tasks"] if t["timestamp"] in done and not t["reused"]]
+    assert recomputed == []
+    reused = {t["timestamp"]: t["r"] for t in again["tasks"] if t["reused"]}
+    assert reused == done  # every finished task, at the r it was finished at
+    assert again["resumed_from"]["finished_tasks"] == len(done)
+    for e in again["epochs"]:
+        fresh = {t["server"] for t in again["tasks"] if t["epoch"] == e["epoch"] and not t["reused"]}
+        assert set(e["server_times_s"]) <= fresh, e["epoch"]  # a reused task never counts as 0 s
+
+
+def test_second_run_on_the_same_output_is_refused_naming_the_holder(env):
+    from edgerecon.flows import lock
+    from edgerecon.flows.runner import EXIT_LOCKED, Outcome, exit_code, run_direct
+    from rich.console import Console
+
+    out = env[2] / "locked"
+    with lock.acquire(out, session="walk", flow_run_id="held-by-test"):
+        assert lock.holder(out)["pid"] == os.getpid()
+        outcome = run_direct(_params(env, out), Console(file=open(os.devnull, "w")))  # noqa: SIM115
+        assert isinstance(outcome.error, lock.OutputLocked), outcome
+        assert str(os.getpid()) in str(outcome.error) and "held-by-test" in str(outcome.error)
+        assert exit_code(outcome) == EXIT_LOCKED
+    assert lock.holder(out) is None
+    assert exit_code(Outcome("x", {"failed": 0})) == 0
+
+
+KILLED_RUN = textwrap.dedent('''
+    import os, signal, sys
+    from pathlib import Path
+    from prefect import flow
+    from edgerecon.flows.lock import open_output
+
+    @flow(name="session", persist_result=False)
+    def killed(out: str) -> None:
+        open_output(out, "walk")
+        tmp = Path(out, "tasks", "000003", ".r0.50.tmp-abc123")
+        tmp.mkdir(parents=True)
+        (tmp / "cloud.ply").write_bytes(b"half")
+        from prefect.runtime import flow_run
+        print(flow_run.id, flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    killed(sys.argv[1])
+''')
+
+
+def test_killed_run_is_marked_crashed_and_its_lock_and_temp_folders_taken_over(env):
+    """A run SIGKILLed while it holds the output (its flow run RUNNING in Prefect, a half-built task
+    folder on disk): the next run takes the lock over, marks the killed run CRASHED and removes the
+    folder, then completes."""
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.objects import StateType
+
+    server, _, root = env
+    out = root / "killed"
+    res = subprocess.run([sys.executable, "-c", KILLED_RUN, str(out)], capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "PREFECT_API_URL": server.api_url})
+    assert res.returncode == -9, res.stdout[-2000:] + res.stderr[-2000:]
+    killed_id = res.stdout.strip().splitlines()[-1]
+    with get_client(sync_client=True) as client:
+        assert client.read_flow_run(UUID(killed_id)).state.type == StateType.RUNNING
+    tmp = out / "tasks" / "000003" / ".r0.50.tmp-abc123"
+    assert tmp.is_dir()
+    _, report = _run(env, out, max_epochs=1)
+    resumed = report["resumed_from"]
+    assert resumed["lock_taken_over"]["flow_run_id"] == killed_id
+    assert resumed["crashed_runs_marked"] == [killed_id] and resumed["stale_temp_removed"] == 1
+    assert not tmp.exists()
+    with get_client(sync_client=True) as client:
+        state = client.read_flow_run(UUID(killed_id)).state
+    assert state.type == StateType.CRASHED and "is gone" in state.message
+
+
+def _with_black_frame(src: Path, dst: Path, timestamp: int) -> Path:
+    """A copy of the rendered session ``src`` whose camera-0 frame of ``timestamp`` is black."""
+    import cv2
+    import numpy as np
+
+    shutil.copytree(src.parent, dst)
+    frame = sorted((dst / "frames" / "cam0").iterdir())[timestamp]
+    img = cv2.imread(str(frame))
+    cv2.imwrite(str(frame), np.zeros_like(img))
+    return dst / "session.toml"
+
+
+def test_session_with_a_failed_task_completes_with_exit_code_3(env):
+    from edgerecon.flows.runner import EXIT_TASKS_FAILED, exit_code, run_direct
+    from rich.console import Console
+
+    root = env[2]
+    manifest = _with_black_frame(render_walk(root), root / "walk-black", 2)
+    out = root / "black"
+    outcome = run_direct(_params(env, out, manifest, strategy="traditional", max_epochs=1),
+                         Console(file=open(os.devnull, "w")))  # noqa: SIM115
+    assert outcome.totals is not None and outcome.totals["failed"] == 1, outcome
+    assert exit_code(outcome) == EXIT_TASKS_FAILED
+    report = json.loads((out / "report.json").read_text())
+    failed = [t for t in report["tasks"] if t["status"] != "ok"]
+    assert [t["timestamp"] for t in failed] == [2] and failed[0]["reason"] == "black frame"
+
+
+@pytest.fixture
+def own_cluster(env):
+    """An embedded cluster of this test alone (its DD worker is taken away)."""
+    from distributed import Client
+    from edgerecon.cluster.dispatch import wait_for_workers
+    from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.cluster.local import local_cluster
+
+    inv = load_inventory()
+    with local_cluster(inv, prefect_api_url=env[0].api_url) as cluster, Client(cluster) as client:
+        wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+        yield cluster, client
+
+
+def test_lost_dd_worker_is_named_at_once_and_fails_the_run_after_the_bounded_wait(env, own_cluster):
+    """The DD worker retired for good after the first window: the run logs which worker it lost and how
+    long it waits, and fails with ``DDWorkerLost`` after that wait, not after the 600 s task timeout."""
+    from edgerecon.cluster import dispatch
+    from edgerecon.flows.session_flow import session_flow
+    from edgerecon.flows.state import PROGRESS_HOOKS
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+
+    cluster, client = own_cluster
+    dd = list(dispatch.dd_workers(client))
+
+    def hook(event, info):
+        if event == "epoch" and info["epoch"] == 1:
+            client.retire_workers(dd, close_workers=True, remove=True)
+            assert dispatch.dd_workers(client) == {}
+
+    PROGRESS_HOOKS.append(hook)
+    try:
+        params = _params(env, env[2] / "dd-lost", scheduler=cluster.scheduler_address,
+                         dd_replacement_wait_s=2.0, task_timeout_s=600.0)
+        state = session_flow(**params, return_state=True)
+    finally:
+        PROGRESS_HOOKS.remove(hook)
+    assert state.is_failed()
+    with pytest.raises(dispatch.DDWorkerLost, match="the DD worker dd was lost") as exc:
+        state.result()
+    assert exc.value.waited_s < 60  # bounded by dd_replacement_wait_s (plus a poll), not the task timeout
+    with get_client(sync_client=True) as pc:
+        from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+
+        sid = state.state_details.flow_run_id
+        runs = [sid, *(r.id for r in pc.read_flow_runs(flow_run_filter=FlowRunFilter(
+            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[sid]))))]
+        logs = pc.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=runs)))
+    assert any("DD worker dd lost" in log.message and "waiting up to 2 s" in log.message for log in logs)
+
+
+def _allocate(mb: int) -> int:
+    import time
+
+    block = bytearray(mb * 1024 * 1024)
+    for i in range(0, len(block), 4096):
+        block[i] = 1
+    time.sleep(30)
+    return len(block)
+
+
+def test_worker_killed_over_its_memory_limit_is_reported_as_memory():
+    """A task needing more than its worker's limit: distributed's nanny terminates the worker, the task
+    ends as KilledWorker, and ``worker_deaths`` names memory and the inventory setting to raise."""
+    import time
+
+    import dask
+    from distributed import Client, KilledWorker, LocalCluster
+    from edgerecon.cluster import dispatch
+
+    t0 = time.time()
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.worker.memory.monitor-interval": "50ms"}), \
+            LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit="300MiB",
+                         host="127.0.0.1", dashboard_address=None) as cluster, Client(cluster) as client:
+        names = dispatch.worker_names(client)
+        fut = client.submit(_allocate, 600, key="recon-7-server-1-0-1", pure=False)
+        with pytest.raises(KilledWorker):
+            fut.result(timeout=120)
+        client.wait_for_workers(1, timeout=120)  # the nanny's restart, whose limit the advice quotes
+        deaths = dispatch.worker_deaths(client, t0, names)
+    mem = [d for d in deaths if d["cause"] == "memory"]
+    assert mem, deaths
+    assert "raise `memory`" in mem[0]["memory"]["advice"] and mem[0]["memory"]["limit_bytes"] > 0
+    assert dispatch.memory_cause(deaths, "recon-7-") == mem[0]["memory"]["advice"]
