@@ -133,7 +133,7 @@ def register(app: typer.Typer) -> None:
         run the session flow with STRATEGY and then with COMPARE on the same warm cluster, and print both
         side by side and where the runs are in the UI."""
         from edgerecon.flows.prefect_server import find_or_start, use_server
-        from edgerecon.flows.runner import print_comparison, print_summary, run_direct
+        from edgerecon.flows.runner import exit_code, print_comparison, print_summary, run_direct
         from edgerecon.tasks.render import render_session
         from rich.console import Console
 
@@ -152,6 +152,7 @@ def register(app: typer.Typer) -> None:
         # this): built by the scene profile below, as a rig's background is built once, not per run.
         os.environ.setdefault("EDGERECON_BACKGROUND_DIR", str((out / "background").resolve()))
         rows: list[tuple[str, Path, dict[str, Any] | None]] = []
+        codes: list[int] = []
         strategies = [strategy] + ([compare] if compare and compare != strategy else [])
         try:
             with use_server(server), _warm_cluster(inventory, server.api_url, console) as address:
@@ -160,16 +161,18 @@ def register(app: typer.Typer) -> None:
                     run_out = out / ("run" if k == 0 else f"run-{strat}")
                     console.print(f"[bold]session flow, strategy {strat}[/bold] -> {run_out}")
                     params = _params(manifest, run_out, strat, A, V, window_max, inventory, address)
-                    run_id, totals = run_direct(params, console)
-                    print_summary(console, server, run_id, run_out, totals, stopping=not keep_server)
-                    rows.append((strat, run_out, totals))
+                    outcome = run_direct(params, console)
+                    print_summary(console, server, outcome.run_id, run_out, outcome.totals,
+                                  stopping=not keep_server)
+                    rows.append((strat, run_out, outcome.totals))
+                    codes.append(exit_code(outcome))
         finally:
             if not keep_server:
                 server.stop()
         if len(rows) > 1:
             print_comparison(console, rows, A)
-        if any(t is None for _, _, t in rows):
-            raise typer.Exit(1)
+        if max(codes, default=0):  # the worst run's code (runner.EXIT_*: 1 failed, 3 failed tasks, ...)
+            raise typer.Exit(max(codes))
 
     @app.command()
     def run(
@@ -190,14 +193,28 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run the session flow for one capture session: through the served deployment when one is
         ready (`edgerecon serve`), directly otherwise; prints where to look in the UI."""
+        from edgerecon.flows.lock import holder
         from edgerecon.flows.prefect_server import find_or_start, use_server
-        from edgerecon.flows.runner import print_summary, run_deployed, run_direct, served_deployment
+        from edgerecon.flows.runner import (
+            EXIT_LOCKED,
+            exit_code,
+            print_summary,
+            run_deployed,
+            run_direct,
+            served_deployment,
+        )
         from rich.console import Console
 
         _quiet()
         console = Console()
         session = session.resolve()
         out = (out or default_out(session)).resolve()
+        held = holder(out)
+        if held is not None:  # refused at once, before a server or a cluster starts
+            from edgerecon.flows.lock import OutputLocked
+
+            console.print(f"[red]error: {OutputLocked(out, held)}[/red]")
+            raise typer.Exit(EXIT_LOCKED)
         server = find_or_start()
         console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
         params = _params(session, out, strategy, A, V, window_max, inventory, scheduler)
@@ -206,16 +223,21 @@ def register(app: typer.Typer) -> None:
         with use_server(server):
             dep = None if direct else served_deployment(deployment)
             if dep is not None:
-                run_id, totals = run_deployed(deployment, params, console)
+                outcome = run_deployed(deployment, params, console)
             else:
                 console.print("no served deployment: running the flow in this process")
-                run_id, totals = run_direct(params, console)
-            print_summary(console, server, run_id, out, totals, stopping=server.process is not None)
+                outcome = run_direct(params, console)
+            print_summary(console, server, outcome.run_id, out, outcome.totals,
+                          stopping=server.process is not None)
         if server.process is not None:
             console.print("stopping the Prefect server this command started (its runs stay recorded)")
             server.stop()
-        if totals is None:
-            raise typer.Exit(1)
+        code = exit_code(outcome)
+        if code == 3:
+            console.print(f"[yellow]the session completed with {outcome.totals['failed']} failed tasks "
+                          f"(exit code 3): report.json names them and why[/yellow]")
+        if code:
+            raise typer.Exit(code)
 
     @app.command()
     def serve(
