@@ -236,7 +236,7 @@ class LiveSession:
             if src.exists() and not src.is_dir():
                 raise SessionError(
                     "live mode follows image folders; a video file or stream must be spooled into one "
-                    "first (tasks.live.spool_video)",
+                    "first (tasks.live_streams.StreamSpool)",
                     file=src,
                     camera=cam.id,
                 )

@@ -171,24 +171,25 @@ def manifest_text(session: CaptureSession, live: LiveConfig, reference: str | No
     fps, the [live] table; `reference` a folder of reference clouds inside it, if copied."""
     lines = [
         f"# Live replay of {session.name} (edgerecon replay-capture); frames arrive in frames/<camera>/",
-        f"name = {_toml(session.name)}",
-        f"fps = {_toml(float(session.fps))}",
+        f"name = {toml_value(session.name)}",
+        f"fps = {toml_value(float(session.fps))}",
         "",
         "[live]",
-        *(f"{k} = {_toml(v)}" for k, v in live.to_table().items()),
+        *(f"{k} = {toml_value(v)}" for k, v in live.to_table().items()),
         "",
     ]
     for cam in session.cameras:
         d = cam.to_dict()
-        lines += ["[[cameras]]", f"id = {_toml(cam.id)}", f"source = {_toml('frames/' + cam.id)}"]
-        lines += [f"{key} = {_toml(d[key])}" for key in ("K", "dist", "R", "t", "width", "height")]
+        lines += ["[[cameras]]", f"id = {toml_value(cam.id)}", f"source = {toml_value('frames/' + cam.id)}"]
+        lines += [f"{key} = {toml_value(d[key])}" for key in ("K", "dist", "R", "t", "width", "height")]
         lines.append("")
     sc = session.scene
     scene = {"depth_range": sc.depth_range, "bbox_min": sc.bbox_min, "bbox_max": sc.bbox_max}
     if any(v is not None for v in scene.values()):
-        lines += ["[scene]", *(f"{k} = {_toml(list(v))}" for k, v in scene.items() if v is not None), ""]
+        lines += ["[scene]", *(f"{k} = {toml_value(list(v))}" for k, v in scene.items() if v is not None), ""]
     if reference is not None and session.reference is not None:
-        lines += ["[reference]", f"kind = {_toml(session.reference.kind)}", f"path = {_toml(reference)}", ""]
+        kind = toml_value(session.reference.kind)
+        lines += ["[reference]", f"kind = {kind}", f"path = {toml_value(reference)}", ""]
     return "\n".join(lines)
 
 
@@ -223,7 +224,7 @@ def _check_args(
         raise ValueError(f"{timestamps=} but the session has {len(session.timestamps)}")
 
 
-def _toml(v: Any) -> str:
+def toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
@@ -235,5 +236,5 @@ def _toml(v: Any) -> str:
             raise ValueError(f"cannot write {v!r} into session.toml")
         return repr(v)
     if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} as TOML")

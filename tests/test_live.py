@@ -346,3 +346,76 @@ def test_model_age_is_time_weighted_and_ignores_older_content_published_late():
     assert np.isnan(age_at(pairs, [1.0])[0])
     with pytest.raises(ValueError, match="end_s"):
         model_age(pairs, start_s=0.0, end_s=4.5)
+
+
+# ------------------------------------------------------------------ videos and streams, spooled
+
+
+@pytest.mark.timeout(60)
+def test_a_growing_mjpeg_file_is_spooled_frame_by_frame(tmp_path):
+    import cv2
+    from edgerecon.tasks.live_streams import spool_video
+
+    path, spool, stop = tmp_path / "cam0.mjpeg", tmp_path / "spool", threading.Event()
+    values = [20 * i for i in range(6)]
+    fh = path.open("wb")
+    _, jpg = cv2.imencode(".jpg", np.full((48, 64, 3), values[0], np.uint8))
+    fh.write(jpg.tobytes())
+    fh.flush()
+    th, box = _thread(spool_video, source=path, camera="cam0", folder=spool, stop=stop, retry_s=0.01,
+                      idle_timeout_s=60.0)
+    for k, v in enumerate(values[1:], start=1):
+        # the last frame read is held back (it may be half-written) until a later one decodes
+        def spooled(k=k):
+            return len(list(spool.glob("*.png"))) >= k - 1 or not th.is_alive()
+
+        _wait_until(spooled, f"{k - 1} frames spooled")
+        _, jpg = cv2.imencode(".jpg", np.full((48, 64, 3), v, np.uint8))
+        fh.write(jpg.tobytes())
+        fh.flush()
+    _wait_until(lambda: len(list(spool.glob("*.png"))) >= len(values) - 1 or not th.is_alive(), "held back")
+    stop.set()
+    th.join(30)
+    fh.close()
+    if "error" in box:
+        raise box["error"]
+    res = box["result"]
+    assert (res.frames, res.end_reason) == (len(values), "stopped")
+    got = [float(cv2.imread(str(spool / f"{i:06d}.png")).mean()) for i in range(len(values))]
+    np.testing.assert_allclose(got, values, atol=3)  # JPEG of a flat colour
+
+
+@pytest.mark.timeout(60)
+def test_session_of_video_files_spools_into_a_followed_live_folder(tmp_path):
+    from edgerecon.tasks.live_streams import StreamSpool
+
+    src = tmp_path / "videos"
+    for cid in ("a", "b"):
+        write_video(src / f"{cid}.mp4", 5)
+    cams = [camera("a", "a.mp4"), camera("b", "b.mp4", x=0.5)]
+    manifest = write_session(src, {"name": "vids", "cameras": cams})
+    spool = StreamSpool(manifest, tmp_path / "spool", live=LiveConfig(idle_timeout_s=0.3))
+    live = LiveSession.open(spool.manifest, config=LiveConfig(camera_timeout_s=30.0, idle_timeout_s=30.0,
+                                                              poll_interval_s=0.01))
+    tasks = list(live.follow())
+    spool.join(30)
+    assert [t.timestamp for t in tasks] == list(range(5)) and all(t.missing == () for t in tasks)
+    assert live.end_reason == "end-marker" and live.end_marker["reason"] == "streams ended"
+    assert {c: r.frames for c, r in spool.results.items()} == {"a": 5, "b": 5}
+    offline = CaptureSession.open(src)
+    view = live.session()
+    assert view.timestamps == list(range(5))
+    np.testing.assert_array_equal(view.frame("b", 4), offline.frame("b", 4))  # png of the decoded frame
+
+
+def test_an_mp4_cut_before_its_index_cannot_be_spooled_and_says_so(tmp_path):
+    from edgerecon.tasks.live_streams import spool_video
+
+    path = write_video(tmp_path / "c.mp4", 6)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # as a growing mp4 looks: no moov atom yet
+    ticks = iter(range(100))
+    res = spool_video(
+        path, "c", tmp_path / "spool", idle_timeout_s=3, clock=lambda: next(ticks), sleep=lambda s: None
+    )
+    assert (res.frames, res.end_reason) == (0, "unopenable") and res.reopens >= 1
