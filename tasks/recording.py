@@ -1,0 +1,404 @@
+"""A rerun recording of a session's output folder, for the browser viewer (issue 11).
+
+One timeline, ``timestamp`` (the capture's frame index; ``capture_time`` beside it in seconds), holds:
+every camera as a pinhole with its pose and a downscaled frame (``world/cameras/<id>``), each
+reconstructed task's cloud voxel-downsampled to a point budget (``world/cloud``), a stale marker for
+each skipped or failed task (the cloud that stands for it stays on screen, labelled, and a line in
+``log/tasks``), and the controller's series from ``report.json`` (``controller/*``, ``quality/*``,
+``servers/*``), also on an ``epoch`` timeline.
+
+``RecordingBuilder.poll()`` logs only what is new in OUT since its last call, so the same code serves a
+finished session (``build_recording``) and a running one (``follow``). The recording goes to
+``OUT/viewer/session.rrd`` (rewritten atomically after every poll that logged something) and, when a
+gRPC address is given, to a running viewer as it is logged.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import threading
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .atomic import write_bytes_atomic, write_json_atomic
+
+logger = logging.getLogger(__name__)
+
+RECORDING_NAME = "session.rrd"
+TIMELINE = "timestamp"
+CLOUD = "world/cloud"
+TASK_LOG = "log/tasks"
+
+
+@dataclass(frozen=True)
+class RecordingOptions:
+    """What goes into the recording: ``max_points`` per cloud (a tablet browser draws 200k smoothly),
+    ``frame_width`` of the camera images (px; frames are never upscaled), their ``jpeg_quality``."""
+
+    max_points: int = 200_000
+    frame_width: int = 320
+    jpeg_quality: int = 80
+
+    def __post_init__(self) -> None:
+        if self.max_points < 1:
+            raise ValueError(f"{self.max_points=} but expected at least 1")
+        if self.frame_width < 16:
+            raise ValueError(f"{self.frame_width=} but expected at least 16 px")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"{self.jpeg_quality=} but expected 1..100")
+
+
+@dataclass
+class RecordingSummary:
+    """What has been logged so far: per timestamp the cloud (its r, points shown, points in the file),
+    the stale timestamps and the timestamp that stands for each, the cameras and the epochs."""
+
+    path: Path
+    clouds: dict[int, dict[str, Any]] = field(default_factory=dict)
+    stale: dict[int, int | None] = field(default_factory=dict)
+    cameras: list[str] = field(default_factory=list)
+    frames: set[int] = field(default_factory=set)
+    epochs: set[int] = field(default_factory=set)
+    complete: bool = False
+
+
+def recording_path(out_dir: str | Path) -> Path:
+    return Path(out_dir) / "viewer" / RECORDING_NAME
+
+
+def voxel_budget(points: np.ndarray, colors: np.ndarray | None, max_points: int) -> tuple[np.ndarray, Any]:
+    """``points`` (N,3) and ``colors`` (N,3, uint8 or None) voxel-downsampled with open3d until at most
+    ``max_points`` remain; returned as they are when already within the budget."""
+    import open3d as o3d
+
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{points.shape=} but expected (N,3)")
+    if len(points) <= max_points:
+        return points, colors
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    if colors is not None:
+        pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
+    extent = float(np.max(points.max(axis=0) - points.min(axis=0))) or 1.0
+    voxel = extent / max_points ** (1 / 3)  # the finest grid that could hold the budget (a filled volume)
+    for _ in range(60):
+        down = pcd.voxel_down_sample(voxel)
+        n = len(down.points)
+        if n <= max_points:
+            pts = np.asarray(down.points, dtype=np.float32)
+            cols = (np.asarray(down.colors) * 255).round().astype(np.uint8) if colors is not None else None
+            return pts, cols
+        voxel *= max(1.05, min(2.0, (n / max_points) ** 0.5))  # surfaces: points ~ 1 / voxel^2
+    raise ValueError(f"voxel downsampling did not reach {max_points=} from {len(points)} points")
+
+
+def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(path))
+    pts = np.asarray(pcd.points, dtype=np.float32)
+    cols = (np.asarray(pcd.colors) * 255).round().astype(np.uint8) if pcd.has_colors() else None
+    return pts, cols
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return dict(json.loads(path.read_text()))
+    except FileNotFoundError:
+        return None
+    except (json.JSONDecodeError, OSError) as exc:  # a record written without the atomic helper
+        logger.warning("skipping %s for now: %s", path, exc)
+        return None
+
+
+class RecordingBuilder:
+    """Logs OUT into one rerun recording, a poll at a time. ``grpc_url`` (``rerun+http://H:P/proxy``)
+    streams to a running viewer as well; ``session`` overrides the manifest path the report names."""
+
+    def __init__(self, out_dir: str | Path, options: RecordingOptions | None = None, *,
+                 grpc_url: str | None = None, session: str | Path | None = None) -> None:
+        import rerun as rr
+
+        self.out = Path(out_dir)
+        self.options = options or RecordingOptions()
+        self.target = recording_path(self.out)
+        self.target.parent.mkdir(parents=True, exist_ok=True)
+        fd, journal = tempfile.mkstemp(prefix=f".{RECORDING_NAME}.", suffix=".journal",
+                                       dir=self.target.parent)
+        os.close(fd)
+        self.journal = Path(journal)
+        self.summary = RecordingSummary(path=self.target)
+        self._session_path = None if session is None else Path(session)
+        self._sess: Any = None
+        self._logged: set[tuple[int, str]] = set()  # (epoch, series) already on the timeline
+        self._closed = False
+        self.rr = rr
+        self.rec = rr.RecordingStream("edgerecon", recording_id=f"edgerecon:{self.out.resolve()}",
+                                      send_properties=False)
+        self.rec.set_log_time_enabled(False)  # the timeline is the capture's, not the wall clock
+        self.rec.set_log_tick_enabled(False)
+        sinks: list[Any] = [rr.FileSink(str(self.journal))]
+        if grpc_url is not None:
+            sinks.append(rr.GrpcSink(grpc_url))
+        self.rec.set_sinks(*sinks)
+
+    # -- one poll ---------------------------------------------------------------------------------
+    def poll(self) -> bool:
+        """Log what is new in OUT; rewrite ``session.rrd`` if anything was. Returns whether it was."""
+        if self._closed:
+            raise RuntimeError(f"the recording of {self.out} is closed")
+        report = _read_json(self.out / "report.json") or {}
+        new = self._log_session(report)
+        tasks = self._known_tasks(report)
+        new |= self._log_clouds(tasks)
+        new |= self._log_epochs(report, tasks)
+        self.summary.complete = bool(report.get("complete"))
+        if new:
+            self._snapshot()
+        return new
+
+    def close(self) -> Path:
+        """Flush, end the stream and write the final ``session.rrd``."""
+        if not self._closed:
+            self.rec.flush()
+            self.rec.disconnect()
+            self._closed = True
+            self._snapshot(final=True)
+            self.journal.unlink(missing_ok=True)
+        return self.target
+
+    def _snapshot(self, final: bool = False) -> None:
+        if not final:
+            self.rec.flush()
+        write_bytes_atomic(self.target, self.journal.read_bytes())
+        meta = {"complete": self.summary.complete, "options": asdict(self.options),
+                "clouds": len(self.summary.clouds), "stale": len(self.summary.stale),
+                "cameras": len(self.summary.cameras), "epochs": len(self.summary.epochs)}
+        rep = self.out / "report.json"
+        if rep.exists():
+            meta["report_mtime_ns"] = rep.stat().st_mtime_ns
+        write_json_atomic(self.target.with_suffix(".json"), meta)
+
+    def _at(self, ts: int, epoch: int | None = None) -> None:
+        self.rec.reset_time()
+        self.rec.set_time(TIMELINE, sequence=int(ts))
+        fps = getattr(self._sess, "fps", None)
+        if fps:
+            self.rec.set_time("capture_time", duration=int(ts) / float(fps))
+        if epoch is not None:
+            self.rec.set_time("epoch", sequence=int(epoch))
+
+    # -- cameras and frames -----------------------------------------------------------------------
+    def _log_session(self, report: dict[str, Any]) -> bool:
+        if self._sess is not None:
+            return False
+        path = self._session_path or (Path(report["session_path"]) if report.get("session_path") else None)
+        if path is None:
+            return False
+        from .errors import SessionError
+        from .session import CaptureSession
+
+        try:
+            self._sess = CaptureSession.open(path)
+        except (SessionError, OSError) as exc:  # OUT copied without its capture: clouds and series only
+            logger.warning("no cameras in the recording: session %s cannot be opened (%s)", path, exc)
+            self._session_path, self._sess = None, False
+            return False
+        rr = self.rr
+        self.rec.log("world", _view_coordinates(rr, self._sess.cameras), static=True)
+        for cam in self._sess.cameras:
+            r = min(1.0, self.options.frame_width / cam.width)
+            small = cam if r == 1.0 else cam.scaled(r)
+            base = f"world/cameras/{cam.id}"
+            self.rec.log(base, rr.Transform3D(translation=cam.t, mat3x3=cam.R,
+                                              relation=rr.TransformRelation.ChildFromParent), static=True)
+            self.rec.log(f"{base}/image", rr.Pinhole(image_from_camera=small.K,
+                                                     resolution=[small.width, small.height],
+                                                     image_plane_distance=0.5), static=True)
+            self.summary.cameras.append(cam.id)
+        return True
+
+    def _log_frames(self, ts: int) -> None:
+        if not self._sess or ts in self.summary.frames or ts not in self._sess.timestamps:
+            return
+        import cv2
+
+        self._at(ts)
+        for cam in self._sess.cameras:
+            r = min(1.0, self.options.frame_width / cam.width)
+            ok, jpg = cv2.imencode(".jpg", self._sess.frame(cam.id, ts, r),
+                                   [cv2.IMWRITE_JPEG_QUALITY, self.options.jpeg_quality])
+            if not ok:
+                raise ValueError(f"JPEG encoding failed for camera {cam.id} at timestamp {ts}")
+            self.rec.log(f"world/cameras/{cam.id}/image",
+                         self.rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+        self.summary.frames.add(ts)
+
+    # -- clouds -----------------------------------------------------------------------------------
+    def _known_tasks(self, report: dict[str, Any]) -> dict[int, dict[str, Any]]:
+        """Per timestamp the task record that the session stands by: the report's, else (a task of the
+        epoch still running) the newest ``record.json`` past the last reported window. Records of
+        earlier timestamps not in the report (the F(r) profile's) are not session tasks."""
+        tasks = {int(t["timestamp"]): t for t in report.get("tasks", [])}
+        done = max((int(e["window_last"]) for e in report.get("epochs", [])), default=-1)
+        if not report:
+            return tasks  # before the first epoch only profiling records exist
+        for ts_dir in sorted((self.out / "tasks").glob("[0-9]" * 6)):
+            ts = int(ts_dir.name)
+            if ts <= done or ts in tasks:
+                continue
+            recs = sorted(ts_dir.glob("r*/record.json"), key=lambda p: p.stat().st_mtime_ns)
+            rec = _read_json(recs[-1]) if recs else None
+            if rec is not None:
+                tasks[ts] = rec
+        return tasks
+
+    def _cloud_file(self, ts: int, task: dict[str, Any]) -> Path | None:
+        local = self.out / "tasks" / f"{ts:06d}" / f"r{float(task['r']):.2f}" / "cloud.ply"
+        if local.exists():  # OUT may have been copied: its own files before the absolute path
+            return local
+        cloud = task.get("cloud")
+        return Path(cloud) if cloud and Path(cloud).exists() else None
+
+    def _log_clouds(self, tasks: dict[int, dict[str, Any]]) -> bool:
+        new = False
+        for ts in sorted(tasks):
+            task = tasks[ts]
+            if task.get("status") != "ok":
+                continue
+            r = round(float(task["r"]), 2)
+            if self.summary.clouds.get(ts, {}).get("r") == r:
+                continue
+            path = self._cloud_file(ts, task)
+            if path is None:
+                continue
+            pts, cols = read_cloud(path)
+            shown, shown_cols = voxel_budget(pts, cols, self.options.max_points)
+            self._log_frames(ts)
+            self._at(ts, task.get("epoch"))
+            # clear_unset: the stale label a skipped timestamp put on the cloud goes with the new one
+            self.rec.log(CLOUD, self.rr.Points3D.from_fields(clear_unset=True, positions=shown,
+                                                             colors=shown_cols, radii=[-1.5]))
+            self.rec.log(TASK_LOG, self.rr.TextLog(
+                f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {len(shown)} shown)",
+                level="INFO"))
+            self.summary.clouds[ts] = {"r": r, "points": len(pts), "shown": len(shown), "path": str(path)}
+            new = True
+        return new
+
+    # -- stale markers and the controller's series ------------------------------------------------
+    def _log_epochs(self, report: dict[str, Any], tasks: dict[int, dict[str, Any]]) -> bool:
+        new = False
+        for e in report.get("epochs", []):
+            epoch = int(e["epoch"])
+            for ts in range(int(e["window_first"]), int(e["window_last"]) + 1):
+                self._log_frames(ts)
+                if ts not in self.summary.clouds and ts not in self.summary.stale:
+                    self._mark_stale(ts, tasks.get(ts), epoch)
+                    new = True
+            new |= self._log_series(e, report)
+            self.summary.epochs.add(epoch)
+        return new
+
+    def _mark_stale(self, ts: int, task: dict[str, Any] | None, epoch: int) -> None:
+        earlier = [t for t in self.summary.clouds if t < ts]
+        src = max(earlier) if earlier else None
+        why = "skipped by the difference detector" if task is None else f"task {task.get('status')}"
+        self._at(ts, epoch)
+        if src is None:
+            text = f"stale: ts {ts} {why}; no earlier cloud stands for it"
+        else:
+            text = f"stale: from ts {src}"
+            self.rec.log(CLOUD, self.rr.Points3D.from_fields(labels=[text], show_labels=True))
+            text = f"stale: ts {ts} {why}; showing the cloud of ts {src}"
+        self.rec.log(TASK_LOG, self.rr.TextLog(text, level="WARN"))
+        self.summary.stale[ts] = src
+
+    def _log_series(self, e: dict[str, Any], report: dict[str, Any]) -> bool:
+        epoch = int(e["epoch"])
+        values: dict[str, Any] = {
+            "controller/d": e.get("d"), "controller/r": e.get("r"), "controller/Q": e.get("Q"),
+            "quality/observed": e.get("observed_quality"), "quality/predicted": e.get("predicted_quality"),
+            "quality/long_term": e.get("observed_long_term_quality"), "quality/A": report.get("A"),
+        }
+        for name, x in (e.get("x") or {}).items():
+            values[f"controller/x/{name}"] = x
+        for name, s in (e.get("server_times_s") or {}).items():
+            values[f"servers/{name}/time_s"] = s
+        for name, s in (e.get("predicted_server_times_s") or {}).items():
+            values[f"servers/{name}/predicted_time_s"] = s
+        todo = {k: float(v) for k, v in values.items() if v is not None and (epoch, k) not in self._logged}
+        if not todo:
+            return False
+        self._at(int(e["window_first"]), epoch)
+        for name, v in todo.items():
+            self.rec.log(name, self.rr.Scalars([v]))
+            self._logged.add((epoch, name))
+        return True
+
+
+def _view_coordinates(rr: Any, cameras: list[Any]) -> Any:
+    """World axes for the 3D view: the world axis closest to the cameras' mean up direction (-y of an
+    OpenCV camera) is up, so that the scene does not open on its side."""
+    up = -np.mean([np.asarray(c.R)[1] for c in cameras], axis=0)
+    axis = int(np.argmax(np.abs(up)))
+    positive = up[axis] > 0
+    table = {(0, True): "RIGHT_HAND_X_UP", (0, False): "RIGHT_HAND_X_DOWN",
+             (1, True): "RIGHT_HAND_Y_UP", (1, False): "RIGHT_HAND_Y_DOWN",
+             (2, True): "RIGHT_HAND_Z_UP", (2, False): "RIGHT_HAND_Z_DOWN"}
+    return getattr(rr.ViewCoordinates, table[(axis, positive)])
+
+
+def build_recording(out_dir: str | Path, options: RecordingOptions | None = None, *,
+                    overwrite: bool = False, session: str | Path | None = None) -> Path:
+    """``OUT/viewer/session.rrd`` for OUT as it is now (finished or running). A recording already built
+    from the same complete report with the same options is kept unless ``overwrite``. Returns its path."""
+    out = Path(out_dir)
+    options = options or RecordingOptions()
+    target = recording_path(out)
+    meta = _read_json(target.with_suffix(".json")) if target.exists() else None
+    rep = out / "report.json"
+    if (not overwrite and meta and meta.get("complete") and rep.exists()
+            and meta.get("report_mtime_ns") == rep.stat().st_mtime_ns
+            and meta.get("options") == asdict(options)):
+        return target
+    if not out.is_dir():
+        raise FileNotFoundError(f"no output folder {out}")
+    builder = RecordingBuilder(out, options, session=session)
+    try:
+        builder.poll()
+    finally:
+        builder.close()
+    return target
+
+
+def follow(out_dir: str | Path, options: RecordingOptions | None = None, *, grpc_url: str | None = None,
+           poll_s: float = 2.0, stop: threading.Event | None = None, session: str | Path | None = None,
+           on_poll: Callable[[RecordingSummary], None] | None = None) -> RecordingSummary:
+    """Poll OUT every ``poll_s`` seconds and log what is new, until the report says complete (or
+    ``stop`` is set); ``grpc_url`` streams to a running viewer too. Writes ``session.rrd`` after every
+    poll that logged something and at the end. Returns the summary of what was logged."""
+    if poll_s <= 0:
+        raise ValueError(f"{poll_s=} but expected a positive interval")
+    stop = stop or threading.Event()
+    builder = RecordingBuilder(out_dir, options, grpc_url=grpc_url, session=session)
+    try:
+        while True:
+            builder.poll()
+            if on_poll is not None:
+                on_poll(builder.summary)
+            if builder.summary.complete or stop.wait(poll_s):
+                break
+    finally:
+        builder.close()
+    logger.info("recording of %s: %d clouds, %d stale, %d cameras, %d epochs%s", out_dir,
+                len(builder.summary.clouds), len(builder.summary.stale), len(builder.summary.cameras),
+                len(builder.summary.epochs), "" if builder.summary.complete else " (session not complete)")
+    return builder.summary
+
