@@ -31,10 +31,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .atomic import write_text_atomic
 from .errors import SessionError
 from .live import END_MARKER, LiveConfig
-from .replay_capture import write_frame
+from .replay_capture import write_atomic, write_frame
 
 logger = logging.getLogger(__name__)
 
@@ -164,7 +163,7 @@ class StreamSpool:
         for key in ("size_policy", "crop_anchor", "max_crop_px"):
             if key in data:
                 text = f"{key} = {toml_value(data[key])}\n" + text
-        self.manifest = write_text_atomic(self.root / "session.toml", text)
+        self.manifest = write_atomic(self.root / "session.toml", text.encode())
         self.threads = [
             threading.Thread(
                 target=self._run, args=(cid, src, turns.get(cid, 0)), name=f"spool-{cid}", daemon=True
@@ -193,7 +192,7 @@ class StreamSpool:
             import json
 
             info = {"reason": "streams ended", "cameras": {c: r.end_reason for c, r in self.results.items()}}
-            write_text_atomic(self.root / END_MARKER, json.dumps(info) + "\n")
+            write_atomic(self.root / END_MARKER, (json.dumps(info) + "\n").encode())
 
     def stop(self) -> None:
         self.stop_event.set()

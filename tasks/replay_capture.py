@@ -15,17 +15,18 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import shutil
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import cv2
 
-from .atomic import write_bytes_atomic, write_text_atomic
-from .errors import SessionError
 from .live import END_MARKER, LiveConfig
 from .session import MANIFEST, CaptureSession
 
@@ -97,34 +98,28 @@ def replay_capture(
     contiguous = ts_list == list(range(len(ts_list)))
     cfg = live or default_live_config(fps, len(ts_list) if contiguous else None)
     reference = _copy_reference(src, out) if copy_reference else None
-    manifest = write_text_atomic(out / MANIFEST, manifest_text(src, cfg, reference))
+    manifest = write_atomic(out / MANIFEST, manifest_text(src, cfg, reference).encode())
     for cam in src.camera_ids:
         (out / "frames" / cam).mkdir(parents=True, exist_ok=True)
-    clock.sleep(start_delay_s)
-    t0 = clock.time()
-    written, max_lag, reason = 0, 0.0, "complete"
-    done: list[int] = []
-    for i, ts in enumerate(ts_list):
-        if stop is not None and stop.is_set():
-            reason = "stopped"
-            break
-        due = t0 + i / fps
-        wait = due - clock.time()
-        if wait > 0:
-            clock.sleep(wait)
-        for cam in src.camera_ids:
-            if cam == stop_camera and stop_at is not None and ts >= stop_at:
-                continue
-            write_frame(out / "frames" / cam / f"{ts:06d}.{frame_format}", src.frame(cam, ts), frame_format)
-            written += 1
-        max_lag = max(max_lag, clock.time() - due)
-        done.append(ts)
+    released = _Release()
+    with ExitStack() as stack:
+        pools = {
+            cam: stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix=f"replay-{cam}"))
+            for cam in src.camera_ids
+        }
+        _release_frames(
+            src, out, ts_list, pools, released, fps, clock, start_delay_s, frame_format,
+            stop_camera, stop_at, stop,
+        )
+    t0, written, max_lag, reason, done = (
+        released.t0, released.written, released.max_lag, released.reason, released.done
+    )
     marker = None
     if end_marker:
         info: dict[str, Any] = {"reason": reason, "timestamps": len(done), "frames": written}
         if stop_camera is not None and stop_at is not None:
             info["stopped"] = {stop_camera: stop_at}
-        marker = write_text_atomic(out / END_MARKER, json.dumps(info) + "\n")
+        marker = write_atomic(out / END_MARKER, (json.dumps(info) + "\n").encode())
     stopped = {stop_camera: stop_at} if stop_camera is not None and stop_at is not None else {}
     result = ReplayResult(
         out_dir=out,
@@ -146,6 +141,62 @@ def replay_capture(
     return result
 
 
+@dataclass
+class _Release:
+    t0: float = 0.0
+    written: int = 0
+    max_lag: float = 0.0
+    reason: str = "complete"
+    done: list[int] = field(default_factory=list)
+
+
+def _release_frames(
+    src: CaptureSession,
+    out: Path,
+    ts_list: list[int],
+    pools: dict[str, ThreadPoolExecutor],
+    rel: _Release,
+    fps: float,
+    clock: Clock,
+    start_delay_s: float,
+    frame_format: str,
+    stop_camera: str | None,
+    stop_at: int | None,
+    stop: threading.Event | None,
+) -> None:
+    """Release the frames of `ts_list` on schedule into `out`. Each timestamp's frames are decoded and
+    encoded ahead, while the previous one waits for its due time (one thread per camera: a video source
+    decodes sequentially per thread and OpenCV frees the GIL)."""
+
+    def encode(cam: str, ts: int) -> bytes:
+        return encode_frame(src.frame(cam, ts), frame_format)
+
+    def submit(ts: int) -> dict[str, Future[bytes]]:
+        stopped = {stop_camera} if stop_at is not None and ts >= stop_at else set()
+        return {c: pools[c].submit(encode, c, ts) for c in src.camera_ids if c not in stopped}
+
+    ahead = submit(ts_list[0])
+    first = {c: f.result() for c, f in ahead.items()}  # the schedule starts once the first frames are ready
+    clock.sleep(start_delay_s)
+    rel.t0 = clock.time()
+    for i, ts in enumerate(ts_list):
+        if stop is not None and stop.is_set():
+            rel.reason = "stopped"
+            break
+        encoded = first if i == 0 else {c: f.result() for c, f in ahead.items()}
+        if i + 1 < len(ts_list):
+            ahead = submit(ts_list[i + 1])
+        due = rel.t0 + i / fps
+        wait = due - clock.time()
+        if wait > 0:
+            clock.sleep(wait)
+        for cam, data in encoded.items():
+            write_atomic(out / "frames" / cam / f"{ts:06d}.{frame_format}", data)
+            rel.written += 1
+        rel.max_lag = max(rel.max_lag, clock.time() - due)
+        rel.done.append(ts)
+
+
 def default_live_config(fps: float, timestamps: int | None) -> LiveConfig:
     """The [live] table a replay writes unless told: a camera is late after 5 frame periods (>= 0.5 s),
     the session idle after 10 s or 20 frame periods; `expected_timestamps` when they are 0..n-1."""
@@ -157,13 +208,34 @@ def default_live_config(fps: float, timestamps: int | None) -> LiveConfig:
     )
 
 
-def write_frame(path: Path, image: Any, frame_format: str) -> Path:
-    """One frame, encoded and renamed into place: a reader never sees half a file."""
+def encode_frame(image: Any, frame_format: str) -> bytes:
+    """A frame as the bytes of a `frame_format` file (png lossless, jpg at JPEG_QUALITY)."""
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if frame_format == "jpg" else []
     ok, buf = cv2.imencode(f".{frame_format}", image, params)
     if not ok:
-        raise SessionError(f"frame of shape {image.shape} cannot be encoded as {frame_format}", file=path)
-    return write_bytes_atomic(path, buf.tobytes())
+        raise ValueError(f"frame of shape {image.shape} cannot be encoded as {frame_format}")
+    return buf.tobytes()
+
+
+def write_frame(path: Path, image: Any, frame_format: str) -> Path:
+    """One frame, encoded and renamed into place: a reader never sees half a file."""
+    return write_atomic(path, encode_frame(image, frame_format))
+
+
+def write_atomic(path: Path, data: bytes) -> Path:
+    """`data` under a hidden temporary name beside `path` (`.NAME.PID-THREAD.tmp`, never a frame name),
+    then renamed over it. Not tasks.atomic's helper: its mkstemp file is mode 0600, unreadable to a box
+    running as another user than the gateway, and its fsync per frame costs more than a frame period on
+    a slow disk; a frame needs to appear whole, not to survive a power cut."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{threading.get_ident()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
 
 
 def manifest_text(session: CaptureSession, live: LiveConfig, reference: str | None = None) -> str:
