@@ -1,11 +1,16 @@
 """Known-pose reconstruction of one task (the frames of one timestamp) at resizing ratio r.
 
 Stages (paper Section 5.1, openMVG `ComputeStructureFromKnownPoses` + openMVS `DensifyPointCloud`):
-read + validate -> sparse (pycolmap SIFT, matching, triangulation with fixed poses) -> dense (CPU: rectified
-SGBM pairs with multi-view checks, `tasks.stereo`; CUDA: pycolmap patch match, `tasks.cuda_mvs`) -> fuse.
+read + validate -> sparse (pycolmap SIFT, matching, triangulation with fixed poses; skipped where the rig says
+it does not pay, `rig.sparse_pays`) -> dense (CPU: rectified SGBM pairs with multi-view checks,
+`tasks.stereo`; CUDA: pycolmap patch match, `tasks.cuda_mvs`) -> fuse. In split mode the foreground is
+reconstructed by the method the rig calls for (`rig.choose_method`): stereo on arcs, a visual hull with
+photo-consistency carving on surround rigs (`tasks.hull`), or both fused; then, with `holdout`, once more
+without one camera, scored in that camera's view (`tasks.holdout`: a quality measure with no reference).
 
 Output, idempotent, under `out_dir/tasks/<timestamp:06d>/r<r:.2f>/`: `cloud.ply` (world frame), `sparse/`
-(COLMAP binary model), `record.json` (`TaskRecord.to_dict()`). A directory is built beside its final name and
+(COLMAP binary model, when the sparse stage ran), `holdout.npz` (the foreground without the held-out camera),
+`record.json` (`TaskRecord.to_dict()`). A directory is built beside its final name and
 renamed into place, so an interrupted task never leaves a half-written record.
 """
 
@@ -26,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from .errors import EdgereconError, ReconstructionFailed, SessionError
+from .hull import HullOptions
 from .session import CaptureSession, Task
 from .stereo import StereoOptions
 
@@ -33,6 +39,8 @@ logger = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "cpu", "cuda")
 FOREGROUND_MODES = ("full", "split")
+METHODS = ("auto", "stereo", "hull", "fused")  # how the foreground is reconstructed (auto: from the rig)
+SPARSE_MODES = (True, False, "auto")
 RECORD = "record.json"
 
 
@@ -40,7 +48,9 @@ RECORD = "record.json"
 class ReconConfig:
     """How a task is reconstructed. Frozen and picklable (it travels to Dask workers)."""
 
-    sparse: bool = True  # run the known-pose sparse stage (gives the depth range when the scene has none)
+    # Run the known-pose sparse stage (it gives the depth range when the scene has none); "auto": where the
+    # rig says it pays (`rig.sparse_pays`: not with a known depth range, not on rigs too wide for SIFT).
+    sparse: bool | str = True
     sift_max_features: int = 4096
     sift_max_image_size: int = 1024  # SIFT on copies at most this long (2.2x faster at 1080p, as many points)
     min_tri_angle: float = 1.5
@@ -64,10 +74,22 @@ class ReconConfig:
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r
     keep_workspace: bool = False  # keep the images and COLMAP database next to the model
     num_threads: int = -1
+    # Foreground method (split mode): "stereo" (neighbour pairs), "hull" (visual hull + photo-consistency),
+    # "fused" (the hull's surface and the stereo points inside it), "auto" (`rig.choose_method`). The hull
+    # needs the split mode's silhouettes: in "full" mode every method runs as stereo (the record says why).
+    method: str = "auto"
+    hull: HullOptions = field(default_factory=HullOptions)
+    # Leave one camera out (split mode): the foreground again from the other cameras, scored in the left-out
+    # camera's view (`tasks.holdout`); the record's details["holdout"], stage `holdout_s`.
+    holdout: bool = True
 
     def __post_init__(self) -> None:
         if self.foreground not in FOREGROUND_MODES:
             raise ValueError(f"{self.foreground=} but expected one of {FOREGROUND_MODES}")
+        if self.method not in METHODS:
+            raise ValueError(f"{self.method=} but expected one of {METHODS}")
+        if not (isinstance(self.sparse, bool) or self.sparse == "auto"):
+            raise ValueError(f"{self.sparse=} but expected one of {SPARSE_MODES}")
         if self.depth_range is not None and not (0 < self.depth_range[0] < self.depth_range[1]):
             raise ValueError(f"{self.depth_range=} must satisfy 0 < near < far")
 
@@ -78,12 +100,13 @@ class ReconConfig:
 
 
 RECON_PRESETS: dict[str, ReconConfig] = {
-    "fast": ReconConfig(sparse=False, stereo=StereoOptions(block_size=7, stride=2, two_way=False),
-                        voxel_pixels=3.0),
-    "default": ReconConfig(),
+    # fast: the sparse stage only where the rig says it pays (with the scene's depth range it never does)
+    "fast": ReconConfig(sparse="auto", stereo=StereoOptions(block_size=7, stride=2, two_way=False),
+                        voxel_pixels=3.0, hull=HullOptions(voxel_pixels=3.0)),
+    "default": ReconConfig(hull=HullOptions(voxel_pixels=2.0)),
     "quality": ReconConfig(
         sift_max_features=8192, sift_max_image_size=-1, stereo=StereoOptions(neighbours=2, min_views=2),
-        voxel_pixels=1.0,
+        voxel_pixels=1.0, hull=HullOptions(voxel_pixels=2.0),  # 1 px would be ~10M voxels for a person
     ),
     "full": ReconConfig(foreground="full"),
 }
@@ -357,6 +380,7 @@ def reconstruct_task_safe(
 def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config: ReconConfig, tmp: Path,
          final: Path, out_dir: Path, stages: dict[str, float]) -> TaskRecord:
     from . import sparse as sparse_mod
+    from .rig import rig_geometry, sparse_pays
 
     details: dict[str, Any] = {"config_key": config.key(), "foreground": config.foreground}
     t_start = time.perf_counter()
@@ -364,10 +388,22 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
     stages["read_s"] = time.perf_counter() - t_start
     details["image_size"] = [int(next(iter(task.cameras.values())).width),
                              int(next(iter(task.cameras.values())).height)]
+    t = time.perf_counter()
+    try:
+        rig = rig_geometry(session.cameras, session.scene, min_views=config.hull.min_views)
+    except ValueError as exc:
+        raise ReconstructionFailed(timestamp, "cameras share no view", error=str(exc)) from exc
+    method, method_reason = _method(rig, config, backend)
+    run_sparse, sparse_reason = sparse_pays(rig, session.scene, config)
+    if backend == "cuda" and not run_sparse:
+        run_sparse, sparse_reason = True, f"the CUDA backend densifies the sparse model ({sparse_reason})"
+    stages["rig_s"] = time.perf_counter() - t
+    details.update(method=method, method_reason=method_reason, rig=rig.to_dict(),
+                   sparse_decision={"run": run_sparse, "reason": sparse_reason})
 
     xyz_sparse = np.zeros((0, 3))
     stages["sparse_s"] = 0.0  # stays 0 when the sparse stage is off
-    if config.sparse or backend == "cuda":
+    if run_sparse:
         t = time.perf_counter()
         try:
             sp = sparse_mod.triangulate_known_poses(
@@ -385,9 +421,15 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
     if len(xyz_sparse) < config.min_sparse_points:
         raise ReconstructionFailed(timestamp, "too few sparse points", sparse_points=len(xyz_sparse),
                                    needed=config.min_sparse_points)
-    depth_range, source = _depth_range(session, task, xyz_sparse, config)
+    depth_range, source = _depth_range(session, task, xyz_sparse, config, rig)
     details.update(depth_range=list(depth_range), depth_range_source=source)
 
+    import open3d as o3d
+
+    from .stereo import auto_voxel, fuse
+
+    voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
+    prefused = None
     if backend == "cuda":
         from .cuda_mvs import dense_cuda
 
@@ -395,26 +437,31 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         xyz, bgr, cuda_stages = dense_cuda(tmp / "work", tmp / "sparse", depth_range, config)
         stages.update(cuda_stages)
         stages["dense_s"] = time.perf_counter() - t
-    prefused = None
-    if backend != "cuda":
-        xyz, bgr, prefused = _dense_cpu_stage(session, task, depth_range, config, out_dir, stages, details)
-    t = time.perf_counter()
-    import open3d as o3d
-
-    from .stereo import auto_voxel, fuse
-
-    voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
-    pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
+        t = time.perf_counter()
+        pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
+    else:
+        fg, prefused = _foreground_stage(session, task, rig, method, depth_range, voxel, config, out_dir,
+                                         stages, details)
+        t = time.perf_counter()
+        if method == "hull":  # the hull's surface is one point per hull voxel already
+            pcd = _o3d_cloud(fg.xyz, fg.bgr)
+        else:
+            pcd = fuse(fg.xyz, fg.bgr, fg.voxel, outlier_std=config.outlier_std)
+        voxel = fg.voxel
     if prefused is not None and len(prefused[0]):  # the cached static background, fused already
-        bg = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(prefused[0]))
-        bg.colors = o3d.utility.Vector3dVector(prefused[1][:, ::-1].astype(np.float64) / 255.0)
-        pcd += bg
+        pcd += _o3d_cloud(*prefused)
     stages["fuse_s"] = time.perf_counter() - t
     details["voxel"] = voxel
     n = len(pcd.points)
     if n < config.min_points:
         raise ReconstructionFailed(timestamp, "too few dense points", points=n, needed=config.min_points,
                                    raw_points=details.get("raw_points", 0))
+    if backend != "cuda" and config.foreground == "split" and config.holdout:
+        t = time.perf_counter()
+        details["holdout"] = _holdout(session, task, rig, method, fg, config, out_dir, tmp)
+        stages["holdout_s"] = time.perf_counter() - t
+    elif config.holdout:
+        details["holdout"] = {"error": "the held-out view needs split mode's foreground masks (CPU path)"}
     t = time.perf_counter()
     if not o3d.io.write_point_cloud(str(tmp / "cloud.ply"), pcd, write_ascii=False):
         raise OSError(f"open3d could not write {tmp / 'cloud.ply'}")
@@ -428,9 +475,35 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
     return record
 
 
-def _depth_range(session: CaptureSession, task: Task, xyz_sparse: np.ndarray,
-                 config: ReconConfig) -> tuple[tuple[float, float], str]:
-    """The depth range that bounds disparities: the config's, the scene's, the sparse points', a default."""
+def _o3d_cloud(xyz: np.ndarray, bgr: np.ndarray):  # -> open3d.geometry.PointCloud
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64).reshape(-1, 3)))
+    pcd.colors = o3d.utility.Vector3dVector(np.asarray(bgr)[:, ::-1].astype(np.float64) / 255.0)
+    return pcd
+
+
+def _method(rig, config: ReconConfig, backend: str) -> tuple[str, str]:
+    """The foreground method that runs, and why: the config's, or the rig's choice for "auto"; stereo where
+    the hull cannot run (no silhouettes in "full" mode, the CUDA backend)."""
+    from .rig import choose_method
+
+    if config.method == "auto":
+        method, reason = choose_method(rig, config.stereo)
+    else:
+        method, reason = config.method, "set by config"
+    if method != "stereo" and config.foreground != "split":
+        return "stereo", (f"{method} needs split mode's silhouettes (foreground={config.foreground!r}); "
+                          f"{reason}")
+    if method != "stereo" and backend == "cuda":
+        return "stereo", f"the CUDA backend densifies with patch match; {reason}"
+    return method, reason
+
+
+def _depth_range(session: CaptureSession, task: Task, xyz_sparse: np.ndarray, config: ReconConfig,
+                 rig=None) -> tuple[tuple[float, float], str]:
+    """The depth range that bounds disparities: the config's, the scene's, the sparse points', the rig's
+    capture volume's, a default."""
     from .sparse import depth_range_from_points
 
     if config.depth_range is not None:
@@ -442,7 +515,9 @@ def _depth_range(session: CaptureSession, task: Task, xyz_sparse: np.ndarray,
         try:
             return depth_range_from_points(xyz_sparse, list(task.cameras.values())), "sparse"
         except ValueError as exc:
-            logger.info("task %d: %s; using the default depth range", task.timestamp, exc)
+            logger.info("task %d: %s; using the rig's or the default depth range", task.timestamp, exc)
+    if rig is not None:
+        return rig.depth_range(list(task.cameras.values())), "rig"
     return (float(config.default_depth_range[0]), float(config.default_depth_range[1])), "default"
 
 
@@ -453,15 +528,25 @@ def _bbox(session: CaptureSession, config: ReconConfig) -> tuple[np.ndarray, np.
     return np.asarray(sc.bbox_min, np.float64), np.asarray(sc.bbox_max, np.float64)
 
 
-def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[float, float],
-                     config: ReconConfig, out_dir: Path, stages: dict[str, float], details: dict[str, Any]):
-    import cv2
+@dataclass
+class _Foreground:
+    """A task's foreground before fusion, and what the held-out view needs to redo it without a camera."""
 
-    from .stereo import dense_cpu
+    xyz: np.ndarray
+    bgr: np.ndarray
+    voxel: float
+    dense: Any = None  # stereo.DenseResult
+    silhouettes: dict[str, np.ndarray] | None = None
 
+
+def _foreground_stage(session: CaptureSession, task: Task, rig, method: str, depth_range: tuple[float, float],
+                      voxel: float, config: ReconConfig, out_dir: Path, stages: dict[str, float],
+                      details: dict[str, Any]) -> tuple[_Foreground, tuple[np.ndarray, np.ndarray] | None]:
+    """The task's foreground by `method` (everything, in "full" mode) and, in split mode, the cached static
+    background (fused already)."""
     t = time.perf_counter()
-    masks = None
-    bg_xyz = bg_bgr = None
+    masks = silhouettes = None
+    prefused = None
     if config.foreground == "split":
         from .static_background import (
             background_cloud,
@@ -475,20 +560,103 @@ def _dense_cpu_stage(session: CaptureSession, task: Task, depth_range: tuple[flo
         bg_range = background_depth_range(session, config)
         bg_xyz, bg_bgr, bg_info = background_cloud(session, background_ratio(task.r), bg_range, config,
                                                    out_dir)
-        masks = foreground_masks(session, task, config, out_dir)
+        prefused = (bg_xyz, bg_bgr)
+        if method != "stereo":  # the hull carves with the undilated silhouettes
+            silhouettes = foreground_masks(session, task, config, out_dir, dilate=False)
+        if method != "hull":  # stereo matches within a margin around them
+            masks = foreground_masks(session, task, config, out_dir)
         details["background"] = bg_info
-        details["foreground_share"] = float(np.mean([m.mean() for m in masks.values()]))
+        shown = masks if masks is not None else silhouettes
+        details["foreground_share"] = float(np.mean([m.mean() for m in shown.values()]))
         stages["background_s"] = time.perf_counter() - t
+    fg = _Foreground(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), voxel, None, silhouettes)
+    t = time.perf_counter()
+    hull = None
+    if method in ("hull", "fused"):
+        hull = _hull(task.images, task.cameras, silhouettes, rig, config)
+        stages["hull_s"] = time.perf_counter() - t
+        details["hull"] = _hull_stats(hull)
+        fg.xyz, fg.bgr, fg.voxel = hull.xyz, hull.bgr, hull.voxel
+    if method in ("stereo", "fused"):
+        dense = _stereo(session, task, depth_range, config, masks)
+        stages.update(dense.stages)
+        details.update(pairs=[list(p) for p in dense.pairs], raw_points=dense.raw_points,
+                       disparity_ranges={k: list(v) for k, v in dense.disparity_ranges.items()})
+        fg.dense = dense
+        if hull is None:
+            fg.xyz, fg.bgr = dense.xyz, dense.bgr
+        else:  # fused: the stereo points inside the hull refine its surface where the near pairs agree
+            inside = hull.contains(dense.xyz)
+            details["fused_stereo_points"] = int(inside.sum())
+            fg.xyz = np.concatenate([hull.xyz, dense.xyz[inside]])
+            fg.bgr = np.concatenate([hull.bgr, dense.bgr[inside]])
+    stages["dense_s"] = time.perf_counter() - t + stages.get("background_s", 0.0)
+    return fg, prefused
+
+
+def _hull(images, cameras, silhouettes, rig, config: ReconConfig):  # -> hull.HullResult
+    from .hull import visual_hull
+
+    return visual_hull(images, cameras, silhouettes, rig.volume, config.hull)
+
+
+def _hull_stats(hull) -> dict[str, Any]:
+    st = dict(hull.stats)
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in st.items()}
+
+
+def _stereo(session: CaptureSession, task: Task, depth_range: tuple[float, float], config: ReconConfig,
+            masks: dict[str, np.ndarray] | None):  # -> stereo.DenseResult
+    import cv2
+
+    from .stereo import dense_cpu
+
     try:
-        bbox = _bbox(session, config)
-        dense = dense_cpu(task.images, task.cameras, depth_range, config.stereo, masks, bbox)
+        return dense_cpu(task.images, task.cameras, depth_range, config.stereo, masks, _bbox(session, config))
     except ValueError as exc:
         raise ReconstructionFailed(task.timestamp, "no usable camera pair", error=str(exc)) from exc
     except cv2.error as exc:
         raise ReconstructionFailed(task.timestamp, "dense stage failed", error=str(exc)) from exc
-    stages.update(dense.stages)
-    stages["dense_s"] = time.perf_counter() - t
-    details.update(pairs=[list(p) for p in dense.pairs], raw_points=dense.raw_points,
-                   disparity_ranges={k: list(v) for k, v in dense.disparity_ranges.items()})
-    prefused = None if bg_xyz is None else (bg_xyz, bg_bgr)
-    return dense.xyz, dense.bgr, prefused
+
+
+def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foreground, config: ReconConfig,
+             out_dir: Path, tmp: Path) -> dict[str, Any]:
+    """Leave one camera out (`holdout.holdout_camera`): the foreground again without it (hull: carved again
+    from the other silhouettes; stereo: the pairs that do not hold it; fused: both), saved as holdout.npz
+    and scored in that camera's view at holdout.EVAL_RATIO. A failure is recorded, never raised."""
+    from . import holdout as ho
+    from .stereo import fuse
+
+    cam = ho.holdout_camera(task.timestamp, list(task.cameras))
+    try:
+        keep = [c for c in task.cameras if c != cam]
+        hull = None
+        xyz, bgr, voxel = np.zeros((0, 3)), np.zeros((0, 3), np.uint8), fg.voxel
+        if method in ("hull", "fused"):
+            if fg.silhouettes is None:
+                raise ValueError("no silhouettes for the hull")
+            hull = _hull({c: task.images[c] for c in keep}, {c: task.cameras[c] for c in keep},
+                         {c: fg.silhouettes[c] for c in keep}, rig, config)
+            xyz, bgr, voxel = hull.xyz, hull.bgr, hull.voxel
+        if method in ("stereo", "fused") and fg.dense is not None:
+            sx, sb = fg.dense.without(cam)
+            if hull is not None:
+                inside = hull.contains(sx)
+                sx, sb = sx[inside], sb[inside]
+                xyz, bgr = np.concatenate([xyz, sx]), np.concatenate([bgr, sb])
+            else:
+                xyz, bgr = sx, sb
+            if len(xyz):
+                pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
+                xyz = np.asarray(pcd.points)
+                bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        ho.write_holdout(tmp / ho.HOLDOUT_NPZ, xyz, bgr, cam, voxel)
+        camera, image, mask = ho.eval_view(session, task.timestamp, cam, config, out_dir)
+        score = ho.score_view(xyz, bgr, camera, image, mask, voxel=voxel)
+    except (ValueError, OSError, EdgereconError) as exc:
+        logger.warning("task %d: held-out view %s not scored: %s", task.timestamp, cam, exc)
+        return {"camera": cam, "error": f"{type(exc).__name__}: {exc}"}
+    out: dict[str, Any] = {"camera": cam, **score.to_dict(), "points": len(xyz), "voxel": voxel}
+    if hull is not None:
+        out["hull"] = _hull_stats(hull)
+    return out

@@ -1,9 +1,12 @@
 """Deterministic renderer of demo capture sessions (issue 2 §3).
 
 `render_session(scenario, out_dir)` writes a complete session folder that `CaptureSession.open`
-reads: `session.toml` (cameras inline), `frames/<cam>/<ts:06d>.bmp` and `gt/<ts:06d>.ply`, the exact
+reads: `session.toml` (cameras inline), `frames/<cam>/<ts:06d>.bmp`, `gt/<ts:06d>.ply`, the exact
 visible geometry of each timestamp (the union of every camera's ray hits, with colour),
+`gt_actors/<ts:06d>.ply`, the same for the actors alone (foreground scores, visual hull tests),
 plus `render.json` recording the parameters so a second call with the same ones does nothing.
+The rig is an arc in front of the scene (`layout="arc"`) or cameras around the action centre
+(`layout="surround"`).
 
 Every pixel is a ray cast through its centre with open3d's `RaycastingScene` (CPU) against real
 triangle meshes (tasks/render_scene.py), coloured by procedural, view-independent texture and
@@ -51,12 +54,14 @@ __all__ = [
     "scene_at",
 ]
 
-RENDERER_VERSION = 7
+RENDERER_VERSION = 8  # 8: gt_actors/ and the rig layout
+LAYOUTS = ("arc", "surround")
 FRAME_FORMATS = {"bmp": ".bmp", "png": ".png"}  # frame_format -> file suffix; both lossless
 DEFAULT_FRAME_FORMAT = "bmp"
 HFOV_DEG = 60.0
 RIG_RADIUS = 3.6  # metres from the action centre, horizontally
 RIG_HEIGHT = 1.7  # camera centres above the floor
+SURROUND_RADIUS = 3.0  # metres: a surround rig's cameras from the action centre (the room is 7.2 x 7.8 m)
 # metres: the automatic ground-truth spacing is never finer. 25 mm is under a quarter of the default
 # F-score tau of these rooms (1 % of the room's ~11 m diagonal, 0.11 m), and `fscore` thins both clouds to
 # tau / 2 before comparing, so a finer ground truth costs load time on the critical path of every scored
@@ -84,6 +89,7 @@ class RenderParams:
     spacing_deg: float = 20.0
     gt_voxel: float = MIN_AUTO_GT_VOXEL
     frame_format: str = DEFAULT_FRAME_FORMAT
+    layout: str = "arc"
     version: int = RENDERER_VERSION
 
     def check(self) -> None:
@@ -102,7 +108,10 @@ class RenderParams:
             raise ValueError(f"{self.gt_voxel=} but expected >= 0 metres")
         if self.frame_format not in FRAME_FORMATS:
             raise ValueError(f"{self.frame_format=} but expected one of {', '.join(FRAME_FORMATS)}")
-        rig_cameras(self.cameras, self.width, self.height, self.spacing_deg)  # every camera fits the room
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"{self.layout=} but expected one of {', '.join(LAYOUTS)}")
+        # every camera fits the room
+        rig_cameras(self.cameras, self.width, self.height, self.spacing_deg, layout=self.layout)
 
 
 # ---------------------------------------------------------------- the rig
@@ -117,10 +126,16 @@ def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z])
 
 
-def rig_cameras(n: int, width: int, height: int, spacing_deg: float) -> list[Camera]:
-    """n cameras on an arc in front of the scene, all looking at the action centre, neighbouring
-    optical axes exactly spacing_deg apart (3D angle), 60 degree horizontal field of view."""
-    elev = np.arctan2(RIG_HEIGHT - ACTION_CENTRE[1], RIG_RADIUS)
+def rig_cameras(n: int, width: int, height: int, spacing_deg: float, *, layout: str = "arc") -> list[Camera]:
+    """n cameras looking at the action centre, 60 degree horizontal field of view. `layout="arc"`: on an
+    arc in front of the scene, RIG_RADIUS away, neighbouring optical axes exactly spacing_deg apart (3D
+    angle). `layout="surround"`: evenly around the action centre (360 / n degrees of azimuth apart, the
+    first 45 degrees off the room's axes), SURROUND_RADIUS away; spacing_deg is not used. Raises ValueError
+    when a camera would leave the room."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"{layout=} but expected one of {', '.join(LAYOUTS)}")
+    radius = RIG_RADIUS if layout == "arc" else SURROUND_RADIUS
+    elev = np.arctan2(RIG_HEIGHT - ACTION_CENTRE[1], radius)
     s = np.radians(spacing_deg)
     # Azimuth step that makes the 3D angle between neighbouring axes equal s (they share elevation).
     cos_az = (np.cos(s) - np.sin(elev) ** 2) / np.cos(elev) ** 2
@@ -129,14 +144,15 @@ def rig_cameras(n: int, width: int, height: int, spacing_deg: float) -> list[Cam
     K = np.array([[fx, 0.0, (width - 1) / 2.0], [0.0, fx, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
     cams = []
     for k in range(n):
-        az = (k - (n - 1) / 2.0) * step
+        az = (k - (n - 1) / 2.0) * step if layout == "arc" else np.radians(45.0) + 2.0 * np.pi * k / n
         centre = ACTION_CENTRE + np.array(
-            [RIG_RADIUS * np.sin(az), RIG_HEIGHT - ACTION_CENTRE[1], RIG_RADIUS * np.cos(az)]
+            [radius * np.sin(az), RIG_HEIGHT - ACTION_CENTRE[1], radius * np.cos(az)]
         )
         if np.any(centre < ROOM_MIN + _WALL_MARGIN) or np.any(centre > ROOM_MAX - _WALL_MARGIN):
             raise ValueError(
                 f"{n} cameras {spacing_deg} degrees apart put cam{k} at {np.round(centre, 2).tolist()}, "
-                f"outside the room {ROOM_MIN.tolist()}..{ROOM_MAX.tolist()}: fewer cameras or less spacing"
+                f"outside the room {ROOM_MIN.tolist()}..{ROOM_MAX.tolist()} ({layout=}): fewer cameras or "
+                "less spacing"
             )
         R = _look_at(centre, ACTION_CENTRE.astype(np.float64))
         cams.append(Camera(f"cam{k}", K.copy(), np.zeros(5), R, -R @ centre, width, height))
@@ -277,10 +293,11 @@ def _same_render(out_dir: Path, params: RenderParams) -> bool:
         frames_ok
         and (out_dir / "session.toml").is_file()
         and len(list((out_dir / "gt").glob("*.ply"))) == params.timestamps
+        and len(list((out_dir / "gt_actors").glob("*.ply"))) == params.timestamps
     )
 
 
-_OURS = ("frames", "gt", "session.toml", "render.json")
+_OURS = ("frames", "gt", "gt_actors", "session.toml", "render.json")
 
 
 def _warm_references(folder: Path) -> None:
@@ -343,13 +360,15 @@ def render_session(
     overwrite: bool = False,
     gt_voxel: float | None = None,
     frame_format: str = DEFAULT_FRAME_FORMAT,
+    layout: str = "arc",
 ) -> Path:
     """Render `scenario` (one of SCENARIOS) into out_dir and return the path of its session.toml.
 
     Motion is a function of t = ts / fps seconds. If out_dir already holds a complete render with the
     same parameters it is returned untouched unless overwrite. gt_voxel (metres) thins the ground
     truth to one exact hit per voxel; None picks auto_gt_voxel(width), 0 keeps every hit.
-    frame_format: "bmp" (default, fastest to decode) or "png" (smaller), both lossless. The
+    frame_format: "bmp" (default, fastest to decode) or "png" (smaller), both lossless. layout: "arc"
+    (default) or "surround" (`rig_cameras`). The
     render is written to a temporary sibling folder and moved in when complete. Raises ValueError
     for an unknown scenario or a bad parameter, FileExistsError if out_dir holds session files
     that no render wrote (unless overwrite).
@@ -367,6 +386,7 @@ def render_session(
         float(spacing_deg),
         float(gt_voxel),
         frame_format,
+        layout,
     )
     params.check()
     out_dir = Path(out_dir)
@@ -398,7 +418,7 @@ def render_session(
 def _render_into(out_dir: Path, params: RenderParams) -> None:
     """Write the whole session (frames, gt, session.toml, render.json last) into an empty folder."""
     p = params
-    cams = rig_cameras(p.cameras, p.width, p.height, p.spacing_deg)
+    cams = rig_cameras(p.cameras, p.width, p.height, p.spacing_deg, layout=p.layout)
     footprint = RIG_RADIUS / cams[0].K[0, 0]
     texture = Texture.from_seed(p.seed, footprint)
     static = _static_mesh(p.scenario)
@@ -418,6 +438,7 @@ def _render_into(out_dir: Path, params: RenderParams) -> None:
     for cam in cams:
         (out_dir / "frames" / cam.id).mkdir(parents=True, exist_ok=True)
     (out_dir / "gt").mkdir(exist_ok=True)
+    (out_dir / "gt_actors").mkdir(exist_ok=True)
     for ts in range(p.timestamps):
         _render_timestamp(out_dir, p, ts, cams, texture, gt, base_images, base_depth)
     all_depths = np.concatenate([d.ravel() for d in base_depth])
@@ -466,10 +487,12 @@ def _render_timestamp(
         if not cv2.imwrite(str(out_dir / "frames" / cam.id / f"{ts:06d}{suffix}"), img, options):
             raise OSError(f"could not write frame {ts} of {cam.id} into {out_dir}")
     s_pts, s_col = gt.visible(np.concatenate(occluded) if occluded else np.zeros(0, np.int64))
+    a_pts, a_col = np.zeros((0, 3)), np.zeros((0, 3), np.float32)
     if pts:
         a_pts, a_col = thin(np.concatenate(pts), np.concatenate(col), params.gt_voxel)
         s_pts, s_col = np.concatenate([s_pts, a_pts]), np.concatenate([s_col, a_col])
     write_ply(out_dir / "gt" / f"{ts:06d}.ply", s_pts, s_col)
+    write_ply(out_dir / "gt_actors" / f"{ts:06d}.ply", a_pts, a_col)
 
 
 def _fmt(x: object) -> str:

@@ -145,7 +145,7 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     with the task's voxel and cached (`cloud.npz`, `info.json`). Returns them with the info (`build_s`,
     `points`, `cached`)."""
     from .reconstruct import _bbox
-    from .stereo import auto_voxel, dense_cpu, fuse
+    from .stereo import auto_voxel, dense_cpu, fuse, select_pairs
 
     key = config.key()
     folder = background_dir(out_dir, r, key, session)
@@ -161,17 +161,19 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     t = time.perf_counter()
     frames = background_frames(session, r, config, out_dir)
     cams = {c.id: session.camera(c.id, r) for c in session.cameras}
-    try:
+    note = None
+    if select_pairs(cams, config.stereo):
         dense = dense_cpu(frames, cams, depth_range, config.stereo, None, _bbox(session, config))
-    except ValueError as exc:
-        raise ReconstructionFailed(session.timestamps[0], "no usable camera pair", error=str(exc)) from exc
-    voxel = config.voxel or auto_voxel(cams, depth_range, config.voxel_pixels)
-    pcd = fuse(dense.xyz, dense.bgr, voxel, outlier_std=config.outlier_std)
-    xyz = np.asarray(pcd.points, np.float64)
-    bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        voxel = config.voxel or auto_voxel(cams, depth_range, config.voxel_pixels)
+        pcd = fuse(dense.xyz, dense.bgr, voxel, outlier_std=config.outlier_std)
+        xyz = np.asarray(pcd.points, np.float64)
+        bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    else:  # a surround rig with no pair for stereo: the room stays empty, the foreground is the hull's
+        xyz, bgr = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        note = f"no camera pair within {config.stereo.max_pair_angle} degrees: no background points"
     info = {"config_key": key, "version": CACHE_VERSION, "build_s": time.perf_counter() - t,
             "points": len(xyz), "timestamps": stamp["timestamps"], "session": stamp["session"],
-            "depth_range": depth}
+            "depth_range": depth, "note": note}
     tmp = folder / f".cloud.{_unique()}.npz"
     np.savez(tmp, xyz=xyz, bgr=bgr)
     os.replace(tmp, npz)

@@ -366,6 +366,15 @@ class DenseResult:
     raw_points: int
     stages: dict[str, float]
     disparity_ranges: dict[str, tuple[int, int]]
+    # Which rows of xyz/bgr each pair gave: pair -> (start, stop). A cloud without one camera (the held-out
+    # view) is the pairs that do not hold it, with no second matching.
+    point_ranges: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)
+
+    def without(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """The points (and colours) of the pairs that do not hold `camera`."""
+        rows = [np.arange(a, b) for p, (a, b) in self.point_ranges.items() if camera not in p]
+        idx = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        return self.xyz[idx], self.bgr[idx]
 
 
 def dense_cpu(
@@ -408,7 +417,10 @@ def dense_cpu(
     bgr = np.concatenate(bgr_all) if bgr_all else np.zeros((0, 3), np.uint8)
     stages = {"rectify_s": t_rect, "stereo_s": t1 - t0 - t_rect, "filter_s": t2 - t1}
     ranges = {f"{c.pair[0]}-{c.pair[1]}": c.disparity_range for c in clouds}
-    return DenseResult(xyz, bgr, pairs, raw, stages, ranges)
+    stops = np.cumsum([len(x) for x in xyz_all]).tolist()
+    starts = [0, *stops[:-1]]
+    point_ranges = {c.pair: (int(a), int(b)) for c, a, b in zip(clouds, starts, stops, strict=True)}
+    return DenseResult(xyz, bgr, pairs, raw, stages, ranges, point_ranges)
 
 
 def fuse(xyz: np.ndarray, bgr: np.ndarray, voxel: float, *, outlier_std: float | None = 2.0):

@@ -67,7 +67,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     b = render_session("pickup", tmp_path / "b", timestamps=2, cameras=3, **TINY).parent
     c = render_session("pickup", tmp_path / "c", timestamps=2, cameras=3, seed=1, **TINY).parent
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.suffix in (".bmp", ".ply"))
-    assert len(files) == 3 * 2 + 2
+    assert len(files) == 3 * 2 + 2 * 2  # frames, gt and gt_actors
     for rel in files:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
     differ = [rel for rel in files if (a / rel).read_bytes() != (c / rel).read_bytes()]

@@ -1,0 +1,213 @@
+"""Rig geometry from the calibrated cameras, and the decisions that follow from it: which foreground method
+suits the rig (stereo between near neighbours, a visual hull on surround rigs, or both fused) and whether the
+sparse stage pays. Pure functions of the cameras and the scene info: decided once per rig, never per task.
+
+Thresholds (degrees), measured on the rigs this project sees (issue 9):
+- STEREO_GOOD_ANGLE = 35: a neighbour pair whose optical axes are within it gives rectified SGBM enough
+  overlap and little enough foreshortening. The rendered arc (20 degrees) reaches F ~0.9 with stereo; the
+  pose2sim pairs (48.6 and 66.7 degrees) give scattered fragments and no person. Multi-view stereo practice
+  puts useful triangulation angles under ~30-40 degrees (Furukawa & Ponce's PMVS and COLMAP's view
+  selection favour small angles; SIFT's own invariance ends near 40 degrees of viewpoint change).
+- HULL_MIN_SPREAD = 120: the cameras' directions seen from the point where the axes meet span at least
+  this (two views at least this far apart around the subject): silhouettes from around bound a person
+  (Laurentini's visual hull); an arc spanning 80 degrees leaves the depth along its mean axis unbounded.
+- SIFT_MAX_ANGLE = 40: a camera whose nearest neighbour is further than this matches few SIFT features
+  (pose2sim: 0-13 triangulated points a task).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .camera import Camera
+from .layouts import axes_meeting_point
+
+if TYPE_CHECKING:
+    from .reconstruct import ReconConfig
+    from .session import SceneInfo
+    from .stereo import StereoOptions
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "HULL_MIN_SPREAD",
+    "METHODS",
+    "SIFT_MAX_ANGLE",
+    "STEREO_GOOD_ANGLE",
+    "Rig",
+    "axes_meeting_point",
+    "capture_volume",
+    "choose_method",
+    "rig_geometry",
+    "sparse_pays",
+]
+
+METHODS = ("stereo", "hull", "fused")
+STEREO_GOOD_ANGLE = 35.0
+HULL_MIN_SPREAD = 120.0
+SIFT_MAX_ANGLE = 40.0
+_VOLUME_SAMPLES = 40  # per axis, on the grid that finds the region seen by enough cameras
+_NEAR = 0.1  # metres: a sample nearer a camera than this is not seen by it
+
+
+@dataclass(frozen=True)
+class Rig:
+    """The geometry of a calibrated rig. Per camera (keyed by id): its nearest neighbour by centre
+    distance, the angle between their optical axes (degrees) and the baseline (metres). `centre`: where
+    the optical axes meet (least squares); `spread_deg`: the largest angle between two cameras' directions
+    seen from `centre`; `volume`: (min, max) world corners of the capture volume and `volume_source`, how it
+    was found (`capture_volume`)."""
+
+    cameras: tuple[str, ...]
+    neighbour: dict[str, str]
+    neighbour_angle: dict[str, float]
+    neighbour_baseline: dict[str, float]
+    centre: np.ndarray
+    spread_deg: float
+    volume: tuple[np.ndarray, np.ndarray]
+    volume_source: str
+    min_views: int
+    axis_angles: dict[str, float] = field(default_factory=dict)  # "a-b": degrees, every pair
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain numbers, for records and reports."""
+        return {
+            "cameras": list(self.cameras),
+            "neighbour": dict(self.neighbour),
+            "neighbour_angle_deg": {k: round(v, 2) for k, v in self.neighbour_angle.items()},
+            "neighbour_baseline_m": {k: round(v, 3) for k, v in self.neighbour_baseline.items()},
+            "centre": [round(float(v), 4) for v in self.centre],
+            "spread_deg": round(self.spread_deg, 2),
+            "volume_min": [round(float(v), 4) for v in self.volume[0]],
+            "volume_max": [round(float(v), 4) for v in self.volume[1]],
+            "volume_source": self.volume_source,
+            "min_views": self.min_views,
+        }
+
+    def depth_range(self, cameras: list[Camera]) -> tuple[float, float]:
+        """The depths of the capture volume's corners over `cameras` (near at least 0.1 m)."""
+        lo, hi = self.volume
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        z = np.concatenate([c.project(corners)[1] for c in cameras])
+        return max(_NEAR, float(z.min())), float(max(z.max(), _NEAR * 2))
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    cos = float(a @ b) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def seen_count(cameras: list[Camera], X: np.ndarray) -> np.ndarray:
+    """For each world point (N, 3), how many cameras see it: in front (beyond 0.1 m) and inside the image."""
+    count = np.zeros(len(X), np.int32)
+    for c in cameras:
+        uv, z = c.project(X)
+        with np.errstate(invalid="ignore"):
+            ok = (z > _NEAR) & (uv[:, 0] >= -0.5) & (uv[:, 0] < c.width - 0.5) \
+                & (uv[:, 1] >= -0.5) & (uv[:, 1] < c.height - 0.5)
+        count += ok
+    return count
+
+
+def capture_volume(cameras: list[Camera], scene: SceneInfo | None, min_views: int,
+                   centre: np.ndarray | None = None) -> tuple[tuple[np.ndarray, np.ndarray], str]:
+    """The box where people can be, and how it was found. Rule: the bounding box of the region seen by at
+    least `min_views` cameras, intersected with the scene's bbox when it has one. The region is sampled on a
+    grid over the scene's bbox, or without one over a cube around the axes' meeting point as wide as the
+    farthest camera is from it. Rendered scenes give the whole room as bbox (every camera inside it); the
+    seen region then cuts it down to where the views overlap. Raises ValueError when no sample is seen by
+    `min_views` cameras (the cameras share no view)."""
+    centre = axes_meeting_point(cameras) if centre is None else np.asarray(centre, np.float64)
+    has_box = scene is not None and scene.bbox_min is not None and scene.bbox_max is not None
+    if has_box:
+        lo, hi = np.asarray(scene.bbox_min, np.float64), np.asarray(scene.bbox_max, np.float64)
+        inside = [bool(np.all(c.center >= lo) and np.all(c.center <= hi)) for c in cameras]
+        source = "room bbox ∩ seen" if all(inside) else "scene bbox ∩ seen"
+    else:
+        reach = max(float(np.linalg.norm(c.center - centre)) for c in cameras)
+        lo, hi = centre - reach, centre + reach
+        source = "seen around the axes' meeting point"
+    axes = [np.linspace(lo[k], hi[k], _VOLUME_SAMPLES) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    seen = grid[seen_count(cameras, grid) >= min_views]
+    if len(seen) == 0:
+        raise ValueError(f"no point of {lo.round(2).tolist()}..{hi.round(2).tolist()} is seen by "
+                         f"{min_views=} of the {len(cameras)} cameras")
+    step = (hi - lo) / (_VOLUME_SAMPLES - 1)
+    vlo = np.maximum(seen.min(axis=0) - step, lo)  # one sample of margin, never past the scene's box
+    vhi = np.minimum(seen.max(axis=0) + step, hi)
+    return (vlo, vhi), source
+
+
+def rig_geometry(cameras: list[Camera], scene: SceneInfo | None = None, *, min_views: int = 3) -> Rig:
+    """The rig's geometry (`Rig`) from its calibrated cameras (full-size; angles do not depend on r).
+    `min_views` (capped at the number of cameras) is how many cameras must see a point of the capture
+    volume. Raises ValueError for fewer than two cameras."""
+    if len(cameras) < 2:
+        raise ValueError(f"a rig needs two cameras or more, got {[c.id for c in cameras]}")
+    min_views = max(1, min(int(min_views), len(cameras)))
+    ids = tuple(c.id for c in cameras)
+    neighbour, angle, base, pairs = {}, {}, {}, {}
+    for a in cameras:
+        others = [b for b in cameras if b.id != a.id]
+        b = min(others, key=lambda o: float(np.linalg.norm(a.center - o.center)))
+        dist = float(np.linalg.norm(a.center - b.center))
+        neighbour[a.id], angle[a.id], base[a.id] = b.id, _angle(a.optical_axis, b.optical_axis), dist
+        for b2 in cameras:
+            if ids.index(a.id) < ids.index(b2.id):
+                pairs[f"{a.id}-{b2.id}"] = _angle(a.optical_axis, b2.optical_axis)
+    centre = axes_meeting_point(cameras)
+    dirs = [c.center - centre for c in cameras]
+    spread = max(_angle(dirs[i], dirs[j]) for i in range(len(dirs)) for j in range(i + 1, len(dirs)))
+    volume, source = capture_volume(cameras, scene, min_views, centre)
+    return Rig(ids, neighbour, angle, base, centre, spread, volume, source, min_views, pairs)
+
+
+def choose_method(rig: Rig, stereo_opts: StereoOptions) -> tuple[str, str]:
+    """("stereo" | "hull" | "fused", reason) from the rig's geometry (thresholds in the module's docstring).
+    A camera has a usable stereo partner when its nearest neighbour's axis is within both STEREO_GOOD_ANGLE
+    and the stereo path's own `max_pair_angle`. Every camera with one: stereo, or fused when the rig also
+    surrounds the subject (spread >= HULL_MIN_SPREAD); otherwise hull on a surround rig; a rig that is
+    neither (two wide views on one side) keeps stereo where it has a pair at all, else hull."""
+    limit = min(STEREO_GOOD_ANGLE, float(stereo_opts.max_pair_angle))
+    good = [c for c in rig.cameras if rig.neighbour_angle[c] <= limit]
+    surround = rig.spread_deg >= HULL_MIN_SPREAD and len(rig.cameras) >= 3
+    worst = max(rig.neighbour_angle.values())
+    numbers = (f"{len(good)}/{len(rig.cameras)} cameras with a neighbour within {limit:g} deg "
+               f"(widest neighbour {worst:.1f} deg), spread {rig.spread_deg:.1f} deg "
+               f"(surround from {HULL_MIN_SPREAD:g})")
+    if len(good) == len(rig.cameras):
+        return ("fused", f"arc and surround: {numbers}") if surround else ("stereo", f"arc: {numbers}")
+    if surround:
+        return "hull", f"surround rig, too few close stereo pairs: {numbers}"
+    any_pair = any(v <= float(stereo_opts.max_pair_angle) for v in rig.neighbour_angle.values())
+    if any_pair:
+        return "stereo", f"neither arc nor surround, stereo has a pair: {numbers}"
+    return "hull", f"neither arc nor surround, no stereo pair: {numbers}"
+
+
+def sparse_pays(rig: Rig, scene: SceneInfo | None, config: ReconConfig) -> tuple[bool, str]:
+    """Whether the sparse stage (SIFT + triangulation with fixed poses) is worth running, and why. With
+    known poses the dense CPU path takes only a depth range from it; that range is known without it from
+    the config, the scene, or the rig's capture volume. It also does not pay where cameras are too far
+    apart for SIFT to match (SIFT_MAX_ANGLE). `config.sparse` True or False forces the answer."""
+    if isinstance(config.sparse, bool):
+        return config.sparse, f"forced by config (sparse={config.sparse})"
+    far = [c for c in rig.cameras if rig.neighbour_angle[c] > SIFT_MAX_ANGLE]
+    if len(far) * 2 > len(rig.cameras):
+        return False, (f"{len(far)}/{len(rig.cameras)} cameras have no neighbour within "
+                       f"{SIFT_MAX_ANGLE:g} deg "
+                       f"(nearest axes {min(rig.neighbour_angle.values()):.1f}-"
+                       f"{max(rig.neighbour_angle.values()):.1f} deg): SIFT would triangulate too few points")
+    if config.depth_range is not None:
+        return False, "known poses and the config's depth range"
+    if scene is not None and scene.depth_range is not None:
+        return False, "known poses and the scene's depth range"
+    if rig.volume_source != "seen around the axes' meeting point":
+        return False, f"known poses and the depth range of the capture volume ({rig.volume_source})"
+    return True, "no known depth range: the sparse points bound the disparities"
