@@ -1,0 +1,214 @@
+"""`edgerecon view OUT`: serve rerun's web viewer for a session's recording on this box.
+
+The viewer is rerun's own CLI binary (``rerun --serve-web``), started with an explicit ``--bind``
+(rerun's default is 0.0.0.0; ours is loopback) and with its usage analytics off: rerun reads that
+switch from ``$XDG_CONFIG_HOME/rerun/analytics.json`` (``"analytics_enabled": false``, the file
+``rerun analytics disable`` writes), so the viewer process gets ``XDG_CONFIG_HOME`` pointing at a
+private folder holding that file, and no ``FORCE_RERUN_ANALYTICS``. The logging side (rerun's Python
+SDK in this process) sends no analytics. ``start_live_viewer`` is the same viewer for ``run``/``demo``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import quote
+
+import typer
+
+log = logging.getLogger(__name__)
+
+LOOPBACK = "127.0.0.1"
+WEB_PORT = 9090  # rerun's own defaults
+GRPC_PORT = 9876
+SERVER_MEMORY_LIMIT = "1GiB"  # what the viewer server buffers for browsers that connect late
+
+
+class ViewerError(RuntimeError):
+    """The viewer process did not start: its exit status and the tail of its log."""
+
+    def __init__(self, message: str, *, returncode: int | None = None, log_file: Path | None = None) -> None:
+        self.returncode = returncode
+        self.log_file = log_file
+        tail = ""
+        if log_file is not None and log_file.exists():
+            tail = "\n" + "\n".join(log_file.read_text(errors="replace").splitlines()[-10:])
+        super().__init__(f"{message} (returncode={returncode}, log={log_file}){tail}")
+
+
+def is_loopback(bind: str) -> bool:
+    try:
+        return ipaddress.ip_address(bind).is_loopback
+    except ValueError:
+        return bind == "localhost"
+
+
+def rerun_binary() -> Path:
+    """The rerun CLI that the rerun-sdk wheel carries (the native binary, not the Python wrapper, so
+    that stopping it stops the server)."""
+    import rerun_cli
+
+    path = Path(rerun_cli.__file__).parent / "rerun"
+    if not path.is_file():
+        raise ViewerError(f"rerun-sdk carries no viewer binary at {path}")
+    return path
+
+
+def analytics_off_env(config_home: Path, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a viewer process with rerun's usage analytics off: ``config_home`` gets
+    ``rerun/analytics.json`` with ``analytics_enabled: false`` and becomes its ``XDG_CONFIG_HOME``."""
+    conf = config_home / "rerun" / "analytics.json"
+    conf.parent.mkdir(parents=True, exist_ok=True)
+    data = config_home / "data"
+    # every field: rerun replaces a config it cannot parse with a fresh one, analytics on
+    conf.write_text(json.dumps({"analytics_enabled": False, "analytics_id": "edgerecon-offline",
+                                "metadata": {}, "config_file_path": str(conf),
+                                "data_dir_path": str(data / "rerun" / "analytics")}))
+    env = dict(os.environ if base is None else base)
+    env.pop("FORCE_RERUN_ANALYTICS", None)
+    env.update(XDG_CONFIG_HOME=str(config_home), XDG_DATA_HOME=str(data), TELEMETRY_ENABLED="false")
+    return env
+
+
+def free_port(bind: str) -> int:
+    with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET) as s:
+        s.bind((bind, 0))
+        return int(s.getsockname()[1])
+
+
+def viewer_url(host: str, web_port: int, grpc_port: int) -> str:
+    """The page that opens the viewer on the recording the gRPC server holds."""
+    name = f"[{host}]" if ":" in host else host
+    return f"http://{name}:{web_port}/?url={quote(f'rerun+http://{name}:{grpc_port}/proxy', safe='')}"
+
+
+def wait_listening(host: str, port: int, timeout_s: float, alive: Callable[[], bool]) -> bool:
+    """Whether a TCP connection to ``host:port`` opens within ``timeout_s`` while ``alive()``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and alive():
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = WEB_PORT,
+                      grpc_port: int = GRPC_PORT, follow: bool = True, options: Any = None,
+                      poll_s: float = 2.0, startup_timeout_s: float = 60.0) -> tuple[str, Callable[[], None]]:
+    """Serve the web viewer for OUT on ``bind`` (``port`` for the page, ``grpc_port`` for the data; 0
+    picks a free one). With ``follow``, a thread logs OUT as it grows (``tasks.recording.follow``,
+    which also keeps ``OUT/viewer/session.rrd`` current) and streams it to the viewer; without, the
+    viewer serves ``session.rrd`` as built now. Returns (the page's URL, ``stop()``); ``stop`` ends
+    the thread and the viewer process and may be called more than once."""
+    from edgerecon.tasks.recording import RecordingOptions, build_recording, recording_path
+    from edgerecon.tasks.recording import follow as follow_out
+
+    out = Path(out_dir)
+    if not follow and not out.is_dir():
+        raise FileNotFoundError(f"no output folder {out}")
+    if not is_loopback(bind):
+        log.warning("the viewer listens on %s: anyone on that network can open the session's recording", bind)
+    port = port or free_port(bind)
+    grpc_port = grpc_port or free_port(bind)
+    options = options or RecordingOptions()
+    viewer_dir = recording_path(out).parent
+    viewer_dir.mkdir(parents=True, exist_ok=True)
+    args = [str(rerun_binary())]
+    if not follow:
+        args.append(str(build_recording(out, options)))
+    args += ["--serve-web", "--bind", bind, "--web-viewer-port", str(port), "--port", str(grpc_port),
+             "--server-memory-limit", SERVER_MEMORY_LIMIT, "--hide-welcome-screen"]
+    config_home = Path(tempfile.mkdtemp(prefix="edgerecon-rerun-"))
+    log_file = viewer_dir / "rerun-viewer.log"
+    with open(log_file, "wb") as fh:
+        proc = subprocess.Popen(args, env=analytics_off_env(config_home), stdin=subprocess.DEVNULL,
+                                stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+    local = LOOPBACK if bind in ("0.0.0.0", "::", "") or is_loopback(bind) else bind
+    stop_event = threading.Event()
+    thread: threading.Thread | None = None
+
+    def stop() -> None:
+        stop_event.set()
+        if thread is not None:
+            thread.join(timeout=60)
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        shutil.rmtree(config_home, ignore_errors=True)
+
+    if not wait_listening(local, port, startup_timeout_s, lambda: proc.poll() is None):
+        stop()
+        raise ViewerError(f"the rerun viewer did not listen on {local}:{port}", returncode=proc.returncode,
+                          log_file=log_file)
+    if follow:
+        grpc_url = f"rerun+http://{local}:{grpc_port}/proxy"
+
+        def run() -> None:
+            try:
+                follow_out(out, options, grpc_url=grpc_url, poll_s=poll_s, stop=stop_event)
+            except Exception:  # the viewer keeps what it has; the session must not notice
+                log.exception("following %s for the viewer failed", out)
+
+        thread = threading.Thread(target=run, name=f"viewer-follow:{out.name}", daemon=True)
+        thread.start()
+    host = socket.gethostname() if bind in ("0.0.0.0", "::", "") else bind
+    return viewer_url(host, port, grpc_port), stop
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def view(
+        out: Annotated[Path, typer.Argument(help="A run's output folder (holds report.json).")],
+        port: Annotated[int, typer.Option(help="Port of the viewer page (0: a free one).")] = WEB_PORT,
+        grpc_port: Annotated[int, typer.Option(help="Port the page loads the recording from.")] = GRPC_PORT,
+        bind: Annotated[str, typer.Option(
+            help="Address to listen on: loopback by default; 0.0.0.0 (or the truck's address) lets other "
+                 "machines on that network open it.")] = LOOPBACK,
+        follow: Annotated[bool, typer.Option(
+            help="Keep logging what a running session adds until its report says complete.")] = True,
+        max_points: Annotated[int, typer.Option(help="Most points per cloud shown.")] = 200_000,
+        frame_width: Annotated[int, typer.Option(help="Width of the camera images shown (px).")] = 320,
+    ) -> None:
+        """Serve rerun's web viewer for OUT (a finished or running session) on this box and print its
+        URL; the recording is also written to OUT/viewer/session.rrd. Ctrl-C stops it."""
+        import signal
+
+        from edgerecon.tasks.recording import RecordingOptions
+
+        try:
+            options = RecordingOptions(max_points=max_points, frame_width=frame_width)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from exc
+        if not follow and not out.is_dir():
+            raise typer.BadParameter(f"no output folder {out}")
+        if not (out / "report.json").exists():
+            typer.echo(f"note: {out} has no report.json yet; waiting for the session's first epoch", err=True)
+        url, stop = start_live_viewer(out, bind=bind, port=port, grpc_port=grpc_port, follow=follow,
+                                      options=options)
+        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        typer.echo(f"viewer    {url}")
+        typer.echo(f"recording {out / 'viewer' / 'session.rrd'} (open it elsewhere with `rerun session.rrd`)")
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            stop()
