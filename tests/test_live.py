@@ -419,3 +419,18 @@ def test_an_mp4_cut_before_its_index_cannot_be_spooled_and_says_so(tmp_path):
         path, "c", tmp_path / "spool", idle_timeout_s=3, clock=lambda: next(ticks), sleep=lambda s: None
     )
     assert (res.frames, res.end_reason) == (0, "unopenable") and res.reopens >= 1
+
+
+def test_replay_capture_command_writes_the_folder_and_refuses_a_bad_camera(rendered, tmp_path):
+    from edgerecon.flows.cli import app
+    from typer.testing import CliRunner
+
+    args = ["replay-capture", str(rendered.root), str(tmp_path / "out"), "--fps", "500", "--timestamps", "3"]
+    res = CliRunner().invoke(app, [*args, "--stop-camera", "cam2", "--stop-at", "1", "--no-end-marker"])
+    assert res.exit_code == 0, res.output
+    assert "stopped   cam2 from timestamp 1" in res.output and "no marker" in res.output
+    assert sorted(p.name for p in (tmp_path / "out" / "frames" / "cam2").iterdir()) == ["000000.png"]
+    assert not (tmp_path / "out" / END_MARKER).exists()
+    bad = CliRunner().invoke(app, ["replay-capture", str(rendered.root), str(tmp_path / "o2"), "--fps", "5",
+                                   "--stop-camera", "cam9", "--stop-at", "1"])
+    assert bad.exit_code == 2 and "cam9" in bad.output
