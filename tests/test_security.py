@@ -473,7 +473,7 @@ def test_product_prefect_server_listens_on_loopback_and_the_last_run_out_stops_i
         crashed.kill()  # a run killed without stop(): its lease must not keep the server up forever
         crashed.wait(timeout=10)
         second = other_run()
-        assert ps.live_users(home) == {second.pid}
+        assert ps.live_users(home) == {os.getpid(), second.pid}  # the crashed run's lease is gone
         assert server.stop() is False and ps.healthy(server.api_url)  # the starter leaves first
         assert second.stdin is not None
         second.stdin.write("stop\n")
