@@ -90,7 +90,8 @@ class LiveWindow:
     "remaining"); `backlog_after`: arrived tasks the DD will not have covered when the window closes
     (B + alpha lambda - X, >= 0); `falling_behind`: B + alpha lambda, the tasks that wait for the box
     during the next epoch, exceed `backlog_limit`; `max_alpha_s`: the longest epoch that keeps them within
-    the limit, (limit - B) / lambda (<= 0: the backlog is over the limit already; inf without arrivals).
+    the limit, (limit - B) / lambda (<= 0: the backlog is over the limit already; without arrivals
+    +inf, or -inf for a backlog over the limit).
     The controller meets `max_alpha_s` by trading quality (higher d, lower r) within A's budget."""
 
     size: int
@@ -130,7 +131,10 @@ def live_window(
     else:
         bound = "initial" if prev_alpha_s is None else "dd"
     waiting = backlog + alpha * arrival_rate
-    max_alpha = math.inf if arrival_rate == 0 else (backlog_limit - backlog) / arrival_rate
+    if arrival_rate > 0:
+        max_alpha = (backlog_limit - backlog) / arrival_rate
+    else:  # nothing arrives: any epoch keeps a backlog within the limit, none brings one over it back
+        max_alpha = math.inf if backlog <= backlog_limit else -math.inf
     return LiveWindow(
         size=size,
         bound=bound,
