@@ -13,6 +13,7 @@ with the arrival rate as a further bound. `live_window` adds a bounded backlog o
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 
@@ -142,6 +143,17 @@ def live_window(
         falling_behind=waiting > backlog_limit,
         max_alpha_s=max_alpha,
     )
+
+
+def arrival_rate(arrivals_s: Sequence[float], *, last: int = 25) -> float | None:
+    """Tasks per second from the arrival times of the latest tasks (their last frames, in any order):
+    (n - 1) / (newest - oldest) over the `last` newest; None with fewer than two or no time between."""
+    if last < 2:
+        raise ValueError(f"{last=} but expected >= 2 arrivals")
+    recent = sorted(arrivals_s)[-last:]
+    if len(recent) < 2 or recent[-1] <= recent[0]:
+        return None
+    return (len(recent) - 1) / (recent[-1] - recent[0])
 
 
 def pipeline_step(alpha_prev_s: float, beta_s: float) -> tuple[float, float, float]:

@@ -55,3 +55,11 @@ def test_live_window_reports_falling_behind_and_the_longest_epoch_that_keeps_up(
     assert live_window(0, 0.0, 5.0, 100, prev_alpha_s=None).max_alpha_s == float("inf")
     with pytest.raises(ValueError, match="backlog_limit=0"):
         live_window(0, 2.0, 5.0, 0, prev_alpha_s=None)
+
+
+def test_arrival_rate_from_the_latest_arrivals():
+    from edgerecon.models.windows import arrival_rate
+
+    assert arrival_rate([0.0, 0.5, 1.0, 1.5]) == 2.0
+    assert arrival_rate([9.0, 0.0, 10.0, 10.5, 11.0], last=3) == 2.0  # only the newest three count
+    assert arrival_rate([3.0]) is None and arrival_rate([2.0, 2.0]) is None
