@@ -54,6 +54,13 @@ def is_loopback(bind: str) -> bool:
         return bind == "localhost"
 
 
+def check_bind(bind: str) -> None:
+    """Warn when the viewer is to listen beyond this box (rerun has no authentication)."""
+    if not is_loopback(bind):
+        log.warning("the viewer listens on %s: anyone on that network can open the session's recording "
+                    "(loopback, 127.0.0.1, keeps it on this box)", bind)
+
+
 def rerun_binary() -> Path:
     """The rerun CLI that the rerun-sdk wheel carries (the native binary, not the Python wrapper, so
     that stopping it stops the server)."""
@@ -119,8 +126,7 @@ def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = 
     out = Path(out_dir)
     if not follow and not out.is_dir():
         raise FileNotFoundError(f"no output folder {out}")
-    if not is_loopback(bind):
-        log.warning("the viewer listens on %s: anyone on that network can open the session's recording", bind)
+    check_bind(bind)
     port = port or free_port(bind)
     grpc_port = grpc_port or free_port(bind)
     options = options or RecordingOptions()

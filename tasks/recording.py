@@ -295,8 +295,12 @@ class RecordingBuilder:
     # -- stale markers and the controller's series ------------------------------------------------
     def _log_epochs(self, report: dict[str, Any], tasks: dict[int, dict[str, Any]]) -> bool:
         new = False
+        num = den = 0.0
         for e in report.get("epochs", []):
             epoch = int(e["epoch"])
+            if e.get("observed_quality") is not None:  # as build_report: window-weighted running mean
+                num, den = num + float(e["observed_quality"]) * int(e["window"]), den + int(e["window"])
+            e.setdefault("observed_long_term_quality", num / den if den else None)
             for ts in range(int(e["window_first"]), int(e["window_last"]) + 1):
                 self._log_frames(ts)
                 if ts not in self.summary.clouds and ts not in self.summary.stale:

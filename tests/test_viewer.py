@@ -1,0 +1,279 @@
+"""The viewer (issue 11): the rerun recording of a session's output folder, read back with rerun's own
+RRD reader, its follow mode, and the served web viewer (loopback only, analytics off).
+
+OUT is built from real reconstructions of a tiny rendered session and a report.json in the shape
+``flows.session_flow.build_report`` writes (two epochs: a skipped window, a failed task)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import urllib.request
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+from edgerecon.tasks.recording import RecordingOptions, build_recording, follow, recording_path
+
+BUDGET = 3000  # below the tiny scene's ~11k points per cloud, so that downsampling is exercised
+RECON_TS = (0, 3)  # reconstructed; 1, 2, 4 skipped; 5 failed
+
+
+def _epoch(epoch: int, first: int, last: int, selected: int, x: dict[str, int], q: float) -> dict[str, Any]:
+    return {"epoch": epoch, "d": 0.005 * epoch, "r": 0.8, "x": x, "planned_x": x, "window": last - first + 1,
+            "selected": selected, "skipped": last - first + 1 - selected, "window_first": first,
+            "window_last": last, "predicted_quality": q - 0.01, "observed_quality": q, "Q": 0.1 * epoch,
+            "Q_after": 0.1 * epoch + 0.05, "long_term_quality": q,
+            "server_times_s": {"server-1": 0.5 * epoch},
+            "predicted_server_times_s": {"server-1": 0.4 * epoch},
+            "alpha_s": 0.5 * epoch, "reused": 0, "failed": 0, "replans": [], "task_scores": {}}
+
+
+def _task(rec: dict[str, Any], epoch: int) -> dict[str, Any]:
+    return {**rec, "epoch": epoch, "server": "server-1", "worker": "server-1", "fscore": 0.8}
+
+
+def _report(out: Path, session: Path, records: dict[int, dict[str, Any]], *, epochs: int,
+            complete: bool) -> None:
+    rows = [_epoch(1, 0, 2, 1, {"server-1": 1, "server-2": 0}, 0.78),
+            _epoch(2, 3, 5, 2, {"server-1": 1, "server-2": 1}, 0.74)][:epochs]
+    tasks = [_task(records[0], 1)]
+    if epochs > 1:
+        failed = {"timestamp": 5, "r": 0.8, "status": "failed", "reason": "no stereo pair", "cloud": None,
+                  "points": 0, "reused": False}
+        tasks += [_task(records[3], 2), _task(failed, 2)]
+    report = {"session": "pickup", "session_path": str(session), "out": str(out), "strategy": "arbitrary",
+              "A": 0.85, "V": 3.0, "servers": ["server-1", "server-2"], "tau": 0.1, "flow_run_id": None,
+              "complete": complete, "totals": {"epochs": len(rows)}, "controller": {}, "worker_deaths": [],
+              "epochs": rows, "tasks": tasks}
+    (out / "report.json").write_text(json.dumps(report))
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory) -> dict[str, Any]:
+    """A rendered 3-camera session, its tasks 0 and 3 reconstructed at r=0.8 into OUT, and a profiling
+    record of task 0 at r=0.5 (the F(r) profile's, not a session task)."""
+    from edgerecon.tasks.reconstruct import preset_config, reconstruct_task
+    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.session import CaptureSession
+
+    root = tmp_path_factory.mktemp("viewer")
+    manifest = render_session("pickup", root / "scene", cameras=3, timestamps=6, width=320, height=180)
+    sess = CaptureSession.open(manifest)
+    out = root / "run"
+    cfg = preset_config("fast")
+    records = {ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict()
+               for ts in RECON_TS}
+    reconstruct_task(sess, 0, 0.5, out, backend="cpu", config=cfg)
+    for rec in records.values():
+        rec["cloud"] = str(rec["cloud"])
+    return {"session": manifest, "out": out, "records": records, "cameras": sess.camera_ids}
+
+
+def _copy_out(made: dict[str, Any], dst: Path, *, epochs: int = 2, complete: bool = True) -> Path:
+    out = dst / "run"
+    shutil.copytree(made["out"], out)
+    _report(out, made["session"], made["records"], epochs=epochs, complete=complete)
+    return out
+
+
+def read_rrd(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """Per entity path, its rows as {column: value} (``timestamp`` None for static rows), through
+    rerun's own RRD reader."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch().to_pydict()
+        names = [n for n in batch if ":" in n or n == "timestamp"]
+        for i in range(chunk.num_rows):
+            row = {n: batch[n][i] for n in names}
+            row.setdefault("timestamp", None)
+            rows[chunk.entity_path].append(row)
+    return rows
+
+
+def _clouds(rows: dict[str, list[dict[str, Any]]]) -> dict[int, int]:
+    return {r["timestamp"]: len(r["Points3D:positions"]) for r in rows["/world/cloud"]
+            if r.get("Points3D:positions") is not None}
+
+
+def _texts(rows: dict[str, list[dict[str, Any]]]) -> dict[int, list[str]]:
+    out: dict[int, list[str]] = defaultdict(list)
+    for r in rows["/log/tasks"]:
+        out[r["timestamp"]] += r["TextLog:text"]
+    return out
+
+
+def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path):
+    out = _copy_out(made, tmp_path)
+    path = build_recording(out, RecordingOptions(max_points=BUDGET))
+    assert path == recording_path(out) and path.is_file()
+    rows = read_rrd(path)
+
+    clouds = _clouds(rows)  # one per reconstructed task, none for the profiling record at r=0.5
+    assert sorted(clouds) == list(RECON_TS), clouds
+    assert all(0 < n <= BUDGET for n in clouds.values()), clouds
+    assert all(made["records"][ts]["points"] > BUDGET for ts in RECON_TS)  # so they were downsampled
+
+    texts = _texts(rows)  # a stale marker for each skipped task, naming the cloud that stands for it
+    stands_for = {1: 0, 2: 0, 4: 3, 5: 3}
+    for ts, src in stands_for.items():
+        assert any(t.startswith("stale:") and f"cloud of ts {src}" in t for t in texts[ts]), (ts, texts[ts])
+    labels = {r["timestamp"]: r["Points3D:labels"] for r in rows["/world/cloud"]
+              if r.get("Points3D:positions") is None}
+    assert labels == {ts: [f"stale: from ts {src}"] for ts, src in stands_for.items()}
+    assert "failed" in " ".join(texts[5])
+
+    for cam in made["cameras"]:  # one pinhole (and pose) per camera, a frame per timestamp
+        pins = [r for r in rows[f"/world/cameras/{cam}/image"] if r.get("Pinhole:image_from_camera")]
+        assert len(pins) == 1 and pins[0]["Pinhole:resolution"][0][0] <= 320
+        assert any(r.get("Transform3D:translation") for r in rows[f"/world/cameras/{cam}"])
+        frames = {r["timestamp"] for r in rows[f"/world/cameras/{cam}/image"] if r.get("EncodedImage:blob")}
+        assert frames == set(range(6))
+    assert len([p for p in rows if p.startswith("/world/cameras/") and p.count("/") == 3]) == 3
+
+    report = json.loads((out / "report.json").read_text())
+
+    def series(name: str) -> dict[int, float]:
+        return {r["timestamp"]: r["Scalars:scalars"][0] for r in rows[name]}
+
+    assert series("/controller/d") == {e["window_first"]: e["d"] for e in report["epochs"]}
+    assert series("/controller/Q") == {0: pytest.approx(0.1), 3: pytest.approx(0.2)}
+    assert series("/controller/x/server-2") == {0: 0.0, 3: 1.0}
+    assert series("/quality/observed") == {0: 0.78, 3: 0.74}
+    assert series("/quality/predicted") == {0: pytest.approx(0.77), 3: pytest.approx(0.73)}
+    assert series("/quality/A") == {0: 0.85, 3: 0.85}
+    assert series("/servers/server-1/time_s") == {0: 0.5, 3: 1.0}
+    assert series("/controller/r") == {0: 0.8, 3: 0.8}
+    # the running long-term quality, window-weighted (both windows hold 3 tasks)
+    assert series("/quality/long_term") == pytest.approx({0: 0.78, 3: (0.78 + 0.74) / 2})
+
+
+def test_finished_recording_is_kept_unless_asked(made, tmp_path):
+    out = _copy_out(made, tmp_path)
+    opts = RecordingOptions(max_points=BUDGET)
+    first = build_recording(out, opts).stat().st_mtime_ns
+    assert build_recording(out, opts).stat().st_mtime_ns == first
+    assert build_recording(out, opts, overwrite=True).stat().st_mtime_ns >= first
+    with pytest.raises(ValueError, match="max_points=0"):
+        RecordingOptions(max_points=0)
+
+
+def test_follow_logs_what_a_running_session_adds(made, tmp_path):
+    """First pass: epoch 1 only (ts 0 fresh, 1-2 stale). Then task 3's record appears before its epoch
+    is reported, then the complete report: follow picks up both and stops."""
+    out = tmp_path / "run"
+    shutil.copytree(made["out"], out)
+    moved = tmp_path / "later"
+    shutil.move(str(out / "tasks" / "000003"), moved)  # task 3 not yet reconstructed
+    _report(out, made["session"], made["records"], epochs=1, complete=False)
+    seen: list[dict[int, Any]] = []
+
+    def on_poll(summary) -> None:
+        seen.append(dict(summary.clouds))
+        if len(seen) == 1:
+            shutil.move(str(moved), out / "tasks" / "000003")
+        elif len(seen) == 2:
+            _report(out, made["session"], made["records"], epochs=2, complete=True)
+
+    summary = follow(out, RecordingOptions(max_points=BUDGET), poll_s=0.01, on_poll=on_poll)
+    assert [sorted(s) for s in seen] == [[0], [0, 3], [0, 3]]
+    assert summary.complete and sorted(summary.stale) == [1, 2, 4, 5]
+    rows = read_rrd(recording_path(out))
+    assert sorted(_clouds(rows)) == [0, 3]
+    stale = [ts for ts, t in _texts(rows).items() if any(x.startswith("stale:") for x in t)]
+    assert sorted(stale) == [1, 2, 4, 5]
+    assert not list(recording_path(out).parent.glob("*.journal"))
+
+
+def _listening(proc: psutil.Process) -> list[tuple[str, int]]:
+    conns = proc.net_connections("inet")
+    return [(c.laddr.ip, c.laddr.port) for c in conns if c.status == psutil.CONN_LISTEN]
+
+
+def _rerun_children() -> list[psutil.Process]:
+    return [p for p in psutil.Process().children(recursive=True) if p.name() == "rerun"]
+
+
+def _check_viewer(proc: psutil.Process, url: str) -> None:
+    """Its sockets listen on loopback only, the page loads over loopback, analytics are off."""
+    socks = _listening(proc)
+    assert socks and {ip for ip, _ in socks} == {"127.0.0.1"}, socks
+    assert url.startswith("http://127.0.0.1:")
+    port = int(url.split("/")[2].split(":")[1])
+    assert port in {p for _, p in socks}
+    with urllib.request.urlopen(url, timeout=30) as resp:  # a 127.0.0.1 URL: loopback only
+        assert resp.status == 200 and b"<html" in resp.read().lower()
+    env = proc.environ()
+    assert "FORCE_RERUN_ANALYTICS" not in env
+    conf = json.loads((Path(env["XDG_CONFIG_HOME"]) / "rerun" / "analytics.json").read_text())
+    assert conf["analytics_enabled"] is False
+
+
+def test_live_viewer_listens_on_loopback_with_analytics_off(made, tmp_path, monkeypatch):
+    from edgerecon.flows.cmd_view import start_live_viewer
+
+    monkeypatch.setenv("FORCE_RERUN_ANALYTICS", "1")  # the viewer process must not inherit it
+    out = _copy_out(made, tmp_path)
+    url, stop = start_live_viewer(out, port=0, grpc_port=0, poll_s=0.05,
+                                  options=RecordingOptions(max_points=BUDGET))
+    try:
+        procs = _rerun_children()
+        assert len(procs) == 1
+        _check_viewer(procs[0], url)
+        follower = next(t for t in threading.enumerate() if t.name.startswith("viewer-follow"))
+        follower.join(timeout=120)  # the session is complete: the follower stops by itself
+        assert not follower.is_alive()
+    finally:
+        stop()
+    assert not procs[0].is_running() or procs[0].status() == psutil.STATUS_ZOMBIE
+    assert sorted(_clouds(read_rrd(recording_path(out)))) == list(RECON_TS)
+
+
+def test_view_command_serves_the_recording_and_stops_its_viewer(made, tmp_path):
+    from edgerecon.flows.cmd_view import free_port
+
+    out = _copy_out(made, tmp_path)
+    port, grpc = free_port("127.0.0.1"), free_port("127.0.0.1")
+    cmd = [str(Path(sys.executable).parent / "edgerecon"), "view", str(out), "--no-follow",
+           "--port", str(port), "--grpc-port", str(grpc), "--max-points", str(BUDGET)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    view = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        lines = []
+        for line in view.stdout:  # type: ignore[union-attr]
+            lines.append(line)
+            if line.startswith("viewer"):
+                break
+        assert lines and lines[-1].startswith("viewer"), "".join(lines)
+        url = lines[-1].split()[1]
+        procs = [p for p in psutil.Process(view.pid).children(recursive=True) if p.name() == "rerun"]
+        assert len(procs) == 1
+        _check_viewer(procs[0], url)
+        assert recording_path(out).is_file()
+    finally:
+        view.send_signal(signal.SIGTERM)
+        view.wait(timeout=60)
+    assert not procs[0].is_running() or procs[0].status() == psutil.STATUS_ZOMBIE
+
+
+def test_non_loopback_bind_is_named_in_a_warning(caplog):
+    from edgerecon.flows.cmd_view import check_bind, is_loopback, viewer_url
+
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
+    with caplog.at_level("WARNING", logger="edgerecon.flows.cmd_view"):
+        check_bind("127.0.0.1")
+        assert not caplog.records
+        check_bind("0.0.0.0")
+    assert [r.levelname for r in caplog.records] == ["WARNING"] and "0.0.0.0" in caplog.text
+    assert viewer_url("127.0.0.1", 9090, 9876) == (
+        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy")
