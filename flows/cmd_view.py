@@ -113,19 +113,27 @@ def wait_listening(host: str, port: int, timeout_s: float, alive: Callable[[], b
 
 
 def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = WEB_PORT,
-                      grpc_port: int = GRPC_PORT, follow: bool = True, options: Any = None,
-                      poll_s: float = 2.0, startup_timeout_s: float = 60.0) -> tuple[str, Callable[[], None]]:
+                      grpc_port: int = GRPC_PORT, follow: bool = True, session_starting: bool = False,
+                      options: Any = None, poll_s: float = 2.0,
+                      startup_timeout_s: float = 60.0) -> tuple[str, Callable[[], None]]:
     """Serve the web viewer for OUT on ``bind`` (``port`` for the page, ``grpc_port`` for the data; 0
     picks a free one). With ``follow``, a thread logs OUT as it grows (``tasks.recording.follow``,
-    which also keeps ``OUT/viewer/session.rrd`` current) and streams it to the viewer; without, the
-    viewer serves ``session.rrd`` as built now. Returns (the page's URL, ``stop()``); ``stop`` ends
-    the thread and the viewer process and may be called more than once."""
+    which also keeps ``OUT/viewer/session.rrd`` current) and streams it to the viewer until the report
+    says complete; OUT need not exist yet. Without ``follow``, or when OUT's report is already complete,
+    the viewer serves ``session.rrd`` (built unless up to date). ``session_starting``: a session is
+    about to (re)start in OUT, so an existing report.json is an earlier run's and is ignored until
+    rewritten (what ``run``/``demo`` pass). ``options``: a ``tasks.recording.RecordingOptions``.
+    Returns (the page's URL, ``stop()``); ``stop`` ends the thread and the viewer process and may be
+    called more than once. Raises ViewerError when the viewer does not start."""
     from edgerecon.tasks.recording import RecordingOptions, build_recording, recording_path
     from edgerecon.tasks.recording import follow as follow_out
 
+    started_ns = time.time_ns()
     out = Path(out_dir)
     if not follow and not out.is_dir():
         raise FileNotFoundError(f"no output folder {out}")
+    if follow and not session_starting and _complete(out):
+        follow = False  # nothing will change: serve the file (kept if already built from this report)
     check_bind(bind)
     port = port or free_port(bind)
     grpc_port = grpc_port or free_port(bind)
@@ -168,7 +176,8 @@ def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = 
 
         def run() -> None:
             try:
-                follow_out(out, options, grpc_url=grpc_url, poll_s=poll_s, stop=stop_event)
+                follow_out(out, options, grpc_url=grpc_url, poll_s=poll_s, stop=stop_event,
+                           newer_than_ns=started_ns if session_starting else None)
             except Exception:  # the viewer keeps what it has; the session must not notice
                 log.exception("following %s for the viewer failed", out)
 
@@ -176,6 +185,13 @@ def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = 
         thread.start()
     host = socket.gethostname() if bind in ("0.0.0.0", "::", "") else bind
     return viewer_url(host, port, grpc_port), stop
+
+
+def _complete(out: Path) -> bool:
+    try:
+        return bool(json.loads((out / "report.json").read_text()).get("complete"))
+    except (OSError, ValueError):
+        return False
 
 
 def register(app: typer.Typer) -> None:

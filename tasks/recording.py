@@ -119,10 +119,13 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 class RecordingBuilder:
     """Logs OUT into one rerun recording, a poll at a time. ``grpc_url`` (``rerun+http://H:P/proxy``)
-    streams to a running viewer as well; ``session`` overrides the manifest path the report names."""
+    streams to a running viewer as well; ``session`` overrides the manifest path the report names;
+    ``newer_than_ns`` ignores a report.json last written before then (an earlier run's, in an OUT that
+    a new run is about to resume)."""
 
     def __init__(self, out_dir: str | Path, options: RecordingOptions | None = None, *,
-                 grpc_url: str | None = None, session: str | Path | None = None) -> None:
+                 grpc_url: str | None = None, session: str | Path | None = None,
+                 newer_than_ns: int | None = None) -> None:
         import rerun as rr
 
         self.out = Path(out_dir)
@@ -138,6 +141,7 @@ class RecordingBuilder:
         self._sess: Any = None
         self._logged: set[tuple[int, str]] = set()  # (epoch, series) already on the timeline
         self._closed = False
+        self._newer_than_ns = newer_than_ns
         self.rr = rr
         self.rec = rr.RecordingStream("edgerecon", recording_id=f"edgerecon:{self.out.resolve()}",
                                       send_properties=False)
@@ -153,7 +157,10 @@ class RecordingBuilder:
         """Log what is new in OUT; rewrite ``session.rrd`` if anything was. Returns whether it was."""
         if self._closed:
             raise RuntimeError(f"the recording of {self.out} is closed")
-        report = _read_json(self.out / "report.json") or {}
+        rep = self.out / "report.json"
+        report: dict[str, Any] = {}
+        if rep.exists() and (self._newer_than_ns is None or rep.stat().st_mtime_ns >= self._newer_than_ns):
+            report = _read_json(rep) or {}
         new = self._log_session(report)
         tasks = self._known_tasks(report)
         new |= self._log_clouds(tasks)
@@ -313,7 +320,12 @@ class RecordingBuilder:
     def _mark_stale(self, ts: int, task: dict[str, Any] | None, epoch: int) -> None:
         earlier = [t for t in self.summary.clouds if t < ts]
         src = max(earlier) if earlier else None
-        why = "skipped by the difference detector" if task is None else f"task {task.get('status')}"
+        if task is None:
+            why = "skipped by the difference detector"
+        elif task.get("status") == "ok":
+            why = "reconstructed, but its cloud file is missing"
+        else:
+            why = f"task {task.get('status')} ({task.get('reason')})"
         self._at(ts, epoch)
         if src is None:
             text = f"stale: ts {ts} {why}; no earlier cloud stands for it"
@@ -384,14 +396,17 @@ def build_recording(out_dir: str | Path, options: RecordingOptions | None = None
 
 def follow(out_dir: str | Path, options: RecordingOptions | None = None, *, grpc_url: str | None = None,
            poll_s: float = 2.0, stop: threading.Event | None = None, session: str | Path | None = None,
+           newer_than_ns: int | None = None,
            on_poll: Callable[[RecordingSummary], None] | None = None) -> RecordingSummary:
     """Poll OUT every ``poll_s`` seconds and log what is new, until the report says complete (or
-    ``stop`` is set); ``grpc_url`` streams to a running viewer too. Writes ``session.rrd`` after every
-    poll that logged something and at the end. Returns the summary of what was logged."""
+    ``stop`` is set); ``grpc_url`` streams to a running viewer too; ``newer_than_ns``: see
+    ``RecordingBuilder``. Writes ``session.rrd`` after every poll that logged something and at the end.
+    ``on_poll(summary)`` is called after each poll. Returns the summary of what was logged."""
     if poll_s <= 0:
         raise ValueError(f"{poll_s=} but expected a positive interval")
     stop = stop or threading.Event()
-    builder = RecordingBuilder(out_dir, options, grpc_url=grpc_url, session=session)
+    builder = RecordingBuilder(out_dir, options, grpc_url=grpc_url, session=session,
+                               newer_than_ns=newer_than_ns)
     try:
         while True:
             builder.poll()

@@ -219,10 +219,12 @@ def _check_viewer(proc: psutil.Process, url: str) -> None:
 
 
 def test_live_viewer_listens_on_loopback_with_analytics_off(made, tmp_path, monkeypatch):
+    """A running session (epoch 1 reported): the viewer comes up, its follower streams to it and stops
+    once the report says complete."""
     from edgerecon.flows.cmd_view import start_live_viewer
 
     monkeypatch.setenv("FORCE_RERUN_ANALYTICS", "1")  # the viewer process must not inherit it
-    out = _copy_out(made, tmp_path)
+    out = _copy_out(made, tmp_path, epochs=1, complete=False)
     url, stop = start_live_viewer(out, port=0, grpc_port=0, poll_s=0.05,
                                   options=RecordingOptions(max_points=BUDGET))
     try:
@@ -230,12 +232,29 @@ def test_live_viewer_listens_on_loopback_with_analytics_off(made, tmp_path, monk
         assert len(procs) == 1
         _check_viewer(procs[0], url)
         follower = next(t for t in threading.enumerate() if t.name.startswith("viewer-follow"))
-        follower.join(timeout=120)  # the session is complete: the follower stops by itself
+        _report(out, made["session"], made["records"], epochs=2, complete=True)
+        follower.join(timeout=120)  # bounded wait for the follower to see the complete report
         assert not follower.is_alive()
     finally:
         stop()
     assert not procs[0].is_running() or procs[0].status() == psutil.STATUS_ZOMBIE
     assert sorted(_clouds(read_rrd(recording_path(out)))) == list(RECON_TS)
+
+
+def test_follow_ignores_an_earlier_runs_report_until_rewritten(made, tmp_path):
+    import time
+
+    out = _copy_out(made, tmp_path, epochs=2, complete=True)  # a finished earlier run in OUT
+    seen: list[bool] = []
+
+    def on_poll(summary) -> None:
+        seen.append(summary.complete)
+        if len(seen) == 1:
+            _report(out, made["session"], made["records"], epochs=2, complete=True)
+
+    summary = follow(out, RecordingOptions(max_points=BUDGET), poll_s=0.01, newer_than_ns=time.time_ns(),
+                     on_poll=on_poll)
+    assert seen == [False, True] and sorted(summary.clouds) == list(RECON_TS)
 
 
 def test_view_command_serves_the_recording_and_stops_its_viewer(made, tmp_path):
