@@ -8,6 +8,20 @@
   the golden r = 1 cloud; the fit F(r) = c - a exp(-b r) (paper Fig. 8) with its RMSE; and the staleness
   curve, the F-score of timestamp 0's r = 1 cloud against the golden clouds of later timestamps.
 
+Issue 9 adds, with the foreground method chosen by the rig (`ReconConfig.method="auto"`) and the held-out
+view score on (`ReconConfig.holdout`):
+- `real.pose2sim_single`: `holdout_iou_at_r1`, the mean IoU of the held-out camera's silhouette over
+  HOLDOUT_TIMESTAMPS (each of the 4 cameras left out in turn) where a person is in view; `person_height_m`,
+  the vertical (Qualisys z) extent of a timestamp's foreground cloud, and the picture
+  `results/pose2sim_person.png` (top and side view); `real.fit` is now the concave fit
+  F(r) = c - a exp(-b r), a, b >= 0;
+- `rendered.foreground_fscore_vs_gt_at_r1`: the foreground cloud (actors only) against `gt_actors`, on a
+  moving rendered scene (the walker must leave the static background's median);
+- `proxy_vs_fscore_correlation`: Pearson's r of the held-out proxy against the F-score against exact
+  geometry, over rendered scenes x timestamps x ratios (and with skipped tasks scored on stale clouds);
+- `time_r05`: per-task time at r = 0.5 (pose2sim 540x960, rendered 5 x 1920x1080), stages apart, of the new
+  pipeline and of today's (`method="stereo"`) in the same run.
+
 Run: `.venv/bin/python -m benchmarks reconstruction` (or `python benchmarks/reconstruction.py`).
 Every figure is measured in the run; task outputs are kept in a work folder so a rerun reuses them unless
 `--fresh` (reused timings are the ones recorded when the task ran).
@@ -39,6 +53,21 @@ PAPER_FIT_RMSE = 0.003
 RATIOS_RENDERED = (1.0, 0.8, 0.6, 0.4, 0.2)
 RATIOS_REAL = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2)
 STALENESS_AT = (1, 2, 3, 5, 10, 20, 30, 50, 75, 99)
+# pose2sim timestamps whose held-out views are scored at r = 1: the r = 1 tasks the `real` part
+# reconstructs anyway (its timestamp 0 and the staleness references), so they cost nothing more; ts mod 4
+# takes every value over them: each of the 4 cameras is left out 2-4 times, from the first frame to the last.
+HOLDOUT_TIMESTAMPS = (0, *STALENESS_AT)
+PERSON_TIMESTAMP = 10  # the pose2sim timestamp of the committed picture and the height figure
+# Rendered scenes for the foreground figures and the proxy/F correlation: 5 cameras at 960x540 on the
+# `rendered` part's arc and on a surround rig, 13 frames at 1 fps over the whole course (the walker
+# leaves the static background's median), scored at 3 timestamps x 3 ratios.
+CORR_SCENES = (("walk", "arc"), ("walk", "surround"))
+CORR_SIZE = (960, 540)
+CORR_TIMESTAMPS = (1, 6, 11)
+CORR_RATIOS = (1.0, 0.6, 0.3)
+CORR_STALE_OFFSETS = (1, 3, 5)  # a skipped task s scored on the cloud of s - k (window_proxy's rule)
+RENDER_FPS = 1.0
+RENDER_TIMESTAMPS = 13
 
 
 def _entry(rec: Any, score: float | None = None) -> dict[str, Any]:
@@ -47,11 +76,15 @@ def _entry(rec: Any, score: float | None = None) -> dict[str, Any]:
         "status": rec.status,
         "reason": rec.reason,
         "backend": rec.backend,
+        "method": rec.details.get("method"),
         "stages": {k: round(float(v), 4) for k, v in rec.stages.items()},
         "points": rec.points,
         "sparse_points": rec.sparse_points,
         "reused": rec.reused,
     }
+    hold = rec.details.get("holdout")
+    if isinstance(hold, dict):
+        e["holdout"] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in hold.items()}
     if score is not None:
         e["fscore"] = score
     return e
@@ -69,7 +102,8 @@ def _time_share(entries: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def fit_quality_vs_ratio(r: list[float], f: list[float]) -> dict[str, float]:
-    """F(r) = c - a exp(-b r) by scipy's curve_fit (paper Fig. 8); returns a, b, c and the RMSE."""
+    """The concave fit F(r) = c - a exp(-b r) with a, b >= 0 (paper Fig. 8; F'' = -a b^2 exp(-b r) <= 0) by
+    scipy's bounded curve_fit; returns a, b, c, the RMSE and a straight line's RMSE beside it."""
     from scipy.optimize import curve_fit
 
     r_arr, f_arr = np.asarray(r, float), np.asarray(f, float)
@@ -77,15 +111,18 @@ def fit_quality_vs_ratio(r: list[float], f: list[float]) -> dict[str, float]:
     def model(x: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
         return c - a * np.exp(-b * x)
 
-    popt, _ = curve_fit(model, r_arr, f_arr, p0=(1.4, 4.8, 0.96), maxfev=20000)
+    popt, _ = curve_fit(model, r_arr, f_arr, p0=(1.4, 4.8, 0.96), bounds=([0.0, 0.0, -np.inf], [np.inf, 100.0,
+                        np.inf]), maxfev=20000)
     rmse = float(np.sqrt(np.mean((model(r_arr, *popt) - f_arr) ** 2)))
     lin = np.polyfit(r_arr, f_arr, 1)
-    out = {
+    out: dict[str, Any] = {
+        "model": "c - a exp(-b r), a >= 0, b >= 0 (concave)",
         "a": float(popt[0]),
         "b": float(popt[1]),
         "c": float(popt[2]),
         "rmse": rmse,
         "paper_rmse": PAPER_FIT_RMSE,
+        "target_rmse": 0.02,
         "linear_rmse": float(np.sqrt(np.mean((np.polyval(lin, r_arr) - f_arr) ** 2))),
     }
     if popt[1] < 0.1:  # b -> 0 with a, c -> inf: the exponential has degenerated into a straight line
@@ -93,7 +130,62 @@ def fit_quality_vs_ratio(r: list[float], f: list[float]) -> dict[str, float]:
     return out
 
 
-def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: tuple[float, ...]) -> dict:
+# ---------------------------------------------------------------------------------------------- configs
+def configs() -> tuple[Any, Any, str | None]:
+    """(the new configuration: the flow's preset (`reconstruct.DEFAULT_PRESET`) with the foreground method
+    chosen by the rig and the held-out score on; today's pipeline: the same preset as it was before issue 9,
+    stereo foreground, no sparse stage, no held-out score; why the new one is missing, or None)."""
+    from dataclasses import fields, replace
+
+    from edgerecon.tasks.reconstruct import DEFAULT_PRESET, RECON_PRESETS, ReconConfig
+
+    base = RECON_PRESETS[DEFAULT_PRESET]
+    names = {f.name for f in fields(ReconConfig)}
+    if not {"method", "holdout"} <= names:
+        return None, base, f"ReconConfig has no {sorted({'method', 'holdout'} - names)} field yet"
+    return replace(base, method="auto", holdout=True), replace(base, method="stereo", sparse=False,
+                                                                holdout=False), None
+
+
+def _task_folder(rec: Any) -> Path:
+    return Path(rec.cloud).parent
+
+
+def foreground_points(rec: Any, session: Any, config: Any,
+                      out_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """The foreground cloud of a reconstructed task (world xyz, BGR): its `cloud.ply` less the cached static
+    background that split mode appended to it (the same points, to the bit: found by a KD-tree at 1e-6 m).
+    None for a failed task or one without a background (full mode)."""
+    import open3d as o3d
+    from edgerecon.tasks.static_background import background_dir, background_ratio
+    from scipy.spatial import cKDTree
+
+    if rec.status != "ok" or rec.details.get("foreground") != "split":
+        return None
+    npz = background_dir(out_dir, background_ratio(rec.r), config.key(), session) / "cloud.npz"
+    if not npz.is_file():
+        return None
+    pc = o3d.io.read_point_cloud(str(rec.cloud))
+    xyz = np.asarray(pc.points, np.float64)
+    bgr = np.clip(np.asarray(pc.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    with np.load(npz) as data:
+        bg = np.asarray(data["xyz"], np.float64)
+    if len(bg) == 0 or len(xyz) == 0:
+        return xyz, bgr
+    d, _ = cKDTree(bg).query(xyz, k=1, distance_upper_bound=1e-6)
+    fg = ~np.isfinite(d)
+    return xyz[fg], bgr[fg]
+
+
+def _pearson(x: list[float], y: list[float]) -> float | None:
+    if len(x) < 3 or np.std(x) == 0 or np.std(y) == 0:
+        return None
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+# ---------------------------------------------------------------------------------------------- rendered
+def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: tuple[float, ...],
+                   config: Any = None) -> dict:
     from edgerecon.tasks.quality import default_tau, fscore, reference_cloud, tau_rule
     from edgerecon.tasks.reconstruct import reconstruct_task_safe
     from edgerecon.tasks.render import render_session
@@ -110,7 +202,7 @@ def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: t
     gt = reference_cloud(session, session.timestamps[0])
     per_ratio = []
     for r in ratios:
-        rec = reconstruct_task_safe(session, session.timestamps[0], r, folder / "out")
+        rec = reconstruct_task_safe(session, session.timestamps[0], r, folder / "out", config=config)
         score = fscore(rec.cloud, gt, tau) if rec.status == "ok" else None
         e = _entry(rec, score.fscore if score else 0.0)
         if score:
@@ -126,6 +218,7 @@ def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: t
         "tau": tau,
         "tau_rule": tau_rule(session),
         "reference": "rendered exact geometry",
+        "config_key": None if config is None else config.key(),
         "per_ratio": per_ratio,
         "fscore_vs_gt_at_r1": r1["fscore"],
         "target_fscore": 0.8,
@@ -133,7 +226,131 @@ def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: t
     }
 
 
-def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, ...], timestamp: int) -> dict:
+def _render_moving(work: Path, scenario: str, layout: str, width: int, height: int, timestamps: int) -> Path:
+    """A rendered session of `scenario` whose walker leaves the static background (RENDER_FPS)."""
+    import inspect
+
+    from edgerecon.tasks.render import render_session
+
+    kw: dict[str, Any] = {}
+    if "layout" in inspect.signature(render_session).parameters:
+        kw["layout"] = layout
+    elif layout != "arc":
+        raise ValueError(f"render_session has no layout parameter: cannot render a {layout!r} rig")
+    folder = work / f"moving-{scenario}-{layout}-{width}x{height}-{timestamps}ts"
+    return render_session(scenario, folder, cameras=5, timestamps=timestamps, width=width, height=height,
+                          fps=RENDER_FPS, **kw)
+
+
+def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIMESTAMPS,
+                ratios=CORR_RATIOS) -> dict:
+    """On moving rendered scenes, per (scene, timestamp, r): the held-out proxy of the task's record, the
+    foreground F (the task's foreground cloud against `gt_actors`) and the whole-scene F (cloud against
+    `gt`), at the session's tau and at a person-scale tau; and for skipped tasks, the proxy of the cloud of
+    s - k scored against s's view (`holdout.score_holdout`) beside its F against s's exact geometry.
+    Returns the rows, Pearson's r over them and `foreground_fscore_vs_gt_at_r1` of the first scene."""
+    from edgerecon.tasks.holdout import read_holdout, score_holdout
+    from edgerecon.tasks.quality import default_tau, fscore, reference_cloud
+    from edgerecon.tasks.reconstruct import reconstruct_task_safe
+    from edgerecon.tasks.session import CaptureSession
+
+    rows: list[dict[str, Any]] = []
+    stale: list[dict[str, Any]] = []
+    scenes_out: dict[str, Any] = {}
+    for scenario, layout in scenes:
+        name = f"{scenario}-{layout}"
+        try:
+            manifest = _render_moving(work, scenario, layout, *CORR_SIZE, RENDER_TIMESTAMPS)
+        except (TypeError, ValueError) as exc:
+            scenes_out[name] = {"status": "skipped", "reason": str(exc)}
+            continue
+        session = CaptureSession.open(manifest)
+        actors = Path(session.root) / "gt_actors"
+        if not actors.is_dir():
+            scenes_out[name] = {"status": "skipped", "reason": f"{actors} is absent (an older renderer)"}
+            continue
+        tau = default_tau(session)
+        fine = tau / 4  # ~ the ground truth's 25 mm spacing: a person-scale threshold
+        out = work / f"proxy-{name}"
+        recs: dict[tuple[int, float], Any] = {}
+        for ts in timestamps:
+            for r in ratios:
+                rec = reconstruct_task_safe(session, ts, r, out, config=config)
+                recs[ts, r] = rec
+                row: dict[str, Any] = {"scene": name, "timestamp": ts, "r": r, "status": rec.status,
+                                       "method": rec.details.get("method"),
+                                       "total_s": round(float(rec.stages.get("total_s", 0.0)), 3)}
+                hold = rec.details.get("holdout") if rec.status == "ok" else None
+                fg = foreground_points(rec, session, config, out)
+                if rec.status == "ok":
+                    row["fscore"] = fscore(rec.cloud, reference_cloud(session, ts), tau).fscore
+                if fg is not None:
+                    ref = actors / f"{ts:06d}.ply"
+                    row["fg_fscore"] = fscore(fg[0], ref, tau).fscore
+                    row["fg_fscore_fine"] = fscore(fg[0], ref, fine).fscore
+                if isinstance(hold, dict):
+                    row.update(proxy=hold.get("proxy"), iou=hold.get("iou"),
+                               photometric=hold.get("photometric"), camera=hold.get("camera"))
+                rows.append(row)
+                logger.info("proxy %s: %s", name, row)
+        # skipped tasks: the cloud of t stands in for t + k
+        for (ts, r), rec in recs.items():
+            if rec.status != "ok" or not (_task_folder(rec) / "holdout.npz").is_file():
+                continue
+            held = read_holdout(_task_folder(rec))
+            fg = foreground_points(rec, session, config, out)
+            for k in CORR_STALE_OFFSETS:
+                s_ts = ts + k
+                if s_ts not in session.timestamps:
+                    continue
+                vs = score_holdout(session, s_ts, held, config, out)
+                row = {"scene": name, "cloud_of": ts, "timestamp": s_ts, "r": r, "proxy": vs.proxy,
+                       "iou": vs.iou, "fscore": fscore(rec.cloud, reference_cloud(session, s_ts), tau).fscore}
+                if fg is not None:
+                    row["fg_fscore"] = fscore(fg[0], actors / f"{s_ts:06d}.ply", tau).fscore
+                    row["fg_fscore_fine"] = fscore(fg[0], actors / f"{s_ts:06d}.ply", fine).fscore
+                stale.append(row)
+        at1 = [x for x in rows if x["scene"] == name and x["r"] == 1.0]
+        scenes_out[name] = {
+            "image_size": list(CORR_SIZE), "cameras": len(session.cameras), "tau": tau, "tau_fine": fine,
+            "methods": sorted({str(x["method"]) for x in at1}),
+            "foreground_fscore_vs_gt_at_r1": _mean_of(at1, "fg_fscore"),
+            "foreground_fscore_fine_at_r1": _mean_of(at1, "fg_fscore_fine"),
+            "fscore_vs_gt_at_r1": _mean_of(at1, "fscore"),
+            "holdout_iou_at_r1": _mean_of(at1, "iou"),
+        }
+
+    def corr(data: list[dict[str, Any]], key: str) -> float | None:
+        pairs = [(x["proxy"], x[key]) for x in data if x.get("proxy") is not None and x.get(key) is not None]
+        return _pearson([p for p, _ in pairs], [f for _, f in pairs]) if pairs else None
+
+    return {
+        "scenes": scenes_out,
+        "rule": "Pearson's r of the record's held-out proxy (iou * (1 - photometric)) against the F-score "
+                "against exact geometry, over scenes x timestamps x ratios; `with_skipped` adds skipped "
+                "tasks scored on the stale cloud of an earlier task (window_proxy's rule)",
+        "proxy_vs_fscore_correlation": corr(rows, "fg_fscore"),
+        "proxy_vs_fscore_correlation_detail": {
+            "foreground_tau": corr(rows, "fg_fscore"), "foreground_fine_tau": corr(rows, "fg_fscore_fine"),
+            "whole_scene_tau": corr(rows, "fscore"),
+            "with_skipped_foreground_tau": corr(rows + stale, "fg_fscore"),
+            "with_skipped_foreground_fine_tau": corr(rows + stale, "fg_fscore_fine"),
+            "with_skipped_whole_scene_tau": corr(rows + stale, "fscore"),
+            "tasks": len(rows), "skipped_pairs": len(stale)},
+        "target_correlation": 0.8,
+        "rows": rows,
+        "skipped_rows": stale,
+    }
+
+
+def _mean_of(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [float(x[key]) for x in rows if x.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+# ---------------------------------------------------------------------------------------------- real
+def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, ...], timestamp: int,
+               config: Any = None) -> dict:
     from edgerecon.tasks.quality import default_tau, fscore, fscore_prepared, prepare, tau_rule
     from edgerecon.tasks.reconstruct import reconstruct_task_safe
     from edgerecon.tasks.session import CaptureSession
@@ -141,7 +358,8 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
     session = CaptureSession.open(SHARED_DATA / "pose2sim_single")
     out = work / "pose2sim_single"
     tau = default_tau(session)
-    recs = {r: reconstruct_task_safe(session, timestamp, r, out) for r in sorted(ratios, reverse=True)}
+    recs = {r: reconstruct_task_safe(session, timestamp, r, out, config=config)
+            for r in sorted(ratios, reverse=True)}
     gold = recs[1.0]
     if gold.status != "ok":
         return {
@@ -155,7 +373,7 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
         per_ratio.append(_entry(rec, score))
         # The next timestamp at the same r: what a task costs once per-r caches (the static background of
         # "split" mode) exist, i.e. every task of a session but its first.
-        nxt = reconstruct_task_safe(session, timestamp + 1, r, out)
+        nxt = reconstruct_task_safe(session, timestamp + 1, r, out, config=config)
         per_ratio[-1]["steady_total_s"] = nxt.stages.get("total_s") if nxt.status == "ok" else None
         per_ratio[-1]["steady_stages"] = {k: round(float(v), 4) for k, v in nxt.stages.items()}
         logger.info("pose2sim r=%g: %s", r, per_ratio[-1])
@@ -166,7 +384,7 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
         ts = timestamp + k
         if ts not in session.timestamps:
             continue
-        ref = reconstruct_task_safe(session, ts, 1.0, out)
+        ref = reconstruct_task_safe(session, ts, 1.0, out, config=config)
         score = fscore_prepared(mine, prepare(ref.cloud, tau), tau).fscore if ref.status == "ok" else None
         stale.append(
             {
@@ -186,11 +404,158 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
         "tau": tau,
         "tau_rule": tau_rule(session),
         "reference": "golden (r = 1 cloud of the same timestamp)",
+        "config_key": None if config is None else config.key(),
+        "method": gold.details.get("method"),
         "per_ratio": per_ratio,
         "fit": fit,
         "staleness": stale,
         "time_share": _time_share(per_ratio),
     }
+
+
+def person_extent(xyz: np.ndarray, up: int = 2) -> dict[str, float]:
+    """The vertical extent of a foreground cloud (Qualisys world frame: z up, metres): robust ends (the
+    0.5 and 99.5 percentiles, so a few stray voxels do not count) and the raw ones."""
+    z = np.asarray(xyz, np.float64)[:, up]
+    lo, hi = np.percentile(z, [0.5, 99.5])
+    return {"height_m": float(hi - lo), "z_low": float(lo), "z_high": float(hi),
+            "raw_height_m": float(z.max() - z.min()), "points": len(z)}
+
+
+def plot_person(xyz: np.ndarray, bgr: np.ndarray, path: Path, title: str) -> Path:
+    """Top (x-y) and side (x-z, y-z) views of a foreground cloud, in its own colours."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rgb = np.asarray(bgr, np.float64)[:, ::-1] / 255.0
+    order = np.argsort(xyz[:, 2])  # higher points drawn last in the top view
+    fig, axes = plt.subplots(1, 3, figsize=(13, 5))
+    views = (("top view (x-y)", 0, 1, order), ("side view (x-z)", 0, 2, np.argsort(-xyz[:, 1])),
+             ("side view (y-z)", 1, 2, np.argsort(xyz[:, 0])))
+    for ax, (name, i, j, o) in zip(axes, views, strict=True):
+        ax.scatter(xyz[o, i], xyz[o, j], c=rgb[o], s=1.5, marker=".", linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_title(name)
+        ax.set_xlabel("xyz"[i] + " (m)")
+        ax.set_ylabel("xyz"[j] + " (m)")
+        ax.grid(True, lw=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def bench_real_holdout(work: Path, config: Any, timestamps: tuple[int, ...] = HOLDOUT_TIMESTAMPS,
+                       person_ts: int = PERSON_TIMESTAMP) -> dict:
+    """pose2sim at r = 1 with the held-out score on: per timestamp the held-out camera's IoU, photometric
+    error and proxy (from the task's record); their mean over the timestamps with a person in the held-out
+    view; per camera; the person's height from the foreground cloud of `person_ts`, and its picture."""
+    from edgerecon.tasks.reconstruct import reconstruct_task_safe
+    from edgerecon.tasks.session import CaptureSession
+
+    session = CaptureSession.open(SHARED_DATA / "pose2sim_single")
+    out = work / "pose2sim_single"
+    per_ts = []
+    heights = []
+    for ts in timestamps:
+        rec = reconstruct_task_safe(session, ts, 1.0, out, config=config)
+        e: dict[str, Any] = {"timestamp": ts, "status": rec.status, "reason": rec.reason,
+                             "method": rec.details.get("method"),
+                             "stages": {k: round(float(v), 3) for k, v in rec.stages.items()}}
+        hold = rec.details.get("holdout") if rec.status == "ok" else None
+        if isinstance(hold, dict):
+            e.update({k: hold.get(k) for k in ("camera", "iou", "photometric", "proxy", "precision", "recall",
+                                               "mask_px", "rendered_px")})
+        fg = foreground_points(rec, session, config, out)
+        if fg is not None and len(fg[0]):
+            ext = person_extent(fg[0])
+            e["height_m"] = ext["height_m"]
+            heights.append(ext["height_m"])
+            if ts == person_ts:
+                picture = plot_person(fg[0], fg[1], RESULTS / "pose2sim_person.png",
+                                      f"pose2sim_single timestamp {ts}, r = 1, method {e['method']}: "
+                                      f"foreground cloud ({ext['points']} points, height "
+                                      f"{ext['height_m']:.2f} m)")
+                e["picture"] = picture.name
+                e["extent"] = ext
+        per_ts.append(e)
+        logger.info("pose2sim holdout ts=%d: %s", ts, e)
+    # "a person in view": the held-out camera's foreground mask is not empty
+    scored = [e for e in per_ts if e.get("iou") is not None and (e.get("mask_px") or 0) > 0]
+    cams = sorted({str(e["camera"]) for e in scored})
+    person = next((e for e in per_ts if e.get("timestamp") == person_ts), None)
+    result: dict[str, Any] = {
+        "ratio": 1.0,
+        "timestamps": list(timestamps),
+        "scored_timestamps": len(scored),
+        "cameras_left_out": cams,
+        "holdout_iou_at_r1": _mean_of(scored, "iou"),
+        "holdout_photometric_at_r1": _mean_of(scored, "photometric"),
+        "holdout_proxy_at_r1": _mean_of(scored, "proxy"),
+        "holdout_iou_per_camera": {c: _mean_of([e for e in scored if e["camera"] == c], "iou") for c in cams},
+        "target_iou": 0.7,
+        "person_height_m": None,
+        "person_height_rule": "z (Qualisys up axis) extent of the foreground cloud, 0.5-99.5 percentiles",
+        "person_height_median_over_timestamps_m": float(np.median(heights)) if heights else None,
+        "target_height_m": [1.5, 2.0],
+        "per_timestamp": per_ts,
+    }
+    if person is None:  # the picture's timestamp is not among the scored ones: reconstruct it too
+        rec = reconstruct_task_safe(session, person_ts, 1.0, out, config=config)
+        fg = foreground_points(rec, session, config, out)
+        ext = person_extent(fg[0]) if fg is not None and len(fg[0]) else None
+        if fg is not None and ext is not None:
+            plot_person(fg[0], fg[1], RESULTS / "pose2sim_person.png",
+                        f"pose2sim_single timestamp {person_ts}, r = 1: foreground cloud ({ext['points']} "
+                        f"points, height {ext['height_m']:.2f} m)")
+    else:
+        ext = person.get("extent")
+    if ext is not None:
+        result.update(person_height_m=ext["height_m"], person_timestamp=person_ts, person_extent=ext,
+                      picture="pose2sim_person.png")
+    else:
+        result["person_height_reason"] = "no foreground cloud written beside the task's cloud"
+    return result
+
+
+# ---------------------------------------------------------------------------------------------- timing
+def bench_time_r05(work: Path, new: Any, today: Any, r: float = 0.5) -> dict:
+    """Per-task time at r = 0.5, stages apart, of the new pipeline and today's, in the same run: on
+    pose2sim (540x960) and on a rendered 5 x 1920x1080 walk. Each configuration reconstructs one task first
+    (its per-r caches: the static background) and the next one is timed (the steady state)."""
+    from edgerecon.tasks.reconstruct import reconstruct_task_safe
+    from edgerecon.tasks.session import CaptureSession
+
+    sessions: dict[str, Any] = {}
+    if (SHARED_DATA / "pose2sim_single").is_dir():
+        sessions["pose2sim_single"] = (CaptureSession.open(SHARED_DATA / "pose2sim_single"), (40, 41))
+    # 5 frames at 1 fps of the walk out: the walker leaves the median background of so few frames
+    sessions["rendered_1920x1080"] = (CaptureSession.open(_render_moving(work, "walk", "arc", 1920, 1080, 5)),
+                                      (1, 2))
+    out: dict[str, Any] = {"r": r, "rule": "the second of two tasks at the same r (background cached)"}
+    for name, (session, (warm, timed)) in sessions.items():
+        row: dict[str, Any] = {"image_size": [session.camera(session.camera_ids[0], r).width,
+                                              session.camera(session.camera_ids[0], r).height],
+                               "cameras": len(session.cameras)}
+        for label, cfg in (("new", new), ("today_stereo", today)):
+            if cfg is None:
+                row[label] = {"status": "missing"}
+                continue
+            folder = work / f"time-{name}-{label}"
+            first = reconstruct_task_safe(session, warm, r, folder, config=cfg)
+            rec = reconstruct_task_safe(session, timed, r, folder, config=cfg)
+            row[label] = {**_entry(rec), "timestamp": timed, "config_key": cfg.key(),
+                          "first_task_total_s": first.stages.get("total_s")}
+            logger.info("time r=%g %s %s: %s", r, name, label, row[label])
+        if "stages" in row.get("new", {}) and "stages" in row.get("today_stereo", {}):
+            row["new_over_today"] = round(row["new"]["stages"].get("total_s", 0.0)
+                                          / max(row["today_stereo"]["stages"].get("total_s", 1e-9), 1e-9), 3)
+        out[name] = row
+    return out
 
 
 def bench_1080p(work: Path, scenario: str) -> dict:
@@ -235,12 +600,15 @@ def bench_1080p(work: Path, scenario: str) -> dict:
     }
 
 
+PARTS = ("rendered", "rendered_1080p", "real", "holdout", "proxy", "time")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, default=None, help="folder for task outputs (default: a temp folder)")
     p.add_argument("--fresh", action="store_true", help="delete the work folder first")
     p.add_argument("--scenario", default="walk")
-    p.add_argument("--skip", default="", help="comma-separated parts to skip: rendered,rendered_1080p,real")
+    p.add_argument("--skip", default="", help=f"comma-separated parts to skip: {','.join(PARTS)}")
     p.add_argument("--merge", action="store_true", help="keep the parts of the existing report not rerun")
     p.add_argument("--staleness-at", default=",".join(map(str, STALENESS_AT)))
     args, _ = p.parse_known_args(argv)  # `python -m benchmarks reconstruction` passes its own name
@@ -250,22 +618,59 @@ def main(argv: list[str] | None = None) -> None:
     if args.fresh and work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
+    new, today, missing = configs()
+    config = new if new is not None else None  # the parts of today's report, now with the new method
     # The machine is shared: the load average says how much other work ran beside each part.
-    report: dict[str, Any] = {"work": str(work), "load_avg_1min": {"start": os.getloadavg()[0]}}
+    report: dict[str, Any] = {"work": str(work), "load_avg_1min": {"start": os.getloadavg()[0]},
+                              "config": {"new": None if new is None else _describe(new),
+                                         "today": _describe(today), "missing": missing}}
     t0 = time.perf_counter()
+    part_s: dict[str, float] = {}
+
+    def timed(name: str, fn: Any, *a: Any) -> Any:
+        t = time.perf_counter()
+        res = fn(*a)
+        part_s[name] = round(time.perf_counter() - t, 1)
+        report["load_avg_1min"][f"after_{name}"] = os.getloadavg()[0]
+        return res
+
     if "rendered" not in skip:
-        report["rendered"] = bench_rendered(work, args.scenario, 1280, 720, RATIOS_RENDERED)
-        report["load_avg_1min"]["after_rendered"] = os.getloadavg()[0]
+        report["rendered"] = timed("rendered", bench_rendered, work, args.scenario, 1280, 720,
+                                   RATIOS_RENDERED, config)
     if "rendered_1080p" not in skip:
-        report["rendered_1080p"] = bench_1080p(work, args.scenario)
-        report["load_avg_1min"]["after_rendered_1080p"] = os.getloadavg()[0]
+        report["rendered_1080p"] = timed("rendered_1080p", bench_1080p, work, args.scenario)
+    real_ok = (SHARED_DATA / "pose2sim_single").is_dir()
     if "real" not in skip:
-        if (SHARED_DATA / "pose2sim_single").is_dir():
+        if real_ok:
             at = tuple(int(v) for v in args.staleness_at.split(",") if v)
-            report["real"] = bench_real(work, RATIOS_REAL, at, 0)
-            report["load_avg_1min"]["after_real"] = os.getloadavg()[0]
+            report["real"] = timed("real", bench_real, work, RATIOS_REAL, at, 0, config)
         else:
             report["real"] = {"status": "skipped", "reason": f"{SHARED_DATA / 'pose2sim_single'} is absent"}
+    if "holdout" not in skip:
+        real = report.setdefault("real", {})
+        if not real_ok:
+            real["pose2sim_single"] = {"status": "skipped", "reason": "pose2sim_single is absent"}
+        elif new is None:
+            real["pose2sim_single"] = {"status": "missing", "reason": missing}
+        else:
+            real["pose2sim_single"] = timed("holdout", bench_real_holdout, work, new)
+    if "proxy" not in skip:
+        if new is None:
+            report["proxy_vs_fscore_correlation"] = None
+            report["proxy"] = {"status": "missing", "reason": missing}
+        else:
+            px = timed("proxy", bench_proxy, work, new)
+            report["proxy"] = px
+            report["proxy_vs_fscore_correlation"] = px["proxy_vs_fscore_correlation"]
+            first = next(iter(px["scenes"].values()), {})
+            if "rendered" in report:
+                fg_f = first.get("foreground_fscore_vs_gt_at_r1")
+                report["rendered"]["foreground_fscore_vs_gt_at_r1"] = fg_f
+                report["rendered"]["foreground_scene"] = next(iter(px["scenes"]), None)
+                report["rendered"]["target_foreground_fscore"] = 0.9
+    if "time" not in skip:
+        report["time_r05"] = timed("time", bench_time_r05, work, new, today)
+    report["part_s"] = part_s
     report["wall_s"] = round(time.perf_counter() - t0, 1)
     old = RESULTS / "reconstruction.json"
     if args.merge and old.is_file():
@@ -273,6 +678,14 @@ def main(argv: list[str] | None = None) -> None:
         loads = {**json.loads(old.read_text()).get("load_avg_1min", {}), **report["load_avg_1min"]}
         report = {**kept, **report, "load_avg_1min": loads, "merged": sorted(kept)}
     write_report("reconstruction", report)
+
+
+def _describe(config: Any) -> dict[str, Any]:
+    from edgerecon.tasks.reconstruct import preset_name
+
+    return {"key": config.key(), "preset": preset_name(config), "method": getattr(config, "method", "stereo"),
+            "holdout": getattr(config, "holdout", False), "sparse": config.sparse,
+            "foreground": config.foreground}
 
 
 if __name__ == "__main__":
