@@ -372,7 +372,8 @@ def _colmap_lines(path: Path, *, keep_blank: bool) -> list[str]:
 
 def quat_to_rotation(q: list[float] | np.ndarray) -> np.ndarray:
     """Rotation matrix of a quaternion (qw, qx, qy, qz), normalised first."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero or inf quaternion gives NaN: refused later
+        w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

@@ -47,8 +47,9 @@ class Camera:
                 f"dist has {dist.size} terms {dist.tolist()}, expected one of {_DIST_SIZES} (OpenCV's)",
                 **where,
             )
-        err = float(np.abs(R @ R.T - np.eye(3)).max())
-        if err > _ORTHO_TOL or np.linalg.det(R) < 0:
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge R overflows: not orthonormal either
+            err = float(np.abs(R @ R.T - np.eye(3)).max())
+        if not err <= _ORTHO_TOL or np.linalg.det(R) < 0:
             raise CalibrationError(
                 "rotation is not orthonormal with det +1 "
                 f"(max |R R^T - I| = {err:.2e}, det = {np.linalg.det(R):.4f})",
@@ -109,7 +110,8 @@ class Camera:
             )
         Q = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
         A = np.array([[0.0, -1.0, self.height - 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-        K = A @ self.K @ Q.T
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge K becomes inf: refused below
+            K = A @ self.K @ Q.T
         dist = self.dist.copy()
         if dist.size >= 4:
             dist[2], dist[3] = self.dist[3], -self.dist[2]
