@@ -17,7 +17,7 @@ import numpy as np
 
 from .calibration import read_caliscope, read_middlebury, read_qualisys
 from .camera import Camera
-from .errors import SessionError
+from .errors import CalibrationError, SessionError
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def pose2sim_manifest(folder: Path, videos: list[Path], qca: Path) -> dict[str, 
     the floor (z = 0, Qualisys z is up) around the point where the optical axes meet (the force plates
     the person moves on); its depth range, about 1.5-5.1 m, follows from the box."""
     cams = read_qualisys(qca)
-    centre = axes_meeting_point(cams)
+    centre = _meeting_point(cams, qca)
     lo = [centre[0] - 1.0, centre[1] - 1.0, 0.0]
     hi = [centre[0] + 1.0, centre[1] + 1.0, 2.0]
     return {
@@ -69,7 +69,7 @@ def caliscope_manifest(folder: Path, videos: list[Path]) -> dict[str, Any]:
     """caliscope layout: videos/cam_<n>.mp4 match the cameras `cam_<n>` of camera_array.toml. Scene: a
     0.8 m cube around the point where the optical axes meet (where the board is waved)."""
     cams = read_caliscope(folder / "camera_array.toml")
-    centre = axes_meeting_point(cams)
+    centre = _meeting_point(cams, folder / "camera_array.toml")
     return {
         "name": folder.name,
         "fps": _video_fps(videos[0]),
@@ -124,6 +124,19 @@ def axes_meeting_point(cams: list[Camera]) -> np.ndarray:
         A += P
         b += P @ c.center
     return np.linalg.solve(A, b)
+
+
+def _meeting_point(cams: list[Camera], calib: Path) -> np.ndarray:
+    """`axes_meeting_point`, a CalibrationError when the axes are all parallel (no point is closest)."""
+    try:
+        centre = axes_meeting_point(cams)
+    except np.linalg.LinAlgError as exc:
+        raise CalibrationError(
+            f"the optical axes of cameras {[c.id for c in cams]} are parallel: they meet nowhere, so the "
+            "layout cannot place its scene box", file=calib) from exc
+    if not np.all(np.isfinite(centre)):
+        raise CalibrationError(f"the optical axes meet at {centre.tolist()}", file=calib)
+    return centre
 
 
 def _scene(cams: list[Camera], lo: list[float], hi: list[float]) -> dict[str, Any]:
