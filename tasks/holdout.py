@@ -172,6 +172,35 @@ def _project(xyz: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, n
     return uv, z[keep], keep
 
 
+def in_silhouettes(xyz: np.ndarray, cameras: Mapping[str, Camera], masks: Mapping[str, np.ndarray], *,
+                   tolerance_px: int = 2, max_misses: int = 0) -> np.ndarray:
+    """Which points (N, 3) are foreground by the silhouettes: every camera that sees a point (in front of
+    it, inside its image) has it inside its mask (bool, the camera's size) grown by `tolerance_px`, but for
+    at most `max_misses` of them; a point no camera sees is not kept. Stereo matched inside dilated masks
+    keeps a margin of room around the people: this is how a held-out cloud drops it -- with the masks of the
+    cameras it was made from only, never the held-out one's."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    if set(masks) - set(cameras):
+        raise ValueError(f"masks {sorted(masks)} name cameras that {sorted(cameras)} lack")
+    seen = np.zeros(len(xyz), np.int32)
+    miss = np.zeros(len(xyz), np.int32)
+    k = 2 * int(tolerance_px) + 1
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    for cid, m in masks.items():
+        cam = cameras[cid]
+        m = np.asarray(m, bool)
+        if m.shape != (cam.height, cam.width):
+            raise ValueError(f"mask of {cid} is {m.shape} but the camera is {cam.width}x{cam.height}")
+        grown = cv2.dilate(m.astype(np.uint8), grow) > 0 if tolerance_px > 0 else m
+        uv, _, keep = _project(xyz, cam)
+        pu, pv = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        ok = (pu >= 0) & (pu < cam.width) & (pv >= 0) & (pv < cam.height)
+        idx = np.flatnonzero(keep)[ok]
+        seen[idx] += 1
+        miss[idx] += ~grown[pv[ok], pu[ok]]
+    return (seen > 0) & (miss <= max_misses)
+
+
 def splat(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, *,
           voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """Z-buffered splat of coloured points into `camera`: each point a disc of radius

@@ -16,6 +16,7 @@ from edgerecon.tasks.holdout import (
     ViewScore,
     eval_view,
     holdout_camera,
+    in_silhouettes,
     read_holdout,
     score_view,
     window_proxy,
@@ -150,6 +151,26 @@ def test_an_empty_or_invisible_cloud_scores_zero(view):
         score_view(_sphere_points(), _texture(_sphere_points()), cam, image, mask, voxel=0.0)
     with pytest.raises(ValueError, match="camera is 320x240"):
         score_view(_sphere_points(), _texture(_sphere_points()), cam, image[:10], mask[:10], voxel=VOXEL)
+
+
+def test_in_silhouettes_keeps_the_foreground_and_drops_the_room_around_it():
+    cams = {c.id: c for c in (_camera("a", -25.0), _camera("b", 0.0), _camera("c", 30.0))}
+    masks = {cid: _ray_traced(c)[0] for cid, c in cams.items()}
+    sphere = _sphere_points()
+    # a wall 1 m behind the sphere, seen around it: what stereo inside dilated masks brings along
+    g = np.linspace(-1.5, 1.5, 120)
+    wall = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    wall = np.concatenate([wall, np.full((len(wall), 1), 1.5)], axis=1)
+    keep = in_silhouettes(np.concatenate([sphere, wall]), cams, masks)
+    assert keep[: len(sphere)].mean() > 0.99
+    # wall points only survive straight behind the sphere in every view: a sliver of the wall
+    assert keep[len(sphere):].mean() < 0.05
+    one_view = in_silhouettes(wall, {"b": cams["b"]}, {"b": masks["b"]})
+    assert one_view.mean() > keep[len(sphere):].mean()  # fewer views carve less
+    lenient = in_silhouettes(wall, cams, masks, max_misses=1)
+    assert lenient.sum() >= keep[len(sphere):].sum()
+    with pytest.raises(ValueError, match="camera is 320x240"):
+        in_silhouettes(sphere, cams, {"a": masks["a"][:10]})
 
 
 def test_holdout_camera_rotates_over_every_camera():
