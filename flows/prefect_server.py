@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import ipaddress
 import itertools
 import json
 import logging
@@ -39,6 +38,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from edgerecon.cluster.security import LOOPBACK, is_loopback
 from edgerecon.tasks.errors import EdgereconError
 
 logger = logging.getLogger(__name__)
@@ -47,7 +47,6 @@ STATE_FILE = "edgerecon-server.json"
 LOCK_FILE = "edgerecon-server.lock"
 USERS_DIR = "edgerecon-server.users"
 HOST_ENV = "EDGERECON_PREFECT_HOST"
-LOOPBACK = "127.0.0.1"
 _lease_ids = itertools.count()
 
 
@@ -234,7 +233,7 @@ def server_host() -> str:
     """The interface the server this module starts listens on: 127.0.0.1 unless ``EDGERECON_PREFECT_HOST``
     names another, which needs ``PREFECT_SERVER_API_AUTH_STRING`` (Basic auth of every API call)."""
     host = os.environ.get(HOST_ENV, "").strip() or LOOPBACK
-    loopback = host == "localhost" or _is_loopback_ip(host)
+    loopback = is_loopback(host)
     if not loopback and not os.environ.get("PREFECT_SERVER_API_AUTH_STRING"):
         raise PrefectServerError(
             f"{HOST_ENV}={host} would open the Prefect API (which can trigger runs) to the network "
@@ -244,13 +243,6 @@ def server_host() -> str:
         logger.warning("Prefect server will listen on %s (%s), not loopback: reachable from the network, "
                        "Basic auth from PREFECT_SERVER_API_AUTH_STRING", host, HOST_ENV)
     return host
-
-
-def _is_loopback_ip(host: str) -> bool:
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def server_command(port: int, host: str = LOOPBACK) -> list[str]:

@@ -170,6 +170,8 @@ KEYS = {"scheduler": ["address", "port", "allow_insecure", "dashboard"],
         "tls": ["ca_file", "cert", "key"], "dd": ["name", "address", "threads", "memory"],
         "servers": ["name", "address", "threads", "memory", "gpu", "x_opt", "x_max", "profile", "slowdown"]}
 CLUSTER_DIR = Path(__file__).resolve().parents[1] / "cluster"
+# More examples for a longer fuzz (the tests keep it small): EDGERECON_FUZZ_EXAMPLES=1000.
+FUZZ = int(os.environ.get("EDGERECON_FUZZ_EXAMPLES") or 0)
 DEFAULT = tomllib.loads((CLUSTER_DIR / "default_inventory.toml").read_text())
 
 
@@ -182,7 +184,7 @@ def _parses_or_says_why(data: object, base: Path = CLUSTER_DIR) -> None:
     _fields_hold(inv)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=FUZZ or 150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_inventory_mutated_anywhere_loads_or_raises_inventory_error(data):
     inv = {k: (list(map(dict, v)) if isinstance(v, list) else dict(v)) for k, v in DEFAULT.items()}
@@ -204,13 +206,13 @@ def test_inventory_mutated_anywhere_loads_or_raises_inventory_error(data):
     _parses_or_says_why(inv)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=FUZZ or 100, deadline=None)
 @given(st.dictionaries(st.sampled_from([*KEYS, "other"]), toml_value, max_size=4))
 def test_any_toml_document_loads_or_raises_inventory_error(doc):
     _parses_or_says_why(doc)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=FUZZ or 60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=200) | st.text(max_size=200).map(str.encode))
 def test_any_file_loads_or_raises_inventory_error(tmp_path, raw):
     p = tmp_path / "inv.toml"
