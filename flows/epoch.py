@@ -76,14 +76,53 @@ class _Background:
         return self._value
 
 
+class _Tracked:
+    """A PrefectFuture of a stage that, if the API is lost while it runs (its task run then fails to
+    record its state), runs the stage's plain function instead: the stages are safe to run again (the DD
+    is a pure selection, reconstructions are idempotent on disk)."""
+
+    def __init__(self, st: RunState, stage: Any, args: tuple) -> None:
+        self._st, self._stage, self._args = st, stage, args
+        self._fut = stage.submit(*args)
+
+    def wait(self) -> None:
+        self._fut.wait()
+
+    def result(self) -> Any:
+        try:
+            return self._fut.result()
+        except Exception as exc:
+            if not api_lost(self._st, exc):
+                raise
+            return self._stage.fn(*self._args)
+
+
 def _call(st: RunState, stage: Any, *args: Any) -> Any:
     """``stage(*args)`` as a Prefect task run, or its plain function once the API is gone."""
-    return stage.fn(*args) if st.offline else stage(*args)
+    if st.offline:
+        return stage.fn(*args)
+    try:
+        return stage(*args)
+    except Exception as exc:
+        if not api_lost(st, exc):
+            raise
+        return stage.fn(*args)
 
 
 def _submit(st: RunState, stage: Any, *args: Any) -> Any:
     """``stage.submit(*args)``, or the plain function in a thread once the API is gone."""
-    return _Background(stage.fn, *args) if st.offline else stage.submit(*args)
+    return _Background(stage.fn, *args) if st.offline else _Tracked(st, stage, args)
+
+
+def api_lost(st: RunState, exc: BaseException) -> bool:
+    """Whether ``exc`` came with the Prefect API gone (then ``st.offline`` from here on)."""
+    if st.offline:
+        return True
+    if not st.api_url or api_reachable(st):
+        return False
+    _log().warning("a Prefect call failed with the API gone (%s: %s): going on without it",
+                   type(exc).__name__, exc)
+    return True
 
 
 def api_reachable(st: RunState) -> bool:
@@ -103,11 +142,23 @@ def api_reachable(st: RunState) -> bool:
 
 
 def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
-    """Epoch ``epoch`` as its own flow run, or as a plain call once the Prefect API is gone."""
+    """Epoch ``epoch`` as its own flow run, or as a plain call once the Prefect API is gone. When the
+    API goes away during the epoch's flow run: an epoch whose body had not started runs as a plain call,
+    one whose body finished (its row recorded; only Prefect's final state failed) keeps its row, and one
+    stopped half-way fails the session (its controller state is half-updated)."""
     st = get_run(run_key)
-    if api_reachable(st):
+    if not api_reachable(st):
+        return epoch_flow.fn(session_name, epoch, run_key)
+    try:
         return epoch_flow(session_name, epoch, run_key)
-    return epoch_flow.fn(session_name, epoch, run_key)
+    except Exception as exc:
+        if not api_lost(st, exc):
+            raise
+        if st.epochs and st.epochs[-1]["epoch"] == epoch:
+            return st.epochs[-1]
+        if st.started_epoch != epoch:
+            return epoch_flow.fn(session_name, epoch, run_key)
+        raise
 
 
 def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
@@ -342,6 +393,7 @@ def _span(records: list[dict[str, Any]]) -> dict[str, float]:
 def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
     st = get_run(run_key)
+    st.started_epoch = epoch
     log = _log()
     t_start = time.time()
     plan = _plain(st.plans[epoch])

@@ -511,6 +511,8 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
     return {"session": st.name, "session_path": st.session_path, "out": st.out_dir, "strategy": st.strategy,
             "A": A, "V": V, "servers": [s.name for s in st.inventory.servers], "tau": st.tau,
             "flow_run_id": str(flow_run.id) if flow_run.id else None, "complete": complete,
+            # True once the Prefect API stopped answering: later epochs ran untracked (the UI lacks them).
+            "prefect_tracking_lost": bool(getattr(st, "offline", False)),
             "totals": totals, "controller": _summary(st.controller), "worker_deaths": deaths or [],
             "epochs": ep, "tasks": st.tasks}
 

@@ -53,6 +53,7 @@ class RunState:
     dd_local_fallback: bool = False  # run the DD in the flow process when the DD worker stays lost
     api_url: str | None = None  # the Prefect API checked before each epoch
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
+    started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.run_epoch``)
 
     @property
     def remaining(self) -> int:
