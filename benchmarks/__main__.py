@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ("dd", "reconstruction", "controller", "orchestration", "session", "fuzz")
+ALL = ("dd", "reconstruction", "controller", "orchestration", "session", "fuzz", "reliability")
 
 
 def main(argv: list[str]) -> int:
