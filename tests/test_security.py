@@ -121,6 +121,23 @@ def test_a_plain_tcp_inventory_on_a_network_address_is_refused_unless_it_allows_
         load_inventory(write_inventory(inv, "tls://10.0.0.1:8786"))
 
 
+def test_scheduler_listens_where_the_inventory_says_and_its_dashboard_on_loopback(tmp_path):
+    """The arguments `cluster scheduler` binds with (no socket opened here): no --host gives the
+    inventory address's host or loopback, never 0.0.0.0; the dashboard stays on 127.0.0.1."""
+    from edgerecon.cluster.serve import scheduler_kwargs, worker_host, worker_options
+
+    local = load_inventory(write_inventory(tmp_path / "local.toml", "local"))
+    kw = scheduler_kwargs(local, dashboard=True)
+    assert kw["host"] == "127.0.0.1" and kw["dashboard_address"] == "127.0.0.1:8787"
+    assert scheduler_kwargs(local)["dashboard_address"] == "127.0.0.1:0"  # routes only, still loopback
+    tls = _tls_files(tmp_path / "tls", "edge-ca")
+    remote = load_inventory(write_inventory(tmp_path / "tls.toml", "tls://10.0.0.1:8786", tls=tls))
+    assert scheduler_kwargs(remote)["host"] == "10.0.0.1" and scheduler_kwargs(remote)["protocol"] == "tls"
+    assert scheduler_kwargs(remote, host="0.0.0.0")["host"] == "0.0.0.0"  # the operator opens it, logged
+    assert worker_host(local, "tcp://127.0.0.1:8786") == "127.0.0.1"
+    assert worker_options(remote, "dd")["dashboard_address"] == "127.0.0.1:0"
+
+
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
 
