@@ -187,8 +187,8 @@ KEYS = {"scheduler": ["address", "port", "allow_insecure", "dashboard"],
         "tls": ["ca_file", "cert", "key"], "dd": ["name", "address", "threads", "memory"],
         "servers": ["name", "address", "threads", "memory", "gpu", "x_opt", "x_max", "profile", "slowdown"]}
 CLUSTER_DIR = Path(__file__).resolve().parents[1] / "cluster"
-# More examples for a longer fuzz (the tests keep it small): EDGERECON_FUZZ_EXAMPLES=1000.
-FUZZ = int(os.environ.get("EDGERECON_FUZZ_EXAMPLES") or 0)
+# More examples for a longer fuzz (the tests keep it small): EDGERECON_HYPOTHESIS_EXAMPLES=1000.
+FUZZ = int(os.environ.get("EDGERECON_HYPOTHESIS_EXAMPLES") or 0)
 DEFAULT = tomllib.loads((CLUSTER_DIR / "default_inventory.toml").read_text())
 
 
