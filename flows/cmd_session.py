@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"error: {exc}", err=True)
         if problems:
             typer.echo(f"error: {len(problems)}{'+' if len(problems) >= 50 else ''} unreadable or "
-                       "mis-sized frames (a run records their tasks as failed)", err=True)
+                       "mis-sized frames (the DD of a run skips their tasks: Selection.unreadable)", err=True)
             raise typer.Exit(2)
 
 
