@@ -139,6 +139,7 @@ class RecordingBuilder:
         self.summary = RecordingSummary(path=self.target)
         self._session_path = None if session is None else Path(session)
         self._sess: Any = None
+        self._named = False
         self._logged: set[tuple[int, str]] = set()  # (epoch, series) already on the timeline
         self._closed = False
         self._newer_than_ns = newer_than_ns
@@ -161,6 +162,9 @@ class RecordingBuilder:
         report: dict[str, Any] = {}
         if rep.exists() and (self._newer_than_ns is None or rep.stat().st_mtime_ns >= self._newer_than_ns):
             report = _read_json(rep) or {}
+        if report.get("session") and not self._named:
+            self.rec.send_recording_name(f"{report['session']}/{report.get('strategy', '')}".rstrip("/"))
+            self._named = True
         new = self._log_session(report)
         tasks = self._known_tasks(report)
         new |= self._log_clouds(tasks)
@@ -216,6 +220,7 @@ class RecordingBuilder:
         except (SessionError, OSError) as exc:  # OUT copied without its capture: clouds and series only
             logger.warning("no cameras in the recording: session %s cannot be opened (%s)", path, exc)
             self._session_path, self._sess = None, False
+            self.rec.send_blueprint(layout([]))
             return False
         rr = self.rr
         self.rec.log("world", _view_coordinates(rr, self._sess.cameras), static=True)
@@ -229,6 +234,7 @@ class RecordingBuilder:
                                                      resolution=[small.width, small.height],
                                                      image_plane_distance=0.5), static=True)
             self.summary.cameras.append(cam.id)
+        self.rec.send_blueprint(layout(self.summary.cameras))
         return True
 
     def _log_frames(self, ts: int) -> None:
@@ -357,6 +363,29 @@ class RecordingBuilder:
             self.rec.log(name, self.rr.Scalars([v]))
             self._logged.add((epoch, name))
         return True
+
+
+def layout(camera_ids: list[str]) -> Any:
+    """The viewer's opening layout: the 3D scene over the camera frames on the left; on the right the
+    quality against A, the controller's decisions and server times (tabs), and the task log."""
+    import rerun.blueprint as rrb
+
+    scene: list[Any] = [rrb.Spatial3DView(origin="world", name="scene")]
+    if camera_ids:
+        scene.append(rrb.Horizontal(*[rrb.Spatial2DView(origin=f"world/cameras/{c}/image", name=c)
+                                      for c in camera_ids]))
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Vertical(*scene, row_shares=[3, 1] if camera_ids else None),
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="quality", name="quality vs A"),
+            rrb.Tabs(rrb.TimeSeriesView(origin="controller/x", name="x per server"),
+                     rrb.TimeSeriesView(contents="controller/r", name="r"),
+                     rrb.TimeSeriesView(contents="controller/d", name="d"),
+                     rrb.TimeSeriesView(contents="controller/Q", name="Q"),
+                     rrb.TimeSeriesView(origin="servers", name="server times (s)")),
+            rrb.TextLogView(origin="log", name="tasks"),
+        ),
+        column_shares=[2, 1]), collapse_panels=True)
 
 
 def _view_coordinates(rr: Any, cameras: list[Any]) -> Any:
