@@ -57,6 +57,7 @@ class HullOptions:
     photo_threshold: float = 30.0  # RMS colour deviation (grey levels) above which a surface voxel is carved
     carve_iterations: int = 4
     max_carve_share: float = 0.25  # at most this share of the surface is carved in one pass
+    camera_gains: bool = True  # compare colours after a per-camera colour gain (exposure, white balance)
     chunk: int = 1 << 18  # voxels projected at once
 
     def __post_init__(self) -> None:
@@ -253,7 +254,8 @@ def _visibility(views: list[_View], xyz: np.ndarray, voxel: float, chunk: int) -
     return vis
 
 
-def _colours(views: list[_View], xyz: np.ndarray, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _colours(views: list[_View], xyz: np.ndarray, vis: np.ndarray,
+             gains: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Mean BGR of the visible cameras' pixels per voxel (all cameras seeing it when none is visible), and
     the RMS deviation of those colours from their mean (grey levels; 0 with fewer than two)."""
     n, m = vis.shape
@@ -272,6 +274,15 @@ def _colours(views: list[_View], xyz: np.ndarray, vis: np.ndarray) -> tuple[np.n
     w[none] = inside[none]
     cnt = np.maximum(w.sum(1), 1.0)
     mean = (samples * w[..., None]).sum(1) / cnt[:, None]
+    if gains:
+        # Real cameras differ in exposure and white balance: compare colours after a per-camera, per-channel
+        # gain that maps its samples of the voxels seen twice or more onto their means (a least-squares fit).
+        multi = (w.sum(1) >= 2)[:, None] * w
+        num = (multi[..., None] * samples * mean[:, None, :]).sum(0)
+        den = (multi[..., None] * samples * samples).sum(0)
+        g = np.where(den > 0, num / np.maximum(den, 1e-9), 1.0).astype(np.float32)  # (m, 3)
+        samples = samples * np.clip(g, 0.5, 2.0)[None]
+        mean = (samples * w[..., None]).sum(1) / cnt[:, None]
     dev2 = (((samples - mean[:, None, :]) ** 2).mean(2) * w).sum(1) / cnt
     rms = np.where(w.sum(1) >= 2, np.sqrt(dev2), 0.0)
     return mean, rms
@@ -314,7 +325,7 @@ def visual_hull(images: dict[str, np.ndarray], cameras: dict[str, Camera], masks
         if len(xyz) == 0:
             break
         vis = _visibility(views, xyz, voxel, opts.chunk)
-        bgr, rms = _colours(views, xyz, vis)
+        bgr, rms = _colours(views, xyz, vis, opts.camera_gains)
         if it == opts.carve_iterations:
             break
         bad = np.flatnonzero(rms > opts.photo_threshold)

@@ -40,7 +40,7 @@ logger = logging.getLogger(__name__)
 BACKENDS = ("auto", "cpu", "cuda")
 FOREGROUND_MODES = ("full", "split")
 METHODS = ("auto", "stereo", "hull", "fused")  # how the foreground is reconstructed (auto: from the rig)
-SPARSE_MODES = (True, False, "auto")
+SILHOUETTES = ("difference", "grabcut")
 RECORD = "record.json"
 
 
@@ -72,6 +72,10 @@ class ReconConfig:
     background_timestamps: int = 9  # frames whose per-pixel median is the background (split mode)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r
+    # Silhouettes (hull, held-out view): "difference" (the undilated mask as it is) or "grabcut" (completed by
+    # `static_background.refine_silhouette`: on pose2sim the median background keeps the barely moving parts
+    # of the person, and the difference mask alone is an outline with holes).
+    silhouette: str = "grabcut"
     keep_workspace: bool = False  # keep the images and COLMAP database next to the model
     num_threads: int = -1
     # Foreground method (split mode): "stereo" (neighbour pairs), "hull" (visual hull + photo-consistency),
@@ -86,10 +90,12 @@ class ReconConfig:
     def __post_init__(self) -> None:
         if self.foreground not in FOREGROUND_MODES:
             raise ValueError(f"{self.foreground=} but expected one of {FOREGROUND_MODES}")
+        if self.silhouette not in SILHOUETTES:
+            raise ValueError(f"{self.silhouette=} but expected one of {SILHOUETTES}")
         if self.method not in METHODS:
             raise ValueError(f"{self.method=} but expected one of {METHODS}")
         if not (isinstance(self.sparse, bool) or self.sparse == "auto"):
-            raise ValueError(f"{self.sparse=} but expected one of {SPARSE_MODES}")
+            raise ValueError(f"{self.sparse=} but expected True, False or \"auto\"")
         if self.depth_range is not None and not (0 < self.depth_range[0] < self.depth_range[1]):
             raise ValueError(f"{self.depth_range=} must satisfy 0 < near < far")
 

@@ -182,12 +182,61 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     return xyz, bgr, {**info, "cached": False}
 
 
+SILHOUETTE_SHARE = 0.03  # closing disc and search margin of `refine_silhouette`, share of the image diagonal
+SILHOUETTE_SIDE = 480  # pixels: GrabCut runs on the person's box brought to at most this longest side
+
+
+def refine_silhouette(image: np.ndarray, mask: np.ndarray, *, share: float = SILHOUETTE_SHARE,
+                      side: int = SILHOUETTE_SIDE, iterations: int = 2) -> np.ndarray:
+    """The whole silhouette from a difference mask with holes: GrabCut (Rother, Kolmogorov & Blake 2004,
+    colour models + graph cut) seeded by the mask. A person who barely moves over the session stays partly
+    in the median background, and the difference to it leaves only the parts that moved; the pixels that
+    differ are certain foreground, the closed and filled mask probable foreground, a margin of `share` of
+    the image diagonal around it probable background, the rest certain background. Runs on the box around
+    the seeds at most `side` pixels long (the result is brought back to the image's size); seeded, so the
+    same inputs give the same mask. Returns a bool mask of the image's size."""
+    from .hull import fill_silhouette
+
+    m = np.asarray(mask, bool)
+    if not m.any():
+        return m
+    filled = fill_silhouette(m, share)
+    k = max(3, round(share * float(np.hypot(*m.shape))) | 1)
+    region = cv2.dilate(filled.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+    ys, xs = np.nonzero(region)
+    y0, y1 = max(int(ys.min()) - 2, 0), min(int(ys.max()) + 3, m.shape[0])
+    x0, x1 = max(int(xs.min()) - 2, 0), min(int(xs.max()) + 3, m.shape[1])
+    seeds = np.full((y1 - y0, x1 - x0), cv2.GC_BGD, np.uint8)
+    seeds[region[y0:y1, x0:x1]] = cv2.GC_PR_BGD
+    seeds[filled[y0:y1, x0:x1]] = cv2.GC_PR_FGD
+    seeds[m[y0:y1, x0:x1]] = cv2.GC_FGD
+    img = image[y0:y1, x0:x1]
+    img = img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    scale = min(1.0, side / max(seeds.shape))
+    if scale < 1.0:
+        size = (max(1, round(seeds.shape[1] * scale)), max(1, round(seeds.shape[0] * scale)))
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        seeds = cv2.resize(seeds, size, interpolation=cv2.INTER_NEAREST)
+    if not ((seeds == cv2.GC_BGD) | (seeds == cv2.GC_PR_BGD)).any():
+        return filled  # no background inside the box: nothing to model it by
+    cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's RNG
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.grabCut(np.ascontiguousarray(img), seeds, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    fg = ((seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)).astype(np.uint8)
+    if scale < 1.0:
+        fg = cv2.resize(fg, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
+    out = np.zeros(m.shape, bool)
+    out[y0:y1, x0:x1] = fg > 0
+    return out | m
+
+
 def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
                      out_dir: Path, *, dilate: bool = True) -> dict[str, np.ndarray]:
     """Per camera, the pixels whose colour differs from the background by more than
     `config.foreground_threshold` grey levels (in any channel), opened to drop noise and (when `dilate`)
     dilated by `config.foreground_dilate * r` pixels: stereo wants the margin, silhouettes (visual hull,
-    held-out-view scores) want the undilated mask. Returns bool masks keyed by camera id."""
+    held-out-view scores) want the undilated mask, completed by `refine_silhouette` when
+    `config.silhouette == "grabcut"`. Returns bool masks keyed by camera id."""
     bg = background_frames(session, background_ratio(task.r), config, out_dir)
     k = max(1, round(config.foreground_dilate * task.r))
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
@@ -201,5 +250,10 @@ def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
         diff = diff.max(axis=2) if diff.ndim == 3 else diff
         m = (diff > config.foreground_threshold).astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener)
-        masks[cid] = (cv2.dilate(m, grow) if dilate else m) > 0
+        if dilate:
+            masks[cid] = cv2.dilate(m, grow) > 0
+        elif getattr(config, "silhouette", "difference") == "grabcut":
+            masks[cid] = refine_silhouette(img, m > 0)
+        else:
+            masks[cid] = m > 0
     return masks
