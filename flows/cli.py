@@ -17,7 +17,7 @@ class _Commands(TyperGroup):
     failed reconstruction) prints `error: <message>` and exits 2, never a traceback. Here rather than
     in `main` so that every way of invoking the app (the console script, typer's CliRunner) agrees."""
 
-    def invoke(self, ctx):  # type: ignore[no-untyped-def]
+    def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except EdgereconError as exc:

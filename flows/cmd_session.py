@@ -34,8 +34,8 @@ def register(app: typer.Typer) -> None:
         for line in describe(s):
             typer.echo(line)
         problems = [] if quick else check_frames(s, limit=50)
-        for exc in problems:
-            typer.echo(f"error: {exc}", err=True)
+        for problem in problems:
+            typer.echo(f"error: {problem}", err=True)
         if problems:
             typer.echo(f"error: {len(problems)}{'+' if len(problems) >= 50 else ''} unreadable or "
                        "mis-sized frames (the DD of a run skips their tasks: Selection.unreadable)", err=True)

@@ -8,7 +8,7 @@ import struct
 import threading
 from collections import OrderedDict
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -270,7 +270,7 @@ def imread(
     """Decode one image file. Its header's size is checked first (PNG, JPEG, BMP): a file whose header
     claims more than MAX_FRAME_PIXELS, or that does not decode, is a SessionError naming the file,
     camera and timestamp, never an OpenCV error."""
-    where = {"file": path, "camera": camera, "timestamp": timestamp}
+    where: dict[str, Any] = {"file": path, "camera": camera, "timestamp": timestamp}
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
