@@ -296,24 +296,25 @@ class WindowProxy:
     mean: float
     details: dict[int, ViewScore | None] = field(default_factory=dict)
     recorded: dict[int, bool] = field(default_factory=dict)  # the score came from the task's record
+    errors: dict[int, str] = field(default_factory=dict)  # tasks scored 0: their held-out view failed
 
     def to_dict(self) -> dict[str, Any]:
         return {"scores": self.scores, "source": self.source, "mean": self.mean,
                 "details": {k: None if v is None else v.to_dict() for k, v in self.details.items()},
-                "recorded": self.recorded}
+                "recorded": self.recorded, "errors": self.errors}
 
 
-def _recorded_score(folder: Path) -> ViewScore | None:
+def _recorded(folder: Path) -> tuple[ViewScore | None, str | None]:
+    """The held-out score a task's record holds, or the error the pipeline recorded instead."""
     from .reconstruct import read_record
 
     rec = read_record(folder)
     hold = None if rec is None else rec.details.get("holdout")
-    if not isinstance(hold, Mapping) or "proxy" not in hold:
-        return None
-    try:
-        return ViewScore.from_dict({"camera": "", "iou": 0.0, "photometric": 0.0, **hold})
-    except TypeError:
-        return None
+    if not isinstance(hold, Mapping):
+        return None, None
+    if "proxy" not in hold:
+        return None, str(hold.get("error")) if hold.get("error") else None
+    return ViewScore.from_dict({"camera": "", "iou": 0.0, "photometric": 0.0, **hold}), None
 
 
 def window_proxy(
@@ -332,40 +333,49 @@ def window_proxy(
     `details["holdout"]["proxy"]` (recomputed from its `holdout.npz` when the record lacks it); a skipped
     task s standing on task t scores t's held-out cloud in t's held-out camera against s's frame and mask,
     so a stale cloud scores lower as the scene moves on; a failed task, or a skipped one with no earlier
-    cloud, scores 0. `config`/`out_dir`: the run's (the masks use its cached static background).
-    Raises FileNotFoundError when a cloud that must be scored has neither a recorded score nor a
-    `holdout.npz`."""
-    held: dict[int, HoldoutCloud] = {}
+    cloud, scores 0. A task whose record says its held-out view failed (and left no `holdout.npz`) scores
+    0, and so do the skipped tasks standing on it; `errors` says why. `config`/`out_dir`: the run's (the
+    masks use its cached static background). Raises FileNotFoundError when a cloud that must be scored has
+    neither a recorded score, nor a recorded error, nor a `holdout.npz` (the run had `holdout` off)."""
+    held: dict[int, HoldoutCloud | str] = {}
 
-    def cloud_of(ts: int, path: str | Path) -> HoldoutCloud:
+    def cloud_of(ts: int, path: str | Path) -> HoldoutCloud | str:
+        """The held-out cloud of task ts, or the error that left it without one."""
         if ts not in held:
-            held[ts] = read_holdout(Path(path).parent)
+            folder = Path(path).parent
+            _, err = _recorded(folder)
+            if err is not None and not (folder / HOLDOUT_NPZ).is_file():
+                held[ts] = err
+            else:
+                held[ts] = read_holdout(folder)
         return held[ts]
 
+    def score(ts: int, src: int, path: str | Path) -> ViewScore | str:
+        cloud = cloud_of(src, path)
+        return cloud if isinstance(cloud, str) else score_holdout(session, ts, cloud, config, out_dir)
+
     last = previous
-    scores: dict[int, float] = {}
-    source: dict[int, int | None] = {}
-    details: dict[int, ViewScore | None] = {}
-    recorded: dict[int, bool] = {}
+    out = WindowProxy(scores={}, source={}, mean=0.0)
     for ts in window:
         ts = int(ts)
+        vs: ViewScore | str | None = None
+        src: int | None = None
         if ts in clouds:
             path = clouds[ts]
-            if path is None:  # failed reconstruction: scores 0, the last good cloud stays the stand-in
-                scores[ts], source[ts], details[ts], recorded[ts] = 0.0, None, None, False
-                continue
-            last = (ts, path)
-            vs = _recorded_score(Path(path).parent)
-            recorded[ts] = vs is not None
-            if vs is None:
-                vs = score_holdout(session, ts, cloud_of(ts, path), config, out_dir)
-            scores[ts], source[ts], details[ts] = float(vs.proxy), ts, vs
-            continue
-        if last is None:
-            scores[ts], source[ts], details[ts], recorded[ts] = 0.0, None, None, False
-            continue
-        src, path = int(last[0]), last[1]
-        vs = score_holdout(session, ts, cloud_of(src, path), config, out_dir)
-        scores[ts], source[ts], details[ts], recorded[ts] = float(vs.proxy), src, vs, False
-    mean = float(np.mean(list(scores.values()))) if scores else 0.0
-    return WindowProxy(scores=scores, source=source, mean=mean, details=details, recorded=recorded)
+            if path is not None:  # a failed reconstruction scores 0 and leaves the last good cloud in place
+                last, src = (ts, path), ts
+                vs, _ = _recorded(Path(path).parent)
+                out.recorded[ts] = vs is not None
+                if vs is None:
+                    vs = score(ts, ts, path)
+        elif last is not None:
+            src = int(last[0])
+            vs = score(ts, src, last[1])
+        out.recorded.setdefault(ts, False)
+        out.source[ts] = src
+        if isinstance(vs, str):
+            out.errors[ts], vs = vs, None
+        out.details[ts] = vs
+        out.scores[ts] = 0.0 if vs is None else float(vs.proxy)
+    out.mean = float(np.mean(list(out.scores.values()))) if out.scores else 0.0
+    return out

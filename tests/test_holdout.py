@@ -291,3 +291,14 @@ def test_window_proxy_scores_skipped_tasks_with_the_stale_cloud(walk):
     assert cont.source == {1: 0} and cont.scores[1] == pytest.approx(wp.scores[1])
     with pytest.raises(FileNotFoundError, match="holdout"):
         window_proxy(session, [4], {4: out / "tasks" / "missing" / "cloud.ply"}, None, cfg, out)
+    # a held-out view that failed in the pipeline: recorded, no holdout.npz; it and its stand-ins score 0
+    from edgerecon.tasks.reconstruct import RECORD, task_dir
+
+    broken = _task_folder(out, 4, *_actor_points(4), "cam0", recorded=None)
+    (broken.parent / HOLDOUT_NPZ).unlink()
+    rec = json.loads((broken.parent / RECORD).read_text())
+    rec["details"]["holdout"] = {"camera": "cam0", "error": "ValueError: no silhouettes for the hull"}
+    (task_dir(out, 4, 0.5) / RECORD).write_text(json.dumps(rec))
+    bad = window_proxy(session, [4, 5], {4: broken}, None, cfg, out)
+    assert bad.scores == {4: 0.0, 5: 0.0} and bad.source == {4: 4, 5: 4}
+    assert set(bad.errors) == {4, 5} and "silhouettes" in bad.errors[5]
