@@ -372,7 +372,8 @@ def _colmap_lines(path: Path, *, keep_blank: bool) -> list[str]:
 
 def quat_to_rotation(q: list[float] | np.ndarray) -> np.ndarray:
     """Rotation matrix of a quaternion (qw, qx, qy, qz), normalised first."""
-    with np.errstate(divide="ignore", invalid="ignore"):  # a zero or inf quaternion gives NaN: refused later
+    # A zero, huge or inf quaternion gives NaN or inf here: Camera refuses it with the camera's name.
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
         w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array(
         [
