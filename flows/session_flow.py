@@ -136,7 +136,8 @@ def session_flow(
             if profile_servers and strategy != "traditional":
                 inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=preset,
                                                        backend=backend)
-            b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps)
+            b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps,
+                                                   replacement_wait_s=dd_replacement_wait_s)
             f, quality_profile = None, None
             if profile_quality and tau is not None and strategy != "traditional":
                 f, quality_profile = profile_quality_curve(
@@ -456,12 +457,14 @@ def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau
             "staleness": stale}
 
 
-def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: int = 4) -> float:
+def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: int = 4,
+                     replacement_wait_s: float = 120.0) -> float:
     """The DD worker's speed b in tasks per second (paper Sec. 4.1: X^{t+1} = alpha^t b), measured on the
     session's last ``n`` tasks so that the arbitrary window policy sizes windows for this DD."""
     window = timestamps[-n:]
     fut = dispatch.submit_dd(client, work.dd_window, session_path, window, 1.0, None, None)
-    out = fut.result(timeout=300)
+    out = dispatch.dd_result(client, fut, timeout_s=300, replacement_wait_s=replacement_wait_s,
+                             log=get_run_logger())
     return max(1e-3, len(window) / max(out["compute_s"], 1e-6))
 
 
