@@ -73,29 +73,61 @@ def recording_path(out_dir: str | Path) -> Path:
     return Path(out_dir) / "viewer" / RECORDING_NAME
 
 
+def _occupied(points: np.ndarray, voxel: float) -> int:
+    """How many voxels of side ``voxel`` ``points`` occupy, on open3d's grid (origin at the minimum
+    bound less half a voxel), so that ``voxel_down_sample(voxel)`` keeps exactly that many points."""
+    idx = np.floor((points - (points.min(axis=0) - voxel / 2)) / voxel).astype(np.int64)
+    idx -= idx.min(axis=0)
+    dims = idx.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) < 2**62:
+        return int(np.unique((idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]).size)
+    return int(np.unique(idx, axis=0).shape[0])
+
+
 def voxel_budget(points: np.ndarray, colors: np.ndarray | None, max_points: int) -> tuple[np.ndarray, Any]:
-    """``points`` (N,3) and ``colors`` (N,3, uint8 or None) voxel-downsampled with open3d until at most
-    ``max_points`` remain; returned as they are when already within the budget."""
+    """``points`` (N,3) and ``colors`` (N,3, uint8 or None) voxel-downsampled with open3d to at most
+    ``max_points`` (and, where the voxel search allows, at least 85 % of them); returned as they are when
+    already within the budget."""
     import open3d as o3d
 
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"{points.shape=} but expected (N,3)")
     if len(points) <= max_points:
         return points, colors
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    pts64 = points.astype(np.float64)
+    extent = float(np.max(pts64.max(axis=0) - pts64.min(axis=0))) or 1.0
+    # secant search in log-log (points ~ voxel^-k; k = 2 for surfaces): a few counting passes, no more
+    target = 0.95 * max_points
+    v, n = extent / max_points**0.5, 0
+    tried: list[tuple[float, int]] = []
+    for _ in range(12):
+        n = _occupied(pts64, v)
+        tried.append((v, n))
+        if 0.85 * max_points <= n <= max_points:
+            break
+        if len(tried) >= 2 and tried[-1][1] != tried[-2][1]:
+            (v1, n1), (v2, n2) = tried[-2], tried[-1]
+            k = -np.log(n2 / n1) / np.log(v2 / v1)
+            k = float(np.clip(k, 0.5, 3.0)) if np.isfinite(k) else 2.0
+        else:
+            k = 2.0
+        v *= float(np.clip((n / target) ** (1 / k), 0.25, 4.0))
+    within = [t for t in tried if t[1] <= max_points]
+    while not within:  # the search ran out above the budget: coarsen until it fits
+        v *= 2
+        n = _occupied(pts64, v)
+        within = [(v, n)] if n <= max_points else []
+    v = min(within, key=lambda t: (-t[1], t[0]))[0]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts64))
     if colors is not None:
         pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
-    extent = float(np.max(points.max(axis=0) - points.min(axis=0))) or 1.0
-    voxel = extent / max_points ** (1 / 3)  # the finest grid that could hold the budget (a filled volume)
-    for _ in range(60):
-        down = pcd.voxel_down_sample(voxel)
-        n = len(down.points)
-        if n <= max_points:
-            pts = np.asarray(down.points, dtype=np.float32)
-            cols = (np.asarray(down.colors) * 255).round().astype(np.uint8) if colors is not None else None
-            return pts, cols
-        voxel *= max(1.05, min(2.0, (n / max_points) ** 0.5))  # surfaces: points ~ 1 / voxel^2
-    raise ValueError(f"voxel downsampling did not reach {max_points=} from {len(points)} points")
+    down = pcd.voxel_down_sample(v)
+    while len(down.points) > max_points:  # a point on a voxel boundary rounded the other way
+        v *= 1.01
+        down = pcd.voxel_down_sample(v)
+    pts = np.asarray(down.points, dtype=np.float32)
+    cols = (np.asarray(down.colors) * 255).round().astype(np.uint8) if colors is not None else None
+    return pts, cols
 
 
 def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:

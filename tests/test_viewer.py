@@ -296,3 +296,95 @@ def test_non_loopback_bind_is_named_in_a_warning(caplog):
     assert [r.levelname for r in caplog.records] == ["WARNING"] and "0.0.0.0" in caplog.text
     assert viewer_url("127.0.0.1", 9090, 9876) == (
         "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy")
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+# a software GL route that draws rerun's wasm viewer without a GPU (../shared/STYLE.md); no other traffic
+CHROMIUM_FLAGS = ["--headless=new", "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
+                  "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--no-first-run", "--no-pings",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-domain-reliability", "--window-size=1280,800"]
+
+
+def _drawn_share(png: bytes) -> float:
+    """The share of coloured pixels in the middle of the 3D view (clear of the side panels, whose
+    chrome is grey but for small accents): the cloud, once the recording is drawn."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    h, w = img.shape[:2]
+    hsv = cv2.cvtColor(img[int(h * 0.15): int(h * 0.6), int(w * 0.25): int(w * 0.6)], cv2.COLOR_BGR2HSV)
+    return float(((hsv[..., 1] > 60) & (hsv[..., 2] > 50)).mean())
+
+
+def _screenshot_until_drawn(url: str, profile: Path, budget_s: float) -> tuple[bytes, float]:
+    """Open ``url`` in headless Chromium over its DevTools protocol (on 127.0.0.1) and take
+    screenshots until the 3D view shows the cloud or ``budget_s`` runs out; the last one and its
+    share of drawn pixels."""
+    import asyncio
+    import base64
+    import time
+
+    websockets = pytest.importorskip("websockets")
+    from edgerecon.flows.cmd_view import free_port
+
+    dport = free_port("127.0.0.1")
+    proc = subprocess.Popen([str(CHROMIUM), *CHROMIUM_FLAGS, f"--remote-debugging-port={dport}",
+                             "--remote-debugging-address=127.0.0.1", f"--user-data-dir={profile}",
+                             "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + budget_s
+        tabs: list[dict[str, Any]] = []
+        while not tabs and time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{dport}/json", timeout=5) as resp:
+                    tabs = [t for t in json.load(resp) if t["type"] == "page"]
+            except OSError:
+                time.sleep(0.5)
+        assert tabs, f"chromium's DevTools did not answer on 127.0.0.1:{dport}"
+
+        async def drive() -> tuple[bytes, float]:
+            async with websockets.connect(tabs[0]["webSocketDebuggerUrl"], max_size=None) as ws:
+                ids = iter(range(1, 1_000_000))
+
+                async def call(method: str, **params: Any) -> dict[str, Any]:
+                    mid = next(ids)
+                    await ws.send(json.dumps({"id": mid, "method": method, "params": params}))
+                    while True:
+                        msg = json.loads(await ws.recv())
+                        if msg.get("id") == mid:
+                            return dict(msg)
+
+                await call("Page.enable")
+                await call("Page.navigate", url=url)
+                png, share = b"", 0.0
+                while time.monotonic() < deadline:
+                    await asyncio.sleep(5)
+                    shot = await call("Page.captureScreenshot", format="png")
+                    png = base64.b64decode(shot["result"]["data"])
+                    share = _drawn_share(png)
+                    if share > 0.02:
+                        break
+                return png, share
+
+        return asyncio.run(drive())
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is absent (apt install chromium)")
+def test_viewer_page_draws_the_recording_in_headless_chromium(made, tmp_path):
+    from edgerecon.flows.cmd_view import start_live_viewer
+
+    out = _copy_out(made, tmp_path)
+    url, stop = start_live_viewer(out, port=0, grpc_port=0)  # the default budget: the whole tiny cloud
+    try:
+        png, share = _screenshot_until_drawn(url + "&renderer=webgl", tmp_path / "chromium", budget_s=240)
+    finally:
+        stop()
+    (tmp_path / "viewer.png").write_bytes(png)
+    assert share > 0.02, f"the 3D view shows no cloud ({share=:.4f}); screenshot {tmp_path / 'viewer.png'}"
