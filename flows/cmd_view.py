@@ -10,6 +10,7 @@ SDK in this process) sends no analytics. ``start_live_viewer`` is the same viewe
 
 from __future__ import annotations
 
+import atexit
 import ipaddress
 import json
 import logging
@@ -167,6 +168,7 @@ def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = 
                 proc.wait()
         shutil.rmtree(config_home, ignore_errors=True)
 
+    atexit.register(stop)  # a caller that exits without stop() leaves no viewer behind
     if not wait_listening(local, port, startup_timeout_s, lambda: proc.poll() is None):
         stop()
         raise ViewerError(f"the rerun viewer did not listen on {local}:{port}", returncode=proc.returncode,
@@ -224,7 +226,10 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"note: {out} has no report.json yet; waiting for the session's first epoch", err=True)
         url, stop = start_live_viewer(out, bind=bind, port=port, grpc_port=grpc_port, follow=follow,
                                       options=options)
-        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        def on_term(*_: object) -> None:  # a service manager's stop: the same clean end as Ctrl-C
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_term)
         typer.echo(f"viewer    {url}")
         typer.echo(f"recording {out / 'viewer' / 'session.rrd'} (open it elsewhere with `rerun session.rrd`)")
         try:

@@ -133,7 +133,7 @@ def voxel_budget(points: np.ndarray, colors: np.ndarray | None, max_points: int)
 def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     import open3d as o3d
 
-    pcd = o3d.io.read_point_cloud(str(path))
+    pcd = o3d.io.read_point_cloud(path)
     pts = np.asarray(pcd.points, dtype=np.float32)
     cols = (np.asarray(pcd.colors) * 255).round().astype(np.uint8) if pcd.has_colors() else None
     return pts, cols

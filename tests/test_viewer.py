@@ -157,6 +157,24 @@ def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path)
     assert series("/quality/long_term") == pytest.approx({0: 0.78, 3: (0.78 + 0.74) / 2})
 
 
+def test_voxel_budget_keeps_clouds_within_and_close_to_the_budget():
+    import numpy as np
+    from edgerecon.tasks.recording import voxel_budget
+
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(0, 4, (60_000, 2)), rng.normal(0, 0.005, 60_000)].astype(np.float32)
+    colors = rng.integers(0, 256, (60_000, 3), dtype=np.uint8)
+    for budget in (500, 5_000, 20_000):
+        pts, cols = voxel_budget(plane, colors, budget)
+        assert 0.85 * budget <= len(pts) <= budget, (budget, len(pts))
+        assert cols is not None and cols.shape == (len(pts), 3) and cols.dtype == np.uint8
+        assert np.all(pts.min(axis=0) >= plane.min(axis=0) - 1e-4)
+    same, same_cols = voxel_budget(plane, colors, 60_000)  # within the budget: untouched
+    assert same is plane and same_cols is colors
+    with pytest.raises(ValueError, match=r"points.shape=\(3,\)"):
+        voxel_budget(np.zeros(3, np.float32), None, 10)
+
+
 def test_finished_recording_is_kept_unless_asked(made, tmp_path):
     out = _copy_out(made, tmp_path)
     opts = RecordingOptions(max_points=BUDGET)
