@@ -139,6 +139,13 @@ def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return pts, cols
 
 
+def _mtime_ns(path: Path) -> int:
+    try:
+        return path.stat().st_mtime_ns
+    except FileNotFoundError:  # replaced between listing and reading (a task re-run with overwrite)
+        return -1
+
+
 def _read_json(path: Path) -> dict[str, Any] | None:
     try:
         return dict(json.loads(path.read_text()))
@@ -298,8 +305,8 @@ class RecordingBuilder:
             ts = int(ts_dir.name)
             if ts <= done or ts in tasks:
                 continue
-            recs = sorted(ts_dir.glob("r*/record.json"), key=lambda p: p.stat().st_mtime_ns)
-            rec = _read_json(recs[-1]) if recs else None
+            recs = sorted((_mtime_ns(p), p) for p in ts_dir.glob("r*/record.json"))
+            rec = _read_json(recs[-1][1]) if recs else None
             if rec is not None:
                 tasks[ts] = rec
         return tasks

@@ -175,6 +175,21 @@ def test_voxel_budget_keeps_clouds_within_and_close_to_the_budget():
         voxel_budget(np.zeros(3, np.float32), None, 10)
 
 
+def test_output_folder_copied_without_its_capture_still_shows_clouds_and_series(made, tmp_path, caplog):
+    out = _copy_out(made, tmp_path)
+    report = json.loads((out / "report.json").read_text())
+    report["session_path"] = str(tmp_path / "elsewhere" / "session.toml")
+    for t in report["tasks"]:  # the absolute paths of the box it ran on
+        t["cloud"] = t["cloud"] and "/nonexistent" + t["cloud"]
+    (out / "report.json").write_text(json.dumps(report))
+    with caplog.at_level("WARNING", logger="edgerecon.tasks.recording"):
+        rows = read_rrd(build_recording(out, RecordingOptions(max_points=BUDGET)))
+    assert "no cameras in the recording" in caplog.text and "elsewhere" in caplog.text
+    assert sorted(_clouds(rows)) == list(RECON_TS)  # found under OUT/tasks by timestamp and r
+    assert not [p for p in rows if p.startswith("/world/cameras")]
+    assert "/quality/observed" in rows
+
+
 def test_finished_recording_is_kept_unless_asked(made, tmp_path):
     out = _copy_out(made, tmp_path)
     opts = RecordingOptions(max_points=BUDGET)
