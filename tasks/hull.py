@@ -116,12 +116,24 @@ def _member(q: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return (keys[pos] == q) & (q >= 0)
 
 
+def _project(cam: Camera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) and depths (N,) of world points: one float32 product with K [R | t] (the
+    pinhole part of `Camera.project`, a third of its time on a million voxels)."""
+    P = cam.P.astype(np.float32)
+    uvw = np.asarray(X, np.float32) @ P[:, :3].T + P[:, 3]
+    z = uvw[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :2] / z[:, None]
+    return uv, z
+
+
 @dataclass
 class _View:
     cam: Camera
     mask: np.ndarray
     to_fg: np.ndarray  # per pixel, distance (px) to the nearest foreground pixel (0 on foreground)
     image: np.ndarray
+    to_bg: np.ndarray  # per pixel, distance (px) to the nearest background pixel (0 on background)
 
 
 def fill_silhouette(mask: np.ndarray, share: float) -> np.ndarray:
@@ -151,22 +163,27 @@ def _views(cameras: dict[str, Camera], masks: dict[str, np.ndarray],
         inv = (~m).astype(np.uint8)  # zero on foreground: the transform measures the way to it
         no_fg = np.full(m.shape, np.inf, np.float32)
         to_fg = cv2.distanceTransform(inv, cv2.DIST_L2, 3) if m.any() else no_fg
+        to_bg = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 3)
         img = images[cid]
         img = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
-        views.append(_View(cam, m, to_fg, img))
+        views.append(_View(cam, m, to_fg, img, to_bg))
     return views
 
 
 def _test(views: list[_View], centres: np.ndarray, radius: float, min_views: int, final: bool,
-          max_misses: int = 0) -> np.ndarray:
+          max_misses: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Which cubes (centres, circumscribed `radius` in metres; at the final level the inscribed radius)
-    survive the silhouettes (module docstring, step 1)."""
+    survive the silhouettes (module docstring, step 1), and which lie wholly inside: every camera sees
+    either none of the cube or all of it, inside its silhouette, and >= min_views see it (such a cube's
+    voxels all survive; they need no test)."""
     n = len(centres)
     misses = np.zeros(n, np.int32)
     seen = np.zeros(n, np.int32)
+    whole_seen = np.zeros(n, np.int32)
+    inside = np.ones(n, bool)
     for v in views:
         c = v.cam
-        uv, z = c.project(centres)
+        uv, z = _project(c, centres)
         front = z > _NEAR
         zf = np.where(front, z, 1.0)
         rho = c.K[0, 0] * radius / zf
@@ -188,7 +205,15 @@ def _test(views: list[_View], centres: np.ndarray, radius: float, min_views: int
         # A camera that sees the cube (final: its centre; coarse: its whole footprint) and no foreground in it
         misses += (centre_in if final else whole) & ~touches
         seen += sees
-    return (misses <= max_misses) & (seen - misses >= min_views)
+        if not final:
+            db = np.zeros(n, np.float32)
+            db[sel] = v.to_bg[qi[sel].astype(np.int64), ui[sel].astype(np.int64)]
+            with np.errstate(invalid="ignore"):
+                away = (z + radius > _NEAR) & ~sees & (z - radius > _NEAR) | (z + radius <= _NEAR)
+            inside &= away | (whole & (z - radius > _NEAR) & (db >= rho + 1.0))
+            whole_seen += whole & (db >= rho + 1.0)
+    keep = (misses <= max_misses) & (seen - misses >= min_views)
+    return keep, keep & inside & (whole_seen >= min_views) & (misses == 0)
 
 
 def carve(views: list[_View], volume: tuple[np.ndarray, np.ndarray], voxel: float,
@@ -204,22 +229,26 @@ def carve(views: list[_View], volume: tuple[np.ndarray, np.ndarray], voxel: floa
     n0 = np.maximum(np.ceil(ext / size0).astype(np.int64), 1)
     dims = n0 * 2 ** levels
     idx = np.stack(np.meshgrid(*[np.arange(k) for k in n0], indexing="ij"), -1).reshape(-1, 3)
+    whole = np.zeros(len(idx), bool)  # inside every silhouette: kept, and its children too, untested
     per_level = []
     for level in range(levels + 1):
         size = voxel * 2 ** (levels - level)
         final = level == levels
         radius = 0.5 * size if final else 0.5 * math.sqrt(3.0) * size
-        keep = np.zeros(len(idx), bool)
-        for s in range(0, len(idx), opts.chunk):
-            centres = lo + (idx[s : s + opts.chunk] + 0.5) * size
-            ok = _test(views, centres, radius, min_views, final, opts.max_misses)
-            if final:
-                ok &= np.all(centres <= hi, axis=1)
-            keep[s : s + opts.chunk] = ok
-        idx = idx[keep]
+        keep = whole.copy()
+        todo = np.flatnonzero(~whole)
+        for s in range(0, len(todo), opts.chunk):
+            part = todo[s : s + opts.chunk]
+            ok, ins = _test(views, lo + (idx[part] + 0.5) * size, radius, min_views, final, opts.max_misses)
+            keep[part] = ok
+            whole[part] = ins
+        if final:
+            keep &= np.all(lo + (idx + 0.5) * size <= hi, axis=1)
+        idx, whole = idx[keep], whole[keep]
         per_level.append(len(idx))
         if not final:
             idx = (idx[:, None, :] * 2 + _CHILDREN[None]).reshape(-1, 3)
+            whole = np.repeat(whole, len(_CHILDREN))
     return idx, lo, dims, per_level
 
 
@@ -236,7 +265,7 @@ def _visibility(views: list[_View], xyz: np.ndarray, voxel: float, chunk: int) -
     vis = np.zeros((len(xyz), len(views)), bool)
     for j, v in enumerate(views):
         c = v.cam
-        uv, z = c.project(xyz)
+        uv, z = _project(c, xyz)
         with np.errstate(invalid="ignore"):
             ok = (z > _NEAR) & (uv[:, 0] >= -0.5) & (uv[:, 0] < c.width - 0.5) & (uv[:, 1] >= -0.5) \
                 & (uv[:, 1] < c.height - 0.5)
@@ -262,7 +291,7 @@ def _colours(views: list[_View], xyz: np.ndarray, vis: np.ndarray,
     samples = np.zeros((n, m, 3), np.float32)
     inside = np.zeros((n, m), bool)
     for j, v in enumerate(views):
-        uv, z = v.cam.project(xyz)
+        uv, z = _project(v.cam, xyz)
         with np.errstate(invalid="ignore"):
             u, q = np.rint(uv[:, 0]), np.rint(uv[:, 1])
             ok = (z > _NEAR) & (u >= 0) & (u < v.cam.width) & (q >= 0) & (q < v.cam.height)
@@ -317,11 +346,11 @@ def visual_hull(images: dict[str, np.ndarray], cameras: dict[str, Camera], masks
     t_loop = time.perf_counter()
     xyz = np.zeros((0, 3))
     bgr = np.zeros((0, 3), np.float32)
+    ts = time.perf_counter()
+    surf = _surface(keys, idx, dims)
+    t_surf += time.perf_counter() - ts
     for it in range(opts.carve_iterations + 1):
-        ts = time.perf_counter()
-        surf = _surface(keys, idx, dims)
         xyz = origin + (idx[surf] + 0.5) * voxel
-        t_surf += time.perf_counter() - ts
         if len(xyz) == 0:
             break
         vis = _visibility(views, xyz, voxel, opts.chunk)
@@ -334,10 +363,17 @@ def visual_hull(images: dict[str, np.ndarray], cameras: dict[str, Camera], masks
             bad = bad[np.argsort(-rms[bad])[:cap]]
         if len(bad) == 0:
             break
+        ts = time.perf_counter()
         drop = np.zeros(len(idx), bool)
         drop[np.flatnonzero(surf)[bad]] = True
-        keys, idx = keys[~drop], idx[~drop]
+        gone = idx[drop]
+        keys, idx, surf = keys[~drop], idx[~drop], surf[~drop]
+        for off in _OFFSETS6:  # carving exposes the occupied neighbours of what it removed
+            q = _keys(gone + off, dims)
+            hit = _member(q, keys)
+            surf[np.searchsorted(keys, q[hit])] = True
         carved.append(len(bad))
+        t_surf += time.perf_counter() - ts
     stats.update(surface=len(xyz), carved=carved, surface_s=t_surf,
                  photo_s=time.perf_counter() - t_loop - t_surf,
                  occupied_after=len(idx))

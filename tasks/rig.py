@@ -17,6 +17,7 @@ Thresholds (degrees), measured on the rigs this project sees (issue 9):
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -144,10 +145,36 @@ def capture_volume(cameras: list[Camera], scene: SceneInfo | None, min_views: in
     return (vlo, vhi), source
 
 
+_CACHE: dict[str, Rig] = {}
+_CACHE_SIZE = 16
+
+
+def _cache_key(cameras: list[Camera], scene: SceneInfo | None, min_views: int) -> str:
+    h = hashlib.sha1()
+    for c in cameras:
+        h.update(c.id.encode())
+        for arr in (c.K, c.R, c.t):
+            h.update(np.asarray(arr, np.float64).tobytes())
+        h.update(f"{c.width}x{c.height}".encode())
+    h.update(repr(None if scene is None else (scene.depth_range, scene.bbox_min, scene.bbox_max)).encode())
+    h.update(str(min_views).encode())
+    return h.hexdigest()
+
+
 def rig_geometry(cameras: list[Camera], scene: SceneInfo | None = None, *, min_views: int = 3) -> Rig:
     """The rig's geometry (`Rig`) from its calibrated cameras (full-size; angles do not depend on r).
     `min_views` (capped at the number of cameras) is how many cameras must see a point of the capture
-    volume. Raises ValueError for fewer than two cameras."""
+    volume. Raises ValueError for fewer than two cameras. Computed once per rig and process (every task of
+    a session asks for the same one)."""
+    key = _cache_key(cameras, scene, min_views)
+    if key not in _CACHE:
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = _rig_geometry(cameras, scene, min_views)
+    return _CACHE[key]
+
+
+def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int) -> Rig:
     if len(cameras) < 2:
         raise ValueError(f"a rig needs two cameras or more, got {[c.id for c in cameras]}")
     min_views = max(1, min(int(min_views), len(cameras)))

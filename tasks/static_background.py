@@ -192,36 +192,38 @@ def refine_silhouette(image: np.ndarray, mask: np.ndarray, *, share: float = SIL
     colour models + graph cut) seeded by the mask. A person who barely moves over the session stays partly
     in the median background, and the difference to it leaves only the parts that moved; the pixels that
     differ are certain foreground, the closed and filled mask probable foreground, a margin of `share` of
-    the image diagonal around it probable background, the rest certain background. Runs on the box around
-    the seeds at most `side` pixels long (the result is brought back to the image's size); seeded, so the
-    same inputs give the same mask. Returns a bool mask of the image's size."""
+    the image diagonal around it probable background, the rest certain background. Everything runs on the
+    box around the seeds brought to at most `side` pixels long (the result is brought back to the image's
+    size); seeded, so the same inputs give the same mask. Returns a bool mask of the image's size."""
     from .hull import fill_silhouette
 
     m = np.asarray(mask, bool)
     if not m.any():
         return m
-    filled = fill_silhouette(m, share)
-    k = max(3, round(share * float(np.hypot(*m.shape))) | 1)
-    region = cv2.dilate(filled.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
-    ys, xs = np.nonzero(region)
-    y0, y1 = max(int(ys.min()) - 2, 0), min(int(ys.max()) + 3, m.shape[0])
-    x0, x1 = max(int(xs.min()) - 2, 0), min(int(xs.max()) + 3, m.shape[1])
-    seeds = np.full((y1 - y0, x1 - x0), cv2.GC_BGD, np.uint8)
-    seeds[region[y0:y1, x0:x1]] = cv2.GC_PR_BGD
-    seeds[filled[y0:y1, x0:x1]] = cv2.GC_PR_FGD
-    seeds[m[y0:y1, x0:x1]] = cv2.GC_FGD
+    margin = max(3, round(share * float(np.hypot(*m.shape))))
+    ys, xs = np.nonzero(m)
+    y0, y1 = max(int(ys.min()) - 2 * margin, 0), min(int(ys.max()) + 2 * margin + 1, m.shape[0])
+    x0, x1 = max(int(xs.min()) - 2 * margin, 0), min(int(xs.max()) + 2 * margin + 1, m.shape[1])
+    box = m[y0:y1, x0:x1].astype(np.uint8)
     img = image[y0:y1, x0:x1]
     img = img if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    scale = min(1.0, side / max(seeds.shape))
+    scale = min(1.0, side / max(box.shape))
     if scale < 1.0:
-        size = (max(1, round(seeds.shape[1] * scale)), max(1, round(seeds.shape[0] * scale)))
+        size = (max(1, round(box.shape[1] * scale)), max(1, round(box.shape[0] * scale)))
         img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-        seeds = cv2.resize(seeds, size, interpolation=cv2.INTER_NEAREST)
-    if not ((seeds == cv2.GC_BGD) | (seeds == cv2.GC_PR_BGD)).any():
-        return filled  # no background inside the box: nothing to model it by
-    cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's RNG
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.grabCut(np.ascontiguousarray(img), seeds, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+        box = (cv2.resize(box * 255, size, interpolation=cv2.INTER_AREA) > 0).astype(np.uint8)
+    k = max(3, round(margin * scale) | 1)
+    small = box > 0
+    filled = fill_silhouette(small, k / float(np.hypot(*small.shape)))
+    region = cv2.dilate(filled.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+    seeds = np.full(small.shape, cv2.GC_BGD, np.uint8)
+    seeds[region] = cv2.GC_PR_BGD
+    seeds[filled] = cv2.GC_PR_FGD
+    seeds[small] = cv2.GC_FGD
+    if (seeds == cv2.GC_BGD).any() or (seeds == cv2.GC_PR_BGD).any():
+        cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's RNG
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        cv2.grabCut(np.ascontiguousarray(img), seeds, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     fg = ((seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)).astype(np.uint8)
     if scale < 1.0:
         fg = cv2.resize(fg, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
