@@ -59,7 +59,9 @@ def stale_temp_dirs(out_dir: str | Path) -> list[Path]:
 
 def clean_stale_temp_dirs(out_dir: str | Path) -> list[Path]:
     """Remove ``stale_temp_dirs(out_dir)``; returns what was removed. Safe only under the output lock:
-    the names carry no writer pid, so a folder cannot tell whether its writer is alive."""
+    the names carry no writer pid, so a folder cannot tell whether its writer is alive. One writer the
+    lock does not cover: a reconstruction of the killed run still running on an outside worker (its
+    client is gone, its result forgotten); its folder removed, it fails on its own and publishes nothing."""
     removed = []
     for p in stale_temp_dirs(out_dir):
         shutil.rmtree(p, ignore_errors=True)
