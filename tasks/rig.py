@@ -10,7 +10,12 @@ Thresholds (degrees), measured on the rigs this project sees (issue 9):
   selection favour small angles; SIFT's own invariance ends near 40 degrees of viewpoint change).
 - HULL_MIN_SPREAD = 120: the cameras' directions seen from the point where the axes meet span at least
   this (two views at least this far apart around the subject): silhouettes from around bound a person
-  (Laurentini's visual hull); an arc spanning 80 degrees leaves the depth along its mean axis unbounded.
+  (Laurentini's visual hull) without stereo's help.
+- FUSED_MIN_SPREAD = 60: an arc of close neighbours that spans at least this gets the hull as well, the
+  stereo points kept inside it. Measured on the rendered walk (5 cameras 20 degrees apart, 80 degrees of
+  spread, 640x360, r = 1, timestamps 0/20/39): foreground F-score against the exact actor geometry 0.80,
+  0.85, 0.61 fused against 0.54, 0.64, 0.49 stereo alone (stereo's masked pairs also match the room behind
+  the person); the whole-scene F-score is the same (0.85-0.88). A narrower arc's hull bounds little.
 - SIFT_MAX_ANGLE = 40: a camera whose nearest neighbour is further than this matches few SIFT features
   (pose2sim: 0-13 triangulated points a task).
 """
@@ -35,6 +40,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "FUSED_MIN_SPREAD",
     "HULL_MIN_SPREAD",
     "METHODS",
     "SIFT_MAX_ANGLE",
@@ -50,6 +56,7 @@ __all__ = [
 METHODS = ("stereo", "hull", "fused")
 STEREO_GOOD_ANGLE = 35.0
 HULL_MIN_SPREAD = 120.0
+FUSED_MIN_SPREAD = 60.0
 SIFT_MAX_ANGLE = 40.0
 _VOLUME_SAMPLES = 40  # per axis, on the grid that finds the region seen by enough cameras
 _NEAR = 0.1  # metres: a sample nearer a camera than this is not seen by it
@@ -199,17 +206,21 @@ def choose_method(rig: Rig, stereo_opts: StereoOptions) -> tuple[str, str]:
     """("stereo" | "hull" | "fused", reason) from the rig's geometry (thresholds in the module's docstring).
     A camera has a usable stereo partner when its nearest neighbour's axis is within both STEREO_GOOD_ANGLE
     and the stereo path's own `max_pair_angle`. Every camera with one: stereo, or fused when the rig also
-    surrounds the subject (spread >= HULL_MIN_SPREAD); otherwise hull on a surround rig; a rig that is
-    neither (two wide views on one side) keeps stereo where it has a pair at all, else hull."""
+    spans FUSED_MIN_SPREAD around the subject (with three cameras or more); otherwise hull on a surround
+    rig (spread >= HULL_MIN_SPREAD); a rig that is neither (two wide views on one side) keeps stereo where
+    it has a pair at all, else hull."""
     limit = min(STEREO_GOOD_ANGLE, float(stereo_opts.max_pair_angle))
     good = [c for c in rig.cameras if rig.neighbour_angle[c] <= limit]
     surround = rig.spread_deg >= HULL_MIN_SPREAD and len(rig.cameras) >= 3
+    wide = rig.spread_deg >= FUSED_MIN_SPREAD and len(rig.cameras) >= 3
     worst = max(rig.neighbour_angle.values())
     numbers = (f"{len(good)}/{len(rig.cameras)} cameras with a neighbour within {limit:g} deg "
                f"(widest neighbour {worst:.1f} deg), spread {rig.spread_deg:.1f} deg "
-               f"(surround from {HULL_MIN_SPREAD:g})")
+               f"(fused from {FUSED_MIN_SPREAD:g}, surround from {HULL_MIN_SPREAD:g})")
     if len(good) == len(rig.cameras):
-        return ("fused", f"arc and surround: {numbers}") if surround else ("stereo", f"arc: {numbers}")
+        if wide:
+            return "fused", f"close neighbours around the subject, stereo inside the hull: {numbers}"
+        return "stereo", f"narrow arc of close neighbours: {numbers}"
     if surround:
         return "hull", f"surround rig, too few close stereo pairs: {numbers}"
     any_pair = any(v <= float(stereo_opts.max_pair_angle) for v in rig.neighbour_angle.values())
