@@ -6,13 +6,16 @@ standard answer on surround rigs, where neighbours are too far apart for stereo 
    sees the cube's whole footprint sees no foreground in it, and unless fewer than `min_views` cameras see
    any of it; kept cubes split in eight. The footprint test is a look-up in the distance transform of the
    inverted mask (distance to the nearest foreground pixel) against the cube's projected radius:
-   conservative at the coarse levels, cheap at every level. At the finest level a voxel is kept when its
-   centre is seen by >= `min_views` cameras and lies inside (within half a voxel of) the silhouette of
-   every camera that sees it.
+   conservative at the coarse levels, cheap at every level. A cube whose footprint lies wholly inside the
+   silhouette of every camera that sees it (distance transform of the mask) keeps all its voxels untested.
+   At the finest level a voxel is kept when its centre is seen by >= `min_views` cameras and lies inside
+   (within half a voxel of) the silhouette of every camera that sees it (`max_misses` > 0 tolerates that
+   many silhouettes that miss it, a robust hull; off by default).
 2. Surface: occupied voxels with an empty 6-neighbour.
 3. Visibility and colour: per camera a z-buffer of the surface voxels (cells one voxel's projection wide);
    a voxel is visible where its depth is within two voxels of its cell's nearest. Its colour is the mean
-   of the visible cameras' pixels.
+   of the visible cameras' pixels; consistency is judged after a per-camera colour gain (exposure, white
+   balance) fitted on the voxels seen twice or more.
 4. Photo-consistency (Kutulakos & Seitz's space carving, bounded): a surface voxel seen by two cameras or
    more whose colours disagree (RMS deviation from their mean above `photo_threshold` grey levels) does
    not lie on the true surface; such voxels are carved, at most `max_carve_share` of the surface per
