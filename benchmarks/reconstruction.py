@@ -58,10 +58,11 @@ STALENESS_AT = (1, 2, 3, 5, 10, 20, 30, 50, 75, 99)
 # takes every value over them: each of the 4 cameras is left out 2-4 times, from the first frame to the last.
 HOLDOUT_TIMESTAMPS = (0, *STALENESS_AT)
 PERSON_TIMESTAMP = 10  # the pose2sim timestamp of the committed picture and the height figure
-# Rendered scenes for the foreground figures and the proxy/F correlation: 5 cameras at 960x540 on the
-# `rendered` part's arc and on a surround rig, 13 frames at 1 fps over the whole course (the walker
-# leaves the static background's median), scored at 3 timestamps x 3 ratios.
-CORR_SCENES = (("walk", "arc"), ("walk", "surround"))
+# Rendered scenes for the foreground figures and the proxy/F correlation, at 960x540: 5 cameras on the
+# `rendered` part's arc, and 4 around the action as pose2sim's (the room fits 4 on its surround circle),
+# 13 frames at 1 fps over the whole course (the walker leaves the static background's median), scored at
+# 3 timestamps x 3 ratios.
+CORR_SCENES = (("walk", "arc", 5), ("walk", "surround", 4))
 CORR_SIZE = (960, 540)
 CORR_TIMESTAMPS = (1, 6, 11)
 CORR_RATIOS = (1.0, 0.6, 0.3)
@@ -226,7 +227,8 @@ def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: t
     }
 
 
-def _render_moving(work: Path, scenario: str, layout: str, width: int, height: int, timestamps: int) -> Path:
+def _render_moving(work: Path, scenario: str, layout: str, width: int, height: int, timestamps: int,
+                   cameras: int = 5) -> Path:
     """A rendered session of `scenario` whose walker leaves the static background (RENDER_FPS)."""
     import inspect
 
@@ -237,9 +239,9 @@ def _render_moving(work: Path, scenario: str, layout: str, width: int, height: i
         kw["layout"] = layout
     elif layout != "arc":
         raise ValueError(f"render_session has no layout parameter: cannot render a {layout!r} rig")
-    folder = work / f"moving-{scenario}-{layout}-{width}x{height}-{timestamps}ts"
-    return render_session(scenario, folder, cameras=5, timestamps=timestamps, width=width, height=height,
-                          fps=RENDER_FPS, **kw)
+    folder = work / f"moving-{scenario}-{layout}{cameras}-{width}x{height}-{timestamps}ts"
+    return render_session(scenario, folder, cameras=cameras, timestamps=timestamps, width=width,
+                          height=height, fps=RENDER_FPS, **kw)
 
 
 def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIMESTAMPS,
@@ -257,10 +259,10 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIM
     rows: list[dict[str, Any]] = []
     stale: list[dict[str, Any]] = []
     scenes_out: dict[str, Any] = {}
-    for scenario, layout in scenes:
-        name = f"{scenario}-{layout}"
+    for scenario, layout, n_cams in scenes:
+        name = f"{scenario}-{layout}{n_cams}"
         try:
-            manifest = _render_moving(work, scenario, layout, *CORR_SIZE, RENDER_TIMESTAMPS)
+            manifest = _render_moving(work, scenario, layout, *CORR_SIZE, RENDER_TIMESTAMPS, n_cams)
         except (TypeError, ValueError) as exc:
             scenes_out[name] = {"status": "skipped", "reason": str(exc)}
             continue
@@ -626,34 +628,40 @@ def main(argv: list[str] | None = None) -> None:
                                          "today": _describe(today), "missing": missing}}
     t0 = time.perf_counter()
     part_s: dict[str, float] = {}
+    old_file = RESULTS / "reconstruction.json"
+    old = json.loads(old_file.read_text()) if args.merge and old_file.is_file() else None
+
+    def publish() -> None:
+        """Write the report as it stands (after every part: a part cut short keeps the ones before it)."""
+        out = {**report, "part_s": part_s, "wall_s": round(time.perf_counter() - t0, 1)}
+        if old is not None:
+            kept = {k: v for k, v in old.items() if k not in out and k not in ("machine", "merged")}
+            loads = {**old.get("load_avg_1min", {}), **out["load_avg_1min"]}
+            out = {**kept, **out, "load_avg_1min": loads, "merged": sorted(kept)}
+        write_report("reconstruction", out)
 
     def timed(name: str, fn: Any, *a: Any) -> Any:
         t = time.perf_counter()
-        res = fn(*a)
+        try:
+            res = fn(*a)
+        except Exception as exc:  # one part's failure is reported; the other parts still run
+            logger.exception("part %s failed", name)
+            res = {"status": "error", "error": f"{type(exc).__name__}: {exc}"}
         part_s[name] = round(time.perf_counter() - t, 1)
         report["load_avg_1min"][f"after_{name}"] = os.getloadavg()[0]
         return res
 
-    if "rendered" not in skip:
-        report["rendered"] = timed("rendered", bench_rendered, work, args.scenario, 1280, 720,
-                                   RATIOS_RENDERED, config)
-    if "rendered_1080p" not in skip:
-        report["rendered_1080p"] = timed("rendered_1080p", bench_1080p, work, args.scenario)
     real_ok = (SHARED_DATA / "pose2sim_single").is_dir()
-    if "real" not in skip:
-        if real_ok:
-            at = tuple(int(v) for v in args.staleness_at.split(",") if v)
-            report["real"] = timed("real", bench_real, work, RATIOS_REAL, at, 0, config)
-        else:
-            report["real"] = {"status": "skipped", "reason": f"{SHARED_DATA / 'pose2sim_single'} is absent"}
+    # Issue 9's figures first; `real` then reuses the r = 1 tasks of `holdout` (same folder, same config).
     if "holdout" not in skip:
-        real = report.setdefault("real", {})
         if not real_ok:
-            real["pose2sim_single"] = {"status": "skipped", "reason": "pose2sim_single is absent"}
+            pose = {"status": "skipped", "reason": "pose2sim_single is absent"}
         elif new is None:
-            real["pose2sim_single"] = {"status": "missing", "reason": missing}
+            pose = {"status": "missing", "reason": missing}
         else:
-            real["pose2sim_single"] = timed("holdout", bench_real_holdout, work, new)
+            pose = timed("holdout", bench_real_holdout, work, new)
+        report.setdefault("real", {})["pose2sim_single"] = pose
+        publish()
     if "proxy" not in skip:
         if new is None:
             report["proxy_vs_fscore_correlation"] = None
@@ -661,23 +669,32 @@ def main(argv: list[str] | None = None) -> None:
         else:
             px = timed("proxy", bench_proxy, work, new)
             report["proxy"] = px
-            report["proxy_vs_fscore_correlation"] = px["proxy_vs_fscore_correlation"]
-            first = next(iter(px["scenes"].values()), {})
-            if "rendered" in report:
-                fg_f = first.get("foreground_fscore_vs_gt_at_r1")
-                report["rendered"]["foreground_fscore_vs_gt_at_r1"] = fg_f
-                report["rendered"]["foreground_scene"] = next(iter(px["scenes"]), None)
-                report["rendered"]["target_foreground_fscore"] = 0.9
+            report["proxy_vs_fscore_correlation"] = px.get("proxy_vs_fscore_correlation")
+        publish()
     if "time" not in skip:
         report["time_r05"] = timed("time", bench_time_r05, work, new, today)
-    report["part_s"] = part_s
-    report["wall_s"] = round(time.perf_counter() - t0, 1)
-    old = RESULTS / "reconstruction.json"
-    if args.merge and old.is_file():
-        kept = {k: v for k, v in json.loads(old.read_text()).items() if k not in report and k != "machine"}
-        loads = {**json.loads(old.read_text()).get("load_avg_1min", {}), **report["load_avg_1min"]}
-        report = {**kept, **report, "load_avg_1min": loads, "merged": sorted(kept)}
-    write_report("reconstruction", report)
+        publish()
+    if "real" not in skip:
+        if real_ok:
+            at = tuple(int(v) for v in args.staleness_at.split(",") if v)
+            real = timed("real", bench_real, work, RATIOS_REAL, at, 0, config)
+        else:
+            real = {"status": "skipped", "reason": f"{SHARED_DATA / 'pose2sim_single'} is absent"}
+        report["real"] = {**real, **({"pose2sim_single": report["real"]["pose2sim_single"]}
+                                     if "pose2sim_single" in report.get("real", {}) else {})}
+        publish()
+    if "rendered" not in skip:
+        report["rendered"] = timed("rendered", bench_rendered, work, args.scenario, 1280, 720,
+                                   RATIOS_RENDERED, config)
+        px = report.get("proxy") or {}
+        scene = next(iter(px.get("scenes", {})), None)
+        report["rendered"].update(
+            foreground_fscore_vs_gt_at_r1=px["scenes"][scene].get("foreground_fscore_vs_gt_at_r1") if scene
+            else None, foreground_scene=scene, target_foreground_fscore=0.9)
+        publish()
+    if "rendered_1080p" not in skip:
+        report["rendered_1080p"] = timed("rendered_1080p", bench_1080p, work, args.scenario)
+        publish()
 
 
 def _describe(config: Any) -> dict[str, Any]:
