@@ -41,7 +41,8 @@ def walk(tmp_path_factory) -> Path:
 
 def temple_session(src: Path, dst: Path, views: list[int]) -> CaptureSession:
     """A session of the temple photos with the published K [R t] (templeSR_par.txt) inline. Each camera is
-    one view: its frame folder holds a link to the one photo (nothing is copied)."""
+    one view: its frame folder holds a copy of the one photo (a link that leaves the session folder is an
+    error, `tasks.validate`)."""
     lines = [ln.split() for ln in (src / "templeSR_par.txt").read_text().splitlines()[1:] if ln.strip()]
     dst.mkdir(parents=True, exist_ok=True)
     text = ['name = "temple"', "timestamps = 1", ""]
@@ -50,7 +51,7 @@ def temple_session(src: Path, dst: Path, views: list[int]) -> CaptureSession:
         K, R, t = vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3), vals[18:]
         folder = dst / f"cam{i:02d}"
         folder.mkdir(exist_ok=True)
-        (folder / name).symlink_to(src / name)
+        shutil.copy(src / name, folder / name)
         text += ["[[cameras]]", f'id = "cam{i:02d}"', f'source = "cam{i:02d}"', f"K = {K.tolist()}",
                  f"R = {R.tolist()}", f"t = {t.tolist()}", "width = 640", "height = 480", ""]
     lo, hi = TEMPLE_BBOX
