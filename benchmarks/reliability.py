@@ -14,7 +14,9 @@ nanny-supervised process) and a rendered `walk` scene, each session is one `edge
 Writes ``benchmarks/results/reliability.json``: ``sessions_completed``, ``tasks_lost`` (selected tasks
 without an ok cloud), ``finished_tasks_recomputed_on_resume``, ``reports_valid``, ``worker_deaths``, per
 case details, and when and on what it ran. ``EDGERECON_RELIABILITY_N`` sets N (default 3: the whole
-benchmark then takes about 10-15 minutes on 2 shared cores; the issue asks for 10);
+benchmark took 681 s on 2 cores shared with other jobs, load ~10; the issue asks for 10, 943 s there, but
+in that run the 8th restarted server-1 worker died a second after it registered and its nanny did not
+restart it, so the later sessions failed at start with the flow's TimeoutError naming the missing tag);
 ``EDGERECON_RELIABILITY_CASES`` (comma-separated: recon, dd, resume, prefect) runs only some cases and
 then writes ``reliability-partial.json`` instead.
 """
