@@ -290,13 +290,20 @@ def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
 
 
 def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, str | None]) -> Any:
-    """Score window ``epoch`` on the DD worker (a Dask future of ``timed_call``), or None without
-    references. The flow collects it while the servers reconstruct the next window (``collect_score``)."""
-    if st.tau is None:
+    """Score window ``epoch`` on the DD worker (a Dask future of ``timed_call``, with the call for a
+    fallback), or None when the run observes no quality. The signal is the run's (``flows.quality_signal``):
+    F-scores against references, or held-out views. The flow collects it while the servers reconstruct
+    the next window (``collect_score``)."""
+    plain = {int(k): v for k, v in clouds.items()}
+    if st.quality_signal == "proxy":
+        fn, args = work.score_window_proxy, (st.session_path, window, plain, st.previous_cloud, st.out_dir,
+                                             st.preset)
+    elif st.tau is not None:
+        fn, args = work.score_window, (st.session_path, window, plain, float(st.tau), st.previous_cloud,
+                                       st.reference_dir)
+    else:
         return None
-    args = (st.session_path, window, {int(k): v for k, v in clouds.items()}, float(st.tau),
-            st.previous_cloud, st.reference_dir)
-    return dispatch.submit_dd(st.client, work.score_window, *args), args
+    return dispatch.submit_dd(st.client, fn, *args), args, fn
 
 
 def collect_score(run_key: str) -> None:
@@ -339,7 +346,19 @@ def collect_score(run_key: str) -> None:
                           row.get("predicted_quality") or float("nan"))
 
 
-def _score_result(st: RunState, fut: Any, args: tuple) -> dict[str, Any]:
+def _unreadable_records(sel: dict[str, Any], r: float) -> list[dict[str, Any]]:
+    """Failed task records for the window's tasks whose frames the DD could not read (``Selection.
+    unreadable``): the report counts them as failed, naming the camera and file, not as skipped."""
+    out = []
+    for ts, v in sorted((int(k), v) for k, v in (sel.get("unreadable") or {}).items()):
+        out.append({"timestamp": ts, "r": r, "status": "failed", "cloud": None, "reused": False,
+                    "reason": (f"unreadable frame: camera {v.get('camera')}, {v.get('file')}: "
+                               f"{v.get('reason')}"),
+                    "stages": {}, "points": 0, "details": {"unreadable": v}})
+    return out
+
+
+def _score_result(st: RunState, fut: Any, args: tuple, fn: Any = work.score_window) -> dict[str, Any]:
     try:
         return dict(dispatch.dd_result(st.client, fut, timeout_s=st.task_timeout_s,
                                        replacement_wait_s=st.dd_replacement_wait_s, log=_log(),
@@ -348,7 +367,7 @@ def _score_result(st: RunState, fut: Any, args: tuple) -> dict[str, Any]:
         if not st.dd_local_fallback:
             raise
         _log().warning("%s; scoring in the flow process (dd_local_fallback)", exc)
-        return dispatch.timed_call(work.score_window, *args)
+        return dispatch.timed_call(fn, *args)
 
 
 def publish_observed(run_key: str) -> None:
@@ -427,7 +446,7 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     recon = rec_f.result()
     recon_collected = time.time()
     st.selection = dd_next.result() if dd_next is not None else None
-    records = recon["records"]
+    records = recon["records"] + _unreadable_records(sel, float(plan["r"]))
     clouds = {int(q["timestamp"]): (q["cloud"] if q["status"] == "ok" else None) for q in records}
     score_fut = submit_score(st, epoch, window, clouds)
     oks = [q for q in records if q["status"] == "ok"]

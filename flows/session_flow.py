@@ -16,12 +16,20 @@ from typing import Annotated, Any, Literal
 
 from edgerecon.cluster import dispatch
 from edgerecon.cluster.inventory import Inventory, load_inventory
+from edgerecon.cluster.security import check_flow_parameters
 from edgerecon.flows import lock as output_lock
 from edgerecon.flows import state as run_state
 from edgerecon.flows import work
 from edgerecon.flows.artifacts import convergence_plot, session_summary
 from edgerecon.flows.control import make_controller
 from edgerecon.flows.epoch import collect_score, plan_stage, publish_observed, run_epoch
+from edgerecon.flows.quality_signal import (
+    QualitySignal,
+    record_proxy,
+    resolve_signal,
+    staleness,
+    task_scorer,
+)
 from edgerecon.flows.state import RunState, progress
 from edgerecon.tasks.atomic import write_json_atomic
 from prefect import flow, get_run_logger
@@ -90,6 +98,7 @@ def session_flow(
     references: str | None = None,
     dd_replacement_wait_s: Annotated[float, Field(ge=0)] = 120.0,
     dd_local_fallback: bool = False,
+    quality_signal: QualitySignal = "auto",
 ) -> dict[str, Any]:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
@@ -98,6 +107,8 @@ def session_flow(
     servers' O_k(r) and P_k(x) on the real workers (Sec. 4.3; cached per box, inventory and config).
     ``dd_replacement_wait_s``: how long the run waits for a replacement when the DD worker is lost, before
     it fails (``dispatch.DDWorkerLost``) or, with ``dd_local_fallback``, runs the DD in this process.
+    ``quality_signal``: what the controller observes (``flows.quality_signal``): F-scores against the
+    references, or the held-out-view proxy ("auto": the references when there are any, else the proxy).
 
     One run at a time per ``out`` (``flows.lock``: a second is refused naming the holder); a dead
     holder's run is marked CRASHED in Prefect and its half-built task folders removed. Every task an
@@ -108,7 +119,9 @@ def session_flow(
     log = get_run_logger()
     sess = CaptureSession.open(session)
     inv = load_inventory(inventory)
-    out_dir = Path(out).resolve()
+    # A caller of the Prefect API chooses these: tls:// or loopback schedulers only, `out` inside the
+    # operator's EDGERECON_OUT_ROOT when set (cluster.security).
+    out_dir = check_flow_parameters(scheduler=scheduler, out=out, tls=inv.tls is not None)
     out_dir.mkdir(parents=True, exist_ok=True)
     with output_lock.open_output(out_dir, sess.name, log) as out_lock:
         finished = resume_lookup(out_dir, preset, backend)
@@ -117,11 +130,15 @@ def session_flow(
                      out_dir, len(finished))
         ref_dir = resolve_references(sess, out_dir, references, preset=preset, backend=backend)
         has_ref = ref_dir is not None or (sess.reference is not None)
-        tau = default_tau(sess) if has_ref else None
-        if tau is None:
-            log.warning("session %s has no reference clouds: the run reports no observed quality and the "
-                        "controller plans on its expected quality (run `edgerecon gold` to give it "
-                        "references)", sess.name)
+        signal = resolve_signal(quality_signal, has_ref)
+        tau = default_tau(sess) if signal == "reference" else None
+        if signal == "proxy" and not has_ref:
+            log.warning("session %s has no reference clouds: the controller observes the held-out-view "
+                        "score (leave one camera out) and reads A on its scale (run `edgerecon gold` to "
+                        "give it references)", sess.name)
+        elif signal == "none":
+            log.warning("quality_signal='none': the run reports no observed quality and the controller "
+                        "plans on its expected quality")
         timestamps = list(sess.timestamps)
         t_cluster = time.perf_counter()
         with cluster_client(inv, scheduler, _api_url()) as client:
@@ -139,9 +156,9 @@ def session_flow(
             b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps,
                                                    replacement_wait_s=dd_replacement_wait_s)
             f, quality_profile = None, None
-            if profile_quality and tau is not None and strategy != "traditional":
+            if profile_quality and signal != "none" and strategy != "traditional":
                 f, quality_profile = profile_quality_curve(
-                    client, inv, session_path, sess, out_dir, tau, ref_dir,
+                    client, inv, session_path, sess, out_dir, tau, ref_dir, signal=signal,
                     preset=preset, backend=backend, timeout_s=task_timeout_s)
                 log.info("F(r) profile on task %s: ratios %s, F %s", quality_profile["timestamp"],
                          quality_profile["ratios"], [round(v, 3) for v in quality_profile["fscores"]])
@@ -163,7 +180,7 @@ def session_flow(
                           task_timeout_s=task_timeout_s,
                           reference_dir=None if ref_dir is None else str(ref_dir),
                           finished=finished, dd_replacement_wait_s=dd_replacement_wait_s,
-                          dd_local_fallback=dd_local_fallback, api_url=_api_url())
+                          dd_local_fallback=dd_local_fallback, api_url=_api_url(), quality_signal=signal)
             extra: dict[str, Any] = {"dd_tasks_per_s": b, "quality_profile": quality_profile,
                                      "server_profile": server_profile, "profiling_s": profiling_s,
                                      "quality_reachable": reach is None, "quality_reach_note": reach,
@@ -322,8 +339,9 @@ def warm_backgrounds(client: Any, inv: Inventory, session_path: str, sess: Any, 
     return [r for r, f in zip(BACKGROUND_LADDER, futs, strict=True) if f.status == "finished"]
 
 
-def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float, ref_dir: Path | None,
-                        ratios: tuple[float, ...] = QUALITY_PROFILE_RATIOS) -> tuple[str, dict[str, Any]]:
+def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float | None, ref_dir: Path | None,
+                        ratios: tuple[float, ...] = QUALITY_PROFILE_RATIOS, signal: str = "reference"
+                        ) -> tuple[str, dict[str, Any]]:
     """What an F(r) profile depends on (the scene's content, the reconstruction configuration, the
     references and tau, the ratios): its cache key and the fields it hashes."""
     import hashlib
@@ -332,9 +350,12 @@ def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float,
     from edgerecon.tasks.reconstruct import preset_config, session_fingerprint
 
     fields = {"version": 2, "session": session_fingerprint(sess)["digest"],
-              "config": preset_config(preset).key(), "backend": backend, "tau": round(float(tau), 9),
+              "config": preset_config(preset).key(), "backend": backend,
+              "tau": None if tau is None else round(float(tau), 9),
               "references": "session" if ref_dir is None else str(Path(ref_dir).resolve()),
               "ratios": [float(r) for r in ratios], "timestamp": int(sess.timestamps[0])}
+    if signal != "reference":  # the held-out-view profile (older cache entries keep their key)
+        fields["signal"] = signal
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16], fields
 
 
@@ -347,24 +368,27 @@ def quality_cache_dir() -> Path:
 
 
 def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: Any, out_dir: Path,
-                          tau: float, ref_dir: Path | None = None, *, preset: str | None, backend: str,
-                          timeout_s: float, cache_dir: Path | None = None
+                          tau: float | None, ref_dir: Path | None = None, *, preset: str | None,
+                          backend: str, timeout_s: float, cache_dir: Path | None = None,
+                          signal: str = "reference"
                           ) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
     """F(r) of this scene and this pipeline, fitted once per scene as the paper fits it on one task
     (Sec. 4.2, Fig. 8; Remark 1: shaped once per use case): the session's first task reconstructed at a
     few ratios on the servers (round robin, pinned by their resource tags) and scored against its
     reference. The controller's prior F(r) describes openMVS on the authors' Walk, not this scene. The
     result is cached per scene, configuration, references and tau (``quality_profile_key``), so later
-    sessions on the same capture reuse it (``cached: true``, ``profiling_s`` 0). Returns (the weights
-    (a, b, c), or None when too few ratios reconstructed or the fit failed, and a record for the report)."""
+    sessions on the same capture reuse it (``cached: true``, ``profiling_s`` 0). With ``signal="proxy"``
+    (no references) each ratio is scored by its held-out view instead (``flows.quality_signal``), so the
+    controller's F(r) is on the scale of the quality it observes. Returns (the weights (a, b, c), or None
+    when too few ratios reconstructed or the fit failed, and a record for the report)."""
     import json
 
     from distributed import wait
     from edgerecon.cluster.tags import server_tag
     from edgerecon.models.curves import fit_quality_vs_ratio
-    from edgerecon.tasks.quality import fscore, reference_cloud
 
-    key, fields = quality_profile_key(sess, preset, backend, tau, ref_dir)
+    score_task = task_scorer(signal, sess, tau, ref_dir)
+    key, fields = quality_profile_key(sess, preset, backend, tau, ref_dir, signal=signal)
     cache = (cache_dir or quality_cache_dir()) / f"{key}.json"
     try:
         hit = json.loads(cache.read_text())
@@ -383,12 +407,14 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
     done, _ = wait(futs, timeout=timeout_s)
     ratios, scores = [], []
     for r, fut in zip(QUALITY_PROFILE_RATIOS, futs, strict=True):
-        if fut in done and fut.status == "finished" and (rec := fut.result())["status"] == "ok":
+        if fut in done and fut.status == "finished" and (rec := fut.result())["status"] == "ok" \
+                and (score := score_task(ts, rec)) is not None:
             ratios.append(r)
-            scores.append(float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), tau).fscore))
+            scores.append(float(score))
         else:
             fut.cancel()
     record: dict[str, Any] = {"timestamp": ts, "ratios": ratios, "fscores": scores, "f": None,
+                              "signal": signal,
                               "profiling_s": time.perf_counter() - t0, "cached": False, "key_fields": fields,
                               "measured_by": sess.name, "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                                                      time.gmtime())}
@@ -406,7 +432,8 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
     if cloud1 is not None:
         try:
             record["selection_profile"] = profile_selection(client, session_path, sess, cloud1, tau,
-                                                            ref_dir)
+                                                            ref_dir, signal=signal, preset=preset,
+                                                            out_dir=out_dir)
         except Exception as exc:  # the initial S/A profile is an aid: the priors remain without it
             record["selection_profile"] = {"note": f"failed: {type(exc).__name__}: {exc}"}
     try:
@@ -420,26 +447,27 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
 SELECTION_PROFILE_THRESHOLDS = 8
 
 
-def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau: float,
-                      ref_dir: Path | None, d_bounds: tuple[float, float] = (0.005, 0.08)) -> dict[str, Any]:
+def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau: float | None,
+                      ref_dir: Path | None, d_bounds: tuple[float, float] = (0.005, 0.08), *,
+                      signal: str = "reference", preset: str | None = None,
+                      out_dir: Path | None = None) -> dict[str, Any]:
     """The initial profiling of S(d) and A(d) (Sec. 5.2: [d_min, d_max] split into partitions before the
     first epoch), from the scene's first tasks: the DD worker selects the profiling window at each
     threshold (S = selected share); A(d) is the mean quality the window keeps when its skipped tasks are
     represented by the last selected one, relative to reconstructing every task. The staleness of a
     cloud `age` tasks old is measured once, as the first task's cloud (at the profile's largest r) scored
     against the references of the tasks after it; a skipped task of that age is assumed to keep it (the
-    refits of Sec. 5.2 then correct S and A online)."""
+    refits of Sec. 5.2 then correct S and A online). Under ``signal="proxy"`` the staleness is the
+    first task's held-out cloud scored in the held-out views of the tasks after it."""
     import numpy as np
     from edgerecon.models.learning import profiling_plan
-    from edgerecon.tasks.quality import fscore_prepared, prepare, prepare_reference, reference_cloud
 
     ts = list(sess.timestamps)
     n = max(2, min(len(ts), max(10, len(ts) // 4), 50))
     window = ts[:n]
     ds = sorted(d for v in profiling_plan(d_bounds, ["dd"], SELECTION_PROFILE_THRESHOLDS).values() for d in v)
-    src = prepare(cloud, tau)
-    stale = [fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), tau), tau).fscore
-             for t in window]
+    stale = staleness(signal, sess, cloud, window, tau=tau, ref_dir=ref_dir, preset=preset,
+                      out_dir=Path(out_dir) if out_dir is not None else Path(cloud).parents[3])
     base = stale[0] if stale[0] > 0 else 1.0
     futs = [dispatch.submit_dd(client, work.dd_window, session_path, window, float(d), None, None)
             for d in ds]
@@ -510,14 +538,24 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
         "converged_epoch": converged_epoch(ep, A),
         "epoch_time_prediction_median_rel_error": epoch_time_error(ep),
         "solver_wins": _summary(st.controller).get("solver_wins"),
+        # The held-out-view score of every reconstructed task (leave one camera out, tasks.holdout),
+        # whatever the run observes: the quality figure a session without references still has.
+        "holdout_proxy_mean": _mean([p for t in ok if (p := record_proxy(t)) is not None]),
+        "holdout_iou_mean": _mean([h["iou"] for t in ok if isinstance(h := (t.get("details") or {})
+                                                                    .get("holdout"), dict) and "iou" in h]),
     }
     return {"session": st.name, "session_path": st.session_path, "out": st.out_dir, "strategy": st.strategy,
             "A": A, "V": V, "servers": [s.name for s in st.inventory.servers], "tau": st.tau,
+            "quality_signal": getattr(st, "quality_signal", "reference"),
             "flow_run_id": str(flow_run.id) if flow_run.id else None, "complete": complete,
             # True once the Prefect API stopped answering: later epochs ran untracked (the UI lacks them).
             "prefect_tracking_lost": bool(getattr(st, "offline", False)),
             "totals": totals, "controller": _summary(st.controller), "worker_deaths": deaths or [],
             "epochs": ep, "tasks": st.tasks}
+
+
+def _mean(values: list[float]) -> float | None:
+    return sum(values) / len(values) if values else None
 
 
 def _summary(ctl: Any) -> dict[str, Any]:

@@ -54,6 +54,7 @@ class RunState:
     api_url: str | None = None  # the Prefect API checked before each epoch
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
     started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.run_epoch``)
+    quality_signal: str = "reference"  # what the controller observes (``flows.quality_signal``)
 
     @property
     def remaining(self) -> int:

@@ -625,6 +625,20 @@ def _stereo(session: CaptureSession, task: Task, depth_range: tuple[float, float
         raise ReconstructionFailed(task.timestamp, "dense stage failed", error=str(exc)) from exc
 
 
+def _holdout_choice(task: Task, method: str, fg: _Foreground) -> str:
+    """The camera left out: `holdout.holdout_camera`'s turn, or (stereo alone) the next camera in turn
+    whose absence still leaves a matched pair: leaving out the middle camera of a short arc leaves none,
+    and an empty held-out cloud would score the rig, not the reconstruction."""
+    from . import holdout as ho
+
+    ids = sorted(task.cameras)
+    first = ho.holdout_camera(task.timestamp, ids)
+    if method != "stereo" or fg.dense is None:
+        return first
+    order = ids[ids.index(first):] + ids[:ids.index(first)]
+    return next((c for c in order if len(fg.dense.without(c)[0])), first)
+
+
 def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foreground, config: ReconConfig,
              out_dir: Path, tmp: Path) -> dict[str, Any]:
     """Leave one camera out (`holdout.holdout_camera`): the foreground again without it (hull: carved again
@@ -633,7 +647,7 @@ def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foregro
     from . import holdout as ho
     from .stereo import fuse
 
-    cam = ho.holdout_camera(task.timestamp, list(task.cameras))
+    cam = _holdout_choice(task, method, fg)
     try:
         keep = [c for c in task.cameras if c != cam]
         hull = None
@@ -650,8 +664,12 @@ def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foregro
                 inside = hull.contains(sx)
                 sx, sb = sx[inside], sb[inside]
                 xyz, bgr = np.concatenate([xyz, sx]), np.concatenate([bgr, sb])
-            else:
-                xyz, bgr = sx, sb
+            else:  # stereo matched inside dilated masks: drop the margin of room by the N-1 silhouettes
+                from .static_background import foreground_masks
+
+                sil = fg.silhouettes or foreground_masks(session, task, config, out_dir, dilate=False)
+                inside = ho.in_silhouettes(sx, {c: task.cameras[c] for c in keep}, {c: sil[c] for c in keep})
+                xyz, bgr = sx[inside], sb[inside]
             if len(xyz):
                 pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
                 xyz = np.asarray(pcd.points)

@@ -219,3 +219,32 @@ def test_short_session_meets_A_on_a_rendered_scene(env):
                                                                     report["epochs"]])
     assert t["converged_epoch"] is not None and t["converged_epoch"] <= t["epochs"]
     assert report["epochs"][-1]["observed_long_term_quality"] == pytest.approx(t["long_term_quality"])
+
+
+def test_session_without_references_runs_on_the_held_out_view_proxy(env):
+    """A session with no references (as in the field): the controller observes the leave-one-camera-out
+    score instead of running blind, its F(r) profile is measured on the same score, and every
+    reconstructed task reports its held-out view."""
+    import re
+
+    _, address, root = env
+    from edgerecon.flows.session_flow import session_flow
+
+    manifest = render_walk(root)
+    text = manifest.read_text()
+    bare = manifest.with_name("session-noref.toml")
+    bare.write_text(re.sub(r"\[reference\][^\[]*", "", text))
+    out = root / "proxy"
+    state = session_flow(session=str(bare), out=str(out), scheduler=address, window_max=4, max_epochs=3,
+                         profile_servers=False, return_state=True)
+    assert state.is_completed(), state.message
+    report = json.loads((out / "report.json").read_text())
+    assert report["quality_signal"] == "proxy" and report["tau"] is None
+    assert report["quality_profile"]["signal"] == "proxy" and len(report["quality_profile"]["ratios"]) >= 3
+    observed = [e["observed_quality"] for e in report["epochs"]]
+    assert all(q is not None and 0.0 < q <= 1.0 for q in observed), observed
+    assert all(e["Q_after"] is not None for e in report["epochs"])  # the controller observed each epoch
+    ok = [t for t in report["tasks"] if t["status"] == "ok"]
+    assert ok and all(0.0 < t["details"]["holdout"]["proxy"] <= 1.0 for t in ok)
+    assert report["totals"]["holdout_proxy_mean"] is not None
+    assert report["totals"]["long_term_quality"] is not None
