@@ -19,7 +19,9 @@ def register(app: typer.Typer) -> None:
         height: Annotated[int, typer.Option(help="Image height in pixels.")] = 360,
         fps: Annotated[float, typer.Option(help="Frame rate; frame ts shows time ts / fps s.")] = 25.0,
         seed: Annotated[int, typer.Option(help="Seed of the texture and of the motion's variations.")] = 0,
-        spacing: Annotated[float, typer.Option(help="Degrees between neighbouring axes.")] = 20.0,
+        spacing: Annotated[float, typer.Option(help="Degrees between neighbouring axes (arc).")] = 20.0,
+        layout: Annotated[str, typer.Option(help="Rig: 'arc' (cameras in front, SPACING apart) or "
+                                                 "'surround' (evenly around the action centre).")] = "arc",
         gt_voxel: Annotated[
             float | None,
             typer.Option(
@@ -48,6 +50,7 @@ def register(app: typer.Typer) -> None:
                 fps=fps,
                 seed=seed,
                 spacing_deg=spacing,
+                layout=layout,
                 overwrite=overwrite,
                 gt_voxel=gt_voxel,
             )

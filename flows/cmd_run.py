@@ -5,8 +5,10 @@ Heavy imports (prefect, dask, open3d) stay inside the command bodies so `edgerec
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -86,6 +88,33 @@ def default_out(session: Path, kind: str = "run") -> Path:
     return Path("edgerecon-out") / session_name(session) / kind
 
 
+ViewerOpt = Annotated[bool, typer.Option(
+    "--viewer/--no-viewer", help="Show the session live in the browser viewer (rerun, on loopback; "
+                                  "`edgerecon view OUT` serves it again later).")]
+
+
+@contextlib.contextmanager
+def _live_viewer(out: Path, console: Any, enabled: bool) -> Iterator[None]:
+    """The live viewer of OUT for the duration of a run (``cmd_view.start_live_viewer``, loopback, free
+    ports). A viewer that does not start is a warning: the run goes on without it."""
+    if not enabled:
+        yield
+        return
+    from edgerecon.flows.cmd_view import start_live_viewer
+
+    stop = None
+    try:
+        url, stop = start_live_viewer(out, port=0, grpc_port=0, session_starting=True)
+        console.print(f"viewer: {url} (live while this command runs; later: edgerecon view {out})")
+    except Exception as exc:  # the viewer is a window on the run, never a reason to lose it
+        console.print(f"[yellow]viewer not started ({type(exc).__name__}: {exc}); the run goes on[/yellow]")
+    try:
+        yield
+    finally:
+        if stop is not None:
+            stop()
+
+
 def _quiet() -> None:
     """Keep the terminal for the progress bar: HTTP requests and cluster chatter only at WARNING."""
     import logging
@@ -128,6 +157,7 @@ def register(app: typer.Typer) -> None:
         window_max: WindowOpt = DEMO["window_max"],
         inventory: InventoryOptional = None,
         keep_server: Annotated[bool, typer.Option(help="Keep the Prefect server running.")] = False,
+        viewer: ViewerOpt = True,
     ) -> None:
         """Render the demo scene, start the local Prefect server and the embedded heterogeneous cluster,
         run the session flow with STRATEGY and then with COMPARE on the same warm cluster, and print both
@@ -161,7 +191,8 @@ def register(app: typer.Typer) -> None:
                     run_out = out / ("run" if k == 0 else f"run-{strat}")
                     console.print(f"[bold]session flow, strategy {strat}[/bold] -> {run_out}")
                     params = _params(manifest, run_out, strat, A, V, window_max, inventory, address)
-                    outcome = run_direct(params, console)
+                    with _live_viewer(run_out, console, viewer and k == 0):
+                        outcome = run_direct(params, console)
                     print_summary(console, server, outcome.run_id, run_out, outcome.totals,
                                   stopping=not keep_server)
                     rows.append((strat, run_out, outcome.totals))
@@ -190,6 +221,7 @@ def register(app: typer.Typer) -> None:
         deployment: Annotated[str, typer.Option(help="Name of the served deployment.")] = "edgerecon",
         oracle_trace: Annotated[Path | None, typer.Option(help="Trace of this session (`edgerecon trace`) "
                                                            "for the hindsight-oracle comparison.")] = None,
+        viewer: ViewerOpt = True,
     ) -> None:
         """Run the session flow for one capture session: through the served deployment when one is
         ready (`edgerecon serve`), directly otherwise; prints where to look in the UI."""
@@ -220,7 +252,7 @@ def register(app: typer.Typer) -> None:
         params = _params(session, out, strategy, A, V, window_max, inventory, scheduler)
         if oracle_trace:
             params["oracle_trace"] = str(oracle_trace.resolve())
-        with use_server(server):
+        with use_server(server), _live_viewer(out, console, viewer):
             dep = None if direct else served_deployment(deployment)
             if dep is not None:
                 outcome = run_deployed(deployment, params, console)
@@ -230,8 +262,9 @@ def register(app: typer.Typer) -> None:
             print_summary(console, server, outcome.run_id, out, outcome.totals,
                           stopping=server.process is not None)
         if server.process is not None:
-            console.print("stopping the Prefect server this command started (its runs stay recorded)")
-            server.stop()
+            stopped = server.stop()  # only when no other run uses it (prefect_server leases)
+            console.print("stopped the Prefect server this command started (its runs stay recorded)"
+                          if stopped else "left the Prefect server running: another run uses it")
         code = exit_code(outcome)
         if code == 3:
             console.print(f"[yellow]the session completed with {outcome.totals['failed']} failed tasks "
