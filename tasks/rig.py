@@ -11,11 +11,16 @@ Thresholds (degrees), measured on the rigs this project sees (issue 9):
 - HULL_MIN_SPREAD = 120: the cameras' directions seen from the point where the axes meet span at least
   this (two views at least this far apart around the subject): silhouettes from around bound a person
   (Laurentini's visual hull) without stereo's help.
-- FUSED_MIN_SPREAD = 60: an arc of close neighbours that spans at least this gets the hull as well, the
-  stereo points kept inside it. Measured on the rendered walk (5 cameras 20 degrees apart, 80 degrees of
-  spread, 640x360, r = 1, timestamps 0/20/39): foreground F-score against the exact actor geometry 0.80,
-  0.85, 0.61 fused against 0.54, 0.64, 0.49 stereo alone (stereo's masked pairs also match the room behind
-  the person); the whole-scene F-score is the same (0.85-0.88). A narrower arc's hull bounds little.
+- FUSED_MIN_SPREAD = 100: an arc of close neighbours that spans at least this gets the hull as well, the
+  stereo points kept inside it. Below it, stereo alone. Measured on the rendered walk (5 cameras 20 degrees
+  apart, 80 degrees of spread): fused scores the foreground better against the exact actor geometry (r = 1,
+  640x360, timestamps 0/20/39: 0.80, 0.85, 0.61 fused against 0.54, 0.64, 0.49 stereo), but the whole scene
+  worse and slower, because a hull from views 80 degrees around the subject stays fat along their common
+  direction (960x540, timestamps 0/50: F 0.843-0.874 fused against 0.868-0.883 stereo at r = 0.5 and 1,
+  precision 0.85-0.93 against 0.90-0.95; 0.47 s against 0.33 s a task at r = 0.5). The controller's quality
+  is the whole scene's, and the demo's balance against the baseline went from 0.57 to 1.09 with fused on
+  this arc, so an arc this narrow stays stereo; from 100 degrees the hull bounds the person from enough
+  sides to pay.
 - SIFT_MAX_ANGLE = 40: a camera whose nearest neighbour is further than this matches few SIFT features
   (pose2sim: 0-13 triangulated points a task).
 """
@@ -56,7 +61,7 @@ __all__ = [
 METHODS = ("stereo", "hull", "fused")
 STEREO_GOOD_ANGLE = 35.0
 HULL_MIN_SPREAD = 120.0
-FUSED_MIN_SPREAD = 60.0
+FUSED_MIN_SPREAD = 100.0
 SIFT_MAX_ANGLE = 40.0
 _VOLUME_SAMPLES = 40  # per axis, on the grid that finds the region seen by enough cameras
 _NEAR = 0.1  # metres: a sample nearer a camera than this is not seen by it

@@ -107,7 +107,7 @@ def test_the_rendered_arc_chooses_stereo_and_the_surround_the_hull():
 
     opts = RECON_PRESETS["fast"].stereo
     arc = rig_geometry(rig_cameras(5, 320, 180, 20.0), _room())
-    assert choose_method(arc, opts)[0] in ("stereo", "fused")  # 80 degrees of spread: fused
+    assert choose_method(arc, opts)[0] == "stereo"  # 80 degrees of spread: below FUSED_MIN_SPREAD
     narrow = rig_geometry(rig_cameras(5, 320, 180, 10.0), _room())
     assert choose_method(narrow, opts)[0] == "stereo"  # 40 degrees: the hull would bound little
     assert max(arc.neighbour_angle.values()) == pytest.approx(20.0, abs=0.01)
