@@ -38,6 +38,9 @@ from .stereo import StereoOptions
 logger = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "cpu", "cuda")
+# Bump when a rule outside ReconConfig changes what a configuration reconstructs (e.g. `rig`'s method
+# thresholds): every cache keyed by `ReconConfig.key()` is then rebuilt instead of reused stale.
+PIPELINE_VERSION = 2
 FOREGROUND_MODES = ("full", "split")
 METHODS = ("auto", "stereo", "hull", "fused")  # how the foreground is reconstructed (auto: from the rig)
 SILHOUETTES = ("difference", "grabcut")
@@ -100,8 +103,11 @@ class ReconConfig:
             raise ValueError(f"{self.depth_range=} must satisfy 0 < near < far")
 
     def key(self) -> str:
-        """A short hash of every setting: a recorded result is reused only for the same configuration."""
-        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str)
+        """A short hash of every setting and of PIPELINE_VERSION: a recorded result (and every cache keyed
+        by it: backgrounds, F(r) and server profiles, references) is reused only for the same
+        configuration run by the same pipeline rules."""
+        blob = json.dumps({**dataclasses.asdict(self), "pipeline": PIPELINE_VERSION}, sort_keys=True,
+                          default=str)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -667,7 +673,10 @@ def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foregro
             else:  # stereo matched inside dilated masks: drop the margin of room by the N-1 silhouettes
                 from .static_background import foreground_masks
 
-                sil = fg.silhouettes or foreground_masks(session, task, config, out_dir, dilate=False)
+                # The plain difference masks: GrabCut's completed silhouettes cost more than the task
+                # itself at low r, and a margin filter needs no filled holes.
+                sil = fg.silhouettes or foreground_masks(session, task, config, out_dir, dilate=False,
+                                                         silhouette="difference")
                 inside = ho.in_silhouettes(sx, {c: task.cameras[c] for c in keep}, {c: sil[c] for c in keep})
                 xyz, bgr = sx[inside], sb[inside]
             if len(xyz):

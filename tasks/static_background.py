@@ -233,12 +233,14 @@ def refine_silhouette(image: np.ndarray, mask: np.ndarray, *, share: float = SIL
 
 
 def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
-                     out_dir: Path, *, dilate: bool = True) -> dict[str, np.ndarray]:
+                     out_dir: Path, *, dilate: bool = True,
+                     silhouette: str | None = None) -> dict[str, np.ndarray]:
     """Per camera, the pixels whose colour differs from the background by more than
     `config.foreground_threshold` grey levels (in any channel), opened to drop noise and (when `dilate`)
     dilated by `config.foreground_dilate * r` pixels: stereo wants the margin, silhouettes (visual hull,
     held-out-view scores) want the undilated mask, completed by `refine_silhouette` when
-    `config.silhouette == "grabcut"`. Returns bool masks keyed by camera id."""
+    `config.silhouette == "grabcut"` (`silhouette` overrides it for one call). Returns bool masks keyed by
+    camera id."""
     bg = background_frames(session, background_ratio(task.r), config, out_dir)
     k = max(1, round(config.foreground_dilate * task.r))
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
@@ -254,7 +256,7 @@ def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener)
         if dilate:
             masks[cid] = cv2.dilate(m, grow) > 0
-        elif getattr(config, "silhouette", "difference") == "grabcut":
+        elif (silhouette or getattr(config, "silhouette", "difference")) == "grabcut":
             masks[cid] = refine_silhouette(img, m > 0)
         else:
             masks[cid] = m > 0
