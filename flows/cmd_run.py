@@ -116,8 +116,13 @@ def _live_viewer(out: Path, console: Any, enabled: bool) -> Iterator[None]:
 
 
 def _quiet() -> None:
-    """Keep the terminal for the progress bar: HTTP requests and cluster chatter only at WARNING."""
+    """Keep the terminal for the progress bar: HTTP requests and cluster chatter only at WARNING.
+    distributed sets its loggers from its config when first imported (this process and every worker it
+    spawns), so the config says WARNING too and distributed is imported before the levels are set."""
     import logging
+
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+    import distributed  # noqa: F401
 
     for name in ("httpx", "distributed", "prefect.server", "asyncio"):
         logging.getLogger(name).setLevel(logging.WARNING)
