@@ -248,3 +248,29 @@ def test_session_without_references_runs_on_the_held_out_view_proxy(env):
     assert ok and all(0.0 < t["details"]["holdout"]["proxy"] <= 1.0 for t in ok)
     assert report["totals"]["holdout_proxy_mean"] is not None
     assert report["totals"]["long_term_quality"] is not None
+
+
+def test_an_unreadable_frame_is_one_failed_task_and_the_session_completes(env):
+    """One frame that does not decode mid-session (its header intact, its data cut short): the DD records
+    that task as failed, naming the camera and file, and every other task is still processed."""
+    import shutil
+
+    _, address, root = env
+    from edgerecon.flows.session_flow import session_flow
+
+    src = render_walk(root).parent
+    broken = root / "walk-broken"
+    if not broken.exists():
+        shutil.copytree(src, broken)
+    frame = next((broken / "frames" / "cam1").glob("000005.*"))
+    data = frame.read_bytes()
+    frame.write_bytes(data[: max(64, len(data) // 8)])
+    out = root / "broken-out"
+    state = session_flow(session=str(broken / "session.toml"), out=str(out), scheduler=address,
+                         window_max=4, profile_quality=False, profile_servers=False, return_state=True)
+    assert state.is_completed(), state.message
+    report = json.loads((out / "report.json").read_text())
+    failed = [t for t in report["tasks"] if t["status"] != "ok"]
+    assert [t["timestamp"] for t in failed] == [5], failed
+    assert "cam1" in failed[0]["reason"] and frame.name in failed[0]["reason"]
+    assert report["totals"]["failed"] == 1 and report["totals"]["tasks"] == 12
