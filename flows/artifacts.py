@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import json
 import re
 from pathlib import Path
@@ -78,7 +77,8 @@ def convergence_plot(report: dict[str, Any], path: Path) -> Path:
 
 
 def session_summary(report: dict[str, Any], plot: Path | None) -> None:
-    """The session's markdown summary (totals, per-epoch lines, the convergence plot embedded)."""
+    """The session's markdown summary (totals, the quality signal, where the viewer and the convergence
+    plot are)."""
     t = report["totals"]
     lines = [
         f"# {report['session']} — {report['strategy']} (A = {report['A']}, V = {report['V']})",
@@ -100,9 +100,16 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
     else:
         lines += ["", "Hindsight oracle: not computed (it needs a trace of every task's time and quality "
                   "at every r: pass `oracle_trace`, recorded by `edgerecon trace`)."]
-    if plot is not None and plot.exists():
-        b64 = base64.b64encode(plot.read_bytes()).decode()
-        lines += ["", f"Convergence plot (`{plot}`):", "", f"![convergence](data:image/png;base64,{b64})"]
+    signal = report.get("quality_signal")
+    if signal:
+        lines += ["", f"Quality observed by the controller: {signal}"
+                  + (" (held-out views, leave one camera out; A read on that score)" if signal == "proxy"
+                     else "") + f"; held-out-view score of the reconstructed tasks "
+                  f"{_q(t.get('holdout_proxy_mean'))}."]
+    lines += ["", f"3D viewer: `edgerecon view {report['out']}` (the recording `viewer/session.rrd` beside "
+              "the report; served on loopback)."]
+    if plot is not None and plot.exists():  # a file beside the report: not a base64 copy in the database
+        lines += ["", f"Convergence plot: `{plot}`."]
     create_markdown_artifact(key=f"{slug(report['session'])}-summary", markdown="\n".join(lines),
                              description=f"{report['session']}: session summary")
 

@@ -110,6 +110,9 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
     table = next(a for a in arts if a.key == "walk-epoch-1")
     assert "observed_quality" in str(table.data) and "server_times_s" in str(table.data)
     assert "walk-summary" in keys
+    summary = str(next(a for a in arts if a.key == "walk-summary").data)
+    # the plot stays a file beside the report, and the summary says how to open the 3D viewer
+    assert "base64" not in summary and f"edgerecon view {report['out']}" in summary
 
 
 def test_second_run_reuses_finished_tasks(env, first):
