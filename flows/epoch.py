@@ -198,7 +198,12 @@ def dd_call(st: RunState, fn: Any, *args: Any) -> dict[str, Any]:
     """``fn(*args)`` on the DD worker (``timed_call``'s dict), waiting a bounded time for a replacement
     when the DD worker is lost (``dispatch.dd_result``); in the flow process instead when it stays lost and
     the operator allowed it (``st.dd_local_fallback``)."""
-    fut = dispatch.submit_dd(st.client, fn, *args)
+    return _dd_wait(st, dispatch.submit_dd(st.client, fn, *args), fn, args, "running it")
+
+
+def _dd_wait(st: RunState, fut: Any, fn: Any, args: tuple, doing: str) -> dict[str, Any]:
+    """The result of ``fut`` (``fn(*args)`` submitted to the DD worker), with ``dd_call``'s bounded wait
+    for a replacement and its fallback to the flow process (``doing`` names it in the warning)."""
     try:
         return dict(dispatch.dd_result(st.client, fut, timeout_s=st.task_timeout_s,
                                        replacement_wait_s=st.dd_replacement_wait_s, log=_log(),
@@ -206,7 +211,7 @@ def dd_call(st: RunState, fn: Any, *args: Any) -> dict[str, Any]:
     except dispatch.DDWorkerLost as exc:
         if not st.dd_local_fallback:
             raise
-        _log().warning("%s; running it in the flow process (dd_local_fallback)", exc)
+        _log().warning("%s; %s in the flow process (dd_local_fallback)", exc, doing)
         return dispatch.timed_call(fn, *args)
 
 
@@ -359,15 +364,7 @@ def _unreadable_records(sel: dict[str, Any], r: float) -> list[dict[str, Any]]:
 
 
 def _score_result(st: RunState, fut: Any, args: tuple, fn: Any = work.score_window) -> dict[str, Any]:
-    try:
-        return dict(dispatch.dd_result(st.client, fut, timeout_s=st.task_timeout_s,
-                                       replacement_wait_s=st.dd_replacement_wait_s, log=_log(),
-                                       known=[st.inventory.dd.name]))
-    except dispatch.DDWorkerLost as exc:
-        if not st.dd_local_fallback:
-            raise
-        _log().warning("%s; scoring in the flow process (dd_local_fallback)", exc)
-        return dispatch.timed_call(fn, *args)
+    return _dd_wait(st, fut, fn, args, "scoring")
 
 
 def publish_observed(run_key: str) -> None:
