@@ -59,7 +59,7 @@ PAPER_TABLE3 = {
 
 
 def _workload(pf: dict, seed: int, b: float | None = None):
-    from edgerecon.models.workloads import TestbedWorkload
+    from edgerecon.models.simulation.workloads import TestbedWorkload
 
     return TestbedWorkload(
         pf["w"], pf["j"], pf["f"], pf["servers"], b=pf["b"] if b is None else b, n_tasks=TASKS, seed=seed
@@ -101,7 +101,7 @@ def _row(strategy: str, A: float, V: float, rs: list) -> dict[str, Any]:
 
 def _table(pf: dict, seeds: tuple[int, ...], b: float | None, combos) -> tuple[list, dict, dict, dict, dict]:
     from edgerecon.models.controller import config_for
-    from edgerecon.models.replay import replay
+    from edgerecon.models.simulation.replay import replay
 
     rows, base, orac, trad = [], {}, {}, {}
     keep: dict[tuple, Any] = {}
@@ -177,8 +177,8 @@ def _plots(keep: dict, extra: dict) -> list[str]:
 def _short_sessions(pf: dict) -> dict:
     """|A-hat - A| of Arb.V=3 on 40- and 100-task sessions (seeds 0-3) and the epoch it converged."""
     from edgerecon.models.controller import config_for, converged_epoch
-    from edgerecon.models.replay import replay
-    from edgerecon.models.workloads import TestbedWorkload
+    from edgerecon.models.simulation.replay import replay
+    from edgerecon.models.simulation.workloads import TestbedWorkload
 
     out: dict[str, Any] = {}
     for A in AS:
@@ -212,8 +212,8 @@ def _plain(d: dict) -> dict:
 
 def main() -> None:
     from edgerecon.models.controller import config_for
-    from edgerecon.models.instances import agreement
-    from edgerecon.models.replay import replay
+    from edgerecon.models.simulation.instances import agreement
+    from edgerecon.models.simulation.replay import replay
     from edgerecon.models.testbed import authors_testbed
 
     quick = bool(os.environ.get("QUICK"))
@@ -272,7 +272,7 @@ def main() -> None:
     }
     report = {
         "workload": {
-            "kind": "testbed profile + Walk-like drift (models/workloads.py)",
+            "kind": "testbed profile + Walk-like drift (models/simulation/workloads.py)",
             "tasks": TASKS,
             "seeds": list(seeds),
             "dd_tasks_per_s": pf["b"],

@@ -32,7 +32,7 @@ def load_profile(path: Path | None = None) -> dict[str, Any]:
 
 def build_workload(profile: dict[str, Any], trace: Path | None, tasks: int, seed: int, b: float | None):
     """A TestbedWorkload from the profile, or a TraceWorkload on the profile's servers."""
-    from edgerecon.models.workloads import TestbedWorkload, TraceWorkload, profile_from
+    from edgerecon.models.simulation.workloads import TestbedWorkload, TraceWorkload, profile_from
 
     pf = profile_from(profile)
     speed = pf["b"] if b is None else b
@@ -89,8 +89,8 @@ def register(app: typer.Typer) -> None:
         from dataclasses import asdict
 
         from edgerecon.models.controller import config_for
-        from edgerecon.models.replay import STRATEGIES
-        from edgerecon.models.replay import replay as run_replay
+        from edgerecon.models.simulation.replay import STRATEGIES
+        from edgerecon.models.simulation.replay import replay as run_replay
         from rich.console import Console
         from rich.table import Table
 

@@ -628,8 +628,8 @@ def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[
     and F-score at every r, `edgerecon trace`), simulated on the inventory's server models."""
     from edgerecon.flows.control import server_models
     from edgerecon.models.controller import ControllerConfig
-    from edgerecon.models.oracle import oracle
-    from edgerecon.models.workloads import TraceWorkload
+    from edgerecon.models.simulation.oracle import oracle
+    from edgerecon.models.simulation.workloads import TraceWorkload
     from edgerecon.tasks.trace_format import read_trace
 
     res = oracle(TraceWorkload(read_trace(trace), tuple(server_models(inv))), ControllerConfig(A=A, V=V))

@@ -7,9 +7,9 @@ import json
 
 import pytest
 from edgerecon.models.controller import Controller, ControllerConfig, ControllerOrderError, Observation
-from edgerecon.models.replay import replay
+from edgerecon.models.simulation.replay import replay
+from edgerecon.models.simulation.workloads import TestbedWorkload
 from edgerecon.models.testbed import authors_testbed
-from edgerecon.models.workloads import TestbedWorkload
 
 PF = authors_testbed()
 SERVERS = list(PF["servers"])

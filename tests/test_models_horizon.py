@@ -26,9 +26,9 @@ from edgerecon.models.controller import (
 )
 from edgerecon.models.curves import quality_factor, quality_vs_ratio, selected_share
 from edgerecon.models.optimizer import P3Problem, minmax_z, p3_objective, solve, threshold_for_count
-from edgerecon.models.replay import replay
+from edgerecon.models.simulation.replay import replay
+from edgerecon.models.simulation.workloads import TestbedWorkload, TraceWorkload
 from edgerecon.models.testbed import authors_testbed
-from edgerecon.models.workloads import TestbedWorkload, TraceWorkload
 
 PF = authors_testbed()
 SERVERS = tuple(PF["servers"])

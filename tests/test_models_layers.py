@@ -15,15 +15,27 @@ PACKAGE = "edgerecon.models"
 ALLOWED_EXTERNAL = {"numpy", "scipy", "gekko"}
 
 
+def _package_of(path: Path) -> str:
+    """The package `path` sits in: PACKAGE for models/x.py, PACKAGE.simulation for models/simulation/x.py."""
+    rel = path.parent.relative_to(MODELS) if path.parent.is_relative_to(MODELS) else Path()
+    return ".".join([PACKAGE, *rel.parts])
+
+
+def _module_of(path: Path) -> str:
+    mod = path.relative_to(MODELS).with_suffix("").parts
+    return ".".join([PACKAGE, *(mod[:-1] if mod[-1] == "__init__" else mod)])
+
+
 def _imports(path: Path) -> set[str]:
-    """Absolute module names imported anywhere in `path` (relative imports resolved against PACKAGE)."""
+    """Absolute module names imported anywhere in `path` (relative imports resolved against its package)."""
+    package = _package_of(path)
     out: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = PACKAGE.split(".")[: len(PACKAGE.split(".")) - (node.level - 1)]
+                base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
@@ -34,7 +46,8 @@ def _imports(path: Path) -> set[str]:
 
 
 def _graph() -> dict[str, set[str]]:
-    files = {f"{PACKAGE}.{p.stem}": p for p in MODELS.glob("*.py") if p.stem != "__init__"}
+    # sub-packages included (simulation/); a sub-package's __init__ is a node too, since it re-exports
+    files = {_module_of(p): p for p in MODELS.rglob("*.py") if p.parent != MODELS or p.stem != "__init__"}
     return {m: {i for i in _imports(p) if i in files} for m, p in files.items()}
 
 
@@ -89,5 +102,5 @@ def test_models_import_graph_is_acyclic():
 
 
 def test_models_import_nothing_but_stdlib_numpy_scipy_gekko():
-    bad = {p.name: sorted(_outside(p)) for p in MODELS.glob("*.py") if _outside(p)}
+    bad = {str(p.relative_to(MODELS)): sorted(_outside(p)) for p in MODELS.rglob("*.py") if _outside(p)}
     assert not bad, f"models/ imports outside edgerecon.models and {sorted(ALLOWED_EXTERNAL)} + stdlib: {bad}"

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 from edgerecon.models.curves import selected_share
-from edgerecon.models.instances import agreement, random_p3, random_servers
 from edgerecon.models.optimizer import METHODS, P3Problem, P4Problem, assign_at, batch_times, solve
+from edgerecon.models.simulation.instances import agreement, random_p3, random_servers
 from edgerecon.models.testbed import TESTBED_F as F
 from edgerecon.models.testbed import TESTBED_J as J
 from edgerecon.models.testbed import TESTBED_SERVERS as SERVERS

@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -14,6 +15,21 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 ROOMS = ("flows", "tasks", "cluster", "models")
+
+
+def _sub_packages() -> set[str]:
+    """Every package under the rooms, as installed (`models/simulation` -> `edgerecon.models.simulation`)."""
+    found = set()
+    for room in ROOMS:
+        for init in (REPO / room).rglob("__init__.py"):
+            found.add(".".join(["edgerecon", *init.parent.relative_to(REPO).parts]))
+    return found
+
+
+def test_every_sub_package_is_listed_in_pyproject():
+    # setuptools installs only the packages listed; a sub-package left out is missing from the wheel
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    assert _sub_packages() <= listed, f"not in [tool.setuptools] packages: {sorted(_sub_packages() - listed)}"
 
 
 def _run(
@@ -48,8 +64,8 @@ def test_wheel_installs_and_imports_in_a_clean_venv(tmp_path):
     dist_info = {t for t in top if t.endswith(".dist-info")}
     assert top - dist_info == {"edgerecon"}, sorted(top)
     assert len(dist_info) == 1
-    for room in ROOMS:
-        assert f"edgerecon/{room}/__init__.py" in names
+    for package in _sub_packages():
+        assert f"{package.replace('.', '/')}/__init__.py" in names, package
     assert "edgerecon/tasks/calibration.py" in names
     entry_points = zipfile.ZipFile(wheel).read(f"{dist_info.pop()}/entry_points.txt").decode()
     assert "edgerecon = edgerecon.flows.cli:main" in entry_points

@@ -9,9 +9,9 @@ import pytest
 from edgerecon.flows.cli import app
 from edgerecon.models.controller import ControllerConfig
 from edgerecon.models.curves import smallest_ratio_for_quality
-from edgerecon.models.replay import STRATEGIES, replay
+from edgerecon.models.simulation.replay import STRATEGIES, replay
+from edgerecon.models.simulation.workloads import DDState, TestbedWorkload, TraceWorkload
 from edgerecon.models.testbed import authors_testbed
-from edgerecon.models.workloads import DDState, TestbedWorkload, TraceWorkload
 from edgerecon.tasks.trace_format import FORMAT, read_trace, write_trace
 from typer.testing import CliRunner
 

@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from .curves import ServerModel, Weights, quality_vs_ratio
-from .testbed import profile_from
+from ..curves import ServerModel, Weights, quality_vs_ratio
+from ..testbed import profile_from
 
 __all__ = ["DDState", "TestbedWorkload", "TraceWorkload", "profile_from", "ratio_key"]
 

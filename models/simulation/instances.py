@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .curves import ServerModel
-from .optimizer import P3Problem, solve
-from .testbed import TESTBED_F
+from ..curves import ServerModel
+from ..optimizer import P3Problem, solve
+from ..testbed import TESTBED_F
 
 
 def random_servers(rng: np.random.Generator, K: int) -> tuple[ServerModel, ...]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from .curves import ServerModel
+from ..curves import ServerModel
 from .workloads import DDState
 
 

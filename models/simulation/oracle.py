@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .controller import ControllerConfig
-from .optimizer import minmax_z
+from ..controller import ControllerConfig
+from ..optimizer import minmax_z
 from .replay_types import ReplayResult
 from .workloads import DDState
 

@@ -19,13 +19,13 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-from .controller import Controller, ControllerConfig, Observation
-from .fixed_schedule import FixedSchedule, schedule_ratio
-from .learning import profiling_plan
+from ..controller import Controller, ControllerConfig, Observation
+from ..fixed_schedule import FixedSchedule, schedule_ratio
+from ..learning import profiling_plan
+from ..strategies import CONTROLLED, REPLAY_STRATEGIES
+from ..windows import pipeline_step
 from .oracle import oracle
 from .replay_types import ReplayResult, Workload
-from .strategies import CONTROLLED, REPLAY_STRATEGIES
-from .windows import pipeline_step
 from .workloads import DDState
 
 __all__ = ["STRATEGIES", "ReplayResult", "Workload", "replay"]
