@@ -15,6 +15,7 @@ from typing import Any
 
 from edgerecon.cluster.inventory import Inventory
 from edgerecon.models.strategies import FIXED_SCHEDULES, FLOW_STRATEGIES
+from edgerecon.models.strategies import NOT_PIPELINED as _NOT_PIPELINED
 
 logger = logging.getLogger(__name__)
 
@@ -22,7 +23,7 @@ STRATEGIES = FLOW_STRATEGIES  # the names live in models/strategies.py
 # Strategies that run no difference detector: every task of a window is reconstructed (paper Sec. 6.6).
 NO_DD = frozenset(FIXED_SCHEDULES)
 # Strategies without the pipeline of Fig. 6: the DD of the next window waits for this window's tasks.
-NOT_PIPELINED = frozenset({"sequential", "traditional"})
+NOT_PIPELINED = frozenset(_NOT_PIPELINED)
 
 
 def server_models(inv: Inventory) -> list[Any]:

@@ -606,9 +606,9 @@ def test_run_killed_during_a_live_feed_and_rerun_loses_no_task_and_recomputes_no
 
 
 def _live_controller(total=None):
-    from edgerecon.flows.cmd_control import load_profile
     from edgerecon.models.controller import Controller, ControllerConfig
     from edgerecon.models.simulation.workloads import profile_from
+    from edgerecon.models.testbed import load_profile
 
     servers = list(profile_from(load_profile())["servers"])
     cfg = ControllerConfig(method="exact", A=0.8, dd_tasks_per_s=20.0)

@@ -254,7 +254,7 @@ def _check_viewer(proc: psutil.Process, url: str) -> None:
 def test_live_viewer_listens_on_loopback_with_analytics_off(made, tmp_path, monkeypatch):
     """A running session (epoch 1 reported): the viewer comes up, its follower streams to it and stops
     once the report says complete."""
-    from edgerecon.flows.cmd_view import start_live_viewer
+    from edgerecon.flows.viewer import start_live_viewer
 
     monkeypatch.setenv("FORCE_RERUN_ANALYTICS", "1")  # the viewer process must not inherit it
     out = _copy_out(made, tmp_path, epochs=1, complete=False)
@@ -291,7 +291,7 @@ def test_follow_ignores_an_earlier_runs_report_until_rewritten(made, tmp_path):
 
 
 def test_view_command_serves_the_recording_and_stops_its_viewer(made, tmp_path):
-    from edgerecon.flows.cmd_view import free_port
+    from edgerecon.flows.viewer import free_port
 
     out = _copy_out(made, tmp_path)
     port, grpc = free_port("127.0.0.1"), free_port("127.0.0.1")
@@ -318,11 +318,11 @@ def test_view_command_serves_the_recording_and_stops_its_viewer(made, tmp_path):
 
 
 def test_non_loopback_bind_is_named_in_a_warning(caplog):
-    from edgerecon.flows.cmd_view import check_bind, is_loopback, viewer_url
+    from edgerecon.flows.viewer import check_bind, is_loopback, viewer_url
 
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
-    with caplog.at_level("WARNING", logger="edgerecon.flows.cmd_view"):
+    with caplog.at_level("WARNING", logger="edgerecon.flows.viewer"):
         check_bind("127.0.0.1")
         assert not caplog.records
         check_bind("0.0.0.0")
@@ -360,7 +360,7 @@ def _screenshot_until_drawn(url: str, profile: Path, budget_s: float) -> tuple[b
     import time
 
     websockets = pytest.importorskip("websockets")
-    from edgerecon.flows.cmd_view import free_port
+    from edgerecon.flows.viewer import free_port
 
     dport = free_port("127.0.0.1")
     proc = subprocess.Popen([str(CHROMIUM), *CHROMIUM_FLAGS, f"--remote-debugging-port={dport}",
@@ -416,7 +416,7 @@ def test_viewer_page_draws_the_recording_in_headless_chromium(made, tmp_path):
     draws it: the page is not the dark empty canvas and the 3D view shows the cloud."""
     import cv2
     import numpy as np
-    from edgerecon.flows.cmd_view import start_live_viewer
+    from edgerecon.flows.viewer import start_live_viewer
 
     out = _copy_out(made, tmp_path)
     url, stop = start_live_viewer(out, port=0, grpc_port=0)  # the default budget: the whole tiny cloud

@@ -1,4 +1,5 @@
-"""`edgerecon view OUT`: serve rerun's web viewer for a session's recording on this box.
+"""rerun's web viewer for a session's recording on this box (`edgerecon view OUT`, and the live viewer
+of `run`/`demo`).
 
 The viewer is rerun's own CLI binary (``rerun --serve-web``), started with an explicit ``--bind``
 (rerun's default is 0.0.0.0; ours is loopback) and with its usage analytics off: rerun reads that
@@ -23,10 +24,8 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 from urllib.parse import quote
-
-import typer
 
 log = logging.getLogger(__name__)
 
@@ -58,8 +57,11 @@ def is_loopback(bind: str) -> bool:
 def check_bind(bind: str) -> None:
     """Warn when the viewer is to listen beyond this box (rerun has no authentication)."""
     if not is_loopback(bind):
-        log.warning("the viewer listens on %s: anyone on that network can open the session's recording "
-                    "(loopback, 127.0.0.1, keeps it on this box)", bind)
+        log.warning(
+            "the viewer listens on %s: anyone on that network can open the session's recording "
+            "(loopback, 127.0.0.1, keeps it on this box)",
+            bind,
+        )
 
 
 def rerun_binary() -> Path:
@@ -80,9 +82,17 @@ def analytics_off_env(config_home: Path, base: dict[str, str] | None = None) -> 
     conf.parent.mkdir(parents=True, exist_ok=True)
     data = config_home / "data"
     # every field: rerun replaces a config it cannot parse with a fresh one, analytics on
-    conf.write_text(json.dumps({"analytics_enabled": False, "analytics_id": "edgerecon-offline",
-                                "metadata": {}, "config_file_path": str(conf),
-                                "data_dir_path": str(data / "rerun" / "analytics")}))
+    conf.write_text(
+        json.dumps(
+            {
+                "analytics_enabled": False,
+                "analytics_id": "edgerecon-offline",
+                "metadata": {},
+                "config_file_path": str(conf),
+                "data_dir_path": str(data / "rerun" / "analytics"),
+            }
+        )
+    )
     env = dict(os.environ if base is None else base)
     env.pop("FORCE_RERUN_ANALYTICS", None)
     env.update(XDG_CONFIG_HOME=str(config_home), XDG_DATA_HOME=str(data), TELEMETRY_ENABLED="false")
@@ -113,10 +123,18 @@ def wait_listening(host: str, port: int, timeout_s: float, alive: Callable[[], b
     return False
 
 
-def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = WEB_PORT,
-                      grpc_port: int = GRPC_PORT, follow: bool = True, session_starting: bool = False,
-                      options: Any = None, poll_s: float = 2.0,
-                      startup_timeout_s: float = 60.0) -> tuple[str, Callable[[], None]]:
+def start_live_viewer(
+    out_dir: str | Path,
+    *,
+    bind: str = LOOPBACK,
+    port: int = WEB_PORT,
+    grpc_port: int = GRPC_PORT,
+    follow: bool = True,
+    session_starting: bool = False,
+    options: Any = None,
+    poll_s: float = 2.0,
+    startup_timeout_s: float = 60.0,
+) -> tuple[str, Callable[[], None]]:
     """Serve the web viewer for OUT on ``bind`` (``port`` for the page, ``grpc_port`` for the data; 0
     picks a free one). With ``follow``, a thread logs OUT as it grows (``tasks.recording.follow``,
     which also keeps ``OUT/viewer/session.rrd`` current) and streams it to the viewer until the report
@@ -144,13 +162,29 @@ def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = 
     args = [str(rerun_binary())]
     if not follow:
         args.append(str(build_recording(out, options)))
-    args += ["--serve-web", "--bind", bind, "--web-viewer-port", str(port), "--port", str(grpc_port),
-             "--server-memory-limit", SERVER_MEMORY_LIMIT, "--hide-welcome-screen"]
+    args += [
+        "--serve-web",
+        "--bind",
+        bind,
+        "--web-viewer-port",
+        str(port),
+        "--port",
+        str(grpc_port),
+        "--server-memory-limit",
+        SERVER_MEMORY_LIMIT,
+        "--hide-welcome-screen",
+    ]
     config_home = Path(tempfile.mkdtemp(prefix="edgerecon-rerun-"))
     log_file = viewer_dir / "rerun-viewer.log"
     with open(log_file, "wb") as fh:
-        proc = subprocess.Popen(args, env=analytics_off_env(config_home), stdin=subprocess.DEVNULL,
-                                stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            args,
+            env=analytics_off_env(config_home),
+            stdin=subprocess.DEVNULL,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     local = LOOPBACK if bind in ("0.0.0.0", "::", "") or is_loopback(bind) else bind
     stop_event = threading.Event()
     thread: threading.Thread | None = None
@@ -171,15 +205,24 @@ def start_live_viewer(out_dir: str | Path, *, bind: str = LOOPBACK, port: int = 
     atexit.register(stop)  # a caller that exits without stop() leaves no viewer behind
     if not wait_listening(local, port, startup_timeout_s, lambda: proc.poll() is None):
         stop()
-        raise ViewerError(f"the rerun viewer did not listen on {local}:{port}", returncode=proc.returncode,
-                          log_file=log_file)
+        raise ViewerError(
+            f"the rerun viewer did not listen on {local}:{port}",
+            returncode=proc.returncode,
+            log_file=log_file,
+        )
     if follow:
         grpc_url = f"rerun+http://{local}:{grpc_port}/proxy"
 
         def run() -> None:
             try:
-                follow_out(out, options, grpc_url=grpc_url, poll_s=poll_s, stop=stop_event,
-                           newer_than_ns=started_ns if session_starting else None)
+                follow_out(
+                    out,
+                    options,
+                    grpc_url=grpc_url,
+                    poll_s=poll_s,
+                    stop=stop_event,
+                    newer_than_ns=started_ns if session_starting else None,
+                )
             except Exception:  # the viewer keeps what it has; the session must not notice
                 log.exception("following %s for the viewer failed", out)
 
@@ -194,48 +237,3 @@ def _complete(out: Path) -> bool:
         return bool(json.loads((out / "report.json").read_text()).get("complete"))
     except (OSError, ValueError):
         return False
-
-
-def register(app: typer.Typer) -> None:
-    @app.command()
-    def view(
-        out: Annotated[Path, typer.Argument(help="A run's output folder (holds report.json).")],
-        port: Annotated[int, typer.Option(help="Port of the viewer page (0: a free one).")] = WEB_PORT,
-        grpc_port: Annotated[int, typer.Option(help="Port the page loads the recording from.")] = GRPC_PORT,
-        bind: Annotated[str, typer.Option(
-            help="Address to listen on: loopback by default; 0.0.0.0 (or the truck's address) lets other "
-                 "machines on that network open it.")] = LOOPBACK,
-        follow: Annotated[bool, typer.Option(
-            help="Keep logging what a running session adds until its report says complete.")] = True,
-        max_points: Annotated[int, typer.Option(help="Most points per cloud shown.")] = 200_000,
-        frame_width: Annotated[int, typer.Option(help="Width of the camera images shown (px).")] = 320,
-    ) -> None:
-        """Serve rerun's web viewer for OUT (a finished or running session) on this box and print its
-        URL; the recording is also written to OUT/viewer/session.rrd. Ctrl-C stops it."""
-        import signal
-
-        from edgerecon.tasks.recording import RecordingOptions
-
-        try:
-            options = RecordingOptions(max_points=max_points, frame_width=frame_width)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc)) from exc
-        if not follow and not out.is_dir():
-            raise typer.BadParameter(f"no output folder {out}")
-        if not (out / "report.json").exists():
-            typer.echo(f"note: {out} has no report.json yet; waiting for the session's first epoch", err=True)
-        url, stop = start_live_viewer(out, bind=bind, port=port, grpc_port=grpc_port, follow=follow,
-                                      options=options)
-        def on_term(*_: object) -> None:  # a service manager's stop: the same clean end as Ctrl-C
-            raise KeyboardInterrupt
-
-        signal.signal(signal.SIGTERM, on_term)
-        typer.echo(f"viewer    {url}")
-        typer.echo(f"recording {out / 'viewer' / 'session.rrd'} (open it elsewhere with `rerun session.rrd`)")
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            stop()

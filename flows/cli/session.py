@@ -9,37 +9,41 @@ from typing import Annotated
 
 import typer
 
+app = typer.Typer()
 
-def register(app: typer.Typer) -> None:
-    @app.command()
-    def inspect(
-        session: Annotated[
-            Path, typer.Argument(help="A session.toml, or a folder holding one or a known layout.")
-        ],
-        quick: Annotated[
-            bool, typer.Option("--quick", help="Do not decode every image frame (opening checks only).")
-        ] = False,
-    ) -> None:
-        """Validate SESSION; print cameras (id, size, centre), timestamps, sources, reference, scene.
-        Every image frame is decoded (unless --quick): an unreadable one is listed, exit status 2."""
-        from edgerecon.tasks.errors import EdgereconError
-        from edgerecon.tasks.session import CaptureSession
-        from edgerecon.tasks.validate import check_frames
 
-        try:
-            s = CaptureSession.open(session)
-        except EdgereconError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-        for line in describe(s):
-            typer.echo(line)
-        problems = [] if quick else check_frames(s, limit=50)
-        for problem in problems:
-            typer.echo(f"error: {problem}", err=True)
-        if problems:
-            typer.echo(f"error: {len(problems)}{'+' if len(problems) >= 50 else ''} unreadable or "
-                       "mis-sized frames (the DD of a run skips their tasks: Selection.unreadable)", err=True)
-            raise typer.Exit(2)
+@app.command()
+def inspect(
+    session: Annotated[
+        Path, typer.Argument(help="A session.toml, or a folder holding one or a known layout.")
+    ],
+    quick: Annotated[
+        bool, typer.Option("--quick", help="Do not decode every image frame (opening checks only).")
+    ] = False,
+) -> None:
+    """Validate SESSION; print cameras (id, size, centre), timestamps, sources, reference, scene.
+    Every image frame is decoded (unless --quick): an unreadable one is listed, exit status 2."""
+    from edgerecon.tasks.errors import EdgereconError
+    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.validate import check_frames
+
+    try:
+        s = CaptureSession.open(session)
+    except EdgereconError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    for line in describe(s):
+        typer.echo(line)
+    problems = [] if quick else check_frames(s, limit=50)
+    for problem in problems:
+        typer.echo(f"error: {problem}", err=True)
+    if problems:
+        typer.echo(
+            f"error: {len(problems)}{'+' if len(problems) >= 50 else ''} unreadable or "
+            "mis-sized frames (the DD of a run skips their tasks: Selection.unreadable)",
+            err=True,
+        )
+        raise typer.Exit(2)
 
 
 def describe(s: object) -> list[str]:

@@ -1,16 +1,23 @@
-"""The `edgerecon` command. Each job is a subcommand; each subcommand lives in the module of the
-room that owns it and registers itself here. Heavy imports stay inside the command bodies so that
-`edgerecon --help` is fast."""
+"""The `edgerecon` command, in typer's own layout: one module per command group, each with its own
+`typer.Typer()` and its commands at module level, merged here in the order `edgerecon --help` lists them.
+Every module is imported by name: a missing one is an ImportError, never a command that silently
+disappears. Heavy imports stay inside the command bodies so that `edgerecon --help` is fast.
+
+Library code raises the project's errors (`EdgereconError` and its subclasses, `ValueError`); the
+commands turn bad values into `typer.BadParameter` (usage error, exit 2) and `_Commands` turns a project
+error raised anywhere below a command into `error: <message>` and exit 2.
+"""
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
 
 import typer
 from edgerecon.tasks.errors import EdgereconError
 from typer.core import TyperGroup
+
+from . import cluster, control, dd, export, live, recon, render, run, session, view
 
 
 class _Commands(TyperGroup):
@@ -34,29 +41,10 @@ app = typer.Typer(
     add_completion=False,
 )
 
-# Modules that define `register(app)`. A module that is not there yet is skipped.
-COMMAND_MODULES = (
-    "edgerecon.flows.cmd_session",  # inspect
-    "edgerecon.flows.cmd_render",  # render
-    "edgerecon.flows.cmd_dd",  # dd
-    "edgerecon.flows.cmd_recon",  # reconstruct, gold, trace, profile
-    "edgerecon.flows.cmd_control",  # replay
-    "edgerecon.flows.cmd_run",  # demo, run, serve, cluster
-    "edgerecon.flows.cmd_view",  # view
-    "edgerecon.flows.cmd_export",  # export
-    "edgerecon.flows.cmd_live",  # replay-capture
-)
-
-
-def _register_all() -> None:
-    for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        mod.register(app)
+# The order `edgerecon --help` lists them in; `cluster` (a group of its own) last.
+for _group in (session, render, dd, recon, control, run, view, export, live):
+    app.add_typer(_group.app)
+app.add_typer(cluster.app, name="cluster")
 
 
 @app.callback()
@@ -72,9 +60,6 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at DE
         # distributed narrates every worker start and stop at INFO; the user wants the run's own story.
         for name in ("distributed", "tornado", "httpx", "asyncio"):
             logging.getLogger(name).setLevel(logging.WARNING)
-
-
-_register_all()
 
 
 def main() -> None:
