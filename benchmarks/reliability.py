@@ -128,10 +128,10 @@ def _case(name: str, params: dict[str, Any], api_url: str, root: Path, fault: An
 
 def main() -> None:
     from distributed import Client
+    from edgerecon.cluster import work
     from edgerecon.cluster.dispatch import wait_for_workers
     from edgerecon.cluster.inventory import load_inventory
     from edgerecon.cluster.local import local_cluster
-    from edgerecon.flows import work
     from edgerecon.flows.prefect_server import find_or_start
     from edgerecon.tasks.render import render_session
 

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from dask.utils import parse_bytes
-from edgerecon.tasks.errors import EdgereconError
+from edgerecon.models.errors import EdgereconError
 
 from . import security, tags
 

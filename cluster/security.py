@@ -18,7 +18,7 @@ import logging
 import os
 from pathlib import Path
 
-from edgerecon.tasks.errors import EdgereconError
+from edgerecon.models.errors import EdgereconError
 
 logger = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ monotone=True)``): a few noisy points (tasks of tens of milliseconds on a shared
 O(r) down between the timed ratios, and the controller would see a larger r as cheaper. Where the medians
 already rise, the fit passes through them.
 
-Each time is the worker's own start-to-end of ``dispatch.timed_call`` around ``flows.work.reconstruct`` (the
+Each time is the worker's own start-to-end of ``dispatch.timed_call`` around ``cluster.work.reconstruct`` (the
 call the flow makes), so it includes the emulated slowdown of a slow server (``emulated_delay_s``), which is
 that server's speed, and excludes scheduling. Note that a worker runs at most its thread count of tasks at a
 time whatever its resources say, and P(x) measures exactly that. Each sample is the median of ``repeats``
@@ -57,7 +57,7 @@ from typing import Any
 
 from edgerecon.tasks.atomic import write_text_atomic
 
-from . import tags
+from . import tags, work
 from .dispatch import timed_call
 from .inventory import Inventory, ServerProfile, ServerSpec
 
@@ -82,7 +82,6 @@ def _fresh_timed(session_path: str, timestamp: int, r: float, out_dir: str, back
     """On a worker: remove the outputs of (timestamp, r) under out_dir, then ``timed_call`` the flow's
     ``work.reconstruct`` on it (so it really runs, and the emulated slowdown is slept as in the flow)."""
     global _RUNS
-    from edgerecon.flows import work
     from edgerecon.tasks.reconstruct import task_dir
 
     shutil.rmtree(task_dir(Path(out_dir), timestamp, r), ignore_errors=True)
@@ -351,7 +350,7 @@ def ensure_server_profiles(
     round, with ``emulated_delay_s`` and the observed ``concurrency``), ``h``, ``g``, ``o_norm``,
     ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.profile.choose_x``) and
     ``replaced`` (the inventory's profile that this one replaces)."""
-    from edgerecon.tasks.errors import EdgereconError
+    from edgerecon.models.errors import EdgereconError
     from edgerecon.tasks.profile import fit_profile
     from edgerecon.tasks.reconstruct import RECON_PRESETS, quantise_ratio
     from edgerecon.tasks.session import CaptureSession

@@ -21,9 +21,8 @@ import time
 from dataclasses import asdict, is_dataclass
 from typing import Any
 
-from edgerecon.cluster import dispatch
+from edgerecon.cluster import dispatch, work
 from edgerecon.cluster import plan as cplan
-from edgerecon.flows import work
 from edgerecon.flows.artifacts import epoch_artifacts
 from edgerecon.flows.control import NO_DD, NOT_PIPELINED
 from edgerecon.flows.state import RunState, get_run, progress

@@ -14,12 +14,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from edgerecon.cluster import dispatch
+from edgerecon.cluster import dispatch, work
 from edgerecon.cluster.inventory import Inventory, load_inventory
 from edgerecon.cluster.security import check_flow_parameters
 from edgerecon.flows import lock as output_lock
 from edgerecon.flows import state as run_state
-from edgerecon.flows import work
 from edgerecon.flows.artifacts import (
     convergence_plot,
     fmt_profile,

@@ -69,7 +69,7 @@ def test_real_h264_capture_read_from_many_threads(pose2sim: Path) -> None:
 
 def test_one_video_session_read_from_several_workers_at_once(tmp_path: Path) -> None:
     """Two worker processes with two threads each read the same frames through the workers' cached
-    session (flows.work), as the DD worker and the servers do during a run."""
+    session (cluster.work), as the DD worker and the servers do during a run."""
     import hashlib
 
     from distributed import Client, LocalCluster
@@ -83,7 +83,7 @@ def test_one_video_session_read_from_several_workers_at_once(tmp_path: Path) -> 
     def read(job: tuple[str, int], session_path: str) -> str:
         import hashlib
 
-        from edgerecon.flows.work import _session
+        from edgerecon.cluster.work import _session
 
         return hashlib.sha1(_session(session_path).frame(*job).tobytes()).hexdigest()
 

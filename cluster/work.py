@@ -1,6 +1,10 @@
 """Worker-side callables: thin, picklable wrappers over ``tasks/`` that Dask runs on the edge servers
 and on the DD worker. No Prefect here (it would import on every worker for nothing).
 
+They live in cluster/ (not flows/) because both the flow and the cluster's own profiler
+(``server_profiles``) submit them: the profiler must time the very call the flow makes, and cluster sits
+below flows.
+
 Sessions and difference detectors are cached per worker process, so a DD worker keeps the frames of
 the last reconstructed task across windows instead of decoding them again.
 """
