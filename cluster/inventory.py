@@ -18,6 +18,7 @@ is an ``InventoryError`` naming the file and the field (exit code 2 from the CLI
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import tomllib
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from dask.utils import parse_bytes
+from edgerecon.models.curves import ServerModel
 from edgerecon.models.errors import EdgereconError
 
 from . import security, tags
@@ -53,18 +55,6 @@ class InventoryError(EdgereconError, ValueError):
 
 
 @dataclass(frozen=True)
-class ServerProfile:
-    """O_k(r) = h1 r^2 + h2 r + h3 and P_k(x) = g1 x^2 + g2 x + g3 of one server (paper Eq. 2)."""
-
-    h: tuple[float, float, float]
-    g: tuple[float, float, float]
-    o_norm: float | None
-    x_opt: int
-    x_max: int
-    source: str
-
-
-@dataclass(frozen=True)
 class ServerSpec:
     """One reconstruction server of the inventory."""
 
@@ -75,8 +65,14 @@ class ServerSpec:
     gpu: str
     x_opt: int
     x_max: int
-    profile: ServerProfile
+    profile: ServerModel  # as its profile file (or the profiler) gives it; ``model`` is what plans
     slowdown: float = 1.0
+
+    @property
+    def model(self) -> ServerModel:
+        """The server as the controller plans with it: its profile's h, g, o_norm under the inventory's
+        name, x_opt and x_max (the inventory's x_max is the worker's capacity)."""
+        return dataclasses.replace(self.profile, name=self.name, x_opt=self.x_opt, x_max=self.x_max)
 
     @property
     def tag(self) -> str:
@@ -134,6 +130,10 @@ class Inventory:
     @property
     def server_names(self) -> list[str]:
         return [s.name for s in self.servers]
+
+    def server_models(self) -> tuple[ServerModel, ...]:
+        """One ``ServerModel`` per server, in inventory order (``ServerSpec.model``)."""
+        return tuple(s.model for s in self.servers)
 
     def security(self) -> Any:
         """distributed's ``Security`` for the inventory's TLS files, or None without ``[tls]``."""
@@ -224,8 +224,10 @@ def _read_toml(path: Path, what: str, field: str | None = None) -> dict[str, Any
         raise InventoryError(f"{what} {path} cannot be read as TOML: {exc}", file=path, field=field) from exc
 
 
-def load_profile(path: Path, server: str) -> ServerProfile:
-    """The ``[[servers]]`` entry named ``server`` of the profile TOML at ``path`` (or its only entry)."""
+def load_profile(path: Path, server: str) -> ServerModel:
+    """The ``[[servers]]`` entry named ``server`` of the profile TOML at ``path`` (or its only entry), as
+    a ``ServerModel`` named ``server`` with ``source`` the path. A profile the model refuses (O(1) or
+    o_norm not positive, x_opt > x_max) is an ``InventoryError`` naming the file."""
     data = _read_toml(Path(path), f"profile of server {server!r}")
     entries = data.get("servers", [])
     if not isinstance(entries, list) or not entries:
@@ -240,8 +242,11 @@ def load_profile(path: Path, server: str) -> ServerProfile:
     o_norm = f.d.get("o_norm")
     if o_norm is not None:
         o_norm = f.number("o_norm", 0.0, -math.inf)
-    return ServerProfile(h=f.triple("h"), g=f.triple("g"), o_norm=o_norm, x_opt=f.integer("x_opt", 1, 1),
-                         x_max=f.integer("x_max", 1, 1), source=str(path))
+    h, g, x_opt, x_max = f.triple("h"), f.triple("g"), f.integer("x_opt", 1, 1), f.integer("x_max", 1, 1)
+    try:
+        return ServerModel(name=server, h=h, g=g, x_opt=x_opt, x_max=x_max, o_norm=o_norm, source=str(path))
+    except ValueError as exc:
+        raise InventoryError(f"profile {path}: {exc}", file=path, field=f"servers[{server}]") from exc
 
 
 def _server(s: Any, i: int, base: Path, file: str | None) -> ServerSpec:

@@ -55,11 +55,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from edgerecon.models.curves import ServerModel, triple
 from edgerecon.tasks.atomic import write_text_atomic
+from edgerecon.tasks.profile import fit_profile, profile_toml
 
 from . import tags, work
 from .dispatch import timed_call
-from .inventory import Inventory, ServerProfile, ServerSpec
+from .inventory import Inventory, ServerSpec
 
 logger = logging.getLogger(__name__)
 
@@ -159,15 +161,15 @@ def cache_key(fields: dict[str, Any]) -> str:
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _machine_profile(entry: dict[str, Any]) -> Any:
-    from edgerecon.tasks.profile import MachineProfile
-
+def _server_model(entry: dict[str, Any]) -> ServerModel:
+    """The profile of a measured (or cached) record, with what was timed."""
     s = entry["samples"]
-    return MachineProfile(
-        name=entry["server"], h=tuple(entry["h"]), o_norm=float(entry["o_norm"]), g=tuple(entry["g"]),
-        x_opt=int(entry["x_opt"]), x_max=int(entry["x_max"]), ratios=tuple(entry["ratios"]),
-        times_s=tuple(s["one_task_s"][_k(r)] for r in entry["ratios"]), xs=tuple(entry["xs"]),
-        totals_s=tuple(s["concurrent_s"][str(x)] for x in entry["xs"]), ref_ratio=float(entry["ref_ratio"]),
+    return ServerModel(
+        name=entry["server"], h=triple(entry["h"]), o_norm=float(entry["o_norm"]), g=triple(entry["g"]),
+        x_opt=int(entry["x_opt"]), x_max=int(entry["x_max"]), source=str(entry.get("cache_file", "")),
+        ratios=tuple(entry["ratios"]), times_s=tuple(s["one_task_s"][_k(r)] for r in entry["ratios"]),
+        xs=tuple(entry["xs"]), totals_s=tuple(s["concurrent_s"][str(x)] for x in entry["xs"]),
+        ref_ratio=float(entry["ref_ratio"]),
     )
 
 
@@ -182,8 +184,8 @@ _STORED = ("server", "key", "measured_at", "measured_by_session", "measured_sess
 
 
 def _cache_text(entry: dict[str, Any]) -> str:
-    prof = _machine_profile(entry)
-    head = prof.to_toml(entry["measured_by_session"], machine=_machine_text(entry["machine"]),
+    head = profile_toml(_server_model(entry), entry["measured_by_session"],
+                        machine=_machine_text(entry["machine"]),
                         by="edgerecon.cluster.server_profiles (cached)")
     stored = {k: entry[k] for k in _STORED}
     return head + "\n[cache]\n" + f"key = {json.dumps(entry['key'])}\n" + \
@@ -351,7 +353,6 @@ def ensure_server_profiles(
     ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.profile.choose_x``) and
     ``replaced`` (the inventory's profile that this one replaces)."""
     from edgerecon.models.errors import EdgereconError
-    from edgerecon.tasks.profile import fit_profile
     from edgerecon.tasks.reconstruct import RECON_PRESETS, quantise_ratio
     from edgerecon.tasks.session import CaptureSession
 
@@ -462,9 +463,7 @@ def ensure_server_profiles(
             e["cached"] = False
             servers.append(spec)
             continue
-        prof = ServerProfile(h=tuple(e["h"]), g=tuple(e["g"]), o_norm=float(e["o_norm"]), x_opt=spec.x_opt,
-                             x_max=spec.x_max, source=str(e["cache_file"]))
-        servers.append(dataclasses.replace(spec, profile=prof))
+        servers.append(dataclasses.replace(spec, profile=_server_model(e)))
     record = {
         "profiling_s": time.perf_counter() - t0 if measured_any else 0.0,
         "cache_dir": str(cache),
@@ -482,9 +481,9 @@ def profiles_toml(record: dict[str, Any], session_name: str = "") -> str:
     parts = []
     for e in record["servers"].values():
         if not e.get("error"):
-            parts.append(_machine_profile(e).to_toml(session_name or e["measured_by_session"],
-                                                     machine=_machine_text(e["machine"]),
-                                                     by="edgerecon.cluster.server_profiles"))
+            parts.append(profile_toml(_server_model(e), session_name or e["measured_by_session"],
+                                      machine=_machine_text(e["machine"]),
+                                      by="edgerecon.cluster.server_profiles"))
     return "\n".join(parts)
 
 

@@ -14,6 +14,7 @@ import logging
 from typing import Any
 
 from edgerecon.cluster.inventory import Inventory
+from edgerecon.models.curves import ServerModel
 from edgerecon.models.strategies import FIXED_SCHEDULES, FLOW_STRATEGIES
 from edgerecon.models.strategies import NOT_PIPELINED as _NOT_PIPELINED
 
@@ -26,12 +27,9 @@ NO_DD = frozenset(FIXED_SCHEDULES)
 NOT_PIPELINED = frozenset(_NOT_PIPELINED)
 
 
-def server_models(inv: Inventory) -> list[Any]:
+def server_models(inv: Inventory) -> list[ServerModel]:
     """One ``ServerModel`` per inventory server (its profile's h, g, o_norm; inventory's x_opt, x_max)."""
-    from edgerecon.models.curves import ServerModel
-
-    return [ServerModel(name=s.name, h=s.profile.h, g=s.profile.g, x_opt=s.x_opt, x_max=s.x_max,
-                        o_norm=s.profile.o_norm) for s in inv.servers]
+    return list(inv.server_models())
 
 
 def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window_max: int,

@@ -14,8 +14,9 @@ from __future__ import annotations
 import logging
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import OptimizeWarning, curve_fit
@@ -74,7 +75,14 @@ def smallest_ratio_for_quality(target: float, f: Weights, r_bounds: tuple[float,
 class ServerModel:
     """One reconstruction server: h for O_k(r), g for P_k(x), x_opt/x_max (Section 4.3).
 
-    o_norm replaces O_k(1) in Eq. 2 when given (the authors' testbed constants use it).
+    The one server-profile type, from measurement to model: ``tasks.profile.profile_machine`` and
+    ``cluster.server_profiles`` produce it, the inventory reads it from its profile files
+    (``cluster.inventory.load_profile``) and the controller plans with it.
+
+    o_norm replaces O_k(1) in Eq. 2 when given (the authors' testbed constants use it). ``source`` says
+    where it came from (a profile file, a cache file; "" when built in code). The measurement fields are
+    what a profiling run timed (empty when the profile was read or given): ``times_s[i]`` one task alone
+    at ``ratios[i]``, ``totals_s[j]`` ``xs[j]`` tasks at once at ``ref_ratio``.
     """
 
     name: str
@@ -83,6 +91,12 @@ class ServerModel:
     x_opt: int
     x_max: int
     o_norm: float | None = None
+    source: str = ""
+    ratios: tuple[float, ...] = ()
+    times_s: tuple[float, ...] = ()
+    xs: tuple[int, ...] = ()
+    totals_s: tuple[float, ...] = ()
+    ref_ratio: float | None = None
 
     def __post_init__(self) -> None:
         if self.x_max < 1 or not 0 <= self.x_opt <= self.x_max:
@@ -119,15 +133,23 @@ class ServerModel:
         return np.where(x > 0, c, 0.0)
 
     @classmethod
-    def from_dict(cls, d: dict) -> ServerModel:
+    def from_dict(cls, d: Mapping[str, Any]) -> ServerModel:
+        """From a ``[[servers]]`` table (name, h, g, x_opt, x_max, optional o_norm)."""
         return cls(
             name=str(d["name"]),
-            h=tuple(float(v) for v in d["h"]),  # type: ignore[arg-type]
-            g=tuple(float(v) for v in d["g"]),  # type: ignore[arg-type]
+            h=triple(d["h"]),
+            g=triple(d["g"]),
             x_opt=int(d["x_opt"]),
             x_max=int(d["x_max"]),
             o_norm=None if d.get("o_norm") is None else float(d["o_norm"]),
         )
+
+
+def triple(v: Sequence[float]) -> Weights:
+    """Three coefficients as floats; a ValueError naming the value otherwise."""
+    if len(v) != 3:
+        raise ValueError(f"{v=} but expected three coefficients")
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 @dataclass(frozen=True)

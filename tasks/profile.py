@@ -6,6 +6,7 @@ and the controller; C_k(x, r) = O_k(r) / o_norm * P_k(x), Eq. 2).
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import platform
@@ -13,14 +14,14 @@ import socket
 import tempfile
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from edgerecon.models.curves import ServerModel
 
 from . import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
 from .errors import EdgereconError
@@ -32,51 +33,39 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class MachineProfile:
-    name: str
-    h: tuple[float, float, float]
-    o_norm: float
-    g: tuple[float, float, float]
-    x_opt: int
-    x_max: int
-    ratios: tuple[float, ...]
-    times_s: tuple[float, ...]
-    xs: tuple[int, ...]
-    totals_s: tuple[float, ...]
-    ref_ratio: float
+def profile_toml(prof: ServerModel, session_name: str = "", machine: str | None = None,
+                 by: str = "`edgerecon profile`") -> str:
+    """The `[[servers]]` table of `prof` plus a `[measurements]` table of what was timed (its ratios,
+    times_s, xs, totals_s, ref_ratio). `machine` describes where it was timed (default this one), `by`
+    what timed it. `cluster.inventory.load_profile` reads it back."""
+    where = machine or f"{platform.node()} ({cpu_model()}, {os.cpu_count()} cores)"
+    ref = float(prof.ref_ratio if prof.ref_ratio is not None else 1.0)
 
-    def to_toml(self, session_name: str = "", machine: str | None = None,
-                by: str = "`edgerecon profile`") -> str:
-        """The `[[servers]]` table plus a `[measurements]` table of what was timed. `machine` describes
-        where it was timed (default this one), `by` what timed it."""
-        where = machine or f"{platform.node()} ({cpu_model()}, {os.cpu_count()} cores)"
+    def arr(v: Sequence[float]) -> str:
+        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
 
-        def arr(v: Sequence[float]) -> str:
-            return "[" + ", ".join(repr(float(x)) for x in v) + "]"
-
-        return "\n".join(
-            [
-                f"# Machine profile measured by {by} on {where}, session {session_name!r}.",
-                "# O(r) = h1 r^2 + h2 r + h3 (s, one task alone); P(x) = g1 x^2 + g2 x + g3 (s, x concurrent",
-                f"# tasks at r = {self.ref_ratio:g}, scaled to r = 1 by O(1) / O(r)); o_norm = O(1).",
-                "[[servers]]",
-                f'name = "{self.name}"',
-                f"h = {arr(self.h)}",
-                f"o_norm = {self.o_norm!r}",
-                f"g = {arr(self.g)}",
-                f"x_opt = {self.x_opt}",
-                f"x_max = {self.x_max}",
-                "",
-                f'[measurements."{self.name}"]',
-                f"ratios = {arr(self.ratios)}",
-                f"times_s = {arr(self.times_s)}",
-                f"xs = [{', '.join(str(int(x)) for x in self.xs)}]",
-                f"totals_s = {arr(self.totals_s)}",
-                f"ref_ratio = {self.ref_ratio!r}",
-                "",
-            ]
-        )
+    return "\n".join(
+        [
+            f"# Machine profile measured by {by} on {where}, session {session_name!r}.",
+            "# O(r) = h1 r^2 + h2 r + h3 (s, one task alone); P(x) = g1 x^2 + g2 x + g3 (s, x concurrent",
+            f"# tasks at r = {ref:g}, scaled to r = 1 by O(1) / O(r)); o_norm = O(1).",
+            "[[servers]]",
+            f'name = "{prof.name}"',
+            f"h = {arr(prof.h)}",
+            f"o_norm = {prof.norm!r}",
+            f"g = {arr(prof.g)}",
+            f"x_opt = {prof.x_opt}",
+            f"x_max = {prof.x_max}",
+            "",
+            f'[measurements."{prof.name}"]',
+            f"ratios = {arr(prof.ratios)}",
+            f"times_s = {arr(prof.times_s)}",
+            f"xs = [{', '.join(str(int(x)) for x in prof.xs)}]",
+            f"totals_s = {arr(prof.totals_s)}",
+            f"ref_ratio = {ref!r}",
+            "",
+        ]
+    )
 
 
 def fit_quadratic(x: Sequence[float], y: Sequence[float], *, monotone: bool = False
@@ -145,7 +134,7 @@ def _session(session_path: str) -> Any:
 
 
 def _one_task(session_path: str, timestamp: int, r: float, out_dir: str, config: Any = None) -> float:
-    """Reconstruct one task in a worker process; returns its wall time (s). Raises on failure."""
+    """Reconstruct one task in this process; returns its wall time (s). Raises on failure."""
     from .reconstruct import reconstruct_task
 
     session = _session(session_path)
@@ -154,11 +143,48 @@ def _one_task(session_path: str, timestamp: int, r: float, out_dir: str, config:
     return time.perf_counter() - t0
 
 
-def _warm(session_path: str) -> None:
-    import edgerecon.tasks.reconstruct  # noqa: F401  (imports pycolmap, open3d, cv2 once per worker)
+_BARRIER: Any = None  # per pool process: the pool's start barrier (`_warm_process`)
+
+
+def _warm_process(session_path: str, barrier: Any) -> None:
+    """Initializer of a pool process: import the reconstruction's libraries and open the session once."""
+    global _BARRIER
+    import edgerecon.tasks.reconstruct  # noqa: F401  (imports pycolmap, open3d, cv2 once per process)
 
     _session(session_path)
-    time.sleep(0.3)  # keep this worker busy so that each of the x workers gets one warm-up
+    _BARRIER = barrier
+
+
+def _all_started() -> None:
+    """Return once every process of the pool runs this: then all of them exist and have warmed up."""
+    _BARRIER.wait(timeout=600)
+
+
+def _time_together(session_path: str, run: Callable[[int, float], float], stamps: Sequence[int],
+                   r: float) -> float:
+    """Wall time (s) of one task per timestamp of `stamps`, at once, in a fresh pool of that many
+    processes, each warm (`_warm_process`) before the clock starts. The pool only spawns a process per
+    task while none is idle, so a barrier that every warm-up task waits on is what makes the processes
+    distinct and the timing steady state; no sleep."""
+    x = len(stamps)
+    ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
+    with ProcessPoolExecutor(max_workers=x, mp_context=ctx, initializer=_warm_process,
+                             initargs=(session_path, ctx.Barrier(x))) as pool:
+        for w in [pool.submit(_all_started) for _ in range(x)]:
+            w.result()
+        t0 = time.perf_counter()
+        for f in [pool.submit(run, ts, r) for ts in stamps]:
+            f.result()
+        total = time.perf_counter() - t0
+    logger.info("profile: %d concurrent tasks at r=%g took %.2f s", x, r, total)
+    return total
+
+
+def _time_alone(run: Callable[[int, float], float], timestamp: int, r: float) -> float:
+    run(timestamp, r)  # warm-up, untimed: what a reconstruction caches per session and r is not counted
+    t = run(timestamp, r)
+    logger.info("profile: one task at r=%g took %.2f s", r, t)
+    return t
 
 
 def profile_machine(
@@ -171,7 +197,7 @@ def profile_machine(
     timestamp: int | None = None,
     name: str | None = None,
     config: Any = None,
-) -> MachineProfile:
+) -> ServerModel:
     """Measure this machine on `session` and write the TOML profile to `out`; returns the profile.
 
     Times one task alone at each of `ratios` (>= 3 values) and x tasks at once for each x in `xs`
@@ -180,57 +206,26 @@ def profile_machine(
     first), so the session needs max(xs) of them. `name` is the server name in the profile (default the
     host name); `config` a `ReconConfig` for every run. A task that fails raises ReconstructionFailed:
     a profile needs real runs."""
-    ratios = sorted(float(r) for r in ratios)
-    xs = sorted(int(x) for x in xs)
-    if len(ratios) < 3 or len(xs) < 3 or xs[0] < 1:
+    rs, counts = sorted(float(r) for r in ratios), sorted(int(x) for x in xs)
+    if len(rs) < 3 or len(counts) < 3 or counts[0] < 1:
         raise ValueError(f"{ratios=} {xs=}: need at least 3 ratios and 3 counts x >= 1 to fit quadratics")
-    ref = float(ref_ratio) if ref_ratio is not None else ratios[-1]
+    ref = float(ref_ratio) if ref_ratio is not None else rs[-1]
     ts = session.timestamps[0] if timestamp is None else timestamp
+    stamps = [t for t in session.timestamps if t >= ts][: counts[-1]]  # one work folder per task
+    if len(stamps) < counts[-1]:
+        raise ValueError(f"{xs=} needs {counts[-1]} timestamps from {ts}; the session has {len(stamps)}")
     src = str(session.manifest_path or session.root)
-    times: list[float] = []
-    totals: list[float] = []
-    # Concurrent tasks take distinct timestamps (one work folder) when the session has enough; every
-    # (timestamp, r) is run once untimed first, so that what a reconstruction caches per session and r
-    # (the static background in "split" mode, imports) is not counted as a task's time.
-    pool_ts = [t for t in session.timestamps if t >= ts][: max(xs)]
-    if len(pool_ts) < max(xs):
-        raise ValueError(f"{xs=} needs {max(xs)} timestamps from {ts}; the session has {len(pool_ts)}")
     with tempfile.TemporaryDirectory(prefix="edgerecon-profile-") as tmp:
-        work = f"{tmp}/work"
-        for r in ratios:
-            _one_task(src, ts, r, work, config)  # warm-up, untimed
-            t = _one_task(src, ts, r, work, config)
-            logger.info("profile: one task at r=%g took %.2f s", r, t)
-            times.append(t)
-        for t_i in pool_ts:
-            _one_task(src, t_i, ref, work, config)  # warm-up, untimed
-        ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
-        for x in xs:
-            with ProcessPoolExecutor(max_workers=x, mp_context=ctx) as pool:
-                for w in [pool.submit(_warm, src) for _ in range(x)]:
-                    w.result()
-                t0 = time.perf_counter()
-                futs = [pool.submit(_one_task, src, pool_ts[i], ref, work, config) for i in range(x)]
-                for f in futs:
-                    f.result()
-                totals.append(time.perf_counter() - t0)
-            logger.info("profile: %d concurrent tasks at r=%g took %.2f s", x, ref, totals[-1])
-    h, o_norm, g, (x_opt, x_max) = fit_profile(ratios, times, xs, totals, ref)
-    prof = MachineProfile(
-        name=name or socket.gethostname(),
-        h=h,
-        o_norm=o_norm,
-        g=g,
-        x_opt=x_opt,
-        x_max=x_max,
-        ratios=tuple(ratios),
-        times_s=tuple(times),
-        xs=tuple(xs),
-        totals_s=tuple(totals),
-        ref_ratio=ref,
-    )
+        run = functools.partial(_one_task, src, out_dir=f"{tmp}/work", config=config)
+        times = [_time_alone(run, ts, r) for r in rs]
+        for t_i in stamps:
+            run(t_i, ref)  # warm-up, untimed: each task's (timestamp, r) outputs exist once
+        totals = [_time_together(src, run, stamps[:x], ref) for x in counts]
+    h, o_norm, g, (x_opt, x_max) = fit_profile(rs, times, counts, totals, ref)
+    prof = ServerModel(name=name or socket.gethostname(), h=h, g=g, x_opt=x_opt, x_max=x_max, o_norm=o_norm,
+                       source=str(out), ratios=tuple(rs), times_s=tuple(times), xs=tuple(counts),
+                       totals_s=tuple(totals), ref_ratio=ref)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(prof.to_toml(session.name))
+    out.write_text(profile_toml(prof, session.name))
     return prof
-

@@ -52,6 +52,27 @@ def test_default_inventory_is_two_heterogeneous_servers_and_a_dd_worker():
     assert s1.profile.h and s1.profile.o_norm and s2.profile.g
 
 
+def test_a_server_profile_is_one_type_from_its_file_to_the_controller(tmp_path: Path):
+    from edgerecon.cluster.inventory import InventoryError, load_profile
+    from edgerecon.models.curves import ServerModel
+
+    inv = load_inventory()
+    models = inv.server_models()
+    assert all(type(s.profile) is ServerModel for s in inv.servers)
+    assert [m.name for m in models] == inv.server_names
+    for spec, m in zip(inv.servers, models, strict=True):
+        assert (m.h, m.g, m.o_norm) == (spec.profile.h, spec.profile.g, spec.profile.o_norm)
+        assert (m.x_opt, m.x_max) == (spec.x_opt, spec.x_max)  # the inventory's, not the profile file's
+        assert spec.profile.source.endswith("default_profiles.toml")
+    assert models[0].o_norm == 10.324 and models[1].h[2] == -0.007844731472244959  # the file's values
+    bad = tmp_path / "p.toml"
+    bad.write_text('[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\no_norm = -2.0\n'
+                   'x_opt = 1\nx_max = 2\n')
+    with pytest.raises(InventoryError, match=r"o_norm=-2\.0") as err:
+        load_profile(bad, "a")
+    assert err.value.file == str(bad)
+
+
 def test_inventory_errors_name_the_bad_value(tmp_path: Path):
     prof = tmp_path / "p.toml"
     prof.write_text('[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\n'
