@@ -18,7 +18,9 @@ view score on (`ReconConfig.holdout`):
 - `rendered.foreground_fscore_vs_gt_at_r1`: the foreground cloud (actors only) against `gt_actors`, on a
   moving rendered scene (the walker must leave the static background's median);
 - `proxy_vs_fscore_correlation`: Pearson's r of the held-out proxy against the F-score against exact
-  geometry, over rendered scenes x timestamps x ratios (and with skipped tasks scored on stale clouds);
+  geometry, over rendered scenes x timestamps x ratios (and with skipped tasks scored on stale clouds); the
+  rule was chosen on CORR_SCENES and is reported apart on CORR_VALIDATION_SCENES, with every candidate rule
+  the choice weighed (`proxy.candidates`);
 - `time_r05`: per-task time at r = 0.5 (pose2sim 540x960, rendered 5 x 1920x1080), stages apart, of the new
   pipeline and of today's (`method="stereo"`) in the same run.
 
@@ -63,6 +65,10 @@ PERSON_TIMESTAMP = 10  # the pose2sim timestamp of the committed picture and the
 # 13 frames at 1 fps over the whole course (the walker leaves the static background's median), scored at
 # 3 timestamps x 3 ratios.
 CORR_SCENES = (("walk", "arc", 5), ("walk", "surround", 4))
+# Scenes that took no part in choosing the proxy's rule (session 5 chose it on CORR_SCENES): the rule's
+# correlation is reported on them apart, as an out-of-sample check.
+CORR_VALIDATION_SCENES = (("handshake", "arc", 5), ("handshake", "surround", 4), ("pickup", "arc", 5),
+                          ("pickup", "surround", 4))
 CORR_SIZE = (960, 540)
 CORR_TIMESTAMPS = (1, 6, 11)
 CORR_RATIOS = (1.0, 0.6, 0.3)
@@ -244,8 +250,40 @@ def _render_moving(work: Path, scenario: str, layout: str, width: int, height: i
                           height=height, fps=RENDER_FPS, **kw)
 
 
-def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIMESTAMPS,
-                ratios=CORR_RATIOS) -> dict:
+def candidate_terms(session: Any, timestamp: int, folder: Path, config: Any, out: Path) -> dict[str, float]:
+    """Every candidate proxy rule for the held-out cloud in `folder` scored in its camera's view at
+    `timestamp` (its own task's, or a later one's for a skipped task): the rule in use (`consistent`), the
+    same share after a per-channel gain fitted over the rendered pixels, the photometric error inside the
+    mask and over every rendered pixel, the old product iou * (1 - photometric) and two F-like mixes with
+    the recall. A diagnosis kept in the report so that the choice can be checked, not tuned, on scenes that
+    took no part in it."""
+    from edgerecon.tasks import holdout as ho
+
+    cloud = ho.read_holdout(folder)
+    cam, image, mask = ho.eval_view(session, timestamp, cloud.camera, config, out)
+    sil, colour = ho.splat(cloud.xyz, cloud.bgr, cam, voxel=cloud.voxel)
+    vs = ho.score_view(cloud.xyz, cloud.bgr, cam, image, mask, voxel=cloud.voxel)
+    ren, img = colour[sil].astype(np.float64), image[sil].astype(np.float64)
+    gain = np.clip((ren * img).sum(0) / np.maximum((ren * ren).sum(0), 1e-9), 0.5, 2.0)
+    gained = ho.photo_consistent_share(np.clip(ren * gain, 0, 255), img) if len(ren) else 0.0
+    diff = np.abs(ren - img).mean(axis=1) / 255.0 if len(ren) else np.ones(1)
+
+    def f_mix(a: float, b: float) -> float:
+        return 2 * a * b / (a + b) if a + b > 0 else 0.0
+
+    return {"consistent": vs.consistent, "consistent_gain": gained,
+            "one_minus_photometric": 1.0 - vs.photometric,
+            "one_minus_photometric_all": 1.0 - float(diff.mean()),
+            "iou_x_photometric": vs.iou * (1.0 - vs.photometric),
+            "f_consistent_recall": f_mix(vs.consistent, vs.recall), "f_gain_recall": f_mix(gained, vs.recall)}
+
+
+CANDIDATES = ("consistent", "consistent_gain", "one_minus_photometric", "one_minus_photometric_all",
+              "iou_x_photometric", "f_consistent_recall", "f_gain_recall")
+
+
+def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SCENES,
+                timestamps=CORR_TIMESTAMPS, ratios=CORR_RATIOS) -> dict:
     """On moving rendered scenes, per (scene, timestamp, r): the held-out proxy of the task's record, the
     foreground F (the task's foreground cloud against `gt_actors`) and the whole-scene F (cloud against
     `gt`), at the session's tau and at a person-scale tau; and for skipped tasks, the proxy of the cloud of
@@ -294,6 +332,8 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIM
                     row.update(proxy=hold.get("proxy"), iou=hold.get("iou"),
                                photometric=hold.get("photometric"), recall=hold.get("recall"),
                                precision=hold.get("precision"), camera=hold.get("camera"))
+                    if (_task_folder(rec) / "holdout.npz").is_file():
+                        row["candidates"] = candidate_terms(session, ts, _task_folder(rec), config, out)
                 rows.append(row)
                 logger.info("proxy %s: %s", name, row)
         # skipped tasks: the cloud of t stands in for t + k
@@ -310,6 +350,7 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIM
                 row = {"scene": name, "cloud_of": ts, "timestamp": s_ts, "r": r, "proxy": vs.proxy,
                        "iou": vs.iou, "photometric": vs.photometric, "recall": vs.recall,
                        "precision": vs.precision,
+                       "candidates": candidate_terms(session, s_ts, _task_folder(rec), config, out),
                        "fscore": fscore(rec.cloud, reference_cloud(session, s_ts), tau).fscore}
                 if fg is not None:
                     row["fg_fscore"] = fscore(fg[0], actors / f"{s_ts:06d}.ply", tau).fscore
@@ -331,7 +372,7 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIM
 
     def components(data: list[dict[str, Any]]) -> dict[str, Any]:
         """Pearson's r of each term of the proxy against the actors' F (session tau, person-scale tau),
-        per scene and over both: which term carries the signal where (a diagnosis, not a figure to tune
+        per scene and over all: which term carries the signal where (a diagnosis, not a figure to tune
         the proxy on: 9 tasks a scene)."""
         out: dict[str, Any] = {}
         for scene in [*sorted({x["scene"] for x in data}), None]:
@@ -342,13 +383,33 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES, timestamps=CORR_TIM
                                    for key in ("fg_fscore", "fg_fscore_fine")}
         return out
 
+    chosen_on = {f"{sc}-{lay}{n}" for sc, lay, n in CORR_SCENES}
+
+    def candidates(data: list[dict[str, Any]]) -> dict[str, Any]:
+        """Each candidate rule's Pearson's r against the actors' F, on the scenes it was chosen on, on the
+        others (out of sample), over all, and per scene."""
+        flat = [dict(x, **x["candidates"]) for x in data if x.get("candidates")]
+        groups = {"chosen_on": [x for x in flat if x["scene"] in chosen_on],
+                  "validation": [x for x in flat if x["scene"] not in chosen_on], "all": flat}
+        groups.update({x: [y for y in flat if y["scene"] == x] for x in sorted({y["scene"] for y in flat})})
+        return {term: {key: {g: corr(sel, key, term) for g, sel in groups.items()}
+                       for key in ("fg_fscore", "fg_fscore_fine")} for term in CANDIDATES}
+
+    validation = [x for x in rows if x["scene"] not in chosen_on]
     return {
         "scenes": scenes_out,
-        "rule": "Pearson's r of the record's held-out proxy (iou * (1 - photometric)) against the F-score "
-                "against exact geometry, over scenes x timestamps x ratios; `with_skipped` adds skipped "
-                "tasks scored on the stale cloud of an earlier task (window_proxy's rule)",
+        "rule": "Pearson's r of the record's held-out proxy (the photo-consistent share of the rendered "
+                "pixels, `holdout.score_view`) against the F-score of the actors against exact geometry, "
+                "over scenes x timestamps x ratios; `with_skipped` adds skipped tasks scored on the stale "
+                "cloud of an earlier task (window_proxy's rule); `validation`: the scenes that took no part "
+                "in choosing the rule",
+        "chosen_on": sorted(chosen_on),
         "proxy_vs_fscore_correlation": corr(rows, "fg_fscore"),
+        "proxy_vs_fscore_correlation_validation": corr(validation, "fg_fscore"),
+        "candidates": {"tasks": candidates(rows), "with_skipped": candidates(rows + stale)},
         "proxy_vs_fscore_correlation_detail": {
+            "validation_foreground_tau": corr(validation, "fg_fscore"),
+            "validation_foreground_fine_tau": corr(validation, "fg_fscore_fine"),
             "foreground_tau": corr(rows, "fg_fscore"), "foreground_fine_tau": corr(rows, "fg_fscore_fine"),
             "whole_scene_tau": corr(rows, "fscore"),
             "with_skipped_foreground_tau": corr(rows + stale, "fg_fscore"),

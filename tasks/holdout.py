@@ -5,11 +5,20 @@ compared with that camera's own frame: the intersection over union of the render
 camera's foreground mask, and the photometric error of the rendered colours inside the mask. The camera
 left out rotates over the rig with the timestamp (`holdout_camera`), so over a session every camera judges.
 
-Proxy rule: `proxy = iou * (1 - photometric)`, in [0, 1]. The IoU carries the geometry (a cloud in the
-wrong place, too large or too small, misses the silhouette); the photometric factor catches what the
-silhouette cannot (points at the wrong depth inside the silhouette land on the wrong pixels of the
-held-out view and bring the wrong colours; a cloud coloured wrongly). Multiplying keeps 0 for a cloud that
-misses entirely and 1 only for a perfect view, with no weight to tune.
+Proxy rule: `proxy = consistent`, the share of the rendered pixels whose colour matches the held-out
+image within `PHOTO_TOLERANCE`, in [0, 1]. It
+needs no mask: a point at the wrong depth, a phantom of the hull, a ghost of the background or a wrong
+colour lands on pixels of the held-out view that show something else. The silhouette terms (`iou`,
+`precision`, `recall`) are recorded beside it but do not enter the rule: the held-out mask comes from the
+same background model as the N - 1 silhouettes the cloud was carved from, so an error they share (a ghost
+where the median background holds a person) passes the IoU, and on rendered scenes the IoU ran against
+the F-score (Pearson -0.34 over 18 tasks, `benchmarks/results/reconstruction.json`). The share was chosen
+among seven candidate rules on two rendered scenes and checked on four others that took no part in the
+choice (`benchmarks/reconstruction.py` `bench_proxy` reports every candidate on both sets). What it cannot
+see is a cloud that covers too little of the view: `recall` says that. No gain is fitted between the
+cloud's colours and the held-out camera's: fitted over the rendered pixels, a gain absorbs the very error the
+rule looks for (a person rendered onto a plain wall matches it at half the brightness); a camera's own
+exposure offsets the proxy by a constant over a session, and the controller reads A on the proxy's scale.
 
 The pipeline writes the held-out cloud of a task as `holdout.npz` beside its `record.json`
 (`write_holdout`: xyz float32, bgr uint8, camera id, voxel) and its score into the record's
@@ -53,6 +62,9 @@ MIN_SPLAT_PX = 1.0  # radius: a disc of 5 pixels at least, so that rounding leav
 MAX_SPLAT_PX = 16  # a point very close to the camera would otherwise paint a large part of the frame
 CHUNK_PAIRS = 4_000_000  # (point, pixel) pairs scattered at once: bounds memory for clouds of ~1M points
 NEAR = 1e-3  # metres: points closer to (or behind) the camera centre are not drawn
+# A rendered pixel is photo-consistent when its colour is within this share of the full
+# scale of the image's, mean over channels: 25 grey levels, about the foreground threshold of the masks.
+PHOTO_TOLERANCE = 0.1
 
 
 @dataclass(frozen=True)
@@ -62,8 +74,9 @@ class ViewScore:
     `iou`: |rendered & mask| / |rendered | mask|; `precision`: share of rendered pixels inside the mask;
     `recall` (coverage): share of mask pixels rendered; `photometric`: mean over the pixels both rendered
     and in the mask of mean_channel |rendered colour - image| / 255 (1.0 when there is no such pixel: no
-    colour could be checked); `proxy` = iou * (1 - photometric). `rendered_px`/`mask_px` count pixels at
-    the evaluation size."""
+    colour could be checked); `consistent`: share of the rendered pixels whose colour is within
+    PHOTO_TOLERANCE of the image's (mask or not); `proxy` = consistent
+    (module docstring). `rendered_px`/`mask_px` count pixels at the evaluation size."""
 
     camera: str
     iou: float
@@ -71,6 +84,7 @@ class ViewScore:
     proxy: float
     precision: float = 0.0
     recall: float = 0.0
+    consistent: float = 0.0
     rendered_px: int = 0
     mask_px: int = 0
     points: int = 0
@@ -247,6 +261,15 @@ def splat(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, *,
     return sil.reshape(h, w), colour.reshape(h, w, 3)
 
 
+def photo_consistent_share(rendered: np.ndarray, image: np.ndarray) -> float:
+    """The share of pixels (rendered BGR colours and the image's at the same pixels, (M, 3) each) whose
+    mean-channel difference is within PHOTO_TOLERANCE of full scale; 0 for none."""
+    if len(rendered) == 0:
+        return 0.0
+    diff = np.abs(np.asarray(rendered, np.int16).reshape(-1, 3) - np.asarray(image, np.int16).reshape(-1, 3))
+    return float(np.mean(diff.mean(axis=1) <= PHOTO_TOLERANCE * 255.0))
+
+
 def score_view(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, image: np.ndarray, mask: np.ndarray, *,
                voxel: float) -> ViewScore:
     """Score a coloured cloud (world frame) in one held-out view: splat it into `camera` (`splat`) and
@@ -264,14 +287,15 @@ def score_view(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, image: np.ndarr
     inter = int(both.sum())
     union = n_mask + n_ren - inter
     iou = inter / union if union else 0.0
+    img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     if inter:
-        img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
         diff = np.abs(colour[both].astype(np.int16) - img[both].astype(np.int16))
         photometric = float(diff.mean()) / 255.0
     else:
         photometric = 1.0
-    return ViewScore(camera=camera.id, iou=float(iou), photometric=photometric,
-                     proxy=float(iou * (1.0 - photometric)),
+    consistent = photo_consistent_share(colour[sil], img[sil])
+    return ViewScore(camera=camera.id, iou=float(iou), photometric=photometric, proxy=consistent,
+                     consistent=consistent,
                      precision=inter / n_ren if n_ren else 0.0, recall=inter / n_mask if n_mask else 0.0,
                      rendered_px=n_ren, mask_px=n_mask, points=len(np.asarray(xyz).reshape(-1, 3)))
 

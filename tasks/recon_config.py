@@ -23,6 +23,7 @@ PIPELINE_VERSION = 3
 FOREGROUND_MODES = ("full", "split")
 METHODS = ("auto", "stereo", "hull", "fused")  # how the foreground is reconstructed (auto: from the rig)
 SILHOUETTES = ("difference", "grabcut")
+BACKGROUNDS = ("median", "still")  # how the static background frames are made (split mode)
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,13 @@ class ReconConfig:
     # rendered walk scene it scored the same F (0.90 at r = 1) in a tenth of the per-task time at 1080p.
     foreground: str = "split"
     background_timestamps: int = 9  # frames whose per-pixel median is the background (split mode)
+    # "median": the per-pixel median of those frames; "still": each pixel's median over the frames in which
+    # it did not move (`static_background.still_median`). A person who moves about in place covers the
+    # middle of the frame in most frames, and the plain median keeps them there: every difference mask then
+    # holds a "ghost" where the median person stands, consistent across views, that the hull carves as a
+    # person. Pixels that never stand still keep the plain median.
+    background: str = "still"
+    background_motion_s: float = 0.1  # seconds between the frames compared for motion (>= one timestamp)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r
     # Silhouettes (hull, held-out view): "difference" (the undilated mask as it is) or "grabcut" (completed by
@@ -82,6 +90,10 @@ class ReconConfig:
             raise ValueError(f"{self.silhouette=} but expected one of {SILHOUETTES}")
         if self.method not in METHODS:
             raise ValueError(f"{self.method=} but expected one of {METHODS}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"{self.background=} but expected one of {BACKGROUNDS}")
+        if not self.background_motion_s > 0:
+            raise ValueError(f"{self.background_motion_s=} but expected a positive number of seconds")
         if not (isinstance(self.sparse, bool) or self.sparse == "auto"):
             raise ValueError(f"{self.sparse=} but expected True, False or \"auto\"")
         if self.depth_range is not None and not (0 < self.depth_range[0] < self.depth_range[1]):

@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -103,18 +104,89 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
     stamps = stamp["timestamps"]
     out = {}
     for cid in session.camera_ids:
-        frames, errors = [], []
+        frames, still, errors = [], [], []
         for ts in stamps:  # one unreadable frame must not spoil the background of every task
             try:
-                frames.append(session.frame(cid, ts, r))
+                frame = session.frame(cid, ts, r)
+                if config.background == "still":
+                    still.append(still_mask(frame, _neighbour_frames(session, cid, ts, r, config),
+                                            config.foreground_threshold))
+                frames.append(frame)
             except SessionError as exc:
                 errors.append(exc.reason)
         if not frames:
             raise ReconstructionFailed(stamps[0], "background frames unreadable", camera=cid, error=errors[0])
-        img = np.median(np.stack(frames), axis=0).astype(np.uint8)
+        img = still_median(frames, still) if still else np.median(np.stack(frames), axis=0).astype(np.uint8)
         write_image_atomic(files[cid], img, durable=False, private=False)
         out[cid] = img
     write_json_atomic(info_file, stamp, **_CACHE_JSON)
+    return out
+
+
+MOTION_SIDE = 480  # pixels: motion is found on frames brought to at most this longest side
+# A moving body's uniform interior (skin, a shirt) shows no change from frame to frame: motion is grown by a
+# disc of this share of the image diagonal, so the whole body counts as moving where its edges do.
+MOTION_GROW_SHARE = 0.04
+
+
+def _neighbour_frames(session: CaptureSession, cid: str, ts: int, r: float,
+                      config: ReconConfig) -> list[np.ndarray]:
+    """The frames of camera `cid` `config.background_motion_s` before and after `ts` (at least one
+    timestamp away; those that exist and read)."""
+    order = session.timestamps
+    i = order.index(ts)
+    step = max(1, round(config.background_motion_s * float(session.fps)))
+    out = []
+    for j in {max(i - step, 0), min(i + step, len(order) - 1)} - {i}:
+        try:
+            out.append(session.frame(cid, order[j], r))
+        except SessionError:
+            continue
+    return out
+
+
+def still_mask(frame: np.ndarray, neighbours: list[np.ndarray], threshold: float) -> np.ndarray:
+    """Where `frame` (BGR) did not move: no neighbouring frame (same size) differs from it there by more
+    than `threshold` grey levels in any channel, after the motion is grown by `MOTION_GROW_SHARE`. Found
+    at most `MOTION_SIDE` pixels long and brought back to the frame's size; bool. No neighbour: all still."""
+    h, w = frame.shape[:2]
+    scale = min(1.0, MOTION_SIDE / max(h, w))
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+
+    def small(img: np.ndarray) -> np.ndarray:
+        return cv2.resize(img, size, interpolation=cv2.INTER_AREA) if scale < 1.0 else img
+
+    f = small(frame)
+    moving = np.zeros(f.shape[:2], np.uint8)
+    for nb in neighbours:
+        d = cv2.absdiff(f, small(nb))
+        moving |= ((d.max(axis=2) if d.ndim == 3 else d) > threshold).astype(np.uint8)
+    k = max(3, round(MOTION_GROW_SHARE * float(np.hypot(*moving.shape))) | 1)
+    moving = cv2.dilate(moving, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    if scale < 1.0:
+        moving = cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST)
+    return moving == 0
+
+
+def still_median(frames: list[np.ndarray], still: list[np.ndarray], rows: int = 64) -> np.ndarray:
+    """Each pixel's median over the frames in which it is still (LaBGen's idea: Laugraud, Piérard & Van
+    Droogenbroeck 2017, the median of the samples that motion detection calls background); the plain
+    median where a pixel is still in none. `frames`: same-size uint8 images; `still`: one bool mask each.
+    Runs `rows` image rows at a time (memory: frames x rows x width floats)."""
+    if len(still) != len(frames):
+        raise ValueError(f"{len(frames)} frames but {len(still)} still masks")
+    stack = np.stack(frames)
+    keep = np.stack(still)
+    out = np.empty(stack.shape[1:], np.uint8)
+    for y in range(0, stack.shape[1], rows):
+        part = stack[:, y:y + rows].astype(np.float32)
+        k = keep[:, y:y + rows]
+        plain = np.median(part, axis=0)
+        part[~k] = np.nan
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: the plain median below
+            med = np.nanmedian(part, axis=0)
+        out[y:y + rows] = np.where(np.isnan(med), plain, med).astype(np.uint8)
     return out
 
 

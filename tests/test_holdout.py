@@ -91,7 +91,7 @@ def test_the_exact_cloud_scores_iou_near_one_and_a_small_photometric_error(view)
     assert s.iou > 0.93, s
     assert s.precision > 0.93 and s.recall > 0.98, s  # a closed surface: no holes in the silhouette
     assert s.photometric < 0.03, s
-    assert s.proxy == pytest.approx(s.iou * (1 - s.photometric))
+    assert s.proxy == s.consistent > 0.95, s  # the rule: the photo-consistent share of the rendered pixels
     assert s.rendered_px > 0 and s.mask_px == int(mask.sum()) and s.points == len(pts)
     assert ViewScore.from_dict(json.loads(json.dumps(s.to_dict()))) == s
 
@@ -109,12 +109,18 @@ def test_a_shifted_or_scaled_cloud_scores_lower_the_larger_its_error(view):
     by_shrink = [score_view(pts * k, col, cam, image, mask, voxel=VOXEL) for k in shrink]
     for scores in (by_shift, by_scale, by_shrink):
         iou = [s.iou for s in scores]
-        proxy = [s.proxy for s in scores]
         assert all(a > b for a, b in itertools.pairwise(iou)), iou
-        assert all(a > b for a, b in itertools.pairwise(proxy)), proxy
+    # the proxy needs no mask: points off the surface land on pixels that show something else
+    near = [s.proxy for s in by_shift[:5]]  # up to 0.3 m: the cloud still overlaps the sphere
+    scaled = [s.proxy for s in by_scale]
+    assert all(a > b for a, b in itertools.pairwise(near)) and near[-1] < 0.05, near
+    assert all(a > b for a, b in itertools.pairwise(scaled)), scaled
+    # a shrunken sphere covers less of the view, which only the silhouette sees (the recall: documented)
+    assert all(a > b for a, b in itertools.pairwise([s.recall for s in by_shrink]))
     # a shift leaves the silhouette's size but moves the colours: the photometric error grows with it
     assert by_shift[2].photometric > 2 * by_shift[0].photometric, [s.photometric for s in by_shift]
-    assert by_shift[-1].iou == 0.0 and by_shift[-1].proxy == 0.0  # entirely beside the sphere
+    # entirely beside the sphere the silhouette says 0; the colours only match the grey background by chance
+    assert by_shift[-1].iou == 0.0 and by_shift[-1].proxy < 0.3 * by_shift[0].proxy
 
 
 def test_wrong_colours_raise_the_photometric_error_but_not_the_iou(view):
@@ -125,7 +131,7 @@ def test_wrong_colours_raise_the_photometric_error_but_not_the_iou(view):
     grey = score_view(pts, np.full((len(pts), 3), 128, np.uint8), cam, image, mask, voxel=VOXEL)
     assert wrong.iou == right.iou and grey.iou == right.iou
     assert wrong.photometric > grey.photometric > right.photometric + 0.1, (right, grey, wrong)
-    assert wrong.proxy < grey.proxy < right.proxy
+    assert max(wrong.proxy, grey.proxy) < 0.1 < 0.9 < right.proxy  # a colour that is not the view's fails
 
 
 def test_occluded_points_do_not_paint_over_the_front_surface(view):
@@ -248,6 +254,15 @@ def test_rendered_views_score_the_right_timestamp_above_a_wrong_one(walk):
         assert right.iou > wrong.iou + 0.3, (right, wrong)
 
 
+def _actor_cloud(session, ts: int) -> tuple[np.ndarray, np.ndarray]:
+    """The walker's exact visible surface at timestamp ts with its rendered colours (`gt_actors/`), BGR."""
+    import open3d as o3d
+
+    pc = o3d.io.read_point_cloud(str(session.root / "gt_actors" / f"{ts:06d}.ply"))
+    rgb = np.asarray(pc.colors)
+    return np.asarray(pc.points), np.clip(np.rint(rgb[:, ::-1] * 255.0), 0, 255).astype(np.uint8)
+
+
 def _task_folder(root, ts: int, pts, col, cid: str, recorded: float | None):
     """A task folder as the pipeline leaves it: record.json (with a held-out score when `recorded`) and
     holdout.npz. Returns the cloud path that the flow passes around."""
@@ -271,8 +286,9 @@ def test_window_proxy_scores_skipped_tasks_with_the_stale_cloud(walk):
     cfg = ReconConfig(sparse=False, foreground_threshold=THRESHOLD)
     out = root / "run"
     cid = holdout_camera(0, session.camera_ids)
-    fresh = _task_folder(out, 0, *_actor_points(0), cid, recorded=None)
-    noted = _task_folder(out, 10, *_actor_points(10), holdout_camera(10, session.camera_ids), recorded=0.4321)
+    fresh = _task_folder(out, 0, *_actor_cloud(session, 0), cid, recorded=None)
+    noted = _task_folder(out, 10, *_actor_cloud(session, 10), holdout_camera(10, session.camera_ids),
+                         recorded=0.4321)
     window = [0, 1, 6, 10, 11, 12]
     wp = window_proxy(session, window, {0: fresh, 10: noted, 11: None}, None, cfg, out)
     assert wp.source == {0: 0, 1: 0, 6: 0, 10: 10, 11: None, 12: 10}
