@@ -460,14 +460,9 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
     st = get_run(run_key)
     st.started_epoch = epoch
-    log = _log()
-    t_start = time.time()
+    times: dict[str, Any] = {"start": time.time()}
     plan = _plain(st.plans[epoch])
-    boot_s = 0.0
-    if st.selection is None:  # the first window: no earlier epoch ran its DD in advance
-        window = next_window(st, int(plan["window_size"]), plan)
-        st.selection = _call(st, detect_stage, run_key, epoch, window, float(plan["d"]), None)
-        boot_s = st.selection["stage_s"]
+    times["boot_s"] = first_selection(st, run_key, epoch, plan)
     sel = st.selection
     st.next_index = st.timestamps.index(sel["consumed"][-1]) + 1
     selected, window = list(sel["selected"]), list(sel["consumed"])
@@ -479,22 +474,56 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     rec_f = _submit(st, reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
     t_c = time.perf_counter()
     collect_score(run_key)  # window t-1, scored on a worker while window t reconstructs; before P3 of t+1
-    collect_s = time.perf_counter() - t_c
-    next_plan, dd_next = None, None
-    if st.more():
-        next_plan = plan_stage(run_key, epoch + 1)  # in advance: before epoch t is observed (Sec. 5.1)
-        nxt = next_window(st, int(next_plan["window_size"]), next_plan)
-        if st.strategy in NOT_PIPELINED:
-            rec_f.wait()
-        ref = int(sel["reference_ts"])
-        if nxt:  # live: empty when the session ended with every task covered
-            dd_next = _submit(st, detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
-    dd_submitted = time.time()
+    times["collect_s"] = time.perf_counter() - t_c
+    next_plan, dd_next = submit_next_dd(st, run_key, epoch, sel, rec_f)
+    times["dd_next_submitted"] = time.time() if dd_next is not None else None
     publish_observed(run_key)
     recon = rec_f.result()
-    recon_collected = time.time()
+    times["recon_collected"] = time.time()
     st.selection = dd_next.result() if dd_next is not None else None
-    records = recon["records"] + _unreadable_records(sel, float(plan["r"]))
+    records, score_fut = window_records(st, epoch, window, sel, recon, float(plan["r"]))
+    times["next_plan_s"] = (next_plan or {}).get("stage_s", 0.0)
+    row, obs = epoch_row(st, epoch, plan, assign, sel, recon, records, times)
+    st.epochs.append(row)
+    st.tasks.extend(records)
+    st.pending = (epoch, score_fut, obs, row, records)
+    _log().info("epoch %d: d=%.4f r=%.2f x=%s selected %d/%d", epoch, plan["d"], plan["r"], row["x"],
+                len(selected), len(window))
+    return row
+
+
+def first_selection(st: RunState, run_key: str, epoch: int, plan: dict[str, Any]) -> float:
+    """The DD of the first window, which no earlier epoch ran in advance (``st.selection``); returns its
+    seconds (0 when an earlier epoch ran it)."""
+    if st.selection is not None:
+        return 0.0
+    window = next_window(st, int(plan["window_size"]), plan)
+    st.selection = _call(st, detect_stage, run_key, epoch, window, float(plan["d"]), None)
+    return float(st.selection["stage_s"])
+
+
+def submit_next_dd(st: RunState, run_key: str, epoch: int, sel: dict[str, Any],
+                   rec_f: Any) -> tuple[dict[str, Any] | None, Any]:
+    """P3 of epoch t+1 in advance and the DD of window t+1 (after ``sel``, window t's selection) submitted
+    while window t reconstructs (Fig. 6; a strategy in ``NOT_PIPELINED`` waits for ``rec_f`` first);
+    returns (the plan, the DD's future), each None when no task remains."""
+    if not st.more():
+        return None, None
+    next_plan = plan_stage(run_key, epoch + 1)  # in advance: before epoch t is observed (Sec. 5.1)
+    nxt = next_window(st, int(next_plan["window_size"]), next_plan)
+    if st.strategy in NOT_PIPELINED:
+        rec_f.wait()
+    ref = int(sel["reference_ts"])
+    if not nxt:  # live: empty when the session ended with every task covered
+        return next_plan, None
+    return next_plan, _submit(st, detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+
+
+def window_records(st: RunState, epoch: int, window: list[int], sel: dict[str, Any], recon: dict[str, Any],
+                   r: float) -> tuple[list[dict[str, Any]], Any]:
+    """The task records of window ``epoch`` (its reconstructions and its unreadable tasks, stamped), with
+    its scoring submitted to the DD worker (``submit_score``'s future, observed by the next epoch)."""
+    records = recon["records"] + _unreadable_records(sel, r)
     for q in records:
         stamp_record(st, q)
     clouds = {int(q["timestamp"]): (q["cloud"] if q["status"] == "ok" else None) for q in records}
@@ -503,14 +532,23 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     if oks:
         last = max(oks, key=lambda q: q["timestamp"])
         st.previous_cloud = (int(last["timestamp"]), str(last["cloud"]))
+    return records, score_fut
+
+
+def epoch_row(st: RunState, epoch: int, plan: dict[str, Any], assign: dict[str, Any], sel: dict[str, Any],
+              recon: dict[str, Any], records: list[dict[str, Any]],
+              times: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The epoch's row of the report and the controller's observation of it (quality still unknown)."""
+    window, selected = list(sel["consumed"]), list(sel["selected"])
     server_times = _span(records)
     alpha = max(server_times.values(), default=0.0)
-    beta = (st.selection["dd"]["end"] - st.selection["dd"]["start"]) if st.selection else 0.0
+    nxt = st.selection
+    beta = (nxt["dd"]["end"] - nxt["dd"]["start"]) if nxt else 0.0
     obs = {"window_size": len(window), "n_selected": len(selected), "quality": None,
            "server_times": server_times, "dd_time_s": float(sel["dd"].get("compute_s") or 0.0)}
-    critical = (boot_s + assign["stage_s"]
-                + max(recon["stage_s"], collect_s + (next_plan or {}).get("stage_s", 0.0)
-                      + (st.selection or {}).get("stage_s", 0.0)))
+    critical = (times["boot_s"] + assign["stage_s"]
+                + max(recon["stage_s"], times["collect_s"] + times["next_plan_s"]
+                      + (nxt or {}).get("stage_s", 0.0)))
     row = {
         "epoch": epoch, "d": plan["d"], "r": plan["r"], "x": dict(assign["x"]), "planned_x": plan.get("x"),
         "window": len(window), "selected": len(selected), "skipped": len(window) - len(selected),
@@ -519,22 +557,17 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
         "Q": plan.get("Q"), "Q_after": None, "Z": assign.get("Z"), "Z_planned": plan.get("Z"),
         "long_term_quality": None, "server_times_s": server_times,
         "alpha_s": alpha,
-        "dd_next_s": beta, "idle_s": abs(alpha - beta) if st.selection else 0.0,
-        "dd_next": dict(st.selection["dd"]) if st.selection else None,
-        "dd_next_window": list(st.selection["consumed"]) if st.selection else [],
+        "dd_next_s": beta, "idle_s": abs(alpha - beta) if nxt else 0.0,
+        "dd_next": dict(nxt["dd"]) if nxt else None,
+        "dd_next_window": list(nxt["consumed"]) if nxt else [],
         "dd_decode_s": sel.get("decode_s"), "dd_diff_s": sel.get("diff_s"),
-        "reused": sum(1 for q in records if q.get("reused")), "failed": sum(1 for q in records
-                                                                               if q["status"] != "ok"),
-        "replans": recon["replans"], "critical_path_s": critical, "collect_previous_s": collect_s,
-        "dd_next_submitted": dd_submitted if dd_next is not None else None,
-        "recon_collected": recon_collected,
+        "reused": sum(1 for q in records if q.get("reused")),
+        "failed": sum(1 for q in records if q["status"] != "ok"),
+        "replans": recon["replans"], "critical_path_s": critical, "collect_previous_s": times["collect_s"],
+        "dd_next_submitted": times["dd_next_submitted"],
+        "recon_collected": times["recon_collected"],
         "plan_solve": plan.get("solve"), "assign_solve": assign.get("solve"),
         "live": plan.get("live"),
-        "start": t_start, "end": time.time(),
+        "start": times["start"], "end": time.time(),
     }
-    st.epochs.append(row)
-    st.tasks.extend(records)
-    st.pending = (epoch, score_fut, obs, row, records)
-    log.info("epoch %d: d=%.4f r=%.2f x=%s selected %d/%d", epoch, plan["d"], plan["r"], row["x"],
-             len(selected), len(window))
-    return row
+    return row, obs

@@ -11,6 +11,7 @@ import time
 import tomllib
 import uuid
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -83,6 +84,50 @@ def _api_url() -> str | None:
     return PREFECT_API_URL.value() or None
 
 
+@dataclass(frozen=True)
+class SessionParams:
+    """The session flow's parameters as one value (the flow's signature lists them flat: that is what
+    Prefect validates and the UI and deployments show, with the defaults); the flow's steps take this."""
+
+    session: str
+    out: str
+    A: float
+    V: float
+    strategy: Strategy
+    window_max: int
+    inventory: str | None
+    scheduler: str | None
+    preset: str | None
+    backend: str
+    task_timeout_s: float
+    max_epochs: int | None
+    oracle_trace: str | None
+    dd_tasks_per_s: float | None
+    profile_quality: bool
+    profile_servers: bool
+    references: str | None
+    dd_replacement_wait_s: float
+    dd_local_fallback: bool
+    quality_signal: QualitySignal
+    follow: bool
+    backlog_limit: int
+
+
+@dataclass(frozen=True)
+class SessionInputs:
+    """What a run works on, found once it holds the output: the session (live: the view over the tasks
+    out so far), the live feed, the tasks earlier runs finished, the references and the quality signal."""
+
+    sess: Any
+    live: Any
+    feed: Any
+    finished: dict[int, dict[str, Any]]
+    ref_dir: Path | None
+    signal: str
+    tau: float | None
+    timestamps: list[int]
+
+
 @flow(name=FLOW_NAME, flow_run_name=_run_name, persist_result=False)
 def session_flow(
     session: str,
@@ -128,166 +173,218 @@ def session_flow(
     waiting would exceed ``backlog_limit`` the controller trades quality for time within A's budget. The
     session ends at the END marker or the idle timeout (``live.end_reason`` in the report); every task
     records ``last_arrival_s`` and ``published_s``, the report the end-to-end latency and the model's age."""
-    from edgerecon.flows.live import manifest_name, spool_manifest, start_spool
+    p = SessionParams(**locals())  # the first statement: locals() holds exactly the parameters
+    return run_session(p, get_run_logger())
+
+
+def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
+    """The session flow's body: open the session, hold the output, run it on the cluster, report."""
+    from edgerecon.flows.live import manifest_name, spool_manifest
     from edgerecon.tasks.live import LiveSession
-    from edgerecon.tasks.quality import default_tau
     from edgerecon.tasks.session import CaptureSession
 
-    log = get_run_logger()
-    spooled = spool_manifest(session) if follow else None  # cameras that are videos or streams
-    live = LiveSession.open(session) if follow and spooled is None else None
-    sess = None if follow else CaptureSession.open(session)
-    inv = load_inventory(inventory)
+    spooled = spool_manifest(p.session) if p.follow else None  # cameras that are videos or streams
+    live = LiveSession.open(p.session) if p.follow and spooled is None else None
+    sess = None if p.follow else CaptureSession.open(p.session)
+    inv = load_inventory(p.inventory)
     # A caller of the Prefect API chooses these: tls:// or loopback schedulers only, `out` inside the
     # operator's EDGERECON_OUT_ROOT when set (cluster.security).
-    out_dir = check_flow_parameters(scheduler=scheduler, out=out, tls=inv.tls is not None)
+    out_dir = check_flow_parameters(scheduler=p.scheduler, out=p.out, tls=inv.tls is not None)
     out_dir.mkdir(parents=True, exist_ok=True)
     name = live.name if live else sess.name if sess else manifest_name(spooled)
     with output_lock.open_output(out_dir, name, log) as out_lock, contextlib.ExitStack() as stack:
-        if spooled is not None:  # decoded into OUT/spool once this run holds the output
-            spool, live = start_spool(spooled, out_dir)
-            stack.callback(spool.stop)
-        finished = resume_lookup(out_dir, preset, backend)
-        if finished:
-            log.info("resuming in %s: %d tasks finished by earlier runs are reused at their own r",
-                     out_dir, len(finished))
-        feed = None
-        if live is not None:
-            feed, sess = start_live(live, out_dir, backlog_limit, resumed=bool(finished), log=log)
-            stack.callback(feed.stop)
-        ref_dir = resolve_references(sess, out_dir, references, preset=preset, backend=backend)
-        has_ref = ref_dir is not None or (sess.reference is not None)
-        signal = resolve_signal(quality_signal, has_ref)
-        tau = default_tau(sess) if signal == "reference" else None
-        if signal == "proxy" and not has_ref:
-            log.warning("session %s has no reference clouds: the controller observes the held-out-view "
-                        "score (leave one camera out) and reads A on its scale (run `edgerecon gold` to "
-                        "give it references)", sess.name)
-        elif signal == "none":
-            log.warning("quality_signal='none': the run reports no observed quality and the controller "
-                        "plans on its expected quality")
-        # Live: the tasks out so far (the initial view's; `st.timestamps` grows as tasks become ready).
-        timestamps = list(sess.timestamps) if feed is None else sorted(sess.readable)
-        t_cluster = time.perf_counter()
-        with cluster_client(inv, scheduler, _api_url()) as client:
-            dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
-            client.run(work.warm)  # imports on every worker now, not inside the first task's time
-            cluster_s = time.perf_counter() - t_cluster
-            names = dispatch.worker_names(client)
-            t_wall0 = time.time()
-            t0 = time.perf_counter()  # the session's total counts every profiling from here on
-            session_path = str(sess.manifest_path or session) if feed is None else initial_view(feed)
-            server_profile = None
-            if profile_servers and strategy != "traditional":
-                inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=preset,
-                                                       backend=backend)
-            b = dd_tasks_per_s or measure_dd_speed(client, session_path, timestamps,
-                                                   replacement_wait_s=dd_replacement_wait_s)
-            f, quality_profile = None, None
-            if profile_quality and signal != "none" and strategy != "traditional":
-                f, quality_profile = profile_quality_curve(
-                    client, inv, session_path, sess, out_dir, tau, ref_dir, signal=signal,
-                    preset=preset, backend=backend, timeout_s=task_timeout_s)
-                log.info("F(r) profile on task %s: %s", quality_profile["timestamp"],
-                         fmt_profile(quality_profile["ratios"], quality_profile["fscores"]))
-            profiling_s = time.perf_counter() - t0
-            ctl = make_controller(inv, A=A, V=V, strategy=strategy, window_max=window_max,
-                                  total_tasks=len(timestamps) if feed is None else
-                                  live_total(live, strategy), dd_tasks_per_s=b, f=f)
-            sp = (quality_profile or {}).get("selection_profile") or {}
-            if sp.get("d") and strategy in PIPELINED:
-                fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
-                log.info("initial S(d), A(d) from the scene's first %d tasks: %s",
-                         sp["window"][1] - sp["window"][0] + 1, fit)
-            reach = reachability(ctl, A)
-            if reach is not None:
-                log.warning("%s", reach)
-            key = str(flow_run.id or uuid.uuid4())
-            st = RunState(key=key, name=sess.name, session_path=session_path, out_dir=str(out_dir),
-                          strategy=strategy, client=client, controller=ctl, inventory=inv,
-                          session=sess, timestamps=timestamps, tau=tau, preset=preset, backend=backend,
-                          task_timeout_s=task_timeout_s,
-                          reference_dir=None if ref_dir is None else str(ref_dir),
-                          finished=finished, dd_replacement_wait_s=dd_replacement_wait_s,
-                          dd_local_fallback=dd_local_fallback, api_url=_api_url(), quality_signal=signal,
-                          live=feed)
+        inputs = open_inputs(p, out_dir, spooled, live, sess, stack, log)
+        st, report = run_on_cluster(p, inv, out_dir, inputs, out_lock, log)
+        return finish_session(p, st, report, inputs.feed, out_dir, log)
+
+
+def open_inputs(p: SessionParams, out_dir: Path, spooled: Any, live: Any, sess: Any,
+                stack: contextlib.ExitStack, log: Any) -> SessionInputs:
+    """The run's inputs once it holds ``out_dir``: a spooled live session decoded into OUT/spool, the
+    tasks earlier runs finished, the live feed (its first tasks), the references and the quality signal.
+    The spool and the feed stop with ``stack``."""
+    from edgerecon.flows.live import start_spool
+    from edgerecon.tasks.quality import default_tau
+
+    if spooled is not None:  # decoded into OUT/spool once this run holds the output
+        spool, live = start_spool(spooled, out_dir)
+        stack.callback(spool.stop)
+    finished = resume_lookup(out_dir, p.preset, p.backend)
+    if finished:
+        log.info("resuming in %s: %d tasks finished by earlier runs are reused at their own r",
+                 out_dir, len(finished))
+    feed = None
+    if live is not None:
+        feed, sess = start_live(live, out_dir, p.backlog_limit, resumed=bool(finished), log=log)
+        stack.callback(feed.stop)
+    ref_dir = resolve_references(sess, out_dir, p.references, preset=p.preset, backend=p.backend)
+    has_ref = ref_dir is not None or (sess.reference is not None)
+    signal = resolve_signal(p.quality_signal, has_ref)
+    if signal == "proxy" and not has_ref:
+        log.warning("session %s has no reference clouds: the controller observes the held-out-view "
+                    "score (leave one camera out) and reads A on its scale (run `edgerecon gold` to "
+                    "give it references)", sess.name)
+    elif signal == "none":
+        log.warning("quality_signal='none': the run reports no observed quality and the controller "
+                    "plans on its expected quality")
+    # Live: the tasks out so far (the initial view's; `st.timestamps` grows as tasks become ready).
+    timestamps = list(sess.timestamps) if feed is None else sorted(sess.readable)
+    return SessionInputs(sess=sess, live=live, feed=feed, finished=finished, ref_dir=ref_dir, signal=signal,
+                         tau=default_tau(sess) if signal == "reference" else None, timestamps=timestamps)
+
+
+def run_on_cluster(p: SessionParams, inv: Inventory, out_dir: Path, inputs: SessionInputs, out_lock: Any,
+                   log: Any) -> tuple[RunState, dict[str, Any]]:
+    """Connect to the cluster, profile, build the controller and run every epoch; returns the run's
+    state and its complete report (not written yet)."""
+    t_cluster = time.perf_counter()
+    with cluster_client(inv, p.scheduler, _api_url()) as client:
+        dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
+        client.run(work.warm)  # imports on every worker now, not inside the first task's time
+        cluster_s = time.perf_counter() - t_cluster
+        names = dispatch.worker_names(client)
+        t_wall0 = time.time()
+        t0 = time.perf_counter()  # the session's total counts every profiling from here on
+        st, extra = start_run(p, client, inv, out_dir, inputs, out_lock, log)
+
+        def report(complete: bool) -> dict[str, Any]:
+            rep = build_report(st, A=p.A, V=p.V, total_time_s=time.perf_counter() - t0,
+                               cluster_start_s=cluster_s, complete=complete,
+                               deaths=dispatch.worker_deaths(client, t_wall0, names))
+            return {**rep, **extra}
+
+        def write_partial() -> None:
+            rep = report(complete=False)
+            if inputs.feed is not None:
+                add_live(rep, inputs.feed, st)
+            write_json_atomic(out_dir / "report.json", rep)
+
+        st.on_epoch = write_partial
+        # Through the module: a served run may rebuild this function by value, globals included.
+        run_state.RUNS[st.key] = st
+        log.debug("registered %s in %s %#x", st.key, run_state.__name__, id(run_state.RUNS))
+        try:
+            run_epochs(p, st, len(inputs.timestamps), log)
+            return st, report(complete=True)
+        finally:
+            run_state.RUNS.pop(st.key, None)
+
+
+def start_run(p: SessionParams, client: Any, inv: Inventory, out_dir: Path, inputs: SessionInputs,
+              out_lock: Any, log: Any) -> tuple[RunState, dict[str, Any]]:
+    """Profile the box and the scene, build the controller and the run's state; returns the state and the
+    report's fields that the profiling and the resumption add."""
+    sess, feed = inputs.sess, inputs.feed
+    t0 = time.perf_counter()
+    session_path = str(sess.manifest_path or p.session) if feed is None else initial_view(feed)
+    inv, b, f, profiles = profile_run(p, client, inv, session_path, inputs, out_dir, log)
+    profiling_s = time.perf_counter() - t0
+    total = len(inputs.timestamps) if feed is None else live_total(inputs.live, p.strategy)
+    ctl = make_controller(inv, A=p.A, V=p.V, strategy=p.strategy, window_max=p.window_max,
+                          total_tasks=total, dd_tasks_per_s=b, f=f)
+    sp = (profiles["quality_profile"] or {}).get("selection_profile") or {}
+    if sp.get("d") and p.strategy in PIPELINED:
+        fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
+        log.info("initial S(d), A(d) from the scene's first %d tasks: %s",
+                 sp["window"][1] - sp["window"][0] + 1, fit)
+    reach = reachability(ctl, p.A)
+    if reach is not None:
+        log.warning("%s", reach)
+    st = RunState(key=str(flow_run.id or uuid.uuid4()), name=sess.name, session_path=session_path,
+                  out_dir=str(out_dir), strategy=p.strategy, client=client, controller=ctl, inventory=inv,
+                  session=sess, timestamps=inputs.timestamps, tau=inputs.tau, preset=p.preset,
+                  backend=p.backend, task_timeout_s=p.task_timeout_s,
+                  reference_dir=None if inputs.ref_dir is None else str(inputs.ref_dir),
+                  finished=inputs.finished, dd_replacement_wait_s=p.dd_replacement_wait_s,
+                  dd_local_fallback=p.dd_local_fallback, api_url=_api_url(), quality_signal=inputs.signal,
+                  live=feed)
+    if feed is not None:
+        st.timestamps = feed.timestamps()
+    extra: dict[str, Any] = {"dd_tasks_per_s": b, **profiles, "profiling_s": profiling_s,
+                             "quality_reachable": reach is None, "quality_reach_note": reach,
+                             "references": None if inputs.ref_dir is None else str(inputs.ref_dir),
+                             "resumed_from": {"finished_tasks": len(inputs.finished),
+                                              "lock_taken_over": out_lock.stale,
+                                              "crashed_runs_marked": out_lock.extra.get("marked"),
+                                              "stale_temp_removed": out_lock.extra.get("removed", 0)}}
+    return st, extra
+
+
+def profile_run(p: SessionParams, client: Any, inv: Inventory, session_path: str, inputs: SessionInputs,
+                out_dir: Path, log: Any) -> tuple[Inventory, float, Any, dict[str, Any]]:
+    """The profiling before the first epoch: the servers' O_k(r), P_k(x) (the inventory with them), the DD
+    speed b and the scene's F(r) weights (None: the prior); returns those and the two profiles' records
+    (``server_profile``, ``quality_profile``) for the report."""
+    server_profile = None
+    if p.profile_servers and p.strategy != "traditional":
+        inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=p.preset,
+                                               backend=p.backend)
+    b = p.dd_tasks_per_s or measure_dd_speed(client, session_path, inputs.timestamps,
+                                             replacement_wait_s=p.dd_replacement_wait_s)
+    f, quality_profile = None, None
+    if p.profile_quality and inputs.signal != "none" and p.strategy != "traditional":
+        f, quality_profile = profile_quality_curve(
+            client, inv, session_path, inputs.sess, out_dir, inputs.tau, inputs.ref_dir, signal=inputs.signal,
+            preset=p.preset, backend=p.backend, timeout_s=p.task_timeout_s)
+        log.info("F(r) profile on task %s: %s", quality_profile["timestamp"],
+                 fmt_profile(quality_profile["ratios"], quality_profile["fscores"]))
+    return inv, b, f, {"quality_profile": quality_profile, "server_profile": server_profile}
+
+
+def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
+    """Epoch after epoch (each its own flow run) until the session is covered or ``p.max_epochs``; then the
+    last window's scores are collected and published. ``n``: the tasks known at the start (live: so far)."""
+    name = st.name
+    log.info("session %s: %d tasks%s, strategy %s, A=%s V=%s, servers %s, output %s", name, n,
+             " so far (live: following the folder)" if st.live else "", p.strategy, p.A, p.V,
+             st.inventory.server_names, st.out_dir)
+    progress("session", name=name, tasks=n)
+    progress_id = None if st.offline else session_progress_start(name, max(1, n))
+    epoch = 1
+    plan_stage(st.key, epoch)
+    while True:
+        t_e = time.perf_counter()
+        row = run_epoch(name, epoch, st.key)
+        row["epoch_wall_s"] = time.perf_counter() - t_e
+        row["orchestration_s"] = max(0.0, row["epoch_wall_s"] - row["critical_path_s"])
+        if not st.offline:  # Prefect may have gone away mid-session (prefect_tracking_lost)
+            session_progress_update(progress_id, name, st.next_index, max(1, len(st.timestamps)), epoch)
+        if st.selection is None or (p.max_epochs is not None and epoch >= p.max_epochs):
+            break
+        epoch += 1
+    collect_score(st.key)  # the last window
+    publish_observed(st.key)
+
+
+def finish_session(p: SessionParams, st: RunState, report: dict[str, Any], feed: Any, out_dir: Path,
+                   log: Any) -> dict[str, Any]:
+    """Complete the report (live figures, the hindsight oracle), write it with its plot, publish the
+    summary to Prefect; returns the totals."""
+    if feed is not None:
+        feed.stop()
+        add_live(report, feed, st)
+        lv = report["live"]
+        log.info("live session %s ended (%s): %d tasks out, latency p50/p95/max %s s, max backlog %d",
+                 st.name, lv["end_reason"], lv["tasks_out"], _fmt_latency(lv["latency"]),
+                 lv["max_backlog_tasks"])
+    if p.oracle_trace:
+        report["oracle"] = hindsight_oracle(p.oracle_trace, st.inventory, A=p.A, V=p.V)
+    write_json_atomic(out_dir / "report.json", report)
+    plot = convergence_plot(report, out_dir / "convergence.png")
+    if not st.offline:
+        try:  # the summary artifact is a view of report.json: losing it must not lose the session
+            session_summary(report, plot)
             if feed is not None:
-                st.timestamps = feed.timestamps()
-            extra: dict[str, Any] = {"dd_tasks_per_s": b, "quality_profile": quality_profile,
-                                     "server_profile": server_profile, "profiling_s": profiling_s,
-                                     "quality_reachable": reach is None, "quality_reach_note": reach,
-                                     "references": None if ref_dir is None else str(ref_dir),
-                                 "resumed_from": {"finished_tasks": len(finished),
-                                                  "lock_taken_over": out_lock.stale,
-                                                  "crashed_runs_marked": out_lock.extra.get("marked"),
-                                                  "stale_temp_removed": out_lock.extra.get("removed", 0)}}
-
-            def write_partial() -> None:
-                rep = build_report(st, A=A, V=V, total_time_s=time.perf_counter() - t0,
-                                   cluster_start_s=cluster_s, complete=False,
-                                   deaths=dispatch.worker_deaths(client, t_wall0, names))
-                if feed is not None:
-                    add_live(rep, feed, st)
-                write_json_atomic(out_dir / "report.json", {**rep, **extra})
-
-            st.on_epoch = write_partial
-            # Through the module: a served run may rebuild this function by value, globals included.
-            run_state.RUNS[key] = st
-            log.debug("registered %s in %s %#x", key, run_state.__name__, id(run_state.RUNS))
-            try:
-                log.info("session %s: %d tasks%s, strategy %s, A=%s V=%s, servers %s, output %s", sess.name,
-                         len(timestamps), " so far (live: following the folder)" if feed else "", strategy,
-                         A, V, inv.server_names, out_dir)
-                progress("session", name=sess.name, tasks=len(timestamps))
-                progress_id = (None if st.offline
-                               else session_progress_start(sess.name, max(1, len(timestamps))))
-                epoch = 1
-                plan_stage(key, epoch)
-                while True:
-                    t_e = time.perf_counter()
-                    row = run_epoch(sess.name, epoch, key)
-                    row["epoch_wall_s"] = time.perf_counter() - t_e
-                    row["orchestration_s"] = max(0.0, row["epoch_wall_s"] - row["critical_path_s"])
-                    if not st.offline:  # Prefect may have gone away mid-session (prefect_tracking_lost)
-                        session_progress_update(progress_id, sess.name, st.next_index,
-                                                max(1, len(st.timestamps)), epoch)
-                    if st.selection is None or (max_epochs is not None and epoch >= max_epochs):
-                        break
-                    epoch += 1
-                collect_score(key)  # the last window
-                publish_observed(key)
-                total = time.perf_counter() - t0
-                deaths = dispatch.worker_deaths(client, t_wall0, names)
-            finally:
-                run_state.RUNS.pop(key, None)
-        report = build_report(st, A=A, V=V, total_time_s=total, cluster_start_s=cluster_s, complete=True,
-                              deaths=deaths)
-        report.update(extra)
-        if feed is not None:
-            feed.stop()
-            add_live(report, feed, st)
-            lv = report["live"]
-            log.info("live session %s ended (%s): %d tasks out, latency p50/p95/max %s s, max backlog %d",
-                     sess.name, lv["end_reason"], lv["tasks_out"], _fmt_latency(lv["latency"]),
-                     lv["max_backlog_tasks"])
-        if oracle_trace:
-            report["oracle"] = hindsight_oracle(oracle_trace, inv, A=A, V=V)
-        write_json_atomic(out_dir / "report.json", report)
-        plot = convergence_plot(report, out_dir / "convergence.png")
-        if not st.offline:
-            try:  # the summary artifact is a view of report.json: losing it must not lose the session
-                session_summary(report, plot)
-                if feed is not None:
-                    live_summary(report)
-            except Exception as exc:
-                log.warning("the session summary was not published to Prefect (%s: %s); report.json has it",
-                            type(exc).__name__, exc)
-        t = report["totals"]
-        q = t["long_term_quality"]
-        log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
-                 sess.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
-                 "n/a" if q is None else f"{q:.3f}", A)
-        return t
+                live_summary(report)
+        except Exception as exc:
+            log.warning("the session summary was not published to Prefect (%s: %s); report.json has it",
+                        type(exc).__name__, exc)
+    t = report["totals"]
+    q = t["long_term_quality"]
+    log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
+             st.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
+             "n/a" if q is None else f"{q:.3f}", p.A)
+    return t
 
 
 def start_live(live: Any, out_dir: Path, backlog_limit: int, *, resumed: bool, log: Any) -> tuple[Any, Any]:

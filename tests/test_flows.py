@@ -72,7 +72,9 @@ def test_tasks_land_on_the_workers_x_names(first):
 def test_dd_of_next_window_overlaps_reconstruction(first):
     """Fig. 6 from the recorded order (not wall-clock overlap): the DD of window t+1 is submitted to the DD
     worker before the flow collects window t's reconstructions, and each window's tasks start after the
-    DD that selected them ended."""
+    DD that selected them ended (the records' own start/end). Whether the DD also starts before window
+    t's last task ends depends on durations on these tiny scenes (the DD worker first scores window t-1):
+    not asserted here; the non-pipelined order is (test_strategy_traditional_...)."""
     _, report = first
     eps = report["epochs"]
     for e in eps[:-1]:
@@ -137,6 +139,12 @@ def test_strategy_traditional_reconstructs_every_task_at_full_ratio(env):
     _, report = _run(env, env[2] / "trad", strategy="traditional", max_epochs=1)
     assert all(e["selected"] == e["window"] for e in report["epochs"])
     assert {t["r"] for t in report["tasks"]} == {1.0}
+    # Not pipelined (models.strategies.NOT_PIPELINED), from the records' own start/end: the (empty) DD of
+    # window 2 started only after every reconstruction of window 1 had ended.
+    e1 = report["epochs"][0]
+    ends = [t["end"] for t in report["tasks"] if t["epoch"] == 1 and t.get("end")]
+    assert e1["dd_next"] is not None and ends
+    assert e1["dd_next"]["start"] >= max(ends)
 
 
 def test_quality_curve_is_profiled_on_the_scene_before_the_first_epoch(env):
