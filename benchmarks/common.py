@@ -44,10 +44,10 @@ def warm_box(root: Path) -> Iterator[tuple[Any, Any, Any]]:
     cluster of the default inventory with every worker up and warm. Yields (inventory, cluster, client);
     leaves the server at the end (`PrefectServer.stop`: stopped only when no other run holds a lease)."""
     from distributed import Client
-    from edgerecon.cluster import work
     from edgerecon.cluster.dispatch import wait_for_workers
     from edgerecon.cluster.inventory import load_inventory
     from edgerecon.cluster.local import local_cluster
+    from edgerecon.cluster.warmup import warm_workers
     from edgerecon.flows.prefect_server import find_or_start, use_server
 
     server = find_or_start(Path(os.environ.get("PREFECT_HOME") or root / "prefect"))
@@ -56,7 +56,7 @@ def warm_box(root: Path) -> Iterator[tuple[Any, Any, Any]]:
         with use_server(server), local_cluster(inv, prefect_api_url=server.api_url) as cluster, \
                 Client(cluster) as client:
             wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
-            client.run(work.warm)
+            warm_workers(client)
             yield inv, cluster, client
     finally:
         server.stop()

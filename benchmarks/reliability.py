@@ -128,10 +128,10 @@ def _case(name: str, params: dict[str, Any], api_url: str, root: Path, fault: An
 
 def main() -> None:
     from distributed import Client
-    from edgerecon.cluster import work
     from edgerecon.cluster.dispatch import wait_for_workers
     from edgerecon.cluster.inventory import load_inventory
     from edgerecon.cluster.local import local_cluster
+    from edgerecon.cluster.warmup import warm_workers
     from edgerecon.flows.prefect_server import find_or_start
     from edgerecon.tasks.render import render_session
 
@@ -150,7 +150,7 @@ def main() -> None:
     try:
         with local_cluster(inv, prefect_api_url=server.api_url) as cluster, Client(cluster) as client:
             wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=180)
-            client.run(work.warm)
+            warm_workers(client)
             params = {**base, "scheduler": cluster.scheduler_address}
             victim = inv.server_names[0]
 

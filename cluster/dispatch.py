@@ -14,10 +14,13 @@ import socket
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from . import tags
 from .plan import Placement, live_servers, placements, unplaceable
+
+if TYPE_CHECKING:
+    from distributed import Client, Future
 
 logger = logging.getLogger(__name__)
 
@@ -86,68 +89,100 @@ class DispatchResult:
 
 
 Replan = Callable[[list[str], list[int]], Mapping[str, int]]
+# What ``run_placements`` runs for a timestamp: (fn, args, kwargs).
+TaskCall = Callable[[int], tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]]
 
 
-def run_placements(client: Any, call: Callable[[int], tuple[Callable[..., Any], tuple, dict]],
-                   pl: Sequence[Placement], replan: Replan, *, timeout_s: float = 3600.0,
-                   poll_s: float = 1.0, max_replans: int = 3) -> DispatchResult:
+def run_placements(client: Client, call: TaskCall, pl: Sequence[Placement], replan: Replan, *,
+                   timeout_s: float = 3600.0, poll_s: float = 1.0, max_replans: int = 3) -> DispatchResult:
     """Submit every placement with its restriction, wait for all, re-plan orphans over the live servers.
 
     ``call(ts)`` gives ``(fn, args, kwargs)`` of task ``ts``; it runs through ``timed_call``.
     ``replan(live_servers, timestamps)`` returns a new x (server -> count) for orphaned tasks. Raises
     TimeoutError after ``timeout_s`` in total, RuntimeError when no server is left or re-plans run out.
     """
-    from distributed import wait
-
-    out = DispatchResult()
-    deadline = time.monotonic() + timeout_s
+    run = _Dispatch(client, call, replan, max_replans, time.monotonic() + timeout_s, timeout_s)
     pending = list(pl)
-    futures: dict[Any, Placement] = {}
-    while pending or futures:
+    while pending or run.futures:
         if pending:
-            orphans = unplaceable(pending, offered_resources(client))
-            if orphans:
-                pending = [p for p in pending if p not in orphans]
-                pending += _replan(client, orphans, replan, out, max_replans)
-            for p in pending:
-                fn, args, kwargs = call(p.timestamp)
-                fut = client.submit(timed_call, fn, *args, resources=p.resources, pure=False,
-                                    key=f"recon-{p.timestamp}-{p.server}-{len(out.replans)}-{time.time_ns()}",
-                                    **kwargs)
-                futures[fut] = p
-                out.placements.append(p)
+            run.submit(run.placeable(pending))
             pending = []
-        left = deadline - time.monotonic()
+        polled_out = run.wait(poll_s)
+        run.collect()
+        if polled_out and run.futures:
+            pending = run.take_back_lost()
+    return run.out
+
+
+@dataclass
+class _Dispatch:
+    """The state of one ``run_placements``: its futures (future -> placement) and what it did so far."""
+
+    client: Client
+    call: TaskCall
+    replan: Replan
+    max_replans: int
+    deadline: float
+    timeout_s: float
+    futures: dict[Future, Placement] = field(default_factory=dict)
+    out: DispatchResult = field(default_factory=DispatchResult)
+
+    def placeable(self, pending: list[Placement]) -> list[Placement]:
+        """``pending`` with the tasks that no live worker can run re-planned over the live servers."""
+        orphans = unplaceable(pending, offered_resources(self.client))
+        if not orphans:
+            return pending
+        return [p for p in pending if p not in orphans] + self._replan(orphans)
+
+    def submit(self, pending: list[Placement]) -> None:
+        for p in pending:
+            fn, args, kwargs = self.call(p.timestamp)
+            key = f"recon-{p.timestamp}-{p.server}-{len(self.out.replans)}-{time.time_ns()}"
+            fut = self.client.submit(timed_call, fn, *args, resources=p.resources, pure=False, key=key,
+                                     **kwargs)
+            self.futures[fut] = p
+            self.out.placements.append(p)
+
+    def wait(self, poll_s: float) -> bool:
+        """Wait one poll for every future; True when some are still running after it. TimeoutError
+        (every future cancelled) once the deadline has passed."""
+        from distributed import wait
+
+        left = self.deadline - time.monotonic()
         if left <= 0:
-            names = sorted(p.timestamp for p in futures.values())
-            for f in futures:
+            names = sorted(p.timestamp for p in self.futures.values())
+            for f in self.futures:
                 f.cancel()
-            raise TimeoutError(f"tasks {names} not done after {timeout_s:.0f} s")
+            raise TimeoutError(f"tasks {names} not done after {self.timeout_s:.0f} s")
         try:  # all done within the poll: one wait, no resource check (the common case)
-            wait(list(futures), timeout=min(poll_s, left), return_when="ALL_COMPLETED")
-            polled_out = False
+            wait(list(self.futures), timeout=min(poll_s, left), return_when="ALL_COMPLETED")
+            return False
         except TimeoutError:  # distributed raises instead of returning the partial split
-            polled_out = True
-        done = [f for f in futures if f.done()]
+            return True
+
+    def collect(self) -> None:
+        """Move the finished futures' values (or errors) into the results."""
+        done = [f for f in self.futures if f.done()]
         ok = [f for f in done if f.status == "finished"]
-        for f, value in zip(ok, client.gather(ok) if ok else [], strict=True):
-            out.results[futures.pop(f).timestamp] = value
-        for f in [f for f in done if f in futures]:
-            p, exc = futures.pop(f), f.exception()
-            out.results[p.timestamp] = {"value": None, "error": f"{type(exc).__name__}: {exc}",
-                                        "server": p.server, "worker": None}
-        if not (polled_out and futures):
-            continue
-        # Still waiting after a poll: tasks whose server's tag vanished (worker lost) sit in no-worker
-        # forever, so take them back and re-plan them.
-        offered = offered_resources(client)
-        lost = [(f, p) for f, p in futures.items() if offered.get(p.tag, 0) < tags.UNITS_PER_TASK]
+        for f, value in zip(ok, self.client.gather(ok) if ok else [], strict=True):
+            self.out.results[self.futures.pop(f).timestamp] = value
+        for f in [f for f in done if f in self.futures]:
+            p, exc = self.futures.pop(f), f.exception()
+            self.out.results[p.timestamp] = {"value": None, "error": f"{type(exc).__name__}: {exc}",
+                                             "server": p.server, "worker": None}
+
+    def take_back_lost(self) -> list[Placement]:
+        """The re-planned placements of the tasks whose server's tag vanished (worker lost): they would
+        sit in no-worker forever, so they are cancelled and taken back."""
+        offered = offered_resources(self.client)
+        lost = [(f, p) for f, p in self.futures.items() if offered.get(p.tag, 0) < tags.UNITS_PER_TASK]
         for f, _p in lost:
             f.cancel()
-            futures.pop(f)
-        if lost:
-            pending += _replan(client, [p for _, p in lost], replan, out, max_replans)
-    return out
+            self.futures.pop(f)
+        return self._replan([p for _, p in lost]) if lost else []
+
+    def _replan(self, orphans: list[Placement]) -> list[Placement]:
+        return _replan(self.client, orphans, self.replan, self.out, self.max_replans)
 
 
 def _replan(client: Any, orphans: list[Placement], replan: Replan, out: DispatchResult,

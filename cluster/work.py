@@ -27,6 +27,11 @@ def _session(path: str) -> Any:
     return CaptureSession.open(path)
 
 
+def open_session(path: str) -> Any:
+    """The session at ``path``, opened once per worker process (the cache every callable here reads)."""
+    return _session(path)
+
+
 @lru_cache(maxsize=4)
 def _detector(path: str) -> Any:
     from edgerecon.tasks.difference import DifferenceDetector

@@ -128,6 +128,28 @@ def test_workers_are_separate_processes_with_the_inventory_resources(cluster):
     assert len(set(pids.values())) == 3 and os.getpid() not in pids.values()
 
 
+def _warm_state(dask_worker) -> dict:
+    import sys
+
+    from edgerecon.cluster import work
+    from edgerecon.cluster.warmup import PLUGIN_NAME
+
+    return {"plugin": PLUGIN_NAME in dask_worker.plugins, "open3d": "open3d" in sys.modules,
+            "sessions": work._session.cache_info().currsize}
+
+
+def test_every_worker_is_warm_once_the_warm_up_plugin_is_registered(cluster, tmp_path: Path):
+    from edgerecon.cluster.warmup import warm_workers
+    from edgerecon.tasks.render import render_session
+
+    _, client = cluster
+    session = render_session("walk", tmp_path / "walk", cameras=3, timestamps=2, width=160, height=90)
+    warm_workers(client, [str(session)])  # returns once every worker ran the plugin's setup
+    states = client.run(_warm_state)
+    assert len(states) == 3
+    assert all(s["plugin"] and s["open3d"] and s["sessions"] >= 1 for s in states.values()), states
+
+
 def test_tasks_land_on_the_workers_x_names(cluster):
     from edgerecon.cluster.dispatch import run_placements
 
@@ -164,14 +186,29 @@ def test_task_pinned_to_a_missing_resource_is_replanned_not_hung(cluster):
                                                                             2: "server-2"}
 
 
+def hold_on(server: str, started: str, release: str, ts: int) -> dict:
+    """``where_am_i``, but on ``server`` it first sets the distributed Event ``started`` and then blocks
+    until Event ``release`` is set (at most a minute): its tasks are running there, not done."""
+    from distributed import Event, get_worker
+
+    if get_worker().name == server:
+        Event(started).set()
+        Event(release).wait(timeout=60)
+    return where_am_i(ts)
+
+
 def test_tasks_of_a_lost_worker_are_replanned_over_the_live_ones():
-    from distributed import Client
+    import uuid
+
+    from distributed import Client, Event
     from edgerecon.cluster.dispatch import run_placements, wait_for_workers
     from edgerecon.cluster.local import local_cluster
 
     inv = load_inventory()
+    started, release = f"started-{uuid.uuid4().hex}", f"release-{uuid.uuid4().hex}"
     with local_cluster(inv, only=["server-1", "server-2"]) as c, Client(c) as client:
         wait_for_workers(client, ["server-1", "server-2"], timeout_s=120)
+        assert list(c.worker_spec)[-1] == "server-2"  # scale(1) below closes the last worker
         pl = placements({"server-1": 1, "server-2": 2}, [0, 1, 2])
         calls = []
 
@@ -179,14 +216,20 @@ def test_tasks_of_a_lost_worker_are_replanned_over_the_live_ones():
             calls.append((live, sorted(ts)))
             return {"server-1": len(ts)}
 
-        def lose():  # server-2 goes away while its tasks run: its tag vanishes from the cluster
-            time.sleep(1.0)
-            del c.worker_spec["server-2"]
-            c.sync(c._correct_state)
+        def lose():  # server-2 goes away once one of its tasks runs there (its tag vanishes with it)
+            if Event(started, client=client).wait(timeout=120):
+                c.scale(1)
 
-        threading.Thread(target=lose, daemon=True).start()
-        res = run_placements(client, lambda ts: (where_am_i, (ts, 4.0), {}), pl, replan, timeout_s=90,
-                             poll_s=0.5)
-    assert calls and calls[0][0] == ["server-1"] and set(calls[0][1]) <= {1, 2}
-    assert {r["value"]["worker"] for ts, r in res.results.items() if ts in calls[0][1]} == {"server-1"}
-    assert sorted(res.results) == [0, 1, 2]
+        loser = threading.Thread(target=lose, daemon=True)
+        loser.start()
+        try:
+            res = run_placements(client, lambda ts: (hold_on, ("server-2", started, release, ts), {}), pl,
+                                 replan, timeout_s=90, poll_s=0.5)
+        finally:
+            Event(release, client=client).set()
+            loser.join(timeout=10)
+    # Both tasks of server-2 were unfinished when it went (one running, one queued behind it).
+    assert calls == [(["server-1"], [1, 2])]
+    assert {ts: r["value"]["worker"] for ts, r in res.results.items()} == {0: "server-1", 1: "server-1",
+                                                                            2: "server-1"}
+    assert len(res.replans) == 1 and res.replans[0]["from"] == ["server-2"]

@@ -32,16 +32,16 @@ def cluster_address(config: pytest.Config, api_url: str) -> str:
     """Scheduler address of the session's embedded cluster (default inventory: two servers + DD)."""
     if "cluster" not in _STATE:
         from distributed import Client
-        from edgerecon.cluster import work
         from edgerecon.cluster.dispatch import wait_for_workers
         from edgerecon.cluster.inventory import load_inventory
         from edgerecon.cluster.local import local_cluster
+        from edgerecon.cluster.warmup import warm_workers
 
         inv = load_inventory()
         cluster = local_cluster(inv, prefect_api_url=api_url)
         with Client(cluster) as c:
             wait_for_workers(c, [*inv.server_names, "dd"], timeout_s=120)
-            c.run(work.warm)
+            warm_workers(c)
         _STATE["cluster"] = cluster
         config.add_cleanup(cluster.close)
     return _STATE["cluster"].scheduler_address

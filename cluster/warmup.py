@@ -1,0 +1,46 @@
+"""One worker warm-up: a distributed ``WorkerPlugin`` that makes a worker ready before it takes a task.
+
+Its ``setup`` imports the reconstruction's heavy libraries once (``work.warm``: open3d, pycolmap, the
+tasks modules) and opens the given sessions in the worker's session cache, so a first task's time is its
+own. Registered on the client (``warm_workers``), it runs on every worker up now, before
+``register_plugin`` returns (the barrier: no sleep, no task that hopes to land on each worker), and on
+every worker that joins later (a replacement of a lost server).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+from distributed import WorkerPlugin
+
+from . import work
+
+if TYPE_CHECKING:
+    from distributed import Client, Worker
+
+logger = logging.getLogger(__name__)
+
+PLUGIN_NAME = "edgerecon-warm-up"
+
+
+class WarmUp(WorkerPlugin):
+    """Warm a worker on ``setup``: imports, then the sessions of ``session_paths`` opened."""
+
+    name = PLUGIN_NAME
+
+    def __init__(self, session_paths: Sequence[str] = ()) -> None:
+        self.session_paths = tuple(str(p) for p in session_paths)
+
+    def setup(self, worker: Worker) -> None:
+        work.warm()
+        for path in self.session_paths:
+            work.open_session(path)
+        logger.debug("worker %s warm (%d sessions open)", worker.address, len(self.session_paths))
+
+
+def warm_workers(client: Client, session_paths: Sequence[str] = ()) -> None:
+    """Register ``WarmUp`` on ``client``'s cluster; returns once every current worker has run its setup.
+    Registering again (other sessions) replaces the plugin and warms every worker again."""
+    client.register_plugin(WarmUp(session_paths), name=PLUGIN_NAME)
