@@ -59,7 +59,14 @@ from .recon_record import (
 from .rig import choose_method, rig_geometry, sparse_pays
 from .session import CaptureSession, Task
 from .sparse import depth_range_from_points
-from .static_background import background_cloud, background_depth_range, background_ratio, foreground_masks
+from .static_background import (
+    background_cloud,
+    background_depth_range,
+    background_ratio,
+    difference_masks,
+    foreground_masks,
+    grow_masks,
+)
 from .stereo import auto_voxel, dense_cpu, fuse
 
 logger = logging.getLogger(__name__)
@@ -390,10 +397,10 @@ def _foreground_stage(session: CaptureSession, task: Task, rig, method: str, dep
         if method != "stereo":  # the hull carves with the undilated silhouettes
             silhouettes = foreground_masks(session, task, config, out_dir, dilate=False)
         if method != "hull":  # stereo matches within a margin around them
-            masks = foreground_masks(session, task, config, out_dir)
-        if method == "stereo" and config.silhouette_filter:  # the plain masks bound what stereo keeps
-            silhouettes = foreground_masks(session, task, config, out_dir, dilate=False,
-                                           silhouette="difference")
+            plain = difference_masks(session, task, config, out_dir)
+            masks = grow_masks(plain, config, task.r)
+            if method == "stereo" and config.silhouette_filter:  # the plain masks bound what stereo keeps
+                silhouettes = plain
         details["background"] = bg_info
         shown = masks if masks is not None else silhouettes
         details["foreground_share"] = float(np.mean([m.mean() for m in shown.values()]))

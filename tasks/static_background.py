@@ -1,8 +1,11 @@
 """Static background once, changing foreground per task (ReconConfig(foreground="split")).
 
-The rig and the room do not move: the per-pixel median of a few timestamps is each camera's background
-frame (a moving person leaves it); its cloud is reconstructed once per ratio r and configuration and cached
-under `out_dir/background/<config key>/r<r:.2f>/`. What is cached depends only on the session (its frames'
+The rig and the room do not move: each camera's background frame is the per-pixel median of a few
+timestamps (`ReconConfig.background="median"`) or, by default ("still"), each pixel's median over those of
+them in which it did not move (`still_median`): a person who moves about in place covers the middle of the
+frame in most frames and stays in a plain median, but not in the frames where that pixel is still. Its
+cloud is reconstructed once per ratio r and configuration and cached under
+`out_dir/background/<config key>/r<r:.2f>/`. What is cached depends only on the session (its frames'
 sources, calibration and timestamps: `session.session_fingerprint`) and the configuration, never on
 which task built it first: the frames are `background_timestamps` of the whole session, the depth range is
 `background_depth_range` (config, scene, default; not a task's sparse points), and a cache written for
@@ -284,18 +287,12 @@ def refine_silhouette(image: np.ndarray, mask: np.ndarray, *, share: float = SIL
     return out | m
 
 
-def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
-                     out_dir: Path, *, dilate: bool = True,
-                     silhouette: str | None = None) -> dict[str, np.ndarray]:
-    """Per camera, the pixels whose colour differs from the background by more than
-    `config.foreground_threshold` grey levels (in any channel), opened to drop noise and (when `dilate`)
-    dilated by `config.foreground_dilate * r` pixels: stereo wants the margin, silhouettes (visual hull,
-    held-out-view scores) want the undilated mask, completed by `refine_silhouette` when
-    `config.silhouette == "grabcut"` (`silhouette` overrides it for one call). Returns bool masks keyed by
-    camera id."""
+def difference_masks(session: CaptureSession, task: Task, config: ReconConfig,
+                     out_dir: Path) -> dict[str, np.ndarray]:
+    """Per camera, the pixels whose colour differs from the static background by more than
+    `config.foreground_threshold` grey levels (in any channel), opened to drop noise: bool masks keyed by
+    camera id, undilated and not completed (`foreground_masks` grows or completes them)."""
     bg = background_frames(session, background_ratio(task.r), config, out_dir)
-    k = max(1, round(config.foreground_dilate * task.r))
-    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
     opener = np.ones((3, 3), np.uint8)
     masks = {}
     for cid, img in task.images.items():
@@ -305,11 +302,27 @@ def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
         diff = cv2.absdiff(img, ref)
         diff = diff.max(axis=2) if diff.ndim == 3 else diff
         m = (diff > config.foreground_threshold).astype(np.uint8)
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener)
-        if dilate:
-            masks[cid] = cv2.dilate(m, grow) > 0
-        elif (silhouette or getattr(config, "silhouette", "difference")) == "grabcut":
-            masks[cid] = refine_silhouette(img, m > 0)
-        else:
-            masks[cid] = m > 0
+        masks[cid] = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener) > 0
     return masks
+
+
+def grow_masks(masks: dict[str, np.ndarray], config: ReconConfig, r: float) -> dict[str, np.ndarray]:
+    """The masks dilated by `config.foreground_dilate * r` pixels: the margin stereo matches within."""
+    k = max(1, round(config.foreground_dilate * r))
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+    return {cid: cv2.dilate(m.astype(np.uint8), grow) > 0 for cid, m in masks.items()}
+
+
+def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
+                     out_dir: Path, *, dilate: bool = True,
+                     silhouette: str | None = None) -> dict[str, np.ndarray]:
+    """Per camera, the difference masks (`difference_masks`), dilated (`grow_masks`) when `dilate`: stereo
+    wants the margin, silhouettes (visual hull, held-out-view scores) want the undilated mask, completed by
+    `refine_silhouette` when `config.silhouette == "grabcut"` (`silhouette` overrides it for one call).
+    Returns bool masks keyed by camera id."""
+    plain = difference_masks(session, task, config, out_dir)
+    if dilate:
+        return grow_masks(plain, config, task.r)
+    if (silhouette or getattr(config, "silhouette", "difference")) == "grabcut":
+        return {cid: refine_silhouette(task.images[cid], m) for cid, m in plain.items()}
+    return plain

@@ -279,3 +279,29 @@ def test_tasks_at_ratios_of_one_ladder_step_share_one_background(tmp_path):
     assert a.details["background"]["cached"] is False
     assert b.details["background"]["cached"] is True  # r = 0.45 reuses r = 0.3's (both on step 0.5)
     assert 0.0 < b.details["foreground_share"] < 0.5
+
+
+def test_a_person_moving_in_place_leaves_the_still_background_but_not_the_median():
+    """The 'still' background (issue 9): an object that sways about the middle of the frame covers it in
+    most frames, so the plain median keeps it; each pixel's median over the frames where it did not move
+    recovers the room behind it."""
+    from edgerecon.tasks.static_background import still_mask, still_median
+
+    rng = np.random.default_rng(3)
+    room = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), np.uint8), (0, 0), 2.0)
+    frames = []
+    for t in range(31):
+        img = room.copy()
+        x = 80 + round(30 * np.sin(2 * np.pi * t / 15))  # sways across the middle, back and forth
+        cv2.rectangle(img, (x - 18, 30), (x + 18, 110), (40, 200, 230), -1)
+        frames.append(img)
+    still = [still_mask(f, [frames[max(i - 1, 0)], frames[min(i + 1, 30)]], 25.0)
+             for i, f in enumerate(frames)]
+    sway = np.s_[30:110, 62:98]  # the pixels the object covers in most frames
+    plain = np.median(np.stack(frames), axis=0).astype(np.uint8)
+    ours = still_median(frames, still)
+    err = lambda bg: float(np.abs(bg[sway].astype(int) - room[sway].astype(int)).mean())  # noqa: E731
+    assert err(plain) > 30 and err(ours) < err(plain) / 3, (err(plain), err(ours))
+    # a frame's still mask is false at the moving object's edges and true on the room away from it
+    edge = 80 + round(30 * np.sin(2 * np.pi * 3 / 15)) + 18
+    assert not still[3][70, edge] and not still[3][70, edge - 3] and still[3][5, 5]
