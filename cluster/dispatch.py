@@ -50,7 +50,7 @@ def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, A
             "compute_s": compute, "emulated_delay_s": delay}
 
 
-def offered_resources(client: Any) -> dict[str, float]:
+def offered_resources(client: Client) -> dict[str, float]:
     """Total quantity of each resource tag over the live workers (tag -> units)."""
     out: dict[str, float] = {}
     for w in client.scheduler_info(n_workers=-1)["workers"].values():
@@ -59,12 +59,12 @@ def offered_resources(client: Any) -> dict[str, float]:
     return out
 
 
-def live_server_names(client: Any) -> list[str]:
+def live_server_names(client: Client) -> list[str]:
     """The reconstruction servers some live worker of ``client``'s cluster serves."""
     return live_servers(offered_resources(client))
 
 
-def wait_for_workers(client: Any, names: Sequence[str], timeout_s: float = 60.0) -> None:
+def wait_for_workers(client: Client, names: Sequence[str], timeout_s: float = 60.0) -> None:
     """Block until the servers ``names`` (``dd`` = the DD worker) are offered, else TimeoutError."""
     deadline = time.monotonic() + timeout_s
     want = {tags.DD_TAG if n == tags.DD_TAG else tags.server_tag(n) for n in names}
@@ -124,7 +124,7 @@ class _Dispatch:
     max_replans: int
     deadline: float
     timeout_s: float
-    futures: dict[Future, Placement] = field(default_factory=dict)
+    futures: dict[Future[Any], Placement] = field(default_factory=dict)
     out: DispatchResult = field(default_factory=DispatchResult)
 
     def placeable(self, pending: list[Placement]) -> list[Placement]:
@@ -185,7 +185,7 @@ class _Dispatch:
         return _replan(self.client, orphans, self.replan, self.out, self.max_replans)
 
 
-def _replan(client: Any, orphans: list[Placement], replan: Replan, out: DispatchResult,
+def _replan(client: Client, orphans: list[Placement], replan: Replan, out: DispatchResult,
             max_replans: int) -> list[Placement]:
     if len(out.replans) >= max_replans:
         raise RuntimeError(f"tasks {[p.timestamp for p in orphans]} still have no server after "
@@ -203,12 +203,12 @@ def _replan(client: Any, orphans: list[Placement], replan: Replan, out: Dispatch
     return new
 
 
-def submit_dd(client: Any, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+def submit_dd(client: Client, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future[Any]:
     """Submit one difference-detector window to the DD worker; returns the future of ``timed_call``."""
     return client.submit(timed_call, fn, *args, resources=tags.dd_restriction(), pure=False, **kwargs)
 
 
-def worker_names(client: Any) -> dict[str, str]:
+def worker_names(client: Client) -> dict[str, str]:
     """Address -> name of the live workers (a dead worker's address is gone from the scheduler)."""
     return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()}
 
@@ -216,7 +216,8 @@ def worker_names(client: Any) -> dict[str, str]:
 MEMORY_EVENT = "worker-restart-memory"  # the nanny's event when it terminates a worker over its memory limit
 
 
-def worker_deaths(client: Any, since: float, names: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
+def worker_deaths(client: Client, since: float,
+                  names: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
     """Workers the scheduler removed unexpectedly after epoch-seconds ``since`` (a crash, a signal, the
     nanny's memory-limit restart, a lost connection): one dict each with when, which worker (``names``:
     address -> name seen earlier), distributed's own cause (its ``stimulus_id``), the tasks it held and,
@@ -280,14 +281,15 @@ class DDWorkerLost(RuntimeError):
                          f"(dd_replacement_wait_s), or allow the DD in the flow process (dd_local_fallback)")
 
 
-def dd_workers(client: Any) -> dict[str, str]:
+def dd_workers(client: Client) -> dict[str, str]:
     """Address -> name of the live workers offering the DD tag."""
     return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()
             if float((w.get("resources") or {}).get(tags.DD_TAG, 0)) >= 1}
 
 
-def dd_result(client: Any, fut: Any, *, timeout_s: float, replacement_wait_s: float, poll_s: float = 0.5,
-              log: Any = None, known: Sequence[str] = ()) -> Any:
+def dd_result(client: Client, fut: Future[Any], *, timeout_s: float, replacement_wait_s: float,
+              poll_s: float = 0.5, log: logging.Logger | logging.LoggerAdapter[Any] | None = None,
+              known: Sequence[str] = ()) -> Any:
     """The result of a DD-worker future, waiting at most ``timeout_s``. When no live worker offers the DD
     tag, say so at once (a warning naming the lost worker) and wait at most ``replacement_wait_s`` for
     one to join (a nanny's restart or a new worker: the scheduler then runs the task there); raise

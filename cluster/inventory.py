@@ -25,13 +25,16 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from dask.utils import parse_bytes
 from edgerecon.models.curves import ServerModel
 from edgerecon.models.errors import EdgereconError
 
 from . import security, tags
+
+if TYPE_CHECKING:
+    from distributed.security import Security
 
 logger = logging.getLogger(__name__)
 
@@ -135,7 +138,7 @@ class Inventory:
         """One ``ServerModel`` per server, in inventory order (``ServerSpec.model``)."""
         return tuple(s.model for s in self.servers)
 
-    def security(self) -> Any:
+    def security(self) -> Security | None:
         """distributed's ``Security`` for the inventory's TLS files, or None without ``[tls]``."""
         if self.tls is None:
             return None

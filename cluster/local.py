@@ -17,10 +17,13 @@ from __future__ import annotations
 
 import logging
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from . import security
 from .inventory import DDSpec, Inventory, ServerSpec
+
+if TYPE_CHECKING:
+    from distributed import Scheduler, SpecCluster
 
 logger = logging.getLogger(__name__)
 
@@ -65,7 +68,7 @@ def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None,
 
 
 def local_cluster(inventory: Inventory, *, prefect_api_url: str | None = None, dashboard: bool = False,
-                  only: list[str] | None = None, host: str = security.LOOPBACK) -> Any:
+                  only: list[str] | None = None, host: str = security.LOOPBACK) -> SpecCluster:
     """Start the embedded cluster of ``inventory`` (scheduler + one process per entry, all on ``host``,
     loopback by default; the dashboard, when asked for, on loopback always).
 
@@ -94,7 +97,7 @@ RUNNING_STATES = ("executing", "cancelled", "long-running", "resumed")
 DRAIN_TIMEOUT_S = 30.0  # at most this long for stragglers before the workers are closed anyway
 
 
-def busy_workers(scheduler: Any) -> dict[str, int]:
+def busy_workers(scheduler: Scheduler) -> dict[str, int]:
     """Per worker name, how many tasks its threads still run, from the task counts of its last
     heartbeat (``Worker.get_metrics``), read on the in-process ``scheduler``."""
     out = {}

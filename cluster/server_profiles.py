@@ -53,7 +53,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edgerecon.models.curves import ServerModel, triple
 from edgerecon.tasks.atomic import write_text_atomic
@@ -62,6 +62,10 @@ from edgerecon.tasks.profile import fit_profile, profile_toml
 from . import tags, work
 from .dispatch import timed_call
 from .inventory import Inventory, ServerSpec
+
+if TYPE_CHECKING:
+    from distributed import Client, Future
+    from edgerecon.tasks.session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
@@ -131,7 +135,7 @@ def plan_xs(x_opt: int, x_max: int) -> list[int]:
     return sorted(xs)
 
 
-def scene_size(session: Any) -> dict[str, Any]:
+def scene_size(session: CaptureSession) -> dict[str, Any]:
     """The task size of a session at r = 1: camera count and each camera's frame size."""
     return {"cameras": len(session.cameras),
             "frame_sizes": sorted([int(c.width), int(c.height)] for c in session.cameras)}
@@ -238,7 +242,7 @@ def _overlap(runs: list[dict[str, Any]]) -> int:
     return max(sum(1 for o in runs if o["start"] <= s["start"] < o["end"]) for s in runs)
 
 
-def _servers_workers(client: Any, inv: Inventory) -> dict[str, list[str]]:
+def _servers_workers(client: Client, inv: Inventory) -> dict[str, list[str]]:
     """Server name -> addresses of the live workers that offer its tag."""
     out: dict[str, list[str]] = {}
     workers = client.scheduler_info(n_workers=-1)["workers"]
@@ -251,7 +255,7 @@ class _Failed(Exception):
     pass
 
 
-def _gather(client: Any, futs: list[Any], timeout_s: float, what: str) -> list[dict[str, Any]]:
+def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str) -> list[dict[str, Any]]:
     """Wait for ``futs`` (at most ``timeout_s``); their timed_call outputs, each an ok reconstruction."""
     from distributed import wait
 
@@ -276,14 +280,14 @@ def _gather(client: Any, futs: list[Any], timeout_s: float, what: str) -> list[d
     return outs
 
 
-def _submit(client: Any, name: str, args: tuple, n: int = 0) -> Any:
+def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0) -> Future[Any]:
     return client.submit(_fresh_timed, *args, resources={tags.server_tag(name): tags.UNITS_PER_TASK},
                          pure=False, key=f"profile-{name}-{n}-{uuid.uuid4().hex}")
 
 
-def _measure(client: Any, spec: ServerSpec, args: Callable[[int, float], tuple], ratios: list[float],
-             ref: float, xs: list[int], timestamps: list[int], repeats: int, budget_s: float | None,
-             timeout_s: float, say: Progress) -> dict[str, Any]:
+def _measure(client: Client, spec: ServerSpec, args: Callable[[int, float], tuple[Any, ...]],
+             ratios: list[float], ref: float, xs: list[int], timestamps: list[int], repeats: int,
+             budget_s: float | None, timeout_s: float, say: Progress) -> dict[str, Any]:
     """Time O(r) and P(x) on ``spec``'s worker (warmed already); the samples and raw runs. Up to
     ``repeats`` rounds, but no further round once one more would end past ``budget_s``."""
     one: dict[str, list[float]] = {_k(r): [] for r in ratios}
@@ -318,7 +322,7 @@ def _measure(client: Any, spec: ServerSpec, args: Callable[[int, float], tuple],
 
 
 def ensure_server_profiles(
-    client: Any,
+    client: Client,
     inv: Inventory,
     session_path: str,
     out_dir: str,
@@ -406,7 +410,7 @@ def ensure_server_profiles(
         scratch = Path(out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         scratch.mkdir(parents=True, exist_ok=True)
 
-        def args(ts: int, r: float) -> tuple:
+        def args(ts: int, r: float) -> tuple[Any, ...]:
             return (session_path, int(ts), float(r), str(scratch), backend, preset)
 
         stamps = list(sess.timestamps)

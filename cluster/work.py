@@ -14,26 +14,30 @@ from __future__ import annotations
 import logging
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from edgerecon.tasks.difference import DifferenceDetector
+    from edgerecon.tasks.session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
 
 @lru_cache(maxsize=8)
-def _session(path: str) -> Any:
+def _session(path: str) -> CaptureSession:
     from edgerecon.tasks import live as _live  # noqa: F401  (registers the opener of live view specs)
     from edgerecon.tasks.session import CaptureSession
 
     return CaptureSession.open(path)
 
 
-def open_session(path: str) -> Any:
+def open_session(path: str) -> CaptureSession:
     """The session at ``path``, opened once per worker process (the cache every callable here reads)."""
     return _session(path)
 
 
 @lru_cache(maxsize=4)
-def _detector(path: str) -> Any:
+def _detector(path: str) -> DifferenceDetector:
     from edgerecon.tasks.difference import DifferenceDetector
 
     return DifferenceDetector(_session(path), fast=True)

@@ -14,7 +14,9 @@ import logging
 from typing import Any
 
 from edgerecon.cluster.inventory import Inventory
+from edgerecon.models.controller import Controller
 from edgerecon.models.curves import ServerModel
+from edgerecon.models.fixed_schedule import FixedSchedule
 from edgerecon.models.strategies import FIXED_SCHEDULES, FLOW_STRATEGIES
 from edgerecon.models.strategies import NOT_PIPELINED as _NOT_PIPELINED
 
@@ -34,7 +36,7 @@ def server_models(inv: Inventory) -> list[ServerModel]:
 
 def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window_max: int,
                     total_tasks: int, method: str | None = None, dd_tasks_per_s: float | None = None,
-                    f: tuple[float, float, float] | None = None) -> Any:
+                    f: tuple[float, float, float] | None = None) -> Controller | FixedSchedule:
     """A controller for one session over the inventory's servers: the Lyapunov ``Controller`` for
     arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional. ``f``: the scene's fitted
     F(r) weights (a, b, c), else the controller's prior."""
@@ -43,7 +45,7 @@ def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window
     if strategy not in STRATEGIES:
         raise ValueError(f"{strategy=} but expected one of {STRATEGIES}")
     if strategy in NO_DD:
-        from edgerecon.models.fixed_schedule import FixedSchedule, schedule_ratio
+        from edgerecon.models.fixed_schedule import schedule_ratio
 
         cfg = ctl.ControllerConfig() if f is None else ctl.ControllerConfig(f=f)
         r = schedule_ratio(strategy, A, cfg.f, cfg.r_bounds)  # the replay's rule too

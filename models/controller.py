@@ -759,7 +759,7 @@ class Controller:
     def long_term_quality(self) -> float:
         return self.queue.long_term_quality()
 
-    def to_dicts(self) -> list[dict]:
+    def to_dicts(self) -> list[dict[str, Any]]:
         """The records as plain dicts (JSON-able)."""
         return [asdict(r) for r in self.records]
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Any
 
 from gekko import GEKKO
 
@@ -42,7 +43,9 @@ def _model() -> GEKKO:
     return m
 
 
-def _server_terms(m: GEKKO, p: P3Problem | P4Problem, r, x0: dict[str, int] | None):
+def _server_terms(m: GEKKO, p: P3Problem | P4Problem, r: Any,
+                  x0: dict[str, int] | None) -> tuple[list[Any], Any]:
+    """GEKKO variables x_k (one per server) and Z >= C_k(x_k, r); ``r`` a number or a GEKKO variable."""
     xs, Z = [], m.Var(value=1.0, lb=0.0)
     for s in p.servers:
         # P3: x_k over 0..X with Eq. 2 extrapolated beyond x_max (no server cap, see optimizer.py);
@@ -73,11 +76,11 @@ def _run(m: GEKKO) -> tuple[bool, str]:
     return True, "apopt"
 
 
-def _fail(msg: str, status: str = "failed") -> dict:
+def _fail(msg: str, status: str = "failed") -> dict[str, Any]:
     return dict(decision=None, objective=math.inf, success=False, status=status, message=msg)
 
 
-def solve_p3(p: P3Problem, start: Decision | None = None) -> dict:
+def solve_p3(p: P3Problem, start: Decision | None = None) -> dict[str, Any]:
     n_lo, n_hi = selected_range(p)
     if n_lo > n_hi:
         return _fail(f"C1 needs {n_lo}..{n_hi} selected tasks for window {p.window}: none fits", "infeasible")
@@ -116,7 +119,7 @@ def solve_p3(p: P3Problem, start: Decision | None = None) -> dict:
     )
 
 
-def solve_p4(p: P4Problem, start: Decision | None = None) -> dict:
+def solve_p4(p: P4Problem, start: Decision | None = None) -> dict[str, Any]:
     if p.n == 0:
         dec = Decision(r=p.r, x={s.name: 0 for s in p.servers}, Z=0.0, n_selected=0)
         return dict(decision=dec, objective=0.0, success=True, status="optimal", message="nothing to assign")

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -147,13 +148,13 @@ def assign_at(
     return x, max(batch_times(servers, x, r).values())
 
 
-def _exact_p4(p: P4Problem) -> dict:
+def _exact_p4(p: P4Problem) -> dict[str, Any]:
     x, Z = assign_at(p.servers, p.n, p.r)
     dec = Decision(r=p.r, x=x, Z=Z, n_selected=p.n)
     return dict(decision=dec, objective=p.V * Z, success=True, status="optimal", message="exact min-max")
 
 
-def _infeasible(msg: str) -> dict:
+def _infeasible(msg: str) -> dict[str, Any]:
     return dict(decision=None, objective=math.inf, success=False, status="infeasible", message=msg)
 
 
@@ -168,7 +169,7 @@ def _ratio_for_quality(p: P3Problem, target: np.ndarray) -> np.ndarray:
     return np.where(r <= hi * (1 + 1e-12), np.minimum(r, hi), np.nan)
 
 
-def _exact_p3(p: P3Problem) -> dict:
+def _exact_p3(p: P3Problem) -> dict[str, Any]:
     n_lo, n_hi = selected_range(p)
     relaxed = ""
     if n_lo > n_hi:
@@ -210,7 +211,9 @@ def _exact_p3(p: P3Problem) -> dict:
         keep = every[live.any(axis=1)]
         cells = np.nonzero(live[keep].any(axis=0))[0]
         cols = np.unique(
-            np.concatenate([np.arange(i * step, min((i + 1) * step, len(r) - 1) + 1) for i in cells])
+            np.concatenate(
+                [np.arange(i * step, min((i + 1) * step, len(r) - 1) + 1) for i in map(int, cells)]
+            )
         )
         sub = grid(r[cols], keep)
         cell_of = np.minimum(cols // step, len(rc) - 2)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -92,7 +93,7 @@ class SolveResult:
     message: str
     method: str
     solve_ms: float
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def batch_times(servers: tuple[ServerModel, ...], x: dict[str, int], r: float) -> dict[str, float]:

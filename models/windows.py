@@ -182,7 +182,8 @@ def pipeline_step(alpha_prev_s: float, beta_s: float) -> tuple[float, float, flo
     return dur, dur - alpha_prev_s, dur - beta_s
 
 
-def policy_for(strategy: str, window_max: int, beta_min_s: float, seq_window: int):
+def policy_for(strategy: str, window_max: int, beta_min_s: float,
+               seq_window: int) -> ArbitraryWindow | FixedWindow:
     """The window policy a controller strategy uses."""
     if strategy == "arbitrary":
         return ArbitraryWindow(beta_min_s=beta_min_s, initial=window_max)

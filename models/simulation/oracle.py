@@ -18,13 +18,14 @@ import numpy as np
 
 from ..controller import ControllerConfig
 from ..optimizer import minmax_z
-from .replay_types import ReplayResult
+from .replay_types import ReplayResult, Workload
 from .workloads import DDState
 
 WINDOWS = (20, 30, 50, 75, 100)
 
 
-def _tables(wl, cfg: ControllerConfig, W: int, ds: np.ndarray, rs: np.ndarray, Zt: np.ndarray, cap: int):
+def _tables(wl: Workload, cfg: ControllerConfig, W: int, ds: np.ndarray, rs: np.ndarray, Zt: np.ndarray,
+            cap: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     starts = list(range(0, wl.n_tasks, W))
     nW, nD, nR = len(starts), len(ds), len(rs)
     T = np.full((nW, nD, nR), np.inf)
@@ -45,13 +46,16 @@ def _tables(wl, cfg: ControllerConfig, W: int, ds: np.ndarray, rs: np.ndarray, Z
     return T, q, n, size
 
 
-def _choose(T, q, size, beta, lam):
+def _choose(T: np.ndarray, q: np.ndarray, size: np.ndarray, beta: np.ndarray,
+            lam: float) -> tuple[np.ndarray, np.ndarray]:
     cost = np.maximum(T, beta[:, None, None]) - lam * q * size[:, None, None]
     flat = cost.reshape(len(size), -1).argmin(axis=1)
-    return np.unravel_index(flat, T.shape[1:])
+    a, b = np.unravel_index(flat, T.shape[1:])
+    return a, b
 
 
-def oracle(wl, cfg: ControllerConfig, windows: tuple[int, ...] = WINDOWS, n_d: int = 16, n_r: int = 31):
+def oracle(wl: Workload, cfg: ControllerConfig, windows: tuple[int, ...] = WINDOWS, n_d: int = 16,
+           n_r: int = 31) -> ReplayResult:
     """The best hindsight plan over fixed windows; returns a ReplayResult (strategy "oracle")."""
     cap = sum(s.x_max for s in wl.servers)
     ds = np.linspace(*cfg.d_bounds, n_d)
@@ -64,7 +68,10 @@ def oracle(wl, cfg: ControllerConfig, windows: tuple[int, ...] = WINDOWS, n_d: i
         need = cfg.A * size.sum()
         idx = np.arange(len(size))
 
-        def quality_at(lam, T=T, q=q, size=size, beta=beta, idx=idx):
+        def quality_at(
+            lam: float, T: np.ndarray = T, q: np.ndarray = q, size: np.ndarray = size,
+            beta: np.ndarray = beta, idx: np.ndarray = idx,
+        ) -> tuple[float, np.ndarray, np.ndarray]:
             a, b = _choose(T, q, size, beta, lam)
             return float((q[idx, a, b] * size).sum()), a, b
 
