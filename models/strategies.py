@@ -9,9 +9,9 @@
 - replay: the flow's strategies plus the hindsight "oracle" (replay.py).
 
 The sets are `Literal` types (nested Literals flatten), so Prefect and pydantic validate a flow parameter
-typed with one, and the tuples are their values in the order the reports list them. The strategies'
-sets a command line offers are also str-valued Enums built from the tuples (`SessionStrategyChoice`,
-`ReplayStrategyChoice`; `choices` builds one), so typer lists and validates them.
+typed with one, and the tuples are their values in the order the reports list them. The session
+strategies, which the command line offers, are also a str-valued Enum built from their tuple
+(`SessionStrategyChoice`; `choices` builds one), so typer lists and validates them.
 """
 
 from __future__ import annotations
@@ -48,11 +48,9 @@ def choices(name: str, values: tuple[str, ...], module: str = __name__) -> type[
     return cast("type[StrEnum]", StrEnum(name, {v: v for v in values}, module=module))
 
 
-# The sets above as Enums (typer's choices). For a type checker they are plain StrEnums: their members
-# come from the tuples at run time.
+# The session strategies as an Enum (typer's choices). For a type checker a plain StrEnum: its members
+# come from the tuple at run time.
 if TYPE_CHECKING:
     SessionStrategyChoice = StrEnum
-    ReplayStrategyChoice = StrEnum
 else:
     SessionStrategyChoice = choices("SessionStrategyChoice", SESSION_STRATEGIES)
-    ReplayStrategyChoice = choices("ReplayStrategyChoice", REPLAY_STRATEGIES)
