@@ -157,11 +157,11 @@ def pair_agreement(mem: MemoryFrames) -> dict[str, Any]:
 
 def datasets() -> dict[str, Any]:
     """The sessions to measure, by name; a dataset that cannot be had is recorded with the reason."""
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     found: dict[str, Any] = {}
     try:
-        from edgerecon.tasks.render import render_session
+        from edgerecon.tasks.render.session import render_session
 
         folder = Path(tempfile.gettempdir()) / "edgerecon-dd-bench" / "walk-5x30-1920x1080"
         r = RENDER

@@ -82,7 +82,7 @@ def _covered(rep: dict[str, Any]) -> set[int]:
 
 def _source(name: str, root: Path, n_walk: int) -> tuple[Path, dict[str, Any]]:
     if name == "walk":
-        from edgerecon.tasks.render import render_session
+        from edgerecon.tasks.render.session import render_session
 
         t0 = time.perf_counter()
         manifest = render_session("walk", root / "src-walk", timestamps=n_walk, **WALK)
@@ -96,7 +96,7 @@ def _source(name: str, root: Path, n_walk: int) -> tuple[Path, dict[str, Any]]:
 
 
 def _replay(src: Path, dst: Path, fps: float, n: int, fmt: str) -> tuple[threading.Thread, dict[str, Any]]:
-    from edgerecon.tasks.replay_capture import replay_capture
+    from edgerecon.tasks.capture.replay_capture import replay_capture
 
     box: dict[str, Any] = {}
 

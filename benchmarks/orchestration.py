@@ -145,7 +145,7 @@ def _session(manifest: Path, out: Path, strategy: str, address: str) -> dict[str
 
 
 def main() -> None:
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-orch-"))
     with warm_box(root) as (_inv, cluster, client):

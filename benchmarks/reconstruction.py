@@ -144,7 +144,7 @@ def configs() -> tuple[Any, Any, str | None]:
     stereo foreground, no sparse stage, no held-out score; why the new one is missing, or None)."""
     from dataclasses import fields, replace
 
-    from edgerecon.tasks.reconstruct import DEFAULT_PRESET, RECON_PRESETS, ReconConfig
+    from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET, RECON_PRESETS, ReconConfig
 
     base = RECON_PRESETS[DEFAULT_PRESET]
     names = {f.name for f in fields(ReconConfig)}
@@ -164,7 +164,7 @@ def foreground_points(rec: Any, session: Any, config: Any,
     background that split mode appended to it (the same points, to the bit: found by a KD-tree at 1e-6 m).
     None for a failed task or one without a background (full mode)."""
     import open3d as o3d
-    from edgerecon.tasks.static_background import background_dir, background_ratio
+    from edgerecon.tasks.recon.background import background_dir, background_ratio
     from scipy.spatial import cKDTree
 
     if rec.status != "ok" or rec.details.get("foreground") != "split":
@@ -193,10 +193,10 @@ def _pearson(x: list[float], y: list[float]) -> float | None:
 # ---------------------------------------------------------------------------------------------- rendered
 def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: tuple[float, ...],
                    config: Any = None) -> dict:
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau, fscore, reference_cloud, tau_rule
-    from edgerecon.tasks.reconstruct import reconstruct_task_safe
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
+    from edgerecon.tasks.render.session import render_session
 
     folder = work / f"rendered-{scenario}-{width}x{height}"
     manifest = folder / "session.toml"
@@ -238,7 +238,7 @@ def _render_moving(work: Path, scenario: str, layout: str, width: int, height: i
     """A rendered session of `scenario` whose walker leaves the static background (RENDER_FPS)."""
     import inspect
 
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     kw: dict[str, Any] = {}
     if "layout" in inspect.signature(render_session).parameters:
@@ -257,7 +257,7 @@ def candidate_terms(session: Any, timestamp: int, folder: Path, config: Any, out
     mask and over every rendered pixel, the old product iou * (1 - photometric) and two F-like mixes with
     the recall. A diagnosis kept in the report so that the choice can be checked, not tuned, on scenes that
     took no part in it."""
-    from edgerecon.tasks import holdout as ho
+    from edgerecon.tasks.recon import holdout as ho
 
     cloud = ho.read_holdout(folder)
     cam, image, mask = ho.eval_view(session, timestamp, cloud.camera, config, out)
@@ -289,10 +289,10 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
     `gt`), at the session's tau and at a person-scale tau; and for skipped tasks, the proxy of the cloud of
     s - k scored against s's view (`holdout.score_holdout`) beside its F against s's exact geometry.
     Returns the rows, Pearson's r over them and `foreground_fscore_vs_gt_at_r1` of the first scene."""
-    from edgerecon.tasks.holdout import read_holdout, score_holdout
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau, fscore, reference_cloud
-    from edgerecon.tasks.reconstruct import reconstruct_task_safe
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.recon.holdout import read_holdout, score_holdout
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
 
     rows: list[dict[str, Any]] = []
     stale: list[dict[str, Any]] = []
@@ -431,9 +431,9 @@ def _mean_of(rows: list[dict[str, Any]], key: str) -> float | None:
 # ---------------------------------------------------------------------------------------------- real
 def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, ...], timestamp: int,
                config: Any = None) -> dict:
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau, fscore, fscore_prepared, prepare, tau_rule
-    from edgerecon.tasks.reconstruct import reconstruct_task_safe
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
 
     session = CaptureSession.open(SHARED_DATA / "pose2sim_single")
     out = work / "pose2sim_single"
@@ -565,8 +565,8 @@ def bench_real_holdout(work: Path, config: Any, timestamps: tuple[int, ...] = HO
     """pose2sim at r = 1 with the held-out score on: per timestamp the held-out camera's IoU, photometric
     error and proxy (from the task's record); their mean over the timestamps with a person in the held-out
     view; per camera; the person's height from the foreground cloud of `person_ts`, and its picture."""
-    from edgerecon.tasks.reconstruct import reconstruct_task_safe
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
 
     session = CaptureSession.open(SHARED_DATA / "pose2sim_single")
     out = work / "pose2sim_single"
@@ -638,8 +638,8 @@ def bench_time_r05(work: Path, new: Any, today: Any, r: float = 0.5) -> dict:
     """Per-task time at r = 0.5, stages apart, of the new pipeline and today's, in the same run: on
     pose2sim (540x960) and on a rendered 5 x 1920x1080 walk. Each configuration reconstructs one task first
     (its per-r caches: the static background) and the next one is timed (the steady state)."""
-    from edgerecon.tasks.reconstruct import reconstruct_task_safe
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
 
     sessions: dict[str, Any] = {}
     if (SHARED_DATA / "pose2sim_single").is_dir():
@@ -675,10 +675,10 @@ def bench_1080p(work: Path, scenario: str) -> dict:
     and the second task again with the "full" preset (every task from scratch, as the paper's pipeline)."""
     from dataclasses import replace
 
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau, fscore, reference_cloud
-    from edgerecon.tasks.reconstruct import RECON_PRESETS, reconstruct_task_safe
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS, reconstruct_task_safe
+    from edgerecon.tasks.render.session import render_session
 
     folder = work / f"rendered-{scenario}-1920x1080-2ts"
     session = CaptureSession.open(
@@ -807,7 +807,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _describe(config: Any) -> dict[str, Any]:
-    from edgerecon.tasks.reconstruct import preset_name
+    from edgerecon.tasks.recon.reconstruct import preset_name
 
     return {"key": config.key(), "preset": preset_name(config), "method": getattr(config, "method", "stereo"),
             "holdout": getattr(config, "holdout", False), "sparse": config.sparse,

@@ -133,7 +133,7 @@ def main() -> None:
     from edgerecon.cluster.local import local_cluster
     from edgerecon.cluster.warmup import warm_workers
     from edgerecon.flows.prefect_server import find_or_start
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     n = int(os.environ.get("EDGERECON_RELIABILITY_N", N_DEFAULT))
     only = {c for c in os.environ.get("EDGERECON_RELIABILITY_CASES", "").split(",") if c}
@@ -189,8 +189,8 @@ def main() -> None:
 
 def _resume_cases(params: dict[str, Any], api_url: str, root: Path) -> list[dict[str, Any]]:
     """The flow process killed after its second epoch, then rerun on its output with another A."""
-    from edgerecon.tasks.reconstruct import preset_config
-    from edgerecon.tasks.resume import finished_tasks
+    from edgerecon.tasks.recon.reconstruct import preset_config
+    from edgerecon.tasks.recon.resume import finished_tasks
 
     out = root / "resume"
 

@@ -71,7 +71,7 @@ def _session(manifest: Path, out: Path, strategy: str, address: str, references:
 def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, Any]]:
     """(session path, golden reference folder or None, what the scene is)."""
     if name in ("walk", "handshake"):
-        from edgerecon.tasks.render import render_session
+        from edgerecon.tasks.render.session import render_session
 
         t0 = time.perf_counter()
         manifest = render_session(name, root / name, timestamps=n, **RENDER)
@@ -80,9 +80,9 @@ def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, A
     src = SHARED_DATA / name
     if not src.is_dir():
         raise FileNotFoundError(f"{src} is absent")
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import make_gold
-    from edgerecon.tasks.reconstruct import DEFAULT_PRESET
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
 
     sess = CaptureSession.open(src)
     if n < len(sess.timestamps):

@@ -39,7 +39,7 @@ def worker_env(threads: int, server: str, slowdown: float = 1.0, prefect_api_url
         "MKL_NUM_THREADS": str(threads),
         "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
         # pycolmap's glog at WARNING unless the CLI was asked for -v (it then sets 0): glog reads it when
-        # the worker first imports pycolmap (tasks.sparse.apply_glog_level re-applies it per task)
+        # the worker first imports pycolmap (tasks.recon.sparse.apply_glog_level re-applies it per task)
         "GLOG_minloglevel": os.environ.get("GLOG_minloglevel", "1"),  # noqa: SIM112 (glog spells it so)
     }
     if prefect_api_url:

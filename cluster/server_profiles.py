@@ -9,7 +9,8 @@ each, so that x tasks run as the flow would run them there):
 - O(r): one task alone at each ratio of ``ratios`` (r = 1 included, so O(1) is measured);
 - P(x): x tasks submitted at once at ``ref_ratio`` (default the middle ratio) for x in {1, x_opt, x_max}
   (filled up to three distinct counts), the wall time from the first start to the last end. P(x) is defined
-  at r = 1: the totals are scaled by O(1) / O(ref_ratio) of the fitted O (``tasks.profile.fit_profile``).
+  at r = 1: the totals are scaled by O(1) / O(ref_ratio) of the fitted O
+  (``tasks.measure.profile.fit_profile``).
   Timing at a middle ratio keeps profiling cheap, and the controller runs mostly below r = 1.
 
 Both fits are least squares with the r^2, r (x^2, x) coefficients bounded at >= 0 (``fit_quadratic(...,
@@ -57,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 
 from edgerecon.models.curves import ServerModel, triple
 from edgerecon.tasks.atomic import write_text_atomic
-from edgerecon.tasks.profile import fit_profile, profile_toml
+from edgerecon.tasks.measure.profile import fit_profile, profile_toml
 
 from . import tags, work
 from .dispatch import timed_call
@@ -65,7 +66,7 @@ from .inventory import Inventory, ServerSpec
 
 if TYPE_CHECKING:
     from distributed import Client, Future
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
@@ -88,7 +89,7 @@ def _fresh_timed(session_path: str, timestamp: int, r: float, out_dir: str, back
     """On a worker: remove the outputs of (timestamp, r) under out_dir, then ``timed_call`` the flow's
     ``work.reconstruct`` on it (so it really runs, and the emulated slowdown is slept as in the flow)."""
     global _RUNS
-    from edgerecon.tasks.reconstruct import task_dir
+    from edgerecon.tasks.recon.reconstruct import task_dir
 
     shutil.rmtree(task_dir(Path(out_dir), timestamp, r), ignore_errors=True)
     _RUNS += 1
@@ -102,8 +103,8 @@ def runs_here() -> int:
 
 def _worker_facts(backend: str) -> dict[str, Any]:
     """On a worker: its machine and the backend "auto" resolves to there."""
-    from edgerecon.tasks.machine import machine_info
-    from edgerecon.tasks.reconstruct import resolve_backend
+    from edgerecon.tasks.measure.machine import machine_info
+    from edgerecon.tasks.recon.reconstruct import resolve_backend
 
     facts: dict[str, Any] = dict(machine_info())
     try:
@@ -145,7 +146,7 @@ def cache_key_fields(spec: ServerSpec, machine: dict[str, Any], *, preset: str |
                      resolved_backend: str, scene: dict[str, Any], ratios: Sequence[float], ref_ratio: float,
                      xs: Sequence[int], repeats: int) -> dict[str, Any]:
     """Everything a server's measured times depend on, as plain data (its hash is the cache key)."""
-    from edgerecon.tasks.reconstruct import RECON_PRESETS
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS
 
     config = RECON_PRESETS[preset or "default"]
     return {
@@ -354,11 +355,11 @@ def ensure_server_profiles(
     worker's), ``ratios``, ``ref_ratio``, ``xs``, ``repeats``, ``rounds``, ``samples`` (``one_task_s``:
     r -> s of one task; ``concurrent_s``: x -> s of x tasks at ref_ratio, unscaled), ``runs`` (every
     round, with ``emulated_delay_s`` and the observed ``concurrency``), ``h``, ``g``, ``o_norm``,
-    ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.profile.choose_x``) and
+    ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.measure.profile.choose_x``) and
     ``replaced`` (the inventory's profile that this one replaces)."""
     from edgerecon.models.errors import EdgereconError
-    from edgerecon.tasks.reconstruct import RECON_PRESETS, quantise_ratio
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS, quantise_ratio
 
     say = progress or (lambda msg: logger.info("%s", msg))
     if preset is not None and preset not in RECON_PRESETS:

@@ -17,16 +17,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.difference import DifferenceDetector
-    from edgerecon.tasks.session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
 
 @lru_cache(maxsize=8)
 def _session(path: str) -> CaptureSession:
-    from edgerecon.tasks import live as _live  # noqa: F401  (registers the opener of live view specs)
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture import live as _live  # noqa: F401  (registers the opener of live view specs)
+    from edgerecon.tasks.capture.session import CaptureSession
 
     return CaptureSession.open(path)
 
@@ -53,7 +53,7 @@ def dd_window(session_path: str, timestamps: list[int], d: float, reference_ts: 
 def reconstruct(session_path: str, timestamp: int, r: float, out_dir: str, backend: str = "auto",
                 preset: str | None = None) -> dict[str, Any]:
     """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict."""
-    from edgerecon.tasks import reconstruct as rec
+    from edgerecon.tasks.recon import reconstruct as rec
 
     config = rec.RECON_PRESETS[preset] if preset else None
     record = rec.reconstruct_task_safe(_session(session_path), int(timestamp), float(r), Path(out_dir),
@@ -70,7 +70,7 @@ def warm() -> str:
     """Import the heavy libraries once per worker process, so the first task's time is its own."""
     import open3d  # noqa: F401
     import pycolmap  # noqa: F401
-    from edgerecon.tasks import difference, quality, reconstruct  # noqa: F401
+    from edgerecon.tasks.recon import reconstruct  # noqa: F401
 
     return "warm"
 
@@ -96,12 +96,12 @@ def score_window_proxy(session_path: str, window: list[int], clouds: dict[int, s
                        previous: tuple[int, str] | None, out_dir: str,
                        preset: str | None = None) -> dict[str, Any]:
     """Observed quality of one window without references (issue 9): every task's held-out-view score
-    (``tasks.holdout.window_proxy``: a reconstructed task's leave-one-camera-out score, a skipped task
+    (``tasks.recon.holdout.window_proxy``: a reconstructed task's leave-one-camera-out score, a skipped task
     scored with the last reconstructed task's held-out cloud against its own frame). The same shape as
     ``score_window``'s result, so the controller observes it the same way (Sec. 5.4)."""
     from edgerecon.tasks.errors import EdgereconError
-    from edgerecon.tasks.holdout import window_proxy
-    from edgerecon.tasks.reconstruct import preset_config
+    from edgerecon.tasks.recon.holdout import window_proxy
+    from edgerecon.tasks.recon.reconstruct import preset_config
 
     sess = _session(session_path)
     try:

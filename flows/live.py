@@ -1,11 +1,11 @@
 """The session flow's live source (issue 12, `session_flow(follow=True)`): a thread polls the live folder
-(`tasks.live.LiveSession`) and hands the epochs the tasks that became ready, in order; each window closes
-when the controller's window size X has arrived (or the session ended), the DD and the reconstructions of
-a window run on views of the folder (`tasks.live.view_spec`) with the cameras that delivered.
+(`tasks.capture.live.LiveSession`) and hands the epochs the tasks that became ready, in order; each window
+closes when the controller's window size X has arrived (or the session ended), the DD and the reconstructions
+of a window run on views of the folder (`tasks.capture.live.view_spec`) with the cameras that delivered.
 
 What a rerun needs to lose nothing is on disk: every task handed out is appended to
 ``OUT/live-arrivals.jsonl`` (timestamp, arrival times, cameras present and missing, why) as it comes; the
-finished reconstructions are found as offline (`tasks.resume.finished_tasks`). A rerun takes the arrival
+finished reconstructions are found as offline (`tasks.recon.resume.finished_tasks`). A rerun takes the arrival
 times from that log, the publication times from the earlier report (else the cloud file's time), and
 stamps frames that came while no run watched with their file time (`LiveSession.arrivals_from_mtime`).
 No Prefect here: the flow modules call it.
@@ -24,7 +24,7 @@ from typing import Any
 
 from edgerecon.models.latency import end_to_end_latency, model_age
 from edgerecon.models.windows import Arrivals, arrival_rate
-from edgerecon.tasks.live import LiveSession, ReadyTask, view_spec
+from edgerecon.tasks.capture.live import LiveSession, ReadyTask, view_spec
 
 logger = logging.getLogger(__name__)
 
@@ -274,8 +274,8 @@ def spool_manifest(session: str | Path) -> Path | None:
     then follows the image folder they are decoded into: `start_spool`); None for image folders."""
     import tomllib
 
-    from edgerecon.tasks.live_streams import is_stream
-    from edgerecon.tasks.session import MANIFEST
+    from edgerecon.tasks.capture.live_streams import is_stream
+    from edgerecon.tasks.capture.session import MANIFEST
 
     p = Path(session)
     manifest = p / MANIFEST if p.is_dir() else p
@@ -297,16 +297,16 @@ def manifest_name(manifest: Path) -> str:
 
 
 def start_spool(manifest: Path, out_dir: Path) -> tuple[Any, LiveSession]:
-    """Decode the session's videos and streams into ``OUT/spool`` (`tasks.live_streams.StreamSpool`: a
+    """Decode the session's videos and streams into ``OUT/spool`` (`tasks.capture.live_streams.StreamSpool`: a
     thread per camera, END when every source ended) and open that folder as the live session. A video
     file decodes to the same numbered frames again, so a rerun on the same output resumes; a network
     stream's frames are numbered in arrival order, so a rerun that finds its earlier frames is refused
     (they would be taken for the new stream's)."""
     import tomllib
 
+    from edgerecon.tasks.capture.live import END_MARKER
+    from edgerecon.tasks.capture.live_streams import StreamSpool, is_stream
     from edgerecon.tasks.errors import SessionError
-    from edgerecon.tasks.live import END_MARKER
-    from edgerecon.tasks.live_streams import StreamSpool, is_stream
 
     root = Path(out_dir) / SPOOL_DIR
     sources = [str(e.get("source", "")) for e in tomllib.loads(manifest.read_text()).get("cameras") or []]

@@ -154,7 +154,7 @@ def open_output(out_dir: str | Path, session: str, log: Any = None) -> OutputLoc
     holder refuses it (``OutputLocked``); a dead holder's flow run is marked CRASHED in Prefect
     (``mark_crashed``, best effort) and the half-built task folders of any killed run are removed (safe:
     the lock says no other run writes here). What was done lands in ``OutputLock.extra``."""
-    from edgerecon.tasks.resume import clean_stale_temp_dirs
+    from edgerecon.tasks.recon.resume import clean_stale_temp_dirs
     from prefect.runtime import flow_run
 
     log = log or logger

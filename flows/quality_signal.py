@@ -2,7 +2,7 @@
 
 The paper's controller (Sec. 4.2, 5.4) observes the F-score of every task against a reference cloud. In the
 field there is none: with ``quality_signal="proxy"`` (the default, ``"auto"``, when a session has no
-references) the controller observes the leave-one-camera-out score of ``tasks.holdout`` instead, and its
+references) the controller observes the leave-one-camera-out score of ``tasks.recon.holdout`` instead, and its
 F(r) profile and initial S(d)/A(d) (Sec. 5.2) are measured with the same score, so that A is read on the
 scale of the signal the run observes. ``"none"`` runs blind (the controller plans on its expected quality).
 """
@@ -57,8 +57,8 @@ def staleness(signal: str, sess: Any, cloud: str, window: Sequence[int], *, tau:
     the cloud that stands for skipped tasks, Sec. 5.2's A(d) profile): F-scores against each task's
     reference, or the first task's held-out cloud against each task's held-out view."""
     if signal == "proxy":
-        from edgerecon.tasks.holdout import read_holdout, score_holdout
-        from edgerecon.tasks.reconstruct import preset_config
+        from edgerecon.tasks.recon.holdout import read_holdout, score_holdout
+        from edgerecon.tasks.recon.reconstruct import preset_config
 
         held = read_holdout(Path(cloud).parent)
         config = preset_config(preset)

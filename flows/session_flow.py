@@ -165,10 +165,11 @@ def session_flow(
 
     One run at a time per ``out`` (``flows.lock``: a second is refused naming the holder); a dead
     holder's run is marked CRASHED in Prefect and its half-built task folders removed. Every task an
-    earlier run finished there is reused at its own r (``tasks.resume.finished_tasks``).
+    earlier run finished there is reused at its own r (``tasks.recon.resume.finished_tasks``).
 
     ``follow`` (live capture, issue 12, docs/live.md): ``session`` is a live folder whose frames are still
-    arriving (``tasks.live.LiveSession``); a timestamp becomes a task when it is ready, windows close when
+    arriving (``tasks.capture.live.LiveSession``); a timestamp becomes a task when it is ready, windows close
+    when
     the controller's X has arrived (X^{t+1} = min(alpha^t b, B + alpha^t lambda)), and when the tasks
     waiting would exceed ``backlog_limit`` the controller trades quality for time within A's budget. The
     session ends at the END marker or the idle timeout (``live.end_reason`` in the report); every task
@@ -180,8 +181,8 @@ def session_flow(
 def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
     """The session flow's body: open the session, hold the output, run it on the cluster, report."""
     from edgerecon.flows.live import manifest_name, spool_manifest
-    from edgerecon.tasks.live import LiveSession
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.live import LiveSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     spooled = spool_manifest(p.session) if p.follow else None  # cameras that are videos or streams
     live = LiveSession.open(p.session) if p.follow and spooled is None else None
@@ -392,8 +393,8 @@ def start_live(live: Any, out_dir: Path, backlog_limit: int, *, resumed: bool, l
     speed is measured on); returns the feed and the session view over them (references, tau, profiles).
     A rerun on an output with an arrivals log or finished tasks resumes (nothing lost: docs/live.md)."""
     from edgerecon.flows.live import ARRIVALS_LOG, LiveFeed
+    from edgerecon.tasks.capture.live import open_view
     from edgerecon.tasks.errors import SessionError
-    from edgerecon.tasks.live import open_view
 
     resumed = resumed or (out_dir / ARRIVALS_LOG).is_file()
     feed = LiveFeed(live, out_dir, backlog_limit=backlog_limit, resumed=resumed).start()
@@ -410,7 +411,7 @@ def start_live(live: Any, out_dir: Path, backlog_limit: int, *, resumed: bool, l
 
 def initial_view(feed: Any) -> str:
     """The view of the tasks out when the session starts (the workers' session for the profiling)."""
-    from edgerecon.tasks.live import view_spec
+    from edgerecon.tasks.capture.live import view_spec
 
     first = feed.tasks[: max(1, min(4, len(feed.tasks)))]
     cams = [c for c in feed.live.camera_ids if all(c in t.cameras_present for t in first)] or \
@@ -465,8 +466,8 @@ def _s(v: Any) -> str:
 
 def resume_lookup(out_dir: Path, preset: str | None, backend: str) -> dict[int, dict[str, Any]]:
     """The tasks earlier runs finished in ``out_dir`` with this run's configuration and backend."""
-    from edgerecon.tasks.reconstruct import preset_config
-    from edgerecon.tasks.resume import finished_tasks
+    from edgerecon.tasks.recon.reconstruct import preset_config
+    from edgerecon.tasks.recon.resume import finished_tasks
 
     return finished_tasks(out_dir, preset_config(preset).key(), backend)
 
@@ -479,7 +480,7 @@ def resolve_references(sess: Any, out_dir: Path, references: str | None, *, pres
     reconstruction configuration or for another session is refused (``ReferenceMismatch``, naming both
     configurations and the command that rebuilds it)."""
     from edgerecon.tasks.quality import check_reference, find_reference
-    from edgerecon.tasks.reconstruct import preset_config
+    from edgerecon.tasks.recon.reconstruct import preset_config
 
     if sess.reference is not None and sess.reference.kind == "rendered" and references is None:
         return None
@@ -519,9 +520,9 @@ def profile_once(client: Any, inv: Inventory, session: str | Path, out: Path, *,
     (Sec. 4.3) and the scene's F(r) (Sec. 4.2), both cached. Outputs go to ``out`` (not a run's folder,
     so no run reuses its reconstructions). Returns {"servers": record, "quality": record, "seconds"}."""
     from edgerecon.cluster.server_profiles import ensure_server_profiles
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau
-    from edgerecon.tasks.reconstruct import DEFAULT_PRESET
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
 
     t0 = time.perf_counter()
     preset = preset or DEFAULT_PRESET
@@ -547,8 +548,8 @@ def warm_backgrounds(client: Any, inv: Inventory, session_path: str, sess: Any, 
 
     from distributed import wait
     from edgerecon.cluster.tags import server_tag
-    from edgerecon.tasks.reconstruct import preset_config
-    from edgerecon.tasks.static_background import BACKGROUND_LADDER, ENV_BACKGROUND_DIR
+    from edgerecon.tasks.recon.background import BACKGROUND_LADDER, ENV_BACKGROUND_DIR
+    from edgerecon.tasks.recon.reconstruct import preset_config
 
     if not os.environ.get(ENV_BACKGROUND_DIR) or preset_config(preset).foreground != "split":
         return []
@@ -569,8 +570,8 @@ def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float 
     import hashlib
     import json
 
-    from edgerecon.tasks.reconstruct import preset_config
-    from edgerecon.tasks.session import session_fingerprint
+    from edgerecon.tasks.capture.session import session_fingerprint
+    from edgerecon.tasks.recon.reconstruct import preset_config
 
     fields = {"version": 2, "session": session_fingerprint(sess)["digest"],
               "config": preset_config(preset).key(), "backend": backend,
@@ -726,7 +727,7 @@ def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[
     from edgerecon.models.controller import ControllerConfig
     from edgerecon.models.simulation.oracle import oracle
     from edgerecon.models.simulation.workloads import TraceWorkload
-    from edgerecon.tasks.trace_format import read_trace
+    from edgerecon.tasks.measure.trace_format import read_trace
 
     res = oracle(TraceWorkload(read_trace(trace), tuple(server_models(inv))), ControllerConfig(A=A, V=V))
     return {"trace": trace, "simulated": True, "total_time_s": float(res.total_time_s),
@@ -761,7 +762,7 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
         "converged_epoch": converged_epoch(ep, A),
         "epoch_time_prediction_median_rel_error": epoch_time_error(ep),
         "solver_wins": _summary(st.controller).get("solver_wins"),
-        # The held-out-view score of every reconstructed task (leave one camera out, tasks.holdout),
+        # The held-out-view score of every reconstructed task (leave one camera out, tasks.recon.holdout),
         # whatever the run observes: the quality figure a session without references still has.
         "holdout_proxy_mean": _mean([p for t in ok if (p := record_proxy(t)) is not None]),
         "holdout_iou_mean": _mean([h["iou"] for t in ok if isinstance(h := (t.get("details") or {})

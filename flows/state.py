@@ -46,7 +46,7 @@ class RunState:
     on_epoch: Callable[[], None] | None = None  # called after each observed epoch (the partial report)
     unpublished: list[tuple[dict[str, Any], list[dict[str, Any]]]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
-    # Timestamp -> record of the tasks an earlier run on this output finished (``tasks.resume``): reused
+    # Timestamp -> record of the tasks an earlier run on this output finished (``tasks.recon.resume``): reused
     # as they are, whatever r this run's controller picks for their window.
     finished: dict[int, dict[str, Any]] = field(default_factory=dict)
     dd_replacement_wait_s: float = 120.0  # how long a lost DD worker may stay lost before the run fails

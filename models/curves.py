@@ -75,7 +75,7 @@ def smallest_ratio_for_quality(target: float, f: Weights, r_bounds: tuple[float,
 class ServerModel:
     """One reconstruction server: h for O_k(r), g for P_k(x), x_opt/x_max (Section 4.3).
 
-    The one server-profile type, from measurement to model: ``tasks.profile.profile_machine`` and
+    The one server-profile type, from measurement to model: ``tasks.measure.profile.profile_machine`` and
     ``cluster.server_profiles`` produce it, the inventory reads it from its profile files
     (``cluster.inventory.load_profile``) and the controller plans with it.
 

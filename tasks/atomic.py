@@ -1,7 +1,7 @@
 """Atomic file writes: a reader sees the old file or the new one, never a half-written one.
 
 Everything is written under a hidden temporary name beside the target (`.NAME.<unique>.tmp...`: never a
-frame name, which `tasks.live` skips while it scans) and renamed over it. Two choices per caller:
+frame name, which `tasks.capture.live` skips while it scans) and renamed over it. Two choices per caller:
 - `durable` (default): fsync before the rename, so the new file also survives a power cut. A live frame
   only needs to appear whole, and an fsync per frame costs more than a frame period on a slow disk.
 - `private` (default): the file is mode 0600, as `tempfile.mkstemp` makes it; otherwise the umask's mode

@@ -34,8 +34,7 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
-
-from .errors import SessionError
+from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 

@@ -27,10 +27,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from . import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
-from .atomic import atomic_path
-from .errors import SessionError
+from edgerecon.tasks.atomic import atomic_path
+from edgerecon.tasks.capture import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
+from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 
@@ -82,7 +81,7 @@ def reconstructed_clouds(out_dir: str | Path) -> dict[int, tuple[float, Path]]:
 def session_of(out_dir: str | Path, session: str | Path | None = None) -> Any:
     """The capture session of a run (``session``, else the path its report names) as a CaptureSession.
     Raises SessionError naming what was tried when it cannot be opened."""
-    from .session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     path = session
     if path is None:
@@ -113,8 +112,7 @@ def colmap_model(cameras: list[Any], names: list[str], points: np.ndarray,
     ``names`` the image names) holding ``points`` (N,3, world) with ``colors`` (N,3 uint8) as 3D points
     with error 0 and no track."""
     import pycolmap
-
-    from .sparse import known_pose_model
+    from edgerecon.tasks.recon.sparse import known_pose_model
 
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"{points.shape=} but expected (N,3)")
@@ -131,7 +129,7 @@ def export_colmap(session: Any, cloud: Path, ts: int, r: float, dest: Path, *, i
                   overwrite: bool = False) -> ExportedTask:
     """``dest/colmap/<ts>/sparse/0`` (cameras.txt, images.txt, points3D.txt) and, with ``images``, the
     frames of ``ts`` in ``dest/colmap/<ts>/images``. Returns what was written."""
-    from .recording import read_cloud
+    from edgerecon.tasks.recording import read_cloud
 
     root = dest / "colmap" / f"{ts:06d}"
     model = root / "sparse" / "0"

@@ -22,15 +22,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
 import numpy as np
-
-from .atomic import atomic_path, write_bytes_atomic, write_text_atomic
-from .errors import ReconstructionFailed, SessionError
+from edgerecon.tasks.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from edgerecon.tasks.errors import ReconstructionFailed, SessionError
 
 if TYPE_CHECKING:
     import open3d as o3d
-
-    from .recon_config import ReconConfig
-    from .session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.config import ReconConfig
 
 logger = logging.getLogger(__name__)
 
@@ -374,10 +372,10 @@ def make_gold(
 
     `progress` is called after each timestamp with a `GoldProgress`. A timestamp that fails is logged,
     recorded in `failed` and left without a cloud (`reference_cloud` then raises). Returns `gold_dir`."""
-    from .recon_config import DEFAULT_PRESET, preset_config, preset_name
-    from .recon_record import quantise_ratio
-    from .reconstruct import reconstruct_task_safe, resolve_backend
-    from .session import session_fingerprint
+    from edgerecon.tasks.capture.session import session_fingerprint
+    from edgerecon.tasks.recon.config import DEFAULT_PRESET, preset_config, preset_name
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe, resolve_backend
+    from edgerecon.tasks.recon.record import quantise_ratio
 
     if config is None:
         config = preset_config(preset or DEFAULT_PRESET)
@@ -464,8 +462,8 @@ def check_reference(
     reference has no `reference.json` (old or hand-made), was made with another configuration or for
     another session, or lacks timestamps; its message names both configurations and the command that
     rebuilds the reference (`edgerecon gold SESSION --preset P --out DIR`)."""
-    from .recon_config import preset_name
-    from .session import session_fingerprint
+    from edgerecon.tasks.capture.session import session_fingerprint
+    from edgerecon.tasks.recon.config import preset_name
 
     gold = Path(gold_dir)
     want = preset_name(config_key)

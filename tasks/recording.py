@@ -26,9 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from . import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
-from .atomic import write_bytes_atomic, write_json_atomic
+from edgerecon.tasks.atomic import write_bytes_atomic, write_json_atomic
+from edgerecon.tasks.capture import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
 
 logger = logging.getLogger(__name__)
 
@@ -253,8 +252,8 @@ class RecordingBuilder:
         path = self._session_path or (Path(report["session_path"]) if report.get("session_path") else None)
         if path is None:
             return False
-        from .errors import SessionError
-        from .session import CaptureSession
+        from edgerecon.tasks.capture.session import CaptureSession
+        from edgerecon.tasks.errors import SessionError
 
         try:
             self._sess = CaptureSession.open(path)

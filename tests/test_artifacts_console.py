@@ -143,7 +143,7 @@ def test_pycolmap_glog_quiet_in_the_cluster_workers(monkeypatch):
 
 def test_apply_glog_level_sets_a_loaded_pycolmap(monkeypatch):
     import pycolmap
-    from edgerecon.tasks.sparse import apply_glog_level
+    from edgerecon.tasks.recon.sparse import apply_glog_level
 
     before = pycolmap.logging.minloglevel
     try:

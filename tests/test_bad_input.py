@@ -21,18 +21,18 @@ import cv2
 import numpy as np
 import pytest
 from edgerecon.flows.cli import app
-from edgerecon.tasks.calibration import (
+from edgerecon.tasks.capture.calibration import (
     read_caliscope,
     read_colmap_text,
     read_middlebury,
     read_qualisys,
     write_colmap_text,
 )
-from edgerecon.tasks.camera import Camera
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.session import CaptureSession
+from edgerecon.tasks.capture.validate import check_frames
 from edgerecon.tasks.difference import DifferenceDetector
 from edgerecon.tasks.errors import CalibrationError, SessionError
-from edgerecon.tasks.session import CaptureSession
-from edgerecon.tasks.validate import check_frames
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sessionkit import H, W, camera, write_pngs, write_session

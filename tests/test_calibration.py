@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-from edgerecon.tasks.calibration import (
+from edgerecon.tasks.capture.calibration import (
     caliscope_turns,
     read_caliscope,
     read_colmap_text,
@@ -17,8 +17,8 @@ from edgerecon.tasks.calibration import (
     read_qualisys,
     write_colmap_text,
 )
-from edgerecon.tasks.layouts import axes_meeting_point, readme_bbox
-from edgerecon.tasks.session import CaptureSession
+from edgerecon.tasks.capture.layouts import axes_meeting_point, readme_bbox
+from edgerecon.tasks.capture.session import CaptureSession
 
 pytestmark = pytest.mark.shared_data
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from edgerecon.tasks.camera import Camera
+from edgerecon.tasks.capture.camera import Camera
 
 
 def _camera(dist=(0.0, 0.0, 0.0, 0.0, 0.0)):

@@ -140,7 +140,7 @@ def _warm_state(dask_worker) -> dict:
 
 def test_every_worker_is_warm_once_the_warm_up_plugin_is_registered(cluster, tmp_path: Path):
     from edgerecon.cluster.warmup import warm_workers
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     _, client = cluster
     session = render_session("walk", tmp_path / "walk", cameras=3, timestamps=2, width=160, height=90)

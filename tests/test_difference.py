@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from edgerecon.tasks.capture.session import CaptureSession
 from edgerecon.tasks.difference import (
     DifferenceDetector,
     Selection,
@@ -17,7 +18,6 @@ from edgerecon.tasks.difference import (
     normalise,
     prepare,
 )
-from edgerecon.tasks.session import CaptureSession
 from typer.testing import CliRunner
 
 POSE2SIM_TASKS = 41  # the first 41 timestamps are enough for the real-video checks

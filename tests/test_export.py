@@ -19,9 +19,9 @@ RECON_TS = (0, 2)  # reconstructed; 1 and 3 skipped
 
 @pytest.fixture(scope="module")
 def made(tmp_path_factory) -> dict[str, Any]:
-    from edgerecon.tasks.reconstruct import preset_config, reconstruct_task
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
+    from edgerecon.tasks.render.session import render_session
 
     root = tmp_path_factory.mktemp("export")
     manifest = render_session("pickup", root / "scene", cameras=3, timestamps=4, width=320, height=180)

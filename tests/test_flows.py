@@ -214,7 +214,7 @@ def test_short_session_meets_A_on_a_rendered_scene(env):
     """A 40-task session (the paper's promise on short sessions): the real flow, with the per-scene F(r)
     profile and the controller's horizon-aware floor, ends within 0.01 of A, and the report says from
     which epoch on the running average stayed there."""
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     _, address, root = env
     from edgerecon.flows.session_flow import session_flow

@@ -51,7 +51,7 @@ def render_walk(root: Path, timestamps: int = 12) -> Path:
     """A tiny rendered `walk` session (3 cameras, 320x180) under ``root``; returns the manifest. Sampled at
     5 fps: at the scene's 25 fps the walker moves so little per frame that the DD skips most tasks, and
     the mechanics tests want reconstructions in every epoch."""
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     return render_session("walk", root / "walk", cameras=3, timestamps=timestamps, width=320, height=180,
                           fps=5.0)

@@ -18,7 +18,7 @@ THREADED_READ = textwrap.dedent(
     """
     import hashlib, random, sys
     from concurrent.futures import ThreadPoolExecutor
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     path, n_threads, rounds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     single = CaptureSession.open(path)
@@ -73,7 +73,7 @@ def test_one_video_session_read_from_several_workers_at_once(tmp_path: Path) -> 
     import hashlib
 
     from distributed import Client, LocalCluster
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     path = _video_session(tmp_path)
     single = CaptureSession.open(path)

@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from edgerecon.tasks.capture.session import CaptureSession, session_fingerprint
 from edgerecon.tasks.errors import SessionError
 from edgerecon.tasks.quality import (
     REFERENCE_JSON,
@@ -24,13 +25,12 @@ from edgerecon.tasks.quality import (
     make_gold,
     read_reference_info,
 )
-from edgerecon.tasks.reconstruct import (
+from edgerecon.tasks.recon.reconstruct import (
     DEFAULT_PRESET,
     RECON_PRESETS,
     preset_config,
     reconstruct_task,
 )
-from edgerecon.tasks.session import CaptureSession, session_fingerprint
 
 TS = 2  # the task scored; the gold is built from it alone (a fresh background, as a fresh run builds)
 
@@ -39,7 +39,7 @@ TS = 2  # the task scored; the gold is built from it alone (a fresh background, 
 def walk(tmp_path_factory) -> CaptureSession:
     """A small rendered session: 3 cameras, 6 timestamps at 5 fps (the walker moves out of the median
     background, so split mode has a foreground to match), 320x180. Its exact geometry is not used here."""
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     out = tmp_path_factory.mktemp("walk")
     return CaptureSession.open(render_session("walk", out / "s", cameras=3, timestamps=6, width=320,

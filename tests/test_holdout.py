@@ -1,4 +1,5 @@
-"""The held-out-view score (tasks/holdout.py) on scenes whose answer is known: a textured sphere rendered by
+"""The held-out-view score (tasks/recon/holdout.py) on scenes whose answer is known: a textured sphere
+rendered by
 exact ray-sphere intersection (not by the splatting under test), and a rendered session whose actors'
 meshes give their exact geometry."""
 
@@ -9,8 +10,8 @@ import json
 
 import numpy as np
 import pytest
-from edgerecon.tasks.camera import Camera
-from edgerecon.tasks.holdout import (
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.recon.holdout import (
     EVAL_RATIO,
     HOLDOUT_NPZ,
     ViewScore,
@@ -210,8 +211,8 @@ THRESHOLD = 8.0
 
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory):
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.render.session import render_session
 
     root = tmp_path_factory.mktemp("holdout-walk")
     manifest = render_session("walk", root / "s", cameras=3, timestamps=13, width=480, height=270, fps=FPS)
@@ -220,7 +221,7 @@ def walk(tmp_path_factory):
 
 def _actor_points(ts: int) -> tuple[np.ndarray, np.ndarray]:
     """Points on the walker's exact surface at timestamp ts (its meshes, sampled by area), grey."""
-    from edgerecon.tasks.render_scene import actors_mesh
+    from edgerecon.tasks.render.scene import actors_mesh
 
     m = actors_mesh("walk", ts / FPS, 0)
     tri = m.vertices[m.triangles.astype(np.int64)]  # (M, 3 corners, 3)
@@ -237,7 +238,7 @@ def _actor_points(ts: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_rendered_views_score_the_right_timestamp_above_a_wrong_one(walk):
-    from edgerecon.tasks.reconstruct import ReconConfig
+    from edgerecon.tasks.recon.reconstruct import ReconConfig
 
     session, root = walk
     cfg = ReconConfig(sparse=False, foreground_threshold=THRESHOLD)
@@ -266,7 +267,7 @@ def _actor_cloud(session, ts: int) -> tuple[np.ndarray, np.ndarray]:
 def _task_folder(root, ts: int, pts, col, cid: str, recorded: float | None):
     """A task folder as the pipeline leaves it: record.json (with a held-out score when `recorded`) and
     holdout.npz. Returns the cloud path that the flow passes around."""
-    from edgerecon.tasks.reconstruct import RECORD, TaskRecord, task_dir
+    from edgerecon.tasks.recon.reconstruct import RECORD, TaskRecord, task_dir
 
     folder = task_dir(root, ts, 0.5)
     folder.mkdir(parents=True, exist_ok=True)
@@ -280,7 +281,7 @@ def _task_folder(root, ts: int, pts, col, cid: str, recorded: float | None):
 
 
 def test_window_proxy_scores_skipped_tasks_with_the_stale_cloud(walk):
-    from edgerecon.tasks.reconstruct import ReconConfig
+    from edgerecon.tasks.recon.reconstruct import ReconConfig
 
     session, root = walk
     cfg = ReconConfig(sparse=False, foreground_threshold=THRESHOLD)
@@ -308,7 +309,7 @@ def test_window_proxy_scores_skipped_tasks_with_the_stale_cloud(walk):
     with pytest.raises(FileNotFoundError, match="holdout"):
         window_proxy(session, [4], {4: out / "tasks" / "missing" / "cloud.ply"}, None, cfg, out)
     # a held-out view that failed in the pipeline: recorded, no holdout.npz; it and its stand-ins score 0
-    from edgerecon.tasks.reconstruct import RECORD, task_dir
+    from edgerecon.tasks.recon.reconstruct import RECORD, task_dir
 
     broken = _task_folder(out, 4, *_actor_points(4), "cam0", recorded=None)
     (broken.parent / HOLDOUT_NPZ).unlink()

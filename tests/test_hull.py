@@ -7,17 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from edgerecon.tasks.hull import HullOptions, visual_hull
-from edgerecon.tasks.reconstruct import RECON_PRESETS
-from edgerecon.tasks.rig import choose_method, rig_geometry, sparse_pays
-from edgerecon.tasks.session import CaptureSession, SceneInfo
+from edgerecon.tasks.capture.session import CaptureSession, SceneInfo
+from edgerecon.tasks.recon.hull import HullOptions, visual_hull
+from edgerecon.tasks.recon.reconstruct import RECON_PRESETS
+from edgerecon.tasks.recon.rig import choose_method, rig_geometry, sparse_pays
 
 FPS = 1.0  # one frame a second: the walker moves between background frames, so the median is the room
 
 
 @pytest.fixture(scope="module")
 def surround(tmp_path_factory) -> Path:
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     out = tmp_path_factory.mktemp("surround")
     return render_session("walk", out / "session", cameras=4, timestamps=12, width=320, height=180, fps=FPS,
@@ -26,8 +26,8 @@ def surround(tmp_path_factory) -> Path:
 
 def _exact_silhouettes(task, ts: float):
     """Per camera, the pixels where the actors are nearer than the room (ray cast on the scene meshes)."""
-    from edgerecon.tasks.render import _scene, cast
-    from edgerecon.tasks.render_scene import actors_mesh, static_mesh
+    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
+    from edgerecon.tasks.render.session import _scene, cast
 
     actors, room = actors_mesh("walk", ts / FPS, 0), static_mesh("walk")
     sa, sr = _scene(actors), _scene(room)
@@ -96,14 +96,14 @@ def test_no_foreground_gives_an_empty_hull(surround):
 
 # ------------------------------------------------------------------------------------ rig decisions
 def _room() -> SceneInfo:
-    from edgerecon.tasks.render_scene import ROOM_MAX, ROOM_MIN
+    from edgerecon.tasks.render.scene import ROOM_MAX, ROOM_MIN
 
     return SceneInfo((0.5, 10.0), tuple(ROOM_MIN), tuple(ROOM_MAX))
 
 
 def test_the_rendered_arc_chooses_stereo_and_the_surround_the_hull():
-    from edgerecon.tasks.render import rig_cameras
-    from edgerecon.tasks.render_scene import ACTION_CENTRE, ROOM_MAX, ROOM_MIN
+    from edgerecon.tasks.render.scene import ACTION_CENTRE, ROOM_MAX, ROOM_MIN
+    from edgerecon.tasks.render.session import rig_cameras
 
     opts = RECON_PRESETS["fast"].stereo
     arc = rig_geometry(rig_cameras(5, 320, 180, 20.0), _room())
@@ -139,7 +139,7 @@ def test_pose2sim_rig_chooses_the_hull_and_skips_sparse(pose2sim):
 def test_sparse_pays_only_without_a_known_depth_range():
     from dataclasses import replace
 
-    from edgerecon.tasks.render import rig_cameras
+    from edgerecon.tasks.render.session import rig_cameras
 
     auto = replace(RECON_PRESETS["default"], sparse="auto")
     cams = rig_cameras(5, 320, 180, 20.0)
@@ -155,8 +155,8 @@ def test_sparse_pays_only_without_a_known_depth_range():
 
 # ------------------------------------------------------------------------------------ in the pipeline
 def test_auto_on_a_surround_rig_runs_the_hull_and_scores_the_held_out_view(surround, tmp_path):
-    from edgerecon.tasks.holdout import HOLDOUT_NPZ, read_holdout
-    from edgerecon.tasks.reconstruct import reconstruct_task, task_dir
+    from edgerecon.tasks.recon.holdout import HOLDOUT_NPZ, read_holdout
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task, task_dir
 
     session = CaptureSession.open(surround)
     cfg = RECON_PRESETS["fast"]
@@ -178,7 +178,7 @@ def test_auto_on_a_surround_rig_runs_the_hull_and_scores_the_held_out_view(surro
 def test_full_mode_falls_back_to_stereo_and_says_why(surround, tmp_path):
     from dataclasses import replace
 
-    from edgerecon.tasks.reconstruct import reconstruct_task
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task
 
     session = CaptureSession.open(surround)
     fast = RECON_PRESETS["fast"]  # pairs 86 degrees apart, allowed here so that stereo has pairs to match
@@ -191,7 +191,7 @@ def test_full_mode_falls_back_to_stereo_and_says_why(surround, tmp_path):
 
 @pytest.fixture(scope="module")
 def arc(tmp_path_factory) -> Path:
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     out = tmp_path_factory.mktemp("arc")
     return render_session("walk", out / "session", cameras=5, timestamps=12, width=480, height=270, fps=FPS)
@@ -201,8 +201,8 @@ def _actor_precision(session_toml: Path, out: Path, config, ts: int) -> tuple[fl
     """Share of the task's foreground points within tau of the exact visible actors (`gt_actors`)."""
     import open3d as o3d
     from edgerecon.tasks.quality import default_tau
-    from edgerecon.tasks.reconstruct import reconstruct_task
-    from edgerecon.tasks.static_background import background_dir, background_ratio
+    from edgerecon.tasks.recon.background import background_dir, background_ratio
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task
     from scipy.spatial import cKDTree
 
     session = CaptureSession.open(session_toml)

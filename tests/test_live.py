@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from edgerecon.models.latency import age_at, end_to_end_latency, model_age
-from edgerecon.tasks.errors import SessionError
-from edgerecon.tasks.live import (
+from edgerecon.tasks.capture.live import (
     END_MARKER,
     LiveConfig,
     LiveSession,
@@ -21,8 +20,9 @@ from edgerecon.tasks.live import (
     frame_timestamp,
     ready_tasks,
 )
-from edgerecon.tasks.replay_capture import replay_capture
-from edgerecon.tasks.session import CaptureSession, session_subset
+from edgerecon.tasks.capture.replay_capture import replay_capture
+from edgerecon.tasks.capture.session import CaptureSession, session_subset
+from edgerecon.tasks.errors import SessionError
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from sessionkit import camera, write_session, write_video
@@ -34,7 +34,7 @@ T = 8
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     """A tiny rendered walk: 3 cameras x 8 timestamps at 160x90."""
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     root = tmp_path_factory.mktemp("live-src")
     manifest = render_session("walk", root / "walk", cameras=3, timestamps=T, width=160, height=90)
@@ -354,7 +354,7 @@ def test_model_age_is_time_weighted_and_ignores_older_content_published_late():
 @pytest.mark.timeout(60)
 def test_a_growing_mjpeg_file_is_spooled_frame_by_frame(tmp_path):
     import cv2
-    from edgerecon.tasks.live_streams import spool_video
+    from edgerecon.tasks.capture.live_streams import spool_video
 
     path, spool, stop = tmp_path / "cam0.mjpeg", tmp_path / "spool", threading.Event()
     values = [20 * i for i in range(6)]
@@ -387,7 +387,7 @@ def test_a_growing_mjpeg_file_is_spooled_frame_by_frame(tmp_path):
 
 @pytest.mark.timeout(60)
 def test_session_of_video_files_spools_into_a_followed_live_folder(tmp_path):
-    from edgerecon.tasks.live_streams import StreamSpool
+    from edgerecon.tasks.capture.live_streams import StreamSpool
 
     src = tmp_path / "videos"
     for cid in ("a", "b"):
@@ -409,7 +409,7 @@ def test_session_of_video_files_spools_into_a_followed_live_folder(tmp_path):
 
 
 def test_an_mp4_cut_before_its_index_cannot_be_spooled_and_says_so(tmp_path):
-    from edgerecon.tasks.live_streams import spool_video
+    from edgerecon.tasks.capture.live_streams import spool_video
 
     path = write_video(tmp_path / "c.mp4", 6)
     data = path.read_bytes()
@@ -544,7 +544,7 @@ def test_camera_that_stops_mid_session_is_named_in_the_records_and_the_session_c
 
 
 def _finished_on_disk(out):
-    from edgerecon.tasks.reconstruct import read_record
+    from edgerecon.tasks.recon.reconstruct import read_record
 
     done = {}
     for d in sorted((out / "tasks").glob("[0-9]*/r*")) if (out / "tasks").is_dir() else []:

@@ -231,7 +231,7 @@ def test_short_sessions_meet_A(n, A):
 def test_committed_trace_meets_A(A):
     """The committed pose2sim trace (100 tasks), F(r) fitted on it as the CLI does. Measured at A = 0.85:
     |A-hat - A| = 0.0129 (a miss, reported in models/README.md)."""
-    from edgerecon.tasks.trace_format import read_trace
+    from edgerecon.tasks.measure.trace_format import read_trace
 
     wl = TraceWorkload(read_trace(TRACE), SERVERS, b=PF["b"])
     with contextlib.redirect_stdout(io.StringIO()):

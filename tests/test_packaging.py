@@ -66,7 +66,7 @@ def test_wheel_installs_and_imports_in_a_clean_venv(tmp_path):
     assert len(dist_info) == 1
     for package in _sub_packages():
         assert f"{package.replace('.', '/')}/__init__.py" in names, package
-    assert "edgerecon/tasks/calibration.py" in names
+    assert "edgerecon/tasks/capture/calibration.py" in names
     entry_points = zipfile.ZipFile(wheel).read(f"{dist_info.pop()}/entry_points.txt").decode()
     assert "edgerecon = edgerecon.flows.cli:main" in entry_points
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from edgerecon.tasks.profile import choose_x, fit_quadratic
+from edgerecon.tasks.measure.profile import choose_x, fit_quadratic
 from numpy.testing import assert_allclose
 
 
@@ -30,10 +30,10 @@ def test_choose_x_picks_best_throughput_and_largest_useful_count():
 
 def test_tiny_profile_run_writes_a_profile_the_inventory_reads(tmp_path: Path):
     from edgerecon.cluster.inventory import load_profile
-    from edgerecon.tasks.profile import profile_machine
-    from edgerecon.tasks.reconstruct import RECON_PRESETS
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.measure.profile import profile_machine
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS
+    from edgerecon.tasks.render.session import render_session
 
     session = CaptureSession.open(
         render_session("walk", tmp_path / "walk", cameras=5, timestamps=3, width=320, height=180)

@@ -106,14 +106,14 @@ LOW_RATIOS = (0.2, 0.1)
 @pytest.fixture(scope="module")
 def pose2sim_work(tmp_path_factory: pytest.TempPathFactory):
     from conftest import shared_data
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     session = CaptureSession.open(shared_data("pose2sim_single"))
     return session, tmp_path_factory.mktemp("pose2sim")
 
 
 def _cloud(session, ts: int, r: float, out: Path) -> Path:
-    from edgerecon.tasks.reconstruct import reconstruct_task
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task
 
     rec = reconstruct_task(session, ts, r, out)
     assert rec.status == "ok", rec.reason
@@ -144,6 +144,7 @@ def test_prepared_references_are_made_with_the_session_and_score_the_same(tmp_pa
     rendered; scoring through it gives exactly the F-score of preparing the reference afresh."""
     import os
 
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import (
         default_tau,
         fscore,
@@ -152,8 +153,7 @@ def test_prepared_references_are_made_with_the_session_and_score_the_same(tmp_pa
         prepare_reference,
         prepared_path,
     )
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.render.session import render_session
 
     manifest = render_session("walk", tmp_path / "s", cameras=2, timestamps=3, width=160, height=90)
     sess = CaptureSession.open(manifest)

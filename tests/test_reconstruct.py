@@ -1,4 +1,5 @@
-"""Known-pose reconstruction of one task (tasks/reconstruct.py, sparse.py, stereo.py, rig_calibration.py)
+"""Known-pose reconstruction of one task (tasks/recon/reconstruct.py, sparse.py, stereo.py,
+rig_calibration.py)
 against a rendered scene with exact geometry and the real Middlebury temple with its published cameras."""
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from edgerecon.tasks.capture.session import CaptureSession
 from edgerecon.tasks.errors import EdgereconError, ReconstructionFailed
-from edgerecon.tasks.reconstruct import (
+from edgerecon.tasks.recon.reconstruct import (
     RECON_PRESETS,
     ReconConfig,
     TaskRecord,
@@ -21,8 +23,7 @@ from edgerecon.tasks.reconstruct import (
     resolve_backend,
     task_dir,
 )
-from edgerecon.tasks.session import CaptureSession
-from edgerecon.tasks.stereo import StereoOptions
+from edgerecon.tasks.recon.stereo import StereoOptions
 
 # templeSparseRing views 6..11 (0-based 5..10): a chain 23 degrees apart in longitude (templeSR_ang.txt).
 TEMPLE_VIEWS = [5, 6, 7, 8, 9, 10]
@@ -33,7 +34,7 @@ TEMPLE_BBOX = (np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory) -> Path:
     """A rendered 5-camera session (cameras 20 degrees apart on an arc), 2 timestamps, 640x360."""
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     out = tmp_path_factory.mktemp("walk")
     return render_session("walk", out / "session", cameras=5, timestamps=2, width=640, height=360)
@@ -42,7 +43,7 @@ def walk(tmp_path_factory) -> Path:
 def temple_session(src: Path, dst: Path, views: list[int]) -> CaptureSession:
     """A session of the temple photos with the published K [R t] (templeSR_par.txt) inline. Each camera is
     one view: its frame folder holds a copy of the one photo (a link that leaves the session folder is an
-    error, `tasks.validate`)."""
+    error, `tasks.capture.validate`)."""
     lines = [ln.split() for ln in (src / "templeSR_par.txt").read_text().splitlines()[1:] if ln.strip()]
     dst.mkdir(parents=True, exist_ok=True)
     text = ['name = "temple"', "timestamps = 1", ""]
@@ -206,7 +207,7 @@ def test_config_and_record_pickle_and_round_trip():
 
 
 def test_rig_calibration_recovers_the_temple_ring(middlebury, tmp_path):
-    from edgerecon.tasks.rig_calibration import calibrate_rig, normalise_rig
+    from edgerecon.tasks.recon.rig_calibration import calibrate_rig, normalise_rig
 
     session = temple_session(middlebury, tmp_path / "temple", TEMPLE_VIEWS)
     cams = calibrate_rig(session, [0], tmp_path / "out")
@@ -222,7 +223,7 @@ def test_rig_calibration_recovers_the_temple_ring(middlebury, tmp_path):
 
 def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
     from edgerecon.tasks.quality import default_tau, fscore
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     # 12 frames at 5 fps (2.4 s): the walker, slow and pausing, leaves the median background (6 frames at
     # 25 fps hold it in place, so the background would contain it and nothing would be foreground).
@@ -247,9 +248,9 @@ def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
 def test_cuda_workspace_is_prepared_on_cpu(middlebury, tmp_path):
     """The CUDA path's CPU half: the known-pose model undistorts into a COLMAP dense workspace with a
     patch-match configuration naming every other view as a source (patch match itself needs a GPU)."""
-    from edgerecon.tasks.cuda_mvs import prepare_workspace
-    from edgerecon.tasks.reconstruct import load_task
-    from edgerecon.tasks.sparse import triangulate_known_poses
+    from edgerecon.tasks.recon.cuda_mvs import prepare_workspace
+    from edgerecon.tasks.recon.reconstruct import load_task
+    from edgerecon.tasks.recon.sparse import triangulate_known_poses
 
     session = temple_session(middlebury, tmp_path / "temple", TEMPLE_VIEWS[:3])
     task = load_task(session, 0, 0.5, ReconConfig())
@@ -263,8 +264,8 @@ def test_cuda_workspace_is_prepared_on_cpu(middlebury, tmp_path):
 def test_tasks_at_ratios_of_one_ladder_step_share_one_background(tmp_path):
     """The controller moves r every epoch; the static background is built once per ladder step (the
     smallest ladder ratio at or above r) instead of once per distinct r."""
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.static_background import BACKGROUND_LADDER, background_ratio
+    from edgerecon.tasks.recon.background import BACKGROUND_LADDER, background_ratio
+    from edgerecon.tasks.render.session import render_session
 
     assert [background_ratio(r) for r in (0.2, 0.25, 0.3, 0.5, 0.51, 0.99, 1.0)] == \
         [0.25, 0.25, 0.5, 0.5, 0.75, 1.0, 1.0]
@@ -285,7 +286,7 @@ def test_a_person_moving_in_place_leaves_the_still_background_but_not_the_median
     """The 'still' background (issue 9): an object that sways about the middle of the frame covers it in
     most frames, so the plain median keeps it; each pixel's median over the frames where it did not move
     recovers the room behind it."""
-    from edgerecon.tasks.static_background import still_mask, still_median
+    from edgerecon.tasks.recon.background import still_mask, still_median
 
     rng = np.random.default_rng(3)
     room = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), np.uint8), (0, 0), 2.0)

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import open3d as o3d
 import pytest
-from edgerecon.tasks.render import SCENARIOS, render_session, scene_at
-from edgerecon.tasks.render_scene import actors_mesh
-from edgerecon.tasks.session import CaptureSession
+from edgerecon.tasks.capture.session import CaptureSession
+from edgerecon.tasks.render.scene import actors_mesh
+from edgerecon.tasks.render.session import SCENARIOS, render_session, scene_at
 from scipy.spatial import cKDTree
 
 TINY = {"width": 160, "height": 90}
@@ -258,8 +258,8 @@ def test_two_renders_of_the_same_session_at_once_leave_one_complete_session(tmp_
 
 
 def test_threaded_colouring_gives_the_same_pixels_as_one_chunk():
-    from edgerecon.tasks.render import cast, colour_hits, rig_cameras
-    from edgerecon.tasks.render_texture import Texture
+    from edgerecon.tasks.render.session import cast, colour_hits, rig_cameras
+    from edgerecon.tasks.render.texture import Texture
 
     cam = rig_cameras(1, 160, 90, 20.0)[0]
     vv, uu = np.mgrid[0:90, 0:160].astype(np.float64)

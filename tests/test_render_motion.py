@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from edgerecon.tasks.capture.session import CaptureSession
 from edgerecon.tasks.difference import DifferenceDetector
-from edgerecon.tasks.render import render_session, rig_cameras
-from edgerecon.tasks.render_scene import actors_mesh
-from edgerecon.tasks.session import CaptureSession
+from edgerecon.tasks.render.scene import actors_mesh
+from edgerecon.tasks.render.session import render_session, rig_cameras
 
 T = 100  # 4 s at 25 fps
 
@@ -60,7 +60,7 @@ def test_actors_stay_in_view_of_every_camera(scenario, seed):
 def test_motion_is_continuous_in_time(scenario):
     """No jumps anywhere in a cycle, nor where the cycle repeats: over 10 ms no pose parameter (metres,
     radians) changes by more than 0.05 (5 m/s, 5 rad/s)."""
-    from edgerecon.tasks.render_scene import _POSES, Motion
+    from edgerecon.tasks.render.scene import _POSES, Motion
 
     def flat(t: float) -> np.ndarray:
         poses = _POSES[scenario](t, Motion.from_seed(0))
@@ -77,7 +77,7 @@ def test_motion_is_continuous_in_time(scenario):
 
 
 def test_walker_walks_at_a_walking_speed_then_sits():
-    from edgerecon.tasks.render_scene import Motion, _course_state, _walk_course
+    from edgerecon.tasks.render.scene import Motion, _course_state, _walk_course
 
     start, steps = _walk_course(Motion.from_seed(0))
     speeds = [_course_state(t, start, steps)[0].speed for t in np.arange(0, 12.0, 0.04)]

@@ -12,7 +12,7 @@ from edgerecon.models.curves import smallest_ratio_for_quality
 from edgerecon.models.simulation.replay import STRATEGIES, replay
 from edgerecon.models.simulation.workloads import DDState, TestbedWorkload, TraceWorkload
 from edgerecon.models.testbed import authors_testbed
-from edgerecon.tasks.trace_format import FORMAT, read_trace, write_trace
+from edgerecon.tasks.measure.trace_format import FORMAT, read_trace, write_trace
 from typer.testing import CliRunner
 
 PF = authors_testbed()

@@ -73,7 +73,7 @@ def live(tmp_path_factory):
     from distributed import Client
     from edgerecon.cluster.dispatch import wait_for_workers
     from edgerecon.cluster.local import local_cluster
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
 
     root = tmp_path_factory.mktemp("server-profiles")
     session = render_session("walk", root / "s", cameras=3, timestamps=8, width=160, height=90)

@@ -6,11 +6,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from edgerecon.tasks.calibration import write_colmap_text
-from edgerecon.tasks.camera import Camera
+from edgerecon.tasks.capture.calibration import write_colmap_text
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.layouts import detect_layout
+from edgerecon.tasks.capture.session import CaptureSession
 from edgerecon.tasks.errors import CalibrationError, SessionError
-from edgerecon.tasks.layouts import detect_layout
-from edgerecon.tasks.session import CaptureSession
 from sessionkit import camera, write_pngs, write_session
 
 

@@ -15,12 +15,20 @@ PACKAGE = "edgerecon.tasks"
 UPPER_ROOMS = ("edgerecon.flows", "edgerecon.cluster")
 
 
-def _imported(node: ast.Import | ast.ImportFrom) -> list[str]:
-    """The dotted names an import statement in a file of `tasks/` refers to (relative ones resolved)."""
+def _module(path: Path) -> str:
+    """The dotted name of a file of `tasks/` below the room: `recon/holdout.py` -> `recon.holdout`, a
+    sub-package's `__init__.py` -> the sub-package."""
+    parts = list(path.relative_to(TASKS).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imported(node: ast.Import | ast.ImportFrom, path: Path) -> list[str]:
+    """The dotted names an import statement in the file `path` of `tasks/` refers to (relative ones
+    resolved against the file's package)."""
     if isinstance(node, ast.Import):
         return [alias.name for alias in node.names]
     if node.level:
-        package = PACKAGE.split(".")  # every file of tasks/, __init__ too, is in this package
+        package = [*PACKAGE.split("."), *path.relative_to(TASKS).parent.parts]
         base = package[: len(package) - (node.level - 1)]
         target = ".".join([*base, node.module] if node.module else base)
     else:
@@ -30,23 +38,34 @@ def _imported(node: ast.Import | ast.ImportFrom) -> list[str]:
 
 
 def import_graph() -> tuple[dict[str, set[str]], list[tuple[str, str]]]:
-    """(module -> the `tasks` modules it imports, [(module, name)] of imports from the upper rooms)."""
-    modules = {p.stem for p in TASKS.glob("*.py")}
+    """(module -> the `tasks` modules it imports, [(module, name)] of imports from the upper rooms); modules
+    by their dotted names below `tasks` (`recon.holdout`), sub-packages' files included."""
+    files = sorted(TASKS.rglob("*.py"))
+    modules = {_module(p) for p in files}
     graph: dict[str, set[str]] = {}
     upward: list[tuple[str, str]] = []
-    for path in sorted(TASKS.glob("*.py")):
+    prefix = PACKAGE + "."
+    for path in files:
+        me = _module(path)
         deps: set[str] = set()
         for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
             if not isinstance(node, ast.Import | ast.ImportFrom):
                 continue
-            for name in _imported(node):
+            for name in _imported(node, path):
                 if name.startswith(UPPER_ROOMS):
-                    upward.append((path.stem, name))
-                parts = name.split(".")
-                if parts[:2] == PACKAGE.split(".") and len(parts) > 2 and parts[2] in modules:
-                    deps.add(parts[2])
-        deps.discard(path.stem)
-        graph[path.stem] = deps
+                    upward.append((me, name))
+                if not name.startswith(prefix):
+                    continue
+                parts = name[len(prefix):].split(".")
+                # the longest module the dotted name starts with (a name inside it, or the module itself)
+                hit = next((".".join(parts[:k]) for k in range(len(parts), 0, -1)
+                            if ".".join(parts[:k]) in modules), None)
+                if hit is not None:
+                    deps.add(hit)
+        deps.discard(me)
+        if "." in me:  # a module's own sub-package (its __init__) is not an edge of the graph
+            deps.discard(me.rsplit(".", 1)[0])
+        graph[me] = deps
     return graph, upward
 
 
@@ -76,10 +95,12 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_the_scan_sees_function_level_and_type_checking_imports():
     graph, _ = import_graph()
     # Function-local imports (`quality` imports `reconstruct` inside `make_gold`), TYPE_CHECKING ones
-    # (`quality`'s `ReconConfig`) and `from . import x` (`reconstruct`'s `holdout`) all show as edges.
-    assert "reconstruct" in graph["quality"]
-    assert "recon_config" in graph["quality"]
-    assert "holdout" in graph["reconstruct"]
+    # (`quality`'s `ReconConfig`) and module imports (`reconstruct`'s `holdout`) all show as edges, and
+    # the scan reaches into the sub-packages.
+    assert "recon.reconstruct" in graph["quality"]
+    assert "recon.config" in graph["quality"]
+    assert "recon.holdout" in graph["recon.reconstruct"]
+    assert {"capture.session", "recon.background", "render.session", "measure.profile"} <= set(graph)
 
 
 def test_find_cycle_reports_the_cycle():

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from edgerecon.tasks.trace_format import TraceError, ratio_key, read_trace, write_trace
+from edgerecon.tasks.measure.trace_format import TraceError, ratio_key, read_trace, write_trace
 
 
 def small_trace() -> dict:
@@ -74,9 +74,9 @@ def test_ratio_key_matches_spec():
 
 
 def test_trace_of_a_rendered_session_scores_against_exact_geometry_and_resumes(tmp_path: Path):
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
-    from edgerecon.tasks.trace import record_trace
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.measure.trace import record_trace
+    from edgerecon.tasks.render.session import render_session
 
     session = CaptureSession.open(
         render_session("walk", tmp_path / "walk", cameras=5, timestamps=3, width=320, height=180)
@@ -101,8 +101,8 @@ def test_trace_of_a_rendered_session_scores_against_exact_geometry_and_resumes(t
 
 
 def test_trace_of_a_real_capture_uses_golden_clouds(tmp_path: Path, pose2sim: Path):
-    from edgerecon.tasks.session import CaptureSession
-    from edgerecon.tasks.trace import record_trace
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.measure.trace import record_trace
 
     session = CaptureSession.open(pose2sim)
     out = tmp_path / "p2s.json"

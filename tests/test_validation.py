@@ -6,10 +6,10 @@ from __future__ import annotations
 import logging
 
 import pytest
-from edgerecon.tasks.calibration import write_colmap_text
-from edgerecon.tasks.camera import Camera
+from edgerecon.tasks.capture.calibration import write_colmap_text
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.session import CaptureSession
 from edgerecon.tasks.errors import CalibrationError, SessionError
-from edgerecon.tasks.session import CaptureSession
 from sessionkit import camera, write_pngs, write_session, write_video
 
 
@@ -71,7 +71,7 @@ def test_unequal_frame_counts_are_an_error_or_a_logged_trim(tmp_path, caplog):
         CaptureSession.open(write_session(tmp_path, data))
     assert err.value.camera == "b" and err.value.timestamp == 4 and err.value.file.endswith("b.mp4")
 
-    with caplog.at_level(logging.WARNING, logger="edgerecon.tasks.validate"):
+    with caplog.at_level(logging.WARNING, logger="edgerecon.tasks.capture.validate"):
         s = CaptureSession.open(write_session(tmp_path, {"frame_count_policy": "trim", **data}))
     assert s.timestamps == [0, 1, 2, 3]
     assert any("trimming to 4" in r.getMessage() for r in caplog.records)

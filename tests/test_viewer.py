@@ -60,9 +60,9 @@ def _report(out: Path, session: Path, records: dict[int, dict[str, Any]], *, epo
 def made(tmp_path_factory) -> dict[str, Any]:
     """A rendered 3-camera session, its tasks 0 and 3 reconstructed at r=0.8 into OUT, and a profiling
     record of task 0 at r=0.5 (the F(r) profile's, not a session task)."""
-    from edgerecon.tasks.reconstruct import preset_config, reconstruct_task
-    from edgerecon.tasks.render import render_session
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
+    from edgerecon.tasks.render.session import render_session
 
     root = tmp_path_factory.mktemp("viewer")
     manifest = render_session("pickup", root / "scene", cameras=3, timestamps=6, width=320, height=180)

@@ -40,7 +40,7 @@ def build_workload(profile: dict[str, Any], trace: Path | None, tasks: int, seed
     pf = profile_from(profile)
     speed = pf["b"] if b is None else b
     if trace is not None:
-        from edgerecon.tasks.trace_format import read_trace
+        from edgerecon.tasks.measure.trace_format import read_trace
 
         return TraceWorkload(read_trace(trace), pf["servers"], b=speed), pf
     return TestbedWorkload(pf["w"], pf["j"], pf["f"], pf["servers"], b=speed, n_tasks=tasks, seed=seed), pf

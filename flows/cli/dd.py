@@ -38,8 +38,8 @@ def dd(
     ] = None,
 ) -> None:
     """Select the tasks of SESSION whose frames differ from the last selected ones by more than d."""
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.difference import DifferenceDetector
-    from edgerecon.tasks.session import CaptureSession
 
     s = CaptureSession.open(session)
     detector = DifferenceDetector(s, fast=fast, scale=scale)

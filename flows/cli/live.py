@@ -40,8 +40,8 @@ def replay_capture_cmd(
 ) -> None:
     """Replay SESSION into OUT_DIR at FPS: session.toml first, frames/<cam>/<ts:06d>.<ext> on schedule,
     END last (with its reason)."""
+    from edgerecon.tasks.capture.replay_capture import replay_capture
     from edgerecon.tasks.errors import EdgereconError
-    from edgerecon.tasks.replay_capture import replay_capture
 
     try:
         result = replay_capture(

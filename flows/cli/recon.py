@@ -15,7 +15,7 @@ import typer
 app = typer.Typer()
 
 RATIOS = "1,0.8,0.6,0.5,0.4,0.3,0.2"
-DEFAULT_PRESET = "fast"  # = tasks.reconstruct.DEFAULT_PRESET (not imported: this module stays light)
+DEFAULT_PRESET = "fast"  # = tasks.recon.reconstruct.DEFAULT_PRESET (not imported: this module stays light)
 PROFILE_OUT = Path("profile.toml")
 
 
@@ -129,8 +129,8 @@ def reconstruct(
     overwrite: Annotated[bool, typer.Option(help="Reconstruct again even if the output exists.")] = False,
 ) -> None:
     """Reconstruct one task at ratio r; prints its record (time per stage, points, cloud path)."""
-    from edgerecon.tasks.reconstruct import preset_config, reconstruct_task_safe
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task_safe
 
     s = CaptureSession.open(session)
     _check_timestamp(timestamp, s.timestamps, s)
@@ -192,9 +192,9 @@ def gold(
 ) -> None:
     """The golden reference clouds of a real capture: every timestamp reconstructed at r = 1 with one
     configuration (default: the session flow's preset), recorded in OUT/reference.json."""
+    from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.errors import SessionError
     from edgerecon.tasks.quality import default_gold_dir, make_gold
-    from edgerecon.tasks.session import CaptureSession
 
     s = CaptureSession.open(session)
     if out is None:
@@ -251,8 +251,8 @@ def trace(
     backend: Annotated[str, typer.Option(help="Reconstruction backend: auto, cpu or cuda.")] = "auto",
 ) -> None:
     """Record a trace: per timestamp and ratio the time, points and F-score; DD and staleness scores."""
-    from edgerecon.tasks.session import CaptureSession
-    from edgerecon.tasks.trace import record_trace
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.measure.trace import record_trace
 
     s = CaptureSession.open(session)
     ts = _timestamps(timestamps, s.timestamps, s)
@@ -306,13 +306,13 @@ def profile(
     """Measure this machine: time of one task against r, O(r); of x tasks at once, P(x) (Sec. 4.3)."""
     import tempfile
 
-    from edgerecon.tasks.profile import profile_machine
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.measure.profile import profile_machine
 
     xs_list = [int(v) for v in xs.split(",")]
     with tempfile.TemporaryDirectory(prefix="edgerecon-profile-session-") as tmp:
         if session is None:
-            from edgerecon.tasks.render import render_session
+            from edgerecon.tasks.render.session import render_session
 
             session = render_session(
                 "walk", Path(tmp), cameras=5, timestamps=max(xs_list), width=640, height=360
@@ -323,7 +323,7 @@ def profile(
             _bars() as bar,
             _log_steps(
                 bar,
-                "edgerecon.tasks.profile",
+                "edgerecon.tasks.measure.profile",
                 "profile: ",
                 f"profile {s.name}: timed runs",
                 len(ratio_list) + len(xs_list),

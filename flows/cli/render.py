@@ -40,7 +40,7 @@ def render(
     per-timestamp ground-truth point clouds."""
     import time
 
-    from edgerecon.tasks.render import SCENARIOS, render_session
+    from edgerecon.tasks.render.session import SCENARIOS, render_session
 
     if scenario not in SCENARIOS:
         raise typer.BadParameter(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")

@@ -202,7 +202,7 @@ def demo(
     side by side and where the runs are in the UI."""
     from edgerecon.flows.prefect_server import find_or_start, use_server
     from edgerecon.flows.runner import exit_code, print_comparison, print_summary, run_direct, viewer_line
-    from edgerecon.tasks.render import render_session
+    from edgerecon.tasks.render.session import render_session
     from rich.console import Console
 
     _quiet()

@@ -23,9 +23,9 @@ def inspect(
 ) -> None:
     """Validate SESSION; print cameras (id, size, centre), timestamps, sources, reference, scene.
     Every image frame is decoded (unless --quick): an unreadable one is listed, exit status 2."""
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.capture.validate import check_frames
     from edgerecon.tasks.errors import EdgereconError
-    from edgerecon.tasks.session import CaptureSession
-    from edgerecon.tasks.validate import check_frames
 
     try:
         s = CaptureSession.open(session)
@@ -48,7 +48,7 @@ def inspect(
 
 def describe(s: object) -> list[str]:
     """The lines `inspect` prints for an open `CaptureSession`."""
-    from edgerecon.tasks.session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     if not isinstance(s, CaptureSession):
         raise TypeError(f"{type(s)=} but expected CaptureSession")

@@ -129,7 +129,7 @@ class TestbedWorkload:
 def ratio_key(r: float) -> str:
     """The key a ratio has in a trace's `by_ratio` and `staleness` (docs/trace-format.md: "%g", 1.0 -> "1").
 
-    Part of the format's data, like its field names; `tasks.trace_format` writes the same keys."""
+    Part of the format's data, like its field names; `tasks.measure.trace_format` writes the same keys."""
     return f"{float(r):g}"
 
 

@@ -14,10 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from .calibration import read_caliscope, read_middlebury, read_qualisys
-from .camera import Camera
-from .errors import CalibrationError, SessionError
+from edgerecon.tasks.capture.calibration import read_caliscope, read_middlebury, read_qualisys
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.errors import CalibrationError, SessionError
 
 logger = logging.getLogger(__name__)
 

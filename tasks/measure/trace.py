@@ -17,12 +17,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .machine import cpu_model
-from .quality import default_tau, fscore_prepared, prepare, reference_cloud, tau_rule
-from .trace_format import ratio_key, write_trace
+from edgerecon.tasks.measure.machine import cpu_model
+from edgerecon.tasks.measure.trace_format import ratio_key, write_trace
+from edgerecon.tasks.quality import default_tau, fscore_prepared, prepare, reference_cloud, tau_rule
 
 if TYPE_CHECKING:
-    from .session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def record_trace(
     a subset in order (default all). `work_dir`: where task outputs and partial entries live (default
     beside `out`). `tau`: F-score threshold (default `default_tau(session)`). `backend`, `config`: passed
     to `reconstruct_task` (config a `ReconConfig`, default its "default" preset)."""
-    from .reconstruct import reconstruct_task_safe
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
 
     out = Path(out)
     ratios = sorted({float(r) for r in ratios}, reverse=True)
@@ -217,7 +217,7 @@ def _dd_scores(
     session: CaptureSession, ts_list: list[int], reach: int, entries_dir: Path, say: Callable[[str], None]
 ) -> list[list[float]]:
     """scores[i][k]: DD score of timestamp ts_list[i + 1 + k] against frame ts_list[i]."""
-    from .difference import DifferenceDetector
+    from edgerecon.tasks.difference import DifferenceDetector
 
     dd = DifferenceDetector(session)
     rows: list[list[float]] = []

@@ -7,8 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from .errors import CalibrationError
+from edgerecon.tasks.errors import CalibrationError
 
 _ORTHO_TOL = 1e-4
 _DIST_SIZES = (0, 4, 5, 8, 12, 14)  # what cv2.projectPoints / undistortPoints accept

@@ -14,8 +14,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-
-from .camera import Camera
+from edgerecon.tasks.capture.camera import Camera
 
 logger = logging.getLogger(__name__)
 

@@ -25,10 +25,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import cv2
-
-from .atomic import write_bytes_atomic
-from .live import END_MARKER, LiveConfig
-from .session import MANIFEST, CaptureSession
+from edgerecon.tasks.atomic import write_bytes_atomic
+from edgerecon.tasks.capture.live import END_MARKER, LiveConfig
+from edgerecon.tasks.capture.session import MANIFEST, CaptureSession
 
 logger = logging.getLogger(__name__)
 

@@ -15,8 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from .camera import Camera
+from edgerecon.tasks.capture.camera import Camera
 
 logger = logging.getLogger(__name__)
 

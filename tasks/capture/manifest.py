@@ -9,7 +9,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from .errors import SessionError
+from edgerecon.tasks.errors import SessionError
 
 MANIFEST = "session.toml"
 

@@ -12,7 +12,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from .recon_record import read_record
+from edgerecon.tasks.recon.record import read_record
 
 logger = logging.getLogger(__name__)
 

@@ -12,8 +12,7 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
-
-from .errors import SessionError
+from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 
@@ -348,7 +347,7 @@ def open_source(path: Path, camera: str, turns: int = 0) -> FrameSource:
 
 def resize(image: np.ndarray, r: float) -> np.ndarray:
     """Resize by ratio r in (0, 1] to the size `camera.scaled_size` gives (INTER_AREA)."""
-    from .camera import scaled_size
+    from edgerecon.tasks.capture.camera import scaled_size
 
     if not (0.0 < r <= 1.0):
         raise ValueError(f"resizing ratio must be in (0, 1], got {r=}")

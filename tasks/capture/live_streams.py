@@ -30,10 +30,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from .errors import SessionError
-from .live import END_MARKER, LiveConfig
-from .replay_capture import write_atomic, write_frame
+from edgerecon.tasks.capture.live import END_MARKER, LiveConfig
+from edgerecon.tasks.capture.replay_capture import write_atomic, write_frame
+from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 
@@ -131,9 +130,9 @@ class StreamSpool:
     def __init__(self, manifest: Path, spool_root: Path, live: LiveConfig | None = None) -> None:
         import tomllib
 
-        from .calibration import cameras_and_turns
-        from .replay_capture import manifest_text, toml_value
-        from .session import CaptureSession, SceneInfo, inside
+        from edgerecon.tasks.capture.calibration import cameras_and_turns
+        from edgerecon.tasks.capture.replay_capture import manifest_text, toml_value
+        from edgerecon.tasks.capture.session import CaptureSession, SceneInfo, inside
 
         manifest = Path(manifest)
         data: dict[str, Any] = tomllib.loads(manifest.read_text())

@@ -3,10 +3,11 @@
 Stages (paper Section 5.1, openMVG `ComputeStructureFromKnownPoses` + openMVS `DensifyPointCloud`):
 read + validate -> sparse (pycolmap SIFT, matching, triangulation with fixed poses; skipped where the rig says
 it does not pay, `rig.sparse_pays`) -> dense (CPU: rectified SGBM pairs with multi-view checks,
-`tasks.stereo`; CUDA: pycolmap patch match, `tasks.cuda_mvs`) -> fuse. In split mode the foreground is
-reconstructed by the method the rig calls for (`rig.choose_method`): stereo on arcs, a visual hull with
-photo-consistency carving on surround rigs (`tasks.hull`), or both fused; then, with `holdout`, once more
-without one camera, scored in that camera's view (`tasks.holdout`: a quality measure with no reference).
+`tasks.recon.stereo`; CUDA: pycolmap patch match, `tasks.recon.cuda_mvs`) -> fuse. In split mode the
+foreground is reconstructed by the method the rig calls for (`rig.choose_method`): stereo on arcs, a visual
+hull with photo-consistency carving on surround rigs (`tasks.recon.hull`), or both fused; then, with
+`holdout`, once more without one camera, scored in that camera's view (`tasks.recon.holdout`: a quality
+measure with no reference).
 
 Output, idempotent, under `out_dir/tasks/<timestamp:06d>/r<r:.2f>/`: `cloud.ply` (world frame), `sparse/`
 (COLMAP binary model, when the sparse stage ran), `holdout.npz` (the foreground without the held-out camera),
@@ -26,18 +27,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from . import holdout as ho
-from . import sparse as sparse_mod
-from .atomic import write_json_atomic
-from .cuda_mvs import dense_cuda
-from .errors import EdgereconError, ReconstructionFailed, SessionError
-from .holdout import in_silhouettes
-from .hull import visual_hull
+from edgerecon.tasks.atomic import write_json_atomic
+from edgerecon.tasks.capture.session import CaptureSession, Task
+from edgerecon.tasks.errors import EdgereconError, ReconstructionFailed, SessionError
+from edgerecon.tasks.recon import holdout as ho
+from edgerecon.tasks.recon import sparse as sparse_mod
+from edgerecon.tasks.recon.background import (
+    background_cloud,
+    background_depth_range,
+    background_ratio,
+    difference_masks,
+    foreground_masks,
+    grow_masks,
+)
 
 # The configuration and the records live in their own modules (the pipeline's steps read them without
 # importing this one); their names stay importable from here, where callers have always found them.
-from .recon_config import (  # noqa: F401  (re-exported: DEFAULT_PRESET, METHODS, ...)
+from edgerecon.tasks.recon.config import (  # noqa: F401  (re-exported: DEFAULT_PRESET, METHODS, ...)
     DEFAULT_PRESET,
     FOREGROUND_MODES,
     METHODS,
@@ -48,7 +54,10 @@ from .recon_config import (  # noqa: F401  (re-exported: DEFAULT_PRESET, METHODS
     preset_config,
     preset_name,
 )
-from .recon_record import (
+from edgerecon.tasks.recon.cuda_mvs import dense_cuda
+from edgerecon.tasks.recon.holdout import in_silhouettes
+from edgerecon.tasks.recon.hull import visual_hull
+from edgerecon.tasks.recon.record import (
     RATIO_STEP,  # noqa: F401  (re-export)
     RECORD,
     TaskRecord,
@@ -56,18 +65,9 @@ from .recon_record import (
     read_record,
     task_dir,
 )
-from .rig import choose_method, rig_geometry, sparse_pays
-from .session import CaptureSession, Task
-from .sparse import depth_range_from_points
-from .static_background import (
-    background_cloud,
-    background_depth_range,
-    background_ratio,
-    difference_masks,
-    foreground_masks,
-    grow_masks,
-)
-from .stereo import auto_voxel, dense_cpu, fuse
+from edgerecon.tasks.recon.rig import choose_method, rig_geometry, sparse_pays
+from edgerecon.tasks.recon.sparse import depth_range_from_points
+from edgerecon.tasks.recon.stereo import auto_voxel, dense_cpu, fuse
 
 logger = logging.getLogger(__name__)
 

@@ -36,8 +36,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from .camera import Camera
+from edgerecon.tasks.capture.camera import Camera
 
 logger = logging.getLogger(__name__)
 

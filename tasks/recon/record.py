@@ -1,5 +1,5 @@
 """What a reconstructed task leaves on disk and where: `TaskRecord` (its `record.json`), the ratio grid that
-names a task's folder (`quantise_ratio`, `task_dir`), and `read_record`. `tasks.reconstruct` writes them
+names a task's folder (`quantise_ratio`, `task_dir`), and `read_record`. `tasks.recon.reconstruct` writes them
 and re-exports this module's names; readers (`holdout`, `resume`, the flows) need only this.
 """
 

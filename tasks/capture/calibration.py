@@ -17,11 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from .camera import Camera
-from .errors import CalibrationError, SessionError
-from .frames import imread
-from .manifest import camera_entries, inside, integer, show, table
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.frames import imread
+from edgerecon.tasks.capture.manifest import camera_entries, inside, integer, show, table
+from edgerecon.tasks.errors import CalibrationError, SessionError
 
 logger = logging.getLogger(__name__)
 

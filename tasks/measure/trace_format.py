@@ -7,8 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .atomic import atomic_path
-from .errors import EdgereconError
+from edgerecon.tasks.atomic import atomic_path
+from edgerecon.tasks.errors import EdgereconError
 
 FORMAT = "edgerecon-trace/1"
 _REQUIRED = ("format", "session", "ratios", "timestamps", "dd", "tasks", "tau", "reference")

@@ -2,7 +2,7 @@
 
 A session is described by a `session.toml` manifest (spec in docs/session-format.md); paths in it
 are relative to the manifest's folder and may not leave it. `CaptureSession.open` also accepts a
-folder without a manifest in one of the known layouts (see `tasks.layouts.detect_layout`).
+folder without a manifest in one of the known layouts (see `tasks.capture.layouts.detect_layout`).
 """
 
 from __future__ import annotations
@@ -17,21 +17,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from .calibration import cameras_and_turns
-from .camera import Camera
-from .errors import SessionError
-from .frames import FrameSource, open_source, read_gray, resize
-from .layouts import detect_layout
-from .manifest import MANIFEST, camera_entries, inside, number, table, vector
-from .validate import check_files_inside, fit_sizes, validate_sources
+from edgerecon.tasks.capture.calibration import cameras_and_turns
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.frames import FrameSource, open_source, read_gray, resize
+from edgerecon.tasks.capture.layouts import detect_layout
+from edgerecon.tasks.capture.manifest import MANIFEST, camera_entries, inside, number, table, vector
+from edgerecon.tasks.capture.validate import check_files_inside, fit_sizes, validate_sources
+from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 
-LIVE_VIEW_MARK = "#live-view:"  # tasks.live.view_spec: a live folder's view, opened by tasks.live.open_view
-# Openers of session paths that name a view rather than a folder, by the mark the path holds. `tasks.live`
-# registers its live-folder view here when it is imported: live builds on this module, so this module only
-# knows the hook, never the opener.
+# tasks.capture.live.view_spec: a live folder's view, opened by tasks.capture.live.open_view
+LIVE_VIEW_MARK = "#live-view:"
+# Openers of session paths that name a view rather than a folder, by the mark the path holds.
+# `tasks.capture.live` registers its live-folder view here when it is imported: live builds on this module,
+# so this module only knows the hook, never the opener.
 _VIEW_OPENERS: dict[str, Callable[[str], CaptureSession]] = {}
 
 
@@ -94,13 +94,14 @@ class CaptureSession:
     @classmethod
     def open(cls, path: str | Path) -> CaptureSession:
         """Open a session from its `session.toml`, or from a folder holding one or a known layout, or a
-        view of a live folder (`tasks.live.view_spec`: what the workers get while a live capture grows)."""
+        view of a live folder (`tasks.capture.live.view_spec`: what the workers get while a live capture
+        grows)."""
         for mark, opener in _VIEW_OPENERS.items():
             if mark in str(path):
                 return opener(str(path))
         if LIVE_VIEW_MARK in str(path):
-            raise SessionError("a live view spec, but edgerecon.tasks.live (its opener) is not imported",
-                               file=path)
+            raise SessionError("a live view spec, but edgerecon.tasks.capture.live (its opener) is not "
+                               "imported", file=path)
         path = Path(path)
         if path.is_dir():
             manifest = path / MANIFEST

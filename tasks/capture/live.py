@@ -1,4 +1,4 @@
-"""A live capture session: a folder that a camera gateway (or `tasks.replay_capture`) fills while the
+"""A live capture session: a folder that a camera gateway (or `tasks.capture.replay_capture`) fills while the
 cameras film. The folder contract is in docs/live.md:
 
     session.toml                     written first; cameras' `source` = their frame folders; a [live] table
@@ -32,14 +32,19 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from .calibration import cameras_and_turns
-from .camera import Camera
-from .errors import SessionError
-from .frames import IMAGE_SUFFIXES, FrameSource, RotatedSource
-from .manifest import MANIFEST, inside
-from .session import LIVE_VIEW_MARK, CaptureSession, ReferenceSpec, SceneInfo, register_view_opener
-from .validate import fit_sizes
+from edgerecon.tasks.capture.calibration import cameras_and_turns
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.frames import IMAGE_SUFFIXES, FrameSource, RotatedSource
+from edgerecon.tasks.capture.manifest import MANIFEST, inside
+from edgerecon.tasks.capture.session import (
+    LIVE_VIEW_MARK,
+    CaptureSession,
+    ReferenceSpec,
+    SceneInfo,
+    register_view_opener,
+)
+from edgerecon.tasks.capture.validate import fit_sizes
+from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 
@@ -237,7 +242,7 @@ class LiveSession:
             if src.exists() and not src.is_dir():
                 raise SessionError(
                     "live mode follows image folders; a video file or stream must be spooled into one "
-                    "first (tasks.live_streams.StreamSpool)",
+                    "first (tasks.capture.live_streams.StreamSpool)",
                     file=src,
                     camera=cam.id,
                 )

@@ -1,7 +1,7 @@
 """How a task is reconstructed: `ReconConfig`, the presets by name, and `PIPELINE_VERSION`, the rules
 outside the configuration that every cache keyed by `ReconConfig.key()` also depends on. The pipeline's
 steps (`reconstruct`, `static_background`, `holdout`, `rig`, `cuda_mvs`) all read their settings from here;
-`tasks.reconstruct` re-exports it.
+`tasks.recon.reconstruct` re-exports it.
 """
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ import json
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from .hull import HullOptions
-from .session import SceneInfo, scene_bbox
-from .stereo import StereoOptions
+from edgerecon.tasks.capture.session import SceneInfo, scene_bbox
+from edgerecon.tasks.recon.hull import HullOptions
+from edgerecon.tasks.recon.stereo import StereoOptions
 
 # Bump when a rule outside ReconConfig changes what a configuration reconstructs (e.g. `rig`'s method
 # thresholds): every cache keyed by `ReconConfig.key()` is then rebuilt instead of reused stale.
@@ -80,7 +79,7 @@ class ReconConfig:
     silhouette_filter: bool = True
     silhouette_tolerance_px: int = 2
     # Leave one camera out (split mode): the foreground again from the other cameras, scored in the left-out
-    # camera's view (`tasks.holdout`); the record's details["holdout"], stage `holdout_s`.
+    # camera's view (`tasks.recon.holdout`); the record's details["holdout"], stage `holdout_s`.
     holdout: bool = True
 
     def __post_init__(self) -> None:

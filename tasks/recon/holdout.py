@@ -37,13 +37,12 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from .atomic import write_bytes_atomic
-from .camera import Camera
-from .recon_config import ReconConfig
-from .recon_record import read_record
-from .session import CaptureSession, Task
-from .static_background import foreground_masks
+from edgerecon.tasks.atomic import write_bytes_atomic
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.session import CaptureSession, Task
+from edgerecon.tasks.recon.background import foreground_masks
+from edgerecon.tasks.recon.config import ReconConfig
+from edgerecon.tasks.recon.record import read_record
 
 logger = logging.getLogger(__name__)
 

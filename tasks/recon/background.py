@@ -26,13 +26,12 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from .atomic import atomic_path, write_image_atomic, write_json_atomic
-from .errors import ReconstructionFailed, SessionError
-from .hull import fill_silhouette
-from .recon_config import ReconConfig
-from .session import CaptureSession, Task, session_fingerprint
-from .stereo import auto_voxel, dense_cpu, fuse, select_pairs
+from edgerecon.tasks.atomic import atomic_path, write_image_atomic, write_json_atomic
+from edgerecon.tasks.capture.session import CaptureSession, Task, session_fingerprint
+from edgerecon.tasks.errors import ReconstructionFailed, SessionError
+from edgerecon.tasks.recon.config import ReconConfig
+from edgerecon.tasks.recon.hull import fill_silhouette
+from edgerecon.tasks.recon.stereo import auto_voxel, dense_cpu, fuse, select_pairs
 
 logger = logging.getLogger(__name__)
 

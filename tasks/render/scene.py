@@ -16,8 +16,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
-
-from .render_texture import MATERIAL_INDEX
+from edgerecon.tasks.render.texture import MATERIAL_INDEX
 
 SCENARIOS = ("pickup", "walk", "handshake")
 

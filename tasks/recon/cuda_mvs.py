@@ -12,9 +12,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from .errors import EdgereconError
-from .recon_config import ReconConfig
+from edgerecon.tasks.errors import EdgereconError
+from edgerecon.tasks.recon.config import ReconConfig
 
 logger = logging.getLogger(__name__)
 

@@ -15,17 +15,16 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-from .camera import Camera
-from .errors import CalibrationError, ReconstructionFailed
-from .session import CaptureSession
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.session import CaptureSession
+from edgerecon.tasks.errors import CalibrationError, ReconstructionFailed
 
 logger = logging.getLogger(__name__)
 
 
 def _write_images(session: CaptureSession, timestamps: list[int], img_dir: Path) -> list[tuple[str, str]]:
     """Frames as `<camera>/<timestamp:06d>.png` after the same checks as a reconstruction task."""
-    from .reconstruct import RECON_PRESETS, load_task
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS, load_task
 
     names = []
     for ts in timestamps:
@@ -41,8 +40,7 @@ def _write_images(session: CaptureSession, timestamps: list[int], img_dir: Path)
 def _initial_model(session: CaptureSession, names: list[tuple[str, str]]):
     """A pycolmap model with the session's intrinsics (one camera per rig camera) and unposed images."""
     import pycolmap
-
-    from .sparse import colmap_camera
+    from edgerecon.tasks.recon.sparse import colmap_camera
 
     rec = pycolmap.Reconstruction()
     cam_ids = {}
@@ -77,8 +75,7 @@ def calibrate_rig(session: CaptureSession, timestamps: list[int], out_dir: Path,
     convention of this module's docstring. Raises ReconstructionFailed for unusable frames and
     CalibrationError when some camera does not register."""
     import pycolmap
-
-    from .sparse import write_database
+    from edgerecon.tasks.recon.sparse import write_database
 
     if not timestamps:
         raise ValueError(f"{timestamps=} but expected at least one timestamp")

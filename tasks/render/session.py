@@ -9,8 +9,8 @@ The rig is an arc in front of the scene (`layout="arc"`) or cameras around the a
 (`layout="surround"`).
 
 Every pixel is a ray cast through its centre with open3d's `RaycastingScene` (CPU) against real
-triangle meshes (tasks/render_scene.py), coloured by procedural, view-independent texture and
-Lambertian shading (tasks/render_texture.py). The static room is cast once per camera; each
+triangle meshes (tasks/render/scene.py), coloured by procedural, view-independent texture and
+Lambertian shading (tasks/render/texture.py). The static room is cast once per camera; each
 timestamp only re-casts the pixels inside the actors' projected bounding box.
 
 Frames are written as uncompressed BMP by default: lossless, and at 640x360 it decodes in ~1 ms where
@@ -32,12 +32,19 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-
-from .camera import Camera
-from .render_gt import StaticGroundTruth, thin, write_ply
-from .render_scene import ACTION_CENTRE, ROOM_MAX, ROOM_MIN, SCENARIOS, MeshSet, actors_mesh, check_scenario
-from .render_scene import static_mesh as _static_mesh
-from .render_texture import Texture, shade, to_bgr8
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.render.gt import StaticGroundTruth, thin, write_ply
+from edgerecon.tasks.render.scene import (
+    ACTION_CENTRE,
+    ROOM_MAX,
+    ROOM_MIN,
+    SCENARIOS,
+    MeshSet,
+    actors_mesh,
+    check_scenario,
+)
+from edgerecon.tasks.render.scene import static_mesh as _static_mesh
+from edgerecon.tasks.render.texture import Texture, shade, to_bgr8
 
 logger = logging.getLogger(__name__)
 
@@ -303,8 +310,8 @@ _OURS = ("frames", "gt", "gt_actors", "session.toml", "render.json")
 def _warm_references(folder: Path) -> None:
     """The ground truth in the form every scored task compares (thinned at the session's default tau / 2,
     `quality.prepare_reference`), made once with the session rather than by every run that scores it."""
-    from .quality import default_tau, warm_references
-    from .session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.quality import default_tau, warm_references
 
     sess = CaptureSession.open(folder / "session.toml")
     if sess.reference is not None:
@@ -508,7 +515,8 @@ def _fmt(x: object) -> str:
 def _manifest_text(params: RenderParams, cams: list[Camera], depth: tuple[float, float]) -> str:
     """session.toml per docs/session-format.md, cameras inline."""
     lines = [
-        f"# Rendered by edgerecon.tasks.render ({params.scenario}, seed {params.seed}); see render.json",
+        f"# Rendered by edgerecon.tasks.render.session ({params.scenario}, seed {params.seed}); "
+        "see render.json",
         f"name = {_fmt(params.scenario)}",
         f"fps = {_fmt(params.fps)}",
         f"timestamps = {params.timestamps}",

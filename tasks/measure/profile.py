@@ -22,13 +22,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from edgerecon.models.curves import ServerModel
-
-from . import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
-from .errors import EdgereconError
-from .machine import cpu_model
+from edgerecon.tasks.capture import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
+from edgerecon.tasks.errors import EdgereconError
+from edgerecon.tasks.measure.machine import cpu_model
 
 if TYPE_CHECKING:
-    from .session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
 logger = logging.getLogger(__name__)
 
@@ -126,7 +125,7 @@ _SESSIONS: dict[str, Any] = {}  # per process: a worker opens its session once, 
 
 
 def _session(session_path: str) -> Any:
-    from .session import CaptureSession
+    from edgerecon.tasks.capture.session import CaptureSession
 
     if session_path not in _SESSIONS:
         _SESSIONS[session_path] = CaptureSession.open(session_path)
@@ -135,7 +134,7 @@ def _session(session_path: str) -> Any:
 
 def _one_task(session_path: str, timestamp: int, r: float, out_dir: str, config: Any = None) -> float:
     """Reconstruct one task in this process; returns its wall time (s). Raises on failure."""
-    from .reconstruct import reconstruct_task
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task
 
     session = _session(session_path)
     t0 = time.perf_counter()
@@ -149,7 +148,7 @@ _BARRIER: Any = None  # per pool process: the pool's start barrier (`_warm_proce
 def _warm_process(session_path: str, barrier: Any) -> None:
     """Initializer of a pool process: import the reconstruction's libraries and open the session once."""
     global _BARRIER
-    import edgerecon.tasks.reconstruct  # noqa: F401  (imports pycolmap, open3d, cv2 once per process)
+    import edgerecon.tasks.recon.reconstruct  # noqa: F401  (imports pycolmap, open3d, cv2 once per process)
 
     _session(session_path)
     _BARRIER = barrier

@@ -33,12 +33,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from .camera import Camera
-from .layouts import axes_meeting_point
-from .recon_config import ReconConfig
-from .session import SceneInfo, scene_bbox
-from .stereo import StereoOptions
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.layouts import axes_meeting_point
+from edgerecon.tasks.capture.session import SceneInfo, scene_bbox
+from edgerecon.tasks.recon.config import ReconConfig
+from edgerecon.tasks.recon.stereo import StereoOptions
 
 logger = logging.getLogger(__name__)
 

@@ -17,10 +17,10 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any, Protocol
 
-from .camera import Camera
-from .errors import CalibrationError, SessionError
-from .frames import FrameSource, read_gray
-from .manifest import integer, is_int, show
+from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.frames import FrameSource, read_gray
+from edgerecon.tasks.capture.manifest import integer, is_int, show
+from edgerecon.tasks.errors import CalibrationError, SessionError
 
 logger = logging.getLogger(__name__)
 
