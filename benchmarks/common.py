@@ -53,8 +53,11 @@ def warm_box(root: Path) -> Iterator[tuple[Any, Any, Any]]:
     server = find_or_start(Path(os.environ.get("PREFECT_HOME") or root / "prefect"))
     inv = load_inventory()
     try:
-        with use_server(server), local_cluster(inv, prefect_api_url=server.api_url) as cluster, \
-                Client(cluster) as client:
+        with (
+            use_server(server),
+            local_cluster(inv, prefect_api_url=server.api_url) as cluster,
+            Client(cluster) as client,
+        ):
             wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
             warm_workers(client)
             yield inv, cluster, client

@@ -50,8 +50,11 @@ def run(examples: int) -> dict[str, Any]:
             "failure": failure,
             "seconds": round(seconds, 1),
         }
-        print(f"{name}: {targets[name]['examples']} examples, {targets[name]['failures']} failures, "
-              f"{seconds:.1f} s", flush=True)
+        print(
+            f"{name}: {targets[name]['examples']} examples, {targets[name]['failures']} failures, "
+            f"{seconds:.1f} s",
+            flush=True,
+        )
     return {
         "examples_per_target": examples,
         "examples_run": sum(t["examples"] for t in targets.values()),

@@ -46,28 +46,53 @@ def _flow(session: Path, out: Path, address: str, A: float, **kw: Any) -> dict[s
     from edgerecon.flows.session_flow import session_flow
 
     t0 = time.perf_counter()
-    state = session_flow(session=str(session), out=str(out), A=A, V=V, scheduler=address,
-                         window_max=WINDOW_MAX, backlog_limit=BACKLOG_LIMIT, return_state=True, **kw)
+    state = session_flow(
+        session=str(session),
+        out=str(out),
+        A=A,
+        V=V,
+        scheduler=address,
+        window_max=WINDOW_MAX,
+        backlog_limit=BACKLOG_LIMIT,
+        return_state=True,
+        **kw,
+    )
     wall = time.perf_counter() - t0
     if not state.is_completed():
         return {"error": str(state.message), "flow_wall_s": wall}
     rep = json.loads((out / "report.json").read_text())
     t = rep["totals"]
-    row = {"flow_wall_s": wall, "total_time_s": t["total_time_s"], "profiling_s": rep.get("profiling_s"),
-           "long_term_quality": t["long_term_quality"], "abs_quality_gap": t["abs_quality_gap"],
-           "quality_signal": rep.get("quality_signal"), "epochs": t["epochs"], "tasks": t["tasks"],
-           "reconstructed": t["reconstructed"], "failed": t["failed"], "mean_r": t["mean_r"],
-           "worker_deaths": t["worker_deaths"]}
+    row = {
+        "flow_wall_s": wall,
+        "total_time_s": t["total_time_s"],
+        "profiling_s": rep.get("profiling_s"),
+        "long_term_quality": t["long_term_quality"],
+        "abs_quality_gap": t["abs_quality_gap"],
+        "quality_signal": rep.get("quality_signal"),
+        "epochs": t["epochs"],
+        "tasks": t["tasks"],
+        "reconstructed": t["reconstructed"],
+        "failed": t["failed"],
+        "mean_r": t["mean_r"],
+        "worker_deaths": t["worker_deaths"],
+    }
     if "live" in rep:
         lv = rep["live"]
-        row.update(latency_p50_s=t["latency_p50_s"], latency_p95_s=t["latency_p95_s"],
-                   latency_max_s=t["latency_max_s"], model_age_mean_s=t["model_age_mean_s"],
-                   model_age_max_s=t["model_age_max_s"], max_backlog_tasks=lv["max_backlog_tasks"],
-                   backlog_limit=lv["backlog_limit"], end_reason=lv["end_reason"],
-                   arrival_rate_tasks_per_s=lv["arrival_rate_tasks_per_s"],
-                   epochs_falling_behind=len(lv["epochs_falling_behind"]),
-                   epochs_traded=len(lv["epochs_traded"]), late_frames=len(lv["late_frames"]),
-                   tasks_missing_cameras=len(lv["tasks_missing_cameras"]))
+        row.update(
+            latency_p50_s=t["latency_p50_s"],
+            latency_p95_s=t["latency_p95_s"],
+            latency_max_s=t["latency_max_s"],
+            model_age_mean_s=t["model_age_mean_s"],
+            model_age_max_s=t["model_age_max_s"],
+            max_backlog_tasks=lv["max_backlog_tasks"],
+            backlog_limit=lv["backlog_limit"],
+            end_reason=lv["end_reason"],
+            arrival_rate_tasks_per_s=lv["arrival_rate_tasks_per_s"],
+            epochs_falling_behind=len(lv["epochs_falling_behind"]),
+            epochs_traded=len(lv["epochs_traded"]),
+            late_frames=len(lv["late_frames"]),
+            tasks_missing_cameras=len(lv["tasks_missing_cameras"]),
+        )
     row["_report"] = rep
     return row
 
@@ -86,9 +111,13 @@ def _source(name: str, root: Path, n_walk: int) -> tuple[Path, dict[str, Any]]:
 
         t0 = time.perf_counter()
         manifest = render_session("walk", root / "src-walk", timestamps=n_walk, **WALK)
-        return manifest, {"kind": "rendered", "timestamps": n_walk, **WALK,
-                          "render_s": time.perf_counter() - t0,
-                          "references": "exact geometry (copied by the replayer)"}
+        return manifest, {
+            "kind": "rendered",
+            "timestamps": n_walk,
+            **WALK,
+            "render_s": time.perf_counter() - t0,
+            "references": "exact geometry (copied by the replayer)",
+        }
     src = SHARED_DATA / name
     if not src.is_dir():
         raise FileNotFoundError(f"{src} is absent")
@@ -102,8 +131,9 @@ def _replay(src: Path, dst: Path, fps: float, n: int, fmt: str) -> tuple[threadi
 
     def run() -> None:
         try:
-            box["result"] = replay_capture(str(src), dst, fps=fps, timestamps=n, frame_format=fmt,
-                                           copy_reference=True)
+            box["result"] = replay_capture(
+                str(src), dst, fps=fps, timestamps=n, frame_format=fmt, copy_reference=True
+            )
         except BaseException as exc:  # reported in the row
             box["error"] = f"{type(exc).__name__}: {exc}"
 
@@ -126,8 +156,11 @@ def _scene(name: str, root: Path, address: str, n: int, n_walk: int, save: Any) 
         return {**info, "error": box["error"]}
     res = box["result"]
     span = max(res.finished_s - res.started_s, 1e-6)
-    info.update(timestamps=len(res.timestamps), frame_format=fmt,
-                replay_max_rate_tasks_per_s=len(res.timestamps) / span)
+    info.update(
+        timestamps=len(res.timestamps),
+        frame_format=fmt,
+        replay_max_rate_tasks_per_s=len(res.timestamps) / span,
+    )
     # 2. offline on the finished folder
     print(f"-- {name}: offline on the finished folder", flush=True)
     offline = _flow(root / f"{name}-finished", root / f"{name}-out-offline", address, A)
@@ -138,9 +171,11 @@ def _scene(name: str, root: Path, address: str, n: int, n_walk: int, save: Any) 
     throughput = offline["tasks"] / work_s
     rate = RATE_SHARE * min(throughput, info["replay_max_rate_tasks_per_s"])
     info["rate_choice"] = {
-        "offline_throughput_tasks_per_s": throughput, "share": RATE_SHARE,
-        "realtime_tasks_per_s": rate, "how": "0.9 x min(offline tasks / (total_time_s - profiling_s), the "
-                                              "replayer's top rate)"}
+        "offline_throughput_tasks_per_s": throughput,
+        "share": RATE_SHARE,
+        "realtime_tasks_per_s": rate,
+        "how": "0.9 x min(offline tasks / (total_time_s - profiling_s), the replayer's top rate)",
+    }
     runs: dict[str, Any] = {}
     row_of_scene = {**info, "A": A, "offline": offline, "live": runs}
     save(row_of_scene)
@@ -157,12 +192,18 @@ def _scene(name: str, root: Path, address: str, n: int, n_walk: int, save: Any) 
         fed = box["result"].timestamps
         rep["_fed"] = list(fed)
         lost = sorted(set(fed) - _covered(rep))
-        runs[label] = {**row, "feed_tasks_per_s": fps, "fed": len(fed), "tasks_lost": len(lost),
-                       "lost": lost, "replay_max_lag_s": box["result"].max_lag_s,
-                       "time_vs_offline": row["total_time_s"] / offline["total_time_s"],
-                       "quality_vs_offline": None if None in (row["long_term_quality"],
-                                                              offline["long_term_quality"])
-                       else row["long_term_quality"] - offline["long_term_quality"]}
+        runs[label] = {
+            **row,
+            "feed_tasks_per_s": fps,
+            "fed": len(fed),
+            "tasks_lost": len(lost),
+            "lost": lost,
+            "replay_max_lag_s": box["result"].max_lag_s,
+            "time_vs_offline": row["total_time_s"] / offline["total_time_s"],
+            "quality_vs_offline": None
+            if None in (row["long_term_quality"], offline["long_term_quality"])
+            else row["long_term_quality"] - offline["long_term_quality"],
+        }
         keys = ("latency_p50_s", "latency_p95_s", "max_backlog_tasks", "long_term_quality", "tasks_lost")
         print(json.dumps({k: runs[label].get(k) for k in keys}), flush=True)
         save(row_of_scene)
@@ -170,8 +211,9 @@ def _scene(name: str, root: Path, address: str, n: int, n_walk: int, save: Any) 
 
 
 def main() -> None:
-    scenes = [s.strip() for s in os.environ.get("LIVE_BENCH_SCENES", ",".join(SCENES)).split(",")
-              if s.strip()]
+    scenes = [
+        s.strip() for s in os.environ.get("LIVE_BENCH_SCENES", ",".join(SCENES)).split(",") if s.strip()
+    ]
     n_walk = int(os.environ.get("LIVE_BENCH_TIMESTAMPS", "40"))
     n_pose = int(os.environ.get("LIVE_BENCH_POSE_TIMESTAMPS", "30"))
     root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-live-"))
@@ -181,12 +223,14 @@ def main() -> None:
     with warm_box(root) as (_inv, cluster, _client):
         for name in scenes:
             try:
+
                 def save(row: dict[str, Any], name: str = name) -> None:
                     results[name] = row
                     _write(results, t_all, complete=False)
 
-                results[name] = _scene(name, root, cluster.scheduler_address,
-                                       n_walk if name == "walk" else n_pose, n_walk, save)
+                results[name] = _scene(
+                    name, root, cluster.scheduler_address, n_walk if name == "walk" else n_pose, n_walk, save
+                )
             except FileNotFoundError as exc:
                 results[name] = {"skipped": str(exc)}
             _write(results, t_all, complete=False)  # a run cut short keeps the scenes it finished
@@ -195,9 +239,18 @@ def main() -> None:
 
 def _write(results: dict[str, Any], t_all: float, *, complete: bool) -> None:
     lost = [r.get("tasks_lost") for s in results.values() for r in (s.get("live") or {}).values()]
-    write_report("live", {"complete": complete,
-        "what": "session flow following a live folder (replay-capture) at the sustained rate and 2x, vs the "
-                "same session from the finished folder; one warm embedded cluster (default inventory)",
-        "V": V, "window_max": WINDOW_MAX, "backlog_limit": BACKLOG_LIMIT, "preset": "fast",
-        "scenes": results, "tasks_lost_total": sum(x or 0 for x in lost),
-        "benchmark_s": time.perf_counter() - t_all})
+    write_report(
+        "live",
+        {
+            "complete": complete,
+            "what": "session flow following a live folder (replay-capture) at the sustained rate and 2x, "
+            "vs the same session from the finished folder; one warm embedded cluster (default inventory)",
+            "V": V,
+            "window_max": WINDOW_MAX,
+            "backlog_limit": BACKLOG_LIMIT,
+            "preset": "fast",
+            "scenes": results,
+            "tasks_lost_total": sum(x or 0 for x in lost),
+            "benchmark_s": time.perf_counter() - t_all,
+        },
+    )

@@ -76,8 +76,13 @@ def _per_task(client: Any) -> dict[str, float]:
     # per reconstruction; and the whole flow + stage run amortised over the N tasks, for comparison.
     marginal_ms = (large - small) / (N_TASKS - N_TASKS // 2) * 1e3
     amortised_ms = flow_wall / (N_TASKS + N_TASKS // 2) * 1e3
-    return {"direct_call_ms": direct_ms, "client_submit_ms": submit_ms, "stage_marginal_ms": marginal_ms,
-            "stage_amortised_ms": amortised_ms, "per_task_overhead_ms": marginal_ms - direct_ms}
+    return {
+        "direct_call_ms": direct_ms,
+        "client_submit_ms": submit_ms,
+        "stage_marginal_ms": marginal_ms,
+        "stage_amortised_ms": amortised_ms,
+        "per_task_overhead_ms": marginal_ms - direct_ms,
+    }
 
 
 def _prefect_task_per_task(address: str) -> float:
@@ -128,20 +133,38 @@ def _session(manifest: Path, out: Path, strategy: str, address: str) -> dict[str
     from edgerecon.flows.session_flow import session_flow
 
     t0 = time.perf_counter()
-    state = session_flow(session=str(manifest), out=str(out), strategy=strategy, A=0.85, V=3.0,
-                         scheduler=address, window_max=8, return_state=True)
+    state = session_flow(
+        session=str(manifest),
+        out=str(out),
+        strategy=strategy,
+        A=0.85,
+        V=3.0,
+        scheduler=address,
+        window_max=8,
+        return_state=True,
+    )
     wall = time.perf_counter() - t0
     if not state.is_completed():
         raise RuntimeError(f"{strategy} session failed: {state.message}")
     rep = json.loads((out / "report.json").read_text())
     t = rep["totals"]
     ep = rep["epochs"]
-    return {"strategy": strategy, "total_time_s": t["total_time_s"], "flow_wall_s": wall,
-            "abs_quality_gap": t["abs_quality_gap"], "long_term_quality": t["long_term_quality"],
-            "epochs": t["epochs"], "tasks": t["tasks"], "reconstructed": t["reconstructed"],
-            "reused": t["reused"], "mean_r": t["mean_r"], "idle_s": t["idle_s"],
-            "orchestration_s": t["orchestration_s"], "orchestration_share": t["orchestration_share"],
-            "orchestration_per_epoch_s": t["orchestration_s"] / max(1, len(ep))}
+    return {
+        "strategy": strategy,
+        "total_time_s": t["total_time_s"],
+        "flow_wall_s": wall,
+        "abs_quality_gap": t["abs_quality_gap"],
+        "long_term_quality": t["long_term_quality"],
+        "epochs": t["epochs"],
+        "tasks": t["tasks"],
+        "reconstructed": t["reconstructed"],
+        "reused": t["reused"],
+        "mean_r": t["mean_r"],
+        "idle_s": t["idle_s"],
+        "orchestration_s": t["orchestration_s"],
+        "orchestration_share": t["orchestration_share"],
+        "orchestration_per_epoch_s": t["orchestration_s"] / max(1, len(ep)),
+    }
 
 
 def main() -> None:
@@ -162,8 +185,12 @@ def main() -> None:
         "per_task_overhead_ms": per_task["per_task_overhead_ms"],
         "per_task": {**per_task, "dask_task_runner_prefect_task_ms": runner_ms, "n_tasks": N_TASKS},
         "per_epoch_overhead_s": epochs["median_s"],
-        "per_epoch": {"empty_epoch_flow_run": epochs, "session_orchestration_per_epoch_s":
-                      {r["strategy"]: r["orchestration_per_epoch_s"] for r in runs}},
+        "per_epoch": {
+            "empty_epoch_flow_run": epochs,
+            "session_orchestration_per_epoch_s": {
+                r["strategy"]: r["orchestration_per_epoch_s"] for r in runs
+            },
+        },
         "orchestration_share": arb["orchestration_share"],
         "strategies": runs,
         "ratios": {
@@ -173,15 +200,22 @@ def main() -> None:
         "targets": {"per_task_overhead_ms": 20.0, "orchestration_share": 0.02},
         "definitions": {
             "total_time_s": "session flow from the first epoch's start to the last epoch's end (cluster "
-                            "start-up excluded; all strategies on the same warm cluster)",
+            "start-up excluded; all strategies on the same warm cluster)",
             "orchestration_share": "sum over epochs of (epoch flow wall - its critical path of stage "
-                                   "bodies) / total_time_s, for `arbitrary`",
+            "bodies) / total_time_s, for `arbitrary`",
             "abs_quality_gap": "|Â - A|, Â the window-weighted mean of the observed F-scores",
         },
     }
     write_report("orchestration", report)
-    print(json.dumps({k: report[k] for k in ("per_task_overhead_ms", "per_epoch_overhead_s",
-                                             "orchestration_share", "ratios")}, indent=1))
+    print(
+        json.dumps(
+            {
+                k: report[k]
+                for k in ("per_task_overhead_ms", "per_epoch_overhead_s", "orchestration_share", "ratios")
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

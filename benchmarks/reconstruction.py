@@ -67,8 +67,12 @@ PERSON_TIMESTAMP = 10  # the pose2sim timestamp of the committed picture and the
 CORR_SCENES = (("walk", "arc", 5), ("walk", "surround", 4))
 # Scenes that took no part in choosing the proxy's rule (session 5 chose it on CORR_SCENES): the rule's
 # correlation is reported on them apart, as an out-of-sample check.
-CORR_VALIDATION_SCENES = (("handshake", "arc", 5), ("handshake", "surround", 4), ("pickup", "arc", 5),
-                          ("pickup", "surround", 4))
+CORR_VALIDATION_SCENES = (
+    ("handshake", "arc", 5),
+    ("handshake", "surround", 4),
+    ("pickup", "arc", 5),
+    ("pickup", "surround", 4),
+)
 CORR_SIZE = (960, 540)
 CORR_TIMESTAMPS = (1, 6, 11)
 CORR_RATIOS = (1.0, 0.6, 0.3)
@@ -118,8 +122,14 @@ def fit_quality_vs_ratio(r: list[float], f: list[float]) -> dict[str, float]:
     def model(x: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
         return c - a * np.exp(-b * x)
 
-    popt, _ = curve_fit(model, r_arr, f_arr, p0=(1.4, 4.8, 0.96), bounds=([0.0, 0.0, -np.inf], [np.inf, 100.0,
-                        np.inf]), maxfev=20000)
+    popt, _ = curve_fit(
+        model,
+        r_arr,
+        f_arr,
+        p0=(1.4, 4.8, 0.96),
+        bounds=([0.0, 0.0, -np.inf], [np.inf, 100.0, np.inf]),
+        maxfev=20000,
+    )
     rmse = float(np.sqrt(np.mean((model(r_arr, *popt) - f_arr) ** 2)))
     lin = np.polyfit(r_arr, f_arr, 1)
     out: dict[str, Any] = {
@@ -150,16 +160,20 @@ def configs() -> tuple[Any, Any, str | None]:
     names = {f.name for f in fields(ReconConfig)}
     if not {"method", "holdout"} <= names:
         return None, base, f"ReconConfig has no {sorted({'method', 'holdout'} - names)} field yet"
-    return replace(base, method="auto", holdout=True), replace(base, method="stereo", sparse=False,
-                                                                holdout=False), None
+    return (
+        replace(base, method="auto", holdout=True),
+        replace(base, method="stereo", sparse=False, holdout=False),
+        None,
+    )
 
 
 def _task_folder(rec: Any) -> Path:
     return Path(rec.cloud).parent
 
 
-def foreground_points(rec: Any, session: Any, config: Any,
-                      out_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
+def foreground_points(
+    rec: Any, session: Any, config: Any, out_dir: Path
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The foreground cloud of a reconstructed task (world xyz, BGR): its `cloud.ply` less the cached static
     background that split mode appended to it (the same points, to the bit: found by a KD-tree at 1e-6 m).
     None for a failed task or one without a background (full mode)."""
@@ -191,8 +205,9 @@ def _pearson(x: list[float], y: list[float]) -> float | None:
 
 
 # ---------------------------------------------------------------------------------------------- rendered
-def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: tuple[float, ...],
-                   config: Any = None) -> dict:
+def bench_rendered(
+    work: Path, scenario: str, width: int, height: int, ratios: tuple[float, ...], config: Any = None
+) -> dict:
     from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau, fscore, reference_cloud, tau_rule
     from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
@@ -233,8 +248,9 @@ def bench_rendered(work: Path, scenario: str, width: int, height: int, ratios: t
     }
 
 
-def _render_moving(work: Path, scenario: str, layout: str, width: int, height: int, timestamps: int,
-                   cameras: int = 5) -> Path:
+def _render_moving(
+    work: Path, scenario: str, layout: str, width: int, height: int, timestamps: int, cameras: int = 5
+) -> Path:
     """A rendered session of `scenario` whose walker leaves the static background (RENDER_FPS)."""
     import inspect
 
@@ -246,8 +262,16 @@ def _render_moving(work: Path, scenario: str, layout: str, width: int, height: i
     elif layout != "arc":
         raise ValueError(f"render_session has no layout parameter: cannot render a {layout!r} rig")
     folder = work / f"moving-{scenario}-{layout}{cameras}-{width}x{height}-{timestamps}ts"
-    return render_session(scenario, folder, cameras=cameras, timestamps=timestamps, width=width,
-                          height=height, fps=RENDER_FPS, **kw)
+    return render_session(
+        scenario,
+        folder,
+        cameras=cameras,
+        timestamps=timestamps,
+        width=width,
+        height=height,
+        fps=RENDER_FPS,
+        **kw,
+    )
 
 
 def candidate_terms(session: Any, timestamp: int, folder: Path, config: Any, out: Path) -> dict[str, float]:
@@ -271,19 +295,35 @@ def candidate_terms(session: Any, timestamp: int, folder: Path, config: Any, out
     def f_mix(a: float, b: float) -> float:
         return 2 * a * b / (a + b) if a + b > 0 else 0.0
 
-    return {"consistent": vs.consistent, "consistent_gain": gained,
-            "one_minus_photometric": 1.0 - vs.photometric,
-            "one_minus_photometric_all": 1.0 - float(diff.mean()),
-            "iou_x_photometric": vs.iou * (1.0 - vs.photometric),
-            "f_consistent_recall": f_mix(vs.consistent, vs.recall), "f_gain_recall": f_mix(gained, vs.recall)}
+    return {
+        "consistent": vs.consistent,
+        "consistent_gain": gained,
+        "one_minus_photometric": 1.0 - vs.photometric,
+        "one_minus_photometric_all": 1.0 - float(diff.mean()),
+        "iou_x_photometric": vs.iou * (1.0 - vs.photometric),
+        "f_consistent_recall": f_mix(vs.consistent, vs.recall),
+        "f_gain_recall": f_mix(gained, vs.recall),
+    }
 
 
-CANDIDATES = ("consistent", "consistent_gain", "one_minus_photometric", "one_minus_photometric_all",
-              "iou_x_photometric", "f_consistent_recall", "f_gain_recall")
+CANDIDATES = (
+    "consistent",
+    "consistent_gain",
+    "one_minus_photometric",
+    "one_minus_photometric_all",
+    "iou_x_photometric",
+    "f_consistent_recall",
+    "f_gain_recall",
+)
 
 
-def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SCENES,
-                timestamps=CORR_TIMESTAMPS, ratios=CORR_RATIOS) -> dict:
+def bench_proxy(
+    work: Path,
+    config: Any,
+    scenes=CORR_SCENES + CORR_VALIDATION_SCENES,
+    timestamps=CORR_TIMESTAMPS,
+    ratios=CORR_RATIOS,
+) -> dict:
     """On moving rendered scenes, per (scene, timestamp, r): the held-out proxy of the task's record, the
     foreground F (the task's foreground cloud against `gt_actors`) and the whole-scene F (cloud against
     `gt`), at the session's tau and at a person-scale tau; and for skipped tasks, the proxy of the cloud of
@@ -317,9 +357,14 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
             for r in ratios:
                 rec = reconstruct_task_safe(session, ts, r, out, config=config)
                 recs[ts, r] = rec
-                row: dict[str, Any] = {"scene": name, "timestamp": ts, "r": r, "status": rec.status,
-                                       "method": rec.details.get("method"),
-                                       "total_s": round(float(rec.stages.get("total_s", 0.0)), 3)}
+                row: dict[str, Any] = {
+                    "scene": name,
+                    "timestamp": ts,
+                    "r": r,
+                    "status": rec.status,
+                    "method": rec.details.get("method"),
+                    "total_s": round(float(rec.stages.get("total_s", 0.0)), 3),
+                }
                 hold = rec.details.get("holdout") if rec.status == "ok" else None
                 fg = foreground_points(rec, session, config, out)
                 if rec.status == "ok":
@@ -329,9 +374,14 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
                     row["fg_fscore"] = fscore(fg[0], ref, tau).fscore
                     row["fg_fscore_fine"] = fscore(fg[0], ref, fine).fscore
                 if isinstance(hold, dict):
-                    row.update(proxy=hold.get("proxy"), iou=hold.get("iou"),
-                               photometric=hold.get("photometric"), recall=hold.get("recall"),
-                               precision=hold.get("precision"), camera=hold.get("camera"))
+                    row.update(
+                        proxy=hold.get("proxy"),
+                        iou=hold.get("iou"),
+                        photometric=hold.get("photometric"),
+                        recall=hold.get("recall"),
+                        precision=hold.get("precision"),
+                        camera=hold.get("camera"),
+                    )
                     if (_task_folder(rec) / "holdout.npz").is_file():
                         row["candidates"] = candidate_terms(session, ts, _task_folder(rec), config, out)
                 rows.append(row)
@@ -347,18 +397,29 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
                 if s_ts not in session.timestamps:
                     continue
                 vs = score_holdout(session, s_ts, held, config, out)
-                row = {"scene": name, "cloud_of": ts, "timestamp": s_ts, "r": r, "proxy": vs.proxy,
-                       "iou": vs.iou, "photometric": vs.photometric, "recall": vs.recall,
-                       "precision": vs.precision,
-                       "candidates": candidate_terms(session, s_ts, _task_folder(rec), config, out),
-                       "fscore": fscore(rec.cloud, reference_cloud(session, s_ts), tau).fscore}
+                row = {
+                    "scene": name,
+                    "cloud_of": ts,
+                    "timestamp": s_ts,
+                    "r": r,
+                    "proxy": vs.proxy,
+                    "iou": vs.iou,
+                    "photometric": vs.photometric,
+                    "recall": vs.recall,
+                    "precision": vs.precision,
+                    "candidates": candidate_terms(session, s_ts, _task_folder(rec), config, out),
+                    "fscore": fscore(rec.cloud, reference_cloud(session, s_ts), tau).fscore,
+                }
                 if fg is not None:
                     row["fg_fscore"] = fscore(fg[0], actors / f"{s_ts:06d}.ply", tau).fscore
                     row["fg_fscore_fine"] = fscore(fg[0], actors / f"{s_ts:06d}.ply", fine).fscore
                 stale.append(row)
         at1 = [x for x in rows if x["scene"] == name and x["r"] == 1.0]
         scenes_out[name] = {
-            "image_size": list(CORR_SIZE), "cameras": len(session.cameras), "tau": tau, "tau_fine": fine,
+            "image_size": list(CORR_SIZE),
+            "cameras": len(session.cameras),
+            "tau": tau,
+            "tau_fine": fine,
             "methods": sorted({str(x["method"]) for x in at1}),
             "foreground_fscore_vs_gt_at_r1": _mean_of(at1, "fg_fscore"),
             "foreground_fscore_fine_at_r1": _mean_of(at1, "fg_fscore_fine"),
@@ -376,11 +437,16 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
         the proxy on: 9 tasks a scene)."""
         out: dict[str, Any] = {}
         for scene in [*sorted({x["scene"] for x in data}), None]:
-            sel = [dict(x, one_minus_photometric=1.0 - x["photometric"]) for x in data
-                   if x.get("photometric") is not None and (scene is None or x["scene"] == scene)]
-            out[scene or "all"] = {f"{term}_vs_{key}": corr(sel, key, term)
-                                   for term in ("proxy", "iou", "recall", "one_minus_photometric")
-                                   for key in ("fg_fscore", "fg_fscore_fine")}
+            sel = [
+                dict(x, one_minus_photometric=1.0 - x["photometric"])
+                for x in data
+                if x.get("photometric") is not None and (scene is None or x["scene"] == scene)
+            ]
+            out[scene or "all"] = {
+                f"{term}_vs_{key}": corr(sel, key, term)
+                for term in ("proxy", "iou", "recall", "one_minus_photometric")
+                for key in ("fg_fscore", "fg_fscore_fine")
+            }
         return out
 
     chosen_on = {f"{sc}-{lay}{n}" for sc, lay, n in CORR_SCENES}
@@ -389,20 +455,28 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
         """Each candidate rule's Pearson's r against the actors' F, on the scenes it was chosen on, on the
         others (out of sample), over all, and per scene."""
         flat = [dict(x, **x["candidates"]) for x in data if x.get("candidates")]
-        groups = {"chosen_on": [x for x in flat if x["scene"] in chosen_on],
-                  "validation": [x for x in flat if x["scene"] not in chosen_on], "all": flat}
+        groups = {
+            "chosen_on": [x for x in flat if x["scene"] in chosen_on],
+            "validation": [x for x in flat if x["scene"] not in chosen_on],
+            "all": flat,
+        }
         groups.update({x: [y for y in flat if y["scene"] == x] for x in sorted({y["scene"] for y in flat})})
-        return {term: {key: {g: corr(sel, key, term) for g, sel in groups.items()}
-                       for key in ("fg_fscore", "fg_fscore_fine")} for term in CANDIDATES}
+        return {
+            term: {
+                key: {g: corr(sel, key, term) for g, sel in groups.items()}
+                for key in ("fg_fscore", "fg_fscore_fine")
+            }
+            for term in CANDIDATES
+        }
 
     validation = [x for x in rows if x["scene"] not in chosen_on]
     return {
         "scenes": scenes_out,
         "rule": "Pearson's r of the record's held-out proxy (the photo-consistent share of the rendered "
-                "pixels, `holdout.score_view`) against the F-score of the actors against exact geometry, "
-                "over scenes x timestamps x ratios; `with_skipped` adds skipped tasks scored on the stale "
-                "cloud of an earlier task (window_proxy's rule); `validation`: the scenes that took no part "
-                "in choosing the rule",
+        "pixels, `holdout.score_view`) against the F-score of the actors against exact geometry, "
+        "over scenes x timestamps x ratios; `with_skipped` adds skipped tasks scored on the stale "
+        "cloud of an earlier task (window_proxy's rule); `validation`: the scenes that took no part "
+        "in choosing the rule",
         "chosen_on": sorted(chosen_on),
         "proxy_vs_fscore_correlation": corr(rows, "fg_fscore"),
         "proxy_vs_fscore_correlation_validation": corr(validation, "fg_fscore"),
@@ -410,12 +484,15 @@ def bench_proxy(work: Path, config: Any, scenes=CORR_SCENES + CORR_VALIDATION_SC
         "proxy_vs_fscore_correlation_detail": {
             "validation_foreground_tau": corr(validation, "fg_fscore"),
             "validation_foreground_fine_tau": corr(validation, "fg_fscore_fine"),
-            "foreground_tau": corr(rows, "fg_fscore"), "foreground_fine_tau": corr(rows, "fg_fscore_fine"),
+            "foreground_tau": corr(rows, "fg_fscore"),
+            "foreground_fine_tau": corr(rows, "fg_fscore_fine"),
             "whole_scene_tau": corr(rows, "fscore"),
             "with_skipped_foreground_tau": corr(rows + stale, "fg_fscore"),
             "with_skipped_foreground_fine_tau": corr(rows + stale, "fg_fscore_fine"),
             "with_skipped_whole_scene_tau": corr(rows + stale, "fscore"),
-            "tasks": len(rows), "skipped_pairs": len(stale)},
+            "tasks": len(rows),
+            "skipped_pairs": len(stale),
+        },
         "proxy_terms_vs_fscore": {"tasks": components(rows), "with_skipped": components(rows + stale)},
         "target_correlation": 0.8,
         "rows": rows,
@@ -429,8 +506,9 @@ def _mean_of(rows: list[dict[str, Any]], key: str) -> float | None:
 
 
 # ---------------------------------------------------------------------------------------------- real
-def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, ...], timestamp: int,
-               config: Any = None) -> dict:
+def bench_real(
+    work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, ...], timestamp: int, config: Any = None
+) -> dict:
     from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import default_tau, fscore, fscore_prepared, prepare, tau_rule
     from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
@@ -438,8 +516,10 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
     session = CaptureSession.open(SHARED_DATA / "pose2sim_single")
     out = work / "pose2sim_single"
     tau = default_tau(session)
-    recs = {r: reconstruct_task_safe(session, timestamp, r, out, config=config)
-            for r in sorted(ratios, reverse=True)}
+    recs = {
+        r: reconstruct_task_safe(session, timestamp, r, out, config=config)
+        for r in sorted(ratios, reverse=True)
+    }
     gold = recs[1.0]
     if gold.status != "ok":
         return {
@@ -490,16 +570,20 @@ def bench_real(work: Path, ratios: tuple[float, ...], staleness_at: tuple[int, .
         "method": gold.details.get("method"),
         "per_ratio": per_ratio,
         "fit": fit,
-        "fit_whole_scene": {**fit_scene, "rule": "the whole cloud (static background + people) of the first "
-                            "timestamp against its golden; the background steps with the ladder "
-                            "(static_background.background_ratio), not with r"},
+        "fit_whole_scene": {
+            **fit_scene,
+            "rule": "the whole cloud (static background + people) of the first "
+            "timestamp against its golden; the background steps with the ladder "
+            "(static_background.background_ratio), not with r",
+        },
         "staleness": stale,
         "time_share": _time_share(per_ratio),
     }
 
 
-def _foreground_fit(session: Any, config: Any, out: Path, tau: float,
-                    recs: dict[int, dict[float, Any]]) -> dict[str, Any]:
+def _foreground_fit(
+    session: Any, config: Any, out: Path, tau: float, recs: dict[int, dict[float, Any]]
+) -> dict[str, Any]:
     """F(r) of the people: per timestamp the foreground cloud at each r (`foreground_points`) against the
     same timestamp's r = 1 foreground, at the session's tau; the concave fit on the mean over timestamps
     (the paper fits F(r) on averages over tasks, Fig. 8)."""
@@ -512,16 +596,21 @@ def _foreground_fit(session: Any, config: Any, out: Path, tau: float,
         if gold is None or len(gold[0]) == 0:
             continue
         fgs = {r: foreground_points(by_r[r], session, config, out) for r in ratios}
-        rows[ts] = [fscore(fgs[r][0], gold[0], tau).fscore if fgs[r] is not None and len(fgs[r][0]) else 0.0
-                    for r in ratios]
+        rows[ts] = [
+            fscore(fgs[r][0], gold[0], tau).fscore if fgs[r] is not None and len(fgs[r][0]) else 0.0
+            for r in ratios
+        ]
     if not rows:
         return {"status": "failed", "reason": "no foreground cloud at r = 1"}
     mean = np.mean(list(rows.values()), axis=0)
-    return {**fit_quality_vs_ratio(list(ratios), [float(v) for v in mean]),
-            "rule": "the people only (each cloud less the cached static background) against the r = 1 "
-                    "foreground of the same timestamp, mean over the timestamps",
-            "ratios": list(ratios), "mean_fscore": [round(float(v), 4) for v in mean],
-            "per_timestamp": {str(ts): [round(v, 4) for v in row] for ts, row in rows.items()}}
+    return {
+        **fit_quality_vs_ratio(list(ratios), [float(v) for v in mean]),
+        "rule": "the people only (each cloud less the cached static background) against the r = 1 "
+        "foreground of the same timestamp, mean over the timestamps",
+        "ratios": list(ratios),
+        "mean_fscore": [round(float(v), 4) for v in mean],
+        "per_timestamp": {str(ts): [round(v, 4) for v in row] for ts, row in rows.items()},
+    }
 
 
 def person_extent(xyz: np.ndarray, up: int = 2) -> dict[str, float]:
@@ -529,8 +618,13 @@ def person_extent(xyz: np.ndarray, up: int = 2) -> dict[str, float]:
     0.5 and 99.5 percentiles, so a few stray voxels do not count) and the raw ones."""
     z = np.asarray(xyz, np.float64)[:, up]
     lo, hi = np.percentile(z, [0.5, 99.5])
-    return {"height_m": float(hi - lo), "z_low": float(lo), "z_high": float(hi),
-            "raw_height_m": float(z.max() - z.min()), "points": len(z)}
+    return {
+        "height_m": float(hi - lo),
+        "z_low": float(lo),
+        "z_high": float(hi),
+        "raw_height_m": float(z.max() - z.min()),
+        "points": len(z),
+    }
 
 
 def plot_person(xyz: np.ndarray, bgr: np.ndarray, path: Path, title: str) -> Path:
@@ -543,8 +637,11 @@ def plot_person(xyz: np.ndarray, bgr: np.ndarray, path: Path, title: str) -> Pat
     rgb = np.asarray(bgr, np.float64)[:, ::-1] / 255.0
     order = np.argsort(xyz[:, 2])  # higher points drawn last in the top view
     fig, axes = plt.subplots(1, 3, figsize=(13, 5))
-    views = (("top view (x-y)", 0, 1, order), ("side view (x-z)", 0, 2, np.argsort(-xyz[:, 1])),
-             ("side view (y-z)", 1, 2, np.argsort(xyz[:, 0])))
+    views = (
+        ("top view (x-y)", 0, 1, order),
+        ("side view (x-z)", 0, 2, np.argsort(-xyz[:, 1])),
+        ("side view (y-z)", 1, 2, np.argsort(xyz[:, 0])),
+    )
     for ax, (name, i, j, o) in zip(axes, views, strict=True):
         ax.scatter(xyz[o, i], xyz[o, j], c=rgb[o], s=1.5, marker=".", linewidths=0)
         ax.set_aspect("equal")
@@ -560,8 +657,12 @@ def plot_person(xyz: np.ndarray, bgr: np.ndarray, path: Path, title: str) -> Pat
     return path
 
 
-def bench_real_holdout(work: Path, config: Any, timestamps: tuple[int, ...] = HOLDOUT_TIMESTAMPS,
-                       person_ts: int = PERSON_TIMESTAMP) -> dict:
+def bench_real_holdout(
+    work: Path,
+    config: Any,
+    timestamps: tuple[int, ...] = HOLDOUT_TIMESTAMPS,
+    person_ts: int = PERSON_TIMESTAMP,
+) -> dict:
     """pose2sim at r = 1 with the held-out score on: per timestamp the held-out camera's IoU, photometric
     error and proxy (from the task's record); their mean over the timestamps with a person in the held-out
     view; per camera; the person's height from the foreground cloud of `person_ts`, and its picture."""
@@ -574,23 +675,44 @@ def bench_real_holdout(work: Path, config: Any, timestamps: tuple[int, ...] = HO
     heights = []
     for ts in timestamps:
         rec = reconstruct_task_safe(session, ts, 1.0, out, config=config)
-        e: dict[str, Any] = {"timestamp": ts, "status": rec.status, "reason": rec.reason,
-                             "method": rec.details.get("method"),
-                             "stages": {k: round(float(v), 3) for k, v in rec.stages.items()}}
+        e: dict[str, Any] = {
+            "timestamp": ts,
+            "status": rec.status,
+            "reason": rec.reason,
+            "method": rec.details.get("method"),
+            "stages": {k: round(float(v), 3) for k, v in rec.stages.items()},
+        }
         hold = rec.details.get("holdout") if rec.status == "ok" else None
         if isinstance(hold, dict):
-            e.update({k: hold.get(k) for k in ("camera", "iou", "photometric", "proxy", "precision", "recall",
-                                               "mask_px", "rendered_px")})
+            e.update(
+                {
+                    k: hold.get(k)
+                    for k in (
+                        "camera",
+                        "iou",
+                        "photometric",
+                        "proxy",
+                        "precision",
+                        "recall",
+                        "mask_px",
+                        "rendered_px",
+                    )
+                }
+            )
         fg = foreground_points(rec, session, config, out)
         if fg is not None and len(fg[0]):
             ext = person_extent(fg[0])
             e["height_m"] = ext["height_m"]
             heights.append(ext["height_m"])
             if ts == person_ts:
-                picture = plot_person(fg[0], fg[1], RESULTS / "pose2sim_person.png",
-                                      f"pose2sim_single timestamp {ts}, r = 1, method {e['method']}: "
-                                      f"foreground cloud ({ext['points']} points, height "
-                                      f"{ext['height_m']:.2f} m)")
+                picture = plot_person(
+                    fg[0],
+                    fg[1],
+                    RESULTS / "pose2sim_person.png",
+                    f"pose2sim_single timestamp {ts}, r = 1, method {e['method']}: "
+                    f"foreground cloud ({ext['points']} points, height "
+                    f"{ext['height_m']:.2f} m)",
+                )
                 e["picture"] = picture.name
                 e["extent"] = ext
         per_ts.append(e)
@@ -620,14 +742,22 @@ def bench_real_holdout(work: Path, config: Any, timestamps: tuple[int, ...] = HO
         fg = foreground_points(rec, session, config, out)
         ext = person_extent(fg[0]) if fg is not None and len(fg[0]) else None
         if fg is not None and ext is not None:
-            plot_person(fg[0], fg[1], RESULTS / "pose2sim_person.png",
-                        f"pose2sim_single timestamp {person_ts}, r = 1: foreground cloud ({ext['points']} "
-                        f"points, height {ext['height_m']:.2f} m)")
+            plot_person(
+                fg[0],
+                fg[1],
+                RESULTS / "pose2sim_person.png",
+                f"pose2sim_single timestamp {person_ts}, r = 1: foreground cloud ({ext['points']} "
+                f"points, height {ext['height_m']:.2f} m)",
+            )
     else:
         ext = person.get("extent")
     if ext is not None:
-        result.update(person_height_m=ext["height_m"], person_timestamp=person_ts, person_extent=ext,
-                      picture="pose2sim_person.png")
+        result.update(
+            person_height_m=ext["height_m"],
+            person_timestamp=person_ts,
+            person_extent=ext,
+            picture="pose2sim_person.png",
+        )
     else:
         result["person_height_reason"] = "no foreground cloud written beside the task's cloud"
     return result
@@ -645,13 +775,19 @@ def bench_time_r05(work: Path, new: Any, today: Any, r: float = 0.5) -> dict:
     if (SHARED_DATA / "pose2sim_single").is_dir():
         sessions["pose2sim_single"] = (CaptureSession.open(SHARED_DATA / "pose2sim_single"), (40, 41))
     # 5 frames at 1 fps of the walk out: the walker leaves the median background of so few frames
-    sessions["rendered_1920x1080"] = (CaptureSession.open(_render_moving(work, "walk", "arc", 1920, 1080, 5)),
-                                      (1, 2))
+    sessions["rendered_1920x1080"] = (
+        CaptureSession.open(_render_moving(work, "walk", "arc", 1920, 1080, 5)),
+        (1, 2),
+    )
     out: dict[str, Any] = {"r": r, "rule": "the second of two tasks at the same r (background cached)"}
     for name, (session, (warm, timed)) in sessions.items():
-        row: dict[str, Any] = {"image_size": [session.camera(session.camera_ids[0], r).width,
-                                              session.camera(session.camera_ids[0], r).height],
-                               "cameras": len(session.cameras)}
+        row: dict[str, Any] = {
+            "image_size": [
+                session.camera(session.camera_ids[0], r).width,
+                session.camera(session.camera_ids[0], r).height,
+            ],
+            "cameras": len(session.cameras),
+        }
         for label, cfg in (("new", new), ("today_stereo", today)):
             if cfg is None:
                 row[label] = {"status": "missing"}
@@ -659,12 +795,19 @@ def bench_time_r05(work: Path, new: Any, today: Any, r: float = 0.5) -> dict:
             folder = work / f"time-{name}-{label}"
             first = reconstruct_task_safe(session, warm, r, folder, config=cfg)
             rec = reconstruct_task_safe(session, timed, r, folder, config=cfg)
-            row[label] = {**_entry(rec), "timestamp": timed, "config_key": cfg.key(),
-                          "first_task_total_s": first.stages.get("total_s")}
+            row[label] = {
+                **_entry(rec),
+                "timestamp": timed,
+                "config_key": cfg.key(),
+                "first_task_total_s": first.stages.get("total_s"),
+            }
             logger.info("time r=%g %s %s: %s", r, name, label, row[label])
         if "stages" in row.get("new", {}) and "stages" in row.get("today_stereo", {}):
-            row["new_over_today"] = round(row["new"]["stages"].get("total_s", 0.0)
-                                          / max(row["today_stereo"]["stages"].get("total_s", 1e-9), 1e-9), 3)
+            row["new_over_today"] = round(
+                row["new"]["stages"].get("total_s", 0.0)
+                / max(row["today_stereo"]["stages"].get("total_s", 1e-9), 1e-9),
+                3,
+            )
         out[name] = row
     return out
 
@@ -732,9 +875,15 @@ def main(argv: list[str] | None = None) -> None:
     new, today, missing = configs()
     config = new if new is not None else None  # the parts of today's report, now with the new method
     # The machine is shared: the load average says how much other work ran beside each part.
-    report: dict[str, Any] = {"work": str(work), "load_avg_1min": {"start": os.getloadavg()[0]},
-                              "config": {"new": None if new is None else _describe(new),
-                                         "today": _describe(today), "missing": missing}}
+    report: dict[str, Any] = {
+        "work": str(work),
+        "load_avg_1min": {"start": os.getloadavg()[0]},
+        "config": {
+            "new": None if new is None else _describe(new),
+            "today": _describe(today),
+            "missing": missing,
+        },
+    }
     t0 = time.perf_counter()
     part_s: dict[str, float] = {}
     old_file = RESULTS / "reconstruction.json"
@@ -789,17 +938,28 @@ def main(argv: list[str] | None = None) -> None:
             real = timed("real", bench_real, work, RATIOS_REAL, at, 0, config)
         else:
             real = {"status": "skipped", "reason": f"{SHARED_DATA / 'pose2sim_single'} is absent"}
-        report["real"] = {**real, **({"pose2sim_single": report["real"]["pose2sim_single"]}
-                                     if "pose2sim_single" in report.get("real", {}) else {})}
+        report["real"] = {
+            **real,
+            **(
+                {"pose2sim_single": report["real"]["pose2sim_single"]}
+                if "pose2sim_single" in report.get("real", {})
+                else {}
+            ),
+        }
         publish()
     if "rendered" not in skip:
-        report["rendered"] = timed("rendered", bench_rendered, work, args.scenario, 1280, 720,
-                                   RATIOS_RENDERED, config)
+        report["rendered"] = timed(
+            "rendered", bench_rendered, work, args.scenario, 1280, 720, RATIOS_RENDERED, config
+        )
         px = report.get("proxy") or {}
         scene = next(iter(px.get("scenes", {})), None)
         report["rendered"].update(
-            foreground_fscore_vs_gt_at_r1=px["scenes"][scene].get("foreground_fscore_vs_gt_at_r1") if scene
-            else None, foreground_scene=scene, target_foreground_fscore=0.9)
+            foreground_fscore_vs_gt_at_r1=px["scenes"][scene].get("foreground_fscore_vs_gt_at_r1")
+            if scene
+            else None,
+            foreground_scene=scene,
+            target_foreground_fscore=0.9,
+        )
         publish()
     if "rendered_1080p" not in skip:
         report["rendered_1080p"] = timed("rendered_1080p", bench_1080p, work, args.scenario)
@@ -809,9 +969,14 @@ def main(argv: list[str] | None = None) -> None:
 def _describe(config: Any) -> dict[str, Any]:
     from edgerecon.tasks.recon.reconstruct import preset_name
 
-    return {"key": config.key(), "preset": preset_name(config), "method": getattr(config, "method", "stereo"),
-            "holdout": getattr(config, "holdout", False), "sparse": config.sparse,
-            "foreground": config.foreground}
+    return {
+        "key": config.key(),
+        "preset": preset_name(config),
+        "method": getattr(config, "method", "stereo"),
+        "holdout": getattr(config, "holdout", False),
+        "sparse": config.sparse,
+        "foreground": config.foreground,
+    }
 
 
 if __name__ == "__main__":

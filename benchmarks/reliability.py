@@ -52,8 +52,13 @@ def _child(params_json: str) -> int:
 def _start_session(params: dict[str, Any], api_url: str, log: Path) -> subprocess.Popen:
     env = {**os.environ, "PREFECT_API_URL": api_url}
     fh = log.open("w")
-    return subprocess.Popen([sys.executable, "-m", "benchmarks.reliability", CHILD, json.dumps(params)],
-                            env=env, stdout=fh, stderr=subprocess.STDOUT, cwd=Path(__file__).parents[1])
+    return subprocess.Popen(
+        [sys.executable, "-m", "benchmarks.reliability", CHILD, json.dumps(params)],
+        env=env,
+        stdout=fh,
+        stderr=subprocess.STDOUT,
+        cwd=Path(__file__).parents[1],
+    )
 
 
 def _report(out: Path) -> dict[str, Any] | None:
@@ -122,8 +127,14 @@ def _case(name: str, params: dict[str, Any], api_url: str, root: Path, fault: An
     info = fault(proc) or {}
     rc = proc.wait(timeout=900)
     rep = _report(out)
-    return {"case": name, "rc": rc, "seconds": round(time.perf_counter() - t0, 1), **info,
-            "complete": bool(rep and rep.get("complete")), "report": rep}
+    return {
+        "case": name,
+        "rc": rc,
+        "seconds": round(time.perf_counter() - t0, 1),
+        **info,
+        "complete": bool(rep and rep.get("complete")),
+        "report": rep,
+    }
 
 
 def main() -> None:
@@ -141,8 +152,9 @@ def main() -> None:
     t_start = time.perf_counter()
     root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-reliability-"))
     os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))
-    manifest = render_session("walk", root / "walk", cameras=3, timestamps=TIMESTAMPS, width=320, height=180,
-                              fps=5.0)
+    manifest = render_session(
+        "walk", root / "walk", cameras=3, timestamps=TIMESTAMPS, width=320, height=180, fps=5.0
+    )
     server = find_or_start(root / "prefect-home", timeout_s=240)
     inv = load_inventory()
     cases: list[dict[str, Any]] = []
@@ -163,20 +175,29 @@ def main() -> None:
                 return {"killed": f"{victim} pid {pid}"}
 
             for i in range(n if "recon" in want else 0):
-                cases.append(_case(f"recon-worker-{i}", {**params, "out": str(root / f"recon-{i}")},
-                                   server.api_url, root, kill_recon))
+                cases.append(
+                    _case(
+                        f"recon-worker-{i}",
+                        {**params, "out": str(root / f"recon-{i}")},
+                        server.api_url,
+                        root,
+                        kill_recon,
+                    )
+                )
 
             def kill_dd(proc: subprocess.Popen) -> dict[str, Any]:
-                addr = _wait(lambda: _processing_on(client, inv.dd.name, "timed_call"), 600, "a DD window",
-                             proc)
+                addr = _wait(
+                    lambda: _processing_on(client, inv.dd.name, "timed_call"), 600, "a DD window", proc
+                )
                 if addr is None:
                     return {"killed": None}
                 pid = _kill_worker(client, addr)
                 return {"killed": f"{inv.dd.name} pid {pid}"}
 
             if "dd" in want:
-                cases.append(_case("dd-worker", {**params, "out": str(root / "dd")}, server.api_url, root,
-                                   kill_dd))
+                cases.append(
+                    _case("dd-worker", {**params, "out": str(root / "dd")}, server.api_url, root, kill_dd)
+                )
 
             if "resume" in want:
                 cases += _resume_cases(params, server.api_url, root)
@@ -203,13 +224,18 @@ def _resume_cases(params: dict[str, Any], api_url: str, root: Path) -> list[dict
     before = finished_tasks(out, preset_config("fast").key(), "auto")
     rerun = _case("flow-rerun", {**params, "out": str(out), "A": 0.7}, api_url, root, lambda proc: None)
     rep = rerun["report"] or {"tasks": []}
-    recomputed = sorted(t["timestamp"] for t in rep["tasks"]
-                        if t["timestamp"] in before and not t.get("reused"))
+    recomputed = sorted(
+        t["timestamp"] for t in rep["tasks"] if t["timestamp"] in before and not t.get("reused")
+    )
     planned = {e["epoch"]: e["r"] for e in rep.get("epochs", [])}
-    rerun.update(finished_before=len(before), recomputed=recomputed,
-                 reused=sum(1 for t in rep["tasks"] if t.get("reused")),
-                 reused_at_another_r=sorted(t["timestamp"] for t in rep["tasks"] if t.get("reused")
-                                            and t["r"] != planned.get(t["epoch"])))
+    rerun.update(
+        finished_before=len(before),
+        recomputed=recomputed,
+        reused=sum(1 for t in rep["tasks"] if t.get("reused")),
+        reused_at_another_r=sorted(
+            t["timestamp"] for t in rep["tasks"] if t.get("reused") and t["r"] != planned.get(t["epoch"])
+        ),
+    )
     return [killed, rerun]
 
 
@@ -257,7 +283,7 @@ def _write(cases: list[dict[str, Any]], n: int, only: set[str], seconds: float) 
         "cases": cases,
         "seconds": round(seconds, 1),
         "notes": "flow-killed is the interrupted run (SIGKILL, rc -9, partial report); flow-rerun resumes it "
-                 "with A = 0.7. The pose2sim_single worker-death figure of the issue is not measured here.",
+        "with A = 0.7. The pose2sim_single worker-death figure of the issue is not measured here.",
     }
     write_report("reliability" if not only else "reliability-partial", result)
     print(json.dumps({k: v for k, v in result.items() if k != "cases"}, indent=1))

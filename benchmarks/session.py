@@ -43,29 +43,51 @@ def _env_list(name: str, default: tuple[str, ...]) -> list[str]:
     return [x.strip() for x in v.split(",") if x.strip()] or list(default)
 
 
-def _session(manifest: Path, out: Path, strategy: str, address: str, references: str | None
-             ) -> dict[str, Any]:
+def _session(
+    manifest: Path, out: Path, strategy: str, address: str, references: str | None
+) -> dict[str, Any]:
     from edgerecon.flows.session_flow import session_flow
 
     t0 = time.perf_counter()
-    state = session_flow(session=str(manifest), out=str(out), strategy=strategy, A=A, V=V,
-                         scheduler=address, window_max=WINDOW_MAX, references=references, return_state=True)
+    state = session_flow(
+        session=str(manifest),
+        out=str(out),
+        strategy=strategy,
+        A=A,
+        V=V,
+        scheduler=address,
+        window_max=WINDOW_MAX,
+        references=references,
+        return_state=True,
+    )
     wall = time.perf_counter() - t0
     if not state.is_completed():
         return {"strategy": strategy, "error": str(state.message), "flow_wall_s": wall}
     rep = json.loads((out / "report.json").read_text())
     t = rep["totals"]
-    return {"strategy": strategy, "total_time_s": t["total_time_s"], "flow_wall_s": wall,
-            "profiling_s": rep.get("profiling_s"),
-            "long_term_quality": t["long_term_quality"], "abs_quality_gap": t["abs_quality_gap"],
-            "epochs": t["epochs"], "tasks": t["tasks"], "selected": t["selected"],
-            "reconstructed": t["reconstructed"], "reused": t["reused"], "failed": t["failed"],
-            "mean_r": t["mean_r"], "orchestration_share": t["orchestration_share"],
-            "epoch_time_prediction_median_rel_error": t.get("epoch_time_prediction_median_rel_error"),
-            "converged_epoch": t.get("converged_epoch"), "worker_deaths": t.get("worker_deaths"),
-            "solver_wins": t.get("solver_wins"), "quality_profile": rep.get("quality_profile"),
-            "quality_reachable": rep.get("quality_reachable"),
-            "dd_tasks_per_s": rep.get("dd_tasks_per_s")}
+    return {
+        "strategy": strategy,
+        "total_time_s": t["total_time_s"],
+        "flow_wall_s": wall,
+        "profiling_s": rep.get("profiling_s"),
+        "long_term_quality": t["long_term_quality"],
+        "abs_quality_gap": t["abs_quality_gap"],
+        "epochs": t["epochs"],
+        "tasks": t["tasks"],
+        "selected": t["selected"],
+        "reconstructed": t["reconstructed"],
+        "reused": t["reused"],
+        "failed": t["failed"],
+        "mean_r": t["mean_r"],
+        "orchestration_share": t["orchestration_share"],
+        "epoch_time_prediction_median_rel_error": t.get("epoch_time_prediction_median_rel_error"),
+        "converged_epoch": t.get("converged_epoch"),
+        "worker_deaths": t.get("worker_deaths"),
+        "solver_wins": t.get("solver_wins"),
+        "quality_profile": rep.get("quality_profile"),
+        "quality_reachable": rep.get("quality_reachable"),
+        "dd_tasks_per_s": rep.get("dd_tasks_per_s"),
+    }
 
 
 def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, Any]]:
@@ -75,8 +97,18 @@ def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, A
 
         t0 = time.perf_counter()
         manifest = render_session(name, root / name, timestamps=n, **RENDER)
-        return manifest, None, {"kind": "rendered", "scenario": name, "timestamps": n, **RENDER,
-                                "render_s": time.perf_counter() - t0, "references": "exact geometry"}
+        return (
+            manifest,
+            None,
+            {
+                "kind": "rendered",
+                "scenario": name,
+                "timestamps": n,
+                **RENDER,
+                "render_s": time.perf_counter() - t0,
+                "references": "exact geometry",
+            },
+        )
     src = SHARED_DATA / name
     if not src.is_dir():
         raise FileNotFoundError(f"{src} is absent")
@@ -86,13 +118,19 @@ def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, A
 
     sess = CaptureSession.open(src)
     if n < len(sess.timestamps):
-        raise ValueError(f"{name}: SESSION_BENCH_TIMESTAMPS={n} < {len(sess.timestamps)} is not supported "
-                         "for a real capture (the flow runs the whole session)")
+        raise ValueError(
+            f"{name}: SESSION_BENCH_TIMESTAMPS={n} < {len(sess.timestamps)} is not supported "
+            "for a real capture (the flow runs the whole session)"
+        )
     t0 = time.perf_counter()
     gold = make_gold(sess, root / name / "gold", preset=DEFAULT_PRESET)  # the flow's configuration
-    info = {"kind": "real", "path": str(src), "timestamps": len(sess.timestamps),
-            "gold_s": time.perf_counter() - t0,
-            "references": f"make_gold at r = 1 with the flow's preset {DEFAULT_PRESET!r}"}
+    info = {
+        "kind": "real",
+        "path": str(src),
+        "timestamps": len(sess.timestamps),
+        "gold_s": time.perf_counter() - t0,
+        "references": f"make_gold at r = 1 with the flow's preset {DEFAULT_PRESET!r}",
+    }
     return src, str(gold), info
 
 
@@ -118,16 +156,30 @@ def main() -> None:
             # What every run of this scene reuses, measured once before them and reported apart (as
             # Table 3's "+ 1 x delta"): the servers' profiles (once per box) and the scene's F(r).
             prof = profile_once(client, inv, manifest, root / name / "profile", references=refs)
-            info["profiling"] = {"seconds": prof["seconds"],
-                                 "servers_measured": prof["servers"].get("measured"),
-                                 "quality_profile": prof["quality"]}
+            info["profiling"] = {
+                "seconds": prof["seconds"],
+                "servers_measured": prof["servers"].get("measured"),
+                "quality_profile": prof["quality"],
+            }
             runs = {}
             for s in strategies:
                 print(f"-- {name} / {s}", flush=True)
                 runs[s] = _session(manifest, root / name / f"out-{s}", s, cluster.scheduler_address, refs)
-                print(json.dumps({k: runs[s].get(k) for k in ("total_time_s", "long_term_quality",
-                                                              "abs_quality_gap", "reconstructed",
-                                                              "worker_deaths")}), flush=True)
+                print(
+                    json.dumps(
+                        {
+                            k: runs[s].get(k)
+                            for k in (
+                                "total_time_s",
+                                "long_term_quality",
+                                "abs_quality_gap",
+                                "reconstructed",
+                                "worker_deaths",
+                            )
+                        }
+                    ),
+                    flush=True,
+                )
             ratios = {}
             arb = runs.get("arbitrary", {})
             for other in ("baseline", "fixed", "traditional"):
@@ -143,20 +195,30 @@ def main() -> None:
 def _write(results: dict[str, Any], strategies: list[str], wall_s: float, complete: bool) -> None:
     report = {
         "what": "the real session flow (Prefect + Dask, embedded heterogeneous cluster) per scene and "
-                "strategy at A = 0.85, V = 3; all strategies of a scene on one warm cluster in one run",
-        "A": A, "V": V, "window_max": WINDOW_MAX, "inventory": "cluster/default_inventory.toml",
+        "strategy at A = 0.85, V = 3; all strategies of a scene on one warm cluster in one run",
+        "A": A,
+        "V": V,
+        "window_max": WINDOW_MAX,
+        "inventory": "cluster/default_inventory.toml",
         "scenes": results,
-        "targets": {"arbitrary_over_baseline": 0.5, "abs_quality_gap": 0.01, "orchestration_share": 0.02,
-                    "epoch_time_prediction_median_rel_error": 0.2, "worker_deaths": 0},
-        "strategies": strategies, "complete": complete, "benchmark_wall_s": wall_s,
+        "targets": {
+            "arbitrary_over_baseline": 0.5,
+            "abs_quality_gap": 0.01,
+            "orchestration_share": 0.02,
+            "epoch_time_prediction_median_rel_error": 0.2,
+            "worker_deaths": 0,
+        },
+        "strategies": strategies,
+        "complete": complete,
+        "benchmark_wall_s": wall_s,
         "definitions": {
             "total_time_s": "session flow from the end of cluster start-up to its last observation: its "
-                            "DD-speed measurement and its look-ups of the server and F(r) profiles "
-                            "included; those profiles are measured once per scene before the strategies "
-                            "(scenes.*.scene.profiling, as the paper's '+ 1 x delta')",
+            "DD-speed measurement and its look-ups of the server and F(r) profiles "
+            "included; those profiles are measured once per scene before the strategies "
+            "(scenes.*.scene.profiling, as the paper's '+ 1 x delta')",
             "abs_quality_gap": "|Â - A|, Â the window-weighted mean of the observed F-scores",
             "epoch_time_prediction_median_rel_error": "median over epochs with work of |Z - alpha| / alpha, "
-                                                      "Z the P4-assigned predicted slowest-server time",
+            "Z the P4-assigned predicted slowest-server time",
         },
     }
     write_report("session", report)

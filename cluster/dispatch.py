@@ -45,9 +45,17 @@ def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, A
         worker = str(get_worker().name)
     except ValueError:  # not on a worker (direct call): say so rather than guess
         worker = "local"
-    return {"value": value, "worker": worker, "server": os.environ.get("EDGERECON_SERVER", worker),
-            "host": socket.gethostname(), "pid": os.getpid(), "start": start, "end": time.time(),
-            "compute_s": compute, "emulated_delay_s": delay}
+    return {
+        "value": value,
+        "worker": worker,
+        "server": os.environ.get("EDGERECON_SERVER", worker),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "start": start,
+        "end": time.time(),
+        "compute_s": compute,
+        "emulated_delay_s": delay,
+    }
 
 
 def offered_resources(client: Client) -> dict[str, float]:
@@ -74,8 +82,9 @@ def wait_for_workers(client: Client, names: Sequence[str], timeout_s: float = 60
         if not missing:
             return
         if time.monotonic() > deadline:
-            raise TimeoutError(f"after {timeout_s:.0f} s no live worker offers {missing} "
-                               f"(have {sorted(have)})")
+            raise TimeoutError(
+                f"after {timeout_s:.0f} s no live worker offers {missing} (have {sorted(have)})"
+            )
         time.sleep(0.2)
 
 
@@ -93,8 +102,16 @@ Replan = Callable[[list[str], list[int]], Mapping[str, int]]
 TaskCall = Callable[[int], tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]]
 
 
-def run_placements(client: Client, call: TaskCall, pl: Sequence[Placement], replan: Replan, *,
-                   timeout_s: float = 3600.0, poll_s: float = 1.0, max_replans: int = 3) -> DispatchResult:
+def run_placements(
+    client: Client,
+    call: TaskCall,
+    pl: Sequence[Placement],
+    replan: Replan,
+    *,
+    timeout_s: float = 3600.0,
+    poll_s: float = 1.0,
+    max_replans: int = 3,
+) -> DispatchResult:
     """Submit every placement with its restriction, wait for all, re-plan orphans over the live servers.
 
     ``call(ts)`` gives ``(fn, args, kwargs)`` of task ``ts``; it runs through ``timed_call``.
@@ -138,8 +155,9 @@ class _Dispatch:
         for p in pending:
             fn, args, kwargs = self.call(p.timestamp)
             key = f"recon-{p.timestamp}-{p.server}-{len(self.out.replans)}-{time.time_ns()}"
-            fut = self.client.submit(timed_call, fn, *args, resources=p.resources, pure=False, key=key,
-                                     **kwargs)
+            fut = self.client.submit(
+                timed_call, fn, *args, resources=p.resources, pure=False, key=key, **kwargs
+            )
             self.futures[fut] = p
             self.out.placements.append(p)
 
@@ -168,8 +186,12 @@ class _Dispatch:
             self.out.results[self.futures.pop(f).timestamp] = value
         for f in [f for f in done if f in self.futures]:
             p, exc = self.futures.pop(f), f.exception()
-            self.out.results[p.timestamp] = {"value": None, "error": f"{type(exc).__name__}: {exc}",
-                                             "server": p.server, "worker": None}
+            self.out.results[p.timestamp] = {
+                "value": None,
+                "error": f"{type(exc).__name__}: {exc}",
+                "server": p.server,
+                "worker": None,
+            }
 
     def take_back_lost(self) -> list[Placement]:
         """The re-planned placements of the tasks whose server's tag vanished (worker lost): they would
@@ -185,11 +207,13 @@ class _Dispatch:
         return _replan(self.client, orphans, self.replan, self.out, self.max_replans)
 
 
-def _replan(client: Client, orphans: list[Placement], replan: Replan, out: DispatchResult,
-            max_replans: int) -> list[Placement]:
+def _replan(
+    client: Client, orphans: list[Placement], replan: Replan, out: DispatchResult, max_replans: int
+) -> list[Placement]:
     if len(out.replans) >= max_replans:
-        raise RuntimeError(f"tasks {[p.timestamp for p in orphans]} still have no server after "
-                           f"{max_replans} re-plans")
+        raise RuntimeError(
+            f"tasks {[p.timestamp for p in orphans]} still have no server after {max_replans} re-plans"
+        )
     live = live_server_names(client)
     if not live:
         raise RuntimeError(f"no live reconstruction server for tasks {[p.timestamp for p in orphans]}")
@@ -216,8 +240,9 @@ def worker_names(client: Client) -> dict[str, str]:
 MEMORY_EVENT = "worker-restart-memory"  # the nanny's event when it terminates a worker over its memory limit
 
 
-def worker_deaths(client: Client, since: float,
-                  names: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
+def worker_deaths(
+    client: Client, since: float, names: Mapping[str, str] | None = None
+) -> list[dict[str, Any]]:
     """Workers the scheduler removed unexpectedly after epoch-seconds ``since`` (a crash, a signal, the
     nanny's memory-limit restart, a lost connection): one dict each with when, which worker (``names``:
     address -> name seen earlier), distributed's own cause (its ``stimulus_id``), the tasks it held and,
@@ -237,28 +262,37 @@ def worker_deaths(client: Client, since: float,
             continue
         addr = str(msg.get("worker"))
         name = names.get(addr, addr)
-        death: dict[str, Any] = {"time": ts, "worker": name, "address": addr,
-                                 "cause": str(msg.get("stimulus_id", "")),
-                                 "processing_tasks": [str(k) for k in msg.get("processing-tasks", [])]}
+        death: dict[str, Any] = {
+            "time": ts,
+            "worker": name,
+            "address": addr,
+            "cause": str(msg.get("stimulus_id", "")),
+            "processing_tasks": [str(k) for k in msg.get("processing-tasks", [])],
+        }
         mem = [m for t, m in memory if str(m.get("worker")) == addr and t <= ts + 1.0]
         if mem:
             rss = float(mem[-1].get("rss") or 0)
             limit = limits.get(name)
             death["cause"] = "memory"
-            death["memory"] = {"rss_bytes": rss, "limit_bytes": limit,
-                               "advice": memory_advice(name, rss, limit)}
+            death["memory"] = {
+                "rss_bytes": rss,
+                "limit_bytes": limit,
+                "advice": memory_advice(name, rss, limit),
+            }
         out.append(death)
     return out
 
 
 def memory_advice(worker: str, rss: float, limit: float | None) -> str:
     """The sentence that says a worker ran out of its memory limit and how to size it."""
-    gib = 1024 ** 3
+    gib = 1024**3
     have = "its limit" if not limit else f"its limit of {limit / gib:.2f} GiB"
     need = max(rss, limit or 0) * 1.5 / gib
-    return (f"worker {worker} exceeded {have} (RSS {rss / gib:.2f} GiB) and was restarted by its nanny: "
-            f"raise `memory` of [[servers]] or [dd] entry {worker!r} in the inventory (e.g. memory = "
-            f"\"{max(1, round(need + 0.49))}GiB\"), or give the task a smaller ratio r")
+    return (
+        f"worker {worker} exceeded {have} (RSS {rss / gib:.2f} GiB) and was restarted by its nanny: "
+        f"raise `memory` of [[servers]] or [dd] entry {worker!r} in the inventory (e.g. memory = "
+        f'"{max(1, round(need + 0.49))}GiB"), or give the task a smaller ratio r'
+    )
 
 
 def memory_cause(deaths: Sequence[Mapping[str, Any]], key_prefix: str) -> str | None:
@@ -275,21 +309,33 @@ class DDWorkerLost(RuntimeError):
 
     def __init__(self, workers: Sequence[str], waited_s: float) -> None:
         self.workers, self.waited_s = list(workers), waited_s
-        super().__init__(f"the DD worker {', '.join(self.workers) or '(unknown)'} was lost and no worker "
-                         f"offering the {tags.DD_TAG!r} resource joined within {waited_s:.0f} s: start one "
-                         f"(`edgerecon cluster worker --server <dd name>`), raise the wait "
-                         f"(dd_replacement_wait_s), or allow the DD in the flow process (dd_local_fallback)")
+        super().__init__(
+            f"the DD worker {', '.join(self.workers) or '(unknown)'} was lost and no worker "
+            f"offering the {tags.DD_TAG!r} resource joined within {waited_s:.0f} s: start one "
+            f"(`edgerecon cluster worker --server <dd name>`), raise the wait "
+            f"(dd_replacement_wait_s), or allow the DD in the flow process (dd_local_fallback)"
+        )
 
 
 def dd_workers(client: Client) -> dict[str, str]:
     """Address -> name of the live workers offering the DD tag."""
-    return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()
-            if float((w.get("resources") or {}).get(tags.DD_TAG, 0)) >= 1}
+    return {
+        a: str(w.get("name", a))
+        for a, w in client.scheduler_info(n_workers=-1)["workers"].items()
+        if float((w.get("resources") or {}).get(tags.DD_TAG, 0)) >= 1
+    }
 
 
-def dd_result(client: Client, fut: Future[Any], *, timeout_s: float, replacement_wait_s: float,
-              poll_s: float = 0.5, log: logging.Logger | logging.LoggerAdapter[Any] | None = None,
-              known: Sequence[str] = ()) -> Any:
+def dd_result(
+    client: Client,
+    fut: Future[Any],
+    *,
+    timeout_s: float,
+    replacement_wait_s: float,
+    poll_s: float = 0.5,
+    log: logging.Logger | logging.LoggerAdapter[Any] | None = None,
+    known: Sequence[str] = (),
+) -> Any:
     """The result of a DD-worker future, waiting at most ``timeout_s``. When no live worker offers the DD
     tag, say so at once (a warning naming the lost worker) and wait at most ``replacement_wait_s`` for
     one to join (a nanny's restart or a new worker: the scheduler then runs the task there); raise
@@ -308,14 +354,21 @@ def dd_result(client: Client, fut: Future[Any], *, timeout_s: float, replacement
         live = dd_workers(client)
         if live:
             if lost_since is not None:
-                log.warning("DD worker %s joined after %.1f s: the DD goes on there",
-                            ", ".join(live.values()), now - lost_since)
+                log.warning(
+                    "DD worker %s joined after %.1f s: the DD goes on there",
+                    ", ".join(live.values()),
+                    now - lost_since,
+                )
             seen, lost_since = live, None
         elif lost_since is None:
             lost_since = now
-            log.warning("DD worker %s lost (no live worker offers the %r resource): waiting up to %.0f s "
-                        "for a replacement", ", ".join(sorted(set(seen.values()))) or "(unknown)",
-                        tags.DD_TAG, replacement_wait_s)
+            log.warning(
+                "DD worker %s lost (no live worker offers the %r resource): waiting up to %.0f s "
+                "for a replacement",
+                ", ".join(sorted(set(seen.values()))) or "(unknown)",
+                tags.DD_TAG,
+                replacement_wait_s,
+            )
         elif now - lost_since > replacement_wait_s:
             fut.cancel()
             raise DDWorkerLost(sorted(set(seen.values())), now - lost_since)

@@ -52,8 +52,9 @@ class InventoryError(EdgereconError, ValueError):
         self.file = None if file is None else str(file)
         self.field = field
         self.reason = message
-        where = ", ".join(x for x in (f"file={self.file}" if self.file else "",
-                                      f"field={field}" if field else "") if x)
+        where = ", ".join(
+            x for x in (f"file={self.file}" if self.file else "", f"field={field}" if field else "") if x
+        )
         super().__init__(f"{message} [{where}]" if where else message)
 
 
@@ -213,9 +214,11 @@ class _Fields:
 
     def triple(self, key: str) -> tuple[float, float, float]:
         v = self.d.get(key)
-        if (not isinstance(v, list) or len(v) != 3
-                or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                           for x in v)):
+        if (
+            not isinstance(v, list)
+            or len(v) != 3
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        ):
             self.fail(f"= {v!r} but expected three finite numbers", key)
         return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -234,13 +237,17 @@ def load_profile(path: Path, server: str) -> ServerModel:
     data = _read_toml(Path(path), f"profile of server {server!r}")
     entries = data.get("servers", [])
     if not isinstance(entries, list) or not entries:
-        raise InventoryError(f"profile {path} has no [[servers]] entry (expected h, o_norm, g, x_opt, x_max)",
-                             file=path, field="servers")
+        raise InventoryError(
+            f"profile {path} has no [[servers]] entry (expected h, o_norm, g, x_opt, x_max)",
+            file=path,
+            field="servers",
+        )
     named = [e for e in entries if isinstance(e, dict) and e.get("name") == server]
     if not named and len(entries) > 1:
         have = [e.get("name") if isinstance(e, dict) else e for e in entries]
-        raise InventoryError(f"profile {path} has no entry named {server!r} (has {have})", file=path,
-                             field="servers.name")
+        raise InventoryError(
+            f"profile {path} has no entry named {server!r} (has {have})", file=path, field="servers.name"
+        )
     f = _Fields(named[0] if named else entries[0], path, f"servers[{server}]")
     o_norm = f.d.get("o_norm")
     if o_norm is not None:
@@ -264,8 +271,14 @@ def _server(s: Any, i: int, base: Path, file: str | None) -> ServerSpec:
     if x_opt > x_max:
         f.fail(f"({name}): {x_opt=} {x_max=} but expected 1 <= x_opt <= x_max", "x_opt")
     return ServerSpec(
-        name=name, address=f.text("address", LOCAL), threads=max(1, f.integer("threads", 1)),
-        memory=f.memory(), gpu=f.text("gpu", ""), x_opt=x_opt, x_max=x_max, profile=prof,
+        name=name,
+        address=f.text("address", LOCAL),
+        threads=max(1, f.integer("threads", 1)),
+        memory=f.memory(),
+        gpu=f.text("gpu", ""),
+        x_opt=x_opt,
+        x_max=x_max,
+        profile=prof,
         slowdown=f.number("slowdown", 1.0, 1.0),  # >= 1: it emulates a slower server
     )
 
@@ -290,19 +303,22 @@ def _scheduler(sched: _Fields, tls: TLSSpec | None, allow_insecure: bool) -> str
     except security.InsecureAddressError as exc:
         sched.fail(f"= {address!r}: {exc}", "address")
     if tls is not None and scheme != "tls":
-        sched.fail(f"= {address!r} is {scheme}:// but the inventory names TLS certificates (use tls://)",
-                   "address")
+        sched.fail(
+            f"= {address!r} is {scheme}:// but the inventory names TLS certificates (use tls://)", "address"
+        )
     if tls is None and scheme == "tls":
-        sched.fail(f"= {address!r} is tls:// but the inventory has no [tls] table (ca_file, cert, key)",
-                   "address")
+        sched.fail(
+            f"= {address!r} is tls:// but the inventory has no [tls] table (ca_file, cert, key)", "address"
+        )
     try:
         return security.check_address(address, allow_insecure=allow_insecure, what="scheduler address")
     except security.InsecureAddressError as exc:
         sched.fail(f"= {address!r} refused: {exc.args[0]}", "address")
 
 
-def parse_inventory(data: dict[str, Any], base: Path, path: str | None = None, *,
-                    allow_insecure: bool = False) -> Inventory:
+def parse_inventory(
+    data: dict[str, Any], base: Path, path: str | None = None, *, allow_insecure: bool = False
+) -> Inventory:
     """Build an ``Inventory`` from the TOML dict ``data``; relative profile/TLS paths start at ``base``.
 
     ``allow_insecure`` (or ``[scheduler] allow_insecure = true``) accepts a plain tcp:// scheduler on a
@@ -314,23 +330,36 @@ def parse_inventory(data: dict[str, Any], base: Path, path: str | None = None, *
         top.fail(f"servers is {type(raw_servers).__name__} but expected [[servers]] tables", None)
     servers = [_server(s, i, base, path) for i, s in enumerate(raw_servers)]
     if not servers:
-        raise InventoryError("inventory has no [[servers]]: at least one reconstruction server is needed",
-                             file=path, field="servers")
+        raise InventoryError(
+            "inventory has no [[servers]]: at least one reconstruction server is needed",
+            file=path,
+            field="servers",
+        )
     names = [s.name for s in servers]
     if len(set(names)) != len(names):
         raise InventoryError(f"inventory server names repeat: {names}", file=path, field="servers.name")
     d = _Fields(top.d.get("dd", {}), path, "dd")
-    dd = DDSpec(name=d.name("name", "dd"), address=d.text("address", LOCAL),
-                threads=max(1, d.integer("threads", 1)), memory=d.memory())
+    dd = DDSpec(
+        name=d.name("name", "dd"),
+        address=d.text("address", LOCAL),
+        threads=max(1, d.integer("threads", 1)),
+        memory=d.memory(),
+    )
     if dd.name in names:
         d.fail(f"name {dd.name!r} is also a server name", "name")
     tls = _tls(top.d["tls"], base, path) if "tls" in top.d else None
     sched = _Fields(top.d.get("scheduler", {}), path, "scheduler")
     allow = sched.flag("allow_insecure", False)
     address = _scheduler(sched, tls, allow or allow_insecure)
-    return Inventory(servers=tuple(servers), dd=dd, scheduler_address=address,
-                     scheduler_port=sched.integer("port", 8786, 0, 65535), tls=tls, path=path,
-                     allow_insecure=allow or allow_insecure)
+    return Inventory(
+        servers=tuple(servers),
+        dd=dd,
+        scheduler_address=address,
+        scheduler_port=sched.integer("port", 8786, 0, 65535),
+        tls=tls,
+        path=path,
+        allow_insecure=allow or allow_insecure,
+    )
 
 
 def load_inventory(path: str | Path | None = None, *, allow_insecure: bool = False) -> Inventory:

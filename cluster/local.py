@@ -28,8 +28,9 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
-def worker_env(threads: int, server: str, slowdown: float = 1.0, prefect_api_url: str | None = None
-               ) -> dict[str, str]:
+def worker_env(
+    threads: int, server: str, slowdown: float = 1.0, prefect_api_url: str | None = None
+) -> dict[str, str]:
     """Environment variables of one worker process (also used by `edgerecon cluster worker`)."""
     env = {
         "EDGERECON_SERVER": server,
@@ -47,8 +48,9 @@ def worker_env(threads: int, server: str, slowdown: float = 1.0, prefect_api_url
     return env
 
 
-def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None,
-                host: str = security.LOOPBACK) -> dict[str, Any]:
+def worker_spec(
+    entry: ServerSpec | DDSpec, prefect_api_url: str | None = None, host: str = security.LOOPBACK
+) -> dict[str, Any]:
     """The ``SpecCluster`` worker spec of one inventory entry (a Nanny process with its resources)."""
     from distributed import Nanny
 
@@ -67,8 +69,14 @@ def worker_spec(entry: ServerSpec | DDSpec, prefect_api_url: str | None = None,
     }
 
 
-def local_cluster(inventory: Inventory, *, prefect_api_url: str | None = None, dashboard: bool = False,
-                  only: list[str] | None = None, host: str = security.LOOPBACK) -> SpecCluster:
+def local_cluster(
+    inventory: Inventory,
+    *,
+    prefect_api_url: str | None = None,
+    dashboard: bool = False,
+    only: list[str] | None = None,
+    host: str = security.LOOPBACK,
+) -> SpecCluster:
     """Start the embedded cluster of ``inventory`` (scheduler + one process per entry, all on ``host``,
     loopback by default; the dashboard, when asked for, on loopback always).
 
@@ -77,18 +85,29 @@ def local_cluster(inventory: Inventory, *, prefect_api_url: str | None = None, d
     """
     from distributed import Scheduler, SpecCluster
 
-    security.check_listen_host(host, tls=False, allow_insecure=inventory.allow_insecure,
-                               what="embedded cluster")
+    security.check_listen_host(
+        host, tls=False, allow_insecure=inventory.allow_insecure, what="embedded cluster"
+    )
     entries: list[ServerSpec | DDSpec] = [*inventory.servers, inventory.dd]
-    workers = {e.name: worker_spec(e, prefect_api_url, host) for e in entries
-               if only is None or e.name in only}
-    scheduler = {"cls": Scheduler, "options": {
-        "host": host, "port": 0, "dashboard": dashboard, "dashboard_address": f"{security.LOOPBACK}:0",
-    }}
-    logger.info("starting local cluster: %s",
-                ", ".join(f"{n} {w['options']['resources']}" for n, w in workers.items()))
-    return _embedded_cluster_class(SpecCluster)(workers=workers, scheduler=scheduler,
-                                                silence_logs=logging.WARNING, name="edgerecon")
+    workers = {
+        e.name: worker_spec(e, prefect_api_url, host) for e in entries if only is None or e.name in only
+    }
+    scheduler = {
+        "cls": Scheduler,
+        "options": {
+            "host": host,
+            "port": 0,
+            "dashboard": dashboard,
+            "dashboard_address": f"{security.LOOPBACK}:0",
+        },
+    }
+    logger.info(
+        "starting local cluster: %s",
+        ", ".join(f"{n} {w['options']['resources']}" for n, w in workers.items()),
+    )
+    return _embedded_cluster_class(SpecCluster)(
+        workers=workers, scheduler=scheduler, silence_logs=logging.WARNING, name="edgerecon"
+    )
 
 
 # Task states in which a worker thread still runs a task (a cancelled one included: a thread cannot be
@@ -135,8 +154,11 @@ def _embedded_cluster_class(base: type) -> type:
                     await asyncio.sleep(0.2)
                     busy = busy_workers(self.scheduler)
                 if busy:
-                    logger.warning("closing the cluster with tasks still running after %.0f s: %s",
-                                   self.drain_timeout_s, busy)
+                    logger.warning(
+                        "closing the cluster with tasks still running after %.0f s: %s",
+                        self.drain_timeout_s,
+                        busy,
+                    )
             await super()._close()
 
     return EmbeddedCluster

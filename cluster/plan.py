@@ -28,8 +28,9 @@ class Placement:
         return tags.task_restriction(self.server)
 
 
-def placements(x: Mapping[str, int], timestamps: Sequence[int],
-               capacity: Mapping[str, int] | None = None) -> list[Placement]:
+def placements(
+    x: Mapping[str, int], timestamps: Sequence[int], capacity: Mapping[str, int] | None = None
+) -> list[Placement]:
     """Pin ``timestamps`` (in order) to servers: the first x_1 to the first server of ``x``, and so on.
 
     Takes x (server -> task count, sum equal to ``len(timestamps)``, constraint C1 of P4) and optionally
@@ -55,7 +56,7 @@ def placements(x: Mapping[str, int], timestamps: Sequence[int],
     out: list[Placement] = []
     i = 0
     for name, k in x.items():
-        out.extend(Placement(t, name) for t in ts[i:i + int(k)])
+        out.extend(Placement(t, name) for t in ts[i : i + int(k)])
         i += int(k)
     return out
 

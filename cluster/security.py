@@ -55,8 +55,9 @@ def split_address(address: str, what: str = "address") -> tuple[str, str, int | 
     if not sep:
         scheme, rest = "tcp", address
     if scheme not in SCHEMES:
-        raise InsecureAddressError(f"scheme {scheme!r} is not one of {SCHEMES} (use tls://HOST:PORT)",
-                                   address=address, what=what)
+        raise InsecureAddressError(
+            f"scheme {scheme!r} is not one of {SCHEMES} (use tls://HOST:PORT)", address=address, what=what
+        )
     if rest.startswith("["):  # [::1]:8786
         host, _, tail = rest[1:].partition("]")
         port_s = tail.removeprefix(":")
@@ -89,9 +90,15 @@ def check_address(address: str, *, allow_insecure: bool = False, what: str = "sc
             "plain tcp:// on a network address lets anyone who reaches it run code on the workers; use "
             "tls:// with the inventory's [tls] certificates, or allow it explicitly ([scheduler] "
             f"allow_insecure = true in the inventory, --allow-insecure, or {ALLOW_INSECURE_ENV}=1)",
-            address=address, what=what)
-    logger.warning("%s %s is plain tcp:// on a network address (allowed by the operator's allow_insecure):"
-                   " no authentication, no encryption", what, address)
+            address=address,
+            what=what,
+        )
+    logger.warning(
+        "%s %s is plain tcp:// on a network address (allowed by the operator's allow_insecure):"
+        " no authentication, no encryption",
+        what,
+        address,
+    )
     return address
 
 
@@ -106,9 +113,15 @@ def check_listen_host(host: str, *, tls: bool, allow_insecure: bool = False, wha
         raise InsecureAddressError(
             "a plain tcp:// listener on a network interface lets anyone who reaches it run code on the "
             "workers; add [tls] certificates to the inventory, listen on 127.0.0.1, or pass --allow-insecure",
-            address=host, what=f"{what} listen host")
-    logger.warning("%s listens on %s (%s), not loopback: reachable from the network", what, host,
-                   "TLS" if tls else "plain tcp allowed by --allow-insecure / allow_insecure")
+            address=host,
+            what=f"{what} listen host",
+        )
+    logger.warning(
+        "%s listens on %s (%s), not loopback: reachable from the network",
+        what,
+        host,
+        "TLS" if tls else "plain tcp allowed by --allow-insecure / allow_insecure",
+    )
     return host
 
 
@@ -124,9 +137,12 @@ def check_out(out: str | Path, root: Path | None = None) -> Path:
     resolved = Path(out).expanduser().resolve()
     root = root if root is not None else out_root()
     if root is not None and not resolved.is_relative_to(root.resolve()):
-        raise InsecureAddressError(f"resolves to {resolved}, outside the operator's output root {root} "
-                                   f"({OUT_ROOT_ENV}); choose a folder under it", address=str(out),
-                                   what="output folder")
+        raise InsecureAddressError(
+            f"resolves to {resolved}, outside the operator's output root {root} "
+            f"({OUT_ROOT_ENV}); choose a folder under it",
+            address=str(out),
+            what="output folder",
+        )
     return resolved
 
 
@@ -141,7 +157,10 @@ def check_flow_parameters(*, scheduler: str | None, out: str | Path, tls: bool) 
     if scheduler is not None:
         scheme, _, _ = split_address(scheduler, "flow parameter scheduler")
         if scheme == "tls" and not tls:
-            raise InsecureAddressError("is tls:// but the inventory has no [tls] certificates to verify it "
-                                       "with", address=scheduler, what="flow parameter scheduler")
+            raise InsecureAddressError(
+                "is tls:// but the inventory has no [tls] certificates to verify it with",
+                address=scheduler,
+                what="flow parameter scheduler",
+            )
         check_address(scheduler, allow_insecure=insecure_allowed_by_env(), what="flow parameter scheduler")
     return check_out(out)

@@ -37,9 +37,12 @@ def scheduler_address(inv: Inventory, override: str | None = None) -> str:
     A plain tcp:// address on a network host is refused unless the inventory allows it."""
     addr = override or inv.scheduler_address
     if addr == LOCAL:
-        raise InventoryError("inventory [scheduler] address is 'local' (the embedded cluster); give "
-                             "--scheduler tls://HOST:PORT or set [scheduler] address for a real box",
-                             file=inv.path, field="scheduler.address")
+        raise InventoryError(
+            "inventory [scheduler] address is 'local' (the embedded cluster); give "
+            "--scheduler tls://HOST:PORT or set [scheduler] address for a real box",
+            file=inv.path,
+            field="scheduler.address",
+        )
     return security.check_address(addr, allow_insecure=inv.allow_insecure)
 
 
@@ -52,18 +55,33 @@ def listen_host(inv: Inventory, host: str | None = None) -> str:
     return security.check_listen_host(host, tls=inv.tls is not None, allow_insecure=inv.allow_insecure)
 
 
-def scheduler_kwargs(inv: Inventory, host: str | None = None, port: int | None = None,
-                     dashboard: bool = False, dashboard_address: str | None = None) -> dict[str, Any]:
+def scheduler_kwargs(
+    inv: Inventory,
+    host: str | None = None,
+    port: int | None = None,
+    dashboard: bool = False,
+    dashboard_address: str | None = None,
+) -> dict[str, Any]:
     """``Scheduler`` keyword arguments: the listen host (see ``listen_host``) and port, TLS from the
     inventory, and the HTTP server (dashboard and routes) on loopback unless ``dashboard_address``."""
     h = listen_host(inv, host)
     if dashboard_address is None:
         dashboard_address = f"{security.LOOPBACK}:{8787 if dashboard else 0}"
     else:
-        security.check_listen_host(dashboard_address.rpartition(":")[0] or "0.0.0.0", tls=False,
-                                   allow_insecure=True, what="dashboard (plain HTTP)")
-    return {"host": h, "port": port if port is not None else inv.scheduler_port, "dashboard": dashboard,
-            "dashboard_address": dashboard_address, "security": inv.security(), "protocol": _protocol(inv)}
+        security.check_listen_host(
+            dashboard_address.rpartition(":")[0] or "0.0.0.0",
+            tls=False,
+            allow_insecure=True,
+            what="dashboard (plain HTTP)",
+        )
+    return {
+        "host": h,
+        "port": port if port is not None else inv.scheduler_port,
+        "dashboard": dashboard,
+        "dashboard_address": dashboard_address,
+        "security": inv.security(),
+        "protocol": _protocol(inv),
+    }
 
 
 async def _run_scheduler(kw: dict[str, Any]) -> None:
@@ -75,8 +93,14 @@ async def _run_scheduler(kw: dict[str, Any]) -> None:
         await s.finished()
 
 
-def run_scheduler(inv: Inventory, *, host: str | None = None, port: int | None = None,
-                  dashboard: bool = False, dashboard_address: str | None = None) -> None:
+def run_scheduler(
+    inv: Inventory,
+    *,
+    host: str | None = None,
+    port: int | None = None,
+    dashboard: bool = False,
+    dashboard_address: str | None = None,
+) -> None:
     """Run distributed's scheduler for ``inv`` until stopped (blocking); see ``scheduler_kwargs``."""
     asyncio.run(_run_scheduler(scheduler_kwargs(inv, host, port, dashboard, dashboard_address)))
 
@@ -89,10 +113,16 @@ def worker_options(inv: Inventory, name: str, prefect_api_url: str | None = None
     else:
         entry = inv.server(name)
         resources, slowdown = entry.resources, entry.slowdown
-    return {"name": name, "nthreads": entry.threads, "memory_limit": entry.memory, "resources": resources,
-            "env": worker_env(entry.threads, name, slowdown, prefect_api_url), "security": inv.security(),
-            # The worker's HTTP server (metrics, health) stays on loopback whatever its listen host.
-            "dashboard_address": f"{security.LOOPBACK}:0"}
+    return {
+        "name": name,
+        "nthreads": entry.threads,
+        "memory_limit": entry.memory,
+        "resources": resources,
+        "env": worker_env(entry.threads, name, slowdown, prefect_api_url),
+        "security": inv.security(),
+        # The worker's HTTP server (metrics, health) stays on loopback whatever its listen host.
+        "dashboard_address": f"{security.LOOPBACK}:0",
+    }
 
 
 def worker_host(inv: Inventory, address: str, host: str | None = None) -> str:
@@ -104,8 +134,9 @@ def worker_host(inv: Inventory, address: str, host: str | None = None) -> str:
         sched_host = security.split_address(address)[1]
         # get_ip opens a UDP socket towards the host to read the route: it sends no packet.
         host = security.LOOPBACK if security.is_loopback(sched_host) else get_ip(sched_host)
-    return security.check_listen_host(host, tls=inv.tls is not None, allow_insecure=inv.allow_insecure,
-                                      what="worker")
+    return security.check_listen_host(
+        host, tls=inv.tls is not None, allow_insecure=inv.allow_insecure, what="worker"
+    )
 
 
 async def _run_worker(address: str, opts: dict[str, Any], host: str | None) -> None:

@@ -84,8 +84,9 @@ _RUNS = 0  # reconstructions this worker process ran for profiling (tests read i
 
 
 # --------------------------------------------------------------------------- worker side
-def _fresh_timed(session_path: str, timestamp: int, r: float, out_dir: str, backend: str,
-                 preset: str | None) -> dict[str, Any]:
+def _fresh_timed(
+    session_path: str, timestamp: int, r: float, out_dir: str, backend: str, preset: str | None
+) -> dict[str, Any]:
     """On a worker: remove the outputs of (timestamp, r) under out_dir, then ``timed_call`` the flow's
     ``work.reconstruct`` on it (so it really runs, and the emulated slowdown is slept as in the flow)."""
     global _RUNS
@@ -138,27 +139,50 @@ def plan_xs(x_opt: int, x_max: int) -> list[int]:
 
 def scene_size(session: CaptureSession) -> dict[str, Any]:
     """The task size of a session at r = 1: camera count and each camera's frame size."""
-    return {"cameras": len(session.cameras),
-            "frame_sizes": sorted([int(c.width), int(c.height)] for c in session.cameras)}
+    return {
+        "cameras": len(session.cameras),
+        "frame_sizes": sorted([int(c.width), int(c.height)] for c in session.cameras),
+    }
 
 
-def cache_key_fields(spec: ServerSpec, machine: dict[str, Any], *, preset: str | None, backend: str,
-                     resolved_backend: str, scene: dict[str, Any], ratios: Sequence[float], ref_ratio: float,
-                     xs: Sequence[int], repeats: int) -> dict[str, Any]:
+def cache_key_fields(
+    spec: ServerSpec,
+    machine: dict[str, Any],
+    *,
+    preset: str | None,
+    backend: str,
+    resolved_backend: str,
+    scene: dict[str, Any],
+    ratios: Sequence[float],
+    ref_ratio: float,
+    xs: Sequence[int],
+    repeats: int,
+) -> dict[str, Any]:
     """Everything a server's measured times depend on, as plain data (its hash is the cache key)."""
     from edgerecon.tasks.recon.reconstruct import RECON_PRESETS
 
     config = RECON_PRESETS[preset or "default"]
     return {
         "version": PROFILE_VERSION,
-        "server": {"name": spec.name, "threads": spec.threads, "memory": spec.memory,
-                   "slowdown": spec.slowdown, "x_opt": spec.x_opt, "x_max": spec.x_max, "gpu": spec.gpu},
+        "server": {
+            "name": spec.name,
+            "threads": spec.threads,
+            "memory": spec.memory,
+            "slowdown": spec.slowdown,
+            "x_opt": spec.x_opt,
+            "x_max": spec.x_max,
+            "gpu": spec.gpu,
+        },
         "machine": {k: machine.get(k) for k in MACHINE_KEYS},
         "recon": {"preset": preset or "default", "config_key": config.key()},
         "backend": {"asked": backend, "resolved": resolved_backend},
         "scene": scene,
-        "plan": {"ratios": [float(r) for r in ratios], "ref_ratio": float(ref_ratio),
-                 "xs": [int(x) for x in xs], "repeats": int(repeats)},
+        "plan": {
+            "ratios": [float(r) for r in ratios],
+            "ref_ratio": float(ref_ratio),
+            "xs": [int(x) for x in xs],
+            "repeats": int(repeats),
+        },
     }
 
 
@@ -170,10 +194,17 @@ def _server_model(entry: dict[str, Any]) -> ServerModel:
     """The profile of a measured (or cached) record, with what was timed."""
     s = entry["samples"]
     return ServerModel(
-        name=entry["server"], h=triple(entry["h"]), o_norm=float(entry["o_norm"]), g=triple(entry["g"]),
-        x_opt=int(entry["x_opt"]), x_max=int(entry["x_max"]), source=str(entry.get("cache_file", "")),
-        ratios=tuple(entry["ratios"]), times_s=tuple(s["one_task_s"][_k(r)] for r in entry["ratios"]),
-        xs=tuple(entry["xs"]), totals_s=tuple(s["concurrent_s"][str(x)] for x in entry["xs"]),
+        name=entry["server"],
+        h=triple(entry["h"]),
+        o_norm=float(entry["o_norm"]),
+        g=triple(entry["g"]),
+        x_opt=int(entry["x_opt"]),
+        x_max=int(entry["x_max"]),
+        source=str(entry.get("cache_file", "")),
+        ratios=tuple(entry["ratios"]),
+        times_s=tuple(s["one_task_s"][_k(r)] for r in entry["ratios"]),
+        xs=tuple(entry["xs"]),
+        totals_s=tuple(s["concurrent_s"][str(x)] for x in entry["xs"]),
         ref_ratio=float(entry["ref_ratio"]),
     )
 
@@ -183,18 +214,47 @@ def _machine_text(m: dict[str, Any]) -> str:
 
 
 # Fields of a server's record stored in its cache file (the rest say where this call got it).
-_STORED = ("server", "key", "measured_at", "measured_by_session", "measured_session_path", "measured_in_s",
-           "ratios", "ref_ratio", "xs", "repeats", "rounds", "samples", "runs", "h", "g", "o_norm", "x_opt",
-           "x_max", "suggested_x_opt", "suggested_x_max", "machine", "key_fields")
+_STORED = (
+    "server",
+    "key",
+    "measured_at",
+    "measured_by_session",
+    "measured_session_path",
+    "measured_in_s",
+    "ratios",
+    "ref_ratio",
+    "xs",
+    "repeats",
+    "rounds",
+    "samples",
+    "runs",
+    "h",
+    "g",
+    "o_norm",
+    "x_opt",
+    "x_max",
+    "suggested_x_opt",
+    "suggested_x_max",
+    "machine",
+    "key_fields",
+)
 
 
 def _cache_text(entry: dict[str, Any]) -> str:
-    head = profile_toml(_server_model(entry), entry["measured_by_session"],
-                        machine=_machine_text(entry["machine"]),
-                        by="edgerecon.cluster.server_profiles (cached)")
+    head = profile_toml(
+        _server_model(entry),
+        entry["measured_by_session"],
+        machine=_machine_text(entry["machine"]),
+        by="edgerecon.cluster.server_profiles (cached)",
+    )
     stored = {k: entry[k] for k in _STORED}
-    return head + "\n[cache]\n" + f"key = {json.dumps(entry['key'])}\n" + \
-        f"version = {PROFILE_VERSION}\n" + f"entry_json = {json.dumps(json.dumps(stored, sort_keys=True))}\n"
+    return (
+        head
+        + "\n[cache]\n"
+        + f"key = {json.dumps(entry['key'])}\n"
+        + f"version = {PROFILE_VERSION}\n"
+        + f"entry_json = {json.dumps(json.dumps(stored, sort_keys=True))}\n"
+    )
 
 
 def _read_cache(path: Path, name: str, key: str) -> dict[str, Any] | None:
@@ -222,8 +282,13 @@ def _read_cache(path: Path, name: str, key: str) -> dict[str, Any] | None:
             raise ValueError("non-finite fit")
         return entry
     except Exception as exc:  # any unreadable cache is re-measured, never fatal
-        logger.warning("ignoring the corrupt profile cache %s of %s (%s: %s); measuring again", path, name,
-                       type(exc).__name__, exc)
+        logger.warning(
+            "ignoring the corrupt profile cache %s of %s (%s: %s); measuring again",
+            path,
+            name,
+            type(exc).__name__,
+            exc,
+        )
         return None
 
 
@@ -273,8 +338,9 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
         out = f.result()
         rec = out["value"]
         if rec.get("status") != "ok":
-            raise _Failed(f"{what}: task {rec.get('timestamp')} at r={rec.get('r')} failed: "
-                          f"{rec.get('reason')}")
+            raise _Failed(
+                f"{what}: task {rec.get('timestamp')} at r={rec.get('r')} failed: {rec.get('reason')}"
+            )
         if rec.get("reused"):
             raise _Failed(f"{what}: task {rec.get('timestamp')} at r={rec.get('r')} was reused, not run")
         outs.append(out)
@@ -282,13 +348,28 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
 
 
 def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0) -> Future[Any]:
-    return client.submit(_fresh_timed, *args, resources={tags.server_tag(name): tags.UNITS_PER_TASK},
-                         pure=False, key=f"profile-{name}-{n}-{uuid.uuid4().hex}")
+    return client.submit(
+        _fresh_timed,
+        *args,
+        resources={tags.server_tag(name): tags.UNITS_PER_TASK},
+        pure=False,
+        key=f"profile-{name}-{n}-{uuid.uuid4().hex}",
+    )
 
 
-def _measure(client: Client, spec: ServerSpec, args: Callable[[int, float], tuple[Any, ...]],
-             ratios: list[float], ref: float, xs: list[int], timestamps: list[int], repeats: int,
-             budget_s: float | None, timeout_s: float, say: Progress) -> dict[str, Any]:
+def _measure(
+    client: Client,
+    spec: ServerSpec,
+    args: Callable[[int, float], tuple[Any, ...]],
+    ratios: list[float],
+    ref: float,
+    xs: list[int],
+    timestamps: list[int],
+    repeats: int,
+    budget_s: float | None,
+    timeout_s: float,
+    say: Progress,
+) -> dict[str, Any]:
     """Time O(r) and P(x) on ``spec``'s worker (warmed already); the samples and raw runs. Up to
     ``repeats`` rounds, but no further round once one more would end past ``budget_s``."""
     one: dict[str, list[float]] = {_k(r): [] for r in ratios}
@@ -302,24 +383,36 @@ def _measure(client: Client, spec: ServerSpec, args: Callable[[int, float], tupl
             say(f"profile {spec.name}: {i} of {repeats} rounds ({spent:.1f} s; budget {budget_s:g} s)")
             break
         for r in ratios:
-            (out,) = _gather(client, [_submit(client, spec.name, args(timestamps[0], r))], timeout_s,
-                             f"{spec.name} one task at r={r:g}")
+            (out,) = _gather(
+                client,
+                [_submit(client, spec.name, args(timestamps[0], r))],
+                timeout_s,
+                f"{spec.name} one task at r={r:g}",
+            )
             one[_k(r)].append(out["end"] - out["start"])
             delay[_k(r)].append(out["emulated_delay_s"])
         for x in xs:
-            futs = [_submit(client, spec.name, args(timestamps[i % len(timestamps)], ref), i)
-                    for i in range(x)]
+            futs = [
+                _submit(client, spec.name, args(timestamps[i % len(timestamps)], ref), i) for i in range(x)
+            ]
             outs = _gather(client, futs, timeout_s, f"{spec.name} {x} tasks at r={ref:g}")
             conc[str(x)].append(max(o["end"] for o in outs) - min(o["start"] for o in outs))
             overlap[str(x)].append(_overlap(outs))
-    samples = {"one_task_s": {k: statistics.median(v) for k, v in one.items()},
-               "concurrent_s": {k: statistics.median(v) for k, v in conc.items()}}
-    say(f"profile {spec.name}: one task "
+    samples = {
+        "one_task_s": {k: statistics.median(v) for k, v in one.items()},
+        "concurrent_s": {k: statistics.median(v) for k, v in conc.items()},
+    }
+    say(
+        f"profile {spec.name}: one task "
         + ", ".join(f"r={k} {v:.3f} s" for k, v in samples["one_task_s"].items())
-        + f"; at r={ref:g} " + ", ".join(f"x={k} {v:.3f} s" for k, v in samples["concurrent_s"].items()))
-    return {"samples": samples, "rounds": len(one[_k(ratios[0])]),
-            "runs": {"one_task_s": one, "emulated_delay_s": delay, "concurrent_s": conc,
-                     "concurrency": overlap}}
+        + f"; at r={ref:g} "
+        + ", ".join(f"x={k} {v:.3f} s" for k, v in samples["concurrent_s"].items())
+    )
+    return {
+        "samples": samples,
+        "rounds": len(one[_k(ratios[0])]),
+        "runs": {"one_task_s": one, "emulated_delay_s": delay, "concurrent_s": conc, "concurrency": overlap},
+    }
 
 
 def ensure_server_profiles(
@@ -382,28 +475,61 @@ def ensure_server_profiles(
     todo: list[tuple[ServerSpec, dict[str, Any]]] = []
     for spec in inv.servers:
         xs = plan_xs(spec.x_opt, spec.x_max)
-        base: dict[str, Any] = {"server": spec.name, "cached": False, "error": None,
-                                "replaced": {"h": list(spec.profile.h), "g": list(spec.profile.g),
-                                             "o_norm": spec.profile.o_norm, "source": spec.profile.source}}
+        base: dict[str, Any] = {
+            "server": spec.name,
+            "cached": False,
+            "error": None,
+            "replaced": {
+                "h": list(spec.profile.h),
+                "g": list(spec.profile.g),
+                "o_norm": spec.profile.o_norm,
+                "source": spec.profile.source,
+            },
+        }
         if not workers[spec.name]:
             entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
             continue
         machine = facts[workers[spec.name][0]]
-        fields = cache_key_fields(spec, machine, preset=preset, backend=backend,
-                                  resolved_backend=str(machine["backend"]), scene=scene, ratios=rs,
-                                  ref_ratio=ref, xs=xs, repeats=repeats)
+        fields = cache_key_fields(
+            spec,
+            machine,
+            preset=preset,
+            backend=backend,
+            resolved_backend=str(machine["backend"]),
+            scene=scene,
+            ratios=rs,
+            ref_ratio=ref,
+            xs=xs,
+            repeats=repeats,
+        )
         key = cache_key(fields)
         path = cache / f"{spec.name}-{key}.toml"
         hit = _read_cache(path, spec.name, key)
         if hit is not None:
-            entries[spec.name] = {**base, **hit, "cached": True, "cache_file": str(path),
-                                  "x_opt": spec.x_opt, "x_max": spec.x_max}
-            say(f"profile {spec.name}: cached {path} (measured {hit['measured_at']} by session "
-                f"{hit['measured_by_session']!r})")
+            entries[spec.name] = {
+                **base,
+                **hit,
+                "cached": True,
+                "cache_file": str(path),
+                "x_opt": spec.x_opt,
+                "x_max": spec.x_max,
+            }
+            say(
+                f"profile {spec.name}: cached {path} (measured {hit['measured_at']} by session "
+                f"{hit['measured_by_session']!r})"
+            )
             continue
-        entries[spec.name] = {**base, "key": key, "key_fields": fields, "machine": machine,
-                              "cache_file": str(path), "ratios": rs, "ref_ratio": ref, "xs": xs,
-                              "repeats": repeats}
+        entries[spec.name] = {
+            **base,
+            "key": key,
+            "key_fields": fields,
+            "machine": machine,
+            "cache_file": str(path),
+            "ratios": rs,
+            "ref_ratio": ref,
+            "xs": xs,
+            "repeats": repeats,
+        }
         todo.append((spec, entries[spec.name]))
 
     measured_any = bool(todo)
@@ -421,8 +547,10 @@ def ensure_server_profiles(
             # Warm-up, untimed: the first server builds each ratio's background, then the others read it.
             live = list(todo)
             for group in (live[:1], live[1:]):
-                futs = {spec.name: [_submit(client, spec.name, args(stamps[0], r)) for r in warm_rs]
-                        for spec, _ in group}
+                futs = {
+                    spec.name: [_submit(client, spec.name, args(stamps[0], r)) for r in warm_rs]
+                    for spec, _ in group
+                }
                 for spec, entry in group:
                     try:
                         _gather(client, futs[spec.name], timeout_s, f"{spec.name} warm-up")
@@ -433,27 +561,44 @@ def ensure_server_profiles(
                     continue
                 t_s = time.perf_counter()
                 try:
-                    got = _measure(client, spec, args, rs, ref, entry["xs"], pool, repeats, budget_s,
-                                   timeout_s, say)
+                    got = _measure(
+                        client, spec, args, rs, ref, entry["xs"], pool, repeats, budget_s, timeout_s, say
+                    )
                     s = got["samples"]
                     h, o_norm, g, (sx_opt, sx_max) = fit_profile(
-                        rs, [s["one_task_s"][_k(r)] for r in rs], entry["xs"],
-                        [s["concurrent_s"][str(x)] for x in entry["xs"]], ref, monotone=True)
+                        rs,
+                        [s["one_task_s"][_k(r)] for r in rs],
+                        entry["xs"],
+                        [s["concurrent_s"][str(x)] for x in entry["xs"]],
+                        ref,
+                        monotone=True,
+                    )
                 except (_Failed, EdgereconError, ValueError, RuntimeError) as exc:
                     entry["error"] = f"{type(exc).__name__}: {exc}"
                     continue
-                entry.update(got, h=list(h), g=list(g), o_norm=o_norm, x_opt=spec.x_opt, x_max=spec.x_max,
-                             suggested_x_opt=sx_opt, suggested_x_max=sx_max,
-                             measured_at=datetime.now(UTC).isoformat(timespec="seconds"),
-                             measured_by_session=sess.name, measured_session_path=str(session_path),
-                             measured_in_s=time.perf_counter() - t_s)
+                entry.update(
+                    got,
+                    h=list(h),
+                    g=list(g),
+                    o_norm=o_norm,
+                    x_opt=spec.x_opt,
+                    x_max=spec.x_max,
+                    suggested_x_opt=sx_opt,
+                    suggested_x_max=sx_max,
+                    measured_at=datetime.now(UTC).isoformat(timespec="seconds"),
+                    measured_by_session=sess.name,
+                    measured_session_path=str(session_path),
+                    measured_in_s=time.perf_counter() - t_s,
+                )
                 try:
                     write_text_atomic(Path(entry["cache_file"]), _cache_text(entry))
                 except OSError as exc:
                     logger.warning("profile cache %s not written: %s", entry["cache_file"], exc)
                     entry["cache_error"] = str(exc)
-                say(f"profile {spec.name}: h = {[round(v, 4) for v in h]}, o_norm = {o_norm:.3f} s, "
-                    f"g = {[round(v, 4) for v in g]}")
+                say(
+                    f"profile {spec.name}: h = {[round(v, 4) for v in h]}, o_norm = {o_norm:.3f} s, "
+                    f"g = {[round(v, 4) for v in g]}"
+                )
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
             with contextlib.suppress(OSError):  # only when empty: another profiling may be using it
@@ -463,8 +608,9 @@ def ensure_server_profiles(
     for spec in inv.servers:
         e = entries[spec.name]
         if e["error"]:
-            logger.warning("server %s not profiled (%s): keeping %s", spec.name, e["error"],
-                           spec.profile.source)
+            logger.warning(
+                "server %s not profiled (%s): keeping %s", spec.name, e["error"], spec.profile.source
+            )
             e["cached"] = False
             servers.append(spec)
             continue
@@ -486,16 +632,30 @@ def profiles_toml(record: dict[str, Any], session_name: str = "") -> str:
     parts = []
     for e in record["servers"].values():
         if not e.get("error"):
-            parts.append(profile_toml(_server_model(e), session_name or e["measured_by_session"],
-                                      machine=_machine_text(e["machine"]),
-                                      by="edgerecon.cluster.server_profiles"))
+            parts.append(
+                profile_toml(
+                    _server_model(e),
+                    session_name or e["measured_by_session"],
+                    machine=_machine_text(e["machine"]),
+                    by="edgerecon.cluster.server_profiles",
+                )
+            )
     return "\n".join(parts)
 
 
-def profile_cluster(inv: Inventory, session_path: str, out: Path, *, preset: str | None = "fast",
-                    backend: str = "auto", scheduler: str | None = None, cache_dir: Path | None = None,
-                    ratios: Sequence[float] = DEFAULT_RATIOS, repeats: int = DEFAULT_REPEATS,
-                    progress: Progress | None = None) -> dict[str, Any]:
+def profile_cluster(
+    inv: Inventory,
+    session_path: str,
+    out: Path,
+    *,
+    preset: str | None = "fast",
+    backend: str = "auto",
+    scheduler: str | None = None,
+    cache_dir: Path | None = None,
+    ratios: Sequence[float] = DEFAULT_RATIOS,
+    repeats: int = DEFAULT_REPEATS,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
     """``ensure_server_profiles`` on the inventory's cluster (``scheduler``, the inventory's scheduler, or
     an embedded local one), writing the profiles to ``out`` (for ``edgerecon profile``); returns the
     record."""
@@ -509,15 +669,33 @@ def profile_cluster(inv: Inventory, session_path: str, out: Path, *, preset: str
     if address:
         with Client(address, security=inv.security(), timeout="30s") as client:
             wait_for_workers(client, inv.server_names, timeout_s=120)
-            _, record = ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset,
-                                               backend=backend, cache_dir=cache_dir, ratios=ratios,
-                                               repeats=repeats, progress=progress)
+            _, record = ensure_server_profiles(
+                client,
+                inv,
+                session_path,
+                str(out_dir),
+                preset=preset,
+                backend=backend,
+                cache_dir=cache_dir,
+                ratios=ratios,
+                repeats=repeats,
+                progress=progress,
+            )
     else:
         with local_cluster(inv, only=inv.server_names) as cluster, Client(cluster) as client:
             wait_for_workers(client, inv.server_names, timeout_s=120)
-            _, record = ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset,
-                                               backend=backend, cache_dir=cache_dir, ratios=ratios,
-                                               repeats=repeats, progress=progress)
+            _, record = ensure_server_profiles(
+                client,
+                inv,
+                session_path,
+                str(out_dir),
+                preset=preset,
+                backend=backend,
+                cache_dir=cache_dir,
+                ratios=ratios,
+                repeats=repeats,
+                progress=progress,
+            )
     text = profiles_toml(record)
     if text:
         write_text_atomic(Path(out), text)

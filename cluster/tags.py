@@ -32,7 +32,7 @@ def server_tag(name: str) -> str:
 
 def server_of_tag(tag: str) -> str | None:
     """The server name inside a reconstruction tag, or None when ``tag`` is not one (e.g. ``dd``)."""
-    return tag[len(SERVER_TAG_PREFIX):] if tag.startswith(SERVER_TAG_PREFIX) else None
+    return tag[len(SERVER_TAG_PREFIX) :] if tag.startswith(SERVER_TAG_PREFIX) else None
 
 
 def server_resources(name: str, x_max: int) -> dict[str, float]:

@@ -43,21 +43,29 @@ def _detector(path: str) -> DifferenceDetector:
     return DifferenceDetector(_session(path), fast=True)
 
 
-def dd_window(session_path: str, timestamps: list[int], d: float, reference_ts: int | None,
-              max_selected: int | None) -> dict[str, Any]:
+def dd_window(
+    session_path: str, timestamps: list[int], d: float, reference_ts: int | None, max_selected: int | None
+) -> dict[str, Any]:
     """Select the tasks of one window at threshold ``d`` (paper Sec. 4.1); returns ``Selection.to_dict()``."""
     sel = _detector(session_path).select(timestamps, d, reference_ts=reference_ts, max_selected=max_selected)
     return sel.to_dict()
 
 
-def reconstruct(session_path: str, timestamp: int, r: float, out_dir: str, backend: str = "auto",
-                preset: str | None = None) -> dict[str, Any]:
+def reconstruct(
+    session_path: str,
+    timestamp: int,
+    r: float,
+    out_dir: str,
+    backend: str = "auto",
+    preset: str | None = None,
+) -> dict[str, Any]:
     """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict."""
     from edgerecon.tasks.recon import reconstruct as rec
 
     config = rec.RECON_PRESETS[preset] if preset else None
-    record = rec.reconstruct_task_safe(_session(session_path), int(timestamp), float(r), Path(out_dir),
-                                       backend=backend, config=config)
+    record = rec.reconstruct_task_safe(
+        _session(session_path), int(timestamp), float(r), Path(out_dir), backend=backend, config=config
+    )
     return record.to_dict()
 
 
@@ -75,8 +83,14 @@ def warm() -> str:
     return "warm"
 
 
-def score_window(session_path: str, window: list[int], clouds: dict[int, str | None], tau: float,
-                 previous: tuple[int, str] | None, reference_dir: str | None = None) -> dict[str, Any]:
+def score_window(
+    session_path: str,
+    window: list[int],
+    clouds: dict[int, str | None],
+    tau: float,
+    previous: tuple[int, str] | None,
+    reference_dir: str | None = None,
+) -> dict[str, Any]:
     """Observed quality of one window (paper Sec. 5.4): every task's F-score against its reference, a
     skipped task scored with the last reconstructed cloud before it. Runs on a worker, so the scoring of
     window t overlaps the reconstructions of window t+1 instead of sitting on the critical path."""
@@ -85,16 +99,26 @@ def score_window(session_path: str, window: list[int], clouds: dict[int, str | N
 
     sess = _session(session_path)
     try:
-        wq = window_quality(window, {int(k): v for k, v in clouds.items()},
-                            lambda ts: reference_cloud(sess, ts, reference_dir), tau, previous=previous)
+        wq = window_quality(
+            window,
+            {int(k): v for k, v in clouds.items()},
+            lambda ts: reference_cloud(sess, ts, reference_dir),
+            tau,
+            previous=previous,
+        )
     except SessionError as exc:
         return {"quality": None, "scores": {}, "reason": str(exc)}
     return {"quality": wq.mean, "scores": {int(k): v for k, v in wq.scores.items()}}
 
 
-def score_window_proxy(session_path: str, window: list[int], clouds: dict[int, str | None],
-                       previous: tuple[int, str] | None, out_dir: str,
-                       preset: str | None = None) -> dict[str, Any]:
+def score_window_proxy(
+    session_path: str,
+    window: list[int],
+    clouds: dict[int, str | None],
+    previous: tuple[int, str] | None,
+    out_dir: str,
+    preset: str | None = None,
+) -> dict[str, Any]:
     """Observed quality of one window without references (issue 9): every task's held-out-view score
     (``tasks.recon.holdout.window_proxy``: a reconstructed task's leave-one-camera-out score, a skipped task
     scored with the last reconstructed task's held-out cloud against its own frame). The same shape as
@@ -105,8 +129,9 @@ def score_window_proxy(session_path: str, window: list[int], clouds: dict[int, s
 
     sess = _session(session_path)
     try:
-        wp = window_proxy(sess, window, {int(k): v for k, v in clouds.items()}, previous,
-                          preset_config(preset), out_dir)
+        wp = window_proxy(
+            sess, window, {int(k): v for k, v in clouds.items()}, previous, preset_config(preset), out_dir
+        )
     except (EdgereconError, OSError, ValueError) as exc:
         return {"quality": None, "scores": {}, "reason": f"held-out-view score failed: {exc}"}
     return {"quality": wp.mean, "scores": {int(k): v for k, v in wp.scores.items()}, "signal": "proxy"}

@@ -102,17 +102,20 @@ def session_progress_start(session: str, total: int) -> UUID | None:
     if total < 1:
         raise ValueError(f"{total=} but expected a session of at least one task")
     try:
-        art_id = create_progress_artifact(0.0, key=progress_key(session),
-                                          description=_progress_text(session, 0, total, None))
+        art_id = create_progress_artifact(
+            0.0, key=progress_key(session), description=_progress_text(session, 0, total, None)
+        )
         return art_id if isinstance(art_id, UUID) else None  # sync here: Prefect's sync_compatible
     except Exception as exc:  # the API is gone or refused: the report still tells
-        logger.warning("the progress artifact of %s was not created (%s: %s)", session,
-                       type(exc).__name__, exc)
+        logger.warning(
+            "the progress artifact of %s was not created (%s: %s)", session, type(exc).__name__, exc
+        )
         return None
 
 
-def session_progress_update(artifact_id: UUID | None, session: str, covered: int, total: int,
-                            epoch: int | None = None) -> float | None:
+def session_progress_update(
+    artifact_id: UUID | None, session: str, covered: int, total: int, epoch: int | None = None
+) -> float | None:
     """Set the progress artifact to ``covered`` of ``total`` tasks (after ``epoch``); returns the
     percentage written, or None when there is no artifact or Prefect could not take it. A live session's
     capture grows while it runs: pass the timestamps known now as ``total`` (more covered than that
@@ -128,17 +131,46 @@ def session_progress_update(artifact_id: UUID | None, session: str, covered: int
     try:
         update_progress_artifact(artifact_id, pct, description=_progress_text(session, covered, total, epoch))
     except Exception as exc:
-        logger.warning("the progress artifact of %s was not updated (%s: %s)", session,
-                       type(exc).__name__, exc)
+        logger.warning(
+            "the progress artifact of %s was not updated (%s: %s)", session, type(exc).__name__, exc
+        )
         return None
     return pct
 
 
-EPOCH_COLUMNS = ("epoch", "d", "r", "x", "window", "selected", "skipped", "predicted_quality",
-                 "observed_quality", "Q", "Z", "server_times_s", "alpha_s", "dd_next_s", "idle_s", "reused",
-                 "failed")
-TASK_COLUMNS = ("timestamp", "r", "status", "server", "worker", "start", "end", "compute_s",
-                "emulated_delay_s", "points", "reused", "reason")
+EPOCH_COLUMNS = (
+    "epoch",
+    "d",
+    "r",
+    "x",
+    "window",
+    "selected",
+    "skipped",
+    "predicted_quality",
+    "observed_quality",
+    "Q",
+    "Z",
+    "server_times_s",
+    "alpha_s",
+    "dd_next_s",
+    "idle_s",
+    "reused",
+    "failed",
+)
+TASK_COLUMNS = (
+    "timestamp",
+    "r",
+    "status",
+    "server",
+    "worker",
+    "start",
+    "end",
+    "compute_s",
+    "emulated_delay_s",
+    "points",
+    "reused",
+    "reason",
+)
 
 
 def epoch_artifacts(session: str, row: dict[str, Any], records: list[dict[str, Any]]) -> None:
@@ -146,9 +178,11 @@ def epoch_artifacts(session: str, row: dict[str, Any], records: list[dict[str, A
     from prefect.artifacts import create_table_artifact
 
     epoch = row["epoch"]
-    create_table_artifact(key=f"{slug(session)}-epoch-{epoch}",
-                          table=[{c: _fmt(c, row.get(c)) for c in EPOCH_COLUMNS}],
-                          description=f"{session}/epoch-{epoch}: plan, selection, quality, server times")
+    create_table_artifact(
+        key=f"{slug(session)}-epoch-{epoch}",
+        table=[{c: _fmt(c, row.get(c)) for c in EPOCH_COLUMNS}],
+        description=f"{session}/epoch-{epoch}: plan, selection, quality, server times",
+    )
     t0 = min((q["start"] for q in records if q.get("start")), default=0.0)
     rows = []
     for q in records:
@@ -156,8 +190,11 @@ def epoch_artifacts(session: str, row: dict[str, Any], records: list[dict[str, A
         for c in ("start", "end"):  # seconds since the first task of the epoch started
             r[c] = rounded(c, q[c] - t0) if q.get(c) else None
         rows.append(r)
-    create_table_artifact(key=f"{slug(session)}-epoch-{epoch}-tasks", table=rows or [{"timestamp": None}],
-                          description=f"{session}/epoch-{epoch}: one row per reconstruction task")
+    create_table_artifact(
+        key=f"{slug(session)}-epoch-{epoch}-tasks",
+        table=rows or [{"timestamp": None}],
+        description=f"{session}/epoch-{epoch}: one row per reconstruction task",
+    )
 
 
 def convergence_plot(report: dict[str, Any], path: Path) -> Path:
@@ -208,25 +245,40 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
     ]
     oracle = report.get("oracle")
     if oracle:
-        lines += ["", f"Hindsight oracle on `{oracle['trace']}` (simulated on the same server models): "
-                  f"{fmt_s(oracle['total_time_s'])} s, {oracle['executed_tasks']} tasks, mean r "
-                  f"{fmt_r(oracle['mean_r'])}, Â {fmt_quality(oracle['long_term_quality'])}, "
-                  f"abs(Â - A) {fmt_quality(oracle['abs_quality_gap'])}"]
+        lines += [
+            "",
+            f"Hindsight oracle on `{oracle['trace']}` (simulated on the same server models): "
+            f"{fmt_s(oracle['total_time_s'])} s, {oracle['executed_tasks']} tasks, mean r "
+            f"{fmt_r(oracle['mean_r'])}, Â {fmt_quality(oracle['long_term_quality'])}, "
+            f"abs(Â - A) {fmt_quality(oracle['abs_quality_gap'])}",
+        ]
     else:
-        lines += ["", "Hindsight oracle: not computed (it needs a trace of every task's time and quality "
-                  "at every r: pass `oracle_trace`, recorded by `edgerecon trace`)."]
+        lines += [
+            "",
+            "Hindsight oracle: not computed (it needs a trace of every task's time and quality "
+            "at every r: pass `oracle_trace`, recorded by `edgerecon trace`).",
+        ]
     signal = report.get("quality_signal")
     if signal:
-        lines += ["", f"Quality observed by the controller: {signal}"
-                  + (" (held-out views, leave one camera out; A read on that score)" if signal == "proxy"
-                     else "") + f"; held-out-view score of the reconstructed tasks "
-                  f"{_q(t.get('holdout_proxy_mean'))}."]
-    lines += ["", f"3D viewer: `edgerecon view {report['out']}` (the recording `viewer/session.rrd` beside "
-              "the report; served on loopback)."]
+        lines += [
+            "",
+            f"Quality observed by the controller: {signal}"
+            + (" (held-out views, leave one camera out; A read on that score)" if signal == "proxy" else "")
+            + f"; held-out-view score of the reconstructed tasks "
+            f"{_q(t.get('holdout_proxy_mean'))}.",
+        ]
+    lines += [
+        "",
+        f"3D viewer: `edgerecon view {report['out']}` (the recording `viewer/session.rrd` beside "
+        "the report; served on loopback).",
+    ]
     if plot is not None and plot.exists():  # a file beside the report: not a base64 copy in the database
         lines += ["", f"Convergence plot: `{plot}`."]
-    create_markdown_artifact(key=f"{slug(report['session'])}-summary", markdown="\n".join(lines),
-                             description=f"{report['session']}: session summary")
+    create_markdown_artifact(
+        key=f"{slug(report['session'])}-summary",
+        markdown="\n".join(lines),
+        description=f"{report['session']}: session summary",
+    )
 
 
 def _q(v: Any) -> str:

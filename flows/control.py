@@ -34,9 +34,18 @@ def server_models(inv: Inventory) -> list[ServerModel]:
     return list(inv.server_models())
 
 
-def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window_max: int,
-                    total_tasks: int, method: str | None = None, dd_tasks_per_s: float | None = None,
-                    f: tuple[float, float, float] | None = None) -> Controller | FixedSchedule:
+def make_controller(
+    inv: Inventory,
+    *,
+    A: float,
+    V: float,
+    strategy: str,
+    window_max: int,
+    total_tasks: int,
+    method: str | None = None,
+    dd_tasks_per_s: float | None = None,
+    f: tuple[float, float, float] | None = None,
+) -> Controller | FixedSchedule:
     """A controller for one session over the inventory's servers: the Lyapunov ``Controller`` for
     arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional. ``f``: the scene's fitted
     F(r) weights (a, b, c), else the controller's prior."""
@@ -51,8 +60,10 @@ def make_controller(inv: Inventory, *, A: float, V: float, strategy: str, window
         r = schedule_ratio(strategy, A, cfg.f, cfg.r_bounds)  # the replay's rule too
         return FixedSchedule(strategy, A, r, server_models(inv), total_tasks, f=cfg.f)
     if strategy == "sequential":
-        raise ValueError("strategy 'sequential' re-profiles S and A before every epoch (Seq.V); the real "
-                         "flow does not run that profiling: use it in `edgerecon replay`")
+        raise ValueError(
+            "strategy 'sequential' re-profiles S and A before every epoch (Seq.V); the real "
+            "flow does not run that profiling: use it in `edgerecon replay`"
+        )
     wanted: dict[str, Any] = {"A": A, "V": V, "strategy": strategy, "window_max": window_max}
     if method:
         wanted["method"] = method

@@ -119,8 +119,9 @@ def api_lost(st: RunState, exc: BaseException) -> bool:
         return True
     if not st.api_url or api_reachable(st):
         return False
-    _log().warning("a Prefect call failed with the API gone (%s: %s): going on without it",
-                   type(exc).__name__, exc)
+    _log().warning(
+        "a Prefect call failed with the API gone (%s: %s): going on without it", type(exc).__name__, exc
+    )
     return True
 
 
@@ -134,9 +135,12 @@ def api_reachable(st: RunState) -> bool:
     if healthy(st.api_url, timeout_s=3.0):
         return True
     st.offline = True
-    _log().warning("the Prefect API at %s does not answer: the session goes on without Prefect tracking "
-                   "(epochs and tasks are not recorded in the UI from here on; report.json is still "
-                   "written after each epoch)", st.api_url)
+    _log().warning(
+        "the Prefect API at %s does not answer: the session goes on without Prefect tracking "
+        "(epochs and tasks are not recorded in the UI from here on; report.json is still "
+        "written after each epoch)",
+        st.api_url,
+    )
     return False
 
 
@@ -172,16 +176,31 @@ def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
     live = out.get("live") or {}
     if live.get("traded"):
         b = live.get("before") or {}
-        _log().warning("epoch %d: the box falls behind the cameras (%.1f tasks would wait, backlog limit "
-                       "%d): the controller trades quality for latency within A's budget (expected "
-                       "quality >= %.3f): r %.2f -> %.2f, d %.4f -> %.4f, planned epoch %.2f -> %.2f s "
-                       "(V x %g)",
-                       epoch, live["waiting"], live["backlog_limit"], live["quality_budget"], b.get("r", 0),
-                       out["r"], b.get("d", 0), out["d"], b.get("Z", 0), out["Z"], live["V_factor"])
+        _log().warning(
+            "epoch %d: the box falls behind the cameras (%.1f tasks would wait, backlog limit "
+            "%d): the controller trades quality for latency within A's budget (expected "
+            "quality >= %.3f): r %.2f -> %.2f, d %.4f -> %.4f, planned epoch %.2f -> %.2f s "
+            "(V x %g)",
+            epoch,
+            live["waiting"],
+            live["backlog_limit"],
+            live["quality_budget"],
+            b.get("r", 0),
+            out["r"],
+            b.get("d", 0),
+            out["d"],
+            b.get("Z", 0),
+            out["Z"],
+            live["V_factor"],
+        )
     elif live.get("falling_behind"):
-        _log().warning("epoch %d: the box falls behind the cameras (%.1f tasks would wait, backlog limit "
-                       "%d) and no plan within A's budget is faster", epoch, live["waiting"],
-                       live["backlog_limit"])
+        _log().warning(
+            "epoch %d: the box falls behind the cameras (%.1f tasks would wait, backlog limit "
+            "%d) and no plan within A's budget is faster",
+            epoch,
+            live["waiting"],
+            live["backlog_limit"],
+        )
     return out
 
 
@@ -199,8 +218,15 @@ def _dd(st: RunState, timestamps: list[int], d: float, reference_ts: int | None)
     cap = sum(s.x_max for s in st.inventory.servers if s.name in dispatch.live_server_names(st.client))
     if st.strategy in NO_DD:  # no difference detector: every task of the window runs
         now = time.time()
-        sel = {"selected": list(timestamps), "scores": {}, "consumed": list(timestamps),
-               "reference_ts": timestamps[-1], "threshold": 0.0, "decode_s": 0.0, "diff_s": 0.0}
+        sel = {
+            "selected": list(timestamps),
+            "scores": {},
+            "consumed": list(timestamps),
+            "reference_ts": timestamps[-1],
+            "threshold": 0.0,
+            "decode_s": 0.0,
+            "diff_s": 0.0,
+        }
         return {**sel, "dd": {"worker": None, "start": now, "end": now, "compute_s": 0.0}}
     path = st.session_path
     if st.live is not None:  # a view of the growing folder: the cameras the whole window delivered
@@ -222,9 +248,16 @@ def _dd_wait(st: RunState, fut: Any, fn: Any, args: tuple, doing: str) -> dict[s
     """The result of ``fut`` (``fn(*args)`` submitted to the DD worker), with ``dd_call``'s bounded wait
     for a replacement and its fallback to the flow process (``doing`` names it in the warning)."""
     try:
-        return dict(dispatch.dd_result(st.client, fut, timeout_s=st.task_timeout_s,
-                                       replacement_wait_s=st.dd_replacement_wait_s, log=_log(),
-                                       known=[st.inventory.dd.name]))
+        return dict(
+            dispatch.dd_result(
+                st.client,
+                fut,
+                timeout_s=st.task_timeout_s,
+                replacement_wait_s=st.dd_replacement_wait_s,
+                log=_log(),
+                known=[st.inventory.dd.name],
+            )
+        )
     except dispatch.DDWorkerLost as exc:
         if not st.dd_local_fallback:
             raise
@@ -233,14 +266,20 @@ def _dd_wait(st: RunState, fut: Any, fn: Any, args: tuple, doing: str) -> dict[s
 
 
 @_stage(name="difference-detector")
-def detect_stage(run_key: str, epoch: int, timestamps: list[int], d: float,
-                 reference_ts: int | None) -> dict[str, Any]:
+def detect_stage(
+    run_key: str, epoch: int, timestamps: list[int], d: float, reference_ts: int | None
+) -> dict[str, Any]:
     """The DD of window ``epoch`` on the DD worker: which of ``timestamps`` differ by more than d."""
     st = get_run(run_key)
     t0 = time.perf_counter()
     sel = _dd(st, timestamps, d, reference_ts)
-    _log().info("DD window %d at d=%.4f: %d of %d tasks selected", epoch, d, len(sel["selected"]),
-                          len(sel["consumed"]))
+    _log().info(
+        "DD window %d at d=%.4f: %d of %d tasks selected",
+        epoch,
+        d,
+        len(sel["selected"]),
+        len(sel["consumed"]),
+    )
     progress("dd", epoch=epoch, selected=len(sel["selected"]), consumed=len(sel["consumed"]))
     return {**sel, "stage_s": time.perf_counter() - t0}
 
@@ -251,14 +290,29 @@ def reused_record(st: RunState, epoch: int, ts: int) -> dict[str, Any]:
     server times the controller fits: a reused task costs nothing now, and its recorded time was paid at
     another r, possibly on another server)."""
     rec = dict(st.finished[ts])
-    rec.update(epoch=epoch, reused=True, resumed=True, server=None, worker=None, start=None, end=None,
-               compute_s=0.0, emulated_delay_s=0.0)
+    rec.update(
+        epoch=epoch,
+        reused=True,
+        resumed=True,
+        server=None,
+        worker=None,
+        start=None,
+        end=None,
+        compute_s=0.0,
+        emulated_delay_s=0.0,
+    )
     return rec
 
 
 @_stage(name="reconstruct")
-def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
-                      x: dict[str, int], reused: list[int] | None = None) -> dict[str, Any]:
+def reconstruct_stage(
+    run_key: str,
+    epoch: int,
+    timestamps: list[int],
+    r: float,
+    x: dict[str, int],
+    reused: list[int] | None = None,
+) -> dict[str, Any]:
     """Reconstruct ``timestamps`` at ratio r on the servers x names (one resource unit per task); the
     tasks ``reused`` were finished by an earlier run (``st.finished``, at whatever r) and are taken as
     they are.
@@ -272,8 +326,11 @@ def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
     t_wall = time.time()
     reused_recs = [reused_record(st, epoch, ts) for ts in (reused or [])]
     if not timestamps:
-        return {"records": sorted(reused_recs, key=lambda q: q["timestamp"]), "replans": [],
-                "stage_s": time.perf_counter() - t0}
+        return {
+            "records": sorted(reused_recs, key=lambda q: q["timestamp"]),
+            "replans": [],
+            "stage_s": time.perf_counter() - t0,
+        }
 
     upto = max(timestamps)
 
@@ -299,19 +356,34 @@ def reconstruct_stage(run_key: str, epoch: int, timestamps: list[int], r: float,
                 deaths = dispatch.worker_deaths(st.client, t_wall)
             cause = dispatch.memory_cause(deaths, f"recon-{ts}-")
             reason = f"{cause} ({reason})" if cause else reason
-        rec = dict(out.get("value") or {"timestamp": ts, "r": r, "status": "failed",
-                                         "reason": reason, "cloud": None, "reused": False})
-        rec.update(epoch=epoch, server=out.get("server"), worker=out.get("worker"), start=out.get("start"),
-                   end=out.get("end"), compute_s=out.get("compute_s"),
-                   emulated_delay_s=out.get("emulated_delay_s"))
+        rec = dict(
+            out.get("value")
+            or {"timestamp": ts, "r": r, "status": "failed", "reason": reason, "cloud": None, "reused": False}
+        )
+        rec.update(
+            epoch=epoch,
+            server=out.get("server"),
+            worker=out.get("worker"),
+            start=out.get("start"),
+            end=out.get("end"),
+            compute_s=out.get("compute_s"),
+            emulated_delay_s=out.get("emulated_delay_s"),
+        )
         records.append(rec)
         progress("task", epoch=epoch, timestamp=ts, status=rec["status"])
     failed = [r_["timestamp"] for r_ in records if r_["status"] != "ok"]
     if failed:
-        log.warning("epoch %d: tasks %s failed: %s", epoch, failed,
-                    {r_["timestamp"]: r_.get("reason") for r_ in records if r_["status"] != "ok"})
-    return {"records": sorted(records, key=lambda q: q["timestamp"]), "replans": res.replans,
-            "stage_s": time.perf_counter() - t0}
+        log.warning(
+            "epoch %d: tasks %s failed: %s",
+            epoch,
+            failed,
+            {r_["timestamp"]: r_.get("reason") for r_ in records if r_["status"] != "ok"},
+        )
+    return {
+        "records": sorted(records, key=lambda q: q["timestamp"]),
+        "replans": res.replans,
+        "stage_s": time.perf_counter() - t0,
+    }
 
 
 def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, str | None]) -> Any:
@@ -324,8 +396,10 @@ def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, 
     if st.quality_signal == "proxy":
         fn, args = work.score_window_proxy, (path, window, plain, st.previous_cloud, st.out_dir, st.preset)
     elif st.tau is not None:
-        fn, args = work.score_window, (path, window, plain, float(st.tau), st.previous_cloud,
-                                       st.reference_dir)
+        fn, args = (
+            work.score_window,
+            (path, window, plain, float(st.tau), st.previous_cloud, st.reference_dir),
+        )
     else:
         return None
     return dispatch.submit_dd(st.client, fn, *args), args, fn
@@ -360,15 +434,23 @@ def collect_score(run_key: str) -> None:
     observed = observe_stage(run_key, epoch, {**obs, "quality": score["quality"], "quality_factor": factor})
     for q in records:
         q["fscore"] = scores.get(int(q["timestamp"]))
-    row.update(observed_quality=score["quality"], quality_note=score.get("reason"),
-               task_scores=scores, observed_quality_factor=factor, Q_after=observed.get("Q_after"),
-               long_term_quality=observed.get("long_term_quality"),
-               predicted_server_times_s=observed.get("predicted_times"),
-               observe_s=observed["stage_s"])
+    row.update(
+        observed_quality=score["quality"],
+        quality_note=score.get("reason"),
+        task_scores=scores,
+        observed_quality_factor=factor,
+        Q_after=observed.get("Q_after"),
+        long_term_quality=observed.get("long_term_quality"),
+        predicted_server_times_s=observed.get("predicted_times"),
+        observe_s=observed["stage_s"],
+    )
     st.unpublished.append((row, records))
-    _log().info("epoch %d observed: quality %s (predicted %.3f)", epoch,
-                          "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
-                          row.get("predicted_quality") or float("nan"))
+    _log().info(
+        "epoch %d observed: quality %s (predicted %.3f)",
+        epoch,
+        "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
+        row.get("predicted_quality") or float("nan"),
+    )
 
 
 def _unreadable_records(sel: dict[str, Any], r: float) -> list[dict[str, Any]]:
@@ -376,10 +458,19 @@ def _unreadable_records(sel: dict[str, Any], r: float) -> list[dict[str, Any]]:
     unreadable``): the report counts them as failed, naming the camera and file, not as skipped."""
     out = []
     for ts, v in sorted((int(k), v) for k, v in (sel.get("unreadable") or {}).items()):
-        out.append({"timestamp": ts, "r": r, "status": "failed", "cloud": None, "reused": False,
-                    "reason": (f"unreadable frame: camera {v.get('camera')}, {v.get('file')}: "
-                               f"{v.get('reason')}"),
-                    "stages": {}, "points": 0, "details": {"unreadable": v}})
+        out.append(
+            {
+                "timestamp": ts,
+                "r": r,
+                "status": "failed",
+                "cloud": None,
+                "reused": False,
+                "reason": (f"unreadable frame: camera {v.get('camera')}, {v.get('file')}: {v.get('reason')}"),
+                "stages": {},
+                "points": 0,
+                "details": {"unreadable": v},
+            }
+        )
     return out
 
 
@@ -398,8 +489,12 @@ def publish_observed(run_key: str) -> None:
         try:  # the UI's tables are a view of the report: losing one must not lose the session
             epoch_artifacts(st.name, row, records)
         except Exception as exc:
-            _log().warning("epoch %d: its tables were not published to Prefect (%s: %s); report.json has "
-                           "them", row.get("epoch"), type(exc).__name__, exc)
+            _log().warning(
+                "epoch %d: its tables were not published to Prefect (%s: %s); report.json has them",
+                row.get("epoch"),
+                type(exc).__name__,
+                exc,
+            )
     if st.on_epoch is not None:
         st.on_epoch()
 
@@ -422,7 +517,7 @@ def next_window(st: RunState, size: int, plan: dict[str, Any] | None = None) -> 
     with what came; a fixed window waits for all of its tasks), or fewer at the session's end."""
     size = max(1, size)
     if st.live is None:
-        return st.timestamps[st.next_index: st.next_index + size]
+        return st.timestamps[st.next_index : st.next_index + size]
     deadline = None
     if st.strategy == "arbitrary" and plan is not None:
         beta_min = float(getattr(getattr(st.controller, "config", None), "beta_min_s", 4.0))
@@ -454,8 +549,12 @@ def _span(records: list[dict[str, Any]]) -> dict[str, float]:
     return {k: max(q["end"] for q in v) - min(q["start"] for q in v) for k, v in by.items()}
 
 
-@flow(name="epoch", flow_run_name="{session_name}/epoch-{epoch}", validate_parameters=False,
-      persist_result=False)
+@flow(
+    name="epoch",
+    flow_run_name="{session_name}/epoch-{epoch}",
+    validate_parameters=False,
+    persist_result=False,
+)
 def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
     st = get_run(run_key)
@@ -487,8 +586,15 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     st.epochs.append(row)
     st.tasks.extend(records)
     st.pending = (epoch, score_fut, obs, row, records)
-    _log().info("epoch %d: d=%.4f r=%.2f x=%s selected %d/%d", epoch, plan["d"], plan["r"], row["x"],
-                len(selected), len(window))
+    _log().info(
+        "epoch %d: d=%.4f r=%.2f x=%s selected %d/%d",
+        epoch,
+        plan["d"],
+        plan["r"],
+        row["x"],
+        len(selected),
+        len(window),
+    )
     return row
 
 
@@ -502,8 +608,9 @@ def first_selection(st: RunState, run_key: str, epoch: int, plan: dict[str, Any]
     return float(st.selection["stage_s"])
 
 
-def submit_next_dd(st: RunState, run_key: str, epoch: int, sel: dict[str, Any],
-                   rec_f: Any) -> tuple[dict[str, Any] | None, Any]:
+def submit_next_dd(
+    st: RunState, run_key: str, epoch: int, sel: dict[str, Any], rec_f: Any
+) -> tuple[dict[str, Any] | None, Any]:
     """P3 of epoch t+1 in advance and the DD of window t+1 (after ``sel``, window t's selection) submitted
     while window t reconstructs (Fig. 6; a strategy in ``NOT_PIPELINED`` waits for ``rec_f`` first);
     returns (the plan, the DD's future), each None when no task remains."""
@@ -519,8 +626,9 @@ def submit_next_dd(st: RunState, run_key: str, epoch: int, sel: dict[str, Any],
     return next_plan, _submit(st, detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
 
 
-def window_records(st: RunState, epoch: int, window: list[int], sel: dict[str, Any], recon: dict[str, Any],
-                   r: float) -> tuple[list[dict[str, Any]], Any]:
+def window_records(
+    st: RunState, epoch: int, window: list[int], sel: dict[str, Any], recon: dict[str, Any], r: float
+) -> tuple[list[dict[str, Any]], Any]:
     """The task records of window ``epoch`` (its reconstructions and its unreadable tasks, stamped), with
     its scoring submitted to the DD worker (``submit_score``'s future, observed by the next epoch)."""
     records = recon["records"] + _unreadable_records(sel, r)
@@ -535,39 +643,71 @@ def window_records(st: RunState, epoch: int, window: list[int], sel: dict[str, A
     return records, score_fut
 
 
-def epoch_row(st: RunState, epoch: int, plan: dict[str, Any], assign: dict[str, Any], sel: dict[str, Any],
-              recon: dict[str, Any], records: list[dict[str, Any]],
-              times: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+def epoch_row(
+    st: RunState,
+    epoch: int,
+    plan: dict[str, Any],
+    assign: dict[str, Any],
+    sel: dict[str, Any],
+    recon: dict[str, Any],
+    records: list[dict[str, Any]],
+    times: dict[str, Any],
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """The epoch's row of the report and the controller's observation of it (quality still unknown)."""
     window, selected = list(sel["consumed"]), list(sel["selected"])
     server_times = _span(records)
     alpha = max(server_times.values(), default=0.0)
     nxt = st.selection
     beta = (nxt["dd"]["end"] - nxt["dd"]["start"]) if nxt else 0.0
-    obs = {"window_size": len(window), "n_selected": len(selected), "quality": None,
-           "server_times": server_times, "dd_time_s": float(sel["dd"].get("compute_s") or 0.0)}
-    critical = (times["boot_s"] + assign["stage_s"]
-                + max(recon["stage_s"], times["collect_s"] + times["next_plan_s"]
-                      + (nxt or {}).get("stage_s", 0.0)))
+    obs = {
+        "window_size": len(window),
+        "n_selected": len(selected),
+        "quality": None,
+        "server_times": server_times,
+        "dd_time_s": float(sel["dd"].get("compute_s") or 0.0),
+    }
+    critical = (
+        times["boot_s"]
+        + assign["stage_s"]
+        + max(recon["stage_s"], times["collect_s"] + times["next_plan_s"] + (nxt or {}).get("stage_s", 0.0))
+    )
     row = {
-        "epoch": epoch, "d": plan["d"], "r": plan["r"], "x": dict(assign["x"]), "planned_x": plan.get("x"),
-        "window": len(window), "selected": len(selected), "skipped": len(window) - len(selected),
-        "window_first": window[0], "window_last": window[-1],
-        "predicted_quality": plan.get("expected_quality"), "observed_quality": None,
-        "Q": plan.get("Q"), "Q_after": None, "Z": assign.get("Z"), "Z_planned": plan.get("Z"),
-        "long_term_quality": None, "server_times_s": server_times,
+        "epoch": epoch,
+        "d": plan["d"],
+        "r": plan["r"],
+        "x": dict(assign["x"]),
+        "planned_x": plan.get("x"),
+        "window": len(window),
+        "selected": len(selected),
+        "skipped": len(window) - len(selected),
+        "window_first": window[0],
+        "window_last": window[-1],
+        "predicted_quality": plan.get("expected_quality"),
+        "observed_quality": None,
+        "Q": plan.get("Q"),
+        "Q_after": None,
+        "Z": assign.get("Z"),
+        "Z_planned": plan.get("Z"),
+        "long_term_quality": None,
+        "server_times_s": server_times,
         "alpha_s": alpha,
-        "dd_next_s": beta, "idle_s": abs(alpha - beta) if nxt else 0.0,
+        "dd_next_s": beta,
+        "idle_s": abs(alpha - beta) if nxt else 0.0,
         "dd_next": dict(nxt["dd"]) if nxt else None,
         "dd_next_window": list(nxt["consumed"]) if nxt else [],
-        "dd_decode_s": sel.get("decode_s"), "dd_diff_s": sel.get("diff_s"),
+        "dd_decode_s": sel.get("decode_s"),
+        "dd_diff_s": sel.get("diff_s"),
         "reused": sum(1 for q in records if q.get("reused")),
         "failed": sum(1 for q in records if q["status"] != "ok"),
-        "replans": recon["replans"], "critical_path_s": critical, "collect_previous_s": times["collect_s"],
+        "replans": recon["replans"],
+        "critical_path_s": critical,
+        "collect_previous_s": times["collect_s"],
         "dd_next_submitted": times["dd_next_submitted"],
         "recon_collected": times["recon_collected"],
-        "plan_solve": plan.get("solve"), "assign_solve": assign.get("solve"),
+        "plan_solve": plan.get("solve"),
+        "assign_solve": assign.get("solve"),
         "live": plan.get("live"),
-        "start": times["start"], "end": time.time(),
+        "start": times["start"],
+        "end": time.time(),
     }
     return row, obs

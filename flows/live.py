@@ -106,19 +106,21 @@ class LiveFeed:
                     break
                 self.cond.wait(timeout=0.5 if left is None else min(0.5, left))
             if self.error is not None:
-                raise RuntimeError(f"the live folder {self.live.root} cannot be followed: {self.error}") \
-                    from self.error
+                raise RuntimeError(
+                    f"the live folder {self.live.root} cannot be followed: {self.error}"
+                ) from self.error
             return [t.timestamp for t in self.tasks]
 
-    def take(self, timestamps: list[int], start: int, size: int,
-             deadline_s: float | None = None) -> list[int]:
+    def take(
+        self, timestamps: list[int], start: int, size: int, deadline_s: float | None = None
+    ) -> list[int]:
         """The next window: `size` tasks from index `start`, waiting for them to arrive (at least one, or
         the session's end, or `deadline_s` once one is there). `timestamps` (the run's list) is extended in
         place with every task out so far."""
         want = start + max(1, size)
         self.wait_ready(start + 1)
         ready = self.wait_ready(want, deadline_s)
-        timestamps.extend(ready[len(timestamps):])
+        timestamps.extend(ready[len(timestamps) :])
         window = timestamps[start:want]
         self.note_backlog(len(timestamps) - start)
         return window
@@ -134,8 +136,11 @@ class LiveFeed:
             last = [t.last_arrival_s for t in self.tasks]
             backlog = max(0, len(self.tasks) - covered)
         self.max_backlog = max(self.max_backlog, backlog)
-        return Arrivals(rate=arrival_rate(last) if len(last) >= 2 else None, backlog=backlog,
-                        backlog_limit=self.backlog_limit)
+        return Arrivals(
+            rate=arrival_rate(last) if len(last) >= 2 else None,
+            backlog=backlog,
+            backlog_limit=self.backlog_limit,
+        )
 
     # ------------------------------------------------------------ views for the workers
     def cameras(self, ts: int) -> list[str]:
@@ -182,8 +187,9 @@ class LiveFeed:
             with contextlib.suppress(OSError):
                 record["published_s"] = Path(record["cloud"]).stat().st_mtime
 
-    def summary(self, tasks: list[dict[str, Any]], epochs: list[dict[str, Any]],
-                end_s: float) -> dict[str, Any]:
+    def summary(
+        self, tasks: list[dict[str, Any]], epochs: list[dict[str, Any]], end_s: float
+    ) -> dict[str, Any]:
         """The report's `live` block: how the session ended, arrivals, missing cameras, late frames,
         backlog, windows traded for time, end-to-end latency and the age of the latest model."""
         with self.cond:
@@ -198,22 +204,29 @@ class LiveFeed:
         # task published after a newer one does not make the model shown older (models.latency.model_age).
         newest = max(((p[0], p[1], int(t["timestamp"])) for t, p in _with_pairs(tasks)), default=None)
         return {
-            "end_reason": self.live.end_reason, "end_marker": self.live.end_marker,
-            "tasks_out": len(out), "first_arrival_s": min((t.first_arrival_s for t in out), default=None),
+            "end_reason": self.live.end_reason,
+            "end_marker": self.live.end_marker,
+            "tasks_out": len(out),
+            "first_arrival_s": min((t.first_arrival_s for t in out), default=None),
             "last_arrival_s": max((t.last_arrival_s for t in out), default=None),
             "arrival_rate_tasks_per_s": arrival_rate([t.last_arrival_s for t in out], last=10**6)
-            if len(out) >= 2 else None,
+            if len(out) >= 2
+            else None,
             "why": {w: sum(1 for t in out if t.why == w) for w in sorted({t.why for t in out})},
             "tasks_missing_cameras": {str(t.timestamp): list(t.missing) for t in out if t.missing},
             "late_frames": [list(x) for x in self.live.late_frames],
-            "backlog_limit": self.backlog_limit, "max_backlog_tasks": self.max_backlog,
-            "epochs_falling_behind": [e["epoch"] for e in epochs
-                                      if (e.get("live") or {}).get("falling_behind")],
+            "backlog_limit": self.backlog_limit,
+            "max_backlog_tasks": self.max_backlog,
+            "epochs_falling_behind": [
+                e["epoch"] for e in epochs if (e.get("live") or {}).get("falling_behind")
+            ],
             "epochs_traded": [e["epoch"] for e in epochs if (e.get("live") or {}).get("traded")],
-            "latency": lat, "model_age": age,
+            "latency": lat,
+            "model_age": age,
             # What a viewer shows as the model's age: now - latest_model.last_arrival_s.
-            "latest_model": None if newest is None else {"timestamp": newest[2], "last_arrival_s": newest[0],
-                                                         "published_s": newest[1]},
+            "latest_model": None
+            if newest is None
+            else {"timestamp": newest[2], "last_arrival_s": newest[0], "published_s": newest[1]},
             "resumed_arrivals": len(self.prior),
         }
 
@@ -261,8 +274,11 @@ def read_published(out_dir: Path) -> dict[int, float]:
         rep = json.loads((Path(out_dir) / "report.json").read_text())
     except (OSError, ValueError):
         return {}
-    return {int(t["timestamp"]): float(t["published_s"]) for t in rep.get("tasks") or []
-            if t.get("status") == "ok" and t.get("published_s") is not None}
+    return {
+        int(t["timestamp"]): float(t["published_s"])
+        for t in rep.get("tasks") or []
+        if t.get("status") == "ok" and t.get("published_s") is not None
+    }
 
 
 # ------------------------------------------------------------------ videos and streams
@@ -311,8 +327,11 @@ def start_spool(manifest: Path, out_dir: Path) -> tuple[Any, LiveSession]:
     root = Path(out_dir) / SPOOL_DIR
     sources = [str(e.get("source", "")) for e in tomllib.loads(manifest.read_text()).get("cameras") or []]
     if any(is_stream(s) for s in sources) and any((root / "frames").glob("*/*")):
-        raise SessionError("this output already holds frames spooled from a network stream, numbered in "
-                           "arrival order: a new stream cannot resume them; use a new --out", file=root)
+        raise SessionError(
+            "this output already holds frames spooled from a network stream, numbered in "
+            "arrival order: a new stream cannot resume them; use a new --out",
+            file=root,
+        )
     (root / END_MARKER).unlink(missing_ok=True)  # the earlier run's marker would end this one at once
     spool = StreamSpool(manifest, root)
     logger.info("spooling %d video/stream sources of %s into %s", len(spool.threads), manifest, root)

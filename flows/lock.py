@@ -30,10 +30,18 @@ class OutputLocked(EdgereconError):
 
     def __init__(self, out_dir: Path, holder: dict[str, Any]) -> None:
         self.out_dir, self.holder = out_dir, holder
-        who = ", ".join(f"{k} {holder.get(k)}" for k in ("pid", "host", "started", "session", "flow_run_id")
-                        if holder.get(k) is not None) or "a process that wrote no details"
-        super().__init__(f"output folder {out_dir} is in use by another run ({who}); wait for it to end, "
-                         f"stop it, or choose another --out")
+        who = (
+            ", ".join(
+                f"{k} {holder.get(k)}"
+                for k in ("pid", "host", "started", "session", "flow_run_id")
+                if holder.get(k) is not None
+            )
+            or "a process that wrote no details"
+        )
+        super().__init__(
+            f"output folder {out_dir} is in use by another run ({who}); wait for it to end, "
+            f"stop it, or choose another --out"
+        )
 
 
 @dataclass
@@ -116,13 +124,23 @@ def acquire(out_dir: str | Path, **info: Any) -> OutputLock:
         os.close(fd)
         raise EdgereconError(f"cannot lock {path} ({exc}): put --out on a local filesystem") from exc
     previous = _read(path) or None
-    mine = {"pid": os.getpid(), "host": socket.gethostname(),
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **info}
+    mine = {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **info,
+    }
     _write(fd, mine)
     if previous:
-        logger.info("output folder %s: took over the lock of a run that is gone (pid %s on %s, started "
-                       "%s, flow run %s)", out, previous.get("pid"), previous.get("host"),
-                       previous.get("started"), previous.get("flow_run_id"))
+        logger.info(
+            "output folder %s: took over the lock of a run that is gone (pid %s on %s, started "
+            "%s, flow run %s)",
+            out,
+            previous.get("pid"),
+            previous.get("host"),
+            previous.get("started"),
+            previous.get("flow_run_id"),
+        )
     return OutputLock(path, fd, mine, previous)
 
 
@@ -139,8 +157,12 @@ def mark_crashed(flow_run_id: str, message: str) -> list[str]:
     marked = []
     with get_client(sync_client=True) as client:
         run = client.read_flow_run(UUID(str(flow_run_id)))
-        runs = [run, *client.read_flow_runs(flow_run_filter=FlowRunFilter(
-            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[run.id])))]
+        runs = [
+            run,
+            *client.read_flow_runs(
+                flow_run_filter=FlowRunFilter(parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[run.id]))
+            ),
+        ]
         for fr in runs:
             if fr.state is None or fr.state.is_final():
                 continue
@@ -162,23 +184,42 @@ def open_output(out_dir: str | Path, session: str, log: Any = None) -> OutputLoc
     lock = acquire(out_dir, session=session, flow_run_id=run_id)
     stale = lock.stale or {}
     if stale:
-        log.warning("output folder %s: the run that held it (pid %s on %s, started %s) is gone; taking it "
-                    "over", out_dir, stale.get("pid"), stale.get("host"), stale.get("started"))
+        log.warning(
+            "output folder %s: the run that held it (pid %s on %s, started %s) is gone; taking it over",
+            out_dir,
+            stale.get("pid"),
+            stale.get("host"),
+            stale.get("started"),
+        )
     old_run = stale.get("flow_run_id")
     if old_run and old_run != run_id:
         try:
-            lock.extra["marked"] = mark_crashed(old_run, f"its process (pid {stale.get('pid')} on "
-                                                         f"{stale.get('host')}) is gone: found by flow run "
-                                                         f"{run_id} on the same output {out_dir}")
+            lock.extra["marked"] = mark_crashed(
+                old_run,
+                f"its process (pid {stale.get('pid')} on "
+                f"{stale.get('host')}) is gone: found by flow run "
+                f"{run_id} on the same output {out_dir}",
+            )
             if lock.extra["marked"]:
-                log.warning("marked the killed flow run %s CRASHED in Prefect (%d runs with its epochs)",
-                            old_run, len(lock.extra["marked"]))
+                log.warning(
+                    "marked the killed flow run %s CRASHED in Prefect (%d runs with its epochs)",
+                    old_run,
+                    len(lock.extra["marked"]),
+                )
         except Exception as exc:  # the UI's bookkeeping: never a reason not to run
-            log.warning("could not mark the killed flow run %s CRASHED in Prefect: %s: %s", old_run,
-                        type(exc).__name__, exc)
+            log.warning(
+                "could not mark the killed flow run %s CRASHED in Prefect: %s: %s",
+                old_run,
+                type(exc).__name__,
+                exc,
+            )
     removed = clean_stale_temp_dirs(out_dir)
     lock.extra["removed"] = len(removed)
     if removed:
-        log.warning("removed %d half-built task folders a killed run left in %s (e.g. %s)", len(removed),
-                    out_dir, removed[0].name)
+        log.warning(
+            "removed %d half-built task folders a killed run left in %s (e.g. %s)",
+            len(removed),
+            out_dir,
+            removed[0].name,
+        )
     return lock

@@ -106,9 +106,13 @@ class PrefectServer:
             self.lease = None
             others = live_users(self.home)
             if others:
-                logger.info("Prefect server %s left running: %d other run(s) use it (pids %s); the last "
-                            "one out stops it",
-                            self.api_url, len(others), ", ".join(map(str, sorted(others))))
+                logger.info(
+                    "Prefect server %s left running: %d other run(s) use it (pids %s); the last "
+                    "one out stops it",
+                    self.api_url,
+                    len(others),
+                    ", ".join(map(str, sorted(others))),
+                )
                 return False
             flush_logs()
             if self.process is not None:
@@ -116,8 +120,11 @@ class PrefectServer:
             else:
                 state = _state(self.home)
                 pid = state.get("pid")
-                if state.get("api_url") != self.api_url or not isinstance(pid, int) \
-                        or not _is_prefect_server(pid):
+                if (
+                    state.get("api_url") != self.api_url
+                    or not isinstance(pid, int)
+                    or not _is_prefect_server(pid)
+                ):
                     return False
                 _kill(pid)
             (self.home / STATE_FILE).unlink(missing_ok=True)
@@ -153,8 +160,12 @@ def _is_prefect_server(pid: int) -> bool:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
         return False
-    return (_pid_alive(pid) and b"server" in argv and b"start" in argv
-            and any(a.endswith(b"prefect") for a in argv))
+    return (
+        _pid_alive(pid)
+        and b"server" in argv
+        and b"start" in argv
+        and any(a.endswith(b"prefect") for a in argv)
+    )
 
 
 def _pid_alive(pid: int) -> bool:
@@ -239,10 +250,15 @@ def server_host() -> str:
         raise PrefectServerError(
             f"{HOST_ENV}={host} would open the Prefect API (which can trigger runs) to the network "
             "without authentication: set PREFECT_SERVER_API_AUTH_STRING (and PREFECT_API_AUTH_STRING on "
-            f"clients), put it behind a TLS reverse proxy, or unset {HOST_ENV} (see infra/README.md)")
+            f"clients), put it behind a TLS reverse proxy, or unset {HOST_ENV} (see infra/README.md)"
+        )
     if not loopback:
-        logger.warning("Prefect server will listen on %s (%s), not loopback: reachable from the network, "
-                       "Basic auth from PREFECT_SERVER_API_AUTH_STRING", host, HOST_ENV)
+        logger.warning(
+            "Prefect server will listen on %s (%s), not loopback: reachable from the network, "
+            "Basic auth from PREFECT_SERVER_API_AUTH_STRING",
+            host,
+            HOST_ENV,
+        )
     return host
 
 
@@ -258,8 +274,13 @@ def server_environment(home: Path, port: int, host: str = LOOPBACK) -> dict[str,
     banners; Prefect's own ``server.ui.show_promotional_content``; an operator's setting wins)."""
     api_url = f"http://{LOOPBACK if host in ('0.0.0.0', '::') else host}:{port}/api"
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false",
-               PREFECT_SERVER_API_HOST=host, PREFECT_SERVER_API_PORT=str(port), PREFECT_UI_API_URL=api_url)
+    env.update(
+        PREFECT_HOME=str(home),
+        PREFECT_SERVER_ANALYTICS_ENABLED="false",
+        PREFECT_SERVER_API_HOST=host,
+        PREFECT_SERVER_API_PORT=str(port),
+        PREFECT_UI_API_URL=api_url,
+    )
     env.setdefault(PROMOTIONAL_ENV, "false")
     return env
 
@@ -278,16 +299,18 @@ def start_server(home: Path, *, port: int | None = None, timeout_s: float = 120.
     api_url = env["PREFECT_UI_API_URL"]
     log = home / "edgerecon-server.log"
     with open(log, "ab") as fh:
-        proc = subprocess.Popen(server_command(port, host), stdout=fh, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            server_command(port, host), stdout=fh, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
     deadline = time.monotonic() + timeout_s
     while not healthy(api_url):
         if proc.poll() is not None or time.monotonic() > deadline:
             with contextlib.suppress(ProcessLookupError):
                 proc.kill()
             tail = log.read_text(errors="replace")[-2000:]
-            raise PrefectServerError(f"prefect server on port {port} did not become healthy "
-                                     f"(rc={proc.poll()}); log {log}:\n{tail}")
+            raise PrefectServerError(
+                f"prefect server on port {port} did not become healthy (rc={proc.poll()}); log {log}:\n{tail}"
+            )
         time.sleep(0.5)
     (home / STATE_FILE).write_text(json.dumps({"api_url": api_url, "pid": proc.pid, "host": host}))
     logger.info("Prefect server up at %s (PREFECT_HOME=%s, pid %d)", api_url, home, proc.pid)

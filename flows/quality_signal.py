@@ -25,8 +25,10 @@ def resolve_signal(requested: str, has_reference: bool) -> str:
     if requested == "auto":
         return "reference" if has_reference else "proxy"
     if requested == "reference" and not has_reference:
-        raise ValueError("quality_signal='reference' but the session has no reference clouds: run "
-                         "`edgerecon gold` first, or use quality_signal='proxy' (held-out views)")
+        raise ValueError(
+            "quality_signal='reference' but the session has no reference clouds: run "
+            "`edgerecon gold` first, or use quality_signal='proxy' (held-out views)"
+        )
     return requested
 
 
@@ -38,8 +40,9 @@ def record_proxy(record: dict[str, Any]) -> float | None:
     return None
 
 
-def task_scorer(signal: str, sess: Any, tau: float | None, ref_dir: Path | None
-                ) -> Callable[[int, dict[str, Any]], float | None]:
+def task_scorer(
+    signal: str, sess: Any, tau: float | None, ref_dir: Path | None
+) -> Callable[[int, dict[str, Any]], float | None]:
     """score(timestamp, record) of one reconstructed task under ``signal``: its F-score against its
     reference, or its recorded held-out-view score (None when the record has none)."""
     if signal == "proxy":
@@ -51,8 +54,17 @@ def task_scorer(signal: str, sess: Any, tau: float | None, ref_dir: Path | None
     return lambda ts, rec: float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), tau).fscore)
 
 
-def staleness(signal: str, sess: Any, cloud: str, window: Sequence[int], *, tau: float | None,
-              ref_dir: Path | None, preset: str | None, out_dir: Path) -> list[float]:
+def staleness(
+    signal: str,
+    sess: Any,
+    cloud: str,
+    window: Sequence[int],
+    *,
+    tau: float | None,
+    ref_dir: Path | None,
+    preset: str | None,
+    out_dir: Path,
+) -> list[float]:
     """The first task's cloud scored against every task of ``window`` (how quality decays with the age of
     the cloud that stands for skipped tasks, Sec. 5.2's A(d) profile): F-scores against each task's
     reference, or the first task's held-out cloud against each task's held-out view."""
@@ -66,5 +78,7 @@ def staleness(signal: str, sess: Any, cloud: str, window: Sequence[int], *, tau:
     from edgerecon.tasks.quality import fscore_prepared, prepare, prepare_reference, reference_cloud
 
     src = prepare(cloud, tau)
-    return [fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), tau), tau).fscore
-            for t in window]
+    return [
+        fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), tau), tau).fscore
+        for t in window
+    ]

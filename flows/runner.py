@@ -70,8 +70,9 @@ def run_direct(params: dict[str, Any], console: Console) -> Outcome:
     bars = _progress()
     # Before the first epoch the flow measures what the controller needs (servers' O(r), P(x), the
     # scene's F(r)): tens of seconds on a real capture, shown as a pulsing bar until the session starts.
-    ids: dict[str, Any] = {"pre": bars.add_task("profiling before the first epoch (servers, F(r))",
-                                                total=None)}
+    ids: dict[str, Any] = {
+        "pre": bars.add_task("profiling before the first epoch (servers, F(r))", total=None)
+    }
 
     def hook(event: str, info: dict[str, Any]) -> None:
         if event == "session":
@@ -96,8 +97,10 @@ def run_direct(params: dict[str, Any], console: Console) -> Outcome:
         if totals is None:
             console.print(f"[red]session flow run raised {type(exc).__name__}: {exc}[/red]")
             return Outcome("unknown", None, exc)
-        console.print(f"[yellow]the session completed and wrote its report, but Prefect could not record "
-                      f"the run's end ({type(exc).__name__}: {exc})[/yellow]")
+        console.print(
+            f"[yellow]the session completed and wrote its report, but Prefect could not record "
+            f"the run's end ({type(exc).__name__}: {exc})[/yellow]"
+        )
         return Outcome("unknown", totals, None)
     finally:
         PROGRESS_HOOKS.remove(hook)
@@ -148,8 +151,15 @@ def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: fl
             prefix = f"{run.name.split('/')[0]}/epoch-"
             flt = FlowRunFilter(name=FlowRunFilterName(like_=prefix))
             epochs = client.read_flow_runs(flow_run_filter=flt)
-            done = [e for e in epochs if e.start_time and run.start_time and e.start_time >= run.start_time
-                    and e.state and e.state.is_final()]
+            done = [
+                e
+                for e in epochs
+                if e.start_time
+                and run.start_time
+                and e.start_time >= run.start_time
+                and e.state
+                and e.state.is_final()
+            ]
             bars.update(bar, completed=len(done))
             if run.state and run.state.is_final():
                 break
@@ -162,8 +172,15 @@ def run_deployed(name: str, params: dict[str, Any], console: Console, poll_s: fl
     return Outcome(str(fr.id), totals)
 
 
-def print_summary(console: Console, server: PrefectServer, run_id: str, out: Path,
-                  totals: dict[str, Any] | None, stopping: bool = False, show_viewer: bool = True) -> None:
+def print_summary(
+    console: Console,
+    server: PrefectServer,
+    run_id: str,
+    out: Path,
+    totals: dict[str, Any] | None,
+    stopping: bool = False,
+    show_viewer: bool = True,
+) -> None:
     """The report's summary and where the runs are in the UI (``stopping``: the command stops the
     Prefect server it started, so say how to bring the links back), ending with the line that opens
     the viewer (``show_viewer=False``: the caller prints ``viewer_line(out)`` itself, last)."""
@@ -178,15 +195,19 @@ def print_summary(console: Console, server: PrefectServer, run_id: str, out: Pat
             f"{('n/a' if gap is None else f'{gap:.3f}')}"
             + ("" if conv is None else f" (within 0.01 of A from epoch {conv} on)")
             + f", orchestration {totals['orchestration_share']:.1%} of the session's time"
-            + (f", [red]{totals['worker_deaths']} worker deaths[/red]" if totals.get("worker_deaths")
-               else ""))
+            + (f", [red]{totals['worker_deaths']} worker deaths[/red]" if totals.get("worker_deaths") else "")
+        )
     console.print(f"clouds: {out / 'tasks'}/<timestamp>/r<r>/cloud.ply   plot: {out / 'convergence.png'}")
-    console.print(f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
-                  f"artifacts under {server.ui_url}/artifacts)")
+    console.print(
+        f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
+        f"artifacts under {server.ui_url}/artifacts)"
+    )
     later = reopen_command(server)
     if stopping and server.process is not None:
-        console.print(f"[yellow]these Prefect UI links go dead when this command ends[/yellow] (it stops the "
-                      f"Prefect server it started; the runs stay recorded); bring them back with: {later}")
+        console.print(
+            f"[yellow]these Prefect UI links go dead when this command ends[/yellow] (it stops the "
+            f"Prefect server it started; the runs stay recorded); bring them back with: {later}"
+        )
     else:
         console.print(f"runs are stored in PREFECT_HOME={server.home}; to browse them later: {later}")
     if show_viewer:
@@ -204,9 +225,11 @@ def reopen_command(server: PrefectServer) -> str:
     from urllib.parse import urlsplit
 
     port = urlsplit(server.api_url).port
-    return (f"PREFECT_HOME={server.home} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false "
-            f"{Path(sys.executable).parent / 'prefect'} server start"
-            + (f" --host 127.0.0.1 --port {port}" if port else ""))
+    return (
+        f"PREFECT_HOME={server.home} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false "
+        f"{Path(sys.executable).parent / 'prefect'} server start"
+        + (f" --host 127.0.0.1 --port {port}" if port else "")
+    )
 
 
 def print_comparison(console: Console, rows: list[tuple[str, Path, dict[str, Any] | None]], A: float) -> None:
@@ -223,8 +246,14 @@ def print_comparison(console: Console, rows: list[tuple[str, Path, dict[str, Any
             continue
         q, gap, mr = t.get("long_term_quality"), t.get("abs_quality_gap"), t.get("mean_r")
         ratio = t["total_time_s"] / base["total_time_s"] if base and base.get("total_time_s") else None
-        table.add_row(strat, f"{t['total_time_s']:.1f}", "n/a" if q is None else f"{q:.3f}",
-                      "n/a" if gap is None else f"{gap:.3f}", str(t["reconstructed"]),
-                      str(t["tasks"] - t["selected"]), "n/a" if mr is None else f"{mr:.2f}",
-                      "n/a" if ratio is None else f"{ratio:.2f}")
+        table.add_row(
+            strat,
+            f"{t['total_time_s']:.1f}",
+            "n/a" if q is None else f"{q:.3f}",
+            "n/a" if gap is None else f"{gap:.3f}",
+            str(t["reconstructed"]),
+            str(t["tasks"] - t["selected"]),
+            "n/a" if mr is None else f"{mr:.2f}",
+            "n/a" if ratio is None else f"{ratio:.2f}",
+        )
     console.print(table)

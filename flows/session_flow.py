@@ -5,7 +5,6 @@ reconstructed task (``tasks/<ts>/r<r>/cloud.ply``), ``report.json`` and ``conver
 again with the same ``out`` resumes: finished reconstructions are reused, and the report counts them.
 """
 
-
 import contextlib
 import time
 import tomllib
@@ -199,8 +198,9 @@ def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
         return finish_session(p, st, report, inputs.feed, out_dir, log)
 
 
-def open_inputs(p: SessionParams, out_dir: Path, spooled: Any, live: Any, sess: Any,
-                stack: contextlib.ExitStack, log: Any) -> SessionInputs:
+def open_inputs(
+    p: SessionParams, out_dir: Path, spooled: Any, live: Any, sess: Any, stack: contextlib.ExitStack, log: Any
+) -> SessionInputs:
     """The run's inputs once it holds ``out_dir``: a spooled live session decoded into OUT/spool, the
     tasks earlier runs finished, the live feed (its first tasks), the references and the quality signal.
     The spool and the feed stop with ``stack``."""
@@ -212,8 +212,11 @@ def open_inputs(p: SessionParams, out_dir: Path, spooled: Any, live: Any, sess: 
         stack.callback(spool.stop)
     finished = resume_lookup(out_dir, p.preset, p.backend)
     if finished:
-        log.info("resuming in %s: %d tasks finished by earlier runs are reused at their own r",
-                 out_dir, len(finished))
+        log.info(
+            "resuming in %s: %d tasks finished by earlier runs are reused at their own r",
+            out_dir,
+            len(finished),
+        )
     feed = None
     if live is not None:
         feed, sess = start_live(live, out_dir, p.backlog_limit, resumed=bool(finished), log=log)
@@ -222,20 +225,34 @@ def open_inputs(p: SessionParams, out_dir: Path, spooled: Any, live: Any, sess: 
     has_ref = ref_dir is not None or (sess.reference is not None)
     signal = resolve_signal(p.quality_signal, has_ref)
     if signal == "proxy" and not has_ref:
-        log.warning("session %s has no reference clouds: the controller observes the held-out-view "
-                    "score (leave one camera out) and reads A on its scale (run `edgerecon gold` to "
-                    "give it references)", sess.name)
+        log.warning(
+            "session %s has no reference clouds: the controller observes the held-out-view "
+            "score (leave one camera out) and reads A on its scale (run `edgerecon gold` to "
+            "give it references)",
+            sess.name,
+        )
     elif signal == "none":
-        log.warning("quality_signal='none': the run reports no observed quality and the controller "
-                    "plans on its expected quality")
+        log.warning(
+            "quality_signal='none': the run reports no observed quality and the controller "
+            "plans on its expected quality"
+        )
     # Live: the tasks out so far (the initial view's; `st.timestamps` grows as tasks become ready).
     timestamps = list(sess.timestamps) if feed is None else sorted(sess.readable)
-    return SessionInputs(sess=sess, live=live, feed=feed, finished=finished, ref_dir=ref_dir, signal=signal,
-                         tau=default_tau(sess) if signal == "reference" else None, timestamps=timestamps)
+    return SessionInputs(
+        sess=sess,
+        live=live,
+        feed=feed,
+        finished=finished,
+        ref_dir=ref_dir,
+        signal=signal,
+        tau=default_tau(sess) if signal == "reference" else None,
+        timestamps=timestamps,
+    )
 
 
-def run_on_cluster(p: SessionParams, inv: Inventory, out_dir: Path, inputs: SessionInputs, out_lock: Any,
-                   log: Any) -> tuple[RunState, dict[str, Any]]:
+def run_on_cluster(
+    p: SessionParams, inv: Inventory, out_dir: Path, inputs: SessionInputs, out_lock: Any, log: Any
+) -> tuple[RunState, dict[str, Any]]:
     """Connect to the cluster, profile, build the controller and run every epoch; returns the run's
     state and its complete report (not written yet)."""
     t_cluster = time.perf_counter()
@@ -249,9 +266,15 @@ def run_on_cluster(p: SessionParams, inv: Inventory, out_dir: Path, inputs: Sess
         st, extra = start_run(p, client, inv, out_dir, inputs, out_lock, log)
 
         def report(complete: bool) -> dict[str, Any]:
-            rep = build_report(st, A=p.A, V=p.V, total_time_s=time.perf_counter() - t0,
-                               cluster_start_s=cluster_s, complete=complete,
-                               deaths=dispatch.worker_deaths(client, t_wall0, names))
+            rep = build_report(
+                st,
+                A=p.A,
+                V=p.V,
+                total_time_s=time.perf_counter() - t0,
+                cluster_start_s=cluster_s,
+                complete=complete,
+                deaths=dispatch.worker_deaths(client, t_wall0, names),
+            )
             return {**rep, **extra}
 
         def write_partial() -> None:
@@ -271,8 +294,15 @@ def run_on_cluster(p: SessionParams, inv: Inventory, out_dir: Path, inputs: Sess
             run_state.RUNS.pop(st.key, None)
 
 
-def start_run(p: SessionParams, client: Any, inv: Inventory, out_dir: Path, inputs: SessionInputs,
-              out_lock: Any, log: Any) -> tuple[RunState, dict[str, Any]]:
+def start_run(
+    p: SessionParams,
+    client: Any,
+    inv: Inventory,
+    out_dir: Path,
+    inputs: SessionInputs,
+    out_lock: Any,
+    log: Any,
+) -> tuple[RunState, dict[str, Any]]:
     """Profile the box and the scene, build the controller and the run's state; returns the state and the
     report's fields that the profiling and the resumption add."""
     sess, feed = inputs.sess, inputs.feed
@@ -281,54 +311,109 @@ def start_run(p: SessionParams, client: Any, inv: Inventory, out_dir: Path, inpu
     inv, b, f, profiles = profile_run(p, client, inv, session_path, inputs, out_dir, log)
     profiling_s = time.perf_counter() - t0
     total = len(inputs.timestamps) if feed is None else live_total(inputs.live, p.strategy)
-    ctl = make_controller(inv, A=p.A, V=p.V, strategy=p.strategy, window_max=p.window_max,
-                          total_tasks=total, dd_tasks_per_s=b, f=f)
+    ctl = make_controller(
+        inv,
+        A=p.A,
+        V=p.V,
+        strategy=p.strategy,
+        window_max=p.window_max,
+        total_tasks=total,
+        dd_tasks_per_s=b,
+        f=f,
+    )
     sp = (profiles["quality_profile"] or {}).get("selection_profile") or {}
     if sp.get("d") and p.strategy in PIPELINED:
         fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
-        log.info("initial S(d), A(d) from the scene's first %d tasks: %s",
-                 sp["window"][1] - sp["window"][0] + 1, fit)
+        log.info(
+            "initial S(d), A(d) from the scene's first %d tasks: %s",
+            sp["window"][1] - sp["window"][0] + 1,
+            fit,
+        )
     reach = reachability(ctl, p.A)
     if reach is not None:
         log.warning("%s", reach)
-    st = RunState(key=str(flow_run.id or uuid.uuid4()), name=sess.name, session_path=session_path,
-                  out_dir=str(out_dir), strategy=p.strategy, client=client, controller=ctl, inventory=inv,
-                  session=sess, timestamps=inputs.timestamps, tau=inputs.tau, preset=p.preset,
-                  backend=p.backend, task_timeout_s=p.task_timeout_s,
-                  reference_dir=None if inputs.ref_dir is None else str(inputs.ref_dir),
-                  finished=inputs.finished, dd_replacement_wait_s=p.dd_replacement_wait_s,
-                  dd_local_fallback=p.dd_local_fallback, api_url=_api_url(), quality_signal=inputs.signal,
-                  live=feed)
+    st = RunState(
+        key=str(flow_run.id or uuid.uuid4()),
+        name=sess.name,
+        session_path=session_path,
+        out_dir=str(out_dir),
+        strategy=p.strategy,
+        client=client,
+        controller=ctl,
+        inventory=inv,
+        session=sess,
+        timestamps=inputs.timestamps,
+        tau=inputs.tau,
+        preset=p.preset,
+        backend=p.backend,
+        task_timeout_s=p.task_timeout_s,
+        reference_dir=None if inputs.ref_dir is None else str(inputs.ref_dir),
+        finished=inputs.finished,
+        dd_replacement_wait_s=p.dd_replacement_wait_s,
+        dd_local_fallback=p.dd_local_fallback,
+        api_url=_api_url(),
+        quality_signal=inputs.signal,
+        live=feed,
+    )
     if feed is not None:
         st.timestamps = feed.timestamps()
-    extra: dict[str, Any] = {"dd_tasks_per_s": b, **profiles, "profiling_s": profiling_s,
-                             "quality_reachable": reach is None, "quality_reach_note": reach,
-                             "references": None if inputs.ref_dir is None else str(inputs.ref_dir),
-                             "resumed_from": {"finished_tasks": len(inputs.finished),
-                                              "lock_taken_over": out_lock.stale,
-                                              "crashed_runs_marked": out_lock.extra.get("marked"),
-                                              "stale_temp_removed": out_lock.extra.get("removed", 0)}}
+    extra: dict[str, Any] = {
+        "dd_tasks_per_s": b,
+        **profiles,
+        "profiling_s": profiling_s,
+        "quality_reachable": reach is None,
+        "quality_reach_note": reach,
+        "references": None if inputs.ref_dir is None else str(inputs.ref_dir),
+        "resumed_from": {
+            "finished_tasks": len(inputs.finished),
+            "lock_taken_over": out_lock.stale,
+            "crashed_runs_marked": out_lock.extra.get("marked"),
+            "stale_temp_removed": out_lock.extra.get("removed", 0),
+        },
+    }
     return st, extra
 
 
-def profile_run(p: SessionParams, client: Any, inv: Inventory, session_path: str, inputs: SessionInputs,
-                out_dir: Path, log: Any) -> tuple[Inventory, float, Any, dict[str, Any]]:
+def profile_run(
+    p: SessionParams,
+    client: Any,
+    inv: Inventory,
+    session_path: str,
+    inputs: SessionInputs,
+    out_dir: Path,
+    log: Any,
+) -> tuple[Inventory, float, Any, dict[str, Any]]:
     """The profiling before the first epoch: the servers' O_k(r), P_k(x) (the inventory with them), the DD
     speed b and the scene's F(r) weights (None: the prior); returns those and the two profiles' records
     (``server_profile``, ``quality_profile``) for the report."""
     server_profile = None
     if p.profile_servers and p.strategy != "traditional":
-        inv, server_profile = measured_servers(client, inv, session_path, out_dir, preset=p.preset,
-                                               backend=p.backend)
-    b = p.dd_tasks_per_s or measure_dd_speed(client, session_path, inputs.timestamps,
-                                             replacement_wait_s=p.dd_replacement_wait_s)
+        inv, server_profile = measured_servers(
+            client, inv, session_path, out_dir, preset=p.preset, backend=p.backend
+        )
+    b = p.dd_tasks_per_s or measure_dd_speed(
+        client, session_path, inputs.timestamps, replacement_wait_s=p.dd_replacement_wait_s
+    )
     f, quality_profile = None, None
     if p.profile_quality and inputs.signal != "none" and p.strategy != "traditional":
         f, quality_profile = profile_quality_curve(
-            client, inv, session_path, inputs.sess, out_dir, inputs.tau, inputs.ref_dir, signal=inputs.signal,
-            preset=p.preset, backend=p.backend, timeout_s=p.task_timeout_s)
-        log.info("F(r) profile on task %s: %s", quality_profile["timestamp"],
-                 fmt_profile(quality_profile["ratios"], quality_profile["fscores"]))
+            client,
+            inv,
+            session_path,
+            inputs.sess,
+            out_dir,
+            inputs.tau,
+            inputs.ref_dir,
+            signal=inputs.signal,
+            preset=p.preset,
+            backend=p.backend,
+            timeout_s=p.task_timeout_s,
+        )
+        log.info(
+            "F(r) profile on task %s: %s",
+            quality_profile["timestamp"],
+            fmt_profile(quality_profile["ratios"], quality_profile["fscores"]),
+        )
     return inv, b, f, {"quality_profile": quality_profile, "server_profile": server_profile}
 
 
@@ -336,9 +421,17 @@ def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
     """Epoch after epoch (each its own flow run) until the session is covered or ``p.max_epochs``; then the
     last window's scores are collected and published. ``n``: the tasks known at the start (live: so far)."""
     name = st.name
-    log.info("session %s: %d tasks%s, strategy %s, A=%s V=%s, servers %s, output %s", name, n,
-             " so far (live: following the folder)" if st.live else "", p.strategy, p.A, p.V,
-             st.inventory.server_names, st.out_dir)
+    log.info(
+        "session %s: %d tasks%s, strategy %s, A=%s V=%s, servers %s, output %s",
+        name,
+        n,
+        " so far (live: following the folder)" if st.live else "",
+        p.strategy,
+        p.A,
+        p.V,
+        st.inventory.server_names,
+        st.out_dir,
+    )
     progress("session", name=name, tasks=n)
     progress_id = None if st.offline else session_progress_start(name, max(1, n))
     epoch = 1
@@ -357,17 +450,23 @@ def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
     publish_observed(st.key)
 
 
-def finish_session(p: SessionParams, st: RunState, report: dict[str, Any], feed: Any, out_dir: Path,
-                   log: Any) -> dict[str, Any]:
+def finish_session(
+    p: SessionParams, st: RunState, report: dict[str, Any], feed: Any, out_dir: Path, log: Any
+) -> dict[str, Any]:
     """Complete the report (live figures, the hindsight oracle), write it with its plot, publish the
     summary to Prefect; returns the totals."""
     if feed is not None:
         feed.stop()
         add_live(report, feed, st)
         lv = report["live"]
-        log.info("live session %s ended (%s): %d tasks out, latency p50/p95/max %s s, max backlog %d",
-                 st.name, lv["end_reason"], lv["tasks_out"], _fmt_latency(lv["latency"]),
-                 lv["max_backlog_tasks"])
+        log.info(
+            "live session %s ended (%s): %d tasks out, latency p50/p95/max %s s, max backlog %d",
+            st.name,
+            lv["end_reason"],
+            lv["tasks_out"],
+            _fmt_latency(lv["latency"]),
+            lv["max_backlog_tasks"],
+        )
     if p.oracle_trace:
         report["oracle"] = hindsight_oracle(p.oracle_trace, st.inventory, A=p.A, V=p.V)
     write_json_atomic(out_dir / "report.json", report)
@@ -378,13 +477,23 @@ def finish_session(p: SessionParams, st: RunState, report: dict[str, Any], feed:
             if feed is not None:
                 live_summary(report)
         except Exception as exc:
-            log.warning("the session summary was not published to Prefect (%s: %s); report.json has it",
-                        type(exc).__name__, exc)
+            log.warning(
+                "the session summary was not published to Prefect (%s: %s); report.json has it",
+                type(exc).__name__,
+                exc,
+            )
     t = report["totals"]
     q = t["long_term_quality"]
-    log.info("session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
-             st.name, t["total_time_s"], t["epochs"], t["reconstructed"], t["reused"],
-             "n/a" if q is None else f"{q:.3f}", p.A)
+    log.info(
+        "session %s done in %.1f s: %d epochs, %d reconstructed (%d reused), quality %s vs A=%s",
+        st.name,
+        t["total_time_s"],
+        t["epochs"],
+        t["reconstructed"],
+        t["reused"],
+        "n/a" if q is None else f"{q:.3f}",
+        p.A,
+    )
     return t
 
 
@@ -399,13 +508,18 @@ def start_live(live: Any, out_dir: Path, backlog_limit: int, *, resumed: bool, l
     resumed = resumed or (out_dir / ARRIVALS_LOG).is_file()
     feed = LiveFeed(live, out_dir, backlog_limit=backlog_limit, resumed=resumed).start()
     n = min(4, live.config.expected_timestamps or 4)
-    log.info("following the live folder %s%s: waiting for its first %d tasks", live.root,
-             " (resuming: arrivals from the earlier run's log)" if resumed else "", n)
+    log.info(
+        "following the live folder %s%s: waiting for its first %d tasks",
+        live.root,
+        " (resuming: arrivals from the earlier run's log)" if resumed else "",
+        n,
+    )
     ready = feed.wait_ready(n)
     if not ready:
         feed.stop()
-        raise SessionError(f"the live session ended ({live.end_reason}) before any task was ready",
-                           file=live.manifest)
+        raise SessionError(
+            f"the live session ended ({live.end_reason}) before any task was ready", file=live.manifest
+        )
     return feed, open_view(initial_view(feed))
 
 
@@ -414,8 +528,9 @@ def initial_view(feed: Any) -> str:
     from edgerecon.tasks.capture.live import view_spec
 
     first = feed.tasks[: max(1, min(4, len(feed.tasks)))]
-    cams = [c for c in feed.live.camera_ids if all(c in t.cameras_present for t in first)] or \
-        list(first[0].cameras_present)
+    cams = [c for c in feed.live.camera_ids if all(c in t.cameras_present for t in first)] or list(
+        first[0].cameras_present
+    )
     return view_spec(feed.live.root, cams, first[-1].timestamp)
 
 
@@ -432,9 +547,15 @@ def add_live(report: dict[str, Any], feed: Any, st: RunState) -> None:
     report["live"] = lv
     lat, age = lv["latency"] or {}, lv["model_age"] or {}
     report["totals"].update(
-        end_reason=lv["end_reason"], latency_p50_s=lat.get("p50_s"), latency_p95_s=lat.get("p95_s"),
-        latency_max_s=lat.get("max_s"), model_age_mean_s=age.get("mean_s"), model_age_max_s=age.get("max_s"),
-        max_backlog_tasks=lv["max_backlog_tasks"], tasks_missing_cameras=len(lv["tasks_missing_cameras"]))
+        end_reason=lv["end_reason"],
+        latency_p50_s=lat.get("p50_s"),
+        latency_p95_s=lat.get("p95_s"),
+        latency_max_s=lat.get("max_s"),
+        model_age_mean_s=age.get("mean_s"),
+        model_age_max_s=age.get("max_s"),
+        max_backlog_tasks=lv["max_backlog_tasks"],
+        tasks_missing_cameras=len(lv["tasks_missing_cameras"]),
+    )
 
 
 def _fmt_latency(lat: dict[str, Any] | None) -> str:
@@ -448,16 +569,23 @@ def live_summary(report: dict[str, Any]) -> None:
 
     lv, t = report["live"], report["totals"]
     age = lv.get("model_age") or {}
-    lines = [f"# {report['session']}: live capture", "",
-             "| ended by | tasks | latency p50 s | p95 s | max s | model age mean s | max s | max backlog | "
-             "missing-camera tasks | windows traded for time |", "|---|---|---|---|---|---|---|---|---|---|",
-             f"| {lv['end_reason']} | {lv['tasks_out']} | {_s(t.get('latency_p50_s'))} | "
-             f"{_s(t.get('latency_p95_s'))} | {_s(t.get('latency_max_s'))} | {_s(age.get('mean_s'))} | "
-             f"{_s(age.get('max_s'))} | {lv['max_backlog_tasks']} (limit {lv['backlog_limit']}) | "
-             f"{len(lv['tasks_missing_cameras'])} | {len(lv['epochs_traded'])} |"]
+    lines = [
+        f"# {report['session']}: live capture",
+        "",
+        "| ended by | tasks | latency p50 s | p95 s | max s | model age mean s | max s | max backlog | "
+        "missing-camera tasks | windows traded for time |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| {lv['end_reason']} | {lv['tasks_out']} | {_s(t.get('latency_p50_s'))} | "
+        f"{_s(t.get('latency_p95_s'))} | {_s(t.get('latency_max_s'))} | {_s(age.get('mean_s'))} | "
+        f"{_s(age.get('max_s'))} | {lv['max_backlog_tasks']} (limit {lv['backlog_limit']}) | "
+        f"{len(lv['tasks_missing_cameras'])} | {len(lv['epochs_traded'])} |",
+    ]
     name = "".join(ch if ch.isalnum() else "-" for ch in str(report["session"]).lower()).strip("-")
-    create_markdown_artifact(key=f"{name or 'session'}-live", markdown="\n".join(lines),
-                             description=f"{report['session']}: live capture")
+    create_markdown_artifact(
+        key=f"{name or 'session'}-live",
+        markdown="\n".join(lines),
+        description=f"{report['session']}: live capture",
+    )
 
 
 def _s(v: Any) -> str:
@@ -472,8 +600,9 @@ def resume_lookup(out_dir: Path, preset: str | None, backend: str) -> dict[int, 
     return finished_tasks(out_dir, preset_config(preset).key(), backend)
 
 
-def resolve_references(sess: Any, out_dir: Path, references: str | None, *, preset: str | None,
-                       backend: str) -> Path | None:
+def resolve_references(
+    sess: Any, out_dir: Path, references: str | None, *, preset: str | None, backend: str
+) -> Path | None:
     """The golden-reference folder of this run (``references``, else the session's own, else the gold
     folder `edgerecon gold` wrote beside ``out``: ``tasks.quality.find_reference``), or None when the
     session's rendered exact geometry is the reference or there is none. A gold folder made with another
@@ -491,8 +620,9 @@ def resolve_references(sess: Any, out_dir: Path, references: str | None, *, pres
     return None if info.kind == "rendered" else Path(found)
 
 
-def measured_servers(client: Any, inv: Inventory, session_path: str, out_dir: Path, *, preset: str | None,
-                     backend: str) -> tuple[Inventory, dict[str, Any] | None]:
+def measured_servers(
+    client: Any, inv: Inventory, session_path: str, out_dir: Path, *, preset: str | None, backend: str
+) -> tuple[Inventory, dict[str, Any] | None]:
     """The inventory with each server's O_k(r) and P_k(x) measured on its real worker (Sec. 4.3), from
     the per-box cache when this box, inventory, configuration and task size were profiled before."""
     from edgerecon.cluster.server_profiles import ensure_server_profiles
@@ -512,9 +642,16 @@ def reachability(ctl: Any, A: float) -> str | None:
 QUALITY_PROFILE_RATIOS = (1.0, 0.7, 0.5, 0.35, 0.2)
 
 
-def profile_once(client: Any, inv: Inventory, session: str | Path, out: Path, *,
-                 references: str | None = None, preset: str | None = None, backend: str = "auto"
-                 ) -> dict[str, Any]:
+def profile_once(
+    client: Any,
+    inv: Inventory,
+    session: str | Path,
+    out: Path,
+    *,
+    references: str | None = None,
+    preset: str | None = None,
+    backend: str = "auto",
+) -> dict[str, Any]:
     """What every session on this box and scene reuses, measured once before them (the paper reports it
     apart from the runs, Table 3's "+ 1 x delta"): the servers' O_k(r), P_k(x) on their real workers
     (Sec. 4.3) and the scene's F(r) (Sec. 4.2), both cached. Outputs go to ``out`` (not a run's folder,
@@ -532,15 +669,30 @@ def profile_once(client: Any, inv: Inventory, session: str | Path, out: Path, *,
     ref_dir = resolve_references(sess, out, references, preset=preset, backend=backend)
     quality = None
     if ref_dir is not None or sess.reference is not None:
-        _, quality = profile_quality_curve(client, inv, path, sess, out, default_tau(sess), ref_dir,
-                                           preset=preset, backend=backend, timeout_s=600.0)
+        _, quality = profile_quality_curve(
+            client,
+            inv,
+            path,
+            sess,
+            out,
+            default_tau(sess),
+            ref_dir,
+            preset=preset,
+            backend=backend,
+            timeout_s=600.0,
+        )
     backgrounds = warm_backgrounds(client, inv, path, sess, out, preset=preset, backend=backend)
-    return {"servers": servers, "quality": quality, "backgrounds": backgrounds,
-            "seconds": time.perf_counter() - t0}
+    return {
+        "servers": servers,
+        "quality": quality,
+        "backgrounds": backgrounds,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
-def warm_backgrounds(client: Any, inv: Inventory, session_path: str, sess: Any, out: Path, *,
-                     preset: str | None, backend: str) -> list[float]:
+def warm_backgrounds(
+    client: Any, inv: Inventory, session_path: str, sess: Any, out: Path, *, preset: str | None, backend: str
+) -> list[float]:
     """With one background folder shared by the runs ($EDGERECON_BACKGROUND_DIR), build the static
     background of every ladder step once now (the first task reconstructed at each step, on the servers
     in turn), so that no run pays it inside its time. Returns the steps built (none when not shared)."""
@@ -555,16 +707,33 @@ def warm_backgrounds(client: Any, inv: Inventory, session_path: str, sess: Any, 
         return []
     names = inv.server_names
     ts = sess.timestamps[0]
-    futs = [client.submit(work.reconstruct, session_path, ts, r, str(out), backend, preset,
-                          resources={server_tag(names[i % len(names)]): 1}, pure=False)
-            for i, r in enumerate(BACKGROUND_LADDER)]
+    futs = [
+        client.submit(
+            work.reconstruct,
+            session_path,
+            ts,
+            r,
+            str(out),
+            backend,
+            preset,
+            resources={server_tag(names[i % len(names)]): 1},
+            pure=False,
+        )
+        for i, r in enumerate(BACKGROUND_LADDER)
+    ]
     wait(futs, timeout=1800)
     return [r for r, f in zip(BACKGROUND_LADDER, futs, strict=True) if f.status == "finished"]
 
 
-def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float | None, ref_dir: Path | None,
-                        ratios: tuple[float, ...] = QUALITY_PROFILE_RATIOS, signal: str = "reference"
-                        ) -> tuple[str, dict[str, Any]]:
+def quality_profile_key(
+    sess: Any,
+    preset: str | None,
+    backend: str,
+    tau: float | None,
+    ref_dir: Path | None,
+    ratios: tuple[float, ...] = QUALITY_PROFILE_RATIOS,
+    signal: str = "reference",
+) -> tuple[str, dict[str, Any]]:
     """What an F(r) profile depends on (the scene's content, the reconstruction configuration, the
     references and tau, the ratios): its cache key and the fields it hashes."""
     import hashlib
@@ -573,11 +742,16 @@ def quality_profile_key(sess: Any, preset: str | None, backend: str, tau: float 
     from edgerecon.tasks.capture.session import session_fingerprint
     from edgerecon.tasks.recon.reconstruct import preset_config
 
-    fields = {"version": 2, "session": session_fingerprint(sess)["digest"],
-              "config": preset_config(preset).key(), "backend": backend,
-              "tau": None if tau is None else round(float(tau), 9),
-              "references": "session" if ref_dir is None else str(Path(ref_dir).resolve()),
-              "ratios": [float(r) for r in ratios], "timestamp": int(sess.timestamps[0])}
+    fields = {
+        "version": 2,
+        "session": session_fingerprint(sess)["digest"],
+        "config": preset_config(preset).key(),
+        "backend": backend,
+        "tau": None if tau is None else round(float(tau), 9),
+        "references": "session" if ref_dir is None else str(Path(ref_dir).resolve()),
+        "ratios": [float(r) for r in ratios],
+        "timestamp": int(sess.timestamps[0]),
+    }
     if signal != "reference":  # the held-out-view profile (older cache entries keep their key)
         fields["signal"] = signal
     return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16], fields
@@ -591,11 +765,21 @@ def quality_cache_dir() -> Path:
     return default_cache_dir().parent / "quality"
 
 
-def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: Any, out_dir: Path,
-                          tau: float | None, ref_dir: Path | None = None, *, preset: str | None,
-                          backend: str, timeout_s: float, cache_dir: Path | None = None,
-                          signal: str = "reference"
-                          ) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
+def profile_quality_curve(
+    client: Any,
+    inv: Inventory,
+    session_path: str,
+    sess: Any,
+    out_dir: Path,
+    tau: float | None,
+    ref_dir: Path | None = None,
+    *,
+    preset: str | None,
+    backend: str,
+    timeout_s: float,
+    cache_dir: Path | None = None,
+    signal: str = "reference",
+) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
     """F(r) of this scene and this pipeline, fitted once per scene as the paper fits it on one task
     (Sec. 4.2, Fig. 8; Remark 1: shaped once per use case): the session's first task reconstructed at a
     few ratios on the servers (round robin, pinned by their resource tags) and scored against its
@@ -618,30 +802,57 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
         hit = json.loads(cache.read_text())
         if hit.get("key_fields") == fields:
             f = None if hit.get("f") is None else tuple(hit["f"])
-            return f, {**hit, "cached": True, "cache_file": str(cache), "profiling_s": 0.0,
-                       "measured_in_s": hit.get("profiling_s")}
+            return f, {
+                **hit,
+                "cached": True,
+                "cache_file": str(cache),
+                "profiling_s": 0.0,
+                "measured_in_s": hit.get("profiling_s"),
+            }
     except (OSError, ValueError):
         pass
     ts = sess.timestamps[0]
     names = inv.server_names
     t0 = time.perf_counter()
-    futs = [client.submit(work.reconstruct, session_path, ts, r, str(out_dir), backend, preset,
-                          resources={server_tag(names[i % len(names)]): 1}, pure=False)
-            for i, r in enumerate(QUALITY_PROFILE_RATIOS)]
+    futs = [
+        client.submit(
+            work.reconstruct,
+            session_path,
+            ts,
+            r,
+            str(out_dir),
+            backend,
+            preset,
+            resources={server_tag(names[i % len(names)]): 1},
+            pure=False,
+        )
+        for i, r in enumerate(QUALITY_PROFILE_RATIOS)
+    ]
     done, _ = wait(futs, timeout=timeout_s)
     ratios, scores = [], []
     for r, fut in zip(QUALITY_PROFILE_RATIOS, futs, strict=True):
-        if fut in done and fut.status == "finished" and (rec := fut.result())["status"] == "ok" \
-                and (score := score_task(ts, rec)) is not None:
+        if (
+            fut in done
+            and fut.status == "finished"
+            and (rec := fut.result())["status"] == "ok"
+            and (score := score_task(ts, rec)) is not None
+        ):
             ratios.append(r)
             scores.append(float(score))
         else:
             fut.cancel()
-    record: dict[str, Any] = {"timestamp": ts, "ratios": ratios, "fscores": scores, "f": None,
-                              "signal": signal,
-                              "profiling_s": time.perf_counter() - t0, "cached": False, "key_fields": fields,
-                              "measured_by": sess.name, "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                                     time.gmtime())}
+    record: dict[str, Any] = {
+        "timestamp": ts,
+        "ratios": ratios,
+        "fscores": scores,
+        "f": None,
+        "signal": signal,
+        "profiling_s": time.perf_counter() - t0,
+        "cached": False,
+        "key_fields": fields,
+        "measured_by": sess.name,
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     if len(ratios) < 3:
         record["note"] = f"only {len(ratios)} ratios reconstructed: the prior F(r) is kept"
         return None, record
@@ -651,13 +862,27 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
         record["note"] = f"F(r) fit failed ({exc}): the prior F(r) is kept"
         return None, record
     record["f"] = f
-    cloud1 = next((futs[i].result()["cloud"] for i, r in enumerate(QUALITY_PROFILE_RATIOS)
-                   if r == max(ratios) and futs[i] in done), None)
+    cloud1 = next(
+        (
+            futs[i].result()["cloud"]
+            for i, r in enumerate(QUALITY_PROFILE_RATIOS)
+            if r == max(ratios) and futs[i] in done
+        ),
+        None,
+    )
     if cloud1 is not None:
         try:
-            record["selection_profile"] = profile_selection(client, session_path, sess, cloud1, tau,
-                                                            ref_dir, signal=signal, preset=preset,
-                                                            out_dir=out_dir)
+            record["selection_profile"] = profile_selection(
+                client,
+                session_path,
+                sess,
+                cloud1,
+                tau,
+                ref_dir,
+                signal=signal,
+                preset=preset,
+                out_dir=out_dir,
+            )
         except Exception as exc:  # the initial S/A profile is an aid: the priors remain without it
             record["selection_profile"] = {"note": f"failed: {type(exc).__name__}: {exc}"}
     try:
@@ -671,10 +896,19 @@ def profile_quality_curve(client: Any, inv: Inventory, session_path: str, sess: 
 SELECTION_PROFILE_THRESHOLDS = 8
 
 
-def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau: float | None,
-                      ref_dir: Path | None, d_bounds: tuple[float, float] = (0.005, 0.08), *,
-                      signal: str = "reference", preset: str | None = None,
-                      out_dir: Path | None = None) -> dict[str, Any]:
+def profile_selection(
+    client: Any,
+    session_path: str,
+    sess: Any,
+    cloud: str,
+    tau: float | None,
+    ref_dir: Path | None,
+    d_bounds: tuple[float, float] = (0.005, 0.08),
+    *,
+    signal: str = "reference",
+    preset: str | None = None,
+    out_dir: Path | None = None,
+) -> dict[str, Any]:
     """The initial profiling of S(d) and A(d) (Sec. 5.2: [d_min, d_max] split into partitions before the
     first epoch), from the scene's first tasks: the DD worker selects the profiling window at each
     threshold (S = selected share); A(d) is the mean quality the window keeps when its skipped tasks are
@@ -690,11 +924,20 @@ def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau
     n = max(2, min(len(ts), max(10, len(ts) // 4), 50))
     window = ts[:n]
     ds = sorted(d for v in profiling_plan(d_bounds, ["dd"], SELECTION_PROFILE_THRESHOLDS).values() for d in v)
-    stale = staleness(signal, sess, cloud, window, tau=tau, ref_dir=ref_dir, preset=preset,
-                      out_dir=Path(out_dir) if out_dir is not None else Path(cloud).parents[3])
+    stale = staleness(
+        signal,
+        sess,
+        cloud,
+        window,
+        tau=tau,
+        ref_dir=ref_dir,
+        preset=preset,
+        out_dir=Path(out_dir) if out_dir is not None else Path(cloud).parents[3],
+    )
     base = stale[0] if stale[0] > 0 else 1.0
-    futs = [dispatch.submit_dd(client, work.dd_window, session_path, window, float(d), None, None)
-            for d in ds]
+    futs = [
+        dispatch.submit_dd(client, work.dd_window, session_path, window, float(d), None, None) for d in ds
+    ]
     shares, factors = [], []
     for fut in futs:
         sel = set(fut.result(timeout=300)["value"]["selected"])
@@ -705,18 +948,25 @@ def profile_selection(client: Any, session_path: str, sess: Any, cloud: str, tau
             qs.append(stale[i - last])
         shares.append(len(sel) / len(window))
         factors.append(float(np.mean(qs)) / base)
-    return {"window": [window[0], window[-1]], "d": ds, "share": shares, "quality_factor": factors,
-            "staleness": stale}
+    return {
+        "window": [window[0], window[-1]],
+        "d": ds,
+        "share": shares,
+        "quality_factor": factors,
+        "staleness": stale,
+    }
 
 
-def measure_dd_speed(client: Any, session_path: str, timestamps: list[int], n: int = 4,
-                     replacement_wait_s: float = 120.0) -> float:
+def measure_dd_speed(
+    client: Any, session_path: str, timestamps: list[int], n: int = 4, replacement_wait_s: float = 120.0
+) -> float:
     """The DD worker's speed b in tasks per second (paper Sec. 4.1: X^{t+1} = alpha^t b), measured on the
     session's last ``n`` tasks so that the arbitrary window policy sizes windows for this DD."""
     window = timestamps[-n:]
     fut = dispatch.submit_dd(client, work.dd_window, session_path, window, 1.0, None, None)
-    out = dispatch.dd_result(client, fut, timeout_s=300, replacement_wait_s=replacement_wait_s,
-                             log=get_run_logger())
+    out = dispatch.dd_result(
+        client, fut, timeout_s=300, replacement_wait_s=replacement_wait_s, log=get_run_logger()
+    )
     return max(1e-3, len(window) / max(out["compute_s"], 1e-6))
 
 
@@ -730,13 +980,27 @@ def hindsight_oracle(trace: str, inv: Inventory, *, A: float, V: float) -> dict[
     from edgerecon.tasks.measure.trace_format import read_trace
 
     res = oracle(TraceWorkload(read_trace(trace), tuple(server_models(inv))), ControllerConfig(A=A, V=V))
-    return {"trace": trace, "simulated": True, "total_time_s": float(res.total_time_s),
-            "long_term_quality": float(res.long_term_quality), "abs_quality_gap": float(res.abs_quality_gap),
-            "executed_tasks": int(res.executed_tasks), "mean_r": float(res.mean_r)}
+    return {
+        "trace": trace,
+        "simulated": True,
+        "total_time_s": float(res.total_time_s),
+        "long_term_quality": float(res.long_term_quality),
+        "abs_quality_gap": float(res.abs_quality_gap),
+        "executed_tasks": int(res.executed_tasks),
+        "mean_r": float(res.mean_r),
+    }
 
 
-def build_report(st: RunState, *, A: float, V: float, total_time_s: float, cluster_start_s: float,
-                 complete: bool = True, deaths: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+def build_report(
+    st: RunState,
+    *,
+    A: float,
+    V: float,
+    total_time_s: float,
+    cluster_start_s: float,
+    complete: bool = True,
+    deaths: list[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
     """``report.json``: parameters, per-epoch rows, per-task records and the totals. ``complete`` is
     False for the partial report written after each epoch (a killed run leaves a valid one)."""
     ep = st.epochs
@@ -750,13 +1014,19 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
     ok = [t for t in st.tasks if t["status"] == "ok"]
     orch = sum(e.get("orchestration_s", 0.0) for e in ep)
     totals = {
-        "total_time_s": total_time_s, "cluster_start_s": cluster_start_s, "epochs": len(ep),
-        "tasks": sum(e["window"] for e in ep), "selected": sum(e["selected"] for e in ep),
-        "reconstructed": len(ok), "reused": sum(1 for t in st.tasks if t.get("reused")),
-        "failed": len(st.tasks) - len(ok), "long_term_quality": ltq,
+        "total_time_s": total_time_s,
+        "cluster_start_s": cluster_start_s,
+        "epochs": len(ep),
+        "tasks": sum(e["window"] for e in ep),
+        "selected": sum(e["selected"] for e in ep),
+        "reconstructed": len(ok),
+        "reused": sum(1 for t in st.tasks if t.get("reused")),
+        "failed": len(st.tasks) - len(ok),
+        "long_term_quality": ltq,
         "abs_quality_gap": None if ltq is None else abs(ltq - A),
         "mean_r": sum(t["r"] for t in ok) / len(ok) if ok else None,
-        "orchestration_s": orch, "orchestration_share": orch / total_time_s if total_time_s > 0 else 0.0,
+        "orchestration_s": orch,
+        "orchestration_share": orch / total_time_s if total_time_s > 0 else 0.0,
         "idle_s": sum(e.get("idle_s", 0.0) for e in ep),
         "worker_deaths": len(deaths or []),
         "converged_epoch": converged_epoch(ep, A),
@@ -765,17 +1035,34 @@ def build_report(st: RunState, *, A: float, V: float, total_time_s: float, clust
         # The held-out-view score of every reconstructed task (leave one camera out, tasks.recon.holdout),
         # whatever the run observes: the quality figure a session without references still has.
         "holdout_proxy_mean": _mean([p for t in ok if (p := record_proxy(t)) is not None]),
-        "holdout_iou_mean": _mean([h["iou"] for t in ok if isinstance(h := (t.get("details") or {})
-                                                                    .get("holdout"), dict) and "iou" in h]),
+        "holdout_iou_mean": _mean(
+            [
+                h["iou"]
+                for t in ok
+                if isinstance(h := (t.get("details") or {}).get("holdout"), dict) and "iou" in h
+            ]
+        ),
     }
-    return {"session": st.name, "session_path": st.session_path, "out": st.out_dir, "strategy": st.strategy,
-            "A": A, "V": V, "servers": [s.name for s in st.inventory.servers], "tau": st.tau,
-            "quality_signal": getattr(st, "quality_signal", "reference"),
-            "flow_run_id": str(flow_run.id) if flow_run.id else None, "complete": complete,
-            # True once the Prefect API stopped answering: later epochs ran untracked (the UI lacks them).
-            "prefect_tracking_lost": bool(getattr(st, "offline", False)),
-            "totals": totals, "controller": _summary(st.controller), "worker_deaths": deaths or [],
-            "epochs": ep, "tasks": st.tasks}
+    return {
+        "session": st.name,
+        "session_path": st.session_path,
+        "out": st.out_dir,
+        "strategy": st.strategy,
+        "A": A,
+        "V": V,
+        "servers": [s.name for s in st.inventory.servers],
+        "tau": st.tau,
+        "quality_signal": getattr(st, "quality_signal", "reference"),
+        "flow_run_id": str(flow_run.id) if flow_run.id else None,
+        "complete": complete,
+        # True once the Prefect API stopped answering: later epochs ran untracked (the UI lacks them).
+        "prefect_tracking_lost": bool(getattr(st, "offline", False)),
+        "totals": totals,
+        "controller": _summary(st.controller),
+        "worker_deaths": deaths or [],
+        "epochs": ep,
+        "tasks": st.tasks,
+    }
 
 
 def _mean(values: list[float]) -> float | None:
@@ -792,9 +1079,16 @@ def converged_epoch(epochs: list[dict[str, Any]], A: float, tol: float = 0.01) -
     (``models.controller.converged_epoch`` over the epochs with an observed quality; None without any)."""
     from edgerecon.models.controller import converged_epoch as settled
 
-    seen = [{"epoch": e["epoch"], "window_size": e["window"], "observed_quality": e["observed_quality"],
-             "predicted_quality": e["observed_quality"]}
-            for e in epochs if e.get("observed_quality") is not None]
+    seen = [
+        {
+            "epoch": e["epoch"],
+            "window_size": e["window"],
+            "observed_quality": e["observed_quality"],
+            "predicted_quality": e["observed_quality"],
+        }
+        for e in epochs
+        if e.get("observed_quality") is not None
+    ]
     return settled(seen, A, tol) if seen else None
 
 
@@ -802,6 +1096,9 @@ def epoch_time_error(epochs: list[dict[str, Any]]) -> float | None:
     """Median over epochs with work of |Z (the assigned epoch's predicted slowest server) - alpha| / alpha."""
     import statistics
 
-    errs = [abs(float(e["Z"]) - e["alpha_s"]) / e["alpha_s"] for e in epochs
-            if e.get("Z") is not None and e.get("alpha_s", 0) > 0 and e.get("reused", 0) < e["selected"]]
+    errs = [
+        abs(float(e["Z"]) - e["alpha_s"]) / e["alpha_s"]
+        for e in epochs
+        if e.get("Z") is not None and e.get("alpha_s", 0) > 0 and e.get("reused", 0) < e["selected"]
+    ]
     return statistics.median(errs) if errs else None

@@ -81,5 +81,7 @@ def get_run(key: str) -> RunState:
     try:
         return RUNS[key]
     except KeyError:
-        raise KeyError(f"no running session {key!r} in {__name__} (pid {os.getpid()}, registry "
-                       f"{id(RUNS):#x} holds {sorted(RUNS)})") from None
+        raise KeyError(
+            f"no running session {key!r} in {__name__} (pid {os.getpid()}, registry "
+            f"{id(RUNS):#x} holds {sorted(RUNS)})"
+        ) from None

@@ -49,6 +49,7 @@ logger = logging.getLogger(__name__)
 
 STRATEGIES = CONTROLLED  # what the Controller runs (strategies.py)
 
+
 class ControllerOrderError(EdgereconError):
     """plan/assign/observe/profile called out of the order the module docstring gives."""
 
@@ -427,9 +428,16 @@ class Controller:
         X = self.policy.next_window(alpha, self.config.dd_tasks_per_s, remaining)
         lw = None
         if arrivals is not None:
-            lw = live_window(arrivals.backlog, arrivals.rate or 0.0, self.config.dd_tasks_per_s,
-                             arrivals.backlog_limit, prev_alpha_s=alpha, beta_min_s=self.config.beta_min_s,
-                             initial=self.config.window_max, remaining=remaining)
+            lw = live_window(
+                arrivals.backlog,
+                arrivals.rate or 0.0,
+                self.config.dd_tasks_per_s,
+                arrivals.backlog_limit,
+                prev_alpha_s=alpha,
+                beta_min_s=self.config.beta_min_s,
+                initial=self.config.window_max,
+                remaining=remaining,
+            )
             if isinstance(self.policy, ArbitraryWindow) and arrivals.rate is not None:
                 X = lw.size  # X^{t+1} = min(alpha^t b, B + alpha^t lambda) (Sec. 4.1 + arrivals)
         if self.window_cap is not None:
@@ -470,8 +478,16 @@ class Controller:
         self.queue.push(epoch, X, dec.expected_quality)
         return plan
 
-    def _trade(self, epoch: int, X: int, Q: float, floor: float | None, sr: SolveResult, info: SolveInfo,
-               lw: LiveWindow) -> tuple[SolveResult, SolveInfo, dict[str, Any]]:
+    def _trade(
+        self,
+        epoch: int,
+        X: int,
+        Q: float,
+        floor: float | None,
+        sr: SolveResult,
+        info: SolveInfo,
+        lw: LiveWindow,
+    ) -> tuple[SolveResult, SolveInfo, dict[str, Any]]:
         """Live: when the tasks waiting for the box (B + alpha lambda) exceed the backlog limit, solve P3
         again with V x 2, 4, 8, 16 (the time term V Z of P3 weighs more against Q (A(d)F(r) - A) X) until
         the planned epoch Z fits `lw.max_alpha_s`. A's budget: the quality floor stays the horizon's owed
@@ -485,8 +501,9 @@ class Controller:
         before = {"Z": dec.Z, "r": dec.r, "d": dec.d, "expected_quality": dec.expected_quality}
         best, best_info, k_used = sr, info, 1.0
         for k in (2.0, 4.0, 8.0, 16.0):
-            cand, cinfo = self._solve_p3(X, Q, start=self.plans.get(epoch - 1), floor=budget,
-                                         V=self.config.V * k)
+            cand, cinfo = self._solve_p3(
+                X, Q, start=self.plans.get(epoch - 1), floor=budget, V=self.config.V * k
+            )
             cd = cand.decision
             if cd is None or cd.expected_quality is None or cd.expected_quality < budget - 1e-6:
                 continue
@@ -500,11 +517,22 @@ class Controller:
             logger.warning(
                 "epoch %d: the box falls behind the cameras (%.1f tasks would wait, limit %.0f): quality "
                 "traded for time within A's budget (>= %.3f): V x %g, r %.2f -> %.2f, d %.4f -> %.4f, "
-                "Z %.2f -> %.2f s (keeps the backlog: <= %.2f s), expected quality %.3f -> %.3f", epoch,
-                lw.waiting, float(lw.backlog_limit), budget, k_used, dec.r,
-                best.decision.r, dec.d or 0.0,
-                best.decision.d or 0.0, dec.Z, best.decision.Z, lw.max_alpha_s, dec.expected_quality or 0.0,
-                best.decision.expected_quality or 0.0)
+                "Z %.2f -> %.2f s (keeps the backlog: <= %.2f s), expected quality %.3f -> %.3f",
+                epoch,
+                lw.waiting,
+                float(lw.backlog_limit),
+                budget,
+                k_used,
+                dec.r,
+                best.decision.r,
+                dec.d or 0.0,
+                best.decision.d or 0.0,
+                dec.Z,
+                best.decision.Z,
+                lw.max_alpha_s,
+                dec.expected_quality or 0.0,
+                best.decision.expected_quality or 0.0,
+            )
         return best, best_info, live
 
     def _owed(self, epoch: int) -> tuple[float | None, float | None, str]:

@@ -43,13 +43,23 @@ class FixedSchedule:
         # `arrivals` (live capture) does not change a fixed schedule: its window waits for X tasks.
         X = sum(s.x_max for s in self.servers)
         x, Z = assign_at(tuple(self.servers), X, self.r)
-        p = {"epoch": epoch, "d": 0.0, "r": self.r, "window_size": X, "expected_selected": X,
-             "expected_quality": float(quality_vs_ratio(self.r, self.f)), "x": x, "Z": Z, "Q": 0.0}
+        p = {
+            "epoch": epoch,
+            "d": 0.0,
+            "r": self.r,
+            "window_size": X,
+            "expected_selected": X,
+            "expected_quality": float(quality_vs_ratio(self.r, self.f)),
+            "x": x,
+            "Z": Z,
+            "Q": 0.0,
+        }
         self.plans[epoch] = p
         return p
 
-    def assign(self, epoch: int, n_selected: int, servers: list[str] | None = None,
-               window_size: int | None = None) -> dict[str, Any]:
+    def assign(
+        self, epoch: int, n_selected: int, servers: list[str] | None = None, window_size: int | None = None
+    ) -> dict[str, Any]:
         live = [s for s in self.servers if servers is None or s.name in servers]
         if not live:
             raise ValueError(f"{servers=} names none of {[s.name for s in self.servers]}")
@@ -60,7 +70,11 @@ class FixedSchedule:
         q = obs.quality if obs.quality is not None else self.plans[epoch]["expected_quality"]
         self._sum_aX += q * obs.window_size
         self._sum_X += obs.window_size
-        rec = {"epoch": epoch, "long_term_quality": self._sum_aX / max(1, self._sum_X), "idle_s": 0.0,
-               "Q_after": 0.0}
+        rec = {
+            "epoch": epoch,
+            "long_term_quality": self._sum_aX / max(1, self._sum_X),
+            "idle_s": 0.0,
+            "Q_after": 0.0,
+        }
         self.records.append(rec)
         return rec

@@ -43,8 +43,9 @@ def _model() -> GEKKO:
     return m
 
 
-def _server_terms(m: GEKKO, p: P3Problem | P4Problem, r: Any,
-                  x0: dict[str, int] | None) -> tuple[list[Any], Any]:
+def _server_terms(
+    m: GEKKO, p: P3Problem | P4Problem, r: Any, x0: dict[str, int] | None
+) -> tuple[list[Any], Any]:
     """GEKKO variables x_k (one per server) and Z >= C_k(x_k, r); ``r`` a number or a GEKKO variable."""
     xs, Z = [], m.Var(value=1.0, lb=0.0)
     for s in p.servers:

@@ -116,8 +116,10 @@ class Arrivals:
 
     def __post_init__(self) -> None:
         if self.backlog < 0 or self.backlog_limit < 1 or (self.rate is not None and self.rate < 0):
-            raise ValueError(f"{self.rate=}, {self.backlog=}, {self.backlog_limit=}: expected rate >= 0, "
-                             "backlog >= 0, limit >= 1")
+            raise ValueError(
+                f"{self.rate=}, {self.backlog=}, {self.backlog_limit=}: expected rate >= 0, "
+                "backlog >= 0, limit >= 1"
+            )
 
 
 def live_window(
@@ -182,8 +184,9 @@ def pipeline_step(alpha_prev_s: float, beta_s: float) -> tuple[float, float, flo
     return dur, dur - alpha_prev_s, dur - beta_s
 
 
-def policy_for(strategy: str, window_max: int, beta_min_s: float,
-               seq_window: int) -> ArbitraryWindow | FixedWindow:
+def policy_for(
+    strategy: str, window_max: int, beta_min_s: float, seq_window: int
+) -> ArbitraryWindow | FixedWindow:
     """The window policy a controller strategy uses."""
     if strategy == "arbitrary":
         return ArbitraryWindow(beta_min_s=beta_min_s, initial=window_max)

@@ -83,8 +83,14 @@ def write_json_atomic(
     return write_text_atomic(path, text, durable=durable, private=private)
 
 
-def write_image_atomic(path: str | Path, image: Any, params: list[int] | None = None, *, durable: bool = True,
-                       private: bool = True) -> Path:
+def write_image_atomic(
+    path: str | Path,
+    image: Any,
+    params: list[int] | None = None,
+    *,
+    durable: bool = True,
+    private: bool = True,
+) -> Path:
     """`image` encoded by OpenCV in the format of `path`'s suffix (`params` as for `cv2.imencode`), written
     atomically. Raises ValueError when OpenCV cannot encode it."""
     import cv2
@@ -97,6 +103,7 @@ def write_image_atomic(path: str | Path, image: Any, params: list[int] | None = 
     else:
         error = None
     if not ok:
-        raise ValueError(f"image of shape {getattr(image, 'shape', None)} cannot be encoded as "
-                         f"{path.suffix!r}") from error
+        raise ValueError(
+            f"image of shape {getattr(image, 'shape', None)} cannot be encoded as {path.suffix!r}"
+        ) from error
     return write_bytes_atomic(path, buf.tobytes(), durable=durable, private=private)

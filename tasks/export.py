@@ -88,8 +88,9 @@ def session_of(out_dir: str | Path, session: str | Path | None = None) -> Any:
         report = _read_json(Path(out_dir) / "report.json") or {}
         path = report.get("session_path")
     if not path:
-        raise SessionError(f"{out_dir} has no report.json naming its session: pass the session's path",
-                           file=str(out_dir))
+        raise SessionError(
+            f"{out_dir} has no report.json naming its session: pass the session's path", file=str(out_dir)
+        )
     return CaptureSession.open(path)
 
 
@@ -106,8 +107,9 @@ def export_ply(cloud: Path, ts: int, r: float, dest: Path, *, overwrite: bool = 
     return ExportedTask(ts, r, cloud, target, _ply_vertices(target), kept)
 
 
-def colmap_model(cameras: list[Any], names: list[str], points: np.ndarray,
-                 colors: np.ndarray | None) -> Any:  # -> pycolmap.Reconstruction
+def colmap_model(
+    cameras: list[Any], names: list[str], points: np.ndarray, colors: np.ndarray | None
+) -> Any:  # -> pycolmap.Reconstruction
     """A pycolmap reconstruction of the rig (cameras with their calibrated intrinsics and known poses,
     ``names`` the image names) holding ``points`` (N,3, world) with ``colors`` (N,3 uint8) as 3D points
     with error 0 and no track."""
@@ -125,8 +127,9 @@ def colmap_model(cameras: list[Any], names: list[str], points: np.ndarray,
     return rec
 
 
-def export_colmap(session: Any, cloud: Path, ts: int, r: float, dest: Path, *, images: bool = True,
-                  overwrite: bool = False) -> ExportedTask:
+def export_colmap(
+    session: Any, cloud: Path, ts: int, r: float, dest: Path, *, images: bool = True, overwrite: bool = False
+) -> ExportedTask:
     """``dest/colmap/<ts>/sparse/0`` (cameras.txt, images.txt, points3D.txt) and, with ``images``, the
     frames of ``ts`` in ``dest/colmap/<ts>/images``. Returns what was written."""
     from edgerecon.tasks.recording import read_cloud
@@ -135,7 +138,8 @@ def export_colmap(session: Any, cloud: Path, ts: int, r: float, dest: Path, *, i
     model = root / "sparse" / "0"
     names = [f"{cam.id}.png" for cam in session.cameras]
     done = all((model / f).exists() for f in MODEL_FILES) and (
-        not images or all((root / "images" / n).exists() for n in names))
+        not images or all((root / "images" / n).exists() for n in names)
+    )
     if done and not overwrite:
         return ExportedTask(ts, r, cloud, root, _model_points(model), True)
     pts, cols = read_cloud(cloud)
@@ -157,9 +161,16 @@ def export_colmap(session: Any, cloud: Path, ts: int, r: float, dest: Path, *, i
     return ExportedTask(ts, r, cloud, root, len(pts), False)
 
 
-def export(out_dir: str | Path, fmt: str, *, timestamps: list[int] | None = None,
-           dest: str | Path | None = None, session: str | Path | None = None, images: bool = True,
-           overwrite: bool = False) -> list[ExportedTask]:
+def export(
+    out_dir: str | Path,
+    fmt: str,
+    *,
+    timestamps: list[int] | None = None,
+    dest: str | Path | None = None,
+    session: str | Path | None = None,
+    images: bool = True,
+    overwrite: bool = False,
+) -> list[ExportedTask]:
     """Export the reconstructed timestamps of OUT (all, or ``timestamps``) as ``fmt`` ("ply" or
     "colmap") into ``dest`` (default ``OUT/export``). A requested timestamp that the run did not
     reconstruct is an error naming those it did."""
@@ -174,8 +185,11 @@ def export(out_dir: str | Path, fmt: str, *, timestamps: list[int] | None = None
     else:
         missing = [t for t in timestamps if t not in clouds]
         if missing:
-            raise SessionError(f"timestamps {missing} were not reconstructed in {out} (reconstructed: "
-                               f"{_span(sorted(clouds))})", file=str(out))
+            raise SessionError(
+                f"timestamps {missing} were not reconstructed in {out} (reconstructed: "
+                f"{_span(sorted(clouds))})",
+                file=str(out),
+            )
         chosen = list(dict.fromkeys(timestamps))
     target = Path(dest) if dest is not None else out / "export"
     sess = session_of(out, session) if fmt == "colmap" and chosen else None

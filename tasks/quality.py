@@ -261,26 +261,49 @@ class ReferenceInfo:
         return f"{name} (config {self.config_key}, backend {self.backend}, r = {self.ratio:g})"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"format": REFERENCE_FORMAT, "kind": self.kind, "config_key": self.config_key,
-                "preset": self.preset, "backend": self.backend, "ratio": self.ratio,
-                "session": {"name": self.session, "digest": self.session_digest,
-                            **({} if self.fingerprint is None else
-                               {k: v for k, v in self.fingerprint.items() if k not in ("name", "digest")})},
-                "timestamps": list(self.timestamps), "failed": {str(k): v for k, v in self.failed.items()},
-                "edgerecon_version": self.version, "created": self.created, "config": self.config}
+        return {
+            "format": REFERENCE_FORMAT,
+            "kind": self.kind,
+            "config_key": self.config_key,
+            "preset": self.preset,
+            "backend": self.backend,
+            "ratio": self.ratio,
+            "session": {
+                "name": self.session,
+                "digest": self.session_digest,
+                **(
+                    {}
+                    if self.fingerprint is None
+                    else {k: v for k, v in self.fingerprint.items() if k not in ("name", "digest")}
+                ),
+            },
+            "timestamps": list(self.timestamps),
+            "failed": {str(k): v for k, v in self.failed.items()},
+            "edgerecon_version": self.version,
+            "created": self.created,
+            "config": self.config,
+        }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], path: Path) -> ReferenceInfo:
         sess = data.get("session") or {}
         fp = {k: v for k, v in sess.items() if k not in ("name", "digest")} or None
-        return cls(path=Path(path), kind=str(data.get("kind", "golden")), config_key=data.get("config_key"),
-                   preset=data.get("preset"), backend=data.get("backend"),
-                   ratio=float(data.get("ratio", 1.0)),
-                   session=sess.get("name"), session_digest=sess.get("digest"),
-                   timestamps=tuple(int(t) for t in data.get("timestamps", ())),
-                   failed={int(k): str(v) for k, v in (data.get("failed") or {}).items()},
-                   version=data.get("edgerecon_version"), created=data.get("created"),
-                   config=data.get("config"), fingerprint=fp)
+        return cls(
+            path=Path(path),
+            kind=str(data.get("kind", "golden")),
+            config_key=data.get("config_key"),
+            preset=data.get("preset"),
+            backend=data.get("backend"),
+            ratio=float(data.get("ratio", 1.0)),
+            session=sess.get("name"),
+            session_digest=sess.get("digest"),
+            timestamps=tuple(int(t) for t in data.get("timestamps", ())),
+            failed={int(k): str(v) for k, v in (data.get("failed") or {}).items()},
+            version=data.get("edgerecon_version"),
+            created=data.get("created"),
+            config=data.get("config"),
+            fingerprint=fp,
+        )
 
 
 @dataclass(frozen=True)
@@ -386,22 +409,37 @@ def make_gold(
     work = Path(work_dir) if work_dir is not None else gold / GOLD_WORK
     gold.mkdir(parents=True, exist_ok=True)
     fp = session_fingerprint(session)
-    info = ReferenceInfo(path=gold, config_key=config.key(), preset=name, backend=resolved, ratio=ratio,
-                         session=session.name, session_digest=fp["digest"], version=_version(),
-                         created=datetime.now(UTC).isoformat(timespec="seconds"),
-                         config=dataclasses.asdict(config), fingerprint=fp)
+    info = ReferenceInfo(
+        path=gold,
+        config_key=config.key(),
+        preset=name,
+        backend=resolved,
+        ratio=ratio,
+        session=session.name,
+        session_digest=fp["digest"],
+        version=_version(),
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
+        config=dataclasses.asdict(config),
+        fingerprint=fp,
+    )
     old = read_reference_info(gold)
     clouds = sorted(gold.glob("[0-9]*.ply"))
     same = old is not None and (old.config_key, old.backend, old.ratio, old.session_digest) == (
-        info.config_key, info.backend, info.ratio, info.session_digest)
+        info.config_key,
+        info.backend,
+        info.ratio,
+        info.session_digest,
+    )
     if (clouds or old is not None) and not same:
         if not overwrite:
             had = "clouds without a reference.json" if old is None else old.describe()
             raise ReferenceMismatch(
                 f"gold folder {gold} holds {had} for session {old.session if old else '?'}, not "
                 f"{info.describe()} for session {session.name!r}; pass overwrite=True (--overwrite) to "
-                "replace them, or another folder", file=gold, rebuild=rebuild_command(session, name, gold)
-                + " --overwrite")
+                "replace them, or another folder",
+                file=gold,
+                rebuild=rebuild_command(session, name, gold) + " --overwrite",
+            )
         for c in clouds:
             c.unlink()
         (gold / REFERENCE_JSON).unlink(missing_ok=True)
@@ -415,8 +453,9 @@ def make_gold(
         if dst.is_file() and ts in done and not overwrite:
             status, reason = "kept", None
         else:
-            rec = reconstruct_task_safe(session, ts, ratio, work, backend=resolved, config=config,
-                                        overwrite=overwrite)
+            rec = reconstruct_task_safe(
+                session, ts, ratio, work, backend=resolved, config=config, overwrite=overwrite
+            )
             if rec.status == "ok":
                 with atomic_path(dst) as tmp:
                     shutil.copyfile(str(rec.cloud), tmp)
@@ -473,8 +512,12 @@ def check_reference(
     if ref is not None and ref.kind == "rendered" and _same_dir(ref.path, gold):
         if not gold.is_dir():
             raise SessionError(f"rendered reference folder {gold} does not exist", file=session.manifest_path)
-        return ReferenceInfo(path=gold, kind="rendered", session=session.name,
-                             timestamps=tuple(t for t in session.timestamps if gold_path(gold, t).is_file()))
+        return ReferenceInfo(
+            path=gold,
+            kind="rendered",
+            session=session.name,
+            timestamps=tuple(t for t in session.timestamps if gold_path(gold, t).is_file()),
+        )
     if not gold.is_dir():
         raise SessionError(f"reference folder {gold} does not exist: build it with `{rebuild}`", file=gold)
     info = read_reference_info(gold)
@@ -482,27 +525,39 @@ def check_reference(
         raise ReferenceMismatch(
             f"reference {gold} has no {REFERENCE_JSON}: it was made by an older edgerecon or by hand, so the "
             f"configuration of its clouds is unknown and they may not match this run's {want_words}",
-            file=gold, rebuild=rebuild)
+            file=gold,
+            rebuild=rebuild,
+        )
     if info.kind == "rendered":
         return info
     if info.config_key != config_key:
         raise ReferenceMismatch(
             f"reference {gold} was reconstructed with {info.describe()} but this run reconstructs with "
             f"{want_words}: a task would not score F = 1 against its own reference at r = 1",
-            file=gold, rebuild=rebuild)
+            file=gold,
+            rebuild=rebuild,
+        )
     if backend not in (None, "auto") and info.backend not in (None, backend):
         raise ReferenceMismatch(
             f"reference {gold} was reconstructed on backend {info.backend} but this run uses {backend}",
-            file=gold, rebuild=rebuild.replace(" --out", f" --backend {backend} --out"))
+            file=gold,
+            rebuild=rebuild.replace(" --out", f" --backend {backend} --out"),
+        )
     if abs(info.ratio - float(ratio)) > 1e-9:
-        raise ReferenceMismatch(f"reference {gold} holds clouds at r = {info.ratio:g}, not r = {ratio:g}",
-                                file=gold, rebuild=rebuild)
+        raise ReferenceMismatch(
+            f"reference {gold} holds clouds at r = {info.ratio:g}, not r = {ratio:g}",
+            file=gold,
+            rebuild=rebuild,
+        )
     digest = session_fingerprint(session)["digest"]
     if info.session != session.name or info.session_digest != digest:
         raise ReferenceMismatch(
             f"reference {gold} was made for session {info.session!r} (fingerprint {info.session_digest}) but "
             f"this run reconstructs session {session.name!r} (fingerprint {digest}: other frames, sizes, "
-            "calibration or timestamps)", file=gold, rebuild=rebuild)
+            "calibration or timestamps)",
+            file=gold,
+            rebuild=rebuild,
+        )
     if timestamps is not None:
         have = set(info.timestamps)
         missing = [int(t) for t in timestamps if int(t) not in have or not gold_path(gold, t).is_file()]
@@ -510,7 +565,9 @@ def check_reference(
             shown = ",".join(map(str, missing[:20])) + (",..." if len(missing) > 20 else "")
             raise ReferenceMismatch(
                 f"reference {gold} has no cloud for {len(missing)} of the run's timestamps ({shown})",
-                file=gold, rebuild=f"{rebuild} --timestamps {','.join(map(str, missing))}")
+                file=gold,
+                rebuild=f"{rebuild} --timestamps {','.join(map(str, missing))}",
+            )
     return info
 
 
@@ -554,8 +611,9 @@ def find_reference(
     if ref is not None:
         if _has_clouds(Path(ref.path)):
             return Path(ref.path)
-        logger.warning("session %s names reference %s, which holds no clouds; looking elsewhere",
-                       session.name, ref.path)
+        logger.warning(
+            "session %s names reference %s, which holds no clouds; looking elsewhere", session.name, ref.path
+        )
     candidates = []
     if out_dir is not None:
         candidates.append(Path(out_dir).resolve().parent / "gold")

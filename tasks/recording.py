@@ -163,17 +163,24 @@ class RecordingBuilder:
     ``newer_than_ns`` ignores a report.json last written before then (an earlier run's, in an OUT that
     a new run is about to resume)."""
 
-    def __init__(self, out_dir: str | Path, options: RecordingOptions | None = None, *,
-                 grpc_url: str | None = None, session: str | Path | None = None,
-                 newer_than_ns: int | None = None) -> None:
+    def __init__(
+        self,
+        out_dir: str | Path,
+        options: RecordingOptions | None = None,
+        *,
+        grpc_url: str | None = None,
+        session: str | Path | None = None,
+        newer_than_ns: int | None = None,
+    ) -> None:
         import rerun as rr
 
         self.out = Path(out_dir)
         self.options = options or RecordingOptions()
         self.target = recording_path(self.out)
         self.target.parent.mkdir(parents=True, exist_ok=True)
-        fd, journal = tempfile.mkstemp(prefix=f".{RECORDING_NAME}.", suffix=".journal",
-                                       dir=self.target.parent)
+        fd, journal = tempfile.mkstemp(
+            prefix=f".{RECORDING_NAME}.", suffix=".journal", dir=self.target.parent
+        )
         os.close(fd)
         self.journal = Path(journal)
         self.summary = RecordingSummary(path=self.target)
@@ -184,8 +191,9 @@ class RecordingBuilder:
         self._closed = False
         self._newer_than_ns = newer_than_ns
         self.rr = rr
-        self.rec = rr.RecordingStream("edgerecon", recording_id=f"edgerecon:{self.out.resolve()}",
-                                      send_properties=False)
+        self.rec = rr.RecordingStream(
+            "edgerecon", recording_id=f"edgerecon:{self.out.resolve()}", send_properties=False
+        )
         self.rec.set_log_time_enabled(False)  # the timeline is the capture's, not the wall clock
         self.rec.set_log_tick_enabled(False)
         sinks: list[Any] = [rr.FileSink(str(self.journal))]
@@ -228,9 +236,14 @@ class RecordingBuilder:
         if not final:
             self.rec.flush()
         write_bytes_atomic(self.target, self.journal.read_bytes())
-        meta = {"complete": self.summary.complete, "options": asdict(self.options),
-                "clouds": len(self.summary.clouds), "stale": len(self.summary.stale),
-                "cameras": len(self.summary.cameras), "epochs": len(self.summary.epochs)}
+        meta = {
+            "complete": self.summary.complete,
+            "options": asdict(self.options),
+            "clouds": len(self.summary.clouds),
+            "stale": len(self.summary.stale),
+            "cameras": len(self.summary.cameras),
+            "epochs": len(self.summary.epochs),
+        }
         rep = self.out / "report.json"
         if rep.exists():
             meta["report_mtime_ns"] = rep.stat().st_mtime_ns
@@ -268,11 +281,22 @@ class RecordingBuilder:
             r = min(1.0, self.options.frame_width / cam.width)
             small = cam if r == 1.0 else cam.scaled(r)
             base = f"world/cameras/{cam.id}"
-            self.rec.log(base, rr.Transform3D(translation=cam.t, mat3x3=cam.R,
-                                              relation=rr.TransformRelation.ChildFromParent), static=True)
-            self.rec.log(f"{base}/image", rr.Pinhole(image_from_camera=small.K,
-                                                     resolution=[small.width, small.height],
-                                                     image_plane_distance=0.5), static=True)
+            self.rec.log(
+                base,
+                rr.Transform3D(
+                    translation=cam.t, mat3x3=cam.R, relation=rr.TransformRelation.ChildFromParent
+                ),
+                static=True,
+            )
+            self.rec.log(
+                f"{base}/image",
+                rr.Pinhole(
+                    image_from_camera=small.K,
+                    resolution=[small.width, small.height],
+                    image_plane_distance=0.5,
+                ),
+                static=True,
+            )
             self.summary.cameras.append(cam.id)
         self.rec.send_blueprint(layout(self.summary.cameras))
         return True
@@ -285,12 +309,15 @@ class RecordingBuilder:
         self._at(ts)
         for cam in self._sess.cameras:
             r = min(1.0, self.options.frame_width / cam.width)
-            ok, jpg = cv2.imencode(".jpg", self._sess.frame(cam.id, ts, r),
-                                   [cv2.IMWRITE_JPEG_QUALITY, self.options.jpeg_quality])
+            ok, jpg = cv2.imencode(
+                ".jpg", self._sess.frame(cam.id, ts, r), [cv2.IMWRITE_JPEG_QUALITY, self.options.jpeg_quality]
+            )
             if not ok:
                 raise ValueError(f"JPEG encoding failed for camera {cam.id} at timestamp {ts}")
-            self.rec.log(f"world/cameras/{cam.id}/image",
-                         self.rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+            self.rec.log(
+                f"world/cameras/{cam.id}/image",
+                self.rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"),
+            )
         self.summary.frames.add(ts)
 
     # -- clouds -----------------------------------------------------------------------------------
@@ -336,13 +363,21 @@ class RecordingBuilder:
             self._log_frames(ts)
             self._at(ts, task.get("epoch"))
             # clear_unset: the stale label a skipped timestamp put on the cloud goes with the new one
-            self.rec.log(CLOUD, self.rr.Points3D.from_fields(clear_unset=True, positions=shown,
-                                                             colors=shown_cols, radii=[-1.5]))
+            self.rec.log(
+                CLOUD,
+                self.rr.Points3D.from_fields(
+                    clear_unset=True, positions=shown, colors=shown_cols, radii=[-1.5]
+                ),
+            )
             age = _latency(task)
-            self.rec.log(TASK_LOG, self.rr.TextLog(
-                f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {len(shown)} shown)"
-                + ("" if age is None else f", published {age:.1f} s after its last frame arrived"),
-                level="INFO"))
+            self.rec.log(
+                TASK_LOG,
+                self.rr.TextLog(
+                    f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {len(shown)} shown)"
+                    + ("" if age is None else f", published {age:.1f} s after its last frame arrived"),
+                    level="INFO",
+                ),
+            )
             if age is not None:  # live capture: how old this model was when the responder could see it
                 self.rec.log(LATENCY, self.rr.Scalars([age]))
             self.summary.clouds[ts] = {"r": r, "points": len(pts), "shown": len(shown), "path": str(path)}
@@ -389,9 +424,13 @@ class RecordingBuilder:
     def _log_series(self, e: dict[str, Any], report: dict[str, Any]) -> bool:
         epoch = int(e["epoch"])
         values: dict[str, Any] = {
-            "controller/d": e.get("d"), "controller/r": e.get("r"), "controller/Q": e.get("Q"),
-            "quality/observed": e.get("observed_quality"), "quality/predicted": e.get("predicted_quality"),
-            "quality/long_term": e.get("observed_long_term_quality"), "quality/A": report.get("A"),
+            "controller/d": e.get("d"),
+            "controller/r": e.get("r"),
+            "controller/Q": e.get("Q"),
+            "quality/observed": e.get("observed_quality"),
+            "quality/predicted": e.get("predicted_quality"),
+            "quality/long_term": e.get("observed_long_term_quality"),
+            "quality/A": report.get("A"),
         }
         for name, x in (e.get("x") or {}).items():
             values[f"controller/x/{name}"] = x
@@ -423,21 +462,30 @@ def layout(camera_ids: list[str]) -> Any:
 
     scene: list[Any] = [rrb.Spatial3DView(origin="world", name="scene")]
     if camera_ids:
-        scene.append(rrb.Horizontal(*[rrb.Spatial2DView(origin=f"world/cameras/{c}/image", name=c)
-                                      for c in camera_ids]))
-    return rrb.Blueprint(rrb.Horizontal(
-        rrb.Vertical(*scene, row_shares=[3, 1] if camera_ids else None),
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin="quality", name="quality vs A"),
-            rrb.Tabs(rrb.TimeSeriesView(origin="controller/x", name="x per server"),
-                     rrb.TimeSeriesView(contents="controller/r", name="r"),
-                     rrb.TimeSeriesView(contents="controller/d", name="d"),
-                     rrb.TimeSeriesView(contents="controller/Q", name="Q"),
-                     rrb.TimeSeriesView(origin="servers", name="server times (s)"),
-                     rrb.TimeSeriesView(origin="live", name="model age (s)")),
-            rrb.TextLogView(origin="log", name="tasks"),
+        scene.append(
+            rrb.Horizontal(
+                *[rrb.Spatial2DView(origin=f"world/cameras/{c}/image", name=c) for c in camera_ids]
+            )
+        )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*scene, row_shares=[3, 1] if camera_ids else None),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="quality", name="quality vs A"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="controller/x", name="x per server"),
+                    rrb.TimeSeriesView(contents="controller/r", name="r"),
+                    rrb.TimeSeriesView(contents="controller/d", name="d"),
+                    rrb.TimeSeriesView(contents="controller/Q", name="Q"),
+                    rrb.TimeSeriesView(origin="servers", name="server times (s)"),
+                    rrb.TimeSeriesView(origin="live", name="model age (s)"),
+                ),
+                rrb.TextLogView(origin="log", name="tasks"),
+            ),
+            column_shares=[2, 1],
         ),
-        column_shares=[2, 1]), collapse_panels=True)
+        collapse_panels=True,
+    )
 
 
 def _view_coordinates(rr: Any, cameras: list[Any]) -> Any:
@@ -446,14 +494,24 @@ def _view_coordinates(rr: Any, cameras: list[Any]) -> Any:
     up = -np.mean([np.asarray(c.R)[1] for c in cameras], axis=0)
     axis = int(np.argmax(np.abs(up)))
     positive = up[axis] > 0
-    table = {(0, True): "RIGHT_HAND_X_UP", (0, False): "RIGHT_HAND_X_DOWN",
-             (1, True): "RIGHT_HAND_Y_UP", (1, False): "RIGHT_HAND_Y_DOWN",
-             (2, True): "RIGHT_HAND_Z_UP", (2, False): "RIGHT_HAND_Z_DOWN"}
+    table = {
+        (0, True): "RIGHT_HAND_X_UP",
+        (0, False): "RIGHT_HAND_X_DOWN",
+        (1, True): "RIGHT_HAND_Y_UP",
+        (1, False): "RIGHT_HAND_Y_DOWN",
+        (2, True): "RIGHT_HAND_Z_UP",
+        (2, False): "RIGHT_HAND_Z_DOWN",
+    }
     return getattr(rr.ViewCoordinates, table[(axis, positive)])
 
 
-def build_recording(out_dir: str | Path, options: RecordingOptions | None = None, *,
-                    overwrite: bool = False, session: str | Path | None = None) -> Path:
+def build_recording(
+    out_dir: str | Path,
+    options: RecordingOptions | None = None,
+    *,
+    overwrite: bool = False,
+    session: str | Path | None = None,
+) -> Path:
     """``OUT/viewer/session.rrd`` for OUT as it is now (finished or running). A recording already built
     from the same complete report with the same options is kept unless ``overwrite``. Returns its path."""
     out = Path(out_dir)
@@ -461,9 +519,14 @@ def build_recording(out_dir: str | Path, options: RecordingOptions | None = None
     target = recording_path(out)
     meta = _read_json(target.with_suffix(".json")) if target.exists() else None
     rep = out / "report.json"
-    if (not overwrite and meta and meta.get("complete") and rep.exists()
-            and meta.get("report_mtime_ns") == rep.stat().st_mtime_ns
-            and meta.get("options") == asdict(options)):
+    if (
+        not overwrite
+        and meta
+        and meta.get("complete")
+        and rep.exists()
+        and meta.get("report_mtime_ns") == rep.stat().st_mtime_ns
+        and meta.get("options") == asdict(options)
+    ):
         return target
     if not out.is_dir():
         raise FileNotFoundError(f"no output folder {out}")
@@ -475,10 +538,17 @@ def build_recording(out_dir: str | Path, options: RecordingOptions | None = None
     return target
 
 
-def follow(out_dir: str | Path, options: RecordingOptions | None = None, *, grpc_url: str | None = None,
-           poll_s: float = 2.0, stop: threading.Event | None = None, session: str | Path | None = None,
-           newer_than_ns: int | None = None,
-           on_poll: Callable[[RecordingSummary], None] | None = None) -> RecordingSummary:
+def follow(
+    out_dir: str | Path,
+    options: RecordingOptions | None = None,
+    *,
+    grpc_url: str | None = None,
+    poll_s: float = 2.0,
+    stop: threading.Event | None = None,
+    session: str | Path | None = None,
+    newer_than_ns: int | None = None,
+    on_poll: Callable[[RecordingSummary], None] | None = None,
+) -> RecordingSummary:
     """Poll OUT every ``poll_s`` seconds and log what is new, until the report says complete (or
     ``stop`` is set); ``grpc_url`` streams to a running viewer too; ``newer_than_ns``: see
     ``RecordingBuilder``. Writes ``session.rrd`` after every poll that logged something and at the end.
@@ -486,8 +556,9 @@ def follow(out_dir: str | Path, options: RecordingOptions | None = None, *, grpc
     if poll_s <= 0:
         raise ValueError(f"{poll_s=} but expected a positive interval")
     stop = stop or threading.Event()
-    builder = RecordingBuilder(out_dir, options, grpc_url=grpc_url, session=session,
-                               newer_than_ns=newer_than_ns)
+    builder = RecordingBuilder(
+        out_dir, options, grpc_url=grpc_url, session=session, newer_than_ns=newer_than_ns
+    )
     try:
         while True:
             builder.poll()
@@ -497,8 +568,13 @@ def follow(out_dir: str | Path, options: RecordingOptions | None = None, *, grpc
                 break
     finally:
         builder.close()
-    logger.info("recording of %s: %d clouds, %d stale, %d cameras, %d epochs%s", out_dir,
-                len(builder.summary.clouds), len(builder.summary.stale), len(builder.summary.cameras),
-                len(builder.summary.epochs), "" if builder.summary.complete else " (session not complete)")
+    logger.info(
+        "recording of %s: %d clouds, %d stale, %d cameras, %d epochs%s",
+        out_dir,
+        len(builder.summary.clouds),
+        len(builder.summary.stale),
+        len(builder.summary.cameras),
+        len(builder.summary.epochs),
+        "" if builder.summary.complete else " (session not complete)",
+    )
     return builder.summary
-

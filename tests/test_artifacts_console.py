@@ -82,13 +82,38 @@ def test_epoch_tables_round_as_people_read_them(harness):
     from edgerecon.flows.artifacts import epoch_artifacts
     from prefect import flow
 
-    row = {"epoch": 1, "d": 0.019612345678, "r": 0.53333333, "x": {"server-1": 1}, "window": 5,
-           "selected": 1, "skipped": 4, "predicted_quality": 0.8500000001,
-           "observed_quality": 0.8302365769322859,
-           "Q": 0.123456789, "Z": 1.23456789, "server_times_s": {"server-1": 1.23456}, "alpha_s": 2.0456,
-           "dd_next_s": 0.04999, "idle_s": 0.3333, "reused": 0, "failed": 0}
-    tasks = [{"timestamp": 3, "r": 0.53333333, "status": "ok", "server": "server-1", "start": 100.0,
-              "end": 101.23456, "compute_s": 1.23456, "emulated_delay_s": 0.0, "points": 22049}]
+    row = {
+        "epoch": 1,
+        "d": 0.019612345678,
+        "r": 0.53333333,
+        "x": {"server-1": 1},
+        "window": 5,
+        "selected": 1,
+        "skipped": 4,
+        "predicted_quality": 0.8500000001,
+        "observed_quality": 0.8302365769322859,
+        "Q": 0.123456789,
+        "Z": 1.23456789,
+        "server_times_s": {"server-1": 1.23456},
+        "alpha_s": 2.0456,
+        "dd_next_s": 0.04999,
+        "idle_s": 0.3333,
+        "reused": 0,
+        "failed": 0,
+    }
+    tasks = [
+        {
+            "timestamp": 3,
+            "r": 0.53333333,
+            "status": "ok",
+            "server": "server-1",
+            "start": 100.0,
+            "end": 101.23456,
+            "compute_s": 1.23456,
+            "emulated_delay_s": 0.0,
+            "points": 22049,
+        }
+    ]
 
     @flow(name="tables-check")
     def publish() -> None:
@@ -108,8 +133,10 @@ def test_number_formats():
 
     assert fmt_quality(0.8302365769322859) == "0.830" and fmt_quality(None) == "n/a"
     assert (fmt_r(0.5333), fmt_d(0.019612), fmt_s(29.6449)) == ("0.53", "0.0196", "29.6")
-    assert fmt_profile([1.0, 0.7, 0.35], [0.88612, 0.8770001, None]) == \
-        "r=1.00 F=0.886, r=0.70 F=0.877, r=0.35 F=n/a"
+    assert (
+        fmt_profile([1.0, 0.7, 0.35], [0.88612, 0.8770001, None])
+        == "r=1.00 F=0.886, r=0.70 F=0.877, r=0.35 F=n/a"
+    )
     names = ("total_time_s", "mean_r", "d", "long_term_quality", "abs_quality_gap")
     assert [decimals_for(n) for n in names] == [1, 2, 4, 3, 3]
     assert rounded("fscores", [0.123456, None]) == [0.123, None]
@@ -194,8 +221,10 @@ def test_end_of_run_says_the_ui_links_go_dead_and_how_to_bring_them_back(tmp_pat
     text = console.export_text()
     assert "http://127.0.0.1:44491/runs/flow-run/run-1" in text
     assert "these Prefect UI links go dead when this command ends" in text
-    assert (f"PREFECT_HOME={tmp_path / 'home'} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false " in text
-            and "prefect server start --host 127.0.0.1 --port 44491" in text)
+    assert (
+        f"PREFECT_HOME={tmp_path / 'home'} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false " in text
+        and "prefect server start --host 127.0.0.1 --port 44491" in text
+    )
     assert text.rstrip().splitlines()[-1].endswith(f"edgerecon view {tmp_path / 'out'}")  # ends on the viewer
 
 
@@ -223,9 +252,12 @@ def test_cluster_close_lets_a_cancelled_straggler_finish_instead_of_killing_its_
 
     marker = tmp_path / "straggler.txt"
     started = tmp_path / "straggler.txt.started"
-    with (caplog.at_level("INFO", logger="distributed"),
-          caplog.at_level("DEBUG", logger="edgerecon.cluster.local"),
-          local_cluster(load_inventory(), only=["dd"]) as cluster, Client(cluster) as client):
+    with (
+        caplog.at_level("INFO", logger="distributed"),
+        caplog.at_level("DEBUG", logger="edgerecon.cluster.local"),
+        local_cluster(load_inventory(), only=["dd"]) as cluster,
+        Client(cluster) as client,
+    ):
         wait_for_workers(client, ["dd"], timeout_s=120)
         fut = client.submit(_straggler, str(marker), 10.0, pure=False)  # > the Nanny's 4 s grace
         deadline = time.monotonic() + 60

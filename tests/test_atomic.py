@@ -27,8 +27,13 @@ def test_private_by_default_and_umask_mode_when_shared(tmp_path):
 
 
 def test_json_keeps_the_format_asked_for(tmp_path):
-    p = write_json_atomic(tmp_path / "d" / "x.json", {"a": np.float32(1.5)}, indent=None,
-                          default=lambda o: o.item(), newline=False)
+    p = write_json_atomic(
+        tmp_path / "d" / "x.json",
+        {"a": np.float32(1.5)},
+        indent=None,
+        default=lambda o: o.item(),
+        newline=False,
+    )
     assert p.read_text() == '{"a": 1.5}'
     written = write_json_atomic(tmp_path / "y.json", {"p": tmp_path})
     assert json.loads(written.read_text()) == {"p": str(tmp_path)}

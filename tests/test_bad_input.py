@@ -62,14 +62,19 @@ def _qualisys_xml(cams: list[Camera], **fov_over: str) -> str:
         tr = {f"r{j}{i}": repr(float(M[i - 1, j - 1])) for i in (1, 2, 3) for j in (1, 2, 3)}
         x, y, z = c.center * 1000.0
         fov = {"left": "0", "top": "0", "right": str(c.width - 1), "bottom": str(c.height - 1), **fov_over}
-        intr = {"focalLengthU": c.K[0, 0], "focalLengthV": c.K[1, 1], "centerPointU": c.K[0, 2],
-                "centerPointV": c.K[1, 2]}
+        intr = {
+            "focalLengthU": c.K[0, 0],
+            "focalLengthV": c.K[1, 1],
+            "centerPointU": c.K[0, 2],
+            "centerPointV": c.K[1, 2],
+        }
         intr = {k: float(v) * 64 for k, v in intr.items()}
         x, y, z = (float(v) for v in (x, y, z))
         out += [
             f'<camera active="1" serial="{c.id}">',
             "<fov_video " + " ".join(f'{k}="{v}"' for k, v in fov.items()) + "/>",
-            "<transform " + " ".join(f'{k}="{v}"' for k, v in tr.items())
+            "<transform "
+            + " ".join(f'{k}="{v}"' for k, v in tr.items())
             + f' x="{x!r}" y="{y!r}" z="{z!r}"/>',
             "<intrinsic " + " ".join(f'{k}="{v!r}"' for k, v in intr.items()) + "/>",
             "</camera>",
@@ -101,10 +106,16 @@ def _caliscope_toml(entries: dict[str, dict[str, Any]]) -> str:
 
 
 def _caliscope_entry(cid: int, x: float = 0.0, **over: Any) -> dict[str, Any]:
-    e = {"cam_id": cid, "size": [W, H], "rotation_count": 0, "error": 0.3,
-         "matrix": [[60.0, 0.0, (W - 1) / 2], [0.0, 60.0, (H - 1) / 2], [0.0, 0.0, 1.0]],
-         "distortions": [0.0] * 5, "translation": [-x, 0.0, 2.0],
-         "rotation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}
+    e = {
+        "cam_id": cid,
+        "size": [W, H],
+        "rotation_count": 0,
+        "error": 0.3,
+        "matrix": [[60.0, 0.0, (W - 1) / 2], [0.0, 60.0, (H - 1) / 2], [0.0, 0.0, 1.0]],
+        "distortions": [0.0] * 5,
+        "translation": [-x, 0.0, 2.0],
+        "rotation": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    }
     e.update(over)
     return e
 
@@ -133,8 +144,11 @@ WRONG_TYPED = {
     "width string": (lambda d: d["cameras"][0].update(width="64"), "width = '64'", "a"),
     "timestamps string": (lambda d: d.update(timestamps="0:3"), "timestamps must be", None),
     "timestamp strings": (lambda d: d.update(timestamps=["0", "1"]), "integer frame indices, got '0'", None),
-    "rotation_count string": (lambda d: d["cameras"][1].update(rotation_count="one"),
-                              "rotation_count = 'one'", "b"),
+    "rotation_count string": (
+        lambda d: d["cameras"][1].update(rotation_count="one"),
+        "rotation_count = 'one'",
+        "b",
+    ),
     "scene string": (lambda d: d.update(scene={"depth_range": "near"}), "depth_range = 'near'", None),
     "dist 3 terms": (lambda d: d["cameras"][0].update(dist=[0.1, 0.0, 0.0]), "dist has 3 terms", "a"),
 }
@@ -338,14 +352,45 @@ PROPERTY = settings(
 )
 
 HOSTILE = st.one_of(
-    st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e308, -1e308, 10**30, -(10**30), 0, -1,
-                     0.5, 1e-300, "", "abc", "1", "nan", True, False, [], {}, [[]], [1, 2], ["a", "b"],
-                     [[1.0, 0.0], [0.0, 1.0]], [float("nan")] * 3, {"a": 1}, "frames/a", "../x", "\x00",
-                     {"format": "qualisys", "path": "frames/a/0000.png"},
-                     {"format": "middlebury", "path": "frames"},
-                     {"format": "caliscope", "path": "session.toml"},
-                     {"format": "colmap", "path": "frames/a"},
-                     {"format": 5}, {"kind": "golden", "path": "../.."}, {"depth_range": [1.0, "x"]}]),
+    st.sampled_from(
+        [
+            float("nan"),
+            float("inf"),
+            -float("inf"),
+            1e308,
+            -1e308,
+            10**30,
+            -(10**30),
+            0,
+            -1,
+            0.5,
+            1e-300,
+            "",
+            "abc",
+            "1",
+            "nan",
+            True,
+            False,
+            [],
+            {},
+            [[]],
+            [1, 2],
+            ["a", "b"],
+            [[1.0, 0.0], [0.0, 1.0]],
+            [float("nan")] * 3,
+            {"a": 1},
+            "frames/a",
+            "../x",
+            "\x00",
+            {"format": "qualisys", "path": "frames/a/0000.png"},
+            {"format": "middlebury", "path": "frames"},
+            {"format": "caliscope", "path": "session.toml"},
+            {"format": "colmap", "path": "frames/a"},
+            {"format": 5},
+            {"kind": "golden", "path": "../.."},
+            {"depth_range": [1.0, "x"]},
+        ]
+    ),
     st.integers(-(2**70), 2**70),
     st.floats(allow_nan=True, allow_infinity=True),
     st.text(max_size=12),
@@ -353,8 +398,24 @@ HOSTILE = st.one_of(
     st.lists(st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3), min_size=2, max_size=4),
 )
 HOSTILE_TEXT = st.one_of(
-    st.sampled_from(["nan", "inf", "-inf", "1e400", "-1e400", "1e308", "0", "-1", "", "x", "1e-320",
-                     "99999999999999999999999", "0x10", "1_000"]),
+    st.sampled_from(
+        [
+            "nan",
+            "inf",
+            "-inf",
+            "1e400",
+            "-1e400",
+            "1e308",
+            "0",
+            "-1",
+            "",
+            "x",
+            "1e-320",
+            "99999999999999999999999",
+            "0x10",
+            "1_000",
+        ]
+    ),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
     st.integers(-(2**70), 2**70).map(str),
     st.text(alphabet=st.characters(blacklist_categories=["Cs", "Cc"]), max_size=8),
@@ -421,8 +482,19 @@ _MIDDLEBURY = "2\n" + "".join(
 write_colmap_text(_CAMS, _BASE / "colmap")
 _COLMAP = {n: (_BASE / "colmap" / n).read_text() for n in ("cameras.txt", "images.txt")}
 CAM_KEYS = ["id", "source", "K", "dist", "R", "t", "width", "height", "rotation_count", "calibration_id"]
-TOP_KEYS = ["name", "fps", "timestamps", "cameras", "calibration", "scene", "reference", "frame_count_policy",
-            "size_policy", "crop_anchor", "max_crop_px"]
+TOP_KEYS = [
+    "name",
+    "fps",
+    "timestamps",
+    "cameras",
+    "calibration",
+    "scene",
+    "reference",
+    "frame_count_policy",
+    "size_policy",
+    "crop_anchor",
+    "max_crop_px",
+]
 
 
 def _shared(*parts: str) -> str | None:

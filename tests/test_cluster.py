@@ -23,13 +23,16 @@ def test_placements_pin_each_task_to_the_server_x_names():
     assert assignment_of(pl) == {"server-1": 2, "server-2": 1}
 
 
-@pytest.mark.parametrize(("x", "ts", "cap", "msg"), [
-    ({"server-1": 2}, [1, 2, 3], None, "sum"),
-    ({"server-1": 5}, [1, 2, 3, 4, 5], {"server-1": 4}, "capacity"),
-    ({"server-9": 1}, [1], {"server-1": 4}, "not in the cluster"),
-    ({"server-1": -1, "server-2": 2}, [1], None, "non-negative"),
-    ({"server-1": 2}, [1, 1], None, "repeat"),
-])
+@pytest.mark.parametrize(
+    ("x", "ts", "cap", "msg"),
+    [
+        ({"server-1": 2}, [1, 2, 3], None, "sum"),
+        ({"server-1": 5}, [1, 2, 3, 4, 5], {"server-1": 4}, "capacity"),
+        ({"server-9": 1}, [1], {"server-1": 4}, "not in the cluster"),
+        ({"server-1": -1, "server-2": 2}, [1], None, "non-negative"),
+        ({"server-1": 2}, [1, 1], None, "repeat"),
+    ],
+)
 def test_placements_reject_a_plan_that_does_not_fit(x, ts, cap, msg):
     with pytest.raises(ValueError, match=msg):
         placements(x, ts, capacity=cap)
@@ -66,8 +69,10 @@ def test_a_server_profile_is_one_type_from_its_file_to_the_controller(tmp_path: 
         assert spec.profile.source.endswith("default_profiles.toml")
     assert models[0].o_norm == 10.324 and models[1].h[2] == -0.007844731472244959  # the file's values
     bad = tmp_path / "p.toml"
-    bad.write_text('[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\no_norm = -2.0\n'
-                   'x_opt = 1\nx_max = 2\n')
+    bad.write_text(
+        '[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\no_norm = -2.0\n'
+        "x_opt = 1\nx_max = 2\n"
+    )
     with pytest.raises(InventoryError, match=r"o_norm=-2\.0") as err:
         load_profile(bad, "a")
     assert err.value.file == str(bad)
@@ -75,8 +80,9 @@ def test_a_server_profile_is_one_type_from_its_file_to_the_controller(tmp_path: 
 
 def test_inventory_errors_name_the_bad_value(tmp_path: Path):
     prof = tmp_path / "p.toml"
-    prof.write_text('[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\n'
-                    'x_opt = 1\nx_max = 2\n')
+    prof.write_text(
+        '[[servers]]\nname = "a"\nh = [1.0, 1.0, 0.1]\ng = [0.0, 1.0, 1.0]\nx_opt = 1\nx_max = 2\n'
+    )
     bad = tmp_path / "inv.toml"
     entry = f'[[servers]]\nname = "a"\nprofile = "{prof}"\n'
     bad.write_text(entry + entry)
@@ -85,8 +91,10 @@ def test_inventory_errors_name_the_bad_value(tmp_path: Path):
     bad.write_text('[[servers]]\nname = "a"\nprofile = "missing.toml"\n')
     with pytest.raises(ValueError, match=r"missing\.toml"):
         load_inventory(bad)
-    bad.write_text(f'[scheduler]\naddress = "tcp://h:8786"\n[tls]\nca_file = "c"\ncert = "c"\nkey = "k"\n'
-                   f'[[servers]]\nname = "a"\nprofile = "{prof}"\n')
+    bad.write_text(
+        f'[scheduler]\naddress = "tcp://h:8786"\n[tls]\nca_file = "c"\ncert = "c"\nkey = "k"\n'
+        f'[[servers]]\nname = "a"\nprofile = "{prof}"\n'
+    )
     with pytest.raises(ValueError, match="tls://"):
         load_inventory(bad)
     bad.write_text(f'[[servers]]\nname = "bad name"\nprofile = "{prof}"\n')
@@ -134,8 +142,11 @@ def _warm_state(dask_worker) -> dict:
     from edgerecon.cluster import work
     from edgerecon.cluster.warmup import PLUGIN_NAME
 
-    return {"plugin": PLUGIN_NAME in dask_worker.plugins, "open3d": "open3d" in sys.modules,
-            "sessions": work._session.cache_info().currsize}
+    return {
+        "plugin": PLUGIN_NAME in dask_worker.plugins,
+        "open3d": "open3d" in sys.modules,
+        "sessions": work._session.cache_info().currsize,
+    }
 
 
 def test_every_worker_is_warm_once_the_warm_up_plugin_is_registered(cluster, tmp_path: Path):
@@ -182,8 +193,11 @@ def test_task_pinned_to_a_missing_resource_is_replanned_not_hung(cluster):
     res = run_placements(client, lambda ts: (where_am_i, (ts,), {}), pl, replan, timeout_s=60)
     assert time.monotonic() - t0 < 60
     assert calls == [(["server-1", "server-2"], [1, 2])]
-    assert {ts: r["value"]["worker"] for ts, r in res.results.items()} == {0: "server-1", 1: "server-2",
-                                                                            2: "server-2"}
+    assert {ts: r["value"]["worker"] for ts, r in res.results.items()} == {
+        0: "server-1",
+        1: "server-2",
+        2: "server-2",
+    }
 
 
 def hold_on(server: str, started: str, release: str, ts: int) -> dict:
@@ -223,13 +237,22 @@ def test_tasks_of_a_lost_worker_are_replanned_over_the_live_ones():
         loser = threading.Thread(target=lose, daemon=True)
         loser.start()
         try:
-            res = run_placements(client, lambda ts: (hold_on, ("server-2", started, release, ts), {}), pl,
-                                 replan, timeout_s=90, poll_s=0.5)
+            res = run_placements(
+                client,
+                lambda ts: (hold_on, ("server-2", started, release, ts), {}),
+                pl,
+                replan,
+                timeout_s=90,
+                poll_s=0.5,
+            )
         finally:
             Event(release, client=client).set()
             loser.join(timeout=10)
     # Both tasks of server-2 were unfinished when it went (one running, one queued behind it).
     assert calls == [(["server-1"], [1, 2])]
-    assert {ts: r["value"]["worker"] for ts, r in res.results.items()} == {0: "server-1", 1: "server-1",
-                                                                            2: "server-1"}
+    assert {ts: r["value"]["worker"] for ts, r in res.results.items()} == {
+        0: "server-1",
+        1: "server-1",
+        2: "server-1",
+    }
     assert len(res.replans) == 1 and res.replans[0]["from"] == ["server-2"]

@@ -28,13 +28,23 @@ def made(tmp_path_factory) -> dict[str, Any]:
     sess = CaptureSession.open(manifest)
     out = root / "run"
     cfg = preset_config("fast")
-    records = {ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict()
-               for ts in RECON_TS}
+    records = {
+        ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict() for ts in RECON_TS
+    }
     reconstruct_task(sess, 0, 0.5, out, backend="cpu", config=cfg)  # a profiling record, not a task
     tasks = [{**rec, "cloud": str(rec["cloud"]), "epoch": 1} for rec in records.values()]
     tasks.append({"timestamp": 3, "r": 0.8, "status": "failed", "reason": "no stereo pair", "cloud": None})
-    (out / "report.json").write_text(json.dumps({"session": "pickup", "session_path": str(manifest),
-                                                 "out": str(out), "complete": True, "tasks": tasks}))
+    (out / "report.json").write_text(
+        json.dumps(
+            {
+                "session": "pickup",
+                "session_path": str(manifest),
+                "out": str(out),
+                "complete": True,
+                "tasks": tasks,
+            }
+        )
+    )
     assert all(rec["status"] == "ok" for rec in records.values()), records
     return {"session": sess, "out": out, "records": records}
 
@@ -49,8 +59,9 @@ def test_colmap_export_reads_back_with_the_cameras_poses_and_points_written(made
     import pycolmap
     from edgerecon.flows.cli import app
 
-    res = CliRunner().invoke(app, ["export", str(made["out"]), "--format", "colmap", "--timestamp", "2",
-                                   "--dest", str(tmp_path)])
+    res = CliRunner().invoke(
+        app, ["export", str(made["out"]), "--format", "colmap", "--timestamp", "2", "--dest", str(tmp_path)]
+    )
     assert res.exit_code == 0, res.output
     root = tmp_path / "colmap" / "000002"
     model = root / "sparse" / "0"
@@ -67,8 +78,9 @@ def test_colmap_export_reads_back_with_the_cameras_poses_and_points_written(made
         c = rec.camera(img.camera_id)
         # full-resolution intrinsics; COLMAP's pixel centres are OpenCV's + 0.5
         assert (c.model.name, c.width, c.height) == ("PINHOLE", cam.width, cam.height)
-        np.testing.assert_allclose(c.params, [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2] + 0.5,
-                                              cam.K[1, 2] + 0.5], atol=1e-6)
+        np.testing.assert_allclose(
+            c.params, [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2] + 0.5, cam.K[1, 2] + 0.5], atol=1e-6
+        )
         pose = img.cam_from_world()  # COLMAP's world-to-camera: x_cam = R X + t, as the calibration
         np.testing.assert_allclose(pose.rotation.matrix(), cam.R, atol=1e-6)
         np.testing.assert_allclose(pose.translation, cam.t, atol=1e-6)
@@ -99,8 +111,9 @@ def test_ply_export_is_each_reconstructed_cloud(made, tmp_path):
 def test_export_refuses_a_timestamp_the_run_did_not_reconstruct(made, tmp_path):
     from edgerecon.flows.cli import app
 
-    res = CliRunner().invoke(app, ["export", str(made["out"]), "-f", "colmap", "-t", "3",
-                                   "--dest", str(tmp_path)])
+    res = CliRunner().invoke(
+        app, ["export", str(made["out"]), "-f", "colmap", "-t", "3", "--dest", str(tmp_path)]
+    )
     assert res.exit_code == 2
     assert "timestamps [3] were not reconstructed" in res.output and "[0, 2]" in res.output
     assert not (tmp_path / "colmap").exists()

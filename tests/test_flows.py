@@ -33,8 +33,9 @@ def _run(env, out: Path, **kw):
     # would be reused by epoch 1 in a millisecond, too short for timing checks. It has its own test.
     kw.setdefault("profile_quality", False)
     kw.setdefault("profile_servers", False)
-    state = session_flow(session=str(manifest), out=str(out), scheduler=address, window_max=4,
-                         return_state=True, **kw)
+    state = session_flow(
+        session=str(manifest), out=str(out), scheduler=address, window_max=4, return_state=True, **kw
+    )
     assert state.is_completed(), state.message
     return state, json.loads((out / "report.json").read_text())
 
@@ -97,15 +98,17 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
     state, report = first
     session_id = state.state_details.flow_run_id
     with get_client(sync_client=True) as client:
-        runs = client.read_flow_runs(flow_run_filter=FlowRunFilter(
-            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[session_id])))
+        runs = client.read_flow_runs(
+            flow_run_filter=FlowRunFilter(parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[session_id]))
+        )
         assert sorted(r.name for r in runs) == sorted(f"walk/epoch-{e['epoch']}" for e in report["epochs"])
         assert all(r.state.is_completed() for r in runs)
         # Window t is scored on the DD worker while window t+1 reconstructs, so epoch t's tables are
         # written once it is observed: by the run of epoch t+1 (the last one's by the session run).
         epoch_ids = [r.id for r in runs] + [session_id]
-        arts = client.read_artifacts(artifact_filter=ArtifactFilter(
-            flow_run_id=ArtifactFilterFlowRunId(any_=epoch_ids)))
+        arts = client.read_artifacts(
+            artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=epoch_ids))
+        )
     keys = {a.key for a in arts}
     for e in report["epochs"]:
         assert {f"walk-epoch-{e['epoch']}", f"walk-epoch-{e['epoch']}-tasks"} <= keys
@@ -171,8 +174,10 @@ def test_run_command_prints_the_summary_and_where_to_look_in_the_ui(env):
     server, address, root = env
     manifest = render_walk(root)
     out = root / "cli-run"
-    res = CliRunner().invoke(app, ["run", str(manifest), "--out", str(out), "--scheduler", address,
-                                   "--window-max", "4", "--direct"])
+    res = CliRunner().invoke(
+        app,
+        ["run", str(manifest), "--out", str(out), "--scheduler", address, "--window-max", "4", "--direct"],
+    )
     assert res.exit_code == 0, res.output
     text = " ".join(res.output.split())
     assert "report" in text and "reconstructed" in text and f"{server.ui_url}/runs/flow-run/" in text
@@ -191,16 +196,35 @@ def test_served_deployment_runs_a_session_triggered_by_run(env):
     manifest = render_walk(root)
     exe = Path(sys.executable).with_name("edgerecon")
     envv = {**os.environ, "PREFECT_API_URL": server.api_url}
-    serve = subprocess.Popen([str(exe), "serve", "--name", "test-serve", "--scheduler", address], env=envv,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    serve = subprocess.Popen(
+        [str(exe), "serve", "--name", "test-serve", "--scheduler", address],
+        env=envv,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.STDOUT,
+    )
     try:
         deadline = time.monotonic() + 120
         while served_deployment("test-serve") is None:
             assert serve.poll() is None and time.monotonic() < deadline, "serve did not come up"
             time.sleep(1)
         out = root / "deployed"
-        res = subprocess.run([str(exe), "run", str(manifest), "--out", str(out), "--deployment", "test-serve",
-                              "--window-max", "4"], env=envv, capture_output=True, text=True, timeout=300)
+        res = subprocess.run(
+            [
+                str(exe),
+                "run",
+                str(manifest),
+                "--out",
+                str(out),
+                "--deployment",
+                "test-serve",
+                "--window-max",
+                "4",
+            ],
+            env=envv,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
         assert "deployment session/test-serve" in res.stdout
         report = json.loads((out / "report.json").read_text())
@@ -222,16 +246,26 @@ def test_short_session_meets_A_on_a_rendered_scene(env):
     manifest = render_session("walk", root / "walk40", cameras=3, timestamps=40, width=320, height=180)
     out = root / "short"
     # A within this small scene's F(r) (0.70 at r = 0.5, 0.79 at r = 1 with 3 cameras at 320x180)
-    state = session_flow(session=str(manifest), out=str(out), scheduler=address, A=0.72, V=3.0,
-                         window_max=8, profile_servers=False, return_state=True)
+    state = session_flow(
+        session=str(manifest),
+        out=str(out),
+        scheduler=address,
+        A=0.72,
+        V=3.0,
+        window_max=8,
+        profile_servers=False,
+        return_state=True,
+    )
     assert state.is_completed(), state.message
     report = json.loads((out / "report.json").read_text())
     t = report["totals"]
     assert report["complete"] is True and report["quality_reachable"] is True
     assert t["tasks"] == 40 and t["failed"] == 0 and t["worker_deaths"] == 0
     assert t["selected"] < 40  # the DD skipped tasks of this slow scene
-    assert t["abs_quality_gap"] <= 0.01, (t["long_term_quality"], [e["observed_quality"] for e in
-                                                                    report["epochs"]])
+    assert t["abs_quality_gap"] <= 0.01, (
+        t["long_term_quality"],
+        [e["observed_quality"] for e in report["epochs"]],
+    )
     assert t["converged_epoch"] is not None and t["converged_epoch"] <= t["epochs"]
     assert report["epochs"][-1]["observed_long_term_quality"] == pytest.approx(t["long_term_quality"])
 
@@ -250,8 +284,15 @@ def test_session_without_references_runs_on_the_held_out_view_proxy(env):
     bare = manifest.with_name("session-noref.toml")
     bare.write_text(re.sub(r"\[reference\][^\[]*", "", text))
     out = root / "proxy"
-    state = session_flow(session=str(bare), out=str(out), scheduler=address, window_max=4, max_epochs=3,
-                         profile_servers=False, return_state=True)
+    state = session_flow(
+        session=str(bare),
+        out=str(out),
+        scheduler=address,
+        window_max=4,
+        max_epochs=3,
+        profile_servers=False,
+        return_state=True,
+    )
     assert state.is_completed(), state.message
     report = json.loads((out / "report.json").read_text())
     assert report["quality_signal"] == "proxy" and report["tau"] is None
@@ -281,8 +322,15 @@ def test_an_unreadable_frame_is_one_failed_task_and_the_session_completes(env):
     data = frame.read_bytes()
     frame.write_bytes(data[: max(64, len(data) // 8)])
     out = root / "broken-out"
-    state = session_flow(session=str(broken / "session.toml"), out=str(out), scheduler=address,
-                         window_max=4, profile_quality=False, profile_servers=False, return_state=True)
+    state = session_flow(
+        session=str(broken / "session.toml"),
+        out=str(out),
+        scheduler=address,
+        window_max=4,
+        profile_quality=False,
+        profile_servers=False,
+        return_state=True,
+    )
     assert state.is_completed(), state.message
     report = json.loads((out / "report.json").read_text())
     failed = [t for t in report["tasks"] if t["status"] != "ok"]

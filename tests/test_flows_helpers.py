@@ -53,5 +53,6 @@ def render_walk(root: Path, timestamps: int = 12) -> Path:
     the mechanics tests want reconstructions in every epoch."""
     from edgerecon.tasks.render.session import render_session
 
-    return render_session("walk", root / "walk", cameras=3, timestamps=timestamps, width=320, height=180,
-                          fps=5.0)
+    return render_session(
+        "walk", root / "walk", cameras=3, timestamps=timestamps, width=320, height=180, fps=5.0
+    )

@@ -42,8 +42,12 @@ THREADED_READ = textwrap.dedent(
 
 
 def _threaded(session: Path, threads: int = 4, rounds: int = 3) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", THREADED_READ, str(session), str(threads), str(rounds)],
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-c", THREADED_READ, str(session), str(threads), str(rounds)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def _video_session(tmp_path: Path) -> Path:
@@ -87,8 +91,12 @@ def test_one_video_session_read_from_several_workers_at_once(tmp_path: Path) -> 
 
         return hashlib.sha1(_session(session_path).frame(*job).tobytes()).hexdigest()
 
-    with LocalCluster(n_workers=2, threads_per_worker=2, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=2, processes=True, host="127.0.0.1", dashboard_address=None
+        ) as cluster,
+        Client(cluster) as client,
+    ):
         futs = client.map(read, jobs, session_path=str(path), pure=False)
         got = client.gather(futs)
         restarts = sum(1 for _ in client.scheduler_info()["workers"]) - 2

@@ -42,8 +42,9 @@ def walk(tmp_path_factory) -> CaptureSession:
     from edgerecon.tasks.render.session import render_session
 
     out = tmp_path_factory.mktemp("walk")
-    return CaptureSession.open(render_session("walk", out / "s", cameras=3, timestamps=6, width=320,
-                                              height=180, fps=5.0))
+    return CaptureSession.open(
+        render_session("walk", out / "s", cameras=3, timestamps=6, width=320, height=180, fps=5.0)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -170,8 +171,9 @@ def test_gold_command_writes_the_default_folder_with_progress(walk, gold, tmp_pa
     from typer.testing import CliRunner
 
     monkeypatch.chdir(tmp_path)
-    res = CliRunner().invoke(app, ["gold", str(walk.manifest_path), "--timestamps", str(TS),
-                                   "--backend", "cpu"])
+    res = CliRunner().invoke(
+        app, ["gold", str(walk.manifest_path), "--timestamps", str(TS), "--backend", "cpu"]
+    )
     assert res.exit_code == 0, res.output
     out = tmp_path / "edgerecon-out" / walk.name / "gold"
     assert f"1 golden clouds ({DEFAULT_PRESET}, r = 1) in {out}" in res.output
@@ -179,8 +181,10 @@ def test_gold_command_writes_the_default_folder_with_progress(walk, gold, tmp_pa
     # Same configuration, same session: the CLI's cloud is the fixture's, point for point.
     assert fscore(gold_path(out, TS), gold_path(gold[0], TS), default_tau(walk)).fscore == 1.0
     assert info.timestamps == (TS,)
-    res = CliRunner().invoke(app, ["gold", str(walk.manifest_path), "--timestamps", str(TS),
-                                   "--backend", "cpu", "--preset", "default"])
+    res = CliRunner().invoke(
+        app,
+        ["gold", str(walk.manifest_path), "--timestamps", str(TS), "--backend", "cpu", "--preset", "default"],
+    )
     assert res.exit_code == 1 and "--overwrite" in res.output
 
 

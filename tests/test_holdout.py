@@ -32,8 +32,14 @@ VOXEL = 0.015  # spacing of the sphere's points
 def _texture(p: np.ndarray) -> np.ndarray:
     """A smooth colour of each surface point (N, 3) -> BGR uint8 (N, 3), view independent."""
     d = p / np.linalg.norm(p, axis=1, keepdims=True)
-    c = np.stack([128 + 90 * np.sin(3.0 * d[:, 0] + 1.0), 128 + 90 * np.sin(2.5 * d[:, 1] - 0.5),
-                  128 + 90 * np.cos(2.0 * d[:, 2] + 2.0 * d[:, 0])], axis=1)
+    c = np.stack(
+        [
+            128 + 90 * np.sin(3.0 * d[:, 0] + 1.0),
+            128 + 90 * np.sin(2.5 * d[:, 1] - 0.5),
+            128 + 90 * np.cos(2.0 * d[:, 2] + 2.0 * d[:, 0]),
+        ],
+        axis=1,
+    )
     return np.clip(np.rint(c), 0, 255).astype(np.uint8)
 
 
@@ -54,7 +60,7 @@ def _camera(cid: str = "c0", yaw_deg: float = 20.0, size: tuple[int, int] = (320
 def _ray_traced(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     """The sphere's exact view: per pixel centre, the ray's first hit on the sphere (analytic), giving the
     silhouette (H, W) bool and the image (H, W, 3) (a grey background outside)."""
-    vv, uu = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
     pix = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
     d = (pix @ np.linalg.inv(cam.K).T) @ cam.R  # ray directions in the world frame
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -151,8 +157,14 @@ def test_an_empty_or_invisible_cloud_scores_zero(view):
     cam, image, mask = view
     empty = score_view(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), cam, image, mask, voxel=VOXEL)
     assert (empty.iou, empty.proxy, empty.precision, empty.recall, empty.rendered_px) == (0, 0, 0, 0, 0)
-    behind = score_view(_sphere_points() - 2 * cam.optical_axis * DISTANCE, _texture(_sphere_points()),
-                        cam, image, mask, voxel=VOXEL)
+    behind = score_view(
+        _sphere_points() - 2 * cam.optical_axis * DISTANCE,
+        _texture(_sphere_points()),
+        cam,
+        image,
+        mask,
+        voxel=VOXEL,
+    )
     assert behind.rendered_px == 0 and behind.proxy == 0.0
     with pytest.raises(ValueError, match="voxel"):
         score_view(_sphere_points(), _texture(_sphere_points()), cam, image, mask, voxel=0.0)
@@ -171,11 +183,11 @@ def test_in_silhouettes_keeps_the_foreground_and_drops_the_room_around_it():
     keep = in_silhouettes(np.concatenate([sphere, wall]), cams, masks)
     assert keep[: len(sphere)].mean() > 0.99
     # wall points only survive straight behind the sphere in every view: a sliver of the wall
-    assert keep[len(sphere):].mean() < 0.05
+    assert keep[len(sphere) :].mean() < 0.05
     one_view = in_silhouettes(wall, {"b": cams["b"]}, {"b": masks["b"]})
-    assert one_view.mean() > keep[len(sphere):].mean()  # fewer views carve less
+    assert one_view.mean() > keep[len(sphere) :].mean()  # fewer views carve less
     lenient = in_silhouettes(wall, cams, masks, max_misses=1)
-    assert lenient.sum() >= keep[len(sphere):].sum()
+    assert lenient.sum() >= keep[len(sphere) :].sum()
     with pytest.raises(ValueError, match="camera is 320x240"):
         in_silhouettes(sphere, cams, {"a": masks["a"][:10]})
 
@@ -271,10 +283,14 @@ def _task_folder(root, ts: int, pts, col, cid: str, recorded: float | None):
 
     folder = task_dir(root, ts, 0.5)
     folder.mkdir(parents=True, exist_ok=True)
-    details = {} if recorded is None else {"holdout": {"camera": cid, "iou": 0.5, "photometric": 0.1,
-                                                        "proxy": recorded}}
-    rec = TaskRecord(ts, 0.5, "ok", None, "cpu", {}, len(pts), 0, str(folder / "cloud.ply"), False,
-                     details=details)
+    details = (
+        {}
+        if recorded is None
+        else {"holdout": {"camera": cid, "iou": 0.5, "photometric": 0.1, "proxy": recorded}}
+    )
+    rec = TaskRecord(
+        ts, 0.5, "ok", None, "cpu", {}, len(pts), 0, str(folder / "cloud.ply"), False, details=details
+    )
     (folder / RECORD).write_text(json.dumps(rec.to_dict()))
     write_holdout(folder / HOLDOUT_NPZ, pts, col, cid, ACTOR_VOXEL)
     return folder / "cloud.ply"
@@ -288,8 +304,9 @@ def test_window_proxy_scores_skipped_tasks_with_the_stale_cloud(walk):
     out = root / "run"
     cid = holdout_camera(0, session.camera_ids)
     fresh = _task_folder(out, 0, *_actor_cloud(session, 0), cid, recorded=None)
-    noted = _task_folder(out, 10, *_actor_cloud(session, 10), holdout_camera(10, session.camera_ids),
-                         recorded=0.4321)
+    noted = _task_folder(
+        out, 10, *_actor_cloud(session, 10), holdout_camera(10, session.camera_ids), recorded=0.4321
+    )
     window = [0, 1, 6, 10, 11, 12]
     wp = window_proxy(session, window, {0: fresh, 10: noted, 11: None}, None, cfg, out)
     assert wp.source == {0: 0, 1: 0, 6: 0, 10: 10, 11: None, 12: 10}

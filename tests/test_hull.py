@@ -20,8 +20,9 @@ def surround(tmp_path_factory) -> Path:
     from edgerecon.tasks.render.session import render_session
 
     out = tmp_path_factory.mktemp("surround")
-    return render_session("walk", out / "session", cameras=4, timestamps=12, width=320, height=180, fps=FPS,
-                          layout="surround")
+    return render_session(
+        "walk", out / "session", cameras=4, timestamps=12, width=320, height=180, fps=FPS, layout="surround"
+    )
 
 
 def _exact_silhouettes(task, ts: float):
@@ -182,8 +183,13 @@ def test_full_mode_falls_back_to_stereo_and_says_why(surround, tmp_path):
 
     session = CaptureSession.open(surround)
     fast = RECON_PRESETS["fast"]  # pairs 86 degrees apart, allowed here so that stereo has pairs to match
-    cfg = replace(fast, foreground="full", method="hull", min_points=10,
-                  stereo=replace(fast.stereo, max_pair_angle=90.0))
+    cfg = replace(
+        fast,
+        foreground="full",
+        method="hull",
+        min_points=10,
+        stereo=replace(fast.stereo, max_pair_angle=90.0),
+    )
     rec = reconstruct_task(session, 2, 0.25, tmp_path, backend="cpu", config=cfg)
     assert rec.details["method"] == "stereo" and "split" in rec.details["method_reason"]
     assert "error" in rec.details["holdout"]

@@ -156,8 +156,15 @@ def test_stopped_camera_is_named_missing_after_the_timeout_and_the_session_ends(
     clock = SteppedClock()
     cfg = LiveConfig(camera_timeout_s=0.15, idle_timeout_s=60.0)  # 1.5 frame periods
     th, box = _thread(
-        replay_capture, session=rendered, out_dir=out, fps=fps, stop_camera="cam1", stop_at=stop_at,
-        clock=clock, live=cfg, on_exit=clock.wake,
+        replay_capture,
+        session=rendered,
+        out_dir=out,
+        fps=fps,
+        stop_camera="cam1",
+        stop_at=stop_at,
+        clock=clock,
+        live=cfg,
+        on_exit=clock.wake,
     )
     _wait_until(lambda: (out / "session.toml").exists() or not th.is_alive(), "session.toml written")
     live = LiveSession.open(out, clock=clock.time)
@@ -195,7 +202,13 @@ def test_idle_timeout_ends_a_session_without_marker_and_releases_what_waits(rend
     out = tmp_path / "live"
     cfg = LiveConfig(camera_timeout_s=100.0, idle_timeout_s=5.0)
     result = replay_capture(
-        rendered, out, fps=25.0, stop_camera="cam2", stop_at=6, end_marker=False, clock=InstantClock(),
+        rendered,
+        out,
+        fps=25.0,
+        stop_camera="cam2",
+        stop_at=6,
+        end_marker=False,
+        clock=InstantClock(),
         live=cfg,
     )
     assert result.end_marker is None and not (out / END_MARKER).exists() and result.frames_written == 22
@@ -206,8 +219,10 @@ def test_idle_timeout_ends_a_session_without_marker_and_releases_what_waits(rend
     assert live.ready(t0 + 4.9) == [] and not live.finished
     rest = live.ready(t0 + 5.0)
     assert live.end_reason == "idle-timeout" and live.end_marker is None
-    assert [(t.timestamp, t.missing, t.why) for t in rest] == [(6, ("cam2",), "session-end"),  # then absent
-                                                                (7, ("cam2",), "cameras-absent")]
+    assert [(t.timestamp, t.missing, t.why) for t in rest] == [
+        (6, ("cam2",), "session-end"),  # then absent
+        (7, ("cam2",), "cameras-absent"),
+    ]
 
 
 def test_expected_timestamps_end_the_session_when_all_are_handed_out(rendered, tmp_path):
@@ -269,7 +284,9 @@ def test_ready_rule_complete_timeout_order_absent_and_final():
     assert [(t.timestamp, t.why, t.last_arrival_s) for t in got] == [(0, "complete", 0.2)]  # 1 blocks 2
     got = ready_tasks(pending, ("a", "b"), 1.5, cfg)
     assert [(t.timestamp, t.missing, t.why) for t in got] == [
-        (0, (), "complete"), (1, ("b",), "camera-timeout"), (2, (), "complete")
+        (0, (), "complete"),
+        (1, ("b",), "camera-timeout"),
+        (2, (), "complete"),
     ]
     assert [t.why for t in ready_tasks({1: {"a": 0.5}}, ("a", "b"), 0.6, cfg, absent={"b"})] == [
         "cameras-absent"
@@ -362,8 +379,9 @@ def test_a_growing_mjpeg_file_is_spooled_frame_by_frame(tmp_path):
     _, jpg = cv2.imencode(".jpg", np.full((48, 64, 3), values[0], np.uint8))
     fh.write(jpg.tobytes())
     fh.flush()
-    th, box = _thread(spool_video, source=path, camera="cam0", folder=spool, stop=stop, retry_s=0.01,
-                      idle_timeout_s=60.0)
+    th, box = _thread(
+        spool_video, source=path, camera="cam0", folder=spool, stop=stop, retry_s=0.01, idle_timeout_s=60.0
+    )
     for k, v in enumerate(values[1:], start=1):
         # the last frame read is held back (it may be half-written) until a later one decodes
         def spooled(k=k):
@@ -395,8 +413,9 @@ def test_session_of_video_files_spools_into_a_followed_live_folder(tmp_path):
     cams = [camera("a", "a.mp4"), camera("b", "b.mp4", x=0.5)]
     manifest = write_session(src, {"name": "vids", "cameras": cams})
     spool = StreamSpool(manifest, tmp_path / "spool", live=LiveConfig(idle_timeout_s=0.3))
-    live = LiveSession.open(spool.manifest, config=LiveConfig(camera_timeout_s=30.0, idle_timeout_s=30.0,
-                                                              poll_interval_s=0.01))
+    live = LiveSession.open(
+        spool.manifest, config=LiveConfig(camera_timeout_s=30.0, idle_timeout_s=30.0, poll_interval_s=0.01)
+    )
     tasks = list(live.follow())
     spool.join(30)
     assert [t.timestamp for t in tasks] == list(range(5)) and all(t.missing == () for t in tasks)
@@ -431,8 +450,20 @@ def test_replay_capture_command_writes_the_folder_and_refuses_a_bad_camera(rende
     assert "stopped   cam2 from timestamp 1" in res.output and "no marker" in res.output
     assert sorted(p.name for p in (tmp_path / "out" / "frames" / "cam2").iterdir()) == ["000000.png"]
     assert not (tmp_path / "out" / END_MARKER).exists()
-    bad = CliRunner().invoke(app, ["replay-capture", str(rendered.root), str(tmp_path / "o2"), "--fps", "5",
-                                   "--stop-camera", "cam9", "--stop-at", "1"])
+    bad = CliRunner().invoke(
+        app,
+        [
+            "replay-capture",
+            str(rendered.root),
+            str(tmp_path / "o2"),
+            "--fps",
+            "5",
+            "--stop-camera",
+            "cam9",
+            "--stop-at",
+            "1",
+        ],
+    )
     assert bad.exit_code == 2 and "cam9" in bad.output
 
 
@@ -465,8 +496,15 @@ def walk8(flow_env):
 # How a replayed session ends: the replayer announces its length (`expected_timestamps`) and writes END
 # after its last frame; whichever a poll sees first ends the session, both normally (never idle-timeout).
 NORMAL_END = ("end-marker", "all-expected")
-SAME_PLANS = {"strategy": "fixed", "window_max": 3, "V": 0.0, "quality_signal": "none",
-              "profile_quality": False, "profile_servers": False, "dd_tasks_per_s": 20.0}
+SAME_PLANS = {
+    "strategy": "fixed",
+    "window_max": 3,
+    "V": 0.0,
+    "quality_signal": "none",
+    "profile_quality": False,
+    "profile_servers": False,
+    "dd_tasks_per_s": 20.0,
+}
 
 
 def _flow(flow_env, session, out, **kw):
@@ -513,7 +551,8 @@ def test_live_run_fed_slowly_selects_what_the_offline_run_selects(flow_env, walk
         assert t["status"] == "ok" and t["missing"] == [] and t["why"] == "complete"
         assert t["last_arrival_s"] <= t["published_s"]  # recorded order: published after its frames came
     assert live["totals"]["latency_p50_s"] is not None and live["live"]["latest_model"]["timestamp"] == max(
-        _selected(live))
+        _selected(live)
+    )
     assert all(t.get("last_arrival_s") is None and t["published_s"] is not None for t in offline["tasks"])
 
 
@@ -525,8 +564,17 @@ def test_camera_that_stops_mid_session_is_named_in_the_records_and_the_session_c
     root = flow_env[2]
     live_dir = root / "live-b"
     th, box = _replay_thread(walk8, live_dir, fps=8.0, stop_camera="cam2", stop_at=3)
-    rep = _flow(flow_env, live_dir, root / "live-b-out", follow=True, strategy="baseline", window_max=3,
-                profile_quality=False, profile_servers=False, dd_tasks_per_s=20.0)
+    rep = _flow(
+        flow_env,
+        live_dir,
+        root / "live-b-out",
+        follow=True,
+        strategy="baseline",
+        window_max=3,
+        profile_quality=False,
+        profile_servers=False,
+        dd_tasks_per_s=20.0,
+    )
     th.join(60)
     assert "error" not in box
     assert rep["complete"] and rep["live"]["end_reason"] in NORMAL_END
@@ -569,12 +617,29 @@ def test_run_killed_during_a_live_feed_and_rerun_loses_no_task_and_recomputes_no
     server, address, root = flow_env
     live_dir, out = root / "live-c", root / "live-c-out"
     th, box = _replay_thread(walk8, live_dir, fps=0.3, start_delay_s=5.0)
-    cmd = [str(Path(sys.executable).with_name("edgerecon")), "run", str(live_dir), "--follow",
-           "--out", str(out),
-           "--scheduler", address, "--strategy", "fixed", "--window-max", "2", "--no-profile",
-           "--no-viewer", "--direct"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "PREFECT_API_URL": server.api_url})
+    cmd = [
+        str(Path(sys.executable).with_name("edgerecon")),
+        "run",
+        str(live_dir),
+        "--follow",
+        "--out",
+        str(out),
+        "--scheduler",
+        address,
+        "--strategy",
+        "fixed",
+        "--window-max",
+        "2",
+        "--no-profile",
+        "--no-viewer",
+        "--direct",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PREFECT_API_URL": server.api_url},
+    )
     try:
         _wait_until(lambda: _finished_on_disk(out) or proc.poll() is not None, "a finished task", 300)
         assert proc.poll() is None, "the followed run ended before it was killed"
@@ -633,8 +698,16 @@ def _short_of_A(ctl, epochs=2):
     for t in range(1, epochs + 1):
         plan = ctl.plan(t)
         ctl.assign(t, plan.expected_selected)
-        ctl.observe(t, Observation(plan.window_size, plan.expected_selected, 0.5,
-                                   {"server-1": 10.0, "server-2": 9.0}, plan.window_size / 20.0))
+        ctl.observe(
+            t,
+            Observation(
+                plan.window_size,
+                plan.expected_selected,
+                0.5,
+                {"server-1": 10.0, "server-2": 9.0},
+                plan.window_size / 20.0,
+            ),
+        )
     return ctl
 
 
@@ -653,8 +726,9 @@ def test_falling_behind_trades_quality_for_time_within_A_and_says_so(caplog):
     assert before["Z"] > rushed.Z
     assert rushed.expected_quality + 1e-6 >= 0.8  # A's budget
     assert rushed.expected_quality <= rushed.live["before"]["expected_quality"]
-    assert any("falls behind the cameras" in r.getMessage() and "traded" in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        "falls behind the cameras" in r.getMessage() and "traded" in r.getMessage() for r in caplog.records
+    )
 
 
 def _as_videos(session: Path, dst: Path) -> Path:
@@ -665,14 +739,18 @@ def _as_videos(session: Path, dst: Path) -> Path:
     import cv2
 
     dst.mkdir(parents=True)
-    text = (session.parent / "session.toml").read_text() if session.is_file() else (session / "session.toml"
-                                                                                     ).read_text()
+    text = (
+        (session.parent / "session.toml").read_text()
+        if session.is_file()
+        else (session / "session.toml").read_text()
+    )
     root = session.parent if session.is_file() else session
     for cam in sorted(p.name for p in (root / "frames").iterdir()):
         frames = sorted((root / "frames" / cam).iterdir())
         first = cv2.imread(str(frames[0]))
-        wr = cv2.VideoWriter(str(dst / f"{cam}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0,
-                             (first.shape[1], first.shape[0]))
+        wr = cv2.VideoWriter(
+            str(dst / f"{cam}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (first.shape[1], first.shape[0])
+        )
         for f in frames:
             wr.write(cv2.imread(str(f)))
         wr.release()

@@ -53,11 +53,24 @@ def temple_session(src: Path, dst: Path, views: list[int]) -> CaptureSession:
         folder = dst / f"cam{i:02d}"
         folder.mkdir(exist_ok=True)
         shutil.copy(src / name, folder / name)
-        text += ["[[cameras]]", f'id = "cam{i:02d}"', f'source = "cam{i:02d}"', f"K = {K.tolist()}",
-                 f"R = {R.tolist()}", f"t = {t.tolist()}", "width = 640", "height = 480", ""]
+        text += [
+            "[[cameras]]",
+            f'id = "cam{i:02d}"',
+            f'source = "cam{i:02d}"',
+            f"K = {K.tolist()}",
+            f"R = {R.tolist()}",
+            f"t = {t.tolist()}",
+            "width = 640",
+            "height = 480",
+            "",
+        ]
     lo, hi = TEMPLE_BBOX
-    text += ["[scene]", "depth_range = [0.45, 0.75]", f"bbox_min = {lo.tolist()}",
-             f"bbox_max = {hi.tolist()}"]
+    text += [
+        "[scene]",
+        "depth_range = [0.45, 0.75]",
+        f"bbox_min = {lo.tolist()}",
+        f"bbox_max = {hi.tolist()}",
+    ]
     (dst / "session.toml").write_text("\n".join(text) + "\n")
     return CaptureSession.open(dst)
 
@@ -227,8 +240,9 @@ def test_split_mode_builds_the_background_once_and_keeps_quality(tmp_path):
 
     # 12 frames at 5 fps (2.4 s): the walker, slow and pausing, leaves the median background (6 frames at
     # 25 fps hold it in place, so the background would contain it and nothing would be foreground).
-    manifest = render_session("walk", tmp_path / "s", cameras=5, timestamps=12, width=480, height=270,
-                              fps=5.0)
+    manifest = render_session(
+        "walk", tmp_path / "s", cameras=5, timestamps=12, width=480, height=270, fps=5.0
+    )
     session = CaptureSession.open(manifest)
     tau = default_tau(session.scene)
     full_cfg = ReconConfig(sparse=False, foreground="full")
@@ -267,11 +281,19 @@ def test_tasks_at_ratios_of_one_ladder_step_share_one_background(tmp_path):
     from edgerecon.tasks.recon.background import BACKGROUND_LADDER, background_ratio
     from edgerecon.tasks.render.session import render_session
 
-    assert [background_ratio(r) for r in (0.2, 0.25, 0.3, 0.5, 0.51, 0.99, 1.0)] == \
-        [0.25, 0.25, 0.5, 0.5, 0.75, 1.0, 1.0]
+    assert [background_ratio(r) for r in (0.2, 0.25, 0.3, 0.5, 0.51, 0.99, 1.0)] == [
+        0.25,
+        0.25,
+        0.5,
+        0.5,
+        0.75,
+        1.0,
+        1.0,
+    ]
     assert list(BACKGROUND_LADDER) == sorted(BACKGROUND_LADDER) and BACKGROUND_LADDER[-1] == 1.0
-    manifest = render_session("walk", tmp_path / "s", cameras=3, timestamps=12, width=320, height=180,
-                              fps=5.0)
+    manifest = render_session(
+        "walk", tmp_path / "s", cameras=3, timestamps=12, width=320, height=180, fps=5.0
+    )
     session = CaptureSession.open(manifest)
     cfg = ReconConfig(sparse=False, foreground="split")
     a = reconstruct_task(session, 3, 0.3, tmp_path / "out", backend="cpu", config=cfg)
@@ -296,8 +318,9 @@ def test_a_person_moving_in_place_leaves_the_still_background_but_not_the_median
         x = 80 + round(30 * np.sin(2 * np.pi * t / 15))  # sways across the middle, back and forth
         cv2.rectangle(img, (x - 18, 30), (x + 18, 110), (40, 200, 230), -1)
         frames.append(img)
-    still = [still_mask(f, [frames[max(i - 1, 0)], frames[min(i + 1, 30)]], 25.0)
-             for i, f in enumerate(frames)]
+    still = [
+        still_mask(f, [frames[max(i - 1, 0)], frames[min(i + 1, 30)]], 25.0) for i, f in enumerate(frames)
+    ]
     sway = np.s_[30:110, 62:98]  # the pixels the object covers in most frames
     plain = np.median(np.stack(frames), axis=0).astype(np.uint8)
     ours = still_median(frames, still)

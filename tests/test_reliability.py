@@ -34,8 +34,13 @@ def _params(env, out: Path, manifest: Path | None = None, **kw):
     _, address, root = env
     kw.setdefault("profile_quality", False)
     kw.setdefault("profile_servers", False)
-    return {"session": str(manifest or render_walk(root)), "out": str(out), "scheduler": address,
-            "window_max": 4, **kw}
+    return {
+        "session": str(manifest or render_walk(root)),
+        "out": str(out),
+        "scheduler": address,
+        "window_max": 4,
+        **kw,
+    }
 
 
 def _run(env, out: Path, manifest: Path | None = None, **kw):
@@ -82,7 +87,7 @@ def test_second_run_on_the_same_output_is_refused_naming_the_holder(env):
     assert exit_code(Outcome("x", {"failed": 0})) == 0
 
 
-KILLED_RUN = textwrap.dedent('''
+KILLED_RUN = textwrap.dedent("""
     import os, signal, sys
     from pathlib import Path
     from prefect import flow
@@ -99,7 +104,7 @@ KILLED_RUN = textwrap.dedent('''
         os.kill(os.getpid(), signal.SIGKILL)
 
     killed(sys.argv[1])
-''')
+""")
 
 
 def test_killed_run_is_marked_crashed_and_its_lock_and_temp_folders_taken_over(env):
@@ -113,8 +118,13 @@ def test_killed_run_is_marked_crashed_and_its_lock_and_temp_folders_taken_over(e
 
     server, _, root = env
     out = root / "killed"
-    res = subprocess.run([sys.executable, "-c", KILLED_RUN, str(out)], capture_output=True, text=True,
-                         timeout=300, env={**os.environ, "PREFECT_API_URL": server.api_url})
+    res = subprocess.run(
+        [sys.executable, "-c", KILLED_RUN, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PREFECT_API_URL": server.api_url},
+    )
     assert res.returncode == -9, res.stdout[-2000:] + res.stderr[-2000:]
     killed_id = res.stdout.strip().splitlines()[-1]
     with get_client(sync_client=True) as client:
@@ -150,8 +160,10 @@ def test_session_with_a_failed_task_completes_with_exit_code_3(env):
     root = env[2]
     manifest = _with_black_frame(render_walk(root), root / "walk-black", 2)
     out = root / "black"
-    outcome = run_direct(_params(env, out, manifest, strategy="traditional", max_epochs=1),
-                         Console(file=open(os.devnull, "w")))  # noqa: SIM115
+    with open(os.devnull, "w") as sink:
+        outcome = run_direct(
+            _params(env, out, manifest, strategy="traditional", max_epochs=1), Console(file=sink)
+        )
     assert outcome.totals is not None and outcome.totals["failed"] == 1, outcome
     assert exit_code(outcome) == EXIT_TASKS_FAILED
     report = json.loads((out / "report.json").read_text())
@@ -192,8 +204,13 @@ def test_lost_dd_worker_is_named_at_once_and_fails_the_run_after_the_bounded_wai
 
     PROGRESS_HOOKS.append(hook)
     try:
-        params = _params(env, env[2] / "dd-lost", scheduler=cluster.scheduler_address,
-                         dd_replacement_wait_s=2.0, task_timeout_s=600.0)
+        params = _params(
+            env,
+            env[2] / "dd-lost",
+            scheduler=cluster.scheduler_address,
+            dd_replacement_wait_s=2.0,
+            task_timeout_s=600.0,
+        )
         state = session_flow(**params, return_state=True)
     finally:
         PROGRESS_HOOKS.remove(hook)
@@ -205,8 +222,15 @@ def test_lost_dd_worker_is_named_at_once_and_fails_the_run_after_the_bounded_wai
         from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
 
         sid = state.state_details.flow_run_id
-        runs = [sid, *(r.id for r in pc.read_flow_runs(flow_run_filter=FlowRunFilter(
-            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[sid]))))]
+        runs = [
+            sid,
+            *(
+                r.id
+                for r in pc.read_flow_runs(
+                    flow_run_filter=FlowRunFilter(parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[sid]))
+                )
+            ),
+        ]
         logs = pc.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=runs)))
     assert any("DD worker dd lost" in log.message and "waiting up to 2 s" in log.message for log in logs)
 
@@ -231,10 +255,23 @@ def test_worker_killed_over_its_memory_limit_is_reported_as_memory():
     from edgerecon.cluster import dispatch
 
     t0 = time.time()
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
-                          "distributed.worker.memory.monitor-interval": "50ms"}), \
-            LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit="300MiB",
-                         host="127.0.0.1", dashboard_address=None) as cluster, Client(cluster) as client:
+    with (
+        dask.config.set(
+            {
+                "distributed.scheduler.allowed-failures": 0,
+                "distributed.worker.memory.monitor-interval": "50ms",
+            }
+        ),
+        LocalCluster(
+            n_workers=1,
+            threads_per_worker=1,
+            processes=True,
+            memory_limit="300MiB",
+            host="127.0.0.1",
+            dashboard_address=None,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
         names = dispatch.worker_names(client)
         fut = client.submit(_allocate, 600, key="recon-7-server-1-0-1", pure=False)
         with pytest.raises(KilledWorker):

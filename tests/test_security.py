@@ -48,9 +48,20 @@ def assert_loopback(socks: list[tuple[int, str, int]]) -> None:
 # ------------------------------------------------------------------------------------------ addresses
 
 
-@pytest.mark.parametrize("host, loop", [("127.0.0.1", True), ("127.3.4.5", True), ("localhost", True),
-                                        ("::1", True), ("[::1]", True), ("0.0.0.0", False),
-                                        ("10.0.0.1", False), ("head.local", False), ("::", False)])
+@pytest.mark.parametrize(
+    "host, loop",
+    [
+        ("127.0.0.1", True),
+        ("127.3.4.5", True),
+        ("localhost", True),
+        ("::1", True),
+        ("[::1]", True),
+        ("0.0.0.0", False),
+        ("10.0.0.1", False),
+        ("head.local", False),
+        ("::", False),
+    ],
+)
 def test_loopback_is_read_from_the_literal_without_resolving(host, loop):
     assert security.is_loopback(host) is loop
 
@@ -100,11 +111,16 @@ def test_flow_parameters_a_stranger_chooses_are_checked(tmp_path, monkeypatch):
 
 def write_inventory(path: Path, scheduler: str, tls: Path | None = None, extra: str = "") -> Path:
     prof = Path(__file__).resolve().parents[1] / "cluster" / "default_profiles.toml"
-    tls_table = (f'[tls]\nca_file = "{tls / "ca.pem"}"\ncert = "{tls / "node.pem"}"\n'
-                 f'key = "{tls / "node.key"}"\n' if tls else "")
-    path.write_text(f'[scheduler]\naddress = "{scheduler}"\n{extra}\n{tls_table}'
-                    f'[dd]\nname = "dd"\nthreads = 1\nmemory = "1GiB"\n'
-                    f'[[servers]]\nname = "server-1"\nprofile = "{prof}"\n')
+    tls_table = (
+        f'[tls]\nca_file = "{tls / "ca.pem"}"\ncert = "{tls / "node.pem"}"\nkey = "{tls / "node.key"}"\n'
+        if tls
+        else ""
+    )
+    path.write_text(
+        f'[scheduler]\naddress = "{scheduler}"\n{extra}\n{tls_table}'
+        f'[dd]\nname = "dd"\nthreads = 1\nmemory = "1GiB"\n'
+        f'[[servers]]\nname = "server-1"\nprofile = "{prof}"\n'
+    )
     return path
 
 
@@ -116,7 +132,9 @@ def test_a_plain_tcp_inventory_on_a_network_address_is_refused_unless_it_allows_
     assert load_inventory(inv, allow_insecure=True).allow_insecure
     write_inventory(inv, "tcp://10.0.0.1:8786", extra="allow_insecure = true")
     assert load_inventory(inv).scheduler_address == "tcp://10.0.0.1:8786"
-    assert load_inventory(write_inventory(inv, "tcp://127.0.0.1:8786")).scheduler_address.startswith("tcp://127")
+    assert load_inventory(write_inventory(inv, "tcp://127.0.0.1:8786")).scheduler_address.startswith(
+        "tcp://127"
+    )
     with pytest.raises(InventoryError, match="no \\[tls\\] table"):
         load_inventory(write_inventory(inv, "tls://10.0.0.1:8786"))
 
@@ -156,8 +174,16 @@ def test_cli_answers_a_bad_inventory_or_an_open_listener_with_rc_2_and_no_traffi
     local = write_inventory(tmp_path / "local.toml", "local")
     r = run_cli("cluster", "scheduler", "--inventory", str(local), "--host", "0.0.0.0")
     assert r.returncode == 2 and "--allow-insecure" in r.stderr and "Traceback" not in r.stderr, r.stderr
-    r = run_cli("cluster", "worker", "--server", "dd", "--inventory", str(local),
-                "--scheduler", "tcp://198.51.100.1:8786")
+    r = run_cli(
+        "cluster",
+        "worker",
+        "--server",
+        "dd",
+        "--inventory",
+        str(local),
+        "--scheduler",
+        "tcp://198.51.100.1:8786",
+    )
     assert r.returncode == 2 and "198.51.100.1" in r.stderr, r.stderr
 
 
@@ -176,16 +202,41 @@ def _fields_hold(inv: Inventory) -> None:
         assert scheme == "tls" or security.is_loopback(host) or inv.allow_insecure
 
 
-toml_scalar = st.one_of(st.booleans(), st.integers(-(2**63), 2**63 - 1), st.floats(), st.text(max_size=12),
-                        st.sampled_from(["local", "tcp://10.0.0.1:8786", "tls://127.0.0.1:1", "2GiB", "-1GiB",
-                                         "1e400GiB", "server-1", "dd", "bad name", "default_profiles.toml",
-                                         "missing.toml", "/", "a\x00b"]),
-                        st.datetimes(timezones=st.just(datetime.UTC)))
-toml_value = st.recursive(toml_scalar, lambda v: st.lists(v, max_size=3)
-                          | st.dictionaries(st.text(max_size=8), v, max_size=3), max_leaves=8)
-KEYS = {"scheduler": ["address", "port", "allow_insecure", "dashboard"],
-        "tls": ["ca_file", "cert", "key"], "dd": ["name", "address", "threads", "memory"],
-        "servers": ["name", "address", "threads", "memory", "gpu", "x_opt", "x_max", "profile", "slowdown"]}
+toml_scalar = st.one_of(
+    st.booleans(),
+    st.integers(-(2**63), 2**63 - 1),
+    st.floats(),
+    st.text(max_size=12),
+    st.sampled_from(
+        [
+            "local",
+            "tcp://10.0.0.1:8786",
+            "tls://127.0.0.1:1",
+            "2GiB",
+            "-1GiB",
+            "1e400GiB",
+            "server-1",
+            "dd",
+            "bad name",
+            "default_profiles.toml",
+            "missing.toml",
+            "/",
+            "a\x00b",
+        ]
+    ),
+    st.datetimes(timezones=st.just(datetime.UTC)),
+)
+toml_value = st.recursive(
+    toml_scalar,
+    lambda v: st.lists(v, max_size=3) | st.dictionaries(st.text(max_size=8), v, max_size=3),
+    max_leaves=8,
+)
+KEYS = {
+    "scheduler": ["address", "port", "allow_insecure", "dashboard"],
+    "tls": ["ca_file", "cert", "key"],
+    "dd": ["name", "address", "threads", "memory"],
+    "servers": ["name", "address", "threads", "memory", "gpu", "x_opt", "x_max", "profile", "slowdown"],
+}
 CLUSTER_DIR = Path(__file__).resolve().parents[1] / "cluster"
 # More examples for a longer fuzz (the tests keep it small): EDGERECON_HYPOTHESIS_EXAMPLES=1000.
 FUZZ = int(os.environ.get("EDGERECON_HYPOTHESIS_EXAMPLES") or 0)
@@ -278,11 +329,17 @@ def _ca(tmp: Path, name: str) -> tuple[object, object]:
     key = ec.generate_private_key(ec.SECP256R1())
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
     now = datetime.datetime.now(datetime.UTC)
-    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
-            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
-            .not_valid_after(now + datetime.timedelta(days=2))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-            .sign(key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(days=1))
+        .not_valid_after(now + datetime.timedelta(days=2))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(key, hashes.SHA256())
+    )
     return key, cert
 
 
@@ -298,21 +355,29 @@ def _tls_files(tmp: Path, ca_name: str) -> Path:
     ca_key, ca_cert = _ca(tmp, ca_name)
     key = ec.generate_private_key(ec.SECP256R1())
     now = datetime.datetime.now(datetime.UTC)
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "node")]))
-            .issuer_name(ca_cert.subject).public_key(key.public_key())  # type: ignore[attr-defined]
-            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
-            .not_valid_after(now + datetime.timedelta(days=2))
-            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
-                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-                           critical=False)
-            .sign(ca_key, hashes.SHA256()))  # type: ignore[arg-type]
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "node")]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())  # type: ignore[attr-defined]
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(days=1))
+        .not_valid_after(now + datetime.timedelta(days=2))
+        .add_extension(
+            x509.SubjectAlternativeName(
+                [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+            ),
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )  # type: ignore[arg-type]
     tmp.mkdir(parents=True, exist_ok=True)
     pem = serialization.Encoding.PEM
     (tmp / "ca.pem").write_bytes(ca_cert.public_bytes(pem))  # type: ignore[attr-defined]
     (tmp / "node.pem").write_bytes(cert.public_bytes(pem))
-    (tmp / "node.key").write_bytes(key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                     serialization.NoEncryption()))
+    (tmp / "node.key").write_bytes(
+        key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
     return tmp
 
 
@@ -362,8 +427,9 @@ def _wait_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 120) -> s
         if not line:
             break
         seen.append(line)
-    raise AssertionError(f"no line {prefix!r} from {proc.args} (rc={proc.poll()}); "
-                         f"got:\n{''.join(seen)[-2000:]}")
+    raise AssertionError(
+        f"no line {prefix!r} from {proc.args} (rc={proc.poll()}); got:\n{''.join(seen)[-2000:]}"
+    )
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -392,13 +458,23 @@ def test_tls_cluster_commands_listen_on_loopback_and_refuse_clients_without_the_
     address = f"tls://127.0.0.1:{port}"
     inv_path = write_inventory(tmp_path / "inv.toml", address, tls=tls, extra=f"port = {port}")
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    sched = subprocess.Popen([*CLI, "cluster", "scheduler", "--inventory", str(inv_path)], env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sched = subprocess.Popen(
+        [*CLI, "cluster", "scheduler", "--inventory", str(inv_path)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     worker = None
     try:
         assert _wait_line(sched, "scheduler at") == f"scheduler at {address}"
-        worker = subprocess.Popen([*CLI, "cluster", "worker", "--server", "dd", "--inventory", str(inv_path)],
-                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        worker = subprocess.Popen(
+            [*CLI, "cluster", "worker", "--server", "dd", "--inventory", str(inv_path)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         _wait_line(worker, "worker dd")
         inv = load_inventory(inv_path)
         with Client(address, security=inv.security(), timeout="60s") as client:
@@ -414,15 +490,23 @@ def test_tls_cluster_commands_listen_on_loopback_and_refuse_clients_without_the_
             async def attempt() -> None:
                 async with Client(addr, security=sec, timeout="5s", asynchronous=True) as c:
                     await c.run(os.getpid)
+
             with pytest.raises(OSError):  # CommClosedError, FatalCommClosedError, TimeoutError
                 asyncio.run(attempt())
 
         # distributed cannot even build a TLS client without a certificate; a bare TLS client shows the
         # server's side: no client certificate, no connection (mutual TLS).
         assert _raw_tls_without_certificate_is_refused(port)
-        refused(f"tcp://127.0.0.1:{port}", Security())       # plain tcp:// to the TLS port
-        refused(address, Security(tls_ca_file=str(other / "ca.pem"), tls_client_cert=str(other / "node.pem"),
-                                  tls_client_key=str(other / "node.key"), require_encryption=True))
+        refused(f"tcp://127.0.0.1:{port}", Security())  # plain tcp:// to the TLS port
+        refused(
+            address,
+            Security(
+                tls_ca_file=str(other / "ca.pem"),
+                tls_client_cert=str(other / "node.pem"),
+                tls_client_key=str(other / "node.key"),
+                require_encryption=True,
+            ),
+        )
     finally:
         for p in (worker, sched):
             if p is not None:
@@ -441,7 +525,8 @@ def test_product_prefect_server_command_and_settings_are_loopback_even_under_an_
     assert ps.server_command(4321)[-4:] == ["--host", "127.0.0.1", "--port", "4321"]
     env = ps.server_environment(Path("/tmp/h"), 4321)
     assert env["PREFECT_SERVER_API_HOST"] == "127.0.0.1" and env["PREFECT_UI_API_URL"].startswith(
-        "http://127.0.0.1:4321")
+        "http://127.0.0.1:4321"
+    )
     monkeypatch.setenv(ps.HOST_ENV, "0.0.0.0")
     monkeypatch.delenv("PREFECT_SERVER_API_AUTH_STRING", raising=False)
     with pytest.raises(ps.PrefectServerError, match="PREFECT_SERVER_API_AUTH_STRING"):
@@ -482,8 +567,13 @@ def test_product_prefect_server_listens_on_loopback_and_the_last_run_out_stops_i
         assert int(server.api_url.rsplit(":", 1)[1].split("/")[0]) in {p for _, _, p in socks}
 
         def other_run() -> subprocess.Popen:
-            p = subprocess.Popen([sys.executable, "-c", OTHER_RUN, str(home)], stdin=subprocess.PIPE,
-                                 stdout=subprocess.PIPE, text=True, env={**os.environ})
+            p = subprocess.Popen(
+                [sys.executable, "-c", OTHER_RUN, str(home)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                env={**os.environ},
+            )
             others.append(p)
             assert _wait_line(p, "found").split()[2] == server.api_url
             return p

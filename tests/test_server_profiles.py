@@ -19,14 +19,23 @@ REPEATS = 1  # one run per sample keeps the test short; the default is 3 medians
 
 
 def _with(inv, name, **changes):
-    return dataclasses.replace(inv, servers=tuple(dataclasses.replace(s, **changes) if s.name == name else s
-                                                  for s in inv.servers))
+    return dataclasses.replace(
+        inv, servers=tuple(dataclasses.replace(s, **changes) if s.name == name else s for s in inv.servers)
+    )
 
 
 def _fields(inv, name, **kw):
-    args = {"preset": "fast", "backend": "auto", "resolved_backend": "cpu",
-            "scene": {"cameras": 3, "frame_sizes": [[160, 90]] * 3}, "ratios": RATIOS, "ref_ratio": 0.6,
-            "xs": [1, 2, 4], "repeats": 3, **kw}
+    args = {
+        "preset": "fast",
+        "backend": "auto",
+        "resolved_backend": "cpu",
+        "scene": {"cameras": 3, "frame_sizes": [[160, 90]] * 3},
+        "ratios": RATIOS,
+        "ref_ratio": 0.6,
+        "xs": [1, 2, 4],
+        "repeats": 3,
+        **kw,
+    }
     machine = {"hostname": "h", "cpu_model": "c", "cpu_count": 2, "usable_cpus": 2}
     return sp.cache_key_fields(inv.server(name), machine, **args)
 
@@ -53,8 +62,10 @@ def test_cache_key_changes_with_what_the_times_depend_on():
     assert base not in keys and len(set(keys)) == len(keys)
 
 
-@pytest.mark.parametrize(("x_opt", "x_max", "want"), [(2, 4, [1, 2, 4]), (1, 3, [1, 2, 3]), (1, 1, [1, 2, 3]),
-                                                      (2, 2, [1, 2, 3]), (3, 8, [1, 3, 8])])
+@pytest.mark.parametrize(
+    ("x_opt", "x_max", "want"),
+    [(2, 4, [1, 2, 4]), (1, 3, [1, 2, 3]), (1, 1, [1, 2, 3]), (2, 2, [1, 2, 3]), (3, 8, [1, 3, 8])],
+)
 def test_plan_xs_times_one_x_opt_x_max_and_at_least_three_counts(x_opt, x_max, want):
     assert sp.plan_xs(x_opt, x_max) == want
 
@@ -91,9 +102,17 @@ def _runs(client) -> dict[str, int]:
 
 def _ensure(live, inv=None, preset="fast", out="out"):
     client, inv0, session, root = live
-    return sp.ensure_server_profiles(client, inv or inv0, session, str(root / out), preset=preset,
-                                     backend="auto", cache_dir=root / "cache", ratios=RATIOS,
-                                     repeats=REPEATS)
+    return sp.ensure_server_profiles(
+        client,
+        inv or inv0,
+        session,
+        str(root / out),
+        preset=preset,
+        backend="auto",
+        cache_dir=root / "cache",
+        ratios=RATIOS,
+        repeats=REPEATS,
+    )
 
 
 def test_profiles_are_measured_on_the_workers_then_reused_from_the_cache(live):

@@ -56,10 +56,12 @@ def import_graph() -> tuple[dict[str, set[str]], list[tuple[str, str]]]:
                     upward.append((me, name))
                 if not name.startswith(prefix):
                     continue
-                parts = name[len(prefix):].split(".")
+                parts = name[len(prefix) :].split(".")
                 # the longest module the dotted name starts with (a name inside it, or the module itself)
-                hit = next((".".join(parts[:k]) for k in range(len(parts), 0, -1)
-                            if ".".join(parts[:k]) in modules), None)
+                hit = next(
+                    (".".join(parts[:k]) for k in range(len(parts), 0, -1) if ".".join(parts[:k]) in modules),
+                    None,
+                )
                 if hit is not None:
                     deps.add(hit)
         deps.discard(me)
@@ -79,7 +81,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         path.append(node)
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                return [*path[path.index(nxt):], nxt]
+                return [*path[path.index(nxt) :], nxt]
             if nxt not in state and (found := visit(nxt)):
                 return found
         path.pop()

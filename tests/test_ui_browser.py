@@ -16,15 +16,29 @@ pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is absent (apt install chromium)"),
 ]
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def chromium(url: str, profile: Path, *extra: str, budget_ms: int = 30000) -> str:
     """Load ``url`` in a fresh profile, let the single-page app render, return stdout (the DOM)."""
     profile.mkdir(parents=True, exist_ok=True)
-    cmd = [str(CHROMIUM), *FLAGS, f"--user-data-dir={profile}", f"--virtual-time-budget={budget_ms}", *extra,
-           url]
+    cmd = [
+        str(CHROMIUM),
+        *FLAGS,
+        f"--user-data-dir={profile}",
+        f"--virtual-time-budget={budget_ms}",
+        *extra,
+        url,
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=False)
     if not out.stdout:
         print(f"chromium rc={out.returncode}: {out.stderr[-3000:]}")
@@ -53,8 +67,14 @@ def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_fa
     with use_server(server):
         address = cluster_address(request.config, server.api_url)
         manifest = render_walk(tmp_path / "session", timestamps=8)
-        state = session_flow(session=str(manifest), out=str(tmp_path / "out"), scheduler=address,
-                             window_max=4, max_epochs=1, return_state=True)
+        state = session_flow(
+            session=str(manifest),
+            out=str(tmp_path / "out"),
+            scheduler=address,
+            window_max=4,
+            max_epochs=1,
+            return_state=True,
+        )
     assert state.is_completed(), state.message
     run_id = state.state_details.flow_run_id
 
@@ -63,8 +83,9 @@ def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_fa
     assert "walk/arbitrary" in run_text, run_text[:2000]
     assert "Can't connect to Server API" not in run_text
 
-    art_text = rendered_text(f"{server.ui_url}/artifacts", tmp_path / "profile-artifacts", "walk-summary",
-                             "walk-epoch-1")
+    art_text = rendered_text(
+        f"{server.ui_url}/artifacts", tmp_path / "profile-artifacts", "walk-summary", "walk-epoch-1"
+    )
     assert "walk-summary" in art_text and "walk-epoch-1" in art_text, art_text[:2000]
 
     shot = tmp_path / "flow-run.png"

@@ -27,32 +27,72 @@ RECON_TS = (0, 3)  # reconstructed; 1, 2, 4 skipped; 5 failed
 
 
 def _epoch(epoch: int, first: int, last: int, selected: int, x: dict[str, int], q: float) -> dict[str, Any]:
-    return {"epoch": epoch, "d": 0.005 * epoch, "r": 0.8, "x": x, "planned_x": x, "window": last - first + 1,
-            "selected": selected, "skipped": last - first + 1 - selected, "window_first": first,
-            "window_last": last, "predicted_quality": q - 0.01, "observed_quality": q, "Q": 0.1 * epoch,
-            "Q_after": 0.1 * epoch + 0.05, "long_term_quality": q,
-            "server_times_s": {"server-1": 0.5 * epoch},
-            "predicted_server_times_s": {"server-1": 0.4 * epoch},
-            "alpha_s": 0.5 * epoch, "reused": 0, "failed": 0, "replans": [], "task_scores": {}}
+    return {
+        "epoch": epoch,
+        "d": 0.005 * epoch,
+        "r": 0.8,
+        "x": x,
+        "planned_x": x,
+        "window": last - first + 1,
+        "selected": selected,
+        "skipped": last - first + 1 - selected,
+        "window_first": first,
+        "window_last": last,
+        "predicted_quality": q - 0.01,
+        "observed_quality": q,
+        "Q": 0.1 * epoch,
+        "Q_after": 0.1 * epoch + 0.05,
+        "long_term_quality": q,
+        "server_times_s": {"server-1": 0.5 * epoch},
+        "predicted_server_times_s": {"server-1": 0.4 * epoch},
+        "alpha_s": 0.5 * epoch,
+        "reused": 0,
+        "failed": 0,
+        "replans": [],
+        "task_scores": {},
+    }
 
 
 def _task(rec: dict[str, Any], epoch: int) -> dict[str, Any]:
     return {**rec, "epoch": epoch, "server": "server-1", "worker": "server-1", "fscore": 0.8}
 
 
-def _report(out: Path, session: Path, records: dict[int, dict[str, Any]], *, epochs: int,
-            complete: bool) -> None:
-    rows = [_epoch(1, 0, 2, 1, {"server-1": 1, "server-2": 0}, 0.78),
-            _epoch(2, 3, 5, 2, {"server-1": 1, "server-2": 1}, 0.74)][:epochs]
+def _report(
+    out: Path, session: Path, records: dict[int, dict[str, Any]], *, epochs: int, complete: bool
+) -> None:
+    rows = [
+        _epoch(1, 0, 2, 1, {"server-1": 1, "server-2": 0}, 0.78),
+        _epoch(2, 3, 5, 2, {"server-1": 1, "server-2": 1}, 0.74),
+    ][:epochs]
     tasks = [_task(records[0], 1)]
     if epochs > 1:
-        failed = {"timestamp": 5, "r": 0.8, "status": "failed", "reason": "no stereo pair", "cloud": None,
-                  "points": 0, "reused": False}
+        failed = {
+            "timestamp": 5,
+            "r": 0.8,
+            "status": "failed",
+            "reason": "no stereo pair",
+            "cloud": None,
+            "points": 0,
+            "reused": False,
+        }
         tasks += [_task(records[3], 2), _task(failed, 2)]
-    report = {"session": "pickup", "session_path": str(session), "out": str(out), "strategy": "arbitrary",
-              "A": 0.85, "V": 3.0, "servers": ["server-1", "server-2"], "tau": 0.1, "flow_run_id": None,
-              "complete": complete, "totals": {"epochs": len(rows)}, "controller": {}, "worker_deaths": [],
-              "epochs": rows, "tasks": tasks}
+    report = {
+        "session": "pickup",
+        "session_path": str(session),
+        "out": str(out),
+        "strategy": "arbitrary",
+        "A": 0.85,
+        "V": 3.0,
+        "servers": ["server-1", "server-2"],
+        "tau": 0.1,
+        "flow_run_id": None,
+        "complete": complete,
+        "totals": {"epochs": len(rows)},
+        "controller": {},
+        "worker_deaths": [],
+        "epochs": rows,
+        "tasks": tasks,
+    }
     (out / "report.json").write_text(json.dumps(report))
 
 
@@ -69,8 +109,9 @@ def made(tmp_path_factory) -> dict[str, Any]:
     sess = CaptureSession.open(manifest)
     out = root / "run"
     cfg = preset_config("fast")
-    records = {ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict()
-               for ts in RECON_TS}
+    records = {
+        ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict() for ts in RECON_TS
+    }
     reconstruct_task(sess, 0, 0.5, out, backend="cpu", config=cfg)
     for rec in records.values():
         rec["cloud"] = str(rec["cloud"])
@@ -101,8 +142,11 @@ def read_rrd(path: Path) -> dict[str, list[dict[str, Any]]]:
 
 
 def _clouds(rows: dict[str, list[dict[str, Any]]]) -> dict[int, int]:
-    return {r["timestamp"]: len(r["Points3D:positions"]) for r in rows["/world/cloud"]
-            if r.get("Points3D:positions") is not None}
+    return {
+        r["timestamp"]: len(r["Points3D:positions"])
+        for r in rows["/world/cloud"]
+        if r.get("Points3D:positions") is not None
+    }
 
 
 def _texts(rows: dict[str, list[dict[str, Any]]]) -> dict[int, list[str]]:
@@ -127,8 +171,11 @@ def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path)
     stands_for = {1: 0, 2: 0, 4: 3, 5: 3}
     for ts, src in stands_for.items():
         assert any(t.startswith("stale:") and f"cloud of ts {src}" in t for t in texts[ts]), (ts, texts[ts])
-    labels = {r["timestamp"]: r["Points3D:labels"] for r in rows["/world/cloud"]
-              if r.get("Points3D:positions") is None}
+    labels = {
+        r["timestamp"]: r["Points3D:labels"]
+        for r in rows["/world/cloud"]
+        if r.get("Points3D:positions") is None
+    }
     assert labels == {ts: [f"stale: from ts {src}"] for ts, src in stands_for.items()}
     assert "failed" in " ".join(texts[5])
 
@@ -258,8 +305,9 @@ def test_live_viewer_listens_on_loopback_with_analytics_off(made, tmp_path, monk
 
     monkeypatch.setenv("FORCE_RERUN_ANALYTICS", "1")  # the viewer process must not inherit it
     out = _copy_out(made, tmp_path, epochs=1, complete=False)
-    url, stop = start_live_viewer(out, port=0, grpc_port=0, poll_s=0.05,
-                                  options=RecordingOptions(max_points=BUDGET))
+    url, stop = start_live_viewer(
+        out, port=0, grpc_port=0, poll_s=0.05, options=RecordingOptions(max_points=BUDGET)
+    )
     try:
         procs = _rerun_children()
         assert len(procs) == 1
@@ -285,8 +333,9 @@ def test_follow_ignores_an_earlier_runs_report_until_rewritten(made, tmp_path):
         if len(seen) == 1:
             _report(out, made["session"], made["records"], epochs=2, complete=True)
 
-    summary = follow(out, RecordingOptions(max_points=BUDGET), poll_s=0.01, newer_than_ns=time.time_ns(),
-                     on_poll=on_poll)
+    summary = follow(
+        out, RecordingOptions(max_points=BUDGET), poll_s=0.01, newer_than_ns=time.time_ns(), on_poll=on_poll
+    )
     assert seen == [False, True] and sorted(summary.clouds) == list(RECON_TS)
 
 
@@ -295,8 +344,18 @@ def test_view_command_serves_the_recording_and_stops_its_viewer(made, tmp_path):
 
     out = _copy_out(made, tmp_path)
     port, grpc = free_port("127.0.0.1"), free_port("127.0.0.1")
-    cmd = [str(Path(sys.executable).parent / "edgerecon"), "view", str(out), "--no-follow",
-           "--port", str(port), "--grpc-port", str(grpc), "--max-points", str(BUDGET)]
+    cmd = [
+        str(Path(sys.executable).parent / "edgerecon"),
+        "view",
+        str(out),
+        "--no-follow",
+        "--port",
+        str(port),
+        "--grpc-port",
+        str(grpc),
+        "--max-points",
+        str(BUDGET),
+    ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     view = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
@@ -328,15 +387,27 @@ def test_non_loopback_bind_is_named_in_a_warning(caplog):
         check_bind("0.0.0.0")
     assert [r.levelname for r in caplog.records] == ["WARNING"] and "0.0.0.0" in caplog.text
     assert viewer_url("127.0.0.1", 9090, 9876) == (
-        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy")
+        "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+    )
 
 
 CHROMIUM = Path("/usr/bin/chromium")
 # a software GL route that draws rerun's wasm viewer without a GPU (../shared/STYLE.md); no other traffic
-CHROMIUM_FLAGS = ["--headless=new", "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
-                  "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--no-first-run", "--no-pings",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--disable-domain-reliability", "--window-size=1280,800"]
+CHROMIUM_FLAGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--ignore-gpu-blocklist",
+    "--no-first-run",
+    "--no-pings",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-domain-reliability",
+    "--window-size=1280,800",
+]
 
 
 def _drawn_share(png: bytes) -> float:
@@ -347,7 +418,7 @@ def _drawn_share(png: bytes) -> float:
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     h, w = img.shape[:2]
-    hsv = cv2.cvtColor(img[int(h * 0.15): int(h * 0.6), int(w * 0.25): int(w * 0.6)], cv2.COLOR_BGR2HSV)
+    hsv = cv2.cvtColor(img[int(h * 0.15) : int(h * 0.6), int(w * 0.25) : int(w * 0.6)], cv2.COLOR_BGR2HSV)
     return float(((hsv[..., 1] > 60) & (hsv[..., 2] > 50)).mean())
 
 
@@ -363,9 +434,18 @@ def _screenshot_until_drawn(url: str, profile: Path, budget_s: float) -> tuple[b
     from edgerecon.flows.viewer import free_port
 
     dport = free_port("127.0.0.1")
-    proc = subprocess.Popen([str(CHROMIUM), *CHROMIUM_FLAGS, f"--remote-debugging-port={dport}",
-                             "--remote-debugging-address=127.0.0.1", f"--user-data-dir={profile}",
-                             "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            str(CHROMIUM),
+            *CHROMIUM_FLAGS,
+            f"--remote-debugging-port={dport}",
+            "--remote-debugging-address=127.0.0.1",
+            f"--user-data-dir={profile}",
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + budget_s
         tabs: list[dict[str, Any]] = []
@@ -428,8 +508,9 @@ def test_viewer_page_draws_the_recording_in_headless_chromium(made, tmp_path):
     timeline = {r["timestamp"] for path in rows for r in rows[path] if r["timestamp"] is not None}
     assert timeline == set(range(6))  # every timestamp of the session is on the slider
     assert sorted(_clouds(rows)) == list(RECON_TS)  # one cloud per reconstructed task
-    assert {p.split("/")[3] for p in rows if p.startswith("/world/cameras/") and p.count("/") == 3} \
-        == set(made["cameras"])
+    assert {p.split("/")[3] for p in rows if p.startswith("/world/cameras/") and p.count("/") == 3} == set(
+        made["cameras"]
+    )
     (tmp_path / "viewer.png").write_bytes(png)
     gray = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
     assert gray.std() > 10, f"a dark, empty page ({gray.std()=:.1f}); screenshot {tmp_path / 'viewer.png'}"

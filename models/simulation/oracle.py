@@ -24,8 +24,9 @@ from .workloads import DDState
 WINDOWS = (20, 30, 50, 75, 100)
 
 
-def _tables(wl: Workload, cfg: ControllerConfig, W: int, ds: np.ndarray, rs: np.ndarray, Zt: np.ndarray,
-            cap: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _tables(
+    wl: Workload, cfg: ControllerConfig, W: int, ds: np.ndarray, rs: np.ndarray, Zt: np.ndarray, cap: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     starts = list(range(0, wl.n_tasks, W))
     nW, nD, nR = len(starts), len(ds), len(rs)
     T = np.full((nW, nD, nR), np.inf)
@@ -46,16 +47,18 @@ def _tables(wl: Workload, cfg: ControllerConfig, W: int, ds: np.ndarray, rs: np.
     return T, q, n, size
 
 
-def _choose(T: np.ndarray, q: np.ndarray, size: np.ndarray, beta: np.ndarray,
-            lam: float) -> tuple[np.ndarray, np.ndarray]:
+def _choose(
+    T: np.ndarray, q: np.ndarray, size: np.ndarray, beta: np.ndarray, lam: float
+) -> tuple[np.ndarray, np.ndarray]:
     cost = np.maximum(T, beta[:, None, None]) - lam * q * size[:, None, None]
     flat = cost.reshape(len(size), -1).argmin(axis=1)
     a, b = np.unravel_index(flat, T.shape[1:])
     return a, b
 
 
-def oracle(wl: Workload, cfg: ControllerConfig, windows: tuple[int, ...] = WINDOWS, n_d: int = 16,
-           n_r: int = 31) -> ReplayResult:
+def oracle(
+    wl: Workload, cfg: ControllerConfig, windows: tuple[int, ...] = WINDOWS, n_d: int = 16, n_r: int = 31
+) -> ReplayResult:
     """The best hindsight plan over fixed windows; returns a ReplayResult (strategy "oracle")."""
     cap = sum(s.x_max for s in wl.servers)
     ds = np.linspace(*cfg.d_bounds, n_d)
@@ -69,8 +72,12 @@ def oracle(wl: Workload, cfg: ControllerConfig, windows: tuple[int, ...] = WINDO
         idx = np.arange(len(size))
 
         def quality_at(
-            lam: float, T: np.ndarray = T, q: np.ndarray = q, size: np.ndarray = size,
-            beta: np.ndarray = beta, idx: np.ndarray = idx,
+            lam: float,
+            T: np.ndarray = T,
+            q: np.ndarray = q,
+            size: np.ndarray = size,
+            beta: np.ndarray = beta,
+            idx: np.ndarray = idx,
         ) -> tuple[float, np.ndarray, np.ndarray]:
             a, b = _choose(T, q, size, beta, lam)
             return float((q[idx, a, b] * size).sum()), a, b

@@ -118,8 +118,9 @@ def replay(
     return _fixed_schedule(wl, cfg, strategy)
 
 
-def _profile(wl: Workload, cfg: ControllerConfig, start: int, X: int,
-             per_server: int) -> tuple[list[float], list[float], list[float]]:
+def _profile(
+    wl: Workload, cfg: ControllerConfig, start: int, X: int, per_server: int
+) -> tuple[list[float], list[float], list[float]]:
     plan = profiling_plan(cfg.d_bounds, [s.name for s in wl.servers], per_server)
     ds = sorted(d for v in plan.values() for d in v)
     share, qf = [], []
@@ -142,8 +143,9 @@ class _Window:
     beta: float  # DD time of the window
 
 
-def _dd(wl: Workload, ctrl: Controller, t: int, pos: int, X: int | None, state: DDState,
-        cap: int) -> tuple[_Window, DDState]:
+def _dd(
+    wl: Workload, ctrl: Controller, t: int, pos: int, X: int | None, state: DDState, cap: int
+) -> tuple[_Window, DDState]:
     """Plan epoch t (P3), run the DD over the window: (_Window, DD state after)."""
     plan = ctrl.plan(t)
     cov, sel, after = wl.select(pos, plan.window_size if X is None else X, plan.d, cap, state)

@@ -231,14 +231,16 @@ def read_middlebury(path: str | Path, image_size: tuple[int, int] | None = None)
 
 def _image_size(image: Path, calib: Path, cam_id: str) -> tuple[int, int]:
     if not image.resolve().is_relative_to(calib.parent.resolve()):
-        raise CalibrationError(f"image {image} named by the calibration lies outside its folder",
-                               file=calib, camera=cam_id)
+        raise CalibrationError(
+            f"image {image} named by the calibration lies outside its folder", file=calib, camera=cam_id
+        )
     try:
         img = imread(image, camera=cam_id)
     except SessionError as exc:
         raise CalibrationError(
             f"image {image.name} named by the calibration is missing or unreadable: {exc.reason}",
-            file=calib, camera=cam_id,
+            file=calib,
+            camera=cam_id,
         ) from exc
     return img.shape[1], img.shape[0]
 

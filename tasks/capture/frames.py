@@ -274,7 +274,7 @@ def imread(
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
         raise SessionError(f"image cannot be read: {exc.strerror or exc}", **where) from exc
-    size = header_size(data[:1 << 16].tobytes())
+    size = header_size(data[: 1 << 16].tobytes())
     if size is not None and size[0] * size[1] > MAX_FRAME_PIXELS:
         raise SessionError(
             f"image header claims {size[0]}x{size[1]} pixels; a frame may hold at most {MAX_FRAME_PIXELS} "

@@ -132,7 +132,9 @@ def _meeting_point(cams: list[Camera], calib: Path) -> np.ndarray:
     except np.linalg.LinAlgError as exc:
         raise CalibrationError(
             f"the optical axes of cameras {[c.id for c in cams]} are parallel: they meet nowhere, so the "
-            "layout cannot place its scene box", file=calib) from exc
+            "layout cannot place its scene box",
+            file=calib,
+        ) from exc
     if not np.all(np.isfinite(centre)):
         raise CalibrationError(f"the optical axes meet at {centre.tolist()}", file=calib)
     return centre

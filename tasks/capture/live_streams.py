@@ -177,10 +177,14 @@ class StreamSpool:
     def _run(self, cid: str, src: str | Path, turns: int) -> None:
         try:
             res = spool_video(
-                src, cid, self.root / "frames" / cid, stop=self.stop_event,
+                src,
+                cid,
+                self.root / "frames" / cid,
+                stop=self.stop_event,
                 # Half the session's idle timeout: a source that stopped is given up, and END written,
                 # before the followed session's own idle timer could end it first (a race otherwise).
-                idle_timeout_s=self.live.idle_timeout_s / 2, turns=turns,
+                idle_timeout_s=self.live.idle_timeout_s / 2,
+                turns=turns,
             )
         except Exception as exc:  # recorded: one camera's failure must not kill the others' spooling
             logger.exception("spooling camera %s from %s failed", cid, src)

@@ -37,8 +37,9 @@ def number(
     """`data[key]` as a finite float (`default` when absent); a string, a bool, NaN or inf is an error."""
     value = data.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise SessionError(f"{key} = {show(value)} but expected a finite number", file=manifest,
-                           camera=camera)
+        raise SessionError(
+            f"{key} = {show(value)} but expected a finite number", file=manifest, camera=camera
+        )
     if positive and value <= 0:
         raise SessionError(f"{key} = {show(value)} but expected a number > 0", file=manifest, camera=camera)
     return float(value)
@@ -61,8 +62,9 @@ def integer(
     if not ok:
         raise error(f"{key} = {show(value)} but expected an integer", file=manifest, camera=camera)
     if minimum is not None and int(value) < minimum:
-        raise error(f"{key} = {show(value)} but expected an integer >= {minimum}", file=manifest,
-                    camera=camera)
+        raise error(
+            f"{key} = {show(value)} but expected an integer >= {minimum}", file=manifest, camera=camera
+        )
     return int(value)
 
 
@@ -74,9 +76,7 @@ def table(data: dict[str, Any], key: str, manifest: object) -> dict[str, Any] | 
     return value
 
 
-def vector(
-    data: dict[str, Any], key: str, size: int, manifest: object
-) -> tuple[float, ...] | None:
+def vector(data: dict[str, Any], key: str, size: int, manifest: object) -> tuple[float, ...] | None:
     """`data[key]` as `size` finite numbers, None when absent."""
     if key not in data:
         return None

@@ -107,11 +107,25 @@ def replay_capture(
             for cam in src.camera_ids
         }
         _release_frames(
-            src, out, ts_list, pools, released, fps, clock, start_delay_s, frame_format,
-            stop_camera, stop_at, stop,
+            src,
+            out,
+            ts_list,
+            pools,
+            released,
+            fps,
+            clock,
+            start_delay_s,
+            frame_format,
+            stop_camera,
+            stop_at,
+            stop,
         )
     t0, written, max_lag, reason, done = (
-        released.t0, released.written, released.max_lag, released.reason, released.done
+        released.t0,
+        released.written,
+        released.max_lag,
+        released.reason,
+        released.done,
     )
     marker = None
     if end_marker:

@@ -100,8 +100,9 @@ class CaptureSession:
             if mark in str(path):
                 return opener(str(path))
         if LIVE_VIEW_MARK in str(path):
-            raise SessionError("a live view spec, but edgerecon.tasks.capture.live (its opener) is not "
-                               "imported", file=path)
+            raise SessionError(
+                "a live view spec, but edgerecon.tasks.capture.live (its opener) is not imported", file=path
+            )
         path = Path(path)
         if path.is_dir():
             manifest = path / MANIFEST
@@ -253,8 +254,14 @@ def session_fingerprint(session: CaptureSession) -> dict[str, Any]:
             rel = str(path.resolve().relative_to(root))
         except ValueError:
             rel = str(path)
-        sources.append({"camera": cam.id, "path": rel, "bytes": size, "frames": len(files)
-                        if getattr(src, "files", None) else None})
+        sources.append(
+            {
+                "camera": cam.id,
+                "path": rel,
+                "bytes": size,
+                "frames": len(files) if getattr(src, "files", None) else None,
+            }
+        )
     calib = hashlib.sha1()
     for cam in session.cameras:
         for arr in (cam.K, cam.dist, cam.R, cam.t):

@@ -145,13 +145,15 @@ def check_frames(session: FrameSet, limit: int | None = None) -> list[SessionErr
                 problems.append(exc)
             else:
                 if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-                    problems.append(SessionError(
-                        f"frame is {img.shape[1]}x{img.shape[0]} but the calibration says "
-                        f"{cam.width}x{cam.height}",
-                        file=frame_file(src, ts),
-                        camera=cid,
-                        timestamp=ts,
-                    ))
+                    problems.append(
+                        SessionError(
+                            f"frame is {img.shape[1]}x{img.shape[0]} but the calibration says "
+                            f"{cam.width}x{cam.height}",
+                            file=frame_file(src, ts),
+                            camera=cid,
+                            timestamp=ts,
+                        )
+                    )
             if limit is not None and len(problems) >= limit:
                 return problems
     return problems

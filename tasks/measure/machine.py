@@ -30,5 +30,10 @@ def cpu_count() -> int:
 def machine_info() -> dict[str, object]:
     """Host name, CPU model and CPU counts of the machine (and process) this runs on: what a measured
     time depends on besides the work itself."""
-    return {"hostname": socket.gethostname(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count() or 1,
-            "usable_cpus": cpu_count(), "platform": platform.platform(terse=True)}
+    return {
+        "hostname": socket.gethostname(),
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count() or 1,
+        "usable_cpus": cpu_count(),
+        "platform": platform.platform(terse=True),
+    }

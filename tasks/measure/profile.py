@@ -32,8 +32,9 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
-def profile_toml(prof: ServerModel, session_name: str = "", machine: str | None = None,
-                 by: str = "`edgerecon profile`") -> str:
+def profile_toml(
+    prof: ServerModel, session_name: str = "", machine: str | None = None, by: str = "`edgerecon profile`"
+) -> str:
     """The `[[servers]]` table of `prof` plus a `[measurements]` table of what was timed (its ratios,
     times_s, xs, totals_s, ref_ratio). `machine` describes where it was timed (default this one), `by`
     what timed it. `cluster.inventory.load_profile` reads it back."""
@@ -67,8 +68,9 @@ def profile_toml(prof: ServerModel, session_name: str = "", machine: str | None 
     )
 
 
-def fit_quadratic(x: Sequence[float], y: Sequence[float], *, monotone: bool = False
-                  ) -> tuple[float, float, float]:
+def fit_quadratic(
+    x: Sequence[float], y: Sequence[float], *, monotone: bool = False
+) -> tuple[float, float, float]:
     """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit. `monotone` bounds a, b, c >= 0,
     so that the curve never decreases for x >= 0 (more pixels or more tasks never take less time) and never
     goes below zero: noise in a few timed points can then neither bend it down nor extrapolate a task below
@@ -100,9 +102,15 @@ def choose_x(xs: Sequence[int], totals: Sequence[float]) -> tuple[int, int]:
 Triple = tuple[float, float, float]
 
 
-def fit_profile(ratios: Sequence[float], times_s: Sequence[float], xs: Sequence[int],
-                totals_s: Sequence[float], ref_ratio: float, *, monotone: bool = False
-                ) -> tuple[Triple, float, Triple, tuple[int, int]]:
+def fit_profile(
+    ratios: Sequence[float],
+    times_s: Sequence[float],
+    xs: Sequence[int],
+    totals_s: Sequence[float],
+    ref_ratio: float,
+    *,
+    monotone: bool = False,
+) -> tuple[Triple, float, Triple, tuple[int, int]]:
     """(h, o_norm, g, (x_opt, x_max)) from what was timed: `times_s[i]` one task alone at `ratios[i]`,
     `totals_s[j]` the wall time of `xs[j]` tasks at once at `ref_ratio`. O(r) is fitted to the first;
     P(x), defined at r = 1, to the totals scaled by O(1) / O(ref_ratio) of the fitted O; o_norm = O(1);
@@ -159,16 +167,18 @@ def _all_started() -> None:
     _BARRIER.wait(timeout=600)
 
 
-def _time_together(session_path: str, run: Callable[[int, float], float], stamps: Sequence[int],
-                   r: float) -> float:
+def _time_together(
+    session_path: str, run: Callable[[int, float], float], stamps: Sequence[int], r: float
+) -> float:
     """Wall time (s) of one task per timestamp of `stamps`, at once, in a fresh pool of that many
     processes, each warm (`_warm_process`) before the clock starts. The pool only spawns a process per
     task while none is idle, so a barrier that every warm-up task waits on is what makes the processes
     distinct and the timing steady state; no sleep."""
     x = len(stamps)
     ctx = get_context("spawn")  # a clean interpreter per worker: no forked pycolmap/open3d state
-    with ProcessPoolExecutor(max_workers=x, mp_context=ctx, initializer=_warm_process,
-                             initargs=(session_path, ctx.Barrier(x))) as pool:
+    with ProcessPoolExecutor(
+        max_workers=x, mp_context=ctx, initializer=_warm_process, initargs=(session_path, ctx.Barrier(x))
+    ) as pool:
         for w in [pool.submit(_all_started) for _ in range(x)]:
             w.result()
         t0 = time.perf_counter()
@@ -221,9 +231,20 @@ def profile_machine(
             run(t_i, ref)  # warm-up, untimed: each task's (timestamp, r) outputs exist once
         totals = [_time_together(src, run, stamps[:x], ref) for x in counts]
     h, o_norm, g, (x_opt, x_max) = fit_profile(rs, times, counts, totals, ref)
-    prof = ServerModel(name=name or socket.gethostname(), h=h, g=g, x_opt=x_opt, x_max=x_max, o_norm=o_norm,
-                       source=str(out), ratios=tuple(rs), times_s=tuple(times), xs=tuple(counts),
-                       totals_s=tuple(totals), ref_ratio=ref)
+    prof = ServerModel(
+        name=name or socket.gethostname(),
+        h=h,
+        g=g,
+        x_opt=x_opt,
+        x_max=x_max,
+        o_norm=o_norm,
+        source=str(out),
+        ratios=tuple(rs),
+        times_s=tuple(times),
+        xs=tuple(counts),
+        totals_s=tuple(totals),
+        ref_ratio=ref,
+    )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(profile_toml(prof, session.name))

@@ -50,6 +50,8 @@ BACKGROUND_LADDER = (0.25, 0.5, 0.75, 1.0)
 def background_ratio(r: float) -> float:
     """The ladder ratio whose background serves a task at ratio r (BACKGROUND_LADDER)."""
     return next((x for x in BACKGROUND_LADDER if x >= float(r) - 1e-9), 1.0)
+
+
 FRAMES_INFO = "frames.json"
 
 
@@ -60,8 +62,9 @@ FRAMES_INFO = "frames.json"
 ENV_BACKGROUND_DIR = "EDGERECON_BACKGROUND_DIR"
 
 
-def background_dir(out_dir: Path, r: float, config_key: str | None = None,
-                   session: CaptureSession | None = None) -> Path:
+def background_dir(
+    out_dir: Path, r: float, config_key: str | None = None, session: CaptureSession | None = None
+) -> Path:
     """The cache folder of the background at ratio r for one configuration (`ReconConfig.key()`): under
     `out_dir/background`, or under $EDGERECON_BACKGROUND_DIR/<session digest> when that is set."""
     shared = os.environ.get(ENV_BACKGROUND_DIR)
@@ -81,8 +84,11 @@ def background_depth_range(session: CaptureSession, config: ReconConfig) -> tupl
 
 def _frames_stamp(session: CaptureSession, config: ReconConfig) -> dict[str, Any]:
     """What the cached background frames were made from (compared before they are reused)."""
-    return {"version": CACHE_VERSION, "session": session_fingerprint(session)["digest"],
-            "timestamps": background_timestamps(session, config.background_timestamps)}
+    return {
+        "version": CACHE_VERSION,
+        "session": session_fingerprint(session)["digest"],
+        "timestamps": background_timestamps(session, config.background_timestamps),
+    }
 
 
 def background_timestamps(session: CaptureSession, n: int) -> list[int]:
@@ -92,8 +98,9 @@ def background_timestamps(session: CaptureSession, n: int) -> list[int]:
     return [ts[i] for i in idx]
 
 
-def background_frames(session: CaptureSession, r: float, config: ReconConfig,
-                      out_dir: Path) -> dict[str, np.ndarray]:
+def background_frames(
+    session: CaptureSession, r: float, config: ReconConfig, out_dir: Path
+) -> dict[str, np.ndarray]:
     """Each camera's background at ratio r: the per-pixel median of its frames at
     `background_timestamps`. Cached as PNGs; returns BGR uint8 images keyed by camera id."""
     folder = background_dir(out_dir, r, config.key(), session)
@@ -111,8 +118,11 @@ def background_frames(session: CaptureSession, r: float, config: ReconConfig,
             try:
                 frame = session.frame(cid, ts, r)
                 if config.background == "still":
-                    still.append(still_mask(frame, _neighbour_frames(session, cid, ts, r, config),
-                                            config.foreground_threshold))
+                    still.append(
+                        still_mask(
+                            frame, _neighbour_frames(session, cid, ts, r, config), config.foreground_threshold
+                        )
+                    )
                 frames.append(frame)
             except SessionError as exc:
                 errors.append(exc.reason)
@@ -131,8 +141,9 @@ MOTION_SIDE = 480  # pixels: motion is found on frames brought to at most this l
 MOTION_GROW_SHARE = 0.04
 
 
-def _neighbour_frames(session: CaptureSession, cid: str, ts: int, r: float,
-                      config: ReconConfig) -> list[np.ndarray]:
+def _neighbour_frames(
+    session: CaptureSession, cid: str, ts: int, r: float, config: ReconConfig
+) -> list[np.ndarray]:
     """The frames of camera `cid` `config.background_motion_s` before and after `ts` (at least one
     timestamp away; those that exist and read)."""
     order = session.timestamps
@@ -181,14 +192,14 @@ def still_median(frames: list[np.ndarray], still: list[np.ndarray], rows: int = 
     keep = np.stack(still)
     out = np.empty(stack.shape[1:], np.uint8)
     for y in range(0, stack.shape[1], rows):
-        part = stack[:, y:y + rows].astype(np.float32)
-        k = keep[:, y:y + rows]
+        part = stack[:, y : y + rows].astype(np.float32)
+        k = keep[:, y : y + rows]
         plain = np.median(part, axis=0)
         part[~k] = np.nan
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: the plain median below
             med = np.nanmedian(part, axis=0)
-        out[y:y + rows] = np.where(np.isnan(med), plain, med).astype(np.uint8)
+        out[y : y + rows] = np.where(np.isnan(med), plain, med).astype(np.uint8)
     return out
 
 
@@ -199,8 +210,9 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float, float], config: ReconConfig,
-                     out_dir: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+def background_cloud(
+    session: CaptureSession, r: float, depth_range: tuple[float, float], config: ReconConfig, out_dir: Path
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The background's world points (N, 3) and BGR colours, reconstructed once per (r, config), fused
     with the task's voxel and cached (`cloud.npz`, `info.json`). Returns them with the info (`build_s`,
     `points`, `cached`)."""
@@ -211,8 +223,12 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     depth = [float(depth_range[0]), float(depth_range[1])]
     if npz.is_file() and info_file.is_file():
         info = _read_json(info_file) or {}
-        if (info.get("config_key") == key and info.get("version") == CACHE_VERSION
-                and info.get("session") == stamp["session"] and info.get("depth_range") == depth):
+        if (
+            info.get("config_key") == key
+            and info.get("version") == CACHE_VERSION
+            and info.get("session") == stamp["session"]
+            and info.get("depth_range") == depth
+        ):
             data = np.load(npz)
             return data["xyz"], data["bgr"], {**info, "cached": True}
     t = time.perf_counter()
@@ -228,9 +244,16 @@ def background_cloud(session: CaptureSession, r: float, depth_range: tuple[float
     else:  # a surround rig with no pair for stereo: the room stays empty, the foreground is the hull's
         xyz, bgr = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
         note = f"no camera pair within {config.stereo.max_pair_angle} degrees: no background points"
-    info = {"config_key": key, "version": CACHE_VERSION, "build_s": time.perf_counter() - t,
-            "points": len(xyz), "timestamps": stamp["timestamps"], "session": stamp["session"],
-            "depth_range": depth, "note": note}
+    info = {
+        "config_key": key,
+        "version": CACHE_VERSION,
+        "build_s": time.perf_counter() - t,
+        "points": len(xyz),
+        "timestamps": stamp["timestamps"],
+        "session": stamp["session"],
+        "depth_range": depth,
+        "note": note,
+    }
     with atomic_path(npz) as tmp:
         np.savez(tmp, xyz=xyz, bgr=bgr)
     write_json_atomic(info_file, info, **_CACHE_JSON)
@@ -242,8 +265,14 @@ SILHOUETTE_SHARE = 0.03  # closing disc and search margin of `refine_silhouette`
 SILHOUETTE_SIDE = 480  # pixels: GrabCut runs on the person's box brought to at most this longest side
 
 
-def refine_silhouette(image: np.ndarray, mask: np.ndarray, *, share: float = SILHOUETTE_SHARE,
-                      side: int = SILHOUETTE_SIDE, iterations: int = 2) -> np.ndarray:
+def refine_silhouette(
+    image: np.ndarray,
+    mask: np.ndarray,
+    *,
+    share: float = SILHOUETTE_SHARE,
+    side: int = SILHOUETTE_SIDE,
+    iterations: int = 2,
+) -> np.ndarray:
     """The whole silhouette from a difference mask with holes: GrabCut (Rother, Kolmogorov & Blake 2004,
     colour models + graph cut) seeded by the mask. A person who barely moves over the session stays partly
     in the median background, and the difference to it leaves only the parts that moved; the pixels that
@@ -286,8 +315,9 @@ def refine_silhouette(image: np.ndarray, mask: np.ndarray, *, share: float = SIL
     return out | m
 
 
-def difference_masks(session: CaptureSession, task: Task, config: ReconConfig,
-                     out_dir: Path) -> dict[str, np.ndarray]:
+def difference_masks(
+    session: CaptureSession, task: Task, config: ReconConfig, out_dir: Path
+) -> dict[str, np.ndarray]:
     """Per camera, the pixels whose colour differs from the static background by more than
     `config.foreground_threshold` grey levels (in any channel), opened to drop noise: bool masks keyed by
     camera id, undilated and not completed (`foreground_masks` grows or completes them)."""
@@ -312,9 +342,15 @@ def grow_masks(masks: dict[str, np.ndarray], config: ReconConfig, r: float) -> d
     return {cid: cv2.dilate(m.astype(np.uint8), grow) > 0 for cid, m in masks.items()}
 
 
-def foreground_masks(session: CaptureSession, task: Task, config: ReconConfig,
-                     out_dir: Path, *, dilate: bool = True,
-                     silhouette: str | None = None) -> dict[str, np.ndarray]:
+def foreground_masks(
+    session: CaptureSession,
+    task: Task,
+    config: ReconConfig,
+    out_dir: Path,
+    *,
+    dilate: bool = True,
+    silhouette: str | None = None,
+) -> dict[str, np.ndarray]:
     """Per camera, the difference masks (`difference_masks`), dilated (`grow_masks`) when `dilate`: stereo
     wants the margin, silhouettes (visual hull, held-out-view scores) want the undilated mask, completed by
     `refine_silhouette` when `config.silhouette == "grabcut"` (`silhouette` overrides it for one call).

@@ -94,7 +94,7 @@ class ReconConfig:
         if not self.background_motion_s > 0:
             raise ValueError(f"{self.background_motion_s=} but expected a positive number of seconds")
         if not (isinstance(self.sparse, bool) or self.sparse == "auto"):
-            raise ValueError(f"{self.sparse=} but expected True, False or \"auto\"")
+            raise ValueError(f'{self.sparse=} but expected True, False or "auto"')
         if self.depth_range is not None and not (0 < self.depth_range[0] < self.depth_range[1]):
             raise ValueError(f"{self.depth_range=} must satisfy 0 < near < far")
 
@@ -107,19 +107,27 @@ class ReconConfig:
         """A short hash of every setting and of PIPELINE_VERSION: a recorded result (and every cache keyed
         by it: backgrounds, F(r) and server profiles, references) is reused only for the same
         configuration run by the same pipeline rules."""
-        blob = json.dumps({**dataclasses.asdict(self), "pipeline": PIPELINE_VERSION}, sort_keys=True,
-                          default=str)
+        blob = json.dumps(
+            {**dataclasses.asdict(self), "pipeline": PIPELINE_VERSION}, sort_keys=True, default=str
+        )
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
 RECON_PRESETS: dict[str, ReconConfig] = {
     # fast: the sparse stage only where the rig says it pays (with the scene's depth range it never does)
-    "fast": ReconConfig(sparse="auto", stereo=StereoOptions(block_size=7, stride=2, two_way=False),
-                        voxel_pixels=3.0, hull=HullOptions(voxel_pixels=3.0)),
+    "fast": ReconConfig(
+        sparse="auto",
+        stereo=StereoOptions(block_size=7, stride=2, two_way=False),
+        voxel_pixels=3.0,
+        hull=HullOptions(voxel_pixels=3.0),
+    ),
     "default": ReconConfig(hull=HullOptions(voxel_pixels=2.0)),
     "quality": ReconConfig(
-        sift_max_features=8192, sift_max_image_size=-1, stereo=StereoOptions(neighbours=2, min_views=2),
-        voxel_pixels=1.0, hull=HullOptions(voxel_pixels=2.0),  # 1 px would be ~10M voxels for a person
+        sift_max_features=8192,
+        sift_max_image_size=-1,
+        stereo=StereoOptions(neighbours=2, min_views=2),
+        voxel_pixels=1.0,
+        hull=HullOptions(voxel_pixels=2.0),  # 1 px would be ~10M voxels for a person
     ),
     "full": ReconConfig(foreground="full"),
 }

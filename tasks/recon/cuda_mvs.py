@@ -70,8 +70,15 @@ def dense_cuda(
     fo.num_threads = config.num_threads
     fused_dir = mvs / "fused"
     fused_dir.mkdir(exist_ok=True)
-    fused = pycolmap.stereo_fusion(fused_dir, mvs, workspace_format="COLMAP", pmvs_option_name="option-all",
-                                   input_type="geometric", options=fo, output_type="bin")
+    fused = pycolmap.stereo_fusion(
+        fused_dir,
+        mvs,
+        workspace_format="COLMAP",
+        pmvs_option_name="option-all",
+        input_type="geometric",
+        options=fo,
+        output_type="bin",
+    )
     stages["stereo_fusion_s"] = time.perf_counter() - t
     pts = list(fused.points3D.values())
     xyz = np.array([p.xyz for p in pts], np.float64).reshape(-1, 3)

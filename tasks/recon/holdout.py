@@ -140,14 +140,18 @@ def read_holdout(path: str | Path) -> HoldoutCloud:
         missing = {"xyz", "bgr", "voxel", key} - set(data.files)
         if missing:
             raise ValueError(f"{p} lacks {sorted(missing)}; it holds {sorted(data.files)}")
-        return HoldoutCloud(np.asarray(data["xyz"], np.float32).reshape(-1, 3),
-                            np.asarray(data["bgr"], np.uint8).reshape(-1, 3),
-                            str(data[key]), float(data["voxel"]))
+        return HoldoutCloud(
+            np.asarray(data["xyz"], np.float32).reshape(-1, 3),
+            np.asarray(data["bgr"], np.uint8).reshape(-1, 3),
+            str(data[key]),
+            float(data["voxel"]),
+        )
 
 
 # ---------------------------------------------------------------------------------------------- the view
-def eval_view(session: CaptureSession, timestamp: int, camera_id: str, config: ReconConfig,
-              out_dir: str | Path) -> tuple[Camera, np.ndarray, np.ndarray]:
+def eval_view(
+    session: CaptureSession, timestamp: int, camera_id: str, config: ReconConfig, out_dir: str | Path
+) -> tuple[Camera, np.ndarray, np.ndarray]:
     """One camera's view at EVAL_RATIO: the scaled camera, its BGR frame at `timestamp` and its undilated
     foreground mask (bool, against the session's static background cached under `out_dir`)."""
     cam = session.camera(camera_id, EVAL_RATIO)
@@ -183,8 +187,14 @@ def _project(xyz: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, n
     return uv, z[keep], keep
 
 
-def in_silhouettes(xyz: np.ndarray, cameras: Mapping[str, Camera], masks: Mapping[str, np.ndarray], *,
-                   tolerance_px: int = 2, max_misses: int = 0) -> np.ndarray:
+def in_silhouettes(
+    xyz: np.ndarray,
+    cameras: Mapping[str, Camera],
+    masks: Mapping[str, np.ndarray],
+    *,
+    tolerance_px: int = 2,
+    max_misses: int = 0,
+) -> np.ndarray:
     """Which points (N, 3) are foreground by the silhouettes: every camera that sees a point (in front of
     it, inside its image) has it inside its mask (bool, the camera's size) grown by `tolerance_px`, but for
     at most `max_misses` of them; a point no camera sees is not kept. Stereo matched inside dilated masks
@@ -212,8 +222,7 @@ def in_silhouettes(xyz: np.ndarray, cameras: Mapping[str, Camera], masks: Mappin
     return (seen > 0) & (miss <= max_misses)
 
 
-def splat(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, *,
-          voxel: float) -> tuple[np.ndarray, np.ndarray]:
+def splat(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, *, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """Z-buffered splat of coloured points into `camera`: each point a disc of radius
     max(MIN_SPLAT_PX, SPLAT_SCALE * voxel * f / z) pixels (at most MAX_SPLAT_PX), the nearest point
     winning each pixel. Returns the rendered silhouette (H, W) bool and the colour image (H, W, 3) uint8
@@ -240,12 +249,12 @@ def splat(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, *,
     owner = np.full(h * w, -1, np.int64)
     for k in np.unique(rad_px[near]):
         sel = np.flatnonzero(near & (rad_px == k))
-        dy, dx = np.mgrid[-k:k + 1, -k:k + 1]
+        dy, dx = np.mgrid[-k : k + 1, -k : k + 1]
         disc = dx * dx + dy * dy <= k * k
         dx, dy = dx[disc], dy[disc]
         step = max(1, CHUNK_PAIRS // len(dx))
         for s in range(0, len(sel), step):
-            i = sel[s:s + step]
+            i = sel[s : s + step]
             x = pu[i, None] + dx[None, :]
             y = pv[i, None] + dy[None, :]
             ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
@@ -269,8 +278,9 @@ def photo_consistent_share(rendered: np.ndarray, image: np.ndarray) -> float:
     return float(np.mean(diff.mean(axis=1) <= PHOTO_TOLERANCE * 255.0))
 
 
-def score_view(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, image: np.ndarray, mask: np.ndarray, *,
-               voxel: float) -> ViewScore:
+def score_view(
+    xyz: np.ndarray, bgr: np.ndarray, camera: Camera, image: np.ndarray, mask: np.ndarray, *, voxel: float
+) -> ViewScore:
     """Score a coloured cloud (world frame) in one held-out view: splat it into `camera` (`splat`) and
     compare with the view's BGR `image` and bool foreground `mask` (both at the camera's size). An empty
     cloud, or one that renders nowhere, scores iou = proxy = 0 (never an exception)."""
@@ -293,14 +303,23 @@ def score_view(xyz: np.ndarray, bgr: np.ndarray, camera: Camera, image: np.ndarr
     else:
         photometric = 1.0
     consistent = photo_consistent_share(colour[sil], img[sil])
-    return ViewScore(camera=camera.id, iou=float(iou), photometric=photometric, proxy=consistent,
-                     consistent=consistent,
-                     precision=inter / n_ren if n_ren else 0.0, recall=inter / n_mask if n_mask else 0.0,
-                     rendered_px=n_ren, mask_px=n_mask, points=len(np.asarray(xyz).reshape(-1, 3)))
+    return ViewScore(
+        camera=camera.id,
+        iou=float(iou),
+        photometric=photometric,
+        proxy=consistent,
+        consistent=consistent,
+        precision=inter / n_ren if n_ren else 0.0,
+        recall=inter / n_mask if n_mask else 0.0,
+        rendered_px=n_ren,
+        mask_px=n_mask,
+        points=len(np.asarray(xyz).reshape(-1, 3)),
+    )
 
 
-def score_holdout(session: CaptureSession, timestamp: int, cloud: HoldoutCloud, config: ReconConfig,
-                  out_dir: str | Path) -> ViewScore:
+def score_holdout(
+    session: CaptureSession, timestamp: int, cloud: HoldoutCloud, config: ReconConfig, out_dir: str | Path
+) -> ViewScore:
     """A held-out cloud scored against its camera's view at `timestamp` (its own task's, or a later
     task's for a skipped task standing on it)."""
     cam, image, mask = eval_view(session, timestamp, cloud.camera, config, out_dir)
@@ -320,9 +339,14 @@ class WindowProxy:
     errors: dict[int, str] = field(default_factory=dict)  # tasks scored 0: their held-out view failed
 
     def to_dict(self) -> dict[str, Any]:
-        return {"scores": self.scores, "source": self.source, "mean": self.mean,
-                "details": {k: None if v is None else v.to_dict() for k, v in self.details.items()},
-                "recorded": self.recorded, "errors": self.errors}
+        return {
+            "scores": self.scores,
+            "source": self.source,
+            "mean": self.mean,
+            "details": {k: None if v is None else v.to_dict() for k, v in self.details.items()},
+            "recorded": self.recorded,
+            "errors": self.errors,
+        }
 
 
 def _recorded(folder: Path) -> tuple[ViewScore | None, str | None]:

@@ -64,8 +64,9 @@ class HullOptions:
 
     def __post_init__(self) -> None:
         if self.min_views < 1 or self.voxel_pixels <= 0 or self.coarse_cells < 1:
-            raise ValueError(f"{self.min_views=}, {self.voxel_pixels=}, {self.coarse_cells=} must be "
-                             "positive")
+            raise ValueError(
+                f"{self.min_views=}, {self.voxel_pixels=}, {self.coarse_cells=} must be positive"
+            )
         if not 0.0 <= self.max_carve_share <= 1.0:
             raise ValueError(f"{self.max_carve_share=} but expected a share in [0, 1]")
 
@@ -154,8 +155,12 @@ def fill_silhouette(mask: np.ndarray, share: float) -> np.ndarray:
     return out > 0
 
 
-def _views(cameras: dict[str, Camera], masks: dict[str, np.ndarray],
-           images: dict[str, np.ndarray], fill_share: float = 0.0) -> list[_View]:
+def _views(
+    cameras: dict[str, Camera],
+    masks: dict[str, np.ndarray],
+    images: dict[str, np.ndarray],
+    fill_share: float = 0.0,
+) -> list[_View]:
     views = []
     for cid, cam in cameras.items():
         m = np.asarray(masks[cid], bool)
@@ -172,8 +177,9 @@ def _views(cameras: dict[str, Camera], masks: dict[str, np.ndarray],
     return views
 
 
-def _test(views: list[_View], centres: np.ndarray, radius: float, min_views: int, final: bool,
-          max_misses: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def _test(
+    views: list[_View], centres: np.ndarray, radius: float, min_views: int, final: bool, max_misses: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Which cubes (centres, circumscribed `radius` in metres; at the final level the inscribed radius)
     survive the silhouettes (module docstring, step 1), and which lie wholly inside: every camera sees
     either none of the cube or all of it, inside its silhouette, and >= min_views see it (such a cube's
@@ -196,10 +202,20 @@ def _test(views: list[_View], centres: np.ndarray, radius: float, min_views: int
             if final:
                 sees = centre_in
             else:  # the footprint disc touches the image
-                sees = front & (u > -rho - 0.5) & (u < c.width - 0.5 + rho) & (q > -rho - 0.5) \
+                sees = (
+                    front
+                    & (u > -rho - 0.5)
+                    & (u < c.width - 0.5 + rho)
+                    & (q > -rho - 0.5)
                     & (q < c.height - 0.5 + rho)
-            whole = front & (u - rho >= -0.5) & (u + rho <= c.width - 0.5) & (q - rho >= -0.5) \
+                )
+            whole = (
+                front
+                & (u - rho >= -0.5)
+                & (u + rho <= c.width - 0.5)
+                & (q - rho >= -0.5)
                 & (q + rho <= c.height - 0.5)
+            )
         d = np.full(n, np.inf, np.float32)
         sel = np.flatnonzero(centre_in)
         d[sel] = v.to_fg[qi[sel].astype(np.int64), ui[sel].astype(np.int64)]
@@ -218,8 +234,9 @@ def _test(views: list[_View], centres: np.ndarray, radius: float, min_views: int
     return keep, keep & inside & (whole_seen >= min_views) & (misses == 0)
 
 
-def carve(views: list[_View], volume: tuple[np.ndarray, np.ndarray], voxel: float,
-          opts: HullOptions, min_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+def carve(
+    views: list[_View], volume: tuple[np.ndarray, np.ndarray], voxel: float, opts: HullOptions, min_views: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
     """Octree carving over the volume. Returns the occupied finest-level indices (N, 3), the grid origin,
     its dims (finest voxels per axis) and the voxels kept per level."""
     lo, hi = np.asarray(volume[0], np.float64), np.asarray(volume[1], np.float64)
@@ -227,9 +244,9 @@ def carve(views: list[_View], volume: tuple[np.ndarray, np.ndarray], voxel: floa
     if np.any(ext <= 0):
         raise ValueError(f"capture volume {lo.tolist()}..{hi.tolist()} is empty")
     levels = max(0, math.ceil(math.log2(max(float(ext.max()) / (voxel * opts.coarse_cells), 1.0))))
-    size0 = voxel * 2 ** levels
+    size0 = voxel * 2**levels
     n0 = np.maximum(np.ceil(ext / size0).astype(np.int64), 1)
-    dims = n0 * 2 ** levels
+    dims = n0 * 2**levels
     idx = np.stack(np.meshgrid(*[np.arange(k) for k in n0], indexing="ij"), -1).reshape(-1, 3)
     whole = np.zeros(len(idx), bool)  # inside every silhouette: kept, and its children too, untested
     per_level = []
@@ -269,15 +286,21 @@ def _visibility(views: list[_View], xyz: np.ndarray, voxel: float, chunk: int) -
         c = v.cam
         uv, z = _project(c, xyz)
         with np.errstate(invalid="ignore"):
-            ok = (z > _NEAR) & (uv[:, 0] >= -0.5) & (uv[:, 0] < c.width - 0.5) & (uv[:, 1] >= -0.5) \
+            ok = (
+                (z > _NEAR)
+                & (uv[:, 0] >= -0.5)
+                & (uv[:, 0] < c.width - 0.5)
+                & (uv[:, 1] >= -0.5)
                 & (uv[:, 1] < c.height - 0.5)
+            )
         if not ok.any():
             continue
         cell = max(1.0, float(c.K[0, 0] * voxel / np.median(z[ok])))  # one voxel's projection
         gw, gh = int(c.width / cell) + 1, int(c.height / cell) + 1
         sel = np.flatnonzero(ok)
-        flat = (np.floor((uv[sel, 1] + 0.5) / cell).astype(np.int64) * gw
-                + np.floor((uv[sel, 0] + 0.5) / cell).astype(np.int64))
+        flat = np.floor((uv[sel, 1] + 0.5) / cell).astype(np.int64) * gw + np.floor(
+            (uv[sel, 0] + 0.5) / cell
+        ).astype(np.int64)
         zbuf = np.full(gw * gh, np.inf)
         for s in range(0, len(sel), chunk):
             np.minimum.at(zbuf, flat[s : s + chunk], z[sel[s : s + chunk]])
@@ -285,8 +308,9 @@ def _visibility(views: list[_View], xyz: np.ndarray, voxel: float, chunk: int) -
     return vis
 
 
-def _colours(views: list[_View], xyz: np.ndarray, vis: np.ndarray,
-             gains: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _colours(
+    views: list[_View], xyz: np.ndarray, vis: np.ndarray, gains: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean BGR of the visible cameras' pixels per voxel (all cameras seeing it when none is visible), and
     the RMS deviation of those colours from their mean (grey levels; 0 with fewer than two)."""
     n, m = vis.shape
@@ -319,17 +343,24 @@ def _colours(views: list[_View], xyz: np.ndarray, vis: np.ndarray,
     return mean, rms
 
 
-def visual_hull(images: dict[str, np.ndarray], cameras: dict[str, Camera], masks: dict[str, np.ndarray],
-                volume: tuple[np.ndarray, np.ndarray], opts: HullOptions | None = None, *,
-                voxel: float | None = None) -> HullResult:
+def visual_hull(
+    images: dict[str, np.ndarray],
+    cameras: dict[str, Camera],
+    masks: dict[str, np.ndarray],
+    volume: tuple[np.ndarray, np.ndarray],
+    opts: HullOptions | None = None,
+    *,
+    voxel: float | None = None,
+) -> HullResult:
     """The foreground's hull surface over `volume` (world min and max corners) from per-camera BGR images,
     calibrated (scaled) cameras and undilated bool silhouettes, all keyed by camera id. `voxel` (metres)
     overrides `opts.voxel_pixels` at the volume's depth. Returns the coloured surface voxels and stats; no
     foreground gives an empty result, not an error."""
     opts = opts or HullOptions()
     if set(masks) != set(cameras) or set(images) != set(cameras):
-        raise ValueError(f"cameras {sorted(cameras)}, masks {sorted(masks)} and images {sorted(images)} "
-                         "differ")
+        raise ValueError(
+            f"cameras {sorted(cameras)}, masks {sorted(masks)} and images {sorted(images)} differ"
+        )
     voxel = float(voxel) if voxel is not None else hull_voxel(cameras, volume, opts.voxel_pixels)
     if not voxel > 0:
         raise ValueError(f"{voxel=} must be positive")
@@ -341,8 +372,13 @@ def visual_hull(images: dict[str, np.ndarray], cameras: dict[str, Camera], masks
     keys = _keys(idx, dims)
     order = np.argsort(keys)
     keys, idx = keys[order], idx[order]
-    stats: dict[str, Any] = {"voxel": voxel, "levels": per_level, "occupied": len(idx),
-                             "min_views": min_views, "carve_s": t1 - t0}
+    stats: dict[str, Any] = {
+        "voxel": voxel,
+        "levels": per_level,
+        "occupied": len(idx),
+        "min_views": min_views,
+        "carve_s": t1 - t0,
+    }
     carved: list[int] = []
     t_surf = 0.0
     t_loop = time.perf_counter()
@@ -376,10 +412,15 @@ def visual_hull(images: dict[str, np.ndarray], cameras: dict[str, Camera], masks
             surf[np.searchsorted(keys, q[hit])] = True
         carved.append(len(bad))
         t_surf += time.perf_counter() - ts
-    stats.update(surface=len(xyz), carved=carved, surface_s=t_surf,
-                 photo_s=time.perf_counter() - t_loop - t_surf,
-                 occupied_after=len(idx))
+    stats.update(
+        surface=len(xyz),
+        carved=carved,
+        surface_s=t_surf,
+        photo_s=time.perf_counter() - t_loop - t_surf,
+        occupied_after=len(idx),
+    )
     out = np.clip(np.rint(bgr), 0, 255).astype(np.uint8)
-    logger.debug("hull: levels %s, %d surface voxels of %.4f m, carved %s", per_level, len(xyz), voxel,
-                 carved)
+    logger.debug(
+        "hull: levels %s, %d surface voxels of %.4f m, carved %s", per_level, len(xyz), voxel, carved
+    )
     return HullResult(xyz.astype(np.float64), out, voxel, stats, (origin, dims, keys))

@@ -75,7 +75,7 @@ BACKENDS = ("auto", "cpu", "cuda")
 
 
 def resolve_backend(backend: str) -> str:
-    """"auto" -> "cuda" when pycolmap has CUDA, else "cpu". Forcing "cuda" without CUDA is an error."""
+    """ "auto" -> "cuda" when pycolmap has CUDA, else "cpu". Forcing "cuda" without CUDA is an error."""
     if backend not in BACKENDS:
         raise ValueError(f"{backend=} but expected one of {BACKENDS}")
     import pycolmap
@@ -111,8 +111,9 @@ def load_task(session: CaptureSession, timestamp: int, r: float, config: ReconCo
         cam = task.cameras[cid]
         if img is None or img.ndim not in (2, 3) or (img.shape[1], img.shape[0]) != (cam.width, cam.height):
             shape = None if img is None else img.shape
-            raise ReconstructionFailed(timestamp, "frame size mismatch", camera=cid, shape=shape,
-                                       expected=(cam.height, cam.width))
+            raise ReconstructionFailed(
+                timestamp, "frame size mismatch", camera=cid, shape=shape, expected=(cam.height, cam.width)
+            )
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
         mean, std = float(gray.mean()), float(gray.std())
         if mean < config.black_level and std < config.black_level:
@@ -147,8 +148,9 @@ def _publish(tmp: Path, final: Path) -> None:
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     # Inside the task's temporary folder, which is published whole: no fsync needed per file.
-    write_json_atomic(path, data, indent=1, default=_json_default, newline=False, durable=False,
-                      private=False)
+    write_json_atomic(
+        path, data, indent=1, default=_json_default, newline=False, durable=False, private=False
+    )
 
 
 def _json_default(o: object) -> object:
@@ -193,9 +195,25 @@ def reconstruct_task(
     try:
         record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir), stages)
     except ReconstructionFailed as exc:
-        record = TaskRecord(timestamp, float(r), "failed", exc.reason, resolved, stages, 0, 0, None, False,
-                            details={"config_key": config.key(), **{k: _json_default(v) if isinstance(
-                                v, np.ndarray | np.generic) else v for k, v in exc.details.items()}})
+        record = TaskRecord(
+            timestamp,
+            float(r),
+            "failed",
+            exc.reason,
+            resolved,
+            stages,
+            0,
+            0,
+            None,
+            False,
+            details={
+                "config_key": config.key(),
+                **{
+                    k: _json_default(v) if isinstance(v, np.ndarray | np.generic) else v
+                    for k, v in exc.details.items()
+                },
+            },
+        )
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
         _write_json(tmp / RECORD, record.to_dict())
@@ -221,25 +239,48 @@ def reconstruct_task_safe(
     """`reconstruct_task` that never raises for a data problem: a task that cannot be reconstructed comes
     back as a record with status "failed" and the reason (so a Dask worker never dies of one)."""
     try:
-        return reconstruct_task(session, timestamp, r, out_dir, backend=backend, config=config,
-                                overwrite=overwrite)
+        return reconstruct_task(
+            session, timestamp, r, out_dir, backend=backend, config=config, overwrite=overwrite
+        )
     except ReconstructionFailed as exc:
         rec = read_record(task_dir(out_dir, timestamp, r))
         if rec is not None and rec.status == "failed":
             rec.reused = "recorded" in exc.details
             return rec
-        return TaskRecord(timestamp, float(r), "failed", exc.reason, backend, {}, 0, 0, None, False,
-                          details={k: str(v) for k, v in exc.details.items()})
+        return TaskRecord(
+            timestamp,
+            float(r),
+            "failed",
+            exc.reason,
+            backend,
+            {},
+            0,
+            0,
+            None,
+            False,
+            details={k: str(v) for k, v in exc.details.items()},
+        )
 
 
-def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config: ReconConfig, tmp: Path,
-         final: Path, out_dir: Path, stages: dict[str, float]) -> TaskRecord:
+def _run(
+    session: CaptureSession,
+    timestamp: int,
+    r: float,
+    backend: str,
+    config: ReconConfig,
+    tmp: Path,
+    final: Path,
+    out_dir: Path,
+    stages: dict[str, float],
+) -> TaskRecord:
     details: dict[str, Any] = {"config_key": config.key(), "foreground": config.foreground}
     t_start = time.perf_counter()
     task = load_task(session, timestamp, r, config)
     stages["read_s"] = time.perf_counter() - t_start
-    details["image_size"] = [int(next(iter(task.cameras.values())).width),
-                             int(next(iter(task.cameras.values())).height)]
+    details["image_size"] = [
+        int(next(iter(task.cameras.values())).width),
+        int(next(iter(task.cameras.values())).height),
+    ]
     t = time.perf_counter()
     try:
         rig = rig_geometry(session.cameras, session.scene, min_views=config.hull.min_views)
@@ -250,8 +291,12 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
     if backend == "cuda" and not run_sparse:
         run_sparse, sparse_reason = True, f"the CUDA backend densifies the sparse model ({sparse_reason})"
     stages["rig_s"] = time.perf_counter() - t
-    details.update(method=method, method_reason=method_reason, rig=rig.to_dict(),
-                   sparse_decision={"run": run_sparse, "reason": sparse_reason})
+    details.update(
+        method=method,
+        method_reason=method_reason,
+        rig=rig.to_dict(),
+        sparse_decision={"run": run_sparse, "reason": sparse_reason},
+    )
 
     xyz_sparse = np.zeros((0, 3))
     stages["sparse_s"] = 0.0  # stays 0 when the sparse stage is off
@@ -259,8 +304,12 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         t = time.perf_counter()
         try:
             sp = sparse_mod.triangulate_known_poses(
-                task.images, task.cameras, tmp / "work", max_features=config.sift_max_features,
-                max_image_size=config.sift_max_image_size, min_tri_angle=config.min_tri_angle,
+                task.images,
+                task.cameras,
+                tmp / "work",
+                max_features=config.sift_max_features,
+                max_image_size=config.sift_max_image_size,
+                min_tri_angle=config.min_tri_angle,
                 num_threads=config.num_threads,
             )
         except (RuntimeError, ValueError) as exc:  # pycolmap reports its own failures as exceptions
@@ -268,16 +317,19 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         stages["sparse_s"] = time.perf_counter() - t
         xyz_sparse = sp.xyz
         shutil.move(str(sp.model_dir), str(tmp / "sparse"))
-        details.update(verified_pairs=sp.verified_pairs, inlier_matches=sp.inlier_matches,
-                       sparse_reproj_error=sp.reproj_error)
+        details.update(
+            verified_pairs=sp.verified_pairs,
+            inlier_matches=sp.inlier_matches,
+            sparse_reproj_error=sp.reproj_error,
+        )
     if len(xyz_sparse) < config.min_sparse_points:
-        raise ReconstructionFailed(timestamp, "too few sparse points", sparse_points=len(xyz_sparse),
-                                   needed=config.min_sparse_points)
+        raise ReconstructionFailed(
+            timestamp, "too few sparse points", sparse_points=len(xyz_sparse), needed=config.min_sparse_points
+        )
     depth_range, source = _depth_range(session, task, xyz_sparse, config, rig)
     details.update(depth_range=list(depth_range), depth_range_source=source)
 
     import open3d as o3d
-
 
     voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
     prefused = None
@@ -289,8 +341,9 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         t = time.perf_counter()
         pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
     else:
-        fg, prefused = _foreground_stage(session, task, rig, method, depth_range, voxel, config, out_dir,
-                                         stages, details)
+        fg, prefused = _foreground_stage(
+            session, task, rig, method, depth_range, voxel, config, out_dir, stages, details
+        )
         t = time.perf_counter()
         if method == "hull":  # the hull's surface is one point per hull voxel already
             pcd = _o3d_cloud(fg.xyz, fg.bgr)
@@ -303,8 +356,13 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
     details["voxel"] = voxel
     n = len(pcd.points)
     if n < config.min_points:
-        raise ReconstructionFailed(timestamp, "too few dense points", points=n, needed=config.min_points,
-                                   raw_points=details.get("raw_points", 0))
+        raise ReconstructionFailed(
+            timestamp,
+            "too few dense points",
+            points=n,
+            needed=config.min_points,
+            raw_points=details.get("raw_points", 0),
+        )
     if backend != "cuda" and config.foreground == "split" and config.holdout:
         t = time.perf_counter()
         details["holdout"] = _holdout(session, task, rig, method, fg, config, out_dir, tmp)
@@ -318,8 +376,19 @@ def _run(session: CaptureSession, timestamp: int, r: float, backend: str, config
         shutil.rmtree(tmp / "work", ignore_errors=True)
     stages["write_s"] = time.perf_counter() - t
     stages["total_s"] = time.perf_counter() - t_start
-    record = TaskRecord(timestamp, float(r), "ok", None, backend, stages, n, len(xyz_sparse),
-                        str(final / "cloud.ply"), False, details=details)
+    record = TaskRecord(
+        timestamp,
+        float(r),
+        "ok",
+        None,
+        backend,
+        stages,
+        n,
+        len(xyz_sparse),
+        str(final / "cloud.ply"),
+        False,
+        details=details,
+    )
     _write_json(tmp / RECORD, record.to_dict())
     return record
 
@@ -341,15 +410,17 @@ def _method(rig, config: ReconConfig, backend: str) -> tuple[str, str]:
     else:
         method, reason = config.method, "set by config"
     if method != "stereo" and config.foreground != "split":
-        return "stereo", (f"{method} needs split mode's silhouettes (foreground={config.foreground!r}); "
-                          f"{reason}")
+        return "stereo", (
+            f"{method} needs split mode's silhouettes (foreground={config.foreground!r}); {reason}"
+        )
     if method != "stereo" and backend == "cuda":
         return "stereo", f"the CUDA backend densifies with patch match; {reason}"
     return method, reason
 
 
-def _depth_range(session: CaptureSession, task: Task, xyz_sparse: np.ndarray, config: ReconConfig,
-                 rig=None) -> tuple[tuple[float, float], str]:
+def _depth_range(
+    session: CaptureSession, task: Task, xyz_sparse: np.ndarray, config: ReconConfig, rig=None
+) -> tuple[tuple[float, float], str]:
     """The depth range that bounds disparities: the config's, the scene's, the sparse points', the rig's
     capture volume's, a default."""
 
@@ -379,9 +450,18 @@ class _Foreground:
     silhouettes: dict[str, np.ndarray] | None = None
 
 
-def _foreground_stage(session: CaptureSession, task: Task, rig, method: str, depth_range: tuple[float, float],
-                      voxel: float, config: ReconConfig, out_dir: Path, stages: dict[str, float],
-                      details: dict[str, Any]) -> tuple[_Foreground, tuple[np.ndarray, np.ndarray] | None]:
+def _foreground_stage(
+    session: CaptureSession,
+    task: Task,
+    rig,
+    method: str,
+    depth_range: tuple[float, float],
+    voxel: float,
+    config: ReconConfig,
+    out_dir: Path,
+    stages: dict[str, float],
+    details: dict[str, Any],
+) -> tuple[_Foreground, tuple[np.ndarray, np.ndarray] | None]:
     """The task's foreground by `method` (everything, in "full" mode) and, in split mode, the cached static
     background (fused already)."""
     t = time.perf_counter()
@@ -391,8 +471,9 @@ def _foreground_stage(session: CaptureSession, task: Task, rig, method: str, dep
         # The background's depth range comes from the session and the config only (never from this task's
         # sparse points): the cached background must not depend on which task happened to build it.
         bg_range = background_depth_range(session, config)
-        bg_xyz, bg_bgr, bg_info = background_cloud(session, background_ratio(task.r), bg_range, config,
-                                                   out_dir)
+        bg_xyz, bg_bgr, bg_info = background_cloud(
+            session, background_ratio(task.r), bg_range, config, out_dir
+        )
         prefused = (bg_xyz, bg_bgr)
         if method != "stereo":  # the hull carves with the undilated silhouettes
             silhouettes = foreground_masks(session, task, config, out_dir, dilate=False)
@@ -416,8 +497,11 @@ def _foreground_stage(session: CaptureSession, task: Task, rig, method: str, dep
     if method in ("stereo", "fused"):
         dense = _stereo(session, task, depth_range, config, masks)
         stages.update(dense.stages)
-        details.update(pairs=[list(p) for p in dense.pairs], raw_points=dense.raw_points,
-                       disparity_ranges={k: list(v) for k, v in dense.disparity_ranges.items()})
+        details.update(
+            pairs=[list(p) for p in dense.pairs],
+            raw_points=dense.raw_points,
+            disparity_ranges={k: list(v) for k, v in dense.disparity_ranges.items()},
+        )
         fg.dense = dense
         if hull is None:
             fg.xyz, fg.bgr = dense.xyz, dense.bgr
@@ -432,14 +516,23 @@ def _foreground_stage(session: CaptureSession, task: Task, rig, method: str, dep
     return fg, prefused
 
 
-def _silhouette_consistent(xyz: np.ndarray, bgr: np.ndarray, task: Task, silhouettes: dict[str, np.ndarray],
-                           config: ReconConfig, details: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def _silhouette_consistent(
+    xyz: np.ndarray,
+    bgr: np.ndarray,
+    task: Task,
+    silhouettes: dict[str, np.ndarray],
+    config: ReconConfig,
+    details: dict[str, Any],
+) -> tuple[np.ndarray, np.ndarray]:
     """The stereo points inside the silhouettes of every camera that sees them (`holdout.in_silhouettes`,
     the visual hull's own test applied to points: Laurentini's hull bounds the object)."""
 
     inside = in_silhouettes(xyz, task.cameras, silhouettes, tolerance_px=config.silhouette_tolerance_px)
-    details["silhouette_filter"] = {"kept": int(inside.sum()), "of": len(xyz),
-                                    "tolerance_px": config.silhouette_tolerance_px}
+    details["silhouette_filter"] = {
+        "kept": int(inside.sum()),
+        "of": len(xyz),
+        "tolerance_px": config.silhouette_tolerance_px,
+    }
     return xyz[inside], bgr[inside]
 
 
@@ -453,8 +546,13 @@ def _hull_stats(hull) -> dict[str, Any]:
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in st.items()}
 
 
-def _stereo(session: CaptureSession, task: Task, depth_range: tuple[float, float], config: ReconConfig,
-            masks: dict[str, np.ndarray] | None):  # -> stereo.DenseResult
+def _stereo(
+    session: CaptureSession,
+    task: Task,
+    depth_range: tuple[float, float],
+    config: ReconConfig,
+    masks: dict[str, np.ndarray] | None,
+):  # -> stereo.DenseResult
     import cv2
 
     bbox = config.bbox(session.scene)
@@ -475,12 +573,20 @@ def _holdout_choice(task: Task, method: str, fg: _Foreground) -> str:
     first = ho.holdout_camera(task.timestamp, ids)
     if method != "stereo" or fg.dense is None:
         return first
-    order = ids[ids.index(first):] + ids[:ids.index(first)]
+    order = ids[ids.index(first) :] + ids[: ids.index(first)]
     return next((c for c in order if len(fg.dense.without(c)[0])), first)
 
 
-def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foreground, config: ReconConfig,
-             out_dir: Path, tmp: Path) -> dict[str, Any]:
+def _holdout(
+    session: CaptureSession,
+    task: Task,
+    rig,
+    method: str,
+    fg: _Foreground,
+    config: ReconConfig,
+    out_dir: Path,
+    tmp: Path,
+) -> dict[str, Any]:
     """Leave one camera out (`holdout.holdout_camera`): the foreground again without it (hull: carved again
     from the other silhouettes; stereo: the pairs that do not hold it; fused: both), saved as holdout.npz
     and scored in that camera's view at holdout.EVAL_RATIO. A failure is recorded, never raised."""
@@ -493,8 +599,13 @@ def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foregro
         if method in ("hull", "fused"):
             if fg.silhouettes is None:
                 raise ValueError("no silhouettes for the hull")
-            hull = _hull({c: task.images[c] for c in keep}, {c: task.cameras[c] for c in keep},
-                         {c: fg.silhouettes[c] for c in keep}, rig, config)
+            hull = _hull(
+                {c: task.images[c] for c in keep},
+                {c: task.cameras[c] for c in keep},
+                {c: fg.silhouettes[c] for c in keep},
+                rig,
+                config,
+            )
             xyz, bgr, voxel = hull.xyz, hull.bgr, hull.voxel
         if method in ("stereo", "fused") and fg.dense is not None:
             sx, sb = fg.dense.without(cam)
@@ -503,11 +614,11 @@ def _holdout(session: CaptureSession, task: Task, rig, method: str, fg: _Foregro
                 sx, sb = sx[inside], sb[inside]
                 xyz, bgr = np.concatenate([xyz, sx]), np.concatenate([bgr, sb])
             else:  # stereo matched inside dilated masks: drop the margin of room by the N-1 silhouettes
-
                 # The plain difference masks: GrabCut's completed silhouettes cost more than the task
                 # itself at low r, and a margin filter needs no filled holes.
-                sil = fg.silhouettes or foreground_masks(session, task, config, out_dir, dilate=False,
-                                                         silhouette="difference")
+                sil = fg.silhouettes or foreground_masks(
+                    session, task, config, out_dir, dilate=False, silhouette="difference"
+                )
                 inside = ho.in_silhouettes(sx, {c: task.cameras[c] for c in keep}, {c: sil[c] for c in keep})
                 xyz, bgr = sx[inside], sb[inside]
             if len(xyz):

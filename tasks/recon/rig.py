@@ -101,8 +101,9 @@ class Rig:
     def depth_range(self, cameras: list[Camera]) -> tuple[float, float]:
         """The depths of the capture volume's corners over `cameras` (near at least 0.1 m)."""
         lo, hi = self.volume
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                            for z in (lo[2], hi[2])])
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
         z = np.concatenate([c.project(corners)[1] for c in cameras])
         return max(_NEAR, float(z.min())), float(max(z.max(), _NEAR * 2))
 
@@ -118,14 +119,20 @@ def seen_count(cameras: list[Camera], X: np.ndarray) -> np.ndarray:
     for c in cameras:
         uv, z = c.project(X)
         with np.errstate(invalid="ignore"):
-            ok = (z > _NEAR) & (uv[:, 0] >= -0.5) & (uv[:, 0] < c.width - 0.5) \
-                & (uv[:, 1] >= -0.5) & (uv[:, 1] < c.height - 0.5)
+            ok = (
+                (z > _NEAR)
+                & (uv[:, 0] >= -0.5)
+                & (uv[:, 0] < c.width - 0.5)
+                & (uv[:, 1] >= -0.5)
+                & (uv[:, 1] < c.height - 0.5)
+            )
         count += ok
     return count
 
 
-def capture_volume(cameras: list[Camera], scene: SceneInfo | None, min_views: int,
-                   centre: np.ndarray | None = None) -> tuple[tuple[np.ndarray, np.ndarray], str]:
+def capture_volume(
+    cameras: list[Camera], scene: SceneInfo | None, min_views: int, centre: np.ndarray | None = None
+) -> tuple[tuple[np.ndarray, np.ndarray], str]:
     """The box where people can be, and how it was found. Rule: the bounding box of the region seen by at
     least `min_views` cameras, intersected with the scene's bbox when it has one. The region is sampled on a
     grid over the scene's bbox, or without one over a cube around the axes' meeting point as wide as the
@@ -146,8 +153,10 @@ def capture_volume(cameras: list[Camera], scene: SceneInfo | None, min_views: in
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     seen = grid[seen_count(cameras, grid) >= min_views]
     if len(seen) == 0:
-        raise ValueError(f"no point of {lo.round(2).tolist()}..{hi.round(2).tolist()} is seen by "
-                         f"{min_views=} of the {len(cameras)} cameras")
+        raise ValueError(
+            f"no point of {lo.round(2).tolist()}..{hi.round(2).tolist()} is seen by "
+            f"{min_views=} of the {len(cameras)} cameras"
+        )
     step = (hi - lo) / (_VOLUME_SAMPLES - 1)
     vlo = np.maximum(seen.min(axis=0) - step, lo)  # one sample of margin, never past the scene's box
     vhi = np.minimum(seen.max(axis=0) + step, hi)
@@ -216,9 +225,11 @@ def choose_method(rig: Rig, stereo_opts: StereoOptions) -> tuple[str, str]:
     surround = rig.spread_deg >= HULL_MIN_SPREAD and len(rig.cameras) >= 3
     wide = rig.spread_deg >= FUSED_MIN_SPREAD and len(rig.cameras) >= 3
     worst = max(rig.neighbour_angle.values())
-    numbers = (f"{len(good)}/{len(rig.cameras)} cameras with a neighbour within {limit:g} deg "
-               f"(widest neighbour {worst:.1f} deg), spread {rig.spread_deg:.1f} deg "
-               f"(fused from {FUSED_MIN_SPREAD:g}, surround from {HULL_MIN_SPREAD:g})")
+    numbers = (
+        f"{len(good)}/{len(rig.cameras)} cameras with a neighbour within {limit:g} deg "
+        f"(widest neighbour {worst:.1f} deg), spread {rig.spread_deg:.1f} deg "
+        f"(fused from {FUSED_MIN_SPREAD:g}, surround from {HULL_MIN_SPREAD:g})"
+    )
     if len(good) == len(rig.cameras):
         if wide:
             return "fused", f"close neighbours around the subject, stereo inside the hull: {numbers}"
@@ -240,10 +251,12 @@ def sparse_pays(rig: Rig, scene: SceneInfo | None, config: ReconConfig) -> tuple
         return config.sparse, f"forced by config (sparse={config.sparse})"
     far = [c for c in rig.cameras if rig.neighbour_angle[c] > SIFT_MAX_ANGLE]
     if len(far) * 2 > len(rig.cameras):
-        return False, (f"{len(far)}/{len(rig.cameras)} cameras have no neighbour within "
-                       f"{SIFT_MAX_ANGLE:g} deg "
-                       f"(nearest axes {min(rig.neighbour_angle.values()):.1f}-"
-                       f"{max(rig.neighbour_angle.values()):.1f} deg): SIFT would triangulate too few points")
+        return False, (
+            f"{len(far)}/{len(rig.cameras)} cameras have no neighbour within "
+            f"{SIFT_MAX_ANGLE:g} deg "
+            f"(nearest axes {min(rig.neighbour_angle.values()):.1f}-"
+            f"{max(rig.neighbour_angle.values()):.1f} deg): SIFT would triangulate too few points"
+        )
     if config.depth_range is not None:
         return False, "known poses and the config's depth range"
     if scene is not None and scene.depth_range is not None:

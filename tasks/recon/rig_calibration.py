@@ -61,14 +61,23 @@ def normalise_rig(cameras: list[Camera]) -> list[Camera]:
     c1 = -moved[1][0].T @ moved[1][1]
     scale = float(np.linalg.norm(c1))
     if scale <= 1e-12:
-        raise CalibrationError("the first two cameras share a centre: the scale is undefined",
-                               camera=cameras[1].id)
-    return [Camera(c.id, c.K, c.dist, R, t / scale, c.width, c.height, c.source_file)
-            for c, (R, t) in zip(cameras, moved, strict=True)]
+        raise CalibrationError(
+            "the first two cameras share a centre: the scale is undefined", camera=cameras[1].id
+        )
+    return [
+        Camera(c.id, c.K, c.dist, R, t / scale, c.width, c.height, c.source_file)
+        for c, (R, t) in zip(cameras, moved, strict=True)
+    ]
 
 
-def calibrate_rig(session: CaptureSession, timestamps: list[int], out_dir: Path, *,
-                  refine_intrinsics: bool = False, num_threads: int = -1) -> list[Camera]:
+def calibrate_rig(
+    session: CaptureSession,
+    timestamps: list[int],
+    out_dir: Path,
+    *,
+    refine_intrinsics: bool = False,
+    num_threads: int = -1,
+) -> list[Camera]:
     """Poses of every camera of `session` from incremental SfM on its frames at `timestamps`; intrinsics are
     the session's (refined only with `refine_intrinsics`). Writes `out_dir/rig_calibration/` (the COLMAP
     model and `cameras.json`, `Camera.to_dict` entries). Returns the cameras in session order, in the
@@ -88,8 +97,13 @@ def calibrate_rig(session: CaptureSession, timestamps: list[int], out_dir: Path,
     write_database(rec0, database)
     ext = pycolmap.FeatureExtractionOptions()
     ext.num_threads = num_threads
-    pycolmap.extract_features(database, img_dir, image_names=[n for _, n in names], extraction_options=ext,
-                              device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        database,
+        img_dir,
+        image_names=[n for _, n in names],
+        extraction_options=ext,
+        device=pycolmap.Device.cpu,
+    )
     pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = num_threads
@@ -104,8 +118,9 @@ def calibrate_rig(session: CaptureSession, timestamps: list[int], out_dir: Path,
     opts.triangulation.ignore_two_view_tracks = False
     models = pycolmap.incremental_mapping(database, img_dir, work / "sparse", options=opts)
     if not models:
-        raise ReconstructionFailed(int(timestamps[0]), "rig calibration registered no images",
-                                   timestamps=list(timestamps))
+        raise ReconstructionFailed(
+            int(timestamps[0]), "rig calibration registered no images", timestamps=list(timestamps)
+        )
     model = max(models.values(), key=lambda m: m.num_reg_images())
     cams = []
     for cam in session.cameras:
@@ -113,17 +128,33 @@ def calibrate_rig(session: CaptureSession, timestamps: list[int], out_dir: Path,
         if not regs:
             raise CalibrationError(
                 f"camera did not register in the SfM model ({model.num_reg_images()} of {len(names)} images "
-                f"registered)", camera=cam.id)
+                f"registered)",
+                camera=cam.id,
+            )
         pose = sorted(regs, key=lambda im: im.name)[0].cam_from_world()
         K = cam.K
         if refine_intrinsics:
             K = model.cameras[cam_ids[cam.id]].calibration_matrix()
             K[0, 2] -= 0.5  # COLMAP pixel centres at +0.5
             K[1, 2] -= 0.5
-        cams.append(Camera(cam.id, K, cam.dist, pose.rotation.matrix(), np.asarray(pose.translation),
-                           cam.width, cam.height, str(work / "cameras.json")))
+        cams.append(
+            Camera(
+                cam.id,
+                K,
+                cam.dist,
+                pose.rotation.matrix(),
+                np.asarray(pose.translation),
+                cam.width,
+                cam.height,
+                str(work / "cameras.json"),
+            )
+        )
     cams = normalise_rig(cams)
     (work / "cameras.json").write_text(json.dumps([c.to_dict() for c in cams], indent=1))
-    logger.info("rig calibration: %d/%d images registered, %d points", model.num_reg_images(), len(names),
-                model.num_points3D())
+    logger.info(
+        "rig calibration: %d/%d images registered, %d points",
+        model.num_reg_images(),
+        len(names),
+        model.num_points3D(),
+    )
     return cams

@@ -152,16 +152,18 @@ def triangulate_known_poses(
     if verified == 0:
         rec.write(model_dir)
         return SparseResult(np.zeros((0, 3)), float("nan"), 0, 0, model_dir)
-    out = pycolmap.triangulate_points(rec, database, img_dir, model_dir, options=opts,
-                                      refine_intrinsics=False)
+    out = pycolmap.triangulate_points(
+        rec, database, img_dir, model_dir, options=opts, refine_intrinsics=False
+    )
     xyz = np.array([p.xyz for p in out.points3D.values()], dtype=np.float64).reshape(-1, 3)
     err = float(out.compute_mean_reprojection_error()) if len(xyz) else float("nan")
     logger.info("sparse: %d verified pairs, %d inliers, %d points", verified, inliers, len(xyz))
     return SparseResult(xyz, err, int(verified), int(inliers), model_dir)
 
 
-def depth_range_from_points(xyz: np.ndarray, cameras: list[Camera], *,
-                            min_points: int = 20) -> tuple[float, float]:
+def depth_range_from_points(
+    xyz: np.ndarray, cameras: list[Camera], *, min_points: int = 20
+) -> tuple[float, float]:
     """The 2nd-98th percentile of the sparse points' depths over all cameras, widened by 25 % each way.
     Raises ValueError when fewer than `min_points` points lie in front of the cameras."""
     depths = []

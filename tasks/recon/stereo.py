@@ -128,9 +128,15 @@ def scene_centre(ca: Camera, cb: Camera, depth_range: tuple[float, float]) -> np
     return 0.5 * (ca.center + cb.center) + zmid * axis
 
 
-def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.ndarray],
-                 depth_range: tuple[float, float], canvas: float = 1.0,
-                 masks: dict[str, np.ndarray] | None = None) -> Rectified:
+def rectify_pair(
+    a: str,
+    b: str,
+    cams: dict[str, Camera],
+    imgs: dict[str, np.ndarray],
+    depth_range: tuple[float, float],
+    canvas: float = 1.0,
+    masks: dict[str, np.ndarray] | None = None,
+) -> Rectified:
     """Rectify cameras a and b (Fusiello-style: x along the baseline a -> b, z the mean optical axis), so
     that a is the left view whatever the rig's layout; a pair stacked vertically comes out turned 90 degrees
     (the canvas is turned with it). Undistortion and rectification in one OpenCV remap."""
@@ -160,8 +166,9 @@ def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.nda
     rect, valid, rmasks = [], [], []
     for cam, cx in ((ca, cxa), (cb, cxb)):
         Knew = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        mx, my = cv2.initUndistortRectifyMap(cam.K, cam.dist.reshape(1, -1), Rr @ cam.R.T, Knew, (W, H),
-                                             cv2.CV_32FC1)
+        mx, my = cv2.initUndistortRectifyMap(
+            cam.K, cam.dist.reshape(1, -1), Rr @ cam.R.T, Knew, (W, H), cv2.CV_32FC1
+        )
         img = imgs[cam.id]
         rect.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
         ones = np.full(img.shape[:2], 255, np.uint8)
@@ -170,12 +177,28 @@ def rectify_pair(a: str, b: str, cams: dict[str, Camera], imgs: dict[str, np.nda
             m = masks[cam.id].astype(np.uint8) * 255
             rmasks.append(cv2.remap(m, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0)
     ml, mr = (rmasks[0], rmasks[1]) if masks is not None else (None, None)
-    return Rectified(rect[0], rect[1], valid[0], valid[1], float(f), float(cxa), float(cxb), float(cy), B, Rr,
-                     -Rr @ ca.center, -Rr @ cb.center, (a, b), ml, mr)
+    return Rectified(
+        rect[0],
+        rect[1],
+        valid[0],
+        valid[1],
+        float(f),
+        float(cxa),
+        float(cxb),
+        float(cy),
+        B,
+        Rr,
+        -Rr @ ca.center,
+        -Rr @ cb.center,
+        (a, b),
+        ml,
+        mr,
+    )
 
 
-def disparity_bounds(f: float, baseline: float, depth_range: tuple[float, float], cap: int,
-                     offset: float = 0.0) -> tuple[int, int]:
+def disparity_bounds(
+    f: float, baseline: float, depth_range: tuple[float, float], cap: int, offset: float = 0.0
+) -> tuple[int, int]:
     """(minDisparity, numDisparities) covering depths in `depth_range`: d = f B / Z + offset. numDisparities
     is a multiple of 16 and at most `cap`; when capped, the nearest depths are given up."""
     zmin, zmax = depth_range
@@ -264,14 +287,22 @@ def _texture(gray: np.ndarray, size: int) -> np.ndarray:
     return np.sqrt(np.maximum(m2 - m * m, 0.0))
 
 
-def pair_depth_range(rect: Rectified, depth_range: tuple[float, float],
-                     bbox: tuple[np.ndarray, np.ndarray] | None) -> tuple[float, float]:
+def pair_depth_range(
+    rect: Rectified, depth_range: tuple[float, float], bbox: tuple[np.ndarray, np.ndarray] | None
+) -> tuple[float, float]:
     """The depth range in the pair's rectified frame: the scene's, narrowed to the depths of the scene's
     bounding box corners when one is known (a box around the action bounds disparities far tighter)."""
     lo, hi = depth_range
     if bbox is not None:
-        corners = np.array([[x, y, z] for x in (bbox[0][0], bbox[1][0]) for y in (bbox[0][1], bbox[1][1])
-                            for z in (bbox[0][2], bbox[1][2])], dtype=np.float64)
+        corners = np.array(
+            [
+                [x, y, z]
+                for x in (bbox[0][0], bbox[1][0])
+                for y in (bbox[0][1], bbox[1][1])
+                for z in (bbox[0][2], bbox[1][2])
+            ],
+            dtype=np.float64,
+        )
         z = np.concatenate([(corners @ rect.R.T + t)[:, 2] for t in (rect.t_left, rect.t_right)])
         lo, hi = max(lo, float(z.min())), min(hi, float(z.max()))
         if not lo < hi:  # the box lies outside the depth range: trust the range
@@ -303,8 +334,11 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     lowest = max(dmin - 0.5, off + 1e-3)  # below: SGBM's "no match" value, or a point behind the cameras
     w = dl.shape[1]
     ok_l = (dl > lowest) & rect.valid_left & (_texture(gl, opts.block_size) >= opts.min_texture)
-    ok_r = (dr > lowest) & rect.valid_right & (_texture(gr, opts.block_size) >= opts.min_texture) if two_way \
+    ok_r = (
+        (dr > lowest) & rect.valid_right & (_texture(gr, opts.block_size) >= opts.min_texture)
+        if two_way
         else np.zeros(dr.shape, bool)
+    )
     if rect.mask_left is not None and rect.mask_right is not None:
         ok_l &= rect.mask_left
         ok_r &= rect.mask_right

@@ -319,9 +319,7 @@ def _step(state: _State, kind: str, tau: float, duration: float, arg: Any) -> _S
         length = float(np.hypot(dx, dz))
         covered, speed = _trapezoid(tau, duration, length, min(0.6, duration / 2.0))
         f = covered / length if length > 0 else 0.0
-        return replace(
-            state, x=state.x + f * dx, z=state.z + f * dz, dist=state.dist + covered, speed=speed
-        )
+        return replace(state, x=state.x + f * dx, z=state.z + f * dz, dist=state.dist + covered, speed=speed)
     if kind == "curve":  # arg: (control point, end point) of a quadratic Bezier, facing along it
         p0 = np.array([state.x, state.z])
         c, p1 = np.asarray(arg[0], dtype=float), np.asarray(arg[1], dtype=float)
