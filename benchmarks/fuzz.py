@@ -1,4 +1,4 @@
-"""Fuzz benchmark: the property-based tests of tests/test_bad_input.py (manifest as a dict and as TOML
+"""Fuzz benchmark: the property-based tests of tests/tasks/test_bad_input.py (manifest as a dict and as TOML
 text, Qualisys, caliscope, Middlebury, COLMAP importers) with >= 1000 examples each. Every example
 either opens / reads or raises the project's SessionError (CalibrationError); anything else is a failure.
 
@@ -24,11 +24,13 @@ DEFAULT_EXAMPLES = 1000
 
 def run(examples: int) -> dict[str, Any]:
     os.environ["EDGERECON_HYPOTHESIS_EXAMPLES"] = str(examples)
-    sys.path.insert(0, str(TESTS))
+    paths = [str(TESTS), str(TESTS / "tasks")]  # sessionkit and the tasks room's test module
+    sys.path[:0] = paths
     try:
         mod = importlib.import_module("test_bad_input")
     finally:
-        sys.path.remove(str(TESTS))
+        for p in paths:
+            sys.path.remove(p)
     targets: dict[str, Any] = {}
     for name in sorted(n for n in dir(mod) if n.startswith("test_property_")):
         before = dict(mod.RUNS)

@@ -1,34 +1,10 @@
+"""Fixtures every room's tests share: a private cache for measured profiles. Per-room fixtures live in
+`tests/<room>/conftest.py`; helpers any test imports (`shared_data`, small sessions) in
+`tests/sessionkit.py`."""
+
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
-
-
-def shared_data(name: str) -> Path:
-    """A folder of ../shared/data, or skip the test with the reason."""
-    p = SHARED_DATA / name
-    if not p.is_dir():
-        pytest.skip(f"shared data {p} is absent (real captures live beside the checkout)")
-    return p
-
-
-@pytest.fixture
-def pose2sim() -> Path:
-    return shared_data("pose2sim_single")
-
-
-@pytest.fixture
-def caliscope() -> Path:
-    return shared_data("caliscope_4cam")
-
-
-@pytest.fixture
-def middlebury() -> Path:
-    return shared_data("middlebury_temple")
 
 
 @pytest.fixture(autouse=True, scope="session")

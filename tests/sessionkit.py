@@ -11,6 +11,17 @@ import cv2
 import numpy as np
 
 W, H = 64, 48
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared_data(name: str) -> Path:
+    """A folder of ../shared/data, or skip the test with the reason."""
+    import pytest
+
+    p = SHARED_DATA / name
+    if not p.is_dir():
+        pytest.skip(f"shared data {p} is absent (real captures live beside the checkout)")
+    return p
 
 
 def frames(n: int, size: tuple[int, int] = (W, H), seed: int = 0) -> list[np.ndarray]:

@@ -9,7 +9,7 @@ import pytest
 from edgerecon.models.controller import ControllerConfig
 from edgerecon.models.testbed import TESTBED_F, TESTBED_J, TESTBED_W, authors_testbed, load_profile
 
-PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "testbed_profile.toml"
+PAPER = Path(__file__).resolve().parents[3] / "shared" / "paper" / "testbed_profile.toml"
 
 
 @pytest.mark.shared_data

@@ -36,7 +36,7 @@ class MemoryFrames:
 
 @pytest.fixture(scope="module")
 def pose2sim_gray() -> MemoryFrames:
-    from conftest import shared_data
+    from sessionkit import shared_data
 
     session = CaptureSession.open(shared_data("pose2sim_single"))
     return MemoryFrames(

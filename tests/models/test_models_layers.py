@@ -10,7 +10,7 @@ import ast
 import sys
 from pathlib import Path
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = Path(__file__).resolve().parents[2] / "models"
 PACKAGE = "edgerecon.models"
 ALLOWED_EXTERNAL = {"numpy", "scipy", "gekko"}
 

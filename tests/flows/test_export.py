@@ -18,21 +18,10 @@ RECON_TS = (0, 2)  # reconstructed; 1 and 3 skipped
 
 
 @pytest.fixture(scope="module")
-def made(tmp_path_factory) -> dict[str, Any]:
-    from edgerecon.tasks.capture.session import CaptureSession
-    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
-    from edgerecon.tasks.render.session import render_session
-
-    root = tmp_path_factory.mktemp("export")
-    manifest = render_session("pickup", root / "scene", cameras=3, timestamps=4, width=320, height=180)
-    sess = CaptureSession.open(manifest)
-    out = root / "run"
-    cfg = preset_config("fast")
-    records = {
-        ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict() for ts in RECON_TS
-    }
-    reconstruct_task(sess, 0, 0.5, out, backend="cpu", config=cfg)  # a profiling record, not a task
-    tasks = [{**rec, "cloud": str(rec["cloud"]), "epoch": 1} for rec in records.values()]
+def made(reconstructed_output) -> dict[str, Any]:
+    made = reconstructed_output("export", 4, RECON_TS)
+    manifest, out, records = made["manifest"], made["out"], made["records"]
+    tasks = [{**rec, "epoch": 1} for rec in records.values()]
     tasks.append({"timestamp": 3, "r": 0.8, "status": "failed", "reason": "no stereo pair", "cloud": None})
     (out / "report.json").write_text(
         json.dumps(
@@ -46,7 +35,7 @@ def made(tmp_path_factory) -> dict[str, Any]:
         )
     )
     assert all(rec["status"] == "ok" for rec in records.values()), records
-    return {"session": sess, "out": out, "records": records}
+    return {"session": made["session"], "out": out, "records": records}
 
 
 def _cloud_points(path: str) -> int:

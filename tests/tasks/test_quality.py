@@ -105,8 +105,8 @@ LOW_RATIOS = (0.2, 0.1)
 
 @pytest.fixture(scope="module")
 def pose2sim_work(tmp_path_factory: pytest.TempPathFactory):
-    from conftest import shared_data
     from edgerecon.tasks.capture.session import CaptureSession
+    from sessionkit import shared_data
 
     session = CaptureSession.open(shared_data("pose2sim_single"))
     return session, tmp_path_factory.mktemp("pose2sim")

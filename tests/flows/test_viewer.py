@@ -97,25 +97,16 @@ def _report(
 
 
 @pytest.fixture(scope="module")
-def made(tmp_path_factory) -> dict[str, Any]:
+def made(reconstructed_output) -> dict[str, Any]:
     """A rendered 3-camera session, its tasks 0 and 3 reconstructed at r=0.8 into OUT, and a profiling
     record of task 0 at r=0.5 (the F(r) profile's, not a session task)."""
-    from edgerecon.tasks.capture.session import CaptureSession
-    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
-    from edgerecon.tasks.render.session import render_session
-
-    root = tmp_path_factory.mktemp("viewer")
-    manifest = render_session("pickup", root / "scene", cameras=3, timestamps=6, width=320, height=180)
-    sess = CaptureSession.open(manifest)
-    out = root / "run"
-    cfg = preset_config("fast")
-    records = {
-        ts: reconstruct_task(sess, ts, 0.8, out, backend="cpu", config=cfg).to_dict() for ts in RECON_TS
+    made = reconstructed_output("viewer", 6, RECON_TS)
+    return {
+        "session": made["manifest"],
+        "out": made["out"],
+        "records": made["records"],
+        "cameras": made["session"].camera_ids,
     }
-    reconstruct_task(sess, 0, 0.5, out, backend="cpu", config=cfg)
-    for rec in records.values():
-        rec["cloud"] = str(rec["cloud"])
-    return {"session": manifest, "out": out, "records": records, "cameras": sess.camera_ids}
 
 
 def _copy_out(made: dict[str, Any], dst: Path, *, epochs: int = 2, complete: bool = True) -> Path:

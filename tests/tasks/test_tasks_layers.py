@@ -10,7 +10,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-TASKS = Path(__file__).resolve().parents[1] / "tasks"
+TASKS = Path(__file__).resolve().parents[2] / "tasks"
 PACKAGE = "edgerecon.tasks"
 UPPER_ROOMS = ("edgerecon.flows", "edgerecon.cluster")
 

@@ -110,7 +110,7 @@ def test_flow_parameters_a_stranger_chooses_are_checked(tmp_path, monkeypatch):
 
 
 def write_inventory(path: Path, scheduler: str, tls: Path | None = None, extra: str = "") -> Path:
-    prof = Path(__file__).resolve().parents[1] / "cluster" / "default_profiles.toml"
+    prof = Path(__file__).resolve().parents[2] / "cluster" / "default_profiles.toml"
     tls_table = (
         f'[tls]\nca_file = "{tls / "ca.pem"}"\ncert = "{tls / "node.pem"}"\nkey = "{tls / "node.key"}"\n'
         if tls
@@ -237,7 +237,7 @@ KEYS = {
     "dd": ["name", "address", "threads", "memory"],
     "servers": ["name", "address", "threads", "memory", "gpu", "x_opt", "x_max", "profile", "slowdown"],
 }
-CLUSTER_DIR = Path(__file__).resolve().parents[1] / "cluster"
+CLUSTER_DIR = Path(__file__).resolve().parents[2] / "cluster"
 # More examples for a longer fuzz (the tests keep it small): EDGERECON_HYPOTHESIS_EXAMPLES=1000.
 FUZZ = int(os.environ.get("EDGERECON_HYPOTHESIS_EXAMPLES") or 0)
 DEFAULT = tomllib.loads((CLUSTER_DIR / "default_inventory.toml").read_text())

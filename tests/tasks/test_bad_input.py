@@ -38,7 +38,7 @@ from hypothesis import strategies as st
 from sessionkit import H, W, camera, write_pngs, write_session
 from typer.testing import CliRunner
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
 # ------------------------------------------------------------------------------------------ builders

@@ -33,7 +33,7 @@ from edgerecon.models.testbed import authors_testbed
 PF = authors_testbed()
 SERVERS = tuple(PF["servers"])
 CAP = sum(s.x_max for s in SERVERS)  # 18
-TRACE = Path(__file__).resolve().parents[1] / "benchmarks" / "traces" / "pose2sim_single.json.gz"
+TRACE = Path(__file__).resolve().parents[2] / "benchmarks" / "traces" / "pose2sim_single.json.gz"
 
 
 def p3(X: int, Q: float, floor: float | None = None, V: float = 3.0) -> P3Problem:
