@@ -96,12 +96,11 @@ def write_image_atomic(
     import cv2
 
     path = Path(path)
+    error: cv2.error | None = None
     try:
         ok, buf = cv2.imencode(path.suffix, image, params or [])
     except cv2.error as exc:
         ok, error = False, exc
-    else:
-        error = None
     if not ok:
         raise ValueError(
             f"image of shape {getattr(image, 'shape', None)} cannot be encoded as {path.suffix!r}"

@@ -65,7 +65,7 @@ def load_points(cloud: CloudLike) -> np.ndarray:
         path = Path(cloud)
         if not path.is_file():
             raise FileNotFoundError(f"point cloud {path} does not exist")
-        pts = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
+        pts = np.asarray(o3d.io.read_point_cloud(path).points, dtype=np.float64)
     elif isinstance(cloud, o3d.geometry.PointCloud):
         pts = np.asarray(cloud.points, dtype=np.float64)
     else:

@@ -32,10 +32,14 @@ CROP_ANCHORS = ("start", "center")
 class FrameSet(Protocol):
     """What the frame checks read of a session (a `CaptureSession` is one): its cameras' frame sources, its
     timestamps and each camera's calibration. The checks take this, not a session, so that the session
-    module builds on them and not the other way round."""
+    module builds on them and not the other way round. Read-only (properties), so that a session's own
+    dict and list satisfy the Mapping and Sequence."""
 
-    sources: Mapping[str, FrameSource]
-    timestamps: Sequence[int]
+    @property
+    def sources(self) -> Mapping[str, FrameSource]: ...
+
+    @property
+    def timestamps(self) -> Sequence[int]: ...
 
     def camera(self, camera_id: str, r: float = 1.0) -> Camera: ...
 

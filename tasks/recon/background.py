@@ -107,8 +107,8 @@ def background_frames(
     files = {c: folder / f"{c}.png" for c in session.camera_ids}
     stamp = _frames_stamp(session, config)
     info_file = folder / FRAMES_INFO
-    if all(p.is_file() for p in files.values()) and _read_json(info_file) == stamp:
-        return {c: cv2.imread(str(p), cv2.IMREAD_COLOR) for c, p in files.items()}
+    if _read_json(info_file) == stamp and (cached := _read_images(files)) is not None:
+        return cached
     folder.mkdir(parents=True, exist_ok=True)
     stamps = stamp["timestamps"]
     out = {}
@@ -170,7 +170,7 @@ def still_mask(frame: np.ndarray, neighbours: list[np.ndarray], threshold: float
         return cv2.resize(img, size, interpolation=cv2.INTER_AREA) if scale < 1.0 else img
 
     f = small(frame)
-    moving = np.zeros(f.shape[:2], np.uint8)
+    moving: np.ndarray = np.zeros(f.shape[:2], np.uint8)  # declared: numpy reads this shape as tuple[()]
     for nb in neighbours:
         d = cv2.absdiff(f, small(nb))
         moving |= ((d.max(axis=2) if d.ndim == 3 else d) > threshold).astype(np.uint8)
@@ -200,6 +200,17 @@ def still_median(frames: list[np.ndarray], still: list[np.ndarray], rows: int = 
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: the plain median below
             med = np.nanmedian(part, axis=0)
         out[y : y + rows] = np.where(np.isnan(med), plain, med).astype(np.uint8)
+    return out
+
+
+def _read_images(files: dict[str, Path]) -> dict[str, np.ndarray] | None:
+    """The cached BGR images keyed as `files`; None when one is missing or does not decode (built again)."""
+    out: dict[str, np.ndarray] = {}
+    for key, path in files.items():
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+        if img is None:
+            return None
+        out[key] = img
     return out
 
 
@@ -299,14 +310,15 @@ def refine_silhouette(
     small = box > 0
     filled = fill_silhouette(small, k / float(np.hypot(*small.shape)))
     region = cv2.dilate(filled.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
-    seeds = np.full(small.shape, cv2.GC_BGD, np.uint8)
+    seeds: np.ndarray = np.full(small.shape, cv2.GC_BGD, np.uint8)  # declared: as in still_mask
     seeds[region] = cv2.GC_PR_BGD
     seeds[filled] = cv2.GC_PR_FGD
     seeds[small] = cv2.GC_FGD
     if (seeds == cv2.GC_BGD).any() or (seeds == cv2.GC_PR_BGD).any():
         cv2.setRNGSeed(0)  # GrabCut's k-means draws from OpenCV's RNG
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-        cv2.grabCut(np.ascontiguousarray(img), seeds, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+        no_rect = (0, 0, 0, 0)  # read only with GC_INIT_WITH_RECT; the seeds are the mask
+        cv2.grabCut(np.ascontiguousarray(img), seeds, no_rect, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
     fg = ((seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)).astype(np.uint8)
     if scale < 1.0:
         fg = cv2.resize(fg, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)

@@ -370,7 +370,7 @@ def _run(
     elif config.holdout:
         details["holdout"] = {"error": "the held-out view needs split mode's foreground masks (CPU path)"}
     t = time.perf_counter()
-    if not o3d.io.write_point_cloud(str(tmp / "cloud.ply"), pcd, write_ascii=False):
+    if not o3d.io.write_point_cloud(tmp / "cloud.ply", pcd, write_ascii=False):
         raise OSError(f"open3d could not write {tmp / 'cloud.ply'}")
     if not config.keep_workspace:
         shutil.rmtree(tmp / "work", ignore_errors=True)
@@ -475,15 +475,15 @@ def _foreground_stage(
             session, background_ratio(task.r), bg_range, config, out_dir
         )
         prefused = (bg_xyz, bg_bgr)
+        # No method is both "stereo" and "hull": `shown` is always set, to the masks where stereo runs.
         if method != "stereo":  # the hull carves with the undilated silhouettes
-            silhouettes = foreground_masks(session, task, config, out_dir, dilate=False)
+            silhouettes = shown = foreground_masks(session, task, config, out_dir, dilate=False)
         if method != "hull":  # stereo matches within a margin around them
             plain = difference_masks(session, task, config, out_dir)
-            masks = grow_masks(plain, config, task.r)
+            masks = shown = grow_masks(plain, config, task.r)
             if method == "stereo" and config.silhouette_filter:  # the plain masks bound what stereo keeps
                 silhouettes = plain
         details["background"] = bg_info
-        shown = masks if masks is not None else silhouettes
         details["foreground_share"] = float(np.mean([m.mean() for m in shown.values()]))
         stages["background_s"] = time.perf_counter() - t
     fg = _Foreground(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), voxel, None, silhouettes)

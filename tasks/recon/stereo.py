@@ -320,8 +320,9 @@ def match_pair(rect: Rectified, depth_range: tuple[float, float], opts: StereoOp
     gr = cv2.cvtColor(rect.right, cv2.COLOR_BGR2GRAY) if rect.right.ndim == 3 else rect.right
     logger.debug("pair %s: disparities %d..%d on %s", rect.names, dmin, dmin + num, rect.left.shape)
     two_way = opts.two_way or opts.min_views > 2
-    dl = np.full(gl.shape, dmin - 1.0, np.float32)
-    dr = np.full(gr.shape, dmin - 1.0, np.float32)
+    # Declared: numpy's stubs read a shape of unknown length as the 0-d tuple[()].
+    dl: np.ndarray = np.full(gl.shape, dmin - 1.0, np.float32)
+    dr: np.ndarray = np.full(gr.shape, dmin - 1.0, np.float32)
     for (r0, r1), (k0, k1), (c0, c1), (lo, n) in _match_windows(rect, dmin, num, opts):
         # Rows r0:r1 are matched with context rows k0:k1; columns c0:c1 hold every match of those rows.
         sgbm = _sgbm(lo, n, opts, 1, -1 if two_way else max(1, round(opts.lr_tolerance)))
