@@ -41,14 +41,15 @@ def make_controller(
     V: float,
     strategy: str,
     window_max: int,
-    total_tasks: int,
+    total_tasks: int | None,
     method: str | None = None,
     dd_tasks_per_s: float | None = None,
     f: tuple[float, float, float] | None = None,
 ) -> Controller | FixedSchedule:
     """A controller for one session over the inventory's servers: the Lyapunov ``Controller`` for
     arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional. ``f``: the scene's fitted
-    F(r) weights (a, b, c), else the controller's prior."""
+    F(r) weights (a, b, c), else the controller's prior. ``total_tasks``: the session's length; None (a live
+    session that does not announce it) only for the Controller, which then plans without its horizon."""
     from edgerecon.models import controller as ctl
 
     if strategy not in STRATEGIES:
@@ -56,6 +57,8 @@ def make_controller(
     if strategy in NO_DD:
         from edgerecon.models.fixed_schedule import schedule_ratio
 
+        if total_tasks is None:
+            raise ValueError(f"{strategy=} is a fixed schedule: it needs total_tasks, the session's length")
         cfg = ctl.ControllerConfig() if f is None else ctl.ControllerConfig(f=f)
         r = schedule_ratio(strategy, A, cfg.f, cfg.r_bounds)  # the replay's rule too
         return FixedSchedule(strategy, A, r, server_models(inv), total_tasks, f=cfg.f)

@@ -18,6 +18,7 @@ import contextvars
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, is_dataclass
 from typing import Any
 
@@ -393,6 +394,9 @@ def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, 
     the next window (``collect_score``)."""
     plain = {int(k): v for k, v in clouds.items()}
     path = st.session_path if st.live is None else st.live.window_path(window)[0]
+    # The two scorers differ in signature: the call is built as a callable and its arguments.
+    fn: Callable[..., dict[str, Any]]
+    args: tuple[object, ...]
     if st.quality_signal == "proxy":
         fn, args = work.score_window_proxy, (path, window, plain, st.previous_cloud, st.out_dir, st.preset)
     elif st.tau is not None:
@@ -561,8 +565,7 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     st.started_epoch = epoch
     times: dict[str, Any] = {"start": time.time()}
     plan = _plain(st.plans[epoch])
-    times["boot_s"] = first_selection(st, run_key, epoch, plan)
-    sel = st.selection
+    sel, times["boot_s"] = first_selection(st, run_key, epoch, plan)
     st.next_index = st.timestamps.index(sel["consumed"][-1]) + 1
     selected, window = list(sel["selected"]), list(sel["consumed"])
     progress("epoch", epoch=epoch, selected=len(selected), window=len(window))
@@ -598,14 +601,16 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     return row
 
 
-def first_selection(st: RunState, run_key: str, epoch: int, plan: dict[str, Any]) -> float:
-    """The DD of the first window, which no earlier epoch ran in advance (``st.selection``); returns its
-    seconds (0 when an earlier epoch ran it)."""
+def first_selection(
+    st: RunState, run_key: str, epoch: int, plan: dict[str, Any]
+) -> tuple[dict[str, Any], float]:
+    """This epoch's selection (``st.selection``), with the DD of the first window, which no earlier epoch
+    ran in advance; returns it and the DD's seconds (0 when an earlier epoch ran it)."""
     if st.selection is not None:
-        return 0.0
+        return st.selection, 0.0
     window = next_window(st, int(plan["window_size"]), plan)
-    st.selection = _call(st, detect_stage, run_key, epoch, window, float(plan["d"]), None)
-    return float(st.selection["stage_s"])
+    st.selection = sel = _call(st, detect_stage, run_key, epoch, window, float(plan["d"]), None)
+    return sel, float(sel["stage_s"])
 
 
 def submit_next_dd(

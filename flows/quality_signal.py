@@ -49,9 +49,15 @@ def task_scorer(
         return lambda _ts, rec: record_proxy(rec)
     from edgerecon.tasks.quality import fscore, reference_cloud
 
+    distance = _fscore_tau(tau)
+    return lambda ts, rec: float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), distance).fscore)
+
+
+def _fscore_tau(tau: float | None) -> float:
+    """``tau``, which an F-score against references needs (None: the session has none)."""
     if tau is None:
         raise ValueError("an F-score needs tau; the session has no references")
-    return lambda ts, rec: float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), tau).fscore)
+    return tau
 
 
 def staleness(
@@ -77,8 +83,9 @@ def staleness(
         return [float(score_holdout(sess, int(t), held, config, out_dir).proxy) for t in window]
     from edgerecon.tasks.quality import fscore_prepared, prepare, prepare_reference, reference_cloud
 
-    src = prepare(cloud, tau)
+    distance = _fscore_tau(tau)
+    src = prepare(cloud, distance)
     return [
-        fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), tau), tau).fscore
+        fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), distance), distance).fscore
         for t in window
     ]

@@ -34,6 +34,11 @@ class Outcome(NamedTuple):
     totals: dict[str, Any] | None
     error: BaseException | None = None
 
+    @property
+    def failed(self) -> int:
+        """How many tasks failed (0 when the session did not complete)."""
+        return int(self.totals.get("failed") or 0) if self.totals is not None else 0
+
 
 def exit_code(outcome: Outcome) -> int:
     """The command's exit code for ``outcome`` (``EXIT_*``)."""
@@ -44,7 +49,7 @@ def exit_code(outcome: Outcome) -> int:
         return EXIT_LOCKED
     if outcome.totals is None:
         return EXIT_BAD_INPUT if isinstance(outcome.error, EdgereconError) else EXIT_FAILED
-    return EXIT_TASKS_FAILED if int(outcome.totals.get("failed") or 0) > 0 else EXIT_OK
+    return EXIT_TASKS_FAILED if outcome.failed > 0 else EXIT_OK
 
 
 def _finished_report(out: Path, since: float) -> dict[str, Any] | None:
@@ -106,8 +111,8 @@ def run_direct(params: dict[str, Any], console: Console) -> Outcome:
         PROGRESS_HOOKS.remove(hook)
     run_id = str(state.state_details.flow_run_id)
     if state.is_completed():
-        totals = state.result(raise_on_failure=False)
-        return Outcome(run_id, totals if isinstance(totals, dict) else None)
+        result = state.result(raise_on_failure=False)
+        return Outcome(run_id, result if isinstance(result, dict) else None)
     console.print(f"[red]session flow run ended {state.type.value}: {state.message}[/red]")
     try:
         err = state.result(raise_on_failure=False)

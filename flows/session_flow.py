@@ -36,6 +36,7 @@ from edgerecon.flows.quality_signal import (
     task_scorer,
 )
 from edgerecon.flows.state import RunState, progress
+from edgerecon.models.controller import Controller
 from edgerecon.models.strategies import PIPELINED, SessionStrategy
 from edgerecon.tasks.atomic import write_json_atomic
 from prefect import flow, get_run_logger
@@ -184,14 +185,20 @@ def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
     from edgerecon.tasks.capture.session import CaptureSession
 
     spooled = spool_manifest(p.session) if p.follow else None  # cameras that are videos or streams
-    live = LiveSession.open(p.session) if p.follow and spooled is None else None
-    sess = None if p.follow else CaptureSession.open(p.session)
+    live, sess = None, None
+    if not p.follow:
+        sess = CaptureSession.open(p.session)
+        name = sess.name
+    elif spooled is None:
+        live = LiveSession.open(p.session)
+        name = live.name
+    else:  # opened once this run holds the output (`open_inputs`); spool_manifest has read its manifest
+        name = manifest_name(spooled)
     inv = load_inventory(p.inventory)
     # A caller of the Prefect API chooses these: tls:// or loopback schedulers only, `out` inside the
     # operator's EDGERECON_OUT_ROOT when set (cluster.security).
     out_dir = check_flow_parameters(scheduler=p.scheduler, out=p.out, tls=inv.tls is not None)
     out_dir.mkdir(parents=True, exist_ok=True)
-    name = live.name if live else sess.name if sess else manifest_name(spooled)
     with output_lock.open_output(out_dir, name, log) as out_lock, contextlib.ExitStack() as stack:
         inputs = open_inputs(p, out_dir, spooled, live, sess, stack, log)
         st, report = run_on_cluster(p, inv, out_dir, inputs, out_lock, log)
@@ -322,7 +329,8 @@ def start_run(
         f=f,
     )
     sp = (profiles["quality_profile"] or {}).get("selection_profile") or {}
-    if sp.get("d") and p.strategy in PIPELINED:
+    # The pipelined strategies' Controller; a FixedSchedule (baseline, traditional) runs no DD to weigh.
+    if sp.get("d") and isinstance(ctl, Controller):
         fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
         log.info(
             "initial S(d), A(d) from the scene's first %d tasks: %s",

@@ -48,9 +48,12 @@ def choices(name: str, values: tuple[str, ...], module: str = __name__) -> type[
     return cast("type[StrEnum]", StrEnum(name, {v: v for v in values}, module=module))
 
 
-# The session strategies as an Enum (typer's choices). For a type checker a plain StrEnum: its members
-# come from the tuple at run time.
+# The session strategies as an Enum (typer's choices). For a type checker a StrEnum class of its own (a
+# class, not an alias of StrEnum, so that `SessionStrategyChoice["arbitrary"]` reads as a member lookup):
+# its members come from the tuple at run time.
 if TYPE_CHECKING:
-    SessionStrategyChoice = StrEnum
+
+    class SessionStrategyChoice(StrEnum): ...
+
 else:
     SessionStrategyChoice = choices("SessionStrategyChoice", SESSION_STRATEGIES)

@@ -369,7 +369,7 @@ def run(
     code = exit_code(outcome)
     if code == 3:
         console.print(
-            f"[yellow]the session completed with {outcome.totals['failed']} failed tasks "
+            f"[yellow]the session completed with {outcome.failed} failed tasks "
             f"(exit code 3): report.json names them and why[/yellow]"
         )
     if code:
