@@ -8,9 +8,12 @@ import json
 import logging
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from edgerecon.tasks.recon.config import ReconConfig
 
 app = typer.Typer()
 
@@ -73,6 +76,16 @@ def _check_timestamp(t: int, session_ts: list[int], session: object) -> None:
         )
 
 
+def _preset_config(preset: str) -> ReconConfig:
+    """The configuration of ``preset``; an unknown one is a usage error on --preset."""
+    from edgerecon.tasks.recon.config import preset_config
+
+    try:
+        return preset_config(preset)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--preset") from exc
+
+
 def _default_out(session_path: Path) -> Path:
     return Path("out") / (session_path.stem if session_path.is_file() else session_path.name)
 
@@ -130,14 +143,11 @@ def reconstruct(
 ) -> None:
     """Reconstruct one task at ratio r; prints its record (time per stage, points, cloud path)."""
     from edgerecon.tasks.capture.session import CaptureSession
-    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task_safe
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
 
     s = CaptureSession.open(session)
     _check_timestamp(timestamp, s.timestamps, s)
-    try:
-        config = preset_config(preset)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--preset") from exc
+    config = _preset_config(preset)
     rec = reconstruct_task_safe(
         s,
         timestamp,
@@ -249,12 +259,16 @@ def trace(
         float | None, typer.Option(help="F-score threshold in metres (default from the scene).")
     ] = None,
     backend: Annotated[str, typer.Option(help="Reconstruction backend: auto, cpu or cuda.")] = "auto",
+    preset: Annotated[
+        str, typer.Option(help="Reconstruction preset (the session flow's by default).")
+    ] = DEFAULT_PRESET,
 ) -> None:
     """Record a trace: per timestamp and ratio the time, points and F-score; DD and staleness scores."""
     from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.measure.trace import record_trace
 
     s = CaptureSession.open(session)
+    config = _preset_config(preset)
     ts = _timestamps(timestamps, s.timestamps, s)
     n = len(s.timestamps if ts is None else ts)
     with _bars() as bar:
@@ -279,6 +293,7 @@ def trace(
             work_dir=work,
             tau=tau,
             backend=backend,
+            config=config,
             progress=say,
         )
         bar.update(recon, completed=n)
