@@ -17,6 +17,7 @@ from typing import Annotated, Any
 from edgerecon.cluster import dispatch, work
 from edgerecon.cluster.inventory import Inventory, load_inventory
 from edgerecon.cluster.security import check_flow_parameters
+from edgerecon.cluster.warmup import warm_workers
 from edgerecon.flows import lock as output_lock
 from edgerecon.flows import state as run_state
 from edgerecon.flows.artifacts import (
@@ -265,7 +266,8 @@ def run_on_cluster(
     t_cluster = time.perf_counter()
     with cluster_client(inv, p.scheduler, _api_url()) as client:
         dispatch.wait_for_workers(client, [*inv.server_names, "dd"], timeout_s=120)
-        client.run(work.warm)  # imports on every worker now, not inside the first task's time
+        # Imports on every worker now (and on any that joins later), not inside the first task's time.
+        warm_workers(client)
         cluster_s = time.perf_counter() - t_cluster
         names = dispatch.worker_names(client)
         t_wall0 = time.time()
