@@ -468,8 +468,8 @@ def test_replay_capture_command_writes_the_folder_and_refuses_a_bad_camera(rende
 
 
 # ------------------------------------------------------------------ the session flow following a live folder
-# Real Prefect server, real embedded Dask cluster (tests/flows/test_flows_helpers.py), rendered scenes of a few
-# timestamps at 320x180. The replayer writes the live folder in a thread while the flow follows it.
+# Real Prefect server, real embedded Dask cluster (tests/flows/test_flows_helpers.py), rendered scenes of a
+# few timestamps at 320x180. The replayer writes the live folder in a thread while the flow follows it.
 
 
 @pytest.fixture(scope="module")
