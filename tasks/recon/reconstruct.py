@@ -22,7 +22,7 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -262,6 +262,25 @@ def reconstruct_task_safe(
         )
 
 
+@dataclass
+class _Run:
+    """One reconstruction in progress: what it runs on, and what its record collects as the stages finish
+    (`stages` in seconds, `details`); a failure raised by a stage records how far it got."""
+
+    session: CaptureSession
+    timestamp: int
+    r: float
+    backend: str
+    config: ReconConfig
+    tmp: Path
+    out_dir: Path
+    stages: dict[str, float]
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def timed(self, name: str, t0: float) -> None:
+        self.stages[name] = time.perf_counter() - t0
+
+
 def _run(
     session: CaptureSession,
     timestamp: int,
@@ -273,87 +292,20 @@ def _run(
     out_dir: Path,
     stages: dict[str, float],
 ) -> TaskRecord:
-    details: dict[str, Any] = {"config_key": config.key(), "foreground": config.foreground}
+    """The stages of one task into `tmp` (read, rig, sparse, dense/foreground, fuse, held-out view, write);
+    returns its record, written into `tmp` too."""
+    run = _Run(session, timestamp, r, backend, config, tmp, out_dir, stages)
+    run.details.update(config_key=config.key(), foreground=config.foreground)
     t_start = time.perf_counter()
     task = load_task(session, timestamp, r, config)
-    stages["read_s"] = time.perf_counter() - t_start
-    details["image_size"] = [
-        int(next(iter(task.cameras.values())).width),
-        int(next(iter(task.cameras.values())).height),
-    ]
-    t = time.perf_counter()
-    try:
-        rig = rig_geometry(session.cameras, session.scene, min_views=config.hull.min_views)
-    except ValueError as exc:
-        raise ReconstructionFailed(timestamp, "cameras share no view", error=str(exc)) from exc
-    method, method_reason = _method(rig, config, backend)
-    run_sparse, sparse_reason = sparse_pays(rig, session.scene, config)
-    if backend == "cuda" and not run_sparse:
-        run_sparse, sparse_reason = True, f"the CUDA backend densifies the sparse model ({sparse_reason})"
-    stages["rig_s"] = time.perf_counter() - t
-    details.update(
-        method=method,
-        method_reason=method_reason,
-        rig=rig.to_dict(),
-        sparse_decision={"run": run_sparse, "reason": sparse_reason},
-    )
-
-    xyz_sparse = np.zeros((0, 3))
-    stages["sparse_s"] = 0.0  # stays 0 when the sparse stage is off
-    if run_sparse:
-        t = time.perf_counter()
-        try:
-            sp = sparse_mod.triangulate_known_poses(
-                task.images,
-                task.cameras,
-                tmp / "work",
-                max_features=config.sift_max_features,
-                max_image_size=config.sift_max_image_size,
-                min_tri_angle=config.min_tri_angle,
-                num_threads=config.num_threads,
-            )
-        except (RuntimeError, ValueError) as exc:  # pycolmap reports its own failures as exceptions
-            raise ReconstructionFailed(timestamp, "sparse stage failed", error=str(exc)) from exc
-        stages["sparse_s"] = time.perf_counter() - t
-        xyz_sparse = sp.xyz
-        shutil.move(str(sp.model_dir), str(tmp / "sparse"))
-        details.update(
-            verified_pairs=sp.verified_pairs,
-            inlier_matches=sp.inlier_matches,
-            sparse_reproj_error=sp.reproj_error,
-        )
-    if len(xyz_sparse) < config.min_sparse_points:
-        raise ReconstructionFailed(
-            timestamp, "too few sparse points", sparse_points=len(xyz_sparse), needed=config.min_sparse_points
-        )
+    run.timed("read_s", t_start)
+    cam0 = next(iter(task.cameras.values()))
+    run.details["image_size"] = [int(cam0.width), int(cam0.height)]
+    rig, method, run_sparse = _rig_stage(run)
+    xyz_sparse = _sparse_stage(run, task, run_sparse)
     depth_range, source = _depth_range(session, task, xyz_sparse, config, rig)
-    details.update(depth_range=list(depth_range), depth_range_source=source)
-
-    import open3d as o3d
-
-    voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
-    prefused = None
-    if backend == "cuda":
-        t = time.perf_counter()
-        xyz, bgr, cuda_stages = dense_cuda(tmp / "work", tmp / "sparse", depth_range, config)
-        stages.update(cuda_stages)
-        stages["dense_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
-    else:
-        fg, prefused = _foreground_stage(
-            session, task, rig, method, depth_range, voxel, config, out_dir, stages, details
-        )
-        t = time.perf_counter()
-        if method == "hull":  # the hull's surface is one point per hull voxel already
-            pcd = _o3d_cloud(fg.xyz, fg.bgr)
-        else:
-            pcd = fuse(fg.xyz, fg.bgr, fg.voxel, outlier_std=config.outlier_std)
-        voxel = fg.voxel
-    if prefused is not None and len(prefused[0]):  # the cached static background, fused already
-        pcd += _o3d_cloud(*prefused)
-    stages["fuse_s"] = time.perf_counter() - t
-    details["voxel"] = voxel
+    run.details.update(depth_range=list(depth_range), depth_range_source=source)
+    pcd, fg = _dense_stage(run, task, rig, method, depth_range)
     n = len(pcd.points)
     if n < config.min_points:
         raise ReconstructionFailed(
@@ -361,21 +313,16 @@ def _run(
             "too few dense points",
             points=n,
             needed=config.min_points,
-            raw_points=details.get("raw_points", 0),
+            raw_points=run.details.get("raw_points", 0),
         )
-    if backend != "cuda" and config.foreground == "split" and config.holdout:
+    if fg is not None and config.foreground == "split" and config.holdout:
         t = time.perf_counter()
-        details["holdout"] = _holdout(session, task, rig, method, fg, config, out_dir, tmp)
-        stages["holdout_s"] = time.perf_counter() - t
+        run.details["holdout"] = _holdout(session, task, rig, method, fg, config, out_dir, tmp)
+        run.timed("holdout_s", t)
     elif config.holdout:
-        details["holdout"] = {"error": "the held-out view needs split mode's foreground masks (CPU path)"}
-    t = time.perf_counter()
-    if not o3d.io.write_point_cloud(tmp / "cloud.ply", pcd, write_ascii=False):
-        raise OSError(f"open3d could not write {tmp / 'cloud.ply'}")
-    if not config.keep_workspace:
-        shutil.rmtree(tmp / "work", ignore_errors=True)
-    stages["write_s"] = time.perf_counter() - t
-    stages["total_s"] = time.perf_counter() - t_start
+        run.details["holdout"] = {"error": "the held-out view needs split mode's foreground masks (CPU path)"}
+    _write_cloud(run, pcd)
+    run.timed("total_s", t_start)
     record = TaskRecord(
         timestamp,
         float(r),
@@ -387,10 +334,115 @@ def _run(
         len(xyz_sparse),
         str(final / "cloud.ply"),
         False,
-        details=details,
+        details=run.details,
     )
     _write_json(tmp / RECORD, record.to_dict())
     return record
+
+
+def _rig_stage(run: _Run) -> tuple[Any, str, bool]:
+    """The rig's geometry, the foreground method it calls for and whether the sparse stage pays."""
+    t = time.perf_counter()
+    try:
+        rig = rig_geometry(run.session.cameras, run.session.scene, min_views=run.config.hull.min_views)
+    except ValueError as exc:
+        raise ReconstructionFailed(run.timestamp, "cameras share no view", error=str(exc)) from exc
+    method, method_reason = _method(rig, run.config, run.backend)
+    run_sparse, sparse_reason = sparse_pays(rig, run.session.scene, run.config)
+    if run.backend == "cuda" and not run_sparse:
+        run_sparse, sparse_reason = True, f"the CUDA backend densifies the sparse model ({sparse_reason})"
+    run.timed("rig_s", t)
+    run.details.update(
+        method=method,
+        method_reason=method_reason,
+        rig=rig.to_dict(),
+        sparse_decision={"run": run_sparse, "reason": sparse_reason},
+    )
+    return rig, method, run_sparse
+
+
+def _sparse_stage(run: _Run, task: Task, run_sparse: bool) -> np.ndarray:
+    """SIFT, matching and triangulation with the known poses (when it pays); the model moves to
+    `tmp/sparse`. Returns the sparse points (none when the stage is off)."""
+    xyz_sparse = np.zeros((0, 3))
+    run.stages["sparse_s"] = 0.0  # stays 0 when the sparse stage is off
+    config = run.config
+    if run_sparse:
+        t = time.perf_counter()
+        try:
+            sp = sparse_mod.triangulate_known_poses(
+                task.images,
+                task.cameras,
+                run.tmp / "work",
+                max_features=config.sift_max_features,
+                max_image_size=config.sift_max_image_size,
+                min_tri_angle=config.min_tri_angle,
+                num_threads=config.num_threads,
+            )
+        except (RuntimeError, ValueError) as exc:  # pycolmap reports its own failures as exceptions
+            raise ReconstructionFailed(run.timestamp, "sparse stage failed", error=str(exc)) from exc
+        run.timed("sparse_s", t)
+        xyz_sparse = sp.xyz
+        shutil.move(str(sp.model_dir), str(run.tmp / "sparse"))
+        run.details.update(
+            verified_pairs=sp.verified_pairs,
+            inlier_matches=sp.inlier_matches,
+            sparse_reproj_error=sp.reproj_error,
+        )
+    if len(xyz_sparse) < config.min_sparse_points:
+        raise ReconstructionFailed(
+            run.timestamp,
+            "too few sparse points",
+            sparse_points=len(xyz_sparse),
+            needed=config.min_sparse_points,
+        )
+    return xyz_sparse
+
+
+def _dense_stage(
+    run: _Run, task: Task, rig: Any, method: str, depth_range: tuple[float, float]
+) -> tuple[Any, _Foreground | None]:
+    """The dense cloud, fused (CUDA: patch match over the whole frames; CPU: the foreground by `method`,
+    plus the cached static background in split mode). Returns the open3d cloud and, on the CPU path, the
+    foreground the held-out view redoes without a camera."""
+    config = run.config
+    voxel = config.voxel or auto_voxel(task.cameras, depth_range, config.voxel_pixels)
+    prefused = fg = None
+    if run.backend == "cuda":
+        t = time.perf_counter()
+        xyz, bgr, cuda_stages = dense_cuda(run.tmp / "work", run.tmp / "sparse", depth_range, config)
+        run.stages.update(cuda_stages)
+        run.timed("dense_s", t)
+        t = time.perf_counter()
+        pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
+    else:
+        fg, prefused = _foreground_stage(
+            run.session, task, rig, method, depth_range, voxel, config, run.out_dir, run.stages, run.details
+        )
+        t = time.perf_counter()
+        if method == "hull":  # the hull's surface is one point per hull voxel already
+            pcd = _o3d_cloud(fg.xyz, fg.bgr)
+        else:
+            pcd = fuse(fg.xyz, fg.bgr, fg.voxel, outlier_std=config.outlier_std)
+        voxel = fg.voxel
+    if prefused is not None and len(prefused[0]):  # the cached static background, fused already
+        pcd += _o3d_cloud(*prefused)
+    run.timed("fuse_s", t)
+    run.details["voxel"] = voxel
+    return pcd, fg
+
+
+def _write_cloud(run: _Run, pcd: Any) -> None:
+    """`tmp/cloud.ply`, and the workspace dropped unless the config keeps it."""
+    import open3d as o3d
+
+    t = time.perf_counter()
+    path = run.tmp / "cloud.ply"
+    if not o3d.io.write_point_cloud(path, pcd, write_ascii=False):
+        raise OSError(f"open3d could not write {path}")
+    if not run.config.keep_workspace:
+        shutil.rmtree(run.tmp / "work", ignore_errors=True)
+    run.timed("write_s", t)
 
 
 def _o3d_cloud(xyz: np.ndarray, bgr: np.ndarray):  # -> open3d.geometry.PointCloud
