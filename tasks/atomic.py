@@ -6,18 +6,25 @@ frame name, which `tasks.capture.live` skips while it scans) and renamed over it
   only needs to appear whole, and an fsync per frame costs more than a frame period on a slow disk.
 - `private` (default): the file is mode 0600, as `tempfile.mkstemp` makes it; otherwise the umask's mode
   (0644 usually), which a box running as another user than the gateway needs to read live frames.
+Directories built beside their final name (a task's folder, an export) are moved into place whole by
+`publish_dir`.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
+import shutil
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+logger = logging.getLogger(__name__)
 
 
 def _temp_name(path: Path, suffix: str) -> Path:
@@ -106,3 +113,32 @@ def write_image_atomic(
             f"image of shape {getattr(image, 'shape', None)} cannot be encoded as {path.suffix!r}"
         ) from error
     return write_bytes_atomic(path, buf.tobytes(), durable=durable, private=private)
+
+
+def publish_dir(
+    tmp: str | Path, final: str | Path, *, complete: Callable[[Path], bool] | None = None
+) -> Path:
+    """Move a finished temporary directory `tmp` into place as `final`, replacing an older one: the old one
+    is renamed aside first and removed after, so a reader sees the old directory or the new one, never a
+    mix. When another process publishes `final` between the two renames, its result is kept and `tmp`
+    dropped if `complete(final)` says it is whole (by default any directory there is); otherwise the
+    error is raised. Returns `final`."""
+    tmp, final = Path(tmp), Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}-{time.monotonic_ns()}")
+        try:
+            os.replace(final, old)
+        except FileNotFoundError:  # another process moved it first
+            old = None
+    try:
+        os.replace(tmp, final)
+    except OSError:
+        if not (final.is_dir() and (complete is None or complete(final))):
+            raise
+        logger.info("%s was published concurrently; keeping the other result", final)
+        shutil.rmtree(tmp, ignore_errors=True)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return final

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from edgerecon.tasks.atomic import atomic_path
+from edgerecon.tasks.atomic import atomic_path, publish_dir
 from edgerecon.tasks.capture import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
 from edgerecon.tasks.errors import SessionError
 
@@ -155,9 +155,7 @@ def export_colmap(
         for cam, name in zip(session.cameras, names, strict=True):
             if not cv2.imwrite(str(tmp / "images" / name), session.frame(cam.id, ts)):
                 raise OSError(f"could not write {tmp / 'images' / name}")
-    shutil.rmtree(root, ignore_errors=True)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(tmp, root)
+    publish_dir(tmp, root)  # an older export of this timestamp is replaced whole, never left half-written
     return ExportedTask(ts, r, cloud, root, len(pts), False)
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from edgerecon.tasks.atomic import write_json_atomic
+from edgerecon.tasks.atomic import publish_dir, write_json_atomic
 from edgerecon.tasks.capture.session import CaptureSession, Task
 from edgerecon.tasks.errors import EdgereconError, ReconstructionFailed, SessionError
 from edgerecon.tasks.recon import holdout as ho
@@ -125,25 +125,9 @@ def load_task(session: CaptureSession, timestamp: int, r: float, config: ReconCo
 
 # ------------------------------------------------------------------------------------------- records
 def _publish(tmp: Path, final: Path) -> None:
-    """Move a finished temporary directory into place (replacing an older result)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    old = None
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}-{time.monotonic_ns()}")
-        try:
-            os.replace(final, old)
-        except FileNotFoundError:  # another worker moved it first
-            old = None
-    try:
-        os.replace(tmp, final)
-    except OSError:
-        # Another worker published the same task between our two renames: keep theirs, drop ours.
-        if not (final / RECORD).is_file():
-            raise
-        logger.info("%s was published concurrently; keeping the other result", final)
-        shutil.rmtree(tmp, ignore_errors=True)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    """Move a finished temporary task folder into place (replacing an older result); when another worker
+    published the same task meanwhile, theirs is kept if it holds a record."""
+    publish_dir(tmp, final, complete=lambda d: (d / RECORD).is_file())
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:

@@ -60,3 +60,49 @@ def test_image_is_encoded_by_its_suffix(tmp_path):
     assert np.array_equal(cv2.imread(str(p)), img)
     with pytest.raises(ValueError):
         write_image_atomic(tmp_path / "f.nosuchformat", img)
+
+
+def test_publish_dir_replaces_an_older_directory_whole(tmp_path):
+    from edgerecon.tasks.atomic import publish_dir
+
+    final = tmp_path / "out" / "task"
+    for version in ("old", "new"):
+        tmp = tmp_path / f".task.tmp-{version}"
+        tmp.mkdir()
+        (tmp / "record.json").write_text(version)
+        assert publish_dir(tmp, final) == final and not tmp.exists()
+    assert (final / "record.json").read_text() == "new"
+    assert sorted(p.name for p in final.parent.iterdir()) == ["task"]  # the old one renamed aside is gone
+
+
+@pytest.mark.parametrize("theirs_complete", [True, False])
+def test_publish_dir_keeps_a_concurrent_complete_result_else_raises(tmp_path, monkeypatch, theirs_complete):
+    """Another process publishes the same folder between publish_dir's two renames (made to happen by
+    wrapping os.replace): a complete result of theirs is kept and ours dropped; an incomplete one is an
+    error, never silently kept."""
+    from pathlib import Path
+
+    from edgerecon.tasks import atomic
+
+    final, tmp = tmp_path / "task", tmp_path / ".task.tmp"
+    tmp.mkdir()
+    (tmp / "record.json").write_text("mine")
+    real_replace = os.replace
+
+    def racing(src, dst):
+        if Path(src) == tmp and not final.exists():
+            final.mkdir()
+            if theirs_complete:
+                (final / "record.json").write_text("theirs")
+            raise OSError(39, "Directory not empty", str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "replace", racing)
+    complete = lambda d: (d / "record.json").is_file()  # noqa: E731
+    if theirs_complete:
+        atomic.publish_dir(tmp, final, complete=complete)
+        assert (final / "record.json").read_text() == "theirs" and not tmp.exists()
+    else:
+        with pytest.raises(OSError, match="not empty"):
+            atomic.publish_dir(tmp, final, complete=complete)
+        assert (tmp / "record.json").read_text() == "mine"  # ours is left for the caller to clean up
