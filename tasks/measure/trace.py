@@ -14,6 +14,7 @@ import json
 import logging
 import os
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -50,9 +51,8 @@ def record_trace(
     timestamp. `reach`: how many following timestamps get DD scores and staleness scores. `timestamps`:
     a subset in order (default all). `work_dir`: where task outputs and partial entries live (default
     beside `out`). `tau`: F-score threshold (default `default_tau(session)`). `backend`, `config`: passed
-    to `reconstruct_task` (config a `ReconConfig`, default its "default" preset)."""
-    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
-
+    to `reconstruct_task` (config a `ReconConfig`, default its "default" preset; `edgerecon trace` passes the
+    flow's preset by default)."""
     out = Path(out)
     ratios = sorted({float(r) for r in ratios}, reverse=True)
     if not ratios or ratios[0] > 1.0 or ratios[-1] <= 0:
@@ -63,88 +63,133 @@ def record_trace(
         raise ValueError(f"{reach=} but expected >= 1")
     ts_list = list(session.timestamps if timestamps is None else timestamps)
     work = Path(work_dir) if work_dir is not None else out.parent / f"{session.name}-s{scale:g}.work"
-    entries_dir = work / "trace_entries"
-    entries_dir.mkdir(parents=True, exist_ok=True)
-    tau = float(tau) if tau is not None else default_tau(session)
-    rendered = session.reference is not None and session.reference.kind == "rendered"
-    say = progress or (lambda msg: logger.info("%s", msg))
+    rec = _Recorder(
+        session,
+        work,
+        ratios,
+        scale,
+        float(tau) if tau is not None else default_tau(session),
+        backend,
+        config,
+        progress or (lambda msg: logger.info("%s", msg)),
+    )
+    for n, ts in enumerate(ts_list):
+        rec.entry(ts, n, len(ts_list))
+    staleness = _staleness(ts_list, rec.entries, rec.reference_of, rec.tau, reach, rec.entries_dir, rec.say)
+    dd_scores = _dd_scores(session, ts_list, reach, rec.entries_dir, rec.say)
+    return write_trace(out, rec.document(ts_list, reach, dd_scores, staleness))
 
-    refs: dict[int, Any] = {}  # timestamp -> prepared reference cloud (or None when it failed)
-    gold_cloud: dict[int, Path | None] = {}
-    backends: set[str] = set()
 
-    def reference_of(ts: int) -> Any:
-        if ts not in refs:
-            if rendered:
-                path: Path | None = reference_cloud(session, ts)
-            elif ts in entries and "1" in entries[ts]["clouds"]:  # a recorded entry: its own ratio-1 cloud
-                cloud = entries[ts]["clouds"]["1"]
+@dataclass
+class _Recorder:
+    """A trace being recorded: the reconstructions per (timestamp, ratio), cached as one JSON entry per
+    timestamp under `work/trace_entries` (reused when tau, configuration, scale and ratios match), and the
+    reference each is scored against (the rendered geometry, or the ratio-1 cloud of the same timestamp)."""
+
+    session: CaptureSession
+    work: Path
+    ratios: list[float]
+    scale: float
+    tau: float
+    backend: str
+    config: Any
+    say: Callable[[str], None]
+    entries: dict[int, dict[str, Any]] = field(default_factory=dict)
+    refs: dict[int, Any] = field(default_factory=dict)  # timestamp -> prepared reference (None: failed)
+    gold_cloud: dict[int, Path | None] = field(default_factory=dict)
+    backends: set[str] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        self.entries_dir.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def entries_dir(self) -> Path:
+        return self.work / "trace_entries"
+
+    @property
+    def rendered(self) -> bool:
+        ref = self.session.reference
+        return ref is not None and ref.kind == "rendered"
+
+    @property
+    def config_key(self) -> str:
+        return self.config.key() if self.config is not None else "default"
+
+    def reconstruct(self, ts: int, r: float) -> Any:
+        from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
+
+        return reconstruct_task_safe(self.session, ts, r, self.work, backend=self.backend, config=self.config)
+
+    def reference_of(self, ts: int) -> Any:
+        """The prepared reference cloud of timestamp ts (None when it could not be made)."""
+        if ts not in self.refs:
+            entry = self.entries.get(ts)
+            if self.rendered:
+                path: Path | None = reference_cloud(self.session, ts)
+            elif entry is not None and "1" in entry["clouds"]:  # a recorded entry: its own ratio-1 cloud
+                cloud = entry["clouds"]["1"]
                 path = None if cloud is None else Path(cloud)
             else:
-                if ts not in gold_cloud:
-                    rec = reconstruct_task_safe(session, ts, scale, work, backend=backend, config=config)
-                    gold_cloud[ts] = Path(str(rec.cloud)) if rec.status == "ok" else None
-                path = gold_cloud[ts]
-            refs[ts] = None if path is None else prepare(path, tau)
-        return refs[ts]
+                if ts not in self.gold_cloud:
+                    rec = self.reconstruct(ts, self.scale)
+                    self.gold_cloud[ts] = Path(str(rec.cloud)) if rec.status == "ok" else None
+                path = self.gold_cloud[ts]
+            self.refs[ts] = None if path is None else prepare(path, self.tau)
+        return self.refs[ts]
 
-    ckey = config.key() if config is not None else "default"
-    entries: dict[int, dict[str, Any]] = {}
-    for n, ts in enumerate(ts_list):
-        cached = entries_dir / f"{ts:06d}.json"
+    def entry(self, ts: int, n: int, total: int) -> dict[str, Any]:
+        """Timestamp ts's entry: the cached one when it matches, else every ratio reconstructed and scored."""
+        cached = self.entries_dir / f"{ts:06d}.json"
         if cached.is_file():
             entry = json.loads(cached.read_text())
-            same = entry.get("tau") == tau and entry.get("config") == ckey and entry.get("scale") == scale
-            if same and set(entry["by_ratio"]) == {ratio_key(r) for r in ratios}:
-                entries[ts] = entry
-                backends.update(entry.get("backends", []))
-                continue
-        entry = {
-            "timestamp": ts,
-            "tau": tau,
-            "config": ckey,
-            "scale": scale,
-            "by_ratio": {},
-            "clouds": {},
-            "backends": [],
-        }
-        ref = reference_of(ts)
-        for r in ratios:
-            rec = reconstruct_task_safe(session, ts, r * scale, work, backend=backend, config=config)
+            same = (
+                entry.get("tau") == self.tau
+                and entry.get("config") == self.config_key
+                and entry.get("scale") == self.scale
+            )
+            if same and set(entry["by_ratio"]) == {ratio_key(r) for r in self.ratios}:
+                self.entries[ts] = entry
+                self.backends.update(entry.get("backends", []))
+                return entry
+        entry = {"timestamp": ts, "tau": self.tau, "config": self.config_key, "scale": self.scale}
+        entry.update(by_ratio={}, clouds={}, backends=[])
+        ref = self.reference_of(ts)
+        for r in self.ratios:
+            rec = self.reconstruct(ts, r * self.scale)
             if rec.backend:
-                backends.add(str(rec.backend))
-            entry["by_ratio"][ratio_key(r)], cloud = _ratio_entry(rec, ref, tau)
+                self.backends.add(str(rec.backend))
+            entry["by_ratio"][ratio_key(r)], cloud = _ratio_entry(rec, ref, self.tau)
             entry["clouds"][ratio_key(r)] = cloud
-        entry["backends"] = sorted(backends)
+        entry["backends"] = sorted(self.backends)
         cached.write_text(json.dumps(entry))
-        entries[ts] = entry
+        self.entries[ts] = entry
         fs = {k: round(v["fscore"], 3) for k, v in entry["by_ratio"].items()}
-        say(f"timestamp {ts} ({n + 1}/{len(ts_list)}): F {fs}")
+        self.say(f"timestamp {ts} ({n + 1}/{total}): F {fs}")
+        return entry
 
-    staleness = _staleness(ts_list, entries, reference_of, tau, reach, entries_dir, say)
-    dd_scores = _dd_scores(session, ts_list, reach, entries_dir, say)
-    first = session.cameras[0]
-    trace = {
-        "format": "edgerecon-trace/1",
-        "session": session.name,
-        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
-        "machine": _machine(sorted(backends)),
-        "cameras": len(session.cameras),
-        "image_size": [int(first.width), int(first.height)],
-        "scale": float(scale),
-        "fps": float(session.fps),
-        "reference": "rendered" if rendered else "golden",
-        "tau": tau,
-        "tau_rule": tau_rule(session),
-        "ratios": ratios,
-        "timestamps": ts_list,
-        "dd": {"reach": int(reach), "scores": dd_scores},
-        "tasks": [
-            {"timestamp": ts, "by_ratio": entries[ts]["by_ratio"], "staleness": {"1": staleness[ts]}}
-            for ts in ts_list
-        ],
-    }
-    return write_trace(out, trace)
+    def document(self, ts_list: list[int], reach: int, dd_scores: Any, staleness: dict[int, Any]) -> dict:
+        """The trace (docs/trace-format.md) of the recorded entries."""
+        first = self.session.cameras[0]
+        return {
+            "format": "edgerecon-trace/1",
+            "session": self.session.name,
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
+            "machine": _machine(sorted(self.backends)),
+            "cameras": len(self.session.cameras),
+            "image_size": [int(first.width), int(first.height)],
+            "scale": float(self.scale),
+            "fps": float(self.session.fps),
+            "reference": "rendered" if self.rendered else "golden",
+            "tau": self.tau,
+            "tau_rule": tau_rule(self.session),
+            "ratios": self.ratios,
+            "timestamps": ts_list,
+            "dd": {"reach": int(reach), "scores": dd_scores},
+            "tasks": [
+                {"timestamp": ts, "by_ratio": self.entries[ts]["by_ratio"], "staleness": {"1": staleness[ts]}}
+                for ts in ts_list
+            ],
+        }
 
 
 def _ratio_entry(rec: Any, ref: Any, tau: float) -> tuple[dict[str, Any], str | None]:
