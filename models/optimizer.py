@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -170,6 +171,7 @@ def _ratio_for_quality(p: P3Problem, target: np.ndarray) -> np.ndarray:
 
 
 def _exact_p3(p: P3Problem) -> dict[str, Any]:
+    """P3 exactly (module docstring): over the counts n of C1 and a fine r grid, then r refined."""
     n_lo, n_hi = selected_range(p)
     relaxed = ""
     if n_lo > n_hi:
@@ -178,83 +180,11 @@ def _exact_p3(p: P3Problem) -> dict[str, Any]:
         # S flat in d: no integer n lies in [S(d_max) X, S(d_min) X]; take the nearest integer
         n_lo = n_hi = max(1, min(p.max_selected, round(float(selected_share(p.d_bounds[0], p.w)) * p.window)))
         relaxed = ", C1 relaxed to the nearest integer"
-    lo, hi = p.r_bounds
-    r = np.linspace(lo, hi, max(2, math.ceil((hi - lo) / 1e-3) + 1))
-    ns = np.arange(n_lo, n_hi + 1)
-    d = np.array([threshold_for_count(p, int(n)) for n in ns])
-    qa = quality_factor(d, p.j)
-    floor = effective_floor(p)
-
-    def grid(rr: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """P3's objective on ns[rows] x rr (inf where the floor is not met)."""
-        top = int(ns[rows].max())
-        Zt = minmax_z(p.servers, rr, top, extrapolate=True)[ns[rows]]
-        a = qa[rows, None] * quality_vs_ratio(rr, p.f)[None, :]
-        o = p.V * Zt - p.Q * (a - p.A) * p.window
-        return o if floor is None else np.where(a >= floor, o, np.inf)
-
-    # Branch and bound over (n, ratio cell) on a coarse sub-grid rc = r[::10] (exact: bounds, no
-    # heuristic). With every O_k increasing in r, Z*(n, r) is non-decreasing in r, so on a cell
-    # [rc_i, rc_i+1]: objective >= V Z*(n, rc_i) - Q (A(d) F(rc_i+1) - A) X. The incumbent is the best
-    # objective on the coarse points; only (n, cell) pairs whose bound beats it are evaluated finely.
-    step = 10
-    rc = r[::step]
-    obj = np.full((len(ns), len(r)), np.inf)
-    every = np.arange(len(ns))
-    mono = all(np.all(np.diff(s.single_time(r)) > 0) and float(s.single_time(lo)) > 0 for s in p.servers)
-    oc = grid(rc, every)
-    inc = float(np.min(oc))
-    if mono and math.isfinite(inc) and len(rc) >= 2:
-        Zc = minmax_z(p.servers, rc, n_hi, extrapolate=True)[ns]
-        lb = p.V * Zc[:, :-1] - p.Q * (qa[:, None] * quality_vs_ratio(rc[1:], p.f)[None, :] - p.A) * p.window
-        live = lb <= inc + 1e-9 * max(1.0, abs(inc))  # (n, cell)
-        keep = every[live.any(axis=1)]
-        cells = np.nonzero(live[keep].any(axis=0))[0]
-        cols = np.unique(
-            np.concatenate(
-                [np.arange(i * step, min((i + 1) * step, len(r) - 1) + 1) for i in map(int, cells)]
-            )
-        )
-        sub = grid(r[cols], keep)
-        cell_of = np.minimum(cols // step, len(rc) - 2)
-        sub = np.where(live[keep][:, cell_of], sub, np.inf)
-        obj[np.ix_(keep, cols)] = sub
-        obj[:, ::step] = np.minimum(obj[:, ::step], oc)
-    else:
-        keep = every
-        obj = grid(r, every)
-    r_floor = None
-    if floor is not None:
-        # the floor's boundary ratio per n (A(d) F(r) = floor) lies between grid points: evaluate it too
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r_floor = _ratio_for_quality(p, floor / np.maximum(qa, 1e-12))
-    i_n, i_r = (int(v) for v in np.unravel_index(int(np.argmin(obj)), obj.shape))
-    best_n, best_r, best = int(ns[i_n]), float(r[i_r]), float(obj[i_n, i_r])
-    if r_floor is not None:
-        kb = keep[np.isfinite(r_floor[keep])]
-        if kb.size:
-            rb = r_floor[kb]
-            Zb = minmax_z(p.servers, rb, int(ns[kb].max()), extrapolate=True)[ns[kb], np.arange(kb.size)]
-            ob = p.V * Zb - p.Q * (qa[kb] * quality_vs_ratio(rb, p.f) - p.A) * p.window
-            k = int(np.argmin(ob))
-            if ob[k] < best:
-                i_n = int(kb[k])
-                best_n, best_r, best = int(ns[i_n]), float(rb[k]), float(ob[k])
-                i_r = int(np.searchsorted(r, best_r))
-    n, dn = best_n, float(d[i_n])
-    r_lo = lo if r_floor is None or not np.isfinite(r_floor[i_n]) else float(r_floor[i_n])
-
-    def f(rr: float) -> float:
-        if floor is not None and float(quality_factor(dn, p.j) * quality_vs_ratio(rr, p.f)) < floor:
-            return math.inf
-        return p3_objective(p, dn, rr, float(minmax_z(p.servers, np.array([rr]), n, True)[n, 0]))
-
-    a_lo = max(float(r[max(i_r - 1, 0)]), r_lo)
-    a_hi = float(r[min(i_r + 1, len(r) - 1)])
-    if a_hi > a_lo:
-        res = minimize_scalar(f, bounds=(a_lo, a_hi), method="bounded", options={"xatol": 1e-7})
-        if res.success and res.fun < best:
-            best_r, best = float(res.x), float(res.fun)
+    g = _P3Grid.build(p, n_lo, n_hi)
+    obj, keep = g.objective()
+    i_n, i_r, best_r, best = g.best(obj, keep)
+    n, dn = int(g.ns[i_n]), float(g.d[i_n])
+    best_r = g.refine(i_n, i_r, best_r, best)
     x, Z = assign_at(p.servers, n, best_r, extrapolate=True)
     aq = float(quality_factor(dn, p.j) * quality_vs_ratio(best_r, p.f))
     dec = Decision(r=best_r, x=x, Z=Z, n_selected=n, d=dn, expected_quality=aq)
@@ -263,7 +193,128 @@ def _exact_p3(p: P3Problem) -> dict[str, Any]:
         objective=p3_objective(p, dn, best_r, Z),
         success=True,
         status="optimal",
-        message=f"exact over n={n_lo}..{n_hi} ({len(keep)} not pruned), {len(r)} ratios"
+        message=f"exact over n={n_lo}..{n_hi} ({len(keep)} not pruned), {len(g.r)} ratios"
         + relaxed
-        + ("" if floor is None else f", quality floor {floor:.4f}"),
+        + ("" if g.floor is None else f", quality floor {g.floor:.4f}"),
     )
+
+
+_STEP = 10  # fine ratios per cell of the coarse sub-grid of the branch and bound
+
+
+@dataclass(frozen=True)
+class _P3Grid:
+    """P3 enumerated: the selected counts ns (C1 fixes d = S^-1(n/X) for each) on a 0.001 ratio grid r."""
+
+    p: P3Problem
+    r: np.ndarray  # the fine ratio grid over [r_min, r_max]
+    ns: np.ndarray  # the selected counts n
+    d: np.ndarray  # d per n
+    qa: np.ndarray  # A(d) per n
+    floor: float | None  # the effective quality floor
+    r_floor: np.ndarray | None  # per n, the ratio where A(d) F(r) = floor (nan: never)
+
+    @classmethod
+    def build(cls, p: P3Problem, n_lo: int, n_hi: int) -> _P3Grid:
+        """The grid of P3 over n = n_lo..n_hi and r in r_bounds."""
+        lo, hi = p.r_bounds
+        r = np.linspace(lo, hi, max(2, math.ceil((hi - lo) / 1e-3) + 1))
+        ns = np.arange(n_lo, n_hi + 1)
+        d = np.array([threshold_for_count(p, int(n)) for n in ns])
+        qa = quality_factor(d, p.j)
+        floor = effective_floor(p)
+        r_floor = None
+        if floor is not None:
+            # the floor's boundary ratio per n (A(d) F(r) = floor) lies between grid points: evaluate it too
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r_floor = _ratio_for_quality(p, floor / np.maximum(qa, 1e-12))
+        return cls(p, r, ns, d, qa, floor, r_floor)
+
+    def grid(self, rr: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """P3's objective on ns[rows] x rr (inf where the floor is not met)."""
+        p = self.p
+        top = int(self.ns[rows].max())
+        Zt = minmax_z(p.servers, rr, top, extrapolate=True)[self.ns[rows]]
+        a = self.qa[rows, None] * quality_vs_ratio(rr, p.f)[None, :]
+        o = p.V * Zt - p.Q * (a - p.A) * p.window
+        return o if self.floor is None else np.where(a >= self.floor, o, np.inf)
+
+    def objective(self) -> tuple[np.ndarray, np.ndarray]:
+        """P3's objective on ns x r (inf where pruned or below the floor) and the rows of ns not pruned."""
+        p, lo = self.p, self.p.r_bounds[0]
+        rc = self.r[::_STEP]
+        every = np.arange(len(self.ns))
+        mono = all(
+            np.all(np.diff(s.single_time(self.r)) > 0) and float(s.single_time(lo)) > 0 for s in p.servers
+        )
+        oc = self.grid(rc, every)
+        inc = float(np.min(oc))
+        if mono and math.isfinite(inc) and len(rc) >= 2:
+            return self._pruned(rc, oc, inc)
+        return self.grid(self.r, every), every
+
+    def _pruned(self, rc: np.ndarray, oc: np.ndarray, inc: float) -> tuple[np.ndarray, np.ndarray]:
+        """The objective by branch and bound from the coarse objective ``oc`` on rc, incumbent ``inc``."""
+        # Branch and bound over (n, ratio cell) on a coarse sub-grid rc = r[::10] (exact: bounds, no
+        # heuristic). With every O_k increasing in r, Z*(n, r) is non-decreasing in r, so on a cell
+        # [rc_i, rc_i+1]: objective >= V Z*(n, rc_i) - Q (A(d) F(rc_i+1) - A) X. The incumbent is the best
+        # objective on the coarse points; only (n, cell) pairs whose bound beats it are evaluated finely.
+        p, r, ns, qa = self.p, self.r, self.ns, self.qa
+        obj = np.full((len(ns), len(r)), np.inf)
+        Zc = minmax_z(p.servers, rc, int(ns[-1]), extrapolate=True)[ns]
+        lb = p.V * Zc[:, :-1] - p.Q * (qa[:, None] * quality_vs_ratio(rc[1:], p.f)[None, :] - p.A) * p.window
+        live = lb <= inc + 1e-9 * max(1.0, abs(inc))  # (n, cell)
+        keep = np.arange(len(ns))[live.any(axis=1)]
+        cells = np.nonzero(live[keep].any(axis=0))[0]
+        cols = np.unique(
+            np.concatenate(
+                [np.arange(i * _STEP, min((i + 1) * _STEP, len(r) - 1) + 1) for i in map(int, cells)]
+            )
+        )
+        sub = self.grid(r[cols], keep)
+        cell_of = np.minimum(cols // _STEP, len(rc) - 2)
+        sub = np.where(live[keep][:, cell_of], sub, np.inf)
+        obj[np.ix_(keep, cols)] = sub
+        obj[:, ::_STEP] = np.minimum(obj[:, ::_STEP], oc)
+        return obj, keep
+
+    def best(self, obj: np.ndarray, keep: np.ndarray) -> tuple[int, int, float, float]:
+        """The least of ``obj``, or of a kept n at its floor boundary ratio: (i_n, i_r, r, value)."""
+        i_n, i_r = (int(v) for v in np.unravel_index(int(np.argmin(obj)), obj.shape))
+        best_r, best = float(self.r[i_r]), float(obj[i_n, i_r])
+        if self.r_floor is None:
+            return i_n, i_r, best_r, best
+        p = self.p
+        kb = keep[np.isfinite(self.r_floor[keep])]
+        if kb.size:
+            rb = self.r_floor[kb]
+            Zb = minmax_z(p.servers, rb, int(self.ns[kb].max()), extrapolate=True)[
+                self.ns[kb], np.arange(kb.size)
+            ]
+            ob = p.V * Zb - p.Q * (self.qa[kb] * quality_vs_ratio(rb, p.f) - p.A) * p.window
+            k = int(np.argmin(ob))
+            if ob[k] < best:
+                i_n = int(kb[k])
+                best_r, best = float(rb[k]), float(ob[k])
+                i_r = int(np.searchsorted(self.r, best_r))
+        return i_n, i_r, best_r, best
+
+    def refine(self, i_n: int, i_r: int, best_r: float, best: float) -> float:
+        """best_r (objective ``best``) refined by a bounded scalar search between r's neighbours of i_r."""
+        p, r, floor = self.p, self.r, self.floor
+        n, dn = int(self.ns[i_n]), float(self.d[i_n])
+        lo = p.r_bounds[0]
+        r_lo = lo if self.r_floor is None or not np.isfinite(self.r_floor[i_n]) else float(self.r_floor[i_n])
+
+        def f(rr: float) -> float:
+            if floor is not None and float(quality_factor(dn, p.j) * quality_vs_ratio(rr, p.f)) < floor:
+                return math.inf
+            return p3_objective(p, dn, rr, float(minmax_z(p.servers, np.array([rr]), n, True)[n, 0]))
+
+        a_lo = max(float(r[max(i_r - 1, 0)]), r_lo)
+        a_hi = float(r[min(i_r + 1, len(r) - 1)])
+        if a_hi > a_lo:
+            res = minimize_scalar(f, bounds=(a_lo, a_hi), method="bounded", options={"xatol": 1e-7})
+            if res.success and res.fun < best:
+                best_r = float(res.x)
+        return best_r
