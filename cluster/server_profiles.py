@@ -58,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 
 from edgerecon.models.curves import ServerModel, triple
 from edgerecon.tasks.atomic import write_text_atomic
-from edgerecon.tasks.measure.profile import fit_profile, profile_toml
+from edgerecon.tasks.measure.profile import Triple, fit_profile, profile_toml
 
 from . import tags, work
 from .dispatch import timed_call
@@ -450,11 +450,37 @@ def ensure_server_profiles(
     round, with ``emulated_delay_s`` and the observed ``concurrency``), ``h``, ``g``, ``o_norm``,
     ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.measure.profile.choose_x``) and
     ``replaced`` (the inventory's profile that this one replaces)."""
-    from edgerecon.models.errors import EdgereconError
     from edgerecon.tasks.capture.session import CaptureSession
+
+    rs, ref = _plan(ratios, ref_ratio, repeats, preset)
+    t0 = time.perf_counter()
+    run = _Profiling(
+        client,
+        session_path,
+        out_dir,
+        preset,
+        backend,
+        rs,
+        ref,
+        repeats,
+        budget_s,
+        timeout_s,
+        say=progress or (lambda msg: logger.info("%s", msg)),
+        sess=CaptureSession.open(session_path),
+        cache=Path(cache_dir) if cache_dir is not None else default_cache_dir(),
+    )
+    run.look_up(inv)
+    if run.todo:
+        run.measure_all()
+    return run.result(inv, t0)
+
+
+def _plan(
+    ratios: Sequence[float], ref_ratio: float | None, repeats: int, preset: str | None
+) -> tuple[list[float], float]:
+    """The quantised ratios of O(r) and the ratio of P(x); a ValueError names an unusable argument."""
     from edgerecon.tasks.recon.reconstruct import RECON_PRESETS, quantise_ratio
 
-    say = progress or (lambda msg: logger.info("%s", msg))
     if preset is not None and preset not in RECON_PRESETS:
         raise ValueError(f"{preset=} but expected one of {sorted(RECON_PRESETS)}")
     rs = sorted({quantise_ratio(r) for r in ratios})
@@ -463,50 +489,88 @@ def ensure_server_profiles(
     ref = quantise_ratio(ref_ratio) if ref_ratio is not None else rs[len(rs) // 2]
     if repeats < 1:
         raise ValueError(f"{repeats=} but expected >= 1")
-    t0 = time.perf_counter()
-    sess = CaptureSession.open(session_path)
-    scene = scene_size(sess)
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    workers = _servers_workers(client, inv)
-    addrs = sorted({a for v in workers.values() for a in v})
-    facts = client.run(_worker_facts, backend, workers=addrs) if addrs else {}
+    return rs, ref
 
-    entries: dict[str, dict[str, Any]] = {}
-    todo: list[tuple[ServerSpec, dict[str, Any]]] = []
-    for spec in inv.servers:
+
+def _base_entry(spec: ServerSpec) -> dict[str, Any]:
+    """The start of ``spec``'s record: not cached, no error, and the inventory profile it replaces."""
+    return {
+        "server": spec.name,
+        "cached": False,
+        "error": None,
+        "replaced": {
+            "h": list(spec.profile.h),
+            "g": list(spec.profile.g),
+            "o_norm": spec.profile.o_norm,
+            "source": spec.profile.source,
+        },
+    }
+
+
+def _write_cache(entry: dict[str, Any]) -> None:
+    """Write a measured record to its cache file; a failure is logged and kept in ``cache_error``."""
+    try:
+        write_text_atomic(Path(entry["cache_file"]), _cache_text(entry))
+    except OSError as exc:
+        logger.warning("profile cache %s not written: %s", entry["cache_file"], exc)
+        entry["cache_error"] = str(exc)
+
+
+@dataclasses.dataclass
+class _Profiling:
+    """The state of one ``ensure_server_profiles``: its plan, and each server's record as it fills in."""
+
+    client: Client
+    session_path: str
+    out_dir: str
+    preset: str | None
+    backend: str
+    rs: list[float]
+    ref: float
+    repeats: int
+    budget_s: float | None
+    timeout_s: float
+    say: Progress
+    sess: CaptureSession
+    cache: Path
+    entries: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    todo: list[tuple[ServerSpec, dict[str, Any]]] = dataclasses.field(default_factory=list)
+
+    def look_up(self, inv: Inventory) -> None:
+        """Start every server's record: no live worker (kept), cached, or to be measured (``todo``)."""
+        scene = scene_size(self.sess)
+        workers = _servers_workers(self.client, inv)
+        addrs = sorted({a for v in workers.values() for a in v})
+        facts = self.client.run(_worker_facts, self.backend, workers=addrs) if addrs else {}
+        for spec in inv.servers:
+            base = _base_entry(spec)
+            if not workers[spec.name]:
+                self.entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
+                continue
+            self._cached_or_planned(spec, base, facts[workers[spec.name][0]], scene)
+
+    def _cached_or_planned(
+        self, spec: ServerSpec, base: dict[str, Any], machine: dict[str, Any], scene: dict[str, Any]
+    ) -> None:
+        """``spec``'s record from the cache file of its key, or its plan, added to ``todo``."""
         xs = plan_xs(spec.x_opt, spec.x_max)
-        base: dict[str, Any] = {
-            "server": spec.name,
-            "cached": False,
-            "error": None,
-            "replaced": {
-                "h": list(spec.profile.h),
-                "g": list(spec.profile.g),
-                "o_norm": spec.profile.o_norm,
-                "source": spec.profile.source,
-            },
-        }
-        if not workers[spec.name]:
-            entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
-            continue
-        machine = facts[workers[spec.name][0]]
         fields = cache_key_fields(
             spec,
             machine,
-            preset=preset,
-            backend=backend,
+            preset=self.preset,
+            backend=self.backend,
             resolved_backend=str(machine["backend"]),
             scene=scene,
-            ratios=rs,
-            ref_ratio=ref,
+            ratios=self.rs,
+            ref_ratio=self.ref,
             xs=xs,
-            repeats=repeats,
+            repeats=self.repeats,
         )
         key = cache_key(fields)
-        path = cache / f"{spec.name}-{key}.toml"
+        path = self.cache / f"{spec.name}-{key}.toml"
         hit = _read_cache(path, spec.name, key)
         if hit is not None:
-            entries[spec.name] = {
+            self.entries[spec.name] = {
                 **base,
                 **hit,
                 "cached": True,
@@ -514,116 +578,151 @@ def ensure_server_profiles(
                 "x_opt": spec.x_opt,
                 "x_max": spec.x_max,
             }
-            say(
+            self.say(
                 f"profile {spec.name}: cached {path} (measured {hit['measured_at']} by session "
                 f"{hit['measured_by_session']!r})"
             )
-            continue
-        entries[spec.name] = {
+            return
+        self.entries[spec.name] = {
             **base,
             "key": key,
             "key_fields": fields,
             "machine": machine,
             "cache_file": str(path),
-            "ratios": rs,
-            "ref_ratio": ref,
+            "ratios": self.rs,
+            "ref_ratio": self.ref,
             "xs": xs,
-            "repeats": repeats,
+            "repeats": self.repeats,
         }
-        todo.append((spec, entries[spec.name]))
+        self.todo.append((spec, self.entries[spec.name]))
 
-    measured_any = bool(todo)
-    if todo:
-        scratch = Path(out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    def measure_all(self) -> None:
+        """Warm up, time, fit and cache every server of ``todo``, in a scratch folder removed after."""
+        scratch = Path(self.out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         scratch.mkdir(parents=True, exist_ok=True)
 
         def args(ts: int, r: float) -> tuple[Any, ...]:
-            return (session_path, int(ts), float(r), str(scratch), backend, preset)
+            return (self.session_path, int(ts), float(r), str(scratch), self.backend, self.preset)
 
-        stamps = list(sess.timestamps)
+        stamps = list(self.sess.timestamps)
         pool = stamps[1:] or stamps  # the timed runs; stamps[0] warms
-        warm_rs = sorted({*rs, ref})
         try:
-            # Warm-up, untimed: the first server builds each ratio's background, then the others read it.
-            live = list(todo)
-            for group in (live[:1], live[1:]):
-                futs = {
-                    spec.name: [_submit(client, spec.name, args(stamps[0], r)) for r in warm_rs]
-                    for spec, _ in group
-                }
-                for spec, entry in group:
-                    try:
-                        _gather(client, futs[spec.name], timeout_s, f"{spec.name} warm-up")
-                    except _Failed as exc:
-                        entry["error"] = str(exc)
-            for spec, entry in todo:
-                if entry["error"]:
-                    continue
-                t_s = time.perf_counter()
-                try:
-                    got = _measure(
-                        client, spec, args, rs, ref, entry["xs"], pool, repeats, budget_s, timeout_s, say
-                    )
-                    s = got["samples"]
-                    h, o_norm, g, (sx_opt, sx_max) = fit_profile(
-                        rs,
-                        [s["one_task_s"][_k(r)] for r in rs],
-                        entry["xs"],
-                        [s["concurrent_s"][str(x)] for x in entry["xs"]],
-                        ref,
-                        monotone=True,
-                    )
-                except (_Failed, EdgereconError, ValueError, RuntimeError) as exc:
-                    entry["error"] = f"{type(exc).__name__}: {exc}"
-                    continue
-                entry.update(
-                    got,
-                    h=list(h),
-                    g=list(g),
-                    o_norm=o_norm,
-                    x_opt=spec.x_opt,
-                    x_max=spec.x_max,
-                    suggested_x_opt=sx_opt,
-                    suggested_x_max=sx_max,
-                    measured_at=datetime.now(UTC).isoformat(timespec="seconds"),
-                    measured_by_session=sess.name,
-                    measured_session_path=str(session_path),
-                    measured_in_s=time.perf_counter() - t_s,
-                )
-                try:
-                    write_text_atomic(Path(entry["cache_file"]), _cache_text(entry))
-                except OSError as exc:
-                    logger.warning("profile cache %s not written: %s", entry["cache_file"], exc)
-                    entry["cache_error"] = str(exc)
-                say(
-                    f"profile {spec.name}: h = {[round(v, 4) for v in h]}, o_norm = {o_norm:.3f} s, "
-                    f"g = {[round(v, 4) for v in g]}"
-                )
+            self._warm_up(args, stamps[0])
+            for spec, entry in self.todo:
+                if not entry["error"]:
+                    self._measure_server(spec, entry, args, pool)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
             with contextlib.suppress(OSError):  # only when empty: another profiling may be using it
                 scratch.parent.rmdir()
 
-    servers = []
-    for spec in inv.servers:
-        e = entries[spec.name]
-        if e["error"]:
-            logger.warning(
-                "server %s not profiled (%s): keeping %s", spec.name, e["error"], spec.profile.source
+    def _warm_up(self, args: Callable[[int, float], tuple[Any, ...]], stamp: int) -> None:
+        """One untimed task per ratio on every server of ``todo``; a failure is the server's ``error``."""
+        warm_rs = sorted({*self.rs, self.ref})
+        # Warm-up, untimed: the first server builds each ratio's background, then the others read it.
+        live = list(self.todo)
+        for group in (live[:1], live[1:]):
+            futs = {
+                spec.name: [_submit(self.client, spec.name, args(stamp, r)) for r in warm_rs]
+                for spec, _ in group
+            }
+            for spec, entry in group:
+                try:
+                    _gather(self.client, futs[spec.name], self.timeout_s, f"{spec.name} warm-up")
+                except _Failed as exc:
+                    entry["error"] = str(exc)
+
+    def _measure_server(
+        self,
+        spec: ServerSpec,
+        entry: dict[str, Any],
+        args: Callable[[int, float], tuple[Any, ...]],
+        pool: list[int],
+    ) -> None:
+        """Time and fit ``spec``'s profile into ``entry`` and cache it (or record why it failed)."""
+        from edgerecon.models.errors import EdgereconError
+
+        t_s = time.perf_counter()
+        try:
+            got = _measure(
+                self.client,
+                spec,
+                args,
+                self.rs,
+                self.ref,
+                entry["xs"],
+                pool,
+                self.repeats,
+                self.budget_s,
+                self.timeout_s,
+                self.say,
             )
-            e["cached"] = False
-            servers.append(spec)
-            continue
-        servers.append(dataclasses.replace(spec, profile=_server_model(e)))
-    record = {
-        "profiling_s": time.perf_counter() - t0 if measured_any else 0.0,
-        "cache_dir": str(cache),
-        "measured": [s.name for s, e in todo if not e["error"]],
-        "cached": [n for n, e in entries.items() if e["cached"]],
-        "failed": [n for n, e in entries.items() if e["error"]],
-        "servers": entries,
-    }
-    return dataclasses.replace(inv, servers=tuple(servers)), record
+            s = got["samples"]
+            h, o_norm, g, (sx_opt, sx_max) = fit_profile(
+                self.rs,
+                [s["one_task_s"][_k(r)] for r in self.rs],
+                entry["xs"],
+                [s["concurrent_s"][str(x)] for x in entry["xs"]],
+                self.ref,
+                monotone=True,
+            )
+        except (_Failed, EdgereconError, ValueError, RuntimeError) as exc:
+            entry["error"] = f"{type(exc).__name__}: {exc}"
+            return
+        self._record(spec, entry, got, (h, o_norm, g, (sx_opt, sx_max)), t_s)
+
+    def _record(
+        self,
+        spec: ServerSpec,
+        entry: dict[str, Any],
+        got: dict[str, Any],
+        fit: tuple[Triple, float, Triple, tuple[int, int]],
+        t_s: float,
+    ) -> None:
+        """Put the timed runs ``got`` and their ``fit`` (begun at ``t_s``) in ``entry``, and cache it."""
+        h, o_norm, g, (sx_opt, sx_max) = fit
+        entry.update(
+            got,
+            h=list(h),
+            g=list(g),
+            o_norm=o_norm,
+            x_opt=spec.x_opt,
+            x_max=spec.x_max,
+            suggested_x_opt=sx_opt,
+            suggested_x_max=sx_max,
+            measured_at=datetime.now(UTC).isoformat(timespec="seconds"),
+            measured_by_session=self.sess.name,
+            measured_session_path=str(self.session_path),
+            measured_in_s=time.perf_counter() - t_s,
+        )
+        _write_cache(entry)
+        self.say(
+            f"profile {spec.name}: h = {[round(v, 4) for v in h]}, o_norm = {o_norm:.3f} s, "
+            f"g = {[round(v, 4) for v in g]}"
+        )
+
+    def result(self, inv: Inventory, t0: float) -> tuple[Inventory, dict[str, Any]]:
+        """The inventory with the profiled servers' profiles replaced, and the record (since ``t0``)."""
+        servers = []
+        for spec in inv.servers:
+            e = self.entries[spec.name]
+            if e["error"]:
+                logger.warning(
+                    "server %s not profiled (%s): keeping %s", spec.name, e["error"], spec.profile.source
+                )
+                e["cached"] = False
+                servers.append(spec)
+                continue
+            servers.append(dataclasses.replace(spec, profile=_server_model(e)))
+        record = {
+            "profiling_s": time.perf_counter() - t0 if self.todo else 0.0,
+            "cache_dir": str(self.cache),
+            "measured": [s.name for s, e in self.todo if not e["error"]],
+            "cached": [n for n, e in self.entries.items() if e["cached"]],
+            "failed": [n for n, e in self.entries.items() if e["error"]],
+            "servers": self.entries,
+        }
+        return dataclasses.replace(inv, servers=tuple(servers)), record
 
 
 def profiles_toml(record: dict[str, Any], session_name: str = "") -> str:
