@@ -395,25 +395,55 @@ def make_gold(
 
     `progress` is called after each timestamp with a `GoldProgress`. A timestamp that fails is logged,
     recorded in `failed` and left without a cloud (`reference_cloud` then raises). Returns `gold_dir`."""
-    from edgerecon.tasks.capture.session import session_fingerprint
-    from edgerecon.tasks.recon.config import DEFAULT_PRESET, preset_config, preset_name
-    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe, resolve_backend
+    from edgerecon.tasks.recon.config import DEFAULT_PRESET, preset_config
+    from edgerecon.tasks.recon.reconstruct import resolve_backend
     from edgerecon.tasks.recon.record import quantise_ratio
 
     if config is None:
         config = preset_config(preset or DEFAULT_PRESET)
-    name = preset_name(config)
-    resolved = resolve_backend(backend)
-    ratio = quantise_ratio(ratio)
     gold = Path(gold_dir)
     work = Path(work_dir) if work_dir is not None else gold / GOLD_WORK
     gold.mkdir(parents=True, exist_ok=True)
+    resolved = resolve_backend(backend)
+    info = _gold_info(session, gold, config, resolved, quantise_ratio(ratio))
+    old = _clear_mismatched(session, gold, info, overwrite)
+    done: set[int] = set(old.timestamps) if old is not None else set()
+    failed: dict[int, str] = dict(old.failed) if old is not None else {}
+    todo = list(session.timestamps if timestamps is None else timestamps)
+    for i, ts in enumerate(todo):
+        t0 = time.perf_counter()
+        if gold_path(gold, ts).is_file() and ts in done and not overwrite:
+            status, reason = "kept", None
+        else:
+            status, reason = _gold_one(session, ts, info, config, resolved, work, overwrite)
+        if reason is None:
+            done.add(ts)
+            failed.pop(ts, None)
+        else:
+            done.discard(ts)
+            failed[ts] = reason
+        info = dataclasses.replace(info, timestamps=tuple(sorted(done)), failed=dict(sorted(failed.items())))
+        _write_reference_info(info)
+        if progress is not None:
+            progress(GoldProgress(i + 1, len(todo), int(ts), status, time.perf_counter() - t0, reason))
+    if not todo:
+        _write_reference_info(dataclasses.replace(info, timestamps=tuple(sorted(done))))
+    return gold
+
+
+def _gold_info(
+    session: CaptureSession, gold: Path, config: ReconConfig, backend: str, ratio: float
+) -> ReferenceInfo:
+    """What a gold folder made now with `config` records (its `reference.json`), before any cloud."""
+    from edgerecon.tasks.capture.session import session_fingerprint
+    from edgerecon.tasks.recon.config import preset_name
+
     fp = session_fingerprint(session)
-    info = ReferenceInfo(
+    return ReferenceInfo(
         path=gold,
         config_key=config.key(),
-        preset=name,
-        backend=resolved,
+        preset=preset_name(config),
+        backend=backend,
         ratio=ratio,
         session=session.name,
         session_digest=fp["digest"],
@@ -422,6 +452,14 @@ def make_gold(
         config=dataclasses.asdict(config),
         fingerprint=fp,
     )
+
+
+def _clear_mismatched(
+    session: CaptureSession, gold: Path, info: ReferenceInfo, overwrite: bool
+) -> ReferenceInfo | None:
+    """The folder's earlier `reference.json` when it was made the same way (its clouds are kept); clouds of
+    another configuration, backend, ratio or session (or without a `reference.json`) are refused
+    (ReferenceMismatch), or removed with `overwrite` (then None)."""
     old = read_reference_info(gold)
     clouds = sorted(gold.glob("[0-9]*.ply"))
     same = old is not None and (old.config_key, old.backend, old.ratio, old.session_digest) == (
@@ -430,52 +468,48 @@ def make_gold(
         info.ratio,
         info.session_digest,
     )
-    if (clouds or old is not None) and not same:
-        if not overwrite:
-            had = "clouds without a reference.json" if old is None else old.describe()
-            raise ReferenceMismatch(
-                f"gold folder {gold} holds {had} for session {old.session if old else '?'}, not "
-                f"{info.describe()} for session {session.name!r}; pass overwrite=True (--overwrite) to "
-                "replace them, or another folder",
-                file=gold,
-                rebuild=rebuild_command(session, name, gold) + " --overwrite",
-            )
-        for c in clouds:
-            c.unlink()
-        (gold / REFERENCE_JSON).unlink(missing_ok=True)
-        old = None
-    done: set[int] = set(old.timestamps) if old is not None else set()
-    failed: dict[int, str] = dict(old.failed) if old is not None else {}
-    todo = list(session.timestamps if timestamps is None else timestamps)
-    for i, ts in enumerate(todo):
-        t0 = time.perf_counter()
-        dst = gold_path(gold, ts)
-        if dst.is_file() and ts in done and not overwrite:
-            status, reason = "kept", None
-        else:
-            rec = reconstruct_task_safe(
-                session, ts, ratio, work, backend=resolved, config=config, overwrite=overwrite
-            )
-            if rec.status == "ok":
-                with atomic_path(dst) as tmp:
-                    shutil.copyfile(str(rec.cloud), tmp)
-                _warm_gold(dst, session)
-                done.add(ts)
-                failed.pop(ts, None)
-                status, reason = "ok", None
-            else:
-                logger.warning("gold: timestamp %d failed: %s", ts, rec.reason)
-                dst.unlink(missing_ok=True)
-                done.discard(ts)
-                failed[ts] = str(rec.reason)
-                status, reason = "failed", str(rec.reason)
-        info = dataclasses.replace(info, timestamps=tuple(sorted(done)), failed=dict(sorted(failed.items())))
-        _write_reference_info(info)
-        if progress is not None:
-            progress(GoldProgress(i + 1, len(todo), int(ts), status, time.perf_counter() - t0, reason))
-    if not todo:
-        _write_reference_info(dataclasses.replace(info, timestamps=tuple(sorted(done))))
-    return gold
+    if not (clouds or old is not None) or same:
+        return old
+    if not overwrite:
+        had = "clouds without a reference.json" if old is None else old.describe()
+        raise ReferenceMismatch(
+            f"gold folder {gold} holds {had} for session {old.session if old else '?'}, not "
+            f"{info.describe()} for session {session.name!r}; pass overwrite=True (--overwrite) to "
+            "replace them, or another folder",
+            file=gold,
+            rebuild=rebuild_command(session, info.preset, gold) + " --overwrite",
+        )
+    for c in clouds:
+        c.unlink()
+    (gold / REFERENCE_JSON).unlink(missing_ok=True)
+    return None
+
+
+def _gold_one(
+    session: CaptureSession,
+    ts: int,
+    info: ReferenceInfo,
+    config: ReconConfig,
+    backend: str,
+    work: Path,
+    overwrite: bool,
+) -> tuple[str, str | None]:
+    """Reconstruct timestamp ts at the folder's ratio and copy its cloud in: ("ok", None), or ("failed",
+    the reason) with no cloud left for it."""
+    from edgerecon.tasks.recon.reconstruct import reconstruct_task_safe
+
+    dst = gold_path(info.path, ts)
+    rec = reconstruct_task_safe(
+        session, ts, info.ratio, work, backend=backend, config=config, overwrite=overwrite
+    )
+    if rec.status != "ok":
+        logger.warning("gold: timestamp %d failed: %s", ts, rec.reason)
+        dst.unlink(missing_ok=True)
+        return "failed", str(rec.reason)
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(str(rec.cloud), tmp)
+    _warm_gold(dst, session)
+    return "ok", None
 
 
 def check_reference(
