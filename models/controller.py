@@ -29,7 +29,8 @@ import numpy as np
 from .curves import ServerModel, Weights, fit_quality_vs_ratio, quality_factor, quality_vs_ratio
 from .errors import EdgereconError
 from .learning import CurveLearner
-from .optimizer import (
+from .optimizer import solve
+from .problem import (
     METHODS,
     Decision,
     P3Problem,
@@ -38,7 +39,6 @@ from .optimizer import (
     batch_times,
     effective_floor,
     p3_objective,
-    solve,
 )
 from .queue import VirtualQueue
 from .strategies import CONTROLLED

@@ -142,6 +142,18 @@ class Camera:
         """The same camera under another id."""
         return Camera(new_id, self.K, self.dist, self.R, self.t, self.width, self.height, self.source_file)
 
+    def sees(self, uv: np.ndarray, z: np.ndarray, near: float) -> np.ndarray:
+        """Which projections (`project`'s pixel coordinates (N, 2) and depths (N,)) land inside the image
+        (pixel centres at integers, so the frame spans -0.5 .. size - 0.5) at least `near` metres in front."""
+        with np.errstate(invalid="ignore"):
+            return (
+                (z > near)
+                & (uv[:, 0] >= -0.5)
+                & (uv[:, 0] < self.width - 0.5)
+                & (uv[:, 1] >= -0.5)
+                & (uv[:, 1] < self.height - 0.5)
+            )
+
     def project(self, X: np.ndarray, *, distort: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Project world points (N, 3): returns pixel coordinates (N, 2) and depths (N,)."""
         X = np.asarray(X, dtype=np.float64)

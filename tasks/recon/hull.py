@@ -285,14 +285,7 @@ def _visibility(views: list[_View], xyz: np.ndarray, voxel: float, chunk: int) -
     for j, v in enumerate(views):
         c = v.cam
         uv, z = _project(c, xyz)
-        with np.errstate(invalid="ignore"):
-            ok = (
-                (z > _NEAR)
-                & (uv[:, 0] >= -0.5)
-                & (uv[:, 0] < c.width - 0.5)
-                & (uv[:, 1] >= -0.5)
-                & (uv[:, 1] < c.height - 0.5)
-            )
+        ok = c.sees(uv, z, _NEAR)
         if not ok.any():
             continue
         cell = max(1.0, float(c.K[0, 0] * voxel / np.median(z[ok])))  # one voxel's projection

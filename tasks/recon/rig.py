@@ -118,15 +118,7 @@ def seen_count(cameras: list[Camera], X: np.ndarray) -> np.ndarray:
     count = np.zeros(len(X), np.int32)
     for c in cameras:
         uv, z = c.project(X)
-        with np.errstate(invalid="ignore"):
-            ok = (
-                (z > _NEAR)
-                & (uv[:, 0] >= -0.5)
-                & (uv[:, 0] < c.width - 0.5)
-                & (uv[:, 1] >= -0.5)
-                & (uv[:, 1] < c.height - 0.5)
-            )
-        count += ok
+        count += c.sees(uv, z, _NEAR)
     return count
 
 
