@@ -9,7 +9,7 @@ import contextlib
 import time
 import tomllib
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -799,87 +799,21 @@ def profile_quality_curve(
     (no references) each ratio is scored by its held-out view instead (``flows.quality_signal``), so the
     controller's F(r) is on the scale of the quality it observes. Returns (the weights (a, b, c), or None
     when too few ratios reconstructed or the fit failed, and a record for the report)."""
-    import json
-
-    from distributed import wait
-    from edgerecon.cluster.tags import server_tag
-    from edgerecon.models.curves import fit_quality_vs_ratio
-
     score_task = task_scorer(signal, sess, tau, ref_dir)
     key, fields = quality_profile_key(sess, preset, backend, tau, ref_dir, signal=signal)
     cache = (cache_dir or quality_cache_dir()) / f"{key}.json"
-    try:
-        hit = json.loads(cache.read_text())
-        if hit.get("key_fields") == fields:
-            f = None if hit.get("f") is None else tuple(hit["f"])
-            return f, {
-                **hit,
-                "cached": True,
-                "cache_file": str(cache),
-                "profiling_s": 0.0,
-                "measured_in_s": hit.get("profiling_s"),
-            }
-    except (OSError, ValueError):
-        pass
+    hit = _cached_quality_curve(cache, fields)
+    if hit is not None:
+        return hit
     ts = sess.timestamps[0]
-    names = inv.server_names
     t0 = time.perf_counter()
-    futs = [
-        client.submit(
-            work.reconstruct,
-            session_path,
-            ts,
-            r,
-            str(out_dir),
-            backend,
-            preset,
-            resources={server_tag(names[i % len(names)]): 1},
-            pure=False,
-        )
-        for i, r in enumerate(QUALITY_PROFILE_RATIOS)
-    ]
-    done, _ = wait(futs, timeout=timeout_s)
-    ratios, scores = [], []
-    for r, fut in zip(QUALITY_PROFILE_RATIOS, futs, strict=True):
-        if (
-            fut in done
-            and fut.status == "finished"
-            and (rec := fut.result())["status"] == "ok"
-            and (score := score_task(ts, rec)) is not None
-        ):
-            ratios.append(r)
-            scores.append(float(score))
-        else:
-            fut.cancel()
-    record: dict[str, Any] = {
-        "timestamp": ts,
-        "ratios": ratios,
-        "fscores": scores,
-        "f": None,
-        "signal": signal,
-        "profiling_s": time.perf_counter() - t0,
-        "cached": False,
-        "key_fields": fields,
-        "measured_by": sess.name,
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }
-    if len(ratios) < 3:
-        record["note"] = f"only {len(ratios)} ratios reconstructed: the prior F(r) is kept"
+    futs, done = _reconstruct_at_ratios(client, inv, session_path, ts, out_dir, backend, preset, timeout_s)
+    ratios, scores = _scored_ratios(futs, done, ts, score_task)
+    record = _quality_record(sess, ts, ratios, scores, signal=signal, fields=fields, t0=t0)
+    f = _fit_quality_curve(ratios, scores, record)
+    if f is None:
         return None, record
-    try:
-        f = fit_quality_vs_ratio(ratios, scores)
-    except RuntimeError as exc:
-        record["note"] = f"F(r) fit failed ({exc}): the prior F(r) is kept"
-        return None, record
-    record["f"] = f
-    cloud1 = next(
-        (
-            futs[i].result()["cloud"]
-            for i, r in enumerate(QUALITY_PROFILE_RATIOS)
-            if r == max(ratios) and futs[i] in done
-        ),
-        None,
-    )
+    cloud1 = _full_ratio_cloud(futs, done, ratios)
     if cloud1 is not None:
         try:
             record["selection_profile"] = profile_selection(
@@ -895,12 +829,147 @@ def profile_quality_curve(
             )
         except Exception as exc:  # the initial S/A profile is an aid: the priors remain without it
             record["selection_profile"] = {"note": f"failed: {type(exc).__name__}: {exc}"}
+    _cache_quality_record(cache, record)
+    return f, record
+
+
+def _cached_quality_curve(
+    cache: Path, fields: dict[str, Any]
+) -> tuple[tuple[float, float, float] | None, dict[str, Any]] | None:
+    """``profile_quality_curve``'s answer from ``cache`` when it holds ``fields``; None when it does not."""
+    import json
+
+    try:
+        hit = json.loads(cache.read_text())
+        if hit.get("key_fields") == fields:
+            f = None if hit.get("f") is None else tuple(hit["f"])
+            return f, {
+                **hit,
+                "cached": True,
+                "cache_file": str(cache),
+                "profiling_s": 0.0,
+                "measured_in_s": hit.get("profiling_s"),
+            }
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def _reconstruct_at_ratios(
+    client: Any,
+    inv: Inventory,
+    session_path: str,
+    ts: int,
+    out_dir: Path,
+    backend: str,
+    preset: str | None,
+    timeout_s: float,
+) -> tuple[list[Any], set[Any]]:
+    """Task ``ts`` submitted at each of QUALITY_PROFILE_RATIOS, round robin over the servers; (the
+    futures, those done within ``timeout_s``)."""
+    from distributed import wait
+    from edgerecon.cluster.tags import server_tag
+
+    names = inv.server_names
+    futs = [
+        client.submit(
+            work.reconstruct,
+            session_path,
+            ts,
+            r,
+            str(out_dir),
+            backend,
+            preset,
+            resources={server_tag(names[i % len(names)]): 1},
+            pure=False,
+        )
+        for i, r in enumerate(QUALITY_PROFILE_RATIOS)
+    ]
+    done, _ = wait(futs, timeout=timeout_s)
+    return futs, done
+
+
+def _scored_ratios(
+    futs: list[Any], done: set[Any], ts: int, score_task: Callable[[int, dict[str, Any]], float | None]
+) -> tuple[list[float], list[float]]:
+    """The ratios that reconstructed and scored, and their scores; the other futures are cancelled."""
+    ratios, scores = [], []
+    for r, fut in zip(QUALITY_PROFILE_RATIOS, futs, strict=True):
+        if (
+            fut in done
+            and fut.status == "finished"
+            and (rec := fut.result())["status"] == "ok"
+            and (score := score_task(ts, rec)) is not None
+        ):
+            ratios.append(r)
+            scores.append(float(score))
+        else:
+            fut.cancel()
+    return ratios, scores
+
+
+def _fit_quality_curve(
+    ratios: list[float], scores: list[float], record: dict[str, Any]
+) -> tuple[float, float, float] | None:
+    """F(r) fitted to the scores, also put in ``record``; None (and a note) when it cannot be fitted."""
+    from edgerecon.models.curves import fit_quality_vs_ratio
+
+    if len(ratios) < 3:
+        record["note"] = f"only {len(ratios)} ratios reconstructed: the prior F(r) is kept"
+        return None
+    try:
+        f = fit_quality_vs_ratio(ratios, scores)
+    except RuntimeError as exc:
+        record["note"] = f"F(r) fit failed ({exc}): the prior F(r) is kept"
+        return None
+    record["f"] = f
+    return f
+
+
+def _quality_record(
+    sess: Any,
+    ts: int,
+    ratios: list[float],
+    scores: list[float],
+    *,
+    signal: str,
+    fields: dict[str, Any],
+    t0: float,
+) -> dict[str, Any]:
+    """The record of a measured quality curve, before its fit (profiling time counted from ``t0``)."""
+    return {
+        "timestamp": ts,
+        "ratios": ratios,
+        "fscores": scores,
+        "f": None,
+        "signal": signal,
+        "profiling_s": time.perf_counter() - t0,
+        "cached": False,
+        "key_fields": fields,
+        "measured_by": sess.name,
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def _full_ratio_cloud(futs: list[Any], done: set[Any], ratios: list[float]) -> str | None:
+    """The cloud of the largest ratio that scored (None when its future is not done)."""
+    return next(
+        (
+            futs[i].result()["cloud"]
+            for i, r in enumerate(QUALITY_PROFILE_RATIOS)
+            if r == max(ratios) and futs[i] in done
+        ),
+        None,
+    )
+
+
+def _cache_quality_record(cache: Path, record: dict[str, Any]) -> None:
+    """Write ``record`` to ``cache`` (its ``cache_file``), or note in it why not."""
     try:
         write_json_atomic(cache, record)
         record["cache_file"] = str(cache)
     except OSError as exc:
         record["note"] = f"not cached: {exc}"
-    return f, record
 
 
 SELECTION_PROFILE_THRESHOLDS = 8
