@@ -5,20 +5,24 @@ compared with that camera's own frame: the intersection over union of the render
 camera's foreground mask, and the photometric error of the rendered colours inside the mask. The camera
 left out rotates over the rig with the timestamp (`holdout_camera`), so over a session every camera judges.
 
-Proxy rule: `proxy = consistent`, the share of the rendered pixels whose colour matches the held-out
-image within `PHOTO_TOLERANCE`, in [0, 1]. It
-needs no mask: a point at the wrong depth, a phantom of the hull, a ghost of the background or a wrong
-colour lands on pixels of the held-out view that show something else. The silhouette terms (`iou`,
-`precision`, `recall`) are recorded beside it but do not enter the rule: the held-out mask comes from the
-same background model as the N - 1 silhouettes the cloud was carved from, so an error they share (a ghost
-where the median background holds a person) passes the IoU, and on rendered scenes the IoU ran against
-the F-score (Pearson -0.34 over 18 tasks, `benchmarks/results/reconstruction.json`). The share was chosen
-among seven candidate rules on two rendered scenes and checked on four others that took no part in the
-choice (`benchmarks/reconstruction.py` `bench_proxy` reports every candidate on both sets). What it cannot
-see is a cloud that covers too little of the view: `recall` says that. No gain is fitted between the
-cloud's colours and the held-out camera's: fitted over the rendered pixels, a gain absorbs the very error the
-rule looks for (a person rendered onto a plain wall matches it at half the brightness); a camera's own
-exposure offsets the proxy by a constant over a session, and the controller reads A on the proxy's scale.
+Proxy rule: `proxy = consistent`, the share of the rendered pixels whose colour matches the held-out image
+within `PHOTO_TOLERANCE`, in [0, 1]. It needs no mask: a point at the wrong depth, a phantom of the hull, a
+ghost of the background or a wrong colour lands on pixels of the held-out view that show something else. The
+silhouette terms (`iou`, `precision`, `recall`) are recorded beside it but do not enter the rule: the held-out
+mask comes from the same background model as the N - 1 silhouettes the cloud was carved from, so an error they
+share (a ghost where the median background holds a person) passes the IoU, and on rendered scenes the IoU ran
+against the F-score (Pearson -0.34 over 18 tasks, `benchmarks/results/reconstruction.json`). The share was
+chosen among seven candidate rules on two rendered scenes and checked on four others that took no part in the
+choice (Pearson 0.82 and 0.80 against the actors' F, with the plain median background then;
+`benchmarks/reconstruction.py` `bench_proxy` reports every candidate on both sets). What it cannot see is a
+cloud that covers too little of the view: `recall` says that. No gain is fitted between the cloud's colours
+and the held-out camera's: fitted over the rendered pixels, a gain absorbs the very error the rule looks for
+(a person rendered onto a plain wall matches it at half the brightness); a camera's own exposure offsets the
+proxy by a constant over a session, and the controller reads A on the proxy's scale. Measured since on six
+rendered scenes with the default (still) background: the share tracks F within a scene on surround rigs
+(Pearson 0.75-0.81) but its level differs between hull clouds (0.17-0.35) and stereo clouds (0.55-0.83) at the
+same F, so pooled over scenes it reaches only 0.43 (`proxy.candidates` in the report; no candidate reaches 0.8
+there).
 
 The pipeline writes the held-out cloud of a task as `holdout.npz` beside its `record.json`
 (`write_holdout`: xyz float32, bgr uint8, camera id, voxel) and its score into the record's
