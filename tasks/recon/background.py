@@ -20,7 +20,6 @@ import json
 import logging
 import os
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -181,25 +180,30 @@ def still_mask(frame: np.ndarray, neighbours: list[np.ndarray], threshold: float
     return moving == 0
 
 
-def still_median(frames: list[np.ndarray], still: list[np.ndarray], rows: int = 64) -> np.ndarray:
+def still_median(frames: list[np.ndarray], still: list[np.ndarray], rows: int = 128) -> np.ndarray:
     """Each pixel's median over the frames in which it is still (LaBGen's idea: Laugraud, Piérard & Van
     Droogenbroeck 2017, the median of the samples that motion detection calls background); the plain
     median where a pixel is still in none. `frames`: same-size uint8 images; `still`: one bool mask each.
-    Runs `rows` image rows at a time (memory: frames x rows x width floats)."""
+    The median of the kept samples is read from a sort with the others pushed past 255 (no NaN median: a
+    sort of small integers is several times faster); `rows` image rows at a time bound the memory."""
     if len(still) != len(frames):
         raise ValueError(f"{len(frames)} frames but {len(still)} still masks")
     stack = np.stack(frames)
     keep = np.stack(still)
+    if keep.shape != stack.shape[:3]:
+        raise ValueError(f"still masks {keep.shape[1:]} but frames {stack.shape[1:3]}")
     out = np.empty(stack.shape[1:], np.uint8)
     for y in range(0, stack.shape[1], rows):
-        part = stack[:, y : y + rows].astype(np.float32)
         k = keep[:, y : y + rows]
-        plain = np.median(part, axis=0)
-        part[~k] = np.nan
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: the plain median below
-            med = np.nanmedian(part, axis=0)
-        out[y : y + rows] = np.where(np.isnan(med), plain, med).astype(np.uint8)
+        k = k | ~k.any(axis=0, keepdims=True)  # never still: every frame counts (the plain median)
+        vals = stack[:, y : y + rows].astype(np.uint16)
+        vals[~k] = 256  # past every sample: sorted to the end
+        vals.sort(axis=0)
+        n = k.sum(axis=0)  # kept samples per pixel, >= 1
+        shape = (1, *n.shape) + (1,) * (vals.ndim - 3)  # broadcasts over the colour channels
+        lo, hi = ((n - 1) // 2).reshape(shape), (n // 2).reshape(shape)
+        mid = np.take_along_axis(vals, lo, axis=0)[0] + np.take_along_axis(vals, hi, axis=0)[0]
+        out[y : y + rows] = mid // 2  # as np.median(...).astype(np.uint8): the middle two's mean, floored
     return out
 
 

@@ -329,3 +329,23 @@ def test_a_person_moving_in_place_leaves_the_still_background_but_not_the_median
     # a frame's still mask is false at the moving object's edges and true on the room away from it
     edge = 80 + round(30 * np.sin(2 * np.pi * 3 / 15)) + 18
     assert not still[3][70, edge] and not still[3][70, edge - 3] and still[3][5, 5]
+
+
+def test_still_median_is_the_median_of_the_still_samples_and_the_plain_one_where_none_is():
+    from edgerecon.tasks.recon.background import still_median
+
+    rng = np.random.default_rng(7)
+    for shape, n in (((40, 30, 3), 9), ((25, 20), 6)):
+        frames = [rng.integers(0, 256, shape, np.uint8) for _ in range(n)]
+        still = [rng.random(shape[:2]) > 0.6 for _ in range(n)]
+        for s in still:
+            s[:3] = False  # rows never still: the plain median
+        samples = np.stack(frames).astype(float)
+        keep = np.stack(still)
+        keep = keep | ~keep.any(axis=0, keepdims=True)
+        samples[~keep] = np.nan
+        expected = np.nanmedian(samples, axis=0).astype(np.uint8)
+        assert np.array_equal(still_median(frames, still), expected)
+        assert np.array_equal(
+            still_median(frames, still)[:3], np.median(np.stack(frames), axis=0).astype(np.uint8)[:3]
+        )
