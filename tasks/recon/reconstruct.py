@@ -652,9 +652,7 @@ def _holdout(
             else:  # stereo matched inside dilated masks: drop the margin of room by the N-1 silhouettes
                 # The plain difference masks: GrabCut's completed silhouettes cost more than the task
                 # itself at low r, and a margin filter needs no filled holes.
-                sil = fg.silhouettes or foreground_masks(
-                    session, task, config, out_dir, dilate=False, silhouette="difference"
-                )
+                sil = fg.silhouettes or difference_masks(session, task, config, out_dir)
                 inside = ho.in_silhouettes(sx, {c: task.cameras[c] for c in keep}, {c: sil[c] for c in keep})
                 xyz, bgr = sx[inside], sb[inside]
             if len(xyz):
