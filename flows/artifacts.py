@@ -211,7 +211,7 @@ def convergence_plot(report: dict[str, Any], path: Path) -> Path:
     a1.plot(xs, [e.get("long_term_quality") for e in ep], "x:", alpha=0.6, label="controller's estimate")
     a1.plot(xs, [e.get("observed_quality") for e in ep], "s--", alpha=0.6, label="epoch quality â")
     a1.plot(xs, [e.get("predicted_quality") for e in ep], "^:", alpha=0.6, label="predicted a")
-    a1.axhline(report["A"], color="k", lw=0.8, label="A")
+    a1.axhline(report.get("A_observed", report["A"]), color="k", lw=0.8, label="A")
     a1.set_ylabel("F-score")
     a1.legend(fontsize=7)
     a1.set_title(f"{report['session']} · {report['strategy']} · A={report['A']} V={report['V']}")
@@ -263,7 +263,12 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
         lines += [
             "",
             f"Quality observed by the controller: {signal}"
-            + (" (held-out views, leave one camera out; A read on that score)" if signal == "proxy" else "")
+            + (
+                f" (held-out views, leave one camera out; A = {report['A']} of the first task's score at "
+                f"r = 1, {_q(report.get('proxy_scale'))}: {_q(report.get('A_observed'))} on that score)"
+                if signal == "proxy"
+                else ""
+            )
             + f"; held-out-view score of the reconstructed tasks "
             f"{_q(t.get('holdout_proxy_mean'))}.",
         ]

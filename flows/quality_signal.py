@@ -3,8 +3,9 @@
 The paper's controller (Sec. 4.2, 5.4) observes the F-score of every task against a reference cloud. In the
 field there is none: with ``quality_signal="proxy"`` (the default, ``"auto"``, when a session has no
 references) the controller observes the leave-one-camera-out score of ``tasks.recon.holdout`` instead, and its
-F(r) profile and initial S(d)/A(d) (Sec. 5.2) are measured with the same score, so that A is read on the
-scale of the signal the run observes. ``"none"`` runs blind (the controller plans on its expected quality).
+F(r) profile and initial S(d)/A(d) (Sec. 5.2) are measured with the same score. That score has no absolute
+scale (its level follows the rig and the method): A is read relative to the session's own best
+(``observed_target``). ``"none"`` runs blind (the controller plans on its expected quality).
 """
 
 from __future__ import annotations
@@ -38,6 +39,33 @@ def record_proxy(record: dict[str, Any]) -> float | None:
     if isinstance(hold, dict) and isinstance(hold.get("proxy"), int | float):
         return float(hold["proxy"])
     return None
+
+
+def proxy_scale(quality_profile: dict[str, Any] | None) -> float | None:
+    """The held-out-view score of the session's first task at the largest profiled ratio (r = 1): the
+    quality profile's own measurement (None without one, or when it scored 0)."""
+    if not quality_profile or not quality_profile.get("ratios"):
+        return None
+    ratios, scores = quality_profile["ratios"], quality_profile.get("fscores") or []
+    best = max(range(len(ratios)), key=lambda i: ratios[i])
+    if best >= len(scores) or not isinstance(scores[best], int | float) or not scores[best] > 0:
+        return None
+    return float(scores[best])
+
+
+def observed_target(
+    A: float, signal: str, quality_profile: dict[str, Any] | None
+) -> tuple[float, float | None]:
+    """(A on the scale of the quality the run observes, the scale or None). An F-score against references
+    is read as it is. The held-out-view proxy is not: the same F-score gives ~0.2-0.35 on a hull from a
+    4-camera surround rig and ~0.55-0.85 on stereo from an arc (``benchmarks/results/reconstruction.json``,
+    ``proxy``), so an A chosen for F-scores may lie out of any run's reach. On the proxy A is therefore a
+    share of the session's own best, the first task's score at r = 1 (``proxy_scale``): A = 0.9 asks for 90 %
+    of it. Without a quality profile A stays as given (absolute)."""
+    if signal != "proxy":
+        return A, None
+    scale = proxy_scale(quality_profile)
+    return (A, None) if scale is None else (A * scale, scale)
 
 
 def task_scorer(

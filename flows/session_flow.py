@@ -31,6 +31,7 @@ from edgerecon.flows.control import make_controller
 from edgerecon.flows.epoch import collect_score, plan_stage, publish_observed, run_epoch
 from edgerecon.flows.quality_signal import (
     QualitySignal,
+    observed_target,
     record_proxy,
     resolve_signal,
     staleness,
@@ -235,8 +236,8 @@ def open_inputs(
     if signal == "proxy" and not has_ref:
         log.warning(
             "session %s has no reference clouds: the controller observes the held-out-view "
-            "score (leave one camera out) and reads A on its scale (run `edgerecon gold` to "
-            "give it references)",
+            "score (leave one camera out) and reads A as a share of the first task's score at "
+            "r = 1 (run `edgerecon gold` to give it references)",
             sess.name,
         )
     elif signal == "none":
@@ -278,6 +279,7 @@ def run_on_cluster(
             rep = build_report(
                 st,
                 A=p.A,
+                A_observed=extra["A_observed"],
                 V=p.V,
                 total_time_s=time.perf_counter() - t0,
                 cluster_start_s=cluster_s,
@@ -320,9 +322,16 @@ def start_run(
     inv, b, f, profiles = profile_run(p, client, inv, session_path, inputs, out_dir, log)
     profiling_s = time.perf_counter() - t0
     total = len(inputs.timestamps) if feed is None else live_total(inputs.live, p.strategy)
+    a_obs, scale = observed_target(p.A, inputs.signal, profiles["quality_profile"])
+    if scale is not None:
+        log.info(
+            "A = %s of the first task's held-out score at r = 1 (%.3f): %.3f on that score", p.A, scale, a_obs
+        )
+    elif inputs.signal == "proxy":
+        log.warning("no quality profile on the held-out score: A = %s is read on its absolute scale", p.A)
     ctl = make_controller(
         inv,
-        A=p.A,
+        A=a_obs,
         V=p.V,
         strategy=p.strategy,
         window_max=p.window_max,
@@ -339,7 +348,7 @@ def start_run(
             sp["window"][1] - sp["window"][0] + 1,
             fit,
         )
-    reach = reachability(ctl, p.A)
+    reach = reachability(ctl, a_obs)
     if reach is not None:
         log.warning("%s", reach)
     st = RunState(
@@ -369,6 +378,8 @@ def start_run(
         st.timestamps = feed.timestamps()
     extra: dict[str, Any] = {
         "dd_tasks_per_s": b,
+        "A_observed": a_obs,
+        "proxy_scale": scale,
         **profiles,
         "profiling_s": profiling_s,
         "quality_reachable": reach is None,
@@ -502,7 +513,7 @@ def finish_session(
         t["reconstructed"],
         t["reused"],
         "n/a" if q is None else f"{q:.3f}",
-        p.A,
+        report.get("A_observed", p.A),
     )
     return t
 
@@ -1079,9 +1090,13 @@ def build_report(
     cluster_start_s: float,
     complete: bool = True,
     deaths: list[dict[str, Any]] | None = None,
+    A_observed: float | None = None,
 ) -> dict[str, Any]:
     """``report.json``: parameters, per-epoch rows, per-task records and the totals. ``complete`` is
-    False for the partial report written after each epoch (a killed run leaves a valid one)."""
+    False for the partial report written after each epoch (a killed run leaves a valid one).
+    ``A_observed`` is A on the scale of the observed quality (``quality_signal.observed_target``; A when
+    None): the gap and the convergence are measured against it."""
+    target = A if A_observed is None else A_observed
     ep = st.epochs
     num = den = 0.0
     for e in ep:  # the observed long-term quality after each epoch (C4 of P1, window-weighted)
@@ -1102,13 +1117,13 @@ def build_report(
         "reused": sum(1 for t in st.tasks if t.get("reused")),
         "failed": len(st.tasks) - len(ok),
         "long_term_quality": ltq,
-        "abs_quality_gap": None if ltq is None else abs(ltq - A),
+        "abs_quality_gap": None if ltq is None else abs(ltq - target),
         "mean_r": sum(t["r"] for t in ok) / len(ok) if ok else None,
         "orchestration_s": orch,
         "orchestration_share": orch / total_time_s if total_time_s > 0 else 0.0,
         "idle_s": sum(e.get("idle_s", 0.0) for e in ep),
         "worker_deaths": len(deaths or []),
-        "converged_epoch": converged_epoch(ep, A),
+        "converged_epoch": converged_epoch(ep, target),
         "epoch_time_prediction_median_rel_error": epoch_time_error(ep),
         "solver_wins": _summary(st.controller).get("solver_wins"),
         # The held-out-view score of every reconstructed task (leave one camera out, tasks.recon.holdout),
@@ -1128,6 +1143,7 @@ def build_report(
         "out": st.out_dir,
         "strategy": st.strategy,
         "A": A,
+        "A_observed": target,
         "V": V,
         "servers": [s.name for s in st.inventory.servers],
         "tau": st.tau,

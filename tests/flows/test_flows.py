@@ -304,6 +304,13 @@ def test_session_without_references_runs_on_the_held_out_view_proxy(env):
     assert ok and all(0.0 < t["details"]["holdout"]["proxy"] <= 1.0 for t in ok)
     assert report["totals"]["holdout_proxy_mean"] is not None
     assert report["totals"]["long_term_quality"] is not None
+    # A is read as a share of the first task's held-out score at r = 1, the profile's own measurement.
+    prof = report["quality_profile"]
+    at_r1 = prof["fscores"][prof["ratios"].index(max(prof["ratios"]))]
+    assert report["proxy_scale"] == pytest.approx(at_r1)
+    assert report["A_observed"] == pytest.approx(report["A"] * at_r1)
+    t = report["totals"]
+    assert t["abs_quality_gap"] == pytest.approx(abs(t["long_term_quality"] - report["A_observed"]))
 
 
 def test_an_unreadable_frame_is_one_failed_task_and_the_session_completes(env):
