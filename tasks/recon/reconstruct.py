@@ -24,7 +24,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 from edgerecon.tasks.atomic import publish_dir, write_json_atomic
@@ -210,22 +210,21 @@ def reconstruct_task(
     return record
 
 
+class TaskOptions(TypedDict, total=False):
+    """`reconstruct_task`'s keyword options, as its wrappers pass them on."""
+
+    backend: str
+    config: ReconConfig | None
+    overwrite: bool
+
+
 def reconstruct_task_safe(
-    session: CaptureSession,
-    timestamp: int,
-    r: float,
-    out_dir: Path,
-    *,
-    backend: str = "auto",
-    config: ReconConfig | None = None,
-    overwrite: bool = False,
+    session: CaptureSession, timestamp: int, r: float, out_dir: Path, **options: Unpack[TaskOptions]
 ) -> TaskRecord:
     """`reconstruct_task` that never raises for a data problem: a task that cannot be reconstructed comes
     back as a record with status "failed" and the reason (so a Dask worker never dies of one)."""
     try:
-        return reconstruct_task(
-            session, timestamp, r, out_dir, backend=backend, config=config, overwrite=overwrite
-        )
+        return reconstruct_task(session, timestamp, r, out_dir, **options)
     except ReconstructionFailed as exc:
         rec = read_record(task_dir(out_dir, timestamp, r))
         if rec is not None and rec.status == "failed":
@@ -236,7 +235,7 @@ def reconstruct_task_safe(
             float(r),
             "failed",
             exc.reason,
-            backend,
+            options.get("backend", "auto"),
             {},
             0,
             0,
