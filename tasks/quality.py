@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, Union
 import numpy as np
 from edgerecon.tasks.atomic import atomic_path, write_bytes_atomic, write_text_atomic
 from edgerecon.tasks.errors import ReconstructionFailed, SessionError
+from edgerecon.tasks.window_scores import WindowScores
 
 if TYPE_CHECKING:
     import open3d as o3d
@@ -681,13 +682,8 @@ def reference_cloud(session: CaptureSession, timestamp: int, gold_dir: str | Pat
 
 # ---------------------------------------------------------------------------------------------- windows
 @dataclass
-class WindowQuality:
-    """Per-task scores of one window and their mean (the observed quality a-hat^t of the epoch)."""
-
-    scores: dict[int, float]
-    source: dict[int, int | None]  # timestamp whose cloud scored each task (None: no cloud, score 0)
-    mean: float
-    details: dict[int, FScore | None] = field(default_factory=dict)
+class WindowQuality(WindowScores[FScore]):
+    """Per-task F-scores of one window and their mean (the observed quality a-hat^t of the epoch)."""
 
 
 def window_quality(

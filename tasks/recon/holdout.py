@@ -47,6 +47,7 @@ from edgerecon.tasks.capture.session import CaptureSession, Task
 from edgerecon.tasks.recon.background import foreground_masks
 from edgerecon.tasks.recon.config import ReconConfig
 from edgerecon.tasks.recon.record import read_record
+from edgerecon.tasks.window_scores import WindowScores
 
 logger = logging.getLogger(__name__)
 
@@ -332,13 +333,9 @@ def score_holdout(
 
 # ---------------------------------------------------------------------------------------------- windows
 @dataclass
-class WindowProxy:
-    """Per-task proxy scores of one window and their mean, shaped as `quality.WindowQuality`."""
+class WindowProxy(WindowScores[ViewScore]):
+    """Per-task held-out-view scores of one window and their mean (as `quality.WindowQuality`'s F-scores)."""
 
-    scores: dict[int, float]
-    source: dict[int, int | None]  # timestamp whose cloud scored each task (None: no cloud, score 0)
-    mean: float
-    details: dict[int, ViewScore | None] = field(default_factory=dict)
     recorded: dict[int, bool] = field(default_factory=dict)  # the score came from the task's record
     errors: dict[int, str] = field(default_factory=dict)  # tasks scored 0: their held-out view failed
 
