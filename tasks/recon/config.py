@@ -60,9 +60,10 @@ class ReconConfig:
     background_motion_s: float = 0.1  # seconds between the frames compared for motion (>= one timestamp)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r
-    # Silhouettes (hull, held-out view): "difference" (the undilated mask as it is) or "grabcut" (completed by
-    # `static_background.refine_silhouette`: on pose2sim the median background keeps the barely moving parts
-    # of the person, and the difference mask alone is an outline with holes).
+    # The held-out view's judge silhouette: "difference" (the undilated mask as it is) or "grabcut" (completed
+    # by `background.refine_silhouette`: where the background still holds a barely moving part of the person,
+    # the difference mask alone is an outline with holes). The hull carves with the difference masks closed
+    # and filled instead (`HullOptions.fill_share`).
     silhouette: str = "grabcut"
     keep_workspace: bool = False  # keep the images and COLMAP database next to the model
     num_threads: int = -1

@@ -52,8 +52,13 @@ class HullOptions:
     min_views: int = 3  # cameras that must see a voxel (capped at the rig's size)
     max_misses: int = 0  # cameras that see a voxel outside their silhouette and still keep it (robust hull)
     # Silhouettes are closed with a disc of this share of the image diagonal and their holes filled: a
-    # background median that still holds part of a person who barely moved leaves holes (0: as given).
-    fill_share: float = 0.0
+    # background that still holds part of a person who barely moved leaves holes (0: as given). The
+    # reconstruction carves with the difference masks so completed, not GrabCut's (`ReconConfig.silhouette`,
+    # the held-out view's judge): GrabCut's colour models grow a silhouette into background of the person's
+    # colours beside it, and a hull keeps whatever three views grow alike. On pose2sim_single (5 timestamps x
+    # 4 left-out cameras) the N-1 hull's IoU in the left-out view rose from 0.58 to 0.61 against GrabCut's
+    # judge masks, and rose as much against every other judge tried (closed at 2, 3 or 5 %).
+    fill_share: float = 0.03
     voxel_pixels: float = 3.0  # final voxel: this many pixels at the capture volume's depth
     coarse_cells: int = 16  # cubes along the volume's longest side at the first level (about)
     photo_threshold: float = 30.0  # RMS colour deviation (grey levels) above which a surface voxel is carved

@@ -37,7 +37,6 @@ from edgerecon.tasks.recon.background import (
     background_depth_range,
     background_ratio,
     difference_masks,
-    foreground_masks,
     grow_masks,
 )
 
@@ -511,10 +510,10 @@ def _foreground_stage(
         )
         prefused = (bg_xyz, bg_bgr)
         # No method is both "stereo" and "hull": `shown` is always set, to the masks where stereo runs.
-        if method != "stereo":  # the hull carves with the undilated silhouettes
-            silhouettes = shown = foreground_masks(session, task, config, out_dir, dilate=False)
+        plain = difference_masks(session, task, config, out_dir)
+        if method != "stereo":  # the hull carves with them, closed and filled (`HullOptions.fill_share`)
+            silhouettes = shown = plain
         if method != "hull":  # stereo matches within a margin around them
-            plain = difference_masks(session, task, config, out_dir)
             masks = shown = grow_masks(plain, config, task.r)
             if method == "stereo" and config.silhouette_filter:  # the plain masks bound what stereo keeps
                 silhouettes = plain
