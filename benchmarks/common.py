@@ -1,5 +1,5 @@
-"""What every benchmark report records about when and where it ran, and the warm box the session-flow
-benchmarks run on."""
+"""What every benchmark report records about when and where it ran, the warm box the session-flow
+benchmarks run on, their scenes, and one run of the session flow there."""
 
 from __future__ import annotations
 
@@ -8,7 +8,10 @@ import datetime as _dt
 import json
 import os
 import platform
+import tempfile
+import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +19,13 @@ from edgerecon.tasks.measure.machine import cpu_model
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def env_list(name: str, default: tuple[str, ...]) -> list[str]:
+    """The comma-separated names in environment variable `name` (a benchmark's choice of scenes or
+    strategies); `default` when it is unset or names none."""
+    v = os.environ.get(name, "")
+    return [x.strip() for x in v.split(",") if x.strip()] or list(default)
 
 
 def machine() -> dict[str, Any]:
@@ -36,6 +46,43 @@ def write_report(name: str, report: dict[str, Any]) -> Path:
     path.write_text(json.dumps(report, indent=2, sort_keys=False) + "\n")
     print(f"wrote {path}")
     return path
+
+
+def run_root(name: str) -> Path:
+    """A fresh folder for the runs of session benchmark `name`; the session flows' cache (the server and
+    F(r) profiles) goes in it too, unless EDGERECON_CACHE_DIR says where."""
+    root = Path(tempfile.mkdtemp(prefix=f"edgerecon-bench-{name}-"))
+    os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))
+    return root
+
+
+def rendered_scene(
+    scenario: str, out: Path, timestamps: int, references: str, **params: Any
+) -> tuple[Path, dict[str, Any]]:
+    """`render_session(scenario, out, timestamps=..., **params)`: its manifest, and what the scene is for
+    the report (the render's parameters and seconds, `references` saying what the references are)."""
+    from edgerecon.tasks.render.session import render_session
+
+    t0 = time.perf_counter()
+    manifest = render_session(scenario, out, timestamps=timestamps, **params)
+    info = {
+        "kind": "rendered",
+        "scenario": scenario,
+        "timestamps": timestamps,
+        **params,
+        "render_s": time.perf_counter() - t0,
+        "references": references,
+    }
+    return manifest, info
+
+
+def shared_capture(name: str) -> Path:
+    """The real capture `name` in ../shared/data; FileNotFoundError when this box has none (the benchmarks
+    skip the scene)."""
+    src = SHARED_DATA / name
+    if not src.is_dir():
+        raise FileNotFoundError(f"{src} is absent")
+    return src
 
 
 @contextlib.contextmanager
@@ -63,3 +110,46 @@ def warm_box(root: Path) -> Iterator[tuple[Any, Any, Any]]:
             yield inv, cluster, client
     finally:
         server.stop()
+
+
+# The report totals that every session benchmark's row copies (each names its own further ones).
+ROW_TOTALS = (
+    "total_time_s",
+    "long_term_quality",
+    "abs_quality_gap",
+    "epochs",
+    "tasks",
+    "reconstructed",
+    "mean_r",
+)
+
+
+@dataclass(frozen=True)
+class FlowRun:
+    """One session-flow run of a benchmark: its wall time and its `report.json`, or why it did not
+    complete (`report` None)."""
+
+    wall_s: float
+    report: dict[str, Any] | None
+    error: str | None = None
+
+    def row(self, *totals: str) -> dict[str, Any]:
+        """The run's row: its wall time (`flow_wall_s`), and ROW_TOTALS and `totals` from the report's
+        totals (KeyError when one is missing)."""
+        if self.report is None:
+            raise ValueError(f"the run did not complete ({self.error}): no report to take a row from")
+        t = self.report["totals"]
+        return {"flow_wall_s": self.wall_s, **{k: t[k] for k in (*ROW_TOTALS, *totals)}}
+
+
+def run_session_flow(session: Path, out: Path, scheduler: str, **params: Any) -> FlowRun:
+    """The real session flow on `session` into `out`, on the warm cluster at `scheduler`, with the flow
+    parameters `params` (strategy, A, V, window_max, ...); timed from the call to its return."""
+    from edgerecon.flows.session_flow import session_flow
+
+    t0 = time.perf_counter()
+    state = session_flow(session=str(session), out=str(out), scheduler=scheduler, return_state=True, **params)
+    wall = time.perf_counter() - t0
+    if not state.is_completed():
+        return FlowRun(wall, None, str(state.message))
+    return FlowRun(wall, json.loads((out / "report.json").read_text()))

@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import SHARED_DATA, warm_box, write_report
+from benchmarks import common
 
 V = 3.0
 SCENES = ("walk", "pose2sim_single")
@@ -42,57 +41,30 @@ A_BY_SCENE = {"walk": 0.85, "pose2sim_single": 0.45}  # pose2sim: the held-out-v
 RATE_SHARE = 0.9  # of the sustained throughput: a rate the box keeps up with
 
 
-def _flow(session: Path, out: Path, address: str, A: float, **kw: Any) -> dict[str, Any]:
-    from edgerecon.flows.session_flow import session_flow
+# What a live run's row copies further from its report's totals and [live] section (whose lists it counts).
+LIVE_TOTALS = ("latency_p50_s", "latency_p95_s", "latency_max_s", "model_age_mean_s", "model_age_max_s")
+LIVE = ("max_backlog_tasks", "backlog_limit", "end_reason", "arrival_rate_tasks_per_s")
+LIVE_COUNTS = ("epochs_falling_behind", "epochs_traded", "late_frames", "tasks_missing_cameras")
 
-    t0 = time.perf_counter()
-    state = session_flow(
-        session=str(session),
-        out=str(out),
-        A=A,
-        V=V,
-        scheduler=address,
-        window_max=WINDOW_MAX,
-        backlog_limit=BACKLOG_LIMIT,
-        return_state=True,
-        **kw,
+
+def _flow(session: Path, out: Path, address: str, A: float, **kw: Any) -> dict[str, Any]:
+    run = common.run_session_flow(
+        session, out, address, A=A, V=V, window_max=WINDOW_MAX, backlog_limit=BACKLOG_LIMIT, **kw
     )
-    wall = time.perf_counter() - t0
-    if not state.is_completed():
-        return {"error": str(state.message), "flow_wall_s": wall}
-    rep = json.loads((out / "report.json").read_text())
+    rep = run.report
+    if rep is None:
+        return {"error": run.error, "flow_wall_s": run.wall_s}
     t = rep["totals"]
     row = {
-        "flow_wall_s": wall,
-        "total_time_s": t["total_time_s"],
+        **run.row("failed", "worker_deaths"),
         "profiling_s": rep.get("profiling_s"),
-        "long_term_quality": t["long_term_quality"],
-        "abs_quality_gap": t["abs_quality_gap"],
         "quality_signal": rep.get("quality_signal"),
-        "epochs": t["epochs"],
-        "tasks": t["tasks"],
-        "reconstructed": t["reconstructed"],
-        "failed": t["failed"],
-        "mean_r": t["mean_r"],
-        "worker_deaths": t["worker_deaths"],
     }
     if "live" in rep:
         lv = rep["live"]
-        row.update(
-            latency_p50_s=t["latency_p50_s"],
-            latency_p95_s=t["latency_p95_s"],
-            latency_max_s=t["latency_max_s"],
-            model_age_mean_s=t["model_age_mean_s"],
-            model_age_max_s=t["model_age_max_s"],
-            max_backlog_tasks=lv["max_backlog_tasks"],
-            backlog_limit=lv["backlog_limit"],
-            end_reason=lv["end_reason"],
-            arrival_rate_tasks_per_s=lv["arrival_rate_tasks_per_s"],
-            epochs_falling_behind=len(lv["epochs_falling_behind"]),
-            epochs_traded=len(lv["epochs_traded"]),
-            late_frames=len(lv["late_frames"]),
-            tasks_missing_cameras=len(lv["tasks_missing_cameras"]),
-        )
+        row.update({k: t[k] for k in LIVE_TOTALS})
+        row.update({k: lv[k] for k in LIVE})
+        row.update({k: len(lv[k]) for k in LIVE_COUNTS})
     row["_report"] = rep
     return row
 
@@ -107,20 +79,10 @@ def _covered(rep: dict[str, Any]) -> set[int]:
 
 def _source(name: str, root: Path, n_walk: int) -> tuple[Path, dict[str, Any]]:
     if name == "walk":
-        from edgerecon.tasks.render.session import render_session
-
-        t0 = time.perf_counter()
-        manifest = render_session("walk", root / "src-walk", timestamps=n_walk, **WALK)
-        return manifest, {
-            "kind": "rendered",
-            "timestamps": n_walk,
-            **WALK,
-            "render_s": time.perf_counter() - t0,
-            "references": "exact geometry (copied by the replayer)",
-        }
-    src = SHARED_DATA / name
-    if not src.is_dir():
-        raise FileNotFoundError(f"{src} is absent")
+        return common.rendered_scene(
+            "walk", root / "src-walk", n_walk, "exact geometry (copied by the replayer)", **WALK
+        )
+    src = common.shared_capture(name)
     return src, {"kind": "real", "path": str(src), "references": "none: held-out-view score"}
 
 
@@ -211,16 +173,13 @@ def _scene(name: str, root: Path, address: str, n: int, n_walk: int, save: Any) 
 
 
 def main() -> None:
-    scenes = [
-        s.strip() for s in os.environ.get("LIVE_BENCH_SCENES", ",".join(SCENES)).split(",") if s.strip()
-    ]
+    scenes = common.env_list("LIVE_BENCH_SCENES", SCENES)
     n_walk = int(os.environ.get("LIVE_BENCH_TIMESTAMPS", "40"))
     n_pose = int(os.environ.get("LIVE_BENCH_POSE_TIMESTAMPS", "30"))
-    root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-live-"))
-    os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))
+    root = common.run_root("live")
     results: dict[str, Any] = {}
     t_all = time.perf_counter()
-    with warm_box(root) as (_inv, cluster, _client):
+    with common.warm_box(root) as (_inv, cluster, _client):
         for name in scenes:
             try:
 
@@ -239,7 +198,7 @@ def main() -> None:
 
 def _write(results: dict[str, Any], t_all: float, *, complete: bool) -> None:
     lost = [r.get("tasks_lost") for s in results.values() for r in (s.get("live") or {}).values()]
-    write_report(
+    common.write_report(
         "live",
         {
             "complete": complete,

@@ -28,7 +28,7 @@ from typing import Any
 
 from edgerecon.models.strategies import SessionStrategy
 
-from benchmarks.common import warm_box, write_report
+from benchmarks.common import run_session_flow, warm_box, write_report
 
 N_TASKS = 60
 N_RUNNER_TASKS = 8
@@ -130,40 +130,14 @@ def _empty_epochs() -> dict[str, float]:
 
 
 def _session(manifest: Path, out: Path, strategy: str, address: str) -> dict[str, Any]:
-    from edgerecon.flows.session_flow import session_flow
-
-    t0 = time.perf_counter()
-    state = session_flow(
-        session=str(manifest),
-        out=str(out),
-        strategy=strategy,
-        A=0.85,
-        V=3.0,
-        scheduler=address,
-        window_max=8,
-        return_state=True,
-    )
-    wall = time.perf_counter() - t0
-    if not state.is_completed():
-        raise RuntimeError(f"{strategy} session failed: {state.message}")
-    rep = json.loads((out / "report.json").read_text())
-    t = rep["totals"]
-    ep = rep["epochs"]
+    run = run_session_flow(manifest, out, address, strategy=strategy, A=0.85, V=3.0, window_max=8)
+    if run.report is None:
+        raise RuntimeError(f"{strategy} session failed: {run.error}")
+    t = run.report["totals"]
     return {
         "strategy": strategy,
-        "total_time_s": t["total_time_s"],
-        "flow_wall_s": wall,
-        "abs_quality_gap": t["abs_quality_gap"],
-        "long_term_quality": t["long_term_quality"],
-        "epochs": t["epochs"],
-        "tasks": t["tasks"],
-        "reconstructed": t["reconstructed"],
-        "reused": t["reused"],
-        "mean_r": t["mean_r"],
-        "idle_s": t["idle_s"],
-        "orchestration_s": t["orchestration_s"],
-        "orchestration_share": t["orchestration_share"],
-        "orchestration_per_epoch_s": t["orchestration_s"] / max(1, len(ep)),
+        **run.row("reused", "idle_s", "orchestration_s", "orchestration_share"),
+        "orchestration_per_epoch_s": t["orchestration_s"] / max(1, len(run.report["epochs"])),
     }
 
 

@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from edgerecon.models.strategies import SESSION_STRATEGIES
 
-from benchmarks.common import SHARED_DATA, warm_box, write_report
+from benchmarks import common
 
 A, V = 0.85, 3.0
 STRATEGIES = SESSION_STRATEGIES  # every strategy the session flow offers
@@ -38,80 +37,41 @@ WINDOW_MAX = 8  # |I|^m of `fixed` and the first window of `arbitrary`
 RENDER = {"cameras": 5, "width": 960, "height": 540}  # the demo's default scene
 
 
-def _env_list(name: str, default: tuple[str, ...]) -> list[str]:
-    v = os.environ.get(name, "")
-    return [x.strip() for x in v.split(",") if x.strip()] or list(default)
+# What a strategy's row copies further from its report: totals that may be absent, and what the report
+# says about the session's profiles.
+OPTIONAL_TOTALS = (
+    "epoch_time_prediction_median_rel_error",
+    "converged_epoch",
+    "worker_deaths",
+    "solver_wins",
+)
+REPORT = ("profiling_s", "quality_profile", "quality_reachable", "dd_tasks_per_s")
 
 
 def _session(
     manifest: Path, out: Path, strategy: str, address: str, references: str | None
 ) -> dict[str, Any]:
-    from edgerecon.flows.session_flow import session_flow
-
-    t0 = time.perf_counter()
-    state = session_flow(
-        session=str(manifest),
-        out=str(out),
-        strategy=strategy,
-        A=A,
-        V=V,
-        scheduler=address,
-        window_max=WINDOW_MAX,
-        references=references,
-        return_state=True,
+    run = common.run_session_flow(
+        manifest, out, address, strategy=strategy, A=A, V=V, window_max=WINDOW_MAX, references=references
     )
-    wall = time.perf_counter() - t0
-    if not state.is_completed():
-        return {"strategy": strategy, "error": str(state.message), "flow_wall_s": wall}
-    rep = json.loads((out / "report.json").read_text())
+    rep = run.report
+    if rep is None:
+        return {"strategy": strategy, "error": run.error, "flow_wall_s": run.wall_s}
     t = rep["totals"]
     return {
         "strategy": strategy,
-        "total_time_s": t["total_time_s"],
-        "flow_wall_s": wall,
-        "profiling_s": rep.get("profiling_s"),
-        "long_term_quality": t["long_term_quality"],
-        "abs_quality_gap": t["abs_quality_gap"],
-        "epochs": t["epochs"],
-        "tasks": t["tasks"],
-        "selected": t["selected"],
-        "reconstructed": t["reconstructed"],
-        "reused": t["reused"],
-        "failed": t["failed"],
-        "mean_r": t["mean_r"],
-        "orchestration_share": t["orchestration_share"],
-        "epoch_time_prediction_median_rel_error": t.get("epoch_time_prediction_median_rel_error"),
-        "converged_epoch": t.get("converged_epoch"),
-        "worker_deaths": t.get("worker_deaths"),
-        "solver_wins": t.get("solver_wins"),
-        "quality_profile": rep.get("quality_profile"),
-        "quality_reachable": rep.get("quality_reachable"),
-        "dd_tasks_per_s": rep.get("dd_tasks_per_s"),
+        **run.row("selected", "reused", "failed", "orchestration_share"),
+        **{k: t.get(k) for k in OPTIONAL_TOTALS},
+        **{k: rep.get(k) for k in REPORT},
     }
 
 
 def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, Any]]:
     """(session path, golden reference folder or None, what the scene is)."""
     if name in ("walk", "handshake"):
-        from edgerecon.tasks.render.session import render_session
-
-        t0 = time.perf_counter()
-        manifest = render_session(name, root / name, timestamps=n, **RENDER)
-        return (
-            manifest,
-            None,
-            {
-                "kind": "rendered",
-                "scenario": name,
-                "timestamps": n,
-                **RENDER,
-                "render_s": time.perf_counter() - t0,
-                "references": "exact geometry",
-            },
-        )
-    src = SHARED_DATA / name
-    if not src.is_dir():
-        raise FileNotFoundError(f"{src} is absent")
+        manifest, info = common.rendered_scene(name, root / name, n, "exact geometry", **RENDER)
+        return manifest, None, info
+    src = common.shared_capture(name)
     from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import make_gold
     from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
@@ -137,16 +97,15 @@ def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, A
 def main() -> None:
     from edgerecon.flows.session_flow import profile_once
 
-    scenes = _env_list("SESSION_BENCH_SCENES", SCENES)
-    strategies = _env_list("SESSION_BENCH_STRATEGIES", STRATEGIES)
+    scenes = common.env_list("SESSION_BENCH_SCENES", SCENES)
+    strategies = common.env_list("SESSION_BENCH_STRATEGIES", STRATEGIES)
     n = int(os.environ.get("SESSION_BENCH_TIMESTAMPS", "100"))
-    root = Path(tempfile.mkdtemp(prefix="edgerecon-bench-session-"))
-    os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))  # the first session profiles the box
+    root = common.run_root("session")  # its cache: the first session profiles the box
     # one static background per scene and ladder step for all its runs (the workers inherit this)
     os.environ.setdefault("EDGERECON_BACKGROUND_DIR", str(root / "backgrounds"))
     results: dict[str, Any] = {}
     t_all = time.perf_counter()
-    with warm_box(root) as (inv, cluster, client):
+    with common.warm_box(root) as (inv, cluster, client):
         for name in scenes:
             try:
                 manifest, refs, info = _scene(name, root, n)
@@ -221,7 +180,7 @@ def _write(results: dict[str, Any], strategies: list[str], wall_s: float, comple
             "Z the P4-assigned predicted slowest-server time",
         },
     }
-    write_report("session", report)
+    common.write_report("session", report)
 
 
 if __name__ == "__main__":
