@@ -26,20 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from . import optimizer  # the solver front end: the P3/P4 types and `solve` (as scipy.optimize)
 from .curves import ServerModel, Weights, fit_quality_vs_ratio, quality_factor, quality_vs_ratio
 from .errors import EdgereconError
 from .learning import CurveLearner
-from .optimizer import solve
-from .problem import (
-    METHODS,
-    Decision,
-    P3Problem,
-    P4Problem,
-    SolveResult,
-    batch_times,
-    effective_floor,
-    p3_objective,
-)
 from .queue import VirtualQueue
 from .strategies import CONTROLLED
 from .testbed import TESTBED_B, TESTBED_D_BOUNDS, TESTBED_F, TESTBED_J, TESTBED_R_BOUNDS, TESTBED_W
@@ -100,8 +90,8 @@ class ControllerConfig:
             raise ValueError(f"{self.time_window=}, {self.time_bounds=} but need >= 1 and lo <= 1 <= hi")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"{self.strategy=} but expected one of {STRATEGIES}")
-        if self.method not in METHODS:
-            raise ValueError(f"{self.method=} but expected one of {METHODS}")
+        if self.method not in optimizer.METHODS:
+            raise ValueError(f"{self.method=} but expected one of {optimizer.METHODS}")
         if not 0 < self.A <= 1 or self.V < 0:
             raise ValueError(f"{self.A=}, {self.V=} but expected 0 < A <= 1 and V >= 0")
 
@@ -484,10 +474,10 @@ class Controller:
         X: int,
         Q: float,
         floor: float | None,
-        sr: SolveResult,
+        sr: optimizer.SolveResult,
         info: SolveInfo,
         lw: LiveWindow,
-    ) -> tuple[SolveResult, SolveInfo, dict[str, Any]]:
+    ) -> tuple[optimizer.SolveResult, SolveInfo, dict[str, Any]]:
         """Live: when the tasks waiting for the box (B + alpha lambda) exceed the backlog limit, solve P3
         again with V x 2, 4, 8, 16 (the time term V Z of P3 weighs more against Q (A(d)F(r) - A) X) until
         the planned epoch Z fits `lw.max_alpha_s`. A's budget: the quality floor stays the horizon's owed
@@ -559,9 +549,9 @@ class Controller:
 
     def _solve_p3(
         self, X: int, Q: float, start: Plan | None, floor: float | None = None, V: float | None = None
-    ) -> tuple[SolveResult, SolveInfo]:
+    ) -> tuple[optimizer.SolveResult, SolveInfo]:
         c = self.config
-        p = P3Problem(
+        p = optimizer.P3Problem(
             self.models(),
             X,
             Q,
@@ -576,32 +566,34 @@ class Controller:
         )
         warm = None
         if start is not None:  # the previous epoch's decision seeds GEKKO
-            warm = Decision(
+            warm = optimizer.Decision(
                 start.r, dict(start.x), start.Z, start.expected_selected, start.d, start.expected_quality
             )
         return self._solve(p, warm)
 
     @staticmethod
-    def _objective(p: P3Problem | P4Problem, dec: Decision) -> float:
+    def _objective(p: optimizer.P3Problem | optimizer.P4Problem, dec: optimizer.Decision) -> float:
         """The objective both solvers are judged on: P3's V Z - Q (A(d) F(r) - A) X, P4's V Z, with Z
         recomputed from the decision's x."""
-        z = max(batch_times(p.servers, dec.x, dec.r).values(), default=0.0)
-        if isinstance(p, P3Problem):
+        z = max(optimizer.batch_times(p.servers, dec.x, dec.r).values(), default=0.0)
+        if isinstance(p, optimizer.P3Problem):
             assert dec.d is not None
-            return p3_objective(p, dec.d, dec.r, z)
+            return optimizer.p3_objective(p, dec.d, dec.r, z)
         return p.V * z
 
-    def _solve(self, p: P3Problem | P4Problem, start: Decision | None) -> tuple[SolveResult, SolveInfo]:
+    def _solve(
+        self, p: optimizer.P3Problem | optimizer.P4Problem, start: optimizer.Decision | None
+    ) -> tuple[optimizer.SolveResult, SolveInfo]:
         """Solve with the configured method. "gekko": GEKKO (warm-started) AND exact, the better objective
         wins (ties: GEKKO, the paper's solver); GEKKO failing leaves exact, and says why."""
         if self.config.method == "exact":
-            res = solve(p, "exact")
+            res = optimizer.solve(p, "exact")
             return res, SolveInfo(res.method, res.success, res.status, res.message, res.solve_ms)
-        g = solve(p, "gekko", start)
-        e = solve(p, "exact")
+        g = optimizer.solve(p, "gekko", start)
+        e = optimizer.solve(p, "exact")
         og = self._objective(p, g.decision) if g.success and g.decision is not None else None
-        if og is not None and isinstance(p, P3Problem) and p.quality_floor is not None:
-            fl = effective_floor(p)
+        if og is not None and isinstance(p, optimizer.P3Problem) and p.quality_floor is not None:
+            fl = optimizer.effective_floor(p)
             assert g.decision is not None and g.decision.expected_quality is not None
             if fl is not None and g.decision.expected_quality < fl - 1e-6:
                 og = None  # GEKKO's point misses the floor: not a feasible P3 point
@@ -679,12 +671,14 @@ class Controller:
             live = tuple(
                 ServerModel(s.name, s.h, s.g, s.x_opt, max(s.x_max, n_selected), s.o_norm) for s in live
             )
-        warm = Decision(plan.r, {n: plan.x.get(n, 0) for n in names}, plan.Z, plan.expected_selected)
-        res, info = self._solve(P4Problem(live, n_selected, plan.r, self.config.V), warm)
+        warm = optimizer.Decision(
+            plan.r, {n: plan.x.get(n, 0) for n in names}, plan.Z, plan.expected_selected
+        )
+        res, info = self._solve(optimizer.P4Problem(live, n_selected, plan.r, self.config.V), warm)
         if res.decision is None:
             raise EdgereconError(f"assign({epoch}): P4 unsolved: {res.message}")
         x = {n: res.decision.x.get(n, 0) for n in self.servers}
-        pred = {n: float(t) for n, t in batch_times(live, x, plan.r).items()}
+        pred = {n: float(t) for n, t in optimizer.batch_times(live, x, plan.r).items()}
         a = Assignment(epoch, n_selected, X, names, x, res.decision.Z, info, overflow, pred, cor)
         self.assignments[epoch] = a
         self.queue.push(epoch, X, plan.expected_quality)

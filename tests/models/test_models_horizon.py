@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from edgerecon.models import controller as ctl
+from edgerecon.models import optimizer
 from edgerecon.models.controller import (
     Controller,
     ControllerConfig,
@@ -124,14 +124,14 @@ def test_replay_stops_the_dd_at_the_servers_cap():
 
 def test_gekko_is_warm_started_from_the_previous_plan(monkeypatch):
     starts = []
-    real = ctl.solve
+    real = optimizer.solve
 
     def spy(problem, method="exact", start=None):
         if method == "gekko" and isinstance(problem, P3Problem):
             starts.append(start)
         return real(problem, method, start)
 
-    monkeypatch.setattr(ctl, "solve", spy)
+    monkeypatch.setattr(optimizer, "solve", spy)
     c = ctrl(method="gekko", strategy="fixed", window_max=40, total_tasks=400)
     p1 = c.plan(1)
     c.assign(1, p1.expected_selected)
@@ -152,7 +152,7 @@ def test_both_solvers_run_and_the_better_objective_wins(monkeypatch):
         assert info.winner == want and info.method == ("exact" if want == "exact" else "gekko")
     assert sum(c.solver_wins.values()) == 2
     # a GEKKO point worse than exact: exact wins and is used
-    real = ctl.solve
+    real = optimizer.solve
 
     def worse(problem, method="exact", start=None):
         res = real(problem, method, start)
@@ -161,7 +161,7 @@ def test_both_solvers_run_and_the_better_objective_wins(monkeypatch):
             return dataclasses.replace(res, decision=d)
         return res
 
-    monkeypatch.setattr(ctl, "solve", worse)
+    monkeypatch.setattr(optimizer, "solve", worse)
     p2 = c.plan(2)
     assert p2.solve.winner == "exact" and p2.solve.method == "exact"
     assert p2.solve.objective_gekko > p2.solve.objective_exact
