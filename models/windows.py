@@ -13,19 +13,14 @@ with the arrival rate as a further bound. `live_window` adds a bounded backlog o
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 
-@dataclass(frozen=True)
-class FixedWindow:
-    """|I^t| <= |I|^m (Section 5.3.2): every window covers `size` tasks (fewer at the end)."""
-
-    size: int = 50
-
-    def __post_init__(self) -> None:
-        if self.size < 1:
-            raise ValueError(f"{self.size=} but expected >= 1")
+class WindowPolicy(ABC):
+    """A window policy (Section 5.3): how many tasks the DD covers next. `next_window` is the one entry
+    point; each policy gives its rule (`_size`), capped here by the tasks that remain."""
 
     def next_window(
         self,
@@ -36,13 +31,35 @@ class FixedWindow:
         arrival_rate: float | None = None,
         backlog: int = 0,
     ) -> int:
-        """Tasks the DD should cover next; `prev_alpha_s`, `b` and the arrivals do not matter here (live,
-        the DD waits until `size` tasks have arrived)."""
-        return max(0, min(self.size, remaining))
+        """Tasks the DD should cover next, given the last epoch's time `prev_alpha_s` (None before any),
+        the DD speed `b` (tasks/s), the tasks that remain and, live, the arrival rate (tasks/s) and the
+        backlog of arrived tasks the DD has not covered."""
+        return max(0, min(self._size(prev_alpha_s, b, arrival_rate, backlog), remaining))
+
+    @abstractmethod
+    def _size(
+        self, prev_alpha_s: float | None, b: float, arrival_rate: float | None, backlog: int
+    ) -> int: ...
 
 
 @dataclass(frozen=True)
-class ArbitraryWindow:
+class FixedWindow(WindowPolicy):
+    """|I^t| <= |I|^m (Section 5.3.2): every window covers `size` tasks (fewer at the end)."""
+
+    size: int = 50
+
+    def __post_init__(self) -> None:
+        if self.size < 1:
+            raise ValueError(f"{self.size=} but expected >= 1")
+
+    def _size(self, prev_alpha_s: float | None, b: float, arrival_rate: float | None, backlog: int) -> int:
+        """`size`; `prev_alpha_s`, `b` and the arrivals do not matter here (live, the DD waits until `size`
+        tasks have arrived)."""
+        return self.size
+
+
+@dataclass(frozen=True)
+class ArbitraryWindow(WindowPolicy):
     """X^{t+1} = alpha^t b with beta^t >= beta^MIN (Section 5.3.1); `initial` before any alpha is known."""
 
     beta_min_s: float = 4.0
@@ -52,19 +69,11 @@ class ArbitraryWindow:
         if self.beta_min_s <= 0 or self.initial < 1:
             raise ValueError(f"{self.beta_min_s=}, {self.initial=} but expected > 0 and >= 1")
 
-    def next_window(
-        self,
-        prev_alpha_s: float | None,
-        b: float,
-        remaining: int,
-        *,
-        arrival_rate: float | None = None,
-        backlog: int = 0,
-    ) -> int:
+    def _size(self, prev_alpha_s: float | None, b: float, arrival_rate: float | None, backlog: int) -> int:
         """X^{t+1} = alpha^t b (Sec. 4.1) with beta >= beta^MIN (Sec. 5.3.1), `initial` before any alpha.
         Live (`arrival_rate` lambda in tasks/s given), also X^{t+1} <= B + floor(max(alpha^t, beta^MIN)
         lambda) with B = `backlog`, the arrived tasks the DD has not covered: it cannot select frames that
-        have not arrived. Always >= 1 while tasks remain (the DD waits for the next one)."""
+        have not arrived. Always >= 1 (the DD waits for the next task)."""
         if b <= 0:
             raise ValueError(f"DD speed {b=} but expected > 0 tasks/s")
         if prev_alpha_s is None:
@@ -73,7 +82,7 @@ class ArbitraryWindow:
             x = math.floor(max(prev_alpha_s, self.beta_min_s) * b + 1e-9)
         if arrival_rate is not None:
             x = min(x, _arrival_bound(prev_alpha_s, self.beta_min_s, arrival_rate, backlog))
-        return max(0, min(max(x, 1), remaining))
+        return max(x, 1)
 
 
 def _arrival_bound(prev_alpha_s: float | None, beta_min_s: float, rate: float, backlog: int) -> int:
@@ -184,9 +193,7 @@ def pipeline_step(alpha_prev_s: float, beta_s: float) -> tuple[float, float, flo
     return dur, dur - alpha_prev_s, dur - beta_s
 
 
-def policy_for(
-    strategy: str, window_max: int, beta_min_s: float, seq_window: int
-) -> ArbitraryWindow | FixedWindow:
+def policy_for(strategy: str, window_max: int, beta_min_s: float, seq_window: int) -> WindowPolicy:
     """The window policy a controller strategy uses."""
     if strategy == "arbitrary":
         return ArbitraryWindow(beta_min_s=beta_min_s, initial=window_max)
