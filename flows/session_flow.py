@@ -708,30 +708,15 @@ def warm_backgrounds(
     in turn), so that no run pays it inside its time. Returns the steps built (none when not shared)."""
     import os
 
-    from distributed import wait
-    from edgerecon.cluster.tags import server_tag
     from edgerecon.tasks.recon.background import BACKGROUND_LADDER, ENV_BACKGROUND_DIR
     from edgerecon.tasks.recon.reconstruct import preset_config
 
     if not os.environ.get(ENV_BACKGROUND_DIR) or preset_config(preset).foreground != "split":
         return []
-    names = inv.server_names
     ts = sess.timestamps[0]
-    futs = [
-        client.submit(
-            work.reconstruct,
-            session_path,
-            ts,
-            r,
-            str(out),
-            backend,
-            preset,
-            resources={server_tag(names[i % len(names)]): 1},
-            pure=False,
-        )
-        for i, r in enumerate(BACKGROUND_LADDER)
-    ]
-    wait(futs, timeout=1800)
+    futs, _ = _reconstruct_at_ratios(
+        client, inv, session_path, ts, out, backend, preset, 1800, ratios=BACKGROUND_LADDER
+    )
     return [r for r, f in zip(BACKGROUND_LADDER, futs, strict=True) if f.status == "finished"]
 
 
@@ -864,9 +849,11 @@ def _reconstruct_at_ratios(
     backend: str,
     preset: str | None,
     timeout_s: float,
+    ratios: tuple[float, ...] = QUALITY_PROFILE_RATIOS,
 ) -> tuple[list[Any], set[Any]]:
-    """Task ``ts`` submitted at each of QUALITY_PROFILE_RATIOS, round robin over the servers; (the
-    futures, those done within ``timeout_s``)."""
+    """Task ``ts`` submitted at each of ``ratios``, round robin over the servers (pinned by their resource
+    tags); (the futures in the order of ``ratios``, those done), waiting for all of them at most
+    ``timeout_s`` (distributed's TimeoutError beyond)."""
     from distributed import wait
     from edgerecon.cluster.tags import server_tag
 
@@ -883,7 +870,7 @@ def _reconstruct_at_ratios(
             resources={server_tag(names[i % len(names)]): 1},
             pure=False,
         )
-        for i, r in enumerate(QUALITY_PROFILE_RATIOS)
+        for i, r in enumerate(ratios)
     ]
     done, _ = wait(futs, timeout=timeout_s)
     return futs, done
