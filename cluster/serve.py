@@ -93,16 +93,9 @@ async def _run_scheduler(kw: dict[str, Any]) -> None:
         await s.finished()
 
 
-def run_scheduler(
-    inv: Inventory,
-    *,
-    host: str | None = None,
-    port: int | None = None,
-    dashboard: bool = False,
-    dashboard_address: str | None = None,
-) -> None:
-    """Run distributed's scheduler for ``inv`` until stopped (blocking); see ``scheduler_kwargs``."""
-    asyncio.run(_run_scheduler(scheduler_kwargs(inv, host, port, dashboard, dashboard_address)))
+def run_scheduler(kw: dict[str, Any]) -> None:
+    """Run distributed's scheduler with ``kw`` (``scheduler_kwargs(inv, ...)``) until stopped (blocking)."""
+    asyncio.run(_run_scheduler(kw))
 
 
 def worker_options(inv: Inventory, name: str, prefect_api_url: str | None = None) -> dict[str, Any]:

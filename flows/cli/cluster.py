@@ -38,15 +38,10 @@ def scheduler(
 ) -> None:
     """Run distributed's scheduler (TLS when the inventory names certificates); closed by default."""
     from edgerecon.cluster.inventory import load_inventory
-    from edgerecon.cluster.serve import run_scheduler
+    from edgerecon.cluster.serve import run_scheduler, scheduler_kwargs
 
-    run_scheduler(
-        load_inventory(inventory, allow_insecure=allow_insecure),
-        host=host,
-        port=port,
-        dashboard=dashboard,
-        dashboard_address=dashboard_address,
-    )
+    inv = load_inventory(inventory, allow_insecure=allow_insecure)
+    run_scheduler(scheduler_kwargs(inv, host, port, dashboard, dashboard_address))
 
 
 @app.command("worker")
