@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from edgerecon.cluster.security import LOOPBACK, is_loopback
+from edgerecon.flows.process import terminate
 from edgerecon.tasks.errors import EdgereconError
 
 logger = logging.getLogger(__name__)
@@ -116,7 +117,7 @@ class PrefectServer:
                 return False
             flush_logs()
             if self.process is not None:
-                _terminate(self.process)
+                terminate(self.process)
             else:
                 state = _state(self.home)
                 pid = state.get("pid")
@@ -130,16 +131,6 @@ class PrefectServer:
             (self.home / STATE_FILE).unlink(missing_ok=True)
             logger.info("Prefect server %s stopped (no other run uses it)", self.api_url)
             return True
-
-
-def _terminate(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 def _kill(pid: int, timeout_s: float = 20.0) -> None:

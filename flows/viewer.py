@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from edgerecon.flows.process import terminate
+
 log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
@@ -193,13 +195,7 @@ def start_live_viewer(
         stop_event.set()
         if thread is not None:
             thread.join(timeout=60)
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        terminate(proc, timeout_s=10, kill_timeout_s=None)
         shutil.rmtree(config_home, ignore_errors=True)
 
     atexit.register(stop)  # a caller that exits without stop() leaves no viewer behind
