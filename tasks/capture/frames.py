@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import struct
 import threading
+from abc import ABC, abstractmethod
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Protocol
@@ -37,20 +38,14 @@ class FrameSource(Protocol):
     def size(self) -> tuple[int, int]: ...
 
 
-class ImageFolderSource:
-    """A folder of images; timestamp i is the i-th file in sorted order."""
-
-    kind = "image folder"
+class ImageFiles(ABC):
+    """What the sources whose frames are image files in a folder share: the folder and camera, and a
+    frame read in colour or decoded straight to 8-bit gray (`read_gray`, what the DD reads), both through
+    the source's `_imread`."""
 
     def __init__(self, path: Path, camera: str) -> None:
         self.path = Path(path)
         self.camera = camera
-        if not self.path.is_dir():
-            raise SessionError("image folder does not exist", file=self.path, camera=camera)
-        self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-
-    def __len__(self) -> int:
-        return len(self.files)
 
     def read(self, index: int) -> np.ndarray:
         return self._imread(index, cv2.IMREAD_COLOR)
@@ -58,6 +53,24 @@ class ImageFolderSource:
     def read_gray(self, index: int) -> np.ndarray:
         """The frame's luma only, decoded straight to 8-bit gray (what the DD reads)."""
         return self._imread(index, cv2.IMREAD_GRAYSCALE)
+
+    @abstractmethod
+    def _imread(self, index: int, flag: int) -> np.ndarray: ...
+
+
+class ImageFolderSource(ImageFiles):
+    """A folder of images; timestamp i is the i-th file in sorted order."""
+
+    kind = "image folder"
+
+    def __init__(self, path: Path, camera: str) -> None:
+        super().__init__(path, camera)
+        if not self.path.is_dir():
+            raise SessionError("image folder does not exist", file=self.path, camera=camera)
+        self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+    def __len__(self) -> int:
+        return len(self.files)
 
     def _imread(self, index: int, flag: int) -> np.ndarray:
         if not 0 <= index < len(self.files):

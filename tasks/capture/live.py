@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from edgerecon.tasks.capture.calibration import cameras_and_turns
 from edgerecon.tasks.capture.camera import Camera
-from edgerecon.tasks.capture.frames import IMAGE_SUFFIXES, FrameSource, RotatedSource
+from edgerecon.tasks.capture.frames import IMAGE_SUFFIXES, FrameSource, ImageFiles, RotatedSource
 from edgerecon.tasks.capture.manifest import MANIFEST, inside
 from edgerecon.tasks.capture.session import (
     LIVE_VIEW_MARK,
@@ -389,26 +389,19 @@ class LiveSession:
         return self._fitted[cid]
 
 
-class TimestampFolderSource:
+class TimestampFolderSource(ImageFiles):
     """A camera's growing frame folder, indexed by the timestamp in each file's name (not by position:
     a frame the gateway dropped leaves a gap instead of shifting every later frame)."""
 
     kind = "live image folder"
 
     def __init__(self, path: Path, camera: str, files: Mapping[int, Path]) -> None:
-        self.path = Path(path)
-        self.camera = camera
+        super().__init__(path, camera)
         self.by_ts = dict(files)
         self.files = [self.by_ts[t] for t in sorted(self.by_ts)]
 
     def __len__(self) -> int:
         return len(self.by_ts)
-
-    def read(self, index: int) -> np.ndarray:
-        return self._imread(index, cv2.IMREAD_COLOR)
-
-    def read_gray(self, index: int) -> np.ndarray:
-        return self._imread(index, cv2.IMREAD_GRAYSCALE)
 
     def _imread(self, index: int, flag: int) -> np.ndarray:
         path = self.by_ts.get(index)
