@@ -25,6 +25,10 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 
+# Where and when a call ran, of what `timed_call` returns: what a task's record keeps of it.
+RUN_KEYS = ("server", "worker", "start", "end", "compute_s", "emulated_delay_s")
+
+
 def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, Any]:
     """Run ``fn(*args, **kwargs)`` on a worker; return its value with where and when it ran.
 

@@ -361,15 +361,7 @@ def reconstruct_stage(
             out.get("value")
             or {"timestamp": ts, "r": r, "status": "failed", "reason": reason, "cloud": None, "reused": False}
         )
-        rec.update(
-            epoch=epoch,
-            server=out.get("server"),
-            worker=out.get("worker"),
-            start=out.get("start"),
-            end=out.get("end"),
-            compute_s=out.get("compute_s"),
-            emulated_delay_s=out.get("emulated_delay_s"),
-        )
+        rec.update(epoch=epoch, **{k: out.get(k) for k in dispatch.RUN_KEYS})
         records.append(rec)
         progress("task", epoch=epoch, timestamp=ts, status=rec["status"])
     failed = [r_["timestamp"] for r_ in records if r_["status"] != "ok"]
