@@ -61,9 +61,7 @@ PAPER_TABLE3 = {
 def _workload(pf: dict, seed: int, b: float | None = None):
     from edgerecon.models.simulation.workloads import TestbedWorkload
 
-    return TestbedWorkload(
-        pf["w"], pf["j"], pf["f"], pf["servers"], b=pf["b"] if b is None else b, n_tasks=TASKS, seed=seed
-    )
+    return TestbedWorkload.from_profile(pf, b=pf["b"] if b is None else b, n_tasks=TASKS, seed=seed)
 
 
 def _mean(rs: list, key: str) -> float:
@@ -185,7 +183,7 @@ def _short_sessions(pf: dict) -> dict:
         for n in (40, 100):
             rs = []
             for sd in range(4):
-                wl = TestbedWorkload(pf["w"], pf["j"], pf["f"], pf["servers"], b=pf["b"], n_tasks=n, seed=sd)
+                wl = TestbedWorkload.from_profile(pf, n_tasks=n, seed=sd)
                 r = replay(wl, "arbitrary", config_for(pf, A, 3.0, "exact", 50))
                 rs.append(
                     {

@@ -43,7 +43,7 @@ def build_workload(profile: dict[str, Any], trace: Path | None, tasks: int, seed
         from edgerecon.tasks.measure.trace_format import read_trace
 
         return TraceWorkload(read_trace(trace), pf["servers"], b=speed), pf
-    return TestbedWorkload(pf["w"], pf["j"], pf["f"], pf["servers"], b=speed, n_tasks=tasks, seed=seed), pf
+    return TestbedWorkload.from_profile(pf, b=speed, n_tasks=tasks, seed=seed), pf
 
 
 def _with_trace_quality_curve(cfg: Any, wl: Any) -> Any:

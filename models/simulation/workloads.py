@@ -4,16 +4,17 @@ A workload answers, for a window of tasks [start, start + X): which tasks the DD
 (`select`), the window's mean quality when the selected tasks run at ratio r (`quality`), and a factor on
 the server models' C_k for the time those tasks really take (`time_factor`).
 
-TestbedWorkload: the paper's testbed curves are the truth, plus documented noise:
+TestbedWorkload: the paper's testbed curves are the truth (a profile: `TestbedWorkload.from_profile`), plus
+documented noise (`TestbedNoise`: drift, quality, time), drawn from the seed:
 - Content drift like the paper's Walk (Fig. 7): the person alternates "walking" and "sitting" phases
   (150-400 tasks each, smoothed over 40 tasks). Slow motion filters more tasks and skipping hurts less:
   S_true(d, i) = w1 exp(-w2 kS(i) d) + w3 and A_true(d, i) = min(1, j1 exp(-j2 kA(i) d) + j3) with
   kS = 1 + drift (sitting) .. 1 - drift (walking), kA = 1 - drift .. 1 + drift.
 - Task i is selected iff u_i < S_true(d, i), u_i ~ U(0, 1) (the first task of the session always).
 - Task quality q_i = clip(A_true(d, i) F(r) + eta_i, 0, 1), eta an AR(1) process (phi = 0.98, stationary
-  std quality_noise) standing for the 0.04-0.10 error of Eq. 1 the paper reports between windows.
+  std `quality`) standing for the 0.04-0.10 error of Eq. 1 the paper reports between windows.
 - Batch times: C_k(x_k, r) of the servers times (1 + mean zeta_i over the window's selected tasks),
-  zeta_i ~ N(0, time_noise).
+  zeta_i ~ N(0, time).
 
 TraceWorkload: a recorded `edgerecon-trace/1` (docs/trace-format.md). Ratios snap to the nearest recorded
 one; a skipped task scores the staleness F-score of the last reconstructed task (0 beyond the reach); the
@@ -23,6 +24,7 @@ time factor is the selected tasks' mean recorded time at r over the all-task mea
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,7 +33,7 @@ import numpy as np
 from ..curves import ServerModel, Weights, quality_vs_ratio
 from ..testbed import profile_from
 
-__all__ = ["DDState", "TestbedWorkload", "TraceWorkload", "profile_from", "ratio_key"]
+__all__ = ["DDState", "TestbedNoise", "TestbedWorkload", "TraceWorkload", "profile_from", "ratio_key"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,17 @@ class DDState:
 
     last: int | None = None
     last_r: float = 1.0
+
+
+@dataclass(frozen=True)
+class TestbedNoise:
+    """The documented noise of a TestbedWorkload (module docstring): content drift of up to `drift` on
+    S and A, an AR(1) quality error of stationary std `quality`, a batch-time error of std `time`."""
+
+    __test__ = False  # not a pytest class
+    drift: float = 0.25
+    quality: float = 0.03
+    time: float = 0.08
 
 
 @dataclass
@@ -54,14 +67,18 @@ class TestbedWorkload:
     b: float = 5.0
     n_tasks: int = 2000
     seed: int = 0
-    drift: float = 0.25
-    quality_noise: float = 0.03
-    time_noise: float = 0.08
+    noise: TestbedNoise = TestbedNoise()
     kS: np.ndarray = field(init=False, repr=False)
     kA: np.ndarray = field(init=False, repr=False)
     u: np.ndarray = field(init=False, repr=False)
     eta: np.ndarray = field(init=False, repr=False)
     zeta: np.ndarray = field(init=False, repr=False)
+
+    @classmethod
+    def from_profile(cls, pf: Mapping[str, Any], **fields: Any) -> TestbedWorkload:
+        """The workload on profile `pf` (testbed.profile_from's dict): its curves w, j, f, servers and DD
+        speed b; `fields` give the others (n_tasks, seed, noise) or another b."""
+        return cls(pf["w"], pf["j"], pf["f"], pf["servers"], **{"b": pf["b"], **fields})
 
     def __post_init__(self) -> None:
         if self.n_tasks < 1 or self.b <= 0:
@@ -76,17 +93,17 @@ class TestbedWorkload:
             i, phase = i + length, 1 - phase
         slow = np.convolve(np.pad(slow, 20, mode="edge"), np.ones(41) / 41, mode="valid")[:n]
         m = 2 * slow - 1  # +1 sitting, -1 walking
-        self.kS = 1 + self.drift * m
-        self.kA = 1 - self.drift * m
+        self.kS = 1 + self.noise.drift * m
+        self.kA = 1 - self.noise.drift * m
         self.u = rng.random(n)
         self.u[0] = -1.0  # the first task is always selected
         phi = 0.98
-        e = rng.normal(0, self.quality_noise * math.sqrt(1 - phi**2), n)
+        e = rng.normal(0, self.noise.quality * math.sqrt(1 - phi**2), n)
         self.eta = np.empty(n)
-        self.eta[0] = rng.normal(0, self.quality_noise)
+        self.eta[0] = rng.normal(0, self.noise.quality)
         for k in range(1, n):
             self.eta[k] = phi * self.eta[k - 1] + e[k]
-        self.zeta = rng.normal(0, self.time_noise, n)
+        self.zeta = rng.normal(0, self.noise.time, n)
 
     @property
     def f1(self) -> float:

@@ -111,7 +111,7 @@ def test_missing_quality_uses_expected_and_keeps_fit_status():
 
 def test_controller_converges_on_the_testbed_profile():
     """Done-when of issue 4: |A-hat - A| <= 0.01 at A = 0.85, V = 3 on the testbed profile (2000 tasks)."""
-    wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], PF["servers"], b=PF["b"], n_tasks=2000, seed=0)
+    wl = TestbedWorkload.from_profile(PF, n_tasks=2000, seed=0)
     res = replay(wl, "arbitrary", ControllerConfig(A=0.85, V=3.0, method="exact"))
     assert res.abs_quality_gap <= 0.01, res.long_term_quality
     assert sum(r["window_size"] for r in res.records) == 2000
@@ -121,7 +121,7 @@ def test_controller_converges_on_the_testbed_profile():
 
 
 def test_controller_with_gekko_drives_a_short_replay():
-    wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], PF["servers"], b=PF["b"], n_tasks=200, seed=2)
+    wl = TestbedWorkload.from_profile(PF, n_tasks=200, seed=2)
     res = replay(wl, "fixed", ControllerConfig(A=0.85, V=3.0, method="gekko"))
     # the horizon caps windows at ceil(200 / horizon_epochs = 8) = 25 tasks: 8 windows, not 4 of 50
     assert res.epochs == 8 and sum(r["window_size"] for r in res.records) == 200

@@ -106,7 +106,7 @@ def test_quality_floor_is_met_at_least_cost_and_clamped_when_unreachable():
 
 def test_replay_stops_the_dd_at_the_servers_cap():
     """The DD's stop rule: |I_DD| <= sum x_max; a capped window ends at the task that reached the cap."""
-    wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], SERVERS, b=20.0, n_tasks=600, seed=1)
+    wl = TestbedWorkload.from_profile(PF, b=20.0, n_tasks=600, seed=1)
     res = replay(wl, "arbitrary", ControllerConfig(A=0.9, V=3.0, method="exact"))
     start, capped = 0, 0
     for rec in res.records:
@@ -220,7 +220,7 @@ def test_converged_epoch():
 def test_short_sessions_meet_A(n, A):
     """Arb.V=3 on short TestbedWorkload sessions, seeds 0-3: |A-hat - A| <= 0.01."""
     for seed in range(4):
-        wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], SERVERS, b=PF["b"], n_tasks=n, seed=seed)
+        wl = TestbedWorkload.from_profile(PF, n_tasks=n, seed=seed)
         res = replay(wl, "arbitrary", config_for(PF, A, 3.0, "exact", 50))
         assert sum(r["window_size"] for r in res.records) == n
         assert res.abs_quality_gap <= 0.01, (seed, res.long_term_quality)

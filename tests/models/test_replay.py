@@ -20,7 +20,7 @@ CFG = ControllerConfig(A=0.85, V=3.0, method="exact")
 
 
 def _testbed(n: int = 400, seed: int = 3) -> TestbedWorkload:
-    return TestbedWorkload(PF["w"], PF["j"], PF["f"], PF["servers"], b=PF["b"], n_tasks=n, seed=seed)
+    return TestbedWorkload.from_profile(PF, n_tasks=n, seed=seed)
 
 
 @pytest.fixture(scope="module")
