@@ -34,25 +34,41 @@ STRATEGIES = REPLAY_STRATEGIES  # what the replay runs (strategies.py)
 
 
 @dataclass
+class _TaskMean:
+    """A mean over tasks: each window adds its value once for each of the tasks it counts."""
+
+    total: float = 0.0
+    tasks: int = 0
+
+    def add(self, value: float, tasks: int) -> None:
+        self.total += value * tasks
+        self.tasks += tasks
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.tasks if self.tasks else float("nan")
+
+
+@dataclass
 class _Tally:
+    """The replay so far: the simulated clock and idle times (Fig. 6), the window quality over the tasks
+    covered (the long-term quality A-hat), r over the tasks executed, and A-hat after each window."""
+
     clock: float = 0.0
     idle_srv: float = 0.0
     idle_dd: float = 0.0
-    q_sum: float = 0.0
-    covered: int = 0
-    executed: int = 0
-    r_sum: float = 0.0
-    conv: list[tuple[float, float]] = field(default_factory=list)
+    quality: _TaskMean = field(default_factory=_TaskMean)
+    ratio: _TaskMean = field(default_factory=_TaskMean)
+    conv: list[tuple[float, float]] = field(default_factory=list)  # (clock, A-hat so far)
 
     def window(self, covered: int, quality: float, n: int, r: float) -> None:
-        self.q_sum += quality * covered
-        self.covered += covered
-        self.executed += n
-        self.r_sum += r * n
+        self.quality.add(quality, covered)
+        self.ratio.add(r, n)
+        self.conv.append((self.clock, self.quality.mean))
 
     @property
-    def quality(self) -> float:
-        return self.q_sum / self.covered if self.covered else float("nan")
+    def covered(self) -> int:
+        return self.quality.tasks
 
 
 def _true_times(wl: Workload, x: dict[str, int], selected: list[int], r: float) -> dict[str, float]:
@@ -70,7 +86,7 @@ def _result(
     epochs: int,
     ctrl: Controller | None = None,
 ) -> ReplayResult:
-    q = t.quality
+    q = t.quality.mean
     recs = ctrl.to_dicts() if ctrl else []
     errs = [r["prediction_error"] for r in recs if r["prediction_error"] is not None]
     solves = [r["plan_solve"]["solve_ms"] for r in recs]
@@ -81,8 +97,8 @@ def _result(
         wl.n_tasks,
         t.clock,
         prof,
-        t.executed,
-        t.r_sum / t.executed if t.executed else float("nan"),
+        t.ratio.tasks,
+        t.ratio.mean,
         q,
         abs(q - cfg.A),
         t.idle_srv,
@@ -211,7 +227,6 @@ def _observe(ctrl: Controller, wl: Workload, tally: _Tally, w: _Window, times: d
     q = wl.quality(w.start, w.covered, w.selected, w.d, w.r, w.before)
     ctrl.observe(w.epoch, Observation(w.covered, len(w.selected), q, times, w.beta))
     tally.window(w.covered, q, len(w.selected), w.r)
-    tally.conv.append((tally.clock, tally.quality))
 
 
 def _fixed_schedule(wl: Workload, cfg: ControllerConfig, strategy: str) -> ReplayResult:
@@ -231,6 +246,5 @@ def _fixed_schedule(wl: Workload, cfg: ControllerConfig, strategy: str) -> Repla
         q = wl.quality(pos, n, sel, 0.0, r, DDState(pos - 1 if pos else None, r))
         sched.observe(epochs, Observation(n, n, q, times))
         tally.window(n, q, n, r)
-        tally.conv.append((tally.clock, tally.quality))
         pos += n
     return _result(strategy, cfg, wl, tally, 0.0, epochs)
