@@ -93,121 +93,118 @@ def replay_capture(
     out = Path(out_dir)
     if (out / MANIFEST).exists() or (out / END_MARKER).exists():
         raise FileExistsError(f"{out} holds a session already; replay into an empty folder")
+    run = _Replay(src, out, fps, clock, frame_format, stop_camera, stop_at, stop)
     ts_list = list(src.timestamps[: timestamps or len(src.timestamps)])
-    contiguous = ts_list == list(range(len(ts_list)))
-    cfg = live or default_live_config(fps, len(ts_list) if contiguous else None)
-    reference = _copy_reference(src, out) if copy_reference else None
-    manifest = write_atomic(out / MANIFEST, manifest_text(src, cfg, reference).encode())
-    for cam in src.camera_ids:
-        (out / "frames" / cam).mkdir(parents=True, exist_ok=True)
-    released = _Release()
-    with ExitStack() as stack:
-        pools = {
-            cam: stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix=f"replay-{cam}"))
-            for cam in src.camera_ids
-        }
-        _release_frames(
-            src,
-            out,
-            ts_list,
-            pools,
-            released,
-            fps,
-            clock,
-            start_delay_s,
-            frame_format,
-            stop_camera,
-            stop_at,
-            stop,
-        )
-    t0, written, max_lag, reason, done = (
-        released.t0,
-        released.written,
-        released.max_lag,
-        released.reason,
-        released.done,
-    )
-    marker = None
-    if end_marker:
-        info: dict[str, Any] = {"reason": reason, "timestamps": len(done), "frames": written}
-        if stop_camera is not None and stop_at is not None:
-            info["stopped"] = {stop_camera: stop_at}
-        marker = write_atomic(out / END_MARKER, (json.dumps(info) + "\n").encode())
-    stopped = {stop_camera: stop_at} if stop_camera is not None and stop_at is not None else {}
-    result = ReplayResult(
-        out_dir=out,
-        manifest=manifest,
-        cameras=tuple(src.camera_ids),
-        timestamps=tuple(done),
-        frames_written=written,
-        started_s=t0,
-        finished_s=clock.time(),
-        max_lag_s=max_lag,
-        stopped=stopped,
-        end_reason=reason if end_marker else None,
-        end_marker=marker,
-    )
+    manifest = run.write_manifest(ts_list, live, copy_reference)
+    run.release(ts_list, start_delay_s)
+    marker = run.write_end_marker() if end_marker else None
+    result = run.result(manifest, marker)
     logger.info(
         "replayed %s: %d timestamps, %d frames at %g fps into %s (max lag %.3f s, end: %s)",
-        *(src.name, len(done), written, fps, out, max_lag, result.end_reason or "no marker"),
+        *(src.name, len(run.done), run.written, fps, out, run.max_lag, result.end_reason or "no marker"),
     )
     return result
 
 
 @dataclass
-class _Release:
+class _Replay:
+    """One `replay_capture` in progress: what it replays, where and how, and what it has released so far
+    (`t0` the schedule's start, the frames written, the largest lag, the timestamps done, the END reason)."""
+
+    src: CaptureSession
+    out: Path
+    fps: float
+    clock: Clock
+    frame_format: str
+    stop_camera: str | None
+    stop_at: int | None
+    stop: threading.Event | None
     t0: float = 0.0
     written: int = 0
     max_lag: float = 0.0
     reason: str = "complete"
     done: list[int] = field(default_factory=list)
 
+    @property
+    def stopped(self) -> dict[str, int]:
+        """The stopped camera and its first timestamp not written; empty when no camera stops."""
+        if self.stop_camera is None or self.stop_at is None:
+            return {}
+        return {self.stop_camera: self.stop_at}
 
-def _release_frames(
-    src: CaptureSession,
-    out: Path,
-    ts_list: list[int],
-    pools: dict[str, ThreadPoolExecutor],
-    rel: _Release,
-    fps: float,
-    clock: Clock,
-    start_delay_s: float,
-    frame_format: str,
-    stop_camera: str | None,
-    stop_at: int | None,
-    stop: threading.Event | None,
-) -> None:
-    """Release the frames of `ts_list` on schedule into `out`. Each timestamp's frames are decoded and
-    encoded ahead, while the previous one waits for its due time (one thread per camera: a video source
-    decodes sequentially per thread and OpenCV frees the GIL)."""
+    def write_manifest(self, ts_list: list[int], live: LiveConfig | None, copy_reference: bool) -> Path:
+        """session.toml, first (with the [live] table `live`, else the default for the rate and the count
+        replayed), the reference clouds when asked, and the cameras' empty frame folders."""
+        contiguous = ts_list == list(range(len(ts_list)))
+        cfg = live or default_live_config(self.fps, len(ts_list) if contiguous else None)
+        reference = _copy_reference(self.src, self.out) if copy_reference else None
+        manifest = write_atomic(self.out / MANIFEST, manifest_text(self.src, cfg, reference).encode())
+        for cam in self.src.camera_ids:
+            (self.out / "frames" / cam).mkdir(parents=True, exist_ok=True)
+        return manifest
 
-    def encode(cam: str, ts: int) -> bytes:
-        return encode_frame(src.frame(cam, ts), frame_format)
+    def release(self, ts_list: list[int], start_delay_s: float) -> None:
+        """Release the frames of `ts_list` on schedule, the i-th timestamp at t0 + i / fps. Each
+        timestamp's frames are decoded and encoded ahead, while the previous one waits for its due time
+        (one thread per camera: a video source decodes sequentially per thread and OpenCV frees the GIL)."""
+        with ExitStack() as stack:
+            pools = {
+                cam: stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix=f"replay-{cam}"))
+                for cam in self.src.camera_ids
+            }
+            ahead = self._encode_ahead(pools, ts_list[0])
+            first = {c: f.result() for c, f in ahead.items()}  # the schedule starts once they are ready
+            self.clock.sleep(start_delay_s)
+            self.t0 = self.clock.time()
+            for i, ts in enumerate(ts_list):
+                if self.stop is not None and self.stop.is_set():
+                    self.reason = "stopped"
+                    break
+                encoded = first if i == 0 else {c: f.result() for c, f in ahead.items()}
+                if i + 1 < len(ts_list):
+                    ahead = self._encode_ahead(pools, ts_list[i + 1])
+                self._write_when_due(ts, self.t0 + i / self.fps, encoded)
 
-    def submit(ts: int) -> dict[str, Future[bytes]]:
-        stopped = {stop_camera} if stop_at is not None and ts >= stop_at else set()
-        return {c: pools[c].submit(encode, c, ts) for c in src.camera_ids if c not in stopped}
+    def _encode_ahead(self, pools: dict[str, ThreadPoolExecutor], ts: int) -> dict[str, Future[bytes]]:
+        """The frames of `ts` of every camera still filming, submitted for decoding and encoding."""
+        off = {self.stop_camera} if self.stop_at is not None and ts >= self.stop_at else set()
+        return {c: pools[c].submit(self._encoded, c, ts) for c in self.src.camera_ids if c not in off}
 
-    ahead = submit(ts_list[0])
-    first = {c: f.result() for c, f in ahead.items()}  # the schedule starts once the first frames are ready
-    clock.sleep(start_delay_s)
-    rel.t0 = clock.time()
-    for i, ts in enumerate(ts_list):
-        if stop is not None and stop.is_set():
-            rel.reason = "stopped"
-            break
-        encoded = first if i == 0 else {c: f.result() for c, f in ahead.items()}
-        if i + 1 < len(ts_list):
-            ahead = submit(ts_list[i + 1])
-        due = rel.t0 + i / fps
-        wait = due - clock.time()
+    def _encoded(self, cam: str, ts: int) -> bytes:
+        return encode_frame(self.src.frame(cam, ts), self.frame_format)
+
+    def _write_when_due(self, ts: int, due: float, encoded: dict[str, bytes]) -> None:
+        """Wait until `due`, then write the frames of `ts`; the lag after `due` is recorded."""
+        wait = due - self.clock.time()
         if wait > 0:
-            clock.sleep(wait)
+            self.clock.sleep(wait)
         for cam, data in encoded.items():
-            write_atomic(out / "frames" / cam / f"{ts:06d}.{frame_format}", data)
-            rel.written += 1
-        rel.max_lag = max(rel.max_lag, clock.time() - due)
-        rel.done.append(ts)
+            write_atomic(self.out / "frames" / cam / f"{ts:06d}.{self.frame_format}", data)
+            self.written += 1
+        self.max_lag = max(self.max_lag, self.clock.time() - due)
+        self.done.append(ts)
+
+    def write_end_marker(self) -> Path:
+        """The END marker: the reason, the timestamps and frames written, the stopped camera if any."""
+        info: dict[str, Any] = {"reason": self.reason, "timestamps": len(self.done), "frames": self.written}
+        if self.stopped:
+            info["stopped"] = self.stopped
+        return write_atomic(self.out / END_MARKER, (json.dumps(info) + "\n").encode())
+
+    def result(self, manifest: Path, marker: Path | None) -> ReplayResult:
+        return ReplayResult(
+            out_dir=self.out,
+            manifest=manifest,
+            cameras=tuple(self.src.camera_ids),
+            timestamps=tuple(self.done),
+            frames_written=self.written,
+            started_s=self.t0,
+            finished_s=self.clock.time(),
+            max_lag_s=self.max_lag,
+            stopped=self.stopped,
+            end_reason=self.reason if marker is not None else None,
+            end_marker=marker,
+        )
 
 
 def default_live_config(fps: float, timestamps: int | None) -> LiveConfig:
