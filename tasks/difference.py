@@ -335,74 +335,111 @@ class DifferenceDetector:
         `max_selected` (the cap |I_DD| <= sum_k x_k^MAX of Sec. 5.3) the window ends at the task that
         fills the cap. Returns a `Selection`.
         """
-        if not (math.isfinite(d) and 0.0 <= d <= 1.0):
-            raise ValueError(f"{d=} but expected a difference threshold in [0, 1]")
-        if max_selected is not None and max_selected < 1:
-            raise ValueError(f"{max_selected=} but expected at least 1 (or None for no cap)")
-        ts_list = [int(t) for t in timestamps]
-        if any(b <= a for a, b in pairwise(ts_list)):
-            raise ValueError(f"timestamps={ts_list[:8]}... but expected them strictly increasing")
-        if reference_ts is not None and ts_list and ts_list[0] <= reference_ts:
-            raise ValueError(f"{reference_ts=} but the window starts at {ts_list[0]}: it must come after")
-        if reference_ts is None and not ts_list:
-            raise ValueError("an empty window cannot open a session (no task to select first)")
-        decode0, diff0, refined0 = self.decode_s, self.diff_s, self.refined
-        selected: list[int] = []
-        scores: dict[int, float] = {}
-        consumed: list[int] = []
-        unreadable: dict[int, dict[str, Any]] = {}
+        ts_list = _window_timestamps(timestamps, d, reference_ts, max_selected)
+        window = _Window(self, float(d), max_selected)
         if reference_ts is None:
-            # The session's first readable task is always selected (Sec. 4.1: 1 <= |I_DD|).
-            while ts_list:
-                first = ts_list.pop(0)
-                consumed.append(first)
-                try:
-                    self.pin(first)
-                except SessionError as exc:
-                    unreadable[first] = _unreadable(exc, first)
-                    continue
-                selected.append(first)
-                break
-            if not selected:
-                raise SessionError(
-                    f"no task of the session's first window {consumed[0]}..{consumed[-1]} has readable "
-                    f"frames: {unreadable[consumed[0]]['reason']}",
-                    file=unreadable[consumed[0]]["file"],
-                    camera=unreadable[consumed[0]]["camera"],
-                    timestamp=consumed[0],
-                )
-            ref = selected[0]
-            if max_selected == 1:
-                ts_list = []
+            ts_list = window.open_session(ts_list)
         else:
-            ref = int(reference_ts)
-            self.pin(ref)
-        for ts in ts_list:
-            consumed.append(ts)
+            window.take_reference(int(reference_ts))
+        window.scan(ts_list)
+        logger.debug("DD d=%.4f: %d of %d tasks selected", d, len(window.selected), len(window.consumed))
+        return window.selection()
+
+
+def _window_timestamps(
+    timestamps: Sequence[int], d: float, reference_ts: int | None, max_selected: int | None
+) -> list[int]:
+    """The window's timestamps as ints, once `select`'s arguments are checked (ValueError with the value)."""
+    if not (math.isfinite(d) and 0.0 <= d <= 1.0):
+        raise ValueError(f"{d=} but expected a difference threshold in [0, 1]")
+    if max_selected is not None and max_selected < 1:
+        raise ValueError(f"{max_selected=} but expected at least 1 (or None for no cap)")
+    ts_list = [int(t) for t in timestamps]
+    if any(b <= a for a, b in pairwise(ts_list)):
+        raise ValueError(f"timestamps={ts_list[:8]}... but expected them strictly increasing")
+    if reference_ts is not None and ts_list and ts_list[0] <= reference_ts:
+        raise ValueError(f"{reference_ts=} but the window starts at {ts_list[0]}: it must come after")
+    if reference_ts is None and not ts_list:
+        raise ValueError("an empty window cannot open a session (no task to select first)")
+    return ts_list
+
+
+@dataclass
+class _Window:
+    """One `DifferenceDetector.select` in progress: the current reference (`ref`, set before the scan),
+    what the window decided so far, and the detector's time and refine counters when it began."""
+
+    detector: DifferenceDetector
+    d: float
+    max_selected: int | None
+    ref: int = -1
+    selected: list[int] = field(default_factory=list)
+    scores: dict[int, float] = field(default_factory=dict)
+    consumed: list[int] = field(default_factory=list)
+    unreadable: dict[int, dict[str, Any]] = field(default_factory=dict)
+    counters: tuple[float, float, int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        det = self.detector
+        self.counters = (det.decode_s, det.diff_s, det.refined)
+
+    def take_reference(self, ts: int) -> None:
+        """Task `ts` becomes the reference (its full frames pinned)."""
+        self.detector.pin(ts)
+        self.ref = ts
+
+    def open_session(self, ts_list: list[int]) -> list[int]:
+        """Select the session's first readable task (Sec. 4.1: 1 <= |I_DD|) as the reference; the tasks
+        left to scan (none when `max_selected` is 1). SessionError when no task of the window reads."""
+        while ts_list:
+            first = ts_list.pop(0)
+            self.consumed.append(first)
             try:
-                take, scores[ts] = self.exceeds(ref, ts, d)
+                self.take_reference(first)
+            except SessionError as exc:
+                self.unreadable[first] = _unreadable(exc, first)
+                continue
+            self.selected.append(first)
+            return [] if self.max_selected == 1 else ts_list
+        bad = self.unreadable[self.consumed[0]]
+        raise SessionError(
+            f"no task of the session's first window {self.consumed[0]}..{self.consumed[-1]} has readable "
+            f"frames: {bad['reason']}",
+            file=bad["file"],
+            camera=bad["camera"],
+            timestamp=self.consumed[0],
+        )
+
+    def scan(self, ts_list: list[int]) -> None:
+        """Score each task against the current reference: one over d is selected and becomes the
+        reference; the window ends at the task that fills `max_selected`."""
+        for ts in ts_list:
+            self.consumed.append(ts)
+            try:
+                take, self.scores[ts] = self.detector.exceeds(self.ref, ts, self.d)
             except SessionError as exc:
                 # One unreadable frame is that task's failure: record it and go on with the window.
-                unreadable[ts] = _unreadable(exc, ts)
+                self.unreadable[ts] = _unreadable(exc, ts)
                 logger.warning("DD: task %d skipped, a frame does not read: %s", ts, exc)
                 continue
             if take:
-                selected.append(ts)
-                ref = ts
-                self.pin(ref)
-                if max_selected is not None and len(selected) >= max_selected:
+                self.selected.append(ts)
+                self.take_reference(ts)
+                if self.max_selected is not None and len(self.selected) >= self.max_selected:
                     break
-        logger.debug("DD d=%.4f: %d of %d tasks selected", d, len(selected), len(consumed))
+
+    def selection(self) -> Selection:
+        det, (decode0, diff0, refined0) = self.detector, self.counters
         return Selection(
-            selected=selected,
-            scores=scores,
-            consumed=consumed,
-            reference_ts=ref,
-            threshold=float(d),
-            decode_s=self.decode_s - decode0,
-            diff_s=self.diff_s - diff0,
-            refined=self.refined - refined0,
-            unreadable=unreadable,
+            selected=self.selected,
+            scores=self.scores,
+            consumed=self.consumed,
+            reference_ts=self.ref,
+            threshold=self.d,
+            decode_s=det.decode_s - decode0,
+            diff_s=det.diff_s - diff0,
+            refined=det.refined - refined0,
+            unreadable=self.unreadable,
         )
 
 
