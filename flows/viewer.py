@@ -23,6 +23,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -147,7 +148,6 @@ def start_live_viewer(
     Returns (the page's URL, ``stop()``); ``stop`` ends the thread and the viewer process and may be
     called more than once. Raises ViewerError when the viewer does not start."""
     from edgerecon.tasks.recording import RecordingOptions, build_recording, recording_path
-    from edgerecon.tasks.recording import follow as follow_out
 
     started_ns = time.time_ns()
     out = Path(out_dir)
@@ -161,10 +161,26 @@ def start_live_viewer(
     options = options or RecordingOptions()
     viewer_dir = recording_path(out).parent
     viewer_dir.mkdir(parents=True, exist_ok=True)
-    args = [str(rerun_binary())]
-    if not follow:
-        args.append(str(build_recording(out, options)))
-    args += [
+    binary = rerun_binary()
+    recording = None if follow else build_recording(out, options)
+    args = _viewer_args(binary, recording, bind, port, grpc_port)
+    viewer = _Viewer.launch(args, viewer_dir / "rerun-viewer.log")
+    atexit.register(viewer.stop)  # a caller that exits without stop() leaves no viewer behind
+    local = LOOPBACK if bind in ("0.0.0.0", "::", "") or is_loopback(bind) else bind
+    viewer.ensure_listening(local, port, startup_timeout_s)
+    if follow:
+        grpc_url = f"rerun+http://{local}:{grpc_port}/proxy"
+        viewer.follow(out, options, grpc_url, poll_s, started_ns if session_starting else None)
+    host = socket.gethostname() if bind in ("0.0.0.0", "::", "") else bind
+    return viewer_url(host, port, grpc_port), viewer.stop
+
+
+def _viewer_args(binary: Path, recording: Path | None, bind: str, port: int, grpc_port: int) -> list[str]:
+    """rerun's command line for the web viewer on ``bind``: serving the ``recording`` file, or fed over
+    gRPC when None."""
+    return [
+        str(binary),
+        *([] if recording is None else [str(recording)]),
         "--serve-web",
         "--bind",
         bind,
@@ -176,38 +192,59 @@ def start_live_viewer(
         SERVER_MEMORY_LIMIT,
         "--hide-welcome-screen",
     ]
-    config_home = Path(tempfile.mkdtemp(prefix="edgerecon-rerun-"))
-    log_file = viewer_dir / "rerun-viewer.log"
-    with open(log_file, "wb") as fh:
-        proc = subprocess.Popen(
-            args,
-            env=analytics_off_env(config_home),
-            stdin=subprocess.DEVNULL,
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-    local = LOOPBACK if bind in ("0.0.0.0", "::", "") or is_loopback(bind) else bind
-    stop_event = threading.Event()
+
+
+@dataclass
+class _Viewer:
+    """A started viewer process, its private config folder and log, and (with follow) the thread that
+    streams OUT to it."""
+
+    proc: subprocess.Popen
+    config_home: Path
+    log_file: Path
+    stop_event: threading.Event = field(default_factory=threading.Event)
     thread: threading.Thread | None = None
 
-    def stop() -> None:
-        stop_event.set()
-        if thread is not None:
-            thread.join(timeout=60)
-        terminate(proc, timeout_s=10, kill_timeout_s=None)
-        shutil.rmtree(config_home, ignore_errors=True)
+    @classmethod
+    def launch(cls, args: list[str], log_file: Path) -> _Viewer:
+        """The viewer process of ``args``, its usage analytics off (``analytics_off_env`` on a private
+        config folder), its output in ``log_file``."""
+        config_home = Path(tempfile.mkdtemp(prefix="edgerecon-rerun-"))
+        with open(log_file, "wb") as fh:
+            proc = subprocess.Popen(
+                args,
+                env=analytics_off_env(config_home),
+                stdin=subprocess.DEVNULL,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        return cls(proc, config_home, log_file)
 
-    atexit.register(stop)  # a caller that exits without stop() leaves no viewer behind
-    if not wait_listening(local, port, startup_timeout_s, lambda: proc.poll() is None):
-        stop()
-        raise ViewerError(
-            f"the rerun viewer did not listen on {local}:{port}",
-            returncode=proc.returncode,
-            log_file=log_file,
-        )
-    if follow:
-        grpc_url = f"rerun+http://{local}:{grpc_port}/proxy"
+    def stop(self) -> None:
+        """End the following thread and the viewer process; may be called more than once."""
+        self.stop_event.set()
+        if self.thread is not None:
+            self.thread.join(timeout=60)
+        terminate(self.proc, timeout_s=10, kill_timeout_s=None)
+        shutil.rmtree(self.config_home, ignore_errors=True)
+
+    def ensure_listening(self, host: str, port: int, timeout_s: float) -> None:
+        """Return once the viewer listens on ``host:port``; else stop it and raise ViewerError."""
+        if not wait_listening(host, port, timeout_s, lambda: self.proc.poll() is None):
+            self.stop()
+            raise ViewerError(
+                f"the rerun viewer did not listen on {host}:{port}",
+                returncode=self.proc.returncode,
+                log_file=self.log_file,
+            )
+
+    def follow(
+        self, out: Path, options: Any, grpc_url: str, poll_s: float, newer_than_ns: int | None
+    ) -> None:
+        """Start the thread that logs OUT as it grows (``tasks.recording.follow``) and streams it to the
+        viewer at ``grpc_url`` until the report says complete or ``stop()``."""
+        from edgerecon.tasks.recording import follow as follow_out
 
         def run() -> None:
             try:
@@ -216,16 +253,14 @@ def start_live_viewer(
                     options,
                     grpc_url=grpc_url,
                     poll_s=poll_s,
-                    stop=stop_event,
-                    newer_than_ns=started_ns if session_starting else None,
+                    stop=self.stop_event,
+                    newer_than_ns=newer_than_ns,
                 )
             except Exception:  # the viewer keeps what it has; the session must not notice
                 log.exception("following %s for the viewer failed", out)
 
-        thread = threading.Thread(target=run, name=f"viewer-follow:{out.name}", daemon=True)
-        thread.start()
-    host = socket.gethostname() if bind in ("0.0.0.0", "::", "") else bind
-    return viewer_url(host, port, grpc_port), stop
+        self.thread = threading.Thread(target=run, name=f"viewer-follow:{out.name}", daemon=True)
+        self.thread.start()
 
 
 def _complete(out: Path) -> bool:
