@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from edgerecon.models import controller as ctl
+from edgerecon.models import optimizer
 from edgerecon.models.controller import (
     Controller,
     ControllerConfig,
@@ -106,7 +106,7 @@ def test_quality_floor_is_met_at_least_cost_and_clamped_when_unreachable():
 
 def test_replay_stops_the_dd_at_the_servers_cap():
     """The DD's stop rule: |I_DD| <= sum x_max; a capped window ends at the task that reached the cap."""
-    wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], SERVERS, b=20.0, n_tasks=600, seed=1)
+    wl = TestbedWorkload.from_profile(PF, b=20.0, n_tasks=600, seed=1)
     res = replay(wl, "arbitrary", ControllerConfig(A=0.9, V=3.0, method="exact"))
     start, capped = 0, 0
     for rec in res.records:
@@ -124,14 +124,14 @@ def test_replay_stops_the_dd_at_the_servers_cap():
 
 def test_gekko_is_warm_started_from_the_previous_plan(monkeypatch):
     starts = []
-    real = ctl.solve
+    real = optimizer.solve
 
     def spy(problem, method="exact", start=None):
         if method == "gekko" and isinstance(problem, P3Problem):
             starts.append(start)
         return real(problem, method, start)
 
-    monkeypatch.setattr(ctl, "solve", spy)
+    monkeypatch.setattr(optimizer, "solve", spy)
     c = ctrl(method="gekko", strategy="fixed", window_max=40, total_tasks=400)
     p1 = c.plan(1)
     c.assign(1, p1.expected_selected)
@@ -152,7 +152,7 @@ def test_both_solvers_run_and_the_better_objective_wins(monkeypatch):
         assert info.winner == want and info.method == ("exact" if want == "exact" else "gekko")
     assert sum(c.solver_wins.values()) == 2
     # a GEKKO point worse than exact: exact wins and is used
-    real = ctl.solve
+    real = optimizer.solve
 
     def worse(problem, method="exact", start=None):
         res = real(problem, method, start)
@@ -161,7 +161,7 @@ def test_both_solvers_run_and_the_better_objective_wins(monkeypatch):
             return dataclasses.replace(res, decision=d)
         return res
 
-    monkeypatch.setattr(ctl, "solve", worse)
+    monkeypatch.setattr(optimizer, "solve", worse)
     p2 = c.plan(2)
     assert p2.solve.winner == "exact" and p2.solve.method == "exact"
     assert p2.solve.objective_gekko > p2.solve.objective_exact
@@ -220,7 +220,7 @@ def test_converged_epoch():
 def test_short_sessions_meet_A(n, A):
     """Arb.V=3 on short TestbedWorkload sessions, seeds 0-3: |A-hat - A| <= 0.01."""
     for seed in range(4):
-        wl = TestbedWorkload(PF["w"], PF["j"], PF["f"], SERVERS, b=PF["b"], n_tasks=n, seed=seed)
+        wl = TestbedWorkload.from_profile(PF, n_tasks=n, seed=seed)
         res = replay(wl, "arbitrary", config_for(PF, A, 3.0, "exact", 50))
         assert sum(r["window_size"] for r in res.records) == n
         assert res.abs_quality_gap <= 0.01, (seed, res.long_term_quality)
