@@ -134,12 +134,14 @@ class FlowRun:
     error: str | None = None
 
     def row(self, *totals: str) -> dict[str, Any]:
-        """The run's row: its wall time (`flow_wall_s`), and ROW_TOTALS and `totals` from the report's
-        totals (KeyError when one is missing)."""
+        """The run's row: its wall time (`flow_wall_s`), A on the observed quality's scale and that scale
+        (`A_observed`, `proxy_scale`: a session without references reads A on its held-out score), and
+        ROW_TOTALS and `totals` from the report's totals (KeyError when one is missing)."""
         if self.report is None:
             raise ValueError(f"the run did not complete ({self.error}): no report to take a row from")
         t = self.report["totals"]
-        return {"flow_wall_s": self.wall_s, **{k: t[k] for k in (*ROW_TOTALS, *totals)}}
+        scale = {k: self.report.get(k) for k in ("A_observed", "proxy_scale")}
+        return {"flow_wall_s": self.wall_s, **scale, **{k: t[k] for k in (*ROW_TOTALS, *totals)}}
 
 
 def run_session_flow(session: Path, out: Path, scheduler: str, **params: Any) -> FlowRun:

@@ -6,7 +6,7 @@ one Prefect server.
 
 Per scene (the rendered `walk`, exact geometry as references, A = 0.85; a slice of the real
 `../shared/data/pose2sim_single`, no references, so the controller observes the held-out-view score and
-A = 0.45 is read on that scale: its r = 1 score is about 0.48 in the reconstruction benchmark):
+A = 0.9 is read as a share of the first task's score at r = 1, `flows.quality_signal.observed_target`):
 1. the replayer writes the slice as fast as it can into a folder (`finished`): the replayer's own top
    rate (`replay_max_rate_tasks_per_s`);
 2. the session flow runs OFFLINE on that finished folder: its throughput over the session time after
@@ -37,7 +37,8 @@ SCENES = ("walk", "pose2sim_single")
 WINDOW_MAX = 8
 BACKLOG_LIMIT = 20
 WALK = {"cameras": 5, "width": 480, "height": 270, "fps": 10.0}  # 10 fps: the walker moves per frame
-A_BY_SCENE = {"walk": 0.85, "pose2sim_single": 0.45}  # pose2sim: the held-out-view scale (no references)
+# pose2sim has no references: A is a share of its first task's held-out score at r = 1 (report: A_observed)
+A_BY_SCENE = {"walk": 0.85, "pose2sim_single": 0.9}
 RATE_SHARE = 0.9  # of the sustained throughput: a rate the box keeps up with
 
 
