@@ -371,7 +371,8 @@ def bench_proxy(
                     row["fscore"] = fscore(rec.cloud, reference_cloud(session, ts), tau).fscore
                 if fg is not None:
                     ref = actors / f"{ts:06d}.ply"
-                    row["fg_fscore"] = fscore(fg[0], ref, tau).fscore
+                    f_fg = fscore(fg[0], ref, tau)
+                    row.update(fg_fscore=f_fg.fscore, fg_precision=f_fg.precision, fg_recall=f_fg.recall)
                     row["fg_fscore_fine"] = fscore(fg[0], ref, fine).fscore
                 if isinstance(hold, dict):
                     row.update(
@@ -469,6 +470,26 @@ def bench_proxy(
             for term in CANDIDATES
         }
 
+    def per_method(data: list[dict[str, Any]]) -> dict[str, Any]:
+        """Within each method, what the actors' F follows (its precision or its recall against the exact
+        geometry) and what the proxy and the held-out view's silhouette recall follow: the diagnosis of
+        why one rule cannot track F over both methods (stereo's F falls with the surface no two cameras
+        see, which no single held-out view shows missing; the hull's with its fat phantom volume)."""
+        out: dict[str, Any] = {}
+        for method in sorted({str(x.get("method")) for x in data}):
+            sel = [x for x in data if str(x.get("method")) == method and x.get("fg_recall") is not None]
+            out[method] = {
+                "tasks": len(sel),
+                "fg_fscore_vs_fg_precision": corr(sel, "fg_fscore", "fg_precision"),
+                "fg_fscore_vs_fg_recall": corr(sel, "fg_fscore", "fg_recall"),
+                "proxy_vs_fg_fscore": corr(sel, "fg_fscore"),
+                "holdout_recall_vs_fg_recall": corr(sel, "fg_recall", "recall"),
+                "holdout_precision_vs_fg_precision": corr(sel, "fg_precision", "precision"),
+                "proxy_mean": _mean_of(sel, "proxy"),
+                "fg_fscore_mean": _mean_of(sel, "fg_fscore"),
+            }
+        return out
+
     validation = [x for x in rows if x["scene"] not in chosen_on]
     return {
         "scenes": scenes_out,
@@ -494,6 +515,7 @@ def bench_proxy(
             "skipped_pairs": len(stale),
         },
         "proxy_terms_vs_fscore": {"tasks": components(rows), "with_skipped": components(rows + stale)},
+        "per_method": per_method(rows),
         "target_correlation": 0.8,
         "rows": rows,
         "skipped_rows": stale,
