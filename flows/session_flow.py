@@ -322,35 +322,7 @@ def start_run(
     inv, b, f, profiles = profile_run(p, client, inv, session_path, inputs, out_dir, log)
     profiling_s = time.perf_counter() - t0
     total = len(inputs.timestamps) if feed is None else live_total(inputs.live, p.strategy)
-    a_obs, scale = observed_target(p.A, inputs.signal, profiles["quality_profile"])
-    if scale is not None:
-        log.info(
-            "A = %s of the first task's held-out score at r = 1 (%.3f): %.3f on that score", p.A, scale, a_obs
-        )
-    elif inputs.signal == "proxy":
-        log.warning("no quality profile on the held-out score: A = %s is read on its absolute scale", p.A)
-    ctl = make_controller(
-        inv,
-        A=a_obs,
-        V=p.V,
-        strategy=p.strategy,
-        window_max=p.window_max,
-        total_tasks=total,
-        dd_tasks_per_s=b,
-        f=f,
-    )
-    sp = (profiles["quality_profile"] or {}).get("selection_profile") or {}
-    # The pipelined strategies' Controller; a FixedSchedule (baseline, traditional) runs no DD to weigh.
-    if sp.get("d") and isinstance(ctl, Controller):
-        fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
-        log.info(
-            "initial S(d), A(d) from the scene's first %d tasks: %s",
-            sp["window"][1] - sp["window"][0] + 1,
-            fit,
-        )
-    reach = reachability(ctl, a_obs)
-    if reach is not None:
-        log.warning("%s", reach)
+    ctl, a_obs, scale, reach = build_controller(p, inv, b, f, profiles, inputs.signal, total, log)
     st = RunState(
         key=str(flow_run.id or uuid.uuid4()),
         name=sess.name,
@@ -393,6 +365,51 @@ def start_run(
         },
     }
     return st, extra
+
+
+def build_controller(
+    p: SessionParams,
+    inv: Inventory,
+    b: float,
+    f: Any,
+    profiles: dict[str, Any],
+    signal: str,
+    total: int | None,
+    log: Any,
+) -> tuple[Any, float, float | None, str | None]:
+    """The run's controller from the profiles (b, F(r), the initial S(d) and A(d) of Sec. 5.2), with A on
+    the scale of the quality it observes (`quality_signal.observed_target`); returns it, that A, the
+    scale (None on references) and why A is out of reach (None when it is not)."""
+    a_obs, scale = observed_target(p.A, signal, profiles["quality_profile"])
+    if scale is not None:
+        log.info(
+            "A = %s of the first task's held-out score at r = 1 (%.3f): %.3f on that score", p.A, scale, a_obs
+        )
+    elif signal == "proxy":
+        log.warning("no quality profile on the held-out score: A = %s is read on its absolute scale", p.A)
+    ctl = make_controller(
+        inv,
+        A=a_obs,
+        V=p.V,
+        strategy=p.strategy,
+        window_max=p.window_max,
+        total_tasks=total,
+        dd_tasks_per_s=b,
+        f=f,
+    )
+    sp = (profiles["quality_profile"] or {}).get("selection_profile") or {}
+    # The pipelined strategies' Controller; a FixedSchedule (baseline, traditional) runs no DD to weigh.
+    if sp.get("d") and isinstance(ctl, Controller):
+        fit = ctl.profile(0, sp["d"], sp["share"], sp["quality_factor"])  # Sec. 5.2's initial weights
+        log.info(
+            "initial S(d), A(d) from the scene's first %d tasks: %s",
+            sp["window"][1] - sp["window"][0] + 1,
+            fit,
+        )
+    reach = reachability(ctl, a_obs)
+    if reach is not None:
+        log.warning("%s", reach)
+    return ctl, a_obs, scale, reach
 
 
 def profile_run(

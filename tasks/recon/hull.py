@@ -341,6 +341,62 @@ def _colours(
     return mean, rms
 
 
+@dataclass
+class _Surface:
+    """The occupied voxels (sorted keys and their indices) and which of them are on the surface, while
+    photo-consistency carves them (step 4): `carved` counts each pass's voxels, `seconds` the time spent
+    keeping the surface up to date."""
+
+    keys: np.ndarray
+    idx: np.ndarray
+    dims: np.ndarray
+    carved: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def __post_init__(self) -> None:
+        t = time.perf_counter()
+        self.surf = _surface(self.keys, self.idx, self.dims)
+        self.seconds += time.perf_counter() - t
+
+    def photo_carve(
+        self, views: list[_View], origin: np.ndarray, voxel: float, opts: HullOptions
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Carve the surface voxels whose visible colours disagree, at most `max_carve_share` of the surface
+        a pass (the worst first: a bad exposure cannot eat the whole person) and `carve_iterations` passes;
+        returns the final surface's centres and mean colours."""
+        xyz, bgr = np.zeros((0, 3)), np.zeros((0, 3), np.float32)
+        for it in range(opts.carve_iterations + 1):
+            xyz = origin + (self.idx[self.surf] + 0.5) * voxel
+            if len(xyz) == 0:
+                break
+            vis = _visibility(views, xyz, voxel, opts.chunk)
+            bgr, rms = _colours(views, xyz, vis, opts.camera_gains)
+            if it == opts.carve_iterations:
+                break
+            bad = np.flatnonzero(rms > opts.photo_threshold)
+            cap = int(opts.max_carve_share * len(xyz))
+            if len(bad) > cap:
+                bad = bad[np.argsort(-rms[bad])[:cap]]
+            if len(bad) == 0:
+                break
+            self.remove(np.flatnonzero(self.surf)[bad])
+        return xyz, bgr
+
+    def remove(self, which: np.ndarray) -> None:
+        """Drop the occupied voxels at positions `which`; their occupied neighbours join the surface."""
+        t = time.perf_counter()
+        drop = np.zeros(len(self.idx), bool)
+        drop[which] = True
+        gone = self.idx[drop]
+        self.keys, self.idx, self.surf = self.keys[~drop], self.idx[~drop], self.surf[~drop]
+        for off in _OFFSETS6:  # carving exposes the occupied neighbours of what it removed
+            q = _keys(gone + off, self.dims)
+            hit = _member(q, self.keys)
+            self.surf[np.searchsorted(self.keys, q[hit])] = True
+        self.carved.append(len(which))
+        self.seconds += time.perf_counter() - t
+
+
 def visual_hull(
     images: dict[str, np.ndarray],
     cameras: dict[str, Camera],
@@ -377,48 +433,18 @@ def visual_hull(
         "min_views": min_views,
         "carve_s": t1 - t0,
     }
-    carved: list[int] = []
-    t_surf = 0.0
     t_loop = time.perf_counter()
-    xyz = np.zeros((0, 3))
-    bgr = np.zeros((0, 3), np.float32)
-    ts = time.perf_counter()
-    surf = _surface(keys, idx, dims)
-    t_surf += time.perf_counter() - ts
-    for it in range(opts.carve_iterations + 1):
-        xyz = origin + (idx[surf] + 0.5) * voxel
-        if len(xyz) == 0:
-            break
-        vis = _visibility(views, xyz, voxel, opts.chunk)
-        bgr, rms = _colours(views, xyz, vis, opts.camera_gains)
-        if it == opts.carve_iterations:
-            break
-        bad = np.flatnonzero(rms > opts.photo_threshold)
-        cap = int(opts.max_carve_share * len(xyz))
-        if len(bad) > cap:  # the worst first: bounded, so a bad exposure cannot eat the whole person
-            bad = bad[np.argsort(-rms[bad])[:cap]]
-        if len(bad) == 0:
-            break
-        ts = time.perf_counter()
-        drop = np.zeros(len(idx), bool)
-        drop[np.flatnonzero(surf)[bad]] = True
-        gone = idx[drop]
-        keys, idx, surf = keys[~drop], idx[~drop], surf[~drop]
-        for off in _OFFSETS6:  # carving exposes the occupied neighbours of what it removed
-            q = _keys(gone + off, dims)
-            hit = _member(q, keys)
-            surf[np.searchsorted(keys, q[hit])] = True
-        carved.append(len(bad))
-        t_surf += time.perf_counter() - ts
+    surface = _Surface(keys, idx, dims)
+    xyz, bgr = surface.photo_carve(views, origin, voxel, opts)
     stats.update(
         surface=len(xyz),
-        carved=carved,
-        surface_s=t_surf,
-        photo_s=time.perf_counter() - t_loop - t_surf,
-        occupied_after=len(idx),
+        carved=surface.carved,
+        surface_s=surface.seconds,
+        photo_s=time.perf_counter() - t_loop - surface.seconds,
+        occupied_after=len(surface.idx),
     )
     out = np.clip(np.rint(bgr), 0, 255).astype(np.uint8)
     logger.debug(
-        "hull: levels %s, %d surface voxels of %.4f m, carved %s", per_level, len(xyz), voxel, carved
+        "hull: levels %s, %d surface voxels of %.4f m, carved %s", per_level, len(xyz), voxel, surface.carved
     )
-    return HullResult(xyz.astype(np.float64), out, voxel, stats, (origin, dims, keys))
+    return HullResult(xyz.astype(np.float64), out, voxel, stats, (origin, dims, surface.keys))
