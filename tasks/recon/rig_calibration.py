@@ -12,6 +12,7 @@ import json
 import logging
 import shutil
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -95,16 +96,45 @@ def calibrate_rig(
     rec0, cam_ids = _initial_model(session, names)
     database = work / "database.db"
     write_database(rec0, database)
+    _match(database, img_dir, [n for _, n in names], num_threads)
+    opts = _mapping_options(refine_intrinsics, num_threads)
+    models = pycolmap.incremental_mapping(database, img_dir, work / "sparse", options=opts)
+    if not models:
+        raise ReconstructionFailed(
+            int(timestamps[0]), "rig calibration registered no images", timestamps=list(timestamps)
+        )
+    model = max(models.values(), key=lambda m: m.num_reg_images())
+    cams = [
+        _registered(model, cam, cam_ids[cam.id], refine_intrinsics, work, len(names))
+        for cam in session.cameras
+    ]
+    cams = normalise_rig(cams)
+    (work / "cameras.json").write_text(json.dumps([c.to_dict() for c in cams], indent=1))
+    logger.info(
+        "rig calibration: %d/%d images registered, %d points",
+        model.num_reg_images(),
+        len(names),
+        model.num_points3D(),
+    )
+    return cams
+
+
+def _match(database: Path, img_dir: Path, image_names: list[str], num_threads: int) -> None:
+    """SIFT features of the images into `database`, matched exhaustively (a rig has few views)."""
+    import pycolmap
+
     ext = pycolmap.FeatureExtractionOptions()
     ext.num_threads = num_threads
     pycolmap.extract_features(
-        database,
-        img_dir,
-        image_names=[n for _, n in names],
-        extraction_options=ext,
-        device=pycolmap.Device.cpu,
+        database, img_dir, image_names=image_names, extraction_options=ext, device=pycolmap.Device.cpu
     )
     pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
+
+
+def _mapping_options(refine_intrinsics: bool, num_threads: int) -> Any:
+    """Incremental mapping for a rig: one model, intrinsics fixed unless refined, smaller seeds."""
+    import pycolmap
+
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = num_threads
     opts.multiple_models = False
@@ -116,45 +146,34 @@ def calibrate_rig(
     opts.mapper.init_min_tri_angle = 8.0
     opts.mapper.abs_pose_min_num_inliers = 15
     opts.triangulation.ignore_two_view_tracks = False
-    models = pycolmap.incremental_mapping(database, img_dir, work / "sparse", options=opts)
-    if not models:
-        raise ReconstructionFailed(
-            int(timestamps[0]), "rig calibration registered no images", timestamps=list(timestamps)
+    return opts
+
+
+def _registered(
+    model: Any, cam: Camera, colmap_id: int, refine_intrinsics: bool, work: Path, n_images: int
+) -> Camera:
+    """`cam` with its pose from the SfM model (its first registered image by name) and, when refined, the
+    model's intrinsics; CalibrationError when none of its images registered."""
+    regs = [im for im in model.images.values() if im.camera_id == colmap_id and im.has_pose]
+    if not regs:
+        raise CalibrationError(
+            f"camera did not register in the SfM model ({model.num_reg_images()} of {n_images} images "
+            f"registered)",
+            camera=cam.id,
         )
-    model = max(models.values(), key=lambda m: m.num_reg_images())
-    cams = []
-    for cam in session.cameras:
-        regs = [im for im in model.images.values() if im.camera_id == cam_ids[cam.id] and im.has_pose]
-        if not regs:
-            raise CalibrationError(
-                f"camera did not register in the SfM model ({model.num_reg_images()} of {len(names)} images "
-                f"registered)",
-                camera=cam.id,
-            )
-        pose = sorted(regs, key=lambda im: im.name)[0].cam_from_world()
-        K = cam.K
-        if refine_intrinsics:
-            K = model.cameras[cam_ids[cam.id]].calibration_matrix()
-            K[0, 2] -= 0.5  # COLMAP pixel centres at +0.5
-            K[1, 2] -= 0.5
-        cams.append(
-            Camera(
-                cam.id,
-                K,
-                cam.dist,
-                pose.rotation.matrix(),
-                np.asarray(pose.translation),
-                cam.width,
-                cam.height,
-                str(work / "cameras.json"),
-            )
-        )
-    cams = normalise_rig(cams)
-    (work / "cameras.json").write_text(json.dumps([c.to_dict() for c in cams], indent=1))
-    logger.info(
-        "rig calibration: %d/%d images registered, %d points",
-        model.num_reg_images(),
-        len(names),
-        model.num_points3D(),
+    pose = sorted(regs, key=lambda im: im.name)[0].cam_from_world()
+    K = cam.K
+    if refine_intrinsics:
+        K = model.cameras[colmap_id].calibration_matrix()
+        K[0, 2] -= 0.5  # COLMAP pixel centres at +0.5
+        K[1, 2] -= 0.5
+    return Camera(
+        cam.id,
+        K,
+        cam.dist,
+        pose.rotation.matrix(),
+        np.asarray(pose.translation),
+        cam.width,
+        cam.height,
+        str(work / "cameras.json"),
     )
-    return cams
