@@ -12,7 +12,6 @@ SDK in this process) sends no analytics. ``start_live_viewer`` is the same viewe
 from __future__ import annotations
 
 import atexit
-import ipaddress
 import json
 import logging
 import os
@@ -28,11 +27,11 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from edgerecon.cluster.security import LOOPBACK, is_loopback
 from edgerecon.flows.process import terminate
 
 log = logging.getLogger(__name__)
 
-LOOPBACK = "127.0.0.1"
 WEB_PORT = 9090  # rerun's own defaults
 GRPC_PORT = 9876
 SERVER_MEMORY_LIMIT = "1GiB"  # what the viewer server buffers for browsers that connect late
@@ -48,13 +47,6 @@ class ViewerError(RuntimeError):
         if log_file is not None and log_file.exists():
             tail = "\n" + "\n".join(log_file.read_text(errors="replace").splitlines()[-10:])
         super().__init__(f"{message} (returncode={returncode}, log={log_file}){tail}")
-
-
-def is_loopback(bind: str) -> bool:
-    try:
-        return ipaddress.ip_address(bind).is_loopback
-    except ValueError:
-        return bind == "localhost"
 
 
 def check_bind(bind: str) -> None:

@@ -370,7 +370,7 @@ def test_view_command_serves_the_recording_and_stops_its_viewer(made, tmp_path):
 def test_non_loopback_bind_is_named_in_a_warning(caplog):
     from edgerecon.flows.viewer import check_bind, is_loopback, viewer_url
 
-    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert all(is_loopback(h) for h in ("127.0.0.1", "::1", "[::1]", "localhost"))
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
     with caplog.at_level("WARNING", logger="edgerecon.flows.viewer"):
         check_bind("127.0.0.1")
