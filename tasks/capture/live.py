@@ -30,11 +30,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from edgerecon.tasks.capture.calibration import cameras_and_turns
 from edgerecon.tasks.capture.camera import Camera
-from edgerecon.tasks.capture.frames import IMAGE_SUFFIXES, FrameSource, ImageFiles, RotatedSource
+from edgerecon.tasks.capture.frames import IMAGE_SUFFIXES, FrameSource, ImageFiles, RotatedSource, imread
 from edgerecon.tasks.capture.manifest import MANIFEST, inside
 from edgerecon.tasks.capture.session import (
     LIVE_VIEW_MARK,
@@ -412,10 +411,8 @@ class TimestampFolderSource(ImageFiles):
                 camera=self.camera,
                 timestamp=index,
             )
-        img = cv2.imread(str(path), flag)
-        if img is None:
-            raise SessionError("image is unreadable", file=path, camera=self.camera, timestamp=index)
-        return img
+        # The offline sources' read: the header's size is checked before decoding (a hostile frame)
+        return imread(path, flag, camera=self.camera, timestamp=index)
 
     def size(self) -> tuple[int, int]:
         if not self.by_ts:

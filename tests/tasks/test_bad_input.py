@@ -594,3 +594,21 @@ def test_property_colmap_reads_or_raises_calibration_error(data):
 def _clean_base():
     yield
     shutil.rmtree(_BASE, ignore_errors=True)
+
+
+def test_a_live_frame_whose_header_claims_40000_square_is_refused_before_decoding(tmp_path):
+    """A live camera folder's frames are read as the offline ones are: the header's size first."""
+    import cv2
+    from edgerecon.tasks.capture.live import TimestampFolderSource
+
+    folder = tmp_path / "cam"
+    folder.mkdir()
+    good, bad = folder / "000000.png", folder / "000001.png"
+    for p in (good, bad):
+        cv2.imwrite(str(p), np.zeros((8, 12, 3), np.uint8))
+    _png_with_header_size(bad, 40000, 40000)
+    src = TimestampFolderSource(folder, "a", {0: good, 1: bad})
+    assert src.read(0).shape == (8, 12, 3)
+    with pytest.raises(SessionError, match="header claims 40000x40000") as err:
+        src.read(1)
+    assert (err.value.camera, err.value.timestamp) == ("a", 1) and err.value.file.endswith("000001.png")
