@@ -26,11 +26,12 @@ from typing import Any
 import cv2
 import numpy as np
 from edgerecon.tasks.atomic import atomic_path, write_image_atomic, write_json_atomic
+from edgerecon.tasks.capture.camera import Camera
 from edgerecon.tasks.capture.session import CaptureSession, Task, session_fingerprint
 from edgerecon.tasks.errors import ReconstructionFailed, SessionError
 from edgerecon.tasks.recon.config import ReconConfig
 from edgerecon.tasks.recon.hull import fill_silhouette
-from edgerecon.tasks.recon.stereo import auto_voxel, dense_cpu, fuse, select_pairs
+from edgerecon.tasks.recon.stereo import StereoOptions, auto_voxel, dense_cpu, fuse, select_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -250,15 +251,22 @@ def background_cloud(
     frames = background_frames(session, r, config, out_dir)
     cams = {c.id: session.camera(c.id, r) for c in session.cameras}
     note = None
-    if select_pairs(cams, config.stereo):
-        dense = dense_cpu(frames, cams, depth_range, config.stereo, None, config.bbox(session.scene))
+    opts = _background_stereo(cams, config)
+    if opts is not config.stereo and opts is not None:
+        note = (
+            f"no camera pair within {config.stereo.max_pair_angle} degrees: the static scene matched with "
+            f"the wider pairs of background_stereo (within {opts.max_pair_angle} degrees)"
+        )
+    if opts is not None:
+        dense = dense_cpu(frames, cams, depth_range, opts, None, config.bbox(session.scene))
         voxel = config.voxel or auto_voxel(cams, depth_range, config.voxel_pixels)
         pcd = fuse(dense.xyz, dense.bgr, voxel, outlier_std=config.outlier_std)
         xyz = np.asarray(pcd.points, np.float64)
         bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    else:  # a surround rig with no pair for stereo: the room stays empty, the foreground is the hull's
+    else:  # no pair even for the wide background stereo: the room stays empty, the foreground is the hull's
         xyz, bgr = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        note = f"no camera pair within {config.stereo.max_pair_angle} degrees: no background points"
+        widest = max(config.stereo.max_pair_angle, getattr(config.background_stereo, "max_pair_angle", 0.0))
+        note = f"no camera pair within {widest} degrees: no background points"
     info = {
         "config_key": key,
         "version": CACHE_VERSION,
@@ -274,6 +282,15 @@ def background_cloud(
     write_json_atomic(info_file, info, **_CACHE_JSON)
     logger.info("background at r=%.2f: %d points in %.2f s", r, info["points"], info["build_s"])
     return xyz, bgr, {**info, "cached": False}
+
+
+def _background_stereo(cams: dict[str, Camera], config: ReconConfig) -> StereoOptions | None:
+    """The stereo options the static scene is matched with: the task's own where they pair cameras, else
+    the wider `config.background_stereo` where those do (a surround rig), else None (no pair at all)."""
+    if select_pairs(cams, config.stereo):
+        return config.stereo
+    wide = config.background_stereo
+    return wide if wide is not None and select_pairs(cams, wide) else None
 
 
 SILHOUETTE_SHARE = 0.03  # closing disc and search margin of `refine_silhouette`, share of the image diagonal

@@ -57,6 +57,18 @@ class ReconConfig:
     # holds a "ghost" where the median person stands, consistent across views, that the hull carves as a
     # person. Pixels that never stand still keep the plain median.
     background: str = "still"
+    # The static scene of a rig whose neighbours are too far apart for `stereo` (a surround rig, 60-90
+    # degrees between neighbours): matched once per session with these wider pairs, so what is still (a
+    # casualty lying still, a person who never leaves the median background, furniture) is in the cloud
+    # instead of nothing. On the rendered surround rig (4 cameras 86 degrees apart, 640x360, every frame
+    # the same: issue 20's frozen scene) the actor's recall at 5 cm went from 0 (no pair, no points) to
+    # 0.56 / 0.52 / 0.32 at r = 1 / 0.5 / 0.25, the cloud's precision at 5 cm 0.83 / 0.76 / 0.62. SGBM's
+    # own left-right check (two_way=False) beat the mirrored second pass here (recall 0.45 at precision
+    # 0.94 at r = 1); plane sweep with multi-view NCC and space carving from 4 views did worse (issue 20's
+    # note). None: such a rig's static scene stays empty.
+    background_stereo: StereoOptions | None = field(
+        default_factory=lambda: StereoOptions(neighbours=2, max_pair_angle=95.0, uniqueness=5, two_way=False)
+    )
     background_motion_s: float = 0.1  # seconds between the frames compared for motion (>= one timestamp)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r

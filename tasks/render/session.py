@@ -56,6 +56,7 @@ __all__ = [
     "auto_gt_voxel",
     "cast",
     "colour_hits",
+    "freeze_session",
     "render_session",
     "rig_cameras",
     "scene_at",
@@ -419,6 +420,36 @@ def render_session(
         height,
         out_dir,
     )
+    return out_dir / "session.toml"
+
+
+def freeze_session(session_toml: Path, out_dir: Path, timestamp: int) -> Path:
+    """A copy of a rendered session in which nothing moves: every camera's frame of every timestamp, and
+    `gt/`, `gt_actors/` likewise, is the one of `timestamp` (hard links where the filesystem allows).
+    A person who keeps still is then in every frame and in the median background (issue 20's frozen
+    scene). Returns the copy's session.toml; `out_dir` must not exist yet."""
+    src = Path(session_toml).parent
+    out_dir = Path(out_dir)
+    if out_dir.exists():
+        raise FileExistsError(f"{out_dir} exists")
+    out_dir.mkdir(parents=True)
+    shutil.copyfile(src / "session.toml", out_dir / "session.toml")
+    folders = [Path("gt"), Path("gt_actors")] + [
+        p.relative_to(src) for p in sorted((src / "frames").iterdir()) if p.is_dir()
+    ]
+    for rel in folders:
+        files = sorted(f for f in (src / rel).iterdir() if f.is_file())
+        still = next((f for f in files if f.stem == f"{int(timestamp):06d}"), None)
+        if still is None:
+            raise ValueError(f"{src / rel} has no file for timestamp {timestamp}")
+        (out_dir / rel).mkdir(parents=True)
+        for f in files:
+            target = out_dir / rel / (f.stem + still.suffix)
+            try:
+                os.link(still, target)
+            except OSError:
+                shutil.copyfile(still, target)
+    (out_dir / "frozen.json").write_text(json.dumps({"source": str(src), "timestamp": int(timestamp)}))
     return out_dir / "session.toml"
 
 
