@@ -60,14 +60,18 @@ class ReconConfig:
     # The static scene of a rig whose neighbours are too far apart for `stereo` (a surround rig, 60-90
     # degrees between neighbours): matched once per session with these wider pairs, so what is still (a
     # casualty lying still, a person who never leaves the median background, furniture) is in the cloud
-    # instead of nothing. On the rendered surround rig (4 cameras 86 degrees apart, 640x360, every frame
-    # the same: issue 20's frozen scene) the actor's recall at 5 cm went from 0 (no pair, no points) to
-    # 0.56 / 0.52 / 0.32 at r = 1 / 0.5 / 0.25, the cloud's precision at 5 cm 0.83 / 0.76 / 0.62. SGBM's
-    # own left-right check (two_way=False) beat the mirrored second pass here (recall 0.45 at precision
-    # 0.94 at r = 1); plane sweep with multi-view NCC and space carving from 4 views did worse (issue 20's
-    # note). None: such a rig's static scene stays empty.
+    # instead of nothing. No speckle filter: at these angles a limb is a small disparity segment apart from
+    # the room behind it, and a 100-pixel speckle window removed most of the person. Measured on issue 20's
+    # frozen scene (rendered surround rig, 4 cameras 86 degrees apart, 640x360, every frame the same): the
+    # actor's recall at 5 cm went from 0 (no pair, no points) to 0.80 / 0.70 / 0.46 at r = 1 / 0.5 / 0.25,
+    # the cloud's precision at 5 cm 0.70 / 0.61 / 0.50 (with the speckle filter: recall 0.52 at r = 1);
+    # other frozen timestamps, not used to choose: walk t = 10 0.89, handshake t = 20 0.58, pickup t = 15
+    # 0.26 (bent over the box). Plane sweep with multi-view NCC and space carving from 4 views did worse
+    # (issue 20's note). None: such a rig's static scene stays empty.
     background_stereo: StereoOptions | None = field(
-        default_factory=lambda: StereoOptions(neighbours=2, max_pair_angle=95.0, uniqueness=5, two_way=False)
+        default_factory=lambda: StereoOptions(
+            neighbours=2, max_pair_angle=95.0, uniqueness=5, speckle_window=0
+        )
     )
     background_motion_s: float = 0.1  # seconds between the frames compared for motion (>= one timestamp)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground

@@ -33,9 +33,9 @@ def test_a_frozen_scene_keeps_its_actor(frozen, tmp_path):
     cloud = np.asarray(o3d.io.read_point_cloud(str(rec.cloud)).points)
     actor = np.asarray(o3d.io.read_point_cloud(str(frozen.parent / "gt_actors" / "000001.ply")).points)
     near, _ = cKDTree(cloud).query(actor, k=1)
-    # Measured at this size: 0.29 on the surround rig (was no point at all: "too few dense points"), 0.9
-    # on the arc; the surround's static scene is matched with the wide pairs of `background_stereo`.
-    assert float(np.mean(near < 0.05)) > 0.2, rec.details.get("background")
+    # Measured at this size: 0.56 on the surround rig (before issue 20 no point at all: "too few dense
+    # points"), 0.9 on the arc; the surround's static scene is matched with `background_stereo`'s wide pairs.
+    assert float(np.mean(near < 0.05)) > 0.3, rec.details.get("background")
     assert rec.details["background"]["points"] > 0
 
 
