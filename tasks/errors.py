@@ -46,3 +46,13 @@ class ReconstructionFailed(EdgereconError):
         self.details = details
         extra = "".join(f", {k}={v}" for k, v in details.items())
         super().__init__(f"task {task_id}: {reason}{extra}")
+
+
+class PersonModelError(EdgereconError):
+    """The person-segmentation model cannot be installed or run: a wheel without it, a file whose sha256 is
+    not the pinned one, a file OpenCV cannot load or whose output is not the expected shape."""
+
+    def __init__(self, path: object, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{reason} [file={self.path}]")
