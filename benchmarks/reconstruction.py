@@ -876,7 +876,7 @@ def bench_1080p(work: Path, scenario: str) -> dict:
     }
 
 
-PARTS = ("rendered", "rendered_1080p", "real", "holdout", "proxy", "time")
+PARTS = ("rendered", "rendered_1080p", "real", "holdout", "proxy", "time", "still", "masks")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -932,6 +932,19 @@ def main(argv: list[str] | None = None) -> None:
         return res
 
     real_ok = (SHARED_DATA / "pose2sim_single").is_dir()
+    # Issue 20's figures (benchmarks/still.py): the frozen scene on both rigs, the person masks' cost.
+    from benchmarks.still import bench_masks, bench_still
+
+    if "still" not in skip:
+        report["still"] = timed("still", bench_still, work, config, RESULTS)
+        publish()
+    if "masks" not in skip:
+        report["masks"] = (
+            timed("masks", bench_masks, SHARED_DATA / "pose2sim_single")
+            if real_ok
+            else {"status": "skipped", "reason": "pose2sim_single is absent"}
+        )
+        publish()
     # Issue 9's figures first; `real` then reuses the r = 1 tasks of `holdout` (same folder, same config).
     if "holdout" not in skip:
         if not real_ok:

@@ -29,6 +29,7 @@ from edgerecon.tasks.atomic import atomic_path, write_image_atomic, write_json_a
 from edgerecon.tasks.capture.camera import Camera
 from edgerecon.tasks.capture.session import CaptureSession, Task, session_fingerprint
 from edgerecon.tasks.errors import ReconstructionFailed, SessionError
+from edgerecon.tasks.recon import person_masks as pm
 from edgerecon.tasks.recon.config import ReconConfig
 from edgerecon.tasks.recon.hull import fill_silhouette
 from edgerecon.tasks.recon.stereo import StereoOptions, auto_voxel, dense_cpu, fuse, select_pairs
@@ -366,6 +367,27 @@ def difference_masks(
         m = (diff > config.foreground_threshold).astype(np.uint8)
         masks[cid] = cv2.morphologyEx(m, cv2.MORPH_OPEN, opener) > 0
     return masks
+
+
+def with_people(
+    task: Task, masks: dict[str, np.ndarray], config: ReconConfig
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The motion masks united with the person segmenter's masks of the task's frames
+    (`person_masks.union_masks`), when `config.person_masks` is on and the model is installed; and what
+    ran, for the record: `sources` (["motion"] or ["motion", <segmenter>]), `person_share` (the mean share
+    of a frame the person masks hold), `person_s`, or `person` saying why they did not run."""
+    if not config.person_masks:
+        return masks, {"sources": ["motion"], "person": "off (ReconConfig.person_masks)"}
+    seg = pm.default_segmenter()
+    if seg is None:
+        return masks, {"sources": ["motion"], "person": f"no model at {pm.model_path()}"}
+    t = time.perf_counter()
+    people = pm.person_masks({c: task.images[c] for c in masks}, seg)
+    info: dict[str, Any] = {"sources": ["motion", seg.name], "person_s": round(time.perf_counter() - t, 4)}
+    if people is None:  # not reached: the segmenter was given
+        return masks, {"sources": ["motion"], "person": "no masks"}
+    info["person_share"] = round(float(np.mean([m.mean() for m in people.values()])), 4)
+    return pm.union_masks(masks, people), info
 
 
 def grow_masks(masks: dict[str, np.ndarray], config: ReconConfig, r: float) -> dict[str, np.ndarray]:

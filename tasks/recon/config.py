@@ -61,16 +61,22 @@ class ReconConfig:
     # degrees between neighbours): matched once per session with these wider pairs, so what is still (a
     # casualty lying still, a person who never leaves the median background, furniture) is in the cloud
     # instead of nothing. No speckle filter: at these angles a limb is a small disparity segment apart from
-    # the room behind it, and a 100-pixel speckle window removed most of the person. Measured on issue 20's
-    # frozen scene (rendered surround rig, 4 cameras 86 degrees apart, 640x360, every frame the same): the
-    # actor's recall at 5 cm went from 0 (no pair, no points) to 0.80 / 0.70 / 0.46 at r = 1 / 0.5 / 0.25,
-    # the cloud's precision at 5 cm 0.70 / 0.61 / 0.50 (with the speckle filter: recall 0.52 at r = 1);
-    # other frozen timestamps, not used to choose: walk t = 10 0.89, handshake t = 20 0.58, pickup t = 15
-    # 0.26 (bent over the box). Plane sweep with multi-view NCC and space carving from 4 views did worse
-    # (issue 20's note). None: such a rig's static scene stays empty.
+    # the room behind it, and a 100-pixel speckle window removed most of the person; instead a point two
+    # other pairs see through is dropped (`free_space`). Measured on issue 20's frozen scene (rendered
+    # surround rig, 4 cameras 86 degrees apart, 640x360, every frame the same), actor recall / cloud
+    # precision at 5 cm, r = 1: no pair before (0 / -); speckle filter on 0.52 / 0.83; off 0.80 / 0.70; off
+    # with free_space 2 (this) 0.79 / 0.76, 1 0.72 / 0.84. Frozen at other timestamps, the same order:
+    # walk t = 10 0.89 / 0.72, 0.88 / 0.77 (this); handshake t = 20 0.58 / 0.65, 0.54 / 0.72; pickup t = 15
+    # (bent over the box) 0.26 / 0.64, 0.20 / 0.71. Plane sweep with multi-view NCC and space carving from
+    # 4 views did worse (issue 20's note). None: such a rig's static scene stays empty.
     background_stereo: StereoOptions | None = field(
         default_factory=lambda: StereoOptions(
-            neighbours=2, max_pair_angle=95.0, uniqueness=5, speckle_window=0
+            neighbours=2,
+            max_pair_angle=95.0,
+            uniqueness=5,
+            speckle_window=0,
+            free_space=2,
+            free_space_tolerance=0.1,
         )
     )
     background_motion_s: float = 0.1  # seconds between the frames compared for motion (>= one timestamp)
@@ -87,6 +93,10 @@ class ReconConfig:
     # "fused" (the hull's surface and the stereo points inside it), "auto" (`rig.choose_method`). The hull
     # needs the split mode's silhouettes: in "full" mode every method runs as stereo (the record says why).
     method: str = "auto"
+    # The silhouettes the hull carves with (and the held-out view's judge) are the union of the motion masks
+    # and a person segmenter's masks when its model is installed (`person_masks`, issue 20): motion misses
+    # whoever keeps still. The record says which sources ran (details["silhouettes"]).
+    person_masks: bool = True
     hull: HullOptions = field(default_factory=HullOptions)
     # Stereo foreground (split mode) kept only where it is silhouette-consistent: a point must project inside
     # the undilated difference mask (grown by `silhouette_tolerance_px` pixels at the task's r) of every

@@ -38,6 +38,7 @@ from edgerecon.tasks.recon.background import (
     background_ratio,
     difference_masks,
     grow_masks,
+    with_people,
 )
 
 # The configuration and the records live in their own modules (the pipeline's steps read them without
@@ -511,8 +512,9 @@ def _foreground_stage(
         prefused = (bg_xyz, bg_bgr)
         # No method is both "stereo" and "hull": `shown` is always set, to the masks where stereo runs.
         plain = difference_masks(session, task, config, out_dir)
-        if method != "stereo":  # the hull carves with them, closed and filled (`HullOptions.fill_share`)
-            silhouettes = shown = plain
+        if method != "stereo":  # the hull carves with them and the people in frame, closed and filled
+            silhouettes, details["silhouettes"] = with_people(task, plain, config)
+            shown = silhouettes
         if method != "hull":  # stereo matches within a margin around them
             masks = shown = grow_masks(plain, config, task.r)
             if method == "stereo" and config.silhouette_filter:  # the plain masks bound what stereo keeps

@@ -40,6 +40,12 @@ class StereoOptions:
     stride: int = 1  # keep every stride-th pixel of each disparity map (1 = all)
     min_texture: float = 1.5  # grey-level std over the matching window below which a pixel is not trusted
     canvas: float = 1.3  # rectified image size relative to the input (rectification turns the views)
+    # Free space (> 0): a point is dropped when at least this many other pairs' depth maps see a surface
+    # beyond it along their ray (by more than `free_space_tolerance` * z): they see through it, so it is a
+    # mismatch floating in the room. Unlike `min_views` it asks no second pair to confirm a point, so what
+    # only one pair sees is kept. 0: off.
+    free_space: int = 0
+    free_space_tolerance: float = 0.05
 
 
 @dataclass
@@ -375,6 +381,16 @@ def _K(f: float, cx: float, cy: float) -> np.ndarray:
 def support_count(xyz: np.ndarray, views: list[DepthView], tol: float) -> np.ndarray:
     """For each world point, in how many of `views` it projects inside with a depth within tol * z of the
     view's depth map."""
+    return _depth_votes(xyz, views, tol, beyond=False)
+
+
+def see_through_count(xyz: np.ndarray, views: list[DepthView], tol: float) -> np.ndarray:
+    """For each world point, in how many of `views` it projects inside where the view's depth map holds a
+    surface farther than (1 + tol) * z: a view that sees through the point."""
+    return _depth_votes(xyz, views, tol, beyond=True)
+
+
+def _depth_votes(xyz: np.ndarray, views: list[DepthView], tol: float, *, beyond: bool) -> np.ndarray:
     count = np.zeros(len(xyz), dtype=np.int32)
     for v in views:
         h, w = v.Z.shape
@@ -387,7 +403,8 @@ def support_count(xyz: np.ndarray, views: list[DepthView], tol: float) -> np.nda
         q[front] = np.rint(v.K[1, 1] * Xc[front, 1] / z[front] + v.K[1, 2]).astype(np.int64)
         inside = front & (u >= 0) & (u < w) & (q >= 0) & (q < h)
         zi = v.Z[q[inside], u[inside]]
-        good = np.abs(zi - z[inside]) <= tol * z[inside]  # NaN compares False
+        # NaN (no depth there) compares False either way
+        good = zi > (1.0 + tol) * z[inside] if beyond else np.abs(zi - z[inside]) <= tol * z[inside]
         count[np.flatnonzero(inside)[good]] += 1
     return count
 
@@ -441,9 +458,11 @@ def dense_cpu(
     for k, pc in enumerate(clouds):
         raw += len(pc.xyz)
         keep = np.ones(len(pc.xyz), bool)
+        others = [v for j, c in enumerate(clouds) if j != k for v in c.views]
         if opts.min_views > 2 and len(pc.xyz):
-            others = [v for j, c in enumerate(clouds) if j != k for v in c.views]
             keep &= 2 + support_count(pc.xyz, others, opts.depth_tolerance) >= opts.min_views
+        if opts.free_space > 0 and len(pc.xyz):
+            keep &= see_through_count(pc.xyz, others, opts.free_space_tolerance) < opts.free_space
         xyz_all.append(pc.xyz[keep])
         bgr_all.append(pc.bgr[keep])
     t2 = time.perf_counter()
