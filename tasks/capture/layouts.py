@@ -3,6 +3,11 @@
 
 Layouts: `pose2sim` (videos/*.mp4 + calibration/*.qca.txt), `caliscope` (camera_array.toml + videos/),
 `middlebury` (*_par.txt + the images it names, one camera per image, one frame each).
+
+The scene box of a layout without a known extent is the rig's own (`rig_box`): what at least
+LAYOUT_MIN_VIEWS cameras see, above the floor where the layout knows it, so that the capture volume
+(`tasks.recon.rig.capture_volume`) holds everyone the rig can reconstruct (issue 20). The former fixed box
+around where the optical axes meet held a quarter of it on pose2sim_single (2 x 2 x 2 m = 8 m^3 of 33 m^3).
 """
 
 from __future__ import annotations
@@ -21,6 +26,12 @@ from edgerecon.tasks.errors import CalibrationError, SessionError
 logger = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
+LAYOUT_MIN_VIEWS = 3  # cameras that must see a point of a layout's scene box (the hull's own min_views)
+# Metres above the floor a person reaches: a tall person's fingertips with the arms raised (about 1.33 x
+# a height of 1.8 m). The rig's view ends first on pose2sim_single (no point above 2.34 m is seen by three).
+PERSON_REACH = 2.4
+_SEEN_STEP = 0.1  # metres: the grid on which a layout finds the region seen by enough cameras
+_NEAR = 0.1  # metres: a point nearer a camera than this is not seen by it
 
 
 def detect_layout(folder: str | Path) -> dict[str, Any]:
@@ -46,13 +57,12 @@ def detect_layout(folder: str | Path) -> dict[str, Any]:
 
 def pose2sim_manifest(folder: Path, videos: list[Path], qca: Path) -> dict[str, Any]:
     """Pose2Sim demo layout. Its 1080-wide videos are 8 px narrower than the 1088 px the calibration
-    describes, so the manifest sets `size_policy = "crop"`. Scene: a 2 m x 2 m x 2 m box standing on
-    the floor (z = 0, Qualisys z is up) around the point where the optical axes meet (the force plates
-    the person moves on); its depth range, about 1.5-5.1 m, follows from the box."""
+    describes, so the manifest sets `size_policy = "crop"`. Scene: `rig_box` on the floor (z = 0,
+    Qualisys z is up) up to PERSON_REACH. On pose2sim_single that is -3.13..1.34 x -1.51..1.57 x 0..2.4 m
+    (4.47 x 3.08 x 2.4 m; the former fixed box, 2 x 2 x 2 m around the axes' meeting point, lies inside it),
+    and its depth range (`_scene`) 0.67-6.28 m (was 1.48-5.08)."""
     cams = read_qualisys(qca)
-    centre = _meeting_point(cams, qca)
-    lo = [centre[0] - 1.0, centre[1] - 1.0, 0.0]
-    hi = [centre[0] + 1.0, centre[1] + 1.0, 2.0]
+    lo, hi = rig_box(cams, qca, floor=0.0)
     return {
         "name": folder.name,
         "fps": _video_fps(videos[0]),
@@ -65,17 +75,17 @@ def pose2sim_manifest(folder: Path, videos: list[Path], qca: Path) -> dict[str, 
 
 
 def caliscope_manifest(folder: Path, videos: list[Path]) -> dict[str, Any]:
-    """caliscope layout: videos/cam_<n>.mp4 match the cameras `cam_<n>` of camera_array.toml. Scene: a
-    0.8 m cube around the point where the optical axes meet (where the board is waved)."""
+    """caliscope layout: videos/cam_<n>.mp4 match the cameras `cam_<n>` of camera_array.toml. Scene:
+    `rig_box` without a floor (the calibration's world frame is the board's, not the room's)."""
     cams = read_caliscope(folder / "camera_array.toml")
-    centre = _meeting_point(cams, folder / "camera_array.toml")
+    lo, hi = rig_box(cams, folder / "camera_array.toml")
     return {
         "name": folder.name,
         "fps": _video_fps(videos[0]),
         "layout": "caliscope",
         "calibration": {"format": "caliscope", "path": "camera_array.toml"},
         "cameras": [{"id": v.stem, "source": str(v.relative_to(folder))} for v in videos],
-        "scene": _scene(cams, list(centre - 0.4), list(centre + 0.4)),
+        "scene": _scene(cams, lo, hi),
     }
 
 
@@ -125,6 +135,83 @@ def axes_meeting_point(cams: list[Camera]) -> np.ndarray:
     return np.linalg.solve(A, b)
 
 
+def floor_face(cameras: list[Camera]) -> str | None:
+    """The face of an axis-aligned volume that feet stand on: the world axis the cameras' mean image-down
+    direction (the second row of R, OpenCV's y) lies within 30 degrees of, as "-z" / "-y" ...; None when
+    it lies near none (cameras rolled every which way). Frames come upright (`rotation_count`), so a rig's
+    image-down is the world's: pose2sim_single -z (cos 0.989), the rendered rooms -y (0.98-1.0)."""
+    down = np.mean([np.asarray(c.R, np.float64)[1] for c in cameras], axis=0)
+    norm = float(np.linalg.norm(down))
+    if norm < 1e-9:
+        return None
+    down = down / norm
+    axis = int(np.argmax(np.abs(down)))
+    if abs(float(down[axis])) < np.cos(np.radians(30.0)):
+        return None
+    return f"{'-' if down[axis] < 0 else '+'}{'xyz'[axis]}"
+
+
+def seen_count(cameras: list[Camera], X: np.ndarray) -> np.ndarray:
+    """For each world point (N, 3), how many cameras see it: in front (beyond 0.1 m) and inside the image."""
+    count = np.zeros(len(X), np.int32)
+    for c in cameras:
+        uv, z = c.project(X)
+        count += c.sees(uv, z, _NEAR)
+    return count
+
+
+def seen_box(
+    cameras: list[Camera], lo: np.ndarray, hi: np.ndarray, min_views: int, samples: int | list[int]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The bounding box of the samples of a grid over the box `lo`..`hi` (`samples` per axis, or one count
+    per axis) that at least `min_views` cameras see, grown by one sample step and never past `lo`..`hi`;
+    None when no sample is seen by that many."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    n = [int(samples)] * 3 if isinstance(samples, int) else [int(k) for k in samples]
+    axes = [np.linspace(lo[k], hi[k], max(n[k], 2)) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    seen = grid[seen_count(cameras, grid) >= min_views]
+    if len(seen) == 0:
+        return None
+    step = np.array([a[1] - a[0] for a in axes])
+    return np.maximum(seen.min(axis=0) - step, lo), np.minimum(seen.max(axis=0) + step, hi)
+
+
+def rig_box(
+    cams: list[Camera], calib: Path, *, floor: float | None = None
+) -> tuple[list[float], list[float]]:
+    """A scene box from the rig: the region seen by at least LAYOUT_MIN_VIEWS cameras (as many as there
+    are, when fewer), found on a 0.1 m grid over a cube around the optical axes' meeting point as wide as
+    the farthest camera is from it, and rounded out to centimetres. With a `floor` (the world coordinate
+    of the floor along the up axis, `floor_face`) it runs from the floor to PERSON_REACH above it.
+    A CalibrationError when no point is seen by that many cameras, or a floor is given and the cameras
+    agree on no down."""
+    centre = _meeting_point(cams, calib)
+    reach = max(float(np.linalg.norm(c.center - centre)) for c in cams)
+    lo, hi = centre - reach, centre + reach
+    if floor is not None:
+        face = floor_face(cams)
+        if face is None:
+            raise CalibrationError(
+                f"the image-down directions of cameras {[c.id for c in cams]} agree on no world axis: the "
+                "layout cannot tell where the floor is",
+                file=calib,
+            )
+        up = "xyz".index(face[1])
+        lo[up], hi[up] = (floor, floor + PERSON_REACH) if face[0] == "-" else (floor - PERSON_REACH, floor)
+    min_views = min(LAYOUT_MIN_VIEWS, len(cams))
+    samples = [int(np.ceil(e / _SEEN_STEP)) + 1 for e in hi - lo]
+    box = seen_box(cams, lo, hi, min_views, samples)
+    if box is None:
+        raise CalibrationError(
+            f"no point of {lo.round(2).tolist()}..{hi.round(2).tolist()} is seen by {min_views} of the "
+            f"cameras {[c.id for c in cams]}: the layout cannot place its scene box",
+            file=calib,
+        )
+    vlo, vhi = np.floor(box[0] * 100.0) / 100.0, np.ceil(box[1] * 100.0) / 100.0
+    return [float(v) for v in np.maximum(vlo, lo)], [float(v) for v in np.minimum(vhi, hi)]
+
+
 def _meeting_point(cams: list[Camera], calib: Path) -> np.ndarray:
     """`axes_meeting_point`, a CalibrationError when the axes are all parallel (no point is closest)."""
     try:
@@ -141,12 +228,23 @@ def _meeting_point(cams: list[Camera], calib: Path) -> np.ndarray:
 
 
 def _scene(cams: list[Camera], lo: list[float], hi: list[float]) -> dict[str, Any]:
-    """Scene info for a box: depth range = the depths of its corners over all cameras (at least 0.1 m)."""
+    """Scene info for a box: depth range = the depths of the box's points (its corners and a 9 x 9 x 9
+    grid) that each camera sees, over all cameras (at least 0.1 m); the corners' depths when no camera sees
+    one. A rig's box reaches past some cameras' views: a corner beside a camera lies 0.15 m along its axis
+    on pose2sim_single, the nearest point it sees 1.0 m."""
     corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
-    depths = np.concatenate([c.project(corners)[1] for c in cams])
-    near = max(0.1, float(depths.min()))
+    grid = np.stack(np.meshgrid(*(np.linspace(a, b, 9) for a, b in zip(lo, hi, strict=True)), indexing="ij"))
+    samples = grid.reshape(3, -1).T
+    depths = []
+    for c in cams:
+        uv, z = c.project(samples)
+        depths.append(z[c.sees(uv, z, _NEAR)])
+    seen = np.concatenate(depths)
+    if len(seen) == 0:
+        seen = np.concatenate([c.project(corners)[1] for c in cams])
+    near = max(_NEAR, float(seen.min()))
     return {
-        "depth_range": [round(near, 3), round(float(depths.max()), 3)],
+        "depth_range": [round(near, 3), round(max(float(seen.max()), 2 * _NEAR), 3)],
         "bbox_min": [round(float(v), 6) for v in lo],
         "bbox_max": [round(float(v), 6) for v in hi],
     }

@@ -90,6 +90,24 @@ def vector(data: dict[str, Any], key: str, size: int, manifest: object) -> tuple
     return tuple(float(v) for v in value)
 
 
+def box(
+    data: dict[str, Any], lo_key: str, hi_key: str, manifest: object
+) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+    """`data[lo_key]`, `data[hi_key]` as the min and max corners of a box (3 finite numbers each, min below
+    max on every axis), None when both are absent; one without the other is an error."""
+    lo, hi = vector(data, lo_key, 3, manifest), vector(data, hi_key, 3, manifest)
+    if lo is None and hi is None:
+        return None
+    if lo is None or hi is None:
+        given, missing = (lo_key, hi_key) if hi is None else (hi_key, lo_key)
+        raise SessionError(f"{given} is set but {missing} is not: a box needs both corners", file=manifest)
+    if not all(a < b for a, b in zip(lo, hi, strict=True)):
+        raise SessionError(
+            f"{lo_key} = {list(lo)} is not below {hi_key} = {list(hi)} on every axis", file=manifest
+        )
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
+
+
 # ----------------------------------------------------------------------------------------- entries, paths
 def camera_entries(data: dict[str, Any], manifest: Path) -> list[dict[str, Any]]:
     """The manifest's [[cameras]] tables, each with a string id (unique) and checked for type."""

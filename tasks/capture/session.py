@@ -21,7 +21,7 @@ from edgerecon.tasks.capture.calibration import cameras_and_turns
 from edgerecon.tasks.capture.camera import Camera
 from edgerecon.tasks.capture.frames import FrameSource, open_source, read_gray, resize
 from edgerecon.tasks.capture.layouts import detect_layout
-from edgerecon.tasks.capture.manifest import MANIFEST, camera_entries, inside, number, table, vector
+from edgerecon.tasks.capture.manifest import MANIFEST, box, camera_entries, inside, number, table, vector
 from edgerecon.tasks.capture.validate import check_files_inside, fit_sizes, validate_sources
 from edgerecon.tasks.errors import SessionError
 
@@ -42,11 +42,15 @@ def register_view_opener(mark: str, opener: Callable[[str], CaptureSession]) -> 
 
 @dataclass(frozen=True)
 class SceneInfo:
-    """What is known of the scene's extent: helps stereo bound its disparities and scores pick tau."""
+    """What is known of the scene's extent: helps stereo bound its disparities and scores pick tau.
+    `volume_min`/`volume_max`: the capture volume (where people can be), when the session sets it; else
+    the rig finds it (`tasks.recon.rig.capture_volume`)."""
 
     depth_range: tuple[float, float] | None = None  # metres along each camera's axis
     bbox_min: tuple[float, float, float] | None = None
     bbox_max: tuple[float, float, float] | None = None
+    volume_min: tuple[float, float, float] | None = None
+    volume_max: tuple[float, float, float] | None = None
 
 
 def scene_bbox(scene: SceneInfo | None) -> tuple[np.ndarray, np.ndarray] | None:
@@ -137,10 +141,13 @@ class CaptureSession:
             sources[cam.id] = open_source(src, cam.id, turns.get(cam.id, 0))
             check_files_inside(sources[cam.id], root, mfile)
         scene_d = table(data, "scene", mfile) or {}
+        volume = box(scene_d, "volume_min", "volume_max", mfile)
         scene = SceneInfo(
             depth_range=vector(scene_d, "depth_range", 2, mfile),  # type: ignore[arg-type]
             bbox_min=vector(scene_d, "bbox_min", 3, mfile),  # type: ignore[arg-type]
             bbox_max=vector(scene_d, "bbox_max", 3, mfile),  # type: ignore[arg-type]
+            volume_min=None if volume is None else volume[0],
+            volume_max=None if volume is None else volume[1],
         )
         reference = None
         ref = table(data, "reference", mfile)

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from edgerecon.tasks.capture.camera import Camera
-from edgerecon.tasks.capture.layouts import axes_meeting_point
+from edgerecon.tasks.capture.layouts import axes_meeting_point, floor_face, seen_box, seen_count
 from edgerecon.tasks.capture.session import SceneInfo, scene_bbox
 from edgerecon.tasks.recon.config import ReconConfig
 from edgerecon.tasks.recon.stereo import StereoOptions
@@ -51,7 +51,9 @@ __all__ = [
     "axes_meeting_point",
     "capture_volume",
     "choose_method",
+    "floor_face",
     "rig_geometry",
+    "seen_count",
     "sparse_pays",
 ]
 
@@ -70,7 +72,9 @@ class Rig:
     distance, the angle between their optical axes (degrees) and the baseline (metres). `centre`: where
     the optical axes meet (least squares); `spread_deg`: the largest angle between two cameras' directions
     seen from `centre`; `volume`: (min, max) world corners of the capture volume and `volume_source`, how it
-    was found (`capture_volume`)."""
+    was found (`capture_volume`); `floor`: the volume's face that feet stand on (`floor_face`: "-z" on
+    pose2sim), None when the cameras agree on no down; `key`: the cache's key (cameras, scene, volume,
+    min_views)."""
 
     cameras: tuple[str, ...]
     neighbour: dict[str, str]
@@ -82,6 +86,8 @@ class Rig:
     volume_source: str
     min_views: int
     axis_angles: dict[str, float] = field(default_factory=dict)  # "a-b": degrees, every pair
+    floor: str | None = None
+    key: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain numbers, for records and reports."""
@@ -95,6 +101,7 @@ class Rig:
             "volume_min": [round(float(v), 4) for v in self.volume[0]],
             "volume_max": [round(float(v), 4) for v in self.volume[1]],
             "volume_source": self.volume_source,
+            "floor": self.floor,
             "min_views": self.min_views,
         }
 
@@ -113,24 +120,21 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
-def seen_count(cameras: list[Camera], X: np.ndarray) -> np.ndarray:
-    """For each world point (N, 3), how many cameras see it: in front (beyond 0.1 m) and inside the image."""
-    count = np.zeros(len(X), np.int32)
-    for c in cameras:
-        uv, z = c.project(X)
-        count += c.sees(uv, z, _NEAR)
-    return count
-
-
 def capture_volume(
     cameras: list[Camera], scene: SceneInfo | None, min_views: int, centre: np.ndarray | None = None
 ) -> tuple[tuple[np.ndarray, np.ndarray], str]:
-    """The box where people can be, and how it was found. Rule: the bounding box of the region seen by at
-    least `min_views` cameras, intersected with the scene's bbox when it has one. The region is sampled on a
-    grid over the scene's bbox, or without one over a cube around the axes' meeting point as wide as the
-    farthest camera is from it. Rendered scenes give the whole room as bbox (every camera inside it); the
-    seen region then cuts it down to where the views overlap. Raises ValueError when no sample is seen by
-    `min_views` cameras (the cameras share no view)."""
+    """The box where people can be, and how it was found. The session's `[scene] volume_min`/`volume_max`
+    when it sets them, as they are (source "session.toml"). Otherwise the bounding box of the region seen
+    by at least `min_views` cameras, intersected with the scene's bbox when it has one. The region is
+    sampled on a grid over the scene's bbox, or without one over a cube around the axes' meeting point as
+    wide as the farthest camera is from it. Rendered scenes give the whole room as bbox (every camera
+    inside it); the seen region then cuts it down to where the views overlap. The known layouts give the
+    rig's own box (`layouts.rig_box`: what three cameras see above the floor). Raises ValueError when no
+    sample is seen by `min_views` cameras (the cameras share no view)."""
+    if scene is not None and scene.volume_min is not None and scene.volume_max is not None:
+        return (np.asarray(scene.volume_min, np.float64), np.asarray(scene.volume_max, np.float64)), (
+            "session.toml"
+        )
     centre = axes_meeting_point(cameras) if centre is None else np.asarray(centre, np.float64)
     box = scene_bbox(scene)
     if box is not None:
@@ -141,18 +145,13 @@ def capture_volume(
         reach = max(float(np.linalg.norm(c.center - centre)) for c in cameras)
         lo, hi = centre - reach, centre + reach
         source = "seen around the axes' meeting point"
-    axes = [np.linspace(lo[k], hi[k], _VOLUME_SAMPLES) for k in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    seen = grid[seen_count(cameras, grid) >= min_views]
-    if len(seen) == 0:
+    volume = seen_box(cameras, lo, hi, min_views, _VOLUME_SAMPLES)  # one sample of margin, inside the box
+    if volume is None:
         raise ValueError(
             f"no point of {lo.round(2).tolist()}..{hi.round(2).tolist()} is seen by "
             f"{min_views=} of the {len(cameras)} cameras"
         )
-    step = (hi - lo) / (_VOLUME_SAMPLES - 1)
-    vlo = np.maximum(seen.min(axis=0) - step, lo)  # one sample of margin, never past the scene's box
-    vhi = np.minimum(seen.max(axis=0) + step, hi)
-    return (vlo, vhi), source
+    return volume, source
 
 
 _CACHE: dict[str, Rig] = {}
@@ -166,7 +165,8 @@ def _cache_key(cameras: list[Camera], scene: SceneInfo | None, min_views: int) -
         for arr in (c.K, c.R, c.t):
             h.update(np.asarray(arr, np.float64).tobytes())
         h.update(f"{c.width}x{c.height}".encode())
-    h.update(repr(None if scene is None else (scene.depth_range, scene.bbox_min, scene.bbox_max)).encode())
+    box = None if scene is None else (scene.bbox_min, scene.bbox_max, scene.volume_min, scene.volume_max)
+    h.update(repr(None if scene is None else (scene.depth_range, box)).encode())
     h.update(str(min_views).encode())
     return h.hexdigest()
 
@@ -180,11 +180,11 @@ def rig_geometry(cameras: list[Camera], scene: SceneInfo | None = None, *, min_v
     if key not in _CACHE:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = _rig_geometry(cameras, scene, min_views)
+        _CACHE[key] = _rig_geometry(cameras, scene, min_views, key)
     return _CACHE[key]
 
 
-def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int) -> Rig:
+def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int, key: str = "") -> Rig:
     if len(cameras) < 2:
         raise ValueError(f"a rig needs two cameras or more, got {[c.id for c in cameras]}")
     min_views = max(1, min(int(min_views), len(cameras)))
@@ -202,7 +202,8 @@ def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int
     dirs = [c.center - centre for c in cameras]
     spread = max(_angle(dirs[i], dirs[j]) for i in range(len(dirs)) for j in range(i + 1, len(dirs)))
     volume, source = capture_volume(cameras, scene, min_views, centre)
-    return Rig(ids, neighbour, angle, base, centre, spread, volume, source, min_views, pairs)
+    floor = floor_face(cameras)
+    return Rig(ids, neighbour, angle, base, centre, spread, volume, source, min_views, pairs, floor, key)
 
 
 def choose_method(rig: Rig, stereo_opts: StereoOptions) -> tuple[str, str]:

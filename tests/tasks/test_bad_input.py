@@ -150,6 +150,21 @@ WRONG_TYPED = {
         "b",
     ),
     "scene string": (lambda d: d.update(scene={"depth_range": "near"}), "depth_range = 'near'", None),
+    "volume half": (
+        lambda d: d.update(scene={"volume_min": [0.0, 0.0, 0.0]}),
+        "volume_min is set but volume_max is not",
+        None,
+    ),
+    "volume inverted": (
+        lambda d: d.update(scene={"volume_min": [0.0, 1.0, 0.0], "volume_max": [1.0, 0.5, 1.0]}),
+        "volume_min = [0.0, 1.0, 0.0] is not below volume_max = [1.0, 0.5, 1.0]",
+        None,
+    ),
+    "volume strings": (
+        lambda d: d.update(scene={"volume_min": ["a", 0, 0], "volume_max": [1, 1, 1]}),
+        "volume_min = ['a', 0, 0] but expected 3 finite numbers",
+        None,
+    ),
     "dist 3 terms": (lambda d: d["cameras"][0].update(dist=[0.1, 0.0, 0.0]), "dist has 3 terms", "a"),
 }
 

@@ -28,9 +28,10 @@ def test_pose2sim_folder_opens_without_a_manifest(pose2sim):
     task = s.task(50, 0.25)
     for cid, img in task.images.items():
         assert img.shape[:2] == (task.cameras[cid].height, task.cameras[cid].width)
+    # Scene: what three cameras see from the floor (z = 0) up to a person's reach, not a fixed box.
     near, far = s.scene.depth_range
-    assert 1.0 < near < 2.0 and 4.5 < far < 6.5
-    assert s.scene.bbox_min[2] == 0.0 and s.scene.bbox_max[2] == 2.0
+    assert 0.5 < near < 1.0 and 5.5 < far < 7.0
+    assert s.scene.bbox_min[2] == 0.0 and s.scene.bbox_max[2] == 2.4
 
 
 @pytest.mark.shared_data
