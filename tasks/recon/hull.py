@@ -11,6 +11,8 @@ standard answer on surround rigs, where neighbours are too far apart for stereo 
    At the finest level a voxel is kept when its centre is seen by >= `min_views` cameras and lies inside
    (within half a voxel of) the silhouette of every camera that sees it (`max_misses` > 0 tolerates that
    many silhouettes that miss it, a robust hull; off by default).
+   Boundary: the occupied voxels on a face of the volume (`boundary`), per face how many, which cameras see
+   them and how far the silhouettes go on past the face (`probe_beyond`): a person the volume cuts off.
 2. Surface: occupied voxels with an empty 6-neighbour.
 3. Visibility and colour: per camera a z-buffer of the surface voxels (cells one voxel's projection wide);
    a voxel is visible where its depth is within two voxels of its cell's nearest. Its colour is the mean
@@ -43,6 +45,10 @@ logger = logging.getLogger(__name__)
 _NEAR = 0.1  # metres: nearer a camera than this is not seen by it
 _OFFSETS6 = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.int64)
 _CHILDREN = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
+FACES = ("-x", "+x", "-y", "+y", "-z", "+z")  # the volume's faces, named by their outward normal
+PROBE_STEP = 0.05  # metres: how far apart `probe_beyond` tests the silhouettes past a face (or one voxel)
+PROBE_MAX = 1.0  # metres: how far past a face `probe_beyond` looks
+_PROBE_POINTS = 4096  # face voxels probed at most (evenly picked); all are counted
 
 
 @dataclass(frozen=True)
@@ -79,8 +85,9 @@ class HullOptions:
 @dataclass
 class HullResult:
     """Surface voxel centres (N, 3) and their BGR colours, the final voxel (metres), and stats: `levels`
-    (voxels kept per level), `occupied`, `surface`, `carved` (per photo-consistency pass), seconds per stage
-    (`carve_s`, `surface_s`, `photo_s`)."""
+    (voxels kept per level), `occupied`, `surface`, `carved` (per photo-consistency pass), `boundary` (per
+    face of the volume that occupied voxels touch, what `boundary()` finds), seconds per stage (`carve_s`,
+    `boundary_s`, `surface_s`, `photo_s`)."""
 
     xyz: np.ndarray
     bgr: np.ndarray
@@ -276,6 +283,90 @@ def carve(
     return idx, lo, dims, per_level
 
 
+def _last_index(volume: tuple[np.ndarray, np.ndarray], voxel: float) -> np.ndarray:
+    """Per axis, the index of the last voxel whose centre lies inside the volume (what `carve` keeps)."""
+    ext = np.asarray(volume[1], np.float64) - np.asarray(volume[0], np.float64)
+    return np.maximum(np.floor(ext / voxel - 0.5 + 1e-9).astype(np.int64), 0)
+
+
+def boundary(
+    views: list[_View],
+    idx: np.ndarray,
+    volume: tuple[np.ndarray, np.ndarray],
+    voxel: float,
+    min_views: int,
+    max_misses: int = 0,
+) -> dict[str, dict[str, Any]]:
+    """The faces of the volume (FACES) that the occupied voxels (finest indices, N x 3) touch: per face the
+    voxels on it (`voxels`, `area_m2`), the cameras that see them, most first (`cameras`: each camera that
+    sees one has it inside its silhouette, so these are the views whose foreground the face cuts), and
+    what `probe_beyond` finds past it (`beyond_m`, `seen_beyond`). Faces no voxel touches are left out."""
+    lo = np.asarray(volume[0], np.float64)
+    last = _last_index(volume, voxel)
+    out: dict[str, dict[str, Any]] = {}
+    for axis in range(3):
+        for sign, on in ((-1, idx[:, axis] <= 0), (1, idx[:, axis] >= last[axis])):
+            n = int(on.sum())
+            if n == 0:
+                continue
+            face = f"{'-+'[sign > 0]}{'xyz'[axis]}"
+            sel = np.flatnonzero(on)[:: max(1, n // _PROBE_POINTS)]
+            pts = lo + (idx[sel] + 0.5) * voxel
+            seen = {}
+            for v in views:
+                uv, z = _project(v.cam, pts)
+                k = int(v.cam.sees(uv, z, _NEAR).sum())
+                if k:
+                    seen[v.cam.id] = k
+            normal = np.zeros(3)
+            normal[axis] = sign
+            beyond, seen_beyond = probe_beyond(views, pts, normal, voxel, min_views, max_misses)
+            out[face] = {
+                "voxels": n,
+                "area_m2": round(n * voxel * voxel, 4),
+                "cameras": sorted(seen, key=lambda c: -seen[c]),
+                "beyond_m": round(beyond, 3),
+                "seen_beyond": round(seen_beyond, 3),
+            }
+    return out
+
+
+def probe_beyond(
+    views: list[_View], pts: np.ndarray, normal: np.ndarray, voxel: float, min_views: int, max_misses: int = 0
+) -> tuple[float, float]:
+    """How far past a face the silhouettes go on: from face voxel centres `pts`, steps of PROBE_STEP (at
+    least a voxel) along the outward `normal`, each tested as the final carve level tests a voxel of that
+    size (seen by >= `min_views` cameras, inside the silhouette of all but `max_misses` of them). Returns
+    the farthest distance some column stays kept at every step up to it (metres, at most PROBE_MAX) and
+    the share of the first step that `min_views` cameras see at all (0: the rig sees no further)."""
+    step = max(PROBE_STEP, voxel)
+    alive = np.ones(len(pts), bool)
+    beyond, seen_first = 0.0, 0.0
+    for j in range(1, int(PROBE_MAX / step + 1e-9) + 1):
+        X = pts + j * step * normal
+        seen = np.zeros(len(X), np.int32)
+        misses = np.zeros(len(X), np.int32)
+        for v in views:
+            c = v.cam
+            uv, z = _project(c, X)
+            sees = c.sees(uv, z, _NEAR)
+            sel = np.flatnonzero(sees)
+            d = np.full(len(X), np.inf, np.float32)
+            u = np.clip(np.rint(uv[sel, 0]).astype(np.int64), 0, c.width - 1)
+            q = np.clip(np.rint(uv[sel, 1]).astype(np.int64), 0, c.height - 1)
+            d[sel] = v.to_fg[q, u]
+            rho = c.K[0, 0] * 0.5 * step / np.where(sees, z, 1.0)
+            seen += sees
+            misses += sees & (d > rho + 0.5)
+        if j == 1:
+            seen_first = float(np.mean(seen >= min_views))
+        alive &= (misses <= max_misses) & (seen - misses >= min_views)
+        if not alive.any():
+            break
+        beyond = j * step
+    return beyond, seen_first
+
+
 def _surface(keys: np.ndarray, idx: np.ndarray, dims: np.ndarray) -> np.ndarray:
     """Which occupied voxels (sorted keys, their indices) have an empty 6-neighbour."""
     surf = np.zeros(len(idx), bool)
@@ -423,6 +514,8 @@ def visual_hull(
     views = _views(cameras, masks, images, opts.fill_share)
     idx, origin, dims, per_level = carve(views, volume, voxel, opts, min_views)
     t1 = time.perf_counter()
+    touched = boundary(views, idx, volume, voxel, min_views, opts.max_misses)
+    t2 = time.perf_counter()
     keys = _keys(idx, dims)
     order = np.argsort(keys)
     keys, idx = keys[order], idx[order]
@@ -432,6 +525,8 @@ def visual_hull(
         "occupied": len(idx),
         "min_views": min_views,
         "carve_s": t1 - t0,
+        "boundary": touched,
+        "boundary_s": t2 - t1,
     }
     t_loop = time.perf_counter()
     surface = _Surface(keys, idx, dims)

@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,11 +39,13 @@ from edgerecon.tasks.capture.camera import Camera
 from edgerecon.tasks.capture.layouts import axes_meeting_point, floor_face, seen_box, seen_count
 from edgerecon.tasks.capture.session import SceneInfo, scene_bbox
 from edgerecon.tasks.recon.config import ReconConfig
+from edgerecon.tasks.recon.hull import PROBE_MAX, PROBE_STEP
 from edgerecon.tasks.recon.stereo import StereoOptions
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "BOUNDARY_MIN_AREA",
     "FUSED_MIN_SPREAD",
     "HULL_MIN_SPREAD",
     "METHODS",
@@ -49,6 +53,7 @@ __all__ = [
     "STEREO_GOOD_ANGLE",
     "Rig",
     "axes_meeting_point",
+    "boundary_warning",
     "capture_volume",
     "choose_method",
     "floor_face",
@@ -74,7 +79,7 @@ class Rig:
     seen from `centre`; `volume`: (min, max) world corners of the capture volume and `volume_source`, how it
     was found (`capture_volume`); `floor`: the volume's face that feet stand on (`floor_face`: "-z" on
     pose2sim), None when the cameras agree on no down; `key`: the cache's key (cameras, scene, volume,
-    min_views)."""
+    min_views), what `boundary_warning` remembers a session by."""
 
     cameras: tuple[str, ...]
     neighbour: dict[str, str]
@@ -257,3 +262,69 @@ def sparse_pays(rig: Rig, scene: SceneInfo | None, config: ReconConfig) -> tuple
     if rig.volume_source != "seen around the axes' meeting point":
         return False, f"known poses and the depth range of the capture volume ({rig.volume_source})"
     return True, "no known depth range: the sparse points bound the disparities"
+
+
+# m^2: a face cut over less than this (a 4.5 cm square, less than an arm's cross-section) is not warned of:
+# a few stray voxels, not a person. On pose2sim_single's own volume the hull touches only the floor
+# (feet: 0.0035 m^2 at r = 0.5, 0.0041 at r = 1, timestamp 10).
+BOUNDARY_MIN_AREA = 0.002
+_WARNED: dict[str, set[str]] = {}
+_WARNED_LOCK = threading.Lock()
+
+
+def boundary_warning(
+    stats: dict[str, Any], rig: Rig, *, key: str | None = None, min_area: float = BOUNDARY_MIN_AREA
+) -> str | None:
+    """The one log line for a hull whose foreground the capture volume cuts off, from its stats'
+    `boundary` (`hull.boundary`): per face touched over `min_area` m^2, not the floor (`Rig.floor`, where
+    feet belong), the cameras whose silhouettes the face cuts, how far to grow it at least (the distance
+    the silhouettes go on past it, plus PROBE_STEP, in 5 cm), and the session.toml keys to set, with values.
+    A face no three cameras see past (`seen_beyond` 0) is named as a limit of the rig instead. Once per
+    face and `key` (default the rig's key: its cameras, scene and volume) in this process; None when there
+    is nothing new to say."""
+    touched = {
+        face: t
+        for face, t in (stats.get("boundary") or {}).items()
+        if face != rig.floor and float(t.get("area_m2", 0.0)) >= min_area
+    }
+    key = rig.key if key is None else key
+    with _WARNED_LOCK:
+        done = _WARNED.setdefault(key, set())
+        new = {f: t for f, t in touched.items() if f not in done}
+        done.update(new)
+    if not new:
+        return None
+    lo, hi = (np.asarray(v, np.float64).copy() for v in rig.volume)
+    parts, grown = [], []
+    for face, t in sorted(new.items()):
+        axis, sign = "xyz".index(face[1]), 1 if face[0] == "+" else -1
+        cams = ", ".join(t.get("cameras") or []) or "no camera"
+        beyond = float(t.get("beyond_m", 0.0))
+        part = f"{face} face over {t['area_m2']:g} m^2 ({t['voxels']} voxels) in the views of {cams}"
+        if float(t.get("seen_beyond", 1.0)) <= 0.0:
+            parts.append(
+                f"{part}; fewer than {rig.min_views} cameras see past it (the rig's view ends there: "
+                "another camera or a smaller hull min_views would help, a larger volume would not)"
+            )
+            continue
+        grow = math.ceil((beyond + PROBE_STEP) / 0.05 - 1e-9) * 0.05
+        key_name = "volume_max" if sign > 0 else "volume_min"
+        going = f"for all {PROBE_MAX:g} m probed" if beyond >= PROBE_MAX - 1e-9 else f"{beyond:.2f} m"
+        parts.append(
+            f"{part}, the silhouettes go on {going} past it: "
+            f"grow {key_name} {face[1]} by at least {grow:.2f} m"
+        )
+        (hi if sign > 0 else lo)[axis] += sign * grow
+        grown.append(face)
+    lo, hi = np.floor(lo * 100.0) / 100.0, np.ceil(hi * 100.0) / 100.0  # centimetres, outwards
+    now = f"now {_fmt(rig.volume[0])}..{_fmt(rig.volume[1])}, {rig.volume_source}"
+    todo = (
+        f"; in session.toml set [scene] volume_min = {_fmt(lo)}, volume_max = {_fmt(hi)} ({now})"
+        if grown
+        else f" ({now})"
+    )
+    return "capture volume cuts off foreground: " + "; ".join(parts) + todo
+
+
+def _fmt(v: Any) -> str:
+    return "[" + ", ".join(f"{float(x):.2f}" for x in np.asarray(v, np.float64)) + "]"

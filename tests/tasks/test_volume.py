@@ -1,15 +1,18 @@
 """The capture volume from the rig (issue 20): what three cameras see above the floor holds a person off the
-axes' meeting point."""
+axes' meeting point, a session can set its own, and a hull the volume cuts says so once, naming the face,
+the cameras and how far to grow it."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 from edgerecon.tasks.capture.layouts import floor_face, rig_box
 from edgerecon.tasks.capture.session import CaptureSession
-from edgerecon.tasks.recon.rig import rig_geometry
+from edgerecon.tasks.recon.hull import visual_hull
+from edgerecon.tasks.recon.rig import boundary_warning, rig_geometry
 
 FPS = 1.0  # the walker crosses the room over the session: off the meeting point by up to 1.3 m
 
@@ -47,6 +50,25 @@ def _inside(X: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     return np.all((lo <= X) & (hi >= X), axis=1)
 
 
+def _volume(x_max: float) -> str:
+    """A [scene] table that sets the capture volume: the rendered room's floor, cut at x = `x_max`."""
+    return f"[scene]\nvolume_min = [-1.9, 0.0, -1.9]\nvolume_max = [{x_max:.3f}, 1.9, 1.9]\n"
+
+
+def _exact_silhouettes(task, ts: float) -> dict[str, np.ndarray]:
+    """Per camera, the pixels where the actors are nearer than the room (ray cast on the scene meshes)."""
+    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
+    from edgerecon.tasks.render.session import _scene, cast
+
+    actors, room = actors_mesh("walk", ts / FPS, 0), static_mesh("walk")
+    sa, sr = _scene(actors), _scene(room)
+    masks = {}
+    for cid, cam in task.cameras.items():
+        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+        masks[cid] = cast(actors, cam, uu, vv, sa).depth < cast(room, cam, uu, vv, sr).depth
+    return masks
+
+
 def test_the_volume_from_the_rig_holds_an_actor_off_the_meeting_point(surround):
     session = _with_scene(surround, "no-room.toml", "[scene]\n")  # as a real capture: no room box
     actors = _actors(surround, session.timestamps)
@@ -64,6 +86,52 @@ def test_the_volume_from_the_rig_holds_an_actor_off_the_meeting_point(surround):
     assert lo[1] == 0.0 and _inside(actors, (lo, hi)).all(), (actors.min(0), actors.max(0), lo, hi)
     boxed = _with_scene(surround, "rig-box.toml", f"[scene]\nbbox_min = {lo}\nbbox_max = {hi}\n")
     assert _inside(actors, rig_geometry(boxed.cameras, boxed.scene).volume).all()
+
+
+def test_a_volume_too_small_is_reported_once_with_the_face_cameras_and_growth(surround):
+    ts = 0
+    x_cut = float(np.median(_actors(surround, [ts])[:, 0]))  # through the walker: +x cuts off its half
+    small = _with_scene(surround, "small.toml", _volume(x_cut))
+    rig = rig_geometry(small.cameras, small.scene)
+    assert rig.volume_source == "session.toml" and rig.volume[1][0] == pytest.approx(x_cut, abs=1e-3)
+    # Another volume in the same process: the rig's cache tells it from the first.
+    wider = _with_scene(surround, "wider.toml", _volume(x_cut + 0.5))
+    assert rig_geometry(wider.cameras, wider.scene).volume[1][0] == pytest.approx(x_cut + 0.5, abs=1e-3)
+    task = small.task(ts, 1.0)
+    hull = visual_hull(task.images, task.cameras, _exact_silhouettes(task, ts), rig.volume)
+    touched = hull.stats["boundary"]
+    assert set(touched) <= {"+x", "-y"}, touched  # the cut, and the floor under the feet
+    cut = touched["+x"]
+    assert cut["voxels"] > 50 and cut["cameras"] and cut["beyond_m"] > 0.1 and cut["seen_beyond"] > 0.5, cut
+    line = boundary_warning(hull.stats, rig)
+    assert line is not None and "+x face" in line and "-y" not in line, line
+    assert re.search(r"in the views of cam\d", line) and "grow volume_max x by at least" in line, line
+    # Following it, the walker fits: the volume_max it suggests reaches past the actor along x.
+    suggested = re.search(r"volume_max = \[([-\d.]+),", line)
+    assert suggested is not None and float(suggested.group(1)) >= _actors(surround, [ts])[:, 0].max(), line
+    assert boundary_warning(hull.stats, rig) is None  # once per session (rig key) and face
+
+
+def test_the_task_record_names_the_face_its_volume_cuts(surround, tmp_path):
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS, reconstruct_task
+
+    ts = 5
+    x_cut = float(np.median(_actors(surround, [ts])[:, 0]))
+    session = _with_scene(surround, "cut.toml", _volume(x_cut))
+    rec = reconstruct_task(session, ts, 1.0, tmp_path, backend="cpu", config=RECON_PRESETS["fast"])
+    assert rec.status == "ok" and rec.details["method"] == "hull", rec.reason
+    assert rec.details["rig"]["volume_source"] == "session.toml" and rec.details["rig"]["floor"] == "-y"
+    cut = rec.details["hull"]["boundary"]["+x"]
+    assert cut["voxels"] > 0 and cut["cameras"], rec.details["hull"]
+
+
+def test_a_hull_inside_its_volume_warns_of_nothing(surround):
+    session = _with_scene(surround, "room-only.toml", "[scene]\n")
+    rig = rig_geometry(session.cameras, session.scene)
+    task = session.task(5, 0.5)
+    hull = visual_hull(task.images, task.cameras, _exact_silhouettes(task, 5), rig.volume)
+    assert set(hull.stats["boundary"]) <= {"-y"}, hull.stats["boundary"]  # feet on the floor only
+    assert boundary_warning(hull.stats, rig) is None
 
 
 @pytest.mark.shared_data
