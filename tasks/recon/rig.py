@@ -29,19 +29,23 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from edgerecon.tasks.capture.camera import Camera
-from edgerecon.tasks.capture.layouts import axes_meeting_point
+from edgerecon.tasks.capture.layouts import axes_meeting_point, floor_face, seen_box, seen_count
 from edgerecon.tasks.capture.session import SceneInfo, scene_bbox
 from edgerecon.tasks.recon.config import ReconConfig
+from edgerecon.tasks.recon.hull import PROBE_MAX, PROBE_STEP
 from edgerecon.tasks.recon.stereo import StereoOptions
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "BOUNDARY_MIN_AREA",
     "FUSED_MIN_SPREAD",
     "HULL_MIN_SPREAD",
     "METHODS",
@@ -49,9 +53,12 @@ __all__ = [
     "STEREO_GOOD_ANGLE",
     "Rig",
     "axes_meeting_point",
+    "boundary_warning",
     "capture_volume",
     "choose_method",
+    "floor_face",
     "rig_geometry",
+    "seen_count",
     "sparse_pays",
 ]
 
@@ -70,7 +77,9 @@ class Rig:
     distance, the angle between their optical axes (degrees) and the baseline (metres). `centre`: where
     the optical axes meet (least squares); `spread_deg`: the largest angle between two cameras' directions
     seen from `centre`; `volume`: (min, max) world corners of the capture volume and `volume_source`, how it
-    was found (`capture_volume`)."""
+    was found (`capture_volume`); `floor`: the volume's face that feet stand on (`floor_face`: "-z" on
+    pose2sim), None when the cameras agree on no down; `key`: the cache's key (cameras, scene, volume,
+    min_views), what `boundary_warning` remembers a session by."""
 
     cameras: tuple[str, ...]
     neighbour: dict[str, str]
@@ -82,6 +91,8 @@ class Rig:
     volume_source: str
     min_views: int
     axis_angles: dict[str, float] = field(default_factory=dict)  # "a-b": degrees, every pair
+    floor: str | None = None
+    key: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain numbers, for records and reports."""
@@ -95,6 +106,7 @@ class Rig:
             "volume_min": [round(float(v), 4) for v in self.volume[0]],
             "volume_max": [round(float(v), 4) for v in self.volume[1]],
             "volume_source": self.volume_source,
+            "floor": self.floor,
             "min_views": self.min_views,
         }
 
@@ -113,24 +125,21 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
-def seen_count(cameras: list[Camera], X: np.ndarray) -> np.ndarray:
-    """For each world point (N, 3), how many cameras see it: in front (beyond 0.1 m) and inside the image."""
-    count = np.zeros(len(X), np.int32)
-    for c in cameras:
-        uv, z = c.project(X)
-        count += c.sees(uv, z, _NEAR)
-    return count
-
-
 def capture_volume(
     cameras: list[Camera], scene: SceneInfo | None, min_views: int, centre: np.ndarray | None = None
 ) -> tuple[tuple[np.ndarray, np.ndarray], str]:
-    """The box where people can be, and how it was found. Rule: the bounding box of the region seen by at
-    least `min_views` cameras, intersected with the scene's bbox when it has one. The region is sampled on a
-    grid over the scene's bbox, or without one over a cube around the axes' meeting point as wide as the
-    farthest camera is from it. Rendered scenes give the whole room as bbox (every camera inside it); the
-    seen region then cuts it down to where the views overlap. Raises ValueError when no sample is seen by
-    `min_views` cameras (the cameras share no view)."""
+    """The box where people can be, and how it was found. The session's `[scene] volume_min`/`volume_max`
+    when it sets them, as they are (source "session.toml"). Otherwise the bounding box of the region seen
+    by at least `min_views` cameras, intersected with the scene's bbox when it has one. The region is
+    sampled on a grid over the scene's bbox, or without one over a cube around the axes' meeting point as
+    wide as the farthest camera is from it. Rendered scenes give the whole room as bbox (every camera
+    inside it); the seen region then cuts it down to where the views overlap. The known layouts give the
+    rig's own box (`layouts.rig_box`: what three cameras see above the floor). Raises ValueError when no
+    sample is seen by `min_views` cameras (the cameras share no view)."""
+    if scene is not None and scene.volume_min is not None and scene.volume_max is not None:
+        return (np.asarray(scene.volume_min, np.float64), np.asarray(scene.volume_max, np.float64)), (
+            "session.toml"
+        )
     centre = axes_meeting_point(cameras) if centre is None else np.asarray(centre, np.float64)
     box = scene_bbox(scene)
     if box is not None:
@@ -141,18 +150,13 @@ def capture_volume(
         reach = max(float(np.linalg.norm(c.center - centre)) for c in cameras)
         lo, hi = centre - reach, centre + reach
         source = "seen around the axes' meeting point"
-    axes = [np.linspace(lo[k], hi[k], _VOLUME_SAMPLES) for k in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    seen = grid[seen_count(cameras, grid) >= min_views]
-    if len(seen) == 0:
+    volume = seen_box(cameras, lo, hi, min_views, _VOLUME_SAMPLES)  # one sample of margin, inside the box
+    if volume is None:
         raise ValueError(
             f"no point of {lo.round(2).tolist()}..{hi.round(2).tolist()} is seen by "
             f"{min_views=} of the {len(cameras)} cameras"
         )
-    step = (hi - lo) / (_VOLUME_SAMPLES - 1)
-    vlo = np.maximum(seen.min(axis=0) - step, lo)  # one sample of margin, never past the scene's box
-    vhi = np.minimum(seen.max(axis=0) + step, hi)
-    return (vlo, vhi), source
+    return volume, source
 
 
 _CACHE: dict[str, Rig] = {}
@@ -166,7 +170,8 @@ def _cache_key(cameras: list[Camera], scene: SceneInfo | None, min_views: int) -
         for arr in (c.K, c.R, c.t):
             h.update(np.asarray(arr, np.float64).tobytes())
         h.update(f"{c.width}x{c.height}".encode())
-    h.update(repr(None if scene is None else (scene.depth_range, scene.bbox_min, scene.bbox_max)).encode())
+    box = None if scene is None else (scene.bbox_min, scene.bbox_max, scene.volume_min, scene.volume_max)
+    h.update(repr(None if scene is None else (scene.depth_range, box)).encode())
     h.update(str(min_views).encode())
     return h.hexdigest()
 
@@ -180,11 +185,11 @@ def rig_geometry(cameras: list[Camera], scene: SceneInfo | None = None, *, min_v
     if key not in _CACHE:
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = _rig_geometry(cameras, scene, min_views)
+        _CACHE[key] = _rig_geometry(cameras, scene, min_views, key)
     return _CACHE[key]
 
 
-def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int) -> Rig:
+def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int, key: str = "") -> Rig:
     if len(cameras) < 2:
         raise ValueError(f"a rig needs two cameras or more, got {[c.id for c in cameras]}")
     min_views = max(1, min(int(min_views), len(cameras)))
@@ -202,7 +207,8 @@ def _rig_geometry(cameras: list[Camera], scene: SceneInfo | None, min_views: int
     dirs = [c.center - centre for c in cameras]
     spread = max(_angle(dirs[i], dirs[j]) for i in range(len(dirs)) for j in range(i + 1, len(dirs)))
     volume, source = capture_volume(cameras, scene, min_views, centre)
-    return Rig(ids, neighbour, angle, base, centre, spread, volume, source, min_views, pairs)
+    floor = floor_face(cameras)
+    return Rig(ids, neighbour, angle, base, centre, spread, volume, source, min_views, pairs, floor, key)
 
 
 def choose_method(rig: Rig, stereo_opts: StereoOptions) -> tuple[str, str]:
@@ -256,3 +262,69 @@ def sparse_pays(rig: Rig, scene: SceneInfo | None, config: ReconConfig) -> tuple
     if rig.volume_source != "seen around the axes' meeting point":
         return False, f"known poses and the depth range of the capture volume ({rig.volume_source})"
     return True, "no known depth range: the sparse points bound the disparities"
+
+
+# m^2: a face cut over less than this (a 4.5 cm square, less than an arm's cross-section) is not warned of:
+# a few stray voxels, not a person. On pose2sim_single's own volume the hull touches only the floor
+# (feet: 0.0035 m^2 at r = 0.5, 0.0041 at r = 1, timestamp 10).
+BOUNDARY_MIN_AREA = 0.002
+_WARNED: dict[str, set[str]] = {}
+_WARNED_LOCK = threading.Lock()
+
+
+def boundary_warning(
+    stats: dict[str, Any], rig: Rig, *, key: str | None = None, min_area: float = BOUNDARY_MIN_AREA
+) -> str | None:
+    """The one log line for a hull whose foreground the capture volume cuts off, from its stats'
+    `boundary` (`hull.boundary`): per face touched over `min_area` m^2, not the floor (`Rig.floor`, where
+    feet belong), the cameras whose silhouettes the face cuts, how far to grow it at least (the distance
+    the silhouettes go on past it, plus PROBE_STEP, in 5 cm), and the session.toml keys to set, with values.
+    A face no three cameras see past (`seen_beyond` 0) is named as a limit of the rig instead. Once per
+    face and `key` (default the rig's key: its cameras, scene and volume) in this process; None when there
+    is nothing new to say."""
+    touched = {
+        face: t
+        for face, t in (stats.get("boundary") or {}).items()
+        if face != rig.floor and float(t.get("area_m2", 0.0)) >= min_area
+    }
+    key = rig.key if key is None else key
+    with _WARNED_LOCK:
+        done = _WARNED.setdefault(key, set())
+        new = {f: t for f, t in touched.items() if f not in done}
+        done.update(new)
+    if not new:
+        return None
+    lo, hi = (np.asarray(v, np.float64).copy() for v in rig.volume)
+    parts, grown = [], []
+    for face, t in sorted(new.items()):
+        axis, sign = "xyz".index(face[1]), 1 if face[0] == "+" else -1
+        cams = ", ".join(t.get("cameras") or []) or "no camera"
+        beyond = float(t.get("beyond_m", 0.0))
+        part = f"{face} face over {t['area_m2']:g} m^2 ({t['voxels']} voxels) in the views of {cams}"
+        if float(t.get("seen_beyond", 1.0)) <= 0.0:
+            parts.append(
+                f"{part}; fewer than {rig.min_views} cameras see past it (the rig's view ends there: "
+                "another camera or a smaller hull min_views would help, a larger volume would not)"
+            )
+            continue
+        grow = math.ceil((beyond + PROBE_STEP) / 0.05 - 1e-9) * 0.05
+        key_name = "volume_max" if sign > 0 else "volume_min"
+        going = f"for all {PROBE_MAX:g} m probed" if beyond >= PROBE_MAX - 1e-9 else f"{beyond:.2f} m"
+        parts.append(
+            f"{part}, the silhouettes go on {going} past it: "
+            f"grow {key_name} {face[1]} by at least {grow:.2f} m"
+        )
+        (hi if sign > 0 else lo)[axis] += sign * grow
+        grown.append(face)
+    lo, hi = np.floor(lo * 100.0) / 100.0, np.ceil(hi * 100.0) / 100.0  # centimetres, outwards
+    now = f"now {_fmt(rig.volume[0])}..{_fmt(rig.volume[1])}, {rig.volume_source}"
+    todo = (
+        f"; in session.toml set [scene] volume_min = {_fmt(lo)}, volume_max = {_fmt(hi)} ({now})"
+        if grown
+        else f" ({now})"
+    )
+    return "capture volume cuts off foreground: " + "; ".join(parts) + todo
+
+
+def _fmt(v: Any) -> str:
+    return "[" + ", ".join(f"{float(x):.2f}" for x in np.asarray(v, np.float64)) + "]"
