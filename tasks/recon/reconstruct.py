@@ -65,7 +65,7 @@ from edgerecon.tasks.recon.record import (
     read_record,
     task_dir,
 )
-from edgerecon.tasks.recon.rig import choose_method, rig_geometry, sparse_pays
+from edgerecon.tasks.recon.rig import boundary_warning, choose_method, rig_geometry, sparse_pays
 from edgerecon.tasks.recon.sparse import depth_range_from_points
 from edgerecon.tasks.recon.stereo import auto_voxel, dense_cpu, fuse
 
@@ -529,6 +529,11 @@ def _foreground_stage(
         hull = _hull(task.images, task.cameras, silhouettes, rig, config)
         stages["hull_s"] = time.perf_counter() - t
         details["hull"] = _hull_stats(hull)
+        # Once per session and face in this process (the record's hull.boundary names the faces every time)
+        warning = boundary_warning(hull.stats, rig)
+        if warning is not None:
+            logger.warning("%s: %s", session.name, warning)
+            details["volume_warning"] = warning
         fg.xyz, fg.bgr, fg.voxel = hull.xyz, hull.bgr, hull.voxel
     if method in ("stereo", "fused"):
         dense = _stereo(session, task, depth_range, config, masks)
