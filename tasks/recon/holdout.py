@@ -44,7 +44,7 @@ import numpy as np
 from edgerecon.tasks.atomic import write_bytes_atomic
 from edgerecon.tasks.capture.camera import Camera
 from edgerecon.tasks.capture.session import CaptureSession, Task
-from edgerecon.tasks.recon.background import foreground_masks, with_people
+from edgerecon.tasks.recon.background import background_depth_range, foreground_masks, with_people
 from edgerecon.tasks.recon.config import ReconConfig
 from edgerecon.tasks.recon.record import read_record
 from edgerecon.tasks.window_scores import WindowScores
@@ -163,7 +163,8 @@ def eval_view(
     image = session.frame(camera_id, timestamp, EVAL_RATIO)
     task = Task(timestamp=int(timestamp), r=EVAL_RATIO, images={camera_id: image}, cameras={camera_id: cam})
     mask = foreground_masks(session, task, config, Path(out_dir), dilate=False)
-    mask, _ = with_people(task, mask, config)  # a person who keeps still is foreground to the judge too
+    # A person who keeps still is foreground to the judge too (the same rule as the hull's silhouettes)
+    mask, _ = with_people(task, mask, config, background_depth_range(session, config)[1])
     return cam, image, mask[camera_id]
 
 

@@ -296,10 +296,21 @@ _told: set[Path] = set()  # missing model files already logged by this process
 _told_lock = threading.Lock()
 
 
-def default_segmenter(options: SelfieOptions | None = None) -> SelfieSegmenter | None:
-    """The installed model (`model_path`) as a loaded `SelfieSegmenter`, or None when the file is absent
-    (logged once per process and path: the pipeline then runs on motion masks only). A file that is there
-    but does not run raises `PersonModelError`."""
+_chosen: list[PersonSegmenter] = []  # set_segmenter's choice for this process (empty: the installed model)
+
+
+def set_segmenter(segmenter: PersonSegmenter | None) -> None:
+    """Make `segmenter` the one the reconstruction uses in this process (`default_segmenter`), in place of
+    the installed model; None returns to the installed model. Another model plugs in here."""
+    _chosen[:] = [] if segmenter is None else [segmenter]
+
+
+def default_segmenter(options: SelfieOptions | None = None) -> PersonSegmenter | None:
+    """The segmenter chosen with `set_segmenter`, else the installed model (`model_path`) as a loaded
+    `SelfieSegmenter`, or None when the file is absent (logged once per process and path: the pipeline then
+    runs on motion masks only). A file that is there but does not run raises `PersonModelError`."""
+    if _chosen:
+        return _chosen[0]
     path = model_path()
     if not path.is_file():
         with _told_lock:
@@ -356,6 +367,40 @@ def union_masks(
             out[cid] = np.logical_or(ma, mb)
         else:
             out[cid] = np.asarray(ma if ma is not None else mb).astype(bool)
+    return out
+
+
+def still_people(
+    motion: Mapping[str, np.ndarray],
+    people: Mapping[str, np.ndarray],
+    moving_share: float = 0.3,
+    min_size_px: Mapping[str, float] | None = None,
+) -> dict[str, np.ndarray]:
+    """Per camera, the person-mask components that motion does not already hold: each connected component
+    of `people` of which less than `moving_share` lies in the `motion` mask (a person who keeps still, or
+    one the motion mask misses), and whose bounding box is at least `min_size_px[camera]` pixels on its
+    longer side (a person's least extent at the far end of the capture volume: `with_people`). A moving
+    person keeps the motion mask's outline: united pixel by pixel, the segmenter's margin (the mat beside a
+    foot, the box a hand rests on) would widen every silhouette the hull carves with; and its small blobs
+    on mats and boxes (0.1-0.6 % of a pose2sim frame) would add phantom parts where three views agree.
+    Cameras in `people` only; bool masks of the frames' shape."""
+    out: dict[str, np.ndarray] = {}
+    for cid, pmask in people.items():
+        p = np.asarray(pmask, bool)
+        m = motion.get(cid)
+        if m is None or not p.any():
+            out[cid] = p.copy()
+            continue
+        if np.shape(m) != p.shape:
+            raise ValueError(f"camera {cid}: masks of {np.shape(m)} and {p.shape} cannot be joined")
+        n, labels, box, _ = cv2.connectedComponentsWithStats(p.astype(np.uint8), connectivity=8)
+        total = np.bincount(labels.ravel(), minlength=n)
+        inside = np.bincount(labels.ravel(), weights=np.asarray(m, bool).ravel(), minlength=n)
+        keep = inside < moving_share * np.maximum(total, 1)
+        if min_size_px is not None and cid in min_size_px:
+            keep &= np.maximum(box[:, cv2.CC_STAT_WIDTH], box[:, cv2.CC_STAT_HEIGHT]) >= min_size_px[cid]
+        keep[0] = False  # the background label
+        out[cid] = keep[labels]
     return out
 
 

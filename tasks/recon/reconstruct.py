@@ -38,7 +38,7 @@ from edgerecon.tasks.recon.background import (
     background_ratio,
     difference_masks,
     grow_masks,
-    with_people,
+    still_people_masks,
 )
 
 # The configuration and the records live in their own modules (the pipeline's steps read them without
@@ -57,6 +57,7 @@ from edgerecon.tasks.recon.config import (  # noqa: F401  (re-exported: DEFAULT_
 from edgerecon.tasks.recon.cuda_mvs import dense_cuda
 from edgerecon.tasks.recon.holdout import in_silhouettes
 from edgerecon.tasks.recon.hull import visual_hull
+from edgerecon.tasks.recon.person_masks import union_masks
 from edgerecon.tasks.recon.record import (
     RATIO_STEP,  # noqa: F401  (re-export)
     RECORD,
@@ -483,6 +484,7 @@ class _Foreground:
     voxel: float
     dense: Any = None  # stereo.DenseResult
     silhouettes: dict[str, np.ndarray] | None = None
+    still: dict[str, np.ndarray] | None = None  # the people who keep still, carved apart (`_still_hull`)
 
 
 def _foreground_stage(
@@ -500,7 +502,7 @@ def _foreground_stage(
     """The task's foreground by `method` (everything, in "full" mode) and, in split mode, the cached static
     background (fused already)."""
     t = time.perf_counter()
-    masks = silhouettes = None
+    masks = silhouettes = still = None
     prefused = None
     if config.foreground == "split":
         # The background's depth range comes from the session and the config only (never from this task's
@@ -513,8 +515,9 @@ def _foreground_stage(
         # No method is both "stereo" and "hull": `shown` is always set, to the masks where stereo runs.
         plain = difference_masks(session, task, config, out_dir)
         if method != "stereo":  # the hull carves with them and the people in frame, closed and filled
-            silhouettes, details["silhouettes"] = with_people(task, plain, config)
-            shown = silhouettes
+            silhouettes = plain
+            still, details["silhouettes"] = still_people_masks(task, plain, config, bg_range[1])
+            shown = silhouettes if still is None else union_masks(plain, still)
         if method != "hull":  # stereo matches within a margin around them
             masks = shown = grow_masks(plain, config, task.r)
             if method == "stereo" and config.silhouette_filter:  # the plain masks bound what stereo keeps
@@ -522,19 +525,24 @@ def _foreground_stage(
         details["background"] = bg_info
         details["foreground_share"] = float(np.mean([m.mean() for m in shown.values()]))
         stages["background_s"] = time.perf_counter() - t
-    fg = _Foreground(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), voxel, None, silhouettes)
+    fg = _Foreground(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), voxel, None, silhouettes, still)
     t = time.perf_counter()
     hull = None
     if method in ("hull", "fused"):
         hull = _hull(task.images, task.cameras, silhouettes, rig, config)
-        stages["hull_s"] = time.perf_counter() - t
         details["hull"] = _hull_stats(hull)
+        people = _still_hull(task.images, task.cameras, still, rig, config)
+        stages["hull_s"] = time.perf_counter() - t
+        if people is not None:
+            details["still_hull"] = _hull_stats(people)
         # Once per session and face in this process (the record's hull.boundary names the faces every time)
         warning = boundary_warning(hull.stats, rig)
         if warning is not None:
             logger.warning("%s: %s", session.name, warning)
             details["volume_warning"] = warning
         fg.xyz, fg.bgr, fg.voxel = hull.xyz, hull.bgr, hull.voxel
+        if people is not None:
+            fg.xyz, fg.bgr = np.concatenate([fg.xyz, people.xyz]), np.concatenate([fg.bgr, people.bgr])
     if method in ("stereo", "fused"):
         dense = _stereo(session, task, depth_range, config, masks)
         stages.update(dense.stages)
@@ -575,6 +583,17 @@ def _silhouette_consistent(
         "tolerance_px": config.silhouette_tolerance_px,
     }
     return xyz[inside], bgr[inside]
+
+
+def _still_hull(images, cameras, still, rig, config: ReconConfig):  # -> hull.HullResult | None
+    """The people who keep still (the person components motion does not hold, `still_people_masks`),
+    carved on their own: united with the motion masks, a blob the segmenter puts on a mat in one view
+    would widen the moving person's hull wherever it lines up with the other views' silhouettes (held-out
+    IoU on pose2sim 0.66 -> 0.60). None when fewer cameras than the hull's min_views hold such a person."""
+    if still is None or sum(bool(m.any()) for m in still.values()) < min(config.hull.min_views, len(still)):
+        return None
+    out = _hull(images, cameras, still, rig, config)
+    return out if len(out.xyz) else None
 
 
 def _hull(images, cameras, silhouettes, rig, config: ReconConfig):  # -> hull.HullResult
@@ -648,6 +667,13 @@ def _holdout(
                 config,
             )
             xyz, bgr, voxel = hull.xyz, hull.bgr, hull.voxel
+            if fg.still is not None:
+                kept = {c: fg.still[c] for c in keep}
+                people = _still_hull(
+                    {c: task.images[c] for c in keep}, {c: task.cameras[c] for c in keep}, kept, rig, config
+                )
+                if people is not None:
+                    xyz, bgr = np.concatenate([xyz, people.xyz]), np.concatenate([bgr, people.bgr])
         if method in ("stereo", "fused") and fg.dense is not None:
             sx, sb = fg.dense.without(cam)
             if hull is not None:

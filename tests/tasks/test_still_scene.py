@@ -50,3 +50,58 @@ def test_frozen_copy_is_the_same_frame_everywhere(frozen):
         from edgerecon.tasks.render.session import freeze_session
 
         freeze_session(frozen, frozen.parent, 0)
+
+
+class _ExactSegmenter:
+    """A person segmenter that knows the renderer's exact actor silhouettes (ray cast on the scene's
+    meshes), keyed by the frame's bytes: the `PersonSegmenter` interface with a model that sees box-shaped
+    actors, which the shipped selfie model does not."""
+
+    name = "exact silhouettes (test)"
+
+    def __init__(self, masks: dict[bytes, np.ndarray]) -> None:
+        self._masks = masks
+
+    def masks(self, image_bgr: np.ndarray) -> np.ndarray:
+        return self._masks.get(np.ascontiguousarray(image_bgr).tobytes(), np.zeros(image_bgr.shape[:2], bool))
+
+
+def _exact_masks(session: CaptureSession, t: float) -> dict[bytes, np.ndarray]:
+    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
+    from edgerecon.tasks.render.session import _scene, cast
+
+    actors, room = actors_mesh("walk", t, 0), static_mesh("walk")
+    sa, sr = _scene(actors), _scene(room)
+    task = session.task(1, 1.0)
+    out = {}
+    for cid, cam in task.cameras.items():
+        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+        mask = cast(actors, cam, uu, vv, sa).depth < cast(room, cam, uu, vv, sr).depth
+        out[np.ascontiguousarray(task.images[cid]).tobytes()] = mask
+    return out
+
+
+def test_a_person_segmenter_puts_the_still_actor_in_the_hull(frozen, tmp_path):
+    """Masks that need no motion (issue 20): with a segmenter that sees the actor, the frozen surround
+    scene's actor is carved as a hull of its own (`still_hull`) beside the static scene."""
+    import open3d as o3d
+    from edgerecon.tasks.recon import person_masks as pm
+    from scipy.spatial import cKDTree
+
+    session = CaptureSession.open(frozen)
+    if len(session.cameras) != 4:
+        pytest.skip(
+            "the arc reconstructs with stereo (its background keeps the still actor); the hull is for surround"
+        )
+    pm.set_segmenter(_ExactSegmenter(_exact_masks(session, 2 / 1.0)))  # frozen at timestamp 2, 1 fps
+    try:
+        rec = reconstruct_task(session, 1, 1.0, tmp_path, backend="cpu", config=RECON_PRESETS["fast"])
+    finally:
+        pm.set_segmenter(None)
+    assert rec.status == "ok" and rec.details["method"] == "hull", rec.reason
+    assert rec.details["silhouettes"]["sources"] == ["motion", _ExactSegmenter.name]
+    assert rec.details["still_hull"]["surface"] > 100
+    cloud = np.asarray(o3d.io.read_point_cloud(str(rec.cloud)).points)
+    actor = np.asarray(o3d.io.read_point_cloud(str(frozen.parent / "gt_actors" / "000001.ply")).points)
+    near, _ = cKDTree(cloud).query(actor, k=1)
+    assert float(np.mean(near < 0.05)) > 0.8, float(np.mean(near < 0.05))
