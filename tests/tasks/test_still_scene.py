@@ -90,9 +90,7 @@ def test_a_person_segmenter_puts_the_still_actor_in_the_hull(frozen, tmp_path):
 
     session = CaptureSession.open(frozen)
     if len(session.cameras) != 4:
-        pytest.skip(
-            "the arc reconstructs with stereo (its background keeps the still actor); the hull is for surround"
-        )
+        pytest.skip("the arc reconstructs with stereo, its background keeps the still actor")
     pm.set_segmenter(_ExactSegmenter(_exact_masks(session, 2 / 1.0)))  # frozen at timestamp 2, 1 fps
     try:
         rec = reconstruct_task(session, 1, 1.0, tmp_path, backend="cpu", config=RECON_PRESETS["fast"])
