@@ -559,8 +559,8 @@ def _foreground_stage(
         else:  # fused: the stereo points inside the hull refine its surface where the near pairs agree
             inside = hull.contains(dense.xyz)
             details["fused_stereo_points"] = int(inside.sum())
-            fg.xyz = np.concatenate([hull.xyz, dense.xyz[inside]])
-            fg.bgr = np.concatenate([hull.bgr, dense.bgr[inside]])
+            fg.xyz = np.concatenate([fg.xyz, dense.xyz[inside]])  # the hulls' points, the still people's too
+            fg.bgr = np.concatenate([fg.bgr, dense.bgr[inside]])
     stages["dense_s"] = time.perf_counter() - t + stages.get("background_s", 0.0)
     return fg, prefused
 
