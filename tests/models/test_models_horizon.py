@@ -230,22 +230,24 @@ def test_short_sessions_meet_A(n, A):
 @pytest.mark.parametrize(
     "A",
     [
+        0.8,
+        0.85,
         pytest.param(
-            0.8,
+            0.9,
             marks=pytest.mark.xfail(
                 strict=True,
-                reason="a known miss, |A-hat - A| = 0.0118 (models/README.md, Known limits): the trace's "
-                "F(r) steps down at r = 0.5 with the background ladder, which the concave fit cannot follow",
+                reason="a known miss, |A-hat - A| = 0.0150 above A (models/README.md, Known limits): the "
+                "trace's F(r) jumps from 0.74 at r = 0.5 to 0.98 at r = 0.6 with the background ladder, so no "
+                "ratio between gives 0.9 and the controller ends above it",
             ),
         ),
-        0.85,
-        0.9,
     ],
 )
 def test_committed_trace_meets_A(A):
-    """The committed pose2sim trace (100 tasks, 2026-12-19), F(r) fitted on it as the CLI does: measured
-    |A-hat - A| = 0.0118 / 0.0031 / 0.0011 at A = 0.8 / 0.85 / 0.9 (0.8 a miss, kept as a strict xfail so
-    that a fix shows)."""
+    """The committed pose2sim trace (100 tasks, re-recorded 2026-12-24 with issue 20's pipeline: person
+    masks, the capture volume from the rig, tau 0.059 m from its larger box), F(r) fitted on it as the CLI
+    does: measured |A-hat - A| = 0.0025 / 0.0091 / 0.0150 at A = 0.8 / 0.85 / 0.9 (0.9 a miss above A, kept
+    as a strict xfail so that a fix shows)."""
     from edgerecon.tasks.measure.trace_format import read_trace
 
     wl = TraceWorkload(read_trace(TRACE), SERVERS, b=PF["b"])
