@@ -284,7 +284,7 @@ def candidate_terms(session: Any, timestamp: int, folder: Path, config: Any, out
     from edgerecon.tasks.recon import holdout as ho
 
     cloud = ho.read_holdout(folder)
-    cam, image, mask = ho.eval_view(session, timestamp, cloud.camera, config, out)
+    cam, image, mask = ho.eval_view(session, timestamp, cloud.camera, config, out, cloud.people)
     sil, colour = ho.splat(cloud.xyz, cloud.bgr, cam, voxel=cloud.voxel)
     vs = ho.score_view(cloud.xyz, cloud.bgr, cam, image, mask, voxel=cloud.voxel)
     ren, img = colour[sil].astype(np.float64), image[sil].astype(np.float64)

@@ -110,6 +110,9 @@ class HoldoutCloud:
     bgr: np.ndarray  # (N, 3) uint8
     camera: str
     voxel: float
+    # Whether the people who keep still count as foreground in its judge (`eval_view`): where the hull carved
+    # them (`reconstruct._still_hull`); stereo's held-out cloud is the moving foreground only.
+    people: bool = False
 
 
 # ---------------------------------------------------------------------------------------------- rotation
@@ -122,14 +125,24 @@ def holdout_camera(timestamp: int, camera_ids: Sequence[str]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- files
-def write_holdout(path: str | Path, xyz: np.ndarray, bgr: np.ndarray, camera: str, voxel: float) -> Path:
-    """Write a held-out cloud (`HOLDOUT_NPZ` in a task folder) atomically; returns the path."""
+def write_holdout(
+    path: str | Path, xyz: np.ndarray, bgr: np.ndarray, camera: str, voxel: float, people: bool = False
+) -> Path:
+    """Write a held-out cloud (`HOLDOUT_NPZ` in a task folder) atomically, with `HoldoutCloud.people`;
+    returns the path."""
     xyz = np.asarray(xyz, np.float32).reshape(-1, 3)
     bgr = np.asarray(bgr, np.uint8).reshape(-1, 3)
     if len(xyz) != len(bgr):
         raise ValueError(f"{xyz.shape=} but {bgr.shape=}: one colour per point expected")
     buf = io.BytesIO()
-    np.savez(buf, xyz=xyz, bgr=bgr, camera=np.asarray(str(camera)), voxel=np.asarray(float(voxel)))
+    np.savez(
+        buf,
+        xyz=xyz,
+        bgr=bgr,
+        camera=np.asarray(str(camera)),
+        voxel=np.asarray(float(voxel)),
+        people=np.asarray(bool(people)),
+    )
     return write_bytes_atomic(path, buf.getvalue())
 
 
@@ -150,21 +163,28 @@ def read_holdout(path: str | Path) -> HoldoutCloud:
             np.asarray(data["bgr"], np.uint8).reshape(-1, 3),
             str(data[key]),
             float(data["voxel"]),
+            bool(data["people"]) if "people" in data.files else False,
         )
 
 
 # ---------------------------------------------------------------------------------------------- the view
 def eval_view(
-    session: CaptureSession, timestamp: int, camera_id: str, config: ReconConfig, out_dir: str | Path
+    session: CaptureSession,
+    timestamp: int,
+    camera_id: str,
+    config: ReconConfig,
+    out_dir: str | Path,
+    people: bool = False,
 ) -> tuple[Camera, np.ndarray, np.ndarray]:
     """One camera's view at EVAL_RATIO: the scaled camera, its BGR frame at `timestamp` and its undilated
-    foreground mask (bool, against the session's static background cached under `out_dir`)."""
+    foreground mask (bool, against the session's static background cached under `out_dir`), with the
+    people who keep still (`background.with_people`) when `people` (a held-out hull carved them)."""
     cam = session.camera(camera_id, EVAL_RATIO)
     image = session.frame(camera_id, timestamp, EVAL_RATIO)
     task = Task(timestamp=int(timestamp), r=EVAL_RATIO, images={camera_id: image}, cameras={camera_id: cam})
     mask = foreground_masks(session, task, config, Path(out_dir), dilate=False)
-    # A person who keeps still is foreground to the judge too (the same rule as the hull's silhouettes)
-    mask, _ = with_people(task, mask, config, background_depth_range(session, config)[1])
+    if people:  # a person who keeps still is foreground to the judge too (the hull's own rule)
+        mask, _ = with_people(task, mask, config, background_depth_range(session, config)[1])
     return cam, image, mask[camera_id]
 
 
@@ -329,7 +349,7 @@ def score_holdout(
 ) -> ViewScore:
     """A held-out cloud scored against its camera's view at `timestamp` (its own task's, or a later
     task's for a skipped task standing on it)."""
-    cam, image, mask = eval_view(session, timestamp, cloud.camera, config, out_dir)
+    cam, image, mask = eval_view(session, timestamp, cloud.camera, config, out_dir, cloud.people)
     return score_view(cloud.xyz, cloud.bgr, cam, image, mask, voxel=cloud.voxel)
 
 

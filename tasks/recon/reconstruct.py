@@ -690,8 +690,9 @@ def _holdout(
                 pcd = fuse(xyz, bgr, voxel, outlier_std=config.outlier_std)
                 xyz = np.asarray(pcd.points)
                 bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        ho.write_holdout(tmp / ho.HOLDOUT_NPZ, xyz, bgr, cam, voxel)
-        camera, image, mask = ho.eval_view(session, task.timestamp, cam, config, out_dir)
+        people = fg.still is not None  # the hull carved the still people: its judge counts them
+        ho.write_holdout(tmp / ho.HOLDOUT_NPZ, xyz, bgr, cam, voxel, people)
+        camera, image, mask = ho.eval_view(session, task.timestamp, cam, config, out_dir, people)
         score = ho.score_view(xyz, bgr, camera, image, mask, voxel=voxel)
     except (ValueError, OSError, EdgereconError) as exc:
         logger.warning("task %d: held-out view %s not scored: %s", task.timestamp, cam, exc)
