@@ -1,7 +1,8 @@
 """The comparison strategies of Section 6.6 that have no Lyapunov controller, as fixed schedules with the
 controller's plan/assign/observe interface, so the real flow drives them like the controller:
 ``baseline`` (every task at the smallest r with F(r) >= A) and ``traditional`` (every task at r = 1);
-neither runs the DD. Windows are one batch of sum_k x_k^MAX tasks, assigned by P4's exact min-max."""
+neither runs the DD. Windows are one batch of sum_k x_k^MAX tasks, assigned by P4's exact min-max; after
+a server is lost, of the servers the last assignment found alive (as the controller re-plans)."""
 
 from __future__ import annotations
 
@@ -38,11 +39,15 @@ class FixedSchedule:
     f: tuple[float, float, float] = TESTBED_F  # F(r) weights, for the expected quality
     _sum_aX: float = 0.0
     _sum_X: int = 0
+    _live: list[str] | None = None  # the servers of the last assignment (None: all)
 
     def plan(self, epoch: int, arrivals: Any = None) -> dict[str, Any]:
         # `arrivals` (live capture) does not change a fixed schedule: its window waits for X tasks.
-        X = sum(s.x_max for s in self.servers)
-        x, Z = assign_at(tuple(self.servers), X, self.r)
+        # A server lost at the last assignment is left out until it is live again.
+        live = [s for s in self.servers if self._live is None or s.name in self._live] or self.servers
+        X = sum(s.x_max for s in live)
+        x, Z = assign_at(tuple(live), X, self.r)
+        x = {s.name: x.get(s.name, 0) for s in self.servers}
         p = {
             "epoch": epoch,
             "d": 0.0,
@@ -63,8 +68,13 @@ class FixedSchedule:
         live = [s for s in self.servers if servers is None or s.name in servers]
         if not live:
             raise ValueError(f"{servers=} names none of {[s.name for s in self.servers]}")
-        x, Z = assign_at(tuple(live), n_selected, self.r)
-        return {"epoch": epoch, "x": {s.name: x.get(s.name, 0) for s in self.servers}, "Z": Z}
+        self._live = [s.name for s in live]
+        # More tasks than the live servers' x_max (a server lost mid-window): extrapolate C_k beyond
+        # x_max so the batch still runs, as the controller's P4 does.
+        overflow = n_selected > sum(s.x_max for s in live)
+        x, Z = assign_at(tuple(live), n_selected, self.r, extrapolate=overflow)
+        x = {s.name: x.get(s.name, 0) for s in self.servers}
+        return {"epoch": epoch, "x": x, "Z": Z, "live": self._live, "overflow": overflow}
 
     def observe(self, epoch: int, obs: Any) -> dict[str, Any]:
         q = obs.quality if obs.quality is not None else self.plans[epoch]["expected_quality"]

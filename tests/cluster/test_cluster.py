@@ -200,6 +200,30 @@ def test_task_pinned_to_a_missing_resource_is_replanned_not_hung(cluster):
     }
 
 
+def test_a_fixed_schedule_replans_the_tasks_of_a_lost_server_beyond_the_live_x_max(cluster):
+    """``baseline``'s re-plan through the dispatch path: the three tasks of a server no worker offers go to
+    the two live servers, whose x_max (1 each) they exceed, as the controller's P4 does (issue 23)."""
+    import dataclasses
+
+    from edgerecon.cluster.dispatch import run_placements
+    from edgerecon.models.fixed_schedule import FixedSchedule
+    from edgerecon.models.testbed import authors_testbed
+
+    _, client = cluster
+    s1, s2 = (dataclasses.replace(s, x_opt=1, x_max=1) for s in authors_testbed()["servers"])
+    sched = FixedSchedule("baseline", 0.85, 0.5, [s1, s2, dataclasses.replace(s2, name="server-3")], 100)
+    sched.plan(1)
+    pl = placements({"server-1": 1, "server-3": 3}, [0, 1, 2, 3])  # server-3 is lost
+
+    def replan(live, ts):
+        return sched.assign(1, len(ts), servers=live)["x"]
+
+    res = run_placements(client, lambda ts: (where_am_i, (ts,), {}), pl, replan, timeout_s=60)
+    assert sorted(res.results) == [0, 1, 2, 3]
+    assert all(r["value"]["worker"] in ("server-1", "server-2") for r in res.results.values())
+    assert res.replans[0]["live"] == ["server-1", "server-2"] and sum(res.replans[0]["x"].values()) == 3
+
+
 def hold_on(server: str, started: str, release: str, ts: int) -> dict:
     """``where_am_i``, but on ``server`` it first sets the distributed Event ``started`` and then blocks
     until Event ``release`` is set (at most a minute): its tasks are running there, not done."""

@@ -7,6 +7,7 @@ import json
 
 import pytest
 from edgerecon.models.controller import Controller, ControllerConfig, ControllerOrderError, Observation
+from edgerecon.models.fixed_schedule import FixedSchedule
 from edgerecon.models.simulation.replay import replay
 from edgerecon.models.simulation.workloads import TestbedWorkload
 from edgerecon.models.testbed import authors_testbed
@@ -89,6 +90,22 @@ def test_assign_over_fewer_live_servers_and_overflow():
     assert a.overflow and a.x["server-2"] == 12
     with pytest.raises(ValueError, match="subset"):
         c.assign(1, 3, servers=["server-9"])
+
+
+@pytest.mark.parametrize("strategy, r", [("baseline", 0.5), ("traditional", 1.0)])
+def test_fixed_schedule_replans_around_a_lost_server(strategy, r):
+    sched = FixedSchedule(strategy, 0.85, r, SERVERS, total_tasks=1000)
+    full = sched.plan(1)["window_size"]
+    assert full == sum(s.x_max for s in SERVERS)
+    # server-1 is lost mid-window: the whole window goes to server-2, beyond its x_max
+    a = sched.assign(1, full, servers=["server-2"])
+    assert a["x"] == {"server-1": 0, "server-2": full} and a["overflow"]
+    # the next window is server-2's batch until server-1 is live again
+    p2 = sched.plan(2)
+    assert p2["window_size"] == SERVERS[1].x_max and p2["x"]["server-1"] == 0
+    a = sched.assign(2, p2["window_size"], servers=["server-1", "server-2"])
+    assert sum(a["x"].values()) == p2["window_size"] and not a["overflow"]
+    assert sched.plan(3)["window_size"] == full
 
 
 def test_gekko_failure_falls_back_to_exact_and_records_why():
