@@ -35,10 +35,12 @@ def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, A
     Returns ``{"value", "worker", "server", "host", "pid", "start", "end", "compute_s",
     "emulated_delay_s"}`` (epoch seconds). A worker whose environment sets ``EDGERECON_SLOWDOWN`` = s > 1
     (the embedded cluster's emulation of a slower server) sleeps (s - 1) x the compute time afterwards.
+    ``start`` is the wall clock (a time other processes can compare); the durations and ``end`` - ``start``
+    are measured on ``time.perf_counter()``, so a wall-clock step during the call changes neither.
     """
-    start = time.time()
+    start, t0 = time.time(), time.perf_counter()
     value = fn(*args, **kwargs)
-    compute = time.time() - start
+    compute = time.perf_counter() - t0
     slowdown = float(os.environ.get("EDGERECON_SLOWDOWN", "1") or 1)
     delay = max(0.0, (slowdown - 1.0) * compute)
     if delay > 0:
@@ -56,7 +58,7 @@ def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, A
         "host": socket.gethostname(),
         "pid": os.getpid(),
         "start": start,
-        "end": time.time(),
+        "end": start + (time.perf_counter() - t0),
         "compute_s": compute,
         "emulated_delay_s": delay,
     }

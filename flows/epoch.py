@@ -517,7 +517,7 @@ def next_window(st: RunState, size: int, plan: dict[str, Any] | None = None) -> 
     deadline = None
     if st.strategy == "arbitrary" and plan is not None:
         beta_min = float(getattr(getattr(st.controller, "config", None), "beta_min_s", 4.0))
-        deadline = time.time() + max(float(plan.get("Z") or 0.0), beta_min)
+        deadline = time.monotonic() + max(float(plan.get("Z") or 0.0), beta_min)
     return st.live.take(st.timestamps, st.next_index, size, deadline)
 
 

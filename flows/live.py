@@ -97,11 +97,11 @@ class LiveFeed:
             return [t.timestamp for t in self.tasks]
 
     def wait_ready(self, n: int, deadline_s: float | None = None) -> list[int]:
-        """Block until `n` tasks are out, the session ended or `deadline_s` (wall clock) passed; returns
-        the timestamps out then."""
+        """Block until `n` tasks are out, the session ended or `deadline_s` (`time.monotonic()`) passed;
+        returns the timestamps out then."""
         with self.cond:
             while len(self.tasks) < n and not self.live.finished and self.error is None:
-                left = None if deadline_s is None else deadline_s - time.time()
+                left = None if deadline_s is None else deadline_s - time.monotonic()
                 if left is not None and left <= 0:
                     break
                 self.cond.wait(timeout=0.5 if left is None else min(0.5, left))

@@ -13,10 +13,12 @@ delivers a frame of a timestamp not yet handed out, so later tasks do not wait f
 again. The session ends at the END marker, after `idle_timeout_s` without a new frame, or once every one
 of `expected_timestamps` is handed out; `end_reason` says which.
 
-Arrival times are the wall clock (`time.time()`, injectable) of the poll that first saw the file, not
+Arrival times are the box's clock (`steady_clock()`, injectable) at the poll that first saw the file, not
 its mtime: a file becomes visible only when complete (renamed into place), a gateway's clock may differ
 from the box's, and a copy (`rsync -t`) keeps old mtimes. The figure then includes the poll delay
-(at most `poll_interval_s`), which is what the box really waited.
+(at most `poll_interval_s`), which is what the box really waited. That clock reads as the wall clock when
+the session opens and then advances with `time.monotonic()`: a wall-clock step (NTP, a clock set by hand)
+neither ends the session early nor holds a timeout back.
 """
 
 from __future__ import annotations
@@ -99,6 +101,16 @@ class ReadyTask:
     last_arrival_s: float
     ready_s: float
     why: str
+
+
+def steady_clock(
+    wall: Callable[[], float] = time.time, monotonic: Callable[[], float] = time.monotonic
+) -> Callable[[], float]:
+    """A clock that reads `wall()` when made and then advances with `monotonic()`: epoch seconds that a
+    report can set beside file and worker times, and differences (timeouts, latencies within the
+    session) that a step of the wall clock does not change."""
+    wall0, mono0 = wall(), monotonic()
+    return lambda: wall0 + (monotonic() - mono0)
 
 
 def ready_tasks(
@@ -222,13 +234,13 @@ class LiveSession:
         data: dict[str, Any],
         manifest: Path,
         config: LiveConfig,
-        clock: Callable[[], float] = time.time,
+        clock: Callable[[], float] | None = None,
     ) -> None:
         self.root = Path(root).resolve()
         self.data = data
         self.manifest = manifest
         self.config = config
-        self.clock = clock
+        self.clock = clock = clock or steady_clock()
         self.name = str(data.get("name", self.root.name))
         self.fps = float(data.get("fps", 25.0))
         cameras, self._turns = cameras_and_turns(data, self.root, manifest)
@@ -256,10 +268,11 @@ class LiveSession:
 
     @classmethod
     def open(
-        cls, path: str | Path, *, clock: Callable[[], float] = time.time, config: LiveConfig | None = None
+        cls, path: str | Path, *, clock: Callable[[], float] | None = None, config: LiveConfig | None = None
     ) -> LiveSession:
         """Follow the live session at `path` (its folder or session.toml). `config` replaces the
-        manifest's [live] table. A missing manifest is a SessionError: the gateway writes it first."""
+        manifest's [live] table; `clock` the session's `steady_clock()`. A missing manifest is a
+        SessionError: the gateway writes it first."""
         path = Path(path)
         manifest = path / MANIFEST if path.is_dir() or not path.suffix else path
         try:

@@ -19,6 +19,7 @@ from edgerecon.tasks.capture.live import (
     Readiness,
     frame_timestamp,
     ready_tasks,
+    steady_clock,
 )
 from edgerecon.tasks.capture.replay_capture import replay_capture
 from edgerecon.tasks.capture.session import CaptureSession, session_subset
@@ -223,6 +224,26 @@ def test_idle_timeout_ends_a_session_without_marker_and_releases_what_waits(rend
         (6, ("cam2",), "session-end"),  # then absent
         (7, ("cam2",), "cameras-absent"),
     ]
+
+
+@pytest.mark.parametrize("jump_s", [120.0, -120.0])
+def test_a_wall_clock_jump_neither_ends_a_live_session_nor_holds_its_idle_timeout(rendered, tmp_path, jump_s):
+    """Issue 23: the box's clock set 120 s forward (or back) mid-session. The session's clock
+    (`steady_clock`, its default) reads the wall clock once and then follows the monotonic one: the idle
+    timeout neither fires at the jump nor waits it out."""
+    out = tmp_path / "live"
+    replay_capture(rendered, out, fps=25.0, end_marker=False, clock=InstantClock(), timestamps=2)
+    cfg = LiveConfig(camera_timeout_s=100.0, idle_timeout_s=5.0)
+    assert [t.timestamp for t in LiveSession.open(out, config=cfg).ready()] == [0, 1]  # the default clock
+    wall, mono = [1000.0], [0.0]
+    live = LiveSession.open(out, config=cfg, clock=steady_clock(lambda: wall[0], lambda: mono[0]))
+    first = live.ready()
+    assert [t.timestamp for t in first] == [0, 1] and first[0].ready_s == 1000.0
+    wall[0] += jump_s
+    mono[0] += 4.9
+    assert live.ready() == [] and not live.finished
+    mono[0] += 0.1
+    assert live.ready() == [] and live.end_reason == "idle-timeout"
 
 
 def test_expected_timestamps_end_the_session_when_all_are_handed_out(rendered, tmp_path):
