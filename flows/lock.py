@@ -13,12 +13,13 @@ import json
 import logging
 import os
 import socket
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from edgerecon.tasks.errors import EdgereconError
+from edgerecon.tasks.errors import EdgereconError, OutputFolderError
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +43,25 @@ class OutputLocked(EdgereconError):
             f"output folder {out_dir} is in use by another run ({who}); wait for it to end, "
             f"stop it, or choose another --out"
         )
+
+
+def check_writable(out_dir: str | Path) -> Path:
+    """Create ``out_dir`` (and its parents) if needed and write and remove a probe file in it: a read-only
+    mount, a full disk or a folder of another user is an ``OutputFolderError`` naming why, before anything
+    starts. Returns the folder."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".edgerecon-probe-", dir=out)
+        try:
+            os.write(fd, b"0")
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        why = f"cannot be written ({exc.strerror or exc}); choose another --out"
+        raise OutputFolderError(out, why) from exc
+    return out
 
 
 @dataclass

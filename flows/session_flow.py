@@ -180,27 +180,35 @@ def session_flow(
     return run_session(p, get_run_logger())
 
 
-def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
-    """The session flow's body: open the session, hold the output, run it on the cluster, report."""
+def open_session(session: str | Path, follow: bool) -> tuple[Any, Any, Any, str]:
+    """The session a run reads, opened as the flow opens it: (the manifest of a live session of videos or
+    streams, the live session, the capture session, the name), the first three None where they do not
+    apply. Raises the SessionError that says what is missing or wrong (`run` calls it before it starts a
+    server)."""
     from edgerecon.flows.live import manifest_name, spool_manifest
     from edgerecon.tasks.capture.live import LiveSession
     from edgerecon.tasks.capture.session import CaptureSession
 
-    spooled = spool_manifest(p.session) if p.follow else None  # cameras that are videos or streams
-    live, sess = None, None
-    if not p.follow:
-        sess = CaptureSession.open(p.session)
-        name = sess.name
-    elif spooled is None:
-        live = LiveSession.open(p.session)
-        name = live.name
-    else:  # opened once this run holds the output (`open_inputs`); spool_manifest has read its manifest
-        name = manifest_name(spooled)
+    spooled = spool_manifest(session) if follow else None  # cameras that are videos or streams
+    if not follow:
+        sess = CaptureSession.open(session)
+        return None, None, sess, sess.name
+    if spooled is None:
+        live = LiveSession.open(session)
+        return None, live, None, live.name
+    # opened once the run holds the output (`open_inputs`); spool_manifest has read its manifest
+    return spooled, None, None, manifest_name(spooled)
+
+
+def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
+    """The session flow's body: open the session, hold the output, run it on the cluster, report."""
+    spooled, live, sess, name = open_session(p.session, p.follow)
     inv = load_inventory(p.inventory)
     # A caller of the Prefect API chooses these: tls:// or loopback schedulers only, `out` inside the
     # operator's EDGERECON_OUT_ROOT when set (cluster.security).
-    out_dir = check_flow_parameters(scheduler=p.scheduler, out=p.out, tls=inv.tls is not None)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_lock.check_writable(
+        check_flow_parameters(scheduler=p.scheduler, out=p.out, tls=inv.tls is not None)
+    )
     with output_lock.open_output(out_dir, name, log) as out_lock, contextlib.ExitStack() as stack:
         inputs = open_inputs(p, out_dir, spooled, live, sess, stack, log)
         st, report = run_on_cluster(p, inv, out_dir, inputs, out_lock, log)

@@ -37,6 +37,15 @@ class CalibrationError(SessionError):
     """A calibration is malformed, non-finite, not orthonormal or does not match the videos."""
 
 
+class OutputFolderError(EdgereconError):
+    """A run's output folder is missing where it must exist, or cannot be written."""
+
+    def __init__(self, path: object, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"output folder {self.path}: {reason}")
+
+
 class ReconstructionFailed(EdgereconError):
     """A task could not be reconstructed. Failure is data: callers record it and go on."""
 

@@ -49,10 +49,11 @@ def export(
     (dest/colmap/<ts>/sparse/0 with cameras.txt at full-resolution intrinsics, images.txt with the
     known world-to-camera poses, points3D.txt from the cloud; images/ with the frames) that COLMAP,
     MeshLab, CloudCompare or nerfstudio open."""
+    from edgerecon.tasks.errors import OutputFolderError
     from edgerecon.tasks.export import export as run_export
 
     if not out.is_dir():
-        raise typer.BadParameter(f"no output folder {out}", param_hint="OUT")
+        raise OutputFolderError(out, "does not exist (give a run's --out)")
     done = run_export(
         out,
         fmt.value,

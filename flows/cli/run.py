@@ -310,7 +310,7 @@ def run(
     """Run the session flow for one capture session: through the served deployment when one is
     ready (`edgerecon serve`), directly otherwise; prints where to look in the UI. With --follow,
     reconstruct a live capture while its frames arrive."""
-    from edgerecon.flows.lock import holder
+    from edgerecon.flows.lock import check_writable, holder
     from edgerecon.flows.prefect_server import find_or_start, use_server
     from edgerecon.flows.runner import (
         EXIT_LOCKED,
@@ -325,8 +325,12 @@ def run(
 
     _quiet()
     console = Console()
+    from edgerecon.flows.session_flow import open_session
+
     session = session.resolve()
-    out = (out or default_out(session)).resolve()
+    # Bad input ends here, before a Prefect server, a flow or a viewer starts (`error: ...`, exit 2).
+    open_session(session, follow)
+    out = check_writable((out or default_out(session)).resolve())
     held = holder(out)
     if held is not None:  # refused at once, before a server or a cluster starts
         from edgerecon.flows.lock import OutputLocked

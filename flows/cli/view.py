@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 from edgerecon.flows.viewer import GRPC_PORT, LOOPBACK, WEB_PORT, start_live_viewer
+from edgerecon.tasks.errors import OutputFolderError
 
 app = typer.Typer()
 
@@ -40,8 +41,8 @@ def view(
         options = RecordingOptions(max_points=max_points, frame_width=frame_width)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    if not follow and not out.is_dir():
-        raise typer.BadParameter(f"no output folder {out}")
+    if not out.is_dir():  # `run` creates OUT before it starts: a missing one is a wrong path
+        raise OutputFolderError(out, "does not exist (give a run's --out)")
     if not (out / "report.json").exists():
         typer.echo(f"note: {out} has no report.json yet; waiting for the session's first epoch", err=True)
     url, stop = start_live_viewer(

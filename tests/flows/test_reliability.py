@@ -282,3 +282,52 @@ def test_worker_killed_over_its_memory_limit_is_reported_as_memory():
     assert mem, deaths
     assert "raise `memory`" in mem[0]["memory"]["advice"] and mem[0]["memory"]["limit_bytes"] > 0
     assert dispatch.memory_cause(deaths, "recon-7-") == mem[0]["memory"]["advice"]
+
+
+# ------------------------------------------------------------------ clean exits (issue 23, item 5)
+
+
+def _cli(*args: str):
+    from edgerecon.flows.cli import app
+    from typer.testing import CliRunner
+
+    return CliRunner().invoke(app, list(args))
+
+
+def _one_error_line(res) -> str:
+    """The output of a refused command: exit code 2, one ``error:`` line, no traceback."""
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("error: ")]
+    assert res.exit_code == 2 and len(errors) == 1, res.output
+    assert "Traceback" not in res.output and isinstance(res.exception, SystemExit | None), res.exception
+    return errors[0]
+
+
+@pytest.mark.parametrize("command", ["run", "view", "export"])
+def test_a_missing_session_or_output_is_one_error_line_before_anything_starts(tmp_path, command):
+    """``run``, ``view`` and ``export`` of a path that does not exist: one ``error:`` line and exit 2,
+    before a Prefect server, a flow or a viewer starts, and nothing created there."""
+    missing = tmp_path / "nonexistent"
+    extra = ["--format", "ply"] if command == "export" else []
+    res = _cli(command, str(missing), *extra)
+    line = _one_error_line(res)
+    assert str(missing) in line
+    assert "Prefect server" not in res.output and "viewer" not in res.output.replace(line, "")
+    assert not missing.exists()
+
+
+def test_an_output_folder_that_cannot_be_written_is_one_error_line_before_anything_starts(tmp_path):
+    """``run --out`` where nothing can be written (under a file; a read-only folder for a user other
+    than root): one ``error:`` line naming the folder, exit 2, no Prefect server started."""
+    manifest = render_walk(tmp_path, timestamps=2)
+    (tmp_path / "file").write_text("")
+    outs = [tmp_path / "file" / "out"]
+    if os.geteuid() != 0:  # root writes into a read-only folder anyway
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o555)
+        outs.append(ro / "out")
+    for out in outs:
+        res = _cli("run", str(manifest), "--out", str(out), "--no-viewer")
+        line = _one_error_line(res)
+        assert f"output folder {out}" in line and "cannot be written" in line
+        assert "Prefect server" not in res.output
