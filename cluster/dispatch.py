@@ -238,9 +238,21 @@ def submit_dd(client: Client, fn: Callable[..., Any], *args: Any, **kwargs: Any)
     return client.submit(timed_call, fn, *args, resources=tags.dd_restriction(), pure=False, **kwargs)
 
 
+# The event each worker logs as it starts (``cluster.warmup.WarmUp.setup``): {"address", "name"}. The
+# scheduler forgets a dead worker's name with it; the event log keeps it, restarts included.
+WORKER_EVENT = "edgerecon-worker"
+
+
 def worker_names(client: Client) -> dict[str, str]:
-    """Address -> name of the live workers (a dead worker's address is gone from the scheduler)."""
-    return {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()}
+    """Address -> name of the live workers and of every worker that logged ``WORKER_EVENT`` (dead and
+    restarted ones included: a restarted worker has a new address and the same name)."""
+    logged = {
+        str(m["address"]): str(m["name"])
+        for _, m in client.get_events(WORKER_EVENT)
+        if isinstance(m, dict) and m.get("address") and m.get("name")
+    }
+    live = {a: str(w.get("name", a)) for a, w in client.scheduler_info(n_workers=-1)["workers"].items()}
+    return {**logged, **live}
 
 
 MEMORY_EVENT = "worker-restart-memory"  # the nanny's event when it terminates a worker over its memory limit
@@ -250,12 +262,13 @@ def worker_deaths(
     client: Client, since: float, names: Mapping[str, str] | None = None
 ) -> list[dict[str, Any]]:
     """Workers the scheduler removed unexpectedly after epoch-seconds ``since`` (a crash, a signal, the
-    nanny's memory-limit restart, a lost connection): one dict each with when, which worker (``names``:
-    address -> name seen earlier), distributed's own cause (its ``stimulus_id``), the tasks it held and,
+    nanny's memory-limit restart, a lost connection): one dict each with when, which worker by name
+    (``worker_names``, and ``names``: address -> name seen earlier; the address where neither knows it),
+    distributed's own cause (its ``stimulus_id``), the tasks it held and,
     where the nanny terminated it over its memory limit (its ``worker-restart-memory`` event), ``memory``
     with the process's RSS, the limit and what to change. A worker closed on purpose (``expected``) is
     not a death."""
-    names = names or {}
+    names = {**worker_names(client), **(names or {})}
     live = client.scheduler_info(n_workers=-1)["workers"]
     # By name: a restarted worker has a new address and the same name and limit.
     limits = {str(w.get("name", a)): w.get("memory_limit") for a, w in live.items()}
@@ -313,8 +326,8 @@ def memory_cause(deaths: Sequence[Mapping[str, Any]], key_prefix: str) -> str | 
 class DDWorkerLost(RuntimeError):
     """No live worker has offered the DD tag for longer than the flow waits for a replacement."""
 
-    def __init__(self, workers: Sequence[str], waited_s: float) -> None:
-        self.workers, self.waited_s = list(workers), waited_s
+    def __init__(self, workers: Sequence[str], waited_s: float, lost_since: float | None = None) -> None:
+        self.workers, self.waited_s, self.lost_since = list(workers), waited_s, lost_since
         super().__init__(
             f"the DD worker {', '.join(self.workers) or '(unknown)'} was lost and no worker "
             f"offering the {tags.DD_TAG!r} resource joined within {waited_s:.0f} s: start one "
@@ -341,16 +354,28 @@ def dd_result(
     poll_s: float = 0.5,
     log: logging.Logger | logging.LoggerAdapter[Any] | None = None,
     known: Sequence[str] = (),
+    lost_since: float | None = None,
 ) -> Any:
     """The result of a DD-worker future, waiting at most ``timeout_s``. When no live worker offers the DD
     tag, say so at once (a warning naming the lost worker) and wait at most ``replacement_wait_s`` for
     one to join (a nanny's restart or a new worker: the scheduler then runs the task there); raise
-    ``DDWorkerLost`` after that, TimeoutError after ``timeout_s``. The task's own error is raised as is.
-    ``known``: the DD worker names to quote when it was gone before this call (the inventory's)."""
+    ``DDWorkerLost`` after that (its ``lost_since`` says since when), TimeoutError after ``timeout_s``.
+    The task's own error is raised as is. ``known``: the DD worker names to quote when it was gone before
+    this call (the inventory's). ``lost_since``: when (``time.monotonic()``) an earlier call found the DD
+    worker lost: while none has joined, the wait counts from there (one wait per loss, not per call)."""
     log = log or logger
     deadline = time.monotonic() + timeout_s
-    seen = dd_workers(client) or {n: n for n in known}
-    lost_since: float | None = None
+    live0 = dd_workers(client)
+    seen = live0 or {n: n for n in known}
+    if live0:
+        lost_since = None  # one joined since the earlier call found it lost
+    elif lost_since is not None:
+        log.warning(
+            "DD worker %s still lost: %.0f s of the %.0f s wait for a replacement left",
+            ", ".join(sorted(set(seen.values()))) or "(unknown)",
+            max(0.0, replacement_wait_s - (time.monotonic() - lost_since)),
+            replacement_wait_s,
+        )
     while True:
         try:
             return fut.result(timeout=poll_s)
@@ -377,7 +402,7 @@ def dd_result(
             )
         elif now - lost_since > replacement_wait_s:
             fut.cancel()
-            raise DDWorkerLost(sorted(set(seen.values())), now - lost_since)
+            raise DDWorkerLost(sorted(set(seen.values())), now - lost_since, lost_since)
         if now > deadline:
             fut.cancel()
             raise TimeoutError(f"DD task {fut.key} not done after {timeout_s:.0f} s")

@@ -2,7 +2,8 @@
 
 Its ``setup`` imports the reconstruction's heavy libraries once (``work.warm``: open3d, pycolmap, the
 tasks modules) and opens the given sessions in the worker's session cache, so a first task's time is its
-own. Registered on the client (``warm_workers``), it runs on every worker up now, before
+own; it also logs the worker's address and name (``dispatch.WORKER_EVENT``), which name a worker's death
+later. Registered on the client (``warm_workers``), it runs on every worker up now, before
 ``register_plugin`` returns (the barrier: no sleep, no task that hopes to land on each worker), and on
 every worker that joins later (a replacement of a lost server).
 """
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING
 from distributed import WorkerPlugin
 
 from . import work
+from .dispatch import WORKER_EVENT
 
 if TYPE_CHECKING:
     from distributed import Client, Worker
@@ -34,6 +36,8 @@ class WarmUp(WorkerPlugin):
         self.session_paths = tuple(str(p) for p in session_paths)
 
     def setup(self, worker: Worker) -> None:
+        # Its name for the event log, where a death report finds it after the scheduler forgot it.
+        worker.log_event(WORKER_EVENT, {"address": worker.address, "name": str(worker.name)})
         work.warm()
         for path in self.session_paths:
             work.open_session(path)

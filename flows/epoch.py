@@ -249,17 +249,19 @@ def _dd_wait(st: RunState, fut: Any, fn: Any, args: tuple, doing: str) -> dict[s
     """The result of ``fut`` (``fn(*args)`` submitted to the DD worker), with ``dd_call``'s bounded wait
     for a replacement and its fallback to the flow process (``doing`` names it in the warning)."""
     try:
-        return dict(
-            dispatch.dd_result(
-                st.client,
-                fut,
-                timeout_s=st.task_timeout_s,
-                replacement_wait_s=st.dd_replacement_wait_s,
-                log=_log(),
-                known=[st.inventory.dd.name],
-            )
+        out = dispatch.dd_result(
+            st.client,
+            fut,
+            timeout_s=st.task_timeout_s,
+            replacement_wait_s=st.dd_replacement_wait_s,
+            log=_log(),
+            known=[st.inventory.dd.name],
+            lost_since=st.dd_lost_since,
         )
+        st.dd_lost_since = None  # it ran on a DD worker
+        return dict(out)
     except dispatch.DDWorkerLost as exc:
+        st.dd_lost_since = exc.lost_since  # the next DD call waits only what is left of the wait
         if not st.dd_local_fallback:
             raise
         _log().warning("%s; %s in the flow process (dd_local_fallback)", exc, doing)

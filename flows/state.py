@@ -51,6 +51,9 @@ class RunState:
     finished: dict[int, dict[str, Any]] = field(default_factory=dict)
     dd_replacement_wait_s: float = 120.0  # how long a lost DD worker may stay lost before the run fails
     dd_local_fallback: bool = False  # run the DD in the flow process when the DD worker stays lost
+    # When (time.monotonic) the DD worker was found lost and has not come back: every DD wait counts from
+    # there, so the run waits dd_replacement_wait_s once, not once per DD call (scoring, then the DD).
+    dd_lost_since: float | None = None
     api_url: str | None = None  # the Prefect API checked before each epoch
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
     started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.run_epoch``)

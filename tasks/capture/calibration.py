@@ -26,6 +26,8 @@ logger = logging.getLogger(__name__)
 
 # Qualisys cameras look down their -z with y up; OpenCV's look down +z with y down: a turn of pi about x.
 _FLIP_X = np.diag([1.0, -1.0, -1.0])
+# `rotation_count`: quarter turns, -3..3 (a larger count is a typo, not a turn the recording needed).
+MAX_TURNS = 3
 
 
 # ----------------------------------------------------------------------------------------------- Qualisys
@@ -158,7 +160,16 @@ def _whole(value: object, key: str) -> int:
 
 
 def _turns(entry: dict[str, Any], path: Path, cam_id: str) -> int:
-    return integer(entry, "rotation_count", 0, path, camera=cam_id, error=CalibrationError)
+    return integer(
+        entry,
+        "rotation_count",
+        0,
+        path,
+        minimum=-MAX_TURNS,
+        maximum=MAX_TURNS,
+        camera=cam_id,
+        error=CalibrationError,
+    )
 
 
 def caliscope_turns(path: str | Path) -> dict[str, int]:
@@ -422,7 +433,12 @@ def cameras_and_turns(
         raise CalibrationError(
             f"calibration format {show(fmt)} is unknown; known: {list(FORMATS)}", file=manifest
         )
-    turns = {str(e["id"]): integer(e, "rotation_count", 0, manifest, camera=str(e["id"])) for e in entries}
+    turns = {
+        str(e["id"]): integer(
+            e, "rotation_count", 0, manifest, minimum=-MAX_TURNS, maximum=MAX_TURNS, camera=str(e["id"])
+        )
+        for e in entries
+    }
     if cal is None or fmt == "edgerecon":
         cams = [Camera.from_dict(e, source_file=str(manifest)) for e in entries]
         return [c.rotated(turns[c.id]) for c in cams], turns
@@ -432,7 +448,13 @@ def cameras_and_turns(
         file_turns = caliscope_turns(path)
         turns = {
             str(e["id"]): integer(
-                e, "rotation_count", file_turns.get(_key(e), 0), manifest, camera=str(e["id"])
+                e,
+                "rotation_count",
+                file_turns.get(_key(e), 0),
+                manifest,
+                minimum=-MAX_TURNS,
+                maximum=MAX_TURNS,
+                camera=str(e["id"]),
             )
             for e in entries
         }

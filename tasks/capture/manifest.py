@@ -52,19 +52,26 @@ def integer(
     manifest: object,
     *,
     minimum: int | None = None,
+    maximum: int | None = None,
     camera: str | None = None,
     error: type[SessionError] = SessionError,
 ) -> int:
-    """`data[key]` as an int (`default` when absent); an integral float is accepted, anything else
-    (a string, a bool, 1.5, inf) is an error of type `error`."""
+    """`data[key]` as an int (`default` when absent) within [`minimum`, `maximum`] where given; an integral
+    float is accepted, anything else (a string, a bool, 1.5, inf) is an error of type `error`."""
     value = data.get(key, default)
     ok = is_int(value) or (isinstance(value, float) and math.isfinite(value) and value.is_integer())
     if not ok:
         raise error(f"{key} = {show(value)} but expected an integer", file=manifest, camera=camera)
-    if minimum is not None and int(value) < minimum:
-        raise error(
-            f"{key} = {show(value)} but expected an integer >= {minimum}", file=manifest, camera=camera
+    low = minimum is not None and int(value) < minimum
+    if low or (maximum is not None and int(value) > maximum):
+        want = (
+            f">= {minimum}"
+            if maximum is None
+            else f"<= {maximum}"
+            if minimum is None
+            else f"in [{minimum}, {maximum}]"
         )
+        raise error(f"{key} = {show(value)} but expected an integer {want}", file=manifest, camera=camera)
     return int(value)
 
 

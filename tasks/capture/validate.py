@@ -192,6 +192,16 @@ def fit_sizes(
     policy = _choice(data, "size_policy", SIZE_POLICIES, manifest)
     anchor = _choice(data, "crop_anchor", CROP_ANCHORS, manifest)
     max_crop = integer(data, "max_crop_px", 16, manifest, minimum=0)
+    # A window of less than half the calibrated image is not a crop but another camera (the default 16
+    # is not checked: it is no one's choice, and a tiny sensor's frames must still match exactly).
+    for cam in cameras if "max_crop_px" in data else []:
+        if 2 * max_crop > min(cam.width, cam.height):
+            raise SessionError(
+                f"max_crop_px = {max_crop} but expected at most half of camera {cam.id}'s calibrated "
+                f"{cam.width}x{cam.height} ({min(cam.width, cam.height) // 2})",
+                file=manifest,
+                camera=cam.id,
+            )
     out = []
     for cam in cameras:
         src = sources[cam.id]

@@ -224,6 +224,53 @@ def test_a_fixed_schedule_replans_the_tasks_of_a_lost_server_beyond_the_live_x_m
     assert res.replans[0]["live"] == ["server-1", "server-2"] and sum(res.replans[0]["x"].values()) == 3
 
 
+def test_a_lost_dd_worker_is_waited_for_once_not_once_per_dd_call(cluster):
+    """Issue 23: the scoring of one window and the DD of the next both wait for a lost DD worker; the
+    second call counts from the first's loss (the same ``lost_since``), so the run waits once. A stale
+    ``lost_since`` is forgotten once a DD worker is live again."""
+    from distributed import Client, LocalCluster
+    from edgerecon.cluster.dispatch import DDWorkerLost, dd_result, submit_dd
+
+    with (
+        LocalCluster(n_workers=1, processes=False, dashboard_address=None) as no_dd,  # in-process, no dd
+        Client(no_dd) as client,
+    ):
+        kw = dict(timeout_s=60.0, replacement_wait_s=0.5, poll_s=0.1, known=["dd"])
+        with pytest.raises(DDWorkerLost, match="the DD worker dd was lost") as first:
+            dd_result(client, submit_dd(client, where_am_i, 0), **kw)
+        assert first.value.lost_since is not None
+        with pytest.raises(DDWorkerLost) as second:
+            dd_result(client, submit_dd(client, where_am_i, 1), lost_since=first.value.lost_since, **kw)
+        assert second.value.lost_since == first.value.lost_since
+    _, client = cluster  # has a DD worker: an earlier loss does not count
+    out = dd_result(
+        client, submit_dd(client, where_am_i, 2), timeout_s=60.0, replacement_wait_s=0.0, lost_since=0.0
+    )
+    assert out["value"]["worker"] == "dd"
+
+
+def test_a_dead_worker_is_named_by_its_server_name_not_its_address():
+    """Issue 23: the scheduler forgets a removed worker's name; the warm-up plugin's start event keeps it,
+    so ``worker_deaths`` names the server even where the caller saw no name for that address."""
+    from distributed import Client, Scheduler, SpecCluster, Worker
+    from edgerecon.cluster.dispatch import worker_deaths
+    from edgerecon.cluster.warmup import warm_workers
+
+    spec = {"server-1": {"cls": Worker, "options": {"nthreads": 1, "host": "127.0.0.1"}}}
+    sched = {"cls": Scheduler, "options": {"dashboard_address": None, "host": "127.0.0.1"}}
+    with SpecCluster(workers=spec, scheduler=sched) as c, Client(c) as client:
+        t0 = time.time()
+        warm_workers(client)
+        (addr,) = client.scheduler_info(n_workers=-1)["workers"]
+
+        async def kill(dask_scheduler):  # an unexpected removal, as a lost connection is
+            await dask_scheduler.remove_worker(addr, stimulus_id="test-kill", close=True)
+
+        client.run_on_scheduler(kill)
+        deaths = worker_deaths(client, t0)
+    assert [(d["worker"], d["address"]) for d in deaths] == [("server-1", addr)]
+
+
 def hold_on(server: str, started: str, release: str, ts: int) -> dict:
     """``where_am_i``, but on ``server`` it first sets the distributed Event ``started`` and then blocks
     until Event ``release`` is set (at most a minute): its tasks are running there, not done."""

@@ -149,6 +149,16 @@ WRONG_TYPED = {
         "rotation_count = 'one'",
         "b",
     ),
+    "rotation_count 7": (
+        lambda d: d["cameras"][1].update(rotation_count=7),
+        "rotation_count = 7 but expected an integer in [-3, 3]",
+        "b",
+    ),
+    "max_crop_px beyond the frame": (
+        lambda d: (d.update(size_policy="crop", max_crop_px=10**6), d["cameras"][0].update(width=100000)),
+        "max_crop_px = 1000000 but expected at most half of camera a's calibrated 100000x",
+        "a",
+    ),
     "scene string": (lambda d: d.update(scene={"depth_range": "near"}), "depth_range = 'near'", None),
     "dist 3 terms": (lambda d: d["cameras"][0].update(dist=[0.1, 0.0, 0.0]), "dist has 3 terms", "a"),
 }
