@@ -139,6 +139,36 @@ def _embedded_cluster_class(base: type) -> type:
     class EmbeddedCluster(base):
         drain_timeout_s = DRAIN_TIMEOUT_S
 
+        def _update_worker_status(self, op: str, msg: Any) -> None:
+            """SpecCluster's, less its close of a lost worker: ``lost-worker-timeout`` (15 s) after a
+            worker is removed, SpecCluster closes its Nanny if no worker of that name is registered at
+            that instant, which is also the case while the Nanny restarts it after a second death (the
+            server was then gone for good, issue 23). A Nanny restarts its own worker: here it is closed
+            only when it is itself no longer running (closed, failed), as SpecCluster meant."""
+            import asyncio
+
+            import dask
+            from dask.utils import parse_timedelta
+            from distributed.core import Status
+            from distributed.deploy.cluster import Cluster
+
+            if op != "remove":
+                return super()._update_worker_status(op, msg)
+            name = self.scheduler_info["workers"][msg]["name"]
+
+            def close_if_gone() -> None:
+                w = self.workers.get(name)
+                back = any(d["name"] == name for d in self.scheduler_info["workers"].values())
+                if w is None or back or getattr(w, "status", None) == Status.running:
+                    return
+                self._futures.add(asyncio.ensure_future(w.close()))
+                del self.workers[name]
+
+            delay = parse_timedelta(dask.config.get("distributed.deploy.lost-worker-timeout"))
+            asyncio.get_running_loop().call_later(delay, close_if_gone)
+            # Cluster's own bookkeeping (scheduler_info), without SpecCluster's delayed close.
+            Cluster._update_worker_status(self, op, msg)
+
         async def _close(self) -> None:
             import asyncio
             import time

@@ -327,3 +327,37 @@ def test_tasks_of_a_lost_worker_are_replanned_over_the_live_ones():
         2: "server-1",
     }
     assert len(res.replans) == 1 and res.replans[0]["from"] == ["server-2"]
+
+
+def test_a_server_killed_twice_within_the_lost_worker_timeout_comes_back_both_times():
+    """Issue 23: SpecCluster closes the Nanny of a worker lost ``lost-worker-timeout`` earlier when no
+    worker of that name is registered at that moment, i.e. while the Nanny restarts it after a second
+    death: the server was gone for good. Here the timeout (0.2 s) is shorter than a restart, so every
+    kill meets that close mid-restart; the embedded cluster lets its Nanny bring the worker back."""
+    import signal
+
+    import dask
+    from distributed import Client
+    from edgerecon.cluster.dispatch import wait_for_workers
+    from edgerecon.cluster.local import local_cluster
+
+    def address_of(client) -> str | None:
+        info = client.scheduler_info(n_workers=-1)["workers"]
+        return next((a for a, w in info.items() if w["name"] == "server-1"), None)
+
+    inv = load_inventory()
+    with (
+        dask.config.set({"distributed.deploy.lost-worker-timeout": "0.2s"}),
+        local_cluster(inv, only=["server-1"]) as c,
+        Client(c) as client,
+    ):
+        wait_for_workers(client, ["server-1"], timeout_s=120)
+        for _ in range(2):
+            old = address_of(client)
+            os.kill(client.run(os.getpid, workers=[old])[old], signal.SIGKILL)
+            deadline = time.monotonic() + 60
+            while address_of(client) in (None, old) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(0.5)  # past the delayed close of this death
+            assert address_of(client) not in (None, old), "server-1 did not come back"
+        assert list(c.workers) == ["server-1"]
