@@ -26,7 +26,7 @@ from typing import Any, Protocol
 
 import cv2
 from edgerecon.tasks.atomic import write_bytes_atomic
-from edgerecon.tasks.capture.live import END_MARKER, LiveConfig
+from edgerecon.tasks.capture.live import END_MARKER, LiveConfig, steady_clock
 from edgerecon.tasks.capture.session import MANIFEST, CaptureSession
 
 logger = logging.getLogger(__name__)
@@ -36,11 +36,22 @@ JPEG_QUALITY = 95
 
 
 class Clock(Protocol):
-    """What the replay needs of a clock: the `time` module, or a fake one in tests."""
+    """What the replay needs of a clock: `SteadyClock` (the default), or a fake one in tests."""
 
     def time(self) -> float: ...
 
     def sleep(self, seconds: float) -> None: ...
+
+
+class SteadyClock:
+    """`time.sleep` and `steady_clock()`'s time: a schedule that a step of the wall clock neither hurries
+    (forward: every frame at once) nor holds back (back: a pause as long as the step)."""
+
+    def __init__(self) -> None:
+        self.time = steady_clock()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
 
 
 @dataclass(frozen=True)
@@ -70,7 +81,7 @@ def replay_capture(
     stop_camera: str | None = None,
     stop_at: int | None = None,
     start_delay_s: float = 0.0,
-    clock: Clock = time,
+    clock: Clock | None = None,
     end_marker: bool = True,
     frame_format: str = "png",
     timestamps: int | None = None,
@@ -93,7 +104,7 @@ def replay_capture(
     out = Path(out_dir)
     if (out / MANIFEST).exists() or (out / END_MARKER).exists():
         raise FileExistsError(f"{out} holds a session already; replay into an empty folder")
-    run = _Replay(src, out, fps, clock, frame_format, stop_camera, stop_at, stop)
+    run = _Replay(src, out, fps, clock or SteadyClock(), frame_format, stop_camera, stop_at, stop)
     ts_list = list(src.timestamps[: timestamps or len(src.timestamps)])
     manifest = run.write_manifest(ts_list, live, copy_reference)
     run.release(ts_list, start_delay_s)
