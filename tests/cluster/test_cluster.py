@@ -200,6 +200,77 @@ def test_task_pinned_to_a_missing_resource_is_replanned_not_hung(cluster):
     }
 
 
+def test_a_fixed_schedule_replans_the_tasks_of_a_lost_server_beyond_the_live_x_max(cluster):
+    """``baseline``'s re-plan through the dispatch path: the three tasks of a server no worker offers go to
+    the two live servers, whose x_max (1 each) they exceed, as the controller's P4 does (issue 23)."""
+    import dataclasses
+
+    from edgerecon.cluster.dispatch import run_placements
+    from edgerecon.models.fixed_schedule import FixedSchedule
+    from edgerecon.models.testbed import authors_testbed
+
+    _, client = cluster
+    s1, s2 = (dataclasses.replace(s, x_opt=1, x_max=1) for s in authors_testbed()["servers"])
+    sched = FixedSchedule("baseline", 0.85, 0.5, [s1, s2, dataclasses.replace(s2, name="server-3")], 100)
+    sched.plan(1)
+    pl = placements({"server-1": 1, "server-3": 3}, [0, 1, 2, 3])  # server-3 is lost
+
+    def replan(live, ts):
+        return sched.assign(1, len(ts), servers=live)["x"]
+
+    res = run_placements(client, lambda ts: (where_am_i, (ts,), {}), pl, replan, timeout_s=60)
+    assert sorted(res.results) == [0, 1, 2, 3]
+    assert all(r["value"]["worker"] in ("server-1", "server-2") for r in res.results.values())
+    assert res.replans[0]["live"] == ["server-1", "server-2"] and sum(res.replans[0]["x"].values()) == 3
+
+
+def test_a_lost_dd_worker_is_waited_for_once_not_once_per_dd_call(cluster):
+    """Issue 23: the scoring of one window and the DD of the next both wait for a lost DD worker; the
+    second call counts from the first's loss (the same ``lost_since``), so the run waits once. A stale
+    ``lost_since`` is forgotten once a DD worker is live again."""
+    from distributed import Client, LocalCluster
+    from edgerecon.cluster.dispatch import DDWorkerLost, dd_result, submit_dd
+
+    with (
+        LocalCluster(n_workers=1, processes=False, dashboard_address=None) as no_dd,  # in-process, no dd
+        Client(no_dd) as client,
+    ):
+        kw = dict(timeout_s=60.0, replacement_wait_s=0.5, poll_s=0.1, known=["dd"])
+        with pytest.raises(DDWorkerLost, match="the DD worker dd was lost") as first:
+            dd_result(client, submit_dd(client, where_am_i, 0), **kw)
+        assert first.value.lost_since is not None
+        with pytest.raises(DDWorkerLost) as second:
+            dd_result(client, submit_dd(client, where_am_i, 1), lost_since=first.value.lost_since, **kw)
+        assert second.value.lost_since == first.value.lost_since
+    _, client = cluster  # has a DD worker: an earlier loss does not count
+    out = dd_result(
+        client, submit_dd(client, where_am_i, 2), timeout_s=60.0, replacement_wait_s=0.0, lost_since=0.0
+    )
+    assert out["value"]["worker"] == "dd"
+
+
+def test_a_dead_worker_is_named_by_its_server_name_not_its_address():
+    """Issue 23: the scheduler forgets a removed worker's name; the warm-up plugin's start event keeps it,
+    so ``worker_deaths`` names the server even where the caller saw no name for that address."""
+    from distributed import Client, Scheduler, SpecCluster, Worker
+    from edgerecon.cluster.dispatch import worker_deaths
+    from edgerecon.cluster.warmup import warm_workers
+
+    spec = {"server-1": {"cls": Worker, "options": {"nthreads": 1, "host": "127.0.0.1"}}}
+    sched = {"cls": Scheduler, "options": {"dashboard_address": None, "host": "127.0.0.1"}}
+    with SpecCluster(workers=spec, scheduler=sched) as c, Client(c) as client:
+        t0 = time.time()
+        warm_workers(client)
+        (addr,) = client.scheduler_info(n_workers=-1)["workers"]
+
+        async def kill(dask_scheduler):  # an unexpected removal, as a lost connection is
+            await dask_scheduler.remove_worker(addr, stimulus_id="test-kill", close=True)
+
+        client.run_on_scheduler(kill)
+        deaths = worker_deaths(client, t0)
+    assert [(d["worker"], d["address"]) for d in deaths] == [("server-1", addr)]
+
+
 def hold_on(server: str, started: str, release: str, ts: int) -> dict:
     """``where_am_i``, but on ``server`` it first sets the distributed Event ``started`` and then blocks
     until Event ``release`` is set (at most a minute): its tasks are running there, not done."""
@@ -256,3 +327,37 @@ def test_tasks_of_a_lost_worker_are_replanned_over_the_live_ones():
         2: "server-1",
     }
     assert len(res.replans) == 1 and res.replans[0]["from"] == ["server-2"]
+
+
+def test_a_server_killed_twice_within_the_lost_worker_timeout_comes_back_both_times():
+    """Issue 23: SpecCluster closes the Nanny of a worker lost ``lost-worker-timeout`` earlier when no
+    worker of that name is registered at that moment, i.e. while the Nanny restarts it after a second
+    death: the server was gone for good. Here the timeout (0.2 s) is shorter than a restart, so every
+    kill meets that close mid-restart; the embedded cluster lets its Nanny bring the worker back."""
+    import signal
+
+    import dask
+    from distributed import Client
+    from edgerecon.cluster.dispatch import wait_for_workers
+    from edgerecon.cluster.local import local_cluster
+
+    def address_of(client) -> str | None:
+        info = client.scheduler_info(n_workers=-1)["workers"]
+        return next((a for a, w in info.items() if w["name"] == "server-1"), None)
+
+    inv = load_inventory()
+    with (
+        dask.config.set({"distributed.deploy.lost-worker-timeout": "0.2s"}),
+        local_cluster(inv, only=["server-1"]) as c,
+        Client(c) as client,
+    ):
+        wait_for_workers(client, ["server-1"], timeout_s=120)
+        for _ in range(2):
+            old = address_of(client)
+            os.kill(client.run(os.getpid, workers=[old])[old], signal.SIGKILL)
+            deadline = time.monotonic() + 60
+            while address_of(client) in (None, old) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(0.5)  # past the delayed close of this death
+            assert address_of(client) not in (None, old), "server-1 did not come back"
+        assert list(c.workers) == ["server-1"]
