@@ -221,20 +221,28 @@ class TraceWorkload:
         f1 = self._fs[i, -1]
         return float(one[k]) * (self._fs[i, self._ri(ri)] / f1 if f1 > 0 else 0.0)
 
-    def quality(
-        self, start: int, covered: int, selected: list[int], d: float, r: float, state: DDState
-    ) -> float:
+    def task_qualities(
+        self, start: int, covered: int, selected: list[int], r: float, state: DDState
+    ) -> list[float]:
+        """The delivered quality of each task of window [start, start+covered): a selected task's F-score
+        at r, a skipped task's staleness F-score against the last reconstructed one (0 before any)."""
         chosen = set(selected)
         ri = self._ri(r)
         last, last_r = state.last, state.last_r
-        total = 0.0
+        out: list[float] = []
         for j in range(start, start + covered):
             if j in chosen:
-                total += self._fs[j, ri]
+                out.append(float(self._fs[j, ri]))
                 last, last_r = j, r
-            elif last is not None:
-                total += self._stale(last, last_r, j)
-        return total / covered if covered else 0.0
+            else:
+                out.append(0.0 if last is None else self._stale(last, last_r, j))
+        return out
+
+    def quality(
+        self, start: int, covered: int, selected: list[int], d: float, r: float, state: DDState
+    ) -> float:
+        q = self.task_qualities(start, covered, selected, r, state)
+        return sum(q) / covered if covered else 0.0
 
     def time_factor(self, selected: list[int], r: float) -> float:
         if not selected:

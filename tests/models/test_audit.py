@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +17,11 @@ from edgerecon.models.audit import (
     session_estimate,
     window_estimate,
 )
+from edgerecon.models.controller import config_for, with_quality_curve
+from edgerecon.models.simulation.audit_replay import audit_coverage, audit_replay, replay_windows
+from edgerecon.models.simulation.replay import ReplayResult, replay
+from edgerecon.models.simulation.workloads import TraceWorkload
+from edgerecon.models.testbed import authors_testbed
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -193,3 +201,48 @@ def test_bad_input_is_an_error_with_the_value():
         window_estimate(plan, {**full, plan.audited[0]: math.nan})
     with pytest.raises(ValueError, match="confidence"):
         session_estimate([], confidence=1.0)
+
+
+# ---------------------------------------------------------------- the committed pose2sim trace
+
+TRACE = Path(__file__).resolve().parents[2] / "benchmarks" / "traces" / "pose2sim_single.json.gz"
+
+
+@pytest.fixture(scope="module")
+def trace_replay() -> tuple[TraceWorkload, ReplayResult]:
+    from edgerecon.tasks.measure.trace_format import read_trace
+
+    pf = authors_testbed()
+    wl = TraceWorkload(read_trace(TRACE), tuple(pf["servers"]), b=pf["b"])
+    with contextlib.redirect_stdout(io.StringIO()):
+        cfg = with_quality_curve(config_for(pf, 0.85, 3.0, "exact", 50), *wl.quality_curve())
+    return wl, replay(wl, "arbitrary", cfg)
+
+
+def test_replay_windows_reproduce_the_records(trace_replay):
+    wl, res = trace_replay
+    wins = replay_windows(wl, res)
+    assert [len(w.selected) for w in wins] == [r["n_selected"] for r in res.records]
+    assert sum(w.size for w in wins) == wl.n_tasks
+    truth = sum(w.mean * w.size for w in wins) / wl.n_tasks
+    assert truth == pytest.approx(res.long_term_quality, abs=1e-12)
+
+
+def test_trace_interval_coverage_over_50_seeds(trace_replay):
+    """Four audits a window (32 of 100 tasks): coverage 0.98 over seeds 0-49 (0.961 over 1000 seeds)."""
+    wl, res = trace_replay
+    cov = audit_coverage(wl, res, range(50), per_window=4)
+    assert cov.estimated == 50 and cov.windows_audited == cov.windows == 8
+    assert 0.90 <= cov.coverage <= 0.98, cov
+    assert abs(cov.mean_estimate - cov.true_long_term_quality) < 0.01
+
+
+def test_a_ten_percent_budget_buys_no_audit_on_the_trace(trace_replay):
+    """The replayed session lasts 42.8 s and one audit at r = 1 takes 8.0 s on the faster server: 10 %
+    buys floor(0.53) = 0 audits, and the report says so (no estimate, no interval), rather than a number."""
+    wl, res = trace_replay
+    out = audit_replay(wl, res, 0, share=0.1)
+    assert out.budget == 0 and out.estimate.mean is None and out.covers is None
+    assert out.true_long_term_quality == pytest.approx(res.long_term_quality)
+    part = audit_replay(wl, res, 0, share=0.5)  # 2 audits: 2 of 8 windows, the interval says so
+    assert part.budget == 2 and part.estimate.windows_audited == 2 and part.estimate.tasks_covered == 26
