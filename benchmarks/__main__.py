@@ -5,7 +5,17 @@ from __future__ import annotations
 import importlib
 import sys
 
-ALL = ("dd", "reconstruction", "controller", "orchestration", "session", "fuzz", "reliability", "live")
+ALL = (
+    "dd",
+    "reconstruction",
+    "controller",
+    "orchestration",
+    "session",
+    "fuzz",
+    "reliability",
+    "live",
+    "audit",
+)
 
 
 def main(argv: list[str]) -> int:
