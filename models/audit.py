@@ -6,8 +6,9 @@ stale stand-in of a skipped task). This module is the pure part: which tasks to 
 the window's quality estimate (`window_estimate`), the session's long-term estimate with its interval
 (`session_estimate`) and how many audits a time share buys (`audit_budget`).
 
-The quantity estimated is the paper's A-hat (Sec. 5, the long-term constraint C4 and its virtual queue,
-Eq. 3 in models/queue.py): the task-weighted mean F-score against r = 1 of what the session delivered.
+The quantity estimated is the paper's A-hat^T (Sec. 6.1) of the long-term constraint C4 (Sec. 4.4) that
+the virtual queue of Eq. (3) (Sec. 5.1, models/queue.py) keeps: the task-weighted mean F-score against
+r = 1 of what the session delivered.
 """
 
 from __future__ import annotations
