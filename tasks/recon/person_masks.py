@@ -393,7 +393,8 @@ def still_people(
             continue
         if np.shape(m) != p.shape:
             raise ValueError(f"camera {cid}: masks of {np.shape(m)} and {p.shape} cannot be joined")
-        n, labels, box, _ = cv2.connectedComponentsWithStats(p.astype(np.uint8), connectivity=8)
+        n, found, box, _ = cv2.connectedComponentsWithStats(p.astype(np.uint8), connectivity=8)
+        labels = np.asarray(found, np.int64)
         total = np.bincount(labels.ravel(), minlength=n)
         inside = np.bincount(labels.ravel(), weights=np.asarray(m, bool).ravel(), minlength=n)
         keep = inside < moving_share * np.maximum(total, 1)

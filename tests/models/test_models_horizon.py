@@ -237,8 +237,8 @@ def test_short_sessions_meet_A(n, A):
             marks=pytest.mark.xfail(
                 strict=True,
                 reason="a known miss, |A-hat - A| = 0.0150 above A (models/README.md, Known limits): the "
-                "trace's F(r) jumps from 0.74 at r = 0.5 to 0.98 at r = 0.6 with the background ladder, so no "
-                "ratio between gives 0.9 and the controller ends above it",
+                "trace's F(r) jumps from 0.74 at r = 0.5 to 0.98 at r = 0.6 with the background ladder, so "
+                "no ratio between gives 0.9 and the controller ends above it",
             ),
         ),
     ],
