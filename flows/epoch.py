@@ -366,6 +366,7 @@ def reconstruct_stage(
         rec.update(epoch=epoch, **{k: out.get(k) for k in dispatch.RUN_KEYS})
         records.append(rec)
         progress("task", epoch=epoch, timestamp=ts, status=rec["status"])
+    _volume_warnings(run_key, records, log)
     failed = [r_["timestamp"] for r_ in records if r_["status"] != "ok"]
     if failed:
         log.warning(
@@ -379,6 +380,21 @@ def reconstruct_stage(
         "replans": res.replans,
         "stage_s": time.perf_counter() - t0,
     }
+
+
+_VOLUME_WARNED: dict[str, set[str]] = {}  # per run: the capture-volume warnings already on the console
+
+
+def _volume_warnings(run_key: str, records: list[dict[str, Any]], log: Any) -> None:
+    """The hull's capture-volume warnings (`rig.boundary_warning`, issue 20), which the workers record in a
+    task's details: on the run's console and in the Prefect log, each once a run (each worker process
+    records a face's warning with the first task that touches it)."""
+    seen = _VOLUME_WARNED.setdefault(run_key, set())
+    for rec in records:
+        warning = (rec.get("details") or {}).get("volume_warning")
+        if warning and warning not in seen:
+            seen.add(warning)
+            log.warning("task %s: %s", rec.get("timestamp"), warning)
 
 
 def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, str | None]) -> Any:
