@@ -583,15 +583,12 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     st.epochs.append(row)
     st.tasks.extend(records)
     st.pending = (epoch, score_fut, obs, row, records)
-    _log().info(
-        "epoch %d: d=%.4f r=%.2f x=%s selected %d/%d",
-        epoch,
-        plan["d"],
-        plan["r"],
-        row["x"],
-        len(selected),
-        len(window),
+    line = (
+        f"epoch {epoch}: d={plan['d']:.4f} r={plan['r']:.2f} x={row['x']} "
+        f"selected {len(selected)}/{len(window)}"
     )
+    _log().info("%s", line)
+    progress("epoch_done", epoch=epoch, line=line)  # the console's one line per epoch (flows.runner)
     return row
 
 

@@ -91,6 +91,8 @@ def run_direct(params: dict[str, Any], console: Console) -> Outcome:
             bars.advance(ids["tasks"], info["window"])
         elif event == "task" and "recon" in ids:
             bars.advance(ids["recon"])
+        elif event == "epoch_done":  # above the bars: Prefect's own INFO lines stay off the console
+            bars.console.print(info["line"], markup=False, highlight=False)
 
     PROGRESS_HOOKS.append(hook)
     t0 = time.time()
@@ -237,25 +239,58 @@ def reopen_command(server: PrefectServer) -> str:
     )
 
 
+MET_A_TOL = 0.01  # "met A": Â within this of A or above (the tolerance of the report's converged_epoch)
+
+
+def _against_a(out: Path, A: float) -> tuple[float, int, int]:
+    """A on the run's observed scale (report.json's ``A_observed``; ``A`` without one) and how many of its
+    epochs with an observed quality sat below it, of how many."""
+    try:
+        rep = json.loads((Path(out) / "report.json").read_text())
+    except (OSError, ValueError):
+        return A, 0, 0
+    target = float(rep.get("A_observed") or A)
+    qs = [e["observed_quality"] for e in rep.get("epochs", []) if e.get("observed_quality") is not None]
+    return target, sum(1 for q in qs if q < target), len(qs)
+
+
 def print_comparison(console: Console, rows: list[tuple[str, Path, dict[str, Any] | None]], A: float) -> None:
-    """The strategies of one demo side by side (same scene, same warm cluster, same run)."""
+    """The strategies of one demo side by side (same scene, same warm cluster, same run): per run whether
+    it met A and in how many epochs it sat below A. Short headings keep it within 80 columns (rich's width
+    when stdout is not a terminal); a narrower console folds cells rather than cutting them."""
+    from rich import box
     from rich.table import Table
 
-    table = Table(title=f"same scene, same warm cluster, A = {A:g}")
-    for col in ("strategy", "time s", "Â", "|Â - A|", "reconstructed", "skipped", "mean r", "time ratio"):
-        table.add_column(col, justify="right")
+    table = Table(
+        title=f"same scene, same warm cluster, A = {A:g}",
+        caption=f"met A: Â ≥ A - {MET_A_TOL:g}; below A: epochs whose observed quality sat below A",
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        pad_edge=False,
+        collapse_padding=True,
+    )
+    width = max(len(s) for s, _, _ in rows)  # a strategy's name is never folded
+    heads = ("strategy", "time s", "Â", "met A", "below A", "recon", "skipped", "mean r", "time ratio")
+    for col in heads:
+        # fold, not ellipsis: a console narrower than the table wraps a name rather than cutting it
+        left = col == "strategy"
+        table.add_column(
+            col, justify="left" if left else "right", overflow="fold", min_width=width if left else None
+        )
     base = rows[-1][2]
-    for strat, _, t in rows:
+    for strat, out, t in rows:
         if t is None:
-            table.add_row(strat, "failed", "", "", "", "", "", "")
+            table.add_row(strat, "failed", *[""] * (len(heads) - 2))
             continue
-        q, gap, mr = t.get("long_term_quality"), t.get("abs_quality_gap"), t.get("mean_r")
+        q, mr = t.get("long_term_quality"), t.get("mean_r")
+        target, below, n = _against_a(out, A)
         ratio = t["total_time_s"] / base["total_time_s"] if base and base.get("total_time_s") else None
         table.add_row(
             strat,
             f"{t['total_time_s']:.1f}",
             "n/a" if q is None else f"{q:.3f}",
-            "n/a" if gap is None else f"{gap:.3f}",
+            "n/a" if q is None else ("yes" if q >= target - MET_A_TOL else "no"),
+            f"{below}/{n}" if n else "n/a",
             str(t["reconstructed"]),
             str(t["tasks"] - t["selected"]),
             "n/a" if mr is None else f"{mr:.2f}",

@@ -33,6 +33,18 @@ class _Commands(TyperGroup):
             raise typer.Exit(2) from None
 
 
+# Prefect reads its logging.yml's keys from PREFECT_LOGGING_<PATH> (prefect.logging.configuration).
+PREFECT_CONSOLE_LEVEL_ENV = "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"
+
+
+def _quiet_prefect(record: logging.LogRecord) -> bool:
+    """Without -v: Prefect's INFO lines (flow and task runs begun and finished, the flow's own narration)
+    off the console; its warnings and errors stay."""
+    return record.levelno >= logging.WARNING or not (
+        record.name == "prefect" or record.name.startswith("prefect.")
+    )
+
+
 app = typer.Typer(
     name="edgerecon",
     cls=_Commands,
@@ -49,6 +61,8 @@ app.add_typer(cluster.app, name="cluster")
 
 @app.callback()
 def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at DEBUG level.")) -> None:
+    root = logging.getLogger()
+    before = list(root.handlers)
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
@@ -60,6 +74,15 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Log at DE
         # distributed narrates every worker start and stop at INFO; the user wants the run's own story.
         for name in ("distributed", "tornado", "httpx", "asyncio"):
             logging.getLogger(name).setLevel(logging.WARNING)
+        # Prefect's INFO lines ("Beginning flow run", "Finished in state Completed()", the flow's own
+        # narration) stay in the UI (its API handler keeps INFO) and off the console, which gets one line
+        # per epoch from the command (flows.runner). Prefect leaves a root handler configured here alone
+        # (prefect.logging.configuration): a filter on it. Its own console handler, in the worker processes
+        # this command starts, reads its level from the environment when prefect is first imported.
+        for handler in root.handlers:
+            if handler not in before:  # only the handler made here, never an embedding program's
+                handler.addFilter(_quiet_prefect)
+        os.environ.setdefault(PREFECT_CONSOLE_LEVEL_ENV, "WARNING")
 
 
 def main() -> None:

@@ -269,3 +269,34 @@ def test_cluster_close_lets_a_cancelled_straggler_finish_instead_of_killing_its_
     assert marker.read_text() == "done"
     assert "still alive" not in caplog.text and "killing" not in caplog.text, caplog.text
     assert "closing the cluster once its workers finish" in caplog.text
+
+
+def test_comparison_table_fits_80_columns_and_says_whether_each_run_met_a(tmp_path):
+    """The demo's last table on a console that is not a terminal (rich's 80 columns): no name cut, a
+    "met A" column from each run's long-term quality, and the baseline's epochs below A counted."""
+    import io
+    import json
+
+    from edgerecon.flows.runner import print_comparison
+    from rich.console import Console
+
+    rows = []
+    for strat, q, per_epoch in (
+        ("arbitrary", 0.846, [0.9, 0.82, 0.85]),
+        ("traditional", 0.95, [0.95, 0.95, 0.95]),
+        ("baseline", 0.70, [0.7, 0.71, 0.69]),
+    ):
+        out = tmp_path / strat
+        out.mkdir()
+        epochs = [{"observed_quality": v} for v in per_epoch]
+        (out / "report.json").write_text(json.dumps({"A_observed": 0.85, "epochs": epochs}))
+        totals = {"total_time_s": 1234.5, "long_term_quality": q, "mean_r": 0.53}
+        rows.append((strat, out, {**totals, "reconstructed": 90, "tasks": 100, "selected": 90}))
+    buf = io.StringIO()
+    print_comparison(Console(file=buf), rows, 0.85)  # a file: not a terminal, 80 columns
+    text = buf.getvalue()
+    assert "…" not in text and max(len(line) for line in text.splitlines()) <= 80, text
+    lines = {line.split()[0]: line.split() for line in text.splitlines() if line.split()}
+    assert lines["arbitrary"][3:5] == ["yes", "1/3"]  # 0.846 is within 0.01 of A
+    assert lines["traditional"][3:5] == ["yes", "0/3"]
+    assert lines["baseline"][3:5] == ["no", "3/3"]  # below A in every epoch

@@ -184,6 +184,34 @@ def test_run_command_prints_the_summary_and_where_to_look_in_the_ui(env):
     assert (out / "report.json").is_file()
 
 
+def test_run_console_has_one_line_per_epoch_and_no_prefect_state_lines(env):
+    """`edgerecon run` as a user starts it (its own embedded cluster, whose workers inherit the console's
+    settings): the engine's "Finished in state" lines stay in the UI, each epoch has its one line, and
+    `-v` is what brings Prefect's lines back (not tested here: it only leaves the defaults alone)."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    server, _, root = env
+    manifest = render_walk(root, timestamps=6)
+    exe = Path(sys.executable).with_name("edgerecon")
+    args = [str(exe), "run", str(manifest), "--out", str(root / "quiet"), "--window-max", "3"]
+    envv = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_LOGGING")}
+    res = subprocess.run(
+        [*args, "--direct", "--no-profile", "--no-viewer"],
+        env={**envv, "PREFECT_API_URL": server.api_url},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    text = res.stdout + res.stderr
+    assert res.returncode == 0, text[-3000:]
+    assert not re.search(r"Finished in state", text) and "Traceback" not in text, text[-3000:]
+    epochs = json.loads((root / "quiet" / "report.json").read_text())["totals"]["epochs"]
+    assert len(re.findall(r"^epoch \d+: d=", text, flags=re.M)) == epochs >= 2, text[-3000:]
+
+
 def test_served_deployment_runs_a_session_triggered_by_run(env):
     import os
     import subprocess
