@@ -20,7 +20,9 @@ def render(
     height: Annotated[int, typer.Option(help="Image height in pixels.")] = 360,
     fps: Annotated[float, typer.Option(help="Frame rate; frame ts shows time ts / fps s.")] = 25.0,
     seed: Annotated[int, typer.Option(help="Seed of the texture and of the motion's variations.")] = 0,
-    spacing: Annotated[float, typer.Option(help="Degrees between neighbouring axes (arc).")] = 20.0,
+    spacing: Annotated[
+        float, typer.Option(help="Degrees between neighbouring axes (arc; a surround rig ignores it).")
+    ] = 20.0,
     layout: Annotated[
         str,
         typer.Option(
@@ -66,9 +68,11 @@ def render(
     elapsed = time.perf_counter() - start
     root = manifest.parent
     gt_bytes = sum(p.stat().st_size for p in (root / "gt").glob("*.ply"))
+    # the suffix of the frames written (render_session's frame format), not an assumed one
+    ext = next((root / "frames" / "cam0").glob("000000.*")).suffix
     last = f"{timestamps - 1:06d}"
     typer.echo(f"manifest  {manifest}")
-    typer.echo(f"frames    {root / 'frames'}/cam0..cam{cameras - 1}/000000.png .. {last}.png")
+    typer.echo(f"frames    {root / 'frames'}/cam0..cam{cameras - 1}/000000{ext} .. {last}{ext}")
     typer.echo(f"gt        {root / 'gt'}/000000.ply .. {last}.ply ({gt_bytes / 1e6:.1f} MB)")
     typer.echo(
         f"{scenario}: {cameras} cameras x {timestamps} timestamps at {width}x{height}, {fps:g} fps, "

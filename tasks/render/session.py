@@ -134,12 +134,24 @@ def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z])
 
 
+def _to_wall(az: float) -> float:
+    """Horizontal distance from the action centre, at azimuth ``az`` (radians, 0 along +z), to the nearest
+    wall less _WALL_MARGIN: the farthest a surround camera may stand in that direction."""
+    d = np.array([np.sin(az), np.cos(az)])  # (x, z)
+    c = ACTION_CENTRE[[0, 2]]
+    lo, hi = ROOM_MIN[[0, 2]] + _WALL_MARGIN, ROOM_MAX[[0, 2]] - _WALL_MARGIN
+    with np.errstate(divide="ignore"):
+        t = np.where(d > 0, (hi - c) / d, np.where(d < 0, (lo - c) / d, np.inf))
+    return float(t.min()) * (1.0 - 1e-9)  # on the margin's line, not a rounding error past it
+
+
 def rig_cameras(n: int, width: int, height: int, spacing_deg: float, *, layout: str = "arc") -> list[Camera]:
     """n cameras looking at the action centre, 60 degree horizontal field of view. `layout="arc"`: on an
     arc in front of the scene, RIG_RADIUS away, neighbouring optical axes exactly spacing_deg apart (3D
     angle). `layout="surround"`: evenly around the action centre (360 / n degrees of azimuth apart, the
-    first 45 degrees off the room's axes), SURROUND_RADIUS away; spacing_deg is not used. Raises ValueError
-    when a camera would leave the room."""
+    first 45 degrees off the room's axes), SURROUND_RADIUS away or nearer where a wall is nearer (the
+    room is not centred on the action: its back wall is 2.6 m behind it), so any count fits; spacing_deg
+    is not used. Raises ValueError when an arc's camera would leave the room."""
     if layout not in LAYOUTS:
         raise ValueError(f"{layout=} but expected one of {', '.join(LAYOUTS)}")
     radius = RIG_RADIUS if layout == "arc" else SURROUND_RADIUS
@@ -153,8 +165,9 @@ def rig_cameras(n: int, width: int, height: int, spacing_deg: float, *, layout: 
     cams = []
     for k in range(n):
         az = (k - (n - 1) / 2.0) * step if layout == "arc" else np.radians(45.0) + 2.0 * np.pi * k / n
+        dist = radius if layout == "arc" else min(radius, _to_wall(float(az)))
         centre = ACTION_CENTRE + np.array(
-            [radius * np.sin(az), RIG_HEIGHT - ACTION_CENTRE[1], radius * np.cos(az)]
+            [dist * np.sin(az), RIG_HEIGHT - ACTION_CENTRE[1], dist * np.cos(az)]
         )
         if np.any(centre < ROOM_MIN + _WALL_MARGIN) or np.any(centre > ROOM_MAX - _WALL_MARGIN):
             raise ValueError(

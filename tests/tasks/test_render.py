@@ -239,8 +239,31 @@ def test_cli_renders_and_reports(tmp_path):
     assert res.exit_code == 0, res.output
     assert "session.toml" in res.output and "2 cameras x 2 timestamps" in res.output
     assert len(CaptureSession.open(tmp_path).cameras) == 2
+    # the frame names printed are the files written
+    assert "cam0..cam1/000000.bmp .. 000001.bmp" in res.output and ".png" not in res.output
+    assert (tmp_path / "frames" / "cam1" / "000001.bmp").is_file()
     bad = runner.invoke(app, ["render", "dance", str(tmp_path / "x")])
     assert bad.exit_code != 0 and "handshake" in bad.output
+
+
+def test_surround_rig_takes_any_camera_count_inside_the_room():
+    """The surround layout ignores the arc's spacing: 5 cameras (and any other count) stand evenly around
+    the action centre, nearer where the room's back wall is nearer, all inside the room and looking at it."""
+    from edgerecon.tasks.render.scene import ACTION_CENTRE, ROOM_MAX, ROOM_MIN
+    from edgerecon.tasks.render.session import RenderParams, rig_cameras
+
+    RenderParams("walk", cameras=5, layout="surround", spacing_deg=72.0).check()  # the CLI's default arc
+    for n in (3, 5, 7, 12):
+        cams = rig_cameras(n, 160, 90, 20.0, layout="surround")
+        centres = np.array([c.center for c in cams])
+        assert np.all(centres > ROOM_MIN) and np.all(centres < ROOM_MAX), (n, centres)
+        az = np.degrees(np.arctan2(centres[:, 0], centres[:, 2] - ACTION_CENTRE[2])) % 360
+        np.testing.assert_allclose(np.diff(az) % 360, 360 / n, atol=1e-6)  # evenly around
+        for c in cams:  # each looks at the action centre
+            ahead = c.R[2] @ (ACTION_CENTRE - c.center) / np.linalg.norm(ACTION_CENTRE - c.center)
+            assert ahead > 0.999
+    with pytest.raises(ValueError, match="less spacing"):  # an arc still refuses what leaves the room
+        rig_cameras(9, 160, 90, 40.0, layout="arc")
 
 
 def test_two_renders_of_the_same_session_at_once_leave_one_complete_session(tmp_path):
