@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import unicodedata
 from pathlib import Path
 from typing import Any
 from uuid import UUID
@@ -21,9 +22,37 @@ _QUALITY_NAMES = {"fscore", "f", "F", "Q", "Q_after", "Z", "A", "holdout_proxy_m
 
 
 def slug(text: str) -> str:
-    """An artifact key from ``text`` (Prefect keys: lowercase letters, digits and dashes)."""
-    s = re.sub(r"[^a-z0-9-]+", "-", text.lower()).strip("-")
+    """An artifact key from ``text`` (Prefect keys: lowercase letters, digits and dashes; ASCII only:
+    accents are dropped, ``Übung 1`` is ``ubung-1``, and what has no ASCII form becomes a dash)."""
+    ascii_text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii")
+    s = re.sub(r"[^a-z0-9-]+", "-", ascii_text.lower()).strip("-")
     return s or "session"
+
+
+def _current_run() -> tuple[Any, str | None]:
+    """The current flow run's id and its ``strategy`` parameter (None, None outside a flow run)."""
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    fr = ctx.flow_run if ctx is not None else None
+    if fr is None:
+        return None, None
+    strategy = (fr.parameters or {}).get("strategy")
+    return fr.id, None if strategy is None else str(getattr(strategy, "value", strategy))
+
+
+def run_key(session: str, strategy: str | None = None, run_id: Any = None) -> str:
+    """The prefix of one session run's artifact keys: session, strategy and the first 8 hex digits of the
+    session's flow run id (``walk-arbitrary-1a2b3c4d``), so that a run of another strategy on the same
+    session and a rerun never overwrite each other's artifacts. ``strategy`` and ``run_id`` default to
+    the current flow run's (the session flow's ``strategy`` parameter)."""
+    if strategy is None or run_id is None:
+        here_id, here_strategy = _current_run()
+        run_id = here_id if run_id is None else run_id
+        strategy = here_strategy if strategy is None else strategy
+    run = re.sub(r"[^0-9a-f]", "", str(run_id or "").lower())[:8]
+    parts = (slug(session)[:48].strip("-"), slug(strategy) if strategy else "", run)
+    return "-".join(x for x in parts if x)
 
 
 def decimals_for(name: str) -> int:
@@ -84,9 +113,9 @@ def _fmt(name: str, v: Any) -> Any:
 
 
 # -- progress: tasks covered of the session's ------------------------------------------------------
-def progress_key(session: str) -> str:
-    """The progress artifact's key (one per session name; each run is a new version under it)."""
-    return f"{slug(session)}-progress"
+def progress_key(session: str, strategy: str | None = None, run_id: Any = None) -> str:
+    """The progress artifact's key: one per session run (``run_key``)."""
+    return f"{run_key(session, strategy, run_id)}-progress"
 
 
 def _progress_text(session: str, covered: int, total: int, epoch: int | None) -> str:
@@ -94,16 +123,21 @@ def _progress_text(session: str, covered: int, total: int, epoch: int | None) ->
     return f"{session}: {covered} of {total} tasks covered{at} (reconstructed or skipped by the DD)"
 
 
-def session_progress_start(session: str, total: int) -> UUID | None:
-    """Create the session's progress artifact at 0 % (``total`` tasks to cover). Returns its id, or None
-    when Prefect could not take it (a warning: the session must not depend on its UI)."""
+def session_progress_start(
+    session: str, total: int, strategy: str | None = None, run_id: Any = None
+) -> UUID | None:
+    """Create the session run's progress artifact at 0 % (``total`` tasks to cover; keyed by
+    ``progress_key``, by default the current flow run's). Returns its id, or None when Prefect could not
+    take it (a warning: the session must not depend on its UI)."""
     from prefect.artifacts import create_progress_artifact
 
     if total < 1:
         raise ValueError(f"{total=} but expected a session of at least one task")
     try:
         art_id = create_progress_artifact(
-            0.0, key=progress_key(session), description=_progress_text(session, 0, total, None)
+            0.0,
+            key=progress_key(session, strategy, run_id),
+            description=_progress_text(session, 0, total, None),
         )
         return art_id if isinstance(art_id, UUID) else None  # sync here: Prefect's sync_compatible
     except Exception as exc:  # the API is gone or refused: the report still tells
@@ -173,13 +207,21 @@ TASK_COLUMNS = (
 )
 
 
-def epoch_artifacts(session: str, row: dict[str, Any], records: list[dict[str, Any]]) -> None:
-    """The epoch's table (one row: d, r, x, counts, qualities, Q, times, idle) and its per-task records."""
+def epoch_artifacts(
+    session: str,
+    row: dict[str, Any],
+    records: list[dict[str, Any]],
+    strategy: str | None = None,
+    run_id: Any = None,
+) -> None:
+    """The epoch's table (one row: d, r, x, counts, qualities, Q, times, idle) and its per-task records,
+    keyed by the session run (``run_key``: pass the session flow run's id, an epoch is a subflow)."""
     from prefect.artifacts import create_table_artifact
 
     epoch = row["epoch"]
+    key = run_key(session, strategy, run_id)
     create_table_artifact(
-        key=f"{slug(session)}-epoch-{epoch}",
+        key=f"{key}-epoch-{epoch}",
         table=[{c: _fmt(c, row.get(c)) for c in EPOCH_COLUMNS}],
         description=f"{session}/epoch-{epoch}: plan, selection, quality, server times",
     )
@@ -191,7 +233,7 @@ def epoch_artifacts(session: str, row: dict[str, Any], records: list[dict[str, A
             r[c] = rounded(c, q[c] - t0) if q.get(c) else None
         rows.append(r)
     create_table_artifact(
-        key=f"{slug(session)}-epoch-{epoch}-tasks",
+        key=f"{key}-epoch-{epoch}-tasks",
         table=rows or [{"timestamp": None}],
         description=f"{session}/epoch-{epoch}: one row per reconstruction task",
     )
@@ -223,6 +265,11 @@ def convergence_plot(report: dict[str, Any], path: Path) -> Path:
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+def report_key(report: dict[str, Any]) -> str:
+    """``run_key`` of the run that wrote ``report`` (its session, strategy and flow run id)."""
+    return run_key(str(report["session"]), report.get("strategy"), report.get("flow_run_id"))
 
 
 def session_summary(report: dict[str, Any], plot: Path | None) -> None:
@@ -280,7 +327,7 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
     if plot is not None and plot.exists():  # a file beside the report: not a base64 copy in the database
         lines += ["", f"Convergence plot: `{plot}`."]
     create_markdown_artifact(
-        key=f"{slug(report['session'])}-summary",
+        key=f"{report_key(report)}-summary",
         markdown="\n".join(lines),
         description=f"{report['session']}: session summary",
     )

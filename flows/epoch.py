@@ -485,7 +485,7 @@ def publish_observed(run_key: str) -> None:
         if st.offline:
             continue  # no API to publish to; the report holds the same rows
         try:  # the UI's tables are a view of the report: losing one must not lose the session
-            epoch_artifacts(st.name, row, records)
+            epoch_artifacts(st.name, row, records, strategy=st.strategy, run_id=st.key)
         except Exception as exc:
             _log().warning(
                 "epoch %d: its tables were not published to Prefect (%s: %s); report.json has them",

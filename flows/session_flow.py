@@ -23,6 +23,7 @@ from edgerecon.flows import state as run_state
 from edgerecon.flows.artifacts import (
     convergence_plot,
     fmt_profile,
+    report_key,
     session_progress_start,
     session_progress_update,
     session_summary,
@@ -626,9 +627,8 @@ def live_summary(report: dict[str, Any]) -> None:
         f"{_s(age.get('max_s'))} | {lv['max_backlog_tasks']} (limit {lv['backlog_limit']}) | "
         f"{len(lv['tasks_missing_cameras'])} | {len(lv['epochs_traded'])} |",
     ]
-    name = "".join(ch if ch.isalnum() else "-" for ch in str(report["session"]).lower()).strip("-")
     create_markdown_artifact(
-        key=f"{name or 'session'}-live",
+        key=f"{report_key(report)}-live",
         markdown="\n".join(lines),
         description=f"{report['session']}: live capture",
     )

@@ -52,12 +52,40 @@ def test_progress_artifact_follows_the_tasks_covered(harness):
 
     state = session(10, [3, 4, 3], return_state=True)
     assert state.is_completed(), state.message
-    assert progress_key("Walk demo") == "walk-demo-progress"
+    run_hex = str(state.state_details.flow_run_id).replace("-", "")[:8]
+    assert (
+        progress_key("Walk demo", run_id=state.state_details.flow_run_id) == f"walk-demo-{run_hex}-progress"
+    )
     assert [p for p, _ in seen] == [30.0, 70.0, 100.0]
     assert seen[1][1].startswith("Walk demo: 7 of 10 tasks covered after epoch 2")
-    art = _artifact("walk-demo-progress")
+    art = _artifact(f"walk-demo-{run_hex}-progress")
     assert art.type == "progress" and art.data == 100.0
     assert str(art.flow_run_id) == str(state.state_details.flow_run_id)  # shown on the session's run page
+
+
+def test_artifact_keys_are_per_session_strategy_and_flow_run(harness):
+    """Runs of two strategies on one session and a rerun each keep their own progress, tables and summary
+    (nothing overwrites another run's); a session name outside ASCII still gives a valid Prefect key."""
+    import re
+
+    from edgerecon.flows.artifacts import progress_key, report_key, run_key, session_progress_start
+    from prefect import flow
+
+    @flow(name="keys-check")
+    def session(strategy: str) -> str:
+        assert session_progress_start("Übung 1", 3) is not None  # keyed by this run, read from its context
+        return progress_key("Übung 1")
+
+    keys = [session(s) for s in ("arbitrary", "baseline", "arbitrary")]  # the last: a rerun
+    assert len(set(keys)) == 3, keys
+    assert keys[0].startswith("ubung-1-arbitrary-") and keys[1].startswith("ubung-1-baseline-")
+    for key in keys:
+        assert re.fullmatch(r"[a-z0-9-]+", key) and _artifact(key).data == 0.0
+    run_id = "9f8e7d6c-5b4a-4321-8000-000000000000"
+    assert run_key("Übung 1", "fixed", run_id) == "ubung-1-fixed-9f8e7d6c"
+    report = {"session": "Übung 1", "strategy": "fixed", "flow_run_id": run_id}
+    assert report_key(report) == "ubung-1-fixed-9f8e7d6c"  # the summary's and the live summary's prefix
+    assert re.fullmatch(r"[a-z0-9-]+", run_key("東京", "arbitrary", run_id))  # no ASCII form: still valid
 
 
 def test_progress_update_without_an_artifact_is_a_no_op_and_bad_counts_are_refused(harness):
@@ -117,14 +145,16 @@ def test_epoch_tables_round_as_people_read_them(harness):
 
     @flow(name="tables-check")
     def publish() -> None:
-        epoch_artifacts("Round trip", row, tasks)
+        epoch_artifacts(
+            "Round trip", row, tasks, strategy="fixed", run_id="0123abcd-0000-0000-0000-000000000000"
+        )
 
     assert publish(return_state=True).is_completed()
-    (table,) = _rows("round-trip-epoch-1")
+    (table,) = _rows("round-trip-fixed-0123abcd-epoch-1")
     assert table["d"] == 0.0196 and table["r"] == 0.53 and table["observed_quality"] == 0.83
     assert table["predicted_quality"] == 0.85 and table["Q"] == 0.123 and table["alpha_s"] == 2.0
     assert table["server_times_s"] == '{"server-1": 1.2}' and table["dd_next_s"] == 0.0
-    (task,) = _rows("round-trip-epoch-1-tasks")
+    (task,) = _rows("round-trip-fixed-0123abcd-epoch-1-tasks")
     assert task["r"] == 0.53 and task["compute_s"] == 1.2 and task["end"] == 1.2 and task["start"] == 0.0
 
 

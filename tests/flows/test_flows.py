@@ -110,16 +110,17 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
             artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=epoch_ids))
         )
     keys = {a.key for a in arts}
+    run = f"walk-arbitrary-{str(session_id).replace('-', '')[:8]}"  # per session, strategy and flow run
     for e in report["epochs"]:
-        assert {f"walk-epoch-{e['epoch']}", f"walk-epoch-{e['epoch']}-tasks"} <= keys
-    table = next(a for a in arts if a.key == "walk-epoch-1")
+        assert {f"{run}-epoch-{e['epoch']}", f"{run}-epoch-{e['epoch']}-tasks"} <= keys
+    table = next(a for a in arts if a.key == f"{run}-epoch-1")
     assert "observed_quality" in str(table.data) and "server_times_s" in str(table.data)
-    assert "walk-summary" in keys
-    summary = str(next(a for a in arts if a.key == "walk-summary").data)
+    assert f"{run}-summary" in keys
+    summary = str(next(a for a in arts if a.key == f"{run}-summary").data)
     # the plot stays a file beside the report, and the summary says how to open the 3D viewer
     assert "base64" not in summary and f"edgerecon view {report['out']}" in summary
     # the session's progress artifact ends at every task covered
-    progress = [a for a in arts if a.key == "walk-progress"]
+    progress = [a for a in arts if a.key == f"{run}-progress"]
     assert len(progress) == 1 and progress[0].type == "progress", [(a.key, a.type) for a in arts]
     assert float(progress[0].data) == 100.0, progress[0].data
 
