@@ -258,22 +258,38 @@ def server_command(port: int, host: str = LOOPBACK) -> list[str]:
     return [_prefect_exe(), "server", "start", "--host", host, "--port", str(port)]
 
 
-def server_environment(home: Path, port: int, host: str = LOOPBACK) -> dict[str, str]:
-    """The server process's environment: this one's, with its own home, host, port and UI URL (an
-    inherited ``PREFECT_SERVER_API_HOST`` never opens it), and the UI's promotional content off (the
-    "Join the Community" modal that opens over the run page in every fresh browser, the upgrade
-    banners; Prefect's own ``server.ui.show_promotional_content``; an operator's setting wins)."""
+def server_settings(home: Path, port: int, host: str = LOOPBACK) -> dict[str, str]:
+    """The settings a server this module starts runs with, on top of the inherited environment: its own
+    home, host, port and the UI's API URL (without it the UI of a server on another port than 4200 asks
+    127.0.0.1:4200 and shows nothing), no analytics, and the UI's promotional content off (the "Join the
+    Community" modal over the run page, the upgrade banners; an operator's own setting wins)."""
     api_url = f"http://{LOOPBACK if host in ('0.0.0.0', '::') else host}:{port}/api"
+    return {
+        "PREFECT_HOME": str(home),
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        "PREFECT_SERVER_API_HOST": host,
+        "PREFECT_SERVER_API_PORT": str(port),
+        "PREFECT_UI_API_URL": api_url,
+        PROMOTIONAL_ENV: os.environ.get(PROMOTIONAL_ENV, "false"),
+    }
+
+
+def server_environment(home: Path, port: int, host: str = LOOPBACK) -> dict[str, str]:
+    """The server process's environment: this one's with ``server_settings`` (an inherited
+    ``PREFECT_SERVER_API_HOST`` never opens it) and without ``PREFECT_API_URL``."""
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env.update(
-        PREFECT_HOME=str(home),
-        PREFECT_SERVER_ANALYTICS_ENABLED="false",
-        PREFECT_SERVER_API_HOST=host,
-        PREFECT_SERVER_API_PORT=str(port),
-        PREFECT_UI_API_URL=api_url,
-    )
-    env.setdefault(PROMOTIONAL_ENV, "false")
+    env.update(server_settings(home, port, host))
     return env
+
+
+def restart_command(home: Path, port: int, host: str = LOOPBACK) -> str:
+    """The shell command that serves the same runs' UI again after the server stopped: the settings and
+    the command line ``start_server`` used (same home, host and port, so printed links work again, and
+    the UI's API URL, so the UI reaches its API)."""
+    import shlex
+
+    settings = " ".join(f"{k}={shlex.quote(v)}" for k, v in server_settings(home, port, host).items())
+    return f"{settings} {shlex.join(server_command(port, host))}"
 
 
 def start_server(home: Path, *, port: int | None = None, timeout_s: float = 120.0) -> PrefectServer:

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from edgerecon.cluster.security import LOOPBACK, is_loopback
 from edgerecon.flows.prefect_server import PrefectServer
 from edgerecon.flows.state import PROGRESS_HOOKS
 from rich.console import Console
@@ -227,16 +228,16 @@ def viewer_line(out: Path) -> str:
 
 
 def reopen_command(server: PrefectServer) -> str:
-    """The command that serves the UI of ``server``'s runs again after it stopped: same home, same port
-    (so the printed links work again), no promotional modal."""
+    """The command that serves the UI of ``server``'s runs again after it stopped
+    (``prefect_server.restart_command``: same home, host and port, so the printed links work again, and
+    the settings that let the UI reach its API)."""
     from urllib.parse import urlsplit
 
-    port = urlsplit(server.api_url).port
-    return (
-        f"PREFECT_HOME={server.home} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false "
-        f"{Path(sys.executable).parent / 'prefect'} server start"
-        + (f" --host 127.0.0.1 --port {port}" if port else "")
-    )
+    from edgerecon.flows.prefect_server import restart_command
+
+    url = urlsplit(server.api_url)
+    host = url.hostname if url.hostname and is_loopback(url.hostname) else LOOPBACK  # closed by default
+    return restart_command(server.home, url.port or 4200, host)
 
 
 MET_A_TOL = 0.01  # "met A": Â within this of A or above (the tolerance of the report's converged_epoch)

@@ -216,11 +216,19 @@ def test_apply_glog_level_sets_a_loaded_pycolmap(monkeypatch):
 
 def test_prefect_server_started_by_edgerecon_hides_the_promotional_modal(tmp_path, monkeypatch):
     """The UI reads ``server.ui.show_promotional_content`` from ``/api/admin/settings`` and shows the
-    "Join the Community" modal and the upgrade banners only when it is true."""
+    "Join the Community" modal and the upgrade banners only when it is true. The "bring the UI back"
+    command, run as printed once the server stopped, serves a UI whose API URL (``/ui-settings``, what
+    the page reads first) is the server's own."""
+    import contextlib
     import json
+    import os
+    import signal
+    import subprocess
+    import time
     import urllib.request
 
-    from edgerecon.flows.prefect_server import PROMOTIONAL_ENV, find_or_start, server_environment
+    from edgerecon.flows.prefect_server import PROMOTIONAL_ENV, find_or_start, healthy, server_environment
+    from edgerecon.flows.runner import reopen_command
 
     monkeypatch.delenv(PROMOTIONAL_ENV, raising=False)
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
@@ -232,6 +240,24 @@ def test_prefect_server_started_by_edgerecon_hides_the_promotional_modal(tmp_pat
     finally:
         assert server.stop()  # the last (only) user stops it
     assert settings["server"]["ui"]["show_promotional_content"] is False
+
+    log = tmp_path / "again.log"
+    with open(log, "wb") as out:
+        again = subprocess.Popen(  # the printed shell command is what is under test
+            reopen_command(server), shell=True, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+    try:
+        deadline = time.monotonic() + 240
+        while not healthy(server.api_url):
+            assert again.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+            time.sleep(0.5)
+        with urllib.request.urlopen(f"{server.ui_url}/ui-settings", timeout=30) as resp:
+            ui = json.load(resp)
+    finally:  # the shell and the server it started: their own process group
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(again.pid, signal.SIGTERM)
+        again.wait(timeout=60)
+    assert ui["api_url"] == server.api_url  # not the default 127.0.0.1:4200 of a blank UI
     monkeypatch.setenv(PROMOTIONAL_ENV, "true")  # an operator who wants it keeps it
     assert server_environment(tmp_path, 4200)[PROMOTIONAL_ENV] == "true"
 
@@ -251,11 +277,31 @@ def test_end_of_run_says_the_ui_links_go_dead_and_how_to_bring_them_back(tmp_pat
     text = console.export_text()
     assert "http://127.0.0.1:44491/runs/flow-run/run-1" in text
     assert "these Prefect UI links go dead when this command ends" in text
-    assert (
-        f"PREFECT_HOME={tmp_path / 'home'} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false " in text
-        and "prefect server start --host 127.0.0.1 --port 44491" in text
-    )
+    assert "PREFECT_UI_API_URL=http://127.0.0.1:44491/api" in text and "--port 44491" in text
     assert text.rstrip().splitlines()[-1].endswith(f"edgerecon view {tmp_path / 'out'}")  # ends on the viewer
+
+
+def test_bring_back_command_has_the_settings_the_server_was_started_with(tmp_path, monkeypatch):
+    """The printed command, split as a shell would, sets every setting ``start_server`` gave the server
+    (home, host, port, the UI's API URL: without it the UI asks 127.0.0.1:4200 and stays blank) and runs
+    the same command line."""
+    import shlex
+
+    from edgerecon.flows.prefect_server import PrefectServer, server_command, server_environment
+    from edgerecon.flows.runner import reopen_command
+
+    monkeypatch.delenv("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", raising=False)
+    home = tmp_path / "a home"  # a space: the command quotes it
+    words = shlex.split(reopen_command(PrefectServer(api_url="http://127.0.0.1:44491/api", home=home)))
+    settings = dict(w.split("=", 1) for w in words if "=" in w and not w.startswith("-"))
+    argv = [w for w in words if not ("=" in w and not w.startswith("-"))]
+    started = server_environment(home, 44491)  # what start_server ran the server with
+    assert argv == server_command(44491)
+    assert settings == {k: started[k] for k in settings}
+    assert settings["PREFECT_HOME"] == str(home) and settings["PREFECT_SERVER_API_PORT"] == "44491"
+    assert settings["PREFECT_UI_API_URL"] == "http://127.0.0.1:44491/api"
+    assert settings["PREFECT_SERVER_API_HOST"] == "127.0.0.1"
+    assert settings["PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT"] == "false"
 
 
 def _straggler(path: str, seconds: float) -> str:
