@@ -5,13 +5,15 @@ Layout under the export folder (default ``OUT/export``)::
 
     ply/<ts:06d>.ply                          the task's cloud (a hard link where the filesystem allows)
     colmap/<ts:06d>/sparse/0/cameras.txt      one camera per rig camera, FULL resolution intrinsics
-    colmap/<ts:06d>/sparse/0/images.txt       one image per camera: COLMAP's world-to-camera pose
-    colmap/<ts:06d>/sparse/0/points3D.txt     the cloud: xyz, rgb, error 0, empty track
+    colmap/<ts:06d>/sparse/0/images.txt       one image per camera: COLMAP's world-to-camera pose, 2D points
+    colmap/<ts:06d>/sparse/0/points3D.txt     the cloud: xyz, rgb, reprojection error, track
     colmap/<ts:06d>/images/<camera>.png       the frames (optional), at full resolution
 
 The intrinsics are the calibration's at full resolution whatever r the cloud was reconstructed at: the
 cloud is in the world frame, so it fits the full-resolution frames that COLMAP, nerfstudio and the like
-read. ``sparse/0`` with ``images/`` beside it is the layout those tools expect. The model is written by
+read. Each 3D point carries its track (the images that see it, with its pixel: ``observations``), so
+COLMAP's GUI, which hides points seen by fewer than 3 images, shows them. ``sparse/0`` with ``images/``
+beside it is the layout those tools expect. The model is written by
 pycolmap (``Reconstruction.write_text``; pycolmap 4 adds ``rigs.txt`` and ``frames.txt``, trivial rigs,
 which older readers ignore). Steps are idempotent: an export already there is kept unless ``overwrite``.
 """
@@ -48,6 +50,7 @@ class ExportedTask:
     path: Path
     points: int
     kept: bool
+    left_out: int = 0  # colmap: points seen by fewer than MIN_TRACK images, not in the model
 
 
 def reconstructed_clouds(out_dir: str | Path) -> dict[int, tuple[float, Path]]:
@@ -107,12 +110,65 @@ def export_ply(cloud: Path, ts: int, r: float, dest: Path, *, overwrite: bool = 
     return ExportedTask(ts, r, cloud, target, _ply_vertices(target), kept)
 
 
+# A point is occluded in a camera when a point of the cloud lies in front of it on the same pixel by more
+# than this (metres, or this share of its depth if larger): the cloud's own surface noise is below it.
+OCCLUSION_TOL_M = 0.03
+OCCLUSION_TOL_REL = 0.01
+MIN_TRACK = 2  # a COLMAP point is a triangulation: seen by at least two images
+
+
+def observations(camera: Any, points: np.ndarray, *, occlusion: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Where ``camera`` (``tasks.capture.camera.Camera``, full resolution) sees ``points`` (N,3, world):
+    a mask of the points in front of it that project inside its frame and, with ``occlusion``, are the
+    nearest on their pixel (a z-buffer of the cloud at the camera's resolution, ``OCCLUSION_TOL_*``), and
+    their pixels (M,2) in COLMAP's convention (the top-left corner of the image at 0, 0: OpenCV's + 0.5)."""
+    import cv2
+
+    pts = np.asarray(points, np.float64)
+    z = pts @ camera.R[2] + camera.t[2]
+    ahead = z > 1e-6
+    # the pinhole projection first: a distortion polynomial folds far-off points back into the frame
+    cam_pts = pts[ahead] @ camera.R.T + camera.t
+    pin = cam_pts[:, :2] / cam_pts[:, 2:] @ camera.K[:2, :2].T + camera.K[:2, 2]
+    w, h = camera.width, camera.height
+    near = (pin[:, 0] > -0.5 * w) & (pin[:, 0] < 1.5 * w) & (pin[:, 1] > -0.5 * h) & (pin[:, 1] < 1.5 * h)
+    idx = np.flatnonzero(ahead)[near]
+    uv = np.zeros((0, 2))
+    if len(idx):
+        rvec, _ = cv2.Rodrigues(camera.R)
+        proj, _ = cv2.projectPoints(pts[idx], rvec, camera.t, camera.K, camera.dist)
+        uv = proj.reshape(-1, 2) + 0.5
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    idx, uv = idx[inside], uv[inside]
+    if occlusion and len(idx):
+        pix = np.floor(uv[:, 1]).astype(np.int64) * w + np.floor(uv[:, 0]).astype(np.int64)
+        zbuf = np.full(w * h, np.inf)
+        np.minimum.at(zbuf, pix, z[idx])
+        front = zbuf[pix]
+        seen = z[idx] <= front + np.maximum(OCCLUSION_TOL_M, OCCLUSION_TOL_REL * front)
+        idx, uv = idx[seen], uv[seen]
+    mask = np.zeros(len(pts), bool)
+    mask[idx] = True
+    pixels = np.zeros((len(pts), 2))
+    pixels[idx] = uv
+    return mask, pixels[mask]
+
+
 def colmap_model(
-    cameras: list[Any], names: list[str], points: np.ndarray, colors: np.ndarray | None
-) -> Any:  # -> pycolmap.Reconstruction
+    cameras: list[Any],
+    names: list[str],
+    points: np.ndarray,
+    colors: np.ndarray | None,
+    *,
+    occlusion: bool = True,
+    min_track: int = MIN_TRACK,
+) -> tuple[Any, int]:  # -> (pycolmap.Reconstruction, points left out)
     """A pycolmap reconstruction of the rig (cameras with their calibrated intrinsics and known poses,
     ``names`` the image names) holding ``points`` (N,3, world) with ``colors`` (N,3 uint8) as 3D points
-    with error 0 and no track."""
+    with their tracks: each point's 2D observation on every image that sees it (``observations``), so that
+    COLMAP's GUI, which hides points seen by fewer than 3 images by default, shows them. A point seen by
+    fewer than ``min_track`` images is left out (the PLY export keeps every point). Returns the model and
+    how many points were left out."""
     import pycolmap
     from edgerecon.tasks.recon.sparse import known_pose_model
 
@@ -121,10 +177,24 @@ def colmap_model(
     rec = known_pose_model(cameras, names)
     cols = np.zeros((len(points), 3), np.uint8) if colors is None else np.asarray(colors, np.uint8)
     pts = np.asarray(points, np.float64)
-    for xyz, rgb in zip(pts, cols, strict=True):
-        pid = rec.add_point3D(xyz, pycolmap.Track(), rgb)
-        rec.points3D[pid].error = 0.0
-    return rec
+    seen = [observations(cam, pts, occlusion=occlusion) for cam in cameras]
+    keep = np.sum([m for m, _ in seen], axis=0) >= min_track if seen else np.zeros(len(pts), bool)
+    # per image: the kept points it sees, in point order; point2D_idx[k][i] is point i's index there
+    point2D_idx = []
+    for k, (mask, uv) in enumerate(seen, start=1):
+        on = keep[mask]
+        rec.images[k].points2D = pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in uv[on]])
+        where = np.full(len(pts), -1, np.int64)
+        where[np.flatnonzero(mask)[on]] = np.arange(int(on.sum()))
+        point2D_idx.append(where)
+    table = np.stack(point2D_idx, axis=1) if point2D_idx else np.zeros((len(pts), 0), np.int64)
+    for i in np.flatnonzero(keep):
+        track = pycolmap.Track()
+        for j in np.flatnonzero(table[i] >= 0):  # image j + 1 (known_pose_model's ids)
+            track.add_element(int(j) + 1, int(table[i, j]))
+        rec.add_point3D(pts[i], track, cols[i])
+    rec.update_point_3d_errors()  # the reprojection error of each point over its track (~0: exact)
+    return rec, int(len(pts) - keep.sum())
 
 
 def export_colmap(
@@ -143,7 +213,7 @@ def export_colmap(
     if done and not overwrite:
         return ExportedTask(ts, r, cloud, root, _model_points(model), True)
     pts, cols = read_cloud(cloud)
-    rec = colmap_model(list(session.cameras), names, pts, cols)
+    rec, dropped = colmap_model(list(session.cameras), names, pts, cols)
     tmp = root.with_name(f".{root.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "sparse" / "0").mkdir(parents=True)
@@ -156,7 +226,7 @@ def export_colmap(
             if not cv2.imwrite(str(tmp / "images" / name), session.frame(cam.id, ts)):
                 raise OSError(f"could not write {tmp / 'images' / name}")
     publish_dir(tmp, root)  # an older export of this timestamp is replaced whole, never left half-written
-    return ExportedTask(ts, r, cloud, root, len(pts), False)
+    return ExportedTask(ts, r, cloud, root, len(pts) - dropped, False, dropped)
 
 
 def export(

@@ -69,6 +69,7 @@ def export(
     for e in done:
         typer.echo(
             f"ts {e.timestamp:>6}  r={e.r:.2f}  {e.points:>8} points  {e.path}"
+            + (f"  ({e.left_out} seen by fewer than 2 images left out)" if e.left_out else "")
             + ("  (already there)" if e.kept else "")
         )
     where = done[0].path.parent

@@ -77,10 +77,49 @@ def test_colmap_export_reads_back_with_the_cameras_poses_and_points_written(made
         import cv2
 
         np.testing.assert_array_equal(cv2.imread(str(frame)), sess.frame(cam.id, 2))
-    assert rec.num_points3D() == _cloud_points(made["records"][2]["cloud"]) > 1000
+    total = _cloud_points(made["records"][2]["cloud"])
+    assert total > 1000 and rec.num_points3D() > 0.5 * total  # most of the cloud: seen by >= 2 images
+    assert (
+        f"{rec.num_points3D()} points" in res.output and f"{total - rec.num_points3D()} seen by" in res.output
+    )
     points = list(rec.points3D.values())
-    assert all(p.error == 0 and p.track.length() == 0 for p in points[:50])
     assert len({tuple(p.color) for p in points[:500]}) > 1  # the cloud's colours, not a constant
+    # Tracks: every point seen by >= 2 images, each observation a 2D point of its image that the point
+    # reprojects onto within 1 px (what COLMAP's GUI needs to show it), the image's 2D point naming it back.
+    lengths = np.array([p.track.length() for p in points])
+    assert lengths.min() >= 2 and (lengths == len(sess.cameras)).any()
+    worst = 0.0
+    for pid, p in rec.points3D.items():
+        for el in p.track.elements:
+            img = rec.images[el.image_id]
+            p2d = img.point2D(el.point2D_idx)
+            assert p2d.point3D_id == pid
+            worst = max(worst, float(np.linalg.norm(img.project_point(p.xyz) - p2d.xy)))
+    assert worst < 1.0, worst
+    assert max(p.error for p in points) < 1.0
+
+
+def test_colmap_tracks_leave_out_cameras_behind_outside_and_occluded():
+    """A point behind a camera, one outside its frame and one hidden behind a nearer point on the same
+    pixel are not observations of that camera; the occlusion test can be switched off."""
+    from edgerecon.tasks.export import colmap_model, observations
+    from edgerecon.tasks.render.session import rig_cameras
+
+    cams = rig_cameras(3, 160, 90, 20.0)
+    cam = cams[1]
+    ray = cam.R.T @ np.linalg.solve(cam.K, [40.0, 30.0, 1.0])  # through the centre of pixel (40, 30)
+    ahead = cam.center + 3.0 * ray
+    behind = cam.center - 3.0 * ray
+    aside = ahead + 50.0 * cam.R[0]  # far to the right of the frame
+    hidden = cam.center + 4.0 * ray  # behind `ahead` on the same pixel
+    pts = np.array([ahead, behind, aside, hidden])
+    mask, uv = observations(cam, pts)
+    assert mask.tolist() == [True, False, False, False]
+    np.testing.assert_allclose(uv[0], [40.5, 30.5], atol=1e-6)  # COLMAP's pixel: OpenCV's + 0.5
+    assert observations(cam, pts, occlusion=False)[0].tolist() == [True, False, False, True]
+    rec, left_out = colmap_model(cams, [f"{c.id}.png" for c in cams], pts, None)
+    assert rec.num_points3D() + left_out == 4 and left_out >= 2  # behind and aside: no camera sees them
+    assert all(p.track.length() >= 2 for p in rec.points3D.values())
 
 
 def test_ply_export_is_each_reconstructed_cloud(made, tmp_path):
