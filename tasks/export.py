@@ -1,9 +1,10 @@
 """Exports of a run's output folder that other tools open (issue 11): per reconstructed timestamp its
-cloud as PLY, or a COLMAP text model of the rig with the known poses and the cloud as its 3D points.
+cloud as PLY or LAS, or a COLMAP text model of the rig with the known poses and the cloud as its 3D points.
 
 Layout under the export folder (default ``OUT/export``)::
 
     ply/<ts:06d>.ply                          the task's cloud (a hard link where the filesystem allows)
+    las/<ts:06d>.las                          the cloud as LAS 1.2, point format 2: xyz (mm), 16-bit RGB
     colmap/<ts:06d>/sparse/0/cameras.txt      one camera per rig camera, FULL resolution intrinsics
     colmap/<ts:06d>/sparse/0/images.txt       one image per camera: COLMAP's world-to-camera pose, 2D points
     colmap/<ts:06d>/sparse/0/points3D.txt     the cloud: xyz, rgb, reprojection error, track
@@ -35,7 +36,7 @@ from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
 
-FORMATS = ("colmap", "ply")
+FORMATS = ("colmap", "ply", "las")
 MODEL_FILES = ("cameras.txt", "images.txt", "points3D.txt")
 
 
@@ -108,6 +109,34 @@ def export_ply(cloud: Path, ts: int, r: float, dest: Path, *, overwrite: bool = 
             except OSError:  # another filesystem, or one without hard links
                 shutil.copyfile(cloud, tmp)
     return ExportedTask(ts, r, cloud, target, _ply_vertices(target), kept)
+
+
+LAS_SCALE_M = 0.001  # LAS stores integer coordinates: millimetres, finer than any cloud's spacing here
+
+
+def export_las(cloud: Path, ts: int, r: float, dest: Path, *, overwrite: bool = False) -> ExportedTask:
+    """``dest/las/<ts>.las``: the cloud as LAS 1.2, point format 2 (xyz at ``LAS_SCALE_M``, RGB scaled to
+    16 bits), written by laspy: what Potree's converter and CloudCompare read."""
+    import laspy
+    from edgerecon.tasks.recording import read_cloud
+
+    target = dest / "las" / f"{ts:06d}.las"
+    if target.exists() and not overwrite:
+        with laspy.open(target) as kept:
+            return ExportedTask(ts, r, cloud, target, int(kept.header.point_count), True)
+    pts, cols = read_cloud(cloud)
+    xyz = np.asarray(pts, np.float64)
+    header = laspy.LasHeader(point_format=2, version="1.2")
+    header.scales = np.full(3, LAS_SCALE_M)
+    header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if cols is not None:  # 8-bit colour to LAS's 16 bits: 255 -> 65535
+        rgb = np.asarray(cols, np.uint16) * 257
+        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    with atomic_path(target) as tmp:
+        las.write(str(tmp))
+    return ExportedTask(ts, r, cloud, target, len(xyz), False)
 
 
 # A point is occluded in a camera when a point of the cloud lies in front of it on the same pixel by more
@@ -239,7 +268,7 @@ def export(
     images: bool = True,
     overwrite: bool = False,
 ) -> list[ExportedTask]:
-    """Export the reconstructed timestamps of OUT (all, or ``timestamps``) as ``fmt`` ("ply" or
+    """Export the reconstructed timestamps of OUT (all, or ``timestamps``) as ``fmt`` ("ply", "las" or
     "colmap") into ``dest`` (default ``OUT/export``). A requested timestamp that the run did not
     reconstruct is an error naming those it did."""
     if fmt not in FORMATS:
@@ -266,6 +295,8 @@ def export(
         r, cloud = clouds[ts]
         if fmt == "ply":
             done.append(export_ply(cloud, ts, r, target, overwrite=overwrite))
+        elif fmt == "las":
+            done.append(export_las(cloud, ts, r, target, overwrite=overwrite))
         else:
             done.append(export_colmap(sess, cloud, ts, r, target, images=images, overwrite=overwrite))
     return done

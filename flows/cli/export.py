@@ -1,4 +1,4 @@
-"""CLI: `edgerecon export OUT --format colmap|ply` (the clouds and the rig in formats other tools open;
+"""CLI: `edgerecon export OUT --format colmap|ply|las` (the clouds and the rig in formats other tools open;
 `tasks.export`). Heavy imports stay inside the command body."""
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ app = typer.Typer()
 class Format(StrEnum):
     colmap = "colmap"
     ply = "ply"
+    las = "las"
 
 
 @app.command()
@@ -25,8 +26,9 @@ def export(
         typer.Option(
             "--format",
             "-f",
-            help="ply: each reconstructed timestamp's cloud; colmap: a COLMAP text model "
-            "of the rig per timestamp (known poses, the cloud as its points).",
+            help="ply: each reconstructed timestamp's cloud; las: the same as LAS (Potree, "
+            "CloudCompare); colmap: a COLMAP text model of the rig per timestamp (known poses, the "
+            "cloud as its points with their tracks).",
         ),
     ],
     timestamp: Annotated[
@@ -45,7 +47,8 @@ def export(
     ] = True,
     overwrite: Annotated[bool, typer.Option(help="Write again what is already exported.")] = False,
 ) -> None:
-    """Export a run's reconstructed timestamps: PLY clouds (dest/ply/<ts>.ply) or COLMAP text models
+    """Export a run's reconstructed timestamps: PLY clouds (dest/ply/<ts>.ply), LAS clouds
+    (dest/las/<ts>.las: Potree, CloudCompare) or COLMAP text models
     (dest/colmap/<ts>/sparse/0 with cameras.txt at full-resolution intrinsics, images.txt with the
     known world-to-camera poses, points3D.txt from the cloud; images/ with the frames) that COLMAP,
     MeshLab, CloudCompare or nerfstudio open."""

@@ -136,6 +136,27 @@ def test_ply_export_is_each_reconstructed_cloud(made, tmp_path):
     assert all(e.kept for e in again)
 
 
+def test_las_export_reads_back_with_laspy_as_the_cloud(made, tmp_path):
+    """`--format las`: each reconstructed cloud as LAS (Potree, CloudCompare), read back by laspy with
+    the cloud's points (to the millimetre of LAS's integer coordinates) and colours (16-bit)."""
+    import laspy
+    from edgerecon.flows.cli import app
+    from edgerecon.tasks.recording import read_cloud
+
+    res = CliRunner().invoke(app, ["export", str(made["out"]), "--format", "las", "--dest", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    for ts in RECON_TS:
+        pts, cols = read_cloud(Path(made["records"][ts]["cloud"]))
+        las = laspy.read(tmp_path / "las" / f"{ts:06d}.las")
+        assert las.header.point_count == len(pts) > 1000 and las.header.point_format.id == 2
+        xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+        np.testing.assert_allclose(xyz, pts, atol=6e-4)  # millimetre coordinates, in the cloud's order
+        rgb = np.stack([np.asarray(las.red), np.asarray(las.green), np.asarray(las.blue)], axis=1)
+        assert cols is not None and np.array_equal(rgb, cols.astype(np.uint16) * 257)
+    again = CliRunner().invoke(app, ["export", str(made["out"]), "-f", "las", "--dest", str(tmp_path)])
+    assert again.exit_code == 0 and again.output.count("(already there)") == len(RECON_TS)
+
+
 def test_export_refuses_a_timestamp_the_run_did_not_reconstruct(made, tmp_path):
     from edgerecon.flows.cli import app
 
