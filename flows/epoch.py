@@ -501,7 +501,7 @@ def publish_observed(run_key: str) -> None:
         if st.offline:
             continue  # no API to publish to; the report holds the same rows
         try:  # the UI's tables are a view of the report: losing one must not lose the session
-            epoch_artifacts(st.name, row, records)
+            epoch_artifacts(st.name, row, records, strategy=st.strategy, run_id=st.key)
         except Exception as exc:
             _log().warning(
                 "epoch %d: its tables were not published to Prefect (%s: %s); report.json has them",
@@ -599,15 +599,12 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     st.epochs.append(row)
     st.tasks.extend(records)
     st.pending = (epoch, score_fut, obs, row, records)
-    _log().info(
-        "epoch %d: d=%.4f r=%.2f x=%s selected %d/%d",
-        epoch,
-        plan["d"],
-        plan["r"],
-        row["x"],
-        len(selected),
-        len(window),
+    line = (
+        f"epoch {epoch}: d={plan['d']:.4f} r={plan['r']:.2f} x={row['x']} "
+        f"selected {len(selected)}/{len(window)}"
     )
+    _log().info("%s", line)
+    progress("epoch_done", epoch=epoch, line=line)  # the console's one line per epoch (flows.runner)
     return row
 
 

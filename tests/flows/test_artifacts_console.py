@@ -52,12 +52,40 @@ def test_progress_artifact_follows_the_tasks_covered(harness):
 
     state = session(10, [3, 4, 3], return_state=True)
     assert state.is_completed(), state.message
-    assert progress_key("Walk demo") == "walk-demo-progress"
+    run_hex = str(state.state_details.flow_run_id).replace("-", "")[:8]
+    assert (
+        progress_key("Walk demo", run_id=state.state_details.flow_run_id) == f"walk-demo-{run_hex}-progress"
+    )
     assert [p for p, _ in seen] == [30.0, 70.0, 100.0]
     assert seen[1][1].startswith("Walk demo: 7 of 10 tasks covered after epoch 2")
-    art = _artifact("walk-demo-progress")
+    art = _artifact(f"walk-demo-{run_hex}-progress")
     assert art.type == "progress" and art.data == 100.0
     assert str(art.flow_run_id) == str(state.state_details.flow_run_id)  # shown on the session's run page
+
+
+def test_artifact_keys_are_per_session_strategy_and_flow_run(harness):
+    """Runs of two strategies on one session and a rerun each keep their own progress, tables and summary
+    (nothing overwrites another run's); a session name outside ASCII still gives a valid Prefect key."""
+    import re
+
+    from edgerecon.flows.artifacts import progress_key, report_key, run_key, session_progress_start
+    from prefect import flow
+
+    @flow(name="keys-check")
+    def session(strategy: str) -> str:
+        assert session_progress_start("Übung 1", 3) is not None  # keyed by this run, read from its context
+        return progress_key("Übung 1")
+
+    keys = [session(s) for s in ("arbitrary", "baseline", "arbitrary")]  # the last: a rerun
+    assert len(set(keys)) == 3, keys
+    assert keys[0].startswith("ubung-1-arbitrary-") and keys[1].startswith("ubung-1-baseline-")
+    for key in keys:
+        assert re.fullmatch(r"[a-z0-9-]+", key) and _artifact(key).data == 0.0
+    run_id = "9f8e7d6c-5b4a-4321-8000-000000000000"
+    assert run_key("Übung 1", "fixed", run_id) == "ubung-1-fixed-9f8e7d6c"
+    report = {"session": "Übung 1", "strategy": "fixed", "flow_run_id": run_id}
+    assert report_key(report) == "ubung-1-fixed-9f8e7d6c"  # the summary's and the live summary's prefix
+    assert re.fullmatch(r"[a-z0-9-]+", run_key("東京", "arbitrary", run_id))  # no ASCII form: still valid
 
 
 def test_progress_update_without_an_artifact_is_a_no_op_and_bad_counts_are_refused(harness):
@@ -117,14 +145,16 @@ def test_epoch_tables_round_as_people_read_them(harness):
 
     @flow(name="tables-check")
     def publish() -> None:
-        epoch_artifacts("Round trip", row, tasks)
+        epoch_artifacts(
+            "Round trip", row, tasks, strategy="fixed", run_id="0123abcd-0000-0000-0000-000000000000"
+        )
 
     assert publish(return_state=True).is_completed()
-    (table,) = _rows("round-trip-epoch-1")
+    (table,) = _rows("round-trip-fixed-0123abcd-epoch-1")
     assert table["d"] == 0.0196 and table["r"] == 0.53 and table["observed_quality"] == 0.83
     assert table["predicted_quality"] == 0.85 and table["Q"] == 0.123 and table["alpha_s"] == 2.0
     assert table["server_times_s"] == '{"server-1": 1.2}' and table["dd_next_s"] == 0.0
-    (task,) = _rows("round-trip-epoch-1-tasks")
+    (task,) = _rows("round-trip-fixed-0123abcd-epoch-1-tasks")
     assert task["r"] == 0.53 and task["compute_s"] == 1.2 and task["end"] == 1.2 and task["start"] == 0.0
 
 
@@ -186,11 +216,19 @@ def test_apply_glog_level_sets_a_loaded_pycolmap(monkeypatch):
 
 def test_prefect_server_started_by_edgerecon_hides_the_promotional_modal(tmp_path, monkeypatch):
     """The UI reads ``server.ui.show_promotional_content`` from ``/api/admin/settings`` and shows the
-    "Join the Community" modal and the upgrade banners only when it is true."""
+    "Join the Community" modal and the upgrade banners only when it is true. The "bring the UI back"
+    command, run as printed once the server stopped, serves a UI whose API URL (``/ui-settings``, what
+    the page reads first) is the server's own."""
+    import contextlib
     import json
+    import os
+    import signal
+    import subprocess
+    import time
     import urllib.request
 
-    from edgerecon.flows.prefect_server import PROMOTIONAL_ENV, find_or_start, server_environment
+    from edgerecon.flows.prefect_server import PROMOTIONAL_ENV, find_or_start, healthy, server_environment
+    from edgerecon.flows.runner import reopen_command
 
     monkeypatch.delenv(PROMOTIONAL_ENV, raising=False)
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
@@ -202,6 +240,24 @@ def test_prefect_server_started_by_edgerecon_hides_the_promotional_modal(tmp_pat
     finally:
         assert server.stop()  # the last (only) user stops it
     assert settings["server"]["ui"]["show_promotional_content"] is False
+
+    log = tmp_path / "again.log"
+    with open(log, "wb") as out:
+        again = subprocess.Popen(  # the printed shell command is what is under test
+            reopen_command(server), shell=True, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+    try:
+        deadline = time.monotonic() + 240
+        while not healthy(server.api_url):
+            assert again.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+            time.sleep(0.5)
+        with urllib.request.urlopen(f"{server.ui_url}/ui-settings", timeout=30) as resp:
+            ui = json.load(resp)
+    finally:  # the shell and the server it started: their own process group
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(again.pid, signal.SIGTERM)
+        again.wait(timeout=60)
+    assert ui["api_url"] == server.api_url  # not the default 127.0.0.1:4200 of a blank UI
     monkeypatch.setenv(PROMOTIONAL_ENV, "true")  # an operator who wants it keeps it
     assert server_environment(tmp_path, 4200)[PROMOTIONAL_ENV] == "true"
 
@@ -221,11 +277,31 @@ def test_end_of_run_says_the_ui_links_go_dead_and_how_to_bring_them_back(tmp_pat
     text = console.export_text()
     assert "http://127.0.0.1:44491/runs/flow-run/run-1" in text
     assert "these Prefect UI links go dead when this command ends" in text
-    assert (
-        f"PREFECT_HOME={tmp_path / 'home'} PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT=false " in text
-        and "prefect server start --host 127.0.0.1 --port 44491" in text
-    )
+    assert "PREFECT_UI_API_URL=http://127.0.0.1:44491/api" in text and "--port 44491" in text
     assert text.rstrip().splitlines()[-1].endswith(f"edgerecon view {tmp_path / 'out'}")  # ends on the viewer
+
+
+def test_bring_back_command_has_the_settings_the_server_was_started_with(tmp_path, monkeypatch):
+    """The printed command, split as a shell would, sets every setting ``start_server`` gave the server
+    (home, host, port, the UI's API URL: without it the UI asks 127.0.0.1:4200 and stays blank) and runs
+    the same command line."""
+    import shlex
+
+    from edgerecon.flows.prefect_server import PrefectServer, server_command, server_environment
+    from edgerecon.flows.runner import reopen_command
+
+    monkeypatch.delenv("PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT", raising=False)
+    home = tmp_path / "a home"  # a space: the command quotes it
+    words = shlex.split(reopen_command(PrefectServer(api_url="http://127.0.0.1:44491/api", home=home)))
+    settings = dict(w.split("=", 1) for w in words if "=" in w and not w.startswith("-"))
+    argv = [w for w in words if not ("=" in w and not w.startswith("-"))]
+    started = server_environment(home, 44491)  # what start_server ran the server with
+    assert argv == server_command(44491)
+    assert settings == {k: started[k] for k in settings}
+    assert settings["PREFECT_HOME"] == str(home) and settings["PREFECT_SERVER_API_PORT"] == "44491"
+    assert settings["PREFECT_UI_API_URL"] == "http://127.0.0.1:44491/api"
+    assert settings["PREFECT_SERVER_API_HOST"] == "127.0.0.1"
+    assert settings["PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT"] == "false"
 
 
 def _straggler(path: str, seconds: float) -> str:
@@ -269,3 +345,34 @@ def test_cluster_close_lets_a_cancelled_straggler_finish_instead_of_killing_its_
     assert marker.read_text() == "done"
     assert "still alive" not in caplog.text and "killing" not in caplog.text, caplog.text
     assert "closing the cluster once its workers finish" in caplog.text
+
+
+def test_comparison_table_fits_80_columns_and_says_whether_each_run_met_a(tmp_path):
+    """The demo's last table on a console that is not a terminal (rich's 80 columns): no name cut, a
+    "met A" column from each run's long-term quality, and the baseline's epochs below A counted."""
+    import io
+    import json
+
+    from edgerecon.flows.runner import print_comparison
+    from rich.console import Console
+
+    rows = []
+    for strat, q, per_epoch in (
+        ("arbitrary", 0.846, [0.9, 0.82, 0.85]),
+        ("traditional", 0.95, [0.95, 0.95, 0.95]),
+        ("baseline", 0.70, [0.7, 0.71, 0.69]),
+    ):
+        out = tmp_path / strat
+        out.mkdir()
+        epochs = [{"observed_quality": v} for v in per_epoch]
+        (out / "report.json").write_text(json.dumps({"A_observed": 0.85, "epochs": epochs}))
+        totals = {"total_time_s": 1234.5, "long_term_quality": q, "mean_r": 0.53}
+        rows.append((strat, out, {**totals, "reconstructed": 90, "tasks": 100, "selected": 90}))
+    buf = io.StringIO()
+    print_comparison(Console(file=buf), rows, 0.85)  # a file: not a terminal, 80 columns
+    text = buf.getvalue()
+    assert "…" not in text and max(len(line) for line in text.splitlines()) <= 80, text
+    lines = {line.split()[0]: line.split() for line in text.splitlines() if line.split()}
+    assert lines["arbitrary"][3:5] == ["yes", "1/3"]  # 0.846 is within 0.01 of A
+    assert lines["traditional"][3:5] == ["yes", "0/3"]
+    assert lines["baseline"][3:5] == ["no", "3/3"]  # below A in every epoch

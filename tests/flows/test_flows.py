@@ -110,16 +110,17 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
             artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=epoch_ids))
         )
     keys = {a.key for a in arts}
+    run = f"walk-arbitrary-{str(session_id).replace('-', '')[:8]}"  # per session, strategy and flow run
     for e in report["epochs"]:
-        assert {f"walk-epoch-{e['epoch']}", f"walk-epoch-{e['epoch']}-tasks"} <= keys
-    table = next(a for a in arts if a.key == "walk-epoch-1")
+        assert {f"{run}-epoch-{e['epoch']}", f"{run}-epoch-{e['epoch']}-tasks"} <= keys
+    table = next(a for a in arts if a.key == f"{run}-epoch-1")
     assert "observed_quality" in str(table.data) and "server_times_s" in str(table.data)
-    assert "walk-summary" in keys
-    summary = str(next(a for a in arts if a.key == "walk-summary").data)
+    assert f"{run}-summary" in keys
+    summary = str(next(a for a in arts if a.key == f"{run}-summary").data)
     # the plot stays a file beside the report, and the summary says how to open the 3D viewer
     assert "base64" not in summary and f"edgerecon view {report['out']}" in summary
     # the session's progress artifact ends at every task covered
-    progress = [a for a in arts if a.key == "walk-progress"]
+    progress = [a for a in arts if a.key == f"{run}-progress"]
     assert len(progress) == 1 and progress[0].type == "progress", [(a.key, a.type) for a in arts]
     assert float(progress[0].data) == 100.0, progress[0].data
 
@@ -182,6 +183,34 @@ def test_run_command_prints_the_summary_and_where_to_look_in_the_ui(env):
     text = " ".join(res.output.split())
     assert "report" in text and "reconstructed" in text and f"{server.ui_url}/runs/flow-run/" in text
     assert (out / "report.json").is_file()
+
+
+def test_run_console_has_one_line_per_epoch_and_no_prefect_state_lines(env):
+    """`edgerecon run` as a user starts it (its own embedded cluster, whose workers inherit the console's
+    settings): the engine's "Finished in state" lines stay in the UI, each epoch has its one line, and
+    `-v` is what brings Prefect's lines back (not tested here: it only leaves the defaults alone)."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    server, _, root = env
+    manifest = render_walk(root, timestamps=6)
+    exe = Path(sys.executable).with_name("edgerecon")
+    args = [str(exe), "run", str(manifest), "--out", str(root / "quiet"), "--window-max", "3"]
+    envv = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_LOGGING")}
+    res = subprocess.run(
+        [*args, "--direct", "--no-profile", "--no-viewer"],
+        env={**envv, "PREFECT_API_URL": server.api_url},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    text = res.stdout + res.stderr
+    assert res.returncode == 0, text[-3000:]
+    assert not re.search(r"Finished in state", text) and "Traceback" not in text, text[-3000:]
+    epochs = json.loads((root / "quiet" / "report.json").read_text())["totals"]["epochs"]
+    assert len(re.findall(r"^epoch \d+: d=", text, flags=re.M)) == epochs >= 2, text[-3000:]
 
 
 def test_served_deployment_runs_a_session_triggered_by_run(env):
