@@ -145,6 +145,24 @@ def api_reachable(st: RunState) -> bool:
     return False
 
 
+def cancel_requested(st: RunState) -> bool:
+    """Whether the session's flow run is being cancelled (Cancelling or Cancelled in Prefect: the UI,
+    `prefect flow-run cancel`). A run in this process has no runner to kill it, so the flow asks before
+    each epoch; without the API (``st.offline``) nothing can cancel it there."""
+    from prefect.client.orchestration import get_client
+    from prefect.runtime import flow_run
+
+    if st.offline or not flow_run.id:
+        return False
+    try:
+        with get_client(sync_client=True) as client:
+            state = client.read_flow_run(flow_run.id).state
+    except Exception as exc:
+        api_lost(st, exc)
+        return False
+    return state is not None and (state.is_cancelling() or state.is_cancelled())
+
+
 def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Epoch ``epoch`` as its own flow run, or as a plain call once the Prefect API is gone. When the
     API goes away during the epoch's flow run: an epoch whose body had not started runs as a plain call,

@@ -113,7 +113,8 @@ def run_direct(params: dict[str, Any], console: Console) -> Outcome:
     if state.is_completed():
         result = state.result(raise_on_failure=False)
         return Outcome(run_id, result if isinstance(result, dict) else None)
-    console.print(f"[red]session flow run ended {state.type.value}: {state.message}[/red]")
+    colour = "yellow" if state.is_cancelled() else "red"  # a cancel is an ordinary end (report.json)
+    console.print(f"[{colour}]session flow run ended {state.type.value}: {state.message}[/{colour}]")
     try:
         err = state.result(raise_on_failure=False)
     except Exception as exc:  # the failed state's data is not in memory
@@ -202,7 +203,10 @@ def print_summary(
             + f", orchestration {totals['orchestration_share']:.1%} of the session's time"
             + (f", [red]{totals['worker_deaths']} worker deaths[/red]" if totals.get("worker_deaths") else "")
         )
-    console.print(f"clouds: {out / 'tasks'}/<timestamp>/r<r>/cloud.ply   plot: {out / 'convergence.png'}")
+    plot = out / "convergence.png"  # written at a session's end only: not for a cancelled or failed run
+    console.print(
+        f"clouds: {out / 'tasks'}/<timestamp>/r<r>/cloud.ply" + (f"   plot: {plot}" if plot.exists() else "")
+    )
     console.print(
         f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
         f"artifacts under {server.ui_url}/artifacts)"

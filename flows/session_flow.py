@@ -28,7 +28,7 @@ from edgerecon.flows.artifacts import (
     session_summary,
 )
 from edgerecon.flows.control import make_controller
-from edgerecon.flows.epoch import collect_score, plan_stage, publish_observed, run_epoch
+from edgerecon.flows.epoch import cancel_requested, collect_score, plan_stage, publish_observed, run_epoch
 from edgerecon.flows.quality_signal import (
     QualitySignal,
     observed_target,
@@ -37,15 +37,21 @@ from edgerecon.flows.quality_signal import (
     staleness,
     task_scorer,
 )
-from edgerecon.flows.state import RunState, progress
+from edgerecon.flows.state import RunCancelled, RunState, progress
 from edgerecon.models.controller import Controller
 from edgerecon.models.strategies import PIPELINED, SessionStrategy
 from edgerecon.tasks.atomic import write_json_atomic
 from prefect import flow, get_run_logger
+from prefect.client.schemas.objects import State
+from prefect.exceptions import TerminationSignal
 from prefect.runtime import flow_run
+from prefect.states import Cancelled
 from pydantic import Field
 
 Strategy = SessionStrategy  # the names live in models/strategies.py
+# How a run is cancelled: its flow run set Cancelling (seen before each epoch), Ctrl-C, and SIGTERM (the
+# serving process's cancel, Prefect's TerminationSignal). Each writes the report of a cancelled run.
+CANCELS = (RunCancelled, KeyboardInterrupt, TerminationSignal)
 FLOW_NAME = "session"
 
 
@@ -154,7 +160,7 @@ def session_flow(
     quality_signal: QualitySignal = "auto",
     follow: bool = False,
     backlog_limit: Annotated[int, Field(ge=1)] = 50,
-) -> dict[str, Any]:
+) -> dict[str, Any] | State:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
     report's totals. ``references``: a folder of golden clouds (``edgerecon gold``); by default the
@@ -167,7 +173,9 @@ def session_flow(
 
     One run at a time per ``out`` (``flows.lock``: a second is refused naming the holder); a dead
     holder's run is marked CRASHED in Prefect and its half-built task folders removed. Every task an
-    earlier run finished there is reused at its own r (``tasks.recon.resume.finished_tasks``).
+    earlier run finished there is reused at its own r (``tasks.recon.resume.finished_tasks``). A cancel
+    (the flow run set Cancelling, seen before each epoch; Ctrl-C; the serving process's SIGTERM) is an
+    ordinary end: the report says ``"ended": "cancelled"``, the lock is released, the run ends Cancelled.
 
     ``follow`` (live capture, issue 12, docs/live.md): ``session`` is a live folder whose frames are still
     arriving (``tasks.capture.live.LiveSession``); a timestamp becomes a task when it is ready, windows close
@@ -200,8 +208,10 @@ def open_session(session: str | Path, follow: bool) -> tuple[Any, Any, Any, str]
     return spooled, None, None, manifest_name(spooled)
 
 
-def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
-    """The session flow's body: open the session, hold the output, run it on the cluster, report."""
+def run_session(p: SessionParams, log: Any) -> dict[str, Any] | State:
+    """The session flow's body: open the session, hold the output, run it on the cluster, report. Returns
+    the totals, or a Cancelled state when the run was cancelled in Prefect or interrupted (its report
+    written, ``write_cancelled``)."""
     spooled, live, sess, name = open_session(p.session, p.follow)
     inv = load_inventory(p.inventory)
     # A caller of the Prefect API chooses these: tls:// or loopback schedulers only, `out` inside the
@@ -209,10 +219,14 @@ def run_session(p: SessionParams, log: Any) -> dict[str, Any]:
     out_dir = output_lock.check_writable(
         check_flow_parameters(scheduler=p.scheduler, out=p.out, tls=inv.tls is not None)
     )
-    with output_lock.open_output(out_dir, name, log) as out_lock, contextlib.ExitStack() as stack:
-        inputs = open_inputs(p, out_dir, spooled, live, sess, stack, log)
-        st, report = run_on_cluster(p, inv, out_dir, inputs, out_lock, log)
-        return finish_session(p, st, report, inputs.feed, out_dir, log)
+    try:
+        with output_lock.open_output(out_dir, name, log) as out_lock, contextlib.ExitStack() as stack:
+            inputs = open_inputs(p, out_dir, spooled, live, sess, stack, log)
+            st, report = run_on_cluster(p, inv, out_dir, inputs, out_lock, log)
+            return finish_session(p, st, report, inputs.feed, out_dir, log)
+    except (RunCancelled, KeyboardInterrupt) as exc:  # the lock is released; SIGTERM is Prefect's to end
+        how = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else str(exc)
+        return Cancelled(message=f"{how}; report.json in {out_dir} keeps what finished, a rerun resumes it")
 
 
 def open_inputs(
@@ -283,7 +297,7 @@ def run_on_cluster(
         t0 = time.perf_counter()  # the session's total counts every profiling from here on
         st, extra = start_run(p, client, inv, out_dir, inputs, out_lock, log)
 
-        def report(complete: bool) -> dict[str, Any]:
+        def report(complete: bool, cluster_answers: bool = True) -> dict[str, Any]:
             rep = build_report(
                 st,
                 A=p.A,
@@ -292,7 +306,7 @@ def run_on_cluster(
                 total_time_s=time.perf_counter() - t0,
                 cluster_start_s=cluster_s,
                 complete=complete,
-                deaths=dispatch.worker_deaths(client, t_wall0, names),
+                deaths=dispatch.worker_deaths(client, t_wall0, names) if cluster_answers else None,
             )
             return {**rep, **extra}
 
@@ -309,8 +323,51 @@ def run_on_cluster(
         try:
             run_epochs(p, st, len(inputs.timestamps), log)
             return st, report(complete=True)
+        except CANCELS as exc:  # an ordinary end: what finished is kept, a rerun resumes it
+            write_cancelled(out_dir, exc, report, st, inputs.feed, log)
+            raise
         finally:
             run_state.RUNS.pop(st.key, None)
+
+
+def write_cancelled(
+    out_dir: Path,
+    exc: BaseException,
+    report: Callable[..., dict[str, Any]],
+    st: RunState,
+    feed: Any,
+    log: Any,
+) -> None:
+    """``report.json`` of a cancelled run (``"complete": false, "ended": "cancelled"``, every task that
+    finished, ``cancelled_by`` saying how), from ``report(complete, cluster_answers)``: without the worker
+    deaths when the scheduler no longer answers."""
+    by = cancelled_by(exc)
+    try:
+        rep = report(False)
+    except Exception as err:  # the scheduler went with the interrupt: the run's own records suffice
+        log.debug("report of the cancelled run without the worker deaths: %s: %s", type(err).__name__, err)
+        rep = report(False, cluster_answers=False)
+    if feed is not None:
+        with contextlib.suppress(Exception):
+            add_live(rep, feed, st)
+    rep.update(ended="cancelled", cancelled_by=by)
+    write_json_atomic(out_dir / "report.json", rep)
+    log.warning(
+        "session %s cancelled (%s) after %d epochs: report.json keeps its %d finished tasks; a rerun on "
+        "the same output resumes them",
+        st.name,
+        by,
+        len(st.epochs),
+        sum(1 for t in st.tasks if t["status"] == "ok"),
+    )
+
+
+def cancelled_by(exc: BaseException) -> str:
+    """How a run was cancelled: ``prefect`` (its flow run set Cancelling), ``interrupt`` (Ctrl-C, SIGINT)
+    or ``signal`` (SIGTERM: the serving process cancelling it, or the system stopping it)."""
+    if isinstance(exc, RunCancelled):
+        return "prefect"
+    return "interrupt" if isinstance(exc, KeyboardInterrupt) else "signal"
 
 
 def start_run(
@@ -483,6 +540,8 @@ def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
     epoch = 1
     plan_stage(st.key, epoch)
     while True:
+        if epoch > 1 and cancel_requested(st):
+            raise RunCancelled(f"flow run {flow_run.id} was cancelled in Prefect after epoch {epoch - 1}")
         t_e = time.perf_counter()
         row = run_epoch(name, epoch, st.key)
         row["epoch_wall_s"] = time.perf_counter() - t_e
@@ -1162,6 +1221,8 @@ def build_report(
         "quality_signal": getattr(st, "quality_signal", "reference"),
         "flow_run_id": str(flow_run.id) if flow_run.id else None,
         "complete": complete,
+        # "completed"; "cancelled" (Prefect's cancel, Ctrl-C: ``write_cancelled``); None while it runs.
+        "ended": "completed" if complete else None,
         # True once the Prefect API stopped answering: later epochs ran untracked (the UI lacks them).
         "prefect_tracking_lost": bool(getattr(st, "offline", False)),
         "totals": totals,

@@ -13,6 +13,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 RUNS: dict[str, RunState] = {}
+
+
+class RunCancelled(Exception):
+    """The session's flow run was cancelled in Prefect (set Cancelling: the UI, `prefect flow-run cancel`);
+    the flow stops before its next epoch, its report says ``"ended": "cancelled"``."""
+
+
 # Callbacks (event, info) the CLI registers to draw progress bars; called from the flow's threads.
 PROGRESS_HOOKS: list[Callable[[str, dict[str, Any]], None]] = []
 

@@ -257,6 +257,7 @@ class _Viewer:
 
 def _complete(out: Path) -> bool:
     try:
-        return bool(json.loads((out / "report.json").read_text()).get("complete"))
+        rep = json.loads((out / "report.json").read_text())
+        return bool(rep.get("complete") or rep.get("ended") == "cancelled")  # a cancelled run is over too
     except (OSError, ValueError):
         return False

@@ -313,6 +313,7 @@ def run(
     from edgerecon.flows.lock import check_writable, holder
     from edgerecon.flows.prefect_server import find_or_start, use_server
     from edgerecon.flows.runner import (
+        EXIT_FAILED,
         EXIT_LOCKED,
         exit_code,
         print_summary,
@@ -346,29 +347,33 @@ def run(
         params.update(follow=True, backlog_limit=backlog_limit)
     if not profile:
         params.update(profile_quality=False, profile_servers=False)
-    with use_server(server), _live_viewer(out, console, viewer):
-        dep = None if direct else served_deployment(deployment)
-        if dep is not None:
-            outcome = run_deployed(deployment, params, console)
-        else:
-            console.print("no served deployment: running the flow in this process")
-            outcome = run_direct(params, console)
-        print_summary(
-            console,
-            server,
-            outcome.run_id,
-            out,
-            outcome.totals,
-            stopping=server.process is not None,
-            show_viewer=False,
-        )
-    if server.process is not None:
-        stopped = server.stop()  # only when no other run uses it (prefect_server leases)
-        console.print(
-            "stopped the Prefect server this command started (its runs stay recorded)"
-            if stopped
-            else "left the Prefect server running: another run uses it"
-        )
+    outcome, cancelled, t_start = None, None, time.time()
+    try:
+        with use_server(server), _live_viewer(out, console, viewer):
+            dep = None if direct else served_deployment(deployment)
+            if dep is not None:
+                outcome = run_deployed(deployment, params, console)
+            else:
+                console.print("no served deployment: running the flow in this process")
+                outcome = run_direct(params, console)
+            cancelled = cancelled_report(out, t_start)
+            print_summary(
+                console,
+                server,
+                outcome.run_id,
+                out,
+                outcome.totals or (cancelled or {}).get("totals"),
+                stopping=server.process is not None,
+                show_viewer=False,
+            )
+    except KeyboardInterrupt:  # Ctrl-C outside the flow's epochs (they end it as a cancel)
+        cancelled = cancelled_report(out, t_start) or {"cancelled_by": "interrupt", "before": True}
+    finally:
+        _leave_server(server, console)
+    if cancelled is not None or outcome is None:  # None: interrupted (cancelled is then set)
+        cancelled = cancelled or {"cancelled_by": "interrupt", "before": True}
+        console.print(f"[red]error: {cancel_line(out, cancelled)}[/red]")
+        raise typer.Exit(EXIT_INTERRUPTED if cancelled.get("cancelled_by") == "interrupt" else EXIT_FAILED)
     console.print(viewer_line(out))
     code = exit_code(outcome)
     if code == 3:
@@ -378,6 +383,46 @@ def run(
         )
     if code:
         raise typer.Exit(code)
+
+
+EXIT_INTERRUPTED = 130  # `run` interrupted (Ctrl-C, SIGINT): 128 + SIGINT, as a shell reports it
+
+
+def cancelled_report(out: Path, since: float) -> dict[str, Any] | None:
+    """OUT's report when it is a cancelled run's (``"ended": "cancelled"``) written after ``since`` (a
+    file time: this run's, not an earlier one's), else None."""
+    import json
+
+    try:
+        path = out / "report.json"
+        rep = json.loads(path.read_text()) if path.stat().st_mtime >= since else None
+    except (OSError, ValueError):
+        return None
+    return rep if isinstance(rep, dict) and rep.get("ended") == "cancelled" else None
+
+
+def cancel_line(out: Path, report: dict[str, Any]) -> str:
+    """The one line that ends a cancelled or interrupted `run` (after ``error: ``)."""
+    how = "interrupted" if report.get("cancelled_by") == "interrupt" else "cancelled"
+    if report.get("before"):
+        return f"{how} before the session started; nothing was run in {out}"
+    ok = sum(1 for t in report.get("tasks", []) if t.get("status") == "ok")
+    return (
+        f"{how}: the session stopped after {len(report.get('epochs', []))} epoch(s); {out / 'report.json'} "
+        f"keeps its {ok} finished tasks and the same command resumes them"
+    )
+
+
+def _leave_server(server: Any, console: Any) -> None:
+    """Stop the Prefect server this command started (only when no other run uses it: leases)."""
+    if server.process is None:
+        return
+    stopped = server.stop()
+    console.print(
+        "stopped the Prefect server this command started (its runs stay recorded)"
+        if stopped
+        else "left the Prefect server running: another run uses it"
+    )
 
 
 @app.command()

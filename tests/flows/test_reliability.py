@@ -331,3 +331,100 @@ def test_an_output_folder_that_cannot_be_written_is_one_error_line_before_anythi
         line = _one_error_line(res)
         assert f"output folder {out}" in line and "cannot be written" in line
         assert "Prefect server" not in res.output
+
+
+# ------------------------------------------------------------------ a cancel is an ordinary end (item 6)
+
+
+def test_run_cancelled_in_prefect_writes_its_report_releases_the_lock_and_resumes(env):
+    """The flow run set Cancelling during its first epoch (what `prefect flow-run cancel` does): the run
+    stops before the next epoch and ends Cancelled, report.json says ``ended: cancelled`` with the first
+    epoch's tasks, the lock is free, and a rerun on the same output reuses every one of them."""
+    from edgerecon.flows import lock
+    from edgerecon.flows.session_flow import session_flow
+    from edgerecon.flows.state import PROGRESS_HOOKS
+    from prefect.client.orchestration import get_client
+    from prefect.runtime import flow_run
+    from prefect.states import Cancelling
+
+    out = env[2] / "cancelled"
+    cancelled: list[str] = []
+
+    def hook(event, info):
+        if event == "session":  # in the session's own flow run
+            cancelled.append(flow_run.id)
+        elif event == "epoch" and info["epoch"] == 1:
+            with get_client(sync_client=True) as client:
+                client.set_flow_run_state(cancelled[0], Cancelling(message="cancelled by the test"))
+
+    PROGRESS_HOOKS.append(hook)
+    try:
+        state = session_flow(**_params(env, out, strategy="traditional"), return_state=True)
+    finally:
+        PROGRESS_HOOKS.remove(hook)
+    assert state.is_cancelled(), state
+    report = json.loads((out / "report.json").read_text())
+    assert report["complete"] is False and report["ended"] == "cancelled", report.get("ended")
+    assert report["cancelled_by"] == "prefect" and [e["epoch"] for e in report["epochs"]] == [1]
+    done = {t["timestamp"] for t in report["tasks"] if t["status"] == "ok"}
+    assert done
+    assert lock.holder(out) is None
+    _, again = _run(env, out, strategy="traditional")
+    assert again["ended"] == "completed"
+    assert {t["timestamp"] for t in again["tasks"] if t["reused"]} == done
+
+
+def _wait_for_epoch(out: Path, proc: subprocess.Popen, timeout_s: float = 240) -> None:
+    """Until OUT's partial report holds a finished epoch (``proc`` still running)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            if json.loads((out / "report.json").read_text())["epochs"]:
+                return
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"no epoch finished in {timeout_s} s")
+
+
+def test_interrupted_run_is_one_error_line_exit_130_its_report_written_and_its_server_stopped(env, tmp_path):
+    """SIGINT (Ctrl-C) to `edgerecon run` after its first epoch: exit 130, one ``error: interrupted``
+    line, no traceback, report.json ``ended: cancelled`` by ``interrupt``, the lock free, no convergence
+    plot announced, and the Prefect server the command started is stopped."""
+    import signal
+
+    from edgerecon.flows import lock
+    from edgerecon.flows.prefect_server import STATE_FILE, healthy
+
+    _, address, root = env
+    out, home = tmp_path / "out", tmp_path / "prefect-home"
+    environ = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    cmd = [str(Path(sys.executable).parent / "edgerecon"), "run", str(render_walk(root)), "--out", str(out)]
+    cmd += ["--scheduler", address, "--strategy", "traditional", "--window-max", "4", "--no-profile"]
+    proc = subprocess.Popen(
+        [*cmd, "--no-viewer", "--direct"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**environ, "PREFECT_HOME": str(home), "COLUMNS": "200"},
+        start_new_session=True,
+    )
+    try:
+        _wait_for_epoch(out, proc)
+        api_url = json.loads((home / STATE_FILE).read_text())["api_url"]
+        os.kill(proc.pid, signal.SIGINT)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    errors = [ln for ln in output.splitlines() if ln.startswith("error: ")]
+    assert proc.returncode == 130 and len(errors) == 1, output
+    assert errors[0].startswith("error: interrupted: the session stopped after") and "Traceback" not in output
+    assert "convergence.png" not in output
+    report = json.loads((out / "report.json").read_text())
+    assert report["ended"] == "cancelled" and report["cancelled_by"] == "interrupt"
+    assert report["epochs"] and lock.holder(out) is None
+    assert not healthy(api_url, timeout_s=1.0)
