@@ -8,6 +8,7 @@ flow-run id of a dead holder to mark that run CRASHED in Prefect (``mark_crashed
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import json
 import logging
@@ -24,6 +25,9 @@ from edgerecon.tasks.errors import EdgereconError, OutputFolderError
 logger = logging.getLogger(__name__)
 
 LOCK_FILE = ".edgerecon.lock"
+# Locks this process took for a run it is about to start here (``held_for_run``), by resolved folder:
+# that run's flow adopts the lock (``open_output``) instead of being refused by its own process.
+_HANDED: dict[str, OutputLock] = {}
 
 
 class OutputLocked(EdgereconError):
@@ -73,6 +77,7 @@ class OutputLock:
     info: dict[str, Any]
     stale: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    borrowed: bool = False  # a flow's view of the lock ``held_for_run`` took: its owner releases it
 
     def update(self, **info: Any) -> None:
         """Add fields (the flow-run id once known) to the lock file."""
@@ -80,8 +85,10 @@ class OutputLock:
         _write(self.fd, self.info)
 
     def release(self) -> None:
-        if self.fd < 0:
+        if self.fd < 0 or self.borrowed:
             return
+        for key in [k for k, held in _HANDED.items() if held is self]:
+            del _HANDED[key]
         try:
             os.ftruncate(self.fd, 0)
             fcntl.flock(self.fd, fcntl.LOCK_UN)
@@ -164,6 +171,25 @@ def acquire(out_dir: str | Path, **info: Any) -> OutputLock:
     return OutputLock(path, fd, mine, previous)
 
 
+def held_for_run(out_dir: str | Path, **info: Any) -> OutputLock:
+    """Take ``out_dir``'s lock now (``OutputLocked`` at once while a live run holds it) for a session run
+    this process starts: its flow adopts it (``open_output``), so of two runs started at the same instant
+    on one folder the second is refused here, before its Prefect server or flow starts. A run handed to
+    another process (a served deployment) needs ``release()`` first; use it as a context manager."""
+    lock = acquire(out_dir, **info)
+    _HANDED[str(Path(out_dir).resolve())] = lock
+    return lock
+
+
+def _adopt(out_dir: str | Path, **info: Any) -> OutputLock | None:
+    """The flow's view of the lock ``held_for_run`` holds for ``out_dir`` in this process, or None."""
+    held = _HANDED.get(str(Path(out_dir).resolve()))
+    if held is None or held.fd < 0:
+        return None
+    held.update(**info)
+    return dataclasses.replace(held, borrowed=True)  # the same info and extra, released by its owner
+
+
 def mark_crashed(flow_run_id: str, message: str) -> list[str]:
     """Set the flow run ``flow_run_id`` and its RUNNING/PENDING child flow runs (the epochs) CRASHED in
     Prefect, when they are still in a non-final state; returns the ids marked. Best effort: the caller
@@ -201,7 +227,9 @@ def open_output(out_dir: str | Path, session: str, log: Any = None) -> OutputLoc
 
     log = log or logger
     run_id = str(flow_run.id) if flow_run.id else None
-    lock = acquire(out_dir, session=session, flow_run_id=run_id)
+    lock = _adopt(out_dir, session=session, flow_run_id=run_id) or acquire(
+        out_dir, session=session, flow_run_id=run_id
+    )
     stale = lock.stale or {}
     if stale:
         log.warning(

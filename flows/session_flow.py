@@ -41,11 +41,12 @@ from edgerecon.flows.state import RunCancelled, RunState, progress
 from edgerecon.models.controller import Controller
 from edgerecon.models.strategies import PIPELINED, SessionStrategy
 from edgerecon.tasks.atomic import write_json_atomic
+from edgerecon.tasks.errors import OutputFolderError
 from prefect import flow, get_run_logger
 from prefect.client.schemas.objects import State
 from prefect.exceptions import TerminationSignal
 from prefect.runtime import flow_run
-from prefect.states import Cancelled
+from prefect.states import Cancelled, Failed
 from pydantic import Field
 
 Strategy = SessionStrategy  # the names live in models/strategies.py
@@ -227,6 +228,9 @@ def run_session(p: SessionParams, log: Any) -> dict[str, Any] | State:
     except (RunCancelled, KeyboardInterrupt) as exc:  # the lock is released; SIGTERM is Prefect's to end
         how = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else str(exc)
         return Cancelled(message=f"{how}; report.json in {out_dir} keeps what finished, a rerun resumes it")
+    except (output_lock.OutputLocked, OutputFolderError) as exc:  # an answer, not a crash: no traceback
+        log.error("%s", exc)
+        return Failed(message=str(exc), data=exc)
 
 
 def open_inputs(
@@ -314,7 +318,10 @@ def run_on_cluster(
             rep = report(complete=False)
             if inputs.feed is not None:
                 add_live(rep, inputs.feed, st)
-            write_json_atomic(out_dir / "report.json", rep)
+            try:
+                write_report(out_dir, rep)
+            except OutputFolderError as exc:  # inside an epoch's flow run: the session ends before the next
+                st.output_error = exc
 
         st.on_epoch = write_partial
         # Through the module: a served run may rebuild this function by value, globals included.
@@ -351,7 +358,7 @@ def write_cancelled(
         with contextlib.suppress(Exception):
             add_live(rep, feed, st)
     rep.update(ended="cancelled", cancelled_by=by)
-    write_json_atomic(out_dir / "report.json", rep)
+    write_report(out_dir, rep)
     log.warning(
         "session %s cancelled (%s) after %d epochs: report.json keeps its %d finished tasks; a rerun on "
         "the same output resumes them",
@@ -360,6 +367,20 @@ def write_cancelled(
         len(st.epochs),
         sum(1 for t in st.tasks if t["status"] == "ok"),
     )
+
+
+def write_report(out_dir: Path, report: dict[str, Any]) -> Path:
+    """Write ``out_dir/report.json`` atomically; returns its path. A full disk, a folder that turned
+    read-only or went away is an ``OutputFolderError`` naming why (the run ends with one ``error:`` line,
+    exit 2), the previous report left whole."""
+    path = out_dir / "report.json"
+    try:
+        return write_json_atomic(path, report)
+    except OSError as exc:
+        why = (
+            f"{path.name} cannot be written ({exc.strerror or exc}); free space there or choose another --out"
+        )
+        raise OutputFolderError(out_dir, why) from exc
 
 
 def cancelled_by(exc: BaseException) -> str:
@@ -540,6 +561,8 @@ def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
     epoch = 1
     plan_stage(st.key, epoch)
     while True:
+        if st.output_error is not None:  # the partial report could not be written (disk full, read-only)
+            raise st.output_error
         if epoch > 1 and cancel_requested(st):
             raise RunCancelled(f"flow run {flow_run.id} was cancelled in Prefect after epoch {epoch - 1}")
         t_e = time.perf_counter()
@@ -574,7 +597,7 @@ def finish_session(
         )
     if p.oracle_trace:
         report["oracle"] = hindsight_oracle(p.oracle_trace, st.inventory, A=p.A, V=p.V)
-    write_json_atomic(out_dir / "report.json", report)
+    write_report(out_dir, report)
     plot = convergence_plot(report, out_dir / "convergence.png")
     if not st.offline:
         try:  # the summary artifact is a view of report.json: losing it must not lose the session

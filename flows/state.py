@@ -68,6 +68,8 @@ class RunState:
     # Live capture (``flows.live.LiveFeed``): where the tasks come from and when a window closes; None
     # offline. ``timestamps`` then grows as tasks become ready.
     live: Any = None
+    # Why the partial report could not be written (a full disk, ``OutputFolderError``): the run ends there.
+    output_error: BaseException | None = None
 
     def more(self) -> bool:
         """Whether tasks remain for another window: offline, uncovered timestamps; live, also any the

@@ -310,18 +310,9 @@ def run(
     """Run the session flow for one capture session: through the served deployment when one is
     ready (`edgerecon serve`), directly otherwise; prints where to look in the UI. With --follow,
     reconstruct a live capture while its frames arrive."""
-    from edgerecon.flows.lock import check_writable, holder
-    from edgerecon.flows.prefect_server import find_or_start, use_server
-    from edgerecon.flows.runner import (
-        EXIT_FAILED,
-        EXIT_LOCKED,
-        exit_code,
-        print_summary,
-        run_deployed,
-        run_direct,
-        served_deployment,
-        viewer_line,
-    )
+    from edgerecon.flows.lock import OutputLocked, check_writable, held_for_run
+    from edgerecon.flows.runner import EXIT_FAILED, EXIT_LOCKED, exit_code, viewer_line
+    from edgerecon.tasks.errors import EdgereconError
     from rich.console import Console
 
     _quiet()
@@ -330,28 +321,58 @@ def run(
 
     session = session.resolve()
     # Bad input ends here, before a Prefect server, a flow or a viewer starts (`error: ...`, exit 2).
-    open_session(session, follow)
+    name = open_session(session, follow)[3]
     out = check_writable((out or default_out(session)).resolve())
-    held = holder(out)
-    if held is not None:  # refused at once, before a server or a cluster starts
-        from edgerecon.flows.lock import OutputLocked
+    try:  # taken here, before a server starts: of two runs started at once on OUT, one is refused
+        out_lock = held_for_run(out, session=name)
+    except OutputLocked as exc:
+        console.print(f"[red]error: {exc}[/red]")
+        raise typer.Exit(EXIT_LOCKED) from None
+    with out_lock as held:
+        params = _params(session, out, strategy.value, A, V, window_max, inventory, scheduler)
+        if oracle_trace:
+            params["oracle_trace"] = str(oracle_trace.resolve())
+        if follow:
+            params.update(follow=True, backlog_limit=backlog_limit)
+        if not profile:
+            params.update(profile_quality=False, profile_servers=False)
+        outcome, cancelled = _run_session(params, out, held, console, viewer, direct, deployment)
+    if cancelled is not None or outcome is None:  # None: interrupted (cancelled is then set)
+        cancelled = cancelled or {"cancelled_by": "interrupt", "before": True}
+        console.print(f"[red]error: {cancel_line(out, cancelled)}[/red]")
+        raise typer.Exit(EXIT_INTERRUPTED if cancelled.get("cancelled_by") == "interrupt" else EXIT_FAILED)
+    if outcome.totals is None and isinstance(outcome.error, EdgereconError):  # a full disk, a lost lock
+        console.print(f"[red]error: {outcome.error}[/red]")
+    console.print(viewer_line(out))
+    code = exit_code(outcome)
+    if code == 3:
+        console.print(
+            f"[yellow]the session completed with {outcome.failed} failed tasks "
+            f"(exit code 3): report.json names them and why[/yellow]"
+        )
+    if code:
+        raise typer.Exit(code)
 
-        console.print(f"[red]error: {OutputLocked(out, held)}[/red]")
-        raise typer.Exit(EXIT_LOCKED)
-    server = find_or_start()
-    console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
-    params = _params(session, out, strategy.value, A, V, window_max, inventory, scheduler)
-    if oracle_trace:
-        params["oracle_trace"] = str(oracle_trace.resolve())
-    if follow:
-        params.update(follow=True, backlog_limit=backlog_limit)
-    if not profile:
-        params.update(profile_quality=False, profile_servers=False)
+
+def _run_session(
+    params: dict[str, Any], out: Path, held: Any, console: Any, viewer: bool, direct: bool, deployment: str
+) -> tuple[Any, dict[str, Any] | None]:
+    """`run`'s session on a Prefect server (found or started, stopped again when this command started
+    it), through the served deployment (``held``, OUT's lock, released for it) or in this process; prints
+    the summary. Returns the outcome (None when interrupted before it) and the report of a cancelled run
+    (None unless it was cancelled or interrupted)."""
+    from edgerecon.flows.prefect_server import find_or_start, use_server
+    from edgerecon.flows.runner import print_summary, run_deployed, run_direct, served_deployment
+
     outcome, cancelled, t_start = None, None, time.time()
+    server = None
     try:
+        server = find_or_start()
+        console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
         with use_server(server), _live_viewer(out, console, viewer):
             dep = None if direct else served_deployment(deployment)
             if dep is not None:
+                held.release()  # the serving process's flow takes OUT
                 outcome = run_deployed(deployment, params, console)
             else:
                 console.print("no served deployment: running the flow in this process")
@@ -369,20 +390,9 @@ def run(
     except KeyboardInterrupt:  # Ctrl-C outside the flow's epochs (they end it as a cancel)
         cancelled = cancelled_report(out, t_start) or {"cancelled_by": "interrupt", "before": True}
     finally:
-        _leave_server(server, console)
-    if cancelled is not None or outcome is None:  # None: interrupted (cancelled is then set)
-        cancelled = cancelled or {"cancelled_by": "interrupt", "before": True}
-        console.print(f"[red]error: {cancel_line(out, cancelled)}[/red]")
-        raise typer.Exit(EXIT_INTERRUPTED if cancelled.get("cancelled_by") == "interrupt" else EXIT_FAILED)
-    console.print(viewer_line(out))
-    code = exit_code(outcome)
-    if code == 3:
-        console.print(
-            f"[yellow]the session completed with {outcome.failed} failed tasks "
-            f"(exit code 3): report.json names them and why[/yellow]"
-        )
-    if code:
-        raise typer.Exit(code)
+        if server is not None:
+            _leave_server(server, console)
+    return outcome, cancelled
 
 
 EXIT_INTERRUPTED = 130  # `run` interrupted (Ctrl-C, SIGINT): 128 + SIGINT, as a shell reports it

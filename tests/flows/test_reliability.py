@@ -428,3 +428,93 @@ def test_interrupted_run_is_one_error_line_exit_130_its_report_written_and_its_s
     assert report["ended"] == "cancelled" and report["cancelled_by"] == "interrupt"
     assert report["epochs"] and lock.holder(out) is None
     assert not healthy(api_url, timeout_s=1.0)
+
+
+def test_two_runs_started_at_the_same_instant_on_one_output_one_is_refused_with_exit_4(env):
+    """Two `edgerecon run` on one --out started together: one runs, the other ends at once with exit 4
+    and one ``error:`` line naming the holder, never a failed Prefect flow run with a traceback."""
+    server, address, root = env
+    out, manifest = root / "twins", render_walk(root)
+    cmd = [str(Path(sys.executable).parent / "edgerecon"), "run", str(manifest), "--out", str(out)]
+    cmd += ["--scheduler", address, "--strategy", "traditional", "--window-max", "6", "--no-profile"]
+    environ = {**os.environ, "PREFECT_API_URL": server.api_url, "COLUMNS": "200"}
+    procs = [
+        subprocess.Popen(
+            [*cmd, "--no-viewer", "--direct"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=environ,
+        )
+        for _ in range(2)
+    ]
+    outputs = [p.communicate(timeout=300)[0] for p in procs]
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 4], outputs
+    refused = outputs[[p.returncode for p in procs].index(4)]
+    errors = [ln for ln in refused.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and "is in use by another run" in errors[0], refused
+    assert "Traceback" not in refused and "Prefect server" not in refused
+
+
+def _tmpfs(path: Path, size: str) -> bool:
+    """Mount a tmpfs of ``size`` on ``path`` (root only); False where it cannot be mounted."""
+    path.mkdir()
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+    )
+    return res.returncode == 0
+
+
+def test_report_on_a_full_disk_is_an_output_folder_error_and_the_old_report_stays(tmp_path):
+    """``write_report`` on a full filesystem (a 64 KiB tmpfs): an ``OutputFolderError`` that names the
+    folder and the disk's reason, the report written before it left whole, no temporary file left."""
+    from edgerecon.flows.session_flow import write_report
+    from edgerecon.tasks.errors import OutputFolderError
+
+    out = tmp_path / "full"
+    if not _tmpfs(out, "64k"):
+        pytest.skip("no tmpfs can be mounted here (needs root)")
+    try:
+        write_report(out, {"epochs": [1]})
+        with pytest.raises(OutputFolderError, match=r"report\.json cannot be written") as exc:
+            write_report(out, {"epochs": ["x" * 1000] * 100})
+        assert str(out) in str(exc.value) and "No space left on device" in str(exc.value)
+        assert json.loads((out / "report.json").read_text()) == {"epochs": [1]}
+        assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+    finally:
+        subprocess.run(["umount", str(out)], check=True)
+
+
+def test_run_whose_output_fills_up_ends_with_one_error_line_and_exit_2(env, tmp_path):
+    """`edgerecon run --out` on a filesystem that fills up during the run (a 256 KiB tmpfs): one
+    ``error:`` line naming the folder and the disk's reason, exit 2, no traceback, the lock released."""
+    from edgerecon.flows import lock
+
+    out = tmp_path / "small"
+    if not _tmpfs(out, "256k"):
+        pytest.skip("no tmpfs can be mounted here (needs root)")
+    try:
+        manifest = render_walk(env[2])
+        res = _cli(
+            "run",
+            str(manifest),
+            "--out",
+            str(out / "run"),
+            "--scheduler",
+            env[1],
+            "--no-profile",
+            "--no-viewer",
+            "--direct",
+            "--strategy",
+            "traditional",
+            "--window-max",
+            "4",
+        )
+        errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
+        assert res.exit_code == 2 and len(errors) == 1, res.output
+        text = " ".join(res.output.split())  # the test console wraps at 80 columns
+        assert f"error: output folder {out / 'run'}: report.json cannot be written (No space left" in text
+        assert "Traceback" not in res.output and lock.holder(out / "run") is None
+    finally:
+        subprocess.run(["umount", str(out)], check=True)
