@@ -11,7 +11,7 @@ every worker that joins later (a replacement of a lost server).
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 from distributed import WorkerPlugin
@@ -38,10 +38,38 @@ class WarmUp(WorkerPlugin):
     def setup(self, worker: Worker) -> None:
         # Its name for the event log, where a death report finds it after the scheduler forgot it.
         worker.log_event(WORKER_EVENT, {"address": worker.address, "name": str(worker.name)})
+        quiet_teardown(worker)
         work.warm()
         for path in self.session_paths:
             work.open_session(path)
         logger.debug("worker %s warm (%d sessions open)", worker.address, len(self.session_paths))
+
+
+# What a worker logs, with a traceback, when the scheduler drops its heartbeat while the cluster closes
+# (the demo's and the tests' last lines after their final table otherwise).
+TEARDOWN_NOISE = ("Failed to communicate with scheduler during heartbeat",)
+
+
+class TeardownFilter(logging.Filter):
+    """Drops ``TEARDOWN_NOISE`` from ``distributed.worker`` while ``closing()`` (the worker is closing or
+    closed); the same line from a running or paused worker still logs."""
+
+    def __init__(self, closing: Callable[[], bool]) -> None:
+        super().__init__()
+        self.closing = closing
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (str(record.msg).startswith(TEARDOWN_NOISE) and self.closing())
+
+
+def quiet_teardown(worker: Worker) -> None:
+    """Install ``TeardownFilter`` for ``worker`` on ``distributed.worker`` (once per worker process)."""
+    from distributed.core import Status
+
+    log = logging.getLogger("distributed.worker")
+    if not any(isinstance(f, TeardownFilter) for f in log.filters):
+        ending = (Status.closing, Status.closing_gracefully, Status.closed)
+        log.addFilter(TeardownFilter(lambda: worker.status in ending))
 
 
 def warm_workers(client: Client, session_paths: Sequence[str] = ()) -> None:

@@ -102,6 +102,35 @@ def test_inventory_errors_name_the_bad_value(tmp_path: Path):
         load_inventory(bad)
 
 
+def test_a_closing_workers_heartbeat_traceback_is_dropped_and_a_running_ones_kept():
+    """The demo's teardown prints nothing after its table: ``quiet_teardown`` drops the heartbeat failure
+    a worker logs, with a traceback, while it closes; the same failure of a running worker, and any other
+    line of a closing one, still log."""
+    import logging
+    from types import SimpleNamespace
+
+    from distributed.core import Status
+    from edgerecon.cluster.warmup import TeardownFilter, quiet_teardown
+
+    def record(msg: str) -> logging.LogRecord:
+        return logging.LogRecord("distributed.worker", logging.ERROR, __file__, 1, msg, None, None)
+
+    log = logging.getLogger("distributed.worker")
+    worker = SimpleNamespace(status=Status.running)
+    quiet_teardown(worker)  # type: ignore[arg-type]
+    try:
+        (flt,) = [f for f in log.filters if isinstance(f, TeardownFilter)]
+        beat = record("Failed to communicate with scheduler during heartbeat.")
+        assert flt.filter(beat)
+        worker.status = Status.paused  # paused for memory: still a worker whose failures matter
+        assert flt.filter(beat)
+        worker.status = Status.closing
+        assert not flt.filter(beat) and flt.filter(record("Compute Failed"))
+    finally:
+        for f in [f for f in log.filters if isinstance(f, TeardownFilter)]:
+            log.removeFilter(f)
+
+
 # ------------------------------------------------------------------------------------------ real cluster
 
 
