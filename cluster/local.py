@@ -26,6 +26,9 @@ if TYPE_CHECKING:
     from distributed import Scheduler, SpecCluster
 
 logger = logging.getLogger(__name__)
+# Set in the embedded cluster's worker processes: they ignore SIGINT (``warmup.WarmUp``), which a Ctrl-C
+# in the terminal sends to the whole process group; the run closes them when it ends.
+EMBEDDED_ENV = "EDGERECON_EMBEDDED_WORKER"
 
 
 def worker_env(
@@ -62,7 +65,8 @@ def worker_spec(
             "nthreads": entry.threads,
             "memory_limit": entry.memory,
             "resources": dict(entry.resources),
-            "env": worker_env(entry.threads, entry.name, slowdown, prefect_api_url),
+            # EMBEDDED_ENV: a Ctrl-C in the terminal reaches these processes too; the run ends them itself.
+            "env": {**worker_env(entry.threads, entry.name, slowdown, prefect_api_url), EMBEDDED_ENV: "1"},
             "silence_logs": logging.WARNING,
             "host": host,  # the Nanny's and its worker's listen (and contact) address
         },

@@ -11,6 +11,9 @@ every worker that joins later (a replacement of a lost server).
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import threading
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -18,6 +21,7 @@ from distributed import WorkerPlugin
 
 from . import work
 from .dispatch import WORKER_EVENT
+from .local import EMBEDDED_ENV
 
 if TYPE_CHECKING:
     from distributed import Client, Worker
@@ -39,6 +43,8 @@ class WarmUp(WorkerPlugin):
         # Its name for the event log, where a death report finds it after the scheduler forgot it.
         worker.log_event(WORKER_EVENT, {"address": worker.address, "name": str(worker.name)})
         quiet_teardown(worker)
+        if os.environ.get(EMBEDDED_ENV) and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C ends the run, which closes this worker
         work.warm()
         for path in self.session_paths:
             work.open_session(path)

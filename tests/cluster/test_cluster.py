@@ -190,6 +190,22 @@ def test_every_worker_is_warm_once_the_warm_up_plugin_is_registered(cluster, tmp
     assert all(s["plugin"] and s["open3d"] and s["sessions"] >= 1 for s in states.values()), states
 
 
+def test_a_ctrl_c_in_the_terminal_leaves_the_embedded_workers_running(cluster):
+    """Ctrl-C sends SIGINT to the whole process group, the embedded workers included: once warm they
+    ignore it (the interrupted run closes them), so none dies and none prints a KeyboardInterrupt."""
+    import signal
+
+    from edgerecon.cluster.warmup import warm_workers
+
+    _, client = cluster
+    warm_workers(client)
+    pids = client.run(os.getpid)
+    for pid in pids.values():
+        os.kill(pid, signal.SIGINT)
+    time.sleep(1.0)
+    assert client.run(os.getpid) == pids  # the same processes, none restarted
+
+
 def test_tasks_land_on_the_workers_x_names(cluster):
     from edgerecon.cluster.dispatch import run_placements
 
