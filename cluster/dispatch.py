@@ -9,6 +9,7 @@ waits in short polls, checks which tags the live workers still offer, and hands 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import time
@@ -311,6 +312,17 @@ def memory_advice(worker: str, rss: float, limit: float | None) -> str:
         f"worker {worker} exceeded {have} (RSS {rss / gib:.2f} GiB) and was restarted by its nanny: "
         f"raise `memory` of [[servers]] or [dd] entry {worker!r} in the inventory (e.g. memory = "
         f'"{max(1, round(need + 0.49))}GiB"), or give the task a smaller ratio r'
+    )
+
+
+def memory_refusal(server: str, need: float, limit: float, what: str) -> str:
+    """Why a task is refused before dispatch: it needs about ``need`` bytes (``what`` says of what) but
+    ``server``'s worker may use ``limit``; and the inventory setting to raise."""
+    gib = 1024**3
+    return (
+        f"refused before dispatch: the task needs about {what} but {server}'s worker may use "
+        f"{limit / gib:.2f} GiB: raise `memory` of [[servers]] entry {server!r} in the inventory (e.g. "
+        f'memory = "{max(1, math.ceil(need * 1.25 / gib))}GiB"), or run it at a smaller ratio r'
     )
 
 

@@ -325,6 +325,33 @@ def reused_record(st: RunState, epoch: int, ts: int) -> dict[str, Any]:
     return rec
 
 
+def _failed_record(ts: int, r: float, reason: str | None) -> dict[str, Any]:
+    return {"timestamp": ts, "r": r, "status": "failed", "reason": reason, "cloud": None, "reused": False}
+
+
+def memory_refused(st: RunState, pl: list[Any], r: float) -> dict[int, tuple[str, str]]:
+    """The placements whose task cannot fit its server's memory limit (``tasks.recon.memory``'s estimate
+    at ratio ``r`` above the inventory's ``memory`` of that server): timestamp -> (server, why, with the
+    numbers and the setting to raise). They are refused before dispatch; the others run."""
+    from edgerecon.tasks.recon.memory import estimate_task_memory
+
+    limits = {s.name: s.memory for s in st.inventory.servers if s.memory}
+    if not pl or not limits or not getattr(st.session, "cameras", None):
+        return {}
+    est = estimate_task_memory(st.session, r)
+    out = {
+        p.timestamp: (
+            p.server,
+            dispatch.memory_refusal(p.server, est.bytes, limits[p.server], est.describe()),
+        )
+        for p in pl
+        if est.bytes > limits.get(p.server, float("inf"))
+    }
+    if out:
+        _log().warning("tasks %s: %s", sorted(out), next(iter(out.values()))[1])
+    return out
+
+
 @_stage(name="reconstruct")
 def reconstruct_stage(
     run_key: str,
@@ -366,8 +393,18 @@ def reconstruct_stage(
         return dict(a["x"])
 
     pl = cplan.placements(x, timestamps)
-    res = dispatch.run_placements(st.client, call, pl, replan, timeout_s=st.task_timeout_s * max(1, len(pl)))
+    refused = memory_refused(st, pl, r)
+    pl = [p for p in pl if p.timestamp not in refused]
+    res = (
+        dispatch.run_placements(st.client, call, pl, replan, timeout_s=st.task_timeout_s * max(1, len(pl)))
+        if pl
+        else dispatch.DispatchResult()
+    )
     records = list(reused_recs)
+    for ts, (server, why) in sorted(refused.items()):
+        run_fields = {**dict.fromkeys(dispatch.RUN_KEYS), "server": server}
+        records.append({**_failed_record(ts, r, why), "epoch": epoch, **run_fields})
+        progress("task", epoch=epoch, timestamp=ts, status="failed")
     deaths = None
     for ts in sorted(res.results):
         out = res.results[ts]
@@ -377,10 +414,7 @@ def reconstruct_stage(
                 deaths = dispatch.worker_deaths(st.client, t_wall)
             cause = dispatch.memory_cause(deaths, f"recon-{ts}-")
             reason = f"{cause} ({reason})" if cause else reason
-        rec = dict(
-            out.get("value")
-            or {"timestamp": ts, "r": r, "status": "failed", "reason": reason, "cloud": None, "reused": False}
-        )
+        rec = dict(out.get("value") or _failed_record(ts, r, reason))
         rec.update(epoch=epoch, **{k: out.get(k) for k in dispatch.RUN_KEYS})
         records.append(rec)
         progress("task", epoch=epoch, timestamp=ts, status=rec["status"])

@@ -518,3 +518,55 @@ def test_run_whose_output_fills_up_ends_with_one_error_line_and_exit_2(env, tmp_
         assert "Traceback" not in res.output and lock.holder(out / "run") is None
     finally:
         subprocess.run(["umount", str(out)], check=True)
+
+
+# ------------------------------------------------------------------ memory refused before dispatch (item 4)
+
+
+def test_task_memory_estimate_grows_with_the_frames_at_r(env):
+    """The estimate is the worker's baseline plus the frames' bytes at r times the measured factor: a
+    quarter of the frames' bytes at r = 0.5, named in its description; r outside (0, 1] is an error."""
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.memory import BASELINE_BYTES, WORKING_SET_FACTOR, estimate_task_memory
+
+    sess = CaptureSession.open(render_walk(env[2]))
+    full, half = estimate_task_memory(sess, 1.0), estimate_task_memory(sess, 0.5)
+    assert full.frames_bytes == 3 * 320 * 180 * 3 and half.frames_bytes == full.frames_bytes // 4
+    assert full.bytes == int(BASELINE_BYTES + WORKING_SET_FACTOR * full.frames_bytes) > half.bytes
+    assert "3 cameras of 320x180 frames at r = 1.00" in full.describe()
+    with pytest.raises(ValueError, match="resizing ratio"):
+        estimate_task_memory(sess, 0.0)
+
+
+def test_task_that_cannot_fit_its_servers_memory_is_refused_before_dispatch_and_the_others_run(env, tmp_path):
+    """An inventory whose server-1 may use 300 MiB (below a task's estimate): server-1's tasks are
+    refused before dispatch with the estimate, the limit and the setting to raise; server-2's run and
+    the session completes."""
+    import tomllib
+
+    from edgerecon.cluster import inventory as inventory_module
+
+    default = Path(inventory_module.__file__).with_name("default_inventory.toml")
+    text = default.read_text().replace(
+        '"default_profiles.toml"', f'"{default.with_name("default_profiles.toml")}"'
+    )
+    text = text.replace(
+        'name = "server-1"\naddress = "local"\nthreads = 2\nmemory = "2GiB"',
+        'name = "server-1"\naddress = "local"\nthreads = 2\nmemory = "300MiB"',
+    )
+    assert tomllib.loads(text)["servers"][0]["memory"] == "300MiB"
+    inv = tmp_path / "inventory.toml"
+    inv.write_text(text)
+    _, report = _run(env, env[2] / "memory", strategy="traditional", inventory=str(inv), max_epochs=1)
+    refused = [t for t in report["tasks"] if t["status"] != "ok"]
+    ran = [t for t in report["tasks"] if t["status"] == "ok"]
+    assert refused and ran and {t["server"] for t in refused} == {"server-1"}
+    assert {t["server"] for t in ran} == {"server-2"}
+    why = refused[0]["reason"]
+    assert (
+        why.startswith("refused before dispatch: the task needs about 0.") and "3 cameras of 320x180" in why
+    )
+    assert (
+        "server-1's worker may use 0.29 GiB" in why
+        and "raise `memory` of [[servers]] entry 'server-1'" in why
+    )
