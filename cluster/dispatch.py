@@ -102,6 +102,8 @@ class DispatchResult:
     results: dict[int, dict[str, Any]] = field(default_factory=dict)
     placements: list[Placement] = field(default_factory=list)
     replans: list[dict[str, Any]] = field(default_factory=list)
+    # Workers found paused for memory (``paused_workers``), once each, with when their tasks were moved.
+    paused: list[dict[str, Any]] = field(default_factory=list)
 
 
 Replan = Callable[[list[str], list[int]], Mapping[str, int]]
@@ -118,14 +120,18 @@ def run_placements(
     timeout_s: float = 3600.0,
     poll_s: float = 1.0,
     max_replans: int = 3,
+    pause_grace_s: float | None = None,
 ) -> DispatchResult:
     """Submit every placement with its restriction, wait for all, re-plan orphans over the live servers.
 
     ``call(ts)`` gives ``(fn, args, kwargs)`` of task ``ts``; it runs through ``timed_call``.
     ``replan(live_servers, timestamps)`` returns a new x (server -> count) for orphaned tasks. Raises
     TimeoutError after ``timeout_s`` in total, RuntimeError when no server is left or re-plans run out.
+    The tasks waiting on a worker paused for memory longer than ``pause_grace_s`` (``PAUSE_GRACE_S``) are
+    re-planned over the others (``DispatchResult.paused`` names it).
     """
     run = _Dispatch(client, call, replan, max_replans, time.monotonic() + timeout_s, timeout_s)
+    run.pause_grace_s = PAUSE_GRACE_S if pause_grace_s is None else pause_grace_s
     pending = list(pl)
     while pending or run.futures:
         if pending:
@@ -134,7 +140,7 @@ def run_placements(
         polled_out = run.wait(poll_s)
         run.collect()
         if polled_out and run.futures:
-            pending = run.take_back_lost()
+            pending = run.take_back_lost() + run.take_back_paused()
     return run.out
 
 
@@ -150,6 +156,8 @@ class _Dispatch:
     timeout_s: float
     futures: dict[Future[Any], Placement] = field(default_factory=dict)
     out: DispatchResult = field(default_factory=DispatchResult)
+    paused_since: dict[str, float] = field(default_factory=dict)  # worker name -> time.monotonic()
+    pause_grace_s: float = 10.0
 
     def placeable(self, pending: list[Placement]) -> list[Placement]:
         """``pending`` with the tasks that no live worker can run re-planned over the live servers."""
@@ -210,18 +218,95 @@ class _Dispatch:
             self.futures.pop(f)
         return self._replan([p for _, p in lost]) if lost else []
 
+    def take_back_paused(self) -> list[Placement]:
+        """The re-planned placements of the tasks pinned to a server whose worker has stayed paused for
+        memory ``pause_grace_s`` (distributed pauses it above 80 % of its limit: it takes no new task and
+        the session would stall): reported once (``DispatchResult.paused``, a warning with the numbers and
+        the setting to raise), cancelled and re-planned over the servers that are not paused."""
+        now = time.monotonic()
+        paused = paused_workers(self.client)
+        for name in list(self.paused_since):
+            if name not in paused:
+                del self.paused_since[name]
+        moved: list[tuple[Future[Any], Placement]] = []
+        for name, info in paused.items():
+            since = self.paused_since.setdefault(name, now)
+            if now - since < self.pause_grace_s:
+                continue
+            running = executing_keys(self.client, info["address"])  # they may still end well: kept
+            mine = [(f, p) for f, p in self.futures.items() if p.server == name and f.key not in running]
+            if not mine:
+                continue
+            logger.warning(
+                "%s: its tasks %s go to the other servers", info["advice"], [p.timestamp for _, p in mine]
+            )
+            self.out.paused.append({**info, "timestamps": [p.timestamp for _, p in mine]})
+            moved += mine
+        for f, _p in moved:
+            f.cancel()
+            self.futures.pop(f)
+        if not moved:
+            return []
+        return _replan(
+            self.client, [p for _, p in moved], self.replan, self.out, self.max_replans, set(paused)
+        )
+
     def _replan(self, orphans: list[Placement]) -> list[Placement]:
         return _replan(self.client, orphans, self.replan, self.out, self.max_replans)
 
 
+PAUSE_GRACE_S = 10.0  # a worker paused this long for memory has its pending tasks moved to the others
+
+
+def paused_workers(client: Client) -> dict[str, dict[str, Any]]:
+    """The workers paused for memory now (distributed's pause above ``distributed.worker.memory.pause``,
+    80 % of the limit), by name: their memory, limit and the advice (``memory_advice``'s setting)."""
+    out = {}
+    for addr, w in client.scheduler_info(n_workers=-1)["workers"].items():
+        if w.get("status") != "paused":
+            continue
+        name = str(w.get("name"))
+        rss = float((w.get("metrics") or {}).get("memory") or 0.0)
+        limit = w.get("memory_limit") or None
+        gib = 1024**3
+        have = f"{rss / gib:.2f} GiB of its {limit / gib:.2f} GiB limit" if limit else f"{rss / gib:.2f} GiB"
+        out[name] = {
+            "worker": name,
+            "address": addr,
+            "cause": "memory",
+            "memory_bytes": rss,
+            "limit_bytes": limit,
+            "advice": f"worker {name} paused for memory ({have}): raise `memory` of [[servers]] entry "
+            f"{name!r} in the inventory, or give its tasks a smaller ratio r",
+        }
+    return out
+
+
+def _executing(dask_worker: Any) -> list[str]:
+    return [str(ts.key) for ts in dask_worker.state.executing]
+
+
+def executing_keys(client: Client, address: str) -> set[str]:
+    """The keys the worker at ``address`` is executing now (empty when it does not answer)."""
+    try:
+        return set(client.run(_executing, workers=[address]).get(address) or [])
+    except Exception:  # gone meanwhile: nothing of its runs
+        return set()
+
+
 def _replan(
-    client: Client, orphans: list[Placement], replan: Replan, out: DispatchResult, max_replans: int
+    client: Client,
+    orphans: list[Placement],
+    replan: Replan,
+    out: DispatchResult,
+    max_replans: int,
+    exclude: set[str] | None = None,
 ) -> list[Placement]:
     if len(out.replans) >= max_replans:
         raise RuntimeError(
             f"tasks {[p.timestamp for p in orphans]} still have no server after {max_replans} re-plans"
         )
-    live = live_server_names(client)
+    live = [s for s in live_server_names(client) if s not in (exclude or set())]
     if not live:
         raise RuntimeError(f"no live reconstruction server for tasks {[p.timestamp for p in orphans]}")
     ts = [p.timestamp for p in orphans]

@@ -429,6 +429,7 @@ def reconstruct_stage(
     return {
         "records": sorted(records, key=lambda q: q["timestamp"]),
         "replans": res.replans,
+        "paused_for_memory": res.paused,
         "stage_s": time.perf_counter() - t0,
     }
 
@@ -751,6 +752,8 @@ def epoch_row(
         "reused": sum(1 for q in records if q.get("reused")),
         "failed": sum(1 for q in records if q["status"] != "ok"),
         "replans": recon["replans"],
+        # Workers paused for memory whose pending tasks went to the other servers (cluster.dispatch).
+        "paused_for_memory": recon.get("paused_for_memory", []),
         "critical_path_s": critical,
         "collect_previous_s": times["collect_s"],
         "dd_next_submitted": times["dd_next_submitted"],

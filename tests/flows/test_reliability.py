@@ -570,3 +570,69 @@ def test_task_that_cannot_fit_its_servers_memory_is_refused_before_dispatch_and_
         "server-1's worker may use 0.29 GiB" in why
         and "raise `memory` of [[servers]] entry 'server-1'" in why
     )
+
+
+def _hog(fraction: float, seconds: float) -> int:
+    """Hold memory up to ``fraction`` of this worker's limit for ``seconds`` (it then pauses)."""
+    import time
+
+    import psutil
+    from distributed import get_worker
+
+    need = int(get_worker().memory_manager.memory_limit * fraction) - psutil.Process().memory_info().rss
+    block = bytearray(max(0, need))
+    for i in range(0, len(block), 4096):
+        block[i] = 1
+    time.sleep(seconds)
+    return len(block)
+
+
+def _ts(ts: int) -> int:
+    return ts
+
+
+def test_tasks_waiting_on_a_worker_paused_for_memory_go_to_the_other_server():
+    """server-1's worker paused for memory by its first task (87 % of its limit): after the grace its
+    waiting tasks are re-planned onto server-2 and run there, the pause is reported with the numbers and
+    the setting to raise, and the task that caused it still ends on server-1."""
+    import dask
+    from distributed import Client, Nanny, Scheduler, SpecCluster
+    from edgerecon.cluster import dispatch, tags
+    from edgerecon.cluster.plan import placements
+
+    def worker(name: str, limit: str) -> dict:
+        opts = {"name": name, "nthreads": 1, "memory_limit": limit, "host": "127.0.0.1"}
+        return {"cls": Nanny, "options": {**opts, "resources": {tags.server_tag(name): 10}}}
+
+    workers = {"server-1": worker("server-1", "400MiB"), "server-2": worker("server-2", "2GiB")}
+    scheduler = {"cls": Scheduler, "options": {"host": "127.0.0.1", "dashboard_address": None}}
+    with (
+        dask.config.set({"distributed.worker.memory.monitor-interval": "50ms"}),
+        SpecCluster(workers=workers, scheduler=scheduler) as cluster,
+        Client(cluster) as client,
+    ):
+        client.wait_for_workers(2, timeout=60)
+
+        def call(ts: int):
+            return (_hog, (0.87, 6.0), {}) if ts == 0 else (_ts, (ts,), {})
+
+        res = dispatch.run_placements(
+            client,
+            call,
+            placements({"server-1": 3}, [0, 1, 2]),
+            lambda live, orphans: {s: len(orphans) for s in live},
+            poll_s=0.2,
+            pause_grace_s=0.5,
+            timeout_s=60,
+        )
+    assert {ts: out["worker"] for ts, out in res.results.items()} == {
+        0: "server-1",
+        1: "server-2",
+        2: "server-2",
+    }
+    (paused,) = res.paused
+    assert paused["worker"] == "server-1" and paused["timestamps"] == [1, 2]
+    assert (
+        "paused for memory" in paused["advice"]
+        and "raise `memory` of [[servers]] entry 'server-1'" in paused["advice"]
+    )
