@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from dask.utils import parse_bytes
 from edgerecon.models.curves import ServerModel
 from edgerecon.models.errors import EdgereconError
+from edgerecon.tasks.recon.memory import BASELINE_BYTES
 
 from . import security, tags
 
@@ -210,6 +211,13 @@ class _Fields:
             n = None
         if not isinstance(n, int) or isinstance(n, bool) or n <= 0:
             self.fail(f"= {v!r} but expected a positive size like '2GiB' (or bytes)", key)
+        if n < BASELINE_BYTES:  # the worker would die in its warm-up, before any task (issue 23, item 4)
+            self.fail(
+                f"= {v!r} is below the {BASELINE_BYTES // 2**20} MiB a worker needs before its first task "
+                f"(Python, OpenCV, open3d and pycolmap imported: 280-300 MiB measured); give it at least "
+                f"that, and more for its tasks (tasks.recon.memory)",
+                key,
+            )
         return n
 
     def triple(self, key: str) -> tuple[float, float, float]:

@@ -100,6 +100,10 @@ def test_inventory_errors_name_the_bad_value(tmp_path: Path):
     bad.write_text(f'[[servers]]\nname = "bad name"\nprofile = "{prof}"\n')
     with pytest.raises(ValueError, match="bad name"):
         load_inventory(bad)
+    # a worker that would die in its warm-up (issue 23: 300 MiB ended the flow in a CommClosedError)
+    bad.write_text(f'[[servers]]\nname = "a"\nmemory = "300MiB"\nprofile = "{prof}"\n')
+    with pytest.raises(ValueError, match=r"memory = '300MiB' is below the 384 MiB a worker needs"):
+        load_inventory(bad)
 
 
 def test_a_closing_workers_heartbeat_traceback_is_dropped_and_a_running_ones_kept():

@@ -539,7 +539,7 @@ def test_task_memory_estimate_grows_with_the_frames_at_r(env):
 
 
 def test_task_that_cannot_fit_its_servers_memory_is_refused_before_dispatch_and_the_others_run(env, tmp_path):
-    """An inventory whose server-1 may use 300 MiB (below a task's estimate): server-1's tasks are
+    """An inventory whose server-1 may use 400 MiB (below a task's estimate): server-1's tasks are
     refused before dispatch with the estimate, the limit and the setting to raise; server-2's run and
     the session completes."""
     import tomllib
@@ -552,9 +552,9 @@ def test_task_that_cannot_fit_its_servers_memory_is_refused_before_dispatch_and_
     )
     text = text.replace(
         'name = "server-1"\naddress = "local"\nthreads = 2\nmemory = "2GiB"',
-        'name = "server-1"\naddress = "local"\nthreads = 2\nmemory = "300MiB"',
+        'name = "server-1"\naddress = "local"\nthreads = 2\nmemory = "400MiB"',
     )
-    assert tomllib.loads(text)["servers"][0]["memory"] == "300MiB"
+    assert tomllib.loads(text)["servers"][0]["memory"] == "400MiB"
     inv = tmp_path / "inventory.toml"
     inv.write_text(text)
     _, report = _run(env, env[2] / "memory", strategy="traditional", inventory=str(inv), max_epochs=1)
@@ -567,7 +567,7 @@ def test_task_that_cannot_fit_its_servers_memory_is_refused_before_dispatch_and_
         why.startswith("refused before dispatch: the task needs about 0.") and "3 cameras of 320x180" in why
     )
     assert (
-        "server-1's worker may use 0.29 GiB" in why
+        "server-1's worker may use 0.39 GiB" in why
         and "raise `memory` of [[servers]] entry 'server-1'" in why
     )
 
