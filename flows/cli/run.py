@@ -310,6 +310,7 @@ def run(
     """Run the session flow for one capture session: through the served deployment when one is
     ready (`edgerecon serve`), directly otherwise; prints where to look in the UI. With --follow,
     reconstruct a live capture while its frames arrive."""
+    from edgerecon.cluster.inventory import load_inventory
     from edgerecon.flows.lock import OutputLocked, check_writable, held_for_run
     from edgerecon.flows.runner import EXIT_FAILED, EXIT_LOCKED, exit_code, viewer_line
     from edgerecon.tasks.errors import EdgereconError
@@ -322,6 +323,7 @@ def run(
     session = session.resolve()
     # Bad input ends here, before a Prefect server, a flow or a viewer starts (`error: ...`, exit 2).
     name = open_session(session, follow)[3]
+    load_inventory(inventory)  # a bad inventory (a memory no worker starts in) is refused here too
     out = check_writable((out or default_out(session)).resolve())
     try:  # taken here, before a server starts: of two runs started at once on OUT, one is refused
         out_lock = held_for_run(out, session=name)

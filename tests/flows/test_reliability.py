@@ -316,6 +316,24 @@ def test_a_missing_session_or_output_is_one_error_line_before_anything_starts(tm
     assert not missing.exists()
 
 
+def test_an_inventory_memory_no_worker_starts_in_is_one_error_line_before_anything_starts(tmp_path):
+    """``run --inventory`` whose server may use 300 MiB (a worker needs more before its first task): one
+    ``error:`` line naming the setting, exit 2, no Prefect server started."""
+    from edgerecon.cluster import inventory as inventory_module
+
+    default = Path(inventory_module.__file__).with_name("default_inventory.toml")
+    inv = tmp_path / "inventory.toml"
+    inv.write_text(
+        default.read_text()
+        .replace('"default_profiles.toml"', f'"{default.with_name("default_profiles.toml")}"')
+        .replace('memory = "1GiB"', 'memory = "300MiB"')
+    )
+    res = _cli("run", str(render_walk(tmp_path, timestamps=2)), "--inventory", str(inv), "--no-viewer")
+    line = _one_error_line(res)
+    assert "memory = '300MiB' is below the 384 MiB a worker needs" in " ".join(res.output.split())
+    assert line and "Prefect server" not in res.output
+
+
 def test_an_output_folder_that_cannot_be_written_is_one_error_line_before_anything_starts(tmp_path):
     """``run --out`` where nothing can be written (under a file; a read-only folder for a user other
     than root): one ``error:`` line naming the folder, exit 2, no Prefect server started."""
