@@ -654,3 +654,42 @@ def test_tasks_waiting_on_a_worker_paused_for_memory_go_to_the_other_server():
         "paused for memory" in paused["advice"]
         and "raise `memory` of [[servers]] entry 'server-1'" in paused["advice"]
     )
+
+
+TERMINATED_RUN = textwrap.dedent("""
+    import json, sys
+    from edgerecon.flows.session_flow import session_flow
+
+    session_flow(**json.loads(sys.argv[1]))
+""")
+
+
+def test_run_terminated_by_its_serving_process_writes_a_cancelled_report_and_releases_the_lock(env):
+    """SIGTERM to the flow's process (how `edgerecon serve` cancels a run: Prefect's TerminationSignal)
+    after its first epoch: report.json says ``ended: cancelled`` by ``signal`` with that epoch's tasks,
+    and the lock is free for the rerun."""
+    import signal
+
+    from edgerecon.flows import lock
+
+    server, _, root = env
+    out = root / "terminated"
+    params = _params(env, out, strategy="traditional")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", TERMINATED_RUN, json.dumps(params)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PREFECT_API_URL": server.api_url},
+    )
+    try:
+        _wait_for_epoch(out, proc)
+        os.kill(proc.pid, signal.SIGTERM)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    report = json.loads((out / "report.json").read_text())
+    assert report["ended"] == "cancelled" and report["cancelled_by"] == "signal", output[-3000:]
+    assert report["epochs"] and any(t["status"] == "ok" for t in report["tasks"])
+    assert lock.holder(out) is None
