@@ -145,6 +145,24 @@ def api_reachable(st: RunState) -> bool:
     return False
 
 
+def cancel_requested(st: RunState) -> bool:
+    """Whether the session's flow run is being cancelled (Cancelling or Cancelled in Prefect: the UI,
+    `prefect flow-run cancel`). A run in this process has no runner to kill it, so the flow asks before
+    each epoch; without the API (``st.offline``) nothing can cancel it there."""
+    from prefect.client.orchestration import get_client
+    from prefect.runtime import flow_run
+
+    if st.offline or not flow_run.id:
+        return False
+    try:
+        with get_client(sync_client=True) as client:
+            state = client.read_flow_run(flow_run.id).state
+    except Exception as exc:
+        api_lost(st, exc)
+        return False
+    return state is not None and (state.is_cancelling() or state.is_cancelled())
+
+
 def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     """Epoch ``epoch`` as its own flow run, or as a plain call once the Prefect API is gone. When the
     API goes away during the epoch's flow run: an epoch whose body had not started runs as a plain call,
@@ -307,6 +325,33 @@ def reused_record(st: RunState, epoch: int, ts: int) -> dict[str, Any]:
     return rec
 
 
+def _failed_record(ts: int, r: float, reason: str | None) -> dict[str, Any]:
+    return {"timestamp": ts, "r": r, "status": "failed", "reason": reason, "cloud": None, "reused": False}
+
+
+def memory_refused(st: RunState, pl: list[Any], r: float) -> dict[int, tuple[str, str]]:
+    """The placements whose task cannot fit its server's memory limit (``tasks.recon.memory``'s estimate
+    at ratio ``r`` above the inventory's ``memory`` of that server): timestamp -> (server, why, with the
+    numbers and the setting to raise). They are refused before dispatch; the others run."""
+    from edgerecon.tasks.recon.memory import estimate_task_memory
+
+    limits = {s.name: s.memory for s in st.inventory.servers if s.memory}
+    if not pl or not limits or not getattr(st.session, "cameras", None):
+        return {}
+    est = estimate_task_memory(st.session, r)
+    out = {
+        p.timestamp: (
+            p.server,
+            dispatch.memory_refusal(p.server, est.bytes, limits[p.server], est.describe()),
+        )
+        for p in pl
+        if est.bytes > limits.get(p.server, float("inf"))
+    }
+    if out:
+        _log().warning("tasks %s: %s", sorted(out), next(iter(out.values()))[1])
+    return out
+
+
 @_stage(name="reconstruct")
 def reconstruct_stage(
     run_key: str,
@@ -348,8 +393,18 @@ def reconstruct_stage(
         return dict(a["x"])
 
     pl = cplan.placements(x, timestamps)
-    res = dispatch.run_placements(st.client, call, pl, replan, timeout_s=st.task_timeout_s * max(1, len(pl)))
+    refused = memory_refused(st, pl, r)
+    pl = [p for p in pl if p.timestamp not in refused]
+    res = (
+        dispatch.run_placements(st.client, call, pl, replan, timeout_s=st.task_timeout_s * max(1, len(pl)))
+        if pl
+        else dispatch.DispatchResult()
+    )
     records = list(reused_recs)
+    for ts, (server, why) in sorted(refused.items()):
+        run_fields = {**dict.fromkeys(dispatch.RUN_KEYS), "server": server}
+        records.append({**_failed_record(ts, r, why), "epoch": epoch, **run_fields})
+        progress("task", epoch=epoch, timestamp=ts, status="failed")
     deaths = None
     for ts in sorted(res.results):
         out = res.results[ts]
@@ -359,10 +414,7 @@ def reconstruct_stage(
                 deaths = dispatch.worker_deaths(st.client, t_wall)
             cause = dispatch.memory_cause(deaths, f"recon-{ts}-")
             reason = f"{cause} ({reason})" if cause else reason
-        rec = dict(
-            out.get("value")
-            or {"timestamp": ts, "r": r, "status": "failed", "reason": reason, "cloud": None, "reused": False}
-        )
+        rec = dict(out.get("value") or _failed_record(ts, r, reason))
         rec.update(epoch=epoch, **{k: out.get(k) for k in dispatch.RUN_KEYS})
         records.append(rec)
         progress("task", epoch=epoch, timestamp=ts, status=rec["status"])
@@ -378,6 +430,7 @@ def reconstruct_stage(
     return {
         "records": sorted(records, key=lambda q: q["timestamp"]),
         "replans": res.replans,
+        "paused_for_memory": res.paused,
         "stage_s": time.perf_counter() - t0,
     }
 
@@ -712,6 +765,8 @@ def epoch_row(
         "reused": sum(1 for q in records if q.get("reused")),
         "failed": sum(1 for q in records if q["status"] != "ok"),
         "replans": recon["replans"],
+        # Workers paused for memory whose pending tasks went to the other servers (cluster.dispatch).
+        "paused_for_memory": recon.get("paused_for_memory", []),
         "critical_path_s": critical,
         "collect_previous_s": times["collect_s"],
         "dd_next_submitted": times["dd_next_submitted"],

@@ -13,6 +13,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 RUNS: dict[str, RunState] = {}
+
+
+class RunCancelled(Exception):
+    """The session's flow run was cancelled in Prefect (set Cancelling: the UI, `prefect flow-run cancel`);
+    the flow stops before its next epoch, its report says ``"ended": "cancelled"``."""
+
+
 # Callbacks (event, info) the CLI registers to draw progress bars; called from the flow's threads.
 PROGRESS_HOOKS: list[Callable[[str, dict[str, Any]], None]] = []
 
@@ -61,6 +68,8 @@ class RunState:
     # Live capture (``flows.live.LiveFeed``): where the tasks come from and when a window closes; None
     # offline. ``timestamps`` then grows as tasks become ready.
     live: Any = None
+    # Why the partial report could not be written (a full disk, ``OutputFolderError``): the run ends there.
+    output_error: BaseException | None = None
 
     def more(self) -> bool:
         """Whether tasks remain for another window: offline, uncovered timestamps; live, also any the

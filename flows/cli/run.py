@@ -310,17 +310,10 @@ def run(
     """Run the session flow for one capture session: through the served deployment when one is
     ready (`edgerecon serve`), directly otherwise; prints where to look in the UI. With --follow,
     reconstruct a live capture while its frames arrive."""
-    from edgerecon.flows.lock import check_writable, holder
-    from edgerecon.flows.prefect_server import find_or_start, use_server
-    from edgerecon.flows.runner import (
-        EXIT_LOCKED,
-        exit_code,
-        print_summary,
-        run_deployed,
-        run_direct,
-        served_deployment,
-        viewer_line,
-    )
+    from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.flows.lock import OutputLocked, check_writable, held_for_run
+    from edgerecon.flows.runner import EXIT_FAILED, EXIT_LOCKED, exit_code, viewer_line
+    from edgerecon.tasks.errors import EdgereconError
     from rich.console import Console
 
     _quiet()
@@ -329,46 +322,29 @@ def run(
 
     session = session.resolve()
     # Bad input ends here, before a Prefect server, a flow or a viewer starts (`error: ...`, exit 2).
-    open_session(session, follow)
+    name = open_session(session, follow)[3]
+    load_inventory(inventory)  # a bad inventory (a memory no worker starts in) is refused here too
     out = check_writable((out or default_out(session)).resolve())
-    held = holder(out)
-    if held is not None:  # refused at once, before a server or a cluster starts
-        from edgerecon.flows.lock import OutputLocked
-
-        console.print(f"[red]error: {OutputLocked(out, held)}[/red]")
-        raise typer.Exit(EXIT_LOCKED)
-    server = find_or_start()
-    console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
-    params = _params(session, out, strategy.value, A, V, window_max, inventory, scheduler)
-    if oracle_trace:
-        params["oracle_trace"] = str(oracle_trace.resolve())
-    if follow:
-        params.update(follow=True, backlog_limit=backlog_limit)
-    if not profile:
-        params.update(profile_quality=False, profile_servers=False)
-    with use_server(server), _live_viewer(out, console, viewer):
-        dep = None if direct else served_deployment(deployment)
-        if dep is not None:
-            outcome = run_deployed(deployment, params, console)
-        else:
-            console.print("no served deployment: running the flow in this process")
-            outcome = run_direct(params, console)
-        print_summary(
-            console,
-            server,
-            outcome.run_id,
-            out,
-            outcome.totals,
-            stopping=server.process is not None,
-            show_viewer=False,
-        )
-    if server.process is not None:
-        stopped = server.stop()  # only when no other run uses it (prefect_server leases)
-        console.print(
-            "stopped the Prefect server this command started (its runs stay recorded)"
-            if stopped
-            else "left the Prefect server running: another run uses it"
-        )
+    try:  # taken here, before a server starts: of two runs started at once on OUT, one is refused
+        out_lock = held_for_run(out, session=name)
+    except OutputLocked as exc:
+        console.print(f"[red]error: {exc}[/red]")
+        raise typer.Exit(EXIT_LOCKED) from None
+    with out_lock as held:
+        params = _params(session, out, strategy.value, A, V, window_max, inventory, scheduler)
+        if oracle_trace:
+            params["oracle_trace"] = str(oracle_trace.resolve())
+        if follow:
+            params.update(follow=True, backlog_limit=backlog_limit)
+        if not profile:
+            params.update(profile_quality=False, profile_servers=False)
+        outcome, cancelled = _run_session(params, out, held, console, viewer, direct, deployment)
+    if cancelled is not None or outcome is None:  # None: interrupted (cancelled is then set)
+        cancelled = cancelled or {"cancelled_by": "interrupt", "before": True}
+        console.print(f"[red]error: {cancel_line(out, cancelled)}[/red]")
+        raise typer.Exit(EXIT_INTERRUPTED if cancelled.get("cancelled_by") == "interrupt" else EXIT_FAILED)
+    if outcome.totals is None and isinstance(outcome.error, EdgereconError):  # a full disk, a lost lock
+        console.print(f"[red]error: {outcome.error}[/red]")
     console.print(viewer_line(out))
     code = exit_code(outcome)
     if code == 3:
@@ -378,6 +354,87 @@ def run(
         )
     if code:
         raise typer.Exit(code)
+
+
+def _run_session(
+    params: dict[str, Any], out: Path, held: Any, console: Any, viewer: bool, direct: bool, deployment: str
+) -> tuple[Any, dict[str, Any] | None]:
+    """`run`'s session on a Prefect server (found or started, stopped again when this command started
+    it), through the served deployment (``held``, OUT's lock, released for it) or in this process; prints
+    the summary. Returns the outcome (None when interrupted before it) and the report of a cancelled run
+    (None unless it was cancelled or interrupted)."""
+    from edgerecon.flows.prefect_server import find_or_start, use_server
+    from edgerecon.flows.runner import print_summary, run_deployed, run_direct, served_deployment
+
+    outcome, cancelled, t_start = None, None, time.time()
+    server = None
+    try:
+        server = find_or_start()
+        console.print(f"Prefect server: {server.ui_url} ({server.found}; PREFECT_HOME={server.home})")
+        with use_server(server), _live_viewer(out, console, viewer):
+            dep = None if direct else served_deployment(deployment)
+            if dep is not None:
+                held.release()  # the serving process's flow takes OUT
+                outcome = run_deployed(deployment, params, console)
+            else:
+                console.print("no served deployment: running the flow in this process")
+                outcome = run_direct(params, console)
+            cancelled = cancelled_report(out, t_start)
+            print_summary(
+                console,
+                server,
+                outcome.run_id,
+                out,
+                outcome.totals or (cancelled or {}).get("totals"),
+                stopping=server.process is not None,
+                show_viewer=False,
+            )
+    except KeyboardInterrupt:  # Ctrl-C outside the flow's epochs (they end it as a cancel)
+        cancelled = cancelled_report(out, t_start) or {"cancelled_by": "interrupt", "before": True}
+    finally:
+        if server is not None:
+            _leave_server(server, console)
+    return outcome, cancelled
+
+
+EXIT_INTERRUPTED = 130  # `run` interrupted (Ctrl-C, SIGINT): 128 + SIGINT, as a shell reports it
+
+
+def cancelled_report(out: Path, since: float) -> dict[str, Any] | None:
+    """OUT's report when it is a cancelled run's (``"ended": "cancelled"``) written after ``since`` (a
+    file time: this run's, not an earlier one's), else None."""
+    import json
+
+    try:
+        path = out / "report.json"
+        rep = json.loads(path.read_text()) if path.stat().st_mtime >= since else None
+    except (OSError, ValueError):
+        return None
+    return rep if isinstance(rep, dict) and rep.get("ended") == "cancelled" else None
+
+
+def cancel_line(out: Path, report: dict[str, Any]) -> str:
+    """The one line that ends a cancelled or interrupted `run` (after ``error: ``)."""
+    how = "interrupted" if report.get("cancelled_by") == "interrupt" else "cancelled"
+    if report.get("before"):
+        return f"{how} before the session started; nothing was run in {out}"
+    ok = sum(1 for t in report.get("tasks", []) if t.get("status") == "ok")
+    return (
+        f"{how}: the session stopped after {len(report.get('epochs', []))} epoch(s); {out / 'report.json'} "
+        f"keeps its {ok} finished tasks and the same command resumes them"
+    )
+
+
+def _leave_server(server: Any, console: Any) -> None:
+    """Stop the Prefect server this command started (only when no other run uses it: leases)."""
+    if server.process is None:
+        return
+    stopped = server.stop()
+    console.print(
+        "stopped the Prefect server this command started (its runs stay recorded)"
+        if stopped
+        else "left the Prefect server running: another run uses it"
+    )
 
 
 @app.command()

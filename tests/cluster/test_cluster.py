@@ -100,6 +100,39 @@ def test_inventory_errors_name_the_bad_value(tmp_path: Path):
     bad.write_text(f'[[servers]]\nname = "bad name"\nprofile = "{prof}"\n')
     with pytest.raises(ValueError, match="bad name"):
         load_inventory(bad)
+    # a worker that would die in its warm-up (issue 23: 300 MiB ended the flow in a CommClosedError)
+    bad.write_text(f'[[servers]]\nname = "a"\nmemory = "300MiB"\nprofile = "{prof}"\n')
+    with pytest.raises(ValueError, match=r"memory = '300MiB' is below the 384 MiB a worker needs"):
+        load_inventory(bad)
+
+
+def test_a_closing_workers_heartbeat_traceback_is_dropped_and_a_running_ones_kept():
+    """The demo's teardown prints nothing after its table: ``quiet_teardown`` drops the heartbeat failure
+    a worker logs, with a traceback, while it closes; the same failure of a running worker, and any other
+    line of a closing one, still log."""
+    import logging
+    from types import SimpleNamespace
+
+    from distributed.core import Status
+    from edgerecon.cluster.warmup import TeardownFilter, quiet_teardown
+
+    def record(msg: str) -> logging.LogRecord:
+        return logging.LogRecord("distributed.worker", logging.ERROR, __file__, 1, msg, None, None)
+
+    log = logging.getLogger("distributed.worker")
+    worker = SimpleNamespace(status=Status.running)
+    quiet_teardown(worker)  # type: ignore[arg-type]
+    try:
+        (flt,) = [f for f in log.filters if isinstance(f, TeardownFilter)]
+        beat = record("Failed to communicate with scheduler during heartbeat.")
+        assert flt.filter(beat)
+        worker.status = Status.paused  # paused for memory: still a worker whose failures matter
+        assert flt.filter(beat)
+        worker.status = Status.closing
+        assert not flt.filter(beat) and flt.filter(record("Compute Failed"))
+    finally:
+        for f in [f for f in log.filters if isinstance(f, TeardownFilter)]:
+            log.removeFilter(f)
 
 
 # ------------------------------------------------------------------------------------------ real cluster
@@ -159,6 +192,22 @@ def test_every_worker_is_warm_once_the_warm_up_plugin_is_registered(cluster, tmp
     states = client.run(_warm_state)
     assert len(states) == 3
     assert all(s["plugin"] and s["open3d"] and s["sessions"] >= 1 for s in states.values()), states
+
+
+def test_a_ctrl_c_in_the_terminal_leaves_the_embedded_workers_running(cluster):
+    """Ctrl-C sends SIGINT to the whole process group, the embedded workers included: once warm they
+    ignore it (the interrupted run closes them), so none dies and none prints a KeyboardInterrupt."""
+    import signal
+
+    from edgerecon.cluster.warmup import warm_workers
+
+    _, client = cluster
+    warm_workers(client)
+    pids = client.run(os.getpid)
+    for pid in pids.values():
+        os.kill(pid, signal.SIGINT)
+    time.sleep(1.0)
+    assert client.run(os.getpid) == pids  # the same processes, none restarted
 
 
 def test_tasks_land_on_the_workers_x_names(cluster):
