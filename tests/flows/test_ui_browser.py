@@ -83,11 +83,14 @@ def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_fa
     assert "walk/arbitrary" in run_text, run_text[:2000]
     assert "Can't connect to Server API" not in run_text
 
-    run = f"walk-arbitrary-{str(run_id).replace('-', '')[:8]}"  # the artifacts' keys: per flow run
-    art_text = rendered_text(
-        f"{server.ui_url}/artifacts", tmp_path / "profile-artifacts", f"{run}-summary", f"{run}-epoch-1"
-    )
-    assert f"{run}-summary" in art_text and f"{run}-epoch-1" in art_text, art_text[:2000]
+    # The artifacts' keys are per flow run, so the shared test server holds many: each key's own page (the
+    # list page shows only its first ones).
+    run = f"walk-arbitrary-{str(run_id).replace('-', '')[:8]}"
+    for key, shows in ((f"{run}-summary", "session summary"), (f"{run}-epoch-1", "walk/epoch-1")):
+        art_text = rendered_text(
+            f"{server.ui_url}/artifacts/key/{key}", tmp_path / f"profile-{key}", key, shows
+        )
+        assert key in art_text and shows in art_text, art_text[:2000]
 
     shot = tmp_path / "flow-run.png"
     chromium(page, tmp_path / "profile-shot", f"--screenshot={shot}", "--window-size=1280,900")
