@@ -65,9 +65,10 @@ class ReconConfig:
     # the room behind it, and a 100-pixel speckle window removed most of the person; instead a point two
     # other pairs see through is dropped (`free_space`). Measured on issue 20's frozen scene (rendered
     # surround rig, 4 cameras 86 degrees apart, 640x360, every frame the same), actor recall / cloud
-    # precision at 5 cm, r = 1: no pair before (0 / -); speckle filter on 0.52 / 0.83; off 0.80 / 0.70; off
-    # with free_space 2 (this) 0.79 / 0.76, 1 0.72 / 0.84. Frozen at other timestamps, the same order:
-    # walk t = 10 0.89 / 0.72, 0.88 / 0.77 (this); handshake t = 20 0.58 / 0.65, 0.54 / 0.72; pickup t = 15
+    # precision at 5 cm, r = 1, preset default: no pair before (0 / -); speckle filter on 0.52 / 0.83;
+    # off 0.80 / 0.70; off with free_space 2 (this) 0.79 / 0.76 (preset fast, the benchmark's: 0.78 /
+    # 0.70), 1 0.72 / 0.84. Frozen at other timestamps, the same order: walk t = 10 0.89 / 0.72, 0.88 /
+    # 0.77 (this); handshake t = 20 0.58 / 0.65, 0.54 / 0.72; pickup t = 15
     # (bent over the box) 0.26 / 0.64, 0.20 / 0.71. Plane sweep with multi-view NCC and space carving from
     # 4 views did worse (issue 20's note). None: such a rig's static scene stays empty.
     background_stereo: StereoOptions | None = field(
@@ -94,9 +95,11 @@ class ReconConfig:
     # "fused" (the hull's surface and the stereo points inside it), "auto" (`rig.choose_method`). The hull
     # needs the split mode's silhouettes: in "full" mode every method runs as stereo (the record says why).
     method: str = "auto"
-    # The silhouettes the hull carves with (and the held-out view's judge) are the union of the motion masks
-    # and a person segmenter's masks when its model is installed (`person_masks`, issue 20): motion misses
-    # whoever keeps still. The record says which sources ran (details["silhouettes"]).
+    # Motion misses whoever keeps still (issue 20): with a person segmenter's model installed
+    # (`tasks/recon/person_masks.py`), the people it finds that motion does not hold are carved as a hull
+    # of their own beside the motion hull (`reconstruct._still_hull`), and the held-out judge of that hull
+    # counts them. The record says which sources ran (details["silhouettes"]) and what they gave
+    # (details["still_hull"]).
     person_masks: bool = True
     # "still": only the person components motion does not hold (`person_masks.still_people`), "pixel": every
     # person pixel. Held-out IoU on pose2sim_single (11 timestamps, r = 1, judged against the motion masks

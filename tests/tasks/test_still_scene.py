@@ -103,3 +103,18 @@ def test_a_person_segmenter_puts_the_still_actor_in_the_hull(frozen, tmp_path):
     actor = np.asarray(o3d.io.read_point_cloud(str(frozen.parent / "gt_actors" / "000001.ply")).points)
     near, _ = cKDTree(cloud).query(actor, k=1)
     assert float(np.mean(near < 0.05)) > 0.8, float(np.mean(near < 0.05))
+
+
+def test_free_space_counts_the_views_that_see_through_a_point():
+    """`stereo.see_through_count`: a view whose depth map holds a surface beyond a point sees through it
+    (the point floats in the room); one whose surface is at the point, or that has no depth there, does
+    not."""
+    from edgerecon.tasks.recon.stereo import DepthView, see_through_count, support_count
+
+    K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 50.0], [0.0, 0.0, 1.0]])
+    wall = np.full((101, 101), 5.0)
+    empty = np.full((101, 101), np.nan)
+    views = [DepthView(K, np.eye(3), np.zeros(3), wall), DepthView(K, np.eye(3), np.zeros(3), empty)]
+    pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 5.0], [0.0, 0.0, 5.4]])  # floating, on the wall, behind it
+    assert see_through_count(pts, views, 0.05).tolist() == [1, 0, 0]
+    assert support_count(pts, views, 0.05).tolist() == [0, 1, 0]
