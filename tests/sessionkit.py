@@ -110,3 +110,19 @@ def _value(v: Any) -> str:
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def exact_actor_masks(cameras: dict[str, Any], scenario: str, t: float, seed: int = 0) -> tuple[dict, Any]:
+    """Per camera (keyed as `cameras`, at their size), the pixels where the rendered actors of `scenario`
+    at time `t` (seconds) are nearer than the room: the exact silhouettes, by ray casting on the scene's
+    meshes. Returns the bool masks and the actors' open3d RaycastingScene (distances to their surface)."""
+    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
+    from edgerecon.tasks.render.session import _scene, cast
+
+    actors, room = actors_mesh(scenario, t, seed), static_mesh(scenario)
+    sa, sr = _scene(actors), _scene(room)
+    masks = {}
+    for cid, cam in cameras.items():
+        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+        masks[cid] = cast(actors, cam, uu, vv, sa).depth < cast(room, cam, uu, vv, sr).depth
+    return masks, sa

@@ -11,6 +11,7 @@ from edgerecon.tasks.capture.session import CaptureSession, SceneInfo
 from edgerecon.tasks.recon.hull import HullOptions, visual_hull
 from edgerecon.tasks.recon.reconstruct import RECON_PRESETS
 from edgerecon.tasks.recon.rig import choose_method, rig_geometry, sparse_pays
+from sessionkit import exact_actor_masks
 
 FPS = 1.0  # one frame a second: the walker moves between background frames, so the median is the room
 
@@ -26,17 +27,8 @@ def surround(tmp_path_factory) -> Path:
 
 
 def _exact_silhouettes(task, ts: float):
-    """Per camera, the pixels where the actors are nearer than the room (ray cast on the scene meshes)."""
-    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
-    from edgerecon.tasks.render.session import _scene, cast
-
-    actors, room = actors_mesh("walk", ts / FPS, 0), static_mesh("walk")
-    sa, sr = _scene(actors), _scene(room)
-    masks = {}
-    for cid, cam in task.cameras.items():
-        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
-        masks[cid] = cast(actors, cam, uu, vv, sa).depth < cast(room, cam, uu, vv, sr).depth
-    return masks, sa
+    """Per camera, the pixels where the actors are nearer than the room, and the actors' ray-cast scene."""
+    return exact_actor_masks(task.cameras, "walk", ts / FPS)
 
 
 @pytest.mark.parametrize("ts", [0, 5])

@@ -67,18 +67,13 @@ class _ExactSegmenter:
 
 
 def _exact_masks(session: CaptureSession, t: float) -> dict[bytes, np.ndarray]:
-    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
-    from edgerecon.tasks.render.session import _scene, cast
+    """The exact actor silhouettes of timestamp 1's frames (all alike in a frozen scene), keyed by the
+    frame's bytes."""
+    from sessionkit import exact_actor_masks
 
-    actors, room = actors_mesh("walk", t, 0), static_mesh("walk")
-    sa, sr = _scene(actors), _scene(room)
     task = session.task(1, 1.0)
-    out = {}
-    for cid, cam in task.cameras.items():
-        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
-        mask = cast(actors, cam, uu, vv, sa).depth < cast(room, cam, uu, vv, sr).depth
-        out[np.ascontiguousarray(task.images[cid]).tobytes()] = mask
-    return out
+    masks, _ = exact_actor_masks(task.cameras, "walk", t)
+    return {np.ascontiguousarray(task.images[c]).tobytes(): m for c, m in masks.items()}
 
 
 def test_a_person_segmenter_puts_the_still_actor_in_the_hull(frozen, tmp_path):

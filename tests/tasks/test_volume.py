@@ -13,6 +13,7 @@ from edgerecon.tasks.capture.layouts import floor_face, rig_box
 from edgerecon.tasks.capture.session import CaptureSession
 from edgerecon.tasks.recon.hull import visual_hull
 from edgerecon.tasks.recon.rig import boundary_warning, rig_geometry
+from sessionkit import exact_actor_masks
 
 FPS = 1.0  # the walker crosses the room over the session: off the meeting point by up to 1.3 m
 
@@ -57,16 +58,7 @@ def _volume(x_max: float) -> str:
 
 def _exact_silhouettes(task, ts: float) -> dict[str, np.ndarray]:
     """Per camera, the pixels where the actors are nearer than the room (ray cast on the scene meshes)."""
-    from edgerecon.tasks.render.scene import actors_mesh, static_mesh
-    from edgerecon.tasks.render.session import _scene, cast
-
-    actors, room = actors_mesh("walk", ts / FPS, 0), static_mesh("walk")
-    sa, sr = _scene(actors), _scene(room)
-    masks = {}
-    for cid, cam in task.cameras.items():
-        vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
-        masks[cid] = cast(actors, cam, uu, vv, sa).depth < cast(room, cam, uu, vv, sr).depth
-    return masks
+    return exact_actor_masks(task.cameras, "walk", ts / FPS)[0]
 
 
 def test_the_volume_from_the_rig_holds_an_actor_off_the_meeting_point(surround):
