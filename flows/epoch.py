@@ -418,7 +418,7 @@ def reconstruct_stage(
         rec.update(epoch=epoch, **{k: out.get(k) for k in dispatch.RUN_KEYS})
         records.append(rec)
         progress("task", epoch=epoch, timestamp=ts, status=rec["status"])
-    _volume_warnings(run_key, records, log)
+    _volume_warnings(st, records, log)
     failed = [r_["timestamp"] for r_ in records if r_["status"] != "ok"]
     if failed:
         log.warning(
@@ -435,14 +435,11 @@ def reconstruct_stage(
     }
 
 
-_VOLUME_WARNED: dict[str, set[str]] = {}  # per run: the capture-volume warnings already on the console
-
-
-def _volume_warnings(run_key: str, records: list[dict[str, Any]], log: Any) -> None:
+def _volume_warnings(st: RunState, records: list[dict[str, Any]], log: Any) -> None:
     """The hull's capture-volume warnings (`rig.boundary_warning`, issue 20), which the workers record in a
-    task's details: on the run's console and in the Prefect log, each once a run (each worker process
-    records a face's warning with the first task that touches it)."""
-    seen = _VOLUME_WARNED.setdefault(run_key, set())
+    task's details: on the run's console and in the Prefect log, each once a run (`st.volume_warned`; each
+    worker process records a face's warning with the first task that touches it)."""
+    seen = st.volume_warned
     for rec in records:
         warning = (rec.get("details") or {}).get("volume_warning")
         if warning and warning not in seen:

@@ -62,6 +62,7 @@ class RunState:
     # there, so the run waits dd_replacement_wait_s once, not once per DD call (scoring, then the DD).
     dd_lost_since: float | None = None
     api_url: str | None = None  # the Prefect API checked before each epoch
+    volume_warned: set[str] = field(default_factory=set)  # capture-volume warnings already on the console
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
     started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.run_epoch``)
     quality_signal: str = "reference"  # what the controller observes (``flows.quality_signal``)

@@ -370,7 +370,7 @@ def difference_masks(
 
 
 # metres: the least extent of a person (head and shoulders; a body lying end-on) that a person-mask
-# component must have at the far end of the capture volume to join the silhouettes (`with_people`)
+# component must have at the far end of the capture volume to count as a still person (`still_people_masks`)
 PERSON_MIN_EXTENT = 0.5
 
 
@@ -378,12 +378,11 @@ def still_people_masks(
     task: Task, masks: dict[str, np.ndarray], config: ReconConfig, far: float | None = None
 ) -> tuple[dict[str, np.ndarray] | None, dict[str, Any]]:
     """What the person segmenter adds to the motion `masks` of the task's frames, when `config.person_masks`
-    is on and the model is installed: with `config.person_union == "still"` the person components that
-    motion does not hold and that are at least PERSON_MIN_EXTENT long at depth `far`
-    (`person_masks.still_people`), with "pixel" every person pixel. Returns those masks (None when the
-    segmenter did not run) and what ran, for the record: `sources` (["motion"] or ["motion", <segmenter>]),
-    `person_share` (the mean share of a frame the person masks hold), `added_share` (what they add to the
-    motion masks), `person_s`; or `person` saying why the segmenter did not run."""
+    is on and the model is installed: the person components that motion does not hold and that are at
+    least PERSON_MIN_EXTENT long at depth `far` (`person_masks.still_people`). Returns those masks (None
+    when the segmenter did not run) and what ran, for the record: `sources` (["motion"] or ["motion",
+    <segmenter>]), `person_share` (the mean share of a frame the person masks hold), `added_share` (what
+    they add to the motion masks), `person_s`; or `person` saying why the segmenter did not run."""
     if not config.person_masks:
         return None, {"sources": ["motion"], "person": "off (ReconConfig.person_masks)"}
     seg = pm.default_segmenter()
@@ -393,11 +392,10 @@ def still_people_masks(
     people = pm.person_masks({c: task.images[c] for c in masks}, seg) or {}
     info: dict[str, Any] = {"sources": ["motion", seg.name], "person_s": round(time.perf_counter() - t, 4)}
     info["person_share"] = round(float(np.mean([m.mean() for m in people.values()])), 4)
-    if config.person_union == "still":
-        least = None
-        if far is not None and far > 0:
-            least = {c: float(task.cameras[c].K[0, 0]) * PERSON_MIN_EXTENT / far for c in people}
-        people = pm.still_people(masks, people, min_size_px=least)
+    least = None
+    if far is not None and far > 0:
+        least = {c: float(task.cameras[c].K[0, 0]) * PERSON_MIN_EXTENT / far for c in people}
+    people = pm.still_people(masks, people, min_size_px=least)
     info["added_share"] = round(float(np.mean([(p & ~masks[c]).mean() for c, p in people.items()])), 4)
     return people, info
 

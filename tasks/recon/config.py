@@ -23,7 +23,6 @@ FOREGROUND_MODES = ("full", "split")
 METHODS = ("auto", "stereo", "hull", "fused")  # how the foreground is reconstructed (auto: from the rig)
 SILHOUETTES = ("difference", "grabcut")
 BACKGROUNDS = ("median", "still")  # how the static background frames are made (split mode)
-PERSON_UNIONS = ("still", "pixel")  # how person masks join the motion masks (`background.with_people`)
 
 
 @dataclass(frozen=True)
@@ -100,12 +99,13 @@ class ReconConfig:
     # of their own beside the motion hull (`reconstruct._still_hull`), and the held-out judge of that hull
     # counts them. The record says which sources ran (details["silhouettes"]) and what they gave
     # (details["still_hull"]).
+    # Only the person components motion does not hold join (`person_masks.still_people`), in a hull apart.
+    # Held-out IoU on pose2sim_single (11 timestamps, r = 1, judged against the motion masks completed by
+    # GrabCut): motion only 0.660; every person pixel united with the motion masks 0.532 (the segmenter's
+    # margins widen every silhouette); those components united with them 0.606 (its blobs on mats and boxes
+    # add phantom parts where three views line up with the moving person); carved apart 0.641 (the judge
+    # then also counts the still bystander whom only two cameras see).
     person_masks: bool = True
-    # "still": only the person components motion does not hold (`person_masks.still_people`), "pixel": every
-    # person pixel. Held-out IoU on pose2sim_single (11 timestamps, r = 1, judged against the motion masks
-    # completed by GrabCut): motion only 0.660, "pixel" 0.532 (the segmenter's margins widen every
-    # silhouette), "still" without the size rule 0.606 (its blobs on mats and boxes add phantom parts).
-    person_union: str = "still"
     hull: HullOptions = field(default_factory=HullOptions)
     # Stereo foreground (split mode) kept only where it is silhouette-consistent: a point must project inside
     # the undilated difference mask (grown by `silhouette_tolerance_px` pixels at the task's r) of every
@@ -127,8 +127,6 @@ class ReconConfig:
             raise ValueError(f"{self.method=} but expected one of {METHODS}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"{self.background=} but expected one of {BACKGROUNDS}")
-        if self.person_union not in PERSON_UNIONS:
-            raise ValueError(f"{self.person_union=} but expected one of {PERSON_UNIONS}")
         if not self.background_motion_s > 0:
             raise ValueError(f"{self.background_motion_s=} but expected a positive number of seconds")
         if not (isinstance(self.sparse, bool) or self.sparse == "auto"):
