@@ -344,23 +344,12 @@ def probe_beyond(
     beyond, seen_first = 0.0, 0.0
     for j in range(1, int(PROBE_MAX / step + 1e-9) + 1):
         X = pts + j * step * normal
-        seen = np.zeros(len(X), np.int32)
-        misses = np.zeros(len(X), np.int32)
-        for v in views:
-            c = v.cam
-            uv, z = _project(c, X)
-            sees = c.sees(uv, z, _NEAR)
-            sel = np.flatnonzero(sees)
-            d = np.full(len(X), np.inf, np.float32)
-            u = np.clip(np.rint(uv[sel, 0]).astype(np.int64), 0, c.width - 1)
-            q = np.clip(np.rint(uv[sel, 1]).astype(np.int64), 0, c.height - 1)
-            d[sel] = v.to_fg[q, u]
-            rho = c.K[0, 0] * 0.5 * step / np.where(sees, z, 1.0)
-            seen += sees
-            misses += sees & (d > rho + 0.5)
         if j == 1:
+            seen = np.zeros(len(X), np.int32)
+            for v in views:
+                seen += v.cam.sees(*_project(v.cam, X), _NEAR)
             seen_first = float(np.mean(seen >= min_views))
-        alive &= (misses <= max_misses) & (seen - misses >= min_views)
+        alive &= _test(views, X, 0.5 * step, min_views, True, max_misses)[0]  # the final level's own test
         if not alive.any():
             break
         beyond = j * step
