@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 from edgerecon.tasks.atomic import atomic_path, write_image_atomic, write_json_atomic
 from edgerecon.tasks.capture.camera import Camera
+from edgerecon.tasks.capture.frames import resize
 from edgerecon.tasks.capture.session import CaptureSession, Task, session_fingerprint
 from edgerecon.tasks.errors import ReconstructionFailed, SessionError
 from edgerecon.tasks.recon import person_masks as pm
@@ -258,10 +259,24 @@ def background_cloud(
             f"no camera pair within {config.stereo.max_pair_angle} degrees: the static scene matched with "
             f"the wider pairs of background_stereo (within {opts.max_pair_angle} degrees)"
         )
+    scales: list[float] = [1.0]
     if opts is not None:
-        dense = dense_cpu(frames, cams, depth_range, opts, None, config.bbox(session.scene))
+        bbox = config.bbox(session.scene)
+        dense = dense_cpu(frames, cams, depth_range, opts, None, bbox)
+        xyz_parts, bgr_parts = [dense.xyz], [dense.bgr]
+        if note is not None:  # the wide pairs: also matched coarser, where uniform patches defeat the window
+            for s in config.background_scales:
+                small = {c: resize(img, s) for c, img in frames.items()}
+                coarse = dense_cpu(
+                    small, {c: cam.scaled(s) for c, cam in cams.items()}, depth_range, opts, None, bbox
+                )
+                xyz_parts.append(coarse.xyz)
+                bgr_parts.append(coarse.bgr)
+                scales.append(float(s))
         voxel = config.voxel or auto_voxel(cams, depth_range, config.voxel_pixels)
-        pcd = fuse(dense.xyz, dense.bgr, voxel, outlier_std=config.outlier_std)
+        pcd = fuse(
+            np.concatenate(xyz_parts), np.concatenate(bgr_parts), voxel, outlier_std=config.outlier_std
+        )
         xyz = np.asarray(pcd.points, np.float64)
         bgr = np.clip(np.asarray(pcd.colors)[:, ::-1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
     else:  # no pair even for the wide background stereo: the room stays empty, the foreground is the hull's
@@ -277,6 +292,7 @@ def background_cloud(
         "session": stamp["session"],
         "depth_range": depth,
         "note": note,
+        "scales": scales,
     }
     with atomic_path(npz) as tmp:
         np.savez(tmp, xyz=xyz, bgr=bgr)

@@ -80,6 +80,16 @@ class ReconConfig:
             free_space_tolerance=0.1,
         )
     )
+    # Coarser scales (shares of the background's ratio) the wide pairs of `background_stereo` also match at,
+    # their points united with the full-scale ones before fusing: SGBM's window finds nothing inside a
+    # uniform patch wider than itself (the torso of a rendered actor, a plain coat), the same window at half
+    # the size spans it. Issue 20's frozen surround scenes, actor recall / cloud precision at 5 cm, r = 1,
+    # preset fast, () -> (0.5,): walk t = 25 0.78 / 0.70 -> 0.82 / 0.68; walk t = 10 0.87 / 0.71 -> 0.90 /
+    # 0.69; handshake t = 20 0.53 / 0.69 -> 0.58 / 0.67; pickup t = 15 0.19 / 0.68 -> 0.26 / 0.66; with 0.25
+    # as well +0.01-0.06 more, at a further -0.01 precision. SGBM parameters did not move it (block 3 / 7,
+    # texture 0.5, uniqueness 2, canvas 1.6, LR 2 px: 0.75-0.78). The arc's background (`stereo`) is not
+    # affected.
+    background_scales: tuple[float, ...] = (0.5,)
     background_motion_s: float = 0.1  # seconds between the frames compared for motion (>= one timestamp)
     foreground_threshold: float = 25.0  # grey-level difference to the background that marks foreground
     foreground_dilate: int = 15  # pixels at r = 1, scaled by r
@@ -127,6 +137,10 @@ class ReconConfig:
             raise ValueError(f"{self.method=} but expected one of {METHODS}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"{self.background=} but expected one of {BACKGROUNDS}")
+        if not all(0.0 < s < 1.0 for s in self.background_scales):
+            raise ValueError(
+                f"{self.background_scales=} but expected shares in (0, 1) of the background's ratio"
+            )
         if not self.background_motion_s > 0:
             raise ValueError(f"{self.background_motion_s=} but expected a positive number of seconds")
         if not (isinstance(self.sparse, bool) or self.sparse == "auto"):

@@ -39,6 +39,32 @@ def test_a_frozen_scene_keeps_its_actor(frozen, tmp_path):
     assert rec.details["background"]["points"] > 0
 
 
+def test_the_wide_background_also_matches_coarser(frozen, tmp_path):
+    """`ReconConfig.background_scales`: on the surround rig the static scene is matched at half its ratio as
+    well, which finds the actor's uniform patches that the full-size window misses (measured at this
+    size: recall 0.54 without, 0.62 with); the arc's background is its ordinary stereo, at one scale."""
+    from dataclasses import replace
+
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    session = CaptureSession.open(frozen)
+    actor = np.asarray(o3d.io.read_point_cloud(str(frozen.parent / "gt_actors" / "000001.ply")).points)
+    recall, scales = {}, {}
+    for extra in [(), (0.5,)]:
+        cfg = replace(RECON_PRESETS["fast"], background_scales=extra)
+        rec = reconstruct_task(session, 1, 1.0, tmp_path / f"s{len(extra)}", backend="cpu", config=cfg)
+        assert rec.status == "ok", rec.reason
+        near, _ = cKDTree(np.asarray(o3d.io.read_point_cloud(str(rec.cloud)).points)).query(actor, k=1)
+        recall[extra], scales[extra] = float(np.mean(near < 0.05)), rec.details["background"]["scales"]
+    if len(session.cameras) == 4:
+        assert scales == {(): [1.0], (0.5,): [1.0, 0.5]}
+        assert recall[(0.5,)] >= recall[()] + 0.03, recall
+    else:
+        assert scales == {(): [1.0], (0.5,): [1.0]}
+        assert recall[(0.5,)] == recall[()]
+
+
 def test_frozen_copy_is_the_same_frame_everywhere(frozen):
     from edgerecon.tasks.capture.session import CaptureSession
 
