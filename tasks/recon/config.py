@@ -84,7 +84,7 @@ class ReconConfig:
     # their points united with the full-scale ones before fusing: SGBM's window finds nothing inside a
     # uniform patch wider than itself (the torso of a rendered actor, a plain coat), the same window at half
     # the size spans it. Issue 20's frozen surround scenes, actor recall / cloud precision at 5 cm, r = 1,
-    # preset fast, () -> (0.5,): walk t = 25 0.78 / 0.70 -> 0.82 / 0.68; walk t = 10 0.87 / 0.71 -> 0.90 /
+    # preset fast, () -> (0.5,): walk t = 25 0.78 / 0.70 -> 0.82 / 0.66; walk t = 10 0.87 / 0.71 -> 0.90 /
     # 0.69; handshake t = 20 0.53 / 0.69 -> 0.58 / 0.67; pickup t = 15 0.19 / 0.68 -> 0.26 / 0.66; with 0.25
     # as well +0.01-0.06 more, at a further -0.01 precision. SGBM parameters did not move it (block 3 / 7,
     # texture 0.5, uniqueness 2, canvas 1.6, LR 2 px: 0.75-0.78). The arc's background (`stereo`) is not
