@@ -26,7 +26,7 @@ import logging
 import math
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from itertools import pairwise
@@ -34,6 +34,7 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+from edgerecon.tasks.capture.frames import Luma, luma_of
 from edgerecon.tasks.errors import SessionError
 
 logger = logging.getLogger(__name__)
@@ -150,15 +151,30 @@ def normalise_levels(levels: np.ndarray, lo: int, hi: int) -> np.ndarray:
 def changed_fraction(a: Prepared, b: Prepared) -> float:
     """Fast metric: the fraction of (sampled) pixels where ((b - a) / (b + a))^2 > 0.0075 after each
     frame's min-max normalisation. Takes two `Prepared` of one shape and step; returns a float in [0, 1]."""
+    _check_pair(a, b)
+    return _changed_share(unchanged_bounds(a, b.lo, b.hi), b)
+
+
+def _check_pair(a: Prepared, b: Prepared) -> None:
     if a.pixels.shape != b.pixels.shape or a.step != b.step:
         raise ValueError(
             f"{a.pixels.shape=} (step {a.step}) and {b.pixels.shape=} (step {b.step}) "
             "but expected one shape and step"
         )
-    first, last = _unchanged_interval(a.lo, a.hi, b.lo, b.hi)
-    below = cv2.compare(b.pixels, cv2.LUT(a.pixels, first), cv2.CMP_LT)
-    above = cv2.compare(b.pixels, cv2.LUT(a.pixels, last), cv2.CMP_GT)
-    return (cv2.countNonZero(below) + cv2.countNonZero(above)) / b.pixels.size
+
+
+def unchanged_bounds(a: Prepared, lo_b: int, hi_b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel of frame a, the least and greatest grey level of the other frame (whose min and max are
+    lo_b, hi_b) that does not count as changed: what a reference frame contributes to every comparison
+    with frames of that min and max, so the detector computes it once per reference."""
+    first, last = _unchanged_interval(a.lo, a.hi, lo_b, hi_b)
+    return cv2.LUT(a.pixels, first), cv2.LUT(a.pixels, last)
+
+
+def _changed_share(bounds: tuple[np.ndarray, np.ndarray], b: Prepared) -> float:
+    # b is unchanged where first <= b <= last (one inRange); the changed count is the rest, as an integer.
+    size = b.pixels.size
+    return (size - cv2.countNonZero(cv2.inRange(b.pixels, bounds[0], bounds[1]))) / size
 
 
 # ------------------------------------------------------------------------------ selection
@@ -220,9 +236,12 @@ class DifferenceDetector:
 
     `fast=True` (default): the table-driven metric on a sample of `scale` of the linear resolution,
     with scores within `refine` * d of d recomputed at full resolution in `select`; `fast=False`: the
-    plain full-resolution reference. Prepared frames of the last `cache_tasks` tasks are kept, so
-    scoring pairs (i, i+1..i+50) decodes each task once; full-resolution frames are kept for a few
-    recent tasks and the current reference. `decode_s` and `diff_s` accumulate the time spent.
+    plain full-resolution reference. Each task's frames are read once, as `Luma` (a `CaptureSession`'s
+    BMP frames only as far as the sample and the frame's extremes need until a re-check asks for every
+    pixel); the samples of the last `cache_tasks` tasks are kept, so scoring pairs (i, i+1..i+50) reads
+    each task once, and whole frames for a few recent tasks and the current reference. What the
+    reference contributes to a comparison (`unchanged_bounds`) is computed once per reference and
+    min/max of the other frame. `decode_s` and `diff_s` accumulate the time spent.
     """
 
     def __init__(
@@ -245,30 +264,49 @@ class DifferenceDetector:
         self.session = session
         self.fast = fast
         self.scale = scale if fast else 1.0
+        self.step = max(1, round(1.0 / self.scale))  # `prepare`'s sampling step
         self.refine = refine
         self.decode_s = 0.0
         self.diff_s = 0.0
         self.refined = 0
+        self._readers = [_luma_reader(session, cam) for cam in session.camera_ids]
         self._sampled: _Lru = _Lru(cache_tasks)
-        self._full: _Lru = _Lru(cache_tasks if not fast else 3)
-        self._pinned: tuple[int, list[Prepared]] | None = None
+        self._luma: _Lru = _Lru(cache_tasks if not fast else 3)
+        self._pinned: tuple[int, list[Luma]] | None = None
+        self._bounds: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ frames
-    def full(self, ts: int) -> list[Prepared]:
-        """The task's full-resolution 8-bit gray frames, one per camera (decoded once, cached)."""
+    def lumas(self, ts: int) -> list[Luma]:
+        """The task's frames as `Luma`, one per camera (read once, cached)."""
         if self._pinned is not None and self._pinned[0] == ts:
             return self._pinned[1]
-        hit = self._full.get(ts)
+        hit = self._luma.get(ts)
         if hit is not None:
             return hit
         t0 = time.perf_counter()
-        gray = [self.session.frame(cam, ts, gray=True) for cam in self.session.camera_ids]
-        t1 = time.perf_counter()
-        self.decode_s += t1 - t0
-        frames = [prepare(g, 1.0) for g in gray]
-        self.diff_s += time.perf_counter() - t1
-        self._full.put(ts, frames)
+        frames = [self._read(k, cam, ts) for k, cam in enumerate(self.session.camera_ids)]
+        self.decode_s += time.perf_counter() - t0
+        self._luma.put(ts, frames)
         return frames
+
+    def _read(self, k: int, cam: str, ts: int) -> Luma:
+        reader = self._readers[k]
+        lum = reader(ts, self.step) if reader is not None else None
+        if lum is None:
+            gray = self.session.frame(cam, ts, gray=True)
+            prepare(gray, 1.0)  # the same checks (and errors) as before the frames came as Luma
+            lum = luma_of(gray, self.step)
+        return lum
+
+    def full(self, ts: int) -> list[Prepared]:
+        """The task's full-resolution 8-bit gray frames, one per camera (decoded once, cached)."""
+        lumas = self.lumas(ts)
+        if not all(lum.has_full for lum in lumas):
+            t0 = time.perf_counter()
+            for lum in lumas:
+                lum.full()
+            self.decode_s += time.perf_counter() - t0
+        return [Prepared(pixels=lum.full(), lo=lum.lo, hi=lum.hi) for lum in lumas]
 
     def sampled(self, ts: int) -> list[Prepared]:
         """The task's frames sampled at `scale` (the full frames when scale is 1), cached."""
@@ -277,16 +315,13 @@ class DifferenceDetector:
         hit = self._sampled.get(ts)
         if hit is not None:
             return hit
-        full = self.full(ts)
-        t0 = time.perf_counter()
-        frames = [prepare(f.pixels, self.scale) for f in full]
-        self.diff_s += time.perf_counter() - t0
+        frames = [Prepared(pixels=lum.sample, lo=lum.lo, hi=lum.hi, step=self.step) for lum in self.lumas(ts)]
         self._sampled.put(ts, frames)
         return frames
 
     def pin(self, ts: int) -> None:
-        """Keep the full frames of `ts` (the current reference) out of the LRU's reach."""
-        self._pinned = (ts, self.full(ts))
+        """Keep the frames of `ts` (the current reference) out of the LRU's reach."""
+        self._pinned = (ts, self.lumas(ts))
 
     # ------------------------------------------------------------------ scores
     def score(self, reference_ts: int, ts: int, *, exact: bool = False) -> float:
@@ -301,15 +336,33 @@ class DifferenceDetector:
                 for a, b in zip(ref, cur, strict=True)
             ]
         else:
+            full = exact or self.scale == 1.0
             ref, cur = (
                 (self.full(reference_ts), self.full(ts))
-                if exact
+                if full
                 else (self.sampled(reference_ts), self.sampled(ts))
             )
             t0 = time.perf_counter()
-            fr = [changed_fraction(a, b) for a, b in zip(ref, cur, strict=True)]
+            fr = [
+                _changed_share(self._reference_bounds(reference_ts, k, a, b, full), b)
+                for k, (a, b) in enumerate(zip(ref, cur, strict=True))
+            ]
         self.diff_s += time.perf_counter() - t0
         return float(np.mean(fr))
+
+    def _reference_bounds(
+        self, reference_ts: int, k: int, a: Prepared, b: Prepared, full: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`unchanged_bounds` of camera k's reference frame for b's min and max, kept while the
+        reference is the same task (a window compares many tasks with one reference)."""
+        _check_pair(a, b)
+        key = (reference_ts, k, int(full), b.lo, b.hi)
+        hit = self._bounds.get(key)
+        if hit is None:
+            if any(other[0] != reference_ts for other in self._bounds):
+                self._bounds.clear()
+            hit = self._bounds[key] = unchanged_bounds(a, b.lo, b.hi)
+        return hit
 
     def exceeds(self, reference_ts: int, ts: int, d: float) -> tuple[bool, float]:
         """The DD decision for one pair: (score > d, score). A sampled score within `refine` * d of d
@@ -344,6 +397,29 @@ class DifferenceDetector:
         window.scan(ts_list)
         logger.debug("DD d=%.4f: %d of %d tasks selected", d, len(window.selected), len(window.consumed))
         return window.selection()
+
+
+def _luma_reader(session: GrayFrames, cam: str) -> Callable[[int, int], Luma | None] | None:
+    """Camera `cam`'s frames as `Luma` straight from its source, where the session is a `CaptureSession`
+    whose source reads them so (an image folder): None otherwise, and the reader answers None for a
+    timestamp the session lacks or a frame of the wrong size, so that `session.frame` raises its own
+    error for those."""
+    sources = getattr(session, "sources", None)
+    camera = getattr(session, "camera", None)
+    src = sources.get(cam) if isinstance(sources, dict) else None
+    read = getattr(src, "read_luma", None)
+    if read is None or camera is None:
+        return None
+    cal = camera(cam)
+    size, timestamps = (cal.width, cal.height), frozenset(getattr(session, "timestamps", ()))
+
+    def reader(ts: int, step: int) -> Luma | None:
+        if ts not in timestamps:
+            return None
+        lum: Luma = read(ts, step)
+        return lum if (lum.width, lum.height) == size else None
+
+    return reader
 
 
 def _window_timestamps(
@@ -452,15 +528,15 @@ class _Lru:
 
     def __init__(self, size: int) -> None:
         self.size = size
-        self._d: OrderedDict[int, list[Prepared]] = OrderedDict()
+        self._d: OrderedDict[int, list[Any]] = OrderedDict()
 
-    def get(self, ts: int) -> list[Prepared] | None:
+    def get(self, ts: int) -> list[Any] | None:
         if ts in self._d:
             self._d.move_to_end(ts)
             return self._d[ts]
         return None
 
-    def put(self, ts: int, frames: list[Prepared]) -> None:
+    def put(self, ts: int, frames: list[Any]) -> None:
         self._d[ts] = frames
         self._d.move_to_end(ts)
         while len(self._d) > self.size:

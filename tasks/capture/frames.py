@@ -8,6 +8,8 @@ import struct
 import threading
 from abc import ABC, abstractmethod
 from collections import OrderedDict
+from collections.abc import Callable
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -57,6 +59,11 @@ class ImageFiles(ABC):
     @abstractmethod
     def _imread(self, index: int, flag: int) -> np.ndarray: ...
 
+    def read_luma(self, index: int, step: int = 1) -> Luma:
+        """The frame's luma as the DD reads it (`Luma`): equal to `read_gray`, pixel for pixel, but a plain
+        24-bit BMP is decoded only as far as the DD asks."""
+        return luma_of(self.read_gray(index), step)
+
 
 class ImageFolderSource(ImageFiles):
     """A folder of images; timestamp i is the i-th file in sorted order."""
@@ -73,6 +80,14 @@ class ImageFolderSource(ImageFiles):
         return len(self.files)
 
     def _imread(self, index: int, flag: int) -> np.ndarray:
+        self._imread_check(index)
+        return imread(self.files[index], flag, camera=self.camera, timestamp=index)
+
+    def read_luma(self, index: int, step: int = 1) -> Luma:
+        self._imread_check(index)
+        return imread_luma(self.files[index], step, camera=self.camera, timestamp=index)
+
+    def _imread_check(self, index: int) -> None:
         if not 0 <= index < len(self.files):
             raise SessionError(
                 f"no frame {index}: the folder holds {len(self.files)} images",
@@ -80,7 +95,6 @@ class ImageFolderSource(ImageFiles):
                 camera=self.camera,
                 timestamp=index,
             )
-        return imread(self.files[index], flag, camera=self.camera, timestamp=index)
 
     def size(self) -> tuple[int, int]:
         if not self.files:
@@ -283,6 +297,30 @@ def imread(
     claims more than MAX_FRAME_PIXELS, or that does not decode, is a SessionError naming the file,
     camera and timestamp, never an OpenCV error."""
     where: dict[str, Any] = {"file": path, "camera": camera, "timestamp": timestamp}
+    data = _image_bytes(path, where)
+    if flag == cv2.IMREAD_GRAYSCALE:
+        layout = _plain_bmp(data)
+        if layout is not None and _bmp_shortcuts()[0]:
+            return _bmp_pixels(data, layout).full()
+    return _imdecode(data, flag, where)
+
+
+def imread_luma(
+    path: Path, step: int = 1, *, camera: str | None = None, timestamp: int | None = None
+) -> Luma:
+    """`imread(path, cv2.IMREAD_GRAYSCALE)` as a `Luma`: the same pixels, but a plain 24-bit BMP (what the
+    renderer writes) is converted only where the DD looks (its extremes and every `step`-th pixel) until
+    `Luma.full` is asked for."""
+    where: dict[str, Any] = {"file": path, "camera": camera, "timestamp": timestamp}
+    data = _image_bytes(path, where)
+    layout = _plain_bmp(data)
+    if layout is None or not _bmp_shortcuts()[0]:
+        return luma_of(_imdecode(data, cv2.IMREAD_GRAYSCALE, where), step)
+    return _bmp_pixels(data, layout).luma(step)
+
+
+def _image_bytes(path: Path, where: dict[str, Any]) -> np.ndarray:
+    """The file's bytes, once its header's size is checked (a SessionError naming the file otherwise)."""
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
@@ -294,6 +332,10 @@ def imread(
             "(a corrupt or hostile file): not decoded",
             **where,
         )
+    return data
+
+
+def _imdecode(data: np.ndarray, flag: int, where: dict[str, Any]) -> np.ndarray:
     try:
         img = cv2.imdecode(data, flag) if data.size else None
     except cv2.error as exc:
@@ -332,6 +374,160 @@ def _jpeg_size(head: bytes) -> tuple[int, int] | None:
             return int(w), int(h)
         i += 2 + length
     return None
+
+
+class Luma:
+    """One frame's 8-bit luma as the difference detector reads it (paper Sec. 4.2): `lo` and `hi`, the least
+    and greatest grey level of the whole frame (they fix its normalisation); `sample`, the pixels of every
+    `step`-th row and column from step // 2 (the whole frame when step is 1); `full()`, every pixel, made on
+    the first call only. `width` x `height` is the frame's size."""
+
+    __slots__ = ("_full", "height", "hi", "lo", "sample", "step", "width")
+
+    def __init__(
+        self,
+        lo: int,
+        hi: int,
+        step: int,
+        sample: np.ndarray,
+        size: tuple[int, int],
+        full: np.ndarray | Callable[[], np.ndarray],
+    ) -> None:
+        self.lo, self.hi, self.step, self.sample = lo, hi, step, sample
+        self.width, self.height = size
+        self._full = full
+
+    def full(self) -> np.ndarray:
+        if not isinstance(self._full, np.ndarray):
+            self._full = self._full()
+        return self._full
+
+    @property
+    def has_full(self) -> bool:
+        return isinstance(self._full, np.ndarray)
+
+
+def luma_of(gray: np.ndarray, step: int = 1) -> Luma:
+    """A decoded 8-bit gray frame as a `Luma` (its sample as `difference.prepare` strides it)."""
+    if not isinstance(gray, np.ndarray) or gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"{getattr(gray, 'shape', None)=} but expected an 8-bit gray frame (H, W)")
+    if step < 1:
+        raise ValueError(f"{step=} but expected a sampling step >= 1")
+    lo, hi, _, _ = cv2.minMaxLoc(gray) if gray.size else (0, 0, None, None)
+    s0 = step // 2
+    sample = gray if step == 1 else np.ascontiguousarray(gray[s0::step, s0::step])
+    return Luma(int(lo), int(hi), step, sample, (gray.shape[1], gray.shape[0]), gray)
+
+
+def read_luma(source: FrameSource, index: int, step: int = 1) -> Luma:
+    """Frame `index` of `source` as a `Luma`: equal to `luma_of(read_gray(source, index), step)`, through
+    the source's own `read_luma` where it has one (an image folder's BMP frames decode lazily)."""
+    fn = getattr(source, "read_luma", None)
+    if fn is not None:
+        return fn(index, step)  # type: ignore[no-any-return]
+    return luma_of(read_gray(source, index), step)
+
+
+# ---------------------------------------------------------------------------------- plain 24-bit BMP
+# OpenCV decodes a 24-bit BMP to gray with its own scalar loop (icvCvt_BGR2Gray_8u_C3C1R: the luma
+# (1868 B + 9617 G + 4899 R + 8192) >> 14), about 4x the time of decoding it in colour. Two faster OpenCV
+# paths are used instead, each only once `_bmp_shortcuts` has checked it against that decoder on every one
+# of the 2**24 colours (the proof, per process and OpenCV build): the Y channel of COLOR_BGR2YCrCb equals
+# it exactly, and COLOR_BGR2GRAY (SIMD, 3x cheaper again) is within one grey level of it. The second
+# finds a frame's extremes: the exact minimum is among the pixels whose COLOR_BGR2GRAY level is at most
+# the exact level of that image's own darkest pixel (any darker pixel is within one level of it), and the
+# same for the maximum; so only those few pixels and the DD's sample are converted exactly.
+_GATHER_LIMIT = 64  # gather at most 1/64 of a frame's pixels to settle an extreme; convert it all beyond
+
+
+class _BmpPixels:
+    """The BGR pixels of a plain 24-bit BMP in its file's row order, viewed in place."""
+
+    def __init__(self, bgr: np.ndarray, bottom_up: bool) -> None:
+        self.bgr, self.bottom_up = bgr, bottom_up
+
+    def full(self) -> np.ndarray:
+        y = _exact_luma(self.bgr)
+        return cv2.flip(y, 0) if self.bottom_up else y
+
+    def luma(self, step: int) -> Luma:
+        h, w = self.bgr.shape[:2]
+        s0 = step // 2
+        if step == 1 or s0 >= h or s0 >= w or not _bmp_shortcuts()[1]:
+            return luma_of(self.full(), step)
+        approx = cv2.cvtColor(self.bgr, cv2.COLOR_BGR2GRAY)
+        lo_a, hi_a, lo_at, hi_at = cv2.minMaxLoc(approx)
+        lo = self._extreme(approx, int(lo_a), lo_at, low=True)
+        hi = self._extreme(approx, int(hi_a), hi_at, low=False)
+        if lo is None or hi is None:
+            return luma_of(self.full(), step)
+        # The top-down rows s0, s0 + step, ...: counted from the file's last row when it is bottom-up.
+        rows = slice(h - 1 - s0, None, -step) if self.bottom_up else slice(s0, None, step)
+        # Whole rows first (a strided copy of 3-byte pixels costs more than converting the rows).
+        sample = np.ascontiguousarray(_exact_luma(np.ascontiguousarray(self.bgr[rows]))[:, s0::step])
+        return Luma(lo, hi, step, sample, (w, h), self.full)
+
+    def _extreme(self, approx: np.ndarray, m: int, at: tuple[int, int], *, low: bool) -> int | None:
+        """The exact least (`low`) or greatest grey level, from COLOR_BGR2GRAY's `m` found at `at`; None
+        when too many pixels would have to be converted to settle it."""
+        x, y = at
+        e = int(_exact_luma(self.bgr[y : y + 1, x : x + 1])[0, 0])
+        if e == (max(0, m - 1) if low else min(255, m + 1)):
+            return e  # no pixel can be beyond it: every exact level is within one of COLOR_BGR2GRAY's
+        mask = cv2.compare(approx, e, cv2.CMP_LE if low else cv2.CMP_GE)
+        if cv2.countNonZero(mask) > approx.size // _GATHER_LIMIT:
+            return None
+        pts = cv2.findNonZero(mask).reshape(-1, 2)
+        levels = _exact_luma(np.ascontiguousarray(self.bgr[pts[:, 1], pts[:, 0]])[None])
+        return int(levels.min() if low else levels.max())
+
+
+def _plain_bmp(data: np.ndarray) -> tuple[int, int, int, bool] | None:
+    """(pixel offset, width, height, bottom-up) of an uncompressed 24-bit BMP whose pixels all lie in
+    `data`; None for anything else (it is left to OpenCV's decoder)."""
+    if data.size < 54 or data[0] != 0x42 or data[1] != 0x4D:
+        return None
+    head = data[:54].tobytes()
+    off, dib = struct.unpack("<II", head[10:18])
+    w, h = struct.unpack("<ii", head[18:26])
+    planes, bpp, compression = struct.unpack("<HHI", head[26:34])
+    if dib not in (40, 108, 124) or planes != 1 or bpp != 24 or compression != 0 or w <= 0 or h == 0:
+        return None
+    if off < 14 + dib or off + _bmp_row_bytes(w) * abs(h) > data.size:
+        return None
+    return off, w, abs(h), h > 0
+
+
+def _bmp_row_bytes(width: int) -> int:
+    return (width * 3 + 3) // 4 * 4
+
+
+def _bmp_pixels(data: np.ndarray, layout: tuple[int, int, int, bool]) -> _BmpPixels:
+    off, w, h, bottom_up = layout
+    row = _bmp_row_bytes(w)
+    bgr = data[off : off + row * h].reshape(h, row)[:, : w * 3].reshape(h, w, 3)
+    return _BmpPixels(bgr, bottom_up)
+
+
+def _exact_luma(bgr: np.ndarray) -> np.ndarray:
+    return cv2.extractChannel(cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb), 0)
+
+
+@lru_cache(maxsize=1)
+def _bmp_shortcuts() -> tuple[bool, bool]:
+    """(COLOR_BGR2YCrCb's Y equals OpenCV's BMP gray decode, COLOR_BGR2GRAY is within one level of it),
+    each checked on all 2**24 colours, laid out 1021 wide so that the SIMD body and the scalar tail of
+    each conversion both see colours (about 0.3 s, once per process)."""
+    n, width = 1 << 24, 1021
+    v = np.arange(-(-n // width) * width, dtype=np.uint32) % n
+    bgr = np.stack([v & 255, (v >> 8) & 255, v >> 16], axis=-1).astype(np.uint8).reshape(-1, width, 3)
+    ok, buf = cv2.imencode(".bmp", bgr)
+    decoded = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if ok else None
+    if decoded is None or not np.array_equal(_exact_luma(bgr), decoded):
+        logger.info("BMP luma shortcut off: COLOR_BGR2YCrCb's Y differs from the BMP decoder's gray")
+        return False, False
+    near = cv2.absdiff(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), decoded)
+    return True, int(near.max()) <= 1
 
 
 def read_gray(source: FrameSource, index: int) -> np.ndarray:
