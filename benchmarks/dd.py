@@ -4,6 +4,12 @@ session and (b) the real 4-camera `pose2sim_single`.
 
 Decoding is timed apart: every frame is decoded once into memory first (`decode_tasks_per_s`), then
 each implementation differences the same in-memory frames (`*_tasks_per_s` count differencing only).
+
+`with_decoding` (issue 22) is the DD as the flow runs it, reading the session's files: the detector of
+revision BEFORE_REV (main before issue 22's DD work, loaded from git) on frames decoded as they were then
+(OpenCV's own gray decode), against the current detector on the session itself, interleaved per d in
+ROUNDS rounds of one run (so both see the same load on this shared box); the tasks/s are consumed tasks
+(each decoded once) over the wall time of `select`, and the decisions and scores are compared.
 Decisions are compared three ways for each d: free-running sequential selections over the whole
 sequence (position by position: one flip moves every later reference, so this is the strictest),
 the fast decision at every step of the reference's own selection path, and per pair (i, j).
@@ -14,11 +20,16 @@ the fast decision at every step of the reference's own selection path, and per p
 from __future__ import annotations
 
 import logging
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
+import types
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from benchmarks.common import SHARED_DATA, write_report
@@ -27,6 +38,8 @@ THRESHOLDS = (0.01, 0.02, 0.04, 0.06)
 RENDER = {"scenario": "walk", "cameras": 5, "timestamps": 30, "width": 1920, "height": 1080}
 PAIR_STRIDE = 3  # pairs (i, j): i every PAIR_STRIDE tasks, j in i+1..i+PAIR_REACH
 PAIR_REACH = 15
+BEFORE_REV = "1d61828"  # main before issue 22's DD work: what "before" means in `with_decoding`
+ROUNDS = 3
 
 logger = logging.getLogger(__name__)
 
@@ -155,6 +168,102 @@ def pair_agreement(mem: MemoryFrames) -> dict[str, Any]:
     }
 
 
+class BeforeDecode:
+    """A session's gray frames decoded as at BEFORE_REV: an image file through `cv2.imdecode` with
+    IMREAD_GRAYSCALE after the header check, anything else through the session (video is unchanged)."""
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+        self.camera_ids = list(session.camera_ids)
+
+    def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
+        from edgerecon.tasks.capture.frames import ImageFolderSource, header_size
+
+        src = self.session.sources[camera_id]
+        if not isinstance(src, ImageFolderSource):
+            return self.session.frame(camera_id, timestamp, gray=True)  # type: ignore[no-any-return]
+        data = np.fromfile(str(src.files[timestamp]), dtype=np.uint8)
+        header_size(data[: 1 << 16].tobytes())
+        return cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+
+
+def before_detector(rev: str = BEFORE_REV) -> Any:
+    """The DifferenceDetector class of revision `rev` (from git), or a string saying why there is none."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        cmd = ["git", "show", f"{rev}:tasks/difference.py"]
+        src = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        return f"unavailable: git show {rev}:tasks/difference.py failed ({exc})"
+    mod = types.ModuleType("edgerecon_dd_before")
+    sys.modules[mod.__name__] = mod  # dataclasses look their module up
+    exec(compile(src, f"{rev}:tasks/difference.py", "exec"), mod.__dict__)
+    return mod.DifferenceDetector
+
+
+def with_decoding(session: Any, before: Any, rounds: int = ROUNDS) -> dict[str, Any]:
+    """Tasks/s of the whole DD (reading the files) before and after, interleaved, and whether every
+    decision and score is the same."""
+    from edgerecon.tasks.difference import DifferenceDetector
+
+    ts = list(session.timestamps)
+    before(BeforeDecode(session)).select(ts, THRESHOLDS[0])  # warm the page cache, not timed
+    walls: dict[str, list[float]] = {"before": [], "after": []}
+    tasks = 0
+    same_selection = same_scores = True
+    refined = {"before": 0, "after": 0}
+    for _ in range(rounds):
+        wall = {"before": 0.0, "after": 0.0}
+        tasks = 0
+        for d in THRESHOLDS:
+            sels = {}
+            for side in ("before", "after"):
+                dd = before(BeforeDecode(session)) if side == "before" else DifferenceDetector(session)
+                t0 = time.perf_counter()
+                sels[side] = dd.select(ts, d)
+                wall[side] += time.perf_counter() - t0
+                refined[side] += sels[side].refined
+            tasks += len(sels["after"].consumed)
+            same_selection &= sels["before"].selected == sels["after"].selected
+            same_scores &= sels["before"].scores == sels["after"].scores
+        for side in wall:
+            walls[side].append(wall[side])
+    rate = {side: [tasks / w for w in ws] for side, ws in walls.items()}
+    return {
+        "before_rev": BEFORE_REV,
+        "rounds": rounds,
+        "tasks_per_round": tasks,
+        "before_tasks_per_s": statistics.median(rate["before"]),
+        "after_tasks_per_s": statistics.median(rate["after"]),
+        "ratio": statistics.median(a / b for a, b in zip(rate["after"], rate["before"], strict=True)),
+        "per_round_tasks_per_s": rate,
+        "refined": refined,
+        "identical_selection": same_selection,
+        "identical_scores": same_scores,
+    }
+
+
+WITH_DECODING_TARGET = 100.0  # tasks/s with decoding on 5 x 1080p image frames (issue 22)
+
+
+def decoding_summary(primary: dict[str, Any], measured: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The with-decoding figures of the primary dataset and whether the decisions held on every one."""
+    runs = {k: v["with_decoding"] for k, v in measured.items() if "skipped" not in v["with_decoding"]}
+    p = primary["with_decoding"]
+    if "skipped" in p:
+        return {"with_decoding": p}
+    return {
+        "with_decoding_before_tasks_per_s": p["before_tasks_per_s"],
+        "with_decoding_tasks_per_s": p["after_tasks_per_s"],
+        "with_decoding_ratio": p["ratio"],
+        "with_decoding_target": WITH_DECODING_TARGET,
+        "with_decoding_target_met": p["after_tasks_per_s"] >= WITH_DECODING_TARGET,
+        "same_decisions_as_before": all(
+            r["identical_selection"] and r["identical_scores"] for r in runs.values()
+        ),
+    }
+
+
 def datasets() -> dict[str, Any]:
     """The sessions to measure, by name; a dataset that cannot be had is recorded with the reason."""
     from edgerecon.tasks.capture.session import CaptureSession
@@ -185,12 +294,16 @@ def datasets() -> dict[str, Any]:
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     per: dict[str, Any] = {}
+    before = before_detector()
     for name, session in datasets().items():
         if isinstance(session, str):
             per[name] = {"skipped": session}
             continue
         print(f"dd benchmark: {name}", flush=True)
+        decoding = with_decoding(session, before) if not isinstance(before, str) else {"skipped": before}
+        print(f"  with decoding: {decoding}", flush=True)
         per[name] = measure(name, session)
+        per[name]["with_decoding"] = decoding
     measured = {k: v for k, v in per.items() if "skipped" not in v}
     if not measured:
         raise SystemExit("no dataset could be measured")
@@ -201,6 +314,7 @@ def main() -> None:
         "speedup": min(v["speedup"] for v in measured.values()),
         "decision_agreement": min(v["decision_agreement"] for v in measured.values()),
         "decode_tasks_per_s": primary["decode_tasks_per_s"],
+        **decoding_summary(primary, measured),
         "frames": sum(v["frames"] for v in measured.values()),
         "thresholds": list(THRESHOLDS),
         "summary_rule": (
@@ -214,13 +328,17 @@ def main() -> None:
     }
     write_report("dd", report)
     for k in (
+        "with_decoding_before_tasks_per_s",
+        "with_decoding_tasks_per_s",
+        "with_decoding_ratio",
         "reference_tasks_per_s",
         "fast_tasks_per_s",
         "speedup",
         "decision_agreement",
         "decode_tasks_per_s",
     ):
-        print(f"{k}: {report[k]:.4g}")
+        if k in report:
+            print(f"{k}: {report[k]:.4g}")
 
 
 if __name__ == "__main__":

@@ -257,3 +257,198 @@ def test_cli_dd_prints_and_writes_the_selection(tmp_path: Path) -> None:
         assert written.consumed == list(range(12))
     bad = runner.invoke(app, ["dd", str(manifest), "--threshold", "2"])
     assert bad.exit_code != 0
+
+
+# ------------------------------------------------------------------------------ issue 22: reading less
+THRESHOLDS = (0.005, 0.01, 0.02, 0.04)
+
+
+def todays_selection(
+    frames: dict[str, list[np.ndarray]], ts: list[int], d: float
+) -> tuple[list[int], dict[int, float]]:
+    """The DD's rule before issue 22, written plainly with the float reference metric on fully decoded
+    frames: each task's score against the last selected task over every 4th row and column from 2
+    (normalised with the whole frame's min and max), re-scored on every pixel within 10 % of d."""
+    from edgerecon.tasks.difference import normalise_levels
+
+    def score(i: int, j: int, exact: bool) -> float:
+        out = []
+        for seq in frames.values():
+            a, b = seq[i], seq[j]
+            if exact:
+                out.append(changed_fraction_reference(normalise(a), normalise(b)))
+            else:
+                na = normalise_levels(a[2::4, 2::4], int(a.min()), int(a.max()))
+                nb = normalise_levels(b[2::4, 2::4], int(b.min()), int(b.max()))
+                out.append(changed_fraction_reference(na, nb))
+        return float(np.mean(out))
+
+    ref, selected, scores = ts[0], [ts[0]], {}
+    for t in ts[1:]:
+        s = score(ref, t, exact=False)
+        if abs(s - d) <= 0.1 * d:
+            s = score(ref, t, exact=True)
+        scores[t] = s
+        if s > d:
+            selected.append(t)
+            ref = t
+    return selected, scores
+
+
+def opencv_gray(session: CaptureSession, ts: list[int]) -> dict[str, list[np.ndarray]]:
+    """The frames as OpenCV's own decoder makes them gray (an image file: imdecode IMREAD_GRAYSCALE)."""
+    from edgerecon.tasks.capture.frames import ImageFolderSource
+
+    out = {}
+    for cam in session.camera_ids:
+        src = session.sources[cam]
+        assert isinstance(src, ImageFolderSource)
+        out[cam] = [cv2.imdecode(np.fromfile(str(src.files[t]), np.uint8), cv2.IMREAD_GRAYSCALE) for t in ts]
+    return out
+
+
+@pytest.fixture(scope="module")
+def rendered_bmp(tmp_path_factory) -> CaptureSession:
+    from edgerecon.tasks.render.session import render_session
+
+    out = tmp_path_factory.mktemp("walk_bmp")
+    # 161 px wide: every BMP row is padded (483 -> 484 bytes) and the SIMD conversions have a tail.
+    render_session("walk", out, cameras=3, timestamps=40, width=161, height=91)
+    return CaptureSession.open(out)
+
+
+def test_bmp_frames_read_as_opencv_decodes_them_gray(rendered_bmp: CaptureSession) -> None:
+    """The rendered BMP frames are read through the faster conversions, each checked on all 2**24
+    colours against OpenCV's BMP gray decode, and are the same pixels, extremes and sample."""
+    from edgerecon.tasks.capture import frames
+
+    assert frames._bmp_shortcuts() == (True, True)  # the exhaustive check held on this OpenCV build
+    ts = rendered_bmp.timestamps[:12]
+    want = opencv_gray(rendered_bmp, ts)
+    for cam in rendered_bmp.camera_ids:
+        src = rendered_bmp.sources[cam]
+        assert src.files[0].suffix == ".bmp"
+        for t in ts:
+            g = want[cam][t]
+            lum = src.read_luma(t, 4)
+            assert not lum.has_full  # the lazy path was taken
+            assert (lum.lo, lum.hi) == (int(g.min()), int(g.max()))
+            assert np.array_equal(lum.sample, g[2::4, 2::4])
+            assert np.array_equal(lum.full(), g)
+            assert np.array_equal(rendered_bmp.frame(cam, t, gray=True), g)
+
+
+@pytest.mark.parametrize("top_down", [False, True])
+def test_bmp_luma_on_hand_made_frames(tmp_path: Path, top_down: bool) -> None:
+    """Random colours with the extremes in odd places, many pixels at an extreme (the frame is then
+    converted whole), odd sizes and a top-down file: the same gray as OpenCV's decoder; a truncated
+    BMP is still OpenCV's to refuse."""
+    from edgerecon.tasks.capture.frames import imread, imread_luma
+    from edgerecon.tasks.errors import SessionError
+
+    rng = np.random.default_rng(3)
+    for k, (w, h) in enumerate([(37, 23), (64, 48), (101, 7)]):
+        img = rng.integers(20, 236, (h, w, 3), dtype=np.uint8)
+        img[h - 1, w - 1] = (255, 255, 255) if k != 1 else img[h - 1, w - 1]
+        img[0, w // 2] = (0, 0, 1)
+        if k == 1:
+            img[: h // 2] = (250, 252, 251)  # half the frame at the brightest level
+        ok, buf = cv2.imencode(".bmp", img)
+        assert ok
+        data = bytearray(buf.tobytes())
+        if top_down:  # rows top to bottom, announced by a negative height
+            row = (w * 3 + 3) // 4 * 4
+            off = int.from_bytes(data[10:14], "little")
+            rows = [data[off + i * row : off + (i + 1) * row] for i in range(h)]
+            data[off:] = b"".join(reversed(rows))
+            data[22:26] = (-h).to_bytes(4, "little", signed=True)
+        path = tmp_path / f"f{k}.bmp"
+        path.write_bytes(bytes(data))
+        g = cv2.imdecode(np.frombuffer(bytes(data), np.uint8), cv2.IMREAD_GRAYSCALE)
+        assert g.shape == (h, w)
+        for step in (1, 2, 4):
+            lum = imread_luma(path, step)
+            s0 = step // 2
+            assert (lum.lo, lum.hi, lum.width, lum.height) == (int(g.min()), int(g.max()), w, h)
+            assert np.array_equal(lum.sample, g[s0::step, s0::step])
+            assert np.array_equal(lum.full(), g)
+        assert np.array_equal(imread(path, cv2.IMREAD_GRAYSCALE), g)
+    cut = tmp_path / "cut.bmp"
+    cut.write_bytes(path.read_bytes()[:80])
+    with pytest.raises(SessionError):
+        imread_luma(cut, 4)
+
+
+def test_decisions_are_todays_on_a_rendered_bmp_session(rendered_bmp: CaptureSession) -> None:
+    """Old against new: the detector reading the session's files makes the decisions (and scores) of
+    the pre-issue-22 rule on OpenCV's own gray frames, at thresholds where it re-checks often."""
+    ts = rendered_bmp.timestamps
+    frames = opencv_gray(rendered_bmp, ts)
+    refined = 0
+    for d in THRESHOLDS:
+        sel = DifferenceDetector(rendered_bmp).select(ts, d)
+        want_sel, want_scores = todays_selection(frames, ts, d)
+        assert sel.selected == want_sel, d
+        assert sel.scores == want_scores, d
+        refined += sel.refined
+    assert refined > 0  # the full-resolution re-check was exercised too
+
+
+def test_decisions_are_todays_on_real_video(pose2sim_gray: MemoryFrames, pose2sim: Path) -> None:
+    """Old against new on the real pose2sim capture, read from its videos by the detector."""
+    session = CaptureSession.open(pose2sim)
+    ts = list(range(POSE2SIM_TASKS))
+    for d in THRESHOLDS:
+        sel = DifferenceDetector(session).select(ts, d)
+        want_sel, want_scores = todays_selection(pose2sim_gray.frames, ts, d)
+        assert sel.selected == want_sel, d
+        assert sel.scores == want_scores, d
+
+
+def test_decisions_are_todays_on_turned_real_video(caliscope: Path) -> None:
+    """Old against new on caliscope's webcams (two of them turned): frames through the session's
+    gray read, as before."""
+    session = CaptureSession.open(caliscope)
+    ts = session.timestamps[:24]
+    frames = {c: [session.frame(c, t, gray=True) for t in ts] for c in session.camera_ids}
+    for d in THRESHOLDS:
+        sel = DifferenceDetector(session).select(ts, d)
+        want = todays_selection(frames, list(range(len(ts))), d)
+        assert sel.selected == [ts[i] for i in want[0]], d
+        assert sel.scores == {ts[i]: v for i, v in want[1].items()}, d
+
+
+def test_bmp_extremes_where_the_fast_gray_is_one_level_off(tmp_path: Path) -> None:
+    """COLOR_BGR2GRAY finds the extremes only to within one level: a frame whose brightest pixel by it
+    is not the brightest by OpenCV's BMP gray decode (and the same for the darkest) still gets the exact
+    min and max."""
+    from edgerecon.tasks.capture.frames import imread_luma
+
+    v = np.arange(1 << 24, dtype=np.uint32)
+    bgr = np.stack([v & 255, (v >> 8) & 255, v >> 16], axis=-1).astype(np.uint8).reshape(4096, 4096, 3)
+    b, g, r = (bgr[..., i].astype(np.int32) for i in range(3))
+    exact = ((1868 * b + 9617 * g + 4899 * r + 8192) >> 14).reshape(-1)
+    fast = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.int32).reshape(-1)
+    colours = bgr.reshape(-1, 3)
+
+    def colour(exact_level: int, fast_level: int) -> np.ndarray:
+        return colours[np.flatnonzero((exact == exact_level) & (fast == fast_level))[0]]
+
+    img = np.full((20, 30, 3), 128, np.uint8)
+    # Brightest by the fast gray: 201 (exactly 200), first in the scan; brightest exactly: 201 (fast 200).
+    img[0, 0], img[19, 29] = colour(200, 201), colour(201, 200)
+    # Darkest by the fast gray: 49 (exactly 50), first; darkest exactly: 49 (fast 50).
+    img[0, 1], img[19, 28] = colour(50, 49), colour(49, 50)
+    ok, buf = cv2.imencode(".bmp", img)
+    assert ok
+    path = tmp_path / "off_by_one.bmp"
+    path.write_bytes(buf.tobytes())
+    want = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    fast_img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    assert (int(fast_img.min()), int(fast_img.max())) == (49, 201)
+    assert (int(want.min()), int(want.max())) == (49, 201)
+    # The fast gray's own extremes sit where the exact level is one off: the scan must find the others.
+    assert want.reshape(-1)[np.argmax(fast_img)] == 200 and want.reshape(-1)[np.argmin(fast_img)] == 50
+    lum = imread_luma(path, 4)
+    assert (lum.lo, lum.hi) == (49, 201)
+    assert np.array_equal(lum.sample, want[2::4, 2::4])
