@@ -463,8 +463,12 @@ class _BmpPixels:
             return luma_of(self.full(), step)
         # The top-down rows s0, s0 + step, ...: counted from the file's last row when it is bottom-up.
         rows = slice(h - 1 - s0, None, -step) if self.bottom_up else slice(s0, None, step)
-        # Whole rows first (a strided copy of 3-byte pixels costs more than converting the rows).
-        sample = np.ascontiguousarray(_exact_luma(np.ascontiguousarray(self.bgr[rows]))[:, s0::step])
+        picked = np.ascontiguousarray(self.bgr[rows])
+        if w % step == 0:  # INTER_NEAREST_EXACT at an integer ratio takes columns s0, s0 + step, ...
+            picked = cv2.resize(picked, (w // step, picked.shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
+        else:
+            picked = np.ascontiguousarray(picked[:, s0::step])
+        sample = _exact_luma(picked)
         return Luma(lo, hi, step, sample, (w, h), self.full)
 
     def _extreme(self, approx: np.ndarray, m: int, at: tuple[int, int], *, low: bool) -> int | None:

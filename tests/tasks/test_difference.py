@@ -347,7 +347,7 @@ def test_bmp_luma_on_hand_made_frames(tmp_path: Path, top_down: bool) -> None:
     from edgerecon.tasks.errors import SessionError
 
     rng = np.random.default_rng(3)
-    for k, (w, h) in enumerate([(37, 23), (64, 48), (101, 7)]):
+    for k, (w, h) in enumerate([(37, 23), (64, 48), (101, 7), (96, 40)]):
         img = rng.integers(20, 236, (h, w, 3), dtype=np.uint8)
         img[h - 1, w - 1] = (255, 255, 255) if k != 1 else img[h - 1, w - 1]
         img[0, w // 2] = (0, 0, 1)
