@@ -39,7 +39,7 @@ RENDER = {"scenario": "walk", "cameras": 5, "timestamps": 30, "width": 1920, "he
 PAIR_STRIDE = 3  # pairs (i, j): i every PAIR_STRIDE tasks, j in i+1..i+PAIR_REACH
 PAIR_REACH = 15
 BEFORE_REV = "1d61828"  # main before issue 22's DD work: what "before" means in `with_decoding`
-ROUNDS = 3
+ROUNDS = {"rendered_walk_1080p": 3, "pose2sim_single": 1}  # video decodes alike before and after: 1 round
 
 logger = logging.getLogger(__name__)
 
@@ -201,7 +201,7 @@ def before_detector(rev: str = BEFORE_REV) -> Any:
     return mod.DifferenceDetector
 
 
-def with_decoding(session: Any, before: Any, rounds: int = ROUNDS) -> dict[str, Any]:
+def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
     """Tasks/s of the whole DD (reading the files) before and after, interleaved, and whether every
     decision and score is the same."""
     from edgerecon.tasks.difference import DifferenceDetector
@@ -300,7 +300,11 @@ def main() -> None:
             per[name] = {"skipped": session}
             continue
         print(f"dd benchmark: {name}", flush=True)
-        decoding = with_decoding(session, before) if not isinstance(before, str) else {"skipped": before}
+        decoding = (
+            with_decoding(session, before, ROUNDS.get(name, 1))
+            if not isinstance(before, str)
+            else {"skipped": before}
+        )
         print(f"  with decoding: {decoding}", flush=True)
         per[name] = measure(name, session)
         per[name]["with_decoding"] = decoding

@@ -17,6 +17,14 @@ Two implementations:
   estimate of the changed fraction (area averaging would smooth noise away and bias it low). In
   `select`, a sampled score within `refine` (relative) of d is recomputed exactly, so the decisions
   are the reference's.
+
+What the fast one reads (issue 22): each task's frames once, as `frames.Luma` (the whole frame's min and
+max, the sample, every pixel only on demand). A `CaptureSession`'s image-folder frames come straight from
+the source; a plain 24-bit BMP (the renderer's format) is then converted only where the sample and the
+extremes need it, so the full-resolution frame is made only for a re-check near d; other sources give
+their decoded gray frame. The reference's per-pixel unchanged interval (`unchanged_bounds`) is kept while
+it stays the reference. The re-check itself is kept: a strided sample bounds nothing about the pixels it
+skips, so no sampled score proves on which side of d the exact one lies.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from sessionkit import camera, write_session, write_video
+from sessionkit import camera, frames, write_session, write_video
 
 THREADED_READ = textwrap.dedent(
     """
@@ -102,3 +102,36 @@ def test_one_video_session_read_from_several_workers_at_once(tmp_path: Path) -> 
         restarts = sum(1 for _ in client.scheduler_info()["workers"]) - 2
     assert [want[j] for j in jobs] == got
     assert restarts == 0
+
+
+def test_one_bmp_session_differenced_from_many_threads(tmp_path: Path) -> None:
+    """The DD's lazy BMP reads (issue 22) from four threads sharing one session, as a worker's threads
+    share its cached session: every thread gets the single-threaded selection and scores."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.difference import DifferenceDetector
+
+    size = (96, 64)
+    cams = []
+    for i in range(2):
+        folder = tmp_path / f"cam{i}"
+        folder.mkdir()
+        for k, img in enumerate(frames(24, size, seed=i)):
+            assert cv2.imwrite(str(folder / f"{k:04d}.bmp"), img)
+        cams.append(camera(f"cam{i}", f"cam{i}", size=size, x=0.2 * i))
+    path = write_session(tmp_path, {"name": "bmp", "fps": 10.0, "cameras": cams})
+    ts = list(range(24))
+    want = [DifferenceDetector(CaptureSession.open(path)).select(ts, d) for d in (0.002, 0.01)]
+    assert len(want[0].selected) > 2  # the moving square is seen
+
+    shared = CaptureSession.open(path)
+
+    def run(k: int) -> tuple[list[int], dict[int, float]]:
+        sel = DifferenceDetector(shared).select(ts, (0.002, 0.01)[k % 2])
+        return sel.selected, sel.scores
+
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(run, range(16)))
+    assert all(g == (want[k % 2].selected, want[k % 2].scores) for k, g in enumerate(got))
