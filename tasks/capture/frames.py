@@ -4,6 +4,7 @@ timestamp (0-based frame number)."""
 from __future__ import annotations
 
 import logging
+import os
 import struct
 import threading
 from abc import ABC, abstractmethod
@@ -312,11 +313,20 @@ def imread_luma(
     renderer writes) is converted only where the DD looks (its extremes and every `step`-th pixel) until
     `Luma.full` is asked for."""
     where: dict[str, Any] = {"file": path, "camera": camera, "timestamp": timestamp}
+    if step > 1 and _bmp_shortcuts()[1]:
+        try:
+            with open(path, "rb", buffering=0) as fh:
+                stat = os.fstat(fh.fileno())
+                layout = _plain_bmp_header(fh.read(54), stat.st_size)
+                if layout is not None and layout[1] * layout[2] <= MAX_FRAME_PIXELS:
+                    return _BmpStream(Path(path), layout, stat, where).luma(fh, step)
+        except OSError as exc:
+            raise SessionError(f"image cannot be read: {exc.strerror or exc}", **where) from exc
     data = _image_bytes(path, where)
     layout = _plain_bmp(data)
     if layout is None or not _bmp_shortcuts()[0]:
         return luma_of(_imdecode(data, cv2.IMREAD_GRAYSCALE, where), step)
-    return _bmp_pixels(data, layout).luma(step)
+    return luma_of(_bmp_pixels(data, layout).full(), step)
 
 
 def _image_bytes(path: Path, where: dict[str, Any]) -> np.ndarray:
@@ -434,10 +444,8 @@ def read_luma(source: FrameSource, index: int, step: int = 1) -> Luma:
 # paths are used instead, each only once `_bmp_shortcuts` has checked it against that decoder on every one
 # of the 2**24 colours (the proof, per process and OpenCV build): the Y channel of COLOR_BGR2YCrCb equals
 # it exactly, and COLOR_BGR2GRAY (SIMD, 3x cheaper again) is within one grey level of it. The second
-# finds a frame's extremes: the exact minimum is among the pixels whose COLOR_BGR2GRAY level is at most
-# the exact level of that image's own darkest pixel (any darker pixel is within one level of it), and the
-# same for the maximum; so only those few pixels and the DD's sample are converted exactly.
-_GATHER_LIMIT = 64  # gather at most 1/64 of a frame's pixels to settle an extreme; convert it all beyond
+# finds in which rows a frame's extremes can lie (`_BmpStream`), so that only those rows and the DD's
+# sample are converted exactly.
 
 
 class _BmpPixels:
@@ -450,54 +458,108 @@ class _BmpPixels:
         y = _exact_luma(self.bgr)
         return cv2.flip(y, 0) if self.bottom_up else y
 
-    def luma(self, step: int) -> Luma:
-        h, w = self.bgr.shape[:2]
-        s0 = step // 2
-        if step == 1 or s0 >= h or s0 >= w or not _bmp_shortcuts()[1]:
+
+_STRIPE_BYTES = 1 << 19  # rows read at a time: they stay in the core's cache while they are converted
+
+
+class _BmpStream:
+    """A plain 24-bit BMP read for the DD in stripes of rows: its extremes and sample without holding (or
+    faulting in) the whole frame. The extremes: COLOR_BGR2GRAY's least level m and greatest M per stripe;
+    the exact least level lies in a stripe whose own least is at most m + 2 (the exact minimum e is at most
+    m + 1, and its pixel's COLOR_BGR2GRAY level at most e + 1), the greatest in one whose own greatest is
+    at least M - 2; only those stripes are read again and converted exactly. The full frame is read again
+    when asked for, and refused (SessionError) if the file changed since."""
+
+    def __init__(
+        self, path: Path, layout: tuple[int, int, int, bool], stat: os.stat_result, where: dict[str, Any]
+    ) -> None:
+        self.path, self.layout, self.where = path, layout, where
+        self.stamp = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
+
+    def luma(self, fh: Any, step: int) -> Luma:
+        _, w, h, bottom_up = self.layout
+        row, s0 = _bmp_row_bytes(w), step // 2
+        if s0 >= h or s0 >= w:
             return luma_of(self.full(), step)
-        approx = cv2.cvtColor(self.bgr, cv2.COLOR_BGR2GRAY)
-        lo_a, hi_a, lo_at, hi_at = cv2.minMaxLoc(approx)
-        lo = self._extreme(approx, int(lo_a), lo_at, low=True)
-        hi = self._extreme(approx, int(hi_a), hi_at, low=False)
-        if lo is None or hi is None:
-            return luma_of(self.full(), step)
-        # The top-down rows s0, s0 + step, ...: counted from the file's last row when it is bottom-up.
-        rows = slice(h - 1 - s0, None, -step) if self.bottom_up else slice(s0, None, step)
-        picked = np.ascontiguousarray(self.bgr[rows])
-        if w % step == 0:  # INTER_NEAREST_EXACT at an integer ratio takes columns s0, s0 + step, ...
-            picked = cv2.resize(picked, (w // step, picked.shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
-        else:
-            picked = np.ascontiguousarray(picked[:, s0::step])
-        sample = _exact_luma(picked)
+        k = max(1, _STRIPE_BYTES // row)
+        buf = np.empty(k * row, np.uint8)
+        lows, highs, parts = [], [], []
+        for r0 in range(0, h, k):
+            px = self._rows(fh, r0, min(k, h - r0), buf)
+            lo_a, hi_a, _, _ = cv2.minMaxLoc(cv2.cvtColor(px, cv2.COLOR_BGR2GRAY))
+            lows.append(int(lo_a))
+            highs.append(int(hi_a))
+            y = np.arange(r0, r0 + px.shape[0])
+            y = h - 1 - y if bottom_up else y  # each file row's row in the upright frame
+            pick = np.flatnonzero((y >= s0) & ((y - s0) % step == 0))
+            if pick.size:
+                part = _sample_luma(px[pick], step)
+                parts.append((int(y[pick].min()), part[::-1] if bottom_up else part))
+        m, big = min(lows), max(highs)
+        lo, hi = 255, 0  # the stripes holding m and big are always read again below
+        for j, r0 in enumerate(range(0, h, k)):
+            if lows[j] <= m + 2 or highs[j] >= big - 2:
+                y = _exact_luma(self._rows(fh, r0, min(k, h - r0), buf))
+                if lows[j] <= m + 2:
+                    lo = min(lo, int(y.min()))
+                if highs[j] >= big - 2:
+                    hi = max(hi, int(y.max()))
+        sample = np.ascontiguousarray(np.vstack([p for _, p in sorted(parts, key=lambda t: t[0])]))
         return Luma(lo, hi, step, sample, (w, h), self.full)
 
-    def _extreme(self, approx: np.ndarray, m: int, at: tuple[int, int], *, low: bool) -> int | None:
-        """The exact least (`low`) or greatest grey level, from COLOR_BGR2GRAY's `m` found at `at`; None
-        when too many pixels would have to be converted to settle it."""
-        x, y = at
-        e = int(_exact_luma(self.bgr[y : y + 1, x : x + 1])[0, 0])
-        if e == (max(0, m - 1) if low else min(255, m + 1)):
-            return e  # no pixel can be beyond it: every exact level is within one of COLOR_BGR2GRAY's
-        mask = cv2.compare(approx, e, cv2.CMP_LE if low else cv2.CMP_GE)
-        if cv2.countNonZero(mask) > approx.size // _GATHER_LIMIT:
-            return None
-        pts = cv2.findNonZero(mask).reshape(-1, 2)
-        levels = _exact_luma(np.ascontiguousarray(self.bgr[pts[:, 1], pts[:, 0]])[None])
-        return int(levels.min() if low else levels.max())
+    def _rows(self, fh: Any, r0: int, n: int, buf: np.ndarray) -> np.ndarray:
+        off, w, _, _ = self.layout
+        row = _bmp_row_bytes(w)
+        out = buf[: n * row]
+        fh.seek(off + r0 * row)
+        got = 0
+        while got < out.size:
+            k = fh.readinto(memoryview(out)[got:])
+            if not k:
+                raise SessionError("image file shrank while it was read", **self.where)
+            got += k
+        return out.reshape(n, row)[:, : w * 3].reshape(n, w, 3)
+
+    def full(self) -> np.ndarray:
+        _, w, h, bottom_up = self.layout
+        try:
+            with open(self.path, "rb", buffering=0) as fh:
+                st = os.fstat(fh.fileno())
+                if (st.st_ino, st.st_size, st.st_mtime_ns) != self.stamp:
+                    raise SessionError("image file changed after its frame was read", **self.where)
+                px = self._rows(fh, 0, h, np.empty(_bmp_row_bytes(w) * h, np.uint8))
+        except OSError as exc:
+            raise SessionError(f"image cannot be read: {exc.strerror or exc}", **self.where) from exc
+        y = _exact_luma(px)
+        return cv2.flip(y, 0) if bottom_up else y
+
+
+def _sample_luma(rows: np.ndarray, step: int) -> np.ndarray:
+    """The exact luma of columns step // 2, step // 2 + step, ... of BGR `rows`."""
+    w = rows.shape[1]
+    if w % step == 0:  # INTER_NEAREST_EXACT at an integer ratio takes columns s0, s0 + step, ...
+        picked = cv2.resize(rows, (w // step, rows.shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
+    else:
+        picked = np.ascontiguousarray(rows[:, step // 2 :: step])
+    return _exact_luma(picked)
 
 
 def _plain_bmp(data: np.ndarray) -> tuple[int, int, int, bool] | None:
     """(pixel offset, width, height, bottom-up) of an uncompressed 24-bit BMP whose pixels all lie in
     `data`; None for anything else (it is left to OpenCV's decoder)."""
-    if data.size < 54 or data[0] != 0x42 or data[1] != 0x4D:
+    return _plain_bmp_header(data[:54].tobytes(), int(data.size))
+
+
+def _plain_bmp_header(head: bytes, size: int) -> tuple[int, int, int, bool] | None:
+    """`_plain_bmp` from the file's first 54 bytes and its size."""
+    if len(head) < 54 or head[:2] != b"BM":
         return None
-    head = data[:54].tobytes()
     off, dib = struct.unpack("<II", head[10:18])
     w, h = struct.unpack("<ii", head[18:26])
     planes, bpp, compression = struct.unpack("<HHI", head[26:34])
     if dib not in (40, 108, 124) or planes != 1 or bpp != 24 or compression != 0 or w <= 0 or h == 0:
         return None
-    if off < 14 + dib or off + _bmp_row_bytes(w) * abs(h) > data.size:
+    if off < 14 + dib or off + _bmp_row_bytes(w) * abs(h) > size:
         return None
     return off, w, abs(h), h > 0
 

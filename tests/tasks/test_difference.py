@@ -4,6 +4,7 @@ reference, and the selection semantics on small synthetic frames."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -338,13 +339,18 @@ def test_bmp_frames_read_as_opencv_decodes_them_gray(rendered_bmp: CaptureSessio
             assert np.array_equal(rendered_bmp.frame(cam, t, gray=True), g)
 
 
+@pytest.mark.parametrize("row_stripes", [False, True])
 @pytest.mark.parametrize("top_down", [False, True])
-def test_bmp_luma_on_hand_made_frames(tmp_path: Path, top_down: bool) -> None:
-    """Random colours with the extremes in odd places, many pixels at an extreme (the frame is then
-    converted whole), odd sizes and a top-down file: the same gray as OpenCV's decoder; a truncated
-    BMP is still OpenCV's to refuse."""
+def test_bmp_luma_on_hand_made_frames(tmp_path: Path, top_down: bool, row_stripes, monkeypatch) -> None:
+    """Random colours with the extremes in odd places, half the frame at an extreme, odd sizes, a
+    top-down file, read whole or 3 rows at a time: the same gray as OpenCV's decoder; a truncated BMP
+    is still OpenCV's to refuse."""
+    from edgerecon.tasks.capture import frames
     from edgerecon.tasks.capture.frames import imread, imread_luma
     from edgerecon.tasks.errors import SessionError
+
+    if row_stripes:
+        monkeypatch.setattr(frames, "_STRIPE_BYTES", 1)  # one row a stripe
 
     rng = np.random.default_rng(3)
     for k, (w, h) in enumerate([(37, 23), (64, 48), (101, 7), (96, 40)]):
@@ -377,6 +383,12 @@ def test_bmp_luma_on_hand_made_frames(tmp_path: Path, top_down: bool) -> None:
     cut.write_bytes(path.read_bytes()[:80])
     with pytest.raises(SessionError):
         imread_luma(cut, 4)
+    # The full frame is read again on demand: a file rewritten meanwhile is refused, not mixed in.
+    lum = imread_luma(path, 4)
+    path.write_bytes(path.read_bytes()[:-3] + b"\x00\x00\x00")
+    os.utime(path, ns=(1, 1))
+    with pytest.raises(SessionError, match="changed"):
+        lum.full()
 
 
 def test_decisions_are_todays_on_a_rendered_bmp_session(rendered_bmp: CaptureSession) -> None:
@@ -418,11 +430,15 @@ def test_decisions_are_todays_on_turned_real_video(caliscope: Path) -> None:
         assert sel.scores == {ts[i]: v for i, v in want[1].items()}, d
 
 
-def test_bmp_extremes_where_the_fast_gray_is_one_level_off(tmp_path: Path) -> None:
+@pytest.mark.parametrize("stripe_bytes", [1 << 19, 1])
+def test_bmp_extremes_where_the_fast_gray_is_one_level_off(tmp_path: Path, stripe_bytes, monkeypatch) -> None:
     """COLOR_BGR2GRAY finds the extremes only to within one level: a frame whose brightest pixel by it
     is not the brightest by OpenCV's BMP gray decode (and the same for the darkest) still gets the exact
-    min and max."""
+    min and max, read whole or one row at a time (the true extremes then lie in other rows)."""
+    from edgerecon.tasks.capture import frames
     from edgerecon.tasks.capture.frames import imread_luma
+
+    monkeypatch.setattr(frames, "_STRIPE_BYTES", stripe_bytes)
 
     v = np.arange(1 << 24, dtype=np.uint32)
     bgr = np.stack([v & 255, (v >> 8) & 255, v >> 16], axis=-1).astype(np.uint8).reshape(4096, 4096, 3)
