@@ -20,6 +20,7 @@ the fast decision at every step of the reference's own selection path, and per p
 from __future__ import annotations
 
 import logging
+import resource
 import statistics
 import subprocess
 import sys
@@ -204,30 +205,40 @@ def before_detector(rev: str = BEFORE_REV) -> Any:
 def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
     """Tasks/s of the whole DD (reading the files) before and after, interleaved, and whether every
     decision and score is the same."""
+    from edgerecon.tasks.capture.frames import _bmp_shortcuts
     from edgerecon.tasks.difference import DifferenceDetector
 
     ts = list(session.timestamps)
-    before(BeforeDecode(session)).select(ts, THRESHOLDS[0])  # warm the page cache, not timed
+    # Not timed: the page cache warmed, and the once-a-process check of the BMP shortcuts (timed apart).
+    before(BeforeDecode(session)).select(ts, THRESHOLDS[0])
+    t0 = time.perf_counter()
+    _bmp_shortcuts()
+    check_s = time.perf_counter() - t0
+    DifferenceDetector(session).select(ts, THRESHOLDS[0])
     walls: dict[str, list[float]] = {"before": [], "after": []}
+    cpus: dict[str, list[float]] = {"before": [], "after": []}
     tasks = 0
     same_selection = same_scores = True
     refined = {"before": 0, "after": 0}
     for _ in range(rounds):
         wall = {"before": 0.0, "after": 0.0}
+        cpu = {"before": 0.0, "after": 0.0}
         tasks = 0
         for d in THRESHOLDS:
             sels = {}
             for side in ("before", "after"):
                 dd = before(BeforeDecode(session)) if side == "before" else DifferenceDetector(session)
-                t0 = time.perf_counter()
+                c0, t0 = _cpu_s(), time.perf_counter()
                 sels[side] = dd.select(ts, d)
                 wall[side] += time.perf_counter() - t0
+                cpu[side] += _cpu_s() - c0
                 refined[side] += sels[side].refined
             tasks += len(sels["after"].consumed)
             same_selection &= sels["before"].selected == sels["after"].selected
             same_scores &= sels["before"].scores == sels["after"].scores
         for side in wall:
             walls[side].append(wall[side])
+            cpus[side].append(cpu[side])
     rate = {side: [tasks / w for w in ws] for side, ws in walls.items()}
     return {
         "before_rev": BEFORE_REV,
@@ -236,11 +247,23 @@ def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
         "before_tasks_per_s": statistics.median(rate["before"]),
         "after_tasks_per_s": statistics.median(rate["after"]),
         "ratio": statistics.median(a / b for a, b in zip(rate["after"], rate["before"], strict=True)),
+        # CPU seconds (user + system, all threads) per task: what the box's load does not inflate as much
+        "before_cpu_ms_per_task": 1e3 * statistics.median(cpus["before"]) / tasks,
+        "after_cpu_ms_per_task": 1e3 * statistics.median(cpus["after"]) / tasks,
+        "cpu_ratio": statistics.median(
+            b / a for a, b in zip(cpus["after"], cpus["before"], strict=True) if a > 0
+        ),
         "per_round_tasks_per_s": rate,
         "refined": refined,
+        "bmp_shortcut_check_s": check_s,  # once per process, before the first BMP frame
         "identical_selection": same_selection,
         "identical_scores": same_scores,
     }
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 WITH_DECODING_TARGET = 100.0  # tasks/s with decoding on 5 x 1080p image frames (issue 22)
@@ -256,6 +279,11 @@ def decoding_summary(primary: dict[str, Any], measured: dict[str, dict[str, Any]
         "with_decoding_before_tasks_per_s": p["before_tasks_per_s"],
         "with_decoding_tasks_per_s": p["after_tasks_per_s"],
         "with_decoding_ratio": p["ratio"],
+        "with_decoding_cpu_ms_per_task": {
+            "before": p["before_cpu_ms_per_task"],
+            "after": p["after_cpu_ms_per_task"],
+        },
+        "with_decoding_cpu_ratio": p["cpu_ratio"],
         "with_decoding_target": WITH_DECODING_TARGET,
         "with_decoding_target_met": p["after_tasks_per_s"] >= WITH_DECODING_TARGET,
         "same_decisions_as_before": all(

@@ -464,11 +464,12 @@ _STRIPE_BYTES = 1 << 19  # rows read at a time: they stay in the core's cache wh
 
 class _BmpStream:
     """A plain 24-bit BMP read for the DD in stripes of rows: its extremes and sample without holding (or
-    faulting in) the whole frame. The extremes: COLOR_BGR2GRAY's least level m and greatest M per stripe;
-    the exact least level lies in a stripe whose own least is at most m + 2 (the exact minimum e is at most
-    m + 1, and its pixel's COLOR_BGR2GRAY level at most e + 1), the greatest in one whose own greatest is
-    at least M - 2; only those stripes are read again and converted exactly. The full frame is read again
-    when asked for, and refused (SessionError) if the file changed since."""
+    faulting in) the whole frame. The extremes: the exact level of COLOR_BGR2GRAY's darkest pixel bounds
+    the exact minimum from above, and every pixel darker than that has a COLOR_BGR2GRAY level within one of
+    its own, so only the stripes whose COLOR_BGR2GRAY least level reaches that bound are read again and
+    converted exactly (none when the bound is one level below COLOR_BGR2GRAY's least); the same for the
+    maximum. The full frame is read again when asked for, and refused (SessionError) if the file changed
+    since."""
 
     def __init__(
         self, path: Path, layout: tuple[int, int, int, bool], stat: os.stat_result, where: dict[str, Any]
@@ -484,27 +485,34 @@ class _BmpStream:
         k = max(1, _STRIPE_BYTES // row)
         buf = np.empty(k * row, np.uint8)
         lows, highs, parts = [], [], []
+        darkest = brightest = buf[:3]  # BGR of COLOR_BGR2GRAY's darkest and brightest pixel so far
         for r0 in range(0, h, k):
             px = self._rows(fh, r0, min(k, h - r0), buf)
-            lo_a, hi_a, _, _ = cv2.minMaxLoc(cv2.cvtColor(px, cv2.COLOR_BGR2GRAY))
+            lo_a, hi_a, (xl, yl), (xh, yh) = cv2.minMaxLoc(cv2.cvtColor(px, cv2.COLOR_BGR2GRAY))
+            if not lows or lo_a < min(lows):
+                darkest = px[yl, xl].copy()
+            if not highs or hi_a > max(highs):
+                brightest = px[yh, xh].copy()
             lows.append(int(lo_a))
             highs.append(int(hi_a))
-            y = np.arange(r0, r0 + px.shape[0])
-            y = h - 1 - y if bottom_up else y  # each file row's row in the upright frame
-            pick = np.flatnonzero((y >= s0) & ((y - s0) % step == 0))
-            if pick.size:
-                part = _sample_luma(px[pick], step)
-                parts.append((int(y[pick].min()), part[::-1] if bottom_up else part))
-        m, big = min(lows), max(highs)
-        lo, hi = 255, 0  # the stripes holding m and big are always read again below
+            # The upright frame's rows s0, s0 + step, ...: file rows h - 1 - s0 - i * step when bottom-up.
+            rows = px[((h - 1 - s0 if bottom_up else s0) - r0) % step :: step]
+            if rows.shape[0]:
+                parts.append(_sample_luma(rows, step)[::-1] if bottom_up else _sample_luma(rows, step))
+        lo = int(_exact_luma(darkest[None, None])[0, 0])
+        hi = int(_exact_luma(brightest[None, None])[0, 0])
+        # A pixel darker than `lo` has a COLOR_BGR2GRAY level of at most `lo`: only stripes whose own least
+        # level is at most `lo` can hold one (none when `lo` is one below that least level); the same for
+        # the brightest.
+        dark = lo > max(0, min(lows) - 1)
+        bright = hi < min(255, max(highs) + 1)
         for j, r0 in enumerate(range(0, h, k)):
-            if lows[j] <= m + 2 or highs[j] >= big - 2:
-                y = _exact_luma(self._rows(fh, r0, min(k, h - r0), buf))
-                if lows[j] <= m + 2:
-                    lo = min(lo, int(y.min()))
-                if highs[j] >= big - 2:
-                    hi = max(hi, int(y.max()))
-        sample = np.ascontiguousarray(np.vstack([p for _, p in sorted(parts, key=lambda t: t[0])]))
+            in_dark, in_bright = dark and lows[j] <= lo, bright and highs[j] >= hi
+            if in_dark or in_bright:
+                exact = _exact_luma(self._rows(fh, r0, min(k, h - r0), buf))
+                lo = min(lo, int(exact.min())) if in_dark else lo
+                hi = max(hi, int(exact.max())) if in_bright else hi
+        sample = np.ascontiguousarray(np.vstack(parts[::-1] if bottom_up else parts))
         return Luma(lo, hi, step, sample, (w, h), self.full)
 
     def _rows(self, fh: Any, r0: int, n: int, buf: np.ndarray) -> np.ndarray:
