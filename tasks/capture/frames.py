@@ -592,9 +592,14 @@ def _bmp_shortcuts() -> tuple[bool, bool]:
     """(COLOR_BGR2YCrCb's Y equals OpenCV's BMP gray decode, COLOR_BGR2GRAY is within one level of it),
     each checked on all 2**24 colours, laid out 1021 wide so that the SIMD body and the scalar tail of
     each conversion both see colours (about 0.3 s, once per process)."""
-    n, width = 1 << 24, 1021
-    v = np.arange(-(-n // width) * width, dtype=np.uint32) % n
-    bgr = np.stack([v & 255, (v >> 8) & 255, v >> 16], axis=-1).astype(np.uint8).reshape(-1, width, 3)
+    width = 1021
+    every = np.empty((1 << 16, 256, 3), np.uint8)  # row g + 256 r holds the colours (0..255, g, r)
+    every[:, :, 0] = np.arange(256, dtype=np.uint8)
+    rows = np.arange(1 << 16)
+    every[:, :, 1] = (rows & 255).astype(np.uint8)[:, None]
+    every[:, :, 2] = (rows >> 8).astype(np.uint8)[:, None]
+    flat = every.reshape(-1, 3)
+    bgr = np.concatenate([flat, flat[: (-flat.shape[0]) % width]]).reshape(-1, width, 3)
     ok, buf = cv2.imencode(".bmp", bgr)
     decoded = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if ok else None
     if decoded is None or not np.array_equal(_exact_luma(bgr), decoded):
