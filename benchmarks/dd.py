@@ -292,6 +292,39 @@ def decoding_summary(primary: dict[str, Any], measured: dict[str, dict[str, Any]
     }
 
 
+def video_luma(path: Path, frames: int = 60) -> dict[str, Any]:
+    """Video luma two ways on one camera: decoded in colour and converted (what the DD reads, before and
+    after) against the Y plane (CAP_PROP_CONVERT_RGB off: FFmpeg hands OpenCV its yuv420p luma), which
+    is not the same gray, so the DD does not use it (its decisions would not be provably the same)."""
+
+    def grab(convert: bool) -> tuple[list[np.ndarray], float]:
+        cap = cv2.VideoCapture(str(path))
+        if not convert and not cap.set(cv2.CAP_PROP_CONVERT_RGB, 0):
+            return [], 0.0
+        t0, out = time.perf_counter(), []
+        for _ in range(frames):
+            ok, img = cap.read()
+            if not ok:
+                break
+            out.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if convert else img)
+        wall = time.perf_counter() - t0
+        cap.release()
+        return out, wall
+
+    gray, gray_s = grab(True)
+    luma, luma_s = grab(False)
+    same_shape = bool(luma) and all(y.shape == g.shape for y, g in zip(luma, gray, strict=False))
+    diff = max(int(cv2.absdiff(y, g).max()) for y, g in zip(luma, gray, strict=False)) if same_shape else None
+    return {
+        "file": str(path),
+        "frames": len(gray),
+        "colour_then_gray_fps": len(gray) / gray_s if gray_s else None,
+        "y_plane_fps": len(luma) / luma_s if luma_s else None,
+        "y_plane_shape_matches": same_shape,
+        "y_plane_max_abs_diff_to_gray": diff,
+    }
+
+
 def datasets() -> dict[str, Any]:
     """The sessions to measure, by name; a dataset that cannot be had is recorded with the reason."""
     from edgerecon.tasks.capture.session import CaptureSession
@@ -358,6 +391,8 @@ def main() -> None:
         "recomputed at full resolution; exact_* = the same metric on every pixel",
         "datasets": per,
     }
+    video = SHARED_DATA / "pose2sim_single" / "videos" / "cam01.mp4"
+    report["video_y_plane"] = video_luma(video) if video.is_file() else f"absent: {video}"
     write_report("dd", report)
     for k in (
         "with_decoding_before_tasks_per_s",
