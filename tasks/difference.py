@@ -282,6 +282,7 @@ class DifferenceDetector:
         self._luma: _Lru = _Lru(cache_tasks if not fast else 3)
         self._pinned: tuple[int, list[Luma]] | None = None
         self._bounds: dict[tuple[int, int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._bounds_ref: int | None = None
 
     # ------------------------------------------------------------------ frames
     def lumas(self, ts: int) -> list[Luma]:
@@ -364,12 +365,12 @@ class DifferenceDetector:
         """`unchanged_bounds` of camera k's reference frame for b's min and max, kept while the
         reference is the same task (a window compares many tasks with one reference)."""
         _check_pair(a, b)
-        key = (reference_ts, k, int(full), b.lo, b.hi)
-        hit = self._bounds.get(key)
+        if self._bounds_ref != reference_ts:  # a new reference: a new dict (no shared one is mutated)
+            self._bounds, self._bounds_ref = {}, reference_ts
+        bounds, key = self._bounds, (reference_ts, k, int(full), b.lo, b.hi)
+        hit = bounds.get(key)
         if hit is None:
-            if any(other[0] != reference_ts for other in self._bounds):
-                self._bounds.clear()
-            hit = self._bounds[key] = unchanged_bounds(a, b.lo, b.hi)
+            hit = bounds[key] = unchanged_bounds(a, b.lo, b.hi)
         return hit
 
     def exceeds(self, reference_ts: int, ts: int, d: float) -> tuple[bool, float]:
