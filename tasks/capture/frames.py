@@ -4,10 +4,13 @@ timestamp (0-based frame number)."""
 from __future__ import annotations
 
 import logging
+import os
 import struct
 import threading
 from abc import ABC, abstractmethod
 from collections import OrderedDict
+from collections.abc import Callable
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -57,6 +60,11 @@ class ImageFiles(ABC):
     @abstractmethod
     def _imread(self, index: int, flag: int) -> np.ndarray: ...
 
+    def read_luma(self, index: int, step: int = 1) -> Luma:
+        """The frame's luma as the DD reads it (`Luma`): equal to `read_gray`, pixel for pixel, but a plain
+        24-bit BMP is decoded only as far as the DD asks."""
+        return luma_of(self.read_gray(index), step)
+
 
 class ImageFolderSource(ImageFiles):
     """A folder of images; timestamp i is the i-th file in sorted order."""
@@ -73,6 +81,14 @@ class ImageFolderSource(ImageFiles):
         return len(self.files)
 
     def _imread(self, index: int, flag: int) -> np.ndarray:
+        self._imread_check(index)
+        return imread(self.files[index], flag, camera=self.camera, timestamp=index)
+
+    def read_luma(self, index: int, step: int = 1) -> Luma:
+        self._imread_check(index)
+        return imread_luma(self.files[index], step, camera=self.camera, timestamp=index)
+
+    def _imread_check(self, index: int) -> None:
         if not 0 <= index < len(self.files):
             raise SessionError(
                 f"no frame {index}: the folder holds {len(self.files)} images",
@@ -80,7 +96,6 @@ class ImageFolderSource(ImageFiles):
                 camera=self.camera,
                 timestamp=index,
             )
-        return imread(self.files[index], flag, camera=self.camera, timestamp=index)
 
     def size(self) -> tuple[int, int]:
         if not self.files:
@@ -283,6 +298,39 @@ def imread(
     claims more than MAX_FRAME_PIXELS, or that does not decode, is a SessionError naming the file,
     camera and timestamp, never an OpenCV error."""
     where: dict[str, Any] = {"file": path, "camera": camera, "timestamp": timestamp}
+    data = _image_bytes(path, where)
+    if flag == cv2.IMREAD_GRAYSCALE:
+        layout = _plain_bmp(data)
+        if layout is not None and _bmp_shortcuts()[0]:
+            return _bmp_pixels(data, layout).full()
+    return _imdecode(data, flag, where)
+
+
+def imread_luma(
+    path: Path, step: int = 1, *, camera: str | None = None, timestamp: int | None = None
+) -> Luma:
+    """`imread(path, cv2.IMREAD_GRAYSCALE)` as a `Luma`: the same pixels, but a plain 24-bit BMP (what the
+    renderer writes) is converted only where the DD looks (its extremes and every `step`-th pixel) until
+    `Luma.full` is asked for."""
+    where: dict[str, Any] = {"file": path, "camera": camera, "timestamp": timestamp}
+    if step > 1 and _bmp_shortcuts()[1]:
+        try:
+            with open(path, "rb", buffering=0) as fh:
+                stat = os.fstat(fh.fileno())
+                layout = _plain_bmp_header(fh.read(54), stat.st_size)
+                if layout is not None and layout[1] * layout[2] <= MAX_FRAME_PIXELS:
+                    return _BmpStream(Path(path), layout, stat, where).luma(fh, step)
+        except OSError as exc:
+            raise SessionError(f"image cannot be read: {exc.strerror or exc}", **where) from exc
+    data = _image_bytes(path, where)
+    layout = _plain_bmp(data)
+    if layout is None or not _bmp_shortcuts()[0]:
+        return luma_of(_imdecode(data, cv2.IMREAD_GRAYSCALE, where), step)
+    return luma_of(_bmp_pixels(data, layout).full(), step)
+
+
+def _image_bytes(path: Path, where: dict[str, Any]) -> np.ndarray:
+    """The file's bytes, once its header's size is checked (a SessionError naming the file otherwise)."""
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
@@ -294,6 +342,10 @@ def imread(
             "(a corrupt or hostile file): not decoded",
             **where,
         )
+    return data
+
+
+def _imdecode(data: np.ndarray, flag: int, where: dict[str, Any]) -> np.ndarray:
     try:
         img = cv2.imdecode(data, flag) if data.size else None
     except cv2.error as exc:
@@ -332,6 +384,229 @@ def _jpeg_size(head: bytes) -> tuple[int, int] | None:
             return int(w), int(h)
         i += 2 + length
     return None
+
+
+class Luma:
+    """One frame's 8-bit luma as the difference detector reads it (paper Sec. 4.2): `lo` and `hi`, the least
+    and greatest grey level of the whole frame (they fix its normalisation); `sample`, the pixels of every
+    `step`-th row and column from step // 2 (the whole frame when step is 1); `full()`, every pixel, made on
+    the first call only. `width` x `height` is the frame's size."""
+
+    __slots__ = ("_full", "height", "hi", "lo", "sample", "step", "width")
+
+    def __init__(
+        self,
+        lo: int,
+        hi: int,
+        step: int,
+        sample: np.ndarray,
+        size: tuple[int, int],
+        full: np.ndarray | Callable[[], np.ndarray],
+    ) -> None:
+        self.lo, self.hi, self.step, self.sample = lo, hi, step, sample
+        self.width, self.height = size
+        self._full = full
+
+    def full(self) -> np.ndarray:
+        if not isinstance(self._full, np.ndarray):
+            self._full = self._full()
+        return self._full
+
+    @property
+    def has_full(self) -> bool:
+        return isinstance(self._full, np.ndarray)
+
+
+def luma_of(gray: np.ndarray, step: int = 1) -> Luma:
+    """A decoded 8-bit gray frame as a `Luma` (its sample as `difference.prepare` strides it)."""
+    if not isinstance(gray, np.ndarray) or gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"{getattr(gray, 'shape', None)=} but expected an 8-bit gray frame (H, W)")
+    if step < 1:
+        raise ValueError(f"{step=} but expected a sampling step >= 1")
+    lo, hi, _, _ = cv2.minMaxLoc(gray) if gray.size else (0, 0, None, None)
+    s0 = step // 2
+    sample = gray if step == 1 else np.ascontiguousarray(gray[s0::step, s0::step])
+    return Luma(int(lo), int(hi), step, sample, (gray.shape[1], gray.shape[0]), gray)
+
+
+def read_luma(source: FrameSource, index: int, step: int = 1) -> Luma:
+    """Frame `index` of `source` as a `Luma`: equal to `luma_of(read_gray(source, index), step)`, through
+    the source's own `read_luma` where it has one (an image folder's BMP frames decode lazily)."""
+    fn = getattr(source, "read_luma", None)
+    if fn is not None:
+        return fn(index, step)  # type: ignore[no-any-return]
+    return luma_of(read_gray(source, index), step)
+
+
+# ---------------------------------------------------------------------------------- plain 24-bit BMP
+# OpenCV decodes a 24-bit BMP to gray with its own scalar loop (icvCvt_BGR2Gray_8u_C3C1R: the luma
+# (1868 B + 9617 G + 4899 R + 8192) >> 14), about 4x the time of decoding it in colour. Two faster OpenCV
+# paths are used instead, each only once `_bmp_shortcuts` has checked it against that decoder on every one
+# of the 2**24 colours (the proof, per process and OpenCV build): the Y channel of COLOR_BGR2YCrCb equals
+# it exactly, and COLOR_BGR2GRAY (SIMD, 3x cheaper again) is within one grey level of it. The second
+# finds in which rows a frame's extremes can lie (`_BmpStream`), so that only those rows and the DD's
+# sample are converted exactly.
+
+
+class _BmpPixels:
+    """The BGR pixels of a plain 24-bit BMP in its file's row order, viewed in place."""
+
+    def __init__(self, bgr: np.ndarray, bottom_up: bool) -> None:
+        self.bgr, self.bottom_up = bgr, bottom_up
+
+    def full(self) -> np.ndarray:
+        y = _exact_luma(self.bgr)
+        return cv2.flip(y, 0) if self.bottom_up else y
+
+
+_STRIPE_BYTES = 1 << 19  # rows read at a time: they stay in the core's cache while they are converted
+
+
+class _BmpStream:
+    """A plain 24-bit BMP read for the DD in stripes of rows: its extremes and sample without holding (or
+    faulting in) the whole frame. The extremes: the exact level of COLOR_BGR2GRAY's darkest pixel bounds
+    the exact minimum from above, and every pixel darker than that has a COLOR_BGR2GRAY level within one of
+    its own, so only the stripes whose COLOR_BGR2GRAY least level reaches that bound are read again and
+    converted exactly (none when the bound is one level below COLOR_BGR2GRAY's least); the same for the
+    maximum. The full frame is read again when asked for, and refused (SessionError) if the file changed
+    since."""
+
+    def __init__(
+        self, path: Path, layout: tuple[int, int, int, bool], stat: os.stat_result, where: dict[str, Any]
+    ) -> None:
+        self.path, self.layout, self.where = path, layout, where
+        self.stamp = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
+
+    def luma(self, fh: Any, step: int) -> Luma:
+        _, w, h, bottom_up = self.layout
+        row, s0 = _bmp_row_bytes(w), step // 2
+        if s0 >= h or s0 >= w:
+            return luma_of(self.full(), step)
+        k = max(1, _STRIPE_BYTES // row)
+        buf = np.empty(k * row, np.uint8)
+        lows, highs, parts = [], [], []
+        darkest = brightest = buf[:3]  # BGR of COLOR_BGR2GRAY's darkest and brightest pixel so far
+        for r0 in range(0, h, k):
+            px = self._rows(fh, r0, min(k, h - r0), buf)
+            lo_a, hi_a, (xl, yl), (xh, yh) = cv2.minMaxLoc(cv2.cvtColor(px, cv2.COLOR_BGR2GRAY))
+            if not lows or lo_a < min(lows):
+                darkest = px[yl, xl].copy()
+            if not highs or hi_a > max(highs):
+                brightest = px[yh, xh].copy()
+            lows.append(int(lo_a))
+            highs.append(int(hi_a))
+            # The upright frame's rows s0, s0 + step, ...: file rows h - 1 - s0 - i * step when bottom-up.
+            rows = px[((h - 1 - s0 if bottom_up else s0) - r0) % step :: step]
+            if rows.shape[0]:
+                parts.append(_sample_luma(rows, step)[::-1] if bottom_up else _sample_luma(rows, step))
+        lo = int(_exact_luma(darkest[None, None])[0, 0])
+        hi = int(_exact_luma(brightest[None, None])[0, 0])
+        # A pixel darker than `lo` has a COLOR_BGR2GRAY level of at most `lo`: only stripes whose own least
+        # level is at most `lo` can hold one (none when `lo` is one below that least level); the same for
+        # the brightest.
+        dark = lo > max(0, min(lows) - 1)
+        bright = hi < min(255, max(highs) + 1)
+        for j, r0 in enumerate(range(0, h, k)):
+            in_dark, in_bright = dark and lows[j] <= lo, bright and highs[j] >= hi
+            if in_dark or in_bright:
+                exact = _exact_luma(self._rows(fh, r0, min(k, h - r0), buf))
+                lo = min(lo, int(exact.min())) if in_dark else lo
+                hi = max(hi, int(exact.max())) if in_bright else hi
+        sample = np.ascontiguousarray(np.vstack(parts[::-1] if bottom_up else parts))
+        return Luma(lo, hi, step, sample, (w, h), self.full)
+
+    def _rows(self, fh: Any, r0: int, n: int, buf: np.ndarray) -> np.ndarray:
+        off, w, _, _ = self.layout
+        row = _bmp_row_bytes(w)
+        out = buf[: n * row]
+        fh.seek(off + r0 * row)
+        got = 0
+        while got < out.size:
+            k = fh.readinto(memoryview(out)[got:])
+            if not k:
+                raise SessionError("image file shrank while it was read", **self.where)
+            got += k
+        return out.reshape(n, row)[:, : w * 3].reshape(n, w, 3)
+
+    def full(self) -> np.ndarray:
+        _, w, h, bottom_up = self.layout
+        try:
+            with open(self.path, "rb", buffering=0) as fh:
+                st = os.fstat(fh.fileno())
+                if (st.st_ino, st.st_size, st.st_mtime_ns) != self.stamp:
+                    raise SessionError("image file changed after its frame was read", **self.where)
+                px = self._rows(fh, 0, h, np.empty(_bmp_row_bytes(w) * h, np.uint8))
+        except OSError as exc:
+            raise SessionError(f"image cannot be read: {exc.strerror or exc}", **self.where) from exc
+        y = _exact_luma(px)
+        return cv2.flip(y, 0) if bottom_up else y
+
+
+def _sample_luma(rows: np.ndarray, step: int) -> np.ndarray:
+    """The exact luma of columns step // 2, step // 2 + step, ... of BGR `rows`."""
+    w = rows.shape[1]
+    if w % step == 0:  # INTER_NEAREST_EXACT at an integer ratio takes columns s0, s0 + step, ...
+        picked = cv2.resize(rows, (w // step, rows.shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
+    else:
+        picked = np.ascontiguousarray(rows[:, step // 2 :: step])
+    return _exact_luma(picked)
+
+
+def _plain_bmp(data: np.ndarray) -> tuple[int, int, int, bool] | None:
+    """(pixel offset, width, height, bottom-up) of an uncompressed 24-bit BMP whose pixels all lie in
+    `data`; None for anything else (it is left to OpenCV's decoder)."""
+    return _plain_bmp_header(data[:54].tobytes(), int(data.size))
+
+
+def _plain_bmp_header(head: bytes, size: int) -> tuple[int, int, int, bool] | None:
+    """`_plain_bmp` from the file's first 54 bytes and its size."""
+    if len(head) < 54 or head[:2] != b"BM":
+        return None
+    off, dib = struct.unpack("<II", head[10:18])
+    w, h = struct.unpack("<ii", head[18:26])
+    planes, bpp, compression = struct.unpack("<HHI", head[26:34])
+    if dib not in (40, 108, 124) or planes != 1 or bpp != 24 or compression != 0 or w <= 0 or h == 0:
+        return None
+    if off < 14 + dib or off + _bmp_row_bytes(w) * abs(h) > size:
+        return None
+    return off, w, abs(h), h > 0
+
+
+def _bmp_row_bytes(width: int) -> int:
+    return (width * 3 + 3) // 4 * 4
+
+
+def _bmp_pixels(data: np.ndarray, layout: tuple[int, int, int, bool]) -> _BmpPixels:
+    off, w, h, bottom_up = layout
+    row = _bmp_row_bytes(w)
+    bgr = data[off : off + row * h].reshape(h, row)[:, : w * 3].reshape(h, w, 3)
+    return _BmpPixels(bgr, bottom_up)
+
+
+def _exact_luma(bgr: np.ndarray) -> np.ndarray:
+    return cv2.extractChannel(cv2.cvtColor(bgr, cv2.COLOR_BGR2YCrCb), 0)
+
+
+@lru_cache(maxsize=1)
+def _bmp_shortcuts() -> tuple[bool, bool]:
+    """(COLOR_BGR2YCrCb's Y equals OpenCV's BMP gray decode, COLOR_BGR2GRAY is within one level of it),
+    each checked on all 2**24 colours, laid out 1021 wide so that the SIMD body and the scalar tail of
+    each conversion both see colours (about 0.3 s, once per process)."""
+    width = 1021
+    every = np.empty((1 << 16, 256, 3), np.uint8)  # row g + 256 r holds the colours (0..255, g, r)
+    every[:, :, 0] = np.arange(256, dtype=np.uint8)
+    rows = np.arange(1 << 16)
+    every[:, :, 1] = (rows & 255).astype(np.uint8)[:, None]
+    every[:, :, 2] = (rows >> 8).astype(np.uint8)[:, None]
+    flat = every.reshape(-1, 3)
+    bgr = np.concatenate([flat, flat[: (-flat.shape[0]) % width]]).reshape(-1, width, 3)
+    ok, buf = cv2.imencode(".bmp", bgr)
+    decoded = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if ok else None
+    if decoded is None or not np.array_equal(_exact_luma(bgr), decoded):
+        logger.info("BMP luma shortcut off: COLOR_BGR2YCrCb's Y differs from the BMP decoder's gray")
+        return False, False
+    near = cv2.absdiff(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), decoded)
+    return True, int(near.max()) <= 1
 
 
 def read_gray(source: FrameSource, index: int) -> np.ndarray:
