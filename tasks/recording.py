@@ -2,19 +2,30 @@
 
 One timeline, ``timestamp`` (the capture's frame index; ``capture_time`` beside it in seconds), holds:
 every camera as a pinhole with its pose and a downscaled frame (``world/cameras/<id>``), each
-reconstructed task's cloud voxel-downsampled to a point budget (``world/cloud``), a stale marker for
-each skipped or failed task (the cloud that stands for it stays on screen, labelled, and a line in
-``log/tasks``), and the controller's series from ``report.json`` (``controller/*``, ``quality/*``,
-``servers/*``), also on an ``epoch`` timeline.
+reconstructed task's cloud voxel-downsampled to a point budget under ``world/cloud``, a marker for each
+skipped or failed task (the cloud that stands for it stays on screen, labelled, and a line in
+``log/tasks``: INFO for a skipped task, WARN only for what needs attention: a failed task, a worker
+death, A out of reach), and the controller's series from ``report.json`` (``controller/*``,
+``quality/*``, ``servers/*``), also on an ``epoch`` timeline.
+
+Where the task record splits its cloud (split mode: the task's foreground first, then the cached static
+background, ``details.background.points`` of them; `tasks.recon.reconstruct`), the people stand out: each
+person is its own entity ``world/cloud/people/<k>`` in true colours and drawn larger, with a box in its
+own colour, over the background ``world/cloud/background`` dimmed (hidden in the "people" tab, or with
+its eye in the scene's entity list). The people are told apart by the masks that separate them (the
+moving person's hull and the still people's, carved apart: ``details.hull`` and ``details.still_hull``)
+and, within each, by 3D connected components. A cloud that is not split is ``world/cloud/scene``.
 
 ``RecordingBuilder.poll()`` logs only what is new in OUT since its last call, so the same code serves a
 finished session (``build_recording``) and a running one (``follow``). The recording goes to
-``OUT/viewer/session.rrd`` (rewritten atomically after every poll that logged something) and, when a
-gRPC address is given, to a running viewer as it is logged.
+``OUT/viewer/session.rrd`` (rewritten atomically after every poll that logged something, and once more
+after the last poll) and, when a gRPC address is given, to a running viewer as it is logged. ``follow``
+wakes on OUT's changes (``tasks.watch.FolderWatch``: watchfiles, polling as its fallback).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -34,6 +45,26 @@ logger = logging.getLogger(__name__)
 RECORDING_NAME = "session.rrd"
 TIMELINE = "timestamp"
 CLOUD = "world/cloud"
+BACKGROUND = f"{CLOUD}/background"  # the static background of a split cloud, dimmed
+PEOPLE = f"{CLOUD}/people"  # one entity per person of a split cloud
+SCENE = f"{CLOUD}/scene"  # a cloud the record does not split
+BACKGROUND_DIM = 0.45  # the background's colours times this: the people in true colours stand out
+RADII = {"background": -1.0, "people": -3.0, "scene": -1.5}  # negative: UI points, whatever the zoom
+# each person's box colour, in turn (matplotlib's tab10)
+PERSON_COLOURS = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+)
+PERSON_MIN_SHARE = 0.08  # a 3D component of at least this share of the foreground is a person
+PERSON_MIN_POINTS = 30
+MIN_POLL_S = 0.25  # follow: at most four looks at OUT a second, however often it changes
 TASK_LOG = "log/tasks"
 LATENCY = "live/model_age_s"  # per reconstructed task of a live run: published_s - last_arrival_s
 
@@ -68,6 +99,13 @@ class RecordingSummary:
     frames: set[int] = field(default_factory=set)
     epochs: set[int] = field(default_factory=set)
     complete: bool = False
+    ended: str | None = None  # the report's "ended": "completed", "cancelled"; None while it runs
+    people: dict[int, int] = field(default_factory=dict)  # per timestamp with a split cloud: its people
+
+    @property
+    def over(self) -> bool:
+        """Whether the run wrote its last report (complete, or ended otherwise: cancelled)."""
+        return self.complete or self.ended is not None
 
 
 def recording_path(out_dir: str | Path) -> Path:
@@ -131,6 +169,117 @@ def voxel_budget(points: np.ndarray, colors: np.ndarray | None, max_points: int)
     return pts, cols
 
 
+@dataclass
+class CloudParts:
+    """A task's cloud in the parts the viewer draws: ``people`` (per person its points and colours) and
+    the ``background``; ``scene`` alone where the record does not split the cloud."""
+
+    background: tuple[np.ndarray, np.ndarray | None] | None = None
+    people: list[tuple[np.ndarray, np.ndarray | None]] = field(default_factory=list)
+    scene: tuple[np.ndarray, np.ndarray | None] | None = None
+
+
+def foreground_count(task: dict[str, Any], points: int) -> int | None:
+    """How many of the cloud's first points are the task's foreground: a split-mode record writes its
+    foreground, then the cached background (``details.background.points``; `tasks.recon.reconstruct`
+    `_dense_stage`). None where the record does not say (full mode, the CUDA path, an older record)."""
+    details = task.get("details") or {}
+    bg = details.get("background")
+    if details.get("foreground") != "split" or not isinstance(bg, dict) or "points" not in bg:
+        return None
+    n = points - int(bg["points"])
+    return n if 0 <= n <= points else None
+
+
+def mask_groups(task: dict[str, Any], n_fg: int) -> list[slice]:
+    """The foreground's runs of points that separate masks made: the moving person's hull
+    (``details.hull.surface`` points), then the still people's (``details.still_hull.surface``), carved
+    apart (`tasks.recon.reconstruct._foreground_stage`); one run where the record says no more (stereo,
+    or fused stereo points after the hulls)."""
+    details = task.get("details") or {}
+    hull = (details.get("hull") or {}).get("surface")
+    still = (details.get("still_hull") or {}).get("surface")
+    if details.get("method") == "hull" and hull is not None and int(hull) + int(still or 0) == n_fg:
+        cuts = [0, int(hull), n_fg]
+        return [slice(a, b) for a, b in itertools.pairwise(cuts) if b > a]
+    return [slice(0, n_fg)] if n_fg else []
+
+
+def components(points: np.ndarray) -> np.ndarray:
+    """Per point the index of its 3D connected component, largest first: points closer than three
+    times the cloud's median nearest-neighbour spacing are joined (single linkage, scipy)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(points)
+    if n < 2:
+        return np.zeros(n, np.int64)
+    tree = cKDTree(points)
+    spacing = float(np.median(tree.query(points, k=2)[0][:, 1]))
+    pairs = tree.query_pairs(3.0 * max(spacing, 1e-9), output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    order = np.argsort(-np.bincount(labels), kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return rank[labels]
+
+
+def people_labels(points: np.ndarray, groups: list[slice]) -> np.ndarray:
+    """Per foreground point its person (0, 1, ...): each mask group's 3D components of at least
+    PERSON_MIN_SHARE of the foreground (and PERSON_MIN_POINTS) are people; a smaller piece (an arm the
+    carving cut off, a speck) goes to the nearest person."""
+    from scipy.spatial import cKDTree
+
+    labels = np.full(len(points), -1, np.int64)
+    floor = max(PERSON_MIN_POINTS, PERSON_MIN_SHARE * len(points))
+    k = 0
+    for g in groups:
+        comp = components(points[g])
+        sizes = np.bincount(comp)
+        big = [c for c in range(len(sizes)) if sizes[c] >= floor] or [0]
+        sub = labels[g]
+        for c in big:
+            sub[comp == c] = k
+            k += 1
+        labels[g] = sub
+    if (labels < 0).any():
+        kept = labels >= 0
+        _, near = cKDTree(points[kept]).query(points[~kept], k=1)
+        labels[~kept] = labels[kept][near]
+    return labels
+
+
+def split_cloud(
+    pts: np.ndarray, cols: np.ndarray | None, task: dict[str, Any], max_points: int
+) -> CloudParts:
+    """``pts``/``cols`` of a task's cloud in the parts the viewer draws, within ``max_points`` in all:
+    the people keep up to half the budget (voxel-downsampled per person in proportion to its size),
+    the background the rest."""
+    n_fg = foreground_count(task, len(pts))
+    if n_fg is None:
+        return CloudParts(scene=voxel_budget(pts, cols, max_points))
+    fg, bg = pts[:n_fg], pts[n_fg:]
+    fg_cols = None if cols is None else cols[:n_fg]
+    parts = CloudParts()
+    shown = 0
+    if n_fg:
+        labels = people_labels(fg, mask_groups(task, n_fg))
+        budget = max(1, max_points - min(len(bg), max_points // 2))
+        for k in range(int(labels.max()) + 1):
+            sel = labels == k
+            share = max(1, int(budget * sel.sum() / n_fg))
+            person = voxel_budget(fg[sel], None if fg_cols is None else fg_cols[sel], share)
+            parts.people.append(person)
+            shown += len(person[0])
+    if len(bg):
+        bg_pts, bg_cols = voxel_budget(bg, None if cols is None else cols[n_fg:], max(1, max_points - shown))
+        dim = None if bg_cols is None else (bg_cols.astype(np.float32) * BACKGROUND_DIM).astype(np.uint8)
+        parts.background = (bg_pts, dim)
+    return parts
+
+
 def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     import open3d as o3d
 
@@ -190,6 +339,10 @@ class RecordingBuilder:
         self._logged: set[tuple[int, str]] = set()  # (epoch, series) already on the timeline
         self._closed = False
         self._newer_than_ns = newer_than_ns
+        self._report_mtime_ns: int | None = None  # of the report last read
+        self._people_logged = 0  # person entities on the timeline (the ones past a cloud's count cleared)
+        self._main: dict[int, str] = {}  # per logged timestamp, the entity its bulk went to (the stale label)
+        self._warned: set[str] = set()  # the attention lines logged already
         self.rr = rr
         self.rec = rr.RecordingStream(
             "edgerecon", recording_id=f"edgerecon:{self.out.resolve()}", send_properties=False
@@ -207,9 +360,14 @@ class RecordingBuilder:
         if self._closed:
             raise RuntimeError(f"the recording of {self.out} is closed")
         rep = self.out / "report.json"
+        # the report's time before its content: a report rewritten while it is read is read again at the
+        # next poll, and the snapshot never claims a newer report than the one it shows
+        mtime = _mtime_ns(rep)
         report: dict[str, Any] = {}
-        if rep.exists() and (self._newer_than_ns is None or rep.stat().st_mtime_ns >= self._newer_than_ns):
+        if mtime >= 0 and (self._newer_than_ns is None or mtime >= self._newer_than_ns):
             report = _read_json(rep) or {}
+        if report:
+            self._report_mtime_ns = mtime
         if report.get("session") and not self._named:
             self.rec.send_recording_name(f"{report['session']}/{report.get('strategy', '')}".rstrip("/"))
             self._named = True
@@ -217,7 +375,9 @@ class RecordingBuilder:
         tasks = self._known_tasks(report)
         new |= self._log_clouds(tasks)
         new |= self._log_epochs(report, tasks)
+        new |= self._log_attention(report)
         self.summary.complete = bool(report.get("complete"))
+        self.summary.ended = report.get("ended") or None
         if new:
             self._snapshot()
         return new
@@ -238,15 +398,15 @@ class RecordingBuilder:
         write_bytes_atomic(self.target, self.journal.read_bytes())
         meta = {
             "complete": self.summary.complete,
+            "ended": self.summary.ended,
             "options": asdict(self.options),
             "clouds": len(self.summary.clouds),
             "stale": len(self.summary.stale),
             "cameras": len(self.summary.cameras),
             "epochs": len(self.summary.epochs),
         }
-        rep = self.out / "report.json"
-        if rep.exists():
-            meta["report_mtime_ns"] = rep.stat().st_mtime_ns
+        if self._report_mtime_ns is not None:  # the report this recording shows, read before its content
+            meta["report_mtime_ns"] = self._report_mtime_ns
         write_json_atomic(self.target.with_suffix(".json"), meta)
 
     def _at(self, ts: int, epoch: int | None = None) -> None:
@@ -359,30 +519,68 @@ class RecordingBuilder:
             if path is None:
                 continue
             pts, cols = read_cloud(path)
-            shown, shown_cols = voxel_budget(pts, cols, self.options.max_points)
+            if "details" not in task:  # a report row without the record's details: the record beside it
+                task = {**task, **(_read_json(path.parent / "record.json") or {})}
+            parts = split_cloud(pts, cols, task, self.options.max_points)
             self._log_frames(ts)
             self._at(ts, task.get("epoch"))
-            # clear_unset: the stale label a skipped timestamp put on the cloud goes with the new one
-            self.rec.log(
-                CLOUD,
-                self.rr.Points3D.from_fields(
-                    clear_unset=True, positions=shown, colors=shown_cols, radii=[-1.5]
-                ),
-            )
+            shown = self._log_parts(ts, parts)
             age = _latency(task)
             self.rec.log(
                 TASK_LOG,
                 self.rr.TextLog(
-                    f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {len(shown)} shown)"
+                    f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {shown} shown"
+                    + (f", {len(parts.people)} people" if parts.scene is None else "")
+                    + ")"
                     + ("" if age is None else f", published {age:.1f} s after its last frame arrived"),
                     level="INFO",
                 ),
             )
             if age is not None:  # live capture: how old this model was when the responder could see it
                 self.rec.log(LATENCY, self.rr.Scalars([age]))
-            self.summary.clouds[ts] = {"r": r, "points": len(pts), "shown": len(shown), "path": str(path)}
+            self.summary.clouds[ts] = {"r": r, "points": len(pts), "shown": shown, "path": str(path)}
+            if parts.scene is None:
+                self.summary.people[ts] = len(parts.people)
             new = True
         return new
+
+    def _log_parts(self, ts: int, parts: CloudParts) -> int:
+        """Log one task's cloud parts at the current time, clearing what the previous cloud had and this
+        one has not (clear_unset: the stale label a skipped timestamp put on it goes too). Returns the
+        number of points shown."""
+        rr = self.rr
+        shown = 0
+        if parts.scene is not None:
+            self.rec.log(SCENE, _points(rr, *parts.scene, RADII["scene"]))
+            self.rec.log(BACKGROUND, rr.Clear(recursive=False))
+            self._main[ts] = SCENE
+            shown += len(parts.scene[0])
+        else:
+            self.rec.log(SCENE, rr.Clear(recursive=False))
+            if parts.background is not None:
+                self.rec.log(BACKGROUND, _points(rr, *parts.background, RADII["background"]))
+                shown += len(parts.background[0])
+            else:
+                self.rec.log(BACKGROUND, rr.Clear(recursive=False))
+            self._main[ts] = BACKGROUND
+        for k, (xyz, rgb) in enumerate(parts.people):
+            colour = PERSON_COLOURS[k % len(PERSON_COLOURS)]
+            self.rec.log(f"{PEOPLE}/{k}", _points(rr, xyz, rgb, RADII["people"]))
+            lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+            self.rec.log(
+                f"{PEOPLE}/{k}/box",
+                rr.Boxes3D(
+                    centers=[(lo + hi) / 2],
+                    half_sizes=[(hi - lo) / 2],
+                    colors=[colour],
+                    labels=[f"person {k + 1}"],
+                ),
+            )
+            shown += len(xyz)
+        for k in range(len(parts.people), self._people_logged):
+            self.rec.log(f"{PEOPLE}/{k}", rr.Clear(recursive=True))
+        self._people_logged = max(self._people_logged, len(parts.people))
+        return shown
 
     # -- stale markers and the controller's series ------------------------------------------------
     def _log_epochs(self, report: dict[str, Any], tasks: dict[int, dict[str, Any]]) -> bool:
@@ -403,23 +601,51 @@ class RecordingBuilder:
         return new
 
     def _mark_stale(self, ts: int, task: dict[str, Any] | None, epoch: int) -> None:
+        """A timestamp without its own cloud: the earlier cloud that stands for it gets a label, and the
+        task log a line: INFO for a task the difference detector skipped (reuse is the design, Section
+        4.1), WARN for one that failed or whose cloud is missing."""
         earlier = [t for t in self.summary.clouds if t < ts]
         src = max(earlier) if earlier else None
-        if task is None:
-            why = "skipped by the difference detector"
-        elif task.get("status") == "ok":
-            why = "reconstructed, but its cloud file is missing"
-        else:
-            why = f"task {task.get('status')} ({task.get('reason')})"
         self._at(ts, epoch)
-        if src is None:
-            text = f"stale: ts {ts} {why}; no earlier cloud stands for it"
+        if task is None:
+            level, text = "INFO", f"skipped: ts {ts} (no change found by the difference detector)"
+            text += f"; reused cloud of ts {src}" if src is not None else "; no earlier cloud to reuse"
         else:
-            text = f"stale: from ts {src}"
-            self.rec.log(CLOUD, self.rr.Points3D.from_fields(labels=[text], show_labels=True))
-            text = f"stale: ts {ts} {why}; showing the cloud of ts {src}"
-        self.rec.log(TASK_LOG, self.rr.TextLog(text, level="WARN"))
+            if task.get("status") == "ok":
+                text = f"missing: ts {ts} reconstructed, but its cloud file is missing"
+            else:
+                text = f"failed: ts {ts} task {task.get('status')} ({task.get('reason')})"
+            level = "WARN"
+            text += "; no earlier cloud stands for it" if src is None else f"; showing the cloud of ts {src}"
+        if src is not None:
+            self.rec.log(
+                self._main.get(src, SCENE),
+                self.rr.Points3D.from_fields(labels=[f"stale: from ts {src}"], show_labels=True),
+            )
+        self.rec.log(TASK_LOG, self.rr.TextLog(text, level=level))
         self.summary.stale[ts] = src
+
+    def _log_attention(self, report: dict[str, Any]) -> bool:
+        """WARN lines for what needs attention beyond one task: each worker death, and A out of reach
+        of the profiled F(r) (``quality_reach_note``); logged once each, at the latest epoch's window."""
+        lines: list[tuple[str, str]] = []
+        if report.get("quality_reachable") is False:
+            lines.append(("reach", f"A out of reach: {report.get('quality_reach_note') or 'see the report'}"))
+        for d in report.get("worker_deaths") or []:
+            what = f"worker {d.get('worker')} died (cause {d.get('cause') or 'unknown'})"
+            advice = (d.get("memory") or {}).get("advice")
+            key = f"death:{d.get('worker')}:{d.get('time')}"
+            lines.append((key, what + (f": {advice}" if advice else "")))
+        todo = [(k, t) for k, t in lines if k not in self._warned]
+        if not todo:
+            return False
+        epochs = report.get("epochs") or []
+        last = epochs[-1] if epochs else {"window_first": 0, "epoch": None}
+        self._at(int(last["window_first"]), last["epoch"])
+        for key, text in todo:
+            self.rec.log(TASK_LOG, self.rr.TextLog(text, level="WARN"))
+            self._warned.add(key)
+        return True
 
     def _log_series(self, e: dict[str, Any], report: dict[str, Any]) -> bool:
         epoch = int(e["epoch"])
@@ -448,6 +674,10 @@ class RecordingBuilder:
         return True
 
 
+def _points(rr: Any, xyz: np.ndarray, rgb: np.ndarray | None, radius: float) -> Any:
+    return rr.Points3D.from_fields(clear_unset=True, positions=xyz, colors=rgb, radii=[radius])
+
+
 def _latency(task: dict[str, Any]) -> float | None:
     """A live task's end-to-end latency (its cloud's publication less its last frame's arrival, seconds;
     `flows.live`), None offline."""
@@ -460,7 +690,15 @@ def layout(camera_ids: list[str]) -> Any:
     quality against A, the controller's decisions and server times (tabs), and the task log."""
     import rerun.blueprint as rrb
 
-    scene: list[Any] = [rrb.Spatial3DView(origin="world", name="scene")]
+    scene: list[Any] = [
+        rrb.Tabs(
+            rrb.Spatial3DView(origin="world", name="scene"),
+            # the background hidden: the people alone (the scene's entity list toggles it per view too)
+            rrb.Spatial3DView(
+                origin="world", contents=["+ $origin/**", f"- /{BACKGROUND}/**"], name="people"
+            ),
+        )
+    ]
     if camera_ids:
         scene.append(
             rrb.Horizontal(
@@ -522,7 +760,7 @@ def build_recording(
     if (
         not overwrite
         and meta
-        and meta.get("complete")
+        and (meta.get("complete") or meta.get("ended"))
         and rep.exists()
         and meta.get("report_mtime_ns") == rep.stat().st_mtime_ns
         and meta.get("options") == asdict(options)
@@ -549,24 +787,46 @@ def follow(
     newer_than_ns: int | None = None,
     on_poll: Callable[[RecordingSummary], None] | None = None,
 ) -> RecordingSummary:
-    """Poll OUT every ``poll_s`` seconds and log what is new, until the report says complete (or
-    ``stop`` is set); ``grpc_url`` streams to a running viewer too; ``newer_than_ns``: see
-    ``RecordingBuilder``. Writes ``session.rrd`` after every poll that logged something and at the end.
-    ``on_poll(summary)`` is called after each poll. Returns the summary of what was logged."""
+    """Log what is new in OUT each time it changes (``tasks.watch.FolderWatch``: watchfiles, at most
+    every MIN_POLL_S; at the latest every ``poll_s`` seconds, the fallback's interval where no file
+    events come), until the report says the run is over (complete or cancelled) or ``stop`` is set; after
+    ``stop``, one last look, so that what the run wrote at its end is in the recording. ``grpc_url``
+    streams to a running viewer too; ``newer_than_ns``: see ``RecordingBuilder``. Writes
+    ``session.rrd`` after every poll that logged something and at the end. ``on_poll(summary)`` is
+    called after each poll. Returns the summary of what was logged."""
+    import time
+
+    from edgerecon.tasks.watch import FolderWatch
+
     if poll_s <= 0:
         raise ValueError(f"{poll_s=} but expected a positive interval")
     stop = stop or threading.Event()
     builder = RecordingBuilder(
         out_dir, options, grpc_url=grpc_url, session=session, newer_than_ns=newer_than_ns
     )
+    own = builder.target.parent.resolve()  # the recording's own writes wake nothing
+    watch = FolderWatch(out_dir, stop, ignore=lambda p: Path(p).resolve().is_relative_to(own))
+
+    def look() -> None:
+        builder.poll()
+        if on_poll is not None:
+            on_poll(builder.summary)
+
     try:
         while True:
-            builder.poll()
-            if on_poll is not None:
-                on_poll(builder.summary)
-            if builder.summary.complete or stop.wait(poll_s):
+            t = time.monotonic()
+            look()
+            if builder.summary.over:
+                break
+            stopped = watch.wait(poll_s)
+            rest = MIN_POLL_S - (time.monotonic() - t)
+            if not stopped and rest > 0:
+                stopped = stop.wait(rest)
+            if stopped:  # the run's last writes came just before the stop: look once more
+                look()
                 break
     finally:
+        watch.close()
         builder.close()
     logger.info(
         "recording of %s: %d clouds, %d stale, %d cameras, %d epochs%s",
@@ -575,6 +835,6 @@ def follow(
         len(builder.summary.stale),
         len(builder.summary.cameras),
         len(builder.summary.epochs),
-        "" if builder.summary.complete else " (session not complete)",
+        "" if builder.summary.over else " (session not complete)",
     )
     return builder.summary

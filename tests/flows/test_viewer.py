@@ -133,18 +133,28 @@ def read_rrd(path: Path) -> dict[str, list[dict[str, Any]]]:
 
 
 def _clouds(rows: dict[str, list[dict[str, Any]]]) -> dict[int, int]:
-    return {
-        r["timestamp"]: len(r["Points3D:positions"])
-        for r in rows["/world/cloud"]
-        if r.get("Points3D:positions") is not None
-    }
+    """Per timestamp the points shown of its cloud, over all its parts (background, people, scene)."""
+    out: dict[int, int] = defaultdict(int)
+    for path, entity in rows.items():
+        if path.startswith("/world/cloud/"):
+            for r in entity:
+                if r.get("Points3D:positions") is not None:
+                    out[r["timestamp"]] += len(r["Points3D:positions"])
+    return dict(out)
 
 
-def _texts(rows: dict[str, list[dict[str, Any]]]) -> dict[int, list[str]]:
+def _texts(rows: dict[str, list[dict[str, Any]]], level: str | None = None) -> dict[int, list[str]]:
     out: dict[int, list[str]] = defaultdict(list)
     for r in rows["/log/tasks"]:
-        out[r["timestamp"]] += r["TextLog:text"]
+        if level is None or r["TextLog:level"] == [level]:
+            out[r["timestamp"]] += r["TextLog:text"]
     return out
+
+
+def _marked(rows: dict[str, list[dict[str, Any]]]) -> list[int]:
+    """The timestamps whose task log says another cloud stands for them (skipped or failed)."""
+    marks = ("skipped:", "failed:")
+    return sorted(ts for ts, t in _texts(rows).items() if any(x.startswith(marks) for x in t))
 
 
 def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path):
@@ -158,17 +168,20 @@ def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path)
     assert all(0 < n <= BUDGET for n in clouds.values()), clouds
     assert all(made["records"][ts]["points"] > BUDGET for ts in RECON_TS)  # so they were downsampled
 
-    texts = _texts(rows)  # a stale marker for each skipped task, naming the cloud that stands for it
+    # a skipped task is an INFO line naming the cloud reused for it; the failed one a WARN line
+    info, warn = _texts(rows, "INFO"), _texts(rows, "WARN")
     stands_for = {1: 0, 2: 0, 4: 3, 5: 3}
-    for ts, src in stands_for.items():
-        assert any(t.startswith("stale:") and f"cloud of ts {src}" in t for t in texts[ts]), (ts, texts[ts])
-    labels = {
+    for ts in (1, 2, 4):
+        assert any(t.startswith("skipped:") and f"reused cloud of ts {stands_for[ts]}" in t for t in info[ts])
+    assert sorted(warn) == [5] and "failed" in warn[5][0] and "cloud of ts 3" in warn[5][0], dict(warn)
+    labels = {  # and the cloud that stands for it is labelled on screen
         r["timestamp"]: r["Points3D:labels"]
-        for r in rows["/world/cloud"]
-        if r.get("Points3D:positions") is None
+        for path, entity in rows.items()
+        if path.startswith("/world/cloud/")
+        for r in entity
+        if r.get("Points3D:positions") is None and r.get("Points3D:labels")
     }
     assert labels == {ts: [f"stale: from ts {src}"] for ts, src in stands_for.items()}
-    assert "failed" in " ".join(texts[5])
 
     for cam in made["cameras"]:  # one pinhole (and pose) per camera, a frame per timestamp
         pins = [r for r in rows[f"/world/cameras/{cam}/image"] if r.get("Pinhole:image_from_camera")]
@@ -260,8 +273,7 @@ def test_follow_logs_what_a_running_session_adds(made, tmp_path):
     assert summary.complete and sorted(summary.stale) == [1, 2, 4, 5]
     rows = read_rrd(recording_path(out))
     assert sorted(_clouds(rows)) == [0, 3]
-    stale = [ts for ts, t in _texts(rows).items() if any(x.startswith("stale:") for x in t)]
-    assert sorted(stale) == [1, 2, 4, 5]
+    assert _marked(rows) == [1, 2, 4, 5]
     assert not list(recording_path(out).parent.glob("*.journal"))
 
 
