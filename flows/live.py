@@ -1,5 +1,6 @@
-"""The session flow's live source (issue 12, `session_flow(follow=True)`): a thread polls the live folder
-(`tasks.capture.live.LiveSession`) and hands the epochs the tasks that became ready, in order; each window
+"""The session flow's live source (issue 12, `session_flow(follow=True)`): a thread watches the live folder
+(`tasks.capture.live.LiveSession`; `tasks.watch.FolderWatch`: watchfiles, polling as its fallback) and
+hands the epochs the tasks that became ready, in order; each window
 closes when the controller's window size X has arrived (or the session ended), the DD and the reconstructions
 of a window run on views of the folder (`tasks.capture.live.view_spec`) with the cameras that delivered.
 
@@ -25,6 +26,7 @@ from typing import Any
 from edgerecon.models.latency import end_to_end_latency, model_age
 from edgerecon.models.windows import Arrivals, arrival_rate
 from edgerecon.tasks.capture.live import LiveSession, ReadyTask, view_spec
+from edgerecon.tasks.watch import FolderWatch
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +68,9 @@ class LiveFeed:
         self._log.close()
 
     def _poll(self) -> None:
+        # woken by the live folder's changes (watchfiles; a timed wait where no file events come), and at
+        # the latest after poll_interval_s: a task whose camera is late becomes ready on time alone
+        watch = FolderWatch(self.live.root, self._stop)
         try:
             while not self._stop.is_set() and not self.live.finished:
                 new = self.live.ready()
@@ -78,13 +83,14 @@ class LiveFeed:
                         self._log.flush()
                     self.cond.notify_all()
                 if not self.live.finished:
-                    self._stop.wait(self.live.config.poll_interval_s)
+                    watch.wait(self.live.config.poll_interval_s)
         except BaseException as exc:  # handed to the flow by `take`
             logger.exception("the live poller of %s failed", self.live.name)
             with self.cond:
                 self.error = exc
                 self.cond.notify_all()
         finally:
+            watch.close()
             with self.cond:
                 self.cond.notify_all()
 
