@@ -518,3 +518,186 @@ def test_viewer_page_draws_the_recording_in_headless_chromium(made, tmp_path):
     gray = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
     assert gray.std() > 10, f"a dark, empty page ({gray.std()=:.1f}); screenshot {tmp_path / 'viewer.png'}"
     assert share > 0.02, f"the 3D view shows no cloud ({share=:.4f}); screenshot {tmp_path / 'viewer.png'}"
+
+
+@pytest.fixture(scope="module")
+def handshake(tmp_path_factory) -> dict[str, Any]:
+    """Two rendered actors apart at ts 0 (a surround rig of 4 cameras; one frame a second, so that the
+    static background's median is the room) and that task reconstructed in split mode (a hull)."""
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
+    from edgerecon.tasks.render.session import render_session
+
+    root = tmp_path_factory.mktemp("handshake")
+    manifest = render_session(
+        "handshake",
+        root / "scene",
+        cameras=4,
+        timestamps=12,
+        width=320,
+        height=180,
+        fps=1.0,
+        layout="surround",
+    )
+    rec = reconstruct_task(
+        CaptureSession.open(manifest), 0, 0.8, root / "run", backend="cpu", config=preset_config("fast")
+    ).to_dict()
+    rec["cloud"] = str(rec["cloud"])
+    return {"manifest": manifest, "out": root / "run", "record": rec}
+
+
+def _packed(rgb):
+    """rerun's colour column: 0xRRGGBBAA per point."""
+    import numpy as np
+
+    c = np.asarray(rgb, np.uint64)
+    return (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | 255
+
+
+def test_people_stand_out_over_a_dimmed_background(handshake, tmp_path):
+    """Each person its own entity, in the cloud file's true colours and drawn larger than the background,
+    whose colours are dimmed; the two real actors are two people, each on its own actor's surface."""
+    import numpy as np
+    import open3d as o3d
+    from edgerecon.tasks.recording import BACKGROUND, BACKGROUND_DIM, PEOPLE, read_cloud
+    from scipy.spatial import cKDTree
+
+    out = tmp_path / "run"
+    shutil.copytree(handshake["out"], out)
+    rec = handshake["record"]
+    assert rec["details"]["foreground"] == "split" and rec["details"]["method"] == "hull"
+    _report(out, handshake["manifest"], {0: rec, 3: rec}, epochs=1, complete=True)
+    rows = read_rrd(build_recording(out))
+    pts, cols = read_cloud(Path(rec["cloud"]))
+    n_bg = rec["details"]["background"]["points"]
+    people = sorted(p for p in rows if p.startswith(f"/{PEOPLE}/") and p.count("/") == 4)
+    assert len(people) >= 2, people
+    truth = set(_packed(cols[: len(pts) - n_bg]).tolist())  # the foreground's own colours
+    gt = np.asarray(
+        o3d.io.read_point_cloud(str(handshake["manifest"].parent / "gt_actors" / "000000.ply")).points
+    )
+    xs = gt[:, 0] > np.median(gt[:, 0])  # the two actors stand apart along x at ts 0
+    on_actor = []
+    for path in people:
+        row = next(r for r in rows[path] if r.get("Points3D:positions") is not None)
+        assert set(row["Points3D:colors"]) <= truth  # true colours, not a tint
+        assert row["Points3D:radii"][0] < -2.0  # larger than the background's (UI points: negative)
+        xyz = np.asarray(row["Points3D:positions"])
+        near = [float((cKDTree(gt[side]).query(xyz)[0] < 0.03).mean()) for side in (xs, ~xs)]
+        on_actor.append(near)
+        box = rows[f"{path}/box"][0]
+        assert box["Boxes3D:labels"] and box["Boxes3D:colors"]
+    # the two largest people lie each on one actor (over half their points within 3 cm), not the same one
+    best = [int(np.argmax(n)) for n in on_actor[:2]]
+    assert sorted(best) == [0, 1] and all(max(n) > 0.5 for n in on_actor[:2]), on_actor
+    colours = {rows[f"{p}/box"][0]["Boxes3D:colors"][0] for p in people}
+    assert len(colours) == len(people)  # a colour per person
+
+    bg = next(r for r in rows[f"/{BACKGROUND}"] if r.get("Points3D:positions") is not None)
+    assert -2.0 < bg["Points3D:radii"][0] < 0
+    shown = (np.asarray(bg["Points3D:colors"], np.uint64)[:, None] >> np.array([24, 16, 8], np.uint64)) & 255
+    assert shown.mean() <= BACKGROUND_DIM * cols[len(pts) - n_bg :].mean() + 2  # dimmed
+
+
+def test_split_cloud_falls_back_to_one_scene_and_keeps_the_budget():
+    """A record that does not split its cloud (full mode) is one scene; a split one keeps its
+    background's count apart and the people within the point budget."""
+    import numpy as np
+    from edgerecon.tasks.recording import split_cloud
+
+    rng = np.random.default_rng(1)
+    blob = lambda c, n: rng.normal(c, 0.05, (n, 3)).astype(np.float32)  # noqa: E731
+    fg = np.concatenate([blob((0, 0, 0), 800), blob((2, 0, 0), 600)])
+    bg = rng.uniform(-3, 3, (3000, 3)).astype(np.float32)
+    pts = np.concatenate([fg, bg])
+    cols = rng.integers(0, 256, (len(pts), 3), dtype=np.uint8)
+    full = {"details": {"foreground": "full"}}
+    assert split_cloud(pts, cols, full, 10_000).scene is not None
+    rec = {"details": {"foreground": "split", "method": "stereo", "background": {"points": len(bg)}}}
+    parts = split_cloud(pts, cols, rec, 10_000)
+    assert parts.scene is None and [len(p[0]) for p in parts.people] == [800, 600]
+    assert len(parts.background[0]) == len(bg)
+    small = split_cloud(pts, cols, rec, 1000)
+    assert sum(len(p[0]) for p in small.people) + len(small.background[0]) <= 1000
+    assert len(small.people) == 2
+
+
+def test_follow_looks_once_more_after_stop(made, tmp_path):
+    """The run's last report, written just before the viewer is stopped, is in the recording."""
+    out = _copy_out(made, tmp_path, epochs=1, complete=False)
+    stop = threading.Event()
+    polls: list[set[int]] = []
+
+    def on_poll(summary) -> None:
+        polls.append(set(summary.epochs))
+        if len(polls) == 1:  # the run writes its last report and the caller stops at once
+            _report(out, made["session"], made["records"], epochs=2, complete=False)
+            stop.set()
+
+    summary = follow(out, RecordingOptions(max_points=BUDGET), poll_s=60, stop=stop, on_poll=on_poll)
+    assert summary.epochs == {1, 2} and not summary.over
+    rows = read_rrd(recording_path(out))
+    assert {r["timestamp"] for r in rows["/quality/observed"]} == {0, 3}
+
+
+def test_follow_wakes_on_a_change_not_the_interval(made, tmp_path):
+    """With a poll interval far beyond the test's bound, follow still sees the complete report (its
+    folder watched with watchfiles)."""
+    out = _copy_out(made, tmp_path, epochs=1, complete=False)
+    done: list[Any] = []
+    thread = threading.Thread(
+        target=lambda: done.append(follow(out, RecordingOptions(max_points=BUDGET), poll_s=600)), daemon=True
+    )
+    thread.start()
+    threading.Event().wait(1.0)
+    _report(out, made["session"], made["records"], epochs=2, complete=True)
+    thread.join(timeout=120)
+    assert not thread.is_alive() and done and done[0].complete
+
+
+def test_snapshot_keeps_the_time_of_the_report_it_read(made, tmp_path, monkeypatch):
+    """A report rewritten while the recording reads it: the recording names the time of the one it
+    read, so the next build sees the newer report as new and rebuilds."""
+    from edgerecon.tasks import recording
+
+    out = _copy_out(made, tmp_path, epochs=1, complete=True)
+    real = recording._read_json
+    rewritten: list[bool] = []
+
+    def read_then_rewrite(path: Path) -> dict[str, Any] | None:  # a session writing as it is read
+        data = real(path)
+        if path.name == "report.json" and not rewritten:
+            rewritten.append(True)
+            mtime = path.stat().st_mtime_ns
+            _report(out, made["session"], made["records"], epochs=2, complete=True)
+            os.utime(path, ns=(mtime + 10**9, mtime + 10**9))  # a coarse clock still tells them apart
+        return data
+
+    monkeypatch.setattr(recording, "_read_json", read_then_rewrite)
+    first = read_rrd(build_recording(out, RecordingOptions(max_points=BUDGET)))
+    assert {r["timestamp"] for r in first["/quality/observed"]} == {0}
+    second = read_rrd(build_recording(out, RecordingOptions(max_points=BUDGET)))
+    assert {r["timestamp"] for r in second["/quality/observed"]} == {0, 3}
+
+
+def test_attention_lines_are_warnings_once(made, tmp_path):
+    """A worker death and A out of reach are WARN lines, each logged once however often it is polled."""
+    from edgerecon.tasks.recording import RecordingBuilder
+
+    out = _copy_out(made, tmp_path, epochs=2, complete=False)
+    report = json.loads((out / "report.json").read_text())
+    report["quality_reachable"] = False
+    report["quality_reach_note"] = "A = 0.95 is above the profiled F(1) = 0.81"
+    report["worker_deaths"] = [{"time": 1.0, "worker": "server-2", "cause": "memory", "memory": {}}]
+    (out / "report.json").write_text(json.dumps(report))
+    builder = RecordingBuilder(out, RecordingOptions(max_points=BUDGET))
+    builder.poll()
+    builder.poll()
+    rows = read_rrd(builder.close())
+    warn = [t for ts in _texts(rows, "WARN").values() for t in ts]
+    assert sorted(w.split(":")[0] for w in warn) == [
+        "A out of reach",
+        "failed",
+        "worker server-2 died (cause memory)",
+    ]
+    assert "0.81" in next(w for w in warn if w.startswith("A out"))
