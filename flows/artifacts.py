@@ -262,9 +262,24 @@ def convergence_plot(report: dict[str, Any], path: Path) -> Path:
     a2.set_xlabel("epoch")
     a2.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=80)  # 480x400 px, about 40 kB: small enough to embed in the summary
     plt.close(fig)
     return path
+
+
+PLOT_EMBED_MAX_BYTES = 96_000  # the summary carries the plot up to this size (the database keeps it)
+
+
+def plot_markdown(plot: Path) -> list[str]:
+    """The convergence plot as a markdown image the UI draws: the PNG inline as a ``data:`` URI (the
+    artifact lives in Prefect's database, the file may be on another box; Prefect 3's V2 markdown
+    allows ``data:image/`` sources). A PNG over PLOT_EMBED_MAX_BYTES is named, not embedded."""
+    import base64
+
+    data = plot.read_bytes()
+    if len(data) > PLOT_EMBED_MAX_BYTES:
+        return [f"(convergence plot of {len(data)} bytes: too large to embed; see the file below)"]
+    return [f"![convergence plot](data:image/png;base64,{base64.b64encode(data).decode('ascii')})"]
 
 
 def report_key(report: dict[str, Any]) -> str:
@@ -324,8 +339,8 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
         f"3D viewer: `edgerecon view {report['out']}` (the recording `viewer/session.rrd` beside "
         "the report; served on loopback).",
     ]
-    if plot is not None and plot.exists():  # a file beside the report: not a base64 copy in the database
-        lines += ["", f"Convergence plot: `{plot}`."]
+    if plot is not None and plot.exists():
+        lines += ["", *plot_markdown(plot), "", f"Convergence plot: `{plot}`."]
     create_markdown_artifact(
         key=f"{report_key(report)}-summary",
         markdown="\n".join(lines),

@@ -37,6 +37,7 @@ import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from edgerecon.cluster.security import LOOPBACK, is_loopback
 from edgerecon.flows.process import terminate
@@ -91,6 +92,26 @@ class PrefectServer:
     @property
     def ui_url(self) -> str:
         return self.api_url.removesuffix("/api")
+
+    def ui_page(self, path: str) -> str:
+        """The UI's address of ``path`` (``runs/flow-run/<id>``, ``artifacts/key/<key>``): under the V2
+        UI where the server serves it (its ``/ui-settings`` names ``v2_base_url``: Prefect 3.9 serves V2
+        at ``/v2``, and V1 goes in 3.10), else under the V1 UI at the root. Asked once per server."""
+        base = self.extra.get("ui_base")
+        if base is None:
+            base = self.ui_url
+            try:
+                with urllib.request.urlopen(f"{self.ui_url}/ui-settings", timeout=5) as resp:
+                    v2 = json.load(resp).get("v2_base_url")
+            except (OSError, ValueError):  # not up (any more), or not a Prefect UI: V1's addresses
+                v2 = None
+            if isinstance(v2, str) and v2.strip("/"):
+                parts = urlsplit(self.ui_url)
+                root = f"{parts.scheme}://{parts.netloc}"
+                # behind a proxy that serves the UI under a path, V2 sits under that path too
+                base = root + v2.rstrip("/") if not parts.path.strip("/") else self.ui_url + "/v2"
+                self.extra["ui_base"] = base
+        return f"{base}/{path.lstrip('/')}"
 
     def stop(self) -> bool:
         """Leave the server: drop this run's lease; the last run out stops it. Returns True when this

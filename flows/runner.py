@@ -211,8 +211,8 @@ def print_summary(
         f"clouds: {out / 'tasks'}/<timestamp>/r<r>/cloud.ply" + (f"   plot: {plot}" if plot.exists() else "")
     )
     console.print(
-        f"Prefect UI: {server.ui_url}/runs/flow-run/{run_id} (epoch runs are its subflows; "
-        f"artifacts under {server.ui_url}/artifacts)"
+        f"Prefect UI: {server.ui_page(f'runs/flow-run/{run_id}')} (epoch runs are its subflows; "
+        f"artifacts under {server.ui_page('artifacts')})"
     )
     later = reopen_command(server)
     if stopping and server.process is not None:

@@ -88,6 +88,41 @@ def test_artifact_keys_are_per_session_strategy_and_flow_run(harness):
     assert re.fullmatch(r"[a-z0-9-]+", run_key("東京", "arbitrary", run_id))  # no ASCII form: still valid
 
 
+def test_summary_artifact_shows_the_convergence_plot(harness, tmp_path):
+    """The session summary carries the convergence plot as an image the UI draws (the PNG inline as a
+    data URI), byte for byte the file beside the report; without a plot, no image."""
+    import base64
+    import re
+
+    from edgerecon.flows.artifacts import convergence_plot, report_key, session_summary
+    from prefect import flow
+
+    epochs = [
+        {"epoch": i, "d": 0.01, "r": 0.6, "observed_quality": q, "predicted_quality": q}
+        for i, q in enumerate((0.7, 0.75, 0.8), start=1)
+    ]
+    totals = dict(
+        total_time_s=12.0, epochs=3, tasks=9, reconstructed=5, reused=4, failed=0,
+        long_term_quality=0.75, abs_quality_gap=0.05, orchestration_share=0.1,
+    )  # fmt: skip
+    report = {"session": "walk", "strategy": "arbitrary", "A": 0.8, "V": 3.0, "out": str(tmp_path)}
+    report.update(epochs=epochs, totals=totals, flow_run_id="0badc0de-0000-4000-8000-000000000000")
+    plot = convergence_plot(report, tmp_path / "convergence.png")
+
+    @flow(name="summary-check")
+    def summarise(with_plot: bool) -> None:
+        strategy = "arbitrary" if with_plot else "baseline"
+        session_summary({**report, "strategy": strategy}, plot if with_plot else None)
+
+    summarise(True)
+    summarise(False)
+    md = _artifact(f"{report_key(report)}-summary").data
+    found = re.findall(r"!\[convergence plot\]\(data:image/png;base64,([A-Za-z0-9+/=]+)\)", md)
+    assert len(found) == 1 and base64.b64decode(found[0]) == plot.read_bytes()
+    plain = _artifact(f"{report_key({**report, 'strategy': 'baseline'})}-summary").data
+    assert "data:image" not in plain
+
+
 def test_progress_update_without_an_artifact_is_a_no_op_and_bad_counts_are_refused(harness):
     from edgerecon.flows.artifacts import session_progress_start, session_progress_update
     from prefect import flow
@@ -237,6 +272,11 @@ def test_prefect_server_started_by_edgerecon_hides_the_promotional_modal(tmp_pat
     try:
         with urllib.request.urlopen(f"{server.api_url}/admin/settings", timeout=30) as resp:
             settings = json.load(resp)
+        page = server.ui_page("runs/flow-run/1234")  # the V2 UI, which this server serves at /v2
+        assert page == f"{server.ui_url}/v2/runs/flow-run/1234", page
+        nav = urllib.request.Request(page, headers={"Accept": "text/html"})  # as a browser asks for a page
+        with urllib.request.urlopen(nav, timeout=30) as resp:
+            assert resp.status == 200 and b"<html" in resp.read().lower()
     finally:
         assert server.stop()  # the last (only) user stops it
     assert settings["server"]["ui"]["show_promotional_content"] is False
