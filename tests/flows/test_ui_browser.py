@@ -1,11 +1,24 @@
 """The Prefect UI of a local server, driven by Debian's headless Chromium after a session ran: the
-session's flow run and its artifacts are there. The screenshot lands in the test's tmp_path."""
+session's flow run and its artifacts are there (V2 pages, where the server serves them), the summary's
+convergence plot is an image the page loaded, and the "bring the UI back" command serves a UI that
+reaches its API. Screenshots land in the test's tmp_path (and in $EDGERECON_SCREENSHOTS when set: how
+``docs/`` got its pictures)."""
 
 from __future__ import annotations
 
+import asyncio
+import base64
+import contextlib
+import json
+import os
 import re
+import shutil
+import signal
 import subprocess
+import time
+import urllib.request
 from pathlib import Path
+from typing import Any
 
 import pytest
 from test_flows_helpers import cluster_address, prefect_server, render_walk
@@ -59,6 +72,106 @@ def rendered_text(url: str, profile: Path, *needles: str, tries: int = 3) -> str
     return text
 
 
+def free_port() -> int:
+    from edgerecon.flows.viewer import free_port as free
+
+    return free("127.0.0.1")
+
+
+def in_page(
+    url: str, profile: Path, script: str, budget_s: float, size: str = "1280,900"
+) -> tuple[Any, bytes]:
+    """Open ``url`` in headless Chromium over its DevTools protocol (on 127.0.0.1), evaluate ``script``
+    (an expression, awaited) every 2 s until it gives a truthy value or ``budget_s`` runs out; returns
+    the last value and a screenshot taken then."""
+    websockets = pytest.importorskip("websockets")
+    dport = free_port()
+    profile.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen(
+        [
+            str(CHROMIUM),
+            *FLAGS,
+            f"--window-size={size}",
+            f"--remote-debugging-port={dport}",
+            "--remote-debugging-address=127.0.0.1",
+            f"--user-data-dir={profile}",
+            "about:blank",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + budget_s
+        tabs: list[dict[str, Any]] = []
+        while not tabs and time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{dport}/json", timeout=5) as resp:
+                    tabs = [t for t in json.load(resp) if t["type"] == "page"]
+            except OSError:
+                time.sleep(0.5)
+        assert tabs, f"chromium's DevTools did not answer on 127.0.0.1:{dport}"
+
+        async def drive() -> tuple[Any, bytes]:
+            async with websockets.connect(tabs[0]["webSocketDebuggerUrl"], max_size=None) as ws:
+                ids = iter(range(1, 1_000_000))
+
+                async def call(method: str, **params: Any) -> dict[str, Any]:
+                    mid = next(ids)
+                    await ws.send(json.dumps({"id": mid, "method": method, "params": params}))
+                    while True:
+                        msg = json.loads(await ws.recv())
+                        if msg.get("id") == mid:
+                            return dict(msg)
+
+                await call("Page.enable")
+                await call("Page.navigate", url=url)
+                value: Any = None
+                while time.monotonic() < deadline:
+                    await asyncio.sleep(2)
+                    res = await call(
+                        "Runtime.evaluate", expression=script, awaitPromise=True, returnByValue=True
+                    )
+                    value = res.get("result", {}).get("result", {}).get("value")
+                    if value:
+                        break
+                shot = await call("Page.captureScreenshot", format="png")
+                return value, base64.b64decode(shot["result"]["data"])
+
+        return asyncio.run(drive())
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def keep_screenshot(png: bytes, tmp_path: Path, name: str) -> Path:
+    path = tmp_path / name
+    path.write_bytes(png)
+    if os.environ.get("EDGERECON_SCREENSHOTS"):
+        dest = Path(os.environ["EDGERECON_SCREENSHOTS"])
+        dest.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, dest / name)
+    return path
+
+
+# The plot image of the summary: loaded (decoded, with its size), not a broken image or a bare path.
+PLOT_LOADED = """
+(() => {
+  const imgs = [...document.images].filter(i => i.src.startsWith('data:image/png'));
+  const ok = imgs.filter(i => i.complete && i.naturalWidth > 100 && i.naturalHeight > 100);
+  if (ok.length) ok[0].scrollIntoView();
+  return ok.length ? {w: ok[0].naturalWidth, h: ok[0].naturalHeight, alt: ok[0].alt} : null;
+})()
+"""
+# What the UI asks first (/ui-settings names its API), then the API it names, from the page itself; once
+# the app has drawn its page and had 10 s to find its API unreachable (it then says "Can't connect").
+UI_REACHES_API = """
+performance.now() < 10000 || !document.body.innerText.includes('Dashboard') ? null :
+fetch('/ui-settings').then(r => r.json()).then(s =>
+  fetch(s.api_url + '/health').then(r => r.ok ? {api: s.api_url, text: document.body.innerText} : null)
+).catch(() => null)
+"""
+
+
 def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_factory, tmp_path):
     from edgerecon.flows.prefect_server import use_server
     from edgerecon.flows.session_flow import session_flow
@@ -78,7 +191,8 @@ def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_fa
     assert state.is_completed(), state.message
     run_id = state.state_details.flow_run_id
 
-    page = f"{server.ui_url}/runs/flow-run/{run_id}"
+    page = server.ui_page(f"runs/flow-run/{run_id}")
+    assert page == f"{server.ui_url}/v2/runs/flow-run/{run_id}"  # Prefect 3.9 serves V2 at /v2
     run_text = rendered_text(page, tmp_path / "profile-run", "walk/arbitrary")
     assert "walk/arbitrary" in run_text, run_text[:2000]
     assert "Can't connect to Server API" not in run_text
@@ -86,12 +200,61 @@ def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_fa
     # The artifacts' keys are per flow run, so the shared test server holds many: each key's own page (the
     # list page shows only its first ones).
     run = f"walk-arbitrary-{str(run_id).replace('-', '')[:8]}"
-    for key, shows in ((f"{run}-summary", "session summary"), (f"{run}-epoch-1", "walk/epoch-1")):
-        art_text = rendered_text(
-            f"{server.ui_url}/artifacts/key/{key}", tmp_path / f"profile-{key}", key, shows
-        )
-        assert key in art_text and shows in art_text, art_text[:2000]
+    art_text = rendered_text(
+        server.ui_page(f"artifacts/key/{run}-epoch-1"), tmp_path / "profile-e1", "walk/epoch-1"
+    )
+    assert "walk/epoch-1" in art_text, art_text[:2000]
+
+    with use_server(server):  # the summary's own page (its key's page lists its versions)
+        from prefect.artifacts import Artifact
+
+        summary = Artifact.get(f"{run}-summary")
+    assert summary is not None and "data:image/png;base64," in str(summary.data)
+    plot, png = in_page(
+        server.ui_page(f"artifacts/artifact/{summary.id}"),
+        tmp_path / "profile-summary",
+        PLOT_LOADED,
+        150,
+        "1280,1100",
+    )
+    shot = keep_screenshot(png, tmp_path, "prefect-summary-plot.png")
+    assert plot and plot["alt"] == "convergence plot", f"no loaded plot image; screenshot {shot}"
+    assert (plot["w"], plot["h"]) == (480, 400)  # the PNG convergence_plot writes, decoded by the page
 
     shot = tmp_path / "flow-run.png"
     chromium(page, tmp_path / "profile-shot", f"--screenshot={shot}", "--window-size=1280,900")
     assert shot.is_file() and shot.stat().st_size > 10_000
+
+
+def test_bring_back_command_serves_a_ui_that_reaches_its_api(tmp_path):
+    """The printed "bring the UI back" command, run by a shell as printed: the page it serves asks
+    /ui-settings for its API, and that API answers the page (not the blank "Can't connect" UI)."""
+    from edgerecon.flows.prefect_server import PrefectServer, healthy
+    from edgerecon.flows.runner import reopen_command
+
+    port = free_port()
+    server = PrefectServer(api_url=f"http://127.0.0.1:{port}/api", home=tmp_path / "home")
+    log = tmp_path / "again.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    with open(log, "wb") as out:
+        again = subprocess.Popen(
+            reopen_command(server),
+            shell=True,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=env,
+        )
+    try:
+        deadline = time.monotonic() + 240
+        while not healthy(server.api_url):
+            assert again.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+            time.sleep(0.5)
+        seen, png = in_page(server.ui_page("dashboard"), tmp_path / "profile", UI_REACHES_API, 120)
+    finally:  # the shell and the server it started: their own process group
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(again.pid, signal.SIGTERM)
+        again.wait(timeout=60)
+    shot = keep_screenshot(png, tmp_path, "prefect-bring-back.png")
+    assert seen and seen["api"] == server.api_url, f"{seen}; screenshot {shot}"
+    assert "Can't connect to Server API" not in seen["text"], shot
