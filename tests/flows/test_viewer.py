@@ -701,3 +701,42 @@ def test_attention_lines_are_warnings_once(made, tmp_path):
         "worker server-2 died (cause memory)",
     ]
     assert "0.81" in next(w for w in warn if w.startswith("A out"))
+
+
+def _box_pixels(png: bytes, rgb: tuple[int, int, int], tol: int = 30) -> int:
+    """How many pixels of the screenshot have (about) the colour ``rgb``: a person's box outline."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(np.int32)
+    return int((np.abs(img - np.array(rgb)).max(axis=-1) < tol).sum())
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is absent (apt install chromium)")
+def test_viewer_page_draws_the_people_in_their_boxes_in_headless_chromium(handshake, tmp_path):
+    """The handshake's two actors in the served viewer: the 3D view is drawn, with the first two
+    people's box colours on screen. The screenshot goes to $EDGERECON_SCREENSHOTS when set (docs/)."""
+    from edgerecon.flows.viewer import start_live_viewer
+    from edgerecon.tasks.recording import PERSON_COLOURS
+
+    out = tmp_path / "run"
+    shutil.copytree(handshake["out"], out)
+    _report(
+        out, handshake["manifest"], {0: handshake["record"], 3: handshake["record"]}, epochs=1, complete=True
+    )
+    url, stop = start_live_viewer(out, port=0, grpc_port=0)
+    try:
+        png, share = _screenshot_until_drawn(url + "&renderer=webgl", tmp_path / "chromium", budget_s=180)
+    finally:
+        stop()
+    shot = tmp_path / "viewer-people.png"
+    shot.write_bytes(png)
+    if os.environ.get("EDGERECON_SCREENSHOTS"):
+        dest = Path(os.environ["EDGERECON_SCREENSHOTS"])
+        dest.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(shot, dest / shot.name)
+    assert share > 0.02, f"the 3D view shows no cloud ({share=:.4f}); screenshot {shot}"
+    drawn = [_box_pixels(png, c) for c in PERSON_COLOURS[:2]]
+    assert all(n > 20 for n in drawn), f"person boxes' pixels {drawn}; screenshot {shot}"
