@@ -181,7 +181,7 @@ def test_run_command_prints_the_summary_and_where_to_look_in_the_ui(env):
     )
     assert res.exit_code == 0, res.output
     text = " ".join(res.output.split())
-    assert "report" in text and "reconstructed" in text and f"{server.ui_url}/runs/flow-run/" in text
+    assert "report" in text and "reconstructed" in text and server.ui_page("runs/flow-run/") in text  # V2
     assert (out / "report.json").is_file()
 
 
