@@ -740,3 +740,26 @@ def test_viewer_page_draws_the_people_in_their_boxes_in_headless_chromium(handsh
     assert share > 0.02, f"the 3D view shows no cloud ({share=:.4f}); screenshot {shot}"
     drawn = [_box_pixels(png, c) for c in PERSON_COLOURS[:2]]
     assert all(n > 20 for n in drawn), f"person boxes' pixels {drawn}; screenshot {shot}"
+
+
+def test_folder_watch_wakes_on_a_change_and_falls_back_to_the_timeout(tmp_path):
+    """A folder that does not exist yet is waited on by the timeout alone, then watched once it exists:
+    a file written under it ends a wait far shorter than its timeout; stop ends a wait at once."""
+    from edgerecon.tasks.watch import FolderWatch
+
+    stop = threading.Event()
+    root = tmp_path / "live"
+    watch = FolderWatch(root, stop, ignore=lambda p: "/viewer/" in p)
+    assert watch.wait(0.05) is False and not watch.watching  # nothing to watch yet
+    (root / "viewer").mkdir(parents=True)
+    assert watch.wait(0.05) is False and watch.watching  # set up: the caller looks once more
+    woke: list[bool] = []
+    writer = threading.Timer(0.5, lambda: (root / "cam0").mkdir())
+    writer.start()
+    waiter = threading.Thread(target=lambda: woke.append(watch.wait(600)), daemon=True)
+    waiter.start()
+    waiter.join(timeout=120)  # bounded: the wait's own timeout is 600 s
+    assert woke == [False]
+    threading.Timer(0.3, stop.set).start()
+    assert watch.wait(600) is True
+    watch.close()
