@@ -210,7 +210,7 @@ def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path)
 
 def test_voxel_budget_keeps_clouds_within_and_close_to_the_budget():
     import numpy as np
-    from edgerecon.tasks.recording import voxel_budget
+    from edgerecon.tasks.cloud_parts import voxel_budget
 
     rng = np.random.default_rng(0)
     plane = np.c_[rng.uniform(0, 4, (60_000, 2)), rng.normal(0, 0.005, 60_000)].astype(np.float32)
@@ -559,7 +559,8 @@ def test_people_stand_out_over_a_dimmed_background(handshake, tmp_path):
     whose colours are dimmed; the two real actors are two people, each on its own actor's surface."""
     import numpy as np
     import open3d as o3d
-    from edgerecon.tasks.recording import BACKGROUND, BACKGROUND_DIM, PEOPLE, read_cloud
+    from edgerecon.tasks.cloud_parts import BACKGROUND_DIM, read_cloud
+    from edgerecon.tasks.recording import BACKGROUND, PEOPLE
     from scipy.spatial import cKDTree
 
     out = tmp_path / "run"
@@ -603,7 +604,7 @@ def test_split_cloud_falls_back_to_one_scene_and_keeps_the_budget():
     """A record that does not split its cloud (full mode) is one scene; a split one keeps its
     background's count apart and the people within the point budget."""
     import numpy as np
-    from edgerecon.tasks.recording import split_cloud
+    from edgerecon.tasks.cloud_parts import split_cloud
 
     rng = np.random.default_rng(1)
     blob = lambda c, n: rng.normal(c, 0.05, (n, 3)).astype(np.float32)  # noqa: E731
