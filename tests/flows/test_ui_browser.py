@@ -185,7 +185,7 @@ def test_prefect_ui_shows_the_session_run_and_its_artifacts(request, tmp_path_fa
             out=str(tmp_path / "out"),
             scheduler=address,
             window_max=4,
-            max_epochs=1,
+            max_epochs=2,
             return_state=True,
         )
     assert state.is_completed(), state.message
