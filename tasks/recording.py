@@ -61,7 +61,7 @@ PERSON_COLOURS = (
     (188, 189, 34),
     (23, 190, 207),
 )
-MIN_POLL_S = 0.25  # follow: at most four looks at OUT a second, however often it changes
+MIN_POLL_S = 0.5  # follow: at most two looks at OUT a second, however often a running task writes
 TASK_LOG = "log/tasks"
 LATENCY = "live/model_age_s"  # per reconstructed task of a live run: published_s - last_arrival_s
 
