@@ -2,15 +2,25 @@
 
 One timeline, ``timestamp`` (the capture's frame index; ``capture_time`` beside it in seconds), holds:
 every camera as a pinhole with its pose and a downscaled frame (``world/cameras/<id>``), each
-reconstructed task's cloud voxel-downsampled to a point budget (``world/cloud``), a stale marker for
-each skipped or failed task (the cloud that stands for it stays on screen, labelled, and a line in
-``log/tasks``), and the controller's series from ``report.json`` (``controller/*``, ``quality/*``,
-``servers/*``), also on an ``epoch`` timeline.
+reconstructed task's cloud voxel-downsampled to a point budget under ``world/cloud``, a marker for each
+skipped or failed task (the cloud that stands for it stays on screen, labelled, and a line in
+``log/tasks``: INFO for a skipped task, WARN only for what needs attention: a failed task, a worker
+death, A out of reach), and the controller's series from ``report.json`` (``controller/*``,
+``quality/*``, ``servers/*``), also on an ``epoch`` timeline.
+
+Where the task record splits its cloud (split mode: the task's foreground first, then the cached static
+background, ``details.background.points`` of them; `tasks.cloud_parts`), the people stand out: each
+person is its own entity ``world/cloud/people/<k>`` in true colours and drawn larger, with a box in its
+own colour, over the background ``world/cloud/background`` dimmed (hidden in the "people" tab, or with
+its eye in the scene's entity list). The people are told apart by the masks that separate them (the
+moving person's hull and the still people's, carved apart: ``details.hull`` and ``details.still_hull``)
+and, within each, by 3D connected components. A cloud that is not split is ``world/cloud/scene``.
 
 ``RecordingBuilder.poll()`` logs only what is new in OUT since its last call, so the same code serves a
 finished session (``build_recording``) and a running one (``follow``). The recording goes to
-``OUT/viewer/session.rrd`` (rewritten atomically after every poll that logged something) and, when a
-gRPC address is given, to a running viewer as it is logged.
+``OUT/viewer/session.rrd`` (rewritten atomically after every poll that logged something, and once more
+after the last poll) and, when a gRPC address is given, to a running viewer as it is logged. ``follow``
+wakes on OUT's changes (``tasks.watch.FolderWatch``: watchfiles, polling as its fallback).
 """
 
 from __future__ import annotations
@@ -28,12 +38,30 @@ from typing import Any
 import numpy as np
 from edgerecon.tasks.atomic import write_bytes_atomic, write_json_atomic
 from edgerecon.tasks.capture import live as _live  # noqa: F401 (registers the opener of live views: a live run's session_path)
+from edgerecon.tasks.cloud_parts import CloudParts, read_cloud, split_cloud
 
 logger = logging.getLogger(__name__)
 
 RECORDING_NAME = "session.rrd"
 TIMELINE = "timestamp"
 CLOUD = "world/cloud"
+BACKGROUND = f"{CLOUD}/background"  # the static background of a split cloud, dimmed
+PEOPLE = f"{CLOUD}/people"  # one entity per person of a split cloud
+SCENE = f"{CLOUD}/scene"  # a cloud the record does not split
+RADII = {"background": -1.0, "people": -3.0, "scene": -1.5}  # negative: UI points, whatever the zoom
+# each person's box colour, in turn (matplotlib's tab10)
+PERSON_COLOURS = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+)
+MIN_POLL_S = 0.5  # follow: at most two looks at OUT a second, however often a running task writes
 TASK_LOG = "log/tasks"
 LATENCY = "live/model_age_s"  # per reconstructed task of a live run: published_s - last_arrival_s
 
@@ -68,76 +96,17 @@ class RecordingSummary:
     frames: set[int] = field(default_factory=set)
     epochs: set[int] = field(default_factory=set)
     complete: bool = False
+    ended: str | None = None  # the report's "ended": "completed", "cancelled"; None while it runs
+    people: dict[int, int] = field(default_factory=dict)  # per timestamp with a split cloud: its people
+
+    @property
+    def over(self) -> bool:
+        """Whether the run wrote its last report (complete, or ended otherwise: cancelled)."""
+        return self.complete or self.ended is not None
 
 
 def recording_path(out_dir: str | Path) -> Path:
     return Path(out_dir) / "viewer" / RECORDING_NAME
-
-
-def _occupied(points: np.ndarray, voxel: float) -> int:
-    """How many voxels of side ``voxel`` ``points`` occupy, on open3d's grid (origin at the minimum
-    bound less half a voxel), so that ``voxel_down_sample(voxel)`` keeps exactly that many points."""
-    idx = np.floor((points - (points.min(axis=0) - voxel / 2)) / voxel).astype(np.int64)
-    idx -= idx.min(axis=0)
-    dims = idx.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) < 2**62:
-        return int(np.unique((idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]).size)
-    return int(np.unique(idx, axis=0).shape[0])
-
-
-def voxel_budget(points: np.ndarray, colors: np.ndarray | None, max_points: int) -> tuple[np.ndarray, Any]:
-    """``points`` (N,3) and ``colors`` (N,3, uint8 or None) voxel-downsampled with open3d to at most
-    ``max_points`` (and, where the voxel search allows, at least 85 % of them); returned as they are when
-    already within the budget."""
-    import open3d as o3d
-
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{points.shape=} but expected (N,3)")
-    if len(points) <= max_points:
-        return points, colors
-    pts64 = points.astype(np.float64)
-    extent = float(np.max(pts64.max(axis=0) - pts64.min(axis=0))) or 1.0
-    # secant search in log-log (points ~ voxel^-k; k = 2 for surfaces): a few counting passes, no more
-    target = 0.95 * max_points
-    v, n = extent / max_points**0.5, 0
-    tried: list[tuple[float, int]] = []
-    for _ in range(12):
-        n = _occupied(pts64, v)
-        tried.append((v, n))
-        if 0.85 * max_points <= n <= max_points:
-            break
-        if len(tried) >= 2 and tried[-1][1] != tried[-2][1]:
-            (v1, n1), (v2, n2) = tried[-2], tried[-1]
-            k = -np.log(n2 / n1) / np.log(v2 / v1)
-            k = float(np.clip(k, 0.5, 3.0)) if np.isfinite(k) else 2.0
-        else:
-            k = 2.0
-        v *= float(np.clip((n / target) ** (1 / k), 0.25, 4.0))
-    within = [t for t in tried if t[1] <= max_points]
-    while not within:  # the search ran out above the budget: coarsen until it fits
-        v *= 2
-        n = _occupied(pts64, v)
-        within = [(v, n)] if n <= max_points else []
-    v = min(within, key=lambda t: (-t[1], t[0]))[0]
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts64))
-    if colors is not None:
-        pcd.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
-    down = pcd.voxel_down_sample(v)
-    while len(down.points) > max_points:  # a point on a voxel boundary rounded the other way
-        v *= 1.01
-        down = pcd.voxel_down_sample(v)
-    pts = np.asarray(down.points, dtype=np.float32)
-    cols = (np.asarray(down.colors) * 255).round().astype(np.uint8) if colors is not None else None
-    return pts, cols
-
-
-def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    import open3d as o3d
-
-    pcd = o3d.io.read_point_cloud(path)
-    pts = np.asarray(pcd.points, dtype=np.float32)
-    cols = (np.asarray(pcd.colors) * 255).round().astype(np.uint8) if pcd.has_colors() else None
-    return pts, cols
 
 
 def _mtime_ns(path: Path) -> int:
@@ -190,6 +159,10 @@ class RecordingBuilder:
         self._logged: set[tuple[int, str]] = set()  # (epoch, series) already on the timeline
         self._closed = False
         self._newer_than_ns = newer_than_ns
+        self._report_mtime_ns: int | None = None  # of the report last read
+        self._people_logged = 0  # person entities on the timeline (the ones past a cloud's count cleared)
+        self._main: dict[int, str] = {}  # per logged timestamp, the entity its bulk went to (the stale label)
+        self._warned: set[str] = set()  # the attention lines logged already
         self.rr = rr
         self.rec = rr.RecordingStream(
             "edgerecon", recording_id=f"edgerecon:{self.out.resolve()}", send_properties=False
@@ -207,9 +180,14 @@ class RecordingBuilder:
         if self._closed:
             raise RuntimeError(f"the recording of {self.out} is closed")
         rep = self.out / "report.json"
+        # the report's time before its content: a report rewritten while it is read is read again at the
+        # next poll, and the snapshot never claims a newer report than the one it shows
+        mtime = _mtime_ns(rep)
         report: dict[str, Any] = {}
-        if rep.exists() and (self._newer_than_ns is None or rep.stat().st_mtime_ns >= self._newer_than_ns):
+        if mtime >= 0 and (self._newer_than_ns is None or mtime >= self._newer_than_ns):
             report = _read_json(rep) or {}
+        if report:
+            self._report_mtime_ns = mtime
         if report.get("session") and not self._named:
             self.rec.send_recording_name(f"{report['session']}/{report.get('strategy', '')}".rstrip("/"))
             self._named = True
@@ -217,7 +195,9 @@ class RecordingBuilder:
         tasks = self._known_tasks(report)
         new |= self._log_clouds(tasks)
         new |= self._log_epochs(report, tasks)
+        new |= self._log_attention(report)
         self.summary.complete = bool(report.get("complete"))
+        self.summary.ended = report.get("ended") or None
         if new:
             self._snapshot()
         return new
@@ -238,15 +218,15 @@ class RecordingBuilder:
         write_bytes_atomic(self.target, self.journal.read_bytes())
         meta = {
             "complete": self.summary.complete,
+            "ended": self.summary.ended,
             "options": asdict(self.options),
             "clouds": len(self.summary.clouds),
             "stale": len(self.summary.stale),
             "cameras": len(self.summary.cameras),
             "epochs": len(self.summary.epochs),
         }
-        rep = self.out / "report.json"
-        if rep.exists():
-            meta["report_mtime_ns"] = rep.stat().st_mtime_ns
+        if self._report_mtime_ns is not None:  # the report this recording shows, read before its content
+            meta["report_mtime_ns"] = self._report_mtime_ns
         write_json_atomic(self.target.with_suffix(".json"), meta)
 
     def _at(self, ts: int, epoch: int | None = None) -> None:
@@ -359,30 +339,68 @@ class RecordingBuilder:
             if path is None:
                 continue
             pts, cols = read_cloud(path)
-            shown, shown_cols = voxel_budget(pts, cols, self.options.max_points)
+            if "details" not in task:  # a report row without the record's details: the record beside it
+                task = {**task, **(_read_json(path.parent / "record.json") or {})}
+            parts = split_cloud(pts, cols, task, self.options.max_points)
             self._log_frames(ts)
             self._at(ts, task.get("epoch"))
-            # clear_unset: the stale label a skipped timestamp put on the cloud goes with the new one
-            self.rec.log(
-                CLOUD,
-                self.rr.Points3D.from_fields(
-                    clear_unset=True, positions=shown, colors=shown_cols, radii=[-1.5]
-                ),
-            )
+            shown = self._log_parts(ts, parts)
             age = _latency(task)
             self.rec.log(
                 TASK_LOG,
                 self.rr.TextLog(
-                    f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {len(shown)} shown)"
+                    f"fresh: ts {ts} reconstructed at r={r:.2f} ({len(pts)} points, {shown} shown"
+                    + (f", {len(parts.people)} people" if parts.scene is None else "")
+                    + ")"
                     + ("" if age is None else f", published {age:.1f} s after its last frame arrived"),
                     level="INFO",
                 ),
             )
             if age is not None:  # live capture: how old this model was when the responder could see it
                 self.rec.log(LATENCY, self.rr.Scalars([age]))
-            self.summary.clouds[ts] = {"r": r, "points": len(pts), "shown": len(shown), "path": str(path)}
+            self.summary.clouds[ts] = {"r": r, "points": len(pts), "shown": shown, "path": str(path)}
+            if parts.scene is None:
+                self.summary.people[ts] = len(parts.people)
             new = True
         return new
+
+    def _log_parts(self, ts: int, parts: CloudParts) -> int:
+        """Log one task's cloud parts at the current time, clearing what the previous cloud had and this
+        one has not (clear_unset: the stale label a skipped timestamp put on it goes too). Returns the
+        number of points shown."""
+        rr = self.rr
+        shown = 0
+        if parts.scene is not None:
+            self.rec.log(SCENE, _points(rr, *parts.scene, RADII["scene"]))
+            self.rec.log(BACKGROUND, rr.Clear(recursive=False))
+            self._main[ts] = SCENE
+            shown += len(parts.scene[0])
+        else:
+            self.rec.log(SCENE, rr.Clear(recursive=False))
+            if parts.background is not None:
+                self.rec.log(BACKGROUND, _points(rr, *parts.background, RADII["background"]))
+                shown += len(parts.background[0])
+            else:
+                self.rec.log(BACKGROUND, rr.Clear(recursive=False))
+            self._main[ts] = BACKGROUND
+        for k, (xyz, rgb) in enumerate(parts.people):
+            colour = PERSON_COLOURS[k % len(PERSON_COLOURS)]
+            self.rec.log(f"{PEOPLE}/{k}", _points(rr, xyz, rgb, RADII["people"]))
+            lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+            self.rec.log(
+                f"{PEOPLE}/{k}/box",
+                rr.Boxes3D(
+                    centers=[(lo + hi) / 2],
+                    half_sizes=[(hi - lo) / 2],
+                    colors=[colour],
+                    labels=[f"person {k + 1}"],
+                ),
+            )
+            shown += len(xyz)
+        for k in range(len(parts.people), self._people_logged):
+            self.rec.log(f"{PEOPLE}/{k}", rr.Clear(recursive=True))
+        self._people_logged = max(self._people_logged, len(parts.people))
+        return shown
 
     # -- stale markers and the controller's series ------------------------------------------------
     def _log_epochs(self, report: dict[str, Any], tasks: dict[int, dict[str, Any]]) -> bool:
@@ -403,23 +421,51 @@ class RecordingBuilder:
         return new
 
     def _mark_stale(self, ts: int, task: dict[str, Any] | None, epoch: int) -> None:
+        """A timestamp without its own cloud: the earlier cloud that stands for it gets a label, and the
+        task log a line: INFO for a task the difference detector skipped (reuse is the design, Section
+        4.1), WARN for one that failed or whose cloud is missing."""
         earlier = [t for t in self.summary.clouds if t < ts]
         src = max(earlier) if earlier else None
-        if task is None:
-            why = "skipped by the difference detector"
-        elif task.get("status") == "ok":
-            why = "reconstructed, but its cloud file is missing"
-        else:
-            why = f"task {task.get('status')} ({task.get('reason')})"
         self._at(ts, epoch)
-        if src is None:
-            text = f"stale: ts {ts} {why}; no earlier cloud stands for it"
+        if task is None:
+            level, text = "INFO", f"skipped: ts {ts} (no change found by the difference detector)"
+            text += f"; reused cloud of ts {src}" if src is not None else "; no earlier cloud to reuse"
         else:
-            text = f"stale: from ts {src}"
-            self.rec.log(CLOUD, self.rr.Points3D.from_fields(labels=[text], show_labels=True))
-            text = f"stale: ts {ts} {why}; showing the cloud of ts {src}"
-        self.rec.log(TASK_LOG, self.rr.TextLog(text, level="WARN"))
+            if task.get("status") == "ok":
+                text = f"missing: ts {ts} reconstructed, but its cloud file is missing"
+            else:
+                text = f"failed: ts {ts} task {task.get('status')} ({task.get('reason')})"
+            level = "WARN"
+            text += "; no earlier cloud stands for it" if src is None else f"; showing the cloud of ts {src}"
+        if src is not None:
+            self.rec.log(
+                self._main.get(src, SCENE),
+                self.rr.Points3D.from_fields(labels=[f"stale: from ts {src}"], show_labels=True),
+            )
+        self.rec.log(TASK_LOG, self.rr.TextLog(text, level=level))
         self.summary.stale[ts] = src
+
+    def _log_attention(self, report: dict[str, Any]) -> bool:
+        """WARN lines for what needs attention beyond one task: each worker death, and A out of reach
+        of the profiled F(r) (``quality_reach_note``); logged once each, at the latest epoch's window."""
+        lines: list[tuple[str, str]] = []
+        if report.get("quality_reachable") is False:
+            lines.append(("reach", f"A out of reach: {report.get('quality_reach_note') or 'see the report'}"))
+        for d in report.get("worker_deaths") or []:
+            what = f"worker {d.get('worker')} died (cause {d.get('cause') or 'unknown'})"
+            advice = (d.get("memory") or {}).get("advice")
+            key = f"death:{d.get('worker')}:{d.get('time')}"
+            lines.append((key, what + (f": {advice}" if advice else "")))
+        todo = [(k, t) for k, t in lines if k not in self._warned]
+        if not todo:
+            return False
+        epochs = report.get("epochs") or []
+        last = epochs[-1] if epochs else {"window_first": 0, "epoch": None}
+        self._at(int(last["window_first"]), last["epoch"])
+        for key, text in todo:
+            self.rec.log(TASK_LOG, self.rr.TextLog(text, level="WARN"))
+            self._warned.add(key)
+        return True
 
     def _log_series(self, e: dict[str, Any], report: dict[str, Any]) -> bool:
         epoch = int(e["epoch"])
@@ -448,6 +494,10 @@ class RecordingBuilder:
         return True
 
 
+def _points(rr: Any, xyz: np.ndarray, rgb: np.ndarray | None, radius: float) -> Any:
+    return rr.Points3D.from_fields(clear_unset=True, positions=xyz, colors=rgb, radii=[radius])
+
+
 def _latency(task: dict[str, Any]) -> float | None:
     """A live task's end-to-end latency (its cloud's publication less its last frame's arrival, seconds;
     `flows.live`), None offline."""
@@ -460,7 +510,15 @@ def layout(camera_ids: list[str]) -> Any:
     quality against A, the controller's decisions and server times (tabs), and the task log."""
     import rerun.blueprint as rrb
 
-    scene: list[Any] = [rrb.Spatial3DView(origin="world", name="scene")]
+    scene: list[Any] = [
+        rrb.Tabs(
+            rrb.Spatial3DView(origin="world", name="scene"),
+            # the background hidden: the people alone (the scene's entity list toggles it per view too)
+            rrb.Spatial3DView(
+                origin="world", contents=["+ $origin/**", f"- /{BACKGROUND}/**"], name="people"
+            ),
+        )
+    ]
     if camera_ids:
         scene.append(
             rrb.Horizontal(
@@ -522,7 +580,7 @@ def build_recording(
     if (
         not overwrite
         and meta
-        and meta.get("complete")
+        and (meta.get("complete") or meta.get("ended"))
         and rep.exists()
         and meta.get("report_mtime_ns") == rep.stat().st_mtime_ns
         and meta.get("options") == asdict(options)
@@ -549,24 +607,46 @@ def follow(
     newer_than_ns: int | None = None,
     on_poll: Callable[[RecordingSummary], None] | None = None,
 ) -> RecordingSummary:
-    """Poll OUT every ``poll_s`` seconds and log what is new, until the report says complete (or
-    ``stop`` is set); ``grpc_url`` streams to a running viewer too; ``newer_than_ns``: see
-    ``RecordingBuilder``. Writes ``session.rrd`` after every poll that logged something and at the end.
-    ``on_poll(summary)`` is called after each poll. Returns the summary of what was logged."""
+    """Log what is new in OUT each time it changes (``tasks.watch.FolderWatch``: watchfiles, at most
+    every MIN_POLL_S; at the latest every ``poll_s`` seconds, the fallback's interval where no file
+    events come), until the report says the run is over (complete or cancelled) or ``stop`` is set; after
+    ``stop``, one last look, so that what the run wrote at its end is in the recording. ``grpc_url``
+    streams to a running viewer too; ``newer_than_ns``: see ``RecordingBuilder``. Writes
+    ``session.rrd`` after every poll that logged something and at the end. ``on_poll(summary)`` is
+    called after each poll. Returns the summary of what was logged."""
+    import time
+
+    from edgerecon.tasks.watch import FolderWatch
+
     if poll_s <= 0:
         raise ValueError(f"{poll_s=} but expected a positive interval")
     stop = stop or threading.Event()
     builder = RecordingBuilder(
         out_dir, options, grpc_url=grpc_url, session=session, newer_than_ns=newer_than_ns
     )
+    own = builder.target.parent.resolve()  # the recording's own writes wake nothing
+    watch = FolderWatch(out_dir, stop, ignore=lambda p: Path(p).resolve().is_relative_to(own))
+
+    def look() -> None:
+        builder.poll()
+        if on_poll is not None:
+            on_poll(builder.summary)
+
     try:
         while True:
-            builder.poll()
-            if on_poll is not None:
-                on_poll(builder.summary)
-            if builder.summary.complete or stop.wait(poll_s):
+            t = time.monotonic()
+            look()
+            if builder.summary.over:
+                break
+            stopped = watch.wait(poll_s)
+            rest = MIN_POLL_S - (time.monotonic() - t)
+            if not stopped and rest > 0:
+                stopped = stop.wait(rest)
+            if stopped:  # the run's last writes came just before the stop: look once more
+                look()
                 break
     finally:
+        watch.close()
         builder.close()
     logger.info(
         "recording of %s: %d clouds, %d stale, %d cameras, %d epochs%s",
@@ -575,6 +655,6 @@ def follow(
         len(builder.summary.stale),
         len(builder.summary.cameras),
         len(builder.summary.epochs),
-        "" if builder.summary.complete else " (session not complete)",
+        "" if builder.summary.over else " (session not complete)",
     )
     return builder.summary

@@ -133,18 +133,28 @@ def read_rrd(path: Path) -> dict[str, list[dict[str, Any]]]:
 
 
 def _clouds(rows: dict[str, list[dict[str, Any]]]) -> dict[int, int]:
-    return {
-        r["timestamp"]: len(r["Points3D:positions"])
-        for r in rows["/world/cloud"]
-        if r.get("Points3D:positions") is not None
-    }
+    """Per timestamp the points shown of its cloud, over all its parts (background, people, scene)."""
+    out: dict[int, int] = defaultdict(int)
+    for path, entity in rows.items():
+        if path.startswith("/world/cloud/"):
+            for r in entity:
+                if r.get("Points3D:positions") is not None:
+                    out[r["timestamp"]] += len(r["Points3D:positions"])
+    return dict(out)
 
 
-def _texts(rows: dict[str, list[dict[str, Any]]]) -> dict[int, list[str]]:
+def _texts(rows: dict[str, list[dict[str, Any]]], level: str | None = None) -> dict[int, list[str]]:
     out: dict[int, list[str]] = defaultdict(list)
     for r in rows["/log/tasks"]:
-        out[r["timestamp"]] += r["TextLog:text"]
+        if level is None or r["TextLog:level"] == [level]:
+            out[r["timestamp"]] += r["TextLog:text"]
     return out
+
+
+def _marked(rows: dict[str, list[dict[str, Any]]]) -> list[int]:
+    """The timestamps whose task log says another cloud stands for them (skipped or failed)."""
+    marks = ("skipped:", "failed:")
+    return sorted(ts for ts, t in _texts(rows).items() if any(x.startswith(marks) for x in t))
 
 
 def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path):
@@ -158,17 +168,20 @@ def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path)
     assert all(0 < n <= BUDGET for n in clouds.values()), clouds
     assert all(made["records"][ts]["points"] > BUDGET for ts in RECON_TS)  # so they were downsampled
 
-    texts = _texts(rows)  # a stale marker for each skipped task, naming the cloud that stands for it
+    # a skipped task is an INFO line naming the cloud reused for it; the failed one a WARN line
+    info, warn = _texts(rows, "INFO"), _texts(rows, "WARN")
     stands_for = {1: 0, 2: 0, 4: 3, 5: 3}
-    for ts, src in stands_for.items():
-        assert any(t.startswith("stale:") and f"cloud of ts {src}" in t for t in texts[ts]), (ts, texts[ts])
-    labels = {
+    for ts in (1, 2, 4):
+        assert any(t.startswith("skipped:") and f"reused cloud of ts {stands_for[ts]}" in t for t in info[ts])
+    assert sorted(warn) == [5] and "failed" in warn[5][0] and "cloud of ts 3" in warn[5][0], dict(warn)
+    labels = {  # and the cloud that stands for it is labelled on screen
         r["timestamp"]: r["Points3D:labels"]
-        for r in rows["/world/cloud"]
-        if r.get("Points3D:positions") is None
+        for path, entity in rows.items()
+        if path.startswith("/world/cloud/")
+        for r in entity
+        if r.get("Points3D:positions") is None and r.get("Points3D:labels")
     }
     assert labels == {ts: [f"stale: from ts {src}"] for ts, src in stands_for.items()}
-    assert "failed" in " ".join(texts[5])
 
     for cam in made["cameras"]:  # one pinhole (and pose) per camera, a frame per timestamp
         pins = [r for r in rows[f"/world/cameras/{cam}/image"] if r.get("Pinhole:image_from_camera")]
@@ -197,7 +210,7 @@ def test_recording_holds_clouds_stale_markers_cameras_and_series(made, tmp_path)
 
 def test_voxel_budget_keeps_clouds_within_and_close_to_the_budget():
     import numpy as np
-    from edgerecon.tasks.recording import voxel_budget
+    from edgerecon.tasks.cloud_parts import voxel_budget
 
     rng = np.random.default_rng(0)
     plane = np.c_[rng.uniform(0, 4, (60_000, 2)), rng.normal(0, 0.005, 60_000)].astype(np.float32)
@@ -260,8 +273,7 @@ def test_follow_logs_what_a_running_session_adds(made, tmp_path):
     assert summary.complete and sorted(summary.stale) == [1, 2, 4, 5]
     rows = read_rrd(recording_path(out))
     assert sorted(_clouds(rows)) == [0, 3]
-    stale = [ts for ts, t in _texts(rows).items() if any(x.startswith("stale:") for x in t)]
-    assert sorted(stale) == [1, 2, 4, 5]
+    assert _marked(rows) == [1, 2, 4, 5]
     assert not list(recording_path(out).parent.glob("*.journal"))
 
 
@@ -506,3 +518,249 @@ def test_viewer_page_draws_the_recording_in_headless_chromium(made, tmp_path):
     gray = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
     assert gray.std() > 10, f"a dark, empty page ({gray.std()=:.1f}); screenshot {tmp_path / 'viewer.png'}"
     assert share > 0.02, f"the 3D view shows no cloud ({share=:.4f}); screenshot {tmp_path / 'viewer.png'}"
+
+
+@pytest.fixture(scope="module")
+def handshake(tmp_path_factory) -> dict[str, Any]:
+    """Two rendered actors apart at ts 0 (a surround rig of 4 cameras; one frame a second, so that the
+    static background's median is the room) and that task reconstructed in split mode (a hull)."""
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
+    from edgerecon.tasks.render.session import render_session
+
+    root = tmp_path_factory.mktemp("handshake")
+    manifest = render_session(
+        "handshake",
+        root / "scene",
+        cameras=4,
+        timestamps=12,
+        width=320,
+        height=180,
+        fps=1.0,
+        layout="surround",
+    )
+    rec = reconstruct_task(
+        CaptureSession.open(manifest), 0, 0.8, root / "run", backend="cpu", config=preset_config("fast")
+    ).to_dict()
+    rec["cloud"] = str(rec["cloud"])
+    return {"manifest": manifest, "out": root / "run", "record": rec}
+
+
+def _packed(rgb):
+    """rerun's colour column: 0xRRGGBBAA per point."""
+    import numpy as np
+
+    c = np.asarray(rgb, np.uint64)
+    return (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | 255
+
+
+def test_people_stand_out_over_a_dimmed_background(handshake, tmp_path):
+    """Each person its own entity, in the cloud file's true colours and drawn larger than the background,
+    whose colours are dimmed; the two real actors are two people, each on its own actor's surface."""
+    import numpy as np
+    import open3d as o3d
+    from edgerecon.tasks.cloud_parts import BACKGROUND_DIM, read_cloud
+    from edgerecon.tasks.recording import BACKGROUND, PEOPLE
+    from scipy.spatial import cKDTree
+
+    out = tmp_path / "run"
+    shutil.copytree(handshake["out"], out)
+    rec = handshake["record"]
+    assert rec["details"]["foreground"] == "split" and rec["details"]["method"] == "hull"
+    _report(out, handshake["manifest"], {0: rec, 3: rec}, epochs=1, complete=True)
+    rows = read_rrd(build_recording(out))
+    pts, cols = read_cloud(Path(rec["cloud"]))
+    n_bg = rec["details"]["background"]["points"]
+    people = sorted(p for p in rows if p.startswith(f"/{PEOPLE}/") and p.count("/") == 4)
+    assert len(people) >= 2, people
+    truth = set(_packed(cols[: len(pts) - n_bg]).tolist())  # the foreground's own colours
+    gt = np.asarray(
+        o3d.io.read_point_cloud(str(handshake["manifest"].parent / "gt_actors" / "000000.ply")).points
+    )
+    xs = gt[:, 0] > np.median(gt[:, 0])  # the two actors stand apart along x at ts 0
+    on_actor = []
+    for path in people:
+        row = next(r for r in rows[path] if r.get("Points3D:positions") is not None)
+        assert set(row["Points3D:colors"]) <= truth  # true colours, not a tint
+        assert row["Points3D:radii"][0] < -2.0  # larger than the background's (UI points: negative)
+        xyz = np.asarray(row["Points3D:positions"])
+        near = [float((cKDTree(gt[side]).query(xyz)[0] < 0.03).mean()) for side in (xs, ~xs)]
+        on_actor.append(near)
+        box = rows[f"{path}/box"][0]
+        assert box["Boxes3D:labels"] and box["Boxes3D:colors"]
+    # the two largest people lie each on one actor (over half their points within 3 cm), not the same one
+    best = [int(np.argmax(n)) for n in on_actor[:2]]
+    assert sorted(best) == [0, 1] and all(max(n) > 0.5 for n in on_actor[:2]), on_actor
+    colours = {rows[f"{p}/box"][0]["Boxes3D:colors"][0] for p in people}
+    assert len(colours) == len(people)  # a colour per person
+
+    bg = next(r for r in rows[f"/{BACKGROUND}"] if r.get("Points3D:positions") is not None)
+    assert -2.0 < bg["Points3D:radii"][0] < 0
+    shown = (np.asarray(bg["Points3D:colors"], np.uint64)[:, None] >> np.array([24, 16, 8], np.uint64)) & 255
+    assert shown.mean() <= BACKGROUND_DIM * cols[len(pts) - n_bg :].mean() + 2  # dimmed
+
+
+def test_split_cloud_falls_back_to_one_scene_and_keeps_the_budget():
+    """A record that does not split its cloud (full mode) is one scene; a split one keeps its
+    background's count apart and the people within the point budget."""
+    import numpy as np
+    from edgerecon.tasks.cloud_parts import split_cloud
+
+    rng = np.random.default_rng(1)
+    blob = lambda c, n: rng.normal(c, 0.05, (n, 3)).astype(np.float32)  # noqa: E731
+    fg = np.concatenate([blob((0, 0, 0), 800), blob((2, 0, 0), 600)])
+    bg = rng.uniform(-3, 3, (3000, 3)).astype(np.float32)
+    pts = np.concatenate([fg, bg])
+    cols = rng.integers(0, 256, (len(pts), 3), dtype=np.uint8)
+    full = {"details": {"foreground": "full"}}
+    assert split_cloud(pts, cols, full, 10_000).scene is not None
+    rec = {"details": {"foreground": "split", "method": "stereo", "background": {"points": len(bg)}}}
+    parts = split_cloud(pts, cols, rec, 10_000)
+    assert parts.scene is None and [len(p[0]) for p in parts.people] == [800, 600]
+    assert len(parts.background[0]) == len(bg)
+    small = split_cloud(pts, cols, rec, 1000)
+    assert sum(len(p[0]) for p in small.people) + len(small.background[0]) <= 1000
+    assert len(small.people) == 2
+
+
+def test_follow_looks_once_more_after_stop(made, tmp_path):
+    """The run's last report, written just before the viewer is stopped, is in the recording."""
+    out = _copy_out(made, tmp_path, epochs=1, complete=False)
+    stop = threading.Event()
+    polls: list[set[int]] = []
+
+    def on_poll(summary) -> None:
+        polls.append(set(summary.epochs))
+        if len(polls) == 1:  # the run writes its last report and the caller stops at once
+            _report(out, made["session"], made["records"], epochs=2, complete=False)
+            stop.set()
+
+    summary = follow(out, RecordingOptions(max_points=BUDGET), poll_s=60, stop=stop, on_poll=on_poll)
+    assert summary.epochs == {1, 2} and not summary.over
+    rows = read_rrd(recording_path(out))
+    assert {r["timestamp"] for r in rows["/quality/observed"]} == {0, 3}
+
+
+def test_follow_wakes_on_a_change_not_the_interval(made, tmp_path):
+    """With a poll interval far beyond the test's bound, follow still sees the complete report (its
+    folder watched with watchfiles)."""
+    out = _copy_out(made, tmp_path, epochs=1, complete=False)
+    done: list[Any] = []
+    thread = threading.Thread(
+        target=lambda: done.append(follow(out, RecordingOptions(max_points=BUDGET), poll_s=600)), daemon=True
+    )
+    thread.start()
+    threading.Event().wait(1.0)
+    _report(out, made["session"], made["records"], epochs=2, complete=True)
+    thread.join(timeout=120)
+    assert not thread.is_alive() and done and done[0].complete
+
+
+def test_snapshot_keeps_the_time_of_the_report_it_read(made, tmp_path, monkeypatch):
+    """A report rewritten while the recording reads it: the recording names the time of the one it
+    read, so the next build sees the newer report as new and rebuilds."""
+    from edgerecon.tasks import recording
+
+    out = _copy_out(made, tmp_path, epochs=1, complete=True)
+    real = recording._read_json
+    rewritten: list[bool] = []
+
+    def read_then_rewrite(path: Path) -> dict[str, Any] | None:  # a session writing as it is read
+        data = real(path)
+        if path.name == "report.json" and not rewritten:
+            rewritten.append(True)
+            mtime = path.stat().st_mtime_ns
+            _report(out, made["session"], made["records"], epochs=2, complete=True)
+            os.utime(path, ns=(mtime + 10**9, mtime + 10**9))  # a coarse clock still tells them apart
+        return data
+
+    monkeypatch.setattr(recording, "_read_json", read_then_rewrite)
+    first = read_rrd(build_recording(out, RecordingOptions(max_points=BUDGET)))
+    assert {r["timestamp"] for r in first["/quality/observed"]} == {0}
+    second = read_rrd(build_recording(out, RecordingOptions(max_points=BUDGET)))
+    assert {r["timestamp"] for r in second["/quality/observed"]} == {0, 3}
+
+
+def test_attention_lines_are_warnings_once(made, tmp_path):
+    """A worker death and A out of reach are WARN lines, each logged once however often it is polled."""
+    from edgerecon.tasks.recording import RecordingBuilder
+
+    out = _copy_out(made, tmp_path, epochs=2, complete=False)
+    report = json.loads((out / "report.json").read_text())
+    report["quality_reachable"] = False
+    report["quality_reach_note"] = "A = 0.95 is above the profiled F(1) = 0.81"
+    report["worker_deaths"] = [{"time": 1.0, "worker": "server-2", "cause": "memory", "memory": {}}]
+    (out / "report.json").write_text(json.dumps(report))
+    builder = RecordingBuilder(out, RecordingOptions(max_points=BUDGET))
+    builder.poll()
+    builder.poll()
+    rows = read_rrd(builder.close())
+    warn = [t for ts in _texts(rows, "WARN").values() for t in ts]
+    assert sorted(w.split(":")[0] for w in warn) == [
+        "A out of reach",
+        "failed",
+        "worker server-2 died (cause memory)",
+    ]
+    assert "0.81" in next(w for w in warn if w.startswith("A out"))
+
+
+def _box_pixels(png: bytes, rgb: tuple[int, int, int], tol: int = 30) -> int:
+    """How many pixels of the screenshot have (about) the colour ``rgb``: a person's box outline."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(np.int32)
+    return int((np.abs(img - np.array(rgb)).max(axis=-1) < tol).sum())
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is absent (apt install chromium)")
+def test_viewer_page_draws_the_people_in_their_boxes_in_headless_chromium(handshake, tmp_path):
+    """The handshake's two actors in the served viewer: the 3D view is drawn, with the first two
+    people's box colours on screen. The screenshot goes to $EDGERECON_SCREENSHOTS when set (docs/)."""
+    from edgerecon.flows.viewer import start_live_viewer
+    from edgerecon.tasks.recording import PERSON_COLOURS
+
+    out = tmp_path / "run"
+    shutil.copytree(handshake["out"], out)
+    _report(
+        out, handshake["manifest"], {0: handshake["record"], 3: handshake["record"]}, epochs=1, complete=True
+    )
+    url, stop = start_live_viewer(out, port=0, grpc_port=0)
+    try:
+        png, share = _screenshot_until_drawn(url + "&renderer=webgl", tmp_path / "chromium", budget_s=180)
+    finally:
+        stop()
+    shot = tmp_path / "viewer-people.png"
+    shot.write_bytes(png)
+    if os.environ.get("EDGERECON_SCREENSHOTS"):
+        dest = Path(os.environ["EDGERECON_SCREENSHOTS"])
+        dest.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(shot, dest / shot.name)
+    assert share > 0.02, f"the 3D view shows no cloud ({share=:.4f}); screenshot {shot}"
+    drawn = [_box_pixels(png, c) for c in PERSON_COLOURS[:2]]
+    assert all(n > 20 for n in drawn), f"person boxes' pixels {drawn}; screenshot {shot}"
+
+
+def test_folder_watch_wakes_on_a_change_and_falls_back_to_the_timeout(tmp_path):
+    """A folder that does not exist yet is waited on by the timeout alone, then watched once it exists:
+    a file written under it ends a wait far shorter than its timeout; stop ends a wait at once."""
+    from edgerecon.tasks.watch import FolderWatch
+
+    stop = threading.Event()
+    root = tmp_path / "live"
+    watch = FolderWatch(root, stop, ignore=lambda p: "/viewer/" in p)
+    assert watch.wait(0.05) is False and not watch.watching  # nothing to watch yet
+    (root / "viewer").mkdir(parents=True)
+    assert watch.wait(0.05) is False and watch.watching  # set up: the caller looks once more
+    woke: list[bool] = []
+    writer = threading.Timer(0.5, lambda: (root / "cam0").mkdir())
+    writer.start()
+    waiter = threading.Thread(target=lambda: woke.append(watch.wait(600)), daemon=True)
+    waiter.start()
+    waiter.join(timeout=120)  # bounded: the wait's own timeout is 600 s
+    assert woke == [False]
+    threading.Timer(0.3, stop.set).start()
+    assert watch.wait(600) is True
+    watch.close()
