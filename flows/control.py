@@ -2,9 +2,10 @@
 
 There is ONE Lyapunov controller (``edgerecon.models.controller``); this module turns the inventory into
 its ``ServerModel`` list and the flow's parameters into its ``ControllerConfig``. The two comparison
-strategies of Sec. 6.6 that have no controller (``baseline``: every task at the smallest r with
-F(r) >= A; ``traditional``: every task at r = 1; neither runs the DD) are ``models.fixed_schedule``
-objects, driven through the same plan/assign/observe calls.
+strategies of Sec. 6.6 that have no controller (``baseline``: every task of a window at one r, the
+smallest whose measured F meets A, corrected between epochs from the observed quality; ``traditional``:
+every task at r = 1; neither runs the DD) are ``models.fixed_schedule`` objects, driven through the same
+plan/assign/observe calls.
 """
 
 from __future__ import annotations
@@ -34,6 +35,18 @@ def server_models(inv: Inventory) -> list[ServerModel]:
     return list(inv.server_models())
 
 
+def measured_points(quality_profile: dict[str, Any] | None) -> tuple[list[float], list[float]] | None:
+    """The quality profile's measured (ratios, scores) when it measured any (None: no profile, a cached one
+    without them, or only the self-reference F(1) = 1 left); the baseline reads its r from them."""
+    if not quality_profile or not quality_profile.get("ratios"):
+        return None
+    ratios = [float(r) for r in quality_profile["ratios"]]
+    scores = [float(s) for s in quality_profile.get("fscores") or []]
+    if len(scores) != len(ratios) or not any(r < 1.0 or s < 1.0 for r, s in zip(ratios, scores, strict=True)):
+        return None
+    return ratios, scores
+
+
 def make_controller(
     inv: Inventory,
     *,
@@ -45,23 +58,27 @@ def make_controller(
     method: str | None = None,
     dd_tasks_per_s: float | None = None,
     f: tuple[float, float, float] | None = None,
+    quality_points: tuple[list[float], list[float]] | None = None,
 ) -> Controller | FixedSchedule:
     """A controller for one session over the inventory's servers: the Lyapunov ``Controller`` for
     arbitrary/fixed/sequential, a ``FixedSchedule`` for baseline/traditional. ``f``: the scene's fitted
     F(r) weights (a, b, c), else the controller's prior. ``total_tasks``: the session's length; None (a live
-    session that does not announce it) only for the Controller, which then plans without its horizon."""
+    session that does not announce it) only for the Controller, which then plans without its horizon.
+    ``quality_points``: the quality profile's measured (ratios, scores), which ``baseline`` reads its r from
+    (None: F(r) sampled)."""
     from edgerecon.models import controller as ctl
 
     if strategy not in STRATEGIES:
         raise ValueError(f"{strategy=} but expected one of {STRATEGIES}")
     if strategy in NO_DD:
-        from edgerecon.models.fixed_schedule import schedule_ratio
+        from edgerecon.models.fixed_schedule import fixed_schedule
 
         if total_tasks is None:
             raise ValueError(f"{strategy=} is a fixed schedule: it needs total_tasks, the session's length")
         cfg = ctl.ControllerConfig() if f is None else ctl.ControllerConfig(f=f)
-        r = schedule_ratio(strategy, A, cfg.f, cfg.r_bounds)  # the replay's rule too
-        return FixedSchedule(strategy, A, r, server_models(inv), total_tasks, f=cfg.f)
+        # the replay's schedule too: r from the measured points, corrected between epochs
+        servers = server_models(inv)
+        return fixed_schedule(strategy, A, servers, total_tasks, cfg.f, cfg.r_bounds, quality_points)
     if strategy == "sequential":
         raise ValueError(
             "strategy 'sequential' re-profiles S and A before every epoch (Seq.V); the real "

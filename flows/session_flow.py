@@ -28,7 +28,7 @@ from edgerecon.flows.artifacts import (
     session_progress_update,
     session_summary,
 )
-from edgerecon.flows.control import make_controller
+from edgerecon.flows.control import make_controller, measured_points
 from edgerecon.flows.epoch import cancel_requested, collect_score, plan_stage, publish_observed, run_epoch
 from edgerecon.flows.quality_signal import (
     QualitySignal,
@@ -483,6 +483,7 @@ def build_controller(
         total_tasks=total,
         dd_tasks_per_s=b,
         f=f,
+        quality_points=measured_points(profiles["quality_profile"]),
     )
     sp = (profiles["quality_profile"] or {}).get("selection_profile") or {}
     # The pipelined strategies' Controller; a FixedSchedule (baseline, traditional) runs no DD to weigh.

@@ -73,6 +73,18 @@ class ControllerConfig:
     # ... and the floor never asks a window for more than A + horizon_slack: a deficit that only a few
     # last tasks could repay (at r near 1) is not forced onto them (models/README.md, item 13).
     horizon_slack: float = 0.05
+    # ... and it is an end-game rule, not a per-window floor (issue 22): P3 is the paper's, V included,
+    # while the deficit stays repayable, D^{t+1} <= horizon_budget min(best - A, horizon_slack) (N - covered
+    # after the window); the floor is the least quality that keeps it so, and at the session's last window
+    # it is A_owed. None: the per-window floor A(d) F(r) >= A_owed of every P3 (V then takes no part).
+    horizon_budget: float | None = 0.5
+    # ... and the queue starts from a place-holder backlog Q^0 (issue 22): the least Q at which epoch 1's P3
+    # plans A, so the price of quality Q / V starts where C4 needs it instead of at 0 (which plans r_min
+    # and runs up a deficit of the order of V before Q has grown). Eq. 3 then runs from Q^0.
+    horizon_placeholder: bool = True
+    # ... both only before the end game: the last `horizon_endgame_tasks` tasks (a whole short session) have
+    # the per-window floor A_owed, which keeps short sessions within 0.01 of A (models/README.md, item 6).
+    horizon_endgame_tasks: int = 200
     # Online bias correction of the quality model: A(d) times the median observed / predicted quality
     # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
     quality_correction: bool = False
@@ -86,6 +98,8 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.horizon_epochs < 1:
             raise ValueError(f"{self.horizon_epochs=} but expected >= 1")
+        if self.horizon_budget is not None and not 0 <= self.horizon_budget < 1:
+            raise ValueError(f"{self.horizon_budget=} but expected None or 0 <= budget < 1")
         if self.time_window < 1 or not 0 < self.time_bounds[0] <= 1 <= self.time_bounds[1]:
             raise ValueError(f"{self.time_window=}, {self.time_bounds=} but need >= 1 and lo <= 1 <= hi")
         if self.strategy not in STRATEGIES:
@@ -294,6 +308,7 @@ class Controller:
         self._time_ratios: dict[str, list[float]] = {n: [] for n in self.servers}  # observed / C_k
         self._quality_ratios: list[float] = []  # observed / model-predicted window quality
         self._raw_quality: dict[int, float] = {}  # per planned epoch, A(d) F(r) without the correction
+        self.placeholder: float = 0.0  # Q^0, the queue's place-holder backlog (set by plan(1))
         self.warnings: list[str] = []
         if not self.reachable:
             self._warn(self._unreachable_message())
@@ -434,8 +449,10 @@ class Controller:
             X = min(X, self.window_cap)
         if X < 1:
             raise ControllerOrderError(f"plan({epoch}): no tasks remain of {self.total_tasks}")
-        Q = self.queue.value(before=epoch)
-        owed, floor, note = self._owed(epoch)
+        owed, floor, note = self._owed(epoch, X)
+        if epoch == 1 and self._long_session and owed is not None:
+            self.placeholder = self._place_holder(X, floor)
+        Q = self.queue_value(before=epoch)
         cor = self.time_correction
         sr, info = self._solve_p3(X, Q, start=self.plans.get(epoch - 1), floor=floor)
         live = None
@@ -525,11 +542,71 @@ class Controller:
             )
         return best, best_info, live
 
-    def _owed(self, epoch: int) -> tuple[float | None, float | None, str]:
+    @property
+    def _long_session(self) -> bool:
+        """Whether the session starts before its end game: the place-holder backlog is for those only."""
+        c = self.config
+        return (
+            c.horizon_placeholder
+            and self.total_tasks is not None
+            and self.total_tasks > c.horizon_endgame_tasks
+        )
+
+    def queue_value(self, before: int | None = None) -> float:
+        """Q at the beginning of epoch `before`: Eq. 3 folded from the place-holder backlog Q^0 (0 without
+        it, the paper's queue), observed qualities where known, expected (Eq. 1) otherwise."""
+        q = self.placeholder
+        for t in sorted(self.queue.entries):
+            if before is not None and t >= before:
+                break
+            e = self.queue.entries[t]
+            q = max(q - (e.quality - self.config.A) * e.window, 0.0)
+        return q
+
+    def _place_holder(self, X: int, floor: float | None) -> float:
+        """Q^0: the least Q (bisection, exact P3) at which P3 for the first window of X tasks plans an
+        expected quality >= A; the largest Q tried (2^20 V) when A is out of reach. With the place-holder the
+        drift-plus-penalty starts at the price of quality C4 needs (the place-holder backlog of Lyapunov
+        optimisation) and V only sets how far that price moves with the deficit."""
+        c = self.config
+
+        def quality(Q: float) -> float:
+            p = optimizer.P3Problem(
+                self.models(),
+                X,
+                Q,
+                c.V,
+                c.A,
+                self.S.weights,
+                self.quality_weights(),
+                c.f,
+                c.d_bounds,
+                c.r_bounds,
+                quality_floor=floor,
+            )
+            dec = optimizer.solve(p, "exact").decision
+            return -math.inf if dec is None or dec.expected_quality is None else dec.expected_quality
+
+        lo, hi = 0.0, max(c.V, 1e-6)
+        while quality(hi) < c.A - 1e-9:
+            lo, hi = hi, 2 * hi
+            if hi > 2**20 * max(c.V, 1e-6):
+                return lo
+        if quality(lo) >= c.A - 1e-9:
+            return lo
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if quality(mid) >= c.A - 1e-9 else (mid, hi)
+            if hi - lo <= 1e-3 * hi:
+                break
+        return hi
+
+    def _owed(self, epoch: int, X: int | None = None) -> tuple[float | None, float | None, str]:
         """Horizon-aware floor (ours, models/README.md): the mean quality the remaining tasks owe,
         A_owed = (A N - sum_{t' < t} a^{t'} |I^{t'}|) / (N - sum_{t' < t} |I^{t'}|), a^{t'} observed where
-        known and expected (Eq. 1) otherwise; the floor is A_owed clamped to max A(d) F(r). It is C4 of (P1),
-        sum_t a^t X^t >= A sum_t X^t, restated for the tasks still to come."""
+        known and expected (Eq. 1) otherwise. It is C4 of (P1), sum_t a^t X^t >= A sum_t X^t, restated for
+        the tasks still to come. The floor given to P3 (`_floor`) is clamped to max A(d) F(r) and to
+        A + horizon_slack; returns (A_owed, floor, note)."""
         c, N = self.config, self.total_tasks
         if not c.horizon or N is None:
             return None, None, ""
@@ -537,15 +614,30 @@ class Controller:
         rem = N - sum(e.window for e in past)
         if rem <= 0:
             return None, None, ""
-        owed = (c.A * N - sum(e.quality * e.window for e in past)) / rem
+        deficit = c.A * (N - rem) - sum(e.quality * e.window for e in past)
+        owed = c.A + deficit / rem
         best = self.max_expected_quality()
         if best < c.A:
             self._warn(self._unreachable_message())
         note = ""
         if owed > best:
             note = f"owed quality {owed:.4f} exceeds the best expected {best:.4f}: planning at the best"
-        floor = min(owed, best, c.A + c.horizon_slack)
+        floor = min(self._floor(owed, deficit, rem, X, best), best, c.A + c.horizon_slack)
         return float(owed), (float(floor) if floor > 0 else None), note
+
+    def _floor(self, owed: float, deficit: float, rem: int, X: int | None, best: float) -> float:
+        """The quality P3 must plan for this window of X tasks. horizon_budget None: A_owed (every window
+        pays its share, so P3's own trade-off, V, never acts). Else the end-game rule: the deficit D after
+        the window, D + (A - a) X, may not exceed kappa g (rem - X), what the tasks after it can repay at
+        g = min(best - A, horizon_slack) above A with a margin kappa = horizon_budget; so
+        a >= A + (D - kappa g (rem - X)) / X, which is A_owed at the last window (rem = X) and well below
+        A while the deficit is small: there P3 is the paper's drift-plus-penalty (Sec. 5.1, Eq. 3-6)."""
+        c = self.config
+        if c.horizon_budget is None or X is None or rem <= c.horizon_endgame_tasks:
+            return owed
+        X = max(1, min(X, rem))
+        g = max(0.0, min(best - c.A, c.horizon_slack))
+        return c.A + (deficit - c.horizon_budget * g * max(0, rem - X - c.horizon_endgame_tasks)) / X
 
     def _solve_p3(
         self, X: int, Q: float, start: Plan | None, floor: float | None = None, V: float | None = None
@@ -731,7 +823,7 @@ class Controller:
             observed_quality=obs.quality,
             prediction_error=err,
             Q_plan=plan.Q,
-            Q_after=self.queue.value(before=epoch + 1),
+            Q_after=self.queue_value(before=epoch + 1),
             long_term_quality=self.queue.long_term_quality(),
             fit_S=fit_s,
             fit_A=fit_a,

@@ -7,7 +7,8 @@ Strategies (`STRATEGIES`):
   Both close a window once sum_k x_k^MAX tasks are selected. One initial profiling costs delta.
 - "sequential" (Seq.V): no pipelining; every epoch profiles S and A on its window (cost delta), then DD,
   then execution: a step lasts delta + beta + alpha.
-- "baseline" (Section 6.6): every task at the smallest r with F(r) >= A, no DD, batches of sum x^MAX.
+- "baseline" (Section 6.6): every task of a window at one r, first the smallest whose measured F meets A,
+  then corrected between epochs from the observed quality (fixed_schedule.py), no DD, batches of sum x^MAX.
 - "traditional": every task at r = 1, no DD, batches of sum x^MAX.
 - "oracle": hindsight lower bound (oracle.py).
 total_time_s excludes profiling (Table 3 lists it as "+ n x delta"); profiling_s has it.
@@ -20,9 +21,9 @@ import math
 from dataclasses import dataclass, field
 
 from ..controller import Controller, ControllerConfig, Observation
-from ..fixed_schedule import FixedSchedule, schedule_ratio
+from ..fixed_schedule import fixed_schedule
 from ..learning import profiling_plan
-from ..strategies import CONTROLLED, REPLAY_STRATEGIES
+from ..strategies import CONTROLLED, NOT_PIPELINED, REPLAY_STRATEGIES
 from ..windows import pipeline_step
 from .oracle import oracle
 from .replay_types import ReplayResult, Workload
@@ -118,10 +119,14 @@ def replay(
     delta_s: float = 10.0,
     profile_per_server: int = 5,
     initial_profile: bool = True,
+    quality_points: tuple[list[float], list[float]] | None = None,
+    correct_baseline: bool = True,
 ) -> ReplayResult:
     """Run `strategy` over workload `wl`; `config` gives A, V, method, bounds (strategy is overridden).
 
     initial_profile=False starts the pipelined strategies from config's w0/j0 without profiling (cold start).
+    quality_points: the measured F(r) points (ratios, scores) the baseline reads its r from (None: config's
+    F(r) sampled); correct_baseline=False keeps the baseline's epoch-1 r (no between-epoch correction).
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"{strategy=} but expected one of {STRATEGIES}")
@@ -131,7 +136,7 @@ def replay(
         return _controlled(wl, cfg, delta_s, profile_per_server, initial_profile)
     if strategy == "oracle":
         return oracle(wl, cfg)
-    return _fixed_schedule(wl, cfg, strategy)
+    return _fixed_schedule(wl, cfg, strategy, quality_points, correct_baseline)
 
 
 def _profile(
@@ -229,22 +234,38 @@ def _observe(ctrl: Controller, wl: Workload, tally: _Tally, w: _Window, times: d
     tally.window(w.covered, q, len(w.selected), w.r)
 
 
-def _fixed_schedule(wl: Workload, cfg: ControllerConfig, strategy: str) -> ReplayResult:
-    """``baseline`` / ``traditional``: the flow's FixedSchedule (fixed_schedule.py) driven through
-    plan/assign/observe, every task at its ratio in batches of sum x^MAX (min-max assignment), no DD."""
-    r = schedule_ratio(strategy, cfg.A, cfg.f, cfg.r_bounds)
-    sched = FixedSchedule(strategy, cfg.A, r, list(wl.servers), wl.n_tasks, f=cfg.f)
+def _fixed_schedule(
+    wl: Workload,
+    cfg: ControllerConfig,
+    strategy: str,
+    points: tuple[list[float], list[float]] | None = None,
+    correct: bool = True,
+) -> ReplayResult:
+    """``baseline`` / ``traditional``: the flow's schedule (fixed_schedule.py) driven through plan/assign/
+    observe in the flow's order (baseline is pipelined: plan t+1 before observe t; traditional is not),
+    every task of a window at the window's ratio in batches of sum x^MAX (min-max assignment), no DD."""
+    sched = fixed_schedule(strategy, cfg.A, wl.servers, wl.n_tasks, cfg.f, cfg.r_bounds, points, correct)
+    pipelined = strategy not in NOT_PIPELINED
     tally = _Tally()
     pos, epochs = 0, 0
+    pending: tuple[int, Observation] | None = None  # the window planned-ahead waits to be observed
     while pos < wl.n_tasks:
         epochs += 1
-        n = min(sched.plan(epochs)["window_size"], wl.n_tasks - pos)
+        p = sched.plan(epochs)
+        if pending is not None:
+            sched.observe(*pending)
+        n, r = min(p["window_size"], wl.n_tasks - pos), p["r"]
         x = sched.assign(epochs, n)["x"]
         sel = list(range(pos, pos + n))
         times = _true_times(wl, x, sel, r)
         tally.clock += max(times.values())
         q = wl.quality(pos, n, sel, 0.0, r, DDState(pos - 1 if pos else None, r))
-        sched.observe(epochs, Observation(n, n, q, times))
+        pending = (epochs, Observation(n, n, q, times))
+        if not pipelined:
+            sched.observe(*pending)
+            pending = None
         tally.window(n, q, n, r)
         pos += n
+    if pending is not None:
+        sched.observe(*pending)
     return _result(strategy, cfg, wl, tally, 0.0, epochs)

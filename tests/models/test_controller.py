@@ -36,12 +36,15 @@ def test_pipelined_order_plan_next_before_observe():
     p1 = c.plan(1)
     c.assign(1, p1.expected_selected)
     p2 = c.plan(2)  # before observe(1): Q uses epoch 1's expected quality
-    assert pytest.approx(max(0.0, (0.85 - p1.expected_quality) * p1.window_size)) == p2.Q
+    # Eq. 3 from the place-holder backlog Q^0 = Q^1 (issue 22; 0 in the paper's queue)
+    assert p1.Q == c.placeholder > 0
+    assert pytest.approx(max(0.0, c.placeholder + (0.85 - p1.expected_quality) * p1.window_size)) == p2.Q
     rec = c.observe(1, obs(p1, quality=0.30))
     assert rec.Q_after > p2.Q  # the observed quality is worse than expected: Q grows
     c.assign(2, p2.expected_selected)
     p3 = c.plan(3)
-    assert pytest.approx(c.queue.value(before=3)) == p3.Q
+    assert pytest.approx(c.queue_value(before=3)) == p3.Q
+    assert ctrl(horizon_placeholder=False).plan(1).Q == 0.0  # the paper's queue starts empty
     assert json.loads(json.dumps(dataclasses.asdict(rec)))["epoch"] == 1
 
 
@@ -122,7 +125,8 @@ def test_missing_quality_uses_expected_and_keeps_fit_status():
     c.assign(1, p1.expected_selected)
     rec = c.observe(1, obs(p1, quality=None))
     assert rec.observed_quality is None and rec.prediction_error is None
-    assert rec.Q_after == pytest.approx(max(0.0, (0.85 - p1.expected_quality) * p1.window_size))
+    q2 = max(0.0, c.placeholder + (0.85 - p1.expected_quality) * p1.window_size)
+    assert rec.Q_after == pytest.approx(q2)
     assert rec.fit_S and rec.fit_A
 
 

@@ -110,11 +110,11 @@ def test_replay_stops_the_dd_at_the_servers_cap():
     res = replay(wl, "arbitrary", ControllerConfig(A=0.9, V=3.0, method="exact"))
     start, capped = 0, 0
     for rec in res.records:
-        assert rec["n_selected"] <= CAP
-        if rec["n_selected"] == CAP:
-            capped += 1
-            last = start + rec["window_size"] - 1
-            assert wl.u[last] < wl.s_true(rec["d"], np.array([last]))[0]  # the window's last task ran
+        idx = np.arange(start, start + rec["window_size"])
+        hit = wl.u[idx] < wl.s_true(rec["d"], idx)
+        assert rec["n_selected"] == int(hit.sum()) <= CAP  # the DD's rule over the window it covered
+        # a window cut at the cap ends at the task that reached it (a full window may hold CAP by chance)
+        capped += int(rec["n_selected"] == CAP and bool(hit[-1]))
         start += rec["window_size"]
     assert start == 600 and capped >= 1
 
@@ -172,15 +172,45 @@ def test_both_solvers_run_and_the_better_objective_wins(monkeypatch):
 
 
 def test_epoch_one_plans_the_cheapest_point_expected_to_meet_A():
-    on, off = ctrl(A=0.85).plan(1), ctrl(A=0.85, horizon=False).plan(1)
+    # a short session (all of it the end game): the per-window floor A_owed binds at epoch 1
+    on, off = ctrl(A=0.85, total_tasks=100).plan(1), ctrl(A=0.85, horizon=False).plan(1)
     assert on.owed_quality == pytest.approx(0.85) and on.quality_floor == pytest.approx(0.85)
     assert on.expected_quality == pytest.approx(0.85, abs=1e-6)  # the floor binds: cheapest meeting A
     assert off.owed_quality is None and off.expected_quality < 0.6  # Q = 0: the paper plans at r_min
     assert ctrl(total_tasks=None).plan(1).owed_quality is None  # unknown N: no horizon
 
 
+def test_a_long_session_starts_at_the_place_holder_price_not_at_a_floor():
+    """Before the end game P3 has no floor near A (V acts); the queue's place-holder Q^0 is the least Q at
+    which epoch 1's P3 plans A, so epoch 1 still plans A, at the price C4 needs."""
+    c = ctrl(A=0.85, total_tasks=1000)
+    p = c.plan(1)
+    assert p.quality_floor is not None and p.quality_floor < 0.6  # the deficit budget: far below A
+    assert c.placeholder > 0 and abs(p.Q - c.placeholder) < 1e-9
+    assert p.expected_quality >= 0.85 - 1e-9
+    below = optimizer.P3Problem(
+        c.models(),
+        p.window_size,
+        0.98 * c.placeholder,
+        3.0,
+        0.85,
+        PF["w"],
+        PF["j"],
+        PF["f"],
+        PF["d_bounds"],
+        PF["r_bounds"],
+        quality_floor=p.quality_floor,
+    )
+    assert solve(below, "exact").decision.expected_quality < 0.85  # a lower price plans below A
+    for V in (1.0, 10.0):  # the place-holder scales with V: the same price Q / V, the same plan
+        q = ctrl(A=0.85, total_tasks=1000, V=V)
+        assert q.plan(1).r == pytest.approx(p.r, abs=2e-3) and q.placeholder / V == pytest.approx(
+            c.placeholder / 3.0, rel=0.02
+        )
+
+
 def test_owed_quality_counts_observed_and_expected_epochs():
-    c = ctrl(A=0.85, strategy="fixed", window_max=50, total_tasks=200)
+    c = ctrl(A=0.85, strategy="fixed", window_max=50, total_tasks=200)  # all of it the end game
     p1 = c.plan(1)
     c.assign(1, p1.expected_selected)
     p2 = c.plan(2)

@@ -40,7 +40,12 @@ def test_every_strategy_covers_the_session(results):
 def test_strategies_differ_as_the_paper_says(results):
     base, trad = results["baseline"], results["traditional"]
     assert base.executed_tasks == trad.executed_tasks == 400
-    assert base.mean_r == pytest.approx(smallest_ratio_for_quality(0.85, PF["f"], PF["r_bounds"]))
+    # baseline: the measured rule (here F(r) sampled) at first, then corrected to end at A (issue 22)
+    uncorrected = replay(_testbed(), "baseline", CFG, correct_baseline=False)
+    assert uncorrected.mean_r == pytest.approx(
+        smallest_ratio_for_quality(0.85, PF["f"], PF["r_bounds"]), abs=5e-3
+    )
+    assert base.abs_quality_gap <= 0.01 < uncorrected.abs_quality_gap  # this seed's noise: 0.87 uncorrected
     assert trad.mean_r == 1.0 and trad.total_time_s > base.total_time_s
     for s in ("arbitrary", "fixed", "sequential"):
         assert results[s].executed_tasks < 400  # the DD skips similar tasks

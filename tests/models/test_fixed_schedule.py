@@ -1,0 +1,88 @@
+"""Issue 22, "a fair baseline": ``baseline`` reads its r off the profile's measured points (interpolated,
+never the fit's self-reference F(1) = 1) and corrects it between epochs from the observed quality, in the
+replay as in the flow (both build it with ``fixed_schedule``)."""
+
+from __future__ import annotations
+
+import pytest
+from edgerecon.models.controller import Observation, config_for
+from edgerecon.models.curves import fit_quality_vs_ratio, quality_vs_ratio, smallest_ratio_for_quality
+from edgerecon.models.fixed_schedule import MeasuredCurve, fixed_schedule, schedule_ratio
+from edgerecon.models.simulation.replay import replay
+from edgerecon.models.simulation.workloads import TestbedWorkload
+from edgerecon.models.testbed import authors_testbed
+
+PF = authors_testbed()
+SERVERS = tuple(PF["servers"])
+# A profile like the issue's capture: the r = 1 task scored against its own r = 1 reference (1.0).
+RATIOS = [1.0, 0.7, 0.5, 0.35, 0.2]
+SCORES = [1.0, 0.809, 0.74, 0.62, 0.40]
+
+
+def test_the_measured_rule_interpolates_between_measured_ratios():
+    c = MeasuredCurve.from_profile(RATIOS, SCORES)
+    assert c.ratios == (0.2, 0.35, 0.5, 0.7) and 1.0 not in c.ratios  # the self-reference left out
+    assert c.quality(0.6) == pytest.approx((0.74 + 0.809) / 2)
+    r = c.ratio_for(0.78, c.r_range(PF["r_bounds"]))
+    assert r == pytest.approx(0.5 + (0.78 - 0.74) / (0.809 - 0.74) * 0.2)
+    assert c.quality(r) == pytest.approx(0.78)
+    assert c.ratio_for(0.3, (0.2, 0.7)) == 0.2  # met at the smallest measured ratio
+    # the fit, pulled up by F(1) = 1, reads a smaller r for the same A: the bias of issue 22
+    f = fit_quality_vs_ratio(RATIOS, SCORES)
+    assert smallest_ratio_for_quality(0.78, f, PF["r_bounds"]) < r - 0.02
+
+
+def test_the_self_reference_never_counts_and_a_real_r1_score_does():
+    c = MeasuredCurve.from_profile(RATIOS, SCORES)
+    # A above every measured point: the largest measured ratio, not a point interpolated towards (1, 1)
+    assert c.ratio_for(0.85, c.r_range((0.2, 1.0))) == 0.7
+    gold = MeasuredCurve.from_profile(RATIOS, [0.9, *SCORES[1:]])  # r = 1 scored against another reference
+    assert gold.ratios[-1] == 1.0
+    assert gold.ratio_for(0.85, gold.r_range((0.2, 1.0))) == pytest.approx(0.7 + (0.85 - 0.809) / 0.091 * 0.3)
+    with pytest.raises(ValueError, match="self-reference"):
+        MeasuredCurve.from_profile([1.0], [1.0])
+
+
+def test_the_flow_and_the_replay_start_from_the_same_rule():
+    s = fixed_schedule("baseline", 0.78, SERVERS, 100, PF["f"], PF["r_bounds"], (RATIOS, SCORES))
+    assert s.plan(1)["r"] == pytest.approx(
+        MeasuredCurve.from_profile(RATIOS, SCORES).ratio_for(0.78, (0.2, 0.7))
+    )
+    assert schedule_ratio("baseline", 0.78, PF["f"], PF["r_bounds"], s.curve) == pytest.approx(s.r)
+    # without a profile the fitted F(r) sampled: the old rule to the sampling's chord error
+    plain = fixed_schedule("baseline", 0.85, SERVERS, 100, PF["f"], PF["r_bounds"])
+    assert plain.r == pytest.approx(smallest_ratio_for_quality(0.85, PF["f"], PF["r_bounds"]), abs=5e-3)
+    assert fixed_schedule("traditional", 0.85, SERVERS, 100, PF["f"], PF["r_bounds"]).plan(1)["r"] == 1.0
+
+
+def test_the_correction_raises_r_when_the_scene_scores_below_the_profile():
+    s = fixed_schedule("baseline", 0.78, SERVERS, 180, PF["f"], PF["r_bounds"], (RATIOS, SCORES))
+    r1 = s.plan(1)["r"]
+    s.assign(1, 18)
+    s.observe(1, Observation(18, 18, 0.74, {}))  # 0.04 below what the profile promised at r1
+    r2 = s.plan(2)["r"]
+    assert r2 > r1 and s.correction.bias == pytest.approx(-0.02)
+    assert r2 <= s.r_range[1]  # within the measured range
+
+
+def _biased_points(bias: float) -> tuple[list[float], list[float]]:
+    """The workload's F(r) measured `bias` too high (one task's profile flatters the scene, as in issue
+    22), with the self-reference point at r = 1."""
+    rs = [0.2, 0.35, 0.5, 0.7]
+    return [*rs, 1.0], [float(quality_vs_ratio(r, PF["f"])) + bias for r in rs] + [1.0]
+
+
+@pytest.mark.parametrize("A", [0.8, 0.85])
+def test_the_corrected_baseline_ends_within_001_of_A_in_a_replay(A):
+    """TestbedWorkload, 400 tasks, seeds 0-2, the profile 0.04 too optimistic: the uncorrected fixed r ends
+    more than 0.02 below A, the corrected one within 0.01, each window at one r in the measured range."""
+    cfg = config_for(PF, A, 3.0, "exact", 50)
+    pts = _biased_points(0.04)
+    for seed in range(3):
+        wl = TestbedWorkload.from_profile(PF, n_tasks=400, seed=seed)
+        fixed = replay(wl, "baseline", cfg, quality_points=pts, correct_baseline=False)
+        corrected = replay(wl, "baseline", cfg, quality_points=pts)
+        assert fixed.long_term_quality < A - 0.02, (seed, fixed.long_term_quality)
+        assert corrected.abs_quality_gap <= 0.01, (seed, corrected.long_term_quality)
+        assert corrected.executed_tasks == 400  # no DD: every task runs
+        assert 0.2 <= corrected.mean_r <= 0.7 and corrected.mean_r > fixed.mean_r
