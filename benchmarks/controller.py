@@ -4,7 +4,8 @@ prediction error (Fig. 20), P3 solve times and the GEKKO-versus-exact agreement.
 Runs on the testbed profile (the embedded copy of testbed_profile.toml), 2000 tasks, seeds SEEDS, with the
 exact solver for the bulk (GEKKO, arbitrated against exact every epoch, drives one full replay and is timed on
 random instances); rows at DD speeds b = 10 and 20 tasks/s, where the DD is no longer the bound; Arb.V=3 on
-short sessions (40 and 100 tasks) for the horizon-aware floor.
+short sessions (40 and 100 tasks) for the horizon-aware floor; Table 3's V order for Arb.V (V = 1 / 3 / 10 at
+b = 5 and b = 20); ``baseline`` (measured-point r, corrected between epochs) on a profile 0.04 too optimistic.
 Writes benchmarks/results/controller.json and controller_convergence.png, controller_prediction_error.png.
 `python -m benchmarks controller`; `QUICK=1` runs one seed and fewer instances.
 """
@@ -198,6 +199,76 @@ def _short_sessions(pf: dict) -> dict:
     return out
 
 
+def _v_order(pf: dict, seeds: tuple[int, ...], rows: list[dict]) -> dict:
+    """Table 3's V order: Arb.V's mean time for V = 1 / 3 / 10 per A, at the profile's DD speed (the rows)
+    and at b = 20 (the servers the bound), each with its largest |A-hat - A| and whether the time falls
+    with V as in the paper (V = 1 > 3 > 10)."""
+    from edgerecon.models.controller import config_for
+    from edgerecon.models.simulation.replay import replay
+
+    by = {(r["A"], r["V"]): r for r in rows if r["strategy"] == "arbitrary"}
+    out: dict[str, Any] = {}
+    for b in (None, 20.0):
+        for A in AS:
+            t, g = [], []
+            for V in VS:
+                if b is None:
+                    t.append(by[(A, V)]["total_time_s"])
+                    g.append(by[(A, V)]["max_abs_quality_gap"])
+                    continue
+                rs = [
+                    replay(_workload(pf, sd, b), "arbitrary", config_for(pf, A, V, "exact", 50))
+                    for sd in seeds
+                ]
+                t.append(_mean(rs, "total_time_s"))
+                g.append(max(r.abs_quality_gap for r in rs))
+            paper = [PAPER_TABLE3.get((f"{A:g}", int(V), "arbitrary"), (None,))[0] for V in VS]
+            out[f"b{pf['b'] if b is None else b:g}_A{A:g}"] = {
+                "V": list(VS),
+                "total_time_s": t,
+                "max_abs_quality_gap": g,
+                "all_within_0.01": all(x <= 0.01 for x in g),
+                "ordered_like_table3": t[0] > t[1] > t[2],
+                "V1_over_V10": t[0] / t[2],
+                "paper_total_time_s": paper,
+            }
+    return out
+
+
+def _biased_baseline(pf: dict, seeds: tuple[int, ...]) -> dict:
+    """``baseline`` when the quality profile flatters the scene by 0.04 (the issue-22 capture: measured
+    0.809 where the fit read 0.849): the fixed measured-point r alone and with the between-epoch
+    correction."""
+    from edgerecon.models.controller import config_for
+    from edgerecon.models.curves import quality_vs_ratio
+    from edgerecon.models.simulation.replay import replay
+
+    rs = [0.2, 0.35, 0.5, 0.7]
+    pts = ([*rs, 1.0], [float(quality_vs_ratio(r, pf["f"])) + 0.04 for r in rs] + [1.0])
+    out: dict[str, Any] = {}
+    for A in AS:
+        row = {}
+        for name, corr in (("uncorrected", False), ("corrected", True)):
+            res = [
+                replay(
+                    _workload(pf, sd),
+                    "baseline",
+                    config_for(pf, A, 3.0, "exact", 50),
+                    quality_points=pts,
+                    correct_baseline=corr,
+                )
+                for sd in seeds
+            ]
+            row[name] = {
+                "total_time_s": _mean(res, "total_time_s"),
+                "long_term_quality": _mean(res, "long_term_quality"),
+                "max_abs_quality_gap": max(r.abs_quality_gap for r in res),
+                "mean_r": _mean(res, "mean_r"),
+            }
+        out[f"{A:g}"] = row
+    return out
+
+
 def _quarters(errs: list[float]) -> list[float]:
     """Mean prediction error over each quarter of the epochs."""
     k = max(1, len(errs) // 4)
@@ -252,8 +323,17 @@ def main() -> None:
         return 1.0 - a / b
 
     by = {(r["strategy"], r["A"], r["V"]): r for r in rows}
+    print("Table 3's V order (Arb.V, b = 5 rows and b = 20)", flush=True)
+    v_order = _v_order(pf, seeds, rows)
+    print("baseline on a profile 0.04 too optimistic: uncorrected vs corrected", flush=True)
+    biased = _biased_baseline(pf, seeds)
     summary = {
         f"{A:g}": {
+            "arbitrary_over_baseline_V3": by[("arbitrary", A, 3.0)]["total_time_s"] / base[f"{A:g}"],
+            "arbitrary_max_abs_quality_gap_V3": by[("arbitrary", A, 3.0)]["max_abs_quality_gap"],
+            "baseline_max_abs_quality_gap": base[f"{A:g}_detail"]["max_abs_quality_gap"],
+            "both_within_0.01": by[("arbitrary", A, 3.0)]["max_abs_quality_gap"] <= 0.01
+            and base[f"{A:g}_detail"]["max_abs_quality_gap"] <= 0.01,
             "arbitrary_vs_fixed_time_reduction_V3": ratio(
                 by[("arbitrary", A, 3.0)]["total_time_s"], by[("fixed", A, 3.0)]["total_time_s"]
             ),
@@ -329,6 +409,8 @@ def main() -> None:
             "k_range": [1, 3],
         },
         "short_sessions_arbitrary_V3": short,
+        "table3_V_order_arbitrary": v_order,
+        "baseline_on_an_optimistic_profile": biased,
         "prediction_error_quarters_A085_V3": {
             s: _quarters(keep[(s, 0.85, 3.0)].prediction_error) for s in CONTROLLED
         },

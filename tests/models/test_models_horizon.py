@@ -317,3 +317,27 @@ def test_server_time_correction_and_summary():
     assert s["epoch_time_prediction_median_rel_error"] == pytest.approx(float(np.median(errs)))
     assert errs[0] > 0.5 and errs[-1] < errs[0]  # the correction shrinks the epoch-time error
     assert math.isclose(s["long_term_quality"], 0.85) and s["converged_epoch"] == 1 and s["reachable"]
+
+
+# ---------------------------------------------------------------- V as the paper has it (issue 22)
+
+
+def test_V_orders_the_time_and_every_run_still_meets_A():
+    """Before the end game P3 is the paper's drift-plus-penalty (no per-window floor), so V acts: with the
+    servers the bound (DD at 20 tasks/s; at the testbed's 5 tasks/s the DD's 400 s bounds every run at
+    A <= 0.85), A = 0.85, 2000 tasks, seeds 0-2, V = 1 takes longer than V = 10 (its price Q / V chases
+    every observed error), and every run ends within 0.01 of A. The per-window floor of every P3
+    (horizon_budget=None, the old rule) gives all V nearly the same time."""
+    times: dict[tuple[float | None, float], float] = {}
+    for budget in (0.5, None):
+        for V in (1.0, 10.0):
+            total = 0.0
+            for seed in range(3):
+                wl = TestbedWorkload.from_profile(PF, b=20.0, n_tasks=2000, seed=seed)
+                cfg = dataclasses.replace(config_for(PF, 0.85, V, "exact", 50), horizon_budget=budget)
+                res = replay(wl, "arbitrary", cfg)
+                assert res.abs_quality_gap <= 0.01, (budget, V, seed, res.long_term_quality)
+                total += res.total_time_s
+            times[(budget, V)] = total
+    assert times[(0.5, 1.0)] > 1.1 * times[(0.5, 10.0)]  # V matters: V = 1 the slowest, as in Table 3
+    assert abs(times[(None, 1.0)] - times[(None, 10.0)]) < 0.05 * times[(None, 10.0)]  # the floor: V idle
