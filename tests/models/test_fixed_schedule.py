@@ -86,3 +86,21 @@ def test_the_corrected_baseline_ends_within_001_of_A_in_a_replay(A):
         assert corrected.abs_quality_gap <= 0.01, (seed, corrected.long_term_quality)
         assert corrected.executed_tasks == 400  # no DD: every task runs
         assert 0.2 <= corrected.mean_r <= 0.7 and corrected.mean_r > fixed.mean_r
+
+
+def test_the_flow_hands_the_profile_points_to_the_baseline():
+    """The flow builds its schedule with ``flows.control.make_controller`` from the run's quality profile
+    record (``measured_points``): the same ``fixed_schedule`` as the replay, from the same points."""
+    from edgerecon.cluster.inventory import load_inventory
+    from edgerecon.flows.control import make_controller, measured_points
+
+    prof = {"ratios": RATIOS, "fscores": SCORES}
+    assert measured_points(prof) == (RATIOS, SCORES)
+    assert measured_points(None) is None and measured_points({"ratios": [1.0], "fscores": [1.0]}) is None
+    inv = load_inventory()
+    kw = dict(A=0.78, V=3.0, window_max=50, total_tasks=40)
+    sched = make_controller(inv, strategy="baseline", quality_points=measured_points(prof), **kw)
+    same = fixed_schedule(
+        "baseline", 0.78, inv.server_models(), 40, PF["f"], PF["r_bounds"], (RATIOS, SCORES)
+    )
+    assert sched.plan(1)["r"] == pytest.approx(same.plan(1)["r"]) and sched.curve == same.curve
