@@ -246,7 +246,7 @@ def _start_loglinear(d: np.ndarray, y: np.ndarray) -> tuple[float, float, float]
         return _start(d, y, None)
     slope, icpt = np.polyfit(d[keep], np.log(y[keep] - p3), 1)
     p2 = float(min(max(-slope, 1e-3), hi[1] - 1))
-    p1 = float(min(max(math.exp(icpt), 1e-6), hi[0] - 1))
+    p1 = float(min(max(math.exp(min(icpt, math.log(hi[0]))), 1e-6), hi[0] - 1))  # exp overflows past ~709
     return (p1, p2, min(p3, hi[2] - 1e-6))
 
 

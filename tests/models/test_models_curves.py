@@ -78,3 +78,10 @@ def test_expected_quality_is_eq1_and_baseline_ratio_meets_a():
 def test_server_model_rejects_bad_limits():
     with pytest.raises(ValueError, match="x_max"):
         ServerModel("bad", S1.h, S1.g, 12, 10)
+
+
+def test_a_steep_fall_far_from_zero_gives_a_fit_result_not_an_overflow():
+    """Observations falling by 1e3 within 0.001 around d = 0.07 (a cold start with a wrong prior): the
+    log-linear start's intercept log p1 is ~1000 there, beyond exp's range; the fit still answers."""
+    res = fit_exp_decay([0.07, 0.0705, 0.071], [0.9, 1e-3, 2e-5])
+    assert isinstance(res.ok, bool) and len(res.weights) == 3
