@@ -77,7 +77,7 @@ class ControllerConfig:
     # while the deficit stays repayable, D^{t+1} <= horizon_budget min(best - A, horizon_slack) (N - covered
     # after the window); the floor is the least quality that keeps it so, and at the session's last window
     # it is A_owed. None: the per-window floor A(d) F(r) >= A_owed of every P3 (V then takes no part).
-    horizon_budget: float | None = 0.5
+    horizon_budget: float | None = 0.25
     # ... and the queue starts from a place-holder backlog Q^0 (issue 22): the least Q at which epoch 1's P3
     # plans A, so the price of quality Q / V starts where C4 needs it instead of at 0 (which plans r_min
     # and runs up a deficit of the order of V before Q has grown). Eq. 3 then runs from Q^0.
