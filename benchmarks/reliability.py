@@ -198,8 +198,15 @@ def _valid(rep: dict[str, Any] | None, n_tasks: int) -> bool:
     return covered == list(range(n_tasks)) and len(rep["tasks"]) == rep["totals"]["selected"]
 
 
+REFUSED = "refused before dispatch"  # a task the memory check kept off a server: an answer, not a loss
+
+
 def _lost(rep: dict[str, Any] | None) -> int:
-    return 0 if rep is None else sum(1 for t in rep["tasks"] if t["status"] != "ok")
+    """Selected tasks without an ok cloud, the ones refused before dispatch (named, by design) aside."""
+    if rep is None:
+        return 0
+    bad = [t for t in rep["tasks"] if t["status"] != "ok"]
+    return sum(1 for t in bad if not str(t.get("reason")).startswith(REFUSED))
 
 
 def _tracebacks(text: str) -> int:
@@ -655,7 +662,7 @@ def _memory_cases(api_url: str, root: Path, manifest: Path) -> list[dict[str, An
             out,
         )
         rep = row["report"] or {"tasks": []}
-        refused = [t for t in rep["tasks"] if str(t.get("reason", "")).startswith("refused before dispatch")]
+        refused = [t for t in rep["tasks"] if str(t.get("reason", "")).startswith(REFUSED)]
         row.update(
             inventory_memory_server_1=memory,
             refused_before_dispatch=len(refused),

@@ -11,6 +11,7 @@ the last reconstructed task across windows instead of decoding them again.
 
 from __future__ import annotations
 
+import errno
 import logging
 from functools import lru_cache
 from pathlib import Path
@@ -59,14 +60,30 @@ def reconstruct(
     backend: str = "auto",
     preset: str | None = None,
 ) -> dict[str, Any]:
-    """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict."""
+    """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict.
+    An output folder that cannot take its files (full disk, read-only filesystem, quota) is a failed
+    record naming it, not an exception: a raised one is logged by the worker as "Compute Failed" with
+    its traceback, on the console of `edgerecon run` (issue 23, item 5)."""
     from edgerecon.tasks.recon import reconstruct as rec
+    from edgerecon.tasks.recon.record import TaskRecord
 
     config = rec.RECON_PRESETS[preset] if preset else None
-    record = rec.reconstruct_task_safe(
-        _session(session_path), int(timestamp), float(r), Path(out_dir), backend=backend, config=config
-    )
+    try:
+        record = rec.reconstruct_task_safe(
+            _session(session_path), int(timestamp), float(r), Path(out_dir), backend=backend, config=config
+        )
+    except OSError as exc:
+        if exc.errno not in OUTPUT_ERRNOS:
+            raise
+        reason = f"output folder {out_dir} cannot be written ({exc.strerror or exc})"
+        record = TaskRecord(
+            int(timestamp), float(r), "failed", reason, backend, {}, 0, 0, None, False, details={}
+        )
     return record.to_dict()
+
+
+# The errors of a folder that cannot take the task's files, whatever the task: reported, not raised.
+OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT})
 
 
 def noop(i: int = 0) -> int:

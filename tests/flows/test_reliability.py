@@ -538,6 +538,27 @@ def test_run_whose_output_fills_up_ends_with_one_error_line_and_exit_2(env, tmp_
         subprocess.run(["umount", str(out)], check=True)
 
 
+def test_a_task_whose_output_disk_is_full_is_a_failed_record_not_a_worker_traceback(tmp_path):
+    """The worker-side reconstruction (``cluster.work.reconstruct``, what Dask runs) writing into a full
+    filesystem (an 8 KiB tmpfs): a failed record naming the folder and the disk's reason, not an OSError
+    (the worker logged each raised one as "Compute Failed" with its traceback on `edgerecon run`'s
+    console: 16 in the reliability benchmark's full-disk case)."""
+    from edgerecon.cluster import work
+
+    out = tmp_path / "tiny"
+    if not _tmpfs(out, "8k"):
+        pytest.skip("no tmpfs can be mounted here (needs root)")
+    try:
+        manifest = render_walk(tmp_path / "src", timestamps=2)
+        rec = work.reconstruct(str(manifest), 0, 0.5, str(out / "run"), preset="fast")
+        assert rec["status"] == "failed" and rec["cloud"] is None, rec
+        assert rec["reason"] == f"output folder {out / 'run'} cannot be written (No space left on device)"
+    finally:
+        subprocess.run(["umount", str(out)], check=True)
+    rec = work.reconstruct(str(manifest), 0, 0.5, str(tmp_path / "room"), preset="fast")
+    assert rec["status"] == "ok", rec  # the same task where there is room
+
+
 # ------------------------------------------------------------------ memory refused before dispatch (item 4)
 
 
