@@ -10,7 +10,8 @@ A = 0.9 is read as a share of the first task's score at r = 1, `flows.quality_si
 1. the replayer writes the slice as fast as it can into a folder (`finished`): the replayer's own top
    rate (`replay_max_rate_tasks_per_s`);
 2. the session flow runs OFFLINE on that finished folder: its throughput over the session time after
-   profiling, tasks / (total_time_s - profiling_s), is the rate this box sustains;
+   profiling, tasks / total_time_s (counted from the first epoch, profiling_s apart), is the rate this
+   box sustains;
 3. the rate chosen: `realtime` = 0.9 x min(that throughput, the replayer's top rate) timestamps per
    second, and `2x` twice it; at each the replayer feeds a fresh folder while the flow follows it
    (`follow=True`).
@@ -130,14 +131,14 @@ def _scene(name: str, root: Path, address: str, n: int, n_walk: int, save: Any) 
     offline.pop("_report", None)
     if "error" in offline:
         return {**info, "offline": offline}
-    work_s = max(offline["total_time_s"] - (offline["profiling_s"] or 0.0), 1e-6)
+    work_s = max(offline["total_time_s"], 1e-6)  # from the first epoch: profiling_s is apart
     throughput = offline["tasks"] / work_s
     rate = RATE_SHARE * min(throughput, info["replay_max_rate_tasks_per_s"])
     info["rate_choice"] = {
         "offline_throughput_tasks_per_s": throughput,
         "share": RATE_SHARE,
         "realtime_tasks_per_s": rate,
-        "how": "0.9 x min(offline tasks / (total_time_s - profiling_s), the replayer's top rate)",
+        "how": "0.9 x min(offline tasks / total_time_s (profiling apart), the replayer's top rate)",
     }
     runs: dict[str, Any] = {}
     row_of_scene = {**info, "A": A, "offline": offline, "live": runs}

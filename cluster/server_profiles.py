@@ -4,19 +4,27 @@ its live Dask worker before a session's first epoch, and cached per machine.
 The profiles the inventory names (``default_profiles.toml``) are guesses; the controller plans with
 C_k(x, r) = O_k(r) / O_k(1) * P_k(x), so its predicted epoch times are only as good as these curves.
 ``ensure_server_profiles`` times, on each server's own worker (tasks pinned by its resource tag, one unit
-each, so that x tasks run as the flow would run them there):
+each, so that x tasks run as the flow would run them there), and *with every live server busy at once*, as
+in an epoch (the flow gives all servers their batches together, on one box they share its cores; a profile
+of an idle box predicted the flow's epochs 1.4-7x too short):
 
-- O(r): one task alone at each ratio of ``ratios`` (r = 1 included, so O(1) is measured);
-- P(x): x tasks submitted at once at ``ref_ratio`` (default the middle ratio) for x in {1, x_opt, x_max}
-  (filled up to three distinct counts), the wall time from the first start to the last end. P(x) is defined
-  at r = 1: the totals are scaled by O(1) / O(ref_ratio) of the fitted O
+- O(r): one task at each ratio of ``ratios`` on every server at once (r = 1 included, so O(1) is measured;
+  the smallest is the controller's r_min, where the flow runs and a task's fixed cost dominates);
+- P(x): the j-th of each server's counts {1, x_opt, x_max} (filled up to three distinct counts) submitted
+  to every server at once at ``ref_ratio`` (default the smallest ratio: where the flow runs, so C_k there
+  is the measured total, not a scaled one), the wall time from the first start to the last end. P(x) is
+  defined at r = 1: the totals are scaled by O(1) / O(ref_ratio) of the fitted O
   (``tasks.measure.profile.fit_profile``).
-  Timing at a middle ratio keeps profiling cheap, and the controller runs mostly below r = 1.
 
-Both fits are least squares with the r^2, r (x^2, x) coefficients bounded at >= 0 (``fit_quadratic(...,
-monotone=True)``): a few noisy points (tasks of tens of milliseconds on a shared box) would otherwise bend
-O(r) down between the timed ratios, and the controller would see a larger r as cheaper. Where the medians
-already rise, the fit passes through them.
+A server whose profile is cached runs the same steps untimed (a filler) while the others are timed, so the
+load is the same whichever servers are measured; the cache key holds the busy servers (``plan.load``).
+
+Both fits are least squares in *relative* error (the controller's error measure; sigma = the time) with
+the r^2, r (x^2, x) coefficients and the constant term bounded at >= 0 (``fit_quadratic(..., monotone=
+True)``): a few noisy points (tasks of tens of milliseconds on a shared box) would otherwise bend
+O(r) down between the timed ratios, and the controller would see a larger r as cheaper. The constant term
+h3 of O(r) is the fixed per-task cost (reading frames, masks, writing the cloud) that Sec. 4.3's quadratic
+keeps at r -> 0; timed at r_min it is measured, not extrapolated.
 
 Each time is the worker's own start-to-end of ``dispatch.timed_call`` around ``cluster.work.reconstruct`` (the
 call the flow makes), so it includes the emulated slowdown of a slow server (``emulated_delay_s``), which is
@@ -24,11 +32,13 @@ that server's speed, and excludes scheduling. Note that a worker runs at most it
 time whatever its resources say, and P(x) measures exactly that. Each sample is the median of ``repeats``
 runs (a shared box is noisy); every run first removes its task folder, so none is a reuse.
 
-Warm-up: every (server, ratio) runs one untimed task first. It imports the libraries in that worker and, in
-split mode, builds the static background of (session, r) once in the scratch folder; the timed runs are the
-steady state of a session, where the background is built once per r and then read by every task.
+Warm-up: every (server, ratio) runs one untimed task first, all servers at once. It imports the libraries
+in that worker and, in split mode, builds the static background of (session, r) once in the server's
+scratch folder; the timed runs are the steady state of a session, where the background is built once per r
+and then read by every task.
 
-Scratch outputs go to ``out_dir/.profile-scratch/<unique>/`` and are removed afterwards.
+Scratch outputs go to ``out_dir/.profile-scratch/<unique>/<server>/`` (one folder per server, so no server
+removes another's outputs) and are removed afterwards.
 
 Cache: one TOML per server under ``cache_dir`` (default ``$EDGERECON_CACHE_DIR/profiles``, else
 ``$XDG_CACHE_HOME/edgerecon/profiles``, else ``~/.cache/edgerecon/profiles``), named
@@ -57,6 +67,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from edgerecon.models.curves import ServerModel, triple
+from edgerecon.models.testbed import TESTBED_R_BOUNDS
 from edgerecon.tasks.atomic import write_text_atomic
 from edgerecon.tasks.measure.profile import Triple, fit_profile, profile_toml
 
@@ -70,8 +81,10 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-PROFILE_VERSION = 2  # bump when what is measured or how changes: every cached profile is re-measured
-DEFAULT_RATIOS = (0.35, 0.6, 1.0)
+PROFILE_VERSION = 3  # bump when what is measured or how changes: every cached profile is re-measured
+# Down to the controller's r_min (the testbed's bounds, which the flow plans with): the flow runs at
+# r = 0.2-0.26, where a task's fixed cost (O_k's constant term h3) is most of its time.
+DEFAULT_RATIOS = (TESTBED_R_BOUNDS[0], 0.35, 0.6, 1.0)
 DEFAULT_REPEATS = 3
 DEFAULT_BUDGET_S = 12.0  # per server, warm-up not counted: a 640x360 five-camera scene gets 1-2 rounds
 ENV_CACHE_DIR = "EDGERECON_CACHE_DIR"
@@ -157,8 +170,10 @@ def cache_key_fields(
     ref_ratio: float,
     xs: Sequence[int],
     repeats: int,
+    load: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """Everything a server's measured times depend on, as plain data (its hash is the cache key)."""
+    """Everything a server's measured times depend on, as plain data (its hash is the cache key).
+    ``load``: the other servers that are busy while it is timed (name -> threads)."""
     from edgerecon.tasks.recon.reconstruct import RECON_PRESETS
 
     config = RECON_PRESETS[preset or "default"]
@@ -182,6 +197,7 @@ def cache_key_fields(
             "ref_ratio": float(ref_ratio),
             "xs": [int(x) for x in xs],
             "repeats": int(repeats),
+            "load": {str(k): int(v) for k, v in sorted((load or {}).items())},
         },
     }
 
@@ -235,6 +251,7 @@ _STORED = (
     "x_max",
     "suggested_x_opt",
     "suggested_x_max",
+    "loaded_with",
     "machine",
     "key_fields",
 )
@@ -357,62 +374,141 @@ def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0) -> Fut
     )
 
 
+def _span_of(outs: list[dict[str, Any]]) -> float:
+    return max(o["end"] for o in outs) - min(o["start"] for o in outs)
+
+
 def _measure(
     client: Client,
-    spec: ServerSpec,
-    args: Callable[[int, float], tuple[Any, ...]],
+    specs: list[ServerSpec],
+    fillers: dict[str, list[int]],
+    args: Callable[[str, int, float], tuple[Any, ...]],
     ratios: list[float],
     ref: float,
-    xs: list[int],
+    xs: dict[str, list[int]],
     timestamps: list[int],
     repeats: int,
     budget_s: float | None,
     timeout_s: float,
     say: Progress,
-) -> dict[str, Any]:
-    """Time O(r) and P(x) on ``spec``'s worker (warmed already); the samples and raw runs. Up to
-    ``repeats`` rounds, but no further round once one more would end past ``budget_s``."""
-    one: dict[str, list[float]] = {_k(r): [] for r in ratios}
-    delay: dict[str, list[float]] = {_k(r): [] for r in ratios}
-    conc: dict[str, list[float]] = {str(x): [] for x in xs}
-    overlap: dict[str, list[int]] = {str(x): [] for x in xs}
+) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """Time O(r) and P(x) of every server of ``specs`` (warmed already) *under the flow's load*: each step
+    gives every live server work at once, as an epoch does (Sec. 4.3's curves are then the times the
+    flow sees, not an idle box's). A step is one task at r on every server (O(r), for each r of
+    ``ratios``), or the j-th count of each server's ``xs`` at ``ref`` (P(x)); the servers of ``fillers``
+    (name -> its counts; cached profiles) run the same steps untimed, so they load the box too. Up to
+    ``repeats`` rounds, but no further round once one more would end past ``budget_s`` (None: no limit).
+    Returns per measured server its samples, rounds and raw runs, and per failed server why."""
+    one = {s.name: {_k(r): [] for r in ratios} for s in specs}
+    delay = {s.name: {_k(r): [] for r in ratios} for s in specs}
+    conc = {s.name: {str(x): [] for x in xs[s.name]} for s in specs}
+    overlap = {s.name: {str(x): [] for x in xs[s.name]} for s in specs}
+    loaded: dict[str, list[float]] = {s.name: [] for s in specs}  # per step, `_loaded_share`
+    failed: dict[str, str] = {}
+    steps = len(next(iter(xs.values()))) if xs else 0
     t0 = time.perf_counter()
     for i in range(repeats):  # repeats interleaved over ratios and counts: drift hits all alike
         spent = time.perf_counter() - t0
         if i and budget_s is not None and spent * (i + 1) / i > budget_s:
-            say(f"profile {spec.name}: {i} of {repeats} rounds ({spent:.1f} s; budget {budget_s:g} s)")
+            say(f"profile: {i} of {repeats} rounds under load ({spent:.1f} s; budget {budget_s:g} s)")
             break
         for r in ratios:
-            (out,) = _gather(
-                client,
-                [_submit(client, spec.name, args(timestamps[0], r))],
-                timeout_s,
-                f"{spec.name} one task at r={r:g}",
+            counts = {s.name: 1 for s in specs if s.name not in failed} | dict.fromkeys(fillers, 1)
+            got, spans = _loaded_step(
+                client, counts, fillers, args, r, timestamps, timeout_s, f"one task at r={r:g}"
             )
-            one[_k(r)].append(out["end"] - out["start"])
-            delay[_k(r)].append(out["emulated_delay_s"])
-        for x in xs:
-            futs = [
-                _submit(client, spec.name, args(timestamps[i % len(timestamps)], ref), i) for i in range(x)
-            ]
-            outs = _gather(client, futs, timeout_s, f"{spec.name} {x} tasks at r={ref:g}")
-            conc[str(x)].append(max(o["end"] for o in outs) - min(o["start"] for o in outs))
-            overlap[str(x)].append(_overlap(outs))
-    samples = {
-        "one_task_s": {k: statistics.median(v) for k, v in one.items()},
-        "concurrent_s": {k: statistics.median(v) for k, v in conc.items()},
+            for name, outs in got.items():
+                if isinstance(outs, str):
+                    failed.setdefault(name, outs)
+                    continue
+                loaded[name].append(_loaded_share(name, spans))
+                one[name][_k(r)].append(outs[0]["end"] - outs[0]["start"])
+                delay[name][_k(r)].append(outs[0]["emulated_delay_s"])
+        for j in range(steps):
+            counts = {s.name: xs[s.name][j] for s in specs if s.name not in failed}
+            counts |= {n: c[j % len(c)] for n, c in fillers.items()}
+            got, spans = _loaded_step(
+                client, counts, fillers, args, ref, timestamps, timeout_s, f"x tasks at r={ref:g}"
+            )
+            for name, outs in got.items():
+                if isinstance(outs, str):
+                    failed.setdefault(name, outs)
+                    continue
+                loaded[name].append(_loaded_share(name, spans))
+                x = str(xs[name][j])
+                conc[name][x].append(_span_of(outs))
+                overlap[name][x].append(_overlap(outs))
+        if len(failed) == len(specs):
+            break
+    res: dict[str, dict[str, Any]] = {}
+    for s in specs:
+        if s.name in failed:
+            continue
+        samples = {
+            "one_task_s": {k: statistics.median(v) for k, v in one[s.name].items()},
+            "concurrent_s": {k: statistics.median(v) for k, v in conc[s.name].items()},
+        }
+        say(
+            f"profile {s.name} (all servers busy): one task "
+            + ", ".join(f"r={k} {v:.3f} s" for k, v in samples["one_task_s"].items())
+            + f"; at r={ref:g} "
+            + ", ".join(f"x={k} {v:.3f} s" for k, v in samples["concurrent_s"].items())
+        )
+        res[s.name] = {
+            "samples": samples,
+            "rounds": len(one[s.name][_k(ratios[0])]),
+            "loaded_with": sorted(n for n in [*(p.name for p in specs), *fillers] if n != s.name),
+            "runs": {
+                "one_task_s": one[s.name],
+                "emulated_delay_s": delay[s.name],
+                "concurrent_s": conc[s.name],
+                "concurrency": overlap[s.name],
+                "loaded_share": loaded[s.name],
+            },
+        }
+    return res, failed
+
+
+def _loaded_step(
+    client: Client,
+    counts: dict[str, int],
+    fillers: dict[str, list[int]],
+    args: Callable[[str, int, float], tuple[Any, ...]],
+    r: float,
+    timestamps: list[int],
+    timeout_s: float,
+    what: str,
+) -> tuple[dict[str, list[dict[str, Any]] | str], dict[str, tuple[float, float]]]:
+    """Submit ``counts[name]`` tasks at ``r`` to every named server at once (each in its own scratch
+    folder, so no two servers remove each other's outputs); per timed server (not in ``fillers``) its
+    outputs, or why it failed, and per server that ran (fillers too) its (first start, last end). A
+    filler's failure only costs the load it would have added."""
+    futs = {
+        name: [_submit(client, name, args(name, timestamps[i % len(timestamps)], r), i) for i in range(n)]
+        for name, n in counts.items()
+        if n > 0
     }
-    say(
-        f"profile {spec.name}: one task "
-        + ", ".join(f"r={k} {v:.3f} s" for k, v in samples["one_task_s"].items())
-        + f"; at r={ref:g} "
-        + ", ".join(f"x={k} {v:.3f} s" for k, v in samples["concurrent_s"].items())
-    )
-    return {
-        "samples": samples,
-        "rounds": len(one[_k(ratios[0])]),
-        "runs": {"one_task_s": one, "emulated_delay_s": delay, "concurrent_s": conc, "concurrency": overlap},
-    }
+    out: dict[str, list[dict[str, Any]] | str] = {}
+    spans: dict[str, tuple[float, float]] = {}
+    for name, fs in futs.items():
+        try:
+            got = _gather(client, fs, timeout_s, f"{name} {what}")
+        except _Failed as exc:
+            if name not in fillers:
+                out[name] = str(exc)
+            continue
+        spans[name] = (min(o["start"] for o in got), max(o["end"] for o in got))
+        if name not in fillers:
+            out[name] = got
+    return out, spans
+
+
+def _loaded_share(name: str, spans: dict[str, tuple[float, float]]) -> float:
+    """The share of ``name``'s span during which another server's batch ran too (the longest overlap
+    with one of them): 0 for a server timed alone."""
+    s0, e0 = spans[name]
+    best = max((min(e0, e) - max(s0, s) for n, (s, e) in spans.items() if n != name), default=0.0)
+    return max(0.0, best) / (e0 - s0) if e0 > s0 else 0.0
 
 
 def ensure_server_profiles(
@@ -435,8 +531,9 @@ def ensure_server_profiles(
     and a JSON-able record of it for the report.
 
     ``ratios`` (>= 3 distinct, the largest 1) are the ratios of O(r); P(x) is timed at ``ref_ratio``
-    (default the middle of ``ratios``). Each sample is the median of ``repeats`` rounds, fewer (at least
-    one) where one more would take a server's timing past ``budget_s`` seconds (None: no limit).
+    (default the smallest of ``ratios``). Every step runs on all live servers at once (the module
+    docstring). Each sample is the median of ``repeats`` rounds, fewer (at least one) where one more would
+    take the timing past ``budget_s`` seconds per measured server (None: no limit).
     ``timeout_s`` bounds each wait. x_opt and x_max stay the inventory's (x_max is the worker's capacity);
     the measured choice is in the record. A server that cannot be profiled (no live worker, a failed or
     timed-out task, a fit that is not positive) keeps its inventory profile, with the reason in ``error``.
@@ -447,7 +544,9 @@ def ensure_server_profiles(
     ``measured_by_session`` (name), ``measured_session_path``, ``measured_in_s``, ``machine`` (the
     worker's), ``ratios``, ``ref_ratio``, ``xs``, ``repeats``, ``rounds``, ``samples`` (``one_task_s``:
     r -> s of one task; ``concurrent_s``: x -> s of x tasks at ref_ratio, unscaled), ``runs`` (every
-    round, with ``emulated_delay_s`` and the observed ``concurrency``), ``h``, ``g``, ``o_norm``,
+    round, with ``emulated_delay_s``, the observed ``concurrency`` and per step ``loaded_share``, the share
+    of its span another server ran through), ``loaded_with`` (the servers busy meanwhile), ``h``, ``g``,
+    ``o_norm``,
     ``x_opt``, ``x_max``, ``suggested_x_opt``, ``suggested_x_max`` (``tasks.measure.profile.choose_x``) and
     ``replaced`` (the inventory's profile that this one replaces)."""
     from edgerecon.tasks.capture.session import CaptureSession
@@ -486,7 +585,7 @@ def _plan(
     rs = sorted({quantise_ratio(r) for r in ratios})
     if len(rs) < 3 or rs[-1] != 1.0:
         raise ValueError(f"{ratios=}: need at least 3 distinct ratios, the largest 1 (O(1) is measured)")
-    ref = quantise_ratio(ref_ratio) if ref_ratio is not None else rs[len(rs) // 2]
+    ref = quantise_ratio(ref_ratio) if ref_ratio is not None else rs[0]
     if repeats < 1:
         raise ValueError(f"{repeats=} but expected >= 1")
     return rs, ref
@@ -547,10 +646,16 @@ class _Profiling:
             if not workers[spec.name]:
                 self.entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
                 continue
-            self._cached_or_planned(spec, base, facts[workers[spec.name][0]], scene)
+            load = {o.name: o.threads for o in inv.servers if o.name != spec.name and workers[o.name]}
+            self._cached_or_planned(spec, base, facts[workers[spec.name][0]], scene, load)
 
     def _cached_or_planned(
-        self, spec: ServerSpec, base: dict[str, Any], machine: dict[str, Any], scene: dict[str, Any]
+        self,
+        spec: ServerSpec,
+        base: dict[str, Any],
+        machine: dict[str, Any],
+        scene: dict[str, Any],
+        load: dict[str, int],
     ) -> None:
         """``spec``'s record from the cache file of its key, or its plan, added to ``todo``."""
         xs = plan_xs(spec.x_opt, spec.x_max)
@@ -565,6 +670,7 @@ class _Profiling:
             ref_ratio=self.ref,
             xs=xs,
             repeats=self.repeats,
+            load=load,
         )
         key = cache_key(fields)
         path = self.cache / f"{spec.name}-{key}.toml"
@@ -597,79 +703,93 @@ class _Profiling:
         self.todo.append((spec, self.entries[spec.name]))
 
     def measure_all(self) -> None:
-        """Warm up, time, fit and cache every server of ``todo``, in a scratch folder removed after."""
+        """Warm up, time (all live servers busy at once, as in an epoch), fit and cache every server of
+        ``todo``, in a scratch folder removed after."""
         scratch = Path(self.out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
         scratch.mkdir(parents=True, exist_ok=True)
 
-        def args(ts: int, r: float) -> tuple[Any, ...]:
-            return (self.session_path, int(ts), float(r), str(scratch), self.backend, self.preset)
+        def args(name: str, ts: int, r: float) -> tuple[Any, ...]:
+            return (self.session_path, int(ts), float(r), str(scratch / name), self.backend, self.preset)
 
         stamps = list(self.sess.timestamps)
         pool = stamps[1:] or stamps  # the timed runs; stamps[0] warms
+        # The cached servers with a live worker load the box while the others are timed.
+        fillers = {
+            name: plan_xs(e["x_opt"], e["x_max"])
+            for name, e in self.entries.items()
+            if e["cached"] and not e["error"]
+        }
         try:
-            self._warm_up(args, stamps[0])
-            for spec, entry in self.todo:
-                if not entry["error"]:
-                    self._measure_server(spec, entry, args, pool)
+            self._warm_up(args, stamps[0], fillers)
+            self._measure_servers(args, pool, fillers)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
             with contextlib.suppress(OSError):  # only when empty: another profiling may be using it
                 scratch.parent.rmdir()
 
-    def _warm_up(self, args: Callable[[int, float], tuple[Any, ...]], stamp: int) -> None:
-        """One untimed task per ratio on every server of ``todo``; a failure is the server's ``error``."""
-        warm_rs = sorted({*self.rs, self.ref})
-        # Warm-up, untimed: the first server builds each ratio's background, then the others read it.
-        live = list(self.todo)
-        for group in (live[:1], live[1:]):
-            futs = {
-                spec.name: [_submit(self.client, spec.name, args(stamp, r)) for r in warm_rs]
-                for spec, _ in group
-            }
-            for spec, entry in group:
-                try:
-                    _gather(self.client, futs[spec.name], self.timeout_s, f"{spec.name} warm-up")
-                except _Failed as exc:
-                    entry["error"] = str(exc)
-
-    def _measure_server(
-        self,
-        spec: ServerSpec,
-        entry: dict[str, Any],
-        args: Callable[[int, float], tuple[Any, ...]],
-        pool: list[int],
+    def _warm_up(
+        self, args: Callable[[str, int, float], tuple[Any, ...]], stamp: int, fillers: dict[str, list[int]]
     ) -> None:
-        """Time and fit ``spec``'s profile into ``entry`` and cache it (or record why it failed)."""
+        """One untimed task per ratio on every server of ``todo`` (and every filler), all at once, each in
+        its own scratch folder; a failure is the server's ``error`` (a filler's is ignored)."""
+        warm_rs = sorted({*self.rs, self.ref})
+        names = [spec.name for spec, _ in self.todo] + list(fillers)
+        futs = {n: [_submit(self.client, n, args(n, stamp, r)) for r in warm_rs] for n in names}
+        for spec, entry in self.todo:
+            try:
+                _gather(self.client, futs[spec.name], self.timeout_s, f"{spec.name} warm-up")
+            except _Failed as exc:
+                entry["error"] = str(exc)
+        for n in fillers:
+            with contextlib.suppress(_Failed):
+                _gather(self.client, futs[n], self.timeout_s, f"{n} warm-up")
+
+    def _measure_servers(
+        self,
+        args: Callable[[str, int, float], tuple[Any, ...]],
+        pool: list[int],
+        fillers: dict[str, list[int]],
+    ) -> None:
+        """Time and fit every warmed server of ``todo`` into its entry and cache it (or record why it
+        failed)."""
         from edgerecon.models.errors import EdgereconError
 
-        t_s = time.perf_counter()
-        try:
-            got = _measure(
-                self.client,
-                spec,
-                args,
-                self.rs,
-                self.ref,
-                entry["xs"],
-                pool,
-                self.repeats,
-                self.budget_s,
-                self.timeout_s,
-                self.say,
-            )
-            s = got["samples"]
-            h, o_norm, g, (sx_opt, sx_max) = fit_profile(
-                self.rs,
-                [s["one_task_s"][_k(r)] for r in self.rs],
-                entry["xs"],
-                [s["concurrent_s"][str(x)] for x in entry["xs"]],
-                self.ref,
-                monotone=True,
-            )
-        except (_Failed, EdgereconError, ValueError, RuntimeError) as exc:
-            entry["error"] = f"{type(exc).__name__}: {exc}"
+        live = [(spec, e) for spec, e in self.todo if not e["error"]]
+        if not live:
             return
-        self._record(spec, entry, got, (h, o_norm, g, (sx_opt, sx_max)), t_s)
+        t_s = time.perf_counter()
+        got, failed = _measure(
+            self.client,
+            [spec for spec, _ in live],
+            fillers,
+            args,
+            self.rs,
+            self.ref,
+            {spec.name: e["xs"] for spec, e in live},
+            pool,
+            self.repeats,
+            None if self.budget_s is None else self.budget_s * len(live),
+            self.timeout_s,
+            self.say,
+        )
+        for spec, entry in live:
+            if spec.name in failed:
+                entry["error"] = f"_Failed: {failed[spec.name]}"
+                continue
+            s = got[spec.name]["samples"]
+            try:
+                fit = fit_profile(
+                    self.rs,
+                    [s["one_task_s"][_k(r)] for r in self.rs],
+                    entry["xs"],
+                    [s["concurrent_s"][str(x)] for x in entry["xs"]],
+                    self.ref,
+                    monotone=True,
+                )
+            except (EdgereconError, ValueError, RuntimeError) as exc:
+                entry["error"] = f"{type(exc).__name__}: {exc}"
+                continue
+            self._record(spec, entry, got[spec.name], fit, t_s)
 
     def _record(
         self,

@@ -299,8 +299,10 @@ def run_on_cluster(
         cluster_s = time.perf_counter() - t_cluster
         names = dispatch.worker_names(client)
         t_wall0 = time.time()
-        t0 = time.perf_counter()  # the session's total counts every profiling from here on
         st, extra = start_run(p, client, inv, out_dir, inputs, out_lock, log)
+        # total_time_s counts from the first epoch's start; the profiling before it is `profiling_s`,
+        # reported apart (Table 3's "+ 1 x delta")
+        t0 = time.perf_counter()
 
         def report(complete: bool, cluster_answers: bool = True) -> dict[str, Any]:
             rep = build_report(

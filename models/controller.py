@@ -77,17 +77,22 @@ class ControllerConfig:
     # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
     quality_correction: bool = False
     quality_bounds: tuple[float, float] = (0.8, 1.25)
-    # Online correction of the server models: C_k times the median observed/predicted ratio of the last
-    # `time_window` epochs that gave server k work, bounded to `time_bounds` (models/README.md).
+    # Online correction of the server models: C_k times exp of the exponentially weighted mean of
+    # log(observed / predicted) over the epochs that gave server k work (recursive least squares of a
+    # constant with forgetting `time_forgetting` per such epoch), bounded to `time_bounds`: wide, so that
+    # the bound never hides a model error (a bound hit is a warning; models/README.md).
     time_correction: bool = True
-    time_window: int = 8
-    time_bounds: tuple[float, float] = (0.5, 2.0)
+    time_window: int = 8  # epochs of the quality correction's median
+    time_forgetting: float = 0.6
+    time_bounds: tuple[float, float] = (0.05, 20.0)
 
     def __post_init__(self) -> None:
         if self.horizon_epochs < 1:
             raise ValueError(f"{self.horizon_epochs=} but expected >= 1")
         if self.time_window < 1 or not 0 < self.time_bounds[0] <= 1 <= self.time_bounds[1]:
             raise ValueError(f"{self.time_window=}, {self.time_bounds=} but need >= 1 and lo <= 1 <= hi")
+        if not 0 <= self.time_forgetting < 1:
+            raise ValueError(f"{self.time_forgetting=} but expected 0 <= forgetting < 1")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"{self.strategy=} but expected one of {STRATEGIES}")
         if self.method not in optimizer.METHODS:
@@ -349,13 +354,25 @@ class Controller:
 
     @property
     def time_correction(self) -> dict[str, float]:
-        """Per server, the factor on C_k in force: median observed/predicted over the last time_window
-        epochs with work there, bounded to time_bounds; 1 before any observation or when switched off."""
+        """Per server, the factor on C_k in force (Eq. 2 corrected online): exp of the mean of
+        log(observed / predicted) over the epochs with work there, weighted time_forgetting^age (the
+        recursive least-squares estimate of a constant with forgetting), bounded to time_bounds (a hit is
+        a warning: the profile is off by more than the bound); 1 before any observation or when off."""
         c = self.config
         out = {}
         for n, rs in self._time_ratios.items():
-            v = statistics.median(rs[-c.time_window :]) if (rs and c.time_correction) else 1.0
-            out[n] = float(min(max(v, c.time_bounds[0]), c.time_bounds[1]))
+            v = 1.0
+            if rs and c.time_correction:
+                w = c.time_forgetting ** np.arange(len(rs) - 1, -1, -1, dtype=float)
+                v = float(np.exp(np.sum(w * np.log(rs)) / np.sum(w)))
+            lo, hi = c.time_bounds
+            if not lo <= v <= hi:
+                self._warn(
+                    f"server {n}: its observed epoch times are {'above' if v > hi else 'below'} "
+                    f"{hi if v > hi else lo:g}x its profile's, the time correction's bound: its "
+                    "predictions are off by more than the bound (re-profile it)"
+                )
+            out[n] = float(min(max(v, lo), hi))
         return out
 
     def models(self, names: Sequence[str] | None = None) -> tuple[ServerModel, ...]:

@@ -13,7 +13,6 @@ import platform
 import socket
 import tempfile
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -69,24 +68,26 @@ def profile_toml(
 
 
 def fit_quadratic(
-    x: Sequence[float], y: Sequence[float], *, monotone: bool = False
+    x: Sequence[float], y: Sequence[float], *, monotone: bool = False, relative: bool = False
 ) -> tuple[float, float, float]:
-    """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's curve_fit. `monotone` bounds a, b, c >= 0,
+    """Least-squares (a, b, c) of y = a x^2 + b x + c with scipy's lsq_linear; `relative` minimises the
+    relative residuals (sigma = |y|: a small task's time counts as much as a large one's, as in the
+    controller's relative epoch-time error). `monotone` bounds a, b, c >= 0,
     so that the curve never decreases for x >= 0 (more pixels or more tasks never take less time) and never
     goes below zero: noise in a few timed points can then neither bend it down nor extrapolate a task below
     the timed ratios to no time at all (a fitted c < 0 made O(0.2) ~ 0 and P3 indifferent to how many tasks
     it selects)."""
-    from scipy.optimize import OptimizeWarning, curve_fit
+    from scipy.optimize import lsq_linear
 
     x_arr, y_arr = np.asarray(x, float), np.asarray(y, float)
     if x_arr.shape != y_arr.shape or x_arr.size < 3:
         raise ValueError(f"{x_arr.shape=} {y_arr.shape=}: need the same shape and at least 3 points")
-    p0 = (0.0, abs(float(y_arr.mean())), 0.0)
-    bounds = ([0.0, 0.0, 0.0], [np.inf, np.inf, np.inf]) if monotone else (-np.inf, np.inf)
-    with warnings.catch_warnings():  # three points fit exactly: no covariance, which is fine here
-        warnings.simplefilter("ignore", OptimizeWarning)
-        popt, _ = curve_fit(lambda v, a, b, c: a * v**2 + b * v + c, x_arr, y_arr, p0=p0, bounds=bounds)
-    return float(popt[0]), float(popt[1]), float(popt[2])
+    # Linear in (a, b, c): bounded linear least squares (scipy's BVLS) solves it exactly, at a bound too.
+    design = np.stack([x_arr**2, x_arr, np.ones_like(x_arr)], axis=1)
+    scale = np.maximum(np.abs(y_arr), 1e-9) if relative else np.ones_like(y_arr)
+    bounds = (0.0, np.inf) if monotone else (-np.inf, np.inf)
+    res = lsq_linear(design / scale[:, None], y_arr / scale, bounds=bounds, method="bvls")
+    return float(res.x[0]), float(res.x[1]), float(res.x[2])
 
 
 def choose_x(xs: Sequence[int], totals: Sequence[float]) -> tuple[int, int]:
@@ -114,9 +115,11 @@ def fit_profile(
     """(h, o_norm, g, (x_opt, x_max)) from what was timed: `times_s[i]` one task alone at `ratios[i]`,
     `totals_s[j]` the wall time of `xs[j]` tasks at once at `ref_ratio`. O(r) is fitted to the first;
     P(x), defined at r = 1, to the totals scaled by O(1) / O(ref_ratio) of the fitted O; o_norm = O(1);
+    both in relative error (`fit_quadratic(..., relative=True)`), O(r) with its constant term h3 (the fixed
+    per-task cost of Sec. 4.3's quadratic, measured when the ratios reach down to the controller's r_min);
     (x_opt, x_max) by `choose_x`. Raises EdgereconError when the fitted O is not positive at 1 or at
     ref_ratio (times too noisy, or ratios that do not reach 1). `monotone`: see `fit_quadratic`."""
-    h = fit_quadratic(ratios, times_s, monotone=monotone)
+    h = fit_quadratic(ratios, times_s, monotone=monotone, relative=True)
     o_norm = h[0] + h[1] + h[2]
     ref = float(ref_ratio)
     o_ref = h[0] * ref**2 + h[1] * ref + h[2]
@@ -125,7 +128,7 @@ def fit_profile(
             f"fitted O(r) is not positive: O(1) = {o_norm:.3g}, O({ref:g}) = {o_ref:.3g}, {h=}; "
             f"time ratios {list(ratios)} reaching up to 1 so that O(1) is measured, not extrapolated"
         )
-    g = fit_quadratic(xs, [t * o_norm / o_ref for t in totals_s], monotone=monotone)
+    g = fit_quadratic(xs, [t * o_norm / o_ref for t in totals_s], monotone=monotone, relative=True)
     return h, o_norm, g, choose_x(xs, totals_s)
 
 

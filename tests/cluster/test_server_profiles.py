@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 from edgerecon.cluster import server_profiles as sp
 from edgerecon.cluster.inventory import load_inventory, load_profile
+from edgerecon.models.curves import ServerModel
+from numpy.testing import assert_allclose
 
 RATIOS = (0.35, 0.6, 1.0)  # 160x90 at r = 0.25 is too small to reconstruct
 REPEATS = 1  # one run per sample keeps the test short; the default is 3 medians
@@ -34,6 +36,7 @@ def _fields(inv, name, **kw):
         "ref_ratio": 0.6,
         "xs": [1, 2, 4],
         "repeats": 3,
+        "load": {"server-2": 1},
         **kw,
     }
     machine = {"hostname": "h", "cpu_model": "c", "cpu_count": 2, "usable_cpus": 2}
@@ -57,6 +60,8 @@ def test_cache_key_changes_with_what_the_times_depend_on():
         _fields(inv, "server-1", scene={"cameras": 4, "frame_sizes": [[160, 90]] * 4}),
         _fields(inv, "server-1", ratios=(0.3, 0.5, 1.0)),
         _fields(inv, "server-1", repeats=5),
+        _fields(inv, "server-1", load={"server-2": 2}),  # timed beside a server of more threads
+        _fields(inv, "server-1", load={}),  # or alone
     ]
     keys = [sp.cache_key(f) for f in changed]
     assert base not in keys and len(set(keys)) == len(keys)
@@ -68,6 +73,36 @@ def test_cache_key_changes_with_what_the_times_depend_on():
 )
 def test_plan_xs_times_one_x_opt_x_max_and_at_least_three_counts(x_opt, x_max, want):
     assert sp.plan_xs(x_opt, x_max) == want
+
+
+def test_the_default_plan_times_down_to_the_controllers_r_min_and_p_there():
+    """The flow plans r in the testbed's bounds and runs near r_min: the profile reaches it, and P(x) is
+    timed there (so C_k(x, r_min) is the measured total, not one scaled from another ratio)."""
+    from edgerecon.models.testbed import TESTBED_R_BOUNDS
+
+    rs, ref = sp._plan(sp.DEFAULT_RATIOS, None, sp.DEFAULT_REPEATS, None)
+    assert rs[0] == TESTBED_R_BOUNDS[0] == 0.2 and rs[-1] == 1.0 and len(rs) >= 4
+    assert ref == rs[0]
+
+
+@pytest.mark.parametrize("h", [(0.30, 0.50, 0.12), (0.0, 0.9, 0.25), (1.2, 0.0, 0.05)])
+def test_fit_profile_recovers_the_constant_term_of_o_and_p_at_r_min(h):
+    """Synthetic timings with a known fixed per-task cost h3 (Sec. 4.3's O(r) = h1 r^2 + h2 r + h3) and
+    P(x) timed at r_min: the relative least-squares fit recovers h, o_norm = O(1) and g."""
+    from edgerecon.tasks.measure.profile import fit_profile
+
+    rs = np.array([0.2, 0.35, 0.6, 1.0])
+    g = (0.05, 0.8, 0.3)
+    xs = np.array([1, 2, 4])
+    o = np.polyval(h, rs)
+    totals = np.polyval(g, xs) * np.polyval(h, 0.2) / np.polyval(h, 1.0)
+    h_fit, o_norm, g_fit, _ = fit_profile(rs, o, xs, totals, 0.2, monotone=True)
+    assert_allclose(h_fit, h, atol=1e-6)
+    assert_allclose(o_norm, sum(h), rtol=1e-6)
+    assert_allclose(g_fit, g, atol=1e-6)
+    # Eq. 2 at r_min is then exactly what was timed there
+    m = ServerModel("s", h_fit, g_fit, 2, 4, o_norm)
+    assert_allclose(m.batch_time(xs, 0.2), totals, rtol=1e-6)
 
 
 def test_default_cache_dir_follows_the_environment(monkeypatch, tmp_path: Path):
@@ -142,6 +177,10 @@ def test_profiles_are_measured_on_the_workers_then_reused_from_the_cache(live):
         assert spec.profile.source == e["cache_file"] and Path(e["cache_file"]).parent == root / "cache"
         assert load_profile(Path(e["cache_file"]), spec.name).h == spec.profile.h  # a valid profile file
         assert e["measured_by_session"] == "walk" and e["machine"]["cpu_count"] >= 1
+        # timed with the other server busy at once, as in an epoch: every step overlapped its batch
+        assert e["loaded_with"] == [n for n in inv.server_names if n != spec.name]
+        shares = e["runs"]["loaded_share"]
+        assert len(shares) == len(RATIOS) + 3 and all(v > 0 for v in shares)
     both = root / "profiles.toml"  # what `edgerecon profile` would write: one file the inventory reads
     both.write_text(sp.profiles_toml(rec))
     assert [load_profile(both, n).h for n in inv.server_names] == [s.profile.h for s in inv2.servers]
@@ -168,12 +207,14 @@ def test_a_changed_server_or_preset_is_measured_again(live):
     _, rec = _ensure(live, _with(inv, "server-2", slowdown=2.0))
     mid = _runs(client)
     assert rec["measured"] == ["server-2"] and rec["cached"] == ["server-1"]
-    assert mid["server-2"] > before["server-2"] and mid["server-1"] == before["server-1"]
+    assert mid["server-2"] > before["server-2"]
+    # server-1's cached profile stays, but it ran the same steps untimed: server-2 was timed under load
+    assert mid["server-1"] > before["server-1"] and rec["servers"]["server-2"]["loaded_with"] == ["server-1"]
+    assert all(v > 0 for v in rec["servers"]["server-2"]["runs"]["loaded_share"])
 
+    # server-1 with one thread: its own times change, and so does the load server-2 was timed under
     _, rec = _ensure(live, _with(inv, "server-1", threads=1))
-    after = _runs(client)
-    assert rec["measured"] == ["server-1"] and rec["cached"] == ["server-2"]
-    assert after["server-1"] > mid["server-1"] and after["server-2"] == mid["server-2"]
+    assert rec["measured"] == ["server-1", "server-2"] and rec["cached"] == []
 
     _, rec = _ensure(live, preset=None)  # the default preset: another configuration key
     assert rec["measured"] == ["server-1", "server-2"] and rec["failed"] == []

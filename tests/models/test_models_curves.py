@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from edgerecon.models.curves import (
@@ -78,3 +80,50 @@ def test_expected_quality_is_eq1_and_baseline_ratio_meets_a():
 def test_server_model_rejects_bad_limits():
     with pytest.raises(ValueError, match="x_max"):
         ServerModel("bad", S1.h, S1.g, 12, 10)
+
+
+# ------------------------------------------------------------ Eq. 2 corrected online (controller)
+def _step_controller(**cfg):
+    from edgerecon.models.controller import Controller, ControllerConfig
+
+    cfg = ControllerConfig(strategy="fixed", window_max=40, method="exact", **cfg)
+    return Controller(cfg, TESTBED_SERVERS)
+
+
+def _run_epochs(c, epochs, factor):
+    """Epochs whose every server takes factor(t) x its uncorrected C_k(x_k, r); the corrections after each."""
+    from edgerecon.models.controller import Observation
+
+    seen = []
+    for t in epochs:
+        p = c.plan(t)
+        a = c.assign(t, 6)
+        times = {n: factor(t) * float(c.servers[n].batch_time(x, p.r)) for n, x in a.x.items() if x > 0}
+        c.observe(t, Observation(40, 6, 0.85, times, 8.0))
+        seen.append(dict(c.time_correction))
+    return seen
+
+
+def test_time_correction_tracks_a_step_change_beyond_the_old_cap_of_two():
+    """The load triples at epoch 6 (a box another job now shares): the correction follows it to 3.0 within
+    a few epochs, not stopped at the former cap of 2.0, and the predicted epoch time follows too."""
+    c = _step_controller()
+    seen = _run_epochs(c, range(1, 13), lambda t: 1.0 if t <= 5 else 3.0)
+    busy = [n for n in c.servers if any(r.x.get(n, 0) > 0 for r in c.records)]
+    assert busy
+    for n in busy:
+        assert_allclose(seen[4][n], 1.0, rtol=1e-9)  # no error yet: no correction
+        assert seen[6][n] > 2.0  # two epochs after the step: past the old cap
+        assert_allclose(seen[-1][n], 3.0, rtol=0.05)  # seven after it: the step, but for 0.6^7 of its log
+    errs = c.epoch_time_errors()
+    # |Z - alpha| / alpha: 2/3 at the step, then shrinking every epoch, under 0.06 seven epochs on
+    assert errs[5] > 0.6 and all(b < a for a, b in itertools.pairwise(errs[5:])) and errs[-1] < 0.06
+    assert not c.warnings  # 3x is well inside the bounds: nothing to warn of
+
+
+def test_time_correction_bound_is_a_warning_not_a_silent_cap():
+    c = _step_controller(time_bounds=(0.5, 2.0))
+    seen = _run_epochs(c, range(1, 6), lambda t: 5.0)
+    busy = [n for n in c.servers if any(r.x.get(n, 0) > 0 for r in c.records)]
+    assert all(seen[-1][n] == 2.0 for n in busy)
+    assert any("above 2x" in w for w in c.warnings) and any(n in " ".join(c.warnings) for n in busy)

@@ -275,7 +275,8 @@ def test_server_time_correction_and_summary():
         if t == 1:
             assert rec.time_correction == {"server-1": 1.0, "server-2": 1.0}
     cor = c.time_correction
-    assert cor["server-1"] == pytest.approx(1.5) and cor["server-2"] == 2.0  # bounded to (0.5, 2.0)
+    # no cap hides the error: server-2's 3x is corrected in full (the bounds are 0.05-20)
+    assert cor["server-1"] == pytest.approx(1.5) and cor["server-2"] == pytest.approx(3.0)
     last = c.records[-1]
     assert last.predicted_times["server-1"] == pytest.approx(
         1.5 * float(c.servers["server-1"].batch_time(last.x["server-1"], last.r))
