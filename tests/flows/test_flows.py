@@ -163,6 +163,13 @@ def test_quality_curve_is_profiled_on_the_scene_before_the_first_epoch(env):
     fitted = np.asarray(quality_vs_ratio(np.asarray(prof["ratios"]), tuple(prof["f"])))
     np.testing.assert_allclose(fitted, prof["fscores"], atol=0.06)  # the fit follows the measurements
     assert prof["fscores"][0] > prof["fscores"][-1]  # r = 1 scores above r = 0.2 on this scene
+    # total_time_s counts from the first epoch's start: the profiling before it is reported apart, so what
+    # the total holds beyond the epochs' own wall time (the first plan, the last window's scores) is less
+    # than the profiling (a total that counted it would exceed the epochs by at least profiling_s)
+    t = report["totals"]
+    beyond = t["total_time_s"] - sum(e["epoch_wall_s"] for e in report["epochs"])
+    assert prof["profiling_s"] > 0 and report["profiling_s"] >= prof["profiling_s"]
+    assert 0 <= beyond < report["profiling_s"], (beyond, report["profiling_s"])
     e1 = report["epochs"][0]
     # A(d) is at most ~1.03 under the prior weights, so a prediction made with the fitted F stays below this
     assert e1["predicted_quality"] <= 1.05 * float(quality_vs_ratio(e1["r"], tuple(prof["f"])))
