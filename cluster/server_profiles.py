@@ -399,10 +399,10 @@ def _measure(
     (name -> its counts; cached profiles) run the same steps untimed, so they load the box too. Up to
     ``repeats`` rounds, but no further round once one more would end past ``budget_s`` (None: no limit).
     Returns per measured server its samples, rounds and raw runs, and per failed server why."""
-    one = {s.name: {_k(r): [] for r in ratios} for s in specs}
-    delay = {s.name: {_k(r): [] for r in ratios} for s in specs}
-    conc = {s.name: {str(x): [] for x in xs[s.name]} for s in specs}
-    overlap = {s.name: {str(x): [] for x in xs[s.name]} for s in specs}
+    one: dict[str, dict[str, list[float]]] = {s.name: {_k(r): [] for r in ratios} for s in specs}
+    delay: dict[str, dict[str, list[float]]] = {s.name: {_k(r): [] for r in ratios} for s in specs}
+    conc: dict[str, dict[str, list[float]]] = {s.name: {str(x): [] for x in xs[s.name]} for s in specs}
+    overlap: dict[str, dict[str, list[int]]] = {s.name: {str(x): [] for x in xs[s.name]} for s in specs}
     loaded: dict[str, list[float]] = {s.name: [] for s in specs}  # per step, `_loaded_share`
     failed: dict[str, str] = {}
     steps = len(next(iter(xs.values()))) if xs else 0
