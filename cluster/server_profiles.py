@@ -730,19 +730,21 @@ class _Profiling:
     def _warm_up(
         self, args: Callable[[str, int, float], tuple[Any, ...]], stamp: int, fillers: dict[str, list[int]]
     ) -> None:
-        """One untimed task per ratio on every server of ``todo`` (and every filler), all at once, each in
-        its own scratch folder; a failure is the server's ``error`` (a filler's is ignored)."""
+        """One untimed task per ratio on every server of ``todo`` (and every filler), each in its own
+        scratch folder; a failure is the server's ``error`` (a filler's is ignored). The first server
+        warms alone, then the others at once: with a shared background folder
+        ($EDGERECON_BACKGROUND_DIR) the first builds each ratio's background and the others read it."""
         warm_rs = sorted({*self.rs, self.ref})
         names = [spec.name for spec, _ in self.todo] + list(fillers)
-        futs = {n: [_submit(self.client, n, args(n, stamp, r)) for r in warm_rs] for n in names}
-        for spec, entry in self.todo:
-            try:
-                _gather(self.client, futs[spec.name], self.timeout_s, f"{spec.name} warm-up")
-            except _Failed as exc:
-                entry["error"] = str(exc)
-        for n in fillers:
-            with contextlib.suppress(_Failed):
-                _gather(self.client, futs[n], self.timeout_s, f"{n} warm-up")
+        entries = {spec.name: entry for spec, entry in self.todo}
+        for group in (names[:1], names[1:]):
+            futs = {n: [_submit(self.client, n, args(n, stamp, r)) for r in warm_rs] for n in group}
+            for n in group:
+                try:
+                    _gather(self.client, futs[n], self.timeout_s, f"{n} warm-up")
+                except _Failed as exc:
+                    if n in entries:
+                        entries[n]["error"] = str(exc)
 
     def _measure_servers(
         self,

@@ -77,13 +77,15 @@ class ControllerConfig:
     # of the last `time_window` observed epochs, bounded to `quality_bounds` (models/README.md).
     quality_correction: bool = False
     quality_bounds: tuple[float, float] = (0.8, 1.25)
-    # Online correction of the server models: C_k times exp of the exponentially weighted mean of
-    # log(observed / predicted) over the epochs that gave server k work (recursive least squares of a
-    # constant with forgetting `time_forgetting` per such epoch), bounded to `time_bounds`: wide, so that
-    # the bound never hides a model error (a bound hit is a warning; models/README.md).
+    # Online correction of the server models: C_k times exp of the recursive least-squares estimate (a
+    # constant, forgetting `time_forgetting` per epoch that gave server k work) of log(observed /
+    # predicted), each innovation bounded to +-log(time_innovation) (one outlier, e.g. a reused task of
+    # ~0 s, moves it by at most that factor; a real step is followed in a few epochs), and the factor
+    # bounded to `time_bounds`: wide, so the bound never hides a model error (a hit is a warning).
     time_correction: bool = True
     time_window: int = 8  # epochs of the quality correction's median
     time_forgetting: float = 0.6
+    time_innovation: float = 4.0
     time_bounds: tuple[float, float] = (0.05, 20.0)
 
     def __post_init__(self) -> None:
@@ -91,8 +93,8 @@ class ControllerConfig:
             raise ValueError(f"{self.horizon_epochs=} but expected >= 1")
         if self.time_window < 1 or not 0 < self.time_bounds[0] <= 1 <= self.time_bounds[1]:
             raise ValueError(f"{self.time_window=}, {self.time_bounds=} but need >= 1 and lo <= 1 <= hi")
-        if not 0 <= self.time_forgetting < 1:
-            raise ValueError(f"{self.time_forgetting=} but expected 0 <= forgetting < 1")
+        if not 0 <= self.time_forgetting < 1 or not self.time_innovation > 1:
+            raise ValueError(f"{self.time_forgetting=}, {self.time_innovation=} but need [0, 1) and > 1")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"{self.strategy=} but expected one of {STRATEGIES}")
         if self.method not in optimizer.METHODS:
@@ -354,17 +356,20 @@ class Controller:
 
     @property
     def time_correction(self) -> dict[str, float]:
-        """Per server, the factor on C_k in force (Eq. 2 corrected online): exp of the mean of
-        log(observed / predicted) over the epochs with work there, weighted time_forgetting^age (the
-        recursive least-squares estimate of a constant with forgetting), bounded to time_bounds (a hit is
-        a warning: the profile is off by more than the bound); 1 before any observation or when off."""
+        """Per server, the factor on C_k in force (Eq. 2 corrected online): exp of the recursive
+        least-squares estimate of log(observed / predicted) over the epochs with work there, forgetting
+        time_forgetting per epoch, each innovation bounded to +-log(time_innovation); the factor bounded
+        to time_bounds (a hit is a warning: the profile is off by more than the bound); 1 before any
+        observation or when off."""
         c = self.config
         out = {}
+        lim = math.log(c.time_innovation)
         for n, rs in self._time_ratios.items():
-            v = 1.0
-            if rs and c.time_correction:
-                w = c.time_forgetting ** np.arange(len(rs) - 1, -1, -1, dtype=float)
-                v = float(np.exp(np.sum(w * np.log(rs)) / np.sum(w)))
+            est = weight = 0.0
+            for ratio in rs if c.time_correction else ():
+                weight = c.time_forgetting * weight + 1.0
+                est += min(max(math.log(ratio) - est, -lim), lim) / weight
+            v = math.exp(est)
             lo, hi = c.time_bounds
             if not lo <= v <= hi:
                 self._warn(

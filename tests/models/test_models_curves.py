@@ -127,3 +127,17 @@ def test_time_correction_bound_is_a_warning_not_a_silent_cap():
     busy = [n for n in c.servers if any(r.x.get(n, 0) > 0 for r in c.records)]
     assert all(seen[-1][n] == 2.0 for n in busy)
     assert any("above 2x" in w for w in c.warnings) and any(n in " ".join(c.warnings) for n in busy)
+
+
+def test_one_outlier_epoch_moves_the_correction_by_at_most_the_innovation_bound():
+    """Epoch 1 observes ~0 s (a task reused, not run: seen on pose2sim_single), then the servers take 1.5x
+    their profile: the correction drops by at most the innovation bound (4x), not to the floor of 0.05,
+    and then follows the real 1.5x."""
+    c = _step_controller()
+    seen = _run_epochs(c, range(1, 9), lambda t: 1e-4 if t == 1 else 1.5)
+    busy = [n for n in c.servers if c.records[0].x.get(n, 0) > 0]
+    assert busy
+    for n in busy:
+        assert_allclose(seen[0][n], 0.25, rtol=1e-9)  # exp(-log 4): the outlier's step, bounded
+        assert_allclose(seen[-1][n], 1.5, rtol=0.05)
+    assert not c.warnings
