@@ -12,12 +12,13 @@ import logging
 import math
 import os
 import socket
+import tarfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from . import tags
+from . import tags, transfer
 from .plan import Placement, live_servers, placements, unplaceable
 
 if TYPE_CHECKING:
@@ -169,6 +170,7 @@ class _Dispatch:
     def submit(self, pending: list[Placement]) -> None:
         for p in pending:
             fn, args, kwargs = self.call(p.timestamp)
+            fn, args = transfer.own_call(self.client, p.server, fn, args) or (fn, args)  # own storage
             key = f"recon-{p.timestamp}-{p.server}-{len(self.out.replans)}-{time.time_ns()}"
             fut = self.client.submit(
                 timed_call, fn, *args, resources=p.resources, pure=False, key=key, **kwargs
@@ -198,7 +200,11 @@ class _Dispatch:
         done = [f for f in self.futures if f.done()]
         ok = [f for f in done if f.status == "finished"]
         for f, value in zip(ok, self.client.gather(ok) if ok else [], strict=True):
-            self.out.results[self.futures.pop(f).timestamp] = value
+            p = self.futures.pop(f)
+            try:  # a server with its own storage returned its task folder: published under --out here
+                self.out.results[p.timestamp] = transfer.unwrap(value)
+            except (OSError, tarfile.TarError, ValueError) as exc:
+                self.out.results[p.timestamp] = {**value, "value": None, "error": f"publishing: {exc}"}
         for f in [f for f in done if f in self.futures]:
             p, exc = self.futures.pop(f), f.exception()
             self.out.results[p.timestamp] = {

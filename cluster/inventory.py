@@ -6,7 +6,8 @@ Format (see ``default_inventory.toml``, the embedded default)::
                  allow_insecure = false   (true: accept plain tcp:// on a network address)
     [tls]        ca_file, cert, key            (optional; PEM files, distributed's Security)
     [dd]         name, address, threads, memory
-    [[servers]]  name, address, threads, memory, gpu, x_opt, x_max, profile, slowdown
+    [[servers]]  name, address, threads, memory, gpu, x_opt, x_max, profile, slowdown,
+                 storage = "shared" | "own"   (unset: detected per session, ``cluster.transfer``)
 
 ``profile`` names a TOML in the format of ``[[servers]]`` of the paper's testbed profile (h, o_norm, g,
 x_opt, x_max), as ``edgerecon profile`` writes it; a relative path is relative to the inventory file.
@@ -72,6 +73,9 @@ class ServerSpec:
     x_max: int
     profile: ServerModel  # as its profile file (or the profiler) gives it; ``model`` is what plans
     slowdown: float = 1.0
+    # "shared": sees the capture and --out at the head's paths; "own": its own disk (frames and results
+    # travel through the cluster, ``cluster.transfer``); "" = detected per session.
+    storage: str = ""
 
     @property
     def model(self) -> ServerModel:
@@ -288,7 +292,18 @@ def _server(s: Any, i: int, base: Path, file: str | None) -> ServerSpec:
         x_max=x_max,
         profile=prof,
         slowdown=f.number("slowdown", 1.0, 1.0),  # >= 1: it emulates a slower server
+        storage=_storage(f),
     )
+
+
+STORAGES = ("shared", "own")
+
+
+def _storage(f: _Fields) -> str:
+    v = f.text("storage", "")
+    if v not in ("", *STORAGES):
+        f.fail(f"= {v!r} but expected one of {STORAGES} (or unset: detected per session)", "storage")
+    return v
 
 
 def _tls(t: Any, base: Path, file: str | None) -> TLSSpec:
@@ -355,6 +370,13 @@ def parse_inventory(
     )
     if dd.name in names:
         d.fail(f"name {dd.name!r} is also a server name", "name")
+    if d.d.get("storage", "shared") != "shared":
+        # The DD and the window scoring read the capture and the published clouds by path (issue 25).
+        d.fail(
+            f"= {d.d.get('storage')!r}: the DD worker reads the capture and scores the clouds under --out "
+            f"by path, so it runs on the box that holds them (storage = 'shared')",
+            "storage",
+        )
     tls = _tls(top.d["tls"], base, path) if "tls" in top.d else None
     sched = _Fields(top.d.get("scheduler", {}), path, "scheduler")
     allow = sched.flag("allow_insecure", False)

@@ -32,7 +32,11 @@ EMBEDDED_ENV = "EDGERECON_EMBEDDED_WORKER"
 
 
 def worker_env(
-    threads: int, server: str, slowdown: float = 1.0, prefect_api_url: str | None = None
+    threads: int,
+    server: str,
+    slowdown: float = 1.0,
+    prefect_api_url: str | None = None,
+    storage: str = "",
 ) -> dict[str, str]:
     """Environment variables of one worker process (also used by `edgerecon cluster worker`)."""
     env = {
@@ -48,7 +52,13 @@ def worker_env(
     }
     if prefect_api_url:
         env["PREFECT_API_URL"] = prefect_api_url
+    if storage:  # the inventory's [[servers]] storage (cluster.transfer reads it; unset: detected)
+        env["EDGERECON_STORAGE"] = storage
     return env
+
+
+def _storage(entry: ServerSpec | DDSpec) -> str:
+    return entry.storage if isinstance(entry, ServerSpec) else ""
 
 
 def worker_spec(
@@ -66,7 +76,10 @@ def worker_spec(
             "memory_limit": entry.memory,
             "resources": dict(entry.resources),
             # EMBEDDED_ENV: a Ctrl-C in the terminal reaches these processes too; the run ends them itself.
-            "env": {**worker_env(entry.threads, entry.name, slowdown, prefect_api_url), EMBEDDED_ENV: "1"},
+            "env": {
+                **worker_env(entry.threads, entry.name, slowdown, prefect_api_url, _storage(entry)),
+                EMBEDDED_ENV: "1",
+            },
             "silence_logs": logging.WARNING,
             "host": host,  # the Nanny's and its worker's listen (and contact) address
         },

@@ -111,7 +111,7 @@ def worker_options(inv: Inventory, name: str, prefect_api_url: str | None = None
         "nthreads": entry.threads,
         "memory_limit": entry.memory,
         "resources": resources,
-        "env": worker_env(entry.threads, name, slowdown, prefect_api_url),
+        "env": worker_env(entry.threads, name, slowdown, prefect_api_url, getattr(entry, "storage", "")),
         "security": inv.security(),
         # The worker's HTTP server (metrics, health) stays on loopback whatever its listen host.
         "dashboard_address": f"{security.LOOPBACK}:0",

@@ -60,7 +60,7 @@ from edgerecon.models.curves import ServerModel, triple
 from edgerecon.tasks.atomic import write_text_atomic
 from edgerecon.tasks.measure.profile import Triple, fit_profile, profile_toml
 
-from . import tags, work
+from . import tags, transfer, work
 from .dispatch import timed_call
 from .inventory import Inventory, ServerSpec
 
@@ -335,7 +335,7 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
     for f in futs:
         if f.status != "finished":
             raise _Failed(f"{what}: {type(f.exception()).__name__}: {f.exception()}")
-        out = f.result()
+        out = transfer.unwrap(f.result())
         rec = out["value"]
         if rec.get("status") != "ok":
             raise _Failed(
@@ -348,9 +348,12 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
 
 
 def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0) -> Future[Any]:
+    # A server with its own disk gets the task's frames (cluster.transfer); its scratch folder is its own.
+    own = transfer.own_call(client, name, work.reconstruct, args)
+    fn, call_args = (timed_call, (own[0], *own[1])) if own else (_fresh_timed, args)
     return client.submit(
-        _fresh_timed,
-        *args,
+        fn,
+        *call_args,
         resources={tags.server_tag(name): tags.UNITS_PER_TASK},
         pure=False,
         key=f"profile-{name}-{n}-{uuid.uuid4().hex}",
