@@ -7,7 +7,8 @@ Format (see ``default_inventory.toml``, the embedded default)::
     [tls]        ca_file, cert, key            (optional; PEM files, distributed's Security)
     [dd]         name, address, threads, memory
     [[servers]]  name, address, threads, memory, gpu, x_opt, x_max, profile, slowdown,
-                 storage = "shared" | "own"   (unset: detected per session, ``cluster.transfer``)
+                 storage = "shared" | "own"   (unset: detected per session, ``cluster.transfer``),
+                 force = false   (true: accept more threads than the host has cores)
 
 ``profile`` names a TOML in the format of ``[[servers]]`` of the paper's testbed profile (h, o_norm, g,
 x_opt, x_max), as ``edgerecon profile`` writes it; a relative path is relative to the inventory file.
@@ -22,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -76,6 +78,7 @@ class ServerSpec:
     # "shared": sees the capture and --out at the head's paths; "own": its own disk (frames and results
     # travel through the cluster, ``cluster.transfer``); "" = detected per session.
     storage: str = ""
+    force: bool = False  # accept more threads than the host's cores (``check_host``)
 
     @property
     def model(self) -> ServerModel:
@@ -100,6 +103,7 @@ class DDSpec:
     address: str
     threads: int
     memory: int
+    force: bool = False
 
     @property
     def resources(self) -> dict[str, float]:
@@ -293,6 +297,7 @@ def _server(s: Any, i: int, base: Path, file: str | None) -> ServerSpec:
         profile=prof,
         slowdown=f.number("slowdown", 1.0, 1.0),  # >= 1: it emulates a slower server
         storage=_storage(f),
+        force=f.flag("force", False),
     )
 
 
@@ -367,6 +372,7 @@ def parse_inventory(
         address=d.text("address", LOCAL),
         threads=max(1, d.integer("threads", 1)),
         memory=d.memory(),
+        force=d.flag("force", False),
     )
     if dd.name in names:
         d.fail(f"name {dd.name!r} is also a server name", "name")
@@ -404,3 +410,54 @@ def load_inventory(path: str | Path | None = None, *, allow_insecure: bool = Fal
     p = Path(path)
     data = _read_toml(p, "inventory")
     return parse_inventory(data, p.resolve().parent, str(p), allow_insecure=allow_insecure)
+
+
+def host_resources() -> tuple[int, int]:
+    """This host's cores (those this process may run on: ``taskset`` and cgroup cpusets count) and memory
+    in bytes."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return cores, int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def check_host(
+    inv: Inventory, names: list[str] | None = None, *, cores: int | None = None, memory: int | None = None
+) -> list[str]:
+    """Check the inventory entries ``names`` (None: every server and the DD worker, the embedded cluster)
+    that run on this host against its cores and memory (``host_resources`` unless given). An entry with
+    more threads than the host has cores is refused (``InventoryError``) unless it sets ``force = true``;
+    oversubscription (more server processes or threads than cores, more memory than the host has) is
+    returned as warnings, each also logged."""
+    have_cores, have_mem = host_resources()
+    cores, memory = cores or have_cores, memory or have_mem
+    entries: list[ServerSpec | DDSpec] = [
+        e for e in (*inv.servers, inv.dd) if names is None or e.name in names
+    ]
+    for e in entries:
+        if e.threads > cores and not e.force:
+            where = "dd" if isinstance(e, DDSpec) else f"servers[{inv.server_names.index(e.name)}]"
+            raise InventoryError(
+                f"inventory {where} ({e.name}) asks for threads = {e.threads} but this host has {cores} "
+                f"cores: lower threads, or set force = true to oversubscribe on purpose",
+                file=inv.path,
+                field=f"{where}.threads",
+            )
+    out = []
+    servers = [e for e in entries if isinstance(e, ServerSpec)]
+    threads = sum(e.threads for e in entries)
+    if len(servers) > cores or threads > cores:
+        out.append(
+            f"{len(servers)} reconstruction server(s) and {threads} worker threads "
+            f"({', '.join(f'{e.name}: {e.threads}' for e in entries)}) on a {cores}-core host oversubscribe "
+            f"it: tasks slow each other down (issue 25 measured 100 timestamps in 10.1 / 8.0 / 11.9 s with "
+            f"1 / 2 / 3 embedded servers on 2 cores); give the servers fewer threads or run them on more boxes"
+        )
+    need = sum(e.memory for e in entries)
+    if need > memory:
+        gib = 1024**3
+        out.append(
+            f"the memory limits of {', '.join(e.name for e in entries)} add up to {need / gib:.1f} GiB but "
+            f"this host has {memory / gib:.1f} GiB: a worker may be killed by the kernel before its limit"
+        )
+    for w in out:
+        logger.warning("%s", w)
+    return out

@@ -20,7 +20,7 @@ import os
 from typing import TYPE_CHECKING, Any
 
 from . import security
-from .inventory import DDSpec, Inventory, ServerSpec
+from .inventory import DDSpec, Inventory, ServerSpec, check_host
 
 if TYPE_CHECKING:
     from distributed import Scheduler, SpecCluster
@@ -105,6 +105,7 @@ def local_cluster(
     security.check_listen_host(
         host, tls=False, allow_insecure=inventory.allow_insecure, what="embedded cluster"
     )
+    check_host(inventory, only)  # every worker process runs on this box: warned of oversubscription
     entries: list[ServerSpec | DDSpec] = [*inventory.servers, inventory.dd]
     workers = {
         e.name: worker_spec(e, prefect_api_url, host) for e in entries if only is None or e.name in only

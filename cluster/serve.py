@@ -21,7 +21,7 @@ import os
 from typing import Any
 
 from . import security, tags
-from .inventory import LOCAL, Inventory, InventoryError
+from .inventory import LOCAL, Inventory, InventoryError, check_host
 from .local import worker_env
 
 logger = logging.getLogger(__name__)
@@ -142,6 +142,7 @@ async def _run_worker(address: str, opts: dict[str, Any], host: str | None) -> N
 
 def run_worker(inv: Inventory, name: str, *, scheduler: str | None = None, host: str | None = None) -> None:
     """Run the worker of inventory entry ``name`` against the scheduler until stopped (blocking)."""
+    check_host(inv, [name])  # this entry against the box it starts on (refused above its cores)
     opts = worker_options(inv, name, os.environ.get("PREFECT_API_URL"))
     address = scheduler_address(inv, scheduler)
     asyncio.run(_run_worker(address, opts, worker_host(inv, address, host)))

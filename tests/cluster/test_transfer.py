@@ -147,3 +147,33 @@ def test_an_own_storage_server_reconstructs_from_bytes_and_the_head_publishes_th
     sent = {ts: sum(len(v) for v in encode_frames(head, ts, 0.5).values()) for ts in (0, 2)}
     assert all(own[ts]["value"]["bytes_in"] >= sent[ts] for ts in (0, 2))
     assert any(own[ts]["value"]["bytes_in"] > sent[ts] for ts in (0, 2))
+
+
+def test_the_inventory_is_checked_against_its_host(tmp_path: Path, caplog):
+    from edgerecon.cluster.inventory import check_host
+
+    inv = load_inventory()  # server-1: 2 threads, server-2: 1, dd: 1
+    assert check_host(inv, cores=8, memory=64 * 2**30) == []
+    warned = check_host(inv, cores=2, memory=64 * 2**30)
+    assert len(warned) == 1 and "2-core host oversubscribe" in warned[0] and "server-2: 1" in warned[0]
+    assert "oversubscribe" in caplog.text
+    assert any("add up to 5.0 GiB" in w for w in check_host(inv, cores=8, memory=4 * 2**30))
+    assert check_host(inv, ["server-2"], cores=1, memory=64 * 2**30) == []  # one entry, one box
+    p = tmp_path / "inv.toml"
+    p.write_text(
+        inventory_text("own").replace(
+            'threads = 1\nmemory = "2GiB"\nx_opt', 'threads = 3\nmemory = "2GiB"\nx_opt', 1
+        )
+    )
+    three = load_inventory(p)
+    with pytest.raises(InventoryError, match="threads = 3 but this host has 2 cores") as e:
+        check_host(three, ["server-1"], cores=2)
+    assert e.value.field == "servers[0].threads"
+    p.write_text(p.read_text().replace('storage = "shared"', 'storage = "shared"\nforce = true'))
+    assert check_host(load_inventory(p), ["server-1"], cores=2)  # forced: a warning, not a refusal
+    # A third embedded server on a 2-core box is warned about even with one thread each.
+    one = tmp_path / "one.toml"
+    one.write_text(PROFILES.read_text().split("[[servers]]")[-1].join(["[[servers]]", ""]))
+    third = f'\n[[servers]]\nname = "server-3"\nthreads = 1\nx_opt = 1\nx_max = 2\nprofile = "{one}"\n'
+    p.write_text(inventory_text("own") + third)
+    assert "3 reconstruction server(s)" in check_host(load_inventory(p), cores=2)[0]
