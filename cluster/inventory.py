@@ -449,7 +449,7 @@ def check_host(
             f"{len(servers)} reconstruction server(s) and {threads} worker threads "
             f"({', '.join(f'{e.name}: {e.threads}' for e in entries)}) on a {cores}-core host oversubscribe "
             f"it: tasks slow each other down (issue 25 measured 100 timestamps in 10.1 / 8.0 / 11.9 s with "
-            f"1 / 2 / 3 embedded servers on 2 cores); give the servers fewer threads or run them on more boxes"
+            f"1 / 2 / 3 embedded servers on 2 cores); give the servers fewer threads or use more boxes"
         )
     need = sum(e.memory for e in entries)
     if need > memory:
