@@ -203,8 +203,8 @@ class _Dispatch:
             p = self.futures.pop(f)
             try:  # a server with its own storage returned its task folder: published under --out here
                 self.out.results[p.timestamp] = transfer.unwrap(value)
-            except (OSError, tarfile.TarError, ValueError) as exc:
-                self.out.results[p.timestamp] = {**value, "value": None, "error": f"publishing: {exc}"}
+            except (OSError, tarfile.TarError, ValueError) as err:
+                self.out.results[p.timestamp] = {**value, "value": None, "error": f"publishing: {err}"}
         for f in [f for f in done if f in self.futures]:
             p, exc = self.futures.pop(f), f.exception()
             self.out.results[p.timestamp] = {

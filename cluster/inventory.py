@@ -429,9 +429,8 @@ def check_host(
     returned as warnings, each also logged."""
     have_cores, have_mem = host_resources()
     cores, memory = cores or have_cores, memory or have_mem
-    entries: list[ServerSpec | DDSpec] = [
-        e for e in (*inv.servers, inv.dd) if names is None or e.name in names
-    ]
+    every: list[ServerSpec | DDSpec] = [*inv.servers, inv.dd]
+    entries = [e for e in every if names is None or e.name in names]
     for e in entries:
         if e.threads > cores and not e.force:
             where = "dd" if isinstance(e, DDSpec) else f"servers[{inv.server_names.index(e.name)}]"

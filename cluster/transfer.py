@@ -35,7 +35,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from . import work
+from . import tags, work
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -169,22 +169,32 @@ def storage_modes(client: Client, session_path: str) -> dict[str, Any]:
     from edgerecon.tasks.capture.session import session_fingerprint
 
     digest = str(session_fingerprint(work.open_session(session_path))["digest"])
-    workers = client.scheduler_info(n_workers=-1)["workers"]
-    key = (client.scheduler.address, str(session_path), digest, tuple(sorted(workers)))
+    info = client.scheduler_info(n_workers=-1)
+    workers = info["workers"]
+    key = (str(info.get("address")), str(session_path), digest, tuple(sorted(workers)))
     if key not in _MODES:
         got = client.run(storage_check, str(session_path), digest, on_error="return")
         modes = {a: (m if m in STORAGES else "own") for a, m in got.items()}
         names = {a: str(w.get("name", a)) for a, w in workers.items()}
-        _MODES.clear() if len(_MODES) > 64 else None
+        if len(_MODES) > 64:  # a long-lived served process: old sessions' answers go
+            _MODES.clear()
         _MODES[key] = {
             "servers": {names.get(a, a): m for a, m in modes.items()},
-            "holders": sorted(a for a, m in modes.items() if m == "shared"),
+            "holders": _holders(workers, [a for a, m in modes.items() if m == "shared"]),
             "digest": digest,
         }
         own = sorted(n for n, m in _MODES[key]["servers"].items() if m == "own")
         if own:
             logger.info("session %s: %s have their own storage: tasks travel as data", session_path, own)
     return _MODES[key]
+
+
+def _holders(workers: dict[str, Any], seeing: list[str]) -> list[str]:
+    """The workers that serve an own-storage task's missing frames: of those that see the session, the
+    DD worker's (it idles between windows; a reconstruction server's threads are busy with its tasks),
+    else all of them."""
+    dd = [a for a in seeing if float((workers[a].get("resources") or {}).get(tags.DD_TAG, 0)) >= 1]
+    return sorted(dd or seeing)
 
 
 def own_call(
