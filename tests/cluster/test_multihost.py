@@ -9,6 +9,7 @@ certificate refused. Skipped (with the reason) where network namespaces cannot b
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import ipaddress
 import json
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,15 +45,22 @@ class Boxes:
     box: str
 
 
-@pytest.fixture(scope="module")
-def boxes():
+class NoNamespaces(Exception):
+    """Network namespaces (or the veth pair) cannot be made here; the message says why."""
+
+
+@contextlib.contextmanager
+def network_namespaces() -> Iterator[Boxes]:
+    """Two network namespaces joined by a veth pair (HEAD_IP, BOX_IP), removed after."""
     if shutil.which("ip") is None or shutil.which("unshare") is None:
-        pytest.skip("needs iproute2's `ip` and util-linux's `unshare` (./run test installs iproute2)")
+        raise NoNamespaces("needs iproute2's `ip` and util-linux's `unshare` (./run test installs iproute2)")
     tag = f"g{os.getpid()}"
     head, box = f"{tag}h", f"{tag}b"
     made = _ip("netns", "add", head)
     if made.returncode != 0:
-        pytest.skip(f"network namespaces cannot be created here (`ip netns add`: {made.stderr.strip()})")
+        raise NoNamespaces(
+            f"network namespaces cannot be created here (`ip netns add`: {made.stderr.strip()})"
+        )
     try:
         steps = [
             ("netns", "add", box),
@@ -68,13 +77,22 @@ def boxes():
         for step in steps:
             done = _ip(*step)
             if done.returncode != 0:
-                pytest.skip(
+                raise NoNamespaces(
                     f"the veth pair cannot be set up here (`ip {' '.join(step)}`: {done.stderr.strip()})"
                 )
         yield Boxes(head, box)
     finally:
         _ip("netns", "del", box)
         _ip("netns", "del", head)
+
+
+@pytest.fixture(scope="module")
+def boxes():
+    try:
+        with network_namespaces() as b:
+            yield b
+    except NoNamespaces as exc:
+        pytest.skip(str(exc))
 
 
 # ------------------------------------------------------------------------------------------ TLS files
@@ -163,10 +181,13 @@ def _env(folder: Path) -> dict[str, str]:
     return env
 
 
-def _start(ns: str, folder: Path, args: list[str], hide: Path | None = None) -> subprocess.Popen:
+def _start(
+    ns: str, folder: Path, args: list[str], hide: Path | None = None, cpus: str | None = None
+) -> subprocess.Popen:
     """``args`` in network namespace ``ns``, cwd ``folder``; ``hide``: a folder made an empty tmpfs in
-    the process's own mount namespace (that box has no such folder: its disk is its own)."""
-    pre = ["ip", "netns", "exec", ns]
+    the process's own mount namespace (that box has no such folder: its disk is its own); ``cpus``:
+    the cores it may run on (``taskset -c``)."""
+    pre = ["ip", "netns", "exec", ns, *(["taskset", "-c", cpus] if cpus else [])]
     if hide is not None:
         pre += ["unshare", "-m", "sh", "-c", 'mount -t tmpfs tmpfs "$0" && exec "$@"', str(hide)]
     return subprocess.Popen(
