@@ -30,7 +30,9 @@ import os
 import shutil
 import tarfile
 import tempfile
+import threading
 import time
+from collections import OrderedDict
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -86,26 +88,54 @@ def read_frames(session_path: str, timestamp: int, r: float, gray: bool) -> dict
 
 class Fetcher:
     """The ``RemoteSession.fetch`` of an own-storage task: ``read_frames`` on one of ``holders`` (workers
-    that see the session), through the cluster; the task's thread secedes while it waits."""
+    that see the session), through the cluster; the task's thread secedes while it waits. What one task
+    fetched serves the worker process's later and concurrent tasks of the same session (``_FETCHED``;
+    a second task asking for frames in flight waits for them instead of asking again)."""
 
-    def __init__(self, session_path: str, holders: list[str]) -> None:
-        self.session_path, self.holders = session_path, list(holders)
+    def __init__(self, session_path: str, holders: list[str], digest: str = "") -> None:
+        self.session_path, self.holders, self.digest = session_path, list(holders), digest
+        self.moved_bytes, self.moved_s = 0, 0.0  # what this task's misses moved (cache hits move nothing)
 
     def __call__(self, timestamp: int, r: float, gray: bool) -> dict[str, bytes | str]:
         from distributed import worker_client
 
-        with worker_client() as c:
-            fut = c.submit(
-                read_frames,
-                self.session_path,
-                timestamp,
-                r,
-                gray,
-                workers=self.holders,
-                allow_other_workers=False,
-                pure=False,
-            )
-            return dict(fut.result())
+        key = (self.digest or self.session_path, int(timestamp), round(float(r), 6), bool(gray))
+        got = _FETCHED.get(key)
+        if got is not None:
+            return got
+        with _FETCH_LOCK:
+            lock = _IN_FLIGHT.setdefault(key, threading.Lock())
+        # Seceded while waiting as while fetching: a task that waits for another's fetch holds no thread
+        # (the other needs one to rejoin).
+        with worker_client() as c, lock:
+            got = _FETCHED.get(key)
+            if got is None:
+                t0 = time.perf_counter()
+                fut = c.submit(
+                    read_frames,
+                    self.session_path,
+                    timestamp,
+                    r,
+                    gray,
+                    workers=self.holders,
+                    allow_other_workers=False,
+                    pure=False,
+                )
+                got = dict(fut.result())
+                self.moved_s += time.perf_counter() - t0
+                self.moved_bytes += sum(len(v) for v in got.values() if isinstance(v, bytes))
+                with _FETCH_LOCK:
+                    _FETCHED[key] = got
+                    while len(_FETCHED) > FETCH_CACHE:
+                        _FETCHED.popitem(last=False)
+                    _IN_FLIGHT.pop(key, None)
+        return got
+
+
+FETCH_CACHE = 256  # timestamps (all cameras each) a worker process keeps of what it fetched
+_FETCHED: OrderedDict[tuple[str, int, float, bool], dict[str, bytes | str]] = OrderedDict()
+_IN_FLIGHT: dict[tuple[str, int, float, bool], threading.Lock] = {}
+_FETCH_LOCK = threading.Lock()
 
 
 @lru_cache(maxsize=8)
@@ -154,7 +184,8 @@ def reconstruct_own(
         "timestamp": int(timestamp),
         "r": float(r),
         "pack_s": time.perf_counter() - t0,
-        **{f"worker_{k}": v for k, v in view.stats().items()},
+        "worker_fetch_s": float(getattr(view.fetch, "moved_s", view.fetch_s)),
+        "worker_fetched_bytes": int(getattr(view.fetch, "moved_bytes", view.fetched_bytes)),
         "sent": sent,
     }
 
@@ -163,12 +194,18 @@ def reconstruct_own(
 _MODES: dict[tuple[Any, ...], dict[str, Any]] = {}
 
 
+@lru_cache(maxsize=64)
+def _digest(session_path: str) -> str:
+    """The head's fingerprint of the session (once per path: it stats every frame file)."""
+    from edgerecon.tasks.capture.session import session_fingerprint
+
+    return str(session_fingerprint(work.open_session(session_path))["digest"])
+
+
 def storage_modes(client: Client, session_path: str) -> dict[str, Any]:
     """``{"servers": {worker name: "own" | "shared"}, "holders": [addresses that see the session],
     "digest"}`` for ``session_path`` over the live workers (each asked once per session and worker)."""
-    from edgerecon.tasks.capture.session import session_fingerprint
-
-    digest = str(session_fingerprint(work.open_session(session_path))["digest"])
+    digest = _digest(str(session_path))
     info = client.scheduler_info(n_workers=-1)
     workers = info["workers"]
     key = (str(info.get("address")), str(session_path), digest, tuple(sorted(workers)))
@@ -221,7 +258,7 @@ def own_call(
     session = work.open_session(str(session_path))
     rq = quantise_ratio(float(r))
     frames = {frame_key(int(timestamp), rq): encode_frames(session, int(timestamp), rq)}
-    view = RemoteSession.of(session, frames, Fetcher(str(session_path), modes["holders"]))
+    view = RemoteSession.of(session, frames, Fetcher(str(session_path), modes["holders"], modes["digest"]))
     sent = {
         "digest": modes["digest"],
         "encode_s": time.perf_counter() - t0,

@@ -125,6 +125,13 @@ def test_an_own_storage_server_reconstructs_from_bytes_and_the_head_publishes_th
             return {ts: v for ts, v in res.results.items()}
 
         shared, own = run("server-1", out_shared), run("server-2", out_own)
+        # The profiler times the flow's call the same way: an own-storage server gets the frames too.
+        from edgerecon.cluster.server_profiles import _gather, _submit
+
+        args = (str(walk), 1, 0.5, str(tmp_path / "scratch"), "cpu", None)
+        (prof,) = _gather(client, [_submit(client, "server-2", args)], 300, "profile")
+        assert prof["value"]["storage"] == "own" and prof["server"] == "server-2"
+        assert Path(prof["value"]["cloud"]).is_file()
     for ts in (0, 2):
         a, b = shared[ts]["value"], own[ts]["value"]
         assert a["status"] == b["status"] == "ok", (a.get("reason"), b.get("reason"))
