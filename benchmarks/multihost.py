@@ -30,7 +30,7 @@ from typing import Any
 from benchmarks.common import write_report
 
 TESTS = Path(__file__).resolve().parents[1] / "tests" / "cluster"
-SCENE = {"cameras": 4, "timestamps": 8, "width": 960, "height": 540}
+SCENE = {"cameras": 4, "timestamps": 16, "width": 960, "height": 540}
 A = 0.8  # baseline's r = 0.45 on the prior F(r): the r <= 0.5
 LAYOUTS = ("one_box", "two_boxes_shared", "two_boxes_own")
 

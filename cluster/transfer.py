@@ -88,7 +88,7 @@ def read_frames(session_path: str, timestamp: int, r: float, gray: bool) -> dict
 
 class Fetcher:
     """The ``RemoteSession.fetch`` of an own-storage task: ``read_frames`` on one of ``holders`` (workers
-    that see the session), through the cluster; the task's thread secedes while it waits. What one task
+    that see the session), through the cluster. What one task
     fetched serves the worker process's later and concurrent tasks of the same session (``_FETCHED``;
     a second task asking for frames in flight waits for them instead of asking again)."""
 
@@ -97,7 +97,7 @@ class Fetcher:
         self.moved_bytes, self.moved_s = 0, 0.0  # what this task's misses moved (cache hits move nothing)
 
     def __call__(self, timestamp: int, r: float, gray: bool) -> dict[str, bytes | str]:
-        from distributed import worker_client
+        from distributed import get_client
 
         key = (self.digest or self.session_path, int(timestamp), round(float(r), 6), bool(gray))
         got = _FETCHED.get(key)
@@ -105,9 +105,11 @@ class Fetcher:
             return got
         with _FETCH_LOCK:
             lock = _IN_FLIGHT.setdefault(key, threading.Lock())
-        # Seceded while waiting as while fetching: a task that waits for another's fetch holds no thread
-        # (the other needs one to rejoin).
-        with worker_client() as c, lock:
+        # The task keeps its thread while it waits (no secede): the fetch runs on a holder, never on this
+        # own-storage worker, so nothing here waits for this thread; and no second task of this worker
+        # starts meanwhile to build the same static background from the same frames again.
+        c = get_client()
+        with lock:
             got = _FETCHED.get(key)
             if got is None:
                 t0 = time.perf_counter()
