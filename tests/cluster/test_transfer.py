@@ -184,3 +184,23 @@ def test_the_inventory_is_checked_against_its_host(tmp_path: Path, caplog):
     third = f'\n[[servers]]\nname = "server-3"\nthreads = 1\nx_opt = 1\nx_max = 2\nprofile = "{one}"\n'
     p.write_text(inventory_text("own") + third)
     assert "3 reconstruction server(s)" in check_host(load_inventory(p), cores=2)[0]
+
+
+def test_a_worker_with_more_threads_than_its_host_has_cores_is_refused_in_one_line(tmp_path: Path):
+    import os
+    import subprocess
+    import sys
+
+    too_many = len(os.sched_getaffinity(0)) + 1
+    p = tmp_path / "inv.toml"
+    p.write_text(inventory_text("own").replace("threads = 1", f"threads = {too_many}", 2))
+    cli = [sys.executable, "-c", "from edgerecon.flows.cli import main; main()"]
+    done = subprocess.run(
+        [*cli, "cluster", "worker", "--server", "server-1", "--inventory", str(p)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = (done.stdout + done.stderr).strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), lines
+    assert f"threads = {too_many} but this host has" in lines[0] and "force = true" in lines[0]
