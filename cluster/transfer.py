@@ -245,7 +245,11 @@ def own_call(
     if fn is not work.reconstruct:
         return None
     session_path, timestamp, r, out_dir, *rest = args
-    modes = storage_modes(client, str(session_path))
+    try:
+        modes = storage_modes(client, str(session_path))
+    except Exception as exc:  # the head cannot open it either: the call goes as before, its error with it
+        logger.debug("storage of %s not checked: %s", session_path, exc)
+        return None
     if modes["servers"].get(server, "shared") != "own":
         return None
     if not modes["holders"]:

@@ -204,3 +204,11 @@ def test_a_worker_with_more_threads_than_its_host_has_cores_is_refused_in_one_li
     lines = (done.stdout + done.stderr).strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), lines
     assert f"threads = {too_many} but this host has" in lines[0] and "force = true" in lines[0]
+
+
+def test_a_session_the_head_cannot_open_leaves_the_call_as_it_was(tmp_path: Path):
+    args = (str(tmp_path / "missing"), 0, 0.5, str(tmp_path / "out"), "cpu", None)
+    # Neither asks the cluster: the head's own open fails first; a call other than a reconstruction is
+    # never moved.
+    assert transfer.own_call(None, "server-1", work.reconstruct, args) is None  # type: ignore[arg-type]
+    assert transfer.own_call(None, "server-1", work.noop, (1,)) is None  # type: ignore[arg-type]
