@@ -21,7 +21,7 @@ import os
 from typing import Any
 
 from . import security, tags
-from .inventory import LOCAL, Inventory, InventoryError
+from .inventory import LOCAL, Inventory, InventoryError, check_host
 from .local import worker_env
 
 logger = logging.getLogger(__name__)
@@ -111,7 +111,7 @@ def worker_options(inv: Inventory, name: str, prefect_api_url: str | None = None
         "nthreads": entry.threads,
         "memory_limit": entry.memory,
         "resources": resources,
-        "env": worker_env(entry.threads, name, slowdown, prefect_api_url),
+        "env": worker_env(entry.threads, name, slowdown, prefect_api_url, getattr(entry, "storage", "")),
         "security": inv.security(),
         # The worker's HTTP server (metrics, health) stays on loopback whatever its listen host.
         "dashboard_address": f"{security.LOOPBACK}:0",
@@ -142,6 +142,7 @@ async def _run_worker(address: str, opts: dict[str, Any], host: str | None) -> N
 
 def run_worker(inv: Inventory, name: str, *, scheduler: str | None = None, host: str | None = None) -> None:
     """Run the worker of inventory entry ``name`` against the scheduler until stopped (blocking)."""
+    check_host(inv, [name])  # this entry against the box it starts on (refused above its cores)
     opts = worker_options(inv, name, os.environ.get("PREFECT_API_URL"))
     address = scheduler_address(inv, scheduler)
     asyncio.run(_run_worker(address, opts, worker_host(inv, address, host)))
