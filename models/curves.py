@@ -268,14 +268,16 @@ def fit_quality_vs_ratio(r: Sequence[float], q: Sequence[float]) -> Weights:
     def f(rr: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
         return c - a * np.exp(-b * rr)
 
-    p, _ = curve_fit(
-        f,
-        np.asarray(r, float),
-        np.asarray(q, float),
-        p0=(1.0, 4.0, 1.0),
-        bounds=((0, 0, 0), (10, 50, 2)),
-        maxfev=20000,
-    )
+    with warnings.catch_warnings():  # as few points as parameters: no covariance, which is not used here
+        warnings.simplefilter("ignore", OptimizeWarning)
+        p, _ = curve_fit(
+            f,
+            np.asarray(r, float),
+            np.asarray(q, float),
+            p0=(1.0, 4.0, 1.0),
+            bounds=((0, 0, 0), (10, 50, 2)),
+            maxfev=20000,
+        )
     return (float(p[0]), float(p[1]), float(p[2]))
 
 
