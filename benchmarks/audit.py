@@ -2,7 +2,9 @@
 
 For A in {0.8, 0.85, 0.9} the controller (arbitrary, V = 3, F(r) fitted on the trace) is replayed once;
 its windows are audited with `plan_audits` for each seed, at the user's default budget (10 % of the
-session's simulated time) and at a fixed number of audits a window. Writes
+session's simulated time) and at a fixed number of audits a window; and with the session design
+(`difference_design`: a systematic sample of the whole session, the difference estimator of
+models/audit.py) at the flow's shares (10 %, 15 %) and at 2-12 audits a session. Writes
 benchmarks/results/audit_coverage.json.
 """
 
@@ -15,8 +17,15 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from edgerecon.models.audit import audit_budget
 from edgerecon.models.controller import config_for, with_quality_curve
-from edgerecon.models.simulation.audit_replay import audit_coverage, replay_windows
+from edgerecon.models.simulation.audit_replay import (
+    audit_coverage,
+    difference_replay,
+    replay_predictions,
+    replay_windows,
+)
 from edgerecon.models.simulation.replay import replay
 from edgerecon.models.simulation.workloads import TraceWorkload
 from edgerecon.models.testbed import authors_testbed
@@ -27,6 +36,25 @@ from .common import write_report
 TRACE = Path(__file__).resolve().parent / "traces" / "pose2sim_single.json.gz"
 SEEDS = int(os.environ.get("EDGERECON_AUDIT_SEEDS", "50"))  # the issue's check; 1000 as well for the spread
 PER_WINDOW = (2, 3, 4, 6)
+SHARES = (0.10, 0.15)  # the flow's default --audit-share and the issue's ceiling
+SESSION_AUDITS = (2, 3, 4, 5, 6, 8, 12)  # the session design at a fixed number of audits per session
+
+
+def _difference(wins: list, pred: dict, strata: dict, budget: int, seeds: int) -> dict[str, Any]:
+    """The session design (models/audit.py, difference_estimate) with `budget` audits over `seeds`."""
+    runs = [difference_replay(wins, pred, strata, budget, s) for s in range(seeds)]
+    est = [r for r in runs if r.covers is not None]
+    truth = runs[0].true_long_term_quality if runs else float("nan")
+    means = [r.estimate.mean for r in runs if r.estimate.mean is not None]
+    widths = [r.estimate.high - r.estimate.low for r in est]  # type: ignore[operator]
+    return {
+        "budget": budget,
+        "audits": float(np.mean([r.audits for r in runs])) if runs else 0.0,
+        "estimated": len(est),
+        "coverage": sum(bool(r.covers) for r in est) / len(est) if est else None,
+        "bias": float(np.mean(means)) - truth if means else None,
+        "mean_width": float(np.mean(widths)) if widths else None,
+    }
 
 
 def _idle_server_s(records: list[dict[str, Any]], servers: list[str]) -> float:
@@ -71,12 +99,32 @@ def run(seeds: int = SEEDS) -> dict[str, Any]:
             cov["share_of_session_time"] = cov["audits"] * audit_s / res.total_time_s
             cov["coverage_over_1000_seeds"] = audit_coverage(wl, res, range(1000), per_window=k).coverage
             row["per_window"][str(k)] = cov
+        pred, strata = replay_predictions(res, wins, cfg.f)
+        diff: dict[str, Any] = {
+            "predicted_long_term_quality": float(np.mean(list(pred.values()))),
+            "by_share": {},
+            "by_audits": {},
+        }
+        for share in SHARES:
+            b = audit_budget(res.total_time_s, share, audit_s)
+            diff["by_share"][f"{share:g}"] = _difference(wins, pred, strata, b, seeds) if b else {"budget": 0}
+        for b in SESSION_AUDITS:
+            cov = _difference(wins, pred, strata, b, seeds)
+            cov["coverage_over_1000_seeds"] = _difference(wins, pred, strata, b, 1000)["coverage"]
+            cov["share_of_session_time"] = b * audit_s / res.total_time_s
+            diff["by_audits"][str(b)] = cov
+        row["difference_design"] = diff
         for c in [row["share_0.1"], *row["per_window"].values()]:
             c.pop("seeds")
         out["runs"].append(row)
         print(
             f"A={A}: true {res.long_term_quality:.4f}, 10 % buys {row['share_0.1']['audits']:.0f} audits; "
             + ", ".join(f"{k}/window coverage {v['coverage']}" for k, v in row["per_window"].items())
+            + "; session design: "
+            + ", ".join(
+                f"{k} audits coverage {v['coverage']} width {v['mean_width']:.3f}"
+                for k, v in diff["by_audits"].items()
+            )
         )
     return out
 

@@ -25,12 +25,18 @@ __all__ = [
     "CONFIDENCE",
     "STRATA",
     "AuditPlan",
+    "DifferenceEstimate",
     "SessionEstimate",
     "StratumPlan",
+    "StratumResiduals",
+    "SystematicSampler",
     "WindowEstimate",
     "audit_budget",
+    "difference_estimate",
     "plan_audits",
     "session_estimate",
+    "session_pi",
+    "split_prediction",
     "window_estimate",
 ]
 
@@ -334,3 +340,204 @@ def audit_budget(session_time_s: float, share: float, audit_task_s: float) -> in
     if not (math.isfinite(audit_task_s) and audit_task_s > 0):
         raise ValueError(f"{audit_task_s=} but expected a finite time > 0")
     return math.floor(share * session_time_s / audit_task_s + 1e-9)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The session design (issue 21, docs/audit.md "A design the budget can pay for"): a handful of audits per
+# *session*, not per window. Every task carries the model's predicted quality m_i (F(r) of Eq. 1 for a
+# selected task, the staleness prediction A(d) of Sec. 5.2 / 5.4 for a skipped one); the audits estimate
+# the mean residual e = y - m of each stratum, and the estimate is the mean prediction plus the stratified
+# mean residual (a difference estimator): unbiased whatever the model, its variance from the residuals.
+
+
+@dataclass
+class SystematicSampler:
+    """Which tasks to audit, as they stream in: one systematic sample per stratum (selected, skipped) with
+    inclusion probability `pi[h]` (Madow's rule: the k-th task of stratum h is audited when the interval
+    (u_h + k pi_h, u_h + (k + 1) pi_h] holds an integer, u_h ~ U(0, 1) drawn once). Every task of the
+    stratum has probability exactly pi_h whatever the session's length, and a stratum of N_h tasks gets
+    floor or ceil of N_h pi_h audits: a budget is spent evenly over the session without knowing its
+    length. The sampler decides a task's audit before its quality is known, so the sample is independent
+    of the residuals (the design's randomness is u alone, recorded as `start`)."""
+
+    pi: dict[str, float]
+    start: dict[str, float]
+    seen: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STRATA, 0))
+
+    @classmethod
+    def create(cls, pi: Mapping[str, float] | float, rng: np.random.Generator) -> SystematicSampler:
+        probs = dict.fromkeys(STRATA, float(pi)) if isinstance(pi, int | float) else dict(pi)
+        bad = {k: v for k, v in probs.items() if k not in STRATA or not (0.0 <= v <= 1.0)}
+        if bad or set(probs) != set(STRATA):
+            raise ValueError(f"pi={probs} but expected a probability in [0, 1] for each of {STRATA}")
+        return cls(probs, {h: float(rng.uniform()) for h in STRATA})
+
+    def take(self, stratum: str, ids: Sequence[int]) -> list[int]:
+        """The ids of `stratum`'s next tasks (in their order) that are audited; advances the stream."""
+        if stratum not in STRATA:
+            raise ValueError(f"{stratum=} but expected one of {STRATA}")
+        p, u, k0 = self.pi[stratum], self.start[stratum], self.seen[stratum]
+        out = [int(i) for k, i in enumerate(ids, k0) if math.floor(u + (k + 1) * p) > math.floor(u + k * p)]
+        self.seen[stratum] = k0 + len(ids)
+        return out
+
+    def window(self, selected: Sequence[int], skipped: Sequence[int]) -> list[int]:
+        """The audited ids of one window (its selected and its skipped tasks, each in time order)."""
+        return sorted(self.take("selected", selected) + self.take("skipped", skipped))
+
+
+def session_pi(budget: int, expected_tasks: int) -> float:
+    """The inclusion probability that spends `budget` audits over about `expected_tasks` tasks."""
+    if budget < 0 or expected_tasks < 0:
+        raise ValueError(f"{budget=}, {expected_tasks=} but expected both >= 0")
+    return 0.0 if expected_tasks == 0 else min(1.0, budget / expected_tasks)
+
+
+@dataclass(frozen=True)
+class StratumResiduals:
+    """One stratum's share of the difference estimate: N_h tasks, n_h audits, their mean residual (None
+    without an audit: the stratum then borrows the pooled one, `rule` "collapsed"), s_h^2 and where the
+    variance came from (`rule`: sample, census, pooled, prior, bound, collapsed)."""
+
+    name: str
+    size: int
+    audits: int
+    predicted_mean: float
+    residual_mean: float | None
+    residual_var: float | None
+    rule: str
+
+
+@dataclass(frozen=True)
+class DifferenceEstimate:
+    """The difference (model-assisted) estimate of the mean delivered quality of `tasks` tasks: the
+    model's `predicted_mean` plus the stratified mean residual of the audits. `se`, the `confidence`
+    interval [low, high] (Student t, `df` Satterthwaite degrees of freedom) are None with fewer than two
+    audits and no variance prior: one residual says nothing of its spread."""
+
+    mean: float | None
+    se: float | None
+    low: float | None
+    high: float | None
+    df: float | None
+    confidence: float
+    audits: int
+    tasks: int
+    predicted_mean: float
+    strata: tuple[StratumResiduals, ...]
+
+    def covers(self, value: float) -> bool | None:
+        if self.low is None or self.high is None:
+            return None
+        return self.low - 1e-12 <= value <= self.high + 1e-12
+
+
+def difference_estimate(
+    predicted: Mapping[int, float],
+    strata: Mapping[int, str],
+    audited: Mapping[int, float],
+    confidence: float = CONFIDENCE,
+    sd_prior: float | None = None,
+    fpc: bool = True,
+) -> DifferenceEstimate:
+    """The delivered quality of the tasks in `predicted` (id -> the model's prediction m_i, clipped to
+    [0, 1]) from the `audited` ones (id -> the F-score of what was delivered against its r = 1 audit).
+
+    mean = (1/N) sum_i m_i + sum_h (N_h / N) ebar_h, ebar_h the mean residual y - m of stratum h's audits
+    (`strata`: id -> "selected" / "skipped"). With each stratum sampled at a fixed rate independently of
+    the residuals (`SystematicSampler`), E[ebar_h] is the stratum's mean residual, so the estimate is
+    unbiased whatever m is; a good m only makes the residuals, and so the variance, small.
+    se^2 = sum_h (N_h / N)^2 (1 - n_h / N_h) s_h^2 / n_h (no finite-population factor when `fpc` is
+    False: a window's estimate borrows residuals of other windows). A stratum with one audit takes the
+    pooled s^2 of the other stratum (df of that), else `sd_prior`^2 (say, the residual sd of the F(r) fit
+    to the profiling reconstructions: those are not random audits and never enter the mean), else no
+    interval. A stratum without an audit borrows the pooled mean residual ("collapsed": the estimate
+    then leans on the two strata's residuals being alike, and the interval is widened by that stratum's
+    own variance term, taken from the pooled s^2).
+    """
+    if not 0 < confidence < 1:
+        raise ValueError(f"{confidence=} but expected 0 < confidence < 1")
+    ids = set(predicted)
+    outside = sorted(set(audited) - ids)
+    if outside:
+        raise ValueError(f"audited task ids {outside} have no prediction")
+    missing = sorted(ids - set(strata))
+    if missing:
+        raise ValueError(f"task ids {missing[:10]} have no stratum")
+    wrong = {i: h for i, h in strata.items() if i in ids and h not in STRATA}
+    if wrong:
+        raise ValueError(f"strata {dict(list(wrong.items())[:5])} but expected one of {STRATA}")
+    bad = {i: q for i, q in audited.items() if not (0.0 <= q <= 1.0)}
+    if bad:
+        raise ValueError(f"audited qualities {bad} but expected F-scores in [0, 1]")
+    m = {i: min(1.0, max(0.0, float(v))) for i, v in predicted.items()}
+    N = len(m)
+    pred_mean = sum(m.values()) / N if N else 0.0
+    res = {h: [float(audited[i]) - m[i] for i in sorted(audited) if strata[i] == h] for h in STRATA}
+    sizes = {h: sum(1 for i in m if strata[i] == h) for h in STRATA}
+    means = {h: sum(m[i] for i in m if strata[i] == h) / sizes[h] if sizes[h] else 0.0 for h in STRATA}
+    allres = [e for h in STRATA for e in res[h]]
+    n = len(allres)
+    if N == 0 or n == 0:
+        rows = tuple(StratumResiduals(h, sizes[h], 0, means[h], None, None, "none") for h in STRATA)
+        return DifferenceEstimate(None, None, None, None, None, confidence, n, N, pred_mean, rows)
+    pooled_mean = sum(allres) / n
+    sampled = [h for h in STRATA if len(res[h]) >= 2]
+    pooled_df = sum(len(res[h]) - 1 for h in sampled)
+    pooled_var = (
+        sum((len(res[h]) - 1) * float(np.var(res[h], ddof=1)) for h in sampled) / pooled_df
+        if pooled_df
+        else (float(np.var(allres, ddof=1)) if n >= 2 else None)
+    )
+    pooled_df = pooled_df or (n - 1)
+    mean, terms, rows, known = pred_mean, [], [], True
+    for h in STRATA:
+        N_h, e = sizes[h], res[h]
+        if N_h == 0:
+            rows.append(StratumResiduals(h, 0, 0, 0.0, None, None, "empty"))
+            continue
+        W, n_h = N_h / N, len(e)
+        ebar = sum(e) / n_h if n_h else pooled_mean
+        mean += W * ebar
+        f = n_h / N_h if fpc else 0.0
+        if n_h and n_h >= N_h and fpc:
+            rule, s2, df = "census", 0.0, math.inf
+        elif n_h >= 2:
+            rule, s2, df = "sample", float(np.var(e, ddof=1)), float(n_h - 1)
+        elif pooled_var is not None:
+            rule, s2, df = "pooled", pooled_var, float(pooled_df)
+        elif sd_prior is not None:
+            rule, s2, df = "prior", float(sd_prior) ** 2, math.inf
+        else:
+            rule, s2, df, known = "none", None, None, False
+        if n_h == 0:  # collapsed: the borrowed mean residual carries the pooled sample's variance
+            rule = f"collapsed-{rule}"
+            n_eff = n
+        else:
+            n_eff = n_h
+        if s2 is not None and df is not None:
+            terms.append((W * W * (1 - f) * s2 / n_eff, df))
+        rows.append(StratumResiduals(h, N_h, n_h, means[h], (sum(e) / n_h) if n_h else None, s2, rule))
+    if not known:
+        return DifferenceEstimate(mean, None, None, None, None, confidence, n, N, pred_mean, tuple(rows))
+    var = sum(v for v, _ in terms)
+    se = math.sqrt(var)
+    df_all = _satterthwaite(terms)
+    z = (
+        float(stats.t.ppf(0.5 + confidence / 2, df_all))
+        if math.isfinite(df_all)
+        else float(stats.norm.ppf(0.5 + confidence / 2))
+    )
+    return DifferenceEstimate(
+        mean, se, mean - z * se, mean + z * se, df_all, confidence, n, N, pred_mean, tuple(rows)
+    )
+
+
+def split_prediction(window_mean: float, selected_quality: float, n_selected: int, n_tasks: int) -> float:
+    """A skipped task's predicted quality when the model predicts the window's mean (Eq. 1: A(d) F(r))
+    and a selected task's (F(r)): what the skipped ones must average for the window to have that mean,
+    in [0, 1]. With no skipped task, the window's mean."""
+    if n_tasks <= n_selected:
+        return min(1.0, max(0.0, window_mean))
+    v = (window_mean * n_tasks - selected_quality * n_selected) / (n_tasks - n_selected)
+    return min(1.0, max(0.0, v))

@@ -11,29 +11,38 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..audit import (
+    DifferenceEstimate,
     SessionEstimate,
+    SystematicSampler,
     WindowEstimate,
     audit_budget,
+    difference_estimate,
     plan_audits,
     session_estimate,
+    session_pi,
+    split_prediction,
     window_estimate,
 )
+from ..curves import Weights, quality_vs_ratio
 from .replay_types import ReplayResult
 from .workloads import DDState, TraceWorkload
 
 __all__ = [
     "AuditCoverage",
     "AuditReplay",
+    "DifferenceReplay",
     "ReplayWindow",
     "apportion",
     "audit_coverage",
     "audit_replay",
+    "difference_replay",
+    "replay_predictions",
     "replay_windows",
 ]
 
@@ -204,3 +213,54 @@ def audit_coverage(
         len(wins),
         float(np.mean([r.estimate.windows_audited for r in runs])) if runs else 0.0,
     )
+
+
+@dataclass(frozen=True)
+class DifferenceReplay:
+    """One seed of the session design on a replay: the true long-term quality, the difference estimate
+    (models/audit.py, `difference_estimate`) and the audits it spent."""
+
+    true_long_term_quality: float
+    estimate: DifferenceEstimate
+    audits: int
+
+    @property
+    def covers(self) -> bool | None:
+        return self.estimate.covers(self.true_long_term_quality)
+
+
+def replay_predictions(
+    res: ReplayResult, wins: Sequence[ReplayWindow], f: Weights
+) -> tuple[dict[int, float], dict[int, str]]:
+    """Each task's predicted quality as the controller had it when it planned the task's epoch: a selected
+    task F(r) (Eq. 1's quality_vs_ratio with the run's weights `f`), a skipped one what the epoch's
+    predicted window mean (A(d) F(r)) leaves for it (`split_prediction`); and each task's stratum."""
+    pred: dict[int, float] = {}
+    strata: dict[int, str] = {}
+    for rec, w in zip(res.records, wins, strict=True):
+        fr = float(np.clip(quality_vs_ratio(w.r, f), 0.0, 1.0))
+        skip = split_prediction(float(rec["predicted_quality"]), fr, len(w.selected), w.size)
+        pred.update(dict.fromkeys(w.selected, fr))
+        pred.update(dict.fromkeys(w.skipped, skip))
+        strata.update(dict.fromkeys(w.selected, "selected"))
+        strata.update(dict.fromkeys(w.skipped, "skipped"))
+    return pred, strata
+
+
+def difference_replay(
+    wins: Sequence[ReplayWindow],
+    pred: Mapping[int, float],
+    strata: Mapping[int, str],
+    budget: int,
+    seed: int,
+) -> DifferenceReplay:
+    """The session design with `budget` audits over the replay's windows and seed `seed`: a
+    `SystematicSampler` at pi = budget / N in both strata, the tasks streaming in window by window."""
+    n_all = sum(w.size for w in wins)
+    sampler = SystematicSampler.create(session_pi(budget, n_all), np.random.default_rng(seed))
+    audited: dict[int, float] = {}
+    for w in wins:
+        for i in sampler.window(w.selected, w.skipped):
+            audited[i] = w.qualities[i]
+    truth = sum(w.mean * w.size for w in wins) / n_all
+    return DifferenceReplay(truth, difference_estimate(pred, strata, audited), len(audited))

@@ -11,14 +11,25 @@ import numpy as np
 import pytest
 from edgerecon.models.audit import (
     AuditPlan,
+    DifferenceEstimate,
+    SystematicSampler,
     WindowEstimate,
     audit_budget,
+    difference_estimate,
     plan_audits,
     session_estimate,
+    session_pi,
+    split_prediction,
     window_estimate,
 )
 from edgerecon.models.controller import config_for, with_quality_curve
-from edgerecon.models.simulation.audit_replay import audit_coverage, audit_replay, replay_windows
+from edgerecon.models.simulation.audit_replay import (
+    audit_coverage,
+    audit_replay,
+    difference_replay,
+    replay_predictions,
+    replay_windows,
+)
 from edgerecon.models.simulation.replay import ReplayResult, replay
 from edgerecon.models.simulation.workloads import TraceWorkload
 from edgerecon.models.testbed import authors_testbed
@@ -246,3 +257,112 @@ def test_a_ten_percent_budget_buys_no_audit_on_the_trace(trace_replay):
     assert out.true_long_term_quality == pytest.approx(res.long_term_quality)
     part = audit_replay(wl, res, 0, share=0.5)  # 2 audits: 2 of 8 windows, the interval says so
     assert part.budget == 2 and part.estimate.windows_audited == 2 and part.estimate.tasks_covered == 26
+
+
+# ---------------------------------------------------------------- the session design (difference estimator)
+
+
+Stream = list[tuple[list[int], list[int], dict[int, float]]]
+
+
+def _stream(rng: np.random.Generator, windows: int = 8) -> Stream:
+    """A synthetic session streamed window by window: (selected ids, skipped ids, every task's quality)."""
+    out, start = [], 0
+    for _ in range(windows):
+        n_sel, n_skip = int(rng.integers(1, 5)), int(rng.integers(5, 20))
+        q = _window(rng, start, n_sel, n_skip)
+        sel, skip = _split(q, n_sel)
+        out.append((sel, skip, q))
+        start += n_sel + n_skip
+    return out
+
+
+def _predict(stream, bias_sel: float, bias_skip: float) -> tuple[dict[int, float], dict[int, str]]:
+    """A deliberately wrong model: selected tasks predicted 0.9 + bias_sel, skipped ones 0.8 + bias_skip."""
+    pred, strata = {}, {}
+    for sel, skip, _ in stream:
+        pred.update(dict.fromkeys(sel, 0.9 + bias_sel))
+        pred.update(dict.fromkeys(skip, 0.8 + bias_skip))
+        strata.update(dict.fromkeys(sel, "selected"))
+        strata.update(dict.fromkeys(skip, "skipped"))
+    return pred, strata
+
+
+def _run_design(stream, pred, strata, budget: int, seed: int) -> tuple[float, DifferenceEstimate]:
+    truth_q = {i: v for _, _, q in stream for i, v in q.items()}
+    sampler = SystematicSampler.create(session_pi(budget, len(truth_q)), np.random.default_rng(seed))
+    audited = {}
+    for sel, skip, q in stream:
+        audited.update({i: q[i] for i in sampler.window(sel, skip)})
+    return float(np.mean(list(truth_q.values()))), difference_estimate(pred, strata, audited)
+
+
+def test_the_sampler_gives_every_task_its_probability_and_spends_the_budget():
+    ids = list(range(37))
+    hits = np.zeros(len(ids))
+    for seed in range(4000):
+        s = SystematicSampler.create(0.15, np.random.default_rng(seed))
+        got = s.take("skipped", ids[:10]) + s.take("skipped", ids[10:])  # streamed in two windows
+        assert len(got) in (math.floor(37 * 0.15), math.ceil(37 * 0.15))
+        hits[got] += 1
+    assert np.allclose(hits / 4000, 0.15, atol=4 * math.sqrt(0.15 * 0.85 / 4000))
+
+
+@pytest.mark.parametrize("bias", [(0.0, 0.0), (-0.08, 0.12)])
+def test_the_difference_estimate_is_unbiased_whatever_the_model(bias):
+    stream = _stream(np.random.default_rng(11))
+    pred, strata = _predict(stream, *bias)
+    runs = [_run_design(stream, pred, strata, 12, seed) for seed in range(2000)]
+    truth = runs[0][0]
+    est = np.array([e.mean for _, e in runs])
+    mc = float(np.std(est)) / math.sqrt(len(est))
+    assert abs(float(est.mean()) - truth) < 4 * mc, (est.mean(), truth, mc)
+    # the model alone is off by what bias says: the audits correct it
+    assert abs(runs[0][1].predicted_mean - truth) > (0.05 if bias[1] else 0.0)
+
+
+def test_the_difference_interval_covers_over_seeds():
+    """Fresh synthetic sessions (qualities redrawn each seed), 10 audits of ~100 tasks, a biased model."""
+    covers = []
+    for seed in range(400):
+        stream = _stream(np.random.default_rng(1000 + seed))
+        pred, strata = _predict(stream, 0.03, -0.06)
+        truth, e = _run_design(stream, pred, strata, 10, seed)
+        covers.append(e.covers(truth))
+    cov = float(np.mean([c for c in covers if c is not None]))
+    assert 0.90 <= cov <= 0.99, cov
+
+
+def test_one_audit_gives_an_estimate_but_no_interval_unless_a_prior():
+    pred = {0: 0.9, 1: 0.8, 2: 0.8}
+    strata = {0: "selected", 1: "skipped", 2: "skipped"}
+    e = difference_estimate(pred, strata, {1: 0.7})
+    assert e.mean == pytest.approx((0.9 + 0.8 + 0.8) / 3 - 0.1) and e.se is None and e.covers(0.5) is None
+    p = difference_estimate(pred, strata, {1: 0.7}, sd_prior=0.05)
+    assert p.se is not None and p.low < p.mean < p.high
+    assert {s.name: s.rule for s in p.strata} == {"selected": "collapsed-prior", "skipped": "prior"}
+    with pytest.raises(ValueError, match="no prediction"):
+        difference_estimate(pred, strata, {9: 0.5})
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        difference_estimate(pred, strata, {1: 1.5})
+
+
+def test_split_prediction_keeps_the_window_mean():
+    v = split_prediction(0.8, 0.95, 3, 10)
+    assert (0.95 * 3 + v * 7) / 10 == pytest.approx(0.8)
+    assert split_prediction(0.9, 0.9, 4, 4) == 0.9 and 0.0 <= split_prediction(0.1, 1.0, 5, 6) <= 1.0
+
+
+def test_session_design_on_the_trace_is_unbiased_and_covers(trace_replay):
+    """About eight audits over the whole 100-task session (pi = 0.08 in both strata): coverage over 50
+    seeds >= 0.90 (the SRS variance is conservative for a systematic sample), mean estimate within 0.01."""
+    wl, res = trace_replay
+    wins = replay_windows(wl, res)
+    with contextlib.redirect_stdout(io.StringIO()):
+        cfg = with_quality_curve(config_for(authors_testbed(), 0.85, 3.0, "exact", 50), *wl.quality_curve())
+    pred, strata = replay_predictions(res, wins, cfg.f)
+    runs = [difference_replay(wins, pred, strata, 8, s) for s in range(50)]
+    assert all(7 <= r.audits <= 9 for r in runs)  # floor or ceil of N_h pi in each of the two strata
+    cov = np.mean([r.covers for r in runs])
+    assert cov >= 0.90, cov
+    assert abs(np.mean([r.estimate.mean for r in runs]) - runs[0].true_long_term_quality) < 0.01
