@@ -58,13 +58,21 @@ def reconstruct(
     out_dir: str,
     backend: str = "auto",
     preset: str | None = None,
+    holdout: bool | None = None,
 ) -> dict[str, Any]:
-    """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict."""
+    """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict.
+    ``holdout``: compute the held-out-view score or not (None: as the preset says)."""
     from edgerecon.tasks.recon import reconstruct as rec
 
     config = rec.RECON_PRESETS[preset] if preset else None
     record = rec.reconstruct_task_safe(
-        _session(session_path), int(timestamp), float(r), Path(out_dir), backend=backend, config=config
+        _session(session_path),
+        int(timestamp),
+        float(r),
+        Path(out_dir),
+        backend=backend,
+        config=config,
+        holdout=holdout,
     )
     return record.to_dict()
 

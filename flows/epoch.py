@@ -26,6 +26,7 @@ from edgerecon.cluster import dispatch, work
 from edgerecon.cluster import plan as cplan
 from edgerecon.flows.artifacts import epoch_artifacts
 from edgerecon.flows.control import NO_DD, NOT_PIPELINED
+from edgerecon.flows.quality_signal import audit_task
 from edgerecon.flows.state import RunState, get_run, progress
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
@@ -384,7 +385,7 @@ def reconstruct_stage(
 
     def call(ts: int) -> tuple[Any, tuple, dict]:
         path = st.session_path if st.live is None else st.live.task_path(ts, upto)  # its cameras only
-        return work.reconstruct, (path, ts, r, st.out_dir, st.backend, st.preset), {}
+        return work.reconstruct, (path, ts, r, st.out_dir, st.backend, st.preset), {"holdout": st.holdout}
 
     def replan(live: list[str], orphans: list[int]) -> dict[str, int]:
         with st.lock:
@@ -457,6 +458,8 @@ def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, 
     # The two scorers differ in signature: the call is built as a callable and its arguments.
     fn: Callable[..., dict[str, Any]]
     args: tuple[object, ...]
+    if st.audits is not None:  # no references: the window's sampled tasks are audited at r = 1 instead
+        return "audit", submit_audits(st, epoch, window, plain)
     if st.quality_signal == "proxy":
         fn, args = work.score_window_proxy, (path, window, plain, st.previous_cloud, st.out_dir, st.preset)
     elif st.tau is not None:
@@ -482,6 +485,8 @@ def collect_score(run_key: str) -> None:
     t0 = time.perf_counter()
     if fut is None:
         score: dict[str, Any] = {"quality": None, "scores": {}, "reason": "no references"}
+    elif fut[0] == "audit":
+        score = collect_audits(st, epoch, fut[1], row, records)
     else:
         try:
             out = _score_result(st, *fut)
@@ -515,6 +520,103 @@ def collect_score(run_key: str) -> None:
         "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
         row.get("predicted_quality") or float("nan"),
     )
+
+
+def submit_audits(st: RunState, epoch: int, window: list[int], clouds: dict[int, str | None]) -> list[Any]:
+    """The audits of window ``epoch`` (issue 21, docs/audit.md): its sampled tasks (``st.audits``'s
+    systematic sample, both strata) reconstructed at r = 1 on the servers, each scoring what the session
+    delivered for it (its cloud at the epoch's r, or the stale stand-in of a skipped task: the last cloud
+    before it, Sec. 5.2). Submitted once the window's reconstructions are in, so they run in the servers'
+    slack before the next window's tasks; returns [(timestamp, stratum, future)]."""
+    from edgerecon.cluster.tags import server_tag
+
+    aud, plan = st.audits, _plain(st.plans[epoch])
+    if aud.sampler is None:  # the design is fixed once, from the first window: T ~ its pace x N / X
+        X = max(1, len(window))
+        T = max(float(plan.get("Z") or 0.0), time.perf_counter() - aud.created) * aud.n_tasks / X
+        t1 = min((float(m.batch_time(1, 1.0)) for m in st.controller.models()), default=0.0)
+        aud.start(T, t1)
+        _log().info(
+            "audits: %d of %d tasks (pi %.3f) at ~%.1f s each, %.0f %% of a session of ~%.0f s",
+            aud.budget,
+            aud.n_tasks,
+            aud.pi,
+            t1,
+            100 * aud.share,
+            T,
+        )
+    selected = [ts for ts in window if clouds.get(ts) is not None]
+    failed = [ts for ts in window if ts in clouds and clouds[ts] is None]
+    skipped = [ts for ts in window if ts not in clouds]
+    picked = set(aud.window(selected, skipped, failed, float(plan["r"]), plan, st.controller.config.f))
+    if not picked or st.tau is None:
+        return []
+    servers = dispatch.live_server_names(st.client) or list(st.inventory.server_names)
+    last = st.previous_cloud[1] if st.previous_cloud else None
+    out = []
+    for ts in window:
+        if clouds.get(ts) is not None:
+            last = clouds[ts]
+        if ts not in picked:
+            continue
+        delivered = clouds[ts] if ts in selected else last
+        name = servers[(len(aud.entries) + len(out)) % len(servers)] if servers else None
+        fut = st.client.submit(
+            dispatch.timed_call,
+            audit_task,
+            st.session_path,
+            ts,
+            delivered,
+            st.out_dir,
+            st.backend,
+            st.preset,
+            float(st.tau),
+            resources={server_tag(name): 1} if name else None,
+            pure=False,
+            key=f"audit-{ts}-{time.time_ns()}",
+        )
+        out.append((ts, "selected" if ts in selected else "skipped", fut))
+    return out
+
+
+def collect_audits(
+    st: RunState, epoch: int, futs: list[Any], row: dict[str, Any], records: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The window's audits in: their F-scores join the session's estimate; an audited task keeps its
+    r = 1 cloud as its output (``cloud``; ``delivered_cloud`` the one scored). The observed quality of
+    an epoch with an audit is its model-assisted estimate (predictions + the audits' mean residuals,
+    ``SessionAudits.estimate``); without one, None: the controller uses its prediction (Eq. 1)."""
+    aud = st.audits
+    by_ts = {int(q["timestamp"]): q for q in records}
+    scores: dict[int, float] = {}
+    t0 = time.perf_counter()
+    for ts, stratum, fut in futs:
+        try:
+            out = fut.result(timeout=st.task_timeout_s)
+            value, seconds = dict(out["value"]), float(out.get("compute_s") or 0.0)
+        except Exception as exc:  # a lost server: the task stays unaudited, the report says why
+            value, seconds = {"timestamp": ts, "fscore": None, "reason": f"{type(exc).__name__}: {exc}"}, 0.0
+        aud.add(epoch, value, stratum, seconds)
+        if value.get("fscore") is None:
+            continue
+        scores[ts] = float(value["fscore"])
+        rec = by_ts.get(ts)
+        if rec is not None and value.get("cloud"):
+            rec.update(delivered_cloud=rec["cloud"], cloud=value["cloud"], audit=value)
+    window = list(range(int(row["window_first"]), int(row["window_last"]) + 1))
+    window = [ts for ts in window if ts in aud.predicted]
+    est = aud.estimate(window)
+    row.update(
+        audits=len(scores),
+        audit_s=sum(e["seconds"] for e in aud.entries if e["epoch"] == epoch),
+        audit_wait_s=time.perf_counter() - t0,
+        audit_estimate=est["estimate"],
+        audit_se=est["se"],
+        audit_scores=scores,
+    )
+    if not scores:
+        return {"quality": None, "scores": {}, "reason": "no audit in this window: the model's prediction"}
+    return {"quality": est["estimate"], "scores": scores, "signal": "audit"}
 
 
 def _unreadable_records(sel: dict[str, Any], r: float) -> list[dict[str, Any]]:

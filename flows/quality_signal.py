@@ -1,36 +1,47 @@
-"""Which quality the controller observes: F-scores against references, or the held-out-view proxy.
+"""Which quality the controller observes: F-scores against references, audits, or the held-out-view proxy.
 
 The paper's controller (Sec. 4.2, 5.4) observes the F-score of every task against a reference cloud. In the
-field there is none: with ``quality_signal="proxy"`` (the default, ``"auto"``, when a session has no
-references) the controller observes the leave-one-camera-out score of ``tasks.recon.holdout`` instead, and its
-F(r) profile and initial S(d)/A(d) (Sec. 5.2) are measured with the same score. That score has no absolute
-scale (its level follows the rig and the method): A is read relative to the session's own best
-(``observed_target``). ``"none"`` runs blind (the controller plans on its expected quality).
+field there is none: with ``quality_signal="audit"`` (the default, ``"auto"``, when a session has no
+references; issue 21, docs/audit.md) the session reconstructs a random sample of its tasks at r = 1 and
+scores against each what it delivered for that timestamp, so A keeps its meaning (an F-score against the
+same pipeline at r = 1); its F(r) profile is scored against the profile task's own r = 1 cloud.
+``"proxy"`` observes the leave-one-camera-out score of ``tasks.recon.holdout`` instead (a diagnostic: it
+has no absolute scale, A is read relative to the session's own best, ``observed_target``). ``"none"``
+runs blind (the controller plans on its expected quality).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-QualitySignal = Literal["auto", "reference", "proxy", "none"]
-QUALITY_SIGNALS: tuple[str, ...] = ("auto", "reference", "proxy", "none")
+QualitySignal = Literal["auto", "reference", "audit", "proxy", "none"]
+QUALITY_SIGNALS: tuple[str, ...] = ("auto", "reference", "audit", "proxy", "none")
+AUDIT_SHARE = 0.10  # the user's default budget for audits: a share of the session's time (issue 21)
 
 
 def resolve_signal(requested: str, has_reference: bool) -> str:
     """The signal a run observes: ``requested``, with "auto" -> "reference" when the session has
-    references, else "proxy". Asking for references that do not exist is an error."""
+    references, else "audit". Asking for references that do not exist is an error."""
     if requested not in QUALITY_SIGNALS:
         raise ValueError(f"quality_signal={requested!r} but expected one of {QUALITY_SIGNALS}")
     if requested == "auto":
-        return "reference" if has_reference else "proxy"
+        return "reference" if has_reference else "audit"
     if requested == "reference" and not has_reference:
         raise ValueError(
             "quality_signal='reference' but the session has no reference clouds: run "
-            "`edgerecon gold` first, or use quality_signal='proxy' (held-out views)"
+            "`edgerecon gold` first, or use quality_signal='audit' (r = 1 audits of sampled tasks)"
         )
     return requested
+
+
+def holdout_wanted(asked: bool, signal: str, has_reference: bool) -> bool:
+    """Whether the tasks compute the held-out-view score (a diagnostic, median 52 % of a full-resolution
+    task's time on pose2sim): when asked (``--holdout``), when the run observes it (``proxy``), or on a
+    session without references; never otherwise."""
+    return bool(asked) or signal == "proxy" or not has_reference
 
 
 def record_proxy(record: dict[str, Any]) -> float | None:
@@ -69,15 +80,20 @@ def observed_target(
 
 
 def task_scorer(
-    signal: str, sess: Any, tau: float | None, ref_dir: Path | None
+    signal: str, sess: Any, tau: float | None, ref_dir: Path | None, audit_cloud: str | None = None
 ) -> Callable[[int, dict[str, Any]], float | None]:
     """score(timestamp, record) of one reconstructed task under ``signal``: its F-score against its
-    reference, or its recorded held-out-view score (None when the record has none)."""
+    reference, against ``audit_cloud`` (``audit``: the same task at r = 1; None without one), or its
+    recorded held-out-view score (None when the record has none)."""
     if signal == "proxy":
         return lambda _ts, rec: record_proxy(rec)
     from edgerecon.tasks.quality import fscore, reference_cloud
 
     distance = _fscore_tau(tau)
+    if signal == "audit":
+        if audit_cloud is None:
+            return lambda _ts, _rec: None
+        return lambda _ts, rec: float(fscore(rec["cloud"], audit_cloud, distance).fscore)
     return lambda ts, rec: float(fscore(rec["cloud"], reference_cloud(sess, ts, ref_dir), distance).fscore)
 
 
@@ -117,3 +133,183 @@ def staleness(
         fscore_prepared(src, prepare_reference(reference_cloud(sess, t, ref_dir), distance), distance).fscore
         for t in window
     ]
+
+
+# ------------------------------------------------------------------------------------------------ audits
+def audit_task(
+    session_path: str,
+    timestamp: int,
+    delivered: str | None,
+    out_dir: str,
+    backend: str,
+    preset: str | None,
+    tau: float,
+) -> dict[str, Any]:
+    """One audit, on a server: task ``timestamp`` at r = 1 (the audit reference, kept in ``out_dir`` as
+    the better output for that timestamp) and the F-score of the ``delivered`` cloud against it (its cloud
+    at the epoch's r, or the stale stand-in; None, nothing delivered, scores 0). Runs as a worker task, so
+    no Prefect here."""
+    from edgerecon.cluster.work import open_session
+    from edgerecon.tasks.quality import fscore
+    from edgerecon.tasks.recon.reconstruct import RECON_PRESETS, reconstruct_task_safe
+
+    config = RECON_PRESETS[preset] if preset else None
+    rec = reconstruct_task_safe(
+        open_session(session_path),
+        int(timestamp),
+        1.0,
+        Path(out_dir),
+        backend=backend,
+        config=config,
+        holdout=False,
+    ).to_dict()
+    if rec["status"] != "ok":
+        return {"timestamp": int(timestamp), "fscore": None, "cloud": None, "reason": rec.get("reason")}
+    f = 0.0 if delivered is None else float(fscore(delivered, rec["cloud"], tau).fscore)
+    return {"timestamp": int(timestamp), "fscore": f, "cloud": str(rec["cloud"]), "reused": rec["reused"]}
+
+
+class SessionAudits:
+    """The audits of one session without references (issue 21, docs/audit.md): which tasks to audit
+    (``models.audit.SystematicSampler``, one stream per stratum at inclusion probability ``pi``), every
+    task's predicted quality (F(r) of Eq. 1 for a selected task, what A(d) F(r) leaves for a skipped one,
+    Sec. 5.2 / 5.4) and the audited F-scores; ``estimate`` is the difference estimate of
+    ``models.audit.difference_estimate``. ``pi`` is set once, at the end of the first epoch, from the
+    budget: ``share`` of the session's time T, estimated as the larger of the first plan's (Z N / X) and
+    the first window's pace (its wall time N / X, orchestration included), one r = 1 task per audit."""
+
+    def __init__(self, share: float, seed: int, n_tasks: int) -> None:
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"audit share {share} but expected a share in [0, 1]")
+        self.share, self.seed, self.n_tasks = float(share), int(seed), int(n_tasks)
+        self.sampler: Any = None
+        self.pi: float | None = None
+        self.budget: int | None = None
+        self.audit_task_s: float | None = None
+        self.session_estimate_s: float | None = None
+        self.predicted: dict[int, float] = {}
+        self.strata: dict[int, str] = {}
+        self.audited: dict[int, float] = {}
+        self.entries: list[dict[str, Any]] = []
+        self.seconds = 0.0
+        self.failed: list[dict[str, Any]] = []
+        self.created = time.perf_counter()  # the epochs start: the first window's pace estimates T
+
+    def start(self, session_time_s: float, audit_task_s: float) -> None:
+        """The design, fixed before the first audit: pi = budget / N, budget = floor(share T / t_audit)."""
+        import numpy as np
+        from edgerecon.models.audit import SystematicSampler, audit_budget, session_pi
+
+        self.session_estimate_s, self.audit_task_s = float(session_time_s), float(audit_task_s)
+        self.budget = audit_budget(max(0.0, session_time_s), self.share, max(audit_task_s, 1e-6))
+        self.pi = session_pi(self.budget, self.n_tasks)
+        self.sampler = SystematicSampler.create(self.pi, np.random.default_rng(self.seed))
+
+    def window(
+        self, selected: list[int], skipped: list[int], failed: list[int], r: float, plan: dict, f: Any
+    ) -> list[int]:
+        """Predict the window's tasks and return those to audit (failed ones are known: 0, no audit)."""
+        from edgerecon.models.audit import split_prediction
+        from edgerecon.models.curves import quality_vs_ratio
+
+        fr = min(1.0, max(0.0, float(quality_vs_ratio(r, f))))
+        n = len(selected) + len(skipped) + len(failed)
+        pred = plan.get("expected_quality")
+        skip = split_prediction(float(pred if pred is not None else fr), fr, len(selected), n)
+        self.predicted.update(dict.fromkeys(selected, fr))
+        self.predicted.update(dict.fromkeys(skipped, skip))
+        self.strata.update(dict.fromkeys(selected, "selected"))
+        self.strata.update(dict.fromkeys(skipped, "skipped"))
+        for ts in failed:  # nothing delivered, nothing to audit: quality 0, predicted 0
+            self.predicted[ts], self.strata[ts], self.audited[ts] = 0.0, "selected", 0.0
+        return self.sampler.window(selected, skipped) if self.sampler is not None else []
+
+    def add(self, epoch: int, out: dict[str, Any], stratum: str, seconds: float) -> None:
+        self.seconds += seconds
+        ts = int(out["timestamp"])
+        if out.get("fscore") is None:  # an audit that failed: the task stays unaudited
+            self.failed.append({"epoch": epoch, "timestamp": ts, "reason": out.get("reason")})
+            return
+        self.audited[ts] = float(out["fscore"])
+        self.entries.append(
+            {
+                "epoch": epoch,
+                "timestamp": ts,
+                "stratum": stratum,
+                "predicted": self.predicted.get(ts),
+                "fscore": float(out["fscore"]),
+                "audit_cloud": out.get("cloud"),
+                "seconds": seconds,
+            }
+        )
+
+    def estimate(self, ids: list[int] | None = None, *, fpc: bool = True) -> Any:
+        from edgerecon.models.audit import difference_estimate
+
+        keep = set(self.predicted) if ids is None else set(ids)
+        pred = {i: v for i, v in self.predicted.items() if i in keep}
+        if ids is not None:  # a window: its predictions, the residuals of every audit so far
+            return _window_estimate(pred, self.strata, self.predicted, self.audited)
+        return difference_estimate(
+            pred, self.strata, {i: q for i, q in self.audited.items() if i in keep}, fpc=fpc
+        )
+
+    def summary(self, A: float, total_time_s: float | None) -> dict[str, Any]:
+        """The report's ``audit`` section: the session's long-term estimate, its 95 % interval, the audits
+        and their share of the session's time, and whether the interval holds A."""
+        import dataclasses
+
+        e = self.estimate()
+        share = None if not total_time_s else self.seconds / total_time_s
+        return {
+            "estimator": "difference (model prediction + stratified mean audit residual), docs/audit.md",
+            "estimated_long_term_quality": e.mean,
+            "se": e.se,
+            "interval": None if e.low is None else [e.low, e.high],
+            "confidence": e.confidence,
+            "df": e.df,
+            "predicted_long_term_quality": e.predicted_mean if e.tasks else None,
+            "interval_holds_A": None if e.low is None else bool(e.low <= A <= e.high),
+            "audits": len(self.entries),
+            "audits_failed": self.failed,
+            "audit_seconds": self.seconds,
+            "audit_share_of_time": share,
+            "share": self.share,
+            "pi": self.pi,
+            "budget": self.budget,
+            "audit_task_s": self.audit_task_s,
+            "session_time_estimate_s": self.session_estimate_s,
+            "seed": self.seed,
+            "tasks": e.tasks,
+            "strata": [dataclasses.asdict(s) for s in e.strata],
+            "entries": self.entries,
+        }
+
+
+def _window_estimate(
+    pred: dict[int, float], strata: dict[int, str], all_pred: dict[int, float], audited: dict[int, float]
+) -> dict[str, Any]:
+    """A window's model-assisted estimate: its predictions plus, per stratum, the mean residual of every
+    audit of the session so far (a window rarely holds an audit of its own), se from those residuals (no
+    finite-population factor: they come from other windows)."""
+    import math
+
+    import numpy as np
+
+    n = len(pred)
+    if n == 0:
+        return {"estimate": None, "se": None}
+    mean, var = sum(pred.values()) / n, 0.0
+    allres = [q - all_pred[i] for i, q in audited.items() if i in all_pred]
+    for h in ("selected", "skipped"):
+        ids = [i for i in pred if strata.get(i) == h]
+        if not ids:
+            continue
+        res = [q - all_pred[i] for i, q in audited.items() if strata.get(i) == h and i in all_pred]
+        use = res if res else allres
+        if not use:
+            return {"estimate": None, "se": None}
+        w = len(ids) / n
+        mean += w * float(np.mean(use))
+        var += w * w * (float(np.var(use, ddof=1)) / len(use) if len(use) >= 2 else math.nan)
+    return {"estimate": min(1.0, max(0.0, mean)), "se": None if math.isnan(var) else math.sqrt(var)}

@@ -6,6 +6,7 @@ again with the same ``out`` resumes: finished reconstructions are reused, and th
 """
 
 import contextlib
+import secrets
 import time
 import tomllib
 import uuid
@@ -31,7 +32,10 @@ from edgerecon.flows.artifacts import (
 from edgerecon.flows.control import make_controller
 from edgerecon.flows.epoch import cancel_requested, collect_score, plan_stage, publish_observed, run_epoch
 from edgerecon.flows.quality_signal import (
+    AUDIT_SHARE,
     QualitySignal,
+    SessionAudits,
+    holdout_wanted,
     observed_target,
     record_proxy,
     resolve_signal,
@@ -121,6 +125,9 @@ class SessionParams:
     quality_signal: QualitySignal
     follow: bool
     backlog_limit: int
+    audit_share: float
+    audit_seed: int | None
+    holdout: bool
 
 
 @dataclass(frozen=True)
@@ -162,6 +169,9 @@ def session_flow(
     quality_signal: QualitySignal = "auto",
     follow: bool = False,
     backlog_limit: Annotated[int, Field(ge=1)] = 50,
+    audit_share: Annotated[float, Field(ge=0, le=1)] = AUDIT_SHARE,
+    audit_seed: int | None = None,
+    holdout: bool = False,
 ) -> dict[str, Any] | State:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
     at quality requirement A and balance V, on the inventory's cluster (or ``scheduler``); returns the
@@ -171,7 +181,10 @@ def session_flow(
     ``dd_replacement_wait_s``: how long the run waits for a replacement when the DD worker is lost, before
     it fails (``dispatch.DDWorkerLost``) or, with ``dd_local_fallback``, runs the DD in this process.
     ``quality_signal``: what the controller observes (``flows.quality_signal``): F-scores against the
-    references, or the held-out-view proxy ("auto": the references when there are any, else the proxy).
+    references, audits at r = 1 or the held-out-view proxy ("auto": the references when there are any,
+    else audits). ``audit_share``: the audits' budget, a share of the session's time (issue 21,
+    docs/audit.md); ``audit_seed`` their random start (None: drawn, recorded). ``holdout``: compute the
+    held-out-view score (a diagnostic) even when the session has references.
 
     One run at a time per ``out`` (``flows.lock``: a second is refused naming the holder); a dead
     holder's run is marked CRASHED in Prefect and its half-built task folders removed. Every task an
@@ -267,6 +280,13 @@ def open_inputs(
             "r = 1 (run `edgerecon gold` to give it references)",
             sess.name,
         )
+    elif signal == "audit":
+        log.info(
+            "session %s has no reference clouds: a sample of its tasks is audited at r = 1 within "
+            "%.0f %% of the session's time, and A is met on those audits (docs/audit.md)",
+            sess.name,
+            100 * p.audit_share,
+        )
     elif signal == "none":
         log.warning(
             "quality_signal='none': the run reports no observed quality and the controller "
@@ -281,7 +301,7 @@ def open_inputs(
         finished=finished,
         ref_dir=ref_dir,
         signal=signal,
-        tau=default_tau(sess) if signal == "reference" else None,
+        tau=default_tau(sess) if signal in ("reference", "audit") else None,
         timestamps=timestamps,
     )
 
@@ -317,6 +337,7 @@ def run_on_cluster(
 
         def write_partial() -> None:
             rep = report(complete=False)
+            add_audit(rep, st, p.A)
             if inputs.feed is not None:
                 add_live(rep, inputs.feed, st)
             try:
@@ -432,7 +453,13 @@ def start_run(
         api_url=_api_url(),
         quality_signal=inputs.signal,
         live=feed,
+        holdout=holdout_wanted(
+            p.holdout, inputs.signal, inputs.ref_dir is not None or sess.reference is not None
+        ),
     )
+    if inputs.signal == "audit":
+        seed = p.audit_seed if p.audit_seed is not None else secrets.randbelow(2**31)
+        st.audits = SessionAudits(p.audit_share, seed, total or len(inputs.timestamps))
     if feed is not None:
         st.timestamps = feed.timestamps()
     extra: dict[str, Any] = {
@@ -598,6 +625,7 @@ def finish_session(
         )
     if p.oracle_trace:
         report["oracle"] = hindsight_oracle(p.oracle_trace, st.inventory, A=p.A, V=p.V)
+    add_audit(report, st, p.A)
     write_report(out_dir, report)
     plot = convergence_plot(report, out_dir / "convergence.png")
     if not st.offline:
@@ -623,7 +651,57 @@ def finish_session(
         "n/a" if q is None else f"{q:.3f}",
         report.get("A_observed", p.A),
     )
+    if report.get("audit"):
+        log_audit(report["audit"], p.A, log)
     return t
+
+
+def add_audit(report: dict[str, Any], st: RunState, A: float) -> None:
+    """The audits' section of a report without references (``SessionAudits.summary``) and its totals:
+    the estimated long-term quality, its 95 % interval, the audits and their share of the time."""
+    if st.audits is None:
+        return
+    a = st.audits.summary(A, report["totals"].get("total_time_s"))
+    report["audit"] = a
+    report["totals"].update(
+        estimated_long_term_quality=a["estimated_long_term_quality"],
+        estimated_interval=a["interval"],
+        audits=a["audits"],
+        audit_share_of_time=a["audit_share_of_time"],
+    )
+
+
+def log_audit(a: dict[str, Any], A: float, log: Any) -> None:
+    """The run summary's audit line: the estimate and its interval, the audits' cost, and a warning when
+    the interval does not hold A (or there is none)."""
+    share = a["audit_share_of_time"]
+    cost = f"{a['audits']} audits at r = 1, {a['audit_seconds']:.1f} s" + (
+        "" if share is None else f" ({100 * share:.1f} % of the session)"
+    )
+    if a["estimated_long_term_quality"] is None:
+        log.warning("no audit: the delivered quality is unknown (%s; raise --audit-share)", cost)
+        return
+    if a["interval"] is None:
+        log.warning(
+            "estimated quality %.3f from %s, no interval (one audit says nothing of its spread): "
+            "whether A = %s is met is unknown",
+            a["estimated_long_term_quality"],
+            cost,
+            A,
+        )
+        return
+    lo, hi = a["interval"]
+    log.info(
+        "estimated quality %.3f, 95 %% interval [%.3f, %.3f] (%s)",
+        a["estimated_long_term_quality"],
+        lo,
+        hi,
+        cost,
+    )
+    if not lo <= A <= hi:
+        log.warning(
+            "the 95 %% interval [%.3f, %.3f] of the delivered quality does not hold A = %s", lo, hi, A
+        )
 
 
 def start_live(live: Any, out_dir: Path, backlog_limit: int, *, resumed: bool, log: Any) -> tuple[Any, Any]:
@@ -902,7 +980,6 @@ def profile_quality_curve(
     (no references) each ratio is scored by its held-out view instead (``flows.quality_signal``), so the
     controller's F(r) is on the scale of the quality it observes. Returns (the weights (a, b, c), or None
     when too few ratios reconstructed or the fit failed, and a record for the report)."""
-    score_task = task_scorer(signal, sess, tau, ref_dir)
     key, fields = quality_profile_key(sess, preset, backend, tau, ref_dir, signal=signal)
     cache = (cache_dir or quality_cache_dir()) / f"{key}.json"
     hit = _cached_quality_curve(cache, fields)
@@ -911,13 +988,17 @@ def profile_quality_curve(
     ts = sess.timestamps[0]
     t0 = time.perf_counter()
     futs, done = _reconstruct_at_ratios(client, inv, session_path, ts, out_dir, backend, preset, timeout_s)
-    ratios, scores = _scored_ratios(futs, done, ts, score_task)
+    # audit: each ratio against the same task at r = 1, the reference an audit makes (issue 21)
+    audit_ref = _audit_reference(futs, done) if signal == "audit" else None
+    ratios, scores = _scored_ratios(futs, done, ts, task_scorer(signal, sess, tau, ref_dir, audit_ref))
     record = _quality_record(sess, ts, ratios, scores, signal=signal, fields=fields, t0=t0)
     f = _fit_quality_curve(ratios, scores, record)
     if f is None:
         return None, record
     cloud1 = _full_ratio_cloud(futs, done, ratios)
-    if cloud1 is not None:
+    if signal == "audit":  # no references of the next tasks: S(d), A(d) start at the prior, refit online
+        record["selection_profile"] = {"note": "not profiled without references: the prior S(d), A(d)"}
+    elif cloud1 is not None:
         try:
             record["selection_profile"] = profile_selection(
                 client,
@@ -1054,6 +1135,15 @@ def _quality_record(
         "measured_by": sess.name,
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+def _audit_reference(futs: list[Any], done: set[Any]) -> str | None:
+    """The profile task's cloud at r = 1 (QUALITY_PROFILE_RATIOS[0]), None when it did not reconstruct."""
+    i = QUALITY_PROFILE_RATIOS.index(1.0)
+    if futs[i] not in done or futs[i].status != "finished":
+        return None
+    rec = futs[i].result()
+    return str(rec["cloud"]) if rec["status"] == "ok" else None
 
 
 def _full_ratio_cloud(futs: list[Any], done: set[Any], ratios: list[float]) -> str | None:

@@ -66,6 +66,9 @@ class RunState:
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
     started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.run_epoch``)
     quality_signal: str = "reference"  # what the controller observes (``flows.quality_signal``)
+    # A session without references: its audits (``flows.quality_signal.SessionAudits``), else None.
+    audits: Any = None
+    holdout: bool | None = None  # compute the held-out-view score in every task (None: as the preset says)
     # Live capture (``flows.live.LiveFeed``): where the tasks come from and when a window closes; None
     # offline. ``timestamps`` then grows as tasks become ready.
     live: Any = None

@@ -306,6 +306,24 @@ def run(
             "profiles and the prior F(r).",
         ),
     ] = True,
+    audit_share: Annotated[
+        float,
+        typer.Option(
+            "--audit-share",
+            min=0.0,
+            max=1.0,
+            help="Without references: the share of the session's time spent on audits (sampled "
+            "tasks reconstructed at r = 1 to estimate the delivered quality, docs/audit.md).",
+        ),
+    ] = 0.10,
+    holdout: Annotated[
+        bool,
+        typer.Option(
+            "--holdout",
+            help="Compute the held-out-view score of every task (a diagnostic; always on "
+            "without references).",
+        ),
+    ] = False,
 ) -> None:
     """Run the session flow for one capture session: through the served deployment when one is
     ready (`edgerecon serve`), directly otherwise; prints where to look in the UI. With --follow,
@@ -338,6 +356,7 @@ def run(
             params.update(follow=True, backlog_limit=backlog_limit)
         if not profile:
             params.update(profile_quality=False, profile_servers=False)
+        params.update(audit_share=audit_share, holdout=holdout)
         outcome, cancelled = _run_session(params, out, held, console, viewer, direct, deployment)
     if cancelled is not None or outcome is None:  # None: interrupted (cancelled is then set)
         cancelled = cancelled or {"cancelled_by": "interrupt", "before": True}

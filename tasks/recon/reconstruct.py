@@ -156,12 +156,15 @@ def reconstruct_task(
     backend: str = "auto",
     config: ReconConfig | None = None,
     overwrite: bool = False,
+    holdout: bool | None = None,
 ) -> TaskRecord:
     """Reconstruct the task at `timestamp` with images resized by `r` and known poses; write its cloud,
     sparse model and record under `task_dir(out_dir, timestamp, r)`. A result recorded earlier with the same
     configuration and backend is returned with `reused=True` (a recorded failure is raised again) unless
     `overwrite`. `r` is quantised to RATIO_STEP (the record says which ratio ran). Raises
-    ReconstructionFailed (after recording it) when the task cannot be reconstructed."""
+    ReconstructionFailed (after recording it) when the task cannot be reconstructed. `holdout` overrides
+    `config.holdout` for this call (the held-out-view score is a diagnostic, issue 21: computed only when
+    asked); it is not part of the configuration's key, so a result with or without it is reused alike."""
     config = config or RECON_PRESETS["default"]
     resolved = resolve_backend(backend)
     r = quantise_ratio(r)
@@ -178,7 +181,7 @@ def reconstruct_task(
     os.chmod(tmp, 0o755)  # mkdtemp makes it private; the published result is not
     stages: dict[str, float] = {}  # filled as stages finish: a failure records how far it got
     try:
-        record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir), stages)
+        record = _run(session, timestamp, r, resolved, config, tmp, final, Path(out_dir), stages, holdout)
     except ReconstructionFailed as exc:
         record = TaskRecord(
             timestamp,
@@ -217,6 +220,7 @@ class TaskOptions(TypedDict, total=False):
     backend: str
     config: ReconConfig | None
     overwrite: bool
+    holdout: bool | None
 
 
 def reconstruct_task_safe(
@@ -275,6 +279,7 @@ def _run(
     final: Path,
     out_dir: Path,
     stages: dict[str, float],
+    holdout: bool | None = None,
 ) -> TaskRecord:
     """The stages of one task into `tmp` (read, rig, sparse, dense/foreground, fuse, held-out view, write);
     returns its record, written into `tmp` too."""
@@ -299,11 +304,12 @@ def _run(
             needed=config.min_points,
             raw_points=run.details.get("raw_points", 0),
         )
-    if fg is not None and config.foreground == "split" and config.holdout:
+    want_holdout = config.holdout if holdout is None else holdout
+    if fg is not None and config.foreground == "split" and want_holdout:
         t = time.perf_counter()
         run.details["holdout"] = _holdout(session, task, rig, method, fg, config, out_dir, tmp)
         run.timed("holdout_s", t)
-    elif config.holdout:
+    elif want_holdout:
         run.details["holdout"] = {"error": "the held-out view needs split mode's foreground masks (CPU path)"}
     _write_cloud(run, pcd)
     run.timed("total_s", t_start)

@@ -300,9 +300,9 @@ def test_short_session_meets_A_on_a_rendered_scene(env):
 
 
 def test_session_without_references_runs_on_the_held_out_view_proxy(env):
-    """A session with no references (as in the field): the controller observes the leave-one-camera-out
-    score instead of running blind, its F(r) profile is measured on the same score, and every
-    reconstructed task reports its held-out view."""
+    """A session with no references asked to observe the held-out view (``quality_signal="proxy"``): the
+    controller observes the leave-one-camera-out score instead of running blind, its F(r) profile is
+    measured on the same score, and every reconstructed task reports its held-out view."""
     import re
 
     _, address, root = env
@@ -320,6 +320,7 @@ def test_session_without_references_runs_on_the_held_out_view_proxy(env):
         window_max=4,
         max_epochs=3,
         profile_servers=False,
+        quality_signal="proxy",  # "auto" audits a session without references (test_audit_flow.py)
         return_state=True,
     )
     assert state.is_completed(), state.message

@@ -6,9 +6,9 @@ import pytest
 from edgerecon.flows.quality_signal import observed_target, proxy_scale, resolve_signal
 
 
-def test_auto_observes_references_when_there_are_some_else_the_held_out_score():
+def test_auto_observes_references_when_there_are_some_else_audits():
     assert resolve_signal("auto", True) == "reference"
-    assert resolve_signal("auto", False) == "proxy"
+    assert resolve_signal("auto", False) == "audit"
     with pytest.raises(ValueError, match="no reference clouds"):
         resolve_signal("reference", False)
 

@@ -1,0 +1,155 @@
+"""Sessions without references (issue 21, docs/audit.md): the real flow on a real Prefect server and a real
+embedded cluster audits a sample of its tasks at r = 1, feeds the audits to the controller, keeps the r = 1
+clouds as outputs and reports the estimated long-term quality with its interval; the held-out-view score
+is computed only when asked or without references. The true quality is scored afterwards against the
+references the flow did not see."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+from test_flows_helpers import cluster_address, prefect_server, render_walk
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def env(request, tmp_path_factory):
+    from edgerecon.flows.prefect_server import use_server
+
+    server = prefect_server(request.config, tmp_path_factory)
+    with use_server(server):
+        address = cluster_address(request.config, server.api_url)
+        yield server, address, tmp_path_factory.mktemp("audit-flows")
+
+
+def _bare(manifest: Path) -> Path:
+    """The same session without its [reference] table: the flow sees no references."""
+    bare = manifest.with_name("session-noref.toml")
+    bare.write_text(re.sub(r"\[reference\][^\[]*", "", manifest.read_text()))
+    return bare
+
+
+def _run(env, session: Path, out: Path, **kw) -> dict:
+    from edgerecon.flows.session_flow import session_flow
+
+    kw.setdefault("profile_servers", False)
+    state = session_flow(session=str(session), out=str(out), scheduler=env[1], return_state=True, **kw)
+    assert state.is_completed(), state.message
+    return json.loads((out / "report.json").read_text())
+
+
+def _delivered(report: dict) -> dict[int, str | None]:
+    """What the session delivered for every timestamp before any audit: a reconstructed task its cloud at
+    the epoch's r (``delivered_cloud`` when an audit replaced it), a skipped task the last cloud before it."""
+    recs = {t["timestamp"]: t for t in report["tasks"]}
+    out, last = {}, None
+    for e in report["epochs"]:
+        for ts in range(e["window_first"], e["window_last"] + 1):
+            t = recs.get(ts)
+            if t is not None:
+                cloud = t.get("delivered_cloud") or t["cloud"] if t["status"] == "ok" else None
+                out[ts] = cloud
+                last = cloud or last
+            else:
+                out[ts] = last
+    return out
+
+
+@pytest.fixture(scope="module")
+def audited(env):
+    root = env[2]
+    manifest = render_walk(root, timestamps=16)
+    report = _run(env, _bare(manifest), root / "noref", window_max=4, audit_share=0.5, audit_seed=3)
+    return manifest, report
+
+
+def test_a_session_without_references_audits_and_reports_its_estimate(audited):
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.quality import default_tau, fscore, reference_cloud
+
+    manifest, report = audited
+    assert report["quality_signal"] == "audit" and report["tau"] is not None
+    a = report["audit"]
+    assert a["audits"] >= 2, a  # half the session's time buys a few r = 1 tasks on this scene
+    assert a["estimated_long_term_quality"] is not None and a["interval"] is not None
+    lo, hi = a["interval"]
+    assert 0.0 <= lo <= a["estimated_long_term_quality"] <= hi
+    t = report["totals"]
+    assert t["estimated_long_term_quality"] == a["estimated_long_term_quality"] and t["audits"] == a["audits"]
+    assert 0 < t["audit_share_of_time"] == pytest.approx(a["audit_seconds"] / t["total_time_s"])
+    # every epoch says what it knows: its estimate, se and audits; an audited one feeds the controller
+    for e in report["epochs"]:
+        assert {"audits", "audit_estimate", "audit_se"} <= set(e), e
+        if e["audits"]:
+            assert e["observed_quality"] == pytest.approx(e["audit_estimate"])
+        else:
+            assert e["observed_quality"] is None
+    # each audit scored what was delivered against the r = 1 cloud it made
+    sess = CaptureSession.open(manifest)  # the references the flow never saw
+    tau = report["tau"]
+    delivered = _delivered(report)
+    for entry in a["entries"]:
+        d = delivered[entry["timestamp"]]
+        want = 0.0 if d is None else fscore(d, entry["audit_cloud"], tau).fscore
+        assert entry["fscore"] == pytest.approx(want, abs=1e-9), entry
+    # The true long-term quality, scored afterwards: against every task at r = 1 (what A means, Sec. 6.1:
+    # an F-score against the same pipeline at r = 1), and against the scene's exact geometry, which the
+    # pipeline at r = 1 does not reach on this 3-camera 320x180 scene (so A on audits is not A on it).
+    from edgerecon.tasks.recon.reconstruct import preset_config, reconstruct_task
+
+    r1 = manifest.parent.parent / "r1-truth"
+    truth_r1, truth_ref = [], []
+    for ts, d in sorted(delivered.items()):
+        ref1 = reconstruct_task(sess, ts, 1.0, r1, config=preset_config("fast")).cloud
+        truth_r1.append(0.0 if d is None else fscore(d, ref1, tau).fscore)
+        truth_ref.append(
+            0.0 if d is None else fscore(d, reference_cloud(sess, ts, None), default_tau(sess)).fscore
+        )
+    truth = sum(truth_r1) / len(truth_r1)
+    est = a["estimated_long_term_quality"]
+    assert abs(est - truth) <= max(0.05, hi - lo), (truth, sum(truth_ref) / len(truth_ref), a)
+
+
+def test_the_audit_budget_is_the_design_and_audited_clouds_are_the_outputs(audited):
+    _, report = audited
+    a = report["audit"]
+    n = report["totals"]["tasks"]
+    assert a["pi"] == pytest.approx(min(1.0, a["budget"] / n))
+    # a systematic sample per stratum: floor or ceil of N_h pi audits each, so at most the budget + 2
+    assert a["audits"] + len(a["audits_failed"]) <= a["budget"] + 2
+    recs = {t["timestamp"]: t for t in report["tasks"]}
+    for entry in a["entries"]:
+        assert Path(entry["audit_cloud"]).is_file() and Path(entry["audit_cloud"]).parent.name == "r1.00"
+        rec = recs.get(entry["timestamp"])
+        if entry["stratum"] == "selected":  # its r = 1 cloud is now its output, the scored one kept
+            assert rec["cloud"] == entry["audit_cloud"] and rec["delivered_cloud"] != rec["cloud"]
+
+
+def test_no_audit_budget_means_no_estimate_and_no_audit(env):
+    root = env[2]
+    manifest = render_walk(root, timestamps=8)
+    report = _run(
+        env, _bare(manifest), root / "noaudit", window_max=4, audit_share=0.0, profile_quality=False
+    )
+    a = report["audit"]
+    assert a["audits"] == 0 and a["budget"] == 0 and a["estimated_long_term_quality"] is None
+    assert all(e["observed_quality"] is None for e in report["epochs"])  # the model's prediction
+    assert report["totals"]["estimated_long_term_quality"] is None and report["totals"]["audits"] == 0
+
+
+def test_no_held_out_score_with_references_unless_asked(env):
+    root = env[2]
+    manifest = render_walk(root, timestamps=8)
+    plain = _run(env, manifest, root / "ref", window_max=4, max_epochs=1, profile_quality=False)
+    assert plain["quality_signal"] == "reference" and "audit" not in plain
+    ok = [t for t in plain["tasks"] if t["status"] == "ok"]
+    assert ok and all("holdout" not in (t.get("details") or {}) for t in ok)
+    asked = _run(
+        env, manifest, root / "ref-holdout", window_max=4, max_epochs=1, profile_quality=False, holdout=True
+    )
+    ok = [t for t in asked["tasks"] if t["status"] == "ok"]
+    assert ok and all("holdout" in (t.get("details") or {}) for t in ok)
