@@ -15,6 +15,7 @@ ALL = (
     "reliability",
     "live",
     "audit",
+    "field",
 )
 
 
