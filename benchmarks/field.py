@@ -152,23 +152,35 @@ def _run(
 def main() -> None:
     names = common.env_list("FIELD_BENCH_SCENES", tuple(SCENES))
     share = float(os.environ.get("FIELD_BENCH_SHARE", "0.10"))
-    root = common.run_root("field")
+    from edgerecon.flows.session_flow import profile_once
+
+    # FIELD_BENCH_ROOT: an earlier run's folder, to reuse its renders and profiles (its outputs must go)
+    root = Path(os.environ["FIELD_BENCH_ROOT"]) if os.environ.get("FIELD_BENCH_ROOT") else None
+    if root is not None:
+        os.environ.setdefault("EDGERECON_CACHE_DIR", str(root / "cache"))
+    root = root or common.run_root("field")
     os.environ.setdefault("EDGERECON_BACKGROUND_DIR", str(root / "backgrounds"))
     results: dict[str, Any] = {}
     t_all = time.perf_counter()
-    with common.warm_box(root) as (_inv, cluster, _client):
+    with common.warm_box(root) as (inv, cluster, client):
         for name in names:
             try:
                 manifest, bare, gold, info = _scene(name, root)
             except (FileNotFoundError, ValueError) as exc:
                 results[name] = {"skipped": str(exc)}
                 continue
+            # What every run of the scene reuses, measured once before them (as benchmarks/session.py): the
+            # servers' profiles and, with references, the scene's F(r); the run without references
+            # profiles its F(r) on audits inside its own time (it has no references to profile against).
+            prof = profile_once(client, inv, manifest, root / name / "profile", references=gold)
+            info["profiling_s"] = prof["seconds"]
             runs = {}
             for with_refs in (True, False):
                 key = "with_references" if with_refs else "without_references"
                 out = root / ("ref" if with_refs else "noref") / name / "run"  # no gold beside noref
                 print(f"-- {name} / {key}", flush=True)
-                runs[key] = _run(manifest, bare, gold, out, cluster.scheduler_address, with_refs, share)
+                session = manifest if with_refs else bare
+                runs[key] = _run(manifest, session, gold, out, cluster.scheduler_address, with_refs, share)
                 print(json.dumps({k: v for k, v in runs[key].items() if k != "quality_profile"}), flush=True)
             ref, field = runs["with_references"], runs["without_references"]
             if ref.get("total_time_s") and field.get("total_time_s"):

@@ -534,7 +534,8 @@ def submit_audits(st: RunState, epoch: int, window: list[int], clouds: dict[int,
     if aud.sampler is None:  # the design is fixed once, from the first window: T ~ its pace x N / X
         X = max(1, len(window))
         T = max(float(plan.get("Z") or 0.0), time.perf_counter() - aud.created) * aud.n_tasks / X
-        t1 = min((float(m.batch_time(1, 1.0)) for m in st.controller.models()), default=0.0)
+        models = st.controller.models() if hasattr(st.controller, "models") else ()
+        t1 = min((float(m.batch_time(1, 1.0)) for m in models), default=0.0)
         aud.start(T, t1)
         _log().info(
             "audits: %d of %d tasks (pi %.3f) at ~%.1f s each, %.0f %% of a session of ~%.0f s",
@@ -548,7 +549,8 @@ def submit_audits(st: RunState, epoch: int, window: list[int], clouds: dict[int,
     selected = [ts for ts in window if clouds.get(ts) is not None]
     failed = [ts for ts in window if ts in clouds and clouds[ts] is None]
     skipped = [ts for ts in window if ts not in clouds]
-    picked = set(aud.window(selected, skipped, failed, float(plan["r"]), plan, st.controller.config.f))
+    f = getattr(getattr(st.controller, "config", None), "f", None)  # a FixedSchedule plans without F(r)
+    picked = set(aud.window(selected, skipped, failed, float(plan["r"]), plan, f))
     if not picked or st.tau is None:
         return []
     servers = dispatch.live_server_names(st.client) or list(st.inventory.server_names)

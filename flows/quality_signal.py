@@ -201,7 +201,9 @@ class SessionAudits:
         from edgerecon.models.audit import SystematicSampler, audit_budget, session_pi
 
         self.session_estimate_s, self.audit_task_s = float(session_time_s), float(audit_task_s)
-        self.budget = audit_budget(max(0.0, session_time_s), self.share, max(audit_task_s, 1e-6))
+        # no server model to cost an audit with (a FixedSchedule): no audit rather than a guess
+        ok = audit_task_s > 0 and session_time_s >= 0
+        self.budget = audit_budget(session_time_s, self.share, audit_task_s) if ok else 0
         self.pi = session_pi(self.budget, self.n_tasks)
         self.sampler = SystematicSampler.create(self.pi, np.random.default_rng(self.seed))
 
@@ -212,9 +214,9 @@ class SessionAudits:
         from edgerecon.models.audit import split_prediction
         from edgerecon.models.curves import quality_vs_ratio
 
-        fr = min(1.0, max(0.0, float(quality_vs_ratio(r, f))))
-        n = len(selected) + len(skipped) + len(failed)
         pred = plan.get("expected_quality")
+        fr = min(1.0, max(0.0, float(quality_vs_ratio(r, f) if f is not None else (pred or 0.0))))
+        n = len(selected) + len(skipped) + len(failed)
         skip = split_prediction(float(pred if pred is not None else fr), fr, len(selected), n)
         self.predicted.update(dict.fromkeys(selected, fr))
         self.predicted.update(dict.fromkeys(skipped, skip))
