@@ -536,6 +536,8 @@ def submit_audits(st: RunState, epoch: int, window: list[int], clouds: dict[int,
         T = max(float(plan.get("Z") or 0.0), time.perf_counter() - aud.created) * aud.n_tasks / X
         models = st.controller.models() if hasattr(st.controller, "models") else ()
         t1 = min((float(m.batch_time(1, 1.0)) for m in models), default=0.0)
+        if t1 > 0 and aud.measured_task_s:  # the profile's r = 1 task measured here beats the model
+            t1 = max(t1, float(aud.measured_task_s))
         aud.start(T, t1)
         _log().info(
             "audits: %d of %d tasks (pi %.3f) at ~%.1f s each, %.0f %% of a session of ~%.0f s",

@@ -176,7 +176,8 @@ class SessionAudits:
     Sec. 5.2 / 5.4) and the audited F-scores; ``estimate`` is the difference estimate of
     ``models.audit.difference_estimate``. ``pi`` is set once, at the end of the first epoch, from the
     budget: ``share`` of the session's time T, estimated as the larger of the first plan's (Z N / X) and
-    the first window's pace (its wall time N / X, orchestration included), one r = 1 task per audit."""
+    the first window's pace (its wall time N / X, orchestration included), one r = 1 task per audit
+    (the larger of the servers' model and the F(r) profile's own r = 1 task measured on this box)."""
 
     def __init__(self, share: float, seed: int, n_tasks: int) -> None:
         if not 0.0 <= share <= 1.0:
@@ -194,6 +195,7 @@ class SessionAudits:
         self.seconds = 0.0
         self.failed: list[dict[str, Any]] = []
         self.created = time.perf_counter()  # the epochs start: the first window's pace estimates T
+        self.measured_task_s: float | None = None  # the F(r) profile's r = 1 task on this box, if measured
 
     def start(self, session_time_s: float, audit_task_s: float) -> None:
         """The design, fixed before the first audit: pi = budget / N, budget = floor(share T / t_audit)."""

@@ -460,6 +460,7 @@ def start_run(
     if inputs.signal == "audit":
         seed = p.audit_seed if p.audit_seed is not None else secrets.randbelow(2**31)
         st.audits = SessionAudits(p.audit_share, seed, total or len(inputs.timestamps))
+        st.audits.measured_task_s = (profiles["quality_profile"] or {}).get("r1_time_s")
     if feed is not None:
         st.timestamps = feed.timestamps()
     extra: dict[str, Any] = {
@@ -992,6 +993,8 @@ def profile_quality_curve(
     audit_ref = _audit_reference(futs, done) if signal == "audit" else None
     ratios, scores = _scored_ratios(futs, done, ts, task_scorer(signal, sess, tau, ref_dir, audit_ref))
     record = _quality_record(sess, ts, ratios, scores, signal=signal, fields=fields, t0=t0)
+    if audit_ref is not None:  # what one audit costs on this box, measured: the budget's unit
+        record["r1_time_s"] = _r1_time(futs)
     f = _fit_quality_curve(ratios, scores, record)
     if f is None:
         return None, record
@@ -1135,6 +1138,13 @@ def _quality_record(
         "measured_by": sess.name,
         "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+def _r1_time(futs: list[Any]) -> float | None:
+    """Seconds the profile's r = 1 reconstruction took (its record's total), None when unknown."""
+    rec = futs[QUALITY_PROFILE_RATIOS.index(1.0)].result()
+    total = (rec.get("stages") or {}).get("total_s")
+    return float(total) if isinstance(total, int | float) else None
 
 
 def _audit_reference(futs: list[Any], done: set[Any]) -> str | None:
