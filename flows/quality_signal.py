@@ -179,13 +179,14 @@ class SessionAudits:
     the first window's pace (its wall time N / X, orchestration included), one r = 1 task per audit
     (the larger of the servers' model and the F(r) profile's own r = 1 task measured on this box)."""
 
-    def __init__(self, share: float, seed: int, n_tasks: int) -> None:
+    def __init__(self, share: float, seed: int, n_tasks: int, budget: int | None = None) -> None:
         if not 0.0 <= share <= 1.0:
             raise ValueError(f"audit share {share} but expected a share in [0, 1]")
         self.share, self.seed, self.n_tasks = float(share), int(seed), int(n_tasks)
         self.sampler: Any = None
         self.pi: float | None = None
         self.budget: int | None = None
+        self.fixed_budget = budget  # audits a session, set by the caller instead of share x T
         self.audit_task_s: float | None = None
         self.session_estimate_s: float | None = None
         self.predicted: dict[int, float] = {}
@@ -206,6 +207,8 @@ class SessionAudits:
         # no server model to cost an audit with (a FixedSchedule): no audit rather than a guess
         ok = audit_task_s > 0 and session_time_s >= 0
         self.budget = audit_budget(session_time_s, self.share, audit_task_s) if ok else 0
+        if self.fixed_budget is not None:
+            self.budget = int(self.fixed_budget)
         self.pi = session_pi(self.budget, self.n_tasks)
         self.sampler = SystematicSampler.create(self.pi, np.random.default_rng(self.seed))
 

@@ -127,6 +127,7 @@ class SessionParams:
     backlog_limit: int
     audit_share: float
     audit_seed: int | None
+    audits: int | None
     holdout: bool
 
 
@@ -171,6 +172,7 @@ def session_flow(
     backlog_limit: Annotated[int, Field(ge=1)] = 50,
     audit_share: Annotated[float, Field(ge=0, le=1)] = AUDIT_SHARE,
     audit_seed: int | None = None,
+    audits: Annotated[int | None, Field(ge=0)] = None,
     holdout: bool = False,
 ) -> dict[str, Any] | State:
     """Reconstruct the capture session ``session`` (manifest or folder) into ``out`` with ``strategy``
@@ -183,7 +185,8 @@ def session_flow(
     ``quality_signal``: what the controller observes (``flows.quality_signal``): F-scores against the
     references, audits at r = 1 or the held-out-view proxy ("auto": the references when there are any,
     else audits). ``audit_share``: the audits' budget, a share of the session's time (issue 21,
-    docs/audit.md); ``audit_seed`` their random start (None: drawn, recorded). ``holdout``: compute the
+    docs/audit.md), or ``audits`` a session when given; ``audit_seed`` their random start (None: drawn,
+    recorded). ``holdout``: compute the
     held-out-view score (a diagnostic) even when the session has references.
 
     One run at a time per ``out`` (``flows.lock``: a second is refused naming the holder); a dead
@@ -459,7 +462,7 @@ def start_run(
     )
     if inputs.signal == "audit":
         seed = p.audit_seed if p.audit_seed is not None else secrets.randbelow(2**31)
-        st.audits = SessionAudits(p.audit_share, seed, total or len(inputs.timestamps))
+        st.audits = SessionAudits(p.audit_share, seed, total or len(inputs.timestamps), p.audits)
         st.audits.measured_task_s = (profiles["quality_profile"] or {}).get("r1_time_s")
     if feed is not None:
         st.timestamps = feed.timestamps()

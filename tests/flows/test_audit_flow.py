@@ -63,7 +63,7 @@ def _delivered(report: dict) -> dict[int, str | None]:
 def audited(env):
     root = env[2]
     manifest = render_walk(root, timestamps=16)
-    report = _run(env, _bare(manifest), root / "noref", window_max=4, audit_share=0.5, audit_seed=3)
+    report = _run(env, _bare(manifest), root / "noref", window_max=4, audits=6, audit_seed=3)
     return manifest, report
 
 
@@ -74,7 +74,7 @@ def test_a_session_without_references_audits_and_reports_its_estimate(audited):
     manifest, report = audited
     assert report["quality_signal"] == "audit" and report["tau"] is not None
     a = report["audit"]
-    assert a["audits"] >= 2, a  # half the session's time buys a few r = 1 tasks on this scene
+    assert a["budget"] == 6 and 5 <= a["audits"] <= 8, a  # floor or ceil of N_h pi in each stratum
     assert a["estimated_long_term_quality"] is not None and a["interval"] is not None
     lo, hi = a["interval"]
     assert 0.0 <= lo <= a["estimated_long_term_quality"] <= hi
