@@ -16,6 +16,7 @@ ALL = (
     "live",
     "audit",
     "multihost",
+    "field",
 )
 
 

@@ -164,15 +164,19 @@ def reconstruct_own(
     backend: str = "auto",
     preset: str | None = None,
     sent: dict[str, Any] | None = None,
+    holdout: bool | None = None,
 ) -> dict[str, Any]:
     """On an own-storage worker: ``work.reconstruct`` of the ``RemoteSession`` ``view`` into a local
-    folder; returns the record, the task folder (gzip'd tar) and what the data's way cost here."""
+    folder (``holdout`` as there); returns the record, the task folder (gzip'd tar) and what the data's way
+    cost here."""
     from edgerecon.tasks.recon import reconstruct as rec
 
     sent = dict(sent or {})
     local = _local_root(str(out_dir), str(sent.get("digest", "")))
     config = rec.RECON_PRESETS[preset] if preset else None
-    record = rec.reconstruct_task_safe(view, int(timestamp), float(r), local, backend=backend, config=config)
+    record = rec.reconstruct_task_safe(
+        view, int(timestamp), float(r), local, backend=backend, config=config, holdout=holdout
+    )
     folder = rec.task_dir(local, int(timestamp), rec.quantise_ratio(float(r)))
     t0 = time.perf_counter()
     bundle = _pack(folder) if folder.is_dir() else b""

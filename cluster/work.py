@@ -59,18 +59,26 @@ def reconstruct(
     out_dir: str,
     backend: str = "auto",
     preset: str | None = None,
+    holdout: bool | None = None,
 ) -> dict[str, Any]:
     """Reconstruct task ``timestamp`` at ratio ``r`` under ``out_dir`` (idempotent); a TaskRecord dict.
     An output folder that cannot take its files (full disk, read-only filesystem, quota) is a failed
     record naming it, not an exception: a raised one is logged by the worker as "Compute Failed" with
-    its traceback, on the console of `edgerecon run` (issue 23, item 5)."""
+    its traceback, on the console of `edgerecon run` (issue 23, item 5).
+    ``holdout``: compute the held-out-view score or not (None: as the preset says)."""
     from edgerecon.tasks.recon import reconstruct as rec
     from edgerecon.tasks.recon.record import TaskRecord
 
     config = rec.RECON_PRESETS[preset] if preset else None
     try:
         record = rec.reconstruct_task_safe(
-            _session(session_path), int(timestamp), float(r), Path(out_dir), backend=backend, config=config
+            _session(session_path),
+            int(timestamp),
+            float(r),
+            Path(out_dir),
+            backend=backend,
+            config=config,
+            holdout=holdout,
         )
     except OSError as exc:
         if exc.errno not in OUTPUT_ERRNOS:
