@@ -334,6 +334,8 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
             + f"; held-out-view score of the reconstructed tasks "
             f"{_q(t.get('holdout_proxy_mean'))}.",
         ]
+    if report.get("audit"):
+        lines += ["", audit_markdown(report["audit"], float(report["A"]))]
     lines += [
         "",
         f"3D viewer: `edgerecon view {report['out']}` (the recording `viewer/session.rrd` beside "
@@ -345,6 +347,30 @@ def session_summary(report: dict[str, Any], plot: Path | None) -> None:
         key=f"{report_key(report)}-summary",
         markdown="\n".join(lines),
         description=f"{report['session']}: session summary",
+    )
+
+
+def audit_markdown(a: dict[str, Any], A: float) -> str:
+    """The summary's line on the delivered quality of a session without references (issue 21): the
+    audits' estimate and its 95 % interval, their cost, and whether the interval holds A."""
+    share = a.get("audit_share_of_time")
+    cost = f"{a.get('audits', 0)} audits at r = 1, {fmt_s(a.get('audit_seconds'))} s" + (
+        "" if share is None else f", {100 * float(share):.1f} % of the session"
+    )
+    est = a.get("estimated_long_term_quality")
+    if est is None:
+        return f"Delivered quality (no references): **unknown**, no audit ({cost}; raise `--audit-share`)."
+    interval = a.get("interval")
+    if interval is None:
+        return (
+            f"Delivered quality (no references): estimated {_q(est)} from {cost}; **no interval** (one "
+            f"audit says nothing of its spread), so whether A = {A} is met is unknown."
+        )
+    lo, hi = (float(v) for v in interval)
+    verdict = "holds A" if lo <= A <= hi else f"**does not hold A = {A}**"
+    return (
+        f"Delivered quality (no references): estimated {_q(est)}, 95 % interval [{_q(lo)}, {_q(hi)}] "
+        f"({cost}); the interval {verdict}."
     )
 
 

@@ -193,6 +193,23 @@ def test_epoch_tables_round_as_people_read_them(harness):
     assert task["r"] == 0.53 and task["compute_s"] == 1.2 and task["end"] == 1.2 and task["start"] == 0.0
 
 
+def test_summary_says_what_the_audits_know_of_the_delivered_quality():
+    """Issue 21: a session without references says its estimate, its interval and whether that holds A,
+    or that it knows nothing (no audit) or no spread (one audit)."""
+    from edgerecon.flows.artifacts import audit_markdown
+
+    base = {"audits": 5, "audit_seconds": 12.0, "audit_share_of_time": 0.1}
+    held = audit_markdown({**base, "estimated_long_term_quality": 0.86, "interval": [0.83, 0.89]}, 0.85)
+    assert "0.860" in held and "[0.830, 0.890]" in held and "holds A" in held and "does not" not in held
+    assert "5 audits" in held and "10.0 %" in held
+    low = audit_markdown({**base, "estimated_long_term_quality": 0.80, "interval": [0.78, 0.82]}, 0.85)
+    assert "does not hold A = 0.85" in low
+    one = audit_markdown({**base, "audits": 1, "estimated_long_term_quality": 0.9, "interval": None}, 0.85)
+    assert "no interval" in one and "unknown" in one
+    none = audit_markdown({**base, "audits": 0, "estimated_long_term_quality": None, "interval": None}, 0.85)
+    assert "unknown" in none and "--audit-share" in none
+
+
 def test_number_formats():
     from edgerecon.flows.artifacts import decimals_for, fmt_d, fmt_profile, fmt_quality, fmt_r, fmt_s, rounded
 
