@@ -557,7 +557,7 @@ def submit_audits(st: RunState, epoch: int, window: list[int], clouds: dict[int,
         return []
     servers = dispatch.live_server_names(st.client) or list(st.inventory.server_names)
     last = st.previous_cloud[1] if st.previous_cloud else None
-    out = []
+    out: list[tuple[int, str, Any]] = []
     for ts in window:
         if clouds.get(ts) is not None:
             last = clouds[ts]

@@ -479,8 +479,8 @@ def difference_estimate(
     allres = [e for h in STRATA for e in res[h]]
     n = len(allres)
     if N == 0 or n == 0:
-        rows = tuple(StratumResiduals(h, sizes[h], 0, means[h], None, None, "none") for h in STRATA)
-        return DifferenceEstimate(None, None, None, None, None, confidence, n, N, pred_mean, rows)
+        empty = tuple(StratumResiduals(h, sizes[h], 0, means[h], None, None, "none") for h in STRATA)
+        return DifferenceEstimate(None, None, None, None, None, confidence, n, N, pred_mean, empty)
     pooled_mean = sum(allres) / n
     sampled = [h for h in STRATA if len(res[h]) >= 2]
     pooled_df = sum(len(res[h]) - 1 for h in sampled)
@@ -490,7 +490,9 @@ def difference_estimate(
         else (float(np.var(allres, ddof=1)) if n >= 2 else None)
     )
     pooled_df = pooled_df or (n - 1)
-    mean, terms, rows, known = pred_mean, [], [], True
+    rows: list[StratumResiduals] = []
+    terms: list[tuple[float, float]] = []
+    mean, known = pred_mean, True
     for h in STRATA:
         N_h, e = sizes[h], res[h]
         if N_h == 0:

@@ -461,7 +461,7 @@ class RecordingBuilder:
             return False
         epochs = report.get("epochs") or []
         last = epochs[-1] if epochs else {"window_first": 0, "epoch": None}
-        self._at(int(last["window_first"]), last["epoch"])
+        self._at(int(last.get("window_first") or 0), last["epoch"])
         for key, text in todo:
             self.rec.log(TASK_LOG, self.rr.TextLog(text, level="WARN"))
             self._warned.add(key)

@@ -434,7 +434,7 @@ def read_luma(source: FrameSource, index: int, step: int = 1) -> Luma:
     the source's own `read_luma` where it has one (an image folder's BMP frames decode lazily)."""
     fn = getattr(source, "read_luma", None)
     if fn is not None:
-        return fn(index, step)  # type: ignore[no-any-return]
+        return fn(index, step)
     return luma_of(read_gray(source, index), step)
 
 
@@ -484,7 +484,9 @@ class _BmpStream:
             return luma_of(self.full(), step)
         k = max(1, _STRIPE_BYTES // row)
         buf = np.empty(k * row, np.uint8)
-        lows, highs, parts = [], [], []
+        lows: list[Any] = []
+        highs: list[Any] = []
+        parts: list[Any] = []
         darkest = brightest = buf[:3]  # BGR of COLOR_BGR2GRAY's darkest and brightest pixel so far
         for r0 in range(0, h, k):
             px = self._rows(fh, r0, min(k, h - r0), buf)
@@ -522,7 +524,7 @@ class _BmpStream:
         fh.seek(off + r0 * row)
         got = 0
         while got < out.size:
-            k = fh.readinto(memoryview(out)[got:])
+            k = fh.readinto(memoryview(out.data)[got:])
             if not k:
                 raise SessionError("image file shrank while it was read", **self.where)
             got += k
