@@ -117,8 +117,10 @@ def test_each_epoch_is_a_flow_run_with_its_artifact(env, first):
     assert "observed_quality" in str(table.data) and "server_times_s" in str(table.data)
     assert f"{run}-summary" in keys
     summary = str(next(a for a in arts if a.key == f"{run}-summary").data)
-    # the plot stays a file beside the report, and the summary says how to open the 3D viewer
-    assert "base64" not in summary and f"edgerecon view {report['out']}" in summary
+    # the plot is drawn in the UI (inline PNG, issue 24) and named as a file beside the report, and the
+    # summary says how to open the 3D viewer
+    assert "data:image/png;base64," in summary and "convergence.png" in summary
+    assert f"edgerecon view {report['out']}" in summary
     # the session's progress artifact ends at every task covered
     progress = [a for a in arts if a.key == f"{run}-progress"]
     assert len(progress) == 1 and progress[0].type == "progress", [(a.key, a.type) for a in arts]
