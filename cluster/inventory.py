@@ -419,6 +419,9 @@ def host_resources() -> tuple[int, int]:
     return cores, int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
+OVERSUBSCRIBE_THREADS = 2  # worker threads per core beyond which `check_host` warns
+
+
 def check_host(
     inv: Inventory, names: list[str] | None = None, *, cores: int | None = None, memory: int | None = None
 ) -> list[str]:
@@ -426,7 +429,8 @@ def check_host(
     that run on this host against its cores and memory (``host_resources`` unless given). An entry with
     more threads than the host has cores is refused (``InventoryError``) unless it sets ``force = true``;
     oversubscription (more server processes or threads than cores, more memory than the host has) is
-    returned as warnings, each also logged."""
+    returned as warnings, each also logged: more server processes than cores, more than
+    OVERSUBSCRIBE_THREADS threads a core, more memory than the host has."""
     have_cores, have_mem = host_resources()
     cores, memory = cores or have_cores, memory or have_mem
     every: list[ServerSpec | DDSpec] = [*inv.servers, inv.dd]
@@ -443,7 +447,12 @@ def check_host(
     out = []
     servers = [e for e in entries if isinstance(e, ServerSpec)]
     threads = sum(e.threads for e in entries)
-    if len(servers) > cores or threads > cores:
+    # More server processes than cores always slow each other down (a third embedded server on a 2-core
+    # box); threads up to twice the cores do not: a task's threads wait on the DD, on I/O and on each
+    # other's OpenCV calls, which release the GIL (the demo's default, 4 threads on 2 cores, is the box it
+    # was sized for).
+    forced = any(e.threads > cores for e in entries)  # past the refusal above by force = true
+    if len(servers) > cores or threads > OVERSUBSCRIBE_THREADS * cores or forced:
         out.append(
             f"{len(servers)} reconstruction server(s) and {threads} worker threads "
             f"({', '.join(f'{e.name}: {e.threads}' for e in entries)}) on a {cores}-core host oversubscribe "

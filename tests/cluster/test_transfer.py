@@ -161,8 +161,9 @@ def test_the_inventory_is_checked_against_its_host(tmp_path: Path, caplog):
 
     inv = load_inventory()  # server-1: 2 threads, server-2: 1, dd: 1
     assert check_host(inv, cores=8, memory=64 * 2**30) == []
-    warned = check_host(inv, cores=2, memory=64 * 2**30)
-    assert len(warned) == 1 and "2-core host oversubscribe" in warned[0] and "server-2: 1" in warned[0]
+    assert check_host(inv, cores=2, memory=64 * 2**30) == []  # the box the default is sized for
+    warned = check_host(inv, cores=1, memory=64 * 2**30)
+    assert len(warned) == 1 and "1-core host oversubscribe" in warned[0] and "server-2: 1" in warned[0]
     assert "oversubscribe" in caplog.text
     assert any("add up to 5.0 GiB" in w for w in check_host(inv, cores=8, memory=4 * 2**30))
     assert check_host(inv, ["server-2"], cores=1, memory=64 * 2**30) == []  # one entry, one box
