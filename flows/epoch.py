@@ -711,10 +711,12 @@ def stamp_record(st: RunState, rec: dict[str, Any]) -> None:
 
 
 def _span(records: list[dict[str, Any]]) -> dict[str, float]:
-    """Seconds each server spent on its batch (first start to last end), paper's C_k."""
+    """Seconds each server spent on its batch (first start to last end), paper's C_k. A task the worker
+    found already on disk (`reused`: the profiling's own task at that r, a rerun) did no work now: its
+    ~0 s is left out, or the controller would fit O_k to it (seen on pose2sim_single's first epoch)."""
     by: dict[str, list[dict[str, Any]]] = {}
     for r in records:
-        if r.get("start") is not None:
+        if r.get("start") is not None and not r.get("reused"):
             by.setdefault(str(r["server"]), []).append(r)
     return {k: max(q["end"] for q in v) - min(q["start"] for q in v) for k, v in by.items()}
 

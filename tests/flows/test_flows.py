@@ -383,3 +383,19 @@ def test_an_unreadable_frame_is_one_failed_task_and_the_session_completes(env):
     assert [t["timestamp"] for t in failed] == [5], failed
     assert "cam1" in failed[0]["reason"] and frame.name in failed[0]["reason"]
     assert report["totals"]["failed"] == 1 and report["totals"]["tasks"] == 12
+
+
+def test_server_times_leave_out_tasks_found_on_disk():
+    """C_k of an epoch (`epoch._span`): first start to last end of each server's batch, without a task
+    the worker found already reconstructed (~0 s of no work, which would drag the O_k correction down)
+    nor a resumed one (no start)."""
+    from edgerecon.flows.epoch import _span
+
+    recs = [
+        {"server": "server-1", "start": 10.0, "end": 12.5},
+        {"server": "server-1", "start": 12.5, "end": 14.0},
+        {"server": "server-1", "start": 20.0, "end": 20.01, "reused": True},
+        {"server": "server-2", "start": 10.0, "end": 10.001, "reused": True},
+        {"server": None, "start": None, "end": None, "reused": True, "resumed": True},
+    ]
+    assert _span(recs) == {"server-1": 4.0}
