@@ -23,6 +23,7 @@ from edgerecon.tasks.capture.manifest import integer, is_int, show
 from edgerecon.tasks.errors import CalibrationError, SessionError
 
 logger = logging.getLogger(__name__)
+_CROPS_SAID: set[tuple[object, ...]] = set()  # the crops `fit_sizes` has logged in this process
 
 FRAME_COUNT_POLICIES = ("error", "trim")
 SIZE_POLICIES = ("strict", "crop")
@@ -220,11 +221,16 @@ def fit_sizes(
                 timestamp=0,
             )
         left, top = (dw // 2, dh // 2) if anchor == "center" else (0, 0)
-        logger.warning(
-            "camera %s: frames %dx%d inside the calibrated %dx%d, window at (%d, %d) "
-            "(size_policy=crop, crop_anchor=%s)",
-            *(cam.id, w, h, cam.width, cam.height, left, top, anchor),
-        )
+        # What the session asked for (size_policy = "crop"), said once per process: every worker and every
+        # stage opens the session again (14 WARNING lines on one pose2sim run before).
+        said = (str(manifest), cam.id, w, h, cam.width, cam.height, left, top)
+        if said not in _CROPS_SAID:
+            _CROPS_SAID.add(said)
+            logger.info(
+                "camera %s: frames %dx%d inside the calibrated %dx%d, window at (%d, %d) "
+                "(size_policy=crop, crop_anchor=%s)",
+                *(cam.id, w, h, cam.width, cam.height, left, top, anchor),
+            )
         out.append(cam.cropped(left, top, w, h))
     return out
 
