@@ -593,20 +593,7 @@ class Controller:
         c = self.config
 
         def quality(Q: float) -> float:
-            p = optimizer.P3Problem(
-                self.models(),
-                X,
-                Q,
-                c.V,
-                c.A,
-                self.S.weights,
-                self.quality_weights(),
-                c.f,
-                c.d_bounds,
-                c.r_bounds,
-                quality_floor=floor,
-            )
-            dec = optimizer.solve(p, "exact").decision
+            dec = optimizer.solve(self._p3(X, Q, c.V, floor), "exact").decision
             return -math.inf if dec is None or dec.expected_quality is None else dec.expected_quality
 
         lo, hi = 0.0, max(c.V, 1e-6)
@@ -661,15 +648,14 @@ class Controller:
         g = max(0.0, min(best - c.A, c.horizon_slack))
         return c.A + (deficit - c.horizon_budget * g * max(0, rem - X - c.horizon_endgame_tasks)) / X
 
-    def _solve_p3(
-        self, X: int, Q: float, start: Plan | None, floor: float | None = None, V: float | None = None
-    ) -> tuple[optimizer.SolveResult, SolveInfo]:
+    def _p3(self, X: int, Q: float, V: float, floor: float | None) -> optimizer.P3Problem:
+        """P3 (Sec. 5.1) for a window of X tasks at backlog Q and balance V, with the current fits."""
         c = self.config
-        p = optimizer.P3Problem(
+        return optimizer.P3Problem(
             self.models(),
             X,
             Q,
-            c.V if V is None else V,
+            V,
             c.A,
             self.S.weights,
             self.quality_weights(),
@@ -678,6 +664,12 @@ class Controller:
             c.r_bounds,
             quality_floor=floor,
         )
+
+    def _solve_p3(
+        self, X: int, Q: float, start: Plan | None, floor: float | None = None, V: float | None = None
+    ) -> tuple[optimizer.SolveResult, SolveInfo]:
+        c = self.config
+        p = self._p3(X, Q, c.V if V is None else V, floor)
         warm = None
         if start is not None:  # the previous epoch's decision seeds GEKKO
             warm = optimizer.Decision(
