@@ -75,15 +75,7 @@ class RemoteSession(CaptureSession):
         return cls(**fields, frames=frames, fetch=fetch)
 
     def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
-        if timestamp not in self._ts_set:
-            raise SessionError(
-                f"timestamp {timestamp} is not in the session (0..{len(self.timestamps) - 1})",
-                file=self.manifest_path,
-                camera=camera_id,
-                timestamp=timestamp,
-            )
-        if camera_id not in self.camera_ids:
-            raise SessionError(f"no camera {camera_id!r}", file=self.manifest_path, timestamp=timestamp)
+        self._check_request(camera_id, timestamp, self.camera_ids)
         key = frame_key(timestamp, r, gray)
         if key not in self.frames:
             if self.fetch is None:

@@ -11,7 +11,7 @@ import hashlib
 import json
 import logging
 import tomllib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -183,8 +183,8 @@ class CaptureSession:
             f"no camera {camera_id!r}; the session has {self.camera_ids}", file=self.manifest_path
         )
 
-    def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
-        """The frame of one camera at one timestamp, resized by r (BGR uint8, or gray)."""
+    def _check_request(self, camera_id: str, timestamp: int, cameras: Collection[str]) -> None:
+        """A SessionError unless `timestamp` is in the session and `camera_id` among `cameras`."""
         if timestamp not in self._ts_set:
             raise SessionError(
                 f"timestamp {timestamp} is not in the session (0..{len(self.timestamps) - 1})",
@@ -192,8 +192,12 @@ class CaptureSession:
                 camera=camera_id,
                 timestamp=timestamp,
             )
-        if camera_id not in self.sources:
+        if camera_id not in cameras:
             raise SessionError(f"no camera {camera_id!r}", file=self.manifest_path, timestamp=timestamp)
+
+    def frame(self, camera_id: str, timestamp: int, r: float = 1.0, *, gray: bool = False) -> np.ndarray:
+        """The frame of one camera at one timestamp, resized by r (BGR uint8, or gray)."""
+        self._check_request(camera_id, timestamp, self.sources)
         src = self.sources[camera_id]
         img = read_gray(src, timestamp) if gray else src.read(timestamp)
         cam = self.camera(camera_id)
