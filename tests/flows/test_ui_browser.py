@@ -6,24 +6,21 @@ reaches its API. Screenshots land in the test's tmp_path (and in $EDGERECON_SCRE
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import contextlib
-import json
 import os
 import re
 import shutil
 import signal
 import subprocess
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
 import pytest
+from devtools import CHROMIUM, drive_page
 from test_flows_helpers import cluster_address, prefect_server, render_walk
 
-CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.slow,
@@ -84,63 +81,18 @@ def in_page(
     """Open ``url`` in headless Chromium over its DevTools protocol (on 127.0.0.1), evaluate ``script``
     (an expression, awaited) every 2 s until it gives a truthy value or ``budget_s`` runs out; returns
     the last value and a screenshot taken then."""
-    websockets = pytest.importorskip("websockets")
-    dport = free_port()
-    profile.mkdir(parents=True, exist_ok=True)
-    proc = subprocess.Popen(
-        [
-            str(CHROMIUM),
-            *FLAGS,
-            f"--window-size={size}",
-            f"--remote-debugging-port={dport}",
-            "--remote-debugging-address=127.0.0.1",
-            f"--user-data-dir={profile}",
-            "about:blank",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + budget_s
-        tabs: list[dict[str, Any]] = []
-        while not tabs and time.monotonic() < deadline:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{dport}/json", timeout=5) as resp:
-                    tabs = [t for t in json.load(resp) if t["type"] == "page"]
-            except OSError:
-                time.sleep(0.5)
-        assert tabs, f"chromium's DevTools did not answer on 127.0.0.1:{dport}"
 
-        async def drive() -> tuple[Any, bytes]:
-            async with websockets.connect(tabs[0]["webSocketDebuggerUrl"], max_size=None) as ws:
-                ids = iter(range(1, 1_000_000))
+    async def evaluate(call: Any) -> tuple[bool, Any]:
+        res = await call("Runtime.evaluate", expression=script, awaitPromise=True, returnByValue=True)
+        value = res.get("result", {}).get("result", {}).get("value")
+        return bool(value), value
 
-                async def call(method: str, **params: Any) -> dict[str, Any]:
-                    mid = next(ids)
-                    await ws.send(json.dumps({"id": mid, "method": method, "params": params}))
-                    while True:
-                        msg = json.loads(await ws.recv())
-                        if msg.get("id") == mid:
-                            return dict(msg)
+    async def screenshot(call: Any, value: Any) -> tuple[Any, bytes]:
+        shot = await call("Page.captureScreenshot", format="png")
+        return value, base64.b64decode(shot["result"]["data"])
 
-                await call("Page.enable")
-                await call("Page.navigate", url=url)
-                value: Any = None
-                while time.monotonic() < deadline:
-                    await asyncio.sleep(2)
-                    res = await call(
-                        "Runtime.evaluate", expression=script, awaitPromise=True, returnByValue=True
-                    )
-                    value = res.get("result", {}).get("result", {}).get("value")
-                    if value:
-                        break
-                shot = await call("Page.captureScreenshot", format="png")
-                return value, base64.b64decode(shot["result"]["data"])
-
-        return asyncio.run(drive())
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+    flags = [*FLAGS, f"--window-size={size}"]
+    return drive_page(url, profile, flags, budget_s, 2.0, evaluate, finish=screenshot)
 
 
 def keep_screenshot(png: bytes, tmp_path: Path, name: str) -> Path:

@@ -20,6 +20,7 @@ from typing import Any
 
 import psutil
 import pytest
+from devtools import CHROMIUM
 from edgerecon.tasks.recording import RecordingOptions, build_recording, follow, recording_path
 
 BUDGET = 3000  # below the tiny scene's ~11k points per cloud, so that downsampling is exercised
@@ -394,7 +395,6 @@ def test_non_loopback_bind_is_named_in_a_warning(caplog):
     )
 
 
-CHROMIUM = Path("/usr/bin/chromium")
 # a software GL route that draws rerun's wasm viewer without a GPU (../shared/STYLE.md); no other traffic
 CHROMIUM_FLAGS = [
     "--headless=new",
@@ -429,65 +429,17 @@ def _screenshot_until_drawn(url: str, profile: Path, budget_s: float) -> tuple[b
     """Open ``url`` in headless Chromium over its DevTools protocol (on 127.0.0.1) and take
     screenshots until the 3D view shows the cloud or ``budget_s`` runs out; the last one and its
     share of drawn pixels."""
-    import asyncio
     import base64
-    import time
 
-    websockets = pytest.importorskip("websockets")
-    from edgerecon.flows.viewer import free_port
+    from devtools import drive_page
 
-    dport = free_port("127.0.0.1")
-    proc = subprocess.Popen(
-        [
-            str(CHROMIUM),
-            *CHROMIUM_FLAGS,
-            f"--remote-debugging-port={dport}",
-            "--remote-debugging-address=127.0.0.1",
-            f"--user-data-dir={profile}",
-            "about:blank",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + budget_s
-        tabs: list[dict[str, Any]] = []
-        while not tabs and time.monotonic() < deadline:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{dport}/json", timeout=5) as resp:
-                    tabs = [t for t in json.load(resp) if t["type"] == "page"]
-            except OSError:
-                time.sleep(0.5)
-        assert tabs, f"chromium's DevTools did not answer on 127.0.0.1:{dport}"
+    async def shoot(call: Any) -> tuple[bool, tuple[bytes, float]]:
+        shot = await call("Page.captureScreenshot", format="png")
+        png = base64.b64decode(shot["result"]["data"])
+        share = _drawn_share(png)
+        return share > 0.02, (png, share)
 
-        async def drive() -> tuple[bytes, float]:
-            async with websockets.connect(tabs[0]["webSocketDebuggerUrl"], max_size=None) as ws:
-                ids = iter(range(1, 1_000_000))
-
-                async def call(method: str, **params: Any) -> dict[str, Any]:
-                    mid = next(ids)
-                    await ws.send(json.dumps({"id": mid, "method": method, "params": params}))
-                    while True:
-                        msg = json.loads(await ws.recv())
-                        if msg.get("id") == mid:
-                            return dict(msg)
-
-                await call("Page.enable")
-                await call("Page.navigate", url=url)
-                png, share = b"", 0.0
-                while time.monotonic() < deadline:
-                    await asyncio.sleep(5)
-                    shot = await call("Page.captureScreenshot", format="png")
-                    png = base64.b64decode(shot["result"]["data"])
-                    share = _drawn_share(png)
-                    if share > 0.02:
-                        break
-                return png, share
-
-        return asyncio.run(drive())
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+    return drive_page(url, profile, CHROMIUM_FLAGS, budget_s, 5.0, shoot, initial=(b"", 0.0))
 
 
 @pytest.mark.browser
