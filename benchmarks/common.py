@@ -85,6 +85,33 @@ def shared_capture(name: str) -> Path:
     return src
 
 
+def real_scene(name: str, root: Path, timestamps: int | None = None) -> tuple[Path, str, dict[str, Any]]:
+    """The real capture `name` (`shared_capture`) with golden references made at r = 1 with the flow's
+    preset into ``root/name/gold``: (capture folder, gold folder, what the scene is). A ``timestamps``
+    below the capture's is refused (the flow runs the whole session)."""
+    from edgerecon.tasks.capture.session import CaptureSession
+    from edgerecon.tasks.quality import make_gold
+    from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
+
+    src = shared_capture(name)
+    sess = CaptureSession.open(src)
+    if timestamps is not None and timestamps < len(sess.timestamps):
+        raise ValueError(
+            f"{name}: SESSION_BENCH_TIMESTAMPS={timestamps} < {len(sess.timestamps)} is not supported "
+            "for a real capture (the flow runs the whole session)"
+        )
+    t0 = time.perf_counter()
+    gold = make_gold(sess, root / name / "gold", preset=DEFAULT_PRESET)  # the flow's configuration
+    info = {
+        "kind": "real",
+        "path": str(src),
+        "timestamps": len(sess.timestamps),
+        "gold_s": time.perf_counter() - t0,
+        "references": f"make_gold at r = 1 with the flow's preset {DEFAULT_PRESET!r}",
+    }
+    return src, str(gold), info
+
+
 @contextlib.contextmanager
 def warm_box(root: Path) -> Iterator[tuple[Any, Any, Any]]:
     """The Prefect server of PREFECT_HOME (else ``root/prefect``; started when none runs) and the embedded

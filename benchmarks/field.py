@@ -61,22 +61,8 @@ def _scene(name: str, root: Path) -> tuple[Path, Path, str | None, dict[str, Any
         bare = manifest.with_name("session-noref.toml")
         bare.write_text(re.sub(r"\[reference\][^\[]*", "", manifest.read_text()))
         return manifest, bare, None, info
-    from edgerecon.tasks.capture.session import CaptureSession
-    from edgerecon.tasks.quality import make_gold
-    from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
-
-    src = common.shared_capture(name)
-    sess = CaptureSession.open(src)
-    t0 = time.perf_counter()
-    gold = make_gold(sess, root / name / "gold", preset=DEFAULT_PRESET)
-    info = {
-        "kind": "real",
-        "path": str(src),
-        "timestamps": len(sess.timestamps),
-        "gold_s": time.perf_counter() - t0,
-        "references": f"make_gold at r = 1 with the flow's preset {DEFAULT_PRESET!r}",
-    }
-    return src, src, str(gold), info
+    src, gold, info = common.real_scene(name, root)
+    return src, src, gold, info
 
 
 def delivered(report: dict[str, Any]) -> dict[int, str | None]:

@@ -71,27 +71,7 @@ def _scene(name: str, root: Path, n: int) -> tuple[Path, str | None, dict[str, A
     if name in ("walk", "handshake"):
         manifest, info = common.rendered_scene(name, root / name, n, "exact geometry", **RENDER)
         return manifest, None, info
-    src = common.shared_capture(name)
-    from edgerecon.tasks.capture.session import CaptureSession
-    from edgerecon.tasks.quality import make_gold
-    from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
-
-    sess = CaptureSession.open(src)
-    if n < len(sess.timestamps):
-        raise ValueError(
-            f"{name}: SESSION_BENCH_TIMESTAMPS={n} < {len(sess.timestamps)} is not supported "
-            "for a real capture (the flow runs the whole session)"
-        )
-    t0 = time.perf_counter()
-    gold = make_gold(sess, root / name / "gold", preset=DEFAULT_PRESET)  # the flow's configuration
-    info = {
-        "kind": "real",
-        "path": str(src),
-        "timestamps": len(sess.timestamps),
-        "gold_s": time.perf_counter() - t0,
-        "references": f"make_gold at r = 1 with the flow's preset {DEFAULT_PRESET!r}",
-    }
-    return src, str(gold), info
+    return common.real_scene(name, root, n)
 
 
 def main() -> None:
