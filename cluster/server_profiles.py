@@ -90,6 +90,7 @@ DEFAULT_BUDGET_S = 12.0  # per server, warm-up not counted: a 640x360 five-camer
 ENV_CACHE_DIR = "EDGERECON_CACHE_DIR"
 SCRATCH = ".profile-scratch"
 MACHINE_KEYS = ("hostname", "cpu_model", "cpu_count", "usable_cpus")
+GO_WAIT_S = 60.0  # how long a step's first tasks wait for the other servers' (`_at_once`)
 
 Progress = Callable[[str], None]
 
@@ -108,6 +109,17 @@ def _fresh_timed(
     shutil.rmtree(task_dir(Path(out_dir), timestamp, r), ignore_errors=True)
     _RUNS += 1
     return timed_call(work.reconstruct, session_path, timestamp, r, out_dir, backend, preset)
+
+
+def _at_once(step: str, name: str, fn: Callable[..., Any], *args: Any) -> Any:
+    """On a worker: say that ``name``'s task of ``step`` is here, wait until the driver says every server's
+    is (at most ``GO_WAIT_S``), then ``fn(*args)``. So a step's batches start together and each server is
+    timed under the others' load, however late the scheduler hands a batch out on a busy box."""
+    from distributed import Event
+
+    Event(f"{step}-ready-{name}").set()
+    Event(f"{step}-go").wait(timeout=GO_WAIT_S)
+    return fn(*args)
 
 
 def runs_here() -> int:
@@ -364,10 +376,12 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
     return outs
 
 
-def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0) -> Future[Any]:
+def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0, step: str = "") -> Future[Any]:
     # A server with its own disk gets the task's frames (cluster.transfer); its scratch folder is its own.
     own = transfer.own_call(client, name, work.reconstruct, args)
     fn, call_args = (timed_call, (own[0], *own[1])) if own else (_fresh_timed, args)
+    if step:  # start with the step's other batches (`_at_once`)
+        fn, call_args = _at_once, (step, name, fn, *call_args)
     return client.submit(
         fn,
         *call_args,
@@ -483,26 +497,43 @@ def _loaded_step(
     what: str,
 ) -> tuple[dict[str, list[dict[str, Any]] | str], dict[str, tuple[float, float]]]:
     """Submit ``counts[name]`` tasks at ``r`` to every named server at once (each in its own scratch
-    folder, so no two servers remove each other's outputs); per timed server (not in ``fillers``) its
-    outputs, or why it failed, and per server that ran (fillers too) its (first start, last end). A
-    filler's failure only costs the load it would have added."""
+    folder, so no two servers remove each other's outputs), started together: each batch's first task
+    waits on a worker until every server's first task is on its worker (``_at_once``; a scheduler that
+    hands one batch out late on a busy box would otherwise time a server alone). Per timed server (not in
+    ``fillers``) its outputs, or why it failed, and per server that ran (fillers too) its (first start,
+    last end). A filler's failure only costs the load it would have added."""
+    from distributed import Event
+
+    step = f"profile-step-{uuid.uuid4().hex}"
     futs = {
-        name: [_submit(client, name, args(name, timestamps[i % len(timestamps)], r), i) for i in range(n)]
+        name: [
+            _submit(client, name, args(name, timestamps[i % len(timestamps)], r), i, step) for i in range(n)
+        ]
         for name, n in counts.items()
         if n > 0
     }
-    out: dict[str, list[dict[str, Any]] | str] = {}
-    spans: dict[str, tuple[float, float]] = {}
-    for name, fs in futs.items():
-        try:
-            got = _gather(client, fs, timeout_s, f"{name} {what}")
-        except _Failed as exc:
+    events = [Event(f"{step}-ready-{name}", client=client) for name in futs]
+    go = Event(f"{step}-go", client=client)
+    t_end = time.monotonic() + GO_WAIT_S
+    try:
+        for ev in events:  # every server's first task is on its worker (one that is not: `_gather` says why)
+            ev.wait(timeout=max(0.0, t_end - time.monotonic()))
+        go.set()
+        out: dict[str, list[dict[str, Any]] | str] = {}
+        spans: dict[str, tuple[float, float]] = {}
+        for name, fs in futs.items():
+            try:
+                got = _gather(client, fs, timeout_s, f"{name} {what}")
+            except _Failed as exc:
+                if name not in fillers:
+                    out[name] = str(exc)
+                continue
+            spans[name] = (min(o["start"] for o in got), max(o["end"] for o in got))
             if name not in fillers:
-                out[name] = str(exc)
-            continue
-        spans[name] = (min(o["start"] for o in got), max(o["end"] for o in got))
-        if name not in fillers:
-            out[name] = got
+                out[name] = got
+    finally:
+        for ev in [*events, go]:  # the scheduler forgets a cleared event
+            ev.clear()
     return out, spans
 
 
