@@ -12,7 +12,11 @@ Figures:
   trip with the restriction, and a Prefect task run per task through ``DaskTaskRunner`` (the design it
   avoids).
 - per_epoch_overhead_s: an empty epoch-shaped subflow run (named ``bench/epoch-i``) inside a parent
-  flow; and the measured orchestration per epoch of the real sessions.
+  flow: what an epoch's Prefect view costs (off the critical path since issue 22, ``flows.engine``); and
+  the measured orchestration per epoch of the real sessions.
+- epoch_boundary: what the servers wait at an epoch boundary beyond the work (``epoch_gaps``), the real
+  flow's against the same boundary through plain ``Client.submit`` on the same cluster (target: the flow
+  at most 0.05 s over it).
 - orchestration_share: time the session flow spent outside stage bodies (Prefect subflow/task runs,
   artifacts, logs: epoch wall minus its critical path of stage bodies), over the session's total time.
 """
@@ -129,15 +133,66 @@ def _empty_epochs() -> dict[str, float]:
     return {"mean_s": statistics.mean(w), "median_s": statistics.median(w)}
 
 
+def epoch_gaps(report: dict[str, Any]) -> list[float]:
+    """Per epoch boundary, how long the servers waited beyond what the work made them wait: the first task
+    start of epoch t+1 minus the later of epoch t's last task end and the end of the DD that selected
+    window t+1 (the records' worker clocks), minus P4's solve of epoch t+1 (the controller's arithmetic,
+    not orchestration). What a Prefect call on the critical path would add to."""
+    by: dict[int, list[dict[str, Any]]] = {}
+    for t in report["tasks"]:
+        if t.get("start") is not None and not t.get("reused"):
+            by.setdefault(int(t["epoch"]), []).append(t)
+    eps = {int(e["epoch"]): e for e in report["epochs"]}
+    out = []
+    for e, nxt in zip(sorted(eps), sorted(eps)[1:], strict=False):
+        if e not in by or nxt not in by or not eps[e].get("dd_next"):
+            continue
+        ready = max(max(t["end"] for t in by[e]), float(eps[e]["dd_next"]["end"]))
+        solve = float((eps[nxt].get("assign_solve") or {}).get("solve_ms") or 0.0) / 1e3
+        out.append(min(t["start"] for t in by[nxt]) - ready - solve)
+    return out
+
+
+def _plain_gaps(client: Any, sizes: list[int]) -> list[float]:
+    """The same boundary through plain ``Client.submit``: a batch of empty timed tasks per server (the
+    flow's restriction), all results in, the next batch submitted at once; next first start minus last end."""
+    from edgerecon.cluster import dispatch
+
+    gaps, last_end = [], None
+    for i, n in enumerate(sizes):
+        futs = [
+            client.submit(
+                dispatch.timed_call,
+                noop,
+                j,
+                resources={f"recon-{s}": 1},
+                pure=False,
+                key=f"plain-{i}-{s}-{j}",
+            )
+            for s in ("server-1", "server-2")
+            for j in range(n)
+        ]
+        outs = client.gather(futs)
+        if last_end is not None:
+            gaps.append(min(o["start"] for o in outs) - last_end)
+        last_end = max(o["end"] for o in outs)
+    return gaps
+
+
 def _session(manifest: Path, out: Path, strategy: str, address: str) -> dict[str, Any]:
     run = run_session_flow(manifest, out, address, strategy=strategy, A=0.85, V=3.0, window_max=8)
     if run.report is None:
         raise RuntimeError(f"{strategy} session failed: {run.error}")
     t = run.report["totals"]
+    gaps = epoch_gaps(run.report)
     return {
         "strategy": strategy,
         **run.row("reused", "idle_s", "orchestration_s", "orchestration_share"),
         "orchestration_per_epoch_s": t["orchestration_s"] / max(1, len(run.report["epochs"])),
+        "epoch_gap_median_s": statistics.median(gaps) if gaps else None,
+        "epoch_gap_max_s": max(gaps) if gaps else None,
+        "epoch_sizes": [int(e["selected"]) for e in run.report["epochs"]],
+        "prefect_lag_s": t.get("prefect_lag_s"),
     }
 
 
@@ -151,6 +206,9 @@ def main() -> None:
         epochs = _empty_epochs()
         manifest = render_session("walk", root / "walk", **SCENE)
         runs = [_session(manifest, root / f"out-{s}", s, cluster.scheduler_address) for s in STRATEGIES]
+        # the arbitrary session's batch sizes, through plain Client.submit on the same cluster
+        sizes = [max(1, (n + 1) // 2) for n in runs[0]["epoch_sizes"]]
+        plain = _plain_gaps(client, sizes)
     by = {r["strategy"]: r for r in runs}
     arb = by["arbitrary"]
     report = {
@@ -166,17 +224,32 @@ def main() -> None:
             },
         },
         "orchestration_share": arb["orchestration_share"],
+        # the critical-path cost of one epoch boundary, the flow's against plain Client.submit's
+        "epoch_boundary": {
+            "flow_gap_median_s": arb["epoch_gap_median_s"],
+            "flow_gap_max_s": arb["epoch_gap_max_s"],
+            "plain_submit_gap_median_s": statistics.median(plain) if plain else None,
+            "flow_over_plain_s": (
+                arb["epoch_gap_median_s"] - statistics.median(plain)
+                if plain and arb["epoch_gap_median_s"] is not None
+                else None
+            ),
+        },
         "strategies": runs,
         "ratios": {
             "arbitrary_over_traditional": arb["total_time_s"] / by["traditional"]["total_time_s"],
             "arbitrary_over_baseline": arb["total_time_s"] / by["baseline"]["total_time_s"],
         },
-        "targets": {"per_task_overhead_ms": 20.0, "orchestration_share": 0.02},
+        "targets": {"per_task_overhead_ms": 20.0, "orchestration_share": 0.02, "flow_over_plain_s": 0.05},
         "definitions": {
             "total_time_s": "session flow from the first epoch's start to the last epoch's end (cluster "
             "start-up excluded; all strategies on the same warm cluster)",
-            "orchestration_share": "sum over epochs of (epoch flow wall - its critical path of stage "
-            "bodies) / total_time_s, for `arbitrary`",
+            "orchestration_share": "sum over epochs of (the engine's epoch wall - its critical path of "
+            "stage bodies) / total_time_s, for `arbitrary` (flows.engine: Prefect's flow runs, tables and "
+            "partial report are written beside it, their lag is `prefect_lag_s`)",
+            "epoch_boundary": "per boundary: first task start of epoch t+1 - max(last task end of t, end "
+            "of the DD of window t+1) - P4's solve (benchmarks.orchestration.epoch_gaps); plain: the same "
+            "through Client.submit of empty tasks",
             "abs_quality_gap": "|Â - A|, Â the window-weighted mean of the observed F-scores",
         },
     }
@@ -185,7 +258,13 @@ def main() -> None:
         json.dumps(
             {
                 k: report[k]
-                for k in ("per_task_overhead_ms", "per_epoch_overhead_s", "orchestration_share", "ratios")
+                for k in (
+                    "per_task_overhead_ms",
+                    "per_epoch_overhead_s",
+                    "orchestration_share",
+                    "epoch_boundary",
+                    "ratios",
+                )
             },
             indent=1,
         )

@@ -1,15 +1,18 @@
-"""One optimisation epoch as its own Prefect flow run (``walk/epoch-7``), paper Fig. 6 and Sec. 5.4.
+"""One optimisation epoch, paper Fig. 6 and Sec. 5.4: its work (``epoch_body``, run by ``flows.engine``'s
+thread) and its Prefect flow run (``epoch_flow``, ``walk/epoch-7``, a view of that work).
 
-In epoch t the flow: assigns the selected tasks of window t (P4, ``controller.assign``) and pins them to the
-servers as Dask resource restrictions; WHILE they reconstruct, collects the scores of window t-1 (computed
-on the DD worker) and lets the controller observe it, plans d and r of epoch t+1 in advance (P3,
+In epoch t the engine: assigns the selected tasks of window t (P4, ``controller.assign``) and pins them to
+the servers as Dask resource restrictions; WHILE they reconstruct, collects the scores of window t-1
+(computed on the DD worker) and lets the controller observe it, plans d and r of epoch t+1 in advance (P3,
 ``controller.plan``) and runs the DD of window t+1 on the DD worker; then submits the scoring of window t
-against the references, to be observed by epoch t+1 (Sec. 5.4). The DD and the reconstruction stages are
-Prefect task runs in the flow's process (the scoring is a Dask task on the DD worker); the reconstructions
-fan out as plain Dask tasks (``cluster.dispatch``), because a Prefect task run per reconstruction costs
-~130-300 ms of orchestration on these machines. The controller's decisions (plan, assign, observe:
-milliseconds of arithmetic) are plain calls, logged and tabulated in the epoch's artifact rather than paid
-for as task runs.
+against the references, to be observed by epoch t+1 (Sec. 5.4). The stages are plain calls in threads of
+the flow's process; the DD and the scoring are Dask tasks on the DD worker, the reconstructions plain Dask
+tasks on the servers (``cluster.dispatch``: a Prefect task run per reconstruction costs ~130-300 ms of
+orchestration on these machines). No Prefect call is on this path (``flows.engine``).
+
+The epoch's flow run is created by the session flow's thread once the engine began the epoch; it writes
+the epoch's line to its log, publishes the tables of the epochs observed meanwhile and the partial report,
+and returns the epoch's row. The controller's decisions are tabulated in the epoch's artifact.
 """
 
 from __future__ import annotations
@@ -28,16 +31,11 @@ from edgerecon.flows.artifacts import epoch_artifacts
 from edgerecon.flows.control import NO_DD, NOT_PIPELINED
 from edgerecon.flows.quality_signal import audit_task
 from edgerecon.flows.state import RunState, get_run, progress
-from prefect import flow, get_run_logger, task
-from prefect.cache_policies import NO_CACHE
+from prefect import flow, get_run_logger
 
 
 def _plain(obj: Any) -> dict[str, Any]:
     return asdict(obj) if is_dataclass(obj) and not isinstance(obj, type) else dict(obj)
-
-
-def _stage(**kw: Any) -> Any:
-    return task(cache_policy=NO_CACHE, persist_result=False, **kw)
 
 
 def _log() -> Any:
@@ -51,8 +49,7 @@ def _log() -> Any:
 
 
 class _Background:
-    """A stage run in a thread of this process when the Prefect API is gone (``RunState.offline``): the
-    ``result``/``wait`` of a PrefectFuture, no task run recorded."""
+    """A stage run in a thread of this process: ``result`` and ``wait`` of a future."""
 
     def __init__(self, fn: Any, *args: Any) -> None:
         self._value: Any = None
@@ -77,42 +74,9 @@ class _Background:
         return self._value
 
 
-class _Tracked:
-    """A PrefectFuture of a stage that, if the API is lost while it runs (its task run then fails to
-    record its state), runs the stage's plain function instead: the stages are safe to run again (the DD
-    is a pure selection, reconstructions are idempotent on disk)."""
-
-    def __init__(self, st: RunState, stage: Any, args: tuple) -> None:
-        self._st, self._stage, self._args = st, stage, args
-        self._fut = stage.submit(*args)
-
-    def wait(self) -> None:
-        self._fut.wait()
-
-    def result(self) -> Any:
-        try:
-            return self._fut.result()
-        except Exception as exc:
-            if not api_lost(self._st, exc):
-                raise
-            return self._stage.fn(*self._args)
-
-
-def _call(st: RunState, stage: Any, *args: Any) -> Any:
-    """``stage(*args)`` as a Prefect task run, or its plain function once the API is gone."""
-    if st.offline:
-        return stage.fn(*args)
-    try:
-        return stage(*args)
-    except Exception as exc:
-        if not api_lost(st, exc):
-            raise
-        return stage.fn(*args)
-
-
-def _submit(st: RunState, stage: Any, *args: Any) -> Any:
-    """``stage.submit(*args)``, or the plain function in a thread once the API is gone."""
-    return _Background(stage.fn, *args) if st.offline else _Tracked(st, stage, args)
+def _submit(stage: Any, *args: Any) -> _Background:
+    """``stage(*args)`` in a thread of this process (``result``/``wait`` of a future)."""
+    return _Background(stage, *args)
 
 
 def api_lost(st: RunState, exc: BaseException) -> bool:
@@ -165,10 +129,8 @@ def cancel_requested(st: RunState) -> bool:
 
 
 def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
-    """Epoch ``epoch`` as its own flow run, or as a plain call once the Prefect API is gone. When the
-    API goes away during the epoch's flow run: an epoch whose body had not started runs as a plain call,
-    one whose body finished (its row recorded; only Prefect's final state failed) keeps its row, and one
-    stopped half-way fails the session (its controller state is half-updated)."""
+    """Epoch ``epoch``'s flow run (``epoch_flow``), or its body as a plain call once the Prefect API is gone
+    (the view is safe to run again: it waits for the engine's row and publishes what is still unpublished)."""
     st = get_run(run_key)
     if not api_reachable(st):
         return epoch_flow.fn(session_name, epoch, run_key)
@@ -177,11 +139,7 @@ def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     except Exception as exc:
         if not api_lost(st, exc):
             raise
-        if st.epochs and st.epochs[-1]["epoch"] == epoch:
-            return st.epochs[-1]
-        if st.started_epoch != epoch:
-            return epoch_flow.fn(session_name, epoch, run_key)
-        raise
+        return epoch_flow.fn(session_name, epoch, run_key)
 
 
 def plan_stage(run_key: str, epoch: int) -> dict[str, Any]:
@@ -287,7 +245,6 @@ def _dd_wait(st: RunState, fut: Any, fn: Any, args: tuple, doing: str) -> dict[s
         return dispatch.timed_call(fn, *args)
 
 
-@_stage(name="difference-detector")
 def detect_stage(
     run_key: str, epoch: int, timestamps: list[int], d: float, reference_ts: int | None
 ) -> dict[str, Any]:
@@ -353,7 +310,6 @@ def memory_refused(st: RunState, pl: list[Any], r: float) -> dict[int, tuple[str
     return out
 
 
-@_stage(name="reconstruct")
 def reconstruct_stage(
     run_key: str,
     epoch: int,
@@ -483,24 +439,46 @@ def collect_score(run_key: str) -> None:
     epoch, fut, obs, row, records = st.pending
     st.pending = None
     t0 = time.perf_counter()
+    timing: dict[str, Any] = {}
     if fut is None:
         score: dict[str, Any] = {"quality": None, "scores": {}, "reason": "no references"}
     elif fut[0] == "audit":
-        score = collect_audits(st, epoch, fut[1], row, records)
+        with st.lock:  # it completes records the partial report reads (``flows.engine``'s view)
+            score = collect_audits(st, epoch, fut[1], row, records)
     else:
         try:
             out = _score_result(st, *fut)
             score = dict(out["value"])
-            row["score_s"] = out["compute_s"]
+            timing["score_s"] = out["compute_s"]
         except Exception as exc:  # a lost DD worker or a scoring crash: the epoch runs blind, says why
             score = {"quality": None, "scores": {}, "reason": f"scoring failed: {type(exc).__name__}: {exc}"}
-    row["score_wait_s"] = time.perf_counter() - t0
+    timing["score_wait_s"] = time.perf_counter() - t0
     scores = {int(k): float(v) for k, v in score["scores"].items()}
     recon = [scores[int(q["timestamp"])] for q in records if int(q["timestamp"]) in scores]
     factor = None
     if score["quality"] is not None and recon and sum(recon) > 0:
         factor = float(score["quality"]) / (sum(recon) / len(recon))
     observed = observe_stage(run_key, epoch, {**obs, "quality": score["quality"], "quality_factor": factor})
+    with st.lock:  # the row and records are in the partial report the view writes
+        row.update(timing)
+        _complete(row, records, score, scores, factor, observed)
+    st.unpublished.append((row, records))
+    _log().info(
+        "epoch %d observed: quality %s (predicted %.3f)",
+        epoch,
+        "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
+        row.get("predicted_quality") or float("nan"),
+    )
+
+
+def _complete(
+    row: dict[str, Any],
+    records: list[dict[str, Any]],
+    score: dict[str, Any],
+    scores: dict[int, float],
+    factor: float | None,
+    observed: dict[str, Any],
+) -> None:
     for q in records:
         q["fscore"] = scores.get(int(q["timestamp"]))
     row.update(
@@ -512,13 +490,6 @@ def collect_score(run_key: str) -> None:
         long_term_quality=observed.get("long_term_quality"),
         predicted_server_times_s=observed.get("predicted_times"),
         observe_s=observed["stage_s"],
-    )
-    st.unpublished.append((row, records))
-    _log().info(
-        "epoch %d observed: quality %s (predicted %.3f)",
-        epoch,
-        "n/a" if score["quality"] is None else f"{score['quality']:.3f}",
-        row.get("predicted_quality") or float("nan"),
     )
 
 
@@ -728,9 +699,29 @@ def _span(records: list[dict[str, Any]]) -> dict[str, float]:
     persist_result=False,
 )
 def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
-    """Run epoch ``epoch`` of the session registered under ``run_key``; returns the epoch's record."""
+    """The flow run of epoch ``epoch`` of the session registered under ``run_key``, a view of the engine's
+    work (``flows.engine``): waits for the epoch's row (raising the engine's error, so the run that fails
+    is the epoch's), writes its line, publishes the tables of the epochs observed meanwhile and the partial
+    report; returns the row."""
     st = get_run(run_key)
-    st.started_epoch = epoch
+    row = st.engine.wait_done(epoch)
+    _log().info(
+        "epoch %d: d=%.4f r=%.2f x=%s selected %d/%d",
+        epoch,
+        row["d"],
+        row["r"],
+        row["x"],
+        row["selected"],
+        row["window"],
+    )
+    publish_observed(run_key)
+    return row
+
+
+def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None = None) -> dict[str, Any]:
+    """The work of epoch ``epoch`` (the module docstring); returns the epoch's row. ``on_submitted`` is
+    called once window t's reconstructions are on the servers (``flows.engine``: the cancel question)."""
+    run_key = st.key
     times: dict[str, Any] = {"start": time.time()}
     plan = _plain(st.plans[epoch])
     sel, times["boot_s"] = first_selection(st, run_key, epoch, plan)
@@ -741,27 +732,28 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     reused = [ts for ts in selected if ts in st.finished]
     todo = [ts for ts in selected if ts not in st.finished]
     assign = assign_stage(run_key, epoch, len(todo), len(window))
-    rec_f = _submit(st, reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
+    rec_f = _submit(reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
+    if on_submitted is not None:
+        on_submitted()
     t_c = time.perf_counter()
     collect_score(run_key)  # window t-1, scored on a worker while window t reconstructs; before P3 of t+1
     times["collect_s"] = time.perf_counter() - t_c
     next_plan, dd_next = submit_next_dd(st, run_key, epoch, sel, rec_f)
     times["dd_next_submitted"] = time.time() if dd_next is not None else None
-    publish_observed(run_key)
     recon = rec_f.result()
     times["recon_collected"] = time.time()
     st.selection = dd_next.result() if dd_next is not None else None
     records, score_fut = window_records(st, epoch, window, sel, recon, float(plan["r"]))
     times["next_plan_s"] = (next_plan or {}).get("stage_s", 0.0)
     row, obs = epoch_row(st, epoch, plan, assign, sel, recon, records, times)
-    st.epochs.append(row)
-    st.tasks.extend(records)
-    st.pending = (epoch, score_fut, obs, row, records)
+    with st.lock:  # the view reads these for the partial report
+        st.epochs.append(row)
+        st.tasks.extend(records)
+        st.pending = (epoch, score_fut, obs, row, records)
     line = (
         f"epoch {epoch}: d={plan['d']:.4f} r={plan['r']:.2f} x={row['x']} "
         f"selected {len(selected)}/{len(window)}"
     )
-    _log().info("%s", line)
     progress("epoch_done", epoch=epoch, line=line)  # the console's one line per epoch (flows.runner)
     return row
 
@@ -774,7 +766,7 @@ def first_selection(
     if st.selection is not None:
         return st.selection, 0.0
     window = next_window(st, int(plan["window_size"]), plan)
-    st.selection = sel = _call(st, detect_stage, run_key, epoch, window, float(plan["d"]), None)
+    st.selection = sel = detect_stage(run_key, epoch, window, float(plan["d"]), None)
     return sel, float(sel["stage_s"])
 
 
@@ -793,7 +785,7 @@ def submit_next_dd(
     ref = int(sel["reference_ts"])
     if not nxt:  # live: empty when the session ended with every task covered
         return next_plan, None
-    return next_plan, _submit(st, detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+    return next_plan, _submit(detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
 
 
 def window_records(

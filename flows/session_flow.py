@@ -30,7 +30,8 @@ from edgerecon.flows.artifacts import (
     session_summary,
 )
 from edgerecon.flows.control import make_controller, measured_points
-from edgerecon.flows.epoch import cancel_requested, collect_score, plan_stage, publish_observed, run_epoch
+from edgerecon.flows.engine import EpochEngine
+from edgerecon.flows.epoch import publish_observed, run_epoch
 from edgerecon.flows.quality_signal import (
     AUDIT_SHARE,
     QualitySignal,
@@ -328,27 +329,34 @@ def run_on_cluster(
         t0 = time.perf_counter()
 
         def report(complete: bool, cluster_answers: bool = True) -> dict[str, Any]:
-            rep = build_report(
-                st,
-                A=p.A,
-                A_observed=extra["A_observed"],
-                V=p.V,
-                total_time_s=time.perf_counter() - t0,
-                cluster_start_s=cluster_s,
-                complete=complete,
-                deaths=dispatch.worker_deaths(client, t_wall0, names) if cluster_answers else None,
-            )
-            return {**rep, **extra}
+            deaths = dispatch.worker_deaths(client, t_wall0, names) if cluster_answers else None
+            eng = st.engine
+            end = eng.ended_at if eng is not None and eng.ended_at is not None else time.perf_counter()
+            with st.lock:  # the engine completes rows meanwhile (flows.engine)
+                rep = build_report(
+                    st,
+                    A=p.A,
+                    A_observed=extra["A_observed"],
+                    V=p.V,
+                    total_time_s=end - t0,
+                    cluster_start_s=cluster_s,
+                    complete=complete,
+                    deaths=deaths,
+                )
+                # how long the Prefect view (flow runs, tables, this report) trailed the last window
+                rep["totals"]["prefect_lag_s"] = max(0.0, time.perf_counter() - end)
+                return {**rep, **extra}
 
         def write_partial() -> None:
             rep = report(complete=False)
-            add_audit(rep, st, p.A)
-            if inputs.feed is not None:
-                add_live(rep, inputs.feed, st)
-            try:
-                write_report(out_dir, rep)
-            except OutputFolderError as exc:  # inside an epoch's flow run: the session ends before the next
-                st.output_error = exc
+            with st.lock:
+                add_audit(rep, st, p.A)
+                if inputs.feed is not None:
+                    add_live(rep, inputs.feed, st)
+                try:
+                    write_report(out_dir, rep)
+                except OutputFolderError as exc:  # the engine ends the session before its next epoch
+                    st.output_error = exc
 
         st.on_epoch = write_partial
         # Through the module: a served run may rebuild this function by value, globals included.
@@ -577,8 +585,9 @@ def profile_run(
 
 
 def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
-    """Epoch after epoch (each its own flow run) until the session is covered or ``p.max_epochs``; then the
-    last window's scores are collected and published. ``n``: the tasks known at the start (live: so far)."""
+    """Epoch after epoch until the session is covered or ``p.max_epochs``, run by ``flows.engine``'s thread;
+    here, each as its own flow run once the engine began it (a view of it, ``flows.epoch.epoch_flow``),
+    then the tables of the last windows. ``n``: the tasks known at the start (live: so far)."""
     name = st.name
     log.info(
         "session %s: %d tasks%s, strategy %s, A=%s V=%s, servers %s, output %s",
@@ -593,24 +602,20 @@ def run_epochs(p: SessionParams, st: RunState, n: int, log: Any) -> None:
     )
     progress("session", name=name, tasks=n)
     progress_id = None if st.offline else session_progress_start(name, max(1, n))
-    epoch = 1
-    plan_stage(st.key, epoch)
-    while True:
-        if st.output_error is not None:  # the partial report could not be written (disk full, read-only)
-            raise st.output_error
-        if epoch > 1 and cancel_requested(st):
-            raise RunCancelled(f"flow run {flow_run.id} was cancelled in Prefect after epoch {epoch - 1}")
-        t_e = time.perf_counter()
-        row = run_epoch(name, epoch, st.key)
-        row["epoch_wall_s"] = time.perf_counter() - t_e
-        row["orchestration_s"] = max(0.0, row["epoch_wall_s"] - row["critical_path_s"])
-        if not st.offline:  # Prefect may have gone away mid-session (prefect_tracking_lost)
-            session_progress_update(progress_id, name, st.next_index, max(1, len(st.timestamps)), epoch)
-        if st.selection is None or (p.max_epochs is not None and epoch >= p.max_epochs):
-            break
-        epoch += 1
-    collect_score(st.key)  # the last window
-    publish_observed(st.key)
+    st.engine = engine = EpochEngine(st, p.max_epochs)
+    engine.start()
+    try:
+        epoch = 1
+        while engine.wait_started(epoch):
+            run_epoch(name, epoch, st.key)
+            if not st.offline:  # Prefect may have gone away mid-session (prefect_tracking_lost)
+                session_progress_update(progress_id, name, st.next_index, max(1, len(st.timestamps)), epoch)
+            epoch += 1
+        engine.join()
+    except BaseException:
+        engine.stop()
+        raise
+    publish_observed(st.key)  # the last window's tables
 
 
 def finish_session(

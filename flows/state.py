@@ -52,7 +52,9 @@ class RunState:
     pending: tuple[int, Any, dict[str, Any], dict[str, Any], list[dict[str, Any]]] | None = None
     on_epoch: Callable[[], None] | None = None  # called after each observed epoch (the partial report)
     unpublished: list[tuple[dict[str, Any], list[dict[str, Any]]]] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
+    # The controller's calls, and the rows and records the engine completes while the view reads them for
+    # the partial report (``flows.engine``); re-entrant: an observation inside a completed row's update.
+    lock: threading.RLock = field(default_factory=threading.RLock)
     # Timestamp -> record of the tasks an earlier run on this output finished (``tasks.recon.resume``): reused
     # as they are, whatever r this run's controller picks for their window.
     finished: dict[int, dict[str, Any]] = field(default_factory=dict)
@@ -64,7 +66,7 @@ class RunState:
     api_url: str | None = None  # the Prefect API checked before each epoch
     volume_warned: set[str] = field(default_factory=set)  # capture-volume warnings already on the console
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
-    started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.run_epoch``)
+    engine: Any = None  # the thread running the epochs (``flows.engine.EpochEngine``)
     quality_signal: str = "reference"  # what the controller observes (``flows.quality_signal``)
     # A session without references: its audits (``flows.quality_signal.SessionAudits``), else None.
     audits: Any = None

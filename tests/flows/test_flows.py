@@ -33,9 +33,8 @@ def _run(env, out: Path, **kw):
     # would be reused by epoch 1 in a millisecond, too short for timing checks. It has its own test.
     kw.setdefault("profile_quality", False)
     kw.setdefault("profile_servers", False)
-    state = session_flow(
-        session=str(manifest), out=str(out), scheduler=address, window_max=4, return_state=True, **kw
-    )
+    kw.setdefault("window_max", 4)
+    state = session_flow(session=str(manifest), out=str(out), scheduler=address, return_state=True, **kw)
     assert state.is_completed(), state.message
     return state, json.loads((out / "report.json").read_text())
 
@@ -399,3 +398,35 @@ def test_server_times_leave_out_tasks_found_on_disk():
         {"server": None, "start": None, "end": None, "reused": True, "resumed": True},
     ]
     assert _span(recs) == {"server-1": 4.0}
+
+
+def test_prefect_bookkeeping_is_off_the_critical_path(env, monkeypatch):
+    """The epochs are driven by the engine's thread (flows.engine); Prefect's flow runs, tables and partial
+    reports are written beside it. An artifact writer slowed on purpose (1.5 s a table) therefore delays
+    only the view: while the tables of epoch e are being written (by the flow run of epoch e+1), the
+    servers already run epoch e+2. With the writer on the epochs' path, e+2 could start only after them."""
+    import time
+
+    from edgerecon.flows import epoch as epoch_mod
+
+    real = epoch_mod.epoch_artifacts
+    written: dict[int, float] = {}
+
+    def slow(name, row, records, **kw):
+        time.sleep(1.5)
+        out = real(name, row, records, **kw)
+        written[int(row["epoch"])] = time.time()
+        return out
+
+    monkeypatch.setattr(epoch_mod, "epoch_artifacts", slow)
+    _, report = _run(env, env[2] / "slow-tables", window_max=3)
+    assert report["totals"]["prefect_lag_s"] >= 0
+    starts: dict[int, float] = {}
+    for t in report["tasks"]:
+        if t.get("start") is not None and not t.get("reused"):
+            starts[t["epoch"]] = min(starts.get(t["epoch"], t["start"]), t["start"])
+    ahead = [e for e in written if e + 2 in starts]
+    assert ahead, (sorted(written), sorted(starts))
+    for e in ahead:
+        assert starts[e + 2] < written[e], (e, starts[e + 2], written[e])
+    assert set(written) == {e["epoch"] for e in report["epochs"]}  # every epoch's tables, all the same
