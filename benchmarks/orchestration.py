@@ -136,8 +136,8 @@ def _empty_epochs() -> dict[str, float]:
 def epoch_gaps(report: dict[str, Any]) -> list[float]:
     """Per epoch boundary, how long the servers waited beyond what the work made them wait: the first task
     start of epoch t+1 minus the later of epoch t's last task end and the end of the DD that selected
-    window t+1 (the records' worker clocks), minus P4's solve of epoch t+1 (the controller's arithmetic,
-    not orchestration). What a Prefect call on the critical path would add to."""
+    window t+1 (the records' worker clocks), minus P4's solve of epoch t+1 where it ran on the path (the
+    controller's arithmetic, not orchestration). What a Prefect call on the critical path would add to."""
     by: dict[int, list[dict[str, Any]]] = {}
     for t in report["tasks"]:
         if t.get("start") is not None and not t.get("reused"):
@@ -148,7 +148,8 @@ def epoch_gaps(report: dict[str, Any]) -> list[float]:
         if e not in by or nxt not in by or not eps[e].get("dd_next"):
             continue
         ready = max(max(t["end"] for t in by[e]), float(eps[e]["dd_next"]["end"]))
-        solve = float((eps[nxt].get("assign_solve") or {}).get("solve_ms") or 0.0) / 1e3
+        on_path = not eps[nxt].get("assign_ahead")  # else solved while epoch t reconstructed
+        solve = float((eps[nxt].get("assign_solve") or {}).get("solve_ms") or 0.0) / 1e3 if on_path else 0.0
         out.append(min(t["start"] for t in by[nxt]) - ready - solve)
     return out
 

@@ -731,7 +731,10 @@ def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None
     # A task an earlier run finished is the truth, at whatever r it ran: P4 places only the others.
     reused = [ts for ts in selected if ts in st.finished]
     todo = [ts for ts in selected if ts not in st.finished]
-    assign = assign_stage(run_key, epoch, len(todo), len(window))
+    ahead = st.next_assign is not None and st.next_assign[0] == epoch
+    assign = st.next_assign[1] if ahead else assign_stage(run_key, epoch, len(todo), len(window))
+    st.next_assign = None
+    times["assign_s"] = 0.0 if ahead else assign["stage_s"]  # solved while window t-1 reconstructed
     rec_f = _submit(reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
     if on_submitted is not None:
         on_submitted()
@@ -785,7 +788,21 @@ def submit_next_dd(
     ref = int(sel["reference_ts"])
     if not nxt:  # live: empty when the session ended with every task covered
         return next_plan, None
-    return next_plan, _submit(detect_stage, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+    return next_plan, _submit(detect_then_assign, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
+
+
+def detect_then_assign(
+    run_key: str, epoch: int, timestamps: list[int], d: float, reference_ts: int | None
+) -> dict[str, Any]:
+    """The DD of window ``epoch``, then P4 for the tasks it selected (``st.next_assign``), both while the
+    servers still reconstruct window ``epoch`` - 1: the next window's dispatch waits for neither. The
+    controller sees the same calls in the same order as when P4 ran at the epoch's start (no observation
+    comes between), so the decisions are the same."""
+    sel = detect_stage(run_key, epoch, timestamps, d, reference_ts)
+    st = get_run(run_key)
+    todo = [ts for ts in sel["selected"] if ts not in st.finished]
+    st.next_assign = (epoch, assign_stage(run_key, epoch, len(todo), len(sel["consumed"])))
+    return sel
 
 
 def window_records(
@@ -830,7 +847,7 @@ def epoch_row(
     }
     critical = (
         times["boot_s"]
-        + assign["stage_s"]
+        + times["assign_s"]
         + max(recon["stage_s"], times["collect_s"] + times["next_plan_s"] + (nxt or {}).get("stage_s", 0.0))
     )
     row = {
@@ -865,6 +882,7 @@ def epoch_row(
         # Workers paused for memory whose pending tasks went to the other servers (cluster.dispatch).
         "paused_for_memory": recon.get("paused_for_memory", []),
         "critical_path_s": critical,
+        "assign_ahead": times["assign_s"] == 0.0,
         "collect_previous_s": times["collect_s"],
         "dd_next_submitted": times["dd_next_submitted"],
         "recon_collected": times["recon_collected"],

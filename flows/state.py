@@ -67,6 +67,9 @@ class RunState:
     volume_warned: set[str] = field(default_factory=set)  # capture-volume warnings already on the console
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
     engine: Any = None  # the thread running the epochs (``flows.engine.EpochEngine``)
+    # (epoch, P4's assignment) solved once the DD of that epoch's window selected its tasks, while the
+    # previous window reconstructed (``flows.epoch.detect_then_assign``)
+    next_assign: tuple[int, dict[str, Any]] | None = None
     quality_signal: str = "reference"  # what the controller observes (``flows.quality_signal``)
     # A session without references: its audits (``flows.quality_signal.SessionAudits``), else None.
     audits: Any = None

@@ -232,6 +232,9 @@ def demo(
             _profile_box(address, inventory, manifest, out, console)
             for k, strat in enumerate(strategies):
                 run_out = out / ("run" if k == 0 else f"run-{strat}")
+                # A demo compares fresh runs: its earlier run's clouds would be reused (a resumed run)
+                # and the table would compare a rerun against a run.
+                _clear_demo_run(run_out, console)
                 console.print(f"[bold]session flow, strategy {strat}[/bold] -> {run_out}")
                 params = _params(manifest, run_out, strat, A, V, window_max, inventory, address)
                 with _live_viewer(run_out, console, viewer and k == 0):
@@ -255,6 +258,15 @@ def demo(
     console.print(viewer_line(out / "run"))
     if max(codes, default=0):  # the worst run's code (runner.EXIT_*: 1 failed, 3 failed tasks, ...)
         raise typer.Exit(max(codes))
+
+
+def _clear_demo_run(run_out: Path, console: Any) -> None:
+    """Remove an earlier demo run's folder (one with a ``report.json``: a run's output, nothing else)."""
+    import shutil
+
+    if (run_out / "report.json").is_file():
+        shutil.rmtree(run_out)
+        console.print(f"removed the earlier demo run {run_out} (a demo compares fresh runs)")
 
 
 @app.command()
