@@ -731,9 +731,9 @@ def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None
     # A task an earlier run finished is the truth, at whatever r it ran: P4 places only the others.
     reused = [ts for ts in selected if ts in st.finished]
     todo = [ts for ts in selected if ts not in st.finished]
-    ahead = st.next_assign is not None and st.next_assign[0] == epoch
-    assign = st.next_assign[1] if ahead else assign_stage(run_key, epoch, len(todo), len(window))
-    st.next_assign = None
+    pre, st.next_assign = st.next_assign, None
+    ahead = pre is not None and pre[0] == epoch
+    assign = pre[1] if pre is not None and ahead else assign_stage(run_key, epoch, len(todo), len(window))
     times["assign_s"] = 0.0 if ahead else assign["stage_s"]  # solved while window t-1 reconstructed
     rec_f = _submit(reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
     if on_submitted is not None:
