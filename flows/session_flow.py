@@ -45,6 +45,7 @@ from edgerecon.flows.quality_signal import (
 )
 from edgerecon.flows.state import RunCancelled, RunState, progress
 from edgerecon.models.controller import Controller
+from edgerecon.models.defaults import DEFAULT_A, DEFAULT_V
 from edgerecon.models.strategies import PIPELINED, SessionStrategy
 from edgerecon.tasks.atomic import write_json_atomic
 from edgerecon.tasks.errors import OutputFolderError
@@ -151,8 +152,8 @@ class SessionInputs:
 def session_flow(
     session: str,
     out: str,
-    A: Annotated[float, Field(gt=0, le=1)] = 0.85,
-    V: Annotated[float, Field(ge=0)] = 3.0,
+    A: Annotated[float, Field(gt=0, le=1)] = DEFAULT_A,
+    V: Annotated[float, Field(ge=0)] = DEFAULT_V,
     strategy: Strategy = "arbitrary",
     window_max: Annotated[int, Field(ge=1)] = 50,
     inventory: str | None = None,

@@ -28,6 +28,7 @@ import numpy as np
 
 from . import optimizer  # the solver front end: the P3/P4 types and `solve` (as scipy.optimize)
 from .curves import ServerModel, Weights, fit_quality_vs_ratio, quality_factor, quality_vs_ratio
+from .defaults import DEFAULT_A, DEFAULT_V
 from .errors import EdgereconError
 from .learning import CurveLearner
 from .queue import VirtualQueue
@@ -46,8 +47,8 @@ class ControllerOrderError(EdgereconError):
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    A: float = 0.85
-    V: float = 3.0
+    A: float = DEFAULT_A
+    V: float = DEFAULT_V
     strategy: str = "arbitrary"
     window_max: int = 50  # |I|^m of Fixed.V; the first window of Arb.V
     seq_window: int = 100  # Seq.V window: 2000 tasks in 20 epochs (Table 3: 20 x delta)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from edgerecon.models.defaults import DEFAULT_A, DEFAULT_V
 
 app = typer.Typer()
 
@@ -69,8 +70,8 @@ def replay(
             help="arbitrary, fixed, sequential, baseline, traditional, oracle, a comma list, or 'all'."
         ),
     ] = "arbitrary",
-    A: Annotated[float, typer.Option("--A", help="Long-term quality requirement A.")] = 0.85,
-    V: Annotated[float, typer.Option("--V", help="Lyapunov balance factor V.")] = 3.0,
+    A: Annotated[float, typer.Option("--A", help="Long-term quality requirement A.")] = DEFAULT_A,
+    V: Annotated[float, typer.Option("--V", help="Lyapunov balance factor V.")] = DEFAULT_V,
     trace: Annotated[Path | None, typer.Option(help="Replay a recorded edgerecon-trace/1 file.")] = None,
     tasks: Annotated[int, typer.Option(help="Tasks of the testbed workload.")] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of the testbed workload's content and noise.")] = 0,

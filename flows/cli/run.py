@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from edgerecon.models.defaults import DEFAULT_A, DEFAULT_V
 from edgerecon.models.strategies import SESSION_STRATEGIES, SessionStrategyChoice
 
 app = typer.Typer()
@@ -190,8 +191,8 @@ def demo(
             callback=_strategy_or_none,
         ),
     ] = "baseline",
-    A: AOpt = 0.85,
-    V: VOpt = 3.0,
+    A: AOpt = DEFAULT_A,
+    V: VOpt = DEFAULT_V,
     window_max: WindowOpt = DEMO["window_max"],
     inventory: InventoryOptional = None,
     keep_server: Annotated[bool, typer.Option(help="Keep the Prefect server running.")] = False,
@@ -281,8 +282,8 @@ def run(
         ),
     ] = None,
     strategy: StrategyOpt = SessionStrategyChoice["arbitrary"],
-    A: AOpt = 0.85,
-    V: VOpt = 3.0,
+    A: AOpt = DEFAULT_A,
+    V: VOpt = DEFAULT_V,
     window_max: WindowOpt = 50,
     inventory: InventoryOptional = None,
     scheduler: SchedulerOpt = None,
