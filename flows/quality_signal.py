@@ -12,14 +12,17 @@ runs blind (the controller plans on its expected quality).
 
 from __future__ import annotations
 
+import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 QualitySignal = Literal["auto", "reference", "audit", "proxy", "none"]
 QUALITY_SIGNALS: tuple[str, ...] = ("auto", "reference", "audit", "proxy", "none")
 AUDIT_SHARE = 0.10  # the user's default budget for audits: a share of the session's time (issue 21)
+AUDIT_PRIORITY = -1  # an audit's Dask priority: below the reconstructions' 0 (a full server runs them first)
 
 
 def resolve_signal(requested: str, has_reference: bool) -> str:
@@ -169,15 +172,94 @@ def audit_task(
     return {"timestamp": int(timestamp), "fscore": f, "cloud": str(rec["cloud"]), "reused": rec["reused"]}
 
 
+@dataclass(frozen=True)
+class AuditSlot:
+    """Where one audit goes in an epoch (``place_audits``): its server, whether it fits the server's idle
+    time (``idle``: predicted to end within the epoch's Z, so it adds no wall time), and the seconds it is
+    predicted to add to the epoch otherwise (``extra_s``: what the share budget is charged)."""
+
+    server: str
+    idle: bool
+    extra_s: float
+    finish_s: float
+
+
+def place_audits(
+    n: int, models: Sequence[Any], x: Mapping[str, int], r: float, Z: float, scale: float = 1.0
+) -> list[AuditSlot]:
+    """Where ``n`` audits (one task at r = 1 each) go while an epoch reconstructs x_k tasks at ratio r on
+    server k, the epoch lasting Z = max_k C_k(x_k, r) (Eq. 2-3): server k is busy C_k(x_k, r) and idles
+    Z - C_k. An audit on a server with a free slot (x_k below its x_max) runs beside the batch and adds
+    its marginal time O_k(1) / O_k(1)-norm (P_k(x + 1) - P_k(x)); on a full one it waits for a slot and
+    takes C_k(1, 1) after the batch (it has a Dask priority below the reconstructions). Each audit takes
+    the server where it ends first: ``idle`` when that is within the epoch, else it is charged the seconds
+    it lengthens the epoch by (which later audits may then use). ``scale`` multiplies the audits' model
+    time (the box's measured r = 1 task over the model's). Returns the slots in order of placement; a
+    caller that refuses a charged slot must refuse every later one (they assume it was placed)."""
+    if n < 0 or not math.isfinite(Z) or Z < 0 or scale <= 0:
+        raise ValueError(f"{n=}, {Z=}, {scale=} but expected n >= 0, a finite Z >= 0 and scale > 0")
+    busy = {m.name: float(m.batch_time(int(x.get(m.name, 0)), r)) for m in models}
+    used = {m.name: int(x.get(m.name, 0)) for m in models}
+    by = {m.name: m for m in models}
+    out: list[AuditSlot] = []
+    z = float(Z)
+
+    def finish(name: str) -> float:
+        m, k = by[name], used[name]
+        if k < m.x_max:  # a free slot: the batch grows by one task at r = 1
+            prev = float(m.batch_time_full(k)) if k > 0 else 0.0
+            cost = max(0.0, float(m.single_time(1.0)) / m.norm * (float(m.batch_time_full(k + 1)) - prev))
+        else:  # full: after the batch's first slot frees, alone
+            cost = float(m.batch_time(1, 1.0))
+        return busy[name] + scale * cost
+
+    for _ in range(n if by else 0):
+        end_s, name = min((finish(k), k) for k in by)
+        busy[name], used[name] = end_s, used[name] + 1
+        extra = max(0.0, end_s - z)
+        out.append(AuditSlot(name, extra <= 1e-9, extra, end_s))
+        z = max(z, end_s)
+    return out
+
+
+def added_seconds(recon: Sequence[Mapping[str, Any]], audits: Sequence[Mapping[str, Any]]) -> float:
+    """The wall time audits added to one epoch's reconstructions (measured, docs/audit.md): a task that
+    started while an audit held a slot of its server waited for it (the overlap of [the epoch's first
+    start, its start] with the audits there); each server's batch is shifted by its longest wait, and the
+    epoch is lengthened by max_k end_k - max_k (end_k - wait_k). ``recon``/``audits``: dicts with
+    ``server``, ``start`` and ``end`` (wall seconds, as ``dispatch.timed_call`` gives them)."""
+    runs = [q for q in recon if q.get("start") is not None and q.get("end") is not None]
+    if not runs:
+        return 0.0
+    first = min(float(q["start"]) for q in runs)
+    end: dict[str, float] = {}
+    wait: dict[str, float] = {}
+    for q in runs:
+        k, s = str(q["server"]), float(q["start"])
+        w = 0.0
+        for a in audits:
+            if str(a.get("server")) == k and a.get("start") is not None and a.get("end") is not None:
+                w = max(w, min(s, float(a["end"])) - max(first, float(a["start"])))
+        end[k] = max(end.get(k, -math.inf), float(q["end"]))
+        wait[k] = max(wait.get(k, 0.0), w)
+    return max(0.0, max(end.values()) - max(end[k] - wait[k] for k in end))
+
+
 class SessionAudits:
     """The audits of one session without references (issue 21, docs/audit.md): which tasks to audit
     (``models.audit.SystematicSampler``, one stream per stratum at inclusion probability ``pi``), every
     task's predicted quality (F(r) of Eq. 1 for a selected task, what A(d) F(r) leaves for a skipped one,
     Sec. 5.2 / 5.4) and the audited F-scores; ``estimate`` is the difference estimate of
-    ``models.audit.difference_estimate``. ``pi`` is set once, at the end of the first epoch, from the
-    budget: ``share`` of the session's time T, estimated as the larger of the first plan's (Z N / X) and
-    the first window's pace (its wall time N / X, orchestration included), one r = 1 task per audit
-    (the larger of the servers' model and the F(r) profile's own r = 1 task measured on this box)."""
+    ``models.audit.difference_estimate``.
+
+    The design is fixed once, at the end of the first epoch (``start``): pi = (the audits the servers'
+    idle time is predicted to hold over the session + the budget's) / N. The budget is ``share`` of the
+    session's time T (estimated as the larger of the first plan's Z N / X and the first window's pace),
+    in seconds of wall time the audits may add (``budget_s``); an audit costs it nothing when it fits a
+    server's idle time (``place_audits``). The audits wait in ``pending`` until a window's
+    reconstructions are running, go to the idle slots of that window first, then to the budget; what
+    neither takes waits for the next window's idle time. ``added_s`` is the wall time they added,
+    measured from the reconstructions that waited for them (``added_seconds``) plus the session's tail."""
 
     def __init__(self, share: float, seed: int, n_tasks: int, budget: int | None = None) -> None:
         if not 0.0 <= share <= 1.0:
@@ -189,6 +271,7 @@ class SessionAudits:
         self.fixed_budget = budget  # audits a session, set by the caller instead of share x T
         self.audit_task_s: float | None = None
         self.session_estimate_s: float | None = None
+        self.idle_expected = 0  # audits the idle time of the session's epochs is predicted to hold
         self.predicted: dict[int, float] = {}
         self.strata: dict[int, str] = {}
         self.audited: dict[int, float] = {}
@@ -197,9 +280,22 @@ class SessionAudits:
         self.failed: list[dict[str, Any]] = []
         self.created = time.perf_counter()  # the epochs start: the first window's pace estimates T
         self.measured_task_s: float | None = None  # the F(r) profile's r = 1 task on this box, if measured
+        self.cost_scale = 1.0  # an audit's time on this box over the servers' model (>= 1)
+        self.pending: list[dict[str, Any]] = []  # sampled, not yet submitted (waiting for idle time)
+        self.inflight: list[dict[str, Any]] = []  # submitted: their Dask futures under "future"
+        self.placed: dict[int, dict[str, int]] = {}  # epoch -> audits placed beside its reconstructions
+        self.dropped: list[dict[str, Any]] = []  # sampled, never run: the budget was spent at the end
+        self.charged_s = 0.0  # the predicted seconds of the audits charged to the budget
+        self.tail_s = 0.0  # the session's end waiting for its last audits (measured)
+        self.recon: dict[int, list[dict[str, Any]]] = {}  # epoch -> its reconstructions' server/start/end
 
-    def start(self, session_time_s: float, audit_task_s: float) -> None:
-        """The design, fixed before the first audit: pi = budget / N, budget = floor(share T / t_audit)."""
+    def start(
+        self, session_time_s: float, audit_task_s: float, idle_per_epoch: int = 0, epochs: int = 1
+    ) -> None:
+        """The design, fixed before the first audit: budget = floor(share T / t_audit) audits charged to the
+        share, ``idle_per_epoch`` x (``epochs`` - 1) more in the servers' idle time (an epoch's audits run
+        beside the next window's reconstructions: the last window has none after it), pi = their sum / N.
+        A share of 0 turns audits off, idle time included."""
         import numpy as np
         from edgerecon.models.audit import SystematicSampler, audit_budget, session_pi
 
@@ -207,10 +303,23 @@ class SessionAudits:
         # no server model to cost an audit with (a FixedSchedule): no audit rather than a guess
         ok = audit_task_s > 0 and session_time_s >= 0
         self.budget = audit_budget(session_time_s, self.share, audit_task_s) if ok else 0
+        on = ok and self.share > 0
+        self.idle_expected = max(0, int(idle_per_epoch)) * max(0, int(epochs) - 1) if on else 0
         if self.fixed_budget is not None:
-            self.budget = int(self.fixed_budget)
-        self.pi = session_pi(self.budget, self.n_tasks)
+            self.budget, self.idle_expected = int(self.fixed_budget), 0
+        self.pi = session_pi(self.budget + self.idle_expected, self.n_tasks)
         self.sampler = SystematicSampler.create(self.pi, np.random.default_rng(self.seed))
+
+    def budget_s(self, elapsed_s: float) -> float:
+        """The wall time the audits may add: ``share`` of the session's time (its estimate, or what has
+        passed when that is longer); unbounded when the caller fixed the number of audits."""
+        if self.fixed_budget is not None:
+            return math.inf
+        return self.share * max(float(self.session_estimate_s or 0.0), float(elapsed_s))
+
+    def spent_s(self) -> float:
+        """The budget spent: the larger of the charged audits' predicted seconds and the measured ones."""
+        return max(self.charged_s, self.added_s())
 
     def window(
         self, selected: list[int], skipped: list[int], failed: list[int], r: float, plan: dict, f: Any
@@ -231,11 +340,32 @@ class SessionAudits:
             self.predicted[ts], self.strata[ts], self.audited[ts] = 0.0, "selected", 0.0
         return self.sampler.window(selected, skipped) if self.sampler is not None else []
 
-    def add(self, epoch: int, out: dict[str, Any], stratum: str, seconds: float) -> None:
+    def note_recon(self, epoch: int, records: Sequence[Mapping[str, Any]]) -> None:
+        """The server, start and end of epoch ``epoch``'s reconstructions (what ``added_seconds`` reads)."""
+        self.recon[epoch] = [
+            {"server": q.get("server"), "start": q.get("start"), "end": q.get("end")}
+            for q in records
+            if q.get("start") is not None and not q.get("reused")
+        ]
+
+    def added_by_epoch(self) -> dict[int, float]:
+        """Measured seconds the audits added to each epoch's reconstructions (``added_seconds``)."""
+        runs = [e for e in self.entries if e.get("start") is not None] + [
+            f for f in self.failed if f.get("start") is not None
+        ]
+        return {e: added_seconds(recs, runs) for e, recs in sorted(self.recon.items())}
+
+    def added_s(self) -> float:
+        """The wall time the audits added to the session: the epochs' waits plus the tail."""
+        return sum(self.added_by_epoch().values()) + self.tail_s
+
+    def add(self, epoch: int, out: dict[str, Any], stratum: str, seconds: float, **run: Any) -> None:
+        """One audit's result (``audit_task``'s dict) of window ``epoch``; ``run``: where and when it ran
+        (server, start, end, placed: the epoch it ran beside, kind: idle, charged or tail)."""
         self.seconds += seconds
         ts = int(out["timestamp"])
         if out.get("fscore") is None:  # an audit that failed: the task stays unaudited
-            self.failed.append({"epoch": epoch, "timestamp": ts, "reason": out.get("reason")})
+            self.failed.append({"epoch": epoch, "timestamp": ts, "reason": out.get("reason"), **run})
             return
         self.audited[ts] = float(out["fscore"])
         self.entries.append(
@@ -247,6 +377,7 @@ class SessionAudits:
                 "fscore": float(out["fscore"]),
                 "audit_cloud": out.get("cloud"),
                 "seconds": seconds,
+                **run,
             }
         )
 
@@ -263,11 +394,14 @@ class SessionAudits:
 
     def summary(self, A: float, total_time_s: float | None) -> dict[str, Any]:
         """The report's ``audit`` section: the session's long-term estimate, its 95 % interval, the audits
-        and their share of the session's time, and whether the interval holds A."""
+        (placed in idle time, charged to the budget, dropped), the wall time they added and its share of
+        the session's (``audit_share_of_time``), and whether the interval holds A."""
         import dataclasses
 
         e = self.estimate()
-        share = None if not total_time_s else self.seconds / total_time_s
+        added = self.added_s()
+        share = None if not total_time_s else added / total_time_s
+        kinds = [str(x.get("kind")) for x in self.entries + self.failed]
         return {
             "estimator": "difference (model prediction + stratified mean audit residual), docs/audit.md",
             "estimated_long_term_quality": e.mean,
@@ -280,10 +414,19 @@ class SessionAudits:
             "audits": len(self.entries),
             "audits_failed": self.failed,
             "audit_seconds": self.seconds,
+            "audit_added_s": added,
             "audit_share_of_time": share,
+            "audits_idle": kinds.count("idle"),
+            "audits_charged": kinds.count("charged") + kinds.count("tail"),
+            "audits_dropped": self.dropped,
+            "added_by_epoch": {str(k): v for k, v in self.added_by_epoch().items()},
+            "tail_s": self.tail_s,
+            "placed_by_epoch": {str(k): v for k, v in sorted(self.placed.items())},
             "share": self.share,
             "pi": self.pi,
             "budget": self.budget,
+            "idle_expected": self.idle_expected,
+            "charged_predicted_s": self.charged_s,
             "audit_task_s": self.audit_task_s,
             "session_time_estimate_s": self.session_estimate_s,
             "seed": self.seed,

@@ -80,11 +80,14 @@ def test_a_session_without_references_audits_and_reports_its_estimate(audited):
     assert 0.0 <= lo <= a["estimated_long_term_quality"] <= hi
     t = report["totals"]
     assert t["estimated_long_term_quality"] == a["estimated_long_term_quality"] and t["audits"] == a["audits"]
-    assert 0 < t["audit_share_of_time"] == pytest.approx(a["audit_seconds"] / t["total_time_s"])
-    # every epoch says what it knows: its estimate, se and audits; an audited one feeds the controller
+    # the share of time is the wall time the audits added (reconstructions that waited, the tail)
+    assert t["audit_share_of_time"] == pytest.approx(a["audit_added_s"] / t["total_time_s"])
+    assert a["audit_added_s"] == pytest.approx(sum(a["added_by_epoch"].values()) + a["tail_s"])
+    # every epoch says what it knows: its estimate, se and audits; once an audit is in, the estimate
+    # (predictions + the audits' mean residuals) feeds the controller, before that its prediction does
     for e in report["epochs"]:
-        assert {"audits", "audit_estimate", "audit_se"} <= set(e), e
-        if e["audits"]:
+        assert {"audits", "audit_estimate", "audit_se", "audits_idle", "audits_charged"} <= set(e), e
+        if e["audit_estimate"] is not None:
             assert e["observed_quality"] == pytest.approx(e["audit_estimate"])
         else:
             assert e["observed_quality"] is None
@@ -118,9 +121,10 @@ def test_the_audit_budget_is_the_design_and_audited_clouds_are_the_outputs(audit
     _, report = audited
     a = report["audit"]
     n = report["totals"]["tasks"]
+    assert a["idle_expected"] == 0  # a fixed number of audits a session: the design is that number
     assert a["pi"] == pytest.approx(min(1.0, a["budget"] / n))
     # a systematic sample per stratum: floor or ceil of N_h pi audits each, so at most the budget + 2
-    assert a["audits"] + len(a["audits_failed"]) <= a["budget"] + 2
+    assert a["audits"] + len(a["audits_failed"]) <= a["budget"] + 2 and not a["audits_dropped"]
     recs = {t["timestamp"]: t for t in report["tasks"]}
     for entry in a["entries"]:
         assert Path(entry["audit_cloud"]).is_file() and Path(entry["audit_cloud"]).parent.name == "r1.00"
@@ -153,3 +157,26 @@ def test_no_held_out_score_with_references_unless_asked(env):
     )
     ok = [t for t in asked["tasks"] if t["status"] == "ok"]
     assert ok and all("holdout" in (t.get("details") or {}) for t in ok)
+
+
+def test_audits_run_beside_a_later_window_idle_time_first(audited):
+    """An audit of window t is placed once window t is in, beside a later window's reconstructions (idle
+    time first, then the budget), or after the last window (the tail); every one is counted once, in
+    the epoch it ran beside."""
+    _, report = audited
+    a, epochs = report["audit"], report["epochs"]
+    ends = {}
+    for t in report["tasks"]:
+        if t.get("end") is not None:
+            ends[t["epoch"]] = max(ends.get(t["epoch"], 0.0), t["end"])
+    last = max(e["epoch"] for e in epochs)
+    for entry in a["entries"]:
+        assert entry["kind"] in ("idle", "charged", "tail"), entry
+        assert entry["placed"] >= entry["epoch"] and (entry["kind"] != "tail" or entry["placed"] == last)
+        if entry["epoch"] in ends:  # submitted once its own window's reconstructions were in
+            assert entry["start"] >= ends[entry["epoch"]] - 1e-3, entry
+    ran = a["entries"] + a["audits_failed"]
+    assert sum(e["audits_idle"] + e["audits_charged"] for e in epochs) == len(ran)
+    assert a["audits_idle"] + a["audits_charged"] == len(ran)
+    for e in epochs:
+        assert e["audit_added_s"] >= 0.0
