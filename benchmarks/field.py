@@ -11,12 +11,16 @@ Scenes: (a) rendered `walk`, 100 timestamps (arc, 5 cameras, 960x540); (b) rende
 surround rig (4 cameras), 60 timestamps; (c) ../shared/data/pose2sim_single, 100 timestamps (golden
 references made first by `make_gold` at r = 1 with the flow's preset). FIELD_BENCH_SCENES=walk,handshake,
 pose2sim_single picks some (added to the other scenes of an earlier field.json at the same share);
-FIELD_BENCH_SHARE the audit share (default the flow's 0.10).
+FIELD_BENCH_TIMESTAMPS shortens the rendered scenes (a quick check; the issue's targets are on the above);
+FIELD_BENCH_SHARE the audit share (default the flow's 0.10). A field.json keeps the scenes of earlier
+runs only at the same share and audit design (``DESIGN``).
 
 Per run: `true_long_term_quality` (every timestamp's delivered cloud, before any audit replaced it: its
 own at the epoch's r, or the stale stand-in of a skipped task, scored against the reference: the exact
 geometry of a rendered scene, the gold clouds of pose2sim), `estimated_long_term_quality` and its
-`interval` (the run without references), `audits`, `audit_share_of_time`, `total_time_s`. Targets (issue
+`interval` (the run without references), `audits` (placed in the servers' idle time, `audits_idle`, or
+charged to the budget, `audits_charged`, per epoch in `audits_by_epoch`), `audit_share_of_time` (the wall
+time the audits added, `audit_added_s`, over `total_time_s`), `total_time_s`. Targets (issue
 21): without references |true - A| <= 0.02, the interval holds the true value, audit_share_of_time <= 0.15,
 time within 1.2x of the run with references. A rendered scene's exact geometry is not what A means (an
 F-score against the pipeline at r = 1): the pipeline at r = 1 does not reach it, so there a run on audits
@@ -36,6 +40,8 @@ from typing import Any
 from benchmarks import common
 
 A, V = 0.85, 3.0
+# The audit design a field.json holds (docs/audit.md): a run adds only to the scenes of the same design.
+DESIGN = "idle time first, the share budget on the wall time added"
 WINDOW_MAX = 8
 SCENES = {
     "walk": {"scenario": "walk", "timestamps": 100, "cameras": 5, "layout": "arc"},
@@ -47,7 +53,9 @@ SIZE = {"width": 960, "height": 540}
 
 def _scene(name: str, root: Path) -> tuple[Path, Path, str | None, dict[str, Any]]:
     """(manifest with references, session path the flow sees without them, gold folder or None, info)."""
-    spec = SCENES[name]
+    spec = dict(SCENES[name])
+    if "scenario" in spec and os.environ.get("FIELD_BENCH_TIMESTAMPS"):  # a shorter rendered scene
+        spec["timestamps"] = int(os.environ["FIELD_BENCH_TIMESTAMPS"])
     if "scenario" in spec:
         manifest, info = common.rendered_scene(
             spec["scenario"],
@@ -116,7 +124,24 @@ def _run(
         "audits": a.get("audits", 0),
         "audit_budget": a.get("budget"),
         "audit_seconds": a.get("audit_seconds", 0.0),
+        # the wall time the audits added (reconstructions that waited for one, the session's tail) and
+        # its share of total_time_s; audits placed in the servers' idle time vs charged to the budget
+        "audit_added_s": a.get("audit_added_s", 0.0 if with_refs else None),
         "audit_share_of_time": a.get("audit_share_of_time", 0.0 if with_refs else None),
+        "audits_idle": a.get("audits_idle", 0),
+        "audits_charged": a.get("audits_charged", 0),
+        "audits_dropped": len(a.get("audits_dropped") or []),
+        "audits_expected": (a.get("budget") or 0) + (a.get("idle_expected") or 0) if a else None,
+        "audit_tail_s": a.get("tail_s"),
+        "audits_by_epoch": [
+            {
+                k: e.get(k)
+                for k in ("epoch", "x", "Z", "audits", "audits_idle", "audits_charged", "audit_added_s")
+            }
+            for e in rep["epochs"]
+        ]
+        if a
+        else None,
         "predicted_long_term_quality": a.get("predicted_long_term_quality"),
         "total_time_s": t["total_time_s"],
         "flow_wall_s": run.wall_s,
@@ -184,7 +209,8 @@ def _earlier(share: float) -> dict[str, Any]:
         old = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
-    return old.get("scenes", {}) if old.get("audit_share") == share else {}
+    same = old.get("audit_share") == share and old.get("audit_design") == DESIGN
+    return old.get("scenes", {}) if same else {}
 
 
 def _write(results: dict[str, Any], share: float, wall_s: float, complete: bool) -> None:
@@ -199,6 +225,7 @@ def _write(results: dict[str, Any], share: float, wall_s: float, complete: bool)
             "V": V,
             "window_max": WINDOW_MAX,
             "audit_share": share,
+            "audit_design": DESIGN,
             "scenes": results,
             "targets": {
                 "abs_true_gap_without_references": 0.02,

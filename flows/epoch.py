@@ -755,6 +755,7 @@ def _audit_rows(st: RunState) -> None:
     (measured, ``SessionAudits.added_by_epoch``)."""
     aud = st.audits
     added = aud.added_by_epoch()
+    last = max((int(row["epoch"]) for row in st.epochs), default=None)
     for row in st.epochs:
         e = int(row["epoch"])
         mine = [x for x in aud.entries if x["epoch"] == e]
@@ -764,7 +765,8 @@ def _audit_rows(st: RunState) -> None:
             audit_s=sum(x["seconds"] for x in mine),
             audits_idle=p.get("idle", 0),
             audits_charged=p.get("charged", 0) + p.get("tail", 0),
-            audit_added_s=added.get(e, 0.0) + (aud.tail_s if p.get("tail") else 0.0),
+            # the session's end waiting for its audits is the last epoch's
+            audit_added_s=added.get(e, 0.0) + (aud.tail_s if e == last else 0.0),
         )
 
 

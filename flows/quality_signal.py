@@ -311,11 +311,14 @@ class SessionAudits:
         self.sampler = SystematicSampler.create(self.pi, np.random.default_rng(self.seed))
 
     def budget_s(self, elapsed_s: float) -> float:
-        """The wall time the audits may add: ``share`` of the session's time (its estimate, or what has
-        passed when that is longer); unbounded when the caller fixed the number of audits."""
+        """The wall time the audits may add: ``share`` of the session's time, projected from its pace so
+        far (``elapsed_s`` over the tasks covered, times N; the first estimate before any is covered),
+        never less than what has passed; unbounded when the caller fixed the number of audits."""
         if self.fixed_budget is not None:
             return math.inf
-        return self.share * max(float(self.session_estimate_s or 0.0), float(elapsed_s))
+        covered = len(self.predicted)
+        T = float(self.session_estimate_s or 0.0) if not covered else elapsed_s * self.n_tasks / covered
+        return self.share * max(T, float(elapsed_s))
 
     def spent_s(self) -> float:
         """The budget spent: the larger of the charged audits' predicted seconds and the measured ones."""

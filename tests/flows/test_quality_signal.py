@@ -115,6 +115,7 @@ def test_the_design_counts_the_idle_audits_and_the_budget_governs_the_added_time
     aud.start(session_time_s=100.0, audit_task_s=2.5, idle_per_epoch=2, epochs=5)
     # 4 audits on 10 % of the time and 2 in each of the 4 epochs that have one after them
     assert (aud.budget, aud.idle_expected, aud.pi) == (4, 8, pytest.approx(12 / 40))
+    # before any task is covered: share x the first estimate, or what has passed when longer
     assert aud.budget_s(50.0) == pytest.approx(10.0) and aud.budget_s(300.0) == pytest.approx(30.0)
     aud.charged_s = 2.0
     aud.note_recon(
@@ -122,6 +123,8 @@ def test_the_design_counts_the_idle_audits_and_the_budget_governs_the_added_time
     )
     aud.add(1, {"timestamp": 5, "fscore": 0.9}, "selected", 5.0, server="a", start=9.0, end=14.0)
     aud.tail_s = 1.5
+    aud.window(list(range(10)), [], [], 0.8, {"expected_quality": 0.8}, None)  # 10 of 40 tasks covered
+    assert aud.budget_s(30.0) == pytest.approx(0.1 * 30.0 * 40 / 10)  # projected from the pace
     # the reconstruction on "a" waited 4 s for the audit; the tail adds 1.5 s; more than predicted
     assert aud.added_by_epoch() == {3: pytest.approx(4.0)} and aud.spent_s() == pytest.approx(5.5)
     s = aud.summary(0.85, total_time_s=55.0)
