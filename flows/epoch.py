@@ -608,15 +608,18 @@ def _start_audits(st: RunState, epoch: int, window: list[int], plan: dict[str, A
     if t1 > 0 and aud.measured_task_s:  # the profile's r = 1 task measured here beats the model
         t1 = max(t1, float(aud.measured_task_s))
     aud.cost_scale = t1 / model_t1 if model_t1 > 0 else 1.0
-    nxt = st.plans.get(epoch + 1)
-    idle = 0
+    nxt, epochs = st.plans.get(epoch + 1), -(-aud.n_tasks // X)
+    idle = 0.0
     if nxt is not None and models:
         p = _plain(nxt)
         slots = place_audits(64, models, dict(p["x"]), float(p["r"]), float(p["Z"]), aud.cost_scale)
-        idle = sum(1 for s in slots if s.idle)
-    aud.start(T, t1, idle, -(-aud.n_tasks // X))
+        # a spare server holds one audit at a time: as many an epoch as one epoch's time lasts of it
+        idle = sum(1.0 for s in slots if s.idle and not s.spare) + sum(
+            min(1.0, T / epochs / s.finish_s) for s in slots if s.spare and s.finish_s > 0
+        )
+    aud.start(T, t1, idle, epochs)
     _log().info(
-        "audits: %d of %d tasks (pi %.3f) at ~%.1f s each: ~%d in the servers' idle time (%d an epoch), "
+        "audits: %d of %d tasks (pi %.3f) at ~%.1f s each: ~%d in the servers' idle time (%.2f an epoch), "
         "%d on %.0f %% of a session of ~%.0f s",
         aud.budget + aud.idle_expected,
         aud.n_tasks,
@@ -658,7 +661,10 @@ def _place_audits(st: RunState, epoch: int, final: bool) -> dict[str, int]:
         x, Z = (dict(a.x), float(a.Z)) if a is not None else (dict(p["x"]), float(p["Z"]))
         r = float(p["r"])
         _wait_for_recon(st)  # the window's tasks reach the scheduler first: the audits queue behind
-    slots = place_audits(len(aud.pending), _audit_models(st), x, r, Z, aud.cost_scale)
+    running: dict[str, int] = {}
+    for job in aud.inflight:  # still running after _take_audits
+        running[job["server"]] = running.get(job["server"], 0) + 1
+    slots = place_audits(len(aud.pending), _audit_models(st), x, r, Z, aud.cost_scale, running)
     budget = aud.budget_s(time.perf_counter() - aud.created)
     for job, slot in zip(list(aud.pending), slots, strict=False):
         if not slot.idle:
@@ -668,7 +674,8 @@ def _place_audits(st: RunState, epoch: int, final: bool) -> dict[str, int]:
         kind = "tail" if final else ("idle" if slot.idle else "charged")
         counts[kind] += 1
         aud.pending.remove(job)
-        aud.inflight.append({**job, "kind": kind, "placed": target, "future": _submit_audit(st, job, slot)})
+        fut = _submit_audit(st, job, slot)
+        aud.inflight.append({**job, "kind": kind, "placed": target, "server": slot.server, "future": fut})
     counts["deferred"] = 0 if final else len(aud.pending)
     if final and aud.pending:
         counts["dropped"] = len(aud.pending)
@@ -741,7 +748,7 @@ def _take_audits(st: RunState, block: bool) -> None:
             run = {k: out.get(k) for k in ("server", "start", "end")}
         except Exception as exc:  # a lost server: the task stays unaudited, the report says why
             value = {"timestamp": ts, "fscore": None, "reason": f"{type(exc).__name__}: {exc}"}
-            seconds, run = 0.0, {"server": None, "start": None, "end": None}
+            seconds, run = 0.0, {"server": job.get("server"), "start": None, "end": None}
         where = {"placed": job["placed"], "kind": job["kind"], **run}
         aud.add(int(job["epoch"]), value, job["stratum"], seconds, **where)
         rec = by_ts.get(ts)

@@ -175,32 +175,49 @@ def audit_task(
 @dataclass(frozen=True)
 class AuditSlot:
     """Where one audit goes in an epoch (``place_audits``): its server, whether it fits the server's idle
-    time (``idle``: predicted to end within the epoch's Z, so it adds no wall time), and the seconds it is
-    predicted to add to the epoch otherwise (``extra_s``: what the share budget is charged)."""
+    time (``idle``: predicted to end within the epoch's Z, or on a server the plan leaves empty,
+    ``spare``, so it adds no wall time), and the seconds it is predicted to add to the epoch otherwise
+    (``extra_s``: what the share budget is charged)."""
 
     server: str
     idle: bool
     extra_s: float
     finish_s: float
+    spare: bool = False
 
 
 def place_audits(
-    n: int, models: Sequence[Any], x: Mapping[str, int], r: float, Z: float, scale: float = 1.0
+    n: int,
+    models: Sequence[Any],
+    x: Mapping[str, int],
+    r: float,
+    Z: float,
+    scale: float = 1.0,
+    running: Mapping[str, int] | None = None,
 ) -> list[AuditSlot]:
     """Where ``n`` audits (one task at r = 1 each) go while an epoch reconstructs x_k tasks at ratio r on
     server k, the epoch lasting Z = max_k C_k(x_k, r) (Eq. 2-3): server k is busy C_k(x_k, r) and idles
-    Z - C_k. An audit on a server with a free slot (x_k below its x_max) runs beside the batch and adds
-    its marginal time O_k(1) / O_k(1)-norm (P_k(x + 1) - P_k(x)); on a full one it waits for a slot and
-    takes C_k(1, 1) after the batch (it has a Dask priority below the reconstructions). Each audit takes
-    the server where it ends first: ``idle`` when that is within the epoch, else it is charged the seconds
-    it lengthens the epoch by (which later audits may then use). ``scale`` multiplies the audits' model
-    time (the box's measured r = 1 task over the model's). Returns the slots in order of placement; a
-    caller that refuses a charged slot must refuse every later one (they assume it was placed)."""
+    Z - C_k. A server the plan leaves empty (x_k = 0, x_max >= 2, no audit ``running`` there) is spare:
+    it takes one audit whatever its length (``spare``: it may run on past the epoch, holding one of the
+    server's x_max slots; a later window that needs them all waits, which ``added_seconds`` measures).
+    Otherwise an audit on a server with a free slot (x_k below x_max) runs beside the batch and adds its
+    marginal time O_k(1) / norm (P_k(x + 1) - P_k(x)); on a full one it waits for a slot (its Dask
+    priority is below the reconstructions') and takes C_k(1, 1) after the batch; an audit still
+    ``running`` there counts as one more task at r = 1 first. Each audit takes the server where it ends
+    first: ``idle`` when that is within the epoch, else it is charged the seconds it lengthens the epoch
+    by (which later audits may then use). ``scale`` multiplies the audits' model time (the box's measured
+    r = 1 task over the model's). Returns the slots in order of placement; a caller that refuses a
+    charged slot must refuse every later one (they assume it was placed)."""
     if n < 0 or not math.isfinite(Z) or Z < 0 or scale <= 0:
         raise ValueError(f"{n=}, {Z=}, {scale=} but expected n >= 0, a finite Z >= 0 and scale > 0")
-    busy = {m.name: float(m.batch_time(int(x.get(m.name, 0)), r)) for m in models}
-    used = {m.name: int(x.get(m.name, 0)) for m in models}
+    run = dict(running or {})
     by = {m.name: m for m in models}
+    busy = {
+        k: float(m.batch_time(int(x.get(k, 0)), r)) + scale * run.get(k, 0) * float(m.batch_time(1, 1.0))
+        for k, m in by.items()
+    }
+    used = {k: int(x.get(k, 0)) + run.get(k, 0) for k in by}
+    spare = [k for k, m in by.items() if not x.get(k) and not run.get(k) and m.x_max >= 2]
     out: list[AuditSlot] = []
     z = float(Z)
 
@@ -214,6 +231,12 @@ def place_audits(
         return busy[name] + scale * cost
 
     for _ in range(n if by else 0):
+        if spare:
+            name = spare.pop(0)
+            end_s = finish(name)
+            busy[name], used[name] = end_s, used[name] + 1
+            out.append(AuditSlot(name, True, 0.0, end_s, spare=True))
+            continue
         end_s, name = min((finish(k), k) for k in by)
         busy[name], used[name] = end_s, used[name] + 1
         extra = max(0.0, end_s - z)
@@ -290,7 +313,7 @@ class SessionAudits:
         self.recon: dict[int, list[dict[str, Any]]] = {}  # epoch -> its reconstructions' server/start/end
 
     def start(
-        self, session_time_s: float, audit_task_s: float, idle_per_epoch: int = 0, epochs: int = 1
+        self, session_time_s: float, audit_task_s: float, idle_per_epoch: float = 0.0, epochs: int = 1
     ) -> None:
         """The design, fixed before the first audit: budget = floor(share T / t_audit) audits charged to the
         share, ``idle_per_epoch`` x (``epochs`` - 1) more in the servers' idle time (an epoch's audits run
@@ -304,7 +327,8 @@ class SessionAudits:
         ok = audit_task_s > 0 and session_time_s >= 0
         self.budget = audit_budget(session_time_s, self.share, audit_task_s) if ok else 0
         on = ok and self.share > 0
-        self.idle_expected = max(0, int(idle_per_epoch)) * max(0, int(epochs) - 1) if on else 0
+        idle = max(0.0, float(idle_per_epoch)) * max(0, int(epochs) - 1)
+        self.idle_expected = math.floor(idle + 1e-9) if on else 0
         if self.fixed_budget is not None:
             self.budget, self.idle_expected = int(self.fixed_budget), 0
         self.pi = session_pi(self.budget + self.idle_expected, self.n_tasks)

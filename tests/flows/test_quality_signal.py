@@ -86,6 +86,13 @@ def test_audits_go_to_the_idle_servers_first_and_the_rest_is_charged():
     # the box runs audits 3x slower than the model says: nothing fits
     assert not place_audits(1, [fast, slow], x, r, Z, scale=3.0)[0].idle
     assert place_audits(2, [], x, r, Z) == []
+    # a server the plan leaves empty is spare: it takes one audit, however long, at no wall time
+    spare = place_audits(2, [fast, _server("empty", 2, 4.0)], {"fast": 2}, r, Z=3.0)
+    assert (spare[0].server, spare[0].idle, spare[0].spare, spare[0].finish_s) == ("empty", True, True, 4.0)
+    assert not spare[1].spare and spare[1].server == "fast" and spare[1].extra_s == 2.0  # ends at 5
+    # an audit still running there: no longer spare, and it counts as one more task at r = 1
+    busy = place_audits(1, [_server("empty", 2, 4.0)], {}, r, Z=3.0, running={"empty": 1})
+    assert not busy[0].spare and busy[0].finish_s == 4.0 + 2.0  # P(2) - P(1) = 2 s beside it
     with pytest.raises(ValueError, match="Z="):
         place_audits(1, [fast], x, r, float("nan"))
 
