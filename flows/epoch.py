@@ -568,11 +568,14 @@ def collect_audits(
     t0 = time.perf_counter()
     aud.note_recon(epoch, records)
     final = st.started_epoch <= epoch  # no later window reconstructs: the audits left are the tail
-    _take_audits(st, block=False)
-    placed = _place_audits(st, epoch, final)
+    _take_audits(st, block=final)  # the tail first waits for the audits still running
     if final:
-        _take_audits(st, block=True)
         aud.tail_s += time.perf_counter() - t0
+    placed = _place_audits(st, epoch, final)
+    if final:  # then runs what the budget holds of those still queued
+        t1 = time.perf_counter()
+        _take_audits(st, block=True)
+        aud.tail_s += time.perf_counter() - t1
         _audit_rows(st)
     window = list(range(int(row["window_first"]), int(row["window_last"]) + 1))
     window = [ts for ts in window if ts in aud.predicted]
@@ -664,7 +667,9 @@ def _place_audits(st: RunState, epoch: int, final: bool) -> dict[str, int]:
     running: dict[str, int] = {}
     for job in aud.inflight:  # still running after _take_audits
         running[job["server"]] = running.get(job["server"], 0) + 1
-    slots = place_audits(len(aud.pending), _audit_models(st), x, r, Z, aud.cost_scale, running)
+    models = _audit_models(st)
+    # after the last window nothing reconstructs: no server is spare, every audit lengthens the session
+    slots = place_audits(len(aud.pending), models, x, r, Z, aud.cost_scale, running, spare=not final)
     budget = aud.budget_s(time.perf_counter() - aud.created)
     for job, slot in zip(list(aud.pending), slots, strict=False):
         if not slot.idle:
@@ -733,9 +738,13 @@ def _wait_for_recon(st: RunState, timeout_s: float = 3.0) -> None:
 
 def _take_audits(st: RunState, block: bool) -> None:
     """Take in the submitted audits that are done (all of them, waiting, when ``block``): each joins the
-    estimate with where and when it ran; an audited task's r = 1 cloud becomes its output."""
+    estimate with where and when it ran; an audited task's r = 1 cloud becomes its output; its measured
+    time over the server's model updates ``cost_scale`` (the median so far: the box may be loaded)."""
+    import statistics
+
     aud = st.audits
     by_ts = {int(q["timestamp"]): q for q in st.tasks}
+    model_t1 = {m.name: float(m.batch_time(1, 1.0)) for m in _audit_models(st)} if aud.inflight else {}
     for job in list(aud.inflight):
         fut = job["future"]
         if not block and not fut.done():
@@ -751,6 +760,9 @@ def _take_audits(st: RunState, block: bool) -> None:
             seconds, run = 0.0, {"server": job.get("server"), "start": None, "end": None}
         where = {"placed": job["placed"], "kind": job["kind"], **run}
         aud.add(int(job["epoch"]), value, job["stratum"], seconds, **where)
+        if seconds > 0 and run["server"] in model_t1:  # what an audit takes on this box, as measured
+            aud.cost_seen.append(seconds / model_t1[run["server"]])
+            aud.cost_scale = float(statistics.median(aud.cost_seen))
         rec = by_ts.get(ts)
         if value.get("fscore") is not None and value.get("cloud") and rec is not None:
             rec.update(delivered_cloud=rec["cloud"], cloud=value["cloud"], audit=value)

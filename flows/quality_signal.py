@@ -194,6 +194,8 @@ def place_audits(
     Z: float,
     scale: float = 1.0,
     running: Mapping[str, int] | None = None,
+    *,
+    spare: bool = True,
 ) -> list[AuditSlot]:
     """Where ``n`` audits (one task at r = 1 each) go while an epoch reconstructs x_k tasks at ratio r on
     server k, the epoch lasting Z = max_k C_k(x_k, r) (Eq. 2-3): server k is busy C_k(x_k, r) and idles
@@ -207,7 +209,8 @@ def place_audits(
     first: ``idle`` when that is within the epoch, else it is charged the seconds it lengthens the epoch
     by (which later audits may then use). ``scale`` multiplies the audits' model time (the box's measured
     r = 1 task over the model's). Returns the slots in order of placement; a caller that refuses a
-    charged slot must refuse every later one (they assume it was placed)."""
+    charged slot must refuse every later one (they assume it was placed). ``spare=False``: no server is
+    spare (after the session's last window every audit lengthens it)."""
     if n < 0 or not math.isfinite(Z) or Z < 0 or scale <= 0:
         raise ValueError(f"{n=}, {Z=}, {scale=} but expected n >= 0, a finite Z >= 0 and scale > 0")
     run = dict(running or {})
@@ -217,7 +220,7 @@ def place_audits(
         for k, m in by.items()
     }
     used = {k: int(x.get(k, 0)) + run.get(k, 0) for k in by}
-    spare = [k for k, m in by.items() if not x.get(k) and not run.get(k) and m.x_max >= 2]
+    empty = [k for k, m in by.items() if spare and not x.get(k) and not run.get(k) and m.x_max >= 2]
     out: list[AuditSlot] = []
     z = float(Z)
 
@@ -231,8 +234,8 @@ def place_audits(
         return busy[name] + scale * cost
 
     for _ in range(n if by else 0):
-        if spare:
-            name = spare.pop(0)
+        if empty:
+            name = empty.pop(0)
             end_s = finish(name)
             busy[name], used[name] = end_s, used[name] + 1
             out.append(AuditSlot(name, True, 0.0, end_s, spare=True))
@@ -303,7 +306,8 @@ class SessionAudits:
         self.failed: list[dict[str, Any]] = []
         self.created = time.perf_counter()  # the epochs start: the first window's pace estimates T
         self.measured_task_s: float | None = None  # the F(r) profile's r = 1 task on this box, if measured
-        self.cost_scale = 1.0  # an audit's time on this box over the servers' model (>= 1)
+        self.cost_scale = 1.0  # an audit's time on this box over the servers' model
+        self.cost_seen: list[float] = []  # the audits' measured time over the model, as they come in
         self.pending: list[dict[str, Any]] = []  # sampled, not yet submitted (waiting for idle time)
         self.inflight: list[dict[str, Any]] = []  # submitted: their Dask futures under "future"
         self.placed: dict[int, dict[str, int]] = {}  # epoch -> audits placed beside its reconstructions

@@ -90,6 +90,9 @@ def test_audits_go_to_the_idle_servers_first_and_the_rest_is_charged():
     spare = place_audits(2, [fast, _server("empty", 2, 4.0)], {"fast": 2}, r, Z=3.0)
     assert (spare[0].server, spare[0].idle, spare[0].spare, spare[0].finish_s) == ("empty", True, True, 4.0)
     assert not spare[1].spare and spare[1].server == "fast" and spare[1].extra_s == 2.0  # ends at 5
+    # after the last window nothing reconstructs: no server is spare, the first audit costs its time
+    tail = place_audits(2, [_server("empty", 2, 4.0), _server("other", 2, 4.0)], {}, r, Z=0.0, spare=False)
+    assert [(t.idle, t.extra_s) for t in tail] == [(False, 4.0), (True, 0.0)]  # the second beside it
     # an audit still running there: no longer spare, and it counts as one more task at r = 1
     busy = place_audits(1, [_server("empty", 2, 4.0)], {}, r, Z=3.0, running={"empty": 1})
     assert not busy[0].spare and busy[0].finish_s == 4.0 + 2.0  # P(2) - P(1) = 2 s beside it
