@@ -142,3 +142,40 @@ def test_the_design_counts_the_idle_audits_and_the_budget_governs_the_added_time
     off = SessionAudits(0.0, seed=2, n_tasks=40)
     off.start(session_time_s=100.0, audit_task_s=2.5, idle_per_epoch=2, epochs=5)  # share 0: no audits
     assert off.pi == 0.0 and off.window([0, 1], [2, 3], [], 0.8, {}, None) == []
+
+
+def test_late_audits_leave_the_session_estimate_unbiased():
+    """Audits that come in windows later (idle slots of later epochs, the tail) change nothing of which
+    tasks were sampled: the session's estimate is the same in any order of arrival, and over random
+    starts its mean is the true long-term quality (0.721), where the model alone says 0.80."""
+    import numpy as np
+    from edgerecon.flows.quality_signal import SessionAudits
+
+    n, width = 60, 10
+    truth = {i: 0.75 + 0.15 * np.sin(i / 9.0) - (0.1 if i % width < 3 else 0.0) for i in range(n)}
+    estimates = []
+    for seed in range(400):
+        runs = []
+        for late in (False, True):
+            aud = SessionAudits(0.1, seed=seed, n_tasks=n)
+            aud.start(session_time_s=100.0, audit_task_s=2.5, idle_per_epoch=1, epochs=6)  # pi 9 / 60
+            queued = []
+            for w in range(n // width):
+                ids = list(range(w * width, (w + 1) * width))
+                picked = aud.window(ids[:3], ids[3:], [], 0.8, {"expected_quality": 0.8}, None)
+                queued += [(w, ts) for ts in picked]
+                if not late:  # each window's audits in before the next window
+                    for ww, ts in [q for q in queued if q[0] == w]:
+                        aud.add(ww, {"timestamp": ts, "fscore": truth[ts]}, aud.strata[ts], 1.0)
+            if late:  # all of them after the last window, last first
+                for ww, ts in reversed(queued):
+                    aud.add(ww, {"timestamp": ts, "fscore": truth[ts]}, aud.strata[ts], 1.0)
+            runs.append(aud.estimate().mean)
+        assert runs[0] == pytest.approx(runs[1], abs=1e-12)
+        estimates.append(runs[1])
+    true_mean = sum(truth.values()) / n
+    est = np.asarray(estimates, dtype=float)
+    assert abs(est.mean() - true_mean) <= 4 * est.std(ddof=1) / np.sqrt(len(est)) + 1e-3, (
+        est.mean(),
+        true_mean,
+    )
