@@ -888,6 +888,7 @@ def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None
     """The work of epoch ``epoch`` (the module docstring); returns the epoch's row. ``on_submitted`` is
     called once window t's reconstructions are on the servers (``flows.engine``: the cancel question)."""
     run_key = st.key
+    st.started_epoch = epoch
     times: dict[str, Any] = {"start": time.time()}
     plan = _plain(st.plans[epoch])
     sel, times["boot_s"] = first_selection(st, run_key, epoch, plan)

@@ -67,6 +67,7 @@ class RunState:
     volume_warned: set[str] = field(default_factory=set)  # capture-volume warnings already on the console
     offline: bool = False  # the Prefect API stopped answering: stages run as plain calls from here on
     engine: Any = None  # the thread running the epochs (``flows.engine.EpochEngine``)
+    started_epoch: int = 0  # the last epoch whose body began (``flows.epoch.epoch_body``)
     # (epoch, P4's assignment) solved once the DD of that epoch's window selected its tasks, while the
     # previous window reconstructed (``flows.epoch.detect_then_assign``)
     next_assign: tuple[int, dict[str, Any]] | None = None
