@@ -27,7 +27,9 @@ import threading
 import time
 from typing import Any
 
-from edgerecon.flows.epoch import cancel_requested, collect_score, epoch_body, plan_stage
+from edgerecon.flows.epoch import collect_score, epoch_body
+from edgerecon.flows.prefect_api import cancel_requested
+from edgerecon.flows.stages import plan_stage
 from edgerecon.flows.state import RunCancelled, RunState
 from prefect.runtime import flow_run
 

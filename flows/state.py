@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any
 
 RUNS: dict[str, RunState] = {}
@@ -107,3 +107,8 @@ def get_run(key: str) -> RunState:
             f"no running session {key!r} in {__name__} (pid {os.getpid()}, registry "
             f"{id(RUNS):#x} holds {sorted(RUNS)})"
         ) from None
+
+
+def plain(obj: Any) -> dict[str, Any]:
+    """A dataclass (the controller's plan, assignment, record) or a mapping as a plain dict."""
+    return asdict(obj) if is_dataclass(obj) and not isinstance(obj, type) else dict(obj)
