@@ -14,14 +14,11 @@ nanny-supervised process) and rendered `walk` scenes, each session is one `edger
 - one with the DD worker SIGKILLed while it runs a DD window (replaced by its nanny);
 - one with the flow process SIGKILLed after its second epoch, then rerun on the same output with another A
   (its controller picks other r): every task the killed run finished must be reused, none recomputed;
-- one with its Prefect server SIGKILLed after its first epoch: the session must still end with its report.
-  It is slow by Prefect's design, not by the flow's: once the server is gone every Prefect API call of the
-  flow (each epoch subflow's and task's state proposals, log and artifact writes) is retried by Prefect's
-  client with exponential backoff, 2^n s for n = 1..5 (``PREFECT_CLIENT_MAX_RETRIES`` = 5,
-  ``prefect/client/base.py`` ``_send_with_retry``): about a minute a call, and the epochs left after the
-  kill make several calls each (the case's ``seconds`` against the other 16-timestamp cases'; on
-  2026-12-24 the first failed call came 64 s after the kill). Going on without Prefect once its API is
-  gone (the epochs run as plain functions) would make it as fast as the others; not built;
+- one with its Prefect server SIGKILLed after its first epoch: the session must still end with its report,
+  as fast as the other cases and without a traceback. The epochs never wait for Prefect (``flows.engine``);
+  once the view finds the API gone, the session's Prefect stops retrying (``PREFECT_CLIENT_MAX_RETRIES``'s
+  2^n s backoff took about a minute a call, 644 s for this case before) and stops logging to it
+  (``flows.prefect_api.stop_asking_prefect``); 12 s on 2026-12-24;
 - ``live-clock+120`` and ``live-clock-120``: a live session (``follow``: the flow follows a folder the
   replayer fills at 1 timestamp a second) whose wall clock steps by +120 s / -120 s 10 s after its first
   task. The step is applied to the flow process only, never to the machine's clock: ``step_clock`` makes

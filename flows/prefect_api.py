@@ -64,10 +64,32 @@ def stop_asking_prefect() -> None:
     from prefect.context import SettingsContext
 
     ctx = SettingsContext.get()
-    if ctx is None:
-        return
-    ctx.settings.client.max_retries = 0
-    ctx.settings.logging.to_api.enabled = False
+    if ctx is not None:
+        ctx.settings.client.max_retries = 0
+        ctx.settings.logging.to_api.enabled = False
+    # Prefect's engine still says that it could not record the run's end, and with it the 40-line
+    # traceback of the refused connection; the line is kept, its traceback dropped.
+    for name in ("prefect.flow_runs", "prefect.task_runs"):
+        log = logging.getLogger(name)
+        if not any(isinstance(f, _NoTracebackOfTheGoneAPI) for f in log.filters):
+            log.addFilter(_NoTracebackOfTheGoneAPI())
+
+
+class _NoTracebackOfTheGoneAPI(logging.Filter):
+    """Keep a record, without its traceback where its exception (or one it came from) is the HTTP
+    transport's: a refused or broken connection to the API that the session already knows is gone."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        import httpx
+
+        exc = record.exc_info[1] if record.exc_info else None
+        seen = 0
+        while exc is not None and seen < 8:
+            if isinstance(exc, httpx.TransportError):
+                record.exc_info, record.exc_text = None, None
+                break
+            exc, seen = exc.__cause__ or exc.__context__, seen + 1
+        return True
 
 
 def cancel_requested(st: RunState) -> bool:
