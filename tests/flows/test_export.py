@@ -2,7 +2,7 @@
 pycolmap with the cameras and poses they were written with.
 
 OUT holds real reconstructions of a tiny rendered session (3 cameras, 4 timestamps, 320x180, r = 0.8)
-and a report.json naming them, in the shape ``flows.session_flow.build_report`` writes."""
+and a report.json naming them, in the shape ``flows.report.build_report`` writes."""
 
 from __future__ import annotations
 

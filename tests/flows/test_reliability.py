@@ -487,7 +487,7 @@ def _tmpfs(path: Path, size: str) -> bool:
 def test_report_on_a_full_disk_is_an_output_folder_error_and_the_old_report_stays(tmp_path):
     """``write_report`` on a full filesystem (a 64 KiB tmpfs): an ``OutputFolderError`` that names the
     folder and the disk's reason, the report written before it left whole, no temporary file left."""
-    from edgerecon.flows.session_flow import write_report
+    from edgerecon.flows.report import write_report
     from edgerecon.tasks.errors import OutputFolderError
 
     out = tmp_path / "full"

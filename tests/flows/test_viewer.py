@@ -2,7 +2,7 @@
 RRD reader, its follow mode, and the served web viewer (loopback only, analytics off).
 
 OUT is built from real reconstructions of a tiny rendered session and a report.json in the shape
-``flows.session_flow.build_report`` writes (two epochs: a skipped window, a failed task)."""
+``flows.report.build_report`` writes (two epochs: a skipped window, a failed task)."""
 
 from __future__ import annotations
 
