@@ -379,7 +379,8 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
 def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0, step: str = "") -> Future[Any]:
     # A server with its own disk gets the task's frames (cluster.transfer); its scratch folder is its own.
     own = transfer.own_call(client, name, work.reconstruct, args)
-    fn, call_args = (timed_call, (own[0], *own[1])) if own else (_fresh_timed, args)
+    fn: Callable[..., Any] = timed_call if own else _fresh_timed
+    call_args = (own[0], *own[1]) if own else args
     if step:  # start with the step's other batches (`_at_once`)
         fn, call_args = _at_once, (step, name, fn, *call_args)
     return client.submit(

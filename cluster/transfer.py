@@ -12,7 +12,8 @@ For an ``own`` server the head sends the task's frames at the task's ratio r (PN
 task arguments: distributed's own transfer over the cluster's TLS); any other frame the reconstruction
 asks for (the static background's timestamps, a held-out view's ratio) the worker fetches through the
 cluster from a worker that sees the session (``read_frames``). The worker reconstructs into a
-worker-local temporary folder and returns the task folder (cloud, record, side files) as one gzip'd tar;
+folder inside its Dask ``local_directory`` (``_local_root``: gone with the worker, even a killed one,
+once its successor starts) and returns the task folder (cloud, record, side files) as one gzip'd tar;
 the head publishes it at the very path a shared-disk run writes (``tasks.atomic.publish_dir``), so
 scoring, the viewer, resume and exports read the head's copy unchanged. The record says what it cost:
 ``storage``, ``transfer_s`` (head encode + worker fetches + worker pack + head publish: the time spent
@@ -140,13 +141,34 @@ _IN_FLIGHT: dict[tuple[str, int, float, bool], threading.Lock] = {}
 _FETCH_LOCK = threading.Lock()
 
 
+LOCAL_PREFIX = "edgerecon-own-"
+
+
+def _worker_directory() -> str | None:
+    """The local directory of the Dask worker running this task (None outside a worker)."""
+    from distributed import get_worker
+
+    try:
+        return str(get_worker().local_directory)
+    except ValueError:
+        return None
+
+
 @lru_cache(maxsize=8)
-def _local_root(out_dir: str, digest: str) -> Path:
+def _local_root(out_dir: str, digest: str, base: str | None) -> Path:
     """This worker process's own folder for the tasks of (head's ``out_dir``, session ``digest``): the
-    static background it builds is cached here across tasks; removed when the process exits."""
-    root = Path(tempfile.mkdtemp(prefix="edgerecon-own-"))
-    atexit.register(shutil.rmtree, root, True)
-    return root
+    static background it builds is cached here across tasks.
+
+    It lies in the worker's ``local_directory`` (``base``), which distributed locks while the worker
+    lives, removes when it closes, and purges when the next worker of that workspace starts and finds
+    the lock stale: so a worker killed mid-task (out of memory, SIGKILL, a lost box) leaves nothing
+    behind once its Nanny restarts it or the box's worker starts again. Outside a worker (``base``
+    None) a temporary folder removed at exit."""
+    if base is None:
+        root = Path(tempfile.mkdtemp(prefix=LOCAL_PREFIX))
+        atexit.register(shutil.rmtree, root, True)
+        return root
+    return Path(tempfile.mkdtemp(prefix=LOCAL_PREFIX, dir=base))
 
 
 def _pack(folder: Path) -> bytes:
@@ -172,7 +194,7 @@ def reconstruct_own(
     from edgerecon.tasks.recon import reconstruct as rec
 
     sent = dict(sent or {})
-    local = _local_root(str(out_dir), str(sent.get("digest", "")))
+    local = _local_root(str(out_dir), str(sent.get("digest", "")), _worker_directory())
     config = rec.RECON_PRESETS[preset] if preset else None
     record = rec.reconstruct_task_safe(
         view, int(timestamp), float(r), local, backend=backend, config=config, holdout=holdout

@@ -352,7 +352,7 @@ def test_a_session_runs_on_two_boxes_with_their_own_disks(boxes, tmp_path):
     own = [t for t in tasks if t["server"] == "server-2"]
     assert own and all(t["storage"] == "own" and t["bytes_in"] > 0 and t["bytes_out"] > 0 for t in own)
     assert all("storage" not in t for t in tasks if t["server"] == "server-1")  # same box: read in place
-    assert not list((box / "tmp").glob("edgerecon-own-*/tasks/*/*"))  # nothing left on the second box
+    assert not list((box / "tmp").glob("**/edgerecon-own-*/tasks/*/*"))  # nothing left on box 2
     session = CaptureSession.open(manifest)
     for t in tasks:  # the cloud of the head's copy is the cloud one box makes at the task's r
         assert Path(t["cloud"]).is_relative_to(head / "out")

@@ -213,3 +213,56 @@ def test_a_session_the_head_cannot_open_leaves_the_call_as_it_was(tmp_path: Path
     # never moved.
     assert transfer.own_call(None, "server-1", work.reconstruct, args) is None  # type: ignore[arg-type]
     assert transfer.own_call(None, "server-1", work.noop, (1,)) is None  # type: ignore[arg-type]
+
+
+def _worker_of(client, name: str) -> str | None:
+    found = [a for a, w in client.scheduler_info(n_workers=-1)["workers"].items() if w["name"] == name]
+    return found[0] if found else None
+
+
+def test_a_killed_own_storage_worker_leaves_no_local_folder_once_it_restarts(walk, tmp_path):
+    import os
+    import signal
+    import time
+
+    from distributed import Client
+    from edgerecon.cluster import dispatch, tags
+    from edgerecon.cluster.local import local_cluster
+
+    p = tmp_path / "inv.toml"
+    p.write_text(inventory_text("own"))
+    inv = load_inventory(p)
+    args = (str(walk), 0, 0.5, str(tmp_path / "out"), "cpu", None)
+    with local_cluster(inv, only=["server-2", "dd"]) as c, Client(c) as client:
+        dispatch.wait_for_workers(client, ["server-2", "dd"], timeout_s=120)
+        first = _worker_of(client, "server-2")
+
+        def own_task(ts: int):
+            fn, own_args = transfer.own_call(client, "server-2", work.reconstruct, (*args[:1], ts, *args[2:]))
+            return client.submit(fn, *own_args, resources=tags.task_restriction("server-2"), pure=False)
+
+        done = own_task(0).result(timeout=300)
+        root = Path(done["local_root"])
+        assert done["record"]["status"] == "ok" and root.is_dir()  # kept across the worker's tasks
+        (root / "half-written.png").write_bytes(b"\0" * 1024)  # what a killed task leaves behind
+        assert _worker_of(client, "server-2") == first
+
+        # Killed mid-task: SIGKILL runs no atexit, no finaliser, no plugin teardown.
+        second = own_task(2)
+        deadline = time.monotonic() + 120
+        while not any(
+            client.run(lambda dask_worker: dask_worker.state.executing_count, workers=[first]).values()
+        ):
+            assert time.monotonic() < deadline, "the second task never started"
+            time.sleep(0.05)
+        (pid,) = client.run(os.getpid, workers=[first]).values()
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 120
+        while _worker_of(client, "server-2") in (None, first):  # its Nanny starts a new worker process
+            assert time.monotonic() < deadline, "server-2 did not come back"
+            time.sleep(0.2)
+        assert not root.exists(), sorted(q.name for q in root.iterdir())
+        # The task the killed worker held ran again on its successor, into a folder of its own.
+        again = second.result(timeout=300)
+        assert again["record"]["status"] == "ok" and Path(again["local_root"]) != root
+        assert Path(again["local_root"]).is_dir()
