@@ -14,6 +14,7 @@ import os
 import socket
 import tarfile
 import time
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -68,16 +69,29 @@ def timed_call(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> dict[str, A
 
 def offered_resources(client: Client) -> dict[str, float]:
     """Total quantity of each resource tag over the live workers (tag -> units)."""
+    return _offered(client.scheduler_info(n_workers=-1)["workers"])
+
+
+def _offered(workers: Mapping[str, Any]) -> dict[str, float]:
     out: dict[str, float] = {}
-    for w in client.scheduler_info(n_workers=-1)["workers"].values():
+    for w in workers.values():
         for tag, q in (w.get("resources") or {}).items():
             out[tag] = out.get(tag, 0.0) + float(q)
     return out
 
 
+# Per client, what decides which live servers may be given work now (``cluster.joiners``: a server that
+# joined a running session only once it is profiled). Weak keys: it goes with the session's client.
+Admission = Callable[[dict[str, Any]], list[str]]
+ADMISSION: weakref.WeakKeyDictionary[Client, Admission] = weakref.WeakKeyDictionary()
+
+
 def live_server_names(client: Client) -> list[str]:
-    """The reconstruction servers some live worker of ``client``'s cluster serves."""
-    return live_servers(offered_resources(client))
+    """The reconstruction servers some live worker of ``client``'s cluster serves, less those its
+    admission (``ADMISSION``, when one is installed) holds back; what the flow's P4 and re-plans use."""
+    workers = client.scheduler_info(n_workers=-1)["workers"]
+    admit = ADMISSION.get(client)
+    return admit(workers) if admit is not None else live_servers(_offered(workers))
 
 
 def wait_for_workers(client: Client, names: Sequence[str], timeout_s: float = 60.0) -> None:

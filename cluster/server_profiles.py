@@ -90,6 +90,7 @@ DEFAULT_BUDGET_S = 12.0  # per server, warm-up not counted: a 640x360 five-camer
 ENV_CACHE_DIR = "EDGERECON_CACHE_DIR"
 SCRATCH = ".profile-scratch"
 MACHINE_KEYS = ("hostname", "cpu_model", "cpu_count", "usable_cpus")
+NO_WORKER = "no live worker"  # the start of the error of a server profiled without one
 GO_WAIT_S = 60.0  # how long a step's first tasks wait for the other servers' (`_at_once`)
 
 Progress = Callable[[str], None]
@@ -561,9 +562,14 @@ def ensure_server_profiles(
     budget_s: float | None = DEFAULT_BUDGET_S,
     timeout_s: float = 300.0,
     progress: Progress | None = None,
+    only: Sequence[str] | None = None,
 ) -> tuple[Inventory, dict[str, Any]]:
     """The inventory with every server's ``profile`` measured on its live worker (or read from the cache),
     and a JSON-able record of it for the report.
+
+    ``only``: look up and measure these servers alone (a server that joined a running session,
+    ``cluster.joiners``): the others keep their profiles and are not in the record; no filler runs, the
+    session's own tasks on them are the load (the cache key still names them as the busy servers).
 
     ``ratios`` (>= 3 distinct, the largest 1) are the ratios of O(r); P(x) is timed at ``ref_ratio``
     (default the smallest of ``ratios``). Every step runs on all live servers at once (the module
@@ -603,7 +609,7 @@ def ensure_server_profiles(
         sess=CaptureSession.open(session_path),
         cache=Path(cache_dir) if cache_dir is not None else default_cache_dir(),
     )
-    run.look_up(inv)
+    run.look_up(inv, only)
     if run.todo:
         run.measure_all()
     return run.result(inv, t0)
@@ -670,16 +676,18 @@ class _Profiling:
     entries: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     todo: list[tuple[ServerSpec, dict[str, Any]]] = dataclasses.field(default_factory=list)
 
-    def look_up(self, inv: Inventory) -> None:
-        """Start every server's record: no live worker (kept), cached, or to be measured (``todo``)."""
+    def look_up(self, inv: Inventory, only: Sequence[str] | None = None) -> None:
+        """Start every server's record (of ``only``'s, when given): no live worker (kept), cached, or to
+        be measured (``todo``)."""
         scene = scene_size(self.sess)
         workers = _servers_workers(self.client, inv)
-        addrs = sorted({a for v in workers.values() for a in v})
+        mine = [s for s in inv.servers if only is None or s.name in only]
+        addrs = sorted({a for s in mine for a in workers[s.name]})
         facts = self.client.run(_worker_facts, self.backend, workers=addrs) if addrs else {}
-        for spec in inv.servers:
+        for spec in mine:
             base = _base_entry(spec)
             if not workers[spec.name]:
-                self.entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
+                self.entries[spec.name] = {**base, "error": f"{NO_WORKER} offers {spec.tag}: profile kept"}
                 continue
             load = {o.name: o.threads for o in inv.servers if o.name != spec.name and workers[o.name]}
             self._cached_or_planned(spec, base, facts[workers[spec.name][0]], scene, load)
@@ -862,7 +870,10 @@ class _Profiling:
         """The inventory with the profiled servers' profiles replaced, and the record (since ``t0``)."""
         servers = []
         for spec in inv.servers:
-            e = self.entries[spec.name]
+            e = self.entries.get(spec.name)
+            if e is None:  # not asked for (``only``): as it was
+                servers.append(spec)
+                continue
             if e["error"]:
                 logger.warning(
                     "server %s not profiled (%s): keeping %s", spec.name, e["error"], spec.profile.source

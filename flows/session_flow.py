@@ -10,7 +10,7 @@ import secrets
 import time
 import tomllib
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -44,6 +44,7 @@ from edgerecon.flows.quality_signal import (
 )
 from edgerecon.flows.state import RunCancelled, RunState, progress
 from edgerecon.models.controller import Controller
+from edgerecon.models.curves import ServerModel
 from edgerecon.models.strategies import PIPELINED, SessionStrategy
 from edgerecon.tasks.atomic import write_json_atomic
 from edgerecon.tasks.errors import OutputFolderError
@@ -837,10 +838,36 @@ def measured_servers(
     client: Any, inv: Inventory, session_path: str, out_dir: Path, *, preset: str | None, backend: str
 ) -> tuple[Inventory, dict[str, Any] | None]:
     """The inventory with each server's O_k(r) and P_k(x) measured on its real worker (Sec. 4.3), from
-    the per-box cache when this box, inventory, configuration and task size were profiled before."""
+    the per-box cache when this box, inventory, configuration and task size were profiled before.
+
+    A server whose worker joins later (or a lost server's replacement) gets no work until it is profiled
+    the same way (``cluster.joiners``); its model then replaces the inventory's guess in the controller
+    of the session on ``client`` (``use_server_profile``) and the record lists it under ``late``."""
+    from edgerecon.cluster import joiners
     from edgerecon.cluster.server_profiles import ensure_server_profiles
 
-    return ensure_server_profiles(client, inv, session_path, str(out_dir), preset=preset, backend=backend)
+    def profile(only: Sequence[str] | None) -> tuple[Inventory, dict[str, Any]]:
+        return ensure_server_profiles(
+            client, inv, session_path, str(out_dir), preset=preset, backend=backend, only=only
+        )
+
+    measured, record = profile(None)
+    joiners.watch(client, record, profile, lambda spec: use_server_profile(client, spec.model))
+    return measured, record
+
+
+def use_server_profile(client: Any, model: ServerModel) -> bool:
+    """Give ``model`` (a server profiled after the session started) to the controller of every running
+    session on ``client``, in place of its server's model; False when no session runs on it yet."""
+    runs = [st for st in list(run_state.RUNS.values()) if st.client is client]
+    for st in runs:
+        with st.lock:
+            servers = getattr(st.controller, "servers", None)
+            if isinstance(servers, dict) and model.name in servers:  # Controller: name -> model
+                servers[model.name] = model
+            elif isinstance(servers, list):  # FixedSchedule: the models in inventory order
+                servers[:] = [model if s.name == model.name else s for s in servers]
+    return bool(runs)
 
 
 def reachability(ctl: Any, A: float) -> str | None:
