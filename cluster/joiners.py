@@ -115,14 +115,18 @@ class Joiners:
             spec = inv.server(name)
         except Exception as exc:  # a failed profiling must not drop the server for the whole session
             error = f"{type(exc).__name__}: {exc}"
-        client = self.client()
-        still = client is not None and bool(
-            serving(client.scheduler_info(n_workers=-1)["workers"]).get(name, frozenset()) & addrs
-        )
+        try:
+            client = self.client()
+            now = serving(client.scheduler_info(n_workers=-1)["workers"]) if client is not None else {}
+        except Exception as exc:  # the session ended and closed its client meanwhile
+            logger.debug("server %s: no cluster to admit it to (%s)", name, exc)
+            now = {}
+        still = bool(now.get(name, frozenset()) & addrs)
         late = {
             "server": name,
             "workers": sorted(addrs),
             "at": datetime.now(UTC).isoformat(timespec="seconds"),
+            "at_s": time.time(),  # the clock of the task records' start and end: which came first
             "profiling_s": time.perf_counter() - t0,
             "cached": bool(entry and entry.get("cached")),
             "error": error,

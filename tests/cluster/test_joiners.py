@@ -1,8 +1,9 @@
 """A server that joins a running session gets no work before its profile is measured on it (issue 25,
 cluster/joiners.py): a real embedded cluster without server-2 profiles and runs an epoch; server-2's
 worker then starts (`edgerecon cluster worker`, its own process) and is profiled while the epochs go on;
-a replacement of it after a SIGKILL reads its profile from the cache. Orders are read from what was
-recorded, never from wall-clock durations."""
+a replacement of it after a SIGKILL reads its profile from the cache. Then the session flow itself
+(real Prefect): server-2 replaced after epoch 1 on fewer cores is measured before it gets work, and the
+report's profile record lists it. Orders are read from what was recorded, never from durations."""
 
 from __future__ import annotations
 
@@ -178,3 +179,78 @@ def test_the_controller_of_a_running_session_takes_the_joiners_profile():
             assert [s.h for s in servers if s.name == "server-1"] == [inv.server("server-1").profile.h]
         finally:
             del state.RUNS[st.key]
+
+
+@pytest.mark.slow
+def test_a_sessions_lost_server_replaced_on_another_machine_gets_work_only_once_profiled(
+    tmp_path, monkeypatch
+):
+    """The session flow itself (real Prefect, server profiling on): server-2 is an `edgerecon cluster
+    worker` on two cores; after epoch 1 it is SIGKILLed (Nanny and worker) and a replacement starts on one
+    core (another machine to the profile cache). The report's profile record lists the replacement as
+    measured late, and no task of the session ran on server-2 between the kill and its admission."""
+    import json
+
+    from distributed import Client
+    from edgerecon.cluster.local import local_cluster
+    from edgerecon.flows import state
+    from edgerecon.flows.session_flow import session_flow
+    from edgerecon.tasks.render.session import render_session
+    from prefect.testing.utilities import prefect_test_harness
+
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs 2 usable cores: the replacement runs on fewer than the first server-2")
+    manifest = render_session(
+        "walk", tmp_path / "walk", cameras=3, timestamps=120, width=320, height=180, fps=5.0
+    )
+    inv = load_inventory()
+    monkeypatch.setenv(sp.ENV_CACHE_DIR, str(tmp_path / "cache"))  # the session's profile cache
+    marks: dict[str, float] = {}
+    workers: list[subprocess.Popen] = []
+
+    def start(cpus: str) -> subprocess.Popen:
+        log = (tmp_path / f"worker-{cpus}.log").open("w")
+        cmd = ["taskset", "-c", cpus, *CLI, "cluster", "worker", "--server", "server-2"]
+        cmd += ["--scheduler", scheduler, "--inventory", str(INVENTORY)]
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        log.close()  # the child holds its own copy
+        workers.append(proc)
+        return proc
+
+    def after_epoch_1(event: str, info: dict) -> None:
+        if event == "epoch_done" and info["epoch"] == 1 and "killed" not in marks:
+            os.killpg(workers[0].pid, signal.SIGKILL)
+            marks["killed"] = time.time()
+            start("0")
+
+    try:
+        with local_cluster(inv, only=["server-1", "dd"]) as cluster, Client(cluster) as client:
+            scheduler = cluster.scheduler_address
+            start("0,1")
+            dispatch.wait_for_workers(client, ["server-1", "server-2", "dd"], timeout_s=120)
+            state.PROGRESS_HOOKS.append(after_epoch_1)
+            with prefect_test_harness():
+                st = session_flow(
+                    session=str(manifest), out=str(tmp_path / "out"), scheduler=scheduler,
+                    window_max=4, profile_quality=False, return_state=True,
+                )  # fmt: skip
+            assert st.is_completed(), st.message
+    finally:
+        if after_epoch_1 in state.PROGRESS_HOOKS:
+            state.PROGRESS_HOOKS.remove(after_epoch_1)
+        for proc in workers:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=30)
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["complete"] is True and "killed" in marks
+    record = report["server_profile"]
+    assert record["measured"] == ["server-1", "server-2"]  # both profiled before epoch 1
+    (late,) = record["late"]
+    assert late["server"] == "server-2" and late["error"] is None and late["still_live"] is True
+    assert late["cached"] is False  # one core: not the machine server-2 was profiled on
+    assert record["servers"]["server-2"]["machine"]["usable_cpus"] == 1
+    on_2 = [t for t in report["tasks"] if t["server"] == "server-2" and t["start"] > marks["killed"]]
+    assert on_2, "the session ended before the replacement got work"
+    assert min(t["start"] for t in on_2) >= late["at_s"]
+    assert all(t["status"] == "ok" for t in report["tasks"])
