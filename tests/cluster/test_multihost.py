@@ -5,7 +5,8 @@ worker --server server-2` in a mount namespace where the head's folder is an emp
 read the capture or write --out by path. The session runs across both boxes: every task reconstructed,
 report.json complete, each cloud identical to a one-box reconstruction at the task's r, the second box's
 tasks moved as data, no listener outside the namespaces' addresses, a client without the box
-certificate refused. Skipped (with the reason) where network namespaces cannot be created."""
+certificate refused. Then the same session through Prefect as an operator triggers it (`edgerecon serve`
+on the head box, `prefect deployment run session/edgerecon --watch`) completes across both boxes too. Skipped (with the reason) where network namespaces cannot be created."""
 
 from __future__ import annotations
 
@@ -257,6 +258,33 @@ with socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=10) as ra
 """
 
 
+def _deployment_run(ns: str, head: Path, manifest: Path, procs: list) -> subprocess.CompletedProcess:
+    """``edgerecon serve`` on the head box (its own Prefect server, with the auth string), then the
+    session run as an operator triggers it: ``prefect deployment run session/edgerecon --watch`` into
+    ``head/out2``; returns that command's outcome once the flow run ended."""
+    serve = _start(ns, head, [*CLI, "serve", "--inventory", "inventory.toml"])
+    procs.append(serve)
+    ui = _wait_line(_lines(serve), "Prefect server:", 180).split()[2]  # "Prefect server: URL (...)"
+    env = {**_env(head), "PREFECT_API_URL": ui.rstrip("/") + "/api"}  # loopback of the head box
+    prefect = ["ip", "netns", "exec", ns, str(Path(PY).parent / "prefect")]
+    deadline = time.monotonic() + 180
+    while True:  # the deployment is registered once `serve` is up
+        look = [*prefect, "deployment", "inspect", "session/edgerecon"]
+        if subprocess.run(look, cwd=head, env=env, capture_output=True, timeout=120).returncode == 0:
+            break
+        assert serve.poll() is None and time.monotonic() < deadline, "edgerecon serve did not deploy"
+        time.sleep(1)
+    params = {
+        "session": str(manifest), "out": str(head / "out2"), "strategy": "baseline", "A": 0.6,
+        "profile_servers": False, "profile_quality": False,
+    }  # fmt: skip
+    return subprocess.run(
+        [*prefect, "deployment", "run", "session/edgerecon", "--params", json.dumps(params), "--watch",
+         "--watch-timeout", "300"],
+        cwd=head, env=env, capture_output=True, text=True, timeout=360,
+    )  # fmt: skip
+
+
 # ------------------------------------------------------------------------------------------ the test
 def test_a_session_runs_on_two_boxes_with_their_own_disks(boxes, tmp_path):
     import open3d as o3d
@@ -340,9 +368,17 @@ def test_a_session_runs_on_two_boxes_with_their_own_disks(boxes, tmp_path):
             capture_output=True, text=True, timeout=60,
         )  # fmt: skip
         assert probe.stdout.strip() == "refused", probe.stdout + probe.stderr
+        deployed = _deployment_run(boxes.head, head, manifest, procs)
     finally:
         for p in reversed(procs):
             _stop(p)
+    # The same session triggered through Prefect (`edgerecon serve`, `prefect deployment run`).
+    assert deployed.returncode == 0, deployed.stdout[-3000:] + deployed.stderr[-3000:]
+    again = json.loads((head / "out2" / "report.json").read_text())
+    assert again["complete"] is True and again["ended"] == "completed"
+    assert sorted(t["timestamp"] for t in again["tasks"]) == [0, 1, 2, 3]
+    assert all(t["status"] == "ok" for t in again["tasks"]), [t.get("reason") for t in again["tasks"]]
+    assert any(t["server"] == "server-2" and t["storage"] == "own" for t in again["tasks"])
 
     report = json.loads((head / "out" / "report.json").read_text())
     assert report["complete"] is True and report["ended"] == "completed"
