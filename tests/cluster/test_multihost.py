@@ -6,7 +6,8 @@ read the capture or write --out by path. The session runs across both boxes: eve
 report.json complete, each cloud identical to a one-box reconstruction at the task's r, the second box's
 tasks moved as data, no listener outside the namespaces' addresses, a client without the box
 certificate refused. Then the same session through Prefect as an operator triggers it (`edgerecon serve`
-on the head box, `prefect deployment run session/edgerecon --watch`) completes across both boxes too. Skipped (with the reason) where network namespaces cannot be created."""
+on the head box, `prefect deployment run session/edgerecon --watch`) completes across both boxes too.
+Skipped (with the reason) where network namespaces cannot be created."""
 
 from __future__ import annotations
 
