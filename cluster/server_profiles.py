@@ -37,8 +37,9 @@ in that worker and, in split mode, builds the static background of (session, r) 
 scratch folder; the timed runs are the steady state of a session, where the background is built once per r
 and then read by every task.
 
-Scratch outputs go to ``out_dir/.profile-scratch/<unique>/<server>/`` (one folder per server, so no server
-removes another's outputs) and are removed afterwards.
+Scratch outputs go to ``out_dir/.profile-scratch/<host>-<pid>-<unique>/<server>/`` (one folder per server,
+so no server removes another's outputs) and are removed afterwards; the folders of a profiling killed on
+this host (its pid gone) are removed by the next one (``sweep_scratch``).
 
 Cache: one TOML per server under ``cache_dir`` (default ``$EDGERECON_CACHE_DIR/profiles``, else
 ``$XDG_CACHE_HOME/edgerecon/profiles``, else ``~/.cache/edgerecon/profiles``), named
@@ -58,6 +59,7 @@ import json
 import logging
 import os
 import shutil
+import socket
 import statistics
 import time
 import uuid
@@ -632,6 +634,36 @@ def _plan(
     return rs, ref
 
 
+_HOST = socket.gethostname().replace("-", "_")  # the scratch folders' <host>-<pid>-<hex>
+
+
+def sweep_scratch(parent: Path) -> list[Path]:
+    """Remove the scratch folders under ``parent`` (``out_dir/.profile-scratch``) that a profiling of this
+    host left when its process was killed (its ``finally`` never ran): those whose pid no longer runs
+    here. A live pid's folder, and another host's, are left. Returns what was removed."""
+    removed = []
+    for d in sorted(parent.glob(f"{_HOST}-*-*")) if parent.is_dir() else []:
+        pid = d.name.split("-")[1]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        if not d.exists():
+            removed.append(d)
+    if removed:
+        logger.info("removed %d profiling scratch folder(s) of killed runs under %s", len(removed), parent)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
 def _base_entry(spec: ServerSpec) -> dict[str, Any]:
     """The start of ``spec``'s record: not cached, no error, and the inventory profile it replaces."""
     return {
@@ -748,7 +780,8 @@ class _Profiling:
     def measure_all(self) -> None:
         """Warm up, time (all live servers busy at once, as in an epoch), fit and cache every server of
         ``todo``, in a scratch folder removed after."""
-        scratch = Path(self.out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        sweep_scratch(Path(self.out_dir) / SCRATCH)
+        scratch = Path(self.out_dir) / SCRATCH / f"{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         scratch.mkdir(parents=True, exist_ok=True)
 
         def args(name: str, ts: int, r: float) -> tuple[Any, ...]:

@@ -233,3 +233,26 @@ def test_a_corrupt_cache_file_is_ignored_with_a_warning_and_measured_again(live,
     assert rec2["measured"] == ["server-1"] and rec2["cached"] == ["server-2"]
     assert _runs(client)["server-1"] > before["server-1"]
     assert sp._read_cache(path, "server-1", rec2["servers"]["server-1"]["key"]) is not None  # rewritten
+
+
+def test_the_scratch_a_killed_profiling_left_is_removed_by_the_next_one(live):
+    import os
+    import subprocess
+
+    _, inv, _, root = live
+    parent = root / "out-sweep" / sp.SCRATCH  # not the other tests' out: this one leaves two folders
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # its pid no longer runs
+    left = {
+        "killed": parent / f"{sp._HOST}-{dead.pid}-0badc0de",  # a profiling SIGKILLed on this host
+        "running": parent / f"{sp._HOST}-{os.getpid()}-0000beef",  # one that still runs (this process)
+        "elsewhere": parent / f"another_host-{dead.pid}-0000f00d",  # another head on a shared disk
+    }
+    for d in left.values():
+        (d / "server-1" / "tasks").mkdir(parents=True)
+        (d / "server-1" / "tasks" / "cloud.ply").write_bytes(b"half")
+    _, rec = _ensure(live, _with(inv, "server-2", slowdown=2.5), out="out-sweep")  # one that measures
+    assert rec["measured"] == ["server-2"]
+    assert not left["killed"].exists()
+    assert left["running"].is_dir() and left["elsewhere"].is_dir()
+    assert sorted(parent.iterdir()) == sorted([left["running"], left["elsewhere"]])  # its own is gone too
