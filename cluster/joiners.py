@@ -82,13 +82,22 @@ class Joiners:
             return []
         return self._admit(client.scheduler_info(n_workers=-1)["workers"])
 
+    def _deliver(self, spec: ServerSpec) -> bool:
+        """``on_profiled(spec)``, called without ``lock`` held (it takes the session's own lock)."""
+        try:
+            return bool(self.on_profiled(spec))
+        except Exception:  # handed over again at the next call
+            logger.exception("the profile of server %s was not taken", spec.name)
+            return False
+
     def _admit(self, workers: Mapping[str, Any]) -> list[str]:
+        with self.lock:
+            pending = list(self.undelivered.items())
+        taken = [name for name, (spec, _) in pending if self._deliver(spec)]
         out = []
         with self.lock:
-            for name, (spec, addrs) in list(self.undelivered.items()):
-                if self.on_profiled(spec):
-                    self.profiled[name] = addrs
-                    del self.undelivered[name]
+            for name in taken:
+                self.profiled[name] = self.undelivered.pop(name)[1]
             for name, addrs in sorted(serving(workers).items()):
                 if name in self.undelivered:
                     continue
@@ -132,6 +141,7 @@ class Joiners:
             "error": error,
             "still_live": still,
         }
+        delivered = still and spec is not None and not error and self._deliver(spec)
         with self.lock:
             try:
                 if not still:  # it left again: profiled afresh when it comes back
@@ -141,7 +151,7 @@ class Joiners:
                     logger.warning("server %s not profiled (%s): its inventory profile is used", name, error)
                 if entry is not None:  # the report's record: an existing key replaced, a list rebound
                     self.record.setdefault("servers", {})[name] = entry
-                if spec is not None and not error and not self.on_profiled(spec):
+                if spec is not None and not error and not delivered:
                     self.undelivered[name] = (spec, addrs)
                 else:
                     self.profiled[name] = addrs
