@@ -75,7 +75,9 @@ class Joiners:
         if admitted or not self.running:
             return admitted
         deadline = time.monotonic() + ALONE_WAIT_S
-        for t in list(self.running.values()):  # nothing else could take the work: wait for them
+        with self.lock:
+            threads = list(self.running.values())
+        for t in threads:  # nothing else could take the work: wait for them
             t.join(timeout=max(0.0, deadline - time.monotonic()))
         client = self.client()
         if client is None:
@@ -86,8 +88,10 @@ class Joiners:
         """``on_profiled(spec)``, called without ``lock`` held (it takes the session's own lock)."""
         try:
             return bool(self.on_profiled(spec))
-        except Exception:  # handed over again at the next call
-            logger.exception("the profile of server %s was not taken", spec.name)
+        except Exception as exc:  # handed over again at the next call
+            logger.warning(
+                "the profile of server %s was not taken: %s: %s", spec.name, type(exc).__name__, exc
+            )
             return False
 
     def _admit(self, workers: Mapping[str, Any]) -> list[str]:
