@@ -181,6 +181,57 @@ def test_the_controller_of_a_running_session_takes_the_joiners_profile():
             del state.RUNS[st.key]
 
 
+def test_with_no_other_server_the_admission_waits_for_the_joiners_profile_rather_than_answer_none(
+    session, tmp_path
+):
+    """The session's only server is a joiner (its worker came after the profiling): asked for the live
+    servers, the admission does not answer none (P4 would have nothing to assign to); it waits until the
+    joiner is profiled and answers it, its model handed over first."""
+    from distributed import Client
+    from edgerecon.cluster.local import local_cluster
+
+    inv = load_inventory()
+    taken: list[str] = []
+    with contextlib.ExitStack() as stack:
+        cluster = stack.enter_context(local_cluster(inv, only=["dd"]))
+        client = stack.enter_context(Client(cluster))
+
+        def profile(only):
+            return sp.ensure_server_profiles(
+                client, inv, str(session), str(tmp_path / "out"), preset="fast", backend="auto",
+                cache_dir=tmp_path / "cache", ratios=RATIOS, repeats=1, only=only,
+            )  # fmt: skip
+
+        dispatch.wait_for_workers(client, ["dd"], timeout_s=120)
+        _, record = profile(None)
+        assert record["failed"] == ["server-1", "server-2"]  # no worker for either yet
+
+        def take(spec) -> bool:
+            taken.append(spec.name)
+            return True
+
+        joiners.watch(client, record, profile, take)
+        assert dispatch.live_server_names(client) == []  # nobody live, nothing to wait for
+        log = stack.enter_context((tmp_path / "worker.log").open("w"))
+        worker = subprocess.Popen(
+            [*CLI, "cluster", "worker", "--server", "server-2", "--scheduler", cluster.scheduler_address,
+             "--inventory", str(INVENTORY)],
+            stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        try:
+            _wait("server-2 did not join", lambda: _address(client, "server-2"))
+            assert dispatch.live_server_names(client) == ["server-2"]  # one call: it waited
+            assert taken == ["server-2"] and record["late"][0]["error"] is None
+        finally:
+            joiners.stop(client)
+            worker.send_signal(signal.SIGINT)
+            try:
+                worker.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait(timeout=10)
+
+
 @pytest.mark.slow
 def test_a_sessions_lost_server_replaced_on_another_machine_gets_work_only_once_profiled(
     tmp_path, monkeypatch
