@@ -252,7 +252,7 @@ def test_a_sessions_lost_server_replaced_on_another_machine_gets_work_only_once_
     if len(os.sched_getaffinity(0)) < 2:
         pytest.skip("needs 2 usable cores: the replacement runs on fewer than the first server-2")
     manifest = render_session(
-        "walk", tmp_path / "walk", cameras=3, timestamps=120, width=320, height=180, fps=5.0
+        "walk", tmp_path / "walk", cameras=3, timestamps=160, width=320, height=180, fps=5.0
     )
     inv = load_inventory()
     monkeypatch.setenv(sp.ENV_CACHE_DIR, str(tmp_path / "cache"))  # the session's profile cache
