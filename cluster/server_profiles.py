@@ -37,8 +37,9 @@ in that worker and, in split mode, builds the static background of (session, r) 
 scratch folder; the timed runs are the steady state of a session, where the background is built once per r
 and then read by every task.
 
-Scratch outputs go to ``out_dir/.profile-scratch/<unique>/<server>/`` (one folder per server, so no server
-removes another's outputs) and are removed afterwards.
+Scratch outputs go to ``out_dir/.profile-scratch/<host>-<pid>-<unique>/<server>/`` (one folder per server,
+so no server removes another's outputs) and are removed afterwards; the folders of a profiling killed on
+this host (its pid gone) are removed by the next one (``sweep_scratch``).
 
 Cache: one TOML per server under ``cache_dir`` (default ``$EDGERECON_CACHE_DIR/profiles``, else
 ``$XDG_CACHE_HOME/edgerecon/profiles``, else ``~/.cache/edgerecon/profiles``), named
@@ -58,6 +59,7 @@ import json
 import logging
 import os
 import shutil
+import socket
 import statistics
 import time
 import uuid
@@ -90,6 +92,7 @@ DEFAULT_BUDGET_S = 12.0  # per server, warm-up not counted: a 640x360 five-camer
 ENV_CACHE_DIR = "EDGERECON_CACHE_DIR"
 SCRATCH = ".profile-scratch"
 MACHINE_KEYS = ("hostname", "cpu_model", "cpu_count", "usable_cpus")
+NO_WORKER = "no live worker"  # the start of the error of a server profiled without one
 GO_WAIT_S = 60.0  # how long a step's first tasks wait for the other servers' (`_at_once`)
 
 Progress = Callable[[str], None]
@@ -379,8 +382,8 @@ def _gather(client: Client, futs: list[Future[Any]], timeout_s: float, what: str
 def _submit(client: Client, name: str, args: tuple[Any, ...], n: int = 0, step: str = "") -> Future[Any]:
     # A server with its own disk gets the task's frames (cluster.transfer); its scratch folder is its own.
     own = transfer.own_call(client, name, work.reconstruct, args)
-    fn: Callable[..., Any]
-    fn, call_args = (timed_call, (own[0], *own[1])) if own else (_fresh_timed, args)
+    fn: Callable[..., Any] = timed_call if own else _fresh_timed
+    call_args = (own[0], *own[1]) if own else args
     if step:  # start with the step's other batches (`_at_once`)
         fn, call_args = _at_once, (step, name, fn, *call_args)
     return client.submit(
@@ -561,9 +564,14 @@ def ensure_server_profiles(
     budget_s: float | None = DEFAULT_BUDGET_S,
     timeout_s: float = 300.0,
     progress: Progress | None = None,
+    only: Sequence[str] | None = None,
 ) -> tuple[Inventory, dict[str, Any]]:
     """The inventory with every server's ``profile`` measured on its live worker (or read from the cache),
     and a JSON-able record of it for the report.
+
+    ``only``: look up and measure these servers alone (a server that joined a running session,
+    ``cluster.joiners``): the others keep their profiles and are not in the record; no filler runs, the
+    session's own tasks on them are the load (the cache key still names them as the busy servers).
 
     ``ratios`` (>= 3 distinct, the largest 1) are the ratios of O(r); P(x) is timed at ``ref_ratio``
     (default the smallest of ``ratios``). Every step runs on all live servers at once (the module
@@ -603,7 +611,7 @@ def ensure_server_profiles(
         sess=CaptureSession.open(session_path),
         cache=Path(cache_dir) if cache_dir is not None else default_cache_dir(),
     )
-    run.look_up(inv)
+    run.look_up(inv, only)
     if run.todo:
         run.measure_all()
     return run.result(inv, t0)
@@ -624,6 +632,36 @@ def _plan(
     if repeats < 1:
         raise ValueError(f"{repeats=} but expected >= 1")
     return rs, ref
+
+
+_HOST = socket.gethostname().replace("-", "_")  # the scratch folders' <host>-<pid>-<hex>
+
+
+def sweep_scratch(parent: Path) -> list[Path]:
+    """Remove the scratch folders under ``parent`` (``out_dir/.profile-scratch``) that a profiling of this
+    host left when its process was killed (its ``finally`` never ran): those whose pid no longer runs
+    here. A live pid's folder, and another host's, are left. Returns what was removed."""
+    removed = []
+    for d in sorted(parent.glob(f"{_HOST}-*-*")) if parent.is_dir() else []:
+        pid = d.name.split("-")[1]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        if not d.exists():
+            removed.append(d)
+    if removed:
+        logger.info("removed %d profiling scratch folder(s) of killed runs under %s", len(removed), parent)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _base_entry(spec: ServerSpec) -> dict[str, Any]:
@@ -670,16 +708,18 @@ class _Profiling:
     entries: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     todo: list[tuple[ServerSpec, dict[str, Any]]] = dataclasses.field(default_factory=list)
 
-    def look_up(self, inv: Inventory) -> None:
-        """Start every server's record: no live worker (kept), cached, or to be measured (``todo``)."""
+    def look_up(self, inv: Inventory, only: Sequence[str] | None = None) -> None:
+        """Start every server's record (of ``only``'s, when given): no live worker (kept), cached, or to
+        be measured (``todo``)."""
         scene = scene_size(self.sess)
         workers = _servers_workers(self.client, inv)
-        addrs = sorted({a for v in workers.values() for a in v})
+        mine = [s for s in inv.servers if only is None or s.name in only]
+        addrs = sorted({a for s in mine for a in workers[s.name]})
         facts = self.client.run(_worker_facts, self.backend, workers=addrs) if addrs else {}
-        for spec in inv.servers:
+        for spec in mine:
             base = _base_entry(spec)
             if not workers[spec.name]:
-                self.entries[spec.name] = {**base, "error": f"no live worker offers {spec.tag}: profile kept"}
+                self.entries[spec.name] = {**base, "error": f"{NO_WORKER} offers {spec.tag}: profile kept"}
                 continue
             load = {o.name: o.threads for o in inv.servers if o.name != spec.name and workers[o.name]}
             self._cached_or_planned(spec, base, facts[workers[spec.name][0]], scene, load)
@@ -740,7 +780,8 @@ class _Profiling:
     def measure_all(self) -> None:
         """Warm up, time (all live servers busy at once, as in an epoch), fit and cache every server of
         ``todo``, in a scratch folder removed after."""
-        scratch = Path(self.out_dir) / SCRATCH / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        sweep_scratch(Path(self.out_dir) / SCRATCH)
+        scratch = Path(self.out_dir) / SCRATCH / f"{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         scratch.mkdir(parents=True, exist_ok=True)
 
         def args(name: str, ts: int, r: float) -> tuple[Any, ...]:
@@ -862,7 +903,10 @@ class _Profiling:
         """The inventory with the profiled servers' profiles replaced, and the record (since ``t0``)."""
         servers = []
         for spec in inv.servers:
-            e = self.entries[spec.name]
+            e = self.entries.get(spec.name)
+            if e is None:  # not asked for (``only``): as it was
+                servers.append(spec)
+                continue
             if e["error"]:
                 logger.warning(
                     "server %s not profiled (%s): keeping %s", spec.name, e["error"], spec.profile.source
