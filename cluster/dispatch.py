@@ -86,6 +86,14 @@ Admission = Callable[[dict[str, Any]], list[str]]
 ADMISSION: weakref.WeakKeyDictionary[Client, Admission] = weakref.WeakKeyDictionary()
 
 
+def admitted_workers(client: Client, server: str) -> frozenset[str] | None:
+    """The worker addresses ``client``'s admission lets run ``server``'s tasks (``cluster.joiners``: those
+    profiled), or None without an admission (any worker offering the tag may)."""
+    admit = ADMISSION.get(client)
+    of = getattr(admit, "admitted_workers", None)
+    return of(server) if of is not None else None
+
+
 def live_server_names(client: Client) -> list[str]:
     """The reconstruction servers some live worker of ``client``'s cluster serves, less those its
     admission (``ADMISSION``, when one is installed) holds back; what the flow's P4 and re-plans use."""
@@ -170,6 +178,9 @@ class _Dispatch:
     deadline: float
     timeout_s: float
     futures: dict[Future[Any], Placement] = field(default_factory=dict)
+    # future -> the admitted worker addresses it is pinned to (``admitted_workers``), where an admission is
+    # installed: a worker that joins later serves the same tag but may not run it before it is admitted
+    pinned: dict[Future[Any], frozenset[str]] = field(default_factory=dict)
     out: DispatchResult = field(default_factory=DispatchResult)
     paused_since: dict[str, float] = field(default_factory=dict)  # worker name -> time.monotonic()
     pause_grace_s: float = 10.0
@@ -177,6 +188,9 @@ class _Dispatch:
     def placeable(self, pending: list[Placement]) -> list[Placement]:
         """``pending`` with the tasks that no live worker can run re-planned over the live servers."""
         orphans = unplaceable(pending, offered_resources(self.client))
+        orphans += [
+            p for p in pending if p not in orphans and admitted_workers(self.client, p.server) == frozenset()
+        ]
         if not orphans:
             return pending
         return [p for p in pending if p not in orphans] + self._replan(orphans)
@@ -186,10 +200,21 @@ class _Dispatch:
             fn, args, kwargs = self.call(p.timestamp)
             fn, args = transfer.own_call(self.client, p.server, fn, args) or (fn, args)  # own storage
             key = f"recon-{p.timestamp}-{p.server}-{len(self.out.replans)}-{time.time_ns()}"
+            pin = admitted_workers(self.client, p.server)
             fut = self.client.submit(
-                timed_call, fn, *args, resources=p.resources, pure=False, key=key, **kwargs
+                timed_call,
+                fn,
+                *args,
+                resources=p.resources,
+                workers=sorted(pin) if pin else None,
+                allow_other_workers=False,
+                pure=False,
+                key=key,
+                **kwargs,
             )
             self.futures[fut] = p
+            if pin:
+                self.pinned[fut] = pin
             self.out.placements.append(p)
 
     def wait(self, poll_s: float) -> bool:
@@ -213,6 +238,8 @@ class _Dispatch:
         """Move the finished futures' values (or errors) into the results."""
         done = [f for f in self.futures if f.done()]
         ok = [f for f in done if f.status == "finished"]
+        for f in done:
+            self.pinned.pop(f, None)
         for f, value in zip(ok, self.client.gather(ok) if ok else [], strict=True):
             p = self.futures.pop(f)
             try:  # a server with its own storage returned its task folder: published under --out here
@@ -229,13 +256,21 @@ class _Dispatch:
             }
 
     def take_back_lost(self) -> list[Placement]:
-        """The re-planned placements of the tasks whose server's tag vanished (worker lost): they would
-        sit in no-worker forever, so they are cancelled and taken back."""
-        offered = offered_resources(self.client)
-        lost = [(f, p) for f, p in self.futures.items() if offered.get(p.tag, 0) < tags.UNITS_PER_TASK]
+        """The re-planned placements of the tasks whose server's tag vanished (worker lost), or whose
+        admitted workers all left (a replacement that joined is not admitted yet): they would sit in
+        no-worker forever, so they are cancelled and taken back."""
+        workers = self.client.scheduler_info(n_workers=-1)["workers"]
+        offered = _offered(workers)
+        lost = [
+            (f, p)
+            for f, p in self.futures.items()
+            if offered.get(p.tag, 0) < tags.UNITS_PER_TASK
+            or (f in self.pinned and not self.pinned[f] & set(workers))
+        ]
         for f, _p in lost:
             f.cancel()
             self.futures.pop(f)
+            self.pinned.pop(f, None)
         return self._replan([p for _, p in lost]) if lost else []
 
     def take_back_paused(self) -> list[Placement]:

@@ -84,6 +84,11 @@ class Joiners:
             return []
         return self._admit(client.scheduler_info(n_workers=-1)["workers"])
 
+    def admitted_workers(self, server: str) -> frozenset[str]:
+        """The addresses of ``server``'s workers that are profiled (``dispatch`` pins its tasks to them)."""
+        with self.lock:
+            return self.profiled.get(server, frozenset())
+
     def _deliver(self, spec: ServerSpec) -> bool:
         """``on_profiled(spec)``, called without ``lock`` held (it takes the session's own lock)."""
         try:

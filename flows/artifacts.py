@@ -8,6 +8,7 @@ import json
 import logging
 import re
 import unicodedata
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 from uuid import UUID
@@ -209,7 +210,7 @@ TASK_COLUMNS = (
 
 def epoch_artifacts(
     session: str,
-    row: dict[str, Any],
+    row: Mapping[str, Any],
     records: list[dict[str, Any]],
     strategy: str | None = None,
     run_id: Any = None,

@@ -11,6 +11,7 @@ from typing import Any
 from edgerecon.cluster import dispatch
 from edgerecon.flows.prefect_api import run_logger
 from edgerecon.flows.quality_signal import audit_task
+from edgerecon.flows.records import EpochRow
 from edgerecon.flows.state import RunState, plain
 
 
@@ -45,7 +46,7 @@ def submit_audits(st: RunState, epoch: int, window: list[int], clouds: dict[int,
 
 
 def collect_audits(
-    st: RunState, epoch: int, futs: list[Any], row: dict[str, Any], records: list[dict[str, Any]]
+    st: RunState, epoch: int, futs: list[Any], row: EpochRow, records: list[dict[str, Any]]
 ) -> dict[str, Any]:
     """Window ``epoch``'s observation, called while the next window reconstructs (``collect_score``):
     takes in the audits that are done (of any window; an audited task keeps its r = 1 cloud as its
@@ -74,14 +75,16 @@ def collect_audits(
     est = aud.estimate(window)
     scores = {int(e["timestamp"]): float(e["fscore"]) for e in aud.entries if e["epoch"] == epoch}
     row.update(
-        audits=len(scores),
-        audits_in=len(aud.entries),
-        audits_placed=placed,
-        audit_s=sum(e["seconds"] for e in aud.entries if e["epoch"] == epoch),
-        audit_wait_s=time.perf_counter() - t0,
-        audit_estimate=est["estimate"],
-        audit_se=est["se"],
-        audit_scores=scores,
+        {
+            "audits": len(scores),
+            "audits_in": len(aud.entries),
+            "audits_placed": placed,
+            "audit_s": sum(e["seconds"] for e in aud.entries if e["epoch"] == epoch),
+            "audit_wait_s": time.perf_counter() - t0,
+            "audit_estimate": est["estimate"],
+            "audit_se": est["se"],
+            "audit_scores": scores,
+        }
     )
     if est["estimate"] is None:
         return {"quality": None, "scores": {}, "reason": "no audit in yet: the model's prediction"}
@@ -272,10 +275,12 @@ def _audit_rows(st: RunState) -> None:
         mine = [x for x in aud.entries if x["epoch"] == e]
         p = aud.placed.get(e, {})
         row.update(
-            audits=len(mine),
-            audit_s=sum(x["seconds"] for x in mine),
-            audits_idle=p.get("idle", 0),
-            audits_charged=p.get("charged", 0) + p.get("tail", 0),
-            # the session's end waiting for its audits is the last epoch's
-            audit_added_s=added.get(e, 0.0) + (aud.tail_s if e == last else 0.0),
+            {
+                "audits": len(mine),
+                "audit_s": sum(x["seconds"] for x in mine),
+                "audits_idle": p.get("idle", 0),
+                "audits_charged": p.get("charged", 0) + p.get("tail", 0),
+                # the session's end waiting for its audits is the last epoch's
+                "audit_added_s": added.get(e, 0.0) + (aud.tail_s if e == last else 0.0),
+            }
         )

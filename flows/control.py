@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 from edgerecon.cluster.inventory import Inventory
 from edgerecon.models.controller import Controller
@@ -45,6 +46,26 @@ def measured_points(quality_profile: dict[str, Any] | None) -> tuple[list[float]
     if len(scores) != len(ratios) or not any(r < 1.0 or s < 1.0 for r, s in zip(ratios, scores, strict=True)):
         return None
     return ratios, scores
+
+
+class Controlling(Protocol):
+    """What the flow needs of a session's controller (``models.controller.Controller``, the paper's, or
+    ``models.fixed_schedule.FixedSchedule``, the baselines'): P3 in advance, P4 on the DD's selection, the
+    observation of a window. Their results are dataclasses or dicts (``flows.state.plain`` reads both).
+    What only the paper's controller has (its ``config``, ``models()``, ``summary()``, ``assignments``) the
+    flow reads where present."""
+
+    def plan(self, epoch: int, arrivals: Any = None) -> Any: ...
+
+    def assign(
+        self,
+        epoch: int,
+        n_selected: int,
+        servers: Sequence[str] | None = None,
+        window_size: int | None = None,
+    ) -> Any: ...
+
+    def observe(self, epoch: int, obs: Any) -> Any: ...
 
 
 def make_controller(

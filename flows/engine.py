@@ -25,10 +25,10 @@ from __future__ import annotations
 import contextvars
 import threading
 import time
-from typing import Any
 
 from edgerecon.flows.epoch import collect_score, epoch_body
 from edgerecon.flows.prefect_api import cancel_requested
+from edgerecon.flows.records import EpochRow
 from edgerecon.flows.stages import plan_stage
 from edgerecon.flows.state import RunCancelled, RunState
 from prefect.runtime import flow_run
@@ -73,7 +73,7 @@ class EpochEngine:
         self.watch = CancelWatch(st)
         self._cv = threading.Condition()
         self.started = 0  # the last epoch whose body began
-        self.rows: dict[int, dict[str, Any]] = {}
+        self.rows: dict[int, EpochRow] = {}
         self.finished = False
         self.error: BaseException | None = None
         self.ended_at: float | None = None
@@ -133,7 +133,7 @@ class EpochEngine:
             self._cv.wait_for(lambda: self.started >= epoch or self.ended_at is not None)
             return self.started >= epoch
 
-    def wait_done(self, epoch: int) -> dict[str, Any]:
+    def wait_done(self, epoch: int) -> EpochRow:
         """Epoch ``epoch``'s row once the engine finished it; the engine's error if it failed first."""
         with self._cv:
             self._cv.wait_for(lambda: epoch in self.rows or self.ended_at is not None)

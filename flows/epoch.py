@@ -28,6 +28,7 @@ from edgerecon.flows.artifacts import epoch_artifacts
 from edgerecon.flows.audits import collect_audits, submit_audits
 from edgerecon.flows.control import NOT_PIPELINED
 from edgerecon.flows.prefect_api import api_lost, api_reachable, run_logger
+from edgerecon.flows.records import EpochRow
 from edgerecon.flows.stages import (
     assign_stage,
     dd_wait,
@@ -74,7 +75,7 @@ def _submit(stage: Any, *args: Any) -> _Background:
     return _Background(stage, *args)
 
 
-def run_epoch(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
+def run_epoch(session_name: str, epoch: int, run_key: str) -> EpochRow:
     """Epoch ``epoch``'s flow run (``epoch_flow``), or its body as a plain call once the Prefect API is gone
     (the view is safe to run again: it waits for the engine's row and publishes what is still unpublished)."""
     st = get_run(run_key)
@@ -123,7 +124,7 @@ def collect_score(run_key: str) -> None:
     epoch, fut, obs, row, records = st.pending
     st.pending = None
     t0 = time.perf_counter()
-    timing: dict[str, Any] = {}
+    timing: EpochRow = {}
     if fut is None:
         score: dict[str, Any] = {"quality": None, "scores": {}, "reason": "no references"}
     elif fut[0] == "audit":
@@ -156,7 +157,7 @@ def collect_score(run_key: str) -> None:
 
 
 def _complete(
-    row: dict[str, Any],
+    row: EpochRow,
     records: list[dict[str, Any]],
     score: dict[str, Any],
     scores: dict[int, float],
@@ -166,14 +167,16 @@ def _complete(
     for q in records:
         q["fscore"] = scores.get(int(q["timestamp"]))
     row.update(
-        observed_quality=score["quality"],
-        quality_note=score.get("reason"),
-        task_scores=scores,
-        observed_quality_factor=factor,
-        Q_after=observed.get("Q_after"),
-        long_term_quality=observed.get("long_term_quality"),
-        predicted_server_times_s=observed.get("predicted_times"),
-        observe_s=observed["stage_s"],
+        {
+            "observed_quality": score["quality"],
+            "quality_note": score.get("reason"),
+            "task_scores": scores,
+            "observed_quality_factor": factor,
+            "Q_after": observed.get("Q_after"),
+            "long_term_quality": observed.get("long_term_quality"),
+            "predicted_server_times_s": observed.get("predicted_times"),
+            "observe_s": observed["stage_s"],
+        }
     )
 
 
@@ -219,7 +222,7 @@ def _span(records: list[dict[str, Any]]) -> dict[str, float]:
     validate_parameters=False,
     persist_result=False,
 )
-def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
+def epoch_flow(session_name: str, epoch: int, run_key: str) -> EpochRow:
     """The flow run of epoch ``epoch`` of the session registered under ``run_key``, a view of the engine's
     work (``flows.engine``): waits for the epoch's row (raising the engine's error, so the run that fails
     is the epoch's), writes its line, publishes the tables of the epochs observed meanwhile and the partial
@@ -239,7 +242,7 @@ def epoch_flow(session_name: str, epoch: int, run_key: str) -> dict[str, Any]:
     return row
 
 
-def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None = None) -> dict[str, Any]:
+def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None = None) -> EpochRow:
     """The work of epoch ``epoch`` (the module docstring); returns the epoch's row. ``on_submitted`` is
     called once window t's reconstructions are on the servers (``flows.engine``: the cancel question)."""
     run_key = st.key
@@ -254,7 +257,9 @@ def epoch_body(st: RunState, epoch: int, on_submitted: Callable[[], None] | None
     reused = [ts for ts in selected if ts in st.finished]
     todo = [ts for ts in selected if ts not in st.finished]
     pre, st.next_assign = st.next_assign, None
-    ahead = pre is not None and pre[0] == epoch
+    # P4 solved ahead holds while its servers are still live (and admitted, cluster.joiners): one lost
+    # since, or a replacement not yet profiled, and P4 runs again here, on the path
+    ahead = pre is not None and pre[0] == epoch and _still_live(st, pre[1])
     assign = pre[1] if pre is not None and ahead else assign_stage(run_key, epoch, len(todo), len(window))
     times["assign_s"] = 0.0 if ahead else assign["stage_s"]  # solved while window t-1 reconstructed
     rec_f = _submit(reconstruct_stage, run_key, epoch, todo, float(plan["r"]), dict(assign["x"]), reused)
@@ -313,6 +318,11 @@ def submit_next_dd(
     return next_plan, _submit(detect_then_assign, run_key, epoch + 1, nxt, float(next_plan["d"]), ref)
 
 
+def _still_live(st: RunState, assign: dict[str, Any]) -> bool:
+    live = set(dispatch.live_server_names(st.client))
+    return all(n in live for n, k in dict(assign["x"]).items() if k > 0)
+
+
 def detect_then_assign(
     run_key: str, epoch: int, timestamps: list[int], d: float, reference_ts: int | None
 ) -> dict[str, Any]:
@@ -353,7 +363,7 @@ def epoch_row(
     recon: dict[str, Any],
     records: list[dict[str, Any]],
     times: dict[str, Any],
-) -> tuple[dict[str, Any], dict[str, Any]]:
+) -> tuple[EpochRow, dict[str, Any]]:
     """The epoch's row of the report and the controller's observation of it (quality still unknown)."""
     window, selected = list(sel["consumed"]), list(sel["selected"])
     server_times = _span(records)
@@ -372,7 +382,7 @@ def epoch_row(
         + times["assign_s"]
         + max(recon["stage_s"], times["collect_s"] + times["next_plan_s"] + (nxt or {}).get("stage_s", 0.0))
     )
-    row = {
+    row: EpochRow = {
         "epoch": epoch,
         "d": plan["d"],
         "r": plan["r"],

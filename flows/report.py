@@ -5,6 +5,7 @@ atomically (``write_report``), and the summaries the Prefect UI and the console 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -53,9 +54,11 @@ def add_audit(report: dict[str, Any], st: RunState, A: float) -> None:
 def log_audit(a: dict[str, Any], A: float, log: Any) -> None:
     """The run summary's audit line: the estimate and its interval, the audits' cost, and a warning when
     the interval does not hold A (or there is none)."""
-    share = a["audit_share_of_time"]
-    cost = f"{a['audits']} audits at r = 1, {a['audit_seconds']:.1f} s" + (
-        "" if share is None else f" ({100 * share:.1f} % of the session)"
+    share, added = a["audit_share_of_time"], a.get("audit_added_s")
+    cost = f"{a['audits']} audits at r = 1, {a['audit_seconds']:.1f} s of server time" + (
+        ""
+        if share is None or added is None
+        else f", {added:.1f} s added to the session ({100 * share:.1f} % of its time)"
     )
     if a["estimated_long_term_quality"] is None:
         log.warning("no audit: the delivered quality is unknown (%s; raise --audit-share)", cost)
@@ -244,7 +247,7 @@ def _summary(ctl: Any) -> dict[str, Any]:
     return dict(fn()) if callable(fn) else {}
 
 
-def converged_epoch(epochs: list[dict[str, Any]], A: float, tol: float = 0.01) -> int | None:
+def converged_epoch(epochs: Sequence[Mapping[str, Any]], A: float, tol: float = 0.01) -> int | None:
     """The epoch after which the observed running average quality entered A +- tol and stayed there
     (``models.controller.converged_epoch`` over the epochs with an observed quality; None without any)."""
     from edgerecon.models.controller import converged_epoch as settled
@@ -262,7 +265,7 @@ def converged_epoch(epochs: list[dict[str, Any]], A: float, tol: float = 0.01) -
     return settled(seen, A, tol) if seen else None
 
 
-def epoch_time_error(epochs: list[dict[str, Any]]) -> float | None:
+def epoch_time_error(epochs: Sequence[Mapping[str, Any]]) -> float | None:
     """Median over epochs with work of |Z (the assigned epoch's predicted slowest server) - alpha| / alpha."""
     import statistics
 

@@ -10,7 +10,11 @@ import os
 import threading
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, is_dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from edgerecon.flows.control import Controlling
+    from edgerecon.flows.records import EpochRow
 
 RUNS: dict[str, RunState] = {}
 
@@ -32,7 +36,7 @@ class RunState:
     out_dir: str
     strategy: str
     client: Any
-    controller: Any
+    controller: Controlling
     inventory: Any
     session: Any
     timestamps: list[int]
@@ -44,14 +48,14 @@ class RunState:
     selection: dict[str, Any] | None = None
     plans: dict[int, Any] = field(default_factory=dict)
     previous_cloud: tuple[int, str] | None = None
-    epochs: list[dict[str, Any]] = field(default_factory=list)
+    epochs: list[EpochRow] = field(default_factory=list)  # report.json's epochs[]
     tasks: list[dict[str, Any]] = field(default_factory=list)
     reference_dir: str | None = None  # golden references (None: the session's own, or none)
     # (epoch, score future or None, observation without quality, the epoch's row, its task records):
     # the window scored on a worker while the next one reconstructs, observed by the next epoch.
-    pending: tuple[int, Any, dict[str, Any], dict[str, Any], list[dict[str, Any]]] | None = None
+    pending: tuple[int, Any, dict[str, Any], EpochRow, list[dict[str, Any]]] | None = None
     on_epoch: Callable[[], None] | None = None  # called after each observed epoch (the partial report)
-    unpublished: list[tuple[dict[str, Any], list[dict[str, Any]]]] = field(default_factory=list)
+    unpublished: list[tuple[EpochRow, list[dict[str, Any]]]] = field(default_factory=list)
     # The controller's calls, and the rows and records the engine completes while the view reads them for
     # the partial report (``flows.engine``); re-entrant: an observation inside a completed row's update.
     lock: threading.RLock = field(default_factory=threading.RLock)

@@ -85,8 +85,11 @@ def test_a_session_without_references_audits_and_reports_its_estimate(audited):
     assert a["audit_added_s"] == pytest.approx(sum(a["added_by_epoch"].values()) + a["tail_s"])
     # every epoch says what it knows: its estimate, se and audits; once an audit is in, the estimate
     # (predictions + the audits' mean residuals) feeds the controller, before that its prediction does
+    from edgerecon.flows.records import EpochRow
+
     for e in report["epochs"]:
         assert {"audits", "audit_estimate", "audit_se", "audits_idle", "audits_charged"} <= set(e), e
+        assert set(e) <= set(EpochRow.__annotations__), set(e) - set(EpochRow.__annotations__)
         if e["audit_estimate"] is not None:
             assert e["observed_quality"] == pytest.approx(e["audit_estimate"])
         else:

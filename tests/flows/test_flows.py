@@ -430,3 +430,15 @@ def test_prefect_bookkeeping_is_off_the_critical_path(env, monkeypatch):
     for e in ahead:
         assert starts[e + 2] < written[e], (e, starts[e + 2], written[e])
     assert set(written) == {e["epoch"] for e in report["epochs"]}  # every epoch's tables, all the same
+
+
+def test_every_epoch_row_key_is_declared(first):
+    """report.json's epochs[] rows carry only the keys flows.records.EpochRow declares (its field names are
+    the report's), and the row every epoch gets at its end has all of its plan and timing keys."""
+    from edgerecon.flows.records import EpochRow
+
+    _, report = first
+    declared = set(EpochRow.__annotations__)
+    for e in report["epochs"]:
+        assert set(e) <= declared, set(e) - declared
+        assert {"epoch", "d", "r", "x", "window", "selected", "critical_path_s", "epoch_wall_s"} <= set(e)
