@@ -32,9 +32,11 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from itertools import pairwise
@@ -278,6 +280,9 @@ class DifferenceDetector:
         self.diff_s = 0.0
         self.refined = 0
         self._readers = [_luma_reader(session, cam) for cam in session.camera_ids]
+        # A task's image files are read on several threads at once (OpenCV and file reads release the
+        # GIL); other sources (a video's captures are per thread, decoded in order) on the caller's.
+        self._threaded = len(self._readers) > 1 and all(r is not None for r in self._readers)
         self._sampled: _Lru = _Lru(cache_tasks)
         self._luma: _Lru = _Lru(cache_tasks if not fast else 3)
         self._pinned: tuple[int, list[Luma]] | None = None
@@ -293,7 +298,13 @@ class DifferenceDetector:
         if hit is not None:
             return hit
         t0 = time.perf_counter()
-        frames = [self._read(k, cam, ts) for k, cam in enumerate(self.session.camera_ids)]
+        cams = list(enumerate(self.session.camera_ids))
+        pool = _read_pool() if self._threaded else None
+        if pool is None:
+            frames = [self._read(k, cam, ts) for k, cam in cams]
+        else:
+            # In camera order: the first camera whose frame does not read raises, as read one by one.
+            frames = [f.result() for f in [pool.submit(self._read, k, cam, ts) for k, cam in cams]]
         self.decode_s += time.perf_counter() - t0
         self._luma.put(ts, frames)
         return frames
@@ -312,8 +323,13 @@ class DifferenceDetector:
         lumas = self.lumas(ts)
         if not all(lum.has_full for lum in lumas):
             t0 = time.perf_counter()
-            for lum in lumas:
-                lum.full()
+            pool = _read_pool() if self._threaded else None
+            if pool is None:
+                for lum in lumas:
+                    lum.full()
+            else:
+                for f in [pool.submit(lum.full) for lum in lumas]:
+                    f.result()
             self.decode_s += time.perf_counter() - t0
         return [Prepared(pixels=lum.full(), lo=lum.lo, hi=lum.hi) for lum in lumas]
 
@@ -406,6 +422,22 @@ class DifferenceDetector:
         window.scan(ts_list)
         logger.debug("DD d=%.4f: %d of %d tasks selected", d, len(window.selected), len(window.consumed))
         return window.selection()
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _read_pool() -> ThreadPoolExecutor | None:
+    """The threads that read a task's frames, one per core this process may use (at most 8): None on a
+    single core. One pool per process id, so that a forked child never waits on its parent's threads."""
+    n = min(8, len(os.sched_getaffinity(0)))
+    if n < 2:
+        return None
+    pid = os.getpid()
+    pool = _POOLS.get(pid)
+    if pool is None:
+        pool = _POOLS.setdefault(pid, ThreadPoolExecutor(n, thread_name_prefix="edgerecon-dd-read"))
+    return pool
 
 
 def _luma_reader(session: GrayFrames, cam: str) -> Callable[[int, int], Luma | None] | None:

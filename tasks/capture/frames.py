@@ -460,16 +460,15 @@ class _BmpPixels:
 
 
 _STRIPE_BYTES = 1 << 19  # rows read at a time: they stay in the core's cache while they are converted
+_scratch = threading.local()  # per thread: the stripe buffer, reused from frame to frame (no page faults)
 
 
 class _BmpStream:
-    """A plain 24-bit BMP read for the DD in stripes of rows: its extremes and sample without holding (or
-    faulting in) the whole frame. The extremes: the exact level of COLOR_BGR2GRAY's darkest pixel bounds
-    the exact minimum from above, and every pixel darker than that has a COLOR_BGR2GRAY level within one of
-    its own, so only the stripes whose COLOR_BGR2GRAY least level reaches that bound are read again and
-    converted exactly (none when the bound is one level below COLOR_BGR2GRAY's least); the same for the
-    maximum. The full frame is read again when asked for, and refused (SessionError) if the file changed
-    since."""
+    """A plain 24-bit BMP read for the DD in stripes of rows, once, in this thread's buffers: its extremes
+    and sample without holding (or faulting in) the whole frame. The extremes are found stripe by stripe
+    as the rows are read (`_stripe_extremes`): only the pixels whose COLOR_BGR2GRAY level could hide an
+    exact level darker or brighter than found so far are converted exactly. The full frame is read again
+    when asked for (`_exact_frame`), and refused (SessionError) if the file changed since."""
 
     def __init__(
         self, path: Path, layout: tuple[int, int, int, bool], stat: os.stat_result, where: dict[str, Any]
@@ -483,38 +482,27 @@ class _BmpStream:
         if s0 >= h or s0 >= w:
             return luma_of(self.full(), step)
         k = max(1, _STRIPE_BYTES // row)
-        buf = np.empty(k * row, np.uint8)
-        lows: list[Any] = []
-        highs: list[Any] = []
-        parts: list[Any] = []
-        darkest = brightest = buf[:3]  # BGR of COLOR_BGR2GRAY's darkest and brightest pixel so far
+        buf = getattr(_scratch, "stripe", None)
+        if buf is None or buf.size < k * row:
+            buf = _scratch.stripe = np.empty(k * row, np.uint8)
+        gbuf = getattr(_scratch, "gray", None)
+        if gbuf is None or gbuf.size < k * w:
+            gbuf = _scratch.gray = np.empty(k * w, np.uint8)
+        picked = np.empty((len(range(s0, h, step)), len(range(s0, w, step)), 3), np.uint8)  # file row order
+        done, lo, hi = 0, 256, -1  # lo, hi: the exact extremes of the pixels converted so far
         for r0 in range(0, h, k):
-            px = self._rows(fh, r0, min(k, h - r0), buf)
-            lo_a, hi_a, (xl, yl), (xh, yh) = cv2.minMaxLoc(cv2.cvtColor(px, cv2.COLOR_BGR2GRAY))
-            if not lows or lo_a < min(lows):
-                darkest = px[yl, xl].copy()
-            if not highs or hi_a > max(highs):
-                brightest = px[yh, xh].copy()
-            lows.append(int(lo_a))
-            highs.append(int(hi_a))
+            n = min(k, h - r0)
+            px = self._rows(fh, r0, n, buf)
+            lo, hi = _stripe_extremes(
+                px, cv2.cvtColor(px, cv2.COLOR_BGR2GRAY, dst=gbuf[: n * w].reshape(n, w)), lo, hi
+            )
             # The upright frame's rows s0, s0 + step, ...: file rows h - 1 - s0 - i * step when bottom-up.
             rows = px[((h - 1 - s0 if bottom_up else s0) - r0) % step :: step]
             if rows.shape[0]:
-                parts.append(_sample_luma(rows, step)[::-1] if bottom_up else _sample_luma(rows, step))
-        lo = int(_exact_luma(darkest[None, None])[0, 0])
-        hi = int(_exact_luma(brightest[None, None])[0, 0])
-        # A pixel darker than `lo` has a COLOR_BGR2GRAY level of at most `lo`: only stripes whose own least
-        # level is at most `lo` can hold one (none when `lo` is one below that least level); the same for
-        # the brightest.
-        dark = lo > max(0, min(lows) - 1)
-        bright = hi < min(255, max(highs) + 1)
-        for j, r0 in enumerate(range(0, h, k)):
-            in_dark, in_bright = dark and lows[j] <= lo, bright and highs[j] >= hi
-            if in_dark or in_bright:
-                exact = _exact_luma(self._rows(fh, r0, min(k, h - r0), buf))
-                lo = min(lo, int(exact.min())) if in_dark else lo
-                hi = max(hi, int(exact.max())) if in_bright else hi
-        sample = np.ascontiguousarray(np.vstack(parts[::-1] if bottom_up else parts))
+                _pick_columns(rows, step, picked[done : done + rows.shape[0]])
+                done += rows.shape[0]
+        sample = _exact_luma(picked)  # converted once, not stripe by stripe
+        sample = cv2.flip(sample, 0) if bottom_up else sample
         return Luma(lo, hi, step, sample, (w, h), self.full)
 
     def _rows(self, fh: Any, r0: int, n: int, buf: np.ndarray) -> np.ndarray:
@@ -531,27 +519,79 @@ class _BmpStream:
         return out.reshape(n, row)[:, : w * 3].reshape(n, w, 3)
 
     def full(self) -> np.ndarray:
-        _, w, h, bottom_up = self.layout
         try:
             with open(self.path, "rb", buffering=0) as fh:
                 st = os.fstat(fh.fileno())
                 if (st.st_ino, st.st_size, st.st_mtime_ns) != self.stamp:
                     raise SessionError("image file changed after its frame was read", **self.where)
-                px = self._rows(fh, 0, h, np.empty(_bmp_row_bytes(w) * h, np.uint8))
+                return self._exact_frame(fh)
         except OSError as exc:
             raise SessionError(f"image cannot be read: {exc.strerror or exc}", **self.where) from exc
-        y = _exact_luma(px)
-        return cv2.flip(y, 0) if bottom_up else y
+
+    def _exact_frame(self, fh: Any) -> np.ndarray:
+        """Every pixel's exact luma, upright, converted a stripe at a time in this thread's buffers."""
+        _, w, h, bottom_up = self.layout
+        row = _bmp_row_bytes(w)
+        k = max(1, _STRIPE_BYTES // row)
+        buf = getattr(_scratch, "stripe", None)
+        if buf is None or buf.size < k * row:
+            buf = _scratch.stripe = np.empty(k * row, np.uint8)
+        ycc = getattr(_scratch, "ycc", None)
+        if ycc is None or ycc.size < k * w * 3:
+            ycc = _scratch.ycc = np.empty(k * w * 3, np.uint8)
+        out = np.empty((h, w), np.uint8)
+        for r0 in range(0, h, k):
+            n = min(k, h - r0)
+            y = cv2.cvtColor(
+                self._rows(fh, r0, n, buf), cv2.COLOR_BGR2YCrCb, dst=ycc[: n * w * 3].reshape(n, w, 3)
+            )
+            if bottom_up:  # file rows r0.. are the upright frame's rows h - 1 - r0, ...
+                cv2.flip(cv2.extractChannel(y, 0), 0, dst=out[h - r0 - n : h - r0])
+            else:
+                cv2.extractChannel(y, 0, dst=out[r0 : r0 + n])
+        return out
 
 
-def _sample_luma(rows: np.ndarray, step: int) -> np.ndarray:
-    """The exact luma of columns step // 2, step // 2 + step, ... of BGR `rows`."""
+# Above this many pixels of a stripe that may hold a new extreme, the stripe is converted whole.
+_CANDIDATES_MAX = 2048
+
+
+def _stripe_extremes(px: np.ndarray, gray: np.ndarray, lo: int, hi: int) -> tuple[int, int]:
+    """The exact least and greatest level so far, `lo` and `hi`, updated with a stripe of BGR rows `px`
+    whose COLOR_BGR2GRAY is `gray`. Every pixel's COLOR_BGR2GRAY level is within one of its exact level,
+    so a pixel can be darker than `lo` only if its COLOR_BGR2GRAY level is at most `lo`: the stripe's
+    COLOR_BGR2GRAY darkest pixel and those (none once `lo` is 0, or when it is below the stripe's least
+    level) are converted exactly; the same for the brightest."""
+    lo_a, hi_a, (xl, yl), (xh, yh) = cv2.minMaxLoc(gray)
+    ends = _exact_luma(np.stack([px[yl, xl], px[yh, xh]])[None]).reshape(-1)
+    lo, hi = min(lo, int(ends[0])), max(hi, int(ends[1]))
+    masks = []
+    if lo > 0 and lo_a <= lo:  # 255 where gray <= lo
+        masks.append(cv2.threshold(gray, lo, 255, cv2.THRESH_BINARY_INV)[1])
+    if hi < 255 and hi_a >= hi:  # 255 where gray >= hi
+        masks.append(cv2.threshold(gray, hi - 1, 255, cv2.THRESH_BINARY)[1])
+    if not masks:
+        return lo, hi
+    mask = masks[0] if len(masks) == 1 else cv2.bitwise_or(masks[0], masks[1])
+    count = cv2.countNonZero(mask)
+    if count == 0:
+        return lo, hi
+    if count > _CANDIDATES_MAX:
+        levels = _exact_luma(px)
+    else:  # every candidate is a pixel of the frame, so its exact level may stand for an extreme
+        xy = np.asarray(cv2.findNonZero(mask), np.intp).reshape(-1, 2)
+        levels = _exact_luma(np.ascontiguousarray(px[xy[:, 1], xy[:, 0]])[None])
+    least, greatest, _, _ = cv2.minMaxLoc(levels)
+    return min(lo, int(least)), max(hi, int(greatest))
+
+
+def _pick_columns(rows: np.ndarray, step: int, out: np.ndarray) -> None:
+    """Columns step // 2, step // 2 + step, ... of BGR `rows`, written into `out`."""
     w = rows.shape[1]
     if w % step == 0:  # INTER_NEAREST_EXACT at an integer ratio takes columns s0, s0 + step, ...
-        picked = cv2.resize(rows, (w // step, rows.shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
+        cv2.resize(rows, (w // step, rows.shape[0]), dst=out, interpolation=cv2.INTER_NEAREST_EXACT)
     else:
-        picked = np.ascontiguousarray(rows[:, step // 2 :: step])
-    return _exact_luma(picked)
+        out[...] = rows[:, step // 2 :: step]
 
 
 def _plain_bmp(data: np.ndarray) -> tuple[int, int, int, bool] | None:

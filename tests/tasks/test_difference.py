@@ -339,16 +339,21 @@ def test_bmp_frames_read_as_opencv_decodes_them_gray(rendered_bmp: CaptureSessio
             assert np.array_equal(rendered_bmp.frame(cam, t, gray=True), g)
 
 
+@pytest.mark.parametrize("candidates_max", [0, 2048])
 @pytest.mark.parametrize("row_stripes", [False, True])
 @pytest.mark.parametrize("top_down", [False, True])
-def test_bmp_luma_on_hand_made_frames(tmp_path: Path, top_down: bool, row_stripes, monkeypatch) -> None:
+def test_bmp_luma_on_hand_made_frames(
+    tmp_path: Path, top_down: bool, row_stripes, candidates_max, monkeypatch
+) -> None:
     """Random colours with the extremes in odd places, half the frame at an extreme, odd sizes, a
-    top-down file, read whole or 3 rows at a time: the same gray as OpenCV's decoder; a truncated BMP
-    is still OpenCV's to refuse."""
+    top-down file, read whole or one row at a time, the pixels that may hold an extreme converted one by
+    one or with their whole stripe: the same gray as OpenCV's decoder; a truncated BMP is still OpenCV's
+    to refuse."""
     from edgerecon.tasks.capture import frames
     from edgerecon.tasks.capture.frames import imread, imread_luma
     from edgerecon.tasks.errors import SessionError
 
+    monkeypatch.setattr(frames, "_CANDIDATES_MAX", candidates_max)
     if row_stripes:
         monkeypatch.setattr(frames, "_STRIPE_BYTES", 1)  # one row a stripe
 
@@ -430,15 +435,20 @@ def test_decisions_are_todays_on_turned_real_video(caliscope: Path) -> None:
         assert sel.scores == {ts[i]: v for i, v in want[1].items()}, d
 
 
+@pytest.mark.parametrize("candidates_max", [0, 2048])
 @pytest.mark.parametrize("stripe_bytes", [1 << 19, 1])
-def test_bmp_extremes_where_the_fast_gray_is_one_level_off(tmp_path: Path, stripe_bytes, monkeypatch) -> None:
+def test_bmp_extremes_where_the_fast_gray_is_one_level_off(
+    tmp_path: Path, stripe_bytes, candidates_max, monkeypatch
+) -> None:
     """COLOR_BGR2GRAY finds the extremes only to within one level: a frame whose brightest pixel by it
     is not the brightest by OpenCV's BMP gray decode (and the same for the darkest) still gets the exact
-    min and max, read whole or one row at a time (the true extremes then lie in other rows)."""
+    min and max, read whole or one row at a time (the true extremes then lie in other rows, read later
+    than the fast gray's), the candidate pixels converted alone or with their stripe."""
     from edgerecon.tasks.capture import frames
     from edgerecon.tasks.capture.frames import imread_luma
 
     monkeypatch.setattr(frames, "_STRIPE_BYTES", stripe_bytes)
+    monkeypatch.setattr(frames, "_CANDIDATES_MAX", candidates_max)
 
     v = np.arange(1 << 24, dtype=np.uint32)
     bgr = np.stack([v & 255, (v >> 8) & 255, v >> 16], axis=-1).astype(np.uint8).reshape(4096, 4096, 3)
