@@ -7,9 +7,12 @@ each implementation differences the same in-memory frames (`*_tasks_per_s` count
 
 `with_decoding` (issue 22) is the DD as the flow runs it, reading the session's files: the detector of
 revision BEFORE_REV (main before issue 22's DD work, loaded from git) on frames decoded as they were then
-(OpenCV's own gray decode), against the current detector on the session itself, interleaved per d in
-ROUNDS rounds of one run (so both see the same load on this shared box); the tasks/s are consumed tasks
-(each decoded once) over the wall time of `select`, and the decisions and scores are compared.
+(OpenCV's own gray decode), against the current detector on the session itself, with its read pool
+(`after`, what the flow runs) and without it (`after_serial`), interleaved per d in ROUNDS rounds of one
+run (so all see the same load on this shared box; the 1-minute load average is recorded before and
+after); the tasks/s are consumed tasks (each decoded once) over the wall time of `select`, and the
+decisions and scores are compared. The files are read once before timing, so the page cache holds them:
+a session evicted from it is bound by the disk instead (5 x 6.2 MB a task).
 Decisions are compared three ways for each d: free-running sequential selections over the whole
 sequence (position by position: one flip moves every later reference, so this is the strictest),
 the fast decision at every step of the reference's own selection path, and per pair (i, j).
@@ -20,6 +23,7 @@ the fast decision at every step of the reference's own selection path, and per p
 from __future__ import annotations
 
 import logging
+import os
 import resource
 import statistics
 import subprocess
@@ -202,9 +206,34 @@ def before_detector(rev: str = BEFORE_REV) -> Any:
     return mod.DifferenceDetector
 
 
+SIDES = ("before", "after", "after_serial")
+
+
+def _detector(side: str, session: Any, before: Any) -> Any:
+    """The detector of one side: BEFORE_REV's on OpenCV's gray decode, or today's on the session."""
+    from edgerecon.tasks.difference import DifferenceDetector
+
+    return before(BeforeDecode(session)) if side == "before" else DifferenceDetector(session)
+
+
+def _select(side: str, dd: Any, ts: list[int], d: float) -> Any:
+    """`dd.select(ts, d)`; `after_serial` with a task's frames read one by one on this thread (the
+    detector's read pool off), to show what the pool adds."""
+    import edgerecon.tasks.difference as difference
+
+    pool = difference._read_pool
+    if side == "after_serial":
+        difference._read_pool = lambda: None  # type: ignore[assignment]
+    try:
+        return dd.select(ts, d)
+    finally:
+        difference._read_pool = pool  # type: ignore[assignment]
+
+
 def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
-    """Tasks/s of the whole DD (reading the files) before and after, interleaved, and whether every
-    decision and score is the same."""
+    """Tasks/s of the whole DD (reading the files) before and after (with and without the read pool),
+    interleaved, whether every decision and score is the same, and where the after side's wall time
+    went (decoding, differencing, the rest)."""
     from edgerecon.tasks.capture.frames import _bmp_shortcuts
     from edgerecon.tasks.difference import DifferenceDetector
 
@@ -215,30 +244,37 @@ def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
     _bmp_shortcuts()
     check_s = time.perf_counter() - t0
     DifferenceDetector(session).select(ts, THRESHOLDS[0])
-    walls: dict[str, list[float]] = {"before": [], "after": []}
-    cpus: dict[str, list[float]] = {"before": [], "after": []}
+    walls: dict[str, list[float]] = {side: [] for side in SIDES}
+    cpus: dict[str, list[float]] = {side: [] for side in SIDES}
     tasks = 0
     same_selection = same_scores = True
-    refined = {"before": 0, "after": 0}
+    refined = dict.fromkeys(SIDES, 0)
+    split = {"decode_s": 0.0, "diff_s": 0.0, "wall_s": 0.0}  # the after side's, over all rounds
+    load = {"before_run": os.getloadavg()[0]}
     for _ in range(rounds):
-        wall = {"before": 0.0, "after": 0.0}
-        cpu = {"before": 0.0, "after": 0.0}
+        wall = dict.fromkeys(SIDES, 0.0)
+        cpu = dict.fromkeys(SIDES, 0.0)
         tasks = 0
         for d in THRESHOLDS:
             sels = {}
-            for side in ("before", "after"):
-                dd = before(BeforeDecode(session)) if side == "before" else DifferenceDetector(session)
+            for side in SIDES:
+                dd = _detector(side, session, before)
                 c0, t0 = _cpu_s(), time.perf_counter()
-                sels[side] = dd.select(ts, d)
+                sels[side] = _select(side, dd, ts, d)
                 wall[side] += time.perf_counter() - t0
                 cpu[side] += _cpu_s() - c0
                 refined[side] += sels[side].refined
+            split["decode_s"] += sels["after"].decode_s
+            split["diff_s"] += sels["after"].diff_s
             tasks += len(sels["after"].consumed)
-            same_selection &= sels["before"].selected == sels["after"].selected
-            same_scores &= sels["before"].scores == sels["after"].scores
+            for side in ("after", "after_serial"):
+                same_selection &= sels["before"].selected == sels[side].selected
+                same_scores &= sels["before"].scores == sels[side].scores
+        split["wall_s"] += wall["after"]
         for side in wall:
             walls[side].append(wall[side])
             cpus[side].append(cpu[side])
+    load["after_run"] = os.getloadavg()[0]
     rate = {side: [tasks / w for w in ws] for side, ws in walls.items()}
     return {
         "before_rev": BEFORE_REV,
@@ -246,6 +282,17 @@ def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
         "tasks_per_round": tasks,
         "before_tasks_per_s": statistics.median(rate["before"]),
         "after_tasks_per_s": statistics.median(rate["after"]),
+        "after_serial_tasks_per_s": statistics.median(rate["after_serial"]),
+        "after_serial_cpu_ms_per_task": 1e3 * statistics.median(cpus["after_serial"]) / tasks,
+        # Where the after side's wall time went: reading and decoding frames (the sample, extremes and
+        # re-checks' full frames), differencing them, and the rest (selection logic, thread hand-offs).
+        "after_wall_split": {
+            "decode": split["decode_s"] / split["wall_s"],
+            "diff": split["diff_s"] / split["wall_s"],
+            "other": 1.0 - (split["decode_s"] + split["diff_s"]) / split["wall_s"],
+        },
+        "read_threads": _read_threads(),
+        "load_average_1min": load,
         "ratio": statistics.median(a / b for a, b in zip(rate["after"], rate["before"], strict=True)),
         # CPU seconds (user + system, all threads) per task: what the box's load does not inflate as much
         "before_cpu_ms_per_task": 1e3 * statistics.median(cpus["before"]) / tasks,
@@ -259,6 +306,14 @@ def with_decoding(session: Any, before: Any, rounds: int = 3) -> dict[str, Any]:
         "identical_selection": same_selection,
         "identical_scores": same_scores,
     }
+
+
+def _read_threads() -> int:
+    """How many threads the detector reads a task's image frames on (1: the caller's thread alone)."""
+    from edgerecon.tasks.difference import _read_pool
+
+    pool = _read_pool()
+    return 1 if pool is None else int(pool._max_workers)
 
 
 def _cpu_s() -> float:
@@ -284,6 +339,10 @@ def decoding_summary(primary: dict[str, Any], measured: dict[str, dict[str, Any]
             "after": p["after_cpu_ms_per_task"],
         },
         "with_decoding_cpu_ratio": p["cpu_ratio"],
+        "with_decoding_serial_tasks_per_s": p["after_serial_tasks_per_s"],
+        "with_decoding_read_threads": p["read_threads"],
+        "with_decoding_wall_split": p["after_wall_split"],
+        "with_decoding_load_average_1min": p["load_average_1min"],
         "with_decoding_target": WITH_DECODING_TARGET,
         "with_decoding_target_met": p["after_tasks_per_s"] >= WITH_DECODING_TARGET,
         "same_decisions_as_before": all(

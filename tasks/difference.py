@@ -20,11 +20,16 @@ Two implementations:
 
 What the fast one reads (issue 22): each task's frames once, as `frames.Luma` (the whole frame's min and
 max, the sample, every pixel only on demand). A `CaptureSession`'s image-folder frames come straight from
-the source; a plain 24-bit BMP (the renderer's format) is then converted only where the sample and the
-extremes need it, so the full-resolution frame is made only for a re-check near d; other sources give
-their decoded gray frame. The reference's per-pixel unchanged interval (`unchanged_bounds`) is kept while
-it stays the reference. The re-check itself is kept: a strided sample bounds nothing about the pixels it
-skips, so no sampled score proves on which side of d the exact one lies.
+the source, the cameras of a task on a pool of threads (one a core: OpenCV and file reads release the
+GIL; `_read_pool`); a plain 24-bit BMP (the renderer's format) is then read in one pass of stripes that
+finds its exact extremes and sample, so the full-resolution frame is made only for a re-check near d;
+other sources (video: one capture per thread, decoded in order) give their decoded gray frame on the
+caller's thread. The reference's per-pixel unchanged interval (`unchanged_bounds`) is kept while it stays
+the reference. The re-check itself is kept: a strided sample bounds nothing about the pixels it skips, so
+no sampled score proves on which side of d the exact one lies. A bound from every pixel's fast gray
+(within one level of the exact luma) would, but is not built: by this box's timings keeping that frame
+(a 2 MB write a frame) costs about what it would save where one task in eight re-checks (the rendered
+1080p session).
 """
 
 from __future__ import annotations
