@@ -459,7 +459,9 @@ class _BmpPixels:
         return cv2.flip(y, 0) if self.bottom_up else y
 
 
-_STRIPE_BYTES = 1 << 19  # rows read at a time: they stay in the core's cache while they are converted
+# Rows read at a time: a 1080p BMP in three stripes. Fewer, larger calls than cache-sized stripes (512 KB
+# was 30 % slower in the DD on this box: Python's cost per stripe is in the same range as the conversion).
+_STRIPE_BYTES = 1 << 21
 _scratch = threading.local()  # per thread: the stripe buffer, reused from frame to frame (no page faults)
 
 
