@@ -137,3 +137,27 @@ def test_pool_reads_match_opencv_gray(rendered: Path, pool: ThreadPoolExecutor, 
         for cam, full in zip(session.camera_ids, dd.full(t), strict=True):
             g = cv2.imdecode(np.fromfile(str(session.sources[cam].files[t]), np.uint8), cv2.IMREAD_GRAYSCALE)
             assert np.array_equal(full.pixels, g)
+
+
+def test_the_flows_dd_call_on_a_dask_worker_selects_as_here(rendered: Path) -> None:
+    """The flow's own DD callable (`cluster.work.dd_window`) on a real Dask worker process with one
+    thread, as the DD worker runs: its detector reads on its own process's pool and selects as here."""
+    from distributed import Client, LocalCluster
+    from edgerecon.cluster.work import dd_window
+
+    session = CaptureSession.open(rendered)
+    want = {d: DifferenceDetector(session).select(session.timestamps, d) for d in THRESHOLDS}
+    with (
+        LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        futs = [
+            client.submit(dd_window, str(rendered), session.timestamps, d, None, None, pure=False)
+            for d in THRESHOLDS
+        ]
+        got = client.gather(futs)
+    for d, sel in zip(THRESHOLDS, got, strict=True):
+        assert sel["selected"] == want[d].selected, d
+        assert {int(k): v for k, v in sel["scores"].items()} == want[d].scores, d
