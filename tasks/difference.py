@@ -27,9 +27,9 @@ other sources (video: one capture per thread, decoded in order) give their decod
 caller's thread. The reference's per-pixel unchanged interval (`unchanged_bounds`) is kept while it stays
 the reference. The re-check itself is kept: a strided sample bounds nothing about the pixels it skips, so
 no sampled score proves on which side of d the exact one lies. A bound from every pixel's fast gray
-(within one level of the exact luma) would, but is not built: by this box's timings keeping that frame
-(a 2 MB write a frame) costs about what it would save where one task in eight re-checks (the rendered
-1080p session).
+(within one level of the exact luma) does, and was tried: kept with each frame, it settled 12 of the 42
+re-checks of the rendered 1080p benchmark, yet the DD ran slower (86-149 against 125-206 tasks/s in
+alternating runs): a new 2 MB array a frame costs more than those re-checks.
 """
 
 from __future__ import annotations
