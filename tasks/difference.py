@@ -435,7 +435,8 @@ _POOLS: dict[int, ThreadPoolExecutor] = {}
 def _read_pool() -> ThreadPoolExecutor | None:
     """The threads that read a task's frames, one per core this process may use (at most 8): None on a
     single core. One pool per process id, so that a forked child never waits on its parent's threads."""
-    n = min(8, len(os.sched_getaffinity(0)))
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux: the cores this process may run on
+    n = min(8, len(affinity(0)) if affinity is not None else os.cpu_count() or 1)
     if n < 2:
         return None
     pid = os.getpid()
