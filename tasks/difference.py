@@ -20,11 +20,16 @@ Two implementations:
 
 What the fast one reads (issue 22): each task's frames once, as `frames.Luma` (the whole frame's min and
 max, the sample, every pixel only on demand). A `CaptureSession`'s image-folder frames come straight from
-the source; a plain 24-bit BMP (the renderer's format) is then converted only where the sample and the
-extremes need it, so the full-resolution frame is made only for a re-check near d; other sources give
-their decoded gray frame. The reference's per-pixel unchanged interval (`unchanged_bounds`) is kept while
-it stays the reference. The re-check itself is kept: a strided sample bounds nothing about the pixels it
-skips, so no sampled score proves on which side of d the exact one lies.
+the source, the cameras of a task on a pool of threads (one a core: OpenCV and file reads release the
+GIL; `_read_pool`); a plain 24-bit BMP (the renderer's format) is then read in one pass of stripes that
+finds its exact extremes and sample, so the full-resolution frame is made only for a re-check near d;
+other sources (video: one capture per thread, decoded in order) give their decoded gray frame on the
+caller's thread. The reference's per-pixel unchanged interval (`unchanged_bounds`) is kept while it stays
+the reference. The re-check itself is kept: a strided sample bounds nothing about the pixels it skips, so
+no sampled score proves on which side of d the exact one lies. A bound from every pixel's fast gray
+(within one level of the exact luma) does, and was tried: kept with each frame, it settled 12 of the 42
+re-checks of the rendered 1080p benchmark, yet the DD ran slower (86-149 against 125-206 tasks/s in
+alternating runs): a new 2 MB array a frame costs more than those re-checks.
 """
 
 from __future__ import annotations
@@ -32,9 +37,11 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from itertools import pairwise
@@ -278,6 +285,9 @@ class DifferenceDetector:
         self.diff_s = 0.0
         self.refined = 0
         self._readers = [_luma_reader(session, cam) for cam in session.camera_ids]
+        # A task's image files are read on several threads at once (OpenCV and file reads release the
+        # GIL); other sources (a video's captures are per thread, decoded in order) on the caller's.
+        self._threaded = len(self._readers) > 1 and all(r is not None for r in self._readers)
         self._sampled: _Lru = _Lru(cache_tasks)
         self._luma: _Lru = _Lru(cache_tasks if not fast else 3)
         self._pinned: tuple[int, list[Luma]] | None = None
@@ -293,7 +303,13 @@ class DifferenceDetector:
         if hit is not None:
             return hit
         t0 = time.perf_counter()
-        frames = [self._read(k, cam, ts) for k, cam in enumerate(self.session.camera_ids)]
+        cams = list(enumerate(self.session.camera_ids))
+        pool = _read_pool() if self._threaded else None
+        if pool is None:
+            frames = [self._read(k, cam, ts) for k, cam in cams]
+        else:
+            # In camera order: the first camera whose frame does not read raises, as read one by one.
+            frames = [f.result() for f in [pool.submit(self._read, k, cam, ts) for k, cam in cams]]
         self.decode_s += time.perf_counter() - t0
         self._luma.put(ts, frames)
         return frames
@@ -312,8 +328,13 @@ class DifferenceDetector:
         lumas = self.lumas(ts)
         if not all(lum.has_full for lum in lumas):
             t0 = time.perf_counter()
-            for lum in lumas:
-                lum.full()
+            pool = _read_pool() if self._threaded else None
+            if pool is None:
+                for lum in lumas:
+                    lum.full()
+            else:
+                for f in [pool.submit(lum.full) for lum in lumas]:
+                    f.result()
             self.decode_s += time.perf_counter() - t0
         return [Prepared(pixels=lum.full(), lo=lum.lo, hi=lum.hi) for lum in lumas]
 
@@ -406,6 +427,23 @@ class DifferenceDetector:
         window.scan(ts_list)
         logger.debug("DD d=%.4f: %d of %d tasks selected", d, len(window.selected), len(window.consumed))
         return window.selection()
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _read_pool() -> ThreadPoolExecutor | None:
+    """The threads that read a task's frames, one per core this process may use (at most 8): None on a
+    single core. One pool per process id, so that a forked child never waits on its parent's threads."""
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux: the cores this process may run on
+    n = min(8, len(affinity(0)) if affinity is not None else os.cpu_count() or 1)
+    if n < 2:
+        return None
+    pid = os.getpid()
+    pool = _POOLS.get(pid)
+    if pool is None:
+        pool = _POOLS.setdefault(pid, ThreadPoolExecutor(n, thread_name_prefix="edgerecon-dd-read"))
+    return pool
 
 
 def _luma_reader(session: GrayFrames, cam: str) -> Callable[[int, int], Luma | None] | None:
