@@ -377,11 +377,10 @@ def epoch_row(
         "server_times": server_times,
         "dd_time_s": float(sel["dd"].get("compute_s") or 0.0),
     }
-    critical = (
-        times["boot_s"]
-        + times["assign_s"]
-        + max(recon["stage_s"], times["collect_s"] + times["next_plan_s"] + (nxt or {}).get("stage_s", 0.0))
-    )
+    # the chain beside the reconstructions: window t-1's observation, P3 of t+1, its DD and its P4 ahead
+    ahead = st.next_assign[1]["stage_s"] if st.next_assign and st.next_assign[0] == epoch + 1 else 0.0
+    chain = times["collect_s"] + times["next_plan_s"] + (nxt or {}).get("stage_s", 0.0) + ahead
+    critical = times["boot_s"] + times["assign_s"] + max(recon["stage_s"], chain)
     row: EpochRow = {
         "epoch": epoch,
         "d": plan["d"],

@@ -238,7 +238,9 @@ def demo(
                 _clear_demo_run(run_out, console)
                 console.print(f"[bold]session flow, strategy {strat}[/bold] -> {run_out}")
                 params = _params(manifest, run_out, strat, A, V, window_max, inventory, address)
-                with _live_viewer(run_out, console, viewer and k == 0):
+                # every run of the comparison with its viewer (its thread and process cost the box the
+                # same for each: the first run alone with one made it 0.7-1.4 s slower of 3.7 s here)
+                with _live_viewer(run_out, console, viewer):
                     outcome = run_direct(params, console)
                 print_summary(
                     console,
