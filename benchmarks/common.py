@@ -87,8 +87,9 @@ def shared_capture(name: str) -> Path:
 
 def real_scene(name: str, root: Path, timestamps: int | None = None) -> tuple[Path, str, dict[str, Any]]:
     """The real capture `name` (`shared_capture`) with golden references made at r = 1 with the flow's
-    preset into ``root/name/gold``: (capture folder, gold folder, what the scene is). A ``timestamps``
-    below the capture's is refused (the flow runs the whole session)."""
+    preset into ``root/name/gold`` (or ``$EDGERECON_BENCH_GOLD/name/gold``, kept between runs): (capture
+    folder, gold folder, what the scene is). A ``timestamps`` below the capture's is refused (the flow
+    runs the whole session)."""
     from edgerecon.tasks.capture.session import CaptureSession
     from edgerecon.tasks.quality import make_gold
     from edgerecon.tasks.recon.reconstruct import DEFAULT_PRESET
@@ -101,7 +102,11 @@ def real_scene(name: str, root: Path, timestamps: int | None = None) -> tuple[Pa
             "for a real capture (the flow runs the whole session)"
         )
     t0 = time.perf_counter()
-    gold = make_gold(sess, root / name / "gold", preset=DEFAULT_PRESET)  # the flow's configuration
+    # EDGERECON_BENCH_GOLD: a folder whose <name>/gold an earlier benchmark made (make_gold keeps its clouds
+    # of the same configuration and session, makes the others): ~17 min of pose2sim not made twice
+    keep = os.environ.get("EDGERECON_BENCH_GOLD")
+    gold_root = Path(keep) if keep else root
+    gold = make_gold(sess, gold_root / name / "gold", preset=DEFAULT_PRESET)  # the flow's configuration
     info = {
         "kind": "real",
         "path": str(src),

@@ -7,11 +7,15 @@ last assignment found alive (as the controller re-plans).
 
 The baseline's r (Sec. 6.6: "a specific resolution that just satisfies the quality requirement", read off
 F(r) of Fig. 8) comes from the profile's measured points, linearly interpolated between measured ratios
-(`MeasuredCurve`), not from the concave fit: the fit is pulled up by the self-reference point F(1) = 1 (a
-task at r = 1 scored against its own r = 1 reference) and reads F(0.69) = 0.849 where 0.809 was measured
-at 0.7. Between epochs it is corrected as a careful operator would correct a fixed-resolution run from the
-quality they see (`BaselineCorrection`): no DD threshold, no optimizer, one r per window, within the
-measured r range. ``traditional`` stays at r = 1 (the full-resolution reference; it over-delivers A by
+(`MeasuredCurve`), not from the concave fit: the fit is pulled up by the point F(1) = 1 (a task at r = 1
+scored against its own r = 1 reference) and reads F(0.69) = 0.849 where 0.809 was measured at 0.7. The
+point itself stays among the measured ones: against references made by the same pipeline at r = 1
+(``edgerecon gold``) every task at r = 1 scores 1, so it is the r = 1 end of the measured range, and the
+chord from the last ratio below it to it lies under a concave F (a ratio read there meets A or more).
+Left out (as the earlier rule did), a scene whose F at 0.7 is below A could never get a larger r:
+pose2sim_single's baseline stayed at 0.7 and ended at 0.763 for A = 0.85. Between epochs it is corrected
+as a careful operator would correct a fixed-resolution run from the quality they see
+(`BaselineCorrection`): no DD threshold, no optimizer, one r per window, within the measured r range. ``traditional`` stays at r = 1 (the full-resolution reference; it over-delivers A by
 design and is not corrected)."""
 
 from __future__ import annotations
@@ -29,13 +33,11 @@ from .optimizer import assign_at
 from .strategies import FIXED_SCHEDULES
 from .testbed import TESTBED_F, TESTBED_R_BOUNDS
 
-SELF_REFERENCE_TOL = 1e-9  # a score this close to 1 at r >= 1 is the reference scored against itself
-
 
 @dataclass(frozen=True)
 class MeasuredCurve:
     """F(r) as measured: the points (ratio, score), sorted by ratio, linearly interpolated between them and
-    held at the end points (`quality`); the self-reference F(1) = 1 left out (`from_profile`)."""
+    held at the end points (`quality`)."""
 
     ratios: tuple[float, ...]
     scores: tuple[float, ...]
@@ -52,15 +54,11 @@ class MeasuredCurve:
 
     @classmethod
     def from_profile(cls, ratios: Sequence[float], scores: Sequence[float]) -> MeasuredCurve:
-        """The measured points of a quality profile (any order), without the self-reference: a score of 1
-        at r >= 1 is the task's r = 1 reconstruction scored against itself, which says nothing of F."""
-        pts = sorted(
-            (float(r), float(s))
-            for r, s in zip(ratios, scores, strict=True)
-            if not (float(r) >= 1.0 and float(s) >= 1.0 - SELF_REFERENCE_TOL)
-        )
-        if not pts:
-            raise ValueError(f"{ratios=}, {scores=}: no measured point besides the self-reference F(1) = 1")
+        """The measured points of a quality profile (any order), the r = 1 one included (the module
+        docstring); a profile with no point below r = 1 says nothing of F and is refused."""
+        pts = sorted((float(r), float(s)) for r, s in zip(ratios, scores, strict=True))
+        if not any(r < 1.0 for r, _ in pts):
+            raise ValueError(f"{ratios=}, {scores=}: no measured point below r = 1")
         return cls(tuple(p[0] for p in pts), tuple(p[1] for p in pts))
 
     @classmethod

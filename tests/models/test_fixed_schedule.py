@@ -1,6 +1,6 @@
-"""Issue 22, "a fair baseline": ``baseline`` reads its r off the profile's measured points (interpolated,
-never the fit's self-reference F(1) = 1) and corrects it between epochs from the observed quality, in the
-replay as in the flow (both build it with ``fixed_schedule``)."""
+"""Issue 22, "a fair baseline": ``baseline`` reads its r off the profile's measured points (interpolated
+between them, never the concave fit that F(1) = 1 pulls up) and corrects it between epochs from the
+observed quality, in the replay as in the flow (both build it with ``fixed_schedule``)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ SCORES = [1.0, 0.809, 0.74, 0.62, 0.40]
 
 def test_the_measured_rule_interpolates_between_measured_ratios():
     c = MeasuredCurve.from_profile(RATIOS, SCORES)
-    assert c.ratios == (0.2, 0.35, 0.5, 0.7) and 1.0 not in c.ratios  # the self-reference left out
+    assert c.ratios == (0.2, 0.35, 0.5, 0.7, 1.0)  # r = 1 is the measured range's end
     assert c.quality(0.6) == pytest.approx((0.74 + 0.809) / 2)
     r = c.ratio_for(0.78, c.r_range(PF["r_bounds"]))
     assert r == pytest.approx(0.5 + (0.78 - 0.74) / (0.809 - 0.74) * 0.2)
@@ -32,21 +32,25 @@ def test_the_measured_rule_interpolates_between_measured_ratios():
     assert smallest_ratio_for_quality(0.78, f, PF["r_bounds"]) < r - 0.02
 
 
-def test_the_self_reference_never_counts_and_a_real_r1_score_does():
+def test_an_A_above_every_ratio_below_1_is_read_on_the_chord_to_r1():
+    """pose2sim_single's case: F(0.7) = 0.809 < A = 0.85. The r = 1 point (every task at r = 1 scores 1
+    against references made at r = 1) ends the measured range, so the rule reads r on the chord from 0.7 to
+    it; left out, r could never pass 0.7 and the baseline ended 0.09 below A."""
     c = MeasuredCurve.from_profile(RATIOS, SCORES)
-    # A above every measured point: the largest measured ratio, not a point interpolated towards (1, 1)
-    assert c.ratio_for(0.85, c.r_range((0.2, 1.0))) == 0.7
-    gold = MeasuredCurve.from_profile(RATIOS, [0.9, *SCORES[1:]])  # r = 1 scored against another reference
-    assert gold.ratios[-1] == 1.0
-    assert gold.ratio_for(0.85, gold.r_range((0.2, 1.0))) == pytest.approx(0.7 + (0.85 - 0.809) / 0.091 * 0.3)
-    with pytest.raises(ValueError, match="self-reference"):
+    r = c.ratio_for(0.85, c.r_range((0.2, 1.0)))
+    assert r == pytest.approx(0.7 + (0.85 - 0.809) / (1.0 - 0.809) * 0.3) and 0.7 < r < 1.0
+    other = MeasuredCurve.from_profile(RATIOS, [0.9, *SCORES[1:]])  # r = 1 against another reference
+    r_other = other.ratio_for(0.85, other.r_range((0.2, 1.0)))
+    assert r_other == pytest.approx(0.7 + (0.85 - 0.809) / 0.091 * 0.3)
+    assert other.ratio_for(0.95, other.r_range((0.2, 1.0))) == 1.0  # not met: the largest measured ratio
+    with pytest.raises(ValueError, match="below r = 1"):
         MeasuredCurve.from_profile([1.0], [1.0])
 
 
 def test_the_flow_and_the_replay_start_from_the_same_rule():
     s = fixed_schedule("baseline", 0.78, SERVERS, 100, PF["f"], PF["r_bounds"], (RATIOS, SCORES))
     assert s.plan(1)["r"] == pytest.approx(
-        MeasuredCurve.from_profile(RATIOS, SCORES).ratio_for(0.78, (0.2, 0.7))
+        MeasuredCurve.from_profile(RATIOS, SCORES).ratio_for(0.78, (0.2, 1.0))
     )
     assert schedule_ratio("baseline", 0.78, PF["f"], PF["r_bounds"], s.curve) == pytest.approx(s.r)
     # without a profile the fitted F(r) sampled: the old rule to the sampling's chord error
