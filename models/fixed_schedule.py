@@ -15,8 +15,9 @@ chord from the last ratio below it to it lies under a concave F (a ratio read th
 Left out (as the earlier rule did), a scene whose F at 0.7 is below A could never get a larger r:
 pose2sim_single's baseline stayed at 0.7 and ended at 0.763 for A = 0.85. Between epochs it is corrected
 as a careful operator would correct a fixed-resolution run from the quality they see
-(`BaselineCorrection`): no DD threshold, no optimizer, one r per window, within the measured r range. ``traditional`` stays at r = 1 (the full-resolution reference; it over-delivers A by
-design and is not corrected)."""
+(`BaselineCorrection`): no DD threshold, no optimizer, one r per window, within the measured r range.
+``traditional`` stays at r = 1 (the full-resolution reference; it over-delivers A by design and is not
+corrected)."""
 
 from __future__ import annotations
 
