@@ -94,19 +94,19 @@ def submit_score(st: RunState, epoch: int, window: list[int], clouds: dict[int, 
     fallback), or None when the run observes no quality. The signal is the run's (``flows.quality_signal``):
     F-scores against references, or held-out views. The flow collects it while the servers reconstruct
     the next window (``collect_score``)."""
-    plain = {int(k): v for k, v in clouds.items()}
+    by_ts = {int(k): v for k, v in clouds.items()}
     path = st.session_path if st.live is None else st.live.window_path(window)[0]
     # The two scorers differ in signature: the call is built as a callable and its arguments.
     fn: Callable[..., dict[str, Any]]
     args: tuple[object, ...]
     if st.audits is not None:  # no references: the window's sampled tasks are audited at r = 1 instead
-        return "audit", submit_audits(st, epoch, window, plain)
+        return "audit", submit_audits(st, epoch, window, by_ts)
     if st.quality_signal == "proxy":
-        fn, args = work.score_window_proxy, (path, window, plain, st.previous_cloud, st.out_dir, st.preset)
+        fn, args = work.score_window_proxy, (path, window, by_ts, st.previous_cloud, st.out_dir, st.preset)
     elif st.tau is not None:
         fn, args = (
             work.score_window,
-            (path, window, plain, float(st.tau), st.previous_cloud, st.reference_dir),
+            (path, window, by_ts, float(st.tau), st.previous_cloud, st.reference_dir),
         )
     else:
         return None
