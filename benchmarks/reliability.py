@@ -63,8 +63,9 @@ N_DEFAULT = 3
 KILLS_DEFAULT = 10
 KILL_EVERY_S = 10.0
 TIMESTAMPS = 16
-# A session that outlasts 10 kills 10 s apart: 40 timestamps of this scene took 12-14 s on 2 shared cores
-KILL_TIMESTAMPS = 640
+# A session that outlasts 10 kills 10 s apart: 640 timestamps of this scene took 43 s (arbitrary) and 62 s
+# (baseline) once the epochs stopped waiting for Prefect (issue 22), 4 and 6 kills
+KILL_TIMESTAMPS = 2000
 LIVE_TIMESTAMPS = 45
 LIVE_FPS = 1.0
 CLOCK_STEP_S = 120

@@ -27,7 +27,7 @@ import threading
 import time
 
 from edgerecon.flows.epoch import collect_score, epoch_body
-from edgerecon.flows.prefect_api import cancel_requested
+from edgerecon.flows.prefect_api import api_reachable, cancel_requested
 from edgerecon.flows.records import EpochRow
 from edgerecon.flows.stages import plan_stage
 from edgerecon.flows.state import RunCancelled, RunState
@@ -60,6 +60,37 @@ class CancelWatch:
         decides whether an epoch that is ready anyway starts)."""
         if self._asking is not None:
             self._asking.join(timeout_s)
+
+
+class ApiWatch:
+    """Whether the Prefect API still answers, asked every ``every_s`` in a thread of its own for as long
+    as the session runs. Two misses in a row and ``api_reachable`` asks once more and, if it fails too,
+    puts the session offline, which makes Prefect stop retrying (``stop_asking_prefect``). A call already
+    in Prefect's retry loop then ends at its next try. Without the watch, a server killed while the
+    view's thread was inside such a call went unnoticed for that call's minute of backoff, and longer
+    after the engine's last epoch."""
+
+    def __init__(self, st: RunState, every_s: float = 2.0) -> None:
+        self._st, self._every_s = st, every_s
+        self._stop = threading.Event()
+
+    def start(self) -> None:
+        if not self._st.api_url or self._st.offline:
+            return
+        ctx = contextvars.copy_context()
+        threading.Thread(target=ctx.run, args=(self._run,), daemon=True, name="prefect-api-watch").start()
+
+    def _run(self) -> None:
+        from edgerecon.flows.prefect_server import healthy
+
+        misses = 0
+        while not self._stop.wait(self._every_s) and not self._st.offline:
+            misses = 0 if healthy(str(self._st.api_url), timeout_s=3.0) else misses + 1
+            if misses >= 2 and not api_reachable(self._st):
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
 
 
 class EpochEngine:

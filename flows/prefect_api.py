@@ -67,8 +67,13 @@ def stop_asking_prefect() -> None:
     if ctx is not None:
         ctx.settings.client.max_retries = 0
         ctx.settings.logging.to_api.enabled = False
-    # Prefect's engine still says that it could not record the run's end, and with it the 40-line
-    # traceback of the refused connection; the line is kept, its traceback dropped.
+    quiet_transport_tracebacks()
+
+
+def quiet_transport_tracebacks() -> None:
+    """Prefect's engine says when it could not record a run's state, with the 40-line traceback of the
+    refused connection: from the session's start on, the line is kept and that traceback dropped (a call
+    already failing when the API is found gone logs before the session knows)."""
     for name in ("prefect.flow_runs", "prefect.task_runs"):
         log = logging.getLogger(name)
         if not any(isinstance(f, _NoTracebackOfTheGoneAPI) for f in log.filters):

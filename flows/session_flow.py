@@ -29,8 +29,9 @@ from edgerecon.flows.artifacts import (
     session_summary,
 )
 from edgerecon.flows.control import make_controller, measured_points
-from edgerecon.flows.engine import EpochEngine
+from edgerecon.flows.engine import ApiWatch, EpochEngine
 from edgerecon.flows.epoch import publish_observed, run_epoch
+from edgerecon.flows.prefect_api import quiet_transport_tracebacks
 from edgerecon.flows.quality_signal import (
     AUDIT_SHARE,
     QualitySignal,
@@ -372,6 +373,9 @@ def run_on_cluster(
         # Through the module: a served run may rebuild this function by value, globals included.
         run_state.RUNS[st.key] = st
         log.debug("registered %s in %s %#x", st.key, run_state.__name__, id(run_state.RUNS))
+        quiet_transport_tracebacks()
+        watch = ApiWatch(st)  # the API's death seen within seconds, whatever call is waiting on it
+        watch.start()
         try:
             run_epochs(p, st, len(inputs.timestamps), log)
             return st, report(complete=True)
@@ -379,6 +383,7 @@ def run_on_cluster(
             write_cancelled(out_dir, exc, report, st, inputs.feed, log)
             raise
         finally:
+            watch.stop()
             run_state.RUNS.pop(st.key, None)
 
 

@@ -47,6 +47,16 @@ def _wait(what: str, ok, timeout_s: float = 180.0, every_s: float = 0.2):
     return got
 
 
+def _stop(worker: subprocess.Popen) -> None:
+    """Stop an `edgerecon cluster worker` as Ctrl-C would (SIGINT), killing it after 30 s."""
+    worker.send_signal(signal.SIGINT)
+    try:
+        worker.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        worker.kill()
+        worker.wait(timeout=10)
+
+
 def test_a_server_that_joins_after_epoch_1_is_profiled_before_it_gets_work(session, tmp_path):
     from distributed import Client
     from edgerecon.cluster.local import local_cluster
@@ -146,12 +156,7 @@ def test_a_server_that_joins_after_epoch_1_is_profiled_before_it_gets_work(sessi
         finally:
             joiners.stop(client)
             if worker is not None:
-                worker.send_signal(signal.SIGINT)
-                try:
-                    worker.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    worker.kill()
-                    worker.wait(timeout=10)
+                _stop(worker)
 
 
 def test_the_controller_of_a_running_session_takes_the_joiners_profile():
@@ -224,12 +229,7 @@ def test_with_no_other_server_the_admission_waits_for_the_joiners_profile_rather
             assert taken == ["server-2"] and record["late"][0]["error"] is None
         finally:
             joiners.stop(client)
-            worker.send_signal(signal.SIGINT)
-            try:
-                worker.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait(timeout=10)
+            _stop(worker)
 
 
 @pytest.mark.slow
