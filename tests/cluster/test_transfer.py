@@ -165,7 +165,7 @@ def test_the_inventory_is_checked_against_its_host(tmp_path: Path, caplog):
     warned = check_host(inv, cores=1, memory=64 * 2**30)
     assert len(warned) == 1 and "1-core host oversubscribe" in warned[0] and "server-2: 1" in warned[0]
     assert "oversubscribe" in caplog.text
-    assert any("add up to 5.0 GiB" in w for w in check_host(inv, cores=8, memory=4 * 2**30))
+    assert any("add up to 6.0 GiB" in w for w in check_host(inv, cores=8, memory=4 * 2**30))
     assert check_host(inv, ["server-2"], cores=1, memory=64 * 2**30) == []  # one entry, one box
     p = tmp_path / "inv.toml"
     p.write_text(

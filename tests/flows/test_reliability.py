@@ -326,7 +326,7 @@ def test_an_inventory_memory_no_worker_starts_in_is_one_error_line_before_anythi
     inv.write_text(
         default.read_text()
         .replace('"default_profiles.toml"', f'"{default.with_name("default_profiles.toml")}"')
-        .replace('memory = "1GiB"', 'memory = "300MiB"')
+        .replace('memory = "2GiB"', 'memory = "300MiB"')
     )
     res = _cli("run", str(render_walk(tmp_path, timestamps=2)), "--inventory", str(inv), "--no-viewer")
     line = _one_error_line(res)
