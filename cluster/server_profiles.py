@@ -438,11 +438,7 @@ def _measure(
             got, spans = _loaded_step(
                 client, counts, fillers, args, r, timestamps, timeout_s, f"one task at r={r:g}"
             )
-            for name, outs in got.items():
-                if isinstance(outs, str):
-                    failed.setdefault(name, outs)
-                    continue
-                loaded[name].append(_loaded_share(name, spans))
+            for name, outs in _timed(got, spans, failed, loaded):
                 one[name][_k(r)].append(outs[0]["end"] - outs[0]["start"])
                 delay[name][_k(r)].append(outs[0]["emulated_delay_s"])
         for j in range(steps):
@@ -451,11 +447,7 @@ def _measure(
             got, spans = _loaded_step(
                 client, counts, fillers, args, ref, timestamps, timeout_s, f"x tasks at r={ref:g}"
             )
-            for name, outs in got.items():
-                if isinstance(outs, str):
-                    failed.setdefault(name, outs)
-                    continue
-                loaded[name].append(_loaded_share(name, spans))
+            for name, outs in _timed(got, spans, failed, loaded):
                 x = str(xs[name][j])
                 conc[name][x].append(_span_of(outs))
                 overlap[name][x].append(_overlap(outs))
@@ -488,6 +480,24 @@ def _measure(
             },
         }
     return res, failed
+
+
+def _timed(
+    got: dict[str, list[dict[str, Any]] | str],
+    spans: dict[str, tuple[float, float]],
+    failed: dict[str, str],
+    loaded: dict[str, list[float]],
+) -> list[tuple[str, list[dict[str, Any]]]]:
+    """The servers of one ``_loaded_step`` that ran (name, outputs), each step's ``_loaded_share``
+    recorded in ``loaded``; a server that failed is recorded in ``failed`` (its first reason kept)."""
+    ok = []
+    for name, outs in got.items():
+        if isinstance(outs, str):
+            failed.setdefault(name, outs)
+            continue
+        loaded[name].append(_loaded_share(name, spans))
+        ok.append((name, outs))
+    return ok
 
 
 def _loaded_step(
